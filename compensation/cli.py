@@ -1,0 +1,81 @@
+"""The ``ronaf`` command: one entry point, one subcommand per job.
+
+Subcommands import their modules lazily so that ``ronaf --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Callable, Sequence
+
+from compensation import __version__
+from models.errors import RonafError
+
+DESCRIPTION = """\
+ronaf plans, pre-compensates and streams the mill path of a surgical robot that cuts an implant
+bed in bone (reference: Staeubli RX90, JR3 F/T sensor, NDI tracker, 4.5 mm spherical burr).
+Lengths on the command line are in millimetres unless a flag says otherwise; files inside are SI."""
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from models.robot import Robot
+    from models.stiffness import JointStiffness, to_tool_frame
+
+    robot = Robot()
+    q = robot.nominal_q
+    X = robot.X_WT(q)
+    C_T = to_tool_frame(JointStiffness().compliance_W(robot, q), X[:3, :3])
+    cond = robot.conditioning(q)
+    print("robot           Staeubli RX90 (models/rx90.urdf)")
+    print(f"tool            burr radius {robot.tool.burr_radius * 1e3:.2f} mm, sensor->burr {robot.tool.sensor_to_tip * 1e3:.1f} mm")
+    print("nominal q [deg] " + " ".join(f"{v:7.2f}" for v in np.rad2deg(q)))
+    print("nominal p_WT    " + " ".join(f"{v * 1e3:7.1f}" for v in X[:3, 3]) + "  mm")
+    print(f"conditioning    cond(Jv) {cond['cond_Jv']:.2f}, cond(J) {cond['cond_J']:.2f} (angular rows x 0.1 m)")
+    print("stiffness T     " + " ".join(f"k{a} {1e-3 / C_T[i, i]:6.2f}" for i, a in enumerate("xyz")) + "  N/mm (true sim arm)")
+    return 0
+
+
+Command = tuple[str, str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
+
+
+def _commands() -> list[Command]:
+    cmds: list[Command] = [("info", "show the robot, tool and nominal milling pose", lambda p: None, _cmd_info)]
+    try:
+        from compensation import commands
+    except ImportError:  # pragma: no cover - partial installs
+        return cmds
+    return cmds + commands.COMMANDS
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="ronaf", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--version", action="version", version=f"ronaf {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, help_text, add_args, run in _commands():
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        add_args(p)
+        p.set_defaults(_run=run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 0
+    try:
+        return int(args._run(args) or 0)
+    except RonafError as e:
+        print(f"ronaf {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"ronaf {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Pure physical models: the robot, compliance, milling force and stock, sensors, the simulated cell."""

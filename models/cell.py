@@ -1,0 +1,150 @@
+"""The simulated milling cell: a compliant RX90 under a force, with servo, tracker and F/T sensor.
+
+Stepped with explicit time: ``step(q_set)`` advances one controller period dt. Nothing sleeps,
+nothing spawns threads; the same seed gives the same run.
+
+World model (frames of ARCHITECTURE.md):
+- the arm follows the joint setpoints through the servo; the burr centre actually sits at
+  p_WT = FK(q_act) + C_true(q_act) F_true, with F_true from a pluggable force source;
+- the tool marker M is rigid with the burr (it sees the deflected tool), the optical tracker O is
+  placed at X_WO, the patient DRB D at X_WD(t) (a slow drift can be scripted), a base DRB B at X_WB;
+- the F/T sensor S reports the wrench of F_true at T, 1 kHz, several samples per period.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from models.errors import RonafValueError
+from models.robot import Robot, invert_pose, make_pose, rot_z
+from models.sensors import FTConfig, FTSample, ServoController, SimFTSensor, SimTracker, TrackerConfig, TrackerFrame, wrench_at_sensor
+from models.stiffness import ComplianceModel, JointStiffness
+
+
+class ForceSource(Protocol):
+    """Force on the burr in W (N) at time t (s) with the burr centre at p_WT (m)."""
+
+    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class ConstantForce:
+    """The same force F_W (N) at every instant."""
+
+    F_W: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray) -> np.ndarray:
+        return np.asarray(self.F_W, dtype=float)
+
+
+@dataclass(frozen=True)
+class ForceProfile:
+    """A scripted force: samples F_W[k] (N) at times t[k] (s), linearly interpolated, held outside."""
+
+    t: np.ndarray
+    F_W: np.ndarray
+
+    def __post_init__(self) -> None:
+        t, F = np.asarray(self.t, float), np.asarray(self.F_W, float)
+        if t.ndim != 1 or F.shape != (len(t), 3) or len(t) < 1 or np.any(np.diff(t) < 0):
+            raise RonafValueError("ForceProfile: t (N,) increasing and F_W (N,3) expected")
+        object.__setattr__(self, "t", t)
+        object.__setattr__(self, "F_W", F)
+
+    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray) -> np.ndarray:
+        return np.array([np.interp(t, self.t, self.F_W[:, i]) for i in range(3)])
+
+
+@dataclass(frozen=True)
+class CellStep:
+    """What one period of the cell produced. ``q_meas`` are the encoders (rad); ``X_WT_actual``
+    and ``F_W`` are the simulator's truth (for scoring only); ``ft`` and ``tracker`` are what the
+    sensors delivered during the period."""
+
+    t: float
+    q_meas: np.ndarray
+    X_WT_actual: np.ndarray
+    F_W: np.ndarray
+    ft: list[FTSample]
+    tracker: list[TrackerFrame]
+
+
+def default_X_WO() -> np.ndarray:
+    """Tracker 1.6 m from the base, looking back at the work area from above (the pose only
+    matters for the absolute-error field and the frames' conventions)."""
+    return make_pose(rot_z(np.pi), np.array([1.6, 0.3, 1.2]))
+
+
+@dataclass
+class SimCell:
+    """The simulated cell. ``compliance`` is the true arm; ``force`` the true force source."""
+
+    robot: Robot = field(default_factory=Robot)
+    compliance: ComplianceModel = field(default_factory=JointStiffness)
+    force: ForceSource = field(default_factory=ConstantForce)
+    dt: float = 0.004
+    seed: int = 0
+    tracker_config: TrackerConfig = field(default_factory=TrackerConfig)
+    ft_config: FTConfig = field(default_factory=FTConfig)
+    X_WO: np.ndarray = field(default_factory=default_X_WO)
+    X_TM: np.ndarray = field(default_factory=lambda: make_pose(np.eye(3), np.array([0.0, 0.04, 0.06])))
+    X_WD0: np.ndarray = field(default_factory=lambda: make_pose(np.eye(3), np.array([0.58, 0.08, 0.24])))
+    X_WB: np.ndarray = field(default_factory=lambda: make_pose(np.eye(3), np.array([0.15, -0.25, 0.05])))
+    drift: Callable[[float], np.ndarray] | None = None
+    servo_delay_cycles: int = 1
+    servo_gain: float = 1.0
+
+    def __post_init__(self) -> None:
+        ss = np.random.SeedSequence(self.seed)
+        r_tr, r_ft = (np.random.default_rng(s) for s in ss.spawn(2))
+        self.servo = ServoController(self.dt, self.robot.v_max, self.servo_delay_cycles, self.servo_gain)
+        self.tracker = SimTracker(self.tracker_config, r_tr)
+        self.ft = SimFTSensor(self.ft_config, r_ft)
+        self.t = 0.0
+        self.F_W = np.zeros(3)
+        self._X_WT_actual: np.ndarray | None = None
+
+    def reset(self, q0: np.ndarray) -> None:
+        """Put the arm at q0 (rad) at rest, time 0."""
+        self.servo.reset(q0)
+        self.t = 0.0
+        self.F_W = np.zeros(3)
+        self._X_WT_actual = self.robot.X_WT(self.servo.q)
+
+    def X_WD(self, t: float) -> np.ndarray:
+        """True patient DRB pose at time t (with the scripted drift, a 4x4 applied in W)."""
+        return self.X_WD0 if self.drift is None else self.drift(t) @ self.X_WD0
+
+    def actual_X_WT(self, q_act: np.ndarray, F_W: np.ndarray) -> np.ndarray:
+        """Deflected burr pose: FK plus the true compliance times the force (translation only)."""
+        X = self.robot.X_WT(q_act)
+        X[:3, 3] += self.compliance.compliance_W(self.robot, q_act) @ F_W
+        return X
+
+    def step(self, q_set: np.ndarray) -> CellStep:
+        """Advance one period dt with joint setpoint q_set (rad)."""
+        if self._X_WT_actual is None:
+            self.reset(q_set)
+        q_act = self.servo.step(q_set)
+        t1 = self.t + self.dt
+        # Force from the state at the start of the period (explicit coupling, one period of lag).
+        X_nominal = self.robot.X_WT(q_act)
+        F = np.asarray(self.force.force_W(t1, self._X_WT_actual[:3, 3], self._X_WT_actual), dtype=float)
+        X_act = self.actual_X_WT(q_act, F)
+        X_WS = self.robot.X_WS(q_act)
+        X_WS[:3, 3] += X_act[:3, 3] - X_nominal[:3, 3]
+        w_true = wrench_at_sensor(F, X_WS, X_act[:3, 3])
+        n_ft = max(1, int(round(self.dt * self.ft.config.rate_hz)))
+        ft = [self.ft.sample(self.t + (k + 1) * self.dt / n_ft, w_true) for k in range(n_ft)]
+        X_OW = invert_pose(self.X_WO)
+        poses = {
+            "tool": X_OW @ X_act @ self.X_TM,
+            "patient": X_OW @ self.X_WD(t1),
+            "base": X_OW @ self.X_WB,
+        }
+        frames = self.tracker.step(t1, poses)
+        self.t, self.F_W, self._X_WT_actual = t1, F, X_act
+        return CellStep(t1, self.servo.encoders(), X_act, F, ft, frames)

@@ -1,0 +1,247 @@
+"""Simulated sensors and servo: pure, stepped with explicit time, seeded.
+
+- ``ServoController``: tracks joint setpoints given every period dt with a delay, a first-order
+  lag and joint speed limits; reports encoder readings with quantisation.
+- ``SimTracker``: an NDI-like optical tracker: poses of rigid bodies in the tracker frame O at a
+  fixed frame rate, delivered after a latency, with noise, an optional smooth absolute error field,
+  dropouts and a frame counter.
+- ``SimFTSensor``: a JR3-like 6-axis force/torque sensor: wrench in the sensor frame S, range
+  clipping with an over-range flag, resolution, noise, bias drift and a sample counter.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from models.errors import RonafValueError
+from models.robot import make_pose
+
+
+def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
+    th = float(np.linalg.norm(w))
+    if th < 1e-15:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+# ----------------------------------------------------------------------------------- servo
+@dataclass
+class ServoController:
+    """Joint servo: q_act follows the setpoint of ``delay_cycles`` ago with gain ``gain`` per cycle
+    (1 = dead-beat), never faster than ``v_max`` (rad/s). Encoders quantise to ``resolution`` rad."""
+
+    dt: float
+    v_max: np.ndarray
+    delay_cycles: int = 1
+    gain: float = 1.0
+    resolution: float = 1e-6
+    q: np.ndarray = field(default=None)  # type: ignore[assignment]
+    _queue: list = field(default_factory=list, repr=False)
+
+    def __post_init__(self) -> None:
+        if not (self.dt > 0 and np.isfinite(self.dt)):
+            raise RonafValueError(f"servo dt must be > 0 s, got {self.dt}")
+        if not 0 < self.gain <= 1:
+            raise RonafValueError(f"servo gain must be in (0, 1], got {self.gain}")
+        if self.delay_cycles < 0:
+            raise RonafValueError("servo delay_cycles must be >= 0")
+        self.v_max = np.asarray(self.v_max, dtype=float)
+
+    def reset(self, q0: np.ndarray) -> None:
+        self.q = np.array(q0, dtype=float)
+        self._queue = [self.q.copy()] * self.delay_cycles
+
+    def step(self, q_set: np.ndarray) -> np.ndarray:
+        """Advance one period with a new setpoint; return the actual joint positions (rad)."""
+        q_set = np.asarray(q_set, dtype=float)
+        if self.q is None:
+            self.reset(q_set)
+        if not np.all(np.isfinite(q_set)):
+            raise RonafValueError("servo setpoint contains NaN or inf")
+        self._queue.append(q_set.copy())
+        target = self._queue.pop(0)
+        dq = np.clip(self.gain * (target - self.q), -self.v_max * self.dt, self.v_max * self.dt)
+        self.q = self.q + dq
+        return self.q.copy()
+
+    def encoders(self) -> np.ndarray:
+        """Measured joint positions (rad), quantised."""
+        return np.round(self.q / self.resolution) * self.resolution
+
+
+# ----------------------------------------------------------------------------------- tracker
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Optical tracker settings (SI). ``noise_rms`` is the 3-D RMS position noise of a body (m);
+    ``absolute_error`` the 3-D RMS of a smooth, fixed error field over the volume (m, up to 0.35 mm
+    for a Polaris); ``rot_noise_rms`` the RMS rotation noise (rad)."""
+
+    rate_hz: float = 60.0
+    latency: float = 0.015
+    noise_rms: float = 0.05e-3
+    rot_noise_rms: float = 0.5e-3
+    absolute_error: float = 0.0
+    field_wavelength: float = 0.6
+    dropout: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 1.0 <= self.rate_hz <= 1000.0:
+            raise RonafValueError(f"tracker rate must be 1..1000 Hz, got {self.rate_hz}")
+        for k in ("latency", "noise_rms", "rot_noise_rms", "absolute_error"):
+            if getattr(self, k) < 0 or not np.isfinite(getattr(self, k)):
+                raise RonafValueError(f"tracker {k} must be finite and >= 0")
+        if not 0 <= self.dropout < 1:
+            raise RonafValueError(f"tracker dropout probability must be in [0, 1), got {self.dropout}")
+
+
+@dataclass(frozen=True)
+class TrackerFrame:
+    """One tracked body in one tracker frame. ``t_capture`` is when the cameras saw it (s),
+    ``t_available`` when it reaches the host; ``X_OB`` is None when the body was not visible."""
+
+    frame: int
+    t_capture: float
+    t_available: float
+    body: str
+    X_OB: np.ndarray | None
+
+
+class SimTracker:
+    """Stepped optical tracker. Call ``step(t, poses_O)`` with the true poses X_OB at time t."""
+
+    def __init__(self, config: TrackerConfig = TrackerConfig(), seed: int | np.random.Generator = 0) -> None:
+        self.config = config
+        self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        field_rng = np.random.default_rng(self.rng.integers(2**32))
+        self._k = field_rng.normal(size=(3, 3))
+        self._k *= (2 * np.pi / config.field_wavelength) / np.linalg.norm(self._k, axis=1, keepdims=True)
+        self._phase = field_rng.uniform(0, 2 * np.pi, 3)
+        self.frame = 0
+        self._next_t = 0.0
+        self._pending: list[TrackerFrame] = []
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.config.rate_hz
+
+    def field_error(self, p_O: np.ndarray) -> np.ndarray:
+        """The fixed absolute position error (m) at a point of the tracker volume (3-D RMS as set)."""
+        # Each component sin(k_i . p + phi_i) has RMS 1/sqrt(2); three of them: RMS sqrt(3/2).
+        a = self.config.absolute_error / np.sqrt(1.5)
+        return a * np.sin(self._k @ p_O + self._phase)
+
+    def measure(self, X_OB: np.ndarray) -> np.ndarray:
+        """One noisy measurement of a true pose."""
+        c = self.config
+        p = X_OB[:3, 3] + self.field_error(X_OB[:3, 3]) + self.rng.normal(0, c.noise_rms / np.sqrt(3), 3)
+        R = _rotvec_to_R(self.rng.normal(0, c.rot_noise_rms / np.sqrt(3), 3)) @ X_OB[:3, :3]
+        return make_pose(R, p)
+
+    def step(self, t: float, poses_O: dict[str, np.ndarray]) -> list[TrackerFrame]:
+        """Capture a frame if one is due at time t (s); return frames that became available by t."""
+        c = self.config
+        while t + 1e-12 >= self._next_t:
+            for body, X in poses_O.items():
+                visible = self.rng.random() >= c.dropout
+                self._pending.append(
+                    TrackerFrame(self.frame, self._next_t, self._next_t + c.latency, body,
+                                 self.measure(X) if visible else None)
+                )
+            self.frame += 1
+            self._next_t += self.period
+        out = [f for f in self._pending if f.t_available <= t + 1e-12]
+        self._pending = [f for f in self._pending if f.t_available > t + 1e-12]
+        return out
+
+
+# ----------------------------------------------------------------------------------- F/T
+@dataclass(frozen=True)
+class FTConfig:
+    """Force/torque sensor settings (JR3 90M31A defaults): range per axis 63 N / 5 N m, resolution
+    1/4000 of range, white noise (N, N m, standard deviation per axis), bias random walk
+    (N/sqrt(s)), initial bias (N) and output rate (Hz)."""
+
+    rate_hz: float = 1000.0
+    force_range: float = 63.0
+    torque_range: float = 5.0
+    counts: int = 4000
+    force_noise: float = 0.03
+    torque_noise: float = 0.002
+    bias_walk: float = 0.01
+    initial_bias: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.rate_hz < 1000.0:
+            raise RonafValueError(f"F/T rate must be >= 1 kHz, got {self.rate_hz}")
+        if self.force_range <= 0 or self.torque_range <= 0 or self.counts < 1:
+            raise RonafValueError("F/T ranges and counts must be positive")
+
+    @property
+    def force_resolution(self) -> float:
+        return self.force_range / self.counts
+
+    @property
+    def torque_resolution(self) -> float:
+        return self.torque_range / self.counts
+
+
+@dataclass(frozen=True)
+class FTSample:
+    """Wrench [fx, fy, fz, tx, ty, tz] in the sensor frame S (N, N m) at time t (s)."""
+
+    counter: int
+    t: float
+    wrench_S: np.ndarray
+    overrange: bool
+
+
+class SimFTSensor:
+    """Stepped 6-axis force/torque sensor; ``sample(t, wrench_true_S)`` gives one reading."""
+
+    def __init__(self, config: FTConfig = FTConfig(), seed: int | np.random.Generator = 0) -> None:
+        self.config = config
+        self.rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        self.counter = 0
+        self._t_last: float | None = None
+        self.bias = np.concatenate([np.full(3, config.initial_bias), np.zeros(3)])
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.config.rate_hz
+
+    def sample(self, t: float, wrench_true_S: np.ndarray) -> FTSample:
+        c = self.config
+        w = np.asarray(wrench_true_S, dtype=float)
+        if w.shape != (6,):
+            raise RonafValueError(f"wrench must have 6 components, got {w.shape}")
+        if self._t_last is not None and t > self._t_last:
+            self.bias[:3] += self.rng.normal(0, c.bias_walk * np.sqrt(t - self._t_last), 3)
+        self._t_last = t
+        noise = np.concatenate([self.rng.normal(0, c.force_noise, 3), self.rng.normal(0, c.torque_noise, 3)])
+        m = w + self.bias + noise
+        rng_lim = np.array([c.force_range] * 3 + [c.torque_range] * 3)
+        overrange = bool(np.any(np.abs(m) > rng_lim))
+        m = np.clip(m, -rng_lim, rng_lim)
+        res = np.array([c.force_resolution] * 3 + [c.torque_resolution] * 3)
+        m = np.round(m / res) * res
+        self.counter += 1
+        return FTSample(self.counter, t, m, overrange)
+
+
+def wrench_at_sensor(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray) -> np.ndarray:
+    """Wrench in the sensor frame S (N, N m, torque about S's origin) of a pure force F_W (N)
+    applied at the point p_WT (m)."""
+    R = X_WS[:3, :3]
+    f_S = R.T @ F_W
+    r_S = R.T @ (p_WT - X_WS[:3, 3])
+    return np.concatenate([f_S, np.cross(r_S, f_S)])
+
+
+def force_at_tip_from_wrench(wrench_S: np.ndarray, X_WS: np.ndarray) -> np.ndarray:
+    """The force on the tool in W (N) from a measured wrench in S (tip contact only: the force
+    part alone; the torque serves as a consistency check elsewhere)."""
+    return X_WS[:3, :3] @ np.asarray(wrench_S[:3], dtype=float)

@@ -1,0 +1,147 @@
+"""Compliance models: the 3x3 translational compliance at the burr centre T, in W (m/N).
+
+A pure force F_W acting on the burr (contacts only at the tool tip, as in the paper) moves T by
+dp_W = C_W(q) @ F_W. Three models:
+
+- ``ToolDiagonal``: the paper's model, diagonal and constant in the tool frame T (Table 1).
+- ``ToolMatrix``: a full symmetric 3x3 constant in the tool frame.
+- ``JointStiffness``: pose dependent, C_W(q) = Jv Kq^-1 Jv^T + R_WT C_tool R_WT^T, with Jv the
+  translational Jacobian at T (virtual-joint method) and C_tool a tool/holder/sensor compliance in
+  the tool frame. This is the "true" arm of the simulator.
+
+Default joint stiffnesses (``DEFAULT_KQ``) and tool compliance (``DEFAULT_TOOL_K``) were chosen so
+that at the nominal milling pose the tool-frame diagonal of C equals the paper's Table 1 within a few
+percent: the joints carry about 85 % of the axial (z) compliance with the ratio
+k1 = k2 = 1.5 k3 = 5 k4..6, and the spindle holder's lateral bending carries most of the lateral
+(x, y) compliance. The off-diagonal terms come out of the kinematics (x-z coupling through joints 2,
+3 and 5).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from models.errors import RonafValueError
+
+# The paper's Table 1, N/m (17.52, 19.27, 86.66 N/mm).
+PAPER_K = (17.52e3, 19.27e3, 86.66e3)
+# Joint stiffnesses of the simulated RX90, N m/rad.
+DEFAULT_KQ = (62.8e3, 62.8e3, 41.85e3, 12.56e3, 12.56e3, 12.56e3)
+# Tool, holder and sensor stiffness in the tool frame, N/m (in series with the joints).
+DEFAULT_TOOL_K = (20.67e3, 22.44e3, 578.0e3)
+
+
+class RobotLike(Protocol):
+    def fk_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class ComplianceModel(Protocol):
+    """Anything that gives C_W(q), the 3x3 compliance at T in W (m/N)."""
+
+    name: str
+
+    def compliance_W(self, robot: RobotLike, q: np.ndarray) -> np.ndarray: ...
+
+
+def _check_k(k: tuple[float, ...] | np.ndarray, n: int, what: str) -> np.ndarray:
+    k = np.asarray(k, dtype=float)
+    if k.shape != (n,) or not np.all(np.isfinite(k)) or np.any(k <= 0):
+        raise RonafValueError(f"{what}: expected {n} finite stiffnesses > 0, got {k}")
+    return k
+
+
+def _check_sym_psd(C: np.ndarray, what: str) -> np.ndarray:
+    C = np.asarray(C, dtype=float)
+    if C.shape != (3, 3) or not np.all(np.isfinite(C)):
+        raise RonafValueError(f"{what}: expected a finite 3x3 matrix, got shape {C.shape}")
+    if np.abs(C - C.T).max() > 1e-9 * max(np.abs(C).max(), 1e-30):
+        raise RonafValueError(f"{what}: compliance must be symmetric")
+    if np.linalg.eigvalsh(C).min() < -1e-12 * np.abs(C).max():
+        raise RonafValueError(f"{what}: compliance must be positive semi-definite")
+    return 0.5 * (C + C.T)
+
+
+def to_tool_frame(C_W: np.ndarray, R_WT: np.ndarray) -> np.ndarray:
+    """Express a compliance given in W in the tool frame T."""
+    return R_WT.T @ C_W @ R_WT
+
+
+@dataclass(frozen=True)
+class ToolDiagonal:
+    """Diagonal stiffness (kx, ky, kz) in N/m in the tool frame; the paper's model."""
+
+    k: tuple[float, float, float] = PAPER_K
+    name: str = "paper"
+
+    def __post_init__(self) -> None:
+        _check_k(self.k, 3, "ToolDiagonal.k")
+
+    @property
+    def C_T(self) -> np.ndarray:
+        return np.diag(1.0 / np.asarray(self.k, dtype=float))
+
+    def compliance_W(self, robot: RobotLike, q: np.ndarray) -> np.ndarray:
+        R = robot.fk_jacobian(q)[0][:3, :3]
+        return R @ self.C_T @ R.T
+
+
+@dataclass(frozen=True)
+class ToolMatrix:
+    """Full symmetric compliance C_T (3x3, m/N) in the tool frame."""
+
+    C_T: np.ndarray
+    name: str = "matrix"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "C_T", _check_sym_psd(self.C_T, "ToolMatrix.C_T"))
+
+    def compliance_W(self, robot: RobotLike, q: np.ndarray) -> np.ndarray:
+        R = robot.fk_jacobian(q)[0][:3, :3]
+        return R @ self.C_T @ R.T
+
+
+@dataclass(frozen=True)
+class JointStiffness:
+    """Pose-dependent compliance from joint stiffnesses kq (N m/rad) plus a tool compliance.
+
+    C_W(q) = Jv(q) diag(1/kq) Jv(q)^T + R_WT(q) C_tool R_WT(q)^T.
+    """
+
+    kq: tuple[float, ...] = DEFAULT_KQ
+    tool_k: tuple[float, float, float] = DEFAULT_TOOL_K
+    name: str = "joint"
+    _C_tool: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        _check_k(self.kq, len(self.kq), "JointStiffness.kq")
+        object.__setattr__(self, "_C_tool", np.diag(1.0 / _check_k(self.tool_k, 3, "JointStiffness.tool_k")))
+
+    def compliance_W(self, robot: RobotLike, q: np.ndarray) -> np.ndarray:
+        X, J = robot.fk_jacobian(q)
+        Jv = J[:3]
+        R = X[:3, :3]
+        return Jv @ np.diag(1.0 / np.asarray(self.kq)) @ Jv.T + R @ self._C_tool @ R.T
+
+
+@dataclass(frozen=True)
+class Scaled:
+    """Another compliance model multiplied by a scalar (the simulator's 'true over nominal')."""
+
+    base: ComplianceModel
+    scale: float
+    name: str = "scaled"
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.scale) or self.scale <= 0:
+            raise RonafValueError(f"compliance scale must be > 0, got {self.scale}")
+
+    def compliance_W(self, robot: RobotLike, q: np.ndarray) -> np.ndarray:
+        return self.scale * self.base.compliance_W(robot, q)
+
+
+def deflection_W(model: ComplianceModel, robot: RobotLike, q: np.ndarray, F_W: np.ndarray) -> np.ndarray:
+    """Displacement of T in W (m) under a force F_W (N) applied at T."""
+    return model.compliance_W(robot, q) @ np.asarray(F_W, dtype=float)

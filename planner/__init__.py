@@ -1,0 +1,1 @@
+"""Implant shape -> cavity -> layered concentric path -> force-limited feeds -> timing."""
