@@ -1,0 +1,148 @@
+"""Stock (bone) as a height map and the cutting force of a ball burr.
+
+Stock: a dexel height map h(x, y) of the bone surface in the implant frame I over a rectangle,
+initially flat at z = 0. A ball of radius r centred at c lowers it to c_z - sqrt(r^2 - d^2) where
+d = |xy - c_xy| < r. The volume removed by a move, divided by the move's length, is the cut's
+cross-section A (m^2): the engagement.
+
+Cutting force (a specific-energy model, documented in docs/MILLING.md): the material removal rate
+Q = A v (m^3/s) needs a power P = u Q, with u the specific cutting energy of the material (J/m^3).
+The tangential force at the cutting speed of the burr's engaged flutes gives the force opposing the
+feed, F_feed = u A (1 + c_feed v / v_ref) ... kept simple and monotonic in feed:
+
+    F_feed  = k_c * A * (v / v_ref) ** e + k_e * A / r          (opposes the feed direction)
+    F_axial = k_a * F_feed                                      (along +z of I: pushes the burr out)
+
+k_c is a specific cutting pressure (N/m^2) at the reference feed v_ref; the exponent e < 1 is the
+usual chip-thickness size effect; k_e an edge (rubbing) term. The planner uses nominal parameters,
+the simulator "true" ones (a scale on the force).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from models.errors import RonafValueError
+
+
+@dataclass
+class HeightMap:
+    """Bone surface height (m) on a regular grid over [x0, x0 + nx res) x [y0, y0 + ny res) in I."""
+
+    x0: float
+    y0: float
+    res: float
+    h: np.ndarray  # (nx, ny) heights, m
+
+    @classmethod
+    def flat(cls, xy_min: np.ndarray, xy_max: np.ndarray, res: float = 0.1e-3, z0: float = 0.0) -> "HeightMap":
+        if not 1e-6 <= res <= 1e-3:
+            raise RonafValueError(f"height-map resolution must be 0.001-1 mm, got {res * 1e3:g} mm")
+        n = np.ceil((np.asarray(xy_max) - np.asarray(xy_min)) / res).astype(int) + 1
+        if np.any(n < 1) or n.prod() > 2e7:
+            raise RonafValueError(f"height map of {n} cells is too large; coarsen the resolution")
+        return cls(float(xy_min[0]), float(xy_min[1]), res, np.full(tuple(n), z0, dtype=float))
+
+    @property
+    def cell_area(self) -> float:
+        return self.res * self.res
+
+    def coords(self) -> tuple[np.ndarray, np.ndarray]:
+        """x (nx,) and y (ny,) of the cell centres (m)."""
+        nx, ny = self.h.shape
+        return self.x0 + self.res * np.arange(nx), self.y0 + self.res * np.arange(ny)
+
+    def cut_ball(self, c: np.ndarray, r: float) -> float:
+        """Lower the surface under a ball of radius r (m) centred at c (m); return the removed
+        volume (m^3)."""
+        cx, cy, cz = float(c[0]), float(c[1]), float(c[2])
+        if cz - r >= 0.0:  # the stock never rises above the skin z = 0
+            return 0.0
+        i0 = max(0, int(math.floor((cx - r - self.x0) / self.res)))
+        i1 = min(self.h.shape[0], int(math.ceil((cx + r - self.x0) / self.res)) + 1)
+        j0 = max(0, int(math.floor((cy - r - self.y0) / self.res)))
+        j1 = min(self.h.shape[1], int(math.ceil((cy + r - self.y0) / self.res)) + 1)
+        if i0 >= i1 or j0 >= j1:
+            return 0.0
+        x = self.x0 + self.res * np.arange(i0, i1) - cx
+        y = self.y0 + self.res * np.arange(j0, j1) - cy
+        d2 = x[:, None] ** 2 + y[None, :] ** 2
+        inside = d2 < r * r
+        zb = cz - np.sqrt(np.where(inside, r * r - d2, 0.0))
+        win = self.h[i0:i1, j0:j1]
+        new = np.where(inside, np.minimum(win, zb), win)
+        removed = float((win - new).sum()) * self.cell_area
+        self.h[i0:i1, j0:j1] = new
+        return removed
+
+    def cut_path(self, centres: np.ndarray, r: float) -> np.ndarray:
+        """Cut along consecutive centres (N, 3); return the volume removed at each (m^3)."""
+        return np.array([self.cut_ball(c, r) for c in centres])
+
+    def copy(self) -> "HeightMap":
+        return replace(self, h=self.h.copy())
+
+
+@dataclass(frozen=True)
+class Material:
+    """Cutting parameters of a material for a ball burr at full spindle speed (SI)."""
+
+    name: str
+    k_c: float  # N/m^2 specific cutting pressure at v_ref
+    v_ref: float  # m/s
+    exponent: float  # feed exponent (size effect), 0 < e <= 1
+    k_axial: float  # axial over feed-opposing force
+    k_edge: float  # N/m edge term per unit of A / r
+
+    def __post_init__(self) -> None:
+        if not (self.k_c > 0 and self.v_ref > 0 and 0 < self.exponent <= 1 and self.k_axial >= 0 and self.k_edge >= 0):
+            raise RonafValueError(f"material {self.name}: parameters out of range")
+
+
+# Cortical skull bone and oak (the paper's test material). Calibrated so that the Soundbridge bed's
+# full-width first cuts (A about 4 mm^2) at 1-5 mm/s give 8-30 N (bone), less in oak.
+BONE = Material("bone", k_c=5.0e6, v_ref=3e-3, exponent=0.6, k_axial=1.4, k_edge=1.0e3)
+OAK = Material("oak", k_c=3.0e6, v_ref=3e-3, exponent=0.6, k_axial=1.2, k_edge=0.6e3)
+MATERIALS = {"bone": BONE, "oak": OAK}
+
+
+@dataclass(frozen=True)
+class CuttingForceModel:
+    """F(A, v, direction) for a ball burr; ``scale`` multiplies the whole force (true/nominal)."""
+
+    material: Material = BONE
+    tool_radius: float = 2.25e-3
+    scale: float = 1.0
+
+    def magnitude_parts(self, A: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(F_feed, F_axial) magnitudes (N) for engagement A (m^2) at feed v (m/s)."""
+        m = self.material
+        A = np.maximum(np.asarray(A, dtype=float), 0.0)
+        v = np.maximum(np.asarray(v, dtype=float), 0.0)
+        f = self.scale * (m.k_c * A * (v / m.v_ref) ** m.exponent + m.k_edge * A / self.tool_radius)
+        f = np.where(A > 0, f, 0.0)
+        return f, m.k_axial * f
+
+    def force_I(self, A: float, v: float, direction_I: np.ndarray, axis_I: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+        """Force on the tool in I (N): against the (unit) feed direction, plus along the tool axis."""
+        f, fa = self.magnitude_parts(np.array([A]), np.array([v]))
+        d = np.asarray(direction_I, dtype=float)
+        n = np.linalg.norm(d)
+        d = d / n if n > 0 else np.zeros(3)
+        # for a plunge (feed along -axis) the feed-opposing force is itself axial
+        return -f[0] * d + fa[0] * np.asarray(axis_I, dtype=float) * (1.0 if abs(d @ axis_I) < 0.99 else 0.0)
+
+    def max_feed(self, A: np.ndarray, f_limit: float, v_min: float, v_max: float) -> np.ndarray:
+        """Largest feed (m/s) in [v_min, v_max] whose predicted |F| stays within f_limit (N)."""
+        m = self.material
+        A = np.maximum(np.asarray(A, dtype=float), 0.0)
+        k_total = math.sqrt(1.0 + m.k_axial**2)
+        edge = self.scale * m.k_edge * A / self.tool_radius
+        budget = f_limit / k_total - edge
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(A > 0, budget / (self.scale * m.k_c * A), np.inf)
+            v = m.v_ref * np.power(np.maximum(ratio, 0.0), 1.0 / m.exponent)
+        return np.clip(np.where(A > 0, v, v_max), v_min, v_max)

@@ -1,0 +1,218 @@
+"""From an implant shape to a mill path and its files: parameters, report, plan directory, picture."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import time
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path as FsPath
+
+import numpy as np
+import trimesh
+
+from models.errors import GeometryError
+from models.io import atomic_write_bytes, atomic_write_text
+from planner.cavity import Cavity
+from planner.layers import build_path, level_regions, plan_levels, scallop_stepover
+from planner.path import KINDS, Path
+
+
+@dataclass(frozen=True)
+class PathParams:
+    """Path-planning parameters (SI). ``stepover`` None: from the scallop-height target."""
+
+    tool_radius: float = 2.25e-3
+    clearance: float = 0.1e-3
+    stepover: float | None = None
+    scallop: float = 0.05e-3
+    layer_depth: float = 1.0e-3
+    wall_step: float | None = None
+    safe_height: float = 2.0e-3  # ball bottom above the bone surface for air moves
+
+    def __post_init__(self) -> None:
+        checks = [
+            ("tool_radius", 0.1e-3, 10e-3),
+            ("clearance", 0.0, 2e-3),
+            ("scallop", 1e-6, 1e-3),
+            ("layer_depth", 0.05e-3, 10e-3),
+            ("safe_height", 0.0, 50e-3),
+        ]
+        for name, lo, hi in checks:
+            v = getattr(self, name)
+            if not (math.isfinite(v) and lo <= v <= hi):
+                raise GeometryError(f"{name} must be within {lo * 1e3:g}..{hi * 1e3:g} mm, got {v * 1e3:g} mm")
+        if self.clearance >= self.tool_radius:
+            raise GeometryError("clearance must be smaller than the tool radius")
+        so = self.stepover
+        if so is not None and not (math.isfinite(so) and 0.01e-3 <= so <= 2 * self.tool_radius):
+            raise GeometryError(f"stepover must be within 0.01 mm .. the tool diameter, got {so * 1e3:g} mm")
+
+    @property
+    def effective_stepover(self) -> float:
+        return self.stepover if self.stepover is not None else scallop_stepover(self.tool_radius, self.scallop)
+
+    @property
+    def effective_wall_step(self) -> float:
+        """Height step (m) of wall-finishing contours: the flat-floor stepover tilted by 45 degrees,
+        so walls steeper than 45 degrees keep cusps under the scallop target."""
+        if self.wall_step is not None:
+            return self.wall_step
+        return min(self.layer_depth, self.effective_stepover * math.sin(math.pi / 4))
+
+
+@dataclass(frozen=True)
+class PathReport:
+    levels: int
+    layers: int
+    points: int
+    length_m: dict
+    unreachable_area_mm2: float
+    warnings: list
+    compute_s: float
+    stepover_m: float
+    depth_m: float
+
+
+def plan_path(shape: trimesh.Trimesh, params: PathParams = PathParams()) -> tuple[Path, PathReport]:
+    """Plan the layered concentric path of T in I for an implant shape given in metres in I."""
+    t0 = time.perf_counter()
+    cavity = Cavity(shape, params.tool_radius, params.clearance)
+    levels = plan_levels(cavity, params.layer_depth, params.effective_wall_step)
+    regions = level_regions(cavity, levels)
+    warn: list[str] = []
+    if not regions:
+        raise GeometryError(
+            f"the burr (radius {params.tool_radius * 1e3:g} mm) fits nowhere in the cavity: every feature is narrower than the burr"
+        )
+    zr = [(lr.level.z_c, lr.region) for lr in regions]
+    r_eff = cavity.ball_radius
+    unreachable = max(cavity.unreachable_area(lr.level.z_c - r_eff + 1e-7, zr) for lr in regions if lr.level.area)
+    sec_area = max(float(cavity.section(min(z, -1e-7)).area()) for z, _ in zr) or 1.0
+    if unreachable > max(0.02 * sec_area, 0.25e-6):
+        msg = (f"features narrower than the burr: up to {unreachable * 1e6:.2f} mm^2 of a section cannot be reached "
+               f"by a {2 * params.tool_radius * 1e3:g} mm burr")
+        warn.append(msg)
+        warnings.warn(msg, stacklevel=2)
+    z_safe = params.safe_height + params.tool_radius
+    path = build_path(regions, params.effective_stepover, z_safe)
+    lengths = {k: path.length((i,)) for i, k in enumerate(KINDS)}
+    rep = PathReport(
+        levels=len(regions), layers=path.n_layers, points=len(path), length_m=lengths,
+        unreachable_area_mm2=unreachable * 1e6, warnings=warn, compute_s=time.perf_counter() - t0,
+        stepover_m=params.effective_stepover, depth_m=-cavity.z_min,
+    )
+    return path, rep
+
+
+@dataclass(frozen=True)
+class ConstantFeeds:
+    """Nominal constant feeds (m/s) per segment kind, for timing before the force-limited timing."""
+
+    cut: float = 2e-3
+    link: float = 2e-3
+    plunge: float = 0.5e-3
+    retract: float = 10e-3
+
+    def per_kind(self) -> np.ndarray:
+        return np.array([self.plunge, self.cut, self.link, self.retract])
+
+
+def constant_feed_times(path: Path, feeds: ConstantFeeds = ConstantFeeds()) -> np.ndarray:
+    """Time (s) at each path point moving at the constant feed of each segment's kind."""
+    v = feeds.per_kind()[path.kind]
+    return np.cumsum(path.segment_lengths / v)
+
+
+def plan_csv(rows: dict[str, np.ndarray], fmt: dict[str, str] | None = None) -> str:
+    """CSV text from named columns (all the same length); kind columns are written as names."""
+    names = list(rows)
+    n = len(next(iter(rows.values())))
+    fmt = fmt or {}
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(names)
+    cols = []
+    for k in names:
+        col = rows[k]
+        f = fmt.get(k)
+        cols.append([format(x, f) if f else str(x) for x in col])
+    for i in range(n):
+        w.writerow([c[i] for c in cols])
+    return buf.getvalue()
+
+
+def path_picture(path: Path, title: str = "") -> bytes:
+    """PNG: top view of every layer and a side view (X/Z) per layer (the paper's Figs. 3 and 7)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    nl = path.n_layers
+    fig = plt.figure(figsize=(12, 3.2 + 1.6 * nl))
+    gs = fig.add_gridspec(nl, 2, width_ratios=[1.2, 1.6])
+    ax_top = fig.add_subplot(gs[:, 0])
+    cmap = plt.get_cmap("viridis", max(nl, 2))
+    p_mm = path.points * 1e3
+    for L in range(nl):
+        sel = (path.layer == L)
+        cut = sel & np.isin(path.kind, (1, 2))
+        idx = np.where(sel)[0]
+        if len(idx) == 0:
+            continue
+        seg = p_mm[idx[0] - 1 if idx[0] > 0 else 0: idx[-1] + 1]
+        ax_top.plot(seg[:, 0], seg[:, 1], lw=0.6, color=cmap(L), label=f"layer {L}")
+        ax = fig.add_subplot(gs[L, 1])
+        ax.plot(seg[:, 0], seg[:, 2], lw=0.5, color=cmap(L))
+        ax.set_ylabel(f"L{L} z [mm]")
+        ax.axhline(0, color="k", lw=0.5, ls=":")
+        ax.set_ylim(p_mm[:, 2].min() - 0.5, min(p_mm[:, 2].max(), 1.0) + 0.5)
+        if L == nl - 1:
+            ax.set_xlabel("x [mm] (side view, burr centre)")
+        del cut
+    ax_top.set_aspect("equal")
+    ax_top.set_xlabel("x [mm]")
+    ax_top.set_ylabel("y [mm]")
+    ax_top.set_title("top view (burr centre, frame I)")
+    ax_top.legend(fontsize=7, loc="upper right")
+    fig.suptitle(title)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def write_plan_dir(out: str | FsPath, rows: dict[str, np.ndarray], meta: dict, picture: bytes | None,
+                   fmt: dict[str, str] | None = None, extra: dict[str, str] | None = None) -> FsPath:
+    """Write plan.csv, plan.json, path.png and extra files into ``out``, each file atomically."""
+    out = FsPath(out)
+    if out.exists() and not out.is_dir():
+        raise GeometryError(f"--out {out} exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "plan.csv", plan_csv(rows, fmt))
+    for name, text in (extra or {}).items():
+        atomic_write_text(out / name, text)
+    if picture is not None:
+        atomic_write_bytes(out / "path.png", picture)
+    atomic_write_text(out / "plan.json", json.dumps(meta, indent=2, default=_json_default) + "\n")
+    return out
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def params_dict(params: PathParams) -> dict:
+    d = asdict(params)
+    d["effective_stepover"] = params.effective_stepover
+    d["effective_wall_step"] = params.effective_wall_step
+    return d

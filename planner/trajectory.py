@@ -1,0 +1,68 @@
+"""Path -> force-limited, jerk-limited trajectory sampled at the controller period."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.milling import MATERIALS, CuttingForceModel
+from planner.feeds import FeedParams, engagement, feed_limits, predicted_force
+from planner.path import Path
+from planner.timing import TimingParams, corner_stops, time_along
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """The path timed at dt: t (K,) s; position, velocity, acceleration (K, 3) of T in I (m, m/s,
+    m/s^2); force (K, 3) predicted force on the tool in I (N); feed_limit (K,) m/s; v (K,) path
+    speed m/s; kind, layer (K,) as in Path; s (K,) arc length m."""
+
+    t: np.ndarray
+    position: np.ndarray
+    velocity: np.ndarray
+    acceleration: np.ndarray
+    force: np.ndarray
+    feed_limit: np.ndarray
+    v: np.ndarray
+    kind: np.ndarray
+    layer: np.ndarray
+    s: np.ndarray
+    compute_s: float = 0.0
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+
+def time_path(path: Path, tool_radius: float, feeds: FeedParams = FeedParams(), timing: TimingParams = TimingParams(),
+              ds: float = 0.1e-3, force_scale: float = 1.0) -> Trajectory:
+    """Engagement from the stock model, feed limits, then ruckig timing; forces predicted with the
+    nominal cutting model at the timed speed."""
+    t0 = time.perf_counter()
+    pts, kind, layer = path.densify(ds)
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-12])
+    pts, kind, layer = pts[keep], kind[keep], layer[keep]
+    model = CuttingForceModel(MATERIALS[feeds.material], tool_radius, force_scale)
+    A = engagement(pts, tool_radius, feeds.stock_resolution)
+    A[0] = 0.0
+    # a sample's limit also binds the step leaving it (the force acts over the whole step)
+    v_lim = feed_limits(A, kind, model, feeds)
+    v_lim[:-1] = np.minimum(v_lim[:-1], v_lim[1:])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    stops = corner_stops(pts, timing.corner_deg)
+    t, s_t, v_t, a_t = time_along(s, v_lim, stops, timing)
+    # map back to space: sample index of the segment each s lies on (arriving at index j)
+    j = np.clip(np.searchsorted(s, s_t, side="left"), 1, len(s) - 1)
+    seg = pts[j] - pts[j - 1]
+    L = np.maximum(np.linalg.norm(seg, axis=1), 1e-15)
+    u = seg / L[:, None]
+    frac = np.clip((s_t - s[j - 1]) / L, 0.0, 1.0)
+    position = pts[j - 1] + frac[:, None] * seg
+    F = predicted_force(A[j], v_t, u, model)
+    return Trajectory(
+        t=t, position=position, velocity=v_t[:, None] * u, acceleration=a_t[:, None] * u, force=F,
+        feed_limit=np.minimum(v_lim[j - 1], v_lim[j]), v=v_t,
+        kind=kind[j], layer=layer[j], s=s_t, compute_s=time.perf_counter() - t0,
+    )

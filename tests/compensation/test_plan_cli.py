@@ -1,0 +1,80 @@
+"""`ronaf plan` end to end: files, columns, units, and clear errors for bad shapes."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from compensation.cli import main
+from tests.planner import shapes
+
+
+def read_csv(path):
+    with open(path) as f:
+        r = csv.DictReader(f)
+        rows = list(r)
+    return r.fieldnames, rows
+
+
+def test_plan_dummy_writes_plan_dir(tmp_path, capsys):
+    out = tmp_path / "plan"
+    assert main(["plan", "dummy", "--out", str(out)]) == 0
+    names, rows = read_csv(out / "plan.csv")
+    for col in "t,x,y,z,fx,fy,fz,v,kind,layer".split(","):
+        assert col in names
+    t = np.array([float(r["t"]) for r in rows])
+    meta = json.loads((out / "plan.json").read_text())
+    dt = meta["dt"]
+    np.testing.assert_allclose(t, np.arange(len(t)) * dt, atol=1e-9)
+    assert {r["kind"] for r in rows} <= {"plunge", "cut", "link", "retract"}
+    assert sorted({int(r["layer"]) for r in rows}) == [0, 1, 2, 3]
+    z = np.array([float(r["z"]) for r in rows])
+    # deepest burr centre: 4 mm bed + 0.1 mm clearance, centre one radius above the floor
+    assert abs(z.min() - (-4.1e-3 + 2.25e-3)) < 1e-6
+    F = np.array([[float(r[k]) for k in ("fx", "fy", "fz")] for r in rows])
+    assert np.linalg.norm(F, axis=1).max() <= meta["force_limit"] * 1.02
+    for k in ("v_max", "a_max", "j_max"):
+        assert meta["limits"][k] > 0
+    assert meta["units"]["length"] == "m"
+    assert (out / "path.png").stat().st_size > 10_000
+
+
+def test_plan_reads_mesh_files_in_mm(tmp_path):
+    mesh = shapes.disc().mesh.copy()
+    mesh.apply_scale(1e3)
+    f = tmp_path / "disc.ply"
+    mesh.export(f)
+    out = tmp_path / "p"
+    assert main(["plan", str(f), "--out", str(out), "--no-picture", "--layer-depth", "1"]) == 0
+    meta = json.loads((out / "plan.json").read_text())
+    assert meta["path"]["layers"] == 2
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing", "not found"),
+    ("metres_as_mm", "--units m"),
+    ("open", "watertight"),
+    ("above", "below the bone surface"),
+])
+def test_plan_refuses_bad_shapes(tmp_path, capsys, case, message):
+    mesh = shapes.disc().mesh.copy()
+    f = tmp_path / "shape.stl"
+    if case == "metres_as_mm":
+        mesh.export(f)  # metres, read as mm: 10 um across
+    elif case == "open":
+        m = mesh.copy()
+        m.apply_scale(1e3)
+        m.update_faces(np.arange(len(m.faces)) % 3 != 0)
+        m.export(f)
+    elif case == "above":
+        m = mesh.copy()
+        m.apply_scale(1e3)
+        m.apply_translation([0, 0, 10.0])
+        m.export(f)
+    path = str(f) if case != "missing" else str(tmp_path / "nope.stl")
+    assert main(["plan", path, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert message in err
+    assert not (tmp_path / "o" / "plan.csv").exists()

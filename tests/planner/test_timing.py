@@ -1,0 +1,91 @@
+"""Force-limited feeds and jerk-limited ruckig timing."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from planner.feeds import FeedParams
+from planner.path import CUT
+from planner.plan import PathParams, plan_path
+from planner.timing import TimingParams, time_along
+from planner.trajectory import time_path
+from tests.planner import shapes
+
+TP = TimingParams()
+FP = FeedParams()
+
+
+@pytest.fixture(scope="module")
+def disc_traj():
+    path, _ = plan_path(shapes.disc().mesh, PathParams())
+    return path, time_path(path, 2.25e-3, FP, TP)
+
+
+def fd_limits_ok(t, s, v_max_profile, p: TimingParams):
+    """Finite differences of s(t): |v| <= limit, |a| <= a_max, |j| <= j_max. The discrete
+    derivatives of a jerk-limited curve sampled at dt deviate from the continuous ones by at most one
+    sample's change of the next derivative: tolerances a: j dt, j: 2 j (a jerk step inside a sample)."""
+    dt = p.dt
+    v = np.diff(s) / dt
+    a = np.diff(v) / dt
+    j = np.diff(a) / dt
+    assert np.all(np.abs(np.diff(t) - dt) < 1e-12)
+    assert np.all(v >= -1e-12)
+    assert np.all(v <= v_max_profile + p.a_max * dt + 1e-12)
+    assert np.abs(a).max() <= p.a_max + p.j_max * dt + 1e-9
+    assert np.abs(j).max() <= 2 * p.j_max + 1e-6
+
+
+def test_rows_exactly_dt_apart_and_limits(disc_traj):
+    path, tr = disc_traj
+    np.testing.assert_allclose(tr.t, np.arange(len(tr.t)) * TP.dt, atol=1e-12)
+    fd_limits_ok(tr.t, tr.s, max(FP.v_air, FP.v_max), TP)
+    assert np.all(tr.v <= tr.feed_limit * (1 + 1e-4) + 1e-9)
+    assert abs(tr.v[0]) < 1e-12 and abs(tr.v[-1]) < 1e-12
+
+
+def test_force_within_limit(disc_traj):
+    path, tr = disc_traj
+    f = np.linalg.norm(tr.force, axis=1)
+    assert f.max() <= FP.force_limit * 1.02
+    assert f.max() > 0.5 * FP.force_limit  # the limit is actually binding somewhere
+    cutting = tr.kind == CUT
+    assert np.median(f[cutting]) > 1.0
+
+
+def test_follows_polyline(disc_traj):
+    """Every trajectory sample lies on the path polyline (within 0.01 mm)."""
+    path, tr = disc_traj
+    P = path.points
+    a, b = P[:-1], P[1:]
+    ab = b - a
+    L2 = np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-30)
+    idx = np.random.default_rng(0).choice(len(tr.t), 400, replace=False)
+    for p in tr.position[idx]:
+        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / L2, 0, 1)
+        d = np.linalg.norm(a + t[:, None] * ab - p, axis=1).min()
+        assert d <= 0.01e-3
+
+
+def test_force_limit_changes_milling_time():
+    path, _ = plan_path(shapes.disc().mesh, PathParams())
+    slow = time_path(path, 2.25e-3, FeedParams(force_limit=15.0), TP)
+    fast = time_path(path, 2.25e-3, FeedParams(force_limit=30.0), TP)
+    assert slow.duration > fast.duration
+    assert np.linalg.norm(slow.force, axis=1).max() <= 15.0 * 1.02
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.lists(st.floats(0.2e-3, 8e-3), min_size=2, max_size=8), st.floats(2e-3, 30e-3))
+def test_random_limit_profiles(levels, length):
+    """Piecewise-constant random limits on a straight line: never above a limit, limits respected."""
+    s = np.linspace(0, length, 400)
+    lim = np.repeat(levels, int(np.ceil(400 / len(levels))))[:400]
+    stops = np.zeros(400, bool)
+    stops[[0, -1]] = True
+    t, s_t, v, a = time_along(s, lim, stops, TP)
+    assert abs(s_t[-1] - length) < 1e-9 and abs(v[-1]) < 1e-12
+    here = lim[np.clip(np.searchsorted(s, s_t, side="right") - 1, 0, 399)]
+    here = np.minimum(here, lim[np.clip(np.searchsorted(s, s_t, side="left"), 0, 399)])
+    assert np.all(v <= here * (1 + 1e-4) + 1e-9)
+    fd_limits_ok(t, s_t, lim.max(), TP)
