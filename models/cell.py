@@ -108,9 +108,8 @@ class SimCell:
         self._X_WT_actual: np.ndarray | None = None
 
     def reset(self, q0: np.ndarray) -> None:
-        """Put the arm at q0 (rad) at rest, time 0."""
+        """Put the arm at q0 (rad) at rest; the clock and the sensors run on."""
         self.servo.reset(q0)
-        self.t = 0.0
         self.F_W = np.zeros(3)
         self._X_WT_actual = self.robot.X_WT(self.servo.q)
 

@@ -1,0 +1,34 @@
+"""IK QP per setpoint along a path (warm-started): CasADi+OSQP, direct OSQP and damped least
+squares, in one run. Prints p50/p99 in microseconds (includes FK/Jacobian evaluations)."""
+
+import time
+
+import numpy as np
+
+from compensation.ik import DifferentialIK
+from models.robot import Robot
+
+
+def main(n: int = 2000) -> None:
+    r = Robot()
+    q0 = r.nominal_q
+    p0 = r.X_WT(q0)[:3, 3]
+    s = np.linspace(0, 2 * np.pi, n)
+    targets = p0 + np.column_stack([0.008 * np.cos(s) - 0.008, 0.005 * np.sin(s), np.zeros(n)])
+    for backend in ("casadi", "osqp", "dls"):
+        ik = DifferentialIK(r, backend=backend)
+        q = q0.copy()
+        ts, its = [], []
+        for p in targets:
+            t0 = time.perf_counter()
+            res = ik.solve(q, p)
+            ts.append(time.perf_counter() - t0)
+            its.append(res.iterations)
+            q = res.q
+        ts = np.array(ts) * 1e6
+        print(f"{backend:7s} p50 {np.percentile(ts, 50):6.0f} us  p99 {np.percentile(ts, 99):6.0f} us  "
+              f"mean QP steps {np.mean(its):.2f}")
+
+
+if __name__ == "__main__":
+    main()

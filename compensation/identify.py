@@ -1,0 +1,212 @@
+"""Stiffness identification from push experiments (the paper's: tool against a rigid obstacle).
+
+Data: samples of force F (N) and displacement d (m) of the burr centre, both in the tool frame T,
+optionally with the joint configuration q (rad) of each sample. Three models, all linear least
+squares:
+
+- diagonal (the paper): d_i = F_i / k_i per axis, 1/k_i = sum(F_i d_i) / sum(F_i^2);
+- matrix: d = C F with C a symmetric 3x3 (fit, then symmetrised);
+- joint: d_T = R^T Jv diag(1/kq) Jv^T R F + diag(c_tool) F, non-negative in (1/kq, c_tool), which
+  needs samples from several poses.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import nnls
+
+from models.errors import IdentificationError
+from models.robot import Robot
+from models.stiffness import JointStiffness, ToolDiagonal, ToolMatrix
+
+
+@dataclass(frozen=True)
+class PushData:
+    """Samples of F_T (N, 3) [N] and d_T (N, 3) [m] in the tool frame, and optional q (N, 6) [rad]."""
+
+    F: np.ndarray
+    d: np.ndarray
+    q: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        F, d = np.asarray(self.F, float), np.asarray(self.d, float)
+        if F.ndim != 2 or F.shape[1] != 3 or d.shape != F.shape:
+            raise IdentificationError(f"forces and displacements must be (N, 3) each, got {F.shape} and {d.shape}")
+        if not (np.all(np.isfinite(F)) and np.all(np.isfinite(d))):
+            raise IdentificationError("forces or displacements contain NaN or inf")
+        if self.q is not None:
+            q = np.asarray(self.q, float)
+            if q.shape != (len(F), 6) or not np.all(np.isfinite(q)):
+                raise IdentificationError(f"q must be (N, 6) finite, got {q.shape}")
+
+
+def read_push_csv(path: str | Path) -> PushData:
+    """Read columns fx,fy,fz,dx,dy,dz (tool frame, N and m) and optional q1..q6 (rad)."""
+    path = Path(path)
+    if not path.is_file():
+        raise IdentificationError(f"file not found: {path}")
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        cols = reader.fieldnames or []
+        need = ["fx", "fy", "fz", "dx", "dy", "dz"]
+        missing = [c for c in need if c not in cols]
+        if missing:
+            raise IdentificationError(f"{path.name}: missing columns {missing} (have {cols})")
+        has_q = all(f"q{i}" in cols for i in range(1, 7))
+        rows = list(reader)
+    try:
+        arr = np.array([[float(r[c]) for c in need + ([f"q{i}" for i in range(1, 7)] if has_q else [])] for r in rows])
+    except (ValueError, TypeError) as e:
+        raise IdentificationError(f"{path.name}: non-numeric value ({e})") from e
+    if len(arr) == 0:
+        raise IdentificationError(f"{path.name}: no samples")
+    return PushData(arr[:, :3], arr[:, 3:6], arr[:, 6:12] if has_q else None)
+
+
+@dataclass(frozen=True)
+class Identified:
+    """Result: k (N/m, tool-frame diagonal), C (3x3 m/N, tool frame, full fit), r2 per axis of the
+    matrix fit, residual RMS (m), and kq (N m/rad) + tool_k (N/m) when the joint model was fitted."""
+
+    k: np.ndarray
+    C: np.ndarray
+    r2: np.ndarray
+    rms_residual: float
+    rms_residual_diag: float
+    linearity: float
+    n: int
+    kq: np.ndarray | None = None
+    tool_k: np.ndarray | None = None
+    rms_residual_joint: float | None = None
+    notes: list = field(default_factory=list)
+
+    def model(self, which: str):
+        """The compliance model of a kind: 'paper' (diagonal), 'matrix' or 'joint'."""
+        if which == "paper":
+            return ToolDiagonal(tuple(self.k))
+        if which == "matrix":
+            return ToolMatrix(self.C)
+        if which == "joint":
+            if self.kq is None:
+                raise IdentificationError("the joint model was not identified (needs samples with q from several poses)")
+            return JointStiffness(tuple(self.kq), tuple(self.tool_k))
+        raise IdentificationError(f"unknown model {which!r}")
+
+    def to_json(self) -> dict:
+        d = {"model": "joint" if self.kq is not None else "matrix", "units": {"k": "N/m", "C": "m/N", "kq": "N m/rad"},
+             "frame": "T (tool)", "k": self.k.tolist(), "C": self.C.tolist(), "r2": self.r2.tolist(),
+             "rms_residual_m": self.rms_residual, "rms_residual_diag_m": self.rms_residual_diag,
+             "linearity": self.linearity, "n_samples": self.n, "notes": self.notes}
+        if self.kq is not None:
+            d |= {"kq": self.kq.tolist(), "tool_k": self.tool_k.tolist(), "rms_residual_joint_m": self.rms_residual_joint}
+        return d
+
+
+def identify(data: PushData, robot: Robot | None = None, min_samples: int = 6) -> Identified:
+    """Fit the diagonal, the matrix and (when q is given from >= 2 poses) the joint model."""
+    F, d = np.asarray(data.F, float), np.asarray(data.d, float)
+    n = len(F)
+    if n < min_samples:
+        raise IdentificationError(f"{n} samples cannot determine a 3x3 compliance; give at least {min_samples}")
+    sv = np.linalg.svd(F, compute_uv=False)
+    if sv[-1] < 1e-3 * sv[0]:
+        raise IdentificationError(
+            "the forces span fewer than three directions (degenerate push directions); push along tool x, y and z")
+    for i, ax in enumerate("xyz"):
+        if np.sum(F[:, i] ** 2) < 1e-6 * np.sum(F**2):
+            raise IdentificationError(f"no force along tool {ax}: the diagonal model cannot be identified")
+    k = np.sum(F**2, axis=0) / np.sum(F * d, axis=0)
+    if np.any(k <= 0):
+        raise IdentificationError(f"displacement opposes force on some axis (k = {k}); check signs and frames")
+    Ct, *_ = np.linalg.lstsq(F, d, rcond=None)
+    C = 0.5 * (Ct.T + Ct)
+    res = d - F @ C.T
+    ss_tot = np.sum((d - d.mean(0)) ** 2, axis=0)
+    r2 = 1.0 - np.sum(res**2, axis=0) / np.maximum(ss_tot, 1e-30)
+    res_diag = d - F / k
+    # linearity: fit with an extra quadratic term |F| F and report its share of the prediction
+    Fq = np.hstack([F, np.linalg.norm(F, axis=1, keepdims=True) * F])
+    Bq, *_ = np.linalg.lstsq(Fq, d, rcond=None)
+    rms_lin = np.sqrt(np.mean(np.sum((d - F @ Ct) ** 2, 1)))
+    rms_quad = np.sqrt(np.mean(np.sum((d - Fq @ Bq) ** 2, 1)))
+    signal = np.sqrt(np.mean(np.sum(d**2, 1)))
+    # share of the displacement that only a quadratic term explains (0 for linear data)
+    quad = float(max(rms_lin - rms_quad, 0.0) / max(signal, 1e-30))
+    notes = []
+    if np.min(r2) < 0.95:
+        notes.append(f"poor fit (R^2 {np.min(r2):.3f} < 0.95): noisy or non-linear data")
+    if quad > 0.02:
+        notes.append(f"non-linear: a quadratic term explains {quad * 100:.1f} % of the displacement")
+    out = dict(k=k, C=C, r2=r2, rms_residual=float(np.sqrt(np.mean(np.sum(res**2, 1)))),
+               rms_residual_diag=float(np.sqrt(np.mean(np.sum(res_diag**2, 1)))), linearity=float(quad), n=n, notes=notes)
+    if data.q is not None:
+        q = np.asarray(data.q, float)
+        poses = np.unique(np.round(q, 6), axis=0)
+        if len(poses) >= 2:
+            robot = robot or Robot()
+            rows, rhs = [], []
+            for Fi, di, qi in zip(F, d, q):
+                X, J = robot.fk_jacobian(qi)
+                G = X[:3, :3].T @ J[:3]  # tool-frame translational Jacobian (3x6)
+                rows.append(np.hstack([G * (G.T @ Fi)[None, :], np.diag(Fi)]))
+                rhs.append(di)
+            M, b = np.vstack(rows), np.concatenate(rhs)
+            scale = np.linalg.norm(M, axis=0)
+            if np.linalg.matrix_rank(M / np.maximum(scale, 1e-30), tol=1e-6) < M.shape[1]:
+                notes.append("joint model not identifiable from these poses (rank deficient); diagonal and matrix only")
+            else:
+                x, _ = nnls(M / scale, b)
+                x = x / scale
+                c_j, c_t = x[:6], x[6:]
+                if np.any(c_j <= 0) or np.any(c_t <= 0):
+                    notes.append("joint model degenerate (a compliance came out zero); diagonal and matrix only")
+                else:
+                    rj = b - M @ x
+                    out |= dict(kq=1.0 / c_j, tool_k=1.0 / c_t, rms_residual_joint=float(np.sqrt(np.mean(rj.reshape(-1, 3) ** 2) * 3)))
+        else:
+            notes.append("all samples from one pose: the joint model needs at least two")
+    return Identified(**out)
+
+
+def simulate_push_experiment(cell, poses: list[np.ndarray], forces_T: np.ndarray, hold_s: float = 0.5) -> PushData:
+    """The paper's experiment on the simulated cell: at each pose push the burr with each force
+    (tool frame, N) against a rigid obstacle, hold, and record the averaged F/T force and the
+    tracker-measured burr displacement from the unloaded position (tool frame).
+
+    The tracker pose X_WO is taken as known (it comes from registration in a real cell)."""
+    from models.cell import ConstantForce
+    from models.robot import invert_pose
+
+    F_out, d_out, q_out = [], [], []
+    X_MT = invert_pose(cell.X_TM)
+    n_hold = max(1, int(round(hold_s / cell.dt)))
+
+    def hold(q):
+        fs, ps = [], []
+        for _ in range(n_hold):
+            s = cell.step(q)
+            fs += [x.wrench_S[:3] for x in s.ft]
+            ps += [(cell.X_WO @ f.X_OB @ X_MT)[:3, 3] for f in s.tracker if f.body == "tool" and f.X_OB is not None]
+        half = len(fs) // 2  # discard the first half (settling, latency)
+        return np.mean(fs[half:], axis=0), np.mean(ps[len(ps) // 2:], axis=0)
+
+    for q in poses:
+        q = np.asarray(q, float)
+        cell.force = ConstantForce((0.0, 0.0, 0.0))
+        cell.reset(q)
+        f0, p0 = hold(q)
+        X = cell.robot.X_WT(q)
+        X_WS = cell.robot.X_WS(q)
+        R_TS = X[:3, :3].T @ X_WS[:3, :3]
+        for F_T in np.asarray(forces_T, float):
+            cell.force = ConstantForce(tuple(X[:3, :3] @ F_T))
+            f, p = hold(q)
+            F_out.append(R_TS @ (f - f0))  # tare the sensor at the unloaded pose
+            d_out.append(X[:3, :3].T @ (p - p0))
+            q_out.append(q)
+    cell.force = ConstantForce((0.0, 0.0, 0.0))
+    return PushData(np.array(F_out), np.array(d_out), np.array(q_out))

@@ -1,0 +1,160 @@
+"""Differential IK as a QP on the burr pose (5-DOF task: position + tool axis).
+
+Shaped like pink: a task contributes (H, g) to the objective, a limit contributes bounds on dq, the
+solver only stacks them. Variables: dq (rad) for one step. Objective:
+
+    w_p |Jp dq - e_p|^2 + w_a |Ja dq - e_a|^2 + w_post |dq - (q_ref - q)|^2 + damping |dq|^2
+
+with Jp the translational Jacobian at T, Ja the two rows of the angular Jacobian perpendicular to
+the tool axis (rotation about the axis is free), e the pose errors. Limits: q_min <= q + dq <= q_max
+(with a margin), |dq| <= v_max dt. The redundancy objective pulls toward a reference posture (the
+nominal milling posture) with a small weight; it keeps the free rotation about the tool axis
+from wandering.
+
+Backends: CasADi's conic interface to OSQP ("casadi"), OSQP directly ("osqp"), and damped least
+squares without limits ("dls", the baseline).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from models.errors import UnreachableError
+from models.robot import Robot
+
+
+@dataclass(frozen=True)
+class IKParams:
+    w_position: float = 1.0
+    w_axis: float = 0.05  # (m/rad)^2: 1 rad of axis error weighs like ~0.22 m
+    w_posture: float = 1e-6  # biases the task by ~1e-7 m; keeps H well conditioned for OSQP
+    damping: float = 1e-9
+    limit_margin: float = np.deg2rad(2.0)
+    dt: float | None = None  # per-step velocity limit; None: position limits only
+    tol_position: float = 5e-7
+    tol_axis: float = 5e-6
+    max_iter: int = 30
+
+
+@dataclass(frozen=True)
+class IKResult:
+    q: np.ndarray
+    position_error: float
+    axis_error: float
+    iterations: int
+    solve_us: float
+
+
+def pose_errors(robot: Robot, q: np.ndarray, p_target: np.ndarray, z_target: np.ndarray):
+    """(e_p (3,), e_a (2,), Jp (3x6), Ja (2x6)) at q for burr position p_target (m, W) and tool axis."""
+    X, J = robot.fk_jacobian(q)
+    x, y, z = X[:3, 0], X[:3, 1], X[:3, 2]
+    e_p = p_target - X[:3, 3]
+    w = np.cross(z, z_target)
+    e_a = np.array([x @ w, y @ w])
+    Ja = np.vstack([x @ J[3:], y @ J[3:]])
+    return e_p, e_a, J[:3], Ja
+
+
+def qp_pieces(robot: Robot, q: np.ndarray, p_target: np.ndarray, z_target: np.ndarray, q_ref: np.ndarray, prm: IKParams):
+    """(H, g, lb, ub, e_p, e_a) of one step: min 1/2 dq'H dq + g'dq, lb <= dq <= ub."""
+    e_p, e_a, Jp, Ja = pose_errors(robot, q, p_target, z_target)
+    H = 2 * (prm.w_position * Jp.T @ Jp + prm.w_axis * Ja.T @ Ja + (prm.w_posture + prm.damping) * np.eye(6))
+    g = -2 * (prm.w_position * Jp.T @ e_p + prm.w_axis * Ja.T @ e_a + prm.w_posture * (q_ref - q))
+    lb = robot.q_min + prm.limit_margin - q
+    ub = robot.q_max - prm.limit_margin - q
+    if prm.dt is not None:
+        lb = np.maximum(lb, -robot.v_max * prm.dt)
+        ub = np.minimum(ub, robot.v_max * prm.dt)
+    lb = np.minimum(lb, ub)  # CasADi raises on crossed bounds even with error_on_fail off
+    return H, g, lb, ub, e_p, e_a
+
+
+class _Osqp:
+    def __init__(self) -> None:
+        import osqp
+
+        self.osqp = osqp
+        self.solver = None
+
+    def solve(self, H, g, lb, ub):
+        P = sp.csc_matrix(np.triu(H))
+        if self.solver is None:
+            self.solver = self.osqp.OSQP()
+            self.solver.setup(P=P, q=g, A=sp.identity(6, format="csc"), l=lb, u=ub, verbose=False,
+                              eps_abs=1e-9, eps_rel=1e-9, polishing=False, warm_starting=True, max_iter=4000)
+        else:
+            self.solver.update(Px=P.data, q=g, l=lb, u=ub)
+        r = self.solver.solve(raise_error=False)
+        return np.asarray(r.x)
+
+
+class _Casadi:
+    def __init__(self) -> None:
+        import casadi
+
+        self.ca = casadi
+        Hs = casadi.Sparsity.dense(6, 6)
+        As = casadi.Sparsity.dense(1, 6)
+        self.solver = casadi.conic("ik", "osqp", {"h": Hs, "a": As}, {
+            "osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": False, "max_iter": 4000},
+            "error_on_fail": False,
+        })
+        self.x0 = np.zeros(6)
+
+    def solve(self, H, g, lb, ub):
+        r = self.solver(h=H, g=g, a=np.zeros((1, 6)), lba=-1.0, uba=1.0, lbx=lb, ubx=ub, x0=self.x0)
+        x = np.asarray(r["x"]).ravel()
+        self.x0 = x
+        return x
+
+
+class _Dls:
+    def solve(self, H, g, lb, ub):
+        return np.linalg.solve(H, -g)
+
+
+@dataclass
+class DifferentialIK:
+    """Warm-started iterative IK to a burr position and tool axis in W."""
+
+    robot: Robot
+    params: IKParams = field(default_factory=IKParams)
+    backend: str = "osqp"
+    q_ref: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self._solver = {"osqp": _Osqp, "casadi": _Casadi, "dls": _Dls}[self.backend]()
+        if self.q_ref is None:
+            self.q_ref = self.robot.nominal_q.copy()
+
+    def step(self, q: np.ndarray, p_target: np.ndarray, z_target: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One QP step from q; returns (q_new, e_p, e_a) with the errors before the step."""
+        H, g, lb, ub, e_p, e_a = qp_pieces(self.robot, q, p_target, z_target, self.q_ref, self.params)
+        dq = self._solver.solve(H, g, lb, ub)
+        if not np.all(np.isfinite(dq)):
+            raise UnreachableError("IK QP returned no finite step", {"q": q.tolist(), "p_target": p_target.tolist()})
+        return q + dq, e_p, e_a
+
+    def solve(self, q0: np.ndarray, p_target: np.ndarray, z_target=np.array([0.0, 0.0, 1.0])) -> IKResult:
+        """Iterate to convergence (position < tol_position m, axis < tol_axis rad) or raise
+        UnreachableError carrying the problem."""
+        prm = self.params
+        q = np.asarray(q0, float).copy()
+        z_target = np.asarray(z_target, float) / np.linalg.norm(z_target)
+        t0 = time.perf_counter()
+        for it in range(prm.max_iter):
+            e_p, e_a, _, _ = pose_errors(self.robot, q, p_target, z_target)
+            if np.linalg.norm(e_p) < prm.tol_position and np.linalg.norm(e_a) < prm.tol_axis:
+                return IKResult(q, float(np.linalg.norm(e_p)), float(np.linalg.norm(e_a)), it, (time.perf_counter() - t0) * 1e6)
+            q, _, _ = self.step(q, p_target, z_target)
+        e_p, e_a, _, _ = pose_errors(self.robot, q, p_target, z_target)
+        raise UnreachableError(
+            f"burr target {np.round(p_target * 1e3, 3).tolist()} mm not reached: position error "
+            f"{np.linalg.norm(e_p) * 1e3:.3f} mm, axis error {np.degrees(np.linalg.norm(e_a)):.3f} deg after {prm.max_iter} steps",
+            {"q0": np.asarray(q0).tolist(), "p_target": p_target.tolist(), "z_target": z_target.tolist(), "q_last": q.tolist()},
+        )

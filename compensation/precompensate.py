@@ -1,0 +1,64 @@
+"""Pre-compensation: move every setpoint against the expected deflection, then IK to joints.
+
+For each setpoint with planned burr position p_des (W) and predicted force F (W):
+    p_cmd = p_des - C(q) F,   q = IK(p_cmd),   iterated because C depends on q
+(two passes reach well under a micrometre: C changes little over a millimetre of motion).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from compensation.ik import DifferentialIK, IKParams
+from models.robot import Robot
+from models.stiffness import ComplianceModel
+
+
+@dataclass(frozen=True)
+class Compensated:
+    """p_cmd_W (K, 3) commanded burr positions in W (m); q (K, 6) joint setpoints (rad);
+    deflection_W (K, 3) expected deflection C F (m)."""
+
+    p_cmd_W: np.ndarray
+    q: np.ndarray
+    deflection_W: np.ndarray
+
+
+def precompensate(robot: Robot, X_WI: np.ndarray, p_IT: np.ndarray, F_I: np.ndarray, model: ComplianceModel | None,
+                  q0: np.ndarray | None = None, axis_I: np.ndarray = np.array([0.0, 0.0, 1.0]), passes: int = 2,
+                  backend: str = "osqp", dt: float | None = None) -> Compensated:
+    """Pre-compensated commands and joint setpoints for planned burr positions p_IT (K, 3, m, frame I)
+    under predicted forces F_I (K, 3, N, frame I); ``model`` None means no compensation."""
+    R, t = X_WI[:3, :3], X_WI[:3, 3]
+    p_des = p_IT @ R.T + t
+    F_W = F_I @ R.T
+    z_W = R @ (axis_I / np.linalg.norm(axis_I))
+    ik = DifferentialIK(robot, IKParams(dt=dt), backend=backend)
+    q = robot.nominal_q.copy() if q0 is None else np.asarray(q0, float).copy()
+    K = len(p_des)
+    Q = np.empty((K, 6))
+    P = np.empty((K, 3))
+    D = np.zeros((K, 3))
+    for k in range(K):
+        p_cmd = p_des[k]
+        for _ in range(passes if model is not None else 1):
+            q = ik.solve(q, p_cmd, z_W).q
+            if model is None:
+                break
+            d = model.compliance_W(robot, q) @ F_W[k]
+            p_cmd = p_des[k] - d
+            D[k] = d
+        if model is not None:
+            q = ik.solve(q, p_cmd, z_W).q
+        Q[k], P[k] = q, p_cmd
+    return Compensated(P, Q, D)
+
+
+def nominal_X_WI(robot: Robot) -> np.ndarray:
+    """Implant frame at the nominal milling pose: origin a burr radius below the nominal burr
+    centre... placed so that the bed's centre is at the nominal pose, z of I = z of W."""
+    X = np.eye(4)
+    X[:3, 3] = robot.X_WT(robot.nominal_q)[:3, 3] - np.array([0.0, 0.0, 0.0])
+    return X

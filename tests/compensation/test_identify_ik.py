@@ -1,0 +1,50 @@
+import numpy as np
+import pytest
+
+from compensation.identify import PushData, identify, read_push_csv
+from compensation.ik import DifferentialIK
+from models.errors import IdentificationError, UnreachableError
+from models.robot import Robot
+
+
+def synthetic(C, n=40, noise=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    F = rng.normal(0, 15, (n, 3))
+    d = F @ C.T + rng.normal(0, noise, (n, 3))
+    return PushData(F, d)
+
+
+def test_recovers_diagonal_and_matrix():
+    C = np.array([[5.7e-5, 0, 8e-6], [0, 5.2e-5, 0], [8e-6, 0, 1.15e-5]])
+    ident = identify(synthetic(C))
+    np.testing.assert_allclose(ident.C, C, atol=1e-12)
+    assert ident.r2.min() > 0.999999 and ident.linearity < 1e-6
+    # diagonal fit: k_i = sum F_i^2 / sum F_i d_i (coupling averages out over random directions)
+    assert np.all(np.abs(ident.k * np.diag(C) - 1) < 0.1)
+
+
+def test_refuses_degenerate_data(tmp_path):
+    C = np.diag([5e-5, 5e-5, 1e-5])
+    with pytest.raises(IdentificationError, match="at least"):
+        identify(synthetic(C, n=4))
+    F = np.column_stack([np.linspace(1, 20, 30), np.zeros(30), np.zeros(30)])
+    with pytest.raises(IdentificationError, match="directions"):
+        identify(PushData(F, F @ C.T))
+    f = tmp_path / "bad.csv"
+    f.write_text("fx,fy,fz,dx,dy\n1,2,3,4,5\n")
+    with pytest.raises(IdentificationError, match="missing columns"):
+        read_push_csv(f)
+
+
+def test_ik_reaches_target_and_reports_unreachable():
+    r = Robot()
+    q0 = r.nominal_q
+    target = r.X_WT(q0)[:3, 3] + np.array([0.02, -0.01, 0.005])
+    for backend in ("osqp", "casadi", "dls"):
+        res = DifferentialIK(r, backend=backend).solve(q0, target)
+        X = r.X_WT(res.q)
+        assert np.linalg.norm(X[:3, 3] - target) < 1e-6
+        assert np.arccos(min(1.0, X[2, 2])) < 1e-5
+    with pytest.raises(UnreachableError) as e:
+        DifferentialIK(r).solve(q0, np.array([2.0, 0.0, 0.0]))
+    assert "p_target" in e.value.problem

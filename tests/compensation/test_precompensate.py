@@ -1,0 +1,94 @@
+"""Acceptance on the simulated arm: joint setpoints from pre-compensation put the deflected burr
+where it was planned (no zenoh)."""
+
+import numpy as np
+import pytest
+
+from compensation.identify import identify, simulate_push_experiment
+from compensation.precompensate import nominal_X_WI, precompensate
+from models.cell import ForceProfile, SimCell
+from models.robot import Robot
+from models.sensors import FTConfig, TrackerConfig
+from models.stiffness import JointStiffness
+from planner.plan import PathParams, plan_path
+from planner.trajectory import time_path
+from tests.planner import shapes
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return Robot()
+
+
+@pytest.fixture(scope="module")
+def trajectory():
+    path, _ = plan_path(shapes.disc().mesh, PathParams())
+    tr = time_path(path, 2.25e-3)
+    # the busiest stretch: the 1500 setpoints (6 s) around the largest predicted force
+    f = np.linalg.norm(tr.force, axis=1)
+    k = int(np.argmax(f))
+    sl = slice(max(0, k - 750), k + 750)
+    return tr.t[sl] - tr.t[sl][0], tr.position[sl], tr.force[sl]
+
+
+def execute(robot, X_WI, q_cmd, F_I, t, true_model):
+    """Run joint setpoints on a dead-beat servo (no delay) with the given true force; return the
+    actual burr positions in I."""
+    F_W = F_I @ X_WI[:3, :3].T
+    cell = SimCell(robot=robot, compliance=true_model, force=ForceProfile(t + 0.004, F_W), servo_delay_cycles=0,
+                   tracker_config=TrackerConfig(), ft_config=FTConfig())
+    cell.reset(q_cmd[0])
+    X_IW = np.linalg.inv(X_WI)
+    out = []
+    for q in q_cmd:
+        s = cell.step(q)
+        out.append((X_IW @ np.append(s.X_WT_actual[:3, 3], 1.0))[:3])
+    return np.array(out)
+
+
+def test_exact_model_lands_within_20um(robot, trajectory):
+    t, p_I, F_I = trajectory
+    X_WI = nominal_X_WI(robot)
+    true = JointStiffness()
+    comp = precompensate(robot, X_WI, p_I, F_I, true)
+    actual = execute(robot, X_WI, comp.q, F_I, t, true)
+    err = np.linalg.norm(actual - p_I, axis=1)
+    assert err.max() <= 0.02e-3, err.max()
+    # and without compensation the error is what C F predicts: over 0.5 mm at these forces
+    none = precompensate(robot, X_WI, p_I, F_I, None)
+    actual0 = execute(robot, X_WI, none.q, F_I, t, true)
+    err0 = np.linalg.norm(actual0 - p_I, axis=1)
+    C_F = np.linalg.norm(comp.deflection_W, axis=1)
+    np.testing.assert_allclose(err0, C_F, atol=0.01e-3)
+    assert err0.max() > 0.5e-3
+    # joint trajectory within limits and continuous: per-step motion within the speed limits
+    assert all(robot.within_limits(q) for q in comp.q[::50])
+    assert np.all(np.abs(np.diff(comp.q, axis=0)) <= robot.v_max * 0.004)
+
+
+def test_30N_lateral_uncompensated_error_over_1mm(robot):
+    q = robot.nominal_q
+    X = robot.X_WT(q)
+    F = 30.0 * X[:3, 0]
+    d = JointStiffness().compliance_W(robot, q) @ F
+    assert np.linalg.norm(d) > 1e-3
+
+
+def test_identified_matrix_model_lands_within_50um(robot, trajectory):
+    t, p_I, F_I = trajectory
+    true = JointStiffness()
+    cell = SimCell(robot=robot, compliance=true, seed=11)
+    q0 = robot.nominal_q
+    poses = [q0, q0 + np.deg2rad([8, -6, 5, 0, 6, 0]), q0 + np.deg2rad([-8, 5, -6, 0, -5, 0])]
+    dirs = np.vstack([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [0, 1, 1], [1, 0, 1]]) / np.sqrt(2)])
+    data = simulate_push_experiment(cell, poses, 25.0 * dirs)
+    ident = identify(data, robot)
+    assert not ident.notes or all("joint model" in n for n in ident.notes)  # linear, good fit
+    assert ident.linearity < 0.02 and ident.r2.min() > 0.99
+    # the paper's diagonal at the nominal pose, from noisy F/T and tracker data
+    np.testing.assert_allclose(ident.k, [17.52e3, 19.27e3, 86.66e3], rtol=0.15)
+    X_WI = nominal_X_WI(robot)
+    comp = precompensate(robot, X_WI, p_I, F_I, ident.model("matrix"))
+    actual = execute(robot, X_WI, comp.q, F_I, t, true)
+    err = np.linalg.norm(actual - p_I, axis=1)
+    assert err.max() <= 0.05e-3, err.max()
