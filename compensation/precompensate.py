@@ -57,8 +57,9 @@ def precompensate(robot: Robot, X_WI: np.ndarray, p_IT: np.ndarray, F_I: np.ndar
 
 
 def nominal_X_WI(robot: Robot) -> np.ndarray:
-    """Implant frame at the nominal milling pose: origin a burr radius below the nominal burr
-    centre... placed so that the bed's centre is at the nominal pose, z of I = z of W."""
+    """Default placement of the implant frame: axes parallel to W (z of I up, like the tool axis at
+    the nominal pose), origin at the nominal burr centre, so the bed lies around the nominal
+    milling pose."""
     X = np.eye(4)
-    X[:3, 3] = robot.X_WT(robot.nominal_q)[:3, 3] - np.array([0.0, 0.0, 0.0])
+    X[:3, 3] = robot.X_WT(robot.nominal_q)[:3, 3]
     return X
