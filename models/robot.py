@@ -82,7 +82,7 @@ def dh_to_urdf(
     about its z axis. The flange is the frame of the last link. Link j's centre of mass sits half
     way to the next joint, with the inertia of a box of plausible size.
     """
-    lines = [f'<?xml version="1.0"?>', f'<robot name="{name}">', '  <link name="base_link"/>']
+    lines = ['<?xml version="1.0"?>', f'<robot name="{name}">', '  <link name="base_link"/>']
     n = len(dh)
     for j in range(n):
         al, a, d, th = dh[j]

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import manifold3d as m3
 import numpy as np
-import shapely
 from shapely.geometry import LineString, Polygon
 from shapely.prepared import prep
 
@@ -189,7 +188,6 @@ def build_path(regions: list[LevelRegion], stepover: float, z_safe: float) -> Pa
     """Order the loops of every level and join them into one Path (positions of T in I)."""
     b = _Builder(z_safe)
     prev_geom = None  # allowed region (shapely) of the level the tool is on
-    prev_z = None
     for lr in regions:
         z, layer = lr.level.z_c, lr.level.layer
         geom = prep(_shapely(lr.region).buffer(1e-9))
@@ -229,7 +227,7 @@ def build_path(regions: list[LevelRegion], stepover: float, z_safe: float) -> Pa
                 first_of_level = False
                 for p in closed[1:]:
                     b.add([p[0], p[1], z], CUT, layer)
-        prev_geom, prev_z = geom, z
+        prev_geom = geom
     if b.pts:
         h = b.here
         b.add([h[0], h[1], z_safe], RETRACT, b.layer[-1])

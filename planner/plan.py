@@ -8,7 +8,7 @@ import json
 import math
 import time
 import warnings
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path as FsPath
 
 import numpy as np
@@ -160,7 +160,6 @@ def path_picture(path: Path, title: str = "") -> bytes:
     p_mm = path.points * 1e3
     for L in range(nl):
         sel = (path.layer == L)
-        cut = sel & np.isin(path.kind, (1, 2))
         idx = np.where(sel)[0]
         if len(idx) == 0:
             continue
@@ -173,7 +172,6 @@ def path_picture(path: Path, title: str = "") -> bytes:
         ax.set_ylim(p_mm[:, 2].min() - 0.5, min(p_mm[:, 2].max(), 1.0) + 0.5)
         if L == nl - 1:
             ax.set_xlabel("x [mm] (side view, burr centre)")
-        del cut
     ax_top.set_aspect("equal")
     ax_top.set_xlabel("x [mm]")
     ax_top.set_ylabel("y [mm]")

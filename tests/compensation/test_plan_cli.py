@@ -5,7 +5,6 @@ import json
 
 import numpy as np
 import pytest
-import trimesh
 
 from compensation.cli import main
 from tests.planner import shapes
