@@ -9,7 +9,7 @@ import numpy as np
 
 from models.milling import BONE, CuttingForceModel
 from planner.cavity import soundbridge_dummy
-from planner.feeds import FeedParams, engagement, predicted_force
+from planner.feeds import FeedParams, engagement
 from planner.plan import PathParams, plan_path
 from planner.trajectory import time_path
 
@@ -50,7 +50,7 @@ def main() -> None:
     u = np.vstack([[0, 0, -1.0], seg / np.maximum(L, 1e-15)[:, None]])
     for feed in (2e-3, 3e-3):
         v = np.where(kind == 0, 0.5e-3, np.where(kind == 3, 20e-3, feed))
-        Fc = np.linalg.norm(predicted_force(A, v, u, CuttingForceModel(BONE, r)), axis=1)
+        Fc = np.linalg.norm(CuttingForceModel(BONE, r).force_I(A, v, u), axis=1)
         T = float((np.concatenate([[0], L]) / v).sum())
         print(f"  constant {feed * 1e3:.0f} mm/s: milling {T:.1f} s, max |F| {Fc.max():.1f} N, "
               f"{(Fc > 30).mean() * 100:.1f} % of samples over 30 N")

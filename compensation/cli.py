@@ -42,12 +42,9 @@ Command = tuple[str, str, Callable[[argparse.ArgumentParser], None], Callable[[a
 
 
 def _commands() -> list[Command]:
-    cmds: list[Command] = [("info", "show the robot, tool and nominal milling pose", lambda p: None, _cmd_info)]
-    try:
-        from compensation import commands
-    except ImportError:  # pragma: no cover - partial installs
-        return cmds
-    return cmds + commands.COMMANDS
+    from compensation import commands
+
+    return [("info", "show the robot, tool and nominal milling pose", lambda p: None, _cmd_info), *commands.COMMANDS]
 
 
 def build_parser() -> argparse.ArgumentParser:

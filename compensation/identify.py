@@ -128,13 +128,12 @@ def identify(data: PushData, robot: Robot | None = None, min_samples: int = 6) -
     ss_tot = np.sum((d - d.mean(0)) ** 2, axis=0)
     r2 = 1.0 - np.sum(res**2, axis=0) / np.maximum(ss_tot, 1e-30)
     res_diag = d - F / k
-    # linearity: fit with an extra quadratic term |F| F and report its share of the prediction
+    # linearity: refit with an extra quadratic term |F| F; what it explains beyond the linear fit
     Fq = np.hstack([F, np.linalg.norm(F, axis=1, keepdims=True) * F])
     Bq, *_ = np.linalg.lstsq(Fq, d, rcond=None)
     rms_lin = np.sqrt(np.mean(np.sum((d - F @ Ct) ** 2, 1)))
     rms_quad = np.sqrt(np.mean(np.sum((d - Fq @ Bq) ** 2, 1)))
     signal = np.sqrt(np.mean(np.sum(d**2, 1)))
-    # share of the displacement that only a quadratic term explains (0 for linear data)
     quad = float(max(rms_lin - rms_quad, 0.0) / max(signal, 1e-30))
     notes = []
     if np.min(r2) < 0.95:

@@ -135,23 +135,29 @@ class DifferentialIK:
     def step(self, q: np.ndarray, p_target: np.ndarray, z_target: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One QP step from q; returns (q_new, e_p, e_a) with the errors before the step."""
         H, g, lb, ub, e_p, e_a = qp_pieces(self.robot, q, p_target, z_target, self.q_ref, self.params)
+        return self._apply(q, p_target, H, g, lb, ub), e_p, e_a
+
+    def _apply(self, q, p_target, H, g, lb, ub) -> np.ndarray:
         dq = self._solver.solve(H, g, lb, ub)
         if not np.all(np.isfinite(dq)):
             raise UnreachableError("IK QP returned no finite step", {"q": q.tolist(), "p_target": p_target.tolist()})
-        return q + dq, e_p, e_a
+        return q + dq
 
     def solve(self, q0: np.ndarray, p_target: np.ndarray, z_target=np.array([0.0, 0.0, 1.0])) -> IKResult:
         """Iterate to convergence (position < tol_position m, axis < tol_axis rad) or raise
-        UnreachableError carrying the problem."""
+        UnreachableError carrying the problem. FK and the Jacobian are evaluated once per step: the
+        same evaluation gives the convergence test and the QP."""
         prm = self.params
         q = np.asarray(q0, float).copy()
         z_target = np.asarray(z_target, float) / np.linalg.norm(z_target)
         t0 = time.perf_counter()
-        for it in range(prm.max_iter):
-            e_p, e_a, _, _ = pose_errors(self.robot, q, p_target, z_target)
+        for it in range(prm.max_iter + 1):
+            H, g, lb, ub, e_p, e_a = qp_pieces(self.robot, q, p_target, z_target, self.q_ref, prm)
             if np.linalg.norm(e_p) < prm.tol_position and np.linalg.norm(e_a) < prm.tol_axis:
                 return IKResult(q, float(np.linalg.norm(e_p)), float(np.linalg.norm(e_a)), it, (time.perf_counter() - t0) * 1e6)
-            q, _, _ = self.step(q, p_target, z_target)
+            if it == prm.max_iter:
+                break
+            q = self._apply(q, p_target, H, g, lb, ub)
         e_p, e_a, _, _ = pose_errors(self.robot, q, p_target, z_target)
         raise UnreachableError(
             f"burr target {np.round(p_target * 1e3, 3).tolist()} mm not reached: position error "

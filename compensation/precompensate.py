@@ -43,14 +43,10 @@ def precompensate(robot: Robot, X_WI: np.ndarray, p_IT: np.ndarray, F_I: np.ndar
     D = np.zeros((K, 3))
     for k in range(K):
         p_cmd = p_des[k]
-        for _ in range(passes if model is not None else 1):
-            q = ik.solve(q, p_cmd, z_W).q
-            if model is None:
-                break
-            d = model.compliance_W(robot, q) @ F_W[k]
-            p_cmd = p_des[k] - d
-            D[k] = d
-        if model is not None:
+        q = ik.solve(q, p_cmd, z_W).q
+        for _ in range(passes if model is not None else 0):
+            D[k] = model.compliance_W(robot, q) @ F_W[k]
+            p_cmd = p_des[k] - D[k]
             q = ik.solve(q, p_cmd, z_W).q
         Q[k], P[k] = q, p_cmd
     return Compensated(P, Q, D)

@@ -5,17 +5,15 @@ initially flat at z = 0. A ball of radius r centred at c lowers it to c_z - sqrt
 d = |xy - c_xy| < r. The volume removed by a move, divided by the move's length, is the cut's
 cross-section A (m^2): the engagement.
 
-Cutting force (a specific-energy model, documented in docs/MILLING.md): the material removal rate
-Q = A v (m^3/s) needs a power P = u Q, with u the specific cutting energy of the material (J/m^3).
-The tangential force at the cutting speed of the burr's engaged flutes gives the force opposing the
-feed, F_feed = u A (1 + c_feed v / v_ref) ... kept simple and monotonic in feed:
+Cutting force (a specific-cutting-pressure model, documented in docs/MILLING.md), monotonic in
+the feed v:
 
-    F_feed  = k_c * A * (v / v_ref) ** e + k_e * A / r          (opposes the feed direction)
-    F_axial = k_a * F_feed                                      (along +z of I: pushes the burr out)
+    F_feed  = scale * (k_c * A * (v / v_ref) ** e + k_e * A / r)     (opposes the feed direction)
+    F_axial = k_a * F_feed                                          (along +z of I: pushes the burr out)
 
 k_c is a specific cutting pressure (N/m^2) at the reference feed v_ref; the exponent e < 1 is the
 usual chip-thickness size effect; k_e an edge (rubbing) term. The planner uses nominal parameters,
-the simulator "true" ones (a scale on the force).
+the simulator "true" ones (``scale``, true over nominal force).
 """
 
 from __future__ import annotations
@@ -126,14 +124,17 @@ class CuttingForceModel:
         f = np.where(A > 0, f, 0.0)
         return f, m.k_axial * f
 
-    def force_I(self, A: float, v: float, direction_I: np.ndarray, axis_I: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
-        """Force on the tool in I (N): against the (unit) feed direction, plus along the tool axis."""
-        f, fa = self.magnitude_parts(np.array([A]), np.array([v]))
-        d = np.asarray(direction_I, dtype=float)
-        n = np.linalg.norm(d)
-        d = d / n if n > 0 else np.zeros(3)
-        # for a plunge (feed along -axis) the feed-opposing force is itself axial
-        return -f[0] * d + fa[0] * np.asarray(axis_I, dtype=float) * (1.0 if abs(d @ axis_I) < 0.99 else 0.0)
+    def force_I(self, A: np.ndarray, v: np.ndarray, tangent_I: np.ndarray) -> np.ndarray:
+        """Force on the tool in I (N, (N, 3)) at engagement A (m^2), speed v (m/s) and unit feed
+        direction ``tangent_I`` (N, 3): opposing the feed, plus the axial part along +z of I (the tool
+        axis, pushing the burr out of the bed); for plunges (feed along -z) the opposing part is
+        itself axial."""
+        f, fa = self.magnitude_parts(A, v)
+        tangent_I = np.asarray(tangent_I, dtype=float)
+        vertical = np.abs(tangent_I[:, 2]) > 0.99
+        F = -f[:, None] * tangent_I
+        F[:, 2] += np.where(vertical, 0.0, fa)
+        return F
 
     def max_feed(self, A: np.ndarray, f_limit: float, v_min: float, v_max: float) -> np.ndarray:
         """Largest feed (m/s) in [v_min, v_max] whose predicted |F| stays within f_limit (N)."""

@@ -240,8 +240,3 @@ def wrench_at_sensor(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray) -> np.
     r_S = R.T @ (p_WT - X_WS[:3, 3])
     return np.concatenate([f_S, np.cross(r_S, f_S)])
 
-
-def force_at_tip_from_wrench(wrench_S: np.ndarray, X_WS: np.ndarray) -> np.ndarray:
-    """The force on the tool in W (N) from a measured wrench in S (tip contact only: the force
-    part alone; the torque serves as a consistency check elsewhere)."""
-    return X_WS[:3, :3] @ np.asarray(wrench_S[:3], dtype=float)

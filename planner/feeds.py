@@ -54,13 +54,3 @@ def feed_limits(A: np.ndarray, kind: np.ndarray, model: CuttingForceModel, p: Fe
     air = (A <= 0) & ((kind == RETRACT) | (kind == PLUNGE))
     return np.where(air, p.v_air, v)
 
-
-def predicted_force(A: np.ndarray, v: np.ndarray, tangent: np.ndarray, model: CuttingForceModel) -> np.ndarray:
-    """Force on the tool in I (N, (N, 3)) at engagement A (m^2), speed v (m/s) and unit feed
-    direction ``tangent`` (N, 3): opposing the feed plus the axial part along +z (tool axis);
-    for plunges (feed along -z) the opposing part is itself axial."""
-    f, fa = model.magnitude_parts(A, v)
-    vertical = np.abs(tangent[:, 2]) > 0.99
-    F = -f[:, None] * tangent
-    F[:, 2] += np.where(vertical, 0.0, fa)
-    return F

@@ -138,6 +138,11 @@ def _shapely(region: m3.CrossSection):
     return geom if geom is not None else Polygon()
 
 
+def _covers(geom, a: np.ndarray, b: np.ndarray) -> bool:
+    """True when the straight move a -> b (xy, m) stays inside the prepared region ``geom``."""
+    return np.linalg.norm(b - a) <= 1e-9 or geom.covers(LineString([a, b]))
+
+
 def _rotate_to_nearest(loop: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Closed loop (N,2) restarted at its point nearest to p (projected onto the edges), closed
     (first point repeated at the end)."""
@@ -209,21 +214,18 @@ def build_path(regions: list[LevelRegion], stepover: float, z_safe: float) -> Pa
                 if not b.pts:
                     b.add([start[0], start[1], z_safe], RETRACT, layer)
                     b.add([start[0], start[1], z], PLUNGE, layer)
-                elif first_of_level:
+                elif first_of_level:  # sink into the new level, moving inside the last one
                     cur = b.here
-                    seg = LineString([cur[:2], start]) if np.linalg.norm(cur[:2] - start) > 1e-9 else None
-                    if abs(cur[2] - z_safe) > 1e-9 and prev_geom is not None and (seg is None or prev_geom.covers(seg)):
+                    inside = prev_geom is not None and abs(cur[2] - z_safe) > 1e-9 and _covers(prev_geom, cur[:2], start)
+                    if inside:
                         b.add([start[0], start[1], cur[2]], LINK, layer)
                         b.add([start[0], start[1], z], PLUNGE if z < cur[2] else LINK, layer)
                     else:
                         b.retract_and_go(start, z, layer)
+                elif _covers(geom, b.here[:2], start):
+                    b.add([start[0], start[1], z], LINK, layer)
                 else:
-                    cur = b.here
-                    seg = LineString([cur[:2], start]) if np.linalg.norm(cur[:2] - start) > 1e-9 else None
-                    if seg is None or geom.covers(seg):
-                        b.add([start[0], start[1], z], LINK, layer)
-                    else:
-                        b.retract_and_go(start, z, layer)
+                    b.retract_and_go(start, z, layer)
                 first_of_level = False
                 for p in closed[1:]:
                     b.add([p[0], p[1], z], CUT, layer)

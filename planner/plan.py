@@ -108,25 +108,6 @@ def plan_path(shape: trimesh.Trimesh, params: PathParams = PathParams()) -> tupl
     return path, rep
 
 
-@dataclass(frozen=True)
-class ConstantFeeds:
-    """Nominal constant feeds (m/s) per segment kind, for timing before the force-limited timing."""
-
-    cut: float = 2e-3
-    link: float = 2e-3
-    plunge: float = 0.5e-3
-    retract: float = 10e-3
-
-    def per_kind(self) -> np.ndarray:
-        return np.array([self.plunge, self.cut, self.link, self.retract])
-
-
-def constant_feed_times(path: Path, feeds: ConstantFeeds = ConstantFeeds()) -> np.ndarray:
-    """Time (s) at each path point moving at the constant feed of each segment's kind."""
-    v = feeds.per_kind()[path.kind]
-    return np.cumsum(path.segment_lengths / v)
-
-
 def plan_csv(rows: dict[str, np.ndarray], fmt: dict[str, str] | None = None) -> str:
     """CSV text from named columns (all the same length); kind columns are written as names."""
     names = list(rows)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.milling import MATERIALS, CuttingForceModel
-from planner.feeds import FeedParams, engagement, feed_limits, predicted_force
+from planner.feeds import FeedParams, engagement, feed_limits
 from planner.path import Path
 from planner.timing import TimingParams, corner_stops, time_along
 
@@ -60,7 +60,7 @@ def time_path(path: Path, tool_radius: float, feeds: FeedParams = FeedParams(), 
     u = seg / L[:, None]
     frac = np.clip((s_t - s[j - 1]) / L, 0.0, 1.0)
     position = pts[j - 1] + frac[:, None] * seg
-    F = predicted_force(A[j], v_t, u, model)
+    F = model.force_I(A[j], v_t, u)
     return Trajectory(
         t=t, position=position, velocity=v_t[:, None] * u, acceleration=a_t[:, None] * u, force=F,
         feed_limit=np.minimum(v_lim[j - 1], v_lim[j]), v=v_t,
