@@ -17,6 +17,19 @@ def _run_plan(args: argparse.Namespace) -> int:
     return plan_cli.run(args)
 
 
+def _add_calibrate(p: argparse.ArgumentParser) -> None:
+    from compensation import calibrate_cli
+
+    calibrate_cli.add_arguments(p)
+
+
+def _run_calibrate(args: argparse.Namespace) -> int:
+    from compensation import calibrate_cli
+
+    return calibrate_cli.run(args)
+
+
 COMMANDS: list = [
-    ("plan", "plan a layered, concentric, force-limited mill path for an implant shape", _add_plan, _run_plan),
+    ("plan", "plan a layered, concentric, force-limited, pre-compensated mill path for an implant shape", _add_plan, _run_plan),
+    ("calibrate", "identify what compensation needs: stiffness (more to come)", _add_calibrate, _run_calibrate),
 ]

@@ -7,7 +7,10 @@ squares:
 - diagonal (the paper): d_i = F_i / k_i per axis, 1/k_i = sum(F_i d_i) / sum(F_i^2);
 - matrix: d = C F with C a symmetric 3x3 (fit, then symmetrised);
 - joint: d_T = R^T Jv diag(1/kq) Jv^T R F + diag(c_tool) F, non-negative in (1/kq, c_tool), which
-  needs samples from several poses.
+  needs samples from several poses. The last joint turns the tool about an axis fixed in the tool
+  frame, so its deflection at T is always along the same tool axis (tool y for the RX90 tool) and
+  cannot be told apart from the tool's own compliance there: it is folded into the tool term and
+  reported as rigid (kq6 = inf, null in JSON). The model predicts the same deflection either way.
 """
 
 from __future__ import annotations
@@ -82,6 +85,7 @@ class Identified:
     kq: np.ndarray | None = None
     tool_k: np.ndarray | None = None
     rms_residual_joint: float | None = None
+    r2_joint: np.ndarray | None = None
     notes: list = field(default_factory=list)
 
     def model(self, which: str):
@@ -102,7 +106,8 @@ class Identified:
              "rms_residual_m": self.rms_residual, "rms_residual_diag_m": self.rms_residual_diag,
              "linearity": self.linearity, "n_samples": self.n, "notes": self.notes}
         if self.kq is not None:
-            d |= {"kq": self.kq.tolist(), "tool_k": self.tool_k.tolist(), "rms_residual_joint_m": self.rms_residual_joint}
+            d |= {"kq": [None if not np.isfinite(v) else float(v) for v in self.kq], "tool_k": self.tool_k.tolist(),
+                  "rms_residual_joint_m": self.rms_residual_joint, "r2_joint": self.r2_joint.tolist()}
         return d
 
 
@@ -137,7 +142,8 @@ def identify(data: PushData, robot: Robot | None = None, min_samples: int = 6) -
     quad = float(max(rms_lin - rms_quad, 0.0) / max(signal, 1e-30))
     notes = []
     if np.min(r2) < 0.95:
-        notes.append(f"poor fit (R^2 {np.min(r2):.3f} < 0.95): noisy or non-linear data")
+        notes.append(f"the constant tool-frame models fit poorly (R^2 {np.min(r2):.3f} < 0.95): noisy or non-linear "
+                     "data, or samples from poses of different stiffness")
     if quad > 0.02:
         notes.append(f"non-linear: a quadratic term explains {quad * 100:.1f} % of the displacement")
     out = dict(k=k, C=C, r2=r2, rms_residual=float(np.sqrt(np.mean(np.sum(res**2, 1)))),
@@ -150,22 +156,27 @@ def identify(data: PushData, robot: Robot | None = None, min_samples: int = 6) -
             rows, rhs = [], []
             for Fi, di, qi in zip(F, d, q):
                 X, J = robot.fk_jacobian(qi)
-                G = X[:3, :3].T @ J[:3]  # tool-frame translational Jacobian (3x6)
+                G = X[:3, :3].T @ J[:3, :-1]  # tool-frame translational Jacobian of joints 1..n-1
                 rows.append(np.hstack([G * (G.T @ Fi)[None, :], np.diag(Fi)]))
                 rhs.append(di)
             M, b = np.vstack(rows), np.concatenate(rhs)
+            nj = M.shape[1] - 3
             scale = np.linalg.norm(M, axis=0)
-            if np.linalg.matrix_rank(M / np.maximum(scale, 1e-30), tol=1e-6) < M.shape[1]:
-                notes.append("joint model not identifiable from these poses (rank deficient); diagonal and matrix only")
+            sv = np.linalg.svd(M / np.maximum(scale, 1e-30), compute_uv=False)
+            if sv[-1] < 1e-3 * sv[0]:
+                notes.append(f"joint model not identifiable from these {len(poses)} poses (condition {sv[0] / sv[-1]:.3g}); "
+                             "vary joints 4-6 more; diagonal and matrix only")
             else:
                 x, _ = nnls(M / scale, b)
                 x = x / scale
-                c_j, c_t = x[:6], x[6:]
+                c_j, c_t = x[:nj], x[nj:]
                 if np.any(c_j <= 0) or np.any(c_t <= 0):
                     notes.append("joint model degenerate (a compliance came out zero); diagonal and matrix only")
                 else:
-                    rj = b - M @ x
-                    out |= dict(kq=1.0 / c_j, tool_k=1.0 / c_t, rms_residual_joint=float(np.sqrt(np.mean(rj.reshape(-1, 3) ** 2) * 3)))
+                    rj = (b - M @ x).reshape(-1, 3)
+                    r2j = 1.0 - np.sum(rj**2, axis=0) / np.maximum(ss_tot, 1e-30)
+                    out |= dict(kq=np.append(1.0 / c_j, np.inf), tool_k=1.0 / c_t, r2_joint=r2j,
+                                rms_residual_joint=float(np.sqrt(np.mean(np.sum(rj**2, 1)))))
         else:
             notes.append("all samples from one pose: the joint model needs at least two")
     return Identified(**out)

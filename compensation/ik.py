@@ -49,29 +49,49 @@ class IKResult:
     solve_us: float
 
 
-def pose_errors(robot: Robot, q: np.ndarray, p_target: np.ndarray, z_target: np.ndarray):
-    """(e_p (3,), e_a (2,), Jp (3x6), Ja (2x6)) at q for burr position p_target (m, W) and tool axis."""
-    X, J = robot.fk_jacobian(q)
-    x, y, z = X[:3, 0], X[:3, 1], X[:3, 2]
-    e_p = p_target - X[:3, 3]
+def errors_at(X_WT: np.ndarray, J: np.ndarray, p_target: np.ndarray, z_target: np.ndarray):
+    """(e_p (3,), e_a (2,), Jp (3x6), Ja (2x6)) at a burr pose X_WT with Jacobian J, for burr
+    position p_target (m, W) and tool axis z_target: Ja holds the angular rows about x_T and y_T."""
+    x, y, z = X_WT[:3, 0], X_WT[:3, 1], X_WT[:3, 2]
+    e_p = p_target - X_WT[:3, 3]
     w = np.cross(z, z_target)
     e_a = np.array([x @ w, y @ w])
     Ja = np.vstack([x @ J[3:], y @ J[3:]])
     return e_p, e_a, J[:3], Ja
 
 
-def qp_pieces(robot: Robot, q: np.ndarray, p_target: np.ndarray, z_target: np.ndarray, q_ref: np.ndarray, prm: IKParams):
-    """(H, g, lb, ub, e_p, e_a) of one step: min 1/2 dq'H dq + g'dq, lb <= dq <= ub."""
-    e_p, e_a, Jp, Ja = pose_errors(robot, q, p_target, z_target)
+def pose_errors(robot: Robot, q: np.ndarray, p_target: np.ndarray, z_target: np.ndarray):
+    """errors_at for configuration q."""
+    return errors_at(*robot.fk_jacobian(q), p_target, z_target)
+
+
+def qp_pieces_at(robot: Robot, q: np.ndarray, X_WT: np.ndarray, J: np.ndarray, p_target: np.ndarray,
+                 z_target: np.ndarray, q_ref: np.ndarray, prm: IKParams):
+    """(H, g, lb, ub, e_p, e_a) of one step from q (with FK X_WT, J already evaluated there):
+    min 1/2 dq'H dq + g'dq subject to lb <= dq <= ub."""
+    e_p, e_a, Jp, Ja = errors_at(X_WT, J, p_target, z_target)
     H = 2 * (prm.w_position * Jp.T @ Jp + prm.w_axis * Ja.T @ Ja + (prm.w_posture + prm.damping) * np.eye(6))
     g = -2 * (prm.w_position * Jp.T @ e_p + prm.w_axis * Ja.T @ e_a + prm.w_posture * (q_ref - q))
-    lb = robot.q_min + prm.limit_margin - q
-    ub = robot.q_max - prm.limit_margin - q
+    lo, hi = robot.q_bounds
+    lb = lo + prm.limit_margin - q
+    ub = hi - prm.limit_margin - q
     if prm.dt is not None:
-        lb = np.maximum(lb, -robot.v_max * prm.dt)
-        ub = np.minimum(ub, robot.v_max * prm.dt)
+        step = robot.v_max * prm.dt
+        lb = np.maximum(lb, -step)
+        ub = np.minimum(ub, step)
     lb = np.minimum(lb, ub)  # CasADi raises on crossed bounds even with error_on_fail off
     return H, g, lb, ub, e_p, e_a
+
+
+def qp_pieces(robot: Robot, q: np.ndarray, p_target: np.ndarray, z_target: np.ndarray, q_ref: np.ndarray, prm: IKParams):
+    """qp_pieces_at with FK and Jacobian evaluated at q."""
+    return qp_pieces_at(robot, q, *robot.fk_jacobian(q), p_target, z_target, q_ref, prm)
+
+
+# Upper triangle of a dense 6x6 in CSC order (column by column): OSQP's P pattern stays fixed, so
+# updates never change the sparsity even when an entry happens to be zero.
+_TRIL_R, _TRIL_C = np.tril_indices(6)
+_P_ROWS, _P_COLS = _TRIL_C, _TRIL_R
 
 
 class _Osqp:
@@ -82,13 +102,15 @@ class _Osqp:
         self.solver = None
 
     def solve(self, H, g, lb, ub):
-        P = sp.csc_matrix(np.triu(H))
+        Px = H[_P_ROWS, _P_COLS]
         if self.solver is None:
+            P = sp.csc_matrix((Px, (_P_ROWS, _P_COLS)), shape=(6, 6))
+            P.sort_indices()
             self.solver = self.osqp.OSQP()
             self.solver.setup(P=P, q=g, A=sp.identity(6, format="csc"), l=lb, u=ub, verbose=False,
                               eps_abs=1e-9, eps_rel=1e-9, polishing=False, warm_starting=True, max_iter=4000)
         else:
-            self.solver.update(Px=P.data, q=g, l=lb, u=ub)
+            self.solver.update(Px=Px, q=g, l=lb, u=ub)
         r = self.solver.solve(raise_error=False)
         return np.asarray(r.x)
 

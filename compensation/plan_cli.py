@@ -5,14 +5,18 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 
 from compensation import __version__
+from compensation.models_io import COMPENSATIONS, compliance_model, read_placement, read_stiffness
+from compensation.precompensate import nominal_X_WI, precompensate
+from models.robot import Robot
 from planner.cavity import load_shape, soundbridge_dummy
 from planner.feeds import FeedParams
-from planner.plan import PathParams, params_dict, path_picture, plan_path, write_plan_dir
+from planner.plan import PathParams, params_dict, path_picture, plan_csv, plan_path, write_plan_dir
 from planner.path import KINDS
 from planner.timing import TimingParams
 from planner.trajectory import time_path
@@ -39,6 +43,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--v-max", type=float, default=5.0, metavar="MM_S", help="largest cutting feed (default 5 mm/s)")
     p.add_argument("--material", choices=("bone", "oak"), default="bone", help="cutting-force preset (default bone)")
     p.add_argument("--dt", type=float, default=0.004, metavar="S", help="controller period (default 0.004 s)")
+    p.add_argument("--compensation", choices=COMPENSATIONS, default="joint",
+                   help="deflection model the commands are pre-compensated with (default joint: pose-dependent "
+                        "joint stiffness; paper: the paper's diagonal; matrix: full 3x3 in the tool frame)")
+    p.add_argument("--stiffness", type=Path, default=None, metavar="FILE.json",
+                   help="identified stiffness from 'ronaf calibrate stiffness' (default: the RX90 defaults)")
+    p.add_argument("--placement", type=Path, default=None, metavar="FILE",
+                   help="X_WI, the implant frame in the robot base frame (JSON with X_WI, or 16 numbers in m); "
+                        "default: the nominal milling pose")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,6 +67,9 @@ def run(args: argparse.Namespace) -> int:
     fp = FeedParams(force_limit=args.force_limit, plunge_force_limit=args.plunge_force_limit, v_max=args.v_max * MM,
                     material=args.material)
     tp = TimingParams(dt=args.dt)
+    robot = Robot()
+    model = compliance_model(args.compensation, robot, read_stiffness(args.stiffness) if args.stiffness else None)
+    X_WI = read_placement(args.placement) if args.placement else nominal_X_WI(robot)
     path, rep = plan_path(mesh, pp)
     print(f"path      {rep.layers} layers, {rep.levels} levels, {len(path)} vertices, "
           f"{path.length() * 1e3:.0f} mm ({rep.compute_s:.2f} s)", file=sys.stderr)
@@ -62,12 +77,19 @@ def run(args: argparse.Namespace) -> int:
     fmag = np.linalg.norm(traj.force, axis=1)
     print(f"timing    {len(traj.t)} setpoints at {tp.dt * 1e3:g} ms, milling time {traj.duration:.1f} s, "
           f"max predicted |F| {fmag.max():.1f} N ({traj.compute_s:.2f} s)", file=sys.stderr)
+    comp = precompensate(robot, X_WI, traj.position, traj.force, model, dt=tp.dt, progress=_progress("pre-compensating"))
+    p_cmd_I = (comp.p_cmd_W - X_WI[:3, 3]) @ X_WI[:3, :3]
+    dmag = np.linalg.norm(comp.deflection_W, axis=1)
+    print(f"compensate {args.compensation}: max expected deflection {dmag.max() * 1e3:.3f} mm, "
+          f"joint speed peak {np.abs(np.diff(comp.q, axis=0)).max() / tp.dt:.3f} rad/s", file=sys.stderr)
     rows = {
         "t": traj.t, "x": traj.position[:, 0], "y": traj.position[:, 1], "z": traj.position[:, 2],
+        "x_cmd": p_cmd_I[:, 0], "y_cmd": p_cmd_I[:, 1], "z_cmd": p_cmd_I[:, 2],
         "fx": traj.force[:, 0], "fy": traj.force[:, 1], "fz": traj.force[:, 2], "v": traj.v,
         "kind": np.array([KINDS[k] for k in traj.kind]), "layer": traj.layer,
     }
-    fmt = {k: ".9g" for k in ("x", "y", "z", "v")} | {k: ".5g" for k in ("fx", "fy", "fz")} | {"t": ".3f"}
+    fmt = {k: ".9g" for k in ("x", "y", "z", "x_cmd", "y_cmd", "z_cmd", "v")} | {k: ".5g" for k in ("fx", "fy", "fz")} | {"t": ".3f"}
+    joints = plan_csv({"t": traj.t} | {f"q{i + 1}": comp.q[:, i] for i in range(6)}, {"t": ".3f"} | {f"q{i + 1}": ".12g" for i in range(6)})
     meta = {
         "ronaf_version": __version__,
         "shape": source,
@@ -84,10 +106,42 @@ def run(args: argparse.Namespace) -> int:
         "material": fp.material,
         "limits": {"v_max": fp.v_max, "a_max": tp.a_max, "j_max": tp.j_max, "v_min": fp.v_min,
                    "v_plunge_max": fp.v_plunge_max, "v_air": fp.v_air, "corner_deg": tp.corner_deg},
+        "compensation": {"model": args.compensation, "stiffness_file": str(args.stiffness) if args.stiffness else None,
+                         "parameters": _model_params(model), "max_expected_deflection_m": float(dmag.max())},
+        "X_WI": X_WI,
+        "robot": {"urdf": robot.urdf.name, "tool": asdict(robot.tool), "q_start": comp.q[0]},
         "milling_time_s": traj.duration,
         "max_predicted_force_n": float(fmag.max()),
     }
     pic = None if args.no_picture else path_picture(path, f"{source}: {rep.layers} layers")
-    out = write_plan_dir(args.out, rows, meta, pic, fmt)
-    print(f"wrote     {out}/plan.csv, plan.json{'' if pic is None else ', path.png'} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    out = write_plan_dir(args.out, rows, meta, pic, fmt, extra={"joints.csv": joints})
+    print(f"wrote     {out}/plan.csv, joints.csv, plan.json{'' if pic is None else ', path.png'} "
+          f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
     return 0
+
+
+def _model_params(model) -> dict | None:
+    if model is None:
+        return None
+    d = {"name": model.name}
+    for k in ("k", "C_T", "kq", "tool_k"):
+        v = getattr(model, k, None)
+        if v is not None:
+            d[k] = [None if not np.isfinite(x) else float(x) for x in np.ravel(v)] if k != "C_T" else np.asarray(v).tolist()
+    return d
+
+
+def _progress(label: str):
+    """A progress callback for long loops: a line on stderr every 10 % (a live counter on a tty)."""
+    tty = sys.stderr.isatty()
+    state = {"last": -1}
+
+    def report(k: int, n: int) -> None:
+        pct = int(100 * (k + 1) / max(n, 1))
+        if tty and pct != state["last"]:
+            print(f"\r{label} {pct:3d} %", end="" if pct < 100 else "\n", file=sys.stderr, flush=True)
+        elif not tty and pct // 10 != state["last"] // 10:
+            print(f"{label} {pct:3d} %", file=sys.stderr, flush=True)
+        state["last"] = pct
+
+    return report

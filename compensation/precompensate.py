@@ -3,15 +3,17 @@
 For each setpoint with planned burr position p_des (W) and predicted force F (W):
     p_cmd = p_des - C(q) F,   q = IK(p_cmd),   iterated because C depends on q
 (two passes reach well under a micrometre: C changes little over a millimetre of motion).
+Along a path one QP step per setpoint suffices (see ``precompensate``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
-from compensation.ik import DifferentialIK, IKParams
+from compensation.ik import DifferentialIK, IKParams, errors_at, qp_pieces_at
 from models.robot import Robot
 from models.stiffness import ComplianceModel
 
@@ -28,27 +30,48 @@ class Compensated:
 
 def precompensate(robot: Robot, X_WI: np.ndarray, p_IT: np.ndarray, F_I: np.ndarray, model: ComplianceModel | None,
                   q0: np.ndarray | None = None, axis_I: np.ndarray = np.array([0.0, 0.0, 1.0]), passes: int = 2,
-                  backend: str = "osqp", dt: float | None = None) -> Compensated:
+                  backend: str = "osqp", dt: float | None = None,
+                  progress: Callable[[int, int], None] | None = None) -> Compensated:
     """Pre-compensated commands and joint setpoints for planned burr positions p_IT (K, 3, m, frame I)
-    under predicted forces F_I (K, 3, N, frame I); ``model`` None means no compensation."""
+    under predicted forces F_I (K, 3, N, frame I); ``model`` None means no compensation. ``dt``
+    (s) limits each step to the joint speed limits; ``progress(k, K)`` is called now and then.
+
+    The first setpoint is solved to convergence with ``passes`` compensation passes. Along the path
+    each setpoint then takes one QP step from the previous configuration, with C evaluated there
+    (consecutive setpoints are micrometres apart, so C differs by parts in 1e5); the FK evaluated
+    after the step checks the result, and a setpoint that misses the IK tolerance is solved fully.
+    """
     R, t = X_WI[:3, :3], X_WI[:3, 3]
     p_des = p_IT @ R.T + t
     F_W = F_I @ R.T
     z_W = R @ (axis_I / np.linalg.norm(axis_I))
     ik = DifferentialIK(robot, IKParams(dt=dt), backend=backend)
+    prm = ik.params
     q = robot.nominal_q.copy() if q0 is None else np.asarray(q0, float).copy()
     K = len(p_des)
     Q = np.empty((K, 6))
     P = np.empty((K, 3))
     D = np.zeros((K, 3))
+    # first setpoint: converge, iterating the compensation because C depends on q
+    q = ik.solve(q, p_des[0], z_W).q
+    for _ in range(passes if model is not None else 0):
+        q = ik.solve(q, p_des[0] - model.compliance_W(robot, q) @ F_W[0], z_W).q
+    X, J = robot.fk_jacobian(q)
     for k in range(K):
-        p_cmd = p_des[k]
-        q = ik.solve(q, p_cmd, z_W).q
-        for _ in range(passes if model is not None else 0):
-            D[k] = model.compliance_W(robot, q) @ F_W[k]
-            p_cmd = p_des[k] - D[k]
-            q = ik.solve(q, p_cmd, z_W).q
+        if model is not None:
+            D[k] = model.compliance_from_fk(X, J) @ F_W[k]
+        p_cmd = p_des[k] - D[k]
+        H, g, lb, ub, e_p, e_a = qp_pieces_at(robot, q, X, J, p_cmd, z_W, ik.q_ref, prm)
+        if np.linalg.norm(e_p) >= prm.tol_position or np.linalg.norm(e_a) >= prm.tol_axis:
+            q = ik._apply(q, p_cmd, H, g, lb, ub)
+            X, J = robot.fk_jacobian(q)
+            e_p, e_a, _, _ = errors_at(X, J, p_cmd, z_W)
+            if np.linalg.norm(e_p) >= prm.tol_position or np.linalg.norm(e_a) >= prm.tol_axis:
+                q = ik.solve(q, p_cmd, z_W).q
+                X, J = robot.fk_jacobian(q)
         Q[k], P[k] = q, p_cmd
+        if progress is not None and (k % 1000 == 0 or k == K - 1):
+            progress(k, K)
     return Compensated(P, Q, D)
 
 

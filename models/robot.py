@@ -269,10 +269,20 @@ class Robot:
         """Upper joint limits (rad)."""
         return np.array(self.model.upperPositionLimit)
 
-    @property
+    @cached_property
     def v_max(self) -> np.ndarray:
         """Joint speed limits (rad/s)."""
-        return np.array(self.model.velocityLimit)
+        v = np.array(self.model.velocityLimit)
+        v.setflags(write=False)
+        return v
+
+    @cached_property
+    def q_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """(q_min, q_max) as read-only arrays, for hot loops (rad)."""
+        lo, hi = self.q_min, self.q_max
+        lo.setflags(write=False)
+        hi.setflags(write=False)
+        return lo, hi
 
     def _q(self, q: np.ndarray) -> np.ndarray:
         q = np.asarray(q, dtype=float)

@@ -39,17 +39,29 @@ class RobotLike(Protocol):
 
 
 class ComplianceModel(Protocol):
-    """Anything that gives C_W(q), the 3x3 compliance at T in W (m/N)."""
+    """Anything that gives C_W(q), the 3x3 compliance at T in W (m/N), from q or from an already
+    evaluated burr pose X_WT and 6x6 world-aligned Jacobian J at T."""
 
     name: str
 
     def compliance_W(self, robot: RobotLike, q: np.ndarray) -> np.ndarray: ...
 
+    def compliance_from_fk(self, X_WT: np.ndarray, J: np.ndarray) -> np.ndarray: ...
 
-def _check_k(k: tuple[float, ...] | np.ndarray, n: int, what: str) -> np.ndarray:
+
+class _FromFk:
+    """compliance_W(robot, q) through compliance_from_fk (one FK + Jacobian evaluation)."""
+
+    def compliance_W(self, robot: RobotLike, q: np.ndarray) -> np.ndarray:
+        return self.compliance_from_fk(*robot.fk_jacobian(q))  # type: ignore[attr-defined]
+
+
+def _check_k(k: tuple[float, ...] | np.ndarray, n: int, what: str, allow_rigid: bool = False) -> np.ndarray:
+    """Stiffnesses > 0; with ``allow_rigid`` +inf (a rigid joint) is accepted too."""
     k = np.asarray(k, dtype=float)
-    if k.shape != (n,) or not np.all(np.isfinite(k)) or np.any(k <= 0):
-        raise RonafValueError(f"{what}: expected {n} finite stiffnesses > 0, got {k}")
+    ok = np.isfinite(k) | (allow_rigid & (k == np.inf))
+    if k.shape != (n,) or not np.all(ok) or np.any(np.isnan(k)) or np.any(k <= 0):
+        raise RonafValueError(f"{what}: expected {n} {'' if allow_rigid else 'finite '}stiffnesses > 0, got {k}")
     return k
 
 
@@ -70,7 +82,7 @@ def to_tool_frame(C_W: np.ndarray, R_WT: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class ToolDiagonal:
+class ToolDiagonal(_FromFk):
     """Diagonal stiffness (kx, ky, kz) in N/m in the tool frame; the paper's model."""
 
     k: tuple[float, float, float] = PAPER_K
@@ -83,13 +95,13 @@ class ToolDiagonal:
     def C_T(self) -> np.ndarray:
         return np.diag(1.0 / np.asarray(self.k, dtype=float))
 
-    def compliance_W(self, robot: RobotLike, q: np.ndarray) -> np.ndarray:
-        R = robot.fk_jacobian(q)[0][:3, :3]
+    def compliance_from_fk(self, X_WT: np.ndarray, J: np.ndarray) -> np.ndarray:
+        R = X_WT[:3, :3]
         return R @ self.C_T @ R.T
 
 
 @dataclass(frozen=True)
-class ToolMatrix:
+class ToolMatrix(_FromFk):
     """Full symmetric compliance C_T (3x3, m/N) in the tool frame."""
 
     C_T: np.ndarray
@@ -98,14 +110,15 @@ class ToolMatrix:
     def __post_init__(self) -> None:
         object.__setattr__(self, "C_T", _check_sym_psd(self.C_T, "ToolMatrix.C_T"))
 
-    def compliance_W(self, robot: RobotLike, q: np.ndarray) -> np.ndarray:
-        R = robot.fk_jacobian(q)[0][:3, :3]
+    def compliance_from_fk(self, X_WT: np.ndarray, J: np.ndarray) -> np.ndarray:
+        R = X_WT[:3, :3]
         return R @ self.C_T @ R.T
 
 
 @dataclass(frozen=True)
-class JointStiffness:
-    """Pose-dependent compliance from joint stiffnesses kq (N m/rad) plus a tool compliance.
+class JointStiffness(_FromFk):
+    """Pose-dependent compliance from joint stiffnesses kq (N m/rad; +inf for a rigid joint) plus a
+    tool compliance.
 
     C_W(q) = Jv(q) diag(1/kq) Jv(q)^T + R_WT(q) C_tool R_WT(q)^T.
     """
@@ -116,18 +129,17 @@ class JointStiffness:
     _C_tool: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        _check_k(self.kq, len(self.kq), "JointStiffness.kq")
+        _check_k(self.kq, len(self.kq), "JointStiffness.kq", allow_rigid=True)
         object.__setattr__(self, "_C_tool", np.diag(1.0 / _check_k(self.tool_k, 3, "JointStiffness.tool_k")))
 
-    def compliance_W(self, robot: RobotLike, q: np.ndarray) -> np.ndarray:
-        X, J = robot.fk_jacobian(q)
+    def compliance_from_fk(self, X_WT: np.ndarray, J: np.ndarray) -> np.ndarray:
         Jv = J[:3]
-        R = X[:3, :3]
-        return Jv @ np.diag(1.0 / np.asarray(self.kq)) @ Jv.T + R @ self._C_tool @ R.T
+        R = X_WT[:3, :3]
+        return (Jv * (1.0 / np.asarray(self.kq))) @ Jv.T + R @ self._C_tool @ R.T
 
 
 @dataclass(frozen=True)
-class Scaled:
+class Scaled(_FromFk):
     """Another compliance model multiplied by a scalar (the simulator's 'true over nominal')."""
 
     base: ComplianceModel
@@ -138,8 +150,8 @@ class Scaled:
         if not np.isfinite(self.scale) or self.scale <= 0:
             raise RonafValueError(f"compliance scale must be > 0, got {self.scale}")
 
-    def compliance_W(self, robot: RobotLike, q: np.ndarray) -> np.ndarray:
-        return self.scale * self.base.compliance_W(robot, q)
+    def compliance_from_fk(self, X_WT: np.ndarray, J: np.ndarray) -> np.ndarray:
+        return self.scale * self.base.compliance_from_fk(X_WT, J)
 
 
 def deflection_W(model: ComplianceModel, robot: RobotLike, q: np.ndarray, F_W: np.ndarray) -> np.ndarray:

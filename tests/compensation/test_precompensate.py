@@ -74,21 +74,29 @@ def test_30N_lateral_uncompensated_error_over_1mm(robot):
     assert np.linalg.norm(d) > 1e-3
 
 
-def test_identified_matrix_model_lands_within_50um(robot, trajectory):
+@pytest.mark.parametrize("which", ["matrix", "joint"])
+def test_identified_model_lands_within_50um(robot, trajectory, which):
     t, p_I, F_I = trajectory
     true = JointStiffness()
     cell = SimCell(robot=robot, compliance=true, seed=11)
     q0 = robot.nominal_q
-    poses = [q0, q0 + np.deg2rad([8, -6, 5, 0, 6, 0]), q0 + np.deg2rad([-8, 5, -6, 0, -5, 0])]
+    poses = [q0 + np.deg2rad(d) for d in ([0, 0, 0, 0, 0, 0], [20, -10, 10, 30, 10, -30], [-20, 10, -15, -30, -10, 30],
+                                          [10, 15, -20, 60, 20, 45], [-10, -15, 20, -45, -15, -60])]
     dirs = np.vstack([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [0, 1, 1], [1, 0, 1]]) / np.sqrt(2)])
     data = simulate_push_experiment(cell, poses, 25.0 * dirs)
     ident = identify(data, robot)
-    assert not ident.notes or all("joint model" in n for n in ident.notes)  # linear, good fit
-    assert ident.linearity < 0.02 and ident.r2.min() > 0.99
-    # the paper's diagonal at the nominal pose, from noisy F/T and tracker data
-    np.testing.assert_allclose(ident.k, [17.52e3, 19.27e3, 86.66e3], rtol=0.15)
+    # across poses only the joint model fits; it does so within the measurement noise
+    assert ident.kq is not None and ident.r2_joint.min() > 0.99, ident.notes
+    assert ident.linearity < 0.02
+    # the joint model predicts the true compliance at the nominal pose (within noise)
+    C_true = true.compliance_W(robot, q0)
+    C_id = ident.model("joint").compliance_W(robot, q0)
+    assert np.abs(C_id - C_true).max() < 0.05 * np.abs(C_true).max()
     X_WI = nominal_X_WI(robot)
-    comp = precompensate(robot, X_WI, p_I, F_I, ident.model("matrix"))
+    # the matrix model is fitted over all poses: at a single pose it is only as good as the spread
+    model = ident.model("joint") if which == "joint" else identify(
+        type(data)(data.F[:9], data.d[:9], data.q[:9]), robot).model("matrix")
+    comp = precompensate(robot, X_WI, p_I, F_I, model)
     actual = execute(robot, X_WI, comp.q, F_I, t, true)
     err = np.linalg.norm(actual - p_I, axis=1)
     assert err.max() <= 0.05e-3, err.max()

@@ -1,0 +1,77 @@
+"""Files the user hands to ronaf: identified stiffness (JSON) and the implant placement X_WI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from models.errors import RonafValueError
+from models.robot import Robot, check_pose
+from models.stiffness import DEFAULT_KQ, DEFAULT_TOOL_K, PAPER_K, ComplianceModel, JointStiffness, ToolDiagonal, ToolMatrix, to_tool_frame
+
+COMPENSATIONS = ("none", "paper", "matrix", "joint")
+
+
+def read_stiffness(path: str | Path) -> dict:
+    """Read a stiffness JSON as written by ``ronaf calibrate stiffness``; checks what it holds."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except FileNotFoundError as e:
+        raise RonafValueError(f"stiffness file not found: {path}") from e
+    except json.JSONDecodeError as e:
+        raise RonafValueError(f"{path.name} is not JSON: {e}") from e
+    if not isinstance(d, dict) or "k" not in d or "C" not in d:
+        raise RonafValueError(f"{path.name}: expected at least 'k' (N/m) and 'C' (m/N, tool frame), as ronaf calibrate stiffness writes")
+    return d
+
+
+def compliance_model(which: str, robot: Robot, stiffness: dict | None = None) -> ComplianceModel | None:
+    """The compliance model a plan is compensated with.
+
+    Without a stiffness file: paper = Table 1 of the paper; matrix = the tool-frame compliance of the
+    default RX90 joint model at the nominal pose; joint = the default RX90 joint model."""
+    if which not in COMPENSATIONS:
+        raise RonafValueError(f"--compensation must be one of {', '.join(COMPENSATIONS)}, got {which!r}")
+    if which == "none":
+        return None
+    if which == "paper":
+        return ToolDiagonal(tuple(stiffness["k"]) if stiffness else PAPER_K)
+    if which == "matrix":
+        if stiffness:
+            return ToolMatrix(np.asarray(stiffness["C"], dtype=float))
+        q = robot.nominal_q
+        return ToolMatrix(to_tool_frame(JointStiffness().compliance_W(robot, q), robot.X_WT(q)[:3, :3]))
+    if stiffness is None:
+        return JointStiffness(DEFAULT_KQ, DEFAULT_TOOL_K)
+    if stiffness.get("kq") is None:
+        raise RonafValueError("the stiffness file has no joint model ('kq'): identify from pushes at several poses, "
+                              "or use --compensation matrix")
+    kq = tuple(np.inf if v is None else float(v) for v in stiffness["kq"])
+    return JointStiffness(kq, tuple(stiffness["tool_k"]))
+
+
+def read_placement(path: str | Path) -> np.ndarray:
+    """X_WI (4x4, metres) from a placement file: JSON with "X_WI" (as ``ronaf register`` writes),
+    or text with 16 numbers (row-major 4x4, translation in metres)."""
+    path = Path(path)
+    if not path.is_file():
+        raise RonafValueError(f"placement file not found: {path}")
+    text = path.read_text()
+    try:
+        d = json.loads(text)
+        X = np.asarray(d["X_WI"] if isinstance(d, dict) else d, dtype=float)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+        try:
+            X = np.array(text.replace(",", " ").split(), dtype=float)
+        except ValueError as e:
+            raise RonafValueError(f"{path.name}: neither JSON with 'X_WI' nor 16 numbers") from e
+    if X.size != 16:
+        raise RonafValueError(f"{path.name}: a placement is a 4x4 transform (16 numbers), got {X.size}")
+    X = check_pose(X.reshape(4, 4), f"{path.name} X_WI")
+    if np.linalg.norm(X[:3, 3]) > 2.0:
+        raise RonafValueError(f"{path.name}: the implant origin is {np.linalg.norm(X[:3, 3]):.3g} m from the robot base; "
+                              "translations must be in metres")
+    return X

@@ -1,0 +1,32 @@
+"""2. Simulate the paper's stiffness experiment on the simulated RX90 and write the push data:
+`python examples/simulate_push.py [OUT.csv]`, then `ronaf calibrate stiffness OUT.csv --out k.json`
+and `ronaf plan --stiffness k.json --compensation joint`."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from compensation.identify import simulate_push_experiment
+from models.cell import SimCell
+from models.io import atomic_write_text
+from planner.plan import plan_csv
+
+
+def main() -> None:
+    out = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(__file__).with_name("push_experiment.csv")
+    cell = SimCell(seed=7)
+    q0 = cell.robot.nominal_q
+    # five poses that move joints 4-6 enough for the joint model to be identifiable
+    poses = [q0 + np.deg2rad(d) for d in ([0, 0, 0, 0, 0, 0], [20, -10, 10, 30, 10, -30], [-20, 10, -15, -30, -10, 30],
+                                          [10, 15, -20, 60, 20, 45], [-10, -15, 20, -45, -15, -60])]
+    dirs = np.vstack([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [0, 1, 1], [1, 0, 1]]) / np.sqrt(2)])
+    data = simulate_push_experiment(cell, poses, 25.0 * dirs)
+    cols = {n: data.F[:, i] for i, n in enumerate(("fx", "fy", "fz"))} | {n: data.d[:, i] for i, n in enumerate(("dx", "dy", "dz"))}
+    cols |= {f"q{i + 1}": data.q[:, i] for i in range(6)}
+    atomic_write_text(out, plan_csv(cols, {k: ".9g" for k in cols}))
+    print(f"wrote {out}: {len(data.F)} pushes of 25 N at {len(poses)} poses (tool frame, N and m)")
+
+
+if __name__ == "__main__":
+    main()
