@@ -1,4 +1,4 @@
-"""``ronaf calibrate ...``: stiffness identification (pivot and registration follow)."""
+"""``ronaf calibrate ...``: stiffness identification and pivot calibration."""
 
 from __future__ import annotations
 
@@ -22,10 +22,41 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("file", type=Path, metavar="FILE", help="push data (CSV)")
     s.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the identified model")
     s.set_defaults(_calibrate=_stiffness)
+    pv = sub.add_parser("pivot", help="tip offset of a pointer or tool marker by pivoting",
+                        description="Pivot calibration: the tip offset in the marker frame and the pivot point in the "
+                                    "tracker frame. FILE holds tracker poses of the marker: one per line as 16 numbers "
+                                    "(row-major 4x4), or stacked 4x4 blocks, or CSV of either.")
+    pv.add_argument("file", type=Path, metavar="FILE", help="marker poses")
+    pv.add_argument("--units", choices=("mm", "m"), default="mm", help="translation units in FILE (default mm)")
+    pv.add_argument("--method", choices=("mls", "mls-refined", "algebraic"), default="algebraic",
+                    help="algebraic ([R | -I] least squares, default: the most accurate in benchmarks/README.md), "
+                         "mls (the paper's Modified Least Squares sphere fit) or mls-refined (MLS + geometric refinement)")
+    pv.add_argument("--no-robust", action="store_true", help="keep every pose (default: reject outliers and count them)")
+    pv.add_argument("--min-spread", type=float, default=15.0, metavar="DEG", help="least rotation about two axes (default 15)")
+    pv.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the result")
+    pv.set_defaults(_calibrate=_pivot)
 
 
 def run(args: argparse.Namespace) -> int:
     return args._calibrate(args)
+
+
+def _pivot(args: argparse.Namespace) -> int:
+    from compensation.models_io import read_poses
+    from compensation.pivot import pivot_calibration
+
+    X = read_poses(args.file, args.units)
+    res = pivot_calibration(X, args.method, robust=not args.no_robust, min_spread_deg=args.min_spread)
+    mm = 1e3
+    print(f"poses           {res.n_poses} used, {res.n_outliers} rejected as outliers, spread {res.angular_spread_deg:.1f} deg")
+    print("tip offset      " + " ".join(f"{v * mm:9.3f}" for v in res.tip_offset) + f" mm (marker frame), |t| {res.radius * mm:.3f} mm")
+    print("pivot point     " + " ".join(f"{v * mm:9.3f}" for v in res.pivot_point) + " mm (tracker frame)")
+    print(f"RMS error       {res.rms_error * mm:.3f} mm (RMS of the tip spread)   centre std error "
+          + " ".join(f"{v * mm:.3f}" for v in res.centre_std_error) + " mm")
+    print(f"quality         {res.quality} ({res.method})")
+    atomic_write_text(args.out, json.dumps(res.to_json(), indent=2) + "\n")
+    print(f"wrote           {args.out}")
+    return 0
 
 
 def _stiffness(args: argparse.Namespace) -> int:

@@ -69,6 +69,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RonafError as e:
         print(f"ronaf {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. piped into head: not an error of ours
+        sys.stdout = open("/dev/null", "w")  # noqa: SIM115 - keep the interpreter from complaining at exit
+        return 0
     except KeyboardInterrupt:
         print(f"ronaf {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -29,7 +29,20 @@ def _run_calibrate(args: argparse.Namespace) -> int:
     return calibrate_cli.run(args)
 
 
+def _add_register(p: argparse.ArgumentParser) -> None:
+    from compensation import register_cli
+
+    register_cli.add_arguments(p)
+
+
+def _run_register(args: argparse.Namespace) -> int:
+    from compensation import register_cli
+
+    return register_cli.run(args)
+
+
 COMMANDS: list = [
     ("plan", "plan a layered, concentric, force-limited, pre-compensated mill path for an implant shape", _add_plan, _run_plan),
-    ("calibrate", "identify what compensation needs: stiffness (more to come)", _add_calibrate, _run_calibrate),
+    ("calibrate", "calibrate what compensation needs: stiffness, pivot (pointer or tool tip)", _add_calibrate, _run_calibrate),
+    ("register", "rigid registration from paired points (writes X_WI for ronaf plan --placement)", _add_register, _run_register),
 ]

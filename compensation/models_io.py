@@ -75,3 +75,41 @@ def read_placement(path: str | Path) -> np.ndarray:
         raise RonafValueError(f"{path.name}: the implant origin is {np.linalg.norm(X[:3, 3]):.3g} m from the robot base; "
                               "translations must be in metres")
     return X
+
+
+def read_poses(path: str | Path, units: str = "mm") -> np.ndarray:
+    """Tracker poses (N, 4, 4) with translations in metres from a text file: one pose per line as 16
+    numbers (row-major 4x4), stacked 4x4 blocks (4 lines of 4 numbers, blank lines allowed), or CSV
+    of either (a header line is skipped). Translations are in ``units`` (mm by default)."""
+    path = Path(path)
+    if units not in ("mm", "m"):
+        raise RonafValueError(f"--units must be mm or m, got {units!r}")
+    if not path.is_file():
+        raise RonafValueError(f"pose file not found: {path}")
+    rows: list[list[float]] = []
+    for no, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = line.replace(",", " ").replace(";", " ").split()
+        try:
+            rows.append([float(v) for v in parts])
+        except ValueError:
+            if rows:
+                raise RonafValueError(f"{path.name} line {no}: not numbers: {line[:60]!r}") from None
+            continue  # a header
+    if not rows:
+        raise RonafValueError(f"{path.name}: no poses")
+    widths = {len(r) for r in rows}
+    if widths == {16}:
+        X = np.array(rows).reshape(-1, 4, 4)
+    elif widths == {4}:
+        if len(rows) % 4:
+            raise RonafValueError(f"{path.name}: {len(rows)} rows of 4 numbers do not make whole 4x4 blocks")
+        X = np.array(rows).reshape(-1, 4, 4)
+    else:
+        raise RonafValueError(f"{path.name}: expected 16 numbers per line or 4x4 blocks, got rows of {sorted(widths)} numbers")
+    if not np.allclose(X[:, 3], [0, 0, 0, 1], atol=1e-6):
+        raise RonafValueError(f"{path.name}: the last row of every pose must be 0 0 0 1 (are the matrices transposed?)")
+    X[:, :3, 3] *= 1e-3 if units == "mm" else 1.0
+    return X

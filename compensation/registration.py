@@ -1,0 +1,142 @@
+"""Rigid registration: paired points (Arun/Horn/Kabsch), FRE and expected TRE, robot-tracker and
+patient registration, and the DRB monitor.
+
+Error measures (Fitzpatrick, West & Maurer 1998): FRE is the RMS distance of the registered
+fiducials; with isotropic fiducial localisation error FLE (RMS), E[FRE^2] = (1 - 2/N) FLE^2 and the
+expected TRE at a target r is
+    E[TRE^2(r)] = FLE^2 / N * (1 + 1/3 * sum_k d_k^2 / f_k^2),
+d_k the distance of r from the k-th principal axis of the fiducial set, f_k the RMS distance of the
+fiducials from that axis.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from models.errors import CalibrationError
+from models.robot import invert_pose, make_pose
+
+
+@dataclass(frozen=True)
+class Registration:
+    """X_AB (4x4) maps points in B to A; fre (m, RMS); n fiducials; residuals (N,) m."""
+
+    X_AB: np.ndarray
+    fre: float
+    n: int
+    residuals: np.ndarray
+
+    def expected_tre(self, target_B: np.ndarray, fle: float, fiducials_B: np.ndarray) -> float:
+        return expected_tre(fiducials_B, target_B, fle)
+
+
+def _check_pairs(P_A: np.ndarray, P_B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    A, B = np.asarray(P_A, float), np.asarray(P_B, float)
+    if A.shape != B.shape or A.ndim != 2 or A.shape[1] != 3:
+        raise CalibrationError(f"paired points must be two (N, 3) arrays of the same size, got {A.shape} and {B.shape}")
+    if len(A) < 3:
+        raise CalibrationError(f"a rigid registration needs at least 3 point pairs, got {len(A)}")
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(B))):
+        raise CalibrationError("points contain NaN or inf")
+    for name, P in (("first", A), ("second", B)):
+        sv = np.linalg.svd(P - P.mean(0), compute_uv=False)
+        if sv[1] < 1e-6 * max(sv[0], 1e-12) or sv[1] < 1e-5:
+            raise CalibrationError(f"the {name} point set is (nearly) collinear: the rotation about that line is not determined")
+    return A, B
+
+
+def paired_point(P_A: np.ndarray, P_B: np.ndarray) -> Registration:
+    """Least-squares rigid X_AB with P_A ~ X_AB P_B (Kabsch/Arun with the reflection fix)."""
+    A, B = _check_pairs(P_A, P_B)
+    ca, cb = A.mean(0), B.mean(0)
+    H = (B - cb).T @ (A - ca)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    t = ca - R @ cb
+    res = np.linalg.norm(B @ R.T + t - A, axis=1)
+    return Registration(make_pose(R, t), float(np.sqrt(np.mean(res**2))), len(A), res)
+
+
+def expected_fre(fle: float, n: int) -> float:
+    """Expected FRE (RMS, m) for n fiducials with FLE (RMS, m)."""
+    return float(fle * np.sqrt(max(1.0 - 2.0 / n, 0.0)))
+
+
+def expected_tre(fiducials: np.ndarray, target: np.ndarray, fle: float) -> float:
+    """Expected TRE (RMS, m) at ``target`` for the fiducial set (same frame) with FLE (RMS, m)."""
+    F = np.asarray(fiducials, float)
+    n = len(F)
+    c = F.mean(0)
+    Fc = F - c
+    _, _, Vt = np.linalg.svd(Fc, full_matrices=False)
+    r = np.asarray(target, float) - c
+    s = 0.0
+    for k in range(3):
+        ax = Vt[k]
+        d2 = r @ r - (r @ ax) ** 2  # squared distance of the target from axis k
+        f2 = np.mean(np.einsum("ij,ij->i", Fc, Fc) - (Fc @ ax) ** 2)
+        s += d2 / max(f2, 1e-30)
+    return float(fle * np.sqrt((1.0 + s / 3.0) / n))
+
+
+@dataclass(frozen=True)
+class GoNoGo:
+    go: bool
+    fre: float
+    tre: float
+    reason: str
+
+
+def assess(reg: Registration, fiducials_B: np.ndarray, target_B: np.ndarray, fle: float,
+           max_fre: float = 1.0e-3, max_tre: float = 0.5e-3) -> GoNoGo:
+    """Go when the FRE and the expected TRE at the target are within their thresholds (m)."""
+    tre = expected_tre(fiducials_B, target_B, fle)
+    if reg.fre > max_fre:
+        return GoNoGo(False, reg.fre, tre, f"FRE {reg.fre * 1e3:.2f} mm exceeds {max_fre * 1e3:.2f} mm: re-collect the points")
+    if tre > max_tre:
+        return GoNoGo(False, reg.fre, tre, f"expected TRE {tre * 1e3:.2f} mm at the target exceeds {max_tre * 1e3:.2f} mm: "
+                                           "spread the fiducials around the target")
+    return GoNoGo(True, reg.fre, tre, "ok")
+
+
+def robot_tracker(p_W: np.ndarray, p_O: np.ndarray) -> Registration:
+    """X_WO from burr-centre positions by robot FK (p_W) and by the tracker (p_O = X_OM tip_M)."""
+    return paired_point(p_W, p_O)
+
+
+def frame_from_points(origin: np.ndarray, on_x: np.ndarray, in_xy: np.ndarray) -> np.ndarray:
+    """A frame from three pointed points (any common frame A): origin at ``origin``, +x toward
+    ``on_x``, y in the plane of the three points on the side of ``in_xy``, z = x cross y. For the
+    implant frame I (z out of the bone) point at the bed's origin on the bone surface, then at a
+    point along the implant's +x axis, then at one on its +y side: seen from outside the skull the
+    three run counterclockwise. Returns X_AI."""
+    o, a, b = (np.asarray(v, float) for v in (origin, on_x, in_xy))
+    x = a - o
+    if np.linalg.norm(x) < 1e-3:
+        raise CalibrationError("the x point must be at least 1 mm from the origin point")
+    x /= np.linalg.norm(x)
+    y = (b - o) - ((b - o) @ x) * x
+    if np.linalg.norm(y) < 1e-3:
+        raise CalibrationError("the three points are (nearly) collinear: the frame's plane is not determined")
+    y /= np.linalg.norm(y)
+    return make_pose(np.column_stack([x, y, np.cross(x, y)]), o)
+
+
+@dataclass
+class DRBMonitor:
+    """Watches a dynamic reference base: alarm when it moves from its pose at registration by more
+    than ``max_translation`` (m) or ``max_rotation`` (rad)."""
+
+    X_ref: np.ndarray
+    max_translation: float = 0.5e-3
+    max_rotation: float = np.radians(0.5)
+
+    def check(self, X_now: np.ndarray) -> tuple[bool, float, float]:
+        """(moved, translation m, rotation rad) of the current pose against the reference."""
+        D = invert_pose(self.X_ref) @ np.asarray(X_now, float)
+        dt = float(np.linalg.norm(self.X_ref[:3, :3] @ D[:3, 3]))
+        ang = float(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        return (dt > self.max_translation or ang > self.max_rotation), dt, ang
