@@ -17,7 +17,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 from models.errors import CalibrationError
 
@@ -123,10 +122,20 @@ def check_poses(X: np.ndarray) -> np.ndarray:
     if not np.all(np.isfinite(X)):
         raise CalibrationError("poses contain NaN or inf")
     R = X[:, :3, :3]
-    err = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
+    err = np.abs(np.transpose(R, (0, 2, 1)) @ R - np.eye(3)).max(axis=(1, 2))
     if np.any(err > 1e-3):
         raise CalibrationError(f"{int(np.sum(err > 1e-3))} poses have a rotation that is not orthonormal")
     return X
+
+
+def _log_so3(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N, 3) of rotation matrices (N, 3, 3), for angles below pi."""
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    ang = np.arccos(cos)
+    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    s = np.sin(ang)
+    k = np.where(s > 1e-9, ang / np.maximum(2.0 * s, 1e-300), 0.5)  # small angles: v / 2
+    return v * k[:, None]
 
 
 def angular_spread_deg(R: np.ndarray) -> float:
@@ -135,11 +144,12 @@ def angular_spread_deg(R: np.ndarray) -> float:
     Rotation about one axis only (e.g. twisting the tool about its shaft) leaves the tip offset
     along that axis undetermined, so a pivot needs spread about a second axis; that is what this
     measures (0 for static input or a single-axis twist)."""
-    rot = Rotation.from_matrix(R)
-    w = (rot.mean().inv() * rot).as_rotvec()
+    U, _, Vt = np.linalg.svd(R.mean(axis=0))  # chordal mean rotation
+    M = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    w = _log_so3(M.T @ R)
     wc = w - w.mean(axis=0)
-    _, _, Vt = np.linalg.svd(wc, full_matrices=False)
-    proj = wc @ Vt[1]
+    _, V = np.linalg.eigh(wc.T @ wc)  # ascending: V[:, 1] is the second principal direction
+    proj = wc @ V[:, 1]
     return float(np.degrees(proj.max() - proj.min()))
 
 
@@ -152,13 +162,26 @@ def _require_spread(spread: float, min_spread: float) -> None:
                                f"more (at least {min_spread:g} deg in all)")
 
 
-def _algebraic(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _algebraic(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least squares of R_i tip - c = -t_i through its 6x6 normal equations, which reduce to sums:
+    A'A = [[N I, -sum R_i'], [-sum R_i, N I]], A'b = [-sum R_i' t_i, sum t_i]. Returns tip, c and
+    the standard error of c (m)."""
     n = len(R)
-    A = np.zeros((3 * n, 6))
-    A[:, :3] = R.reshape(3 * n, 3)
-    A[:, 3:] = -np.tile(np.eye(3), (n, 1))
-    x, *_ = np.linalg.lstsq(A, -t.reshape(-1), rcond=None)
-    return x[:3], x[3:]
+    SR = R.sum(axis=0)
+    N = np.zeros((6, 6))
+    N[:3, :3] = N[3:, 3:] = n * np.eye(3)
+    N[:3, 3:] = -SR.T
+    N[3:, :3] = -SR
+    rhs = np.concatenate([-(R * t[:, :, None]).sum(axis=(0, 1)), t.sum(axis=0)])
+    try:
+        Ninv = np.linalg.inv(N)
+    except np.linalg.LinAlgError as e:
+        raise CalibrationError("the poses do not determine the tip (rotations about a single axis only?)") from e
+    x = Ninv @ rhs
+    tip, c = x[:3], x[3:]
+    res = R @ tip + t - c
+    sigma2 = float(np.sum(res**2)) / max(3 * n - 6, 1)
+    return tip, c, np.sqrt(np.maximum(np.diag(Ninv)[3:] * sigma2, 0.0))
 
 
 def _mls(R: np.ndarray, t: np.ndarray, refined: bool) -> tuple[np.ndarray, np.ndarray, SphereFit]:
@@ -167,7 +190,7 @@ def _mls(R: np.ndarray, t: np.ndarray, refined: bool) -> tuple[np.ndarray, np.nd
         fit = sphere_fit_refined(t, fit)
     c = fit.centre
     # the paper maps the centre into one marker pose; averaging over every pose uses all the data
-    tip = np.mean(np.einsum("nji,nj->ni", R, c - t), axis=0)
+    tip = np.mean((np.transpose(R, (0, 2, 1)) @ (c - t)[:, :, None])[:, :, 0], axis=0)
     return tip, c, fit
 
 
@@ -190,11 +213,11 @@ def pivot_calibration(X_OM: np.ndarray, method: str = "mls-refined", robust: boo
     for _ in range(5):
         R, t = X[keep, :3, :3], X[keep, :3, 3]
         if method == "algebraic":
-            tip, c = _algebraic(R, t)
-            fit = None
+            tip, c, c_se = _algebraic(R, t)
         else:
             tip, c, fit = _mls(R, t, method == "mls-refined")
-        err_all = np.linalg.norm(np.einsum("nij,j->ni", X[:, :3, :3], tip) + X[:, :3, 3] - c, axis=1)
+            c_se = fit.centre_std_error
+        err_all = np.linalg.norm(X[:, :3, :3] @ tip + X[:, :3, 3] - c, axis=1)
         if not robust:
             break
         e = err_all[keep]
@@ -207,11 +230,9 @@ def pivot_calibration(X_OM: np.ndarray, method: str = "mls-refined", robust: boo
         keep = new_keep
     err = err_all[keep]
     rms = float(np.sqrt(np.mean(err**2)))
-    if fit is None:
-        fit = _stats(X[keep, :3, 3], c, float(np.linalg.norm(tip)))
     quality = "good" if rms < 0.5e-3 and spread >= 25 else ("fair" if rms < 1.0e-3 else "poor")
     return PivotResult(tip, c, rms, method, int(keep.sum()), int((~keep).sum()), spread, float(np.linalg.norm(tip)),
-                       fit.centre_std_error, quality)
+                       c_se, quality)
 
 
 # ----------------------------------------------------------------------------- streaming detection

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.errors import CalibrationError
-from models.robot import invert_pose, make_pose
+from models.poses import invert_pose, make_pose
 
 
 @dataclass(frozen=True)

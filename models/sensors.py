@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models.errors import RonafValueError
-from models.robot import make_pose
+from models.poses import make_pose
 
 
 def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
