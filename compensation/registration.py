@@ -140,3 +140,31 @@ class DRBMonitor:
         dt = float(np.linalg.norm(self.X_ref[:3, :3] @ D[:3, 3]))
         ang = float(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1.0, 1.0)))
         return (dt > self.max_translation or ang > self.max_rotation), dt, ang
+
+
+def hand_eye(X_WF: np.ndarray, X_OM: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Hand-eye calibration AX = YB from N robot poses: flange poses X_WF (N, 4, 4) by FK and the
+    tracker's marker poses X_OM (N, 4, 4) with X_WF X_FM = X_WO X_OM. Returns (X_FM, X_WO, RMS
+    position residual in m). Rotations from the null space of the Kronecker system, projected onto
+    SO(3); translations by linear least squares. Needs rotations about at least two axes."""
+    A, B = np.asarray(X_WF, float), np.asarray(X_OM, float)
+    if A.shape != B.shape or A.ndim != 3 or A.shape[1:] != (4, 4) or len(A) < 3:
+        raise CalibrationError(f"hand-eye needs >= 3 pairs of 4x4 poses, got {A.shape} and {B.shape}")
+    I3 = np.eye(3)
+    M = np.vstack([np.hstack([np.kron(I3, a[:3, :3]), -np.kron(b[:3, :3].T, I3)]) for a, b in zip(A, B)])
+    _, sv, Vt = np.linalg.svd(M)
+    if sv[-2] < 1e-6 * sv[0]:
+        raise CalibrationError("the robot poses rotate about one axis only: hand-eye is not determined")
+
+    def so3(v: np.ndarray) -> np.ndarray:
+        R = v.reshape(3, 3, order="F")
+        R = R * np.sign(np.linalg.det(R)) / abs(np.linalg.det(R)) ** (1 / 3)
+        U, _, Wt = np.linalg.svd(R)
+        return U @ np.diag([1, 1, np.linalg.det(U @ Wt)]) @ Wt
+
+    R_X, R_Y = so3(Vt[-1, :9]), so3(Vt[-1, 9:])
+    L = np.vstack([np.hstack([a[:3, :3], -I3]) for a in A])
+    rhs = np.concatenate([R_Y @ b[:3, 3] - a[:3, 3] for a, b in zip(A, B)])
+    x, *_ = np.linalg.lstsq(L, rhs, rcond=None)
+    res = (L @ x - rhs).reshape(-1, 3)
+    return make_pose(R_X, x[:3]), make_pose(R_Y, x[3:]), float(np.sqrt(np.mean(np.sum(res**2, 1))))

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from compensation.identify import simulate_push_experiment
+from compensation.experiments import simulate_push_experiment
 from models.cell import SimCell
 from models.io import atomic_write_text
 from planner.plan import plan_csv

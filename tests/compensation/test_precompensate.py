@@ -4,7 +4,8 @@ where it was planned (no zenoh)."""
 import numpy as np
 import pytest
 
-from compensation.identify import identify, simulate_push_experiment
+from compensation.experiments import simulate_push_experiment
+from compensation.identify import identify
 from compensation.precompensate import nominal_X_WI, precompensate
 from models.cell import ForceProfile, SimCell
 from models.robot import Robot

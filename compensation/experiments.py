@@ -1,0 +1,156 @@
+"""The calibration experiments of the paper, run on the simulated cell (known truth).
+
+- push: the tool pushed against a rigid obstacle, force and displacement recorded (stiffness);
+- tool pivot: the robot pivots the burr about its centre while the tracker watches the tool marker,
+  then two small motions along tool x and y (the tool frame in the marker frame, X_MT);
+- robot-tracker: the burr visits points in the workspace, seen by FK and by the tracker (X_WO).
+
+Each returns what a real cell would record; the calibration itself is the same code as for real
+data (identify, pivot, registration).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from compensation.identify import PushData
+from compensation.pivot import PivotResult, pivot_calibration, tool_orientation
+from compensation.registration import Registration, robot_tracker
+from models.cell import ConstantForce, SimCell
+from models.poses import invert_pose, make_pose, rot_x, rot_z
+
+
+def _hold(cell: SimCell, q: np.ndarray, seconds: float, body: str = "tool") -> tuple[np.ndarray, list[np.ndarray]]:
+    """Move to q and wait until the encoders are there (at most 2 s), then hold for ``seconds``; mean
+    F/T force (sensor frame) and the tracker poses of ``body`` taken over the second half of the hold
+    (judged by when the samples were taken, not when they arrived)."""
+    for _ in range(int(2.0 / cell.dt)):
+        if np.abs(cell.step(q).q_meas - q).max() < 1e-5:
+            break
+    n = max(2, int(round(seconds / cell.dt)))
+    t_settled = cell.t + (n // 2) * cell.dt
+    fs, poses = [], []
+    for _ in range(n):
+        s = cell.step(q)
+        fs += [x.wrench_S[:3] for x in s.ft if x.t > t_settled]
+        poses += [f.X_OB for f in s.tracker if f.body == body and f.X_OB is not None and f.t_capture > t_settled]
+    return np.mean(fs, axis=0), poses
+
+
+def simulate_push_experiment(cell, poses: list[np.ndarray], forces_T: np.ndarray, hold_s: float = 0.5) -> PushData:
+    """The paper's experiment on the simulated cell: at each pose push the burr with each force
+    (tool frame, N) against a rigid obstacle, hold, and record the averaged F/T force and the
+    tracker-measured burr displacement from the unloaded position (tool frame).
+
+    The tracker pose X_WO is taken as known (it comes from registration in a real cell)."""
+    F_out, d_out, q_out = [], [], []
+    X_MT = invert_pose(cell.X_TM)
+
+    def hold(q):
+        f, poses = _hold(cell, q, hold_s)
+        return f, np.mean([(cell.X_WO @ X @ X_MT)[:3, 3] for X in poses], axis=0)
+
+    for q in poses:
+        q = np.asarray(q, float)
+        cell.force = ConstantForce((0.0, 0.0, 0.0))
+        cell.reset(q)
+        f0, p0 = hold(q)
+        X = cell.robot.X_WT(q)
+        X_WS = cell.robot.X_WS(q)
+        R_TS = X[:3, :3].T @ X_WS[:3, :3]
+        for F_T in np.asarray(forces_T, float):
+            cell.force = ConstantForce(tuple(X[:3, :3] @ F_T))
+            f, p = hold(q)
+            F_out.append(R_TS @ (f - f0))  # tare the sensor at the unloaded pose
+            d_out.append(X[:3, :3].T @ (p - p0))
+            q_out.append(q)
+    cell.force = ConstantForce((0.0, 0.0, 0.0))
+    return PushData(np.array(F_out), np.array(d_out), np.array(q_out))
+
+
+def simulate_tool_pivot(cell: SimCell, n_poses: int = 60, cone_deg: float = 20.0, hold_s: float = 0.1,
+                        step: float = 5e-3, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The robot pivots the burr about its centre (tool axis within ``cone_deg`` of vertical, any
+    rotation about it), then moves ``step`` (m) along tool x and back, and along tool y. Returns
+    (X_OM poses of the pivot (N, 4, 4), marker origin before, after +x, after +y (m, O), and the
+    marker orientation R_OM for the two motions)."""
+    rng = np.random.default_rng(seed)
+    robot = cell.robot
+    q0 = robot.nominal_q
+    X0 = robot.X_WT(q0)
+    cell.force = ConstantForce((0.0, 0.0, 0.0))
+    cell.reset(q0)
+    q = q0
+    poses = []
+    for _ in range(n_poses):
+        a, b, c = np.radians(cone_deg) * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi), rng.uniform(-0.6, 0.6)
+        R = rot_z(b) @ rot_x(a) @ rot_z(-b + c)
+        q = robot.ik_pose(make_pose(X0[:3, :3] @ R, X0[:3, 3]), q)
+        _, seen = _hold(cell, q, hold_s)
+        poses += seen
+    X_start = robot.X_WT(q0)
+    _, seen0 = _hold(cell, q0, 0.3)
+    moved = []
+    for axis in (0, 1):
+        Xt = X_start.copy()
+        Xt[:3, 3] += step * X_start[:3, axis]
+        qa = robot.ik_pose(Xt, q0, axis_only=False)
+        _, seen = _hold(cell, qa, 0.3)
+        moved.append(np.mean([X[:3, 3] for X in seen], axis=0))
+    p0 = np.mean([X[:3, 3] for X in seen0], axis=0)
+    R_OM = seen0[-1][:3, :3]
+    return np.array(poses), p0, moved[0], moved[1], R_OM
+
+
+def calibrate_tool(poses: np.ndarray, p0: np.ndarray, px: np.ndarray, py: np.ndarray, R_OM: np.ndarray,
+                   method: str = "algebraic") -> tuple[np.ndarray, PivotResult]:
+    """X_MT (burr centre and tool axes in the tool-marker frame) from a tool pivot and the two motions."""
+    piv = pivot_calibration(poses, method)
+    return make_pose(tool_orientation(p0, px, py, R_OM), piv.tip_offset), piv
+
+
+def simulate_robot_tracker(cell: SimCell, X_MT: np.ndarray, n_points: int = 12, half_size: float = 0.04,
+                           hold_s: float = 0.2, seed: int = 1) -> tuple[Registration, np.ndarray, np.ndarray]:
+    """The burr visits ``n_points`` points in a cube of +/- half_size (m) about the nominal pose;
+    each is seen by FK (p_W) and by the tracker through X_MT (p_O). Returns (registration X_WO,
+    p_W, p_O)."""
+    rng = np.random.default_rng(seed)
+    robot = cell.robot
+    q0 = robot.nominal_q
+    X0 = robot.X_WT(q0)
+    cell.force = ConstantForce((0.0, 0.0, 0.0))
+    cell.reset(q0)
+    p_W, p_O = [], []
+    q = q0
+    for _ in range(n_points):
+        Xt = X0.copy()
+        Xt[:3, 3] += rng.uniform(-half_size, half_size, 3)
+        q = robot.ik_pose(Xt, q)
+        _, seen = _hold(cell, q, hold_s)
+        p_W.append(robot.X_WT(q)[:3, 3])
+        p_O.append(np.mean([(X @ X_MT)[:3, 3] for X in seen], axis=0))
+    p_W, p_O = np.array(p_W), np.array(p_O)
+    return robot_tracker(p_W, p_O), p_W, p_O
+
+
+def simulate_hand_eye(cell: SimCell, n_poses: int = 15, hold_s: float = 0.2, seed: int = 2) -> tuple[np.ndarray, np.ndarray]:
+    """Robot poses about the nominal one (tool axis within 25 deg of vertical, +/- 40 mm), each seen
+    by FK (flange X_WF) and by the tracker (tool marker X_OM, averaged). For ``hand_eye``."""
+    rng = np.random.default_rng(seed)
+    robot = cell.robot
+    q0 = robot.nominal_q
+    X0 = robot.X_WT(q0)
+    cell.force = ConstantForce((0.0, 0.0, 0.0))
+    cell.reset(q0)
+    A, B = [], []
+    q = q0
+    for _ in range(n_poses):
+        a, b, c = np.radians(25) * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi), rng.uniform(-0.8, 0.8)
+        Xt = make_pose(X0[:3, :3] @ rot_z(b) @ rot_x(a) @ rot_z(-b + c), X0[:3, 3] + rng.uniform(-0.04, 0.04, 3))
+        q = robot.ik_pose(Xt, q, axis_only=False)
+        _, seen = _hold(cell, q, hold_s)
+        A.append(robot.fk(q)[0])
+        p = np.mean([X[:3, 3] for X in seen], axis=0)
+        U, _, Wt = np.linalg.svd(np.mean([X[:3, :3] for X in seen], axis=0))
+        B.append(make_pose(U @ Wt, p))
+    return np.array(A), np.array(B)
