@@ -1,0 +1,277 @@
+"""Wire format of ronaf's zenoh messages: versioned, compact, little-endian binary (docs/PROTOCOL.md).
+
+Every message starts with the same 16-byte header: magic b"RN", schema version (u8), message type
+(u8), sequence number (u32), source timestamp (f64, s, the sender's clock). ``decode`` validates
+everything on receipt (size, magic, version, type, finite values, ranges) and raises WireError,
+whose ``kind`` says which check failed; nothing invalid is ever returned.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass, field
+from enum import IntEnum
+
+import numpy as np
+
+from models.errors import RonafValueError
+
+MAGIC = b"RN"
+VERSION = 1
+HEADER = struct.Struct("<2sBBId")  # magic, version, type, seq, t_source
+assert HEADER.size == 16
+
+
+class MsgType(IntEnum):
+    TRACKER_POSE = 1
+    WRENCH = 2
+    ROBOT_STATE = 3
+    SETPOINT = 4
+    CONTROL = 5
+    STATUS = 6
+
+
+class Command(IntEnum):
+    START = 1
+    PAUSE = 2
+    RESUME = 3
+    STOP = 4
+
+
+class State(IntEnum):
+    IDLE = 0
+    RUNNING = 1
+    HOLD = 2  # stale F/T: last correction held, still milling
+    FEED_HOLD = 3  # controlled stop on the path
+    RETRACT = 4  # backing out along the tool axis
+    PAUSED = 5  # stopped on request or by the DRB monitor; resume possible
+    STOPPED = 6  # stopped for good (stop command or a safety stop)
+    FINISHED = 7
+
+
+class WireError(RonafValueError):
+    """A message failed validation; ``kind`` in size, magic, version, type, nonfinite, range."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+BODIES = ("tool", "patient", "base", "pointer")
+
+# bodies (after the header)
+_TRACKER = struct.Struct("<BBHI3d4d")  # body, visible, pad, frame, p_OB (m), q_OB (w, x, y, z)
+_WRENCH = struct.Struct("<II6d")  # counter, flags (bit 0 over-range), wrench in S (N, N m)
+_ROBOT = struct.Struct("<I4x6d")  # flags, q_meas (rad)
+_SETPOINT = struct.Struct("<IBxxx6d3d")  # plan index, state, q_set (rad), p_cmd_W (m)
+_CONTROL = struct.Struct("<B7x")
+_STATUS = struct.Struct("<BxHIH")  # state, pad, reason code, plan index, text length; then UTF-8 text
+
+MAX_TEXT = 240
+POS_LIMIT = 10.0  # m
+FORCE_LIMIT = 1000.0  # N (physical sanity; the sensor range is checked by the safety layer)
+TORQUE_LIMIT = 100.0  # N m
+Q_LIMIT = 4 * math.pi  # rad
+
+
+@dataclass(frozen=True)
+class Header:
+    type: MsgType
+    seq: int
+    t_source: float
+
+
+@dataclass(frozen=True)
+class TrackerPose:
+    seq: int
+    t_source: float
+    body: str
+    frame: int
+    visible: bool
+    p: np.ndarray  # (3,) m, in O
+    quat: np.ndarray  # (4,) w, x, y, z
+
+    def X(self) -> np.ndarray:
+        w, x, y, z = self.quat
+        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+        X = np.eye(4)
+        X[:3, :3] = R
+        X[:3, 3] = self.p
+        return X
+
+
+@dataclass(frozen=True)
+class Wrench:
+    seq: int
+    t_source: float
+    counter: int
+    overrange: bool
+    wrench: np.ndarray  # (6,) N, N m in the sensor frame
+
+
+@dataclass(frozen=True)
+class RobotState:
+    seq: int
+    t_source: float
+    q: np.ndarray
+    flags: int = 0
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    seq: int
+    t_source: float
+    index: int
+    state: State
+    q: np.ndarray
+    p_cmd_W: np.ndarray
+
+
+@dataclass(frozen=True)
+class Control:
+    seq: int
+    t_source: float
+    command: Command
+
+
+@dataclass(frozen=True)
+class Status:
+    seq: int
+    t_source: float
+    state: State
+    reason: int
+    index: int
+    text: str = field(default="")
+
+
+def quat_from_R(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix."""
+    t = np.trace(R)
+    if t > 0:
+        s = 2.0 * math.sqrt(t + 1.0)
+        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(R)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
+        q = [0.0] * 4
+        q[0] = (R[k, j] - R[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (R[j, i] + R[i, j]) / s
+        q[1 + k] = (R[k, i] + R[i, k]) / s
+    q = np.array(q)
+    return q / np.linalg.norm(q)
+
+
+def _hdr(t: MsgType, seq: int, ts: float) -> bytes:
+    return HEADER.pack(MAGIC, VERSION, int(t), seq & 0xFFFFFFFF, float(ts))
+
+
+def encode(msg) -> bytes:
+    """Bytes of a message (see docs/PROTOCOL.md). Refuses NaN/inf: nothing non-finite is sent."""
+    if isinstance(msg, TrackerPose):
+        body = _TRACKER.pack(BODIES.index(msg.body), int(msg.visible), 0, msg.frame & 0xFFFFFFFF, *msg.p, *msg.quat)
+        out = _hdr(MsgType.TRACKER_POSE, msg.seq, msg.t_source) + body
+    elif isinstance(msg, Wrench):
+        out = _hdr(MsgType.WRENCH, msg.seq, msg.t_source) + _WRENCH.pack(msg.counter & 0xFFFFFFFF, int(msg.overrange), *msg.wrench)
+    elif isinstance(msg, RobotState):
+        out = _hdr(MsgType.ROBOT_STATE, msg.seq, msg.t_source) + _ROBOT.pack(msg.flags, *msg.q)
+    elif isinstance(msg, Setpoint):
+        out = _hdr(MsgType.SETPOINT, msg.seq, msg.t_source) + _SETPOINT.pack(msg.index, int(msg.state), *msg.q, *msg.p_cmd_W)
+    elif isinstance(msg, Control):
+        out = _hdr(MsgType.CONTROL, msg.seq, msg.t_source) + _CONTROL.pack(int(msg.command))
+    elif isinstance(msg, Status):
+        text = msg.text.encode("utf-8")[:MAX_TEXT]
+        out = _hdr(MsgType.STATUS, msg.seq, msg.t_source) + _STATUS.pack(int(msg.state), msg.reason, msg.index, len(text)) + text
+    else:
+        raise WireError("type", f"cannot encode {type(msg).__name__}")
+    decode(out)  # the sender validates too: never forward what a receiver would reject
+    return out
+
+
+def _finite(kind_name: str, *vals: float) -> None:
+    if not all(math.isfinite(v) for v in vals):
+        raise WireError("nonfinite", f"{kind_name}: NaN or inf in the payload")
+
+
+def decode(data: bytes):
+    """Validate and decode one message; raises WireError saying what was wrong."""
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise WireError("type", "payload is not bytes")
+    data = bytes(data)
+    if len(data) < HEADER.size:
+        raise WireError("size", f"{len(data)} bytes is shorter than the 16-byte header")
+    magic, ver, typ, seq, ts = HEADER.unpack_from(data)
+    if magic != MAGIC:
+        raise WireError("magic", f"bad magic {magic!r}")
+    if ver != VERSION:
+        raise WireError("version", f"schema version {ver}, this ronaf speaks {VERSION}")
+    try:
+        t = MsgType(typ)
+    except ValueError:
+        raise WireError("type", f"unknown message type {typ}") from None
+    _finite("timestamp", ts)
+    if ts < 0:
+        raise WireError("range", f"negative source timestamp {ts}")
+    body = data[HEADER.size:]
+    expect = {MsgType.TRACKER_POSE: _TRACKER, MsgType.WRENCH: _WRENCH, MsgType.ROBOT_STATE: _ROBOT,
+              MsgType.SETPOINT: _SETPOINT, MsgType.CONTROL: _CONTROL, MsgType.STATUS: _STATUS}[t]
+    if t == MsgType.STATUS:
+        if len(body) < expect.size:
+            raise WireError("size", f"status: {len(body)} body bytes, at least {expect.size} expected")
+    elif len(body) != expect.size:
+        raise WireError("size", f"{t.name.lower()}: {len(body)} body bytes, {expect.size} expected")
+    v = expect.unpack_from(body)
+    if t == MsgType.TRACKER_POSE:
+        b, vis, _, frame, *rest = v
+        _finite("tracker pose", *rest)
+        if b >= len(BODIES) or vis > 1:
+            raise WireError("range", f"tracker pose: body {b} / visible {vis} out of range")
+        p, q = np.array(rest[:3]), np.array(rest[3:])
+        if vis and (np.abs(p).max() > POS_LIMIT or abs(np.linalg.norm(q) - 1) > 1e-3):
+            raise WireError("range", "tracker pose: position beyond 10 m or quaternion not of unit length")
+        return TrackerPose(seq, ts, BODIES[b], frame, bool(vis), p, q)
+    if t == MsgType.WRENCH:
+        counter, flags, *w = v
+        _finite("wrench", *w)
+        w = np.array(w)
+        if np.abs(w[:3]).max() > FORCE_LIMIT or np.abs(w[3:]).max() > TORQUE_LIMIT or flags > 1:
+            raise WireError("range", "wrench: beyond any physical sensor range")
+        return Wrench(seq, ts, counter, bool(flags & 1), w)
+    if t == MsgType.ROBOT_STATE:
+        flags, *q = v
+        _finite("robot state", *q)
+        q = np.array(q)
+        if np.abs(q).max() > Q_LIMIT:
+            raise WireError("range", "robot state: joint angle beyond 4 pi")
+        return RobotState(seq, ts, q, flags)
+    if t == MsgType.SETPOINT:
+        index, state, *rest = v
+        _finite("setpoint", *rest)
+        q, p = np.array(rest[:6]), np.array(rest[6:])
+        if np.abs(q).max() > Q_LIMIT or np.abs(p).max() > POS_LIMIT or state > max(State):
+            raise WireError("range", "setpoint: value out of range")
+        return Setpoint(seq, ts, index, State(state), q, p)
+    if t == MsgType.CONTROL:
+        try:
+            return Control(seq, ts, Command(v[0]))
+        except ValueError:
+            raise WireError("range", f"control: unknown command {v[0]}") from None
+    state, reason, index, n = v
+    if len(body) != expect.size + n or n > MAX_TEXT or state > max(State):
+        raise WireError("size", "status: text length does not match the payload")
+    try:
+        text = body[expect.size:].decode("utf-8")
+    except UnicodeDecodeError:
+        raise WireError("range", "status: text is not UTF-8") from None
+    return Status(seq, ts, State(state), reason, index, text)
+
+
+def key(cell: str, *parts: str) -> str:
+    """Key expression ronaf/<cell>/<parts...>; cell names are [A-Za-z0-9_-]."""
+    if not cell or not all(c.isalnum() or c in "_-" for c in cell):
+        raise RonafValueError(f"cell name must be letters, digits, _ or -, got {cell!r}")
+    return "/".join(("ronaf", cell) + parts)
