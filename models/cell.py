@@ -25,7 +25,9 @@ from models.stiffness import ComplianceModel, JointStiffness
 
 
 class ForceSource(Protocol):
-    """Force on the burr in W (N) at time t (s) with the burr centre at p_WT (m)."""
+    """Force on the burr in W (N) at time t (s). ``p_WT`` (m) is where the burr centre is this period
+    (the undeflected pose plus the deflection under the last force); ``X_WT`` is the undeflected
+    pose, whose motion is the machine's feed."""
 
     def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray) -> np.ndarray: ...
 
@@ -129,9 +131,11 @@ class SimCell:
             self.reset(q_set)
         q_act = self.servo.step(q_set)
         t1 = self.t + self.dt
-        # Force from the state at the start of the period (explicit coupling, one period of lag).
+        # Semi-implicit coupling: the burr sits at the undeflected pose plus the deflection under the
+        # last force; the force of this period follows from there.
         X_nominal = self.robot.X_WT(q_act)
-        F = np.asarray(self.force.force_W(t1, self._X_WT_actual[:3, 3], self._X_WT_actual), dtype=float)
+        p_guess = X_nominal[:3, 3] + self.compliance.compliance_W(self.robot, q_act) @ self.F_W
+        F = np.asarray(self.force.force_W(t1, p_guess, X_nominal), dtype=float)
         X_act = self.actual_X_WT(q_act, F)
         X_WS = self.robot.X_WS(q_act)
         X_WS[:3, 3] += X_act[:3, 3] - X_nominal[:3, 3]
@@ -147,3 +151,39 @@ class SimCell:
         frames = self.tracker.step(t1, poses)
         self.t, self.F_W, self._X_WT_actual = t1, F, X_act
         return CellStep(t1, self.servo.encoders(), X_act, F, ft, frames)
+
+
+
+class PathForce:
+    """A true force that follows the plan: at the burr's planned row (the planned centre nearest to
+    where the burr is, frame I, searched forward from the last row so that revisited places are not confused) the
+    planned force F_I times ``scale``, scaled with the feed (undeflected burr speed over planned
+    speed, to the power ``exponent``, capped at 1.5x) so a feed hold unloads the tool.
+    Deterministic and smooth; it stands in for the true process where a test needs a known force."""
+
+    def __init__(self, X_WI: np.ndarray, p_I: np.ndarray, F_I: np.ndarray, dt: float, scale: float = 1.0,
+                 exponent: float = 0.6, window: int = 400, smoothing: float = 0.02) -> None:
+        self.X_WI = np.asarray(X_WI, float)
+        self.X_IW = invert_pose(self.X_WI)
+        self.p_I = np.asarray(p_I, float)
+        self.F_I = np.asarray(F_I, float)
+        v = np.linalg.norm(np.diff(self.p_I, axis=0), axis=1) / dt
+        self.v = np.maximum(np.concatenate([v[:1], v]), 1e-5)
+        self.dt, self.scale, self.exponent, self.window, self.smoothing = dt, scale, exponent, window, smoothing
+        self._last: np.ndarray | None = None
+        self._speed = 0.0
+        self.row = 0
+
+    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray) -> np.ndarray:
+        n_I = self.X_IW[:3, :3] @ X_WT[:3, 3] + self.X_IW[:3, 3]
+        p_I = self.X_IW[:3, :3] @ p_WT + self.X_IW[:3, 3]
+        last, self._last = self._last, n_I
+        if last is None:
+            return np.zeros(3)
+        lo, hi = max(0, self.row - 2), min(len(self.p_I), self.row + self.window)
+        self.row = lo + int(np.argmin(np.linalg.norm(self.p_I[lo:hi] - p_I, axis=1)))
+        j = self.row
+        a = self.dt / (self.smoothing + self.dt)  # the feed seen by the chips: averaged over many teeth
+        self._speed += a * (float(np.linalg.norm(n_I - last)) / self.dt - self._speed)
+        ratio = min(self._speed / self.v[j], 1.5)
+        return self.X_WI[:3, :3] @ (self.scale * ratio**self.exponent * self.F_I[j])

@@ -1,0 +1,384 @@
+"""The per-cycle corrector: planned (pre-compensated) setpoint + online corrections -> joint setpoint.
+
+Each cycle (period dt) ``Corrector.step`` takes the latest F/T, tracker and robot samples and an
+optional control command, and returns the joint setpoint to send and any state changes. Everything
+it remembers is in ``Corrector.state``; it never sleeps, reads a clock or touches the network, so
+the service, the dry run, the tests and the benchmarks drive the same code.
+
+Per cycle:
+1. Plan time tau advances at rate r in [0, 1], smoothed by ruckig (velocity interface, jerk
+   limited): r -> 0 is a feed hold, a controlled stop on the path; r -> 1 runs.
+2. Force correction: the measured force (tared at start, low-pass filtered, in W) instead of the
+   predicted one: delta_F = -C(q) (F_meas - F_pred), across the feed direction only, held while
+   the F/T is stale.
+3. Tracker correction: a slow integral loop on the planned minus the tracked burr centre, both in
+   the implant frame via the patient DRB (so patient drift and registration error are corrected);
+   off while the tracker is stale.
+4. Both corrections are rate limited; their sum beyond max_correction stops the stream.
+5. Envelope: the expected burr centre must stay within the margin of a planned centre; a setpoint
+   that would leave it is not sent and the stream stops.
+6. One warm-started IK QP step from the last setpoint to the corrected target.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import ruckig
+
+from compensation.ik import DifferentialIK, IKParams, qp_pieces_at
+from compensation.registration import DRBMonitor
+from compensation.safety import Envelope, Reason, SafetyLimits, ft_sample_ok, ft_staleness, limit_rate, tracker_fresh
+from compensation.wire import Command, RobotState, State, TrackerPose, Wrench
+from models.errors import RonafValueError
+from models.poses import invert_pose
+from models.robot import Robot
+from models.stiffness import ComplianceModel, JointStiffness, ToolDiagonal, ToolMatrix
+
+
+@dataclass(frozen=True)
+class StreamPlan:
+    """A plan as the streamer uses it (arrays per setpoint row; SI, frames in the names)."""
+
+    t: np.ndarray
+    p_I: np.ndarray
+    p_cmd_I: np.ndarray
+    F_I: np.ndarray
+    q: np.ndarray
+    X_WI: np.ndarray
+    model: ComplianceModel | None
+    dt: float
+
+    @property
+    def n(self) -> int:
+        return len(self.t)
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+    @classmethod
+    def from_dir(cls, path: str | Path) -> "StreamPlan":
+        """Read plan.csv, joints.csv and plan.json as ``ronaf plan`` writes them."""
+        path = Path(path)
+        for f in ("plan.csv", "joints.csv", "plan.json"):
+            if not (path / f).is_file():
+                raise RonafValueError(f"{path} is not a plan directory: {f} is missing (make one with ronaf plan)")
+        meta = json.loads((path / "plan.json").read_text())
+        cols = _read_csv(path / "plan.csv", ("t", "x", "y", "z", "x_cmd", "y_cmd", "z_cmd", "fx", "fy", "fz"))
+        qs = _read_csv(path / "joints.csv", ("t", "q1", "q2", "q3", "q4", "q5", "q6"))
+        if len(qs["t"]) != len(cols["t"]):
+            raise RonafValueError(f"{path}: plan.csv and joints.csv have different lengths")
+        return cls(
+            t=cols["t"], p_I=np.column_stack([cols[k] for k in "xyz"]),
+            p_cmd_I=np.column_stack([cols[k] for k in ("x_cmd", "y_cmd", "z_cmd")]),
+            F_I=np.column_stack([cols[k] for k in ("fx", "fy", "fz")]),
+            q=np.column_stack([qs[f"q{i}"] for i in range(1, 7)]), X_WI=np.asarray(meta["X_WI"], float),
+            model=model_from_meta(meta.get("compensation", {}).get("parameters")), dt=float(meta["dt"]),
+        )
+
+
+def _read_csv(path: Path, need: tuple[str, ...]) -> dict[str, np.ndarray]:
+    with open(path, newline="") as f:
+        r = csv.DictReader(f)
+        missing = [c for c in need if c not in (r.fieldnames or [])]
+        if missing:
+            raise RonafValueError(f"{path.name}: missing columns {missing}")
+        rows = list(r)
+    out = {k: np.array([float(row[k]) for row in rows]) for k in need}
+    for k, v in out.items():
+        if not np.all(np.isfinite(v)):
+            raise RonafValueError(f"{path.name}: column {k} has NaN or inf")
+    return out
+
+
+def model_from_meta(p: dict | None) -> ComplianceModel | None:
+    """The compliance model recorded in plan.json (None: the plan was not compensated)."""
+    if not p:
+        return None
+    name = p.get("name")
+    if name == "joint":
+        return JointStiffness(tuple(np.inf if v is None else v for v in p["kq"]), tuple(p["tool_k"]))
+    if name == "paper":
+        return ToolDiagonal(tuple(p["k"]))
+    if name == "matrix":
+        return ToolMatrix(np.asarray(p["C_T"], float))
+    raise RonafValueError(f"unknown compensation model {name!r} in plan.json")
+
+
+@dataclass(frozen=True)
+class CorrectorConfig:
+    """What the corrector needs beyond the plan: the limits, the calibration (X_MT tool marker ->
+    burr centre, X_DI patient DRB -> implant; None switches the tracker loop off), gains and the
+    model used for the online force correction (None: the plan's; use_force False switches it off)."""
+
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    X_MT: np.ndarray | None = None
+    X_DI: np.ndarray | None = None
+    use_force: bool = True
+    force_filter_s: float = 0.01
+    tracker_gain: float = 1.0  # 1/s, integral gain of the tracker loop
+    feed_accel: float = 4.0  # 1/s^2 on the plan-time rate (stop from full feed in ~0.35 s)
+    feed_jerk: float = 40.0
+
+
+@dataclass
+class CorrectorState:
+    mode: State = State.IDLE
+    tau: float = 0.0
+    rate: float = 0.0
+    rate_acc: float = 0.0
+    target_rate: float = 0.0
+    after_feed_hold: State = State.PAUSED
+    reason: Reason = Reason.NONE
+    q: np.ndarray | None = None
+    p_cmd_W: np.ndarray | None = None
+    index: int = 0
+    tare: np.ndarray | None = None
+    F_W: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    corr_force: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    corr_tracker: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    retract: float = 0.0
+    ft_last: Wrench | None = None
+    ft_state: str = "stop"
+    tracker_on: bool = False
+    tracker_frame: int = -1
+    drb: DRBMonitor | None = None
+    rejected: dict = field(default_factory=dict)
+    history: list = field(default_factory=list)  # (plan time at cycle, p_I planned) for latency matching
+
+
+@dataclass(frozen=True)
+class StepOut:
+    """q: the joint setpoint to send (the last one again while holding); sent False means the
+    setpoint was refused (envelope) and nothing may be sent; events: (state, reason, text)."""
+
+    q: np.ndarray
+    p_cmd_W: np.ndarray
+    index: int
+    state: State
+    sent: bool
+    events: list
+
+
+class Corrector:
+    """The online corrector for one plan run."""
+
+    def __init__(self, plan: StreamPlan, robot: Robot | None = None, config: CorrectorConfig = CorrectorConfig()) -> None:
+        self.plan = plan
+        self.robot = robot or Robot()
+        self.cfg = config
+        self.lim = config.limits
+        self.model = plan.model if plan.model is not None else JointStiffness()
+        self.ik = DifferentialIK(self.robot, IKParams(dt=self.lim.dt))
+        self.R_WI = plan.X_WI[:3, :3]
+        self.z_W = self.R_WI @ np.array([0.0, 0.0, 1.0])
+        self.envelope = Envelope(plan.p_I, self.lim.envelope_margin)
+        self.p_cmd_W_rows = plan.p_cmd_I @ self.R_WI.T + plan.X_WI[:3, 3]
+        self.F_W_rows = plan.F_I @ self.R_WI.T
+        self.X_IW = invert_pose(plan.X_WI)
+        self._X_ID = invert_pose(config.X_DI) if config.X_DI is not None else None
+        self.state = CorrectorState(q=plan.q[0].copy(), p_cmd_W=self.p_cmd_W_rows[0].copy())
+        self._otg = ruckig.Ruckig(1, self.lim.dt)
+        self._inp = ruckig.InputParameter(1)
+        self._out = ruckig.OutputParameter(1)
+        self._inp.control_interface = ruckig.ControlInterface.Velocity
+        self._inp.max_velocity = [10.0]
+        self._inp.max_acceleration = [config.feed_accel]
+        self._inp.max_jerk = [config.feed_jerk]
+
+    # ------------------------------------------------------------------ helpers
+    def _interp(self, tau: float) -> tuple[int, float]:
+        k = min(int(tau / self.plan.dt), self.plan.n - 2)
+        return k, float(np.clip(tau / self.plan.dt - k, 0.0, 1.0))
+
+    def _event(self, events: list, mode: State, reason: Reason, text: str) -> None:
+        s = self.state
+        if s.mode != mode or s.reason != reason:
+            s.mode, s.reason = mode, reason
+            events.append((mode, reason, text))
+
+    def _feed_hold(self, events: list, then: State, reason: Reason, text: str) -> None:
+        s = self.state
+        if s.mode in (State.STOPPED, State.FINISHED):
+            return
+        s.target_rate = 0.0
+        s.after_feed_hold = then if s.after_feed_hold != State.RETRACT else State.RETRACT
+        self._event(events, State.FEED_HOLD if s.mode not in (State.RETRACT,) else s.mode, reason, text)
+
+    def _count(self, what: str) -> None:
+        self.state.rejected[what] = self.state.rejected.get(what, 0) + 1
+
+    def _advance_rate(self) -> None:
+        s, inp, out = self.state, self._inp, self._out
+        inp.current_position = [s.tau]
+        inp.current_velocity = [s.rate]
+        inp.current_acceleration = [s.rate_acc]
+        inp.target_velocity = [s.target_rate]
+        inp.target_acceleration = [0.0]
+        self._otg.update(inp, out)
+        s.rate = float(np.clip(out.new_velocity[0], 0.0, 1.0))
+        s.rate_acc = float(out.new_acceleration[0])
+        s.tau = min(s.tau + s.rate * self.lim.dt, self.plan.duration)
+
+    # ------------------------------------------------------------------ the step
+    def step(self, now: float, ft: Wrench | None = None, tracker: dict[str, TrackerPose] | None = None,
+             robot: RobotState | None = None, command: Command | None = None) -> StepOut:
+        """One cycle at time ``now`` (s, the sensors' clock) with the latest samples."""
+        s, lim, events = self.state, self.lim, []
+        q_meas = robot.q if robot is not None else s.q
+        # --- F/T: validate, tare, filter, staleness
+        X_WS = self.robot.X_WS(q_meas)
+        if ft is not None and (s.ft_last is None or ft.counter != s.ft_last.counter):
+            f_S = ft.wrench[:3]
+            prev = s.ft_last.wrench[:3] if s.ft_last is not None else None
+            why = ft_sample_ok(f_S, ft.overrange, prev, ft.t_source - s.ft_last.t_source if s.ft_last else 0.0, lim)
+            if why is None:
+                if s.tare is None:
+                    s.tare = f_S.copy()  # taken in the air before the first cut
+                F = X_WS[:3, :3] @ (f_S - s.tare)
+                a = lim.dt / (self.cfg.force_filter_s + lim.dt)
+                s.F_W = s.F_W + a * (F - s.F_W)
+                s.ft_last = ft
+            else:
+                self._count("ft")
+        # --- commands
+        if command == Command.START and s.mode == State.IDLE:
+            if s.ft_last is None:
+                events.append((State.IDLE, Reason.FT_STALE_FEED_HOLD, "cannot start: no F/T data yet"))
+            else:
+                s.target_rate = 1.0
+                self._event(events, State.RUNNING, Reason.STARTED, "started")
+        elif command == Command.PAUSE and s.mode in (State.RUNNING, State.HOLD):
+            self._feed_hold(events, State.PAUSED, Reason.PAUSE_REQUEST, "pause requested")
+        elif command == Command.RESUME and s.mode == State.PAUSED:
+            if s.reason in (Reason.DRB_MOVED,) and s.drb is not None:
+                s.drb = None  # re-referenced: the operator re-registered
+            s.target_rate = 1.0
+            s.after_feed_hold = State.PAUSED
+            self._event(events, State.RUNNING, Reason.RESUME_REQUEST, "resumed")
+        elif command == Command.STOP and s.mode not in (State.STOPPED, State.FINISHED):
+            self._feed_hold(events, State.STOPPED, Reason.STOP_REQUEST, "stop requested")
+        active = s.mode not in (State.IDLE, State.STOPPED, State.FINISHED, State.PAUSED)
+
+        age = None if s.ft_last is None else now - s.ft_last.t_source
+        stale = ft_staleness(age, lim)
+        if active:
+            if stale == "stop" and s.mode != State.FEED_HOLD:
+                self._feed_hold(events, State.PAUSED, Reason.FT_STALE_FEED_HOLD,
+                                f"F/T silent for {'ever' if age is None else f'{age * 1e3:.0f} ms'}: feed hold")
+            elif stale == "hold" and s.mode == State.RUNNING:
+                self._event(events, State.HOLD, Reason.FT_STALE_HOLD, f"F/T {age * 1e3:.0f} ms old: holding the last correction")
+            elif stale == "fresh" and s.mode == State.HOLD:
+                self._event(events, State.RUNNING, Reason.FT_RECOVERED, "F/T fresh again")
+        s.ft_state = stale
+
+        # --- force limit
+        if active and np.linalg.norm(s.F_W) > lim.force_limit and s.mode not in (State.FEED_HOLD, State.RETRACT):
+            self._feed_hold(events, State.RETRACT, Reason.FORCE_LIMIT,
+                            f"|F| {np.linalg.norm(s.F_W):.1f} N above {lim.force_limit:g} N: feed hold, then retract")
+            s.after_feed_hold = State.RETRACT
+
+        # --- plan time
+        if s.mode not in (State.IDLE, State.STOPPED, State.FINISHED):
+            self._advance_rate()
+        if s.mode == State.FEED_HOLD and s.rate <= 1e-9:
+            s.rate = s.rate_acc = 0.0
+            nxt = s.after_feed_hold
+            text = {State.RETRACT: "stopped on the path: retracting along the tool axis", State.PAUSED: "paused on the path",
+                    State.STOPPED: "stopped on the path"}[nxt]
+            self._event(events, nxt, s.reason, text)
+        k, w = self._interp(s.tau)
+        p_plan_I = (1 - w) * self.plan.p_I[k] + w * self.plan.p_I[k + 1]
+        p_cmd = (1 - w) * self.p_cmd_W_rows[k] + w * self.p_cmd_W_rows[k + 1]
+        F_pred = (1 - w) * self.F_W_rows[k] + w * self.F_W_rows[k + 1]
+        s.index = k + (w > 0.5)
+        if s.tau >= self.plan.duration - 1e-12 and s.mode in (State.RUNNING, State.HOLD):
+            self._event(events, State.FINISHED, Reason.FINISHED, "plan finished")
+
+        # --- tracker loop and DRB monitor
+        tr = tracker or {}
+        tool, patient, base = tr.get("tool"), tr.get("patient"), tr.get("base")
+        fresh = (tool is not None and patient is not None and tool.visible and patient.visible
+                 and tracker_fresh(now - min(tool.t_source, patient.t_source), lim))
+        if patient is not None and base is not None and patient.visible and base.visible:
+            X_BD = invert_pose(base.X()) @ patient.X()
+            if s.drb is None:
+                s.drb = DRBMonitor(X_BD, lim.drb_translation, lim.drb_rotation)
+            elif active and s.mode not in (State.FEED_HOLD, State.RETRACT):
+                moved, dt_, ang = s.drb.check(X_BD)
+                if moved:
+                    self._feed_hold(events, State.PAUSED, Reason.DRB_MOVED,
+                                    f"patient DRB moved {dt_ * 1e3:.2f} mm / {np.degrees(ang):.2f} deg: re-register, then resume")
+        if self.cfg.X_MT is not None and self.cfg.X_DI is not None and active:
+            if fresh != s.tracker_on:
+                s.tracker_on = fresh
+                events.append((s.mode, Reason.TRACKER_RECOVERED if fresh else Reason.TRACKER_STALE,
+                               "tracker correction on" if fresh else "tracker stale: tracker correction off"))
+            if fresh and tool.frame != s.tracker_frame:
+                s.tracker_frame = tool.frame
+                X_IT = self._X_ID @ invert_pose(patient.X()) @ tool.X() @ self.cfg.X_MT
+                p_expected = self._planned_at(tool.t_source, now, p_plan_I)
+                e_W = self.R_WI @ (p_expected - X_IT[:3, 3])
+                desired = s.corr_tracker + self.cfg.tracker_gain * e_W * lim.tracker_period
+                s.corr_tracker = limit_rate(s.corr_tracker, desired, lim.max_correction_rate, lim.tracker_period)
+        s.history.append((now, p_plan_I))
+        if len(s.history) > 200:
+            del s.history[:100]
+
+        # --- force correction (held while the F/T is stale)
+        if self.cfg.use_force and s.ft_state == "fresh" and s.mode == State.RUNNING:  # frozen while holding or stopping
+            X, J = self.robot.fk_jacobian(q_meas)
+            desired = -self.model.compliance_from_fk(X, J) @ (s.F_W - F_pred)
+            # only across the feed: a deflection along the path shifts timing, not the milled shape,
+            # and correcting it would change the feed, hence the force, hence the correction (a loop
+            # that oscillates with speed-dependent cutting forces)
+            u = self.p_cmd_W_rows[k + 1] - self.p_cmd_W_rows[k]
+            nu = float(np.linalg.norm(u))
+            if nu > 1e-9:
+                u = u / nu
+                desired = desired - (desired @ u) * u
+            s.corr_force = limit_rate(s.corr_force, desired, lim.max_correction_rate, lim.dt)
+        corr = s.corr_force + s.corr_tracker
+        if np.linalg.norm(corr) > lim.max_correction and s.mode not in (State.STOPPED, State.FINISHED):
+            self._event(events, State.STOPPED, Reason.CORRECTION_LIMIT,
+                        f"correction {np.linalg.norm(corr) * 1e3:.2f} mm beyond {lim.max_correction * 1e3:.2f} mm: stopped")
+        # --- retract
+        if s.mode == State.RETRACT:
+            s.retract = min(s.retract + lim.retract_speed * lim.dt, lim.retract_distance)
+            if s.retract >= lim.retract_distance:
+                self._event(events, State.STOPPED, Reason.RETRACTED, f"retracted {lim.retract_distance * 1e3:g} mm: stopped")
+        if s.mode in (State.STOPPED, State.PAUSED, State.IDLE, State.FINISHED):  # hold the last setpoint
+            return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, True, events)
+
+        target = p_cmd + corr + s.retract * self.z_W
+        # --- envelope: where the burr is expected to end up (measured force, or the predicted one)
+        F_est = s.F_W if s.ft_state != "stop" else F_pred
+        p_exp_W = target + self.model.compliance_W(self.robot, q_meas) @ F_est
+        p_exp_I = self.X_IW[:3, :3] @ p_exp_W + self.X_IW[:3, 3]
+        if s.retract > 0:
+            p_exp_I = p_exp_I - np.array([0.0, 0.0, s.retract])  # straight up along the tool axis: inside the milled column
+        if not self.envelope.inside(p_exp_I):
+            self._event(events, State.STOPPED, Reason.ENVELOPE,
+                        f"setpoint refused: burr expected {self.envelope.distance(p_exp_I) * 1e3:.2f} mm from the planned path "
+                        f"(margin {lim.envelope_margin * 1e3:.2f} mm)")
+            return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, False, events)
+        # --- IK: one warm-started QP step
+        X, J = self.robot.fk_jacobian(s.q)
+        H, g, lb, ub, _, _ = qp_pieces_at(self.robot, s.q, X, J, target, self.z_W, self.ik.q_ref, self.ik.params)
+        q_new = self.ik._apply(s.q, target, H, g, lb, ub)
+        s.q, s.p_cmd_W = q_new, target
+        return StepOut(q_new.copy(), target.copy(), s.index, s.mode, True, events)
+
+    def _planned_at(self, t_capture: float, now: float, fallback: np.ndarray) -> np.ndarray:
+        """Planned burr centre (I) at the cycle closest to a tracker frame's capture time."""
+        h = self.state.history
+        if not h:
+            return fallback
+        ts = np.array([x[0] for x in h])
+        i = int(np.argmin(np.abs(ts - t_capture)))
+        return h[i][1]

@@ -1,0 +1,126 @@
+"""The stream's safety rules as small pure functions (ARCHITECTURE.md, "Safety behaviour").
+
+Each rule looks at samples and limits and returns a verdict; the corrector (online.py) applies
+them every cycle and publishes every state change with a reason code and a sentence.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from models.errors import RonafValueError
+
+
+class Reason(IntEnum):
+    NONE = 0
+    STARTED = 1
+    FT_STALE_HOLD = 2
+    FT_STALE_FEED_HOLD = 3
+    FT_RECOVERED = 4
+    TRACKER_STALE = 5
+    TRACKER_RECOVERED = 6
+    BAD_SAMPLE = 7
+    CORRECTION_LIMIT = 8
+    ENVELOPE = 9
+    FORCE_LIMIT = 10
+    RETRACTED = 11
+    DRB_MOVED = 12
+    PAUSE_REQUEST = 13
+    RESUME_REQUEST = 14
+    STOP_REQUEST = 15
+    FINISHED = 16
+    ROBOT_STALE = 17
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Limits of the stream (SI). Stale F/T: older than ``ft_hold_cycles`` periods -> hold the last
+    correction; older than ``ft_stop_cycles`` -> feed hold. Tracker older than ``tracker_stale_periods``
+    of its period -> tracker correction off. ``max_correction`` (m) beyond -> stop; the correction
+    changes at most ``max_correction_rate`` (m/s). ``envelope_margin`` (m): the expected burr centre
+    must stay within it of a planned burr centre. |F| above ``force_limit`` (N) -> feed hold, then
+    retract ``retract_distance`` (m) along the tool axis at ``retract_speed`` (m/s). F/T samples above
+    ``ft_range`` (N) or changing faster than ``max_force_rate`` (N/s) are rejected. DRB moved by more
+    than ``drb_translation`` (m) / ``drb_rotation`` (rad) -> pause."""
+
+    dt: float = 0.004
+    ft_hold_cycles: int = 3
+    ft_stop_cycles: int = 25
+    tracker_period: float = 1 / 60
+    tracker_stale_periods: int = 4
+    max_correction: float = 1.0e-3
+    max_correction_rate: float = 5.0e-3
+    envelope_margin: float = 0.5e-3
+    force_limit: float = 35.0
+    ft_range: float = 63.0
+    max_force_rate: float = 20000.0
+    retract_distance: float = 5.0e-3
+    retract_speed: float = 5.0e-3
+    drb_translation: float = 1.0e-3
+    drb_rotation: float = np.radians(1.0)
+    robot_stale_cycles: int = 25
+
+    def __post_init__(self) -> None:
+        if not self.ft_stop_cycles > self.ft_hold_cycles >= 1:
+            raise RonafValueError("need ft_stop_cycles > ft_hold_cycles >= 1")
+        for k in ("dt", "max_correction", "max_correction_rate", "envelope_margin", "force_limit", "retract_speed"):
+            if not getattr(self, k) > 0:
+                raise RonafValueError(f"safety limit {k} must be > 0")
+
+
+def ft_staleness(age: float | None, lim: SafetyLimits) -> str:
+    """'fresh', 'hold' or 'stop' for an F/T sample of this age (s; None: never received)."""
+    if age is None:
+        return "stop"
+    cycles = age / lim.dt
+    if cycles > lim.ft_stop_cycles:
+        return "stop"
+    if cycles > lim.ft_hold_cycles:
+        return "hold"
+    return "fresh"
+
+
+def tracker_fresh(age: float | None, lim: SafetyLimits) -> bool:
+    return age is not None and age <= lim.tracker_period * lim.tracker_stale_periods
+
+
+def ft_sample_ok(force: np.ndarray, overrange: bool, prev: np.ndarray | None, dt_prev: float, lim: SafetyLimits) -> str | None:
+    """None when the F/T sample may be used, else why it is rejected."""
+    if overrange or not np.all(np.isfinite(force)):
+        return "over-range or non-finite F/T sample"
+    if np.abs(force).max() > lim.ft_range:
+        return f"force {np.abs(force).max():.1f} N beyond the sensor range {lim.ft_range:g} N"
+    if prev is not None and dt_prev > 0 and np.linalg.norm(force - prev) > lim.max_force_rate * dt_prev + 5.0:
+        return f"force jumped {np.linalg.norm(force - prev):.1f} N in {dt_prev * 1e3:.1f} ms"
+    return None
+
+
+def limit_rate(current: np.ndarray, desired: np.ndarray, max_rate: float, dt: float) -> np.ndarray:
+    """Move ``current`` toward ``desired`` by at most max_rate * dt (Euclidean)."""
+    d = desired - current
+    n = float(np.linalg.norm(d))
+    step = max_rate * dt
+    return desired.copy() if n <= step else current + d * (step / n)
+
+
+class Envelope:
+    """Expected burr centres must stay within ``margin`` of a planned burr centre (frame I).
+
+    Every planned centre keeps the ball inside the cavity, so a centre within the margin of one keeps
+    it inside the cavity grown by the margin: a sufficient, conservative test (the planned
+    centres are the plan's setpoints, micrometres apart)."""
+
+    def __init__(self, p_I: np.ndarray, margin: float) -> None:
+        self.tree = cKDTree(np.asarray(p_I, float))
+        self.margin = margin
+
+    def distance(self, p_I: np.ndarray) -> float:
+        return float(self.tree.query(p_I)[0])
+
+    def inside(self, p_I: np.ndarray) -> bool:
+        return self.distance(p_I) <= self.margin
+

@@ -1,0 +1,164 @@
+"""The corrector in closed loop with the simulated cell, without zenoh (same messages as the wire)."""
+
+import numpy as np
+import pytest
+
+from compensation.cli import main
+from compensation.online import Corrector, CorrectorConfig, StreamPlan
+from compensation.safety import Reason, SafetyLimits
+from compensation.sim_bridge import Latest, Sequencer, cell_messages
+from compensation.wire import Command, State, Wrench
+from models.cell import PathForce, SimCell
+from models.poses import invert_pose, make_pose
+from models.stiffness import JointStiffness, Scaled
+from tests.planner import shapes
+
+
+@pytest.fixture(scope="module")
+def plan_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("plan")
+    m = shapes.disc().mesh.copy()
+    m.apply_scale(1e3)
+    m.export(d / "disc.stl")
+    assert main(["plan", str(d / "disc.stl"), "--out", str(d / "p"), "--no-picture"]) == 0
+    return d / "p"
+
+
+def make_cell(plan, force_scale=1.3, compliance_scale=1.15, drift=None, seed=0):
+    cell = SimCell(compliance=Scaled(JointStiffness(), compliance_scale), dt=plan.dt, seed=seed, drift=drift)
+    # patient DRB and implant move together: put D near the implant
+    cell.X_WD0 = plan.X_WI @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))
+    cell.force = PathForce(plan.X_WI, plan.p_I, plan.F_I, plan.dt, force_scale)
+    cell.reset(plan.q[0])
+    return cell
+
+
+def run(plan, cell, corr, seconds, drop_ft_after=None, fake_ft=None, commands=None):
+    """Closed loop; returns per-cycle records (t, state, sent, p_actual_I, p_plan_I, tau)."""
+    latest, seq = Latest(), Sequencer()
+    X_IW = invert_pose(plan.X_WI)
+    rec, events = [], []
+    out = corr.step(0.0)  # idle: hold the first setpoint
+    for k in range(int(seconds / plan.dt)):
+        step = cell.step(out.q)
+        for topic, msg in cell_messages(step, seq):
+            if isinstance(msg, Wrench) and drop_ft_after is not None and step.t > drop_ft_after:
+                continue
+            latest.take(msg)
+        if fake_ft is not None and step.t > fake_ft[0]:
+            latest.ft = Wrench(10**6 + k, step.t, 10**6 + k, False, np.array(fake_ft[1]))
+        cmd = Command.START if k == 0 else (commands or {}).get(k)
+        out = corr.step(step.t, latest.ft, latest.tracker, latest.robot, cmd)
+        events += [(step.t,) + e for e in out.events]
+        p_act = (X_IW @ np.append(step.X_WT_actual[:3, 3], 1))[:3]
+        kk, w = corr._interp(corr.state.tau)
+        p_plan = (1 - w) * plan.p_I[kk] + w * plan.p_I[kk + 1]
+        rec.append((step.t, out.state, out.sent, p_act, p_plan, corr.state.tau))
+    return rec, events
+
+
+def errors(rec, plan):
+    """Distance (m) of the actual burr centre from the planned path (its setpoints, micrometres apart):
+    the geometric error that shapes the bed; a lag along the path only shifts timing."""
+    from scipy.spatial import cKDTree
+
+    act = np.array([r[3] for r in rec])
+    return cKDTree(plan.p_I).query(act)[0]
+
+
+def test_online_force_correction_beats_precompensation_alone(plan_dir):
+    plan = StreamPlan.from_dir(plan_dir)
+    secs = 12.0  # air moves, the first plunge and 9 s of cutting at up to ~15 N
+    res = {}
+    for use_force in (False, True):
+        cell = make_cell(plan)
+        corr = Corrector(plan, cell.robot, CorrectorConfig(use_force=use_force, limits=SafetyLimits(dt=plan.dt)))
+        rec, ev = run(plan, cell, corr, secs)
+        assert all(r[2] for r in rec)  # a setpoint every cycle
+        assert {e[1] for e in rec} <= {State.RUNNING}
+        res[use_force] = errors(rec, plan)
+    # true force 1.3x and true compliance 1.15x nominal: pre-compensation alone misses by about
+    # (1.3 * 1.15 - 1) C F = 0.5 C F; with the measured force only (1.15 - 1) * 1.3 C F = 0.2 C F
+    # remains (ideally 0.4 of it; across-feed correction only and transients at stops leave more)
+    p95 = {k: np.percentile(v, 95) for k, v in res.items()}
+    assert p95[True] < 0.75 * p95[False], p95
+    assert p95[True] < 0.08e-3, p95
+
+
+def test_stalled_ft_holds_then_feed_holds(plan_dir):
+    plan = StreamPlan.from_dir(plan_dir)
+    lim = SafetyLimits(dt=plan.dt)
+    cell = make_cell(plan)
+    corr = Corrector(plan, cell.robot, CorrectorConfig(limits=lim))
+    t_drop = 3.0
+    rec, ev = run(plan, cell, corr, 5.0, drop_ft_after=t_drop)
+    t_hold = next(e[0] for e in ev if e[1] == State.HOLD)
+    t_fh = next(e[0] for e in ev if e[1] == State.FEED_HOLD)
+    # the last sample taken before the drop is up to one period older than t_drop
+    assert t_drop < t_hold <= t_drop + (lim.ft_hold_cycles + 2) * lim.dt
+    assert t_drop + (lim.ft_stop_cycles - 1) * lim.dt < t_fh <= t_drop + (lim.ft_stop_cycles + 2) * lim.dt
+    paused = [r for r in rec if r[1] == State.PAUSED]
+    assert paused and paused[-1][5] == paused[0][5]  # stopped on the path: plan time frozen
+    assert any(e[2] == Reason.FT_STALE_FEED_HOLD for e in ev)
+
+
+def test_force_limit_feed_hold_then_retract(plan_dir):
+    plan = StreamPlan.from_dir(plan_dir)
+    lim = SafetyLimits(dt=plan.dt, force_limit=35.0)
+    cell = make_cell(plan)
+    corr = Corrector(plan, cell.robot, CorrectorConfig(limits=lim))
+    rec, ev = run(plan, cell, corr, 6.0, fake_ft=(2.0, [0.0, 40.0, 0.0, 0.0, 0.0, 0.0]))
+    states = [e[1] for e in ev]
+    assert states.index(State.FEED_HOLD) < states.index(State.RETRACT) < states.index(State.STOPPED)
+    i_r = next(i for i, r in enumerate(rec) if r[1] == State.RETRACT)
+    i_s = next(i for i, r in enumerate(rec) if r[1] == State.STOPPED)
+    rise = rec[i_s][3] - rec[i_r][3]
+    assert rise[2] > 0.8 * lim.retract_distance and np.linalg.norm(rise[:2]) < 0.3e-3  # straight up the tool axis
+
+
+def test_drb_moved_pauses(plan_dir):
+    plan = StreamPlan.from_dir(plan_dir)
+    shift = lambda t: make_pose(np.eye(3), np.array([0.0, 0.0015 * min(max(t - 2.0, 0) / 0.5, 1.0), 0.0]))
+    cell = make_cell(plan, drift=shift)
+    corr = Corrector(plan, cell.robot, CorrectorConfig(limits=SafetyLimits(dt=plan.dt)))
+    rec, ev = run(plan, cell, corr, 4.0)
+    assert any(e[1] == State.PAUSED and e[2] == Reason.DRB_MOVED for e in ev)
+    t_p = next(e[0] for e in ev if e[2] == Reason.DRB_MOVED)
+    assert 2.0 < t_p < 2.6  # 1 mm threshold reached a third of the way into the 0.5 s shift, plus latency
+
+
+def test_envelope_refuses_and_stops(plan_dir):
+    plan = StreamPlan.from_dir(plan_dir)
+    # a false tool calibration: the tracker loop drags the burr 0.8 mm sideways; margin 0.3 mm
+    X_MT = make_pose(np.eye(3), np.array([0.0008, 0.0, 0.0])) @ invert_pose(SimCell().X_TM)
+    cell = make_cell(plan)
+    X_DI = invert_pose(cell.X_WD0) @ plan.X_WI
+    lim = SafetyLimits(dt=plan.dt, envelope_margin=0.3e-3, max_correction=2e-3)
+    corr = Corrector(plan, cell.robot, CorrectorConfig(limits=lim, X_MT=X_MT, X_DI=X_DI, tracker_gain=3.0))
+    rec, ev = run(plan, cell, corr, 6.0)
+    refused = [r for r in rec if not r[2]]
+    assert refused and refused[0][1] == State.STOPPED
+    assert any(e[2] == Reason.ENVELOPE for e in ev)
+    # nothing sent ever put the expected burr beyond the margin: the last sent target is within it
+    sent = [r for r in rec if r[2]]
+    assert np.linalg.norm(sent[-1][3] - sent[-1][4]) < lim.envelope_margin + 0.1e-3
+
+
+def test_tracker_loop_follows_patient_drift(plan_dir):
+    plan = StreamPlan.from_dir(plan_dir)
+    drift = lambda t: make_pose(np.eye(3), np.array([0.0004 * min(t / 2.0, 1.0), 0.0, 0.0]))
+    res = {}
+    for with_tracker in (False, True):
+        cell = make_cell(plan, force_scale=1.0, compliance_scale=1.0, drift=drift)
+        X_DI = invert_pose(cell.X_WD0) @ plan.X_WI
+        cfg = CorrectorConfig(limits=SafetyLimits(dt=plan.dt), X_MT=invert_pose(cell.X_TM) if with_tracker else None,
+                              X_DI=X_DI if with_tracker else None)
+        corr = Corrector(plan, cell.robot, cfg)
+        rec, ev = run(plan, cell, corr, 5.0)
+        # error against the plan carried along with the patient
+        t = np.array([r[0] for r in rec])
+        shift = np.array([drift(x)[:3, 3] for x in t])
+        act = np.array([r[3] for r in rec]) - shift
+        res[with_tracker] = np.linalg.norm(act[1:] - np.array([r[4] for r in rec])[:-1], axis=1)[t[1:] > 4.0]
+    assert res[False].mean() > 0.3e-3
+    assert res[True].mean() < 0.15e-3
