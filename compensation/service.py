@@ -1,0 +1,361 @@
+"""The zenoh nodes: the streamer (next to the robot controller) and the simulated cell.
+
+Both are thin: they decode and validate messages, hand them to the pure core (Corrector, SimCell)
+and publish what comes out. ``tick`` runs one cycle; ``run`` repeats it at wall-clock pace with
+deadline monitoring. Bad messages are rejected, counted, and never stop the node.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import tempfile
+import threading
+import time
+import tomllib
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from compensation.online import Corrector, CorrectorConfig, StreamPlan
+from compensation.recording import Recorder
+from compensation.sim_bridge import Latest, Sequencer, cell_messages
+from compensation.wire import (BODIES, Command, Control, RobotState, Setpoint, State, Status, TrackerPose, WireError,
+                               Wrench, decode, encode, key)
+from models.cell import SimCell
+from models.errors import RonafValueError
+from models.robot import Robot
+
+PLAN_FILES = ("plan.csv", "joints.csv", "plan.json")
+
+
+# ----------------------------------------------------------------------------- sessions
+def make_config(mode: str = "peer", listen: list[str] | tuple = (), connect: list[str] | tuple = (),
+                config_file: str | Path | None = None, scouting: bool = False) -> zenoh.Config:
+    """A zenoh config: explicit endpoints, multicast scouting off unless asked; a TOML file's
+    ``[zenoh]`` table holds further zenoh settings as dotted JSON5 paths (TLS, authentication,
+    access control), e.g. ``"transport/link/tls/root_ca_certificate" = "ca.pem"``."""
+    if mode not in ("peer", "router", "client"):
+        raise RonafValueError(f"zenoh mode must be peer, router or client, got {mode!r}")
+    cfg = zenoh.Config()
+    cfg.insert_json5("mode", json.dumps(mode))
+    cfg.insert_json5("scouting/multicast/enabled", json.dumps(bool(scouting)))
+    if listen:
+        cfg.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if config_file:
+        table = read_config(config_file).get("zenoh", {})
+        for path, value in _flatten(table):
+            cfg.insert_json5(path, json.dumps(value))
+    return cfg
+
+
+def read_config(path: str | Path) -> dict:
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text())
+    except FileNotFoundError as e:
+        raise RonafValueError(f"config file not found: {path}") from e
+    except tomllib.TOMLDecodeError as e:
+        raise RonafValueError(f"{path.name}: not valid TOML: {e}") from e
+
+
+def _flatten(d: dict, prefix: str = ""):
+    for k, v in d.items():
+        p = f"{prefix}/{k}" if prefix else k
+        if isinstance(v, dict) and not any("/" in kk for kk in v):
+            yield from _flatten(v, p)
+        else:
+            yield p, v
+
+
+# ----------------------------------------------------------------------------- plan transfer
+def pack_plan(plan_dir: str | Path) -> bytes:
+    """The plan directory's files as one zip (for the run queryable and the plan reply)."""
+    plan_dir = Path(plan_dir)
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        for name in PLAN_FILES:
+            f = plan_dir / name
+            if not f.is_file():
+                raise RonafValueError(f"{plan_dir} is not a plan directory: {name} is missing")
+            z.write(f, name)
+    return buf.getvalue()
+
+
+def unpack_plan(data: bytes, dest: str | Path) -> Path:
+    dest = Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            names = set(z.namelist())
+            if not set(PLAN_FILES) <= names:
+                raise RonafValueError(f"plan payload lacks {sorted(set(PLAN_FILES) - names)}")
+            for name in PLAN_FILES:
+                (dest / name).write_bytes(z.read(name))
+    except zipfile.BadZipFile as e:
+        raise RonafValueError("plan payload is not a zip of a plan directory") from e
+    return dest
+
+
+# ----------------------------------------------------------------------------- the streamer
+@dataclass
+class Stats:
+    ticks: int = 0
+    sent: int = 0
+    refused: int = 0
+    deadline_misses: int = 0
+    lateness: list = field(default_factory=list)
+    rejected: dict = field(default_factory=dict)
+
+
+class Streamer:
+    """Subscribes tracker, F/T, robot state and control; publishes a setpoint every dt and every
+    state change on status; serves the ``plan`` (compute a plan) and ``run`` (load one) queryables."""
+
+    def __init__(self, session: zenoh.Session, cell: str = "ronaf", robot: Robot | None = None,
+                 config: CorrectorConfig = CorrectorConfig(), recorder: Recorder | None = None,
+                 work_dir: str | Path | None = None) -> None:
+        self.session, self.cell = session, cell
+        self.robot = robot or Robot()
+        self.config = config
+        self.recorder = recorder
+        self.work_dir = Path(work_dir or tempfile.mkdtemp(prefix="ronaf-serve-"))
+        self.latest = Latest()
+        self.lock = threading.Lock()
+        self.stats = Stats()
+        self.corrector: Corrector | None = None
+        self.plan: StreamPlan | None = None
+        self._command: Command | None = None
+        self._robot_arrival: float | None = None
+        self._seq = Sequencer()
+        self._subs = [
+            session.declare_subscriber(key(cell, "ft", "wrench"), self._on_input),
+            session.declare_subscriber(key(cell, "robot", "state"), self._on_input),
+            session.declare_subscriber(key(cell, "control"), self._on_input),
+        ] + [session.declare_subscriber(key(cell, "tracker", b, "pose"), self._on_input) for b in BODIES]
+        self._pub_set = session.declare_publisher(key(cell, "robot", "setpoint"), congestion_control=zenoh.CongestionControl.DROP,
+                                                  priority=zenoh.Priority.REAL_TIME, express=True)
+        self._pub_status = session.declare_publisher(key(cell, "status"))
+        self._queryables = [session.declare_queryable(key(cell, "plan"), self._on_plan_query),
+                            session.declare_queryable(key(cell, "run"), self._on_run_query)]
+
+    # --- inputs
+    def _on_input(self, sample: zenoh.Sample) -> None:
+        k = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        if self.recorder is not None:
+            self.recorder.write(k, data)
+        try:
+            msg = decode(data)
+            expected = {"wrench": Wrench, "state": RobotState, "control": Control, "pose": TrackerPose}[k.rsplit("/", 1)[-1]]
+            if not isinstance(msg, expected):
+                raise WireError("type", f"{type(msg).__name__} on {k}")
+            if isinstance(msg, TrackerPose) and f"/tracker/{msg.body}/" not in k:
+                raise WireError("range", f"tracker body {msg.body} on {k}")
+        except WireError as e:
+            with self.lock:
+                self.stats.rejected[e.kind] = self.stats.rejected.get(e.kind, 0) + 1
+            return
+        with self.lock:
+            if isinstance(msg, Control):
+                self._command = msg.command
+            else:
+                self.latest.take(msg)
+                if isinstance(msg, RobotState):
+                    self._robot_arrival = time.monotonic()
+
+    # --- queryables
+    def _on_plan_query(self, query: zenoh.Query) -> None:
+        try:
+            req = json.loads(query.payload.to_bytes().decode("utf-8")) if query.payload else {}
+            out = plan_from_request(req, self.work_dir / f"plan-{int(time.time() * 1e3)}")
+            query.reply(query.key_expr, pack_plan(out))
+        except Exception as e:  # a bad request must never take the streamer down
+            query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
+
+    def _on_run_query(self, query: zenoh.Query) -> None:
+        try:
+            if self.corrector is not None and self.corrector.state.mode in (State.RUNNING, State.HOLD, State.FEED_HOLD, State.RETRACT):
+                raise RonafValueError("a plan is running: stop it first")
+            d = unpack_plan(query.payload.to_bytes() if query.payload else b"", self.work_dir / f"run-{int(time.time() * 1e3)}")
+            self.load(StreamPlan.from_dir(d))
+            query.reply(query.key_expr, json.dumps({"ok": True, "rows": self.plan.n, "duration_s": self.plan.duration}).encode())
+        except Exception as e:
+            query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
+
+    def load(self, plan: StreamPlan) -> None:
+        corrector = Corrector(plan, self.robot, self.config)  # built outside the lock: ticks go on meanwhile
+        with self.lock:
+            self.plan, self.corrector = plan, corrector
+
+    # --- one cycle
+    def sensor_now(self) -> float | None:
+        """The sensors' clock now: the newest robot state's source time plus the local time since
+        it arrived (sample ages are judged on the sensors' clock, not by arrival)."""
+        r = self.latest.robot
+        if r is None or self._robot_arrival is None:
+            return None
+        return r.t_source + (time.monotonic() - self._robot_arrival)
+
+    def tick(self, now: float | None = None) -> Setpoint | None:
+        """One cycle; ``now`` on the sensors' clock (default: estimated from the robot state)."""
+        with self.lock:
+            corr = self.corrector
+            cmd, self._command = self._command, None
+            ft, robot, tracker = self.latest.ft, self.latest.robot, dict(self.latest.tracker)
+            t = now if now is not None else self.sensor_now()
+        if corr is None or t is None:
+            return None
+        out = corr.step(t, ft, tracker, robot, cmd)
+        self.stats.ticks += 1
+        for state, reason, text in out.events:
+            msg = Status(self._seq.next("status"), t, state, int(reason), out.index, text)
+            data = encode(msg)
+            self._pub_status.put(data)
+            if self.recorder is not None:
+                self.recorder.write(key(self.cell, "status"), data, t)
+        if not out.sent:
+            self.stats.refused += 1
+            return None
+        sp = Setpoint(self._seq.next("setpoint"), t, out.index, out.state, out.q, out.p_cmd_W)
+        data = encode(sp)
+        self._pub_set.put(data)
+        if self.recorder is not None:
+            self.recorder.write(key(self.cell, "robot", "setpoint"), data, t)
+        self.stats.sent += 1
+        return sp
+
+    def run(self, stop: threading.Event, dt: float | None = None) -> Stats:
+        """Tick at wall-clock pace until ``stop`` is set; counts deadline misses (a tick starting
+        more than half a period late)."""
+        return _run_periodic(self.tick, stop, dt or self.config.limits.dt, self.stats)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        for q in self._queryables:
+            q.undeclare()
+
+
+def _run_periodic(fn, stop: threading.Event, dt: float, stats: Stats) -> Stats:
+    t0 = time.perf_counter()
+    k = 0
+    while not stop.is_set():
+        k += 1
+        deadline = t0 + k * dt
+        while True:
+            rest = deadline - time.perf_counter()
+            if rest <= 0:
+                break
+            time.sleep(rest - 0.001 if rest > 0.0015 else 0.0)  # coarse sleep, then yield until the deadline
+        late = time.perf_counter() - deadline
+        stats.lateness.append(late)
+        if late > dt / 2:
+            stats.deadline_misses += 1
+            if late > 5 * dt:  # far behind (e.g. the machine stalled): skip ahead rather than burst
+                k += int(late / dt)
+        try:
+            fn()
+        except Exception as e:  # noqa: BLE001 - the loop must survive; the error is counted
+            stats.rejected["tick_error:" + type(e).__name__] = stats.rejected.get("tick_error:" + type(e).__name__, 0) + 1
+    return stats
+
+
+def plan_from_request(req: dict, out_dir: Path) -> Path:
+    """Run ``ronaf plan`` for a request {"shape": path|"dummy", "units": "mm", "placement": [[4x4]],
+    "params": {flag: value, ...}} (flags as on the command line, without dashes)."""
+    import argparse
+
+    from compensation import plan_cli
+
+    if not isinstance(req, dict):
+        raise RonafValueError("plan request must be a JSON object")
+    p = argparse.ArgumentParser()
+    plan_cli.add_arguments(p)
+    args = p.parse_args([])
+    args.shape = req.get("shape", "dummy")
+    args.units = req.get("units")
+    args.out = Path(out_dir)
+    args.no_picture = True
+    for k, v in (req.get("params") or {}).items():
+        a = k.replace("-", "_")
+        if not hasattr(args, a) or a in ("out", "shape"):
+            raise RonafValueError(f"unknown plan parameter {k!r}")
+        setattr(args, a, v)
+    if req.get("placement") is not None:
+        f = Path(out_dir).with_suffix(".placement.json")
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_text(json.dumps({"X_WI": req["placement"]}))
+        args.placement = f
+    plan_cli.run(args)
+    return Path(out_dir)
+
+
+# ----------------------------------------------------------------------------- the simulated cell
+class SimNode:
+    """The simulated cell on zenoh: executes the newest setpoint each period and publishes what its
+    sensors produced. ``ft_enabled(t)`` can silence the F/T (to test staleness)."""
+
+    def __init__(self, session: zenoh.Session, sim: SimCell, cell: str = "ronaf", recorder: Recorder | None = None,
+                 ft_enabled=None) -> None:
+        self.session, self.sim, self.cell = session, sim, cell
+        self.recorder = recorder
+        self.ft_enabled = ft_enabled or (lambda t: True)
+        self.q_set: np.ndarray | None = None
+        self.setpoints = 0
+        self.rejected = 0
+        self.lock = threading.Lock()
+        self._seq = Sequencer()
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        self._sub = session.declare_subscriber(key(cell, "robot", "setpoint"), self._on_setpoint)
+        self.stats = Stats()
+
+    def _on_setpoint(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes())
+            if not isinstance(msg, Setpoint):
+                raise WireError("type", "not a setpoint")
+        except WireError:
+            self.rejected += 1
+            return
+        with self.lock:
+            self.q_set = msg.q
+            self.setpoints += 1
+
+    def _pub(self, suffix: str) -> zenoh.Publisher:
+        p = self._pubs.get(suffix)
+        if p is None:
+            p = self._pubs[suffix] = self.session.declare_publisher(f"ronaf/{self.cell}/{suffix}", express=True)
+        return p
+
+    def tick(self):
+        with self.lock:
+            q = self.q_set
+        step = self.sim.step(q if q is not None else self.sim.servo.q)
+        for suffix, msg in cell_messages(step, self._seq):
+            if suffix == "ft/wrench" and not self.ft_enabled(step.t):
+                continue
+            data = encode(msg)
+            self._pub(suffix).put(data)
+            if self.recorder is not None:
+                self.recorder.write(f"ronaf/{self.cell}/{suffix}", data, msg.t_source)
+        return step
+
+    def run(self, stop: threading.Event) -> Stats:
+        return _run_periodic(self.tick, stop, self.sim.dt, self.stats)
+
+    def close(self) -> None:
+        self._sub.undeclare()
+
+
+def lateness_summary(stats: Stats) -> dict:
+    lat = np.array(stats.lateness) if stats.lateness else np.zeros(1)
+    return {"ticks": len(stats.lateness), "deadline_misses": stats.deadline_misses,
+            "late_p50_us": float(np.percentile(lat, 50) * 1e6), "late_p99_us": float(np.percentile(lat, 99) * 1e6),
+            "late_max_us": float(lat.max() * 1e6)}
+

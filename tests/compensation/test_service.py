@@ -1,0 +1,247 @@
+"""The service over real zenoh sessions on loopback with explicit endpoints."""
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from compensation.cli import main
+from compensation.online import CorrectorConfig, StreamPlan
+from compensation.safety import Reason, SafetyLimits
+from compensation.service import SimNode, Streamer, make_config, unpack_plan
+from compensation.wire import Command, Control, State, Wrench, decode, encode, key
+from models.cell import PathForce, SimCell
+from models.poses import invert_pose, make_pose
+from tests.planner import shapes
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def plans(tmp_path_factory):
+    d = tmp_path_factory.mktemp("svc")
+    m = shapes.disc().mesh.copy()
+    m.apply_scale(1e3)
+    m.export(d / "disc.stl")
+    assert main(["plan", str(d / "disc.stl"), "--out", str(d / "full"), "--no-picture"]) == 0
+    short = d / "short"
+    short.mkdir()
+    for f in ("plan.csv", "joints.csv"):  # the first 4 s (1000 setpoints + header)
+        lines = (d / "full" / f).read_text().splitlines()[:1001]
+        (short / f).write_text("\n".join(lines) + "\n")
+    (short / "plan.json").write_text((d / "full" / "plan.json").read_text())
+    return d
+
+
+class Cell:
+    """Streamer + SimNode on two peer sessions over loopback, ticking in threads."""
+
+    def __init__(self, plan_dir, config=None, drift=None, ft_enabled=None):
+        port = free_port()
+        self.a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
+        self.b = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
+        self.plan = StreamPlan.from_dir(plan_dir)
+        sim = SimCell(dt=self.plan.dt, drift=drift)
+        sim.X_WD0 = self.plan.X_WI @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))
+        sim.force = PathForce(self.plan.X_WI, self.plan.p_I, self.plan.F_I, self.plan.dt)
+        sim.reset(self.plan.q[0])
+        self.sim = sim
+        self.node = SimNode(self.b, sim, ft_enabled=ft_enabled)
+        self.streamer = Streamer(self.a, config=config or CorrectorConfig(limits=SafetyLimits(dt=self.plan.dt)))
+        self.streamer.load(self.plan)
+        self.setpoints, self.status = [], []
+        self._subs = [self.b.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: self.setpoints.append(decode(s.payload.to_bytes()))),
+                      self.b.declare_subscriber(key("ronaf", "status"), lambda s: self.status.append(decode(s.payload.to_bytes())))]
+        self.stop = threading.Event()
+        time.sleep(0.5)  # let the sessions connect
+        self.threads = [threading.Thread(target=self.node.run, args=(self.stop,)), threading.Thread(target=self.streamer.run, args=(self.stop,))]
+        for t in self.threads:
+            t.start()
+
+    def start(self):
+        time.sleep(0.2)
+        self.b.put(key("ronaf", "control"), encode(Control(1, 0.0, Command.START)))
+
+    def wait_for(self, pred, timeout):
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if pred():
+                return True
+            time.sleep(0.02)
+        return False
+
+    def close(self):
+        self.stop.set()
+        for t in self.threads:
+            t.join()
+        for s in self._subs:
+            s.undeclare()
+        self.streamer.close()
+        self.node.close()
+        self.a.close()
+        self.b.close()
+
+
+def test_setpoints_every_cycle_without_gaps(plans):
+    c = Cell(plans / "short")
+    try:
+        c.start()
+        assert c.wait_for(lambda: any(s.state == State.FINISHED for s in c.status), 15.0), [s.text for s in c.status]
+    finally:
+        c.close()
+    run = [s for s in c.setpoints if s.state in (State.RUNNING, State.HOLD)]
+    seq = np.array([s.seq for s in c.setpoints])
+    assert np.all(np.diff(seq) == 1)  # nothing lost between streamer and robot
+    idx = np.array([s.index for s in run])
+    assert np.all(np.diff(idx) >= 0) and idx[-1] >= c.plan.n - 2
+    # one setpoint per cycle on the sensors' clock (the streamer's own ticks may jitter)
+    assert len(run) >= c.plan.n * 0.95
+    assert all(np.all(np.isfinite(s.q)) for s in c.setpoints)
+
+
+def test_stalled_ft_hold_then_feed_hold(plans):
+    t_stop = 1.5
+    lim = SafetyLimits(dt=0.004)
+    c = Cell(plans / "short", ft_enabled=lambda t: t < t_stop)
+    try:
+        c.start()
+        assert c.wait_for(lambda: any(s.state == State.PAUSED for s in c.status), 10.0), [s.text for s in c.status]
+    finally:
+        c.close()
+    t_sim0 = next(s.t_source for s in c.status if s.state == State.RUNNING)  # sensor time at start
+    hold = next(s for s in c.status if s.state == State.HOLD)
+    fh = next(s for s in c.status if s.state == State.FEED_HOLD)
+    assert fh.reason == Reason.FT_STALE_FEED_HOLD
+    slack = 5 * lim.dt  # the streamer's ticks and the sensors' clock estimate, a few ms
+    assert t_stop + (lim.ft_hold_cycles - 1) * lim.dt - slack < hold.t_source <= t_stop + (lim.ft_hold_cycles + 2) * lim.dt + slack
+    assert t_stop + (lim.ft_stop_cycles - 1) * lim.dt - slack < fh.t_source <= t_stop + (lim.ft_stop_cycles + 2) * lim.dt + slack
+    assert t_sim0 < t_stop
+
+
+def test_bad_payloads_rejected_counted_and_stream_goes_on(plans):
+    c = Cell(plans / "short")
+    try:
+        c.start()
+        assert c.wait_for(lambda: len(c.setpoints) > 50, 5.0)
+        good = encode(Control(1, 0.0, Command.PAUSE))
+        nan = bytearray(encode(Wrench(1, 1.0, 1, False, np.zeros(6))))
+        nan[-8:] = np.float64(np.nan).tobytes()
+        rng = np.random.default_rng(0)
+        bad = [bytes(nan), good[:10], b"", rng.bytes(72), rng.bytes(80), b"RN" + bytes([9]) + rng.bytes(60)]
+        topics = ["ft/wrench", "robot/state", "tracker/tool/pose", "tracker/patient/pose", "control"]
+        n0 = len(c.setpoints)
+        for t in topics:
+            for payload in bad:
+                c.b.put(key("ronaf", *t.split("/")), payload)
+        time.sleep(0.5)
+        n1 = len(c.setpoints)
+    finally:
+        c.close()
+    rejected = sum(c.streamer.stats.rejected.values())
+    assert rejected >= len(topics) * len(bad) - len(topics)  # random bytes may collide with nothing valid
+    assert n1 - n0 > 50  # the stream went on
+    assert all(s.state != State.PAUSED for s in c.status)  # the garbage "pause" never acted
+
+
+def test_setpoint_leaving_the_envelope_is_never_published(plans):
+    plan = StreamPlan.from_dir(plans / "short")
+    sim = SimCell()
+    X_MT = make_pose(np.eye(3), np.array([0.0008, 0.0, 0.0])) @ invert_pose(sim.X_TM)  # a wrong tool calibration
+    X_WD0 = plan.X_WI @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))
+    cfg = CorrectorConfig(limits=SafetyLimits(dt=plan.dt, envelope_margin=0.3e-3, max_correction=2e-3),
+                          X_MT=X_MT, X_DI=invert_pose(X_WD0) @ plan.X_WI, tracker_gain=3.0)
+    c = Cell(plans / "short", config=cfg)
+    try:
+        c.start()
+        assert c.wait_for(lambda: any(s.reason == Reason.ENVELOPE for s in c.status), 10.0), [s.text for s in c.status]
+        time.sleep(0.3)
+    finally:
+        c.close()
+    # every published command kept the expected burr within the margin of the plan
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(plan.p_I)
+    X_IW = invert_pose(plan.X_WI)
+    for s in c.setpoints:
+        p_I = X_IW[:3, :3] @ s.p_cmd_W + X_IW[:3, 3]
+        kk = min(s.index, plan.n - 1)
+        offset = plan.p_I[kk] - plan.p_cmd_I[kk]  # the expected deflection at that row
+        assert tree.query(p_I + offset)[0] < cfg.limits.envelope_margin + 0.15e-3
+    after = [s for s in c.setpoints if s.state == State.STOPPED]
+    assert after and all(np.array_equal(s.q, after[0].q) for s in after)  # holding, nothing new
+
+
+def test_moved_drb_pauses(plans):
+    shift = lambda t: make_pose(np.eye(3), np.array([0.0, 0.002 * min(max(t - 1.0, 0.0) / 0.5, 1.0), 0.0]))
+    c = Cell(plans / "short", drift=shift)
+    try:
+        c.start()
+        assert c.wait_for(lambda: any(s.state == State.PAUSED for s in c.status), 10.0), [s.text for s in c.status]
+    finally:
+        c.close()
+    p = next(s for s in c.status if s.state in (State.FEED_HOLD, State.PAUSED))
+    assert p.reason == Reason.DRB_MOVED and "re-register" in p.text
+
+
+def test_plan_queryable_returns_what_ronaf_plan_writes(plans, tmp_path):
+    port = free_port()
+    a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
+    b = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
+    st = Streamer(a, work_dir=tmp_path / "work")
+    try:
+        time.sleep(0.5)
+        req = {"shape": str(plans / "disc.stl"), "units": "mm"}
+        replies = list(b.get(key("ronaf", "plan"), payload=json.dumps(req).encode(), timeout=120.0))
+        assert replies and replies[0].ok is not None
+        got = unpack_plan(replies[0].ok.payload.to_bytes(), tmp_path / "got")
+        for f in ("plan.csv", "joints.csv"):
+            assert (got / f).read_text() == (plans / "full" / f).read_text()
+        bad = list(b.get(key("ronaf", "plan"), payload=b"{not json", timeout=10.0))
+        assert bad and bad[0].err is not None and "error" in json.loads(bad[0].err.payload.to_bytes())
+        wrong = list(b.get(key("ronaf", "plan"), payload=json.dumps({"params": {"bogus": 1}}).encode(), timeout=10.0))
+        assert "bogus" in json.loads(wrong[0].err.payload.to_bytes())["error"]
+    finally:
+        st.close()
+        a.close()
+        b.close()
+
+
+def test_nodes_in_separate_processes(plans, tmp_path):
+    """ronaf serve and ronaf sim as processes; ronaf stream runs the plan to its end; the run is
+    recorded to MCAP and ronaf replay reads it."""
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    rec = tmp_path / "run.mcap"
+    serve = subprocess.Popen([sys.executable, "-m", "compensation.cli", "serve", "--listen", ep, "--record", str(rec), "--duration", "25"],
+                             cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+    sim = subprocess.Popen([sys.executable, "-m", "compensation.cli", "sim", "--connect", ep, "--plan", str(plans / "short"), "--duration", "25"],
+                           cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(4.0)  # both started (Pinocchio import) and connected
+        out = subprocess.run([sys.executable, "-m", "compensation.cli", "stream", str(plans / "short"), "--connect", ep, "--timeout", "15"],
+                             cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr[-2000:]
+        assert "outcome: finished" in out.stderr
+    finally:
+        for p in (serve, sim):
+            p.send_signal(2)
+        for p in (serve, sim):
+            p.wait(timeout=20)
+    assert rec.is_file()
+    rep = subprocess.run([sys.executable, "-m", "compensation.cli", "replay", str(rec)], cwd=ROOT, env=env, capture_output=True, text=True)
+    assert rep.returncode == 0 and "robot/setpoint" in rep.stdout and "status finished" in rep.stdout
