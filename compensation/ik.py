@@ -54,7 +54,8 @@ def errors_at(X_WT: np.ndarray, J: np.ndarray, p_target: np.ndarray, z_target: n
     position p_target (m, W) and tool axis z_target: Ja holds the angular rows about x_T and y_T."""
     x, y, z = X_WT[:3, 0], X_WT[:3, 1], X_WT[:3, 2]
     e_p = p_target - X_WT[:3, 3]
-    w = np.cross(z, z_target)
+    w = np.array([z[1] * z_target[2] - z[2] * z_target[1], z[2] * z_target[0] - z[0] * z_target[2],
+                  z[0] * z_target[1] - z[1] * z_target[0]])  # cross product (np.cross costs 15 us here)
     e_a = np.array([x @ w, y @ w])
     Ja = np.vstack([x @ J[3:], y @ J[3:]])
     return e_p, e_a, J[:3], Ja

@@ -148,6 +148,7 @@ class CorrectorState:
     tracker_on: bool = False
     tracker_frame: int = -1
     drb: DRBMonitor | None = None
+    drb_frames: tuple = (-1, -1)
     rejected: dict = field(default_factory=dict)
     history: list = field(default_factory=list)  # (plan time at cycle, p_I planned) for latency matching
 
@@ -231,8 +232,9 @@ class Corrector:
         """One cycle at time ``now`` (s, the sensors' clock) with the latest samples."""
         s, lim, events = self.state, self.lim, []
         q_meas = robot.q if robot is not None else s.q
-        # --- F/T: validate, tare, filter, staleness
-        X_WS = self.robot.X_WS(q_meas)
+        # --- F/T: validate, tare, filter, staleness (one kinematics pass at the measured joints)
+        X_WS, X_meas, J_meas = self.robot.fk_sensor_jacobian(q_meas)
+        C_meas = self.model.compliance_from_fk(X_meas, J_meas)
         if ft is not None and (s.ft_last is None or ft.counter != s.ft_last.counter):
             f_S = ft.wrench[:3]
             prev = s.ft_last.wrench[:3] if s.ft_last is not None else None
@@ -305,7 +307,9 @@ class Corrector:
         tool, patient, base = tr.get("tool"), tr.get("patient"), tr.get("base")
         fresh = (tool is not None and patient is not None and tool.visible and patient.visible
                  and tracker_fresh(now - min(tool.t_source, patient.t_source), lim))
-        if patient is not None and base is not None and patient.visible and base.visible:
+        if patient is not None and base is not None and patient.visible and base.visible and \
+                (patient.frame, base.frame) != s.drb_frames:
+            s.drb_frames = (patient.frame, base.frame)
             X_BD = invert_pose(base.X()) @ patient.X()
             if s.drb is None:
                 s.drb = DRBMonitor(X_BD, lim.drb_translation, lim.drb_rotation)
@@ -332,8 +336,7 @@ class Corrector:
 
         # --- force correction (held while the F/T is stale)
         if self.cfg.use_force and s.ft_state == "fresh" and s.mode == State.RUNNING:  # frozen while holding or stopping
-            X, J = self.robot.fk_jacobian(q_meas)
-            desired = -self.model.compliance_from_fk(X, J) @ (s.F_W - F_pred)
+            desired = -C_meas @ (s.F_W - F_pred)
             # only across the feed: a deflection along the path shifts timing, not the milled shape,
             # and correcting it would change the feed, hence the force, hence the correction (a loop
             # that oscillates with speed-dependent cutting forces)
@@ -358,7 +361,7 @@ class Corrector:
         target = p_cmd + corr + s.retract * self.z_W
         # --- envelope: where the burr is expected to end up (measured force, or the predicted one)
         F_est = s.F_W if s.ft_state != "stop" else F_pred
-        p_exp_W = target + self.model.compliance_W(self.robot, q_meas) @ F_est
+        p_exp_W = target + C_meas @ F_est
         p_exp_I = self.X_IW[:3, :3] @ p_exp_W + self.X_IW[:3, 3]
         if s.retract > 0:
             p_exp_I = p_exp_I - np.array([0.0, 0.0, s.retract])  # straight up along the tool axis: inside the milled column

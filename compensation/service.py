@@ -138,7 +138,9 @@ class Streamer:
             session.declare_subscriber(key(cell, "robot", "state"), self._on_input),
             session.declare_subscriber(key(cell, "control"), self._on_input),
         ] + [session.declare_subscriber(key(cell, "tracker", b, "pose"), self._on_input) for b in BODIES]
-        self._pub_set = session.declare_publisher(key(cell, "robot", "setpoint"), congestion_control=zenoh.CongestionControl.DROP,
+        # setpoints are never dropped by zenoh (BLOCK): a lost setpoint is a gap at the controller;
+        # a blocked put shows up as a late tick, which the deadline monitor counts
+        self._pub_set = session.declare_publisher(key(cell, "robot", "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK,
                                                   priority=zenoh.Priority.REAL_TIME, express=True)
         self._pub_status = session.declare_publisher(key(cell, "status"))
         self._queryables = [session.declare_queryable(key(cell, "plan"), self._on_plan_query),
@@ -330,7 +332,8 @@ class SimNode:
     def _pub(self, suffix: str) -> zenoh.Publisher:
         p = self._pubs.get(suffix)
         if p is None:
-            p = self._pubs[suffix] = self.session.declare_publisher(f"ronaf/{self.cell}/{suffix}", express=True)
+            p = self._pubs[suffix] = self.session.declare_publisher(
+                f"ronaf/{self.cell}/{suffix}", express=True, congestion_control=zenoh.CongestionControl.BLOCK)
         return p
 
     def tick(self):

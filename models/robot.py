@@ -280,6 +280,14 @@ class Robot:
         J = pin.getFrameJacobian(self.model, self.data, self.fid_tcp, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
         return self.data.oMf[self.fid_tcp].homogeneous.copy(), np.array(J)
 
+    def fk_sensor_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(X_WS, X_WT, J at T) from one kinematics pass (for the streaming loop)."""
+        q = self._q(q)
+        pin.computeJointJacobians(self.model, self.data, q)
+        pin.updateFramePlacements(self.model, self.data)
+        J = pin.getFrameJacobian(self.model, self.data, self.fid_tcp, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        return (self.data.oMf[self.fid_sensor].homogeneous.copy(), self.data.oMf[self.fid_tcp].homogeneous.copy(), np.array(J))
+
     def jacobian(self, q: np.ndarray) -> np.ndarray:
         """6x6 world-aligned Jacobian at T (linear rows first)."""
         return self.fk_jacobian(q)[1]

@@ -1,0 +1,172 @@
+"""The streaming path: corrector step, F/T-to-setpoint latency over loopback zenoh, and setpoint
+jitter over a long real-time run, each next to a raw zenoh ping-pong measured in the same run.
+
+    python benchmarks/bench_service.py [--seconds 60]
+"""
+
+import argparse
+import socket
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from compensation.cli import main as ronaf
+from compensation.online import Corrector, CorrectorConfig, StreamPlan
+from compensation.safety import SafetyLimits
+from compensation.service import SimNode, Streamer, lateness_summary, make_config
+from compensation.sim_bridge import Latest, Sequencer, cell_messages
+from compensation.wire import Command, Control, RobotState, Wrench, decode, encode, key
+from models.cell import PathForce, SimCell
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def pct(a):
+    a = np.asarray(a) * 1e6
+    return f"p50 {np.percentile(a, 50):7.1f} us  p99 {np.percentile(a, 99):7.1f} us  max {a.max():8.1f} us"
+
+
+def sessions():
+    port = free_port()
+    a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
+    b = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
+    time.sleep(0.5)
+    return a, b
+
+
+def ping_pong(a, b, n=2000):
+    """Raw zenoh: b publishes 64 B, a echoes, b receives; the round trip (two hops)."""
+    got = threading.Event()
+    a_pub = a.declare_publisher("bench/pong")
+    sub_a = a.declare_subscriber("bench/ping", lambda s: a_pub.put(s.payload.to_bytes()))
+    sub_b = b.declare_subscriber("bench/pong", lambda s: got.set())
+    pub = b.declare_publisher("bench/ping")
+    time.sleep(0.3)
+    rt = []
+    for _ in range(n):
+        got.clear()
+        t0 = time.perf_counter()
+        pub.put(b"x" * 64)
+        got.wait(1.0)
+        rt.append(time.perf_counter() - t0)
+    sub_a.undeclare()
+    sub_b.undeclare()
+    return np.array(rt)
+
+
+def make_plan():
+    d = Path(tempfile.mkdtemp(prefix="ronaf-bench-"))
+    ronaf(["plan", "dummy", "--out", str(d / "p"), "--no-picture"])
+    return StreamPlan.from_dir(d / "p")
+
+
+def corrector_steps(plan, n=5000):
+    cell = SimCell(dt=plan.dt)
+    cell.force = PathForce(plan.X_WI, plan.p_I, plan.F_I, plan.dt)
+    cell.reset(plan.q[0])
+    corr = Corrector(plan, cell.robot, CorrectorConfig(limits=SafetyLimits(dt=plan.dt)))
+    latest, seq = Latest(), Sequencer()
+    out = corr.step(0.0)
+    ts = []
+    start = int(np.argmax(np.linalg.norm(plan.F_I, axis=1))) - n  # a busy stretch
+    corr.state.tau = max(start, 0) * plan.dt
+    for k in range(n):
+        step = cell.step(out.q)
+        for _, m in cell_messages(step, seq):
+            latest.take(m)
+        t0 = time.perf_counter()
+        out = corr.step(step.t, latest.ft, latest.tracker, latest.robot, Command.START if k == 0 else None)
+        ts.append(time.perf_counter() - t0)
+    return np.array(ts[10:])
+
+
+def ft_to_setpoint(plan, a, b, n=2000):
+    """Event-driven: each F/T sample published by b triggers one streamer tick on a; latency until
+    b receives the resulting setpoint (two zenoh hops + one corrector step)."""
+    st = Streamer(a, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt)))
+    st.load(plan)
+    got = threading.Event()
+    sub = b.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: got.set())
+    trig = a.declare_subscriber(key("ronaf", "ft", "wrench"), lambda s: st.tick(now=decode(s.payload.to_bytes()).t_source))
+    pub_ft = b.declare_publisher(key("ronaf", "ft", "wrench"))
+    b.put(key("ronaf", "robot", "state"), encode(RobotState(1, 0.0, plan.q[0])))
+    time.sleep(0.3)
+    b.put(key("ronaf", "ft", "wrench"), encode(Wrench(1, 0.0, 1, False, np.zeros(6))))
+    time.sleep(0.1)
+    b.put(key("ronaf", "control"), encode(Control(1, 0.0, Command.START)))
+    time.sleep(0.1)
+    lat = []
+    for k in range(n):
+        got.clear()
+        t = (k + 2) * 0.001
+        b.put(key("ronaf", "robot", "state"), encode(RobotState(k + 2, t, plan.q[0])))
+        t0 = time.perf_counter()
+        pub_ft.put(encode(Wrench(k + 2, t, k + 2, False, np.array([0.5, 0, 2.0, 0, 0, 0]))))
+        if got.wait(1.0):
+            lat.append(time.perf_counter() - t0)
+    trig.undeclare()
+    sub.undeclare()
+    st.close()
+    return np.array(lat)
+
+
+def realtime(plan, a, b, seconds):
+    cell = SimCell(dt=plan.dt)
+    cell.force = PathForce(plan.X_WI, plan.p_I, plan.F_I, plan.dt)
+    cell.reset(plan.q[0])
+    node = SimNode(b, cell)
+    st = Streamer(a, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt)))
+    st.load(plan)
+    arrivals = []
+    sub = b.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: arrivals.append(time.perf_counter()))
+    stop = threading.Event()
+    th = [threading.Thread(target=node.run, args=(stop,)), threading.Thread(target=st.run, args=(stop,))]
+    for t in th:
+        t.start()
+    time.sleep(0.3)
+    b.put(key("ronaf", "control"), encode(Control(1, 0.0, Command.START)))
+    time.sleep(seconds)
+    stop.set()
+    for t in th:
+        t.join()
+    sub.undeclare()
+    st.close()
+    node.close()
+    gaps = np.diff(arrivals)
+    return st.stats, gaps
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=60.0)
+    args = ap.parse_args()
+    plan = make_plan()
+    a, b = sessions()
+    pp = ping_pong(a, b)
+    print(f"raw zenoh ping-pong 64 B (two hops)      {pct(pp)}")
+    cs = corrector_steps(plan)
+    print(f"corrector step (busy stretch, dummy plan) {pct(cs)}")
+    lat = ft_to_setpoint(plan, a, b)
+    print(f"F/T published -> setpoint received       {pct(lat)}   (two hops + one step)")
+    pp2 = ping_pong(a, b)
+    print(f"raw zenoh ping-pong again                {pct(pp2)}")
+    stats, gaps = realtime(plan, a, b, args.seconds)
+    s = lateness_summary(stats)
+    print(f"real time {args.seconds:.0f} s at {1 / plan.dt:.0f} Hz: {stats.sent} setpoints, deadline misses {s['deadline_misses']}, "
+          f"tick lateness p50 {s['late_p50_us']:.0f} us p99 {s['late_p99_us']:.0f} us max {s['late_max_us']:.0f} us")
+    print(f"setpoint inter-arrival at the robot side  p50 {np.percentile(gaps, 50) * 1e3:.3f} ms  p99 "
+          f"{np.percentile(gaps, 99) * 1e3:.3f} ms  max {gaps.max() * 1e3:.3f} ms  (std {gaps.std() * 1e3:.3f} ms)")
+    a.close()
+    b.close()
+
+
+if __name__ == "__main__":
+    main()
