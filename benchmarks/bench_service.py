@@ -17,7 +17,7 @@ import zenoh
 from compensation.cli import main as ronaf
 from compensation.online import Corrector, CorrectorConfig, StreamPlan
 from compensation.safety import SafetyLimits
-from compensation.service import SimNode, Streamer, lateness_summary, make_config
+from compensation.service import Streamer, lateness_summary, make_config
 from compensation.sim_bridge import Latest, Sequencer, cell_messages
 from compensation.wire import Command, Control, RobotState, Wrench, decode, encode, key
 from models.cell import PathForce, SimCell
@@ -65,7 +65,7 @@ def ping_pong(a, b, n=2000):
 def make_plan():
     d = Path(tempfile.mkdtemp(prefix="ronaf-bench-"))
     ronaf(["plan", "dummy", "--out", str(d / "p"), "--no-picture"])
-    return StreamPlan.from_dir(d / "p")
+    return d / "p", StreamPlan.from_dir(d / "p")
 
 
 def corrector_steps(plan, n=5000):
@@ -89,13 +89,28 @@ def corrector_steps(plan, n=5000):
 
 
 def ft_to_setpoint(plan, a, b, n=2000):
-    """Event-driven: each F/T sample published by b triggers one streamer tick on a; latency until
-    b receives the resulting setpoint (two zenoh hops + one corrector step)."""
+    """Event-driven: each F/T sample published by b wakes the streamer's tick thread on a; latency
+    until b receives the resulting setpoint (two zenoh hops + one corrector step)."""
     st = Streamer(a, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt)))
     st.load(plan)
     got = threading.Event()
     sub = b.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: got.set())
-    trig = a.declare_subscriber(key("ronaf", "ft", "wrench"), lambda s: st.tick(now=decode(s.payload.to_bytes()).t_source))
+    wake, quit_ = threading.Event(), threading.Event()
+    last_t = [0.0]
+
+    def on_ft(s):
+        last_t[0] = decode(s.payload.to_bytes()).t_source
+        wake.set()
+
+    def ticker():
+        while not quit_.is_set():
+            if wake.wait(0.1):
+                wake.clear()
+                st.tick(now=last_t[0])
+
+    trig = a.declare_subscriber(key("ronaf", "ft", "wrench"), on_ft)
+    th = threading.Thread(target=ticker, daemon=True)
+    th.start()
     pub_ft = b.declare_publisher(key("ronaf", "ft", "wrench"))
     b.put(key("ronaf", "robot", "state"), encode(RobotState(1, 0.0, plan.q[0])))
     time.sleep(0.3)
@@ -112,43 +127,55 @@ def ft_to_setpoint(plan, a, b, n=2000):
         pub_ft.put(encode(Wrench(k + 2, t, k + 2, False, np.array([0.5, 0, 2.0, 0, 0, 0]))))
         if got.wait(1.0):
             lat.append(time.perf_counter() - t0)
+    quit_.set()
     trig.undeclare()
     sub.undeclare()
     st.close()
     return np.array(lat)
 
 
-def realtime(plan, a, b, seconds):
-    cell = SimCell(dt=plan.dt)
-    cell.force = PathForce(plan.X_WI, plan.p_I, plan.F_I, plan.dt)
-    cell.reset(plan.q[0])
-    node = SimNode(b, cell)
+def realtime(plan_dir, plan, seconds):
+    """The streamer in this process, the simulated cell as a separate ``ronaf sim`` process (as a
+    real cell would be), over loopback for ``seconds`` of real time at the controller rate."""
+    import os
+    import subprocess
+    import sys
+
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    root = Path(__file__).resolve().parents[1]
+    a = zenoh.open(make_config(listen=[ep]))
+    sim = subprocess.Popen([sys.executable, "-m", "compensation.cli", "sim", "--connect", ep, "--plan", str(plan_dir),
+                            "--duration", str(seconds + 10)], cwd=root, env=dict(os.environ, PYTHONPATH=str(root)),
+                           stderr=subprocess.DEVNULL)
     st = Streamer(a, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt)))
     st.load(plan)
     arrivals = []
-    sub = b.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: arrivals.append(time.perf_counter()))
+    probe = zenoh.open(make_config(connect=[ep]))
+    sub = probe.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: arrivals.append(time.perf_counter()))
+    time.sleep(4.0)
     stop = threading.Event()
-    th = [threading.Thread(target=node.run, args=(stop,)), threading.Thread(target=st.run, args=(stop,))]
-    for t in th:
-        t.start()
+    th = threading.Thread(target=st.run, args=(stop,))
+    th.start()
     time.sleep(0.3)
-    b.put(key("ronaf", "control"), encode(Control(1, 0.0, Command.START)))
+    probe.put(key("ronaf", "control"), encode(Control(1, 0.0, Command.START)))
     time.sleep(seconds)
     stop.set()
-    for t in th:
-        t.join()
+    th.join()
+    sim.terminate()
+    sim.wait()
     sub.undeclare()
     st.close()
-    node.close()
-    gaps = np.diff(arrivals)
-    return st.stats, gaps
+    probe.close()
+    a.close()
+    return st.stats, np.diff(arrivals)
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=60.0)
     args = ap.parse_args()
-    plan = make_plan()
+    plan_dir, plan = make_plan()
     a, b = sessions()
     pp = ping_pong(a, b)
     print(f"raw zenoh ping-pong 64 B (two hops)      {pct(pp)}")
@@ -158,14 +185,14 @@ def main():
     print(f"F/T published -> setpoint received       {pct(lat)}   (two hops + one step)")
     pp2 = ping_pong(a, b)
     print(f"raw zenoh ping-pong again                {pct(pp2)}")
-    stats, gaps = realtime(plan, a, b, args.seconds)
+    a.close()
+    b.close()
+    stats, gaps = realtime(plan_dir, plan, args.seconds)
     s = lateness_summary(stats)
     print(f"real time {args.seconds:.0f} s at {1 / plan.dt:.0f} Hz: {stats.sent} setpoints, deadline misses {s['deadline_misses']}, "
           f"tick lateness p50 {s['late_p50_us']:.0f} us p99 {s['late_p99_us']:.0f} us max {s['late_max_us']:.0f} us")
     print(f"setpoint inter-arrival at the robot side  p50 {np.percentile(gaps, 50) * 1e3:.3f} ms  p99 "
           f"{np.percentile(gaps, 99) * 1e3:.3f} ms  max {gaps.max() * 1e3:.3f} ms  (std {gaps.std() * 1e3:.3f} ms)")
-    a.close()
-    b.close()
 
 
 if __name__ == "__main__":
