@@ -279,6 +279,12 @@ class Corrector:
                 self._event(events, State.RUNNING, Reason.FT_RECOVERED, "F/T fresh again")
         s.ft_state = stale
 
+        # --- robot state: without fresh encoder readings the arm's pose is unknown
+        if active and robot is not None and s.mode not in (State.FEED_HOLD, State.RETRACT) and \
+                now - robot.t_source > lim.robot_stale_cycles * lim.dt:
+            self._feed_hold(events, State.PAUSED, Reason.ROBOT_STALE,
+                            f"robot state {(now - robot.t_source) * 1e3:.0f} ms old: feed hold")
+
         # --- force limit
         if active and np.linalg.norm(s.F_W) > lim.force_limit and s.mode not in (State.FEED_HOLD, State.RETRACT):
             self._feed_hold(events, State.RETRACT, Reason.FORCE_LIMIT,

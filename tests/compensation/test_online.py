@@ -33,7 +33,7 @@ def make_cell(plan, force_scale=1.3, compliance_scale=1.15, drift=None, seed=0):
     return cell
 
 
-def run(plan, cell, corr, seconds, drop_ft_after=None, fake_ft=None, commands=None):
+def run(plan, cell, corr, seconds, drop_ft_after=None, fake_ft=None, commands=None, drop_robot_after=None):
     """Closed loop; returns per-cycle records (t, state, sent, p_actual_I, p_plan_I, tau)."""
     latest, seq = Latest(), Sequencer()
     X_IW = invert_pose(plan.X_WI)
@@ -43,6 +43,8 @@ def run(plan, cell, corr, seconds, drop_ft_after=None, fake_ft=None, commands=No
         step = cell.step(out.q)
         for topic, msg in cell_messages(step, seq):
             if isinstance(msg, Wrench) and drop_ft_after is not None and step.t > drop_ft_after:
+                continue
+            if topic == "robot/state" and drop_robot_after is not None and step.t > drop_robot_after:
                 continue
             latest.take(msg)
         if fake_ft is not None and step.t > fake_ft[0]:
@@ -162,3 +164,14 @@ def test_tracker_loop_follows_patient_drift(plan_dir):
         res[with_tracker] = np.linalg.norm(act[1:] - np.array([r[4] for r in rec])[:-1], axis=1)[t[1:] > 4.0]
     assert res[False].mean() > 0.3e-3
     assert res[True].mean() < 0.15e-3
+
+
+def test_stale_robot_state_feed_holds(plan_dir):
+    plan = StreamPlan.from_dir(plan_dir)
+    lim = SafetyLimits(dt=plan.dt)
+    cell = make_cell(plan)
+    corr = Corrector(plan, cell.robot, CorrectorConfig(limits=lim))
+    rec, ev = run(plan, cell, corr, 4.0, drop_robot_after=2.0)
+    t_fh = next(e[0] for e in ev if e[2] == Reason.ROBOT_STALE)
+    assert 2.0 + (lim.robot_stale_cycles - 1) * lim.dt < t_fh <= 2.0 + (lim.robot_stale_cycles + 2) * lim.dt
+    assert rec[-1][1] == State.PAUSED
