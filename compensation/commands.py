@@ -64,4 +64,5 @@ COMMANDS: list = [
     ("serve", "the streamer: setpoints every cycle with online correction and safety, plan and run queryables", *_service("serve")),
     ("stream", "have the serving streamer execute a plan; shows progress, returns with the outcome", *_service("stream")),
     ("replay", "summarise (and re-publish) an MCAP recording of a run", *_service("replay")),
+    ("dry-run", "calibrate, plan and stream four ways against the simulated arm; metrics and report", *_service("dry_run")),
 ]

@@ -9,11 +9,12 @@ Per cycle:
 1. Plan time tau advances at rate r in [0, 1], smoothed by ruckig (velocity interface, jerk
    limited): r -> 0 is a feed hold, a controlled stop on the path; r -> 1 runs.
 2. Force correction: the measured force (tared at start, low-pass filtered, in W) instead of the
-   predicted one: delta_F = -C(q) (F_meas - F_pred), across the feed direction only, held while
-   the F/T is stale.
-3. Tracker correction: a slow integral loop on the planned minus the tracked burr centre, both in
-   the implant frame via the patient DRB (so patient drift and registration error are corrected);
-   off while the tracker is stale.
+   predicted one: delta_F = (p_plan - p_cmd) - C(q) F_meas, i.e. -C (F_meas - F_pred) for a
+   pre-compensated plan and -C F_meas (the paper) for an uncompensated one; across the feed
+   direction only, held while the F/T is stale.
+3. Tracker correction: a slow integral loop on the geometric error of the tracked burr centre (to
+   the nearest planned centre), in the implant frame via the patient DRB (so patient drift and
+   registration error are corrected); off while the tracker is stale.
 4. Both corrections are rate limited; their sum beyond max_correction stops the stream.
 5. Envelope: the expected burr centre must stay within the margin of a planned centre; a setpoint
    that would leave it is not sent and the stream stops.
@@ -124,6 +125,9 @@ class CorrectorConfig:
     tracker_gain: float = 1.0  # 1/s, integral gain of the tracker loop
     feed_accel: float = 4.0  # 1/s^2 on the plan-time rate (stop from full feed in ~0.35 s)
     feed_jerk: float = 40.0
+    model: ComplianceModel | None = None  # for the online correction; None: the plan's (or the RX90 default)
+    drb_filter_s: float = 0.25  # averaging of the DRB pose before the moved-check
+    drb_reference_frames: int = 30  # frames averaged into the reference at the start
 
 
 @dataclass
@@ -149,6 +153,8 @@ class CorrectorState:
     tracker_frame: int = -1
     drb: DRBMonitor | None = None
     drb_frames: tuple = (-1, -1)
+    drb_avg: np.ndarray | None = None
+    drb_n: int = 0
     rejected: dict = field(default_factory=dict)
     history: list = field(default_factory=list)  # (plan time at cycle, p_I planned) for latency matching
 
@@ -174,7 +180,7 @@ class Corrector:
         self.robot = robot or Robot()
         self.cfg = config
         self.lim = config.limits
-        self.model = plan.model if plan.model is not None else JointStiffness()
+        self.model = config.model or plan.model or JointStiffness()
         self.ik = DifferentialIK(self.robot, IKParams(dt=self.lim.dt))
         self.R_WI = plan.X_WI[:3, :3]
         self.z_W = self.R_WI @ np.array([0.0, 0.0, 1.0])
@@ -259,7 +265,7 @@ class Corrector:
             self._feed_hold(events, State.PAUSED, Reason.PAUSE_REQUEST, "pause requested")
         elif command == Command.RESUME and s.mode == State.PAUSED:
             if s.reason in (Reason.DRB_MOVED,) and s.drb is not None:
-                s.drb = None  # re-referenced: the operator re-registered
+                s.drb, s.drb_avg, s.drb_n = None, None, 0  # re-referenced: the operator re-registered
             s.target_rate = 1.0
             s.after_feed_hold = State.PAUSED
             self._event(events, State.RUNNING, Reason.RESUME_REQUEST, "resumed")
@@ -317,10 +323,20 @@ class Corrector:
                 (patient.frame, base.frame) != s.drb_frames:
             s.drb_frames = (patient.frame, base.frame)
             X_BD = invert_pose(base.X()) @ patient.X()
-            if s.drb is None:
-                s.drb = DRBMonitor(X_BD, lim.drb_translation, lim.drb_rotation)
-            elif active and s.mode not in (State.FEED_HOLD, State.RETRACT):
-                moved, dt_, ang = s.drb.check(X_BD)
+            # average over ~drb_filter_s: the base DRB is half a metre from the patient's, so the
+            # tracker's rotation noise alone moves their relative position by ~0.25 mm per frame
+            if s.drb_avg is None:
+                s.drb_avg, s.drb_n = X_BD.copy(), 1
+            else:
+                a = max(1.0 / (s.drb_n + 1), lim.tracker_period / (self.cfg.drb_filter_s + lim.tracker_period))
+                M = (1 - a) * s.drb_avg + a * X_BD
+                U, _, Vt = np.linalg.svd(M[:3, :3])
+                M[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+                s.drb_avg, s.drb_n = M, s.drb_n + 1
+            if s.drb is None and s.drb_n >= self.cfg.drb_reference_frames:
+                s.drb = DRBMonitor(s.drb_avg.copy(), lim.drb_translation, lim.drb_rotation)
+            elif s.drb is not None and active and s.mode not in (State.FEED_HOLD, State.RETRACT):
+                moved, dt_, ang = s.drb.check(s.drb_avg)
                 if moved:
                     self._feed_hold(events, State.PAUSED, Reason.DRB_MOVED,
                                     f"patient DRB moved {dt_ * 1e3:.2f} mm / {np.degrees(ang):.2f} deg: re-register, then resume")
@@ -332,8 +348,15 @@ class Corrector:
             if fresh and tool.frame != s.tracker_frame:
                 s.tracker_frame = tool.frame
                 X_IT = self._X_ID @ invert_pose(patient.X()) @ tool.X() @ self.cfg.X_MT
-                p_expected = self._planned_at(tool.t_source, now, p_plan_I)
-                e_W = self.R_WI @ (p_expected - X_IT[:3, 3])
+                # the geometric error: to the nearest planned centre near where the plan was when the
+                # frame was taken (a lag along the path is timing, not shape)
+                p_tr = X_IT[:3, 3]
+                p_when = self._planned_at(tool.t_source, now, p_plan_I)
+                near = self.envelope.tree.query(p_tr, k=8)[1]
+                cand = self.plan.p_I[near]
+                cand = cand[np.linalg.norm(cand - p_when, axis=1) < 3e-3]  # not a neighbouring pass far along the path
+                p_expected = cand[np.argmin(np.linalg.norm(cand - p_tr, axis=1))] if len(cand) else p_when
+                e_W = self.R_WI @ (p_expected - p_tr)
                 desired = s.corr_tracker + self.cfg.tracker_gain * e_W * lim.tracker_period
                 s.corr_tracker = limit_rate(s.corr_tracker, desired, lim.max_correction_rate, lim.tracker_period)
         s.history.append((now, p_plan_I))
@@ -342,7 +365,10 @@ class Corrector:
 
         # --- force correction (held while the F/T is stale)
         if self.cfg.use_force and s.ft_state == "fresh" and s.mode == State.RUNNING:  # frozen while holding or stopping
-            desired = -C_meas @ (s.F_W - F_pred)
+            # the command should sit where the plan is minus the deflection under the measured force;
+            # p_plan - p_cmd is what the plan already compensated (C F_pred, or nothing)
+            p_plan_W = self.R_WI @ p_plan_I + self.plan.X_WI[:3, 3]
+            desired = (p_plan_W - p_cmd) - C_meas @ s.F_W
             # only across the feed: a deflection along the path shifts timing, not the milled shape,
             # and correcting it would change the feed, hence the force, hence the correction (a loop
             # that oscillates with speed-dependent cutting forces)

@@ -274,3 +274,16 @@ def run_replay(args) -> int:
             s.put(k, encode(m))
         s.close()
     return 0
+
+
+# --------------------------------------------------------------------------- dry run
+def add_dry_run(p: argparse.ArgumentParser) -> None:
+    from compensation import dryrun_cli
+
+    dryrun_cli.add_arguments(p)
+
+
+def run_dry_run(args) -> int:
+    from compensation import dryrun_cli
+
+    return dryrun_cli.run(args)

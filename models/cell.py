@@ -156,13 +156,14 @@ class SimCell:
 
 class PathForce:
     """A true force that follows the plan: at the burr's planned row (the planned centre nearest to
-    where the burr is, frame I, searched forward from the last row so that revisited places are not confused) the
+    where the burr is, frame I, searched only a few rows ahead of the last one: the burr advances at
+    most about one row per period, and neighbouring passes are closer than its deflection) the
     planned force F_I times ``scale``, scaled with the feed (undeflected burr speed over planned
     speed, to the power ``exponent``, capped at 1.5x) so a feed hold unloads the tool.
     Deterministic and smooth; it stands in for the true process where a test needs a known force."""
 
     def __init__(self, X_WI: np.ndarray, p_I: np.ndarray, F_I: np.ndarray, dt: float, scale: float = 1.0,
-                 exponent: float = 0.6, window: int = 400, smoothing: float = 0.02) -> None:
+                 exponent: float = 0.6, window: int = 8, smoothing: float = 0.02) -> None:
         self.X_WI = np.asarray(X_WI, float)
         self.X_IW = invert_pose(self.X_WI)
         self.p_I = np.asarray(p_I, float)

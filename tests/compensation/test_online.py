@@ -126,7 +126,9 @@ def test_drb_moved_pauses(plan_dir):
     rec, ev = run(plan, cell, corr, 4.0)
     assert any(e[1] == State.PAUSED and e[2] == Reason.DRB_MOVED for e in ev)
     t_p = next(e[0] for e in ev if e[2] == Reason.DRB_MOVED)
-    assert 2.0 < t_p < 2.6  # 1 mm threshold reached a third of the way into the 0.5 s shift, plus latency
+    # the 1 mm threshold is crossed a third of the way into the 0.5 s shift (t = 2.33 s); the DRB pose
+    # is averaged over 0.25 s first (the filter lags a ramp by its time constant), plus tracker latency
+    assert 2.33 < t_p < 2.33 + 0.25 + 0.2
 
 
 def test_envelope_refuses_and_stops(plan_dir):

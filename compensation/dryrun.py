@@ -1,0 +1,355 @@
+"""The dry run: the whole workflow against the simulated cell, four ways, with a report.
+
+1. Calibrate on the simulated cell as a user would: the stiffness from pushes, the tool by pivoting,
+   robot-tracker registration from tool-tip points, the patient/implant frame from landmarks
+   touched with the burr (seen by the tracker). Nothing of the simulator's truth is used after that.
+2. Plan with what was identified, then stream each variant through the real service code over
+   embedded zenoh (two peer sessions on loopback, lockstep with the simulated clock, so faster
+   than real time) into the simulated cell, whose "true" parameters come from the config's [sim]:
+   none (no compensation), paper (the paper's diagonal stiffness, correction from the measured
+   force only), precomp (pre-compensation alone), full (pre-compensation + online correction from
+   F/T and tracker).
+3. Score against the plan and write metrics.json and a self-contained report.html.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from compensation.experiments import calibrate_tool, simulate_push_experiment, simulate_robot_tracker, simulate_tool_pivot
+from compensation.identify import identify
+from compensation.online import CorrectorConfig, StreamPlan
+from compensation.registration import assess, paired_point
+from models.cell import PathForce, SimCell
+from models.errors import RonafValueError
+from models.milling import HeightMap
+from models.poses import invert_pose, make_pose
+from models.sensors import TrackerConfig
+from models.stiffness import JointStiffness, Scaled
+
+MM = 1e-3
+VARIANTS = ("none", "paper", "precomp", "full")
+
+
+@dataclass(frozen=True)
+class SimTruth:
+    """The simulated world's true parameters ([sim] table)."""
+
+    seed: int = 0
+    force_scale: float = 1.2
+    compliance_scale: float = 1.1
+    tracker_noise_mm: float = 0.05
+    drift_mm: float = 0.1
+    drift_time_s: float = 60.0
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> "SimTruth":
+        sim = cfg.get("sim", {})
+        unknown = set(sim) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise RonafValueError(f"[sim]: unknown keys {sorted(unknown)} (known: {sorted(cls.__dataclass_fields__)})")
+        t = cls(**sim)
+        if not (t.force_scale > 0 and t.compliance_scale > 0 and t.tracker_noise_mm >= 0 and t.drift_time_s > 0):
+            raise RonafValueError("[sim]: force_scale and compliance_scale must be > 0, tracker_noise_mm >= 0")
+        return t
+
+
+def true_X_WI(robot) -> np.ndarray:
+    """Where the implant really is: a little off the nominal pose, turned 8 degrees about z."""
+    c, s = np.cos(np.radians(8)), np.sin(np.radians(8))
+    R = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    return make_pose(R, robot.X_WT(robot.nominal_q)[:3, 3] + np.array([0.004, -0.003, -0.002]))
+
+
+def make_cell(truth: SimTruth, X_WI: np.ndarray, dt: float = 0.004) -> SimCell:
+    drift = None
+    if truth.drift_mm:
+        d, T = truth.drift_mm * MM, truth.drift_time_s
+        drift = lambda t: make_pose(np.eye(3), np.array([d * min(t / T, 1.0), 0.0, 0.0]))  # noqa: E731
+    cell = SimCell(compliance=Scaled(JointStiffness(), truth.compliance_scale), dt=dt, seed=truth.seed, drift=drift,
+                   tracker_config=TrackerConfig(noise_rms=truth.tracker_noise_mm * MM))
+    cell.X_WD0 = X_WI @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))  # the patient DRB on the skull
+    return cell
+
+
+# ----------------------------------------------------------------------------- calibration
+@dataclass
+class Calibration:
+    stiffness: dict
+    X_MT: np.ndarray
+    X_WO: np.ndarray
+    X_WI: np.ndarray
+    X_DI: np.ndarray
+    figures: dict = field(default_factory=dict)
+
+
+def _landmarks_I(p_I: np.ndarray) -> np.ndarray:
+    """Five landmarks in I around the bed on the bone surface (z = 0) and one at the bed's centre."""
+    lo, hi = p_I[:, :2].min(0) - 3e-3, p_I[:, :2].max(0) + 3e-3
+    c = 0.5 * (lo + hi)
+    return np.array([[lo[0], lo[1], 0], [hi[0], lo[1], 0], [hi[0], hi[1], 0], [lo[0], hi[1], 0], [c[0], c[1], 0.002]])
+
+
+def calibrate(truth: SimTruth, X_WI_true: np.ndarray, bed_I: np.ndarray, log=print) -> Calibration:
+    """The user's calibration workflow on the simulated cell (the truth only moves the world). The
+    patient holds still while it is registered; its drift belongs to the milling runs."""
+    from dataclasses import replace
+
+    cell = make_cell(replace(truth, drift_mm=0.0), X_WI_true)
+    robot = cell.robot
+    q0 = robot.nominal_q
+    poses = [q0 + np.deg2rad(d) for d in ([0, 0, 0, 0, 0, 0], [20, -10, 10, 30, 10, -30], [-20, 10, -15, -30, -10, 30],
+                                          [10, 15, -20, 60, 20, 45], [-10, -15, 20, -45, -15, -60])]
+    dirs = np.vstack([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [0, 1, 1], [1, 0, 1]]) / np.sqrt(2)])
+    ident = identify(simulate_push_experiment(cell, poses, 25.0 * dirs), robot)
+    log(f"stiffness       k {' '.join(f'{v / 1e3:.2f}' for v in ident.k)} N/mm; joint model R^2 "
+        f"{ident.r2_joint.min() if ident.r2_joint is not None else float('nan'):.4f}")
+    piv_poses, p0, px, py, R_OM = simulate_tool_pivot(cell)
+    X_MT, piv = calibrate_tool(piv_poses, p0, px, py, R_OM)
+    log(f"tool pivot      {piv.n_poses} poses, spread {piv.angular_spread_deg:.0f} deg, RMS {piv.rms_error * 1e3:.3f} mm")
+    reg_rt, _, _ = simulate_robot_tracker(cell, X_MT)
+    X_WO = reg_rt.X_AB
+    log(f"robot-tracker   FRE {reg_rt.fre * 1e3:.3f} mm over {reg_rt.n} points")
+    # patient: touch each landmark with the burr (a surgeon guides the robot there), read the tracker
+    L_I = _landmarks_I(bed_I)
+    measured_W, X_OD = [], []
+    from compensation.experiments import _hold  # the same settle-and-average as the other procedures
+
+    q = q0
+    for p in L_I:
+        X_t = X_WI_true @ make_pose(np.eye(3), p)
+        X_t[:3, :3] = robot.X_WT(q0)[:3, :3]
+        q = robot.ik_pose(X_t, q)
+        _, tool_poses = _hold(cell, q, 0.3, "tool")
+        _, drb = _hold(cell, q, 0.1, "patient")
+        measured_W.append(np.mean([(X_WO @ X @ X_MT)[:3, 3] for X in tool_poses], axis=0))
+        X_OD.append(drb[-1])
+    reg = paired_point(np.array(measured_W), L_I)
+    verdict = assess(reg, L_I, np.zeros(3), fle=max(truth.tracker_noise_mm, 0.05) * MM / 3)
+    log(f"patient         FRE {reg.fre * 1e3:.3f} mm, expected TRE {verdict.tre * 1e3:.3f} mm: {'GO' if verdict.go else 'NO-GO'}")
+    if not verdict.go:
+        raise RonafValueError(f"patient registration is a no-go: {verdict.reason}")
+    X_WI = reg.X_AB
+    X_DI = invert_pose(X_OD[-1]) @ invert_pose(X_WO) @ X_WI
+    return Calibration(ident.to_json(), X_MT, X_WO, X_WI, X_DI)
+
+
+# ----------------------------------------------------------------------------- running a variant
+class Lockstep:
+    """Streamer and SimNode over embedded zenoh, advanced one period at a time on the simulated
+    clock: the cell publishes its sensors, the streamer ticks once they have arrived, the cell
+    waits for the setpoint. ``misses`` counts periods in which a message did not arrive in time."""
+
+    def __init__(self, plan: StreamPlan, cell: SimCell, config: CorrectorConfig, port: int) -> None:
+        import zenoh
+
+        from compensation.service import SimNode, Streamer, make_config
+
+        self.a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
+        self.b = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
+        self.node = SimNode(self.b, cell)
+        self.streamer = Streamer(self.a, robot=cell.robot, config=config)
+        self.streamer.load(plan)
+        self.misses = 0
+        time.sleep(0.3)
+
+    def _wait(self, cond, timeout: float = 0.5) -> bool:
+        t_end = time.perf_counter() + timeout
+        while not cond():
+            if time.perf_counter() > t_end:
+                return False
+            time.sleep(0)
+        return True
+
+    def cycle(self, command=None):
+        n_set = self.node.setpoints
+        step = self.node.tick()
+        seq_robot = self.node._seq.seq.get("robot", 0)
+        if not self._wait(lambda: self.streamer.latest.robot is not None and self.streamer.latest.robot.seq >= seq_robot):
+            self.misses += 1
+        if command is not None:
+            with self.streamer.lock:
+                self.streamer._command = command
+        sp = self.streamer.tick(now=step.t)
+        if sp is not None and not self._wait(lambda: self.node.setpoints > n_set):
+            self.misses += 1
+        return step, sp
+
+    def close(self) -> None:
+        self.streamer.close()
+        self.node.close()
+        self.a.close()
+        self.b.close()
+
+
+@dataclass
+class VariantRun:
+    name: str
+    t: np.ndarray
+    actual_I: np.ndarray
+    planned_I: np.ndarray
+    F_true_I: np.ndarray
+    state: list
+    plan_rows: np.ndarray
+    misses: int
+    finished: bool
+    sim_time: float
+
+
+def run_variant(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, config: CorrectorConfig,
+                port: int, progress=None) -> VariantRun:
+    from compensation.wire import Command, State
+
+    cell = make_cell(truth, X_WI_true, plan.dt)
+    # the true process: the plan's force on the true bed, scaled by the true force over nominal
+    X_true_plan = X_WI_true  # the plan was made in I; the world's I is X_WI_true
+    cell.force = PathForce(X_true_plan, plan.p_I, plan.F_I, plan.dt, truth.force_scale)
+    cell.reset(plan.q[0])
+    ls = Lockstep(plan, cell, config, port)
+    X_IW = invert_pose(X_WI_true)
+    T, A, P, F, S, R = [], [], [], [], [], []
+    corr = ls.streamer.corrector
+    max_cycles = int(plan.duration / plan.dt * 1.5) + 500
+    finished = False
+    try:
+        for k in range(max_cycles):
+            step, sp = ls.cycle(Command.START if k == 1 else None)
+            kk, w = corr._interp(corr.state.tau)
+            T.append(step.t)
+            drift = cell.X_WD(step.t) @ invert_pose(cell.X_WD0)  # the patient (and its bed) moved with the DRB
+            A.append((X_IW @ invert_pose(drift) @ np.append(step.X_WT_actual[:3, 3], 1.0))[:3])
+            P.append((1 - w) * plan.p_I[kk] + w * plan.p_I[kk + 1])
+            F.append(X_IW[:3, :3] @ step.F_W)
+            S.append(corr.state.mode)
+            R.append(corr.state.index)
+            if progress is not None and k % 100 == 0:
+                progress(min(corr.state.tau / plan.duration, 1.0))
+            if corr.state.mode in (State.FINISHED, State.STOPPED, State.PAUSED) and k > 2:
+                finished = corr.state.mode == State.FINISHED
+                break
+    finally:
+        ls.close()
+    return VariantRun(name, np.array(T), np.array(A), np.array(P), np.array(F), S, np.array(R), ls.misses, finished, float(T[-1]))
+
+
+# ----------------------------------------------------------------------------- scoring
+def bed_heightmaps(plan: StreamPlan, actual_I: np.ndarray, r: float, res: float = 0.1e-3) -> tuple[HeightMap, HeightMap]:
+    lo, hi = plan.p_I[:, :2].min(0) - r - 1e-3, plan.p_I[:, :2].max(0) + r + 1e-3
+    planned, milled = HeightMap.flat(lo, hi, res), HeightMap.flat(lo, hi, res)
+    for p in plan.p_I[:: max(1, len(plan.p_I) // 40000)]:
+        planned.cut_ball(p, r)
+    for p in actual_I:
+        milled.cut_ball(p, r)
+    return planned, milled
+
+
+def score(run: VariantRun, plan: StreamPlan, tree: cKDTree, r: float) -> dict:
+    cutting = run.actual_I[:, 2] - r < 0  # the burr in the bone
+    err = tree.query(run.actual_I[cutting])[0] if cutting.any() else np.zeros(1)
+    planned, milled = bed_heightmaps(plan, run.actual_I, r)
+    over = planned.h - milled.h  # > 0: deeper than planned, toward the dura
+    return {"max_error_mm": float(err.max() * 1e3), "rms_error_mm": float(np.sqrt(np.mean(err**2)) * 1e3),
+            "p95_error_mm": float(np.percentile(err, 95) * 1e3), "max_overcut_mm": float(max(over.max(), 0.0) * 1e3),
+            "max_force_n": float(np.linalg.norm(run.F_true_I, axis=1).max()), "milling_time_s": run.sim_time,
+            "deadline_misses": int(run.misses), "finished": bool(run.finished),
+            "final_state": run.state[-1].name.lower()}
+
+
+# ----------------------------------------------------------------------------- the report
+def _png(fig) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    return base64.b64encode(buf.getvalue()).decode()
+
+
+def report_html(runs: dict, metrics: dict, plan: StreamPlan, r: float, title: str) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figs = []
+    full, none = runs["full"], runs["none"]
+    # Fig. 6: per axis planned (expected) position, force, corrected (actual) position over time
+    fig, ax = plt.subplots(3, 2, figsize=(12, 8), sharex=True)
+    for i, a in enumerate("xyz"):
+        ax[i, 0].plot(none.t, none.actual_I[:, i] * 1e3, lw=0.6, label="none (uncorrected)", color="tab:red")
+        ax[i, 0].plot(full.t, full.actual_I[:, i] * 1e3, lw=0.6, label="full (corrected)", color="tab:green")
+        ax[i, 0].plot(full.t, full.planned_I[:, i] * 1e3, lw=0.6, ls="--", label="planned (expected)", color="k")
+        ax[i, 0].set_ylabel(f"{a} [mm]")
+        ax[i, 1].plot(full.t, full.F_true_I[:, i], lw=0.6, color="tab:blue")
+        ax[i, 1].set_ylabel(f"F{a} [N]")
+    ax[0, 0].legend(fontsize=7)
+    ax[2, 0].set_xlabel("t [s]")
+    ax[2, 1].set_xlabel("t [s]")
+    fig.suptitle("Fig. 6: burr centre per axis (implant frame) and the force on the tool")
+    fig.tight_layout()
+    figs.append(("Position and force over time (paper's Fig. 6)", _png(fig)))
+    # Fig. 7: side view X/Z, planned against effective
+    fig, ax = plt.subplots(figsize=(12, 4))
+    for name, c in (("none", "tab:red"), ("paper", "tab:orange"), ("precomp", "tab:purple"), ("full", "tab:green")):
+        run = runs[name]
+        sel = run.actual_I[:, 2] - r < 0.5e-3
+        ax.plot(run.actual_I[sel, 0] * 1e3, run.actual_I[sel, 2] * 1e3, ".", ms=0.5, color=c, label=name)
+    sel = plan.p_I[:, 2] - r < 0.5e-3
+    ax.plot(plan.p_I[sel, 0] * 1e3, plan.p_I[sel, 2] * 1e3, ".", ms=0.5, color="k", label="planned")
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("z of the burr centre [mm]")
+    ax.legend(markerscale=10, fontsize=8)
+    fig.suptitle("Fig. 7: side view, planned against effective path")
+    fig.tight_layout()
+    figs.append(("Side view X/Z (paper's Fig. 7)", _png(fig)))
+    # error map (top view coloured by error) for none and full
+    tree = cKDTree(plan.p_I)
+    fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
+    for a, name in zip(ax, ("none", "full")):
+        run = runs[name]
+        sel = run.actual_I[:, 2] - r < 0
+        e = tree.query(run.actual_I[sel])[0] * 1e3
+        sc = a.scatter(run.actual_I[sel, 0] * 1e3, run.actual_I[sel, 1] * 1e3, c=e, s=1, cmap="viridis", vmin=0,
+                       vmax=max(0.05, metrics["variants"]["none"]["p95_error_mm"]))
+        a.set_aspect("equal")
+        a.set_title(f"{name}: distance to the planned path [mm]")
+        a.set_xlabel("x [mm]")
+        plt.colorbar(sc, ax=a)
+    fig.tight_layout()
+    figs.append(("Error map on the bed (top view)", _png(fig)))
+    # milled surface against the planned bed: a section through the middle
+    fig, ax = plt.subplots(figsize=(12, 3.5))
+    planned, milled = bed_heightmaps(plan, full.actual_I, r)
+    _, milled_none = bed_heightmaps(plan, none.actual_I, r)
+    x, y = planned.coords()
+    j = int(np.argmin(np.abs(y - np.median(plan.p_I[:, 1]))))
+    ax.plot(x * 1e3, planned.h[:, j] * 1e3, "k", lw=1, label="planned bed")
+    ax.plot(x * 1e3, milled_none.h[:, j] * 1e3, color="tab:red", lw=0.8, label="milled, none")
+    ax.plot(x * 1e3, milled.h[:, j] * 1e3, color="tab:green", lw=0.8, label="milled, full")
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("bone surface z [mm]")
+    ax.legend(fontsize=8)
+    fig.suptitle(f"Milled surface against the planned bed (section at y = {y[j] * 1e3:.1f} mm)")
+    fig.tight_layout()
+    figs.append(("Milled surface against the planned bed", _png(fig)))
+    cols = ["max_error_mm", "rms_error_mm", "p95_error_mm", "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses", "final_state"]
+    rows = "".join("<tr><td>" + n + "</td>" + "".join(f"<td>{metrics['variants'][n][c]:.3f}</td>" if isinstance(metrics['variants'][n][c], float)
+                                                     else f"<td>{metrics['variants'][n][c]}</td>" for c in cols) + "</tr>" for n in VARIANTS)
+    head = "".join(f"<th>{c}</th>" for c in cols)
+    imgs = "".join(f"<h2>{t}</h2><img src='data:image/png;base64,{b}' style='max-width:100%'>" for t, b in figs)
+    return f"""<!doctype html><html><head><meta charset="utf-8"><title>ronaf dry run</title>
+<style>body{{font-family:sans-serif;max-width:1250px;margin:auto}}table{{border-collapse:collapse}}td,th{{border:1px solid #999;padding:4px 8px;text-align:right}}</style>
+</head><body><h1>ronaf dry run: {title}</h1>
+<p>Errors are distances of the actual burr centre from the planned path while the burr is in the bone (a lag along the
+path only shifts timing); overcut is how much deeper than the planned bed the burr cut (toward the dura). Variants:
+<b>none</b> no compensation; <b>paper</b> diagonal stiffness, correction from the measured force only; <b>precomp</b>
+ronaf's pre-compensation alone; <b>full</b> pre-compensation plus online correction from F/T and tracker.</p>
+<table><tr><th>variant</th>{head}</tr>{rows}</table>
+<p>wall time {metrics['wall_time_s']:.1f} s for {metrics['sim_time_s']:.1f} s of simulated milling (all variants).</p>
+{imgs}</body></html>"""

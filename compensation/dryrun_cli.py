@@ -1,0 +1,135 @@
+"""``ronaf dry-run``: calibrate, plan and stream four ways against the simulated cell; report."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import sys
+import time
+from pathlib import Path
+
+from models.errors import RonafValueError
+
+MM = 1e-3
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.description = ("Mill an implant bed on the simulated RX90: calibrate (stiffness, tool, robot-tracker, patient) with the "
+                     "simulated sensors, plan with what was identified, stream it four ways (none, paper, precomp, full) through "
+                     "the service over embedded zenoh, faster than real time, and write metrics.json and report.html.")
+    p.add_argument("shape", nargs="?", default="dummy", help="implant mesh, or 'dummy' (default: the Soundbridge-like body)")
+    p.add_argument("--units", choices=("mm", "m"), default=None, help="units of the mesh file (default mm)")
+    p.add_argument("--config", type=Path, default=None, metavar="FILE",
+                   help="TOML with [sim] (seed, force_scale, compliance_scale, tracker_noise_mm, drift_mm, drift_time_s), "
+                        "[safety] and [plan] (flags of ronaf plan, e.g. layer_depth = 1.0)")
+    p.add_argument("--out", type=Path, default=Path("ronaf-dry-run"), metavar="DIR", help="output directory (default ./ronaf-dry-run)")
+    p.add_argument("--variants", default="none,paper,precomp,full", help="comma-separated subset to run (default all four)")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run(args: argparse.Namespace) -> int:
+    from scipy.spatial import cKDTree
+    from tqdm import tqdm
+
+    from compensation import plan_cli
+    from compensation.dryrun import VARIANTS, SimTruth, calibrate, report_html, run_variant, score, true_X_WI
+    from compensation.online import CorrectorConfig, StreamPlan
+    from compensation.service import read_config
+    from compensation.service_cli import corrector_config
+    from models.io import atomic_write_text
+    from models.robot import Robot
+    from models.stiffness import ToolDiagonal
+
+    t_wall = time.perf_counter()
+    cfg = read_config(args.config) if args.config else {}
+    truth = SimTruth.from_config(cfg)
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad:
+        raise RonafValueError(f"--variants: unknown {bad} (known: {', '.join(VARIANTS)})")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    robot = Robot()
+    X_WI_true = true_X_WI(robot)
+
+    def plan(compensation: str, stiffness: Path | None, placement: Path, name: str) -> StreamPlan:
+        p = argparse.ArgumentParser()
+        plan_cli.add_arguments(p)
+        a = p.parse_args([])
+        a.shape, a.units, a.out, a.no_picture = args.shape, args.units, out / name, name != "plan-full"
+        a.compensation, a.stiffness, a.placement = compensation, stiffness, placement
+        for k, v in cfg.get("plan", {}).items():
+            if not hasattr(a, k):
+                raise RonafValueError(f"[plan]: unknown key {k!r}")
+            setattr(a, k, v)
+        plan_cli.run(a)
+        return StreamPlan.from_dir(out / name)
+
+    log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    # 1. a provisional plan in I (the geometry does not depend on the calibration) for the landmarks
+    log("calibrating on the simulated cell ...")
+    tmp_place = out / "nominal_placement.json"
+    atomic_write_text(tmp_place, json.dumps({"X_WI": X_WI_true.tolist()}))  # only to get I-frame geometry
+    geom = plan("none", None, tmp_place, "plan-geometry")
+    cal = calibrate(truth, X_WI_true, geom.p_I, log)
+    atomic_write_text(out / "stiffness.json", json.dumps(cal.stiffness, indent=2) + "\n")
+    atomic_write_text(out / "placement.json", json.dumps({"X_WI": cal.X_WI.tolist()}, indent=2) + "\n")
+    atomic_write_text(out / "calibration.json", json.dumps({"X_MT": cal.X_MT.tolist(), "X_DI": cal.X_DI.tolist(),
+                                                            "X_WO": cal.X_WO.tolist()}, indent=2) + "\n")
+    tmp_place.unlink()
+    # 2. plans with what was identified
+    log("planning with the identified stiffness and the registered placement ...")
+    plans = {"none": plan("none", None, out / "placement.json", "plan-none"),
+             "full": plan("joint", out / "stiffness.json", out / "placement.json", "plan-full")}
+    # the envelope protects the dura; to compare the variants to the end the dry run widens it to
+    # 2 mm unless [safety] envelope_margin_mm says otherwise (the real default is 0.5 mm)
+    cfg = dict(cfg)
+    cfg["safety"] = {"envelope_margin_mm": 2.0} | dict(cfg.get("safety", {}))
+    base = corrector_config(cfg, None)
+    lim = base.limits
+    k = tuple(cal.stiffness["k"])
+    configs = {
+        "none": (plans["none"], CorrectorConfig(limits=lim, use_force=False)),
+        "paper": (plans["none"], CorrectorConfig(limits=lim, use_force=True, model=ToolDiagonal(k))),
+        "precomp": (plans["full"], CorrectorConfig(limits=lim, use_force=False)),
+        "full": (plans["full"], CorrectorConfig(limits=lim, use_force=True, X_MT=cal.X_MT, X_DI=cal.X_DI)),
+    }
+    # 3. stream each variant
+    runs, metrics = {}, {"variants": {}}
+    r = json.loads((out / "plan-full" / "plan.json").read_text())["tool"]["radius"]
+    tree = cKDTree(plans["full"].p_I)
+    total = sum(configs[name][0].duration for name in variants)
+    with tqdm(total=round(total, 1), unit="s sim", desc="dry run", file=sys.stderr, disable=None) as bar:
+        for name in variants:
+            p, c = configs[name]
+            done = [0.0]
+
+            def progress(frac, p=p, done=done):
+                step = frac * p.duration - done[0]
+                if step > 0:
+                    bar.update(round(step, 2))
+                    done[0] += step
+
+            bar.set_postfix_str(name)
+            runs[name] = run_variant(name, p, truth, X_WI_true, c, _free_port(), progress)
+            metrics["variants"][name] = score(runs[name], p, tree, r)
+    metrics["wall_time_s"] = time.perf_counter() - t_wall
+    metrics["sim_time_s"] = float(sum(run.sim_time for run in runs.values()))
+    metrics["sim"] = truth.__dict__
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
+    if all(v in runs for v in VARIANTS):
+        atomic_write_text(out / "report.html", report_html(runs, metrics, plans["full"], r, str(args.shape)))
+    cols = ("max_error_mm", "rms_error_mm", "p95_error_mm", "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses")
+    print(f"{'variant':8s} " + " ".join(f"{c:>15s}" for c in cols) + "  outcome")
+    for name in variants:
+        m = metrics["variants"][name]
+        print(f"{name:8s} " + " ".join(f"{m[c]:15.3f}" if isinstance(m[c], float) else f"{m[c]:15d}" for c in cols) + f"  {m['final_state']}")
+    print(f"wall time {metrics['wall_time_s']:.1f} s for {metrics['sim_time_s']:.1f} s simulated; wrote {out}/metrics.json"
+          + (f", {out}/report.html" if (out / 'report.html').exists() else ""))
+    return 0

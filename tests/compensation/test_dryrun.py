@@ -1,0 +1,33 @@
+"""A reduced dry run (small bed, one layer) on a config that is not the default one."""
+
+import json
+
+import numpy as np
+
+from compensation.cli import main
+
+
+def test_reduced_dry_run(tmp_path):
+    import manifold3d as m3
+
+    from planner.cavity import manifold_to_mesh
+
+    mesh = manifold_to_mesh(m3.Manifold.cylinder(2e-3, 4e-3, 4e-3, 128).translate((0, 0, -1e-3)))
+    mesh.apply_scale(1e3)
+    mesh.export(tmp_path / "small.stl")
+    (tmp_path / "dr.toml").write_text(
+        "[sim]\nseed = 3\nforce_scale = 1.25\ncompliance_scale = 1.1\ntracker_noise_mm = 0.05\ndrift_mm = 0.1\ndrift_time_s = 20.0\n")
+    out = tmp_path / "dr"
+    assert main(["dry-run", str(tmp_path / "small.stl"), "--config", str(tmp_path / "dr.toml"), "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(m["variants"]) == {"none", "paper", "precomp", "full"}
+    for v in m["variants"].values():
+        for k in ("max_error_mm", "rms_error_mm", "p95_error_mm", "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses"):
+            assert np.isfinite(v[k])
+        assert v["finished"] and v["max_force_n"] > 5.0
+    # uncompensated, 1.25x force on a 1.1x compliant arm: the burr misses by over 0.3 mm
+    assert m["variants"]["none"]["max_error_mm"] > 0.3
+    assert m["wall_time_s"] > 0 and m["sim_time_s"] > 4 * 20.0
+    html = (out / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == 4 and "max_overcut_mm" in html
+    assert json.loads((out / "stiffness.json").read_text())["kq"] is not None
