@@ -127,6 +127,7 @@ class CorrectorConfig:
     feed_jerk: float = 40.0
     model: ComplianceModel | None = None  # for the online correction; None: the plan's (or the RX90 default)
     drb_filter_s: float = 0.25  # averaging of the DRB pose before the moved-check
+    release_factor: float = 10.0  # a shrinking force correction may unwind this much faster
     drb_reference_frames: int = 30  # frames averaged into the reference at the start
 
 
@@ -377,7 +378,7 @@ class Corrector:
             if nu > 1e-9:
                 u = u / nu
                 desired = desired - (desired @ u) * u
-            s.corr_force = limit_rate(s.corr_force, desired, lim.max_correction_rate, lim.dt)
+            s.corr_force = limit_rate(s.corr_force, desired, lim.max_correction_rate, lim.dt, self.cfg.release_factor)
         corr = s.corr_force + s.corr_tracker
         if np.linalg.norm(corr) > lim.max_correction and s.mode not in (State.STOPPED, State.FINISHED):
             self._event(events, State.STOPPED, Reason.CORRECTION_LIMIT,

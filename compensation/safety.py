@@ -99,11 +99,16 @@ def ft_sample_ok(force: np.ndarray, overrange: bool, prev: np.ndarray | None, dt
     return None
 
 
-def limit_rate(current: np.ndarray, desired: np.ndarray, max_rate: float, dt: float) -> np.ndarray:
-    """Move ``current`` toward ``desired`` by at most max_rate * dt (Euclidean)."""
+def limit_rate(current: np.ndarray, desired: np.ndarray, max_rate: float, dt: float, release_factor: float = 1.0) -> np.ndarray:
+    """Move ``current`` toward ``desired`` by at most max_rate * dt (Euclidean). A correction that
+    shrinks (back toward the plan, which is inside the envelope) may move ``release_factor`` times
+    faster: when the tool leaves the material its deflection vanishes within milliseconds, and a
+    slowly unwinding correction would push the burr into the wall."""
     d = desired - current
     n = float(np.linalg.norm(d))
     step = max_rate * dt
+    if np.linalg.norm(desired) < np.linalg.norm(current):
+        step *= release_factor
     return desired.copy() if n <= step else current + d * (step / n)
 
 

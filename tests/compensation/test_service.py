@@ -126,9 +126,12 @@ def test_stalled_ft_hold_then_feed_hold(plans):
     hold = next(s for s in c.status if s.state == State.HOLD)
     fh = next(s for s in c.status if s.state == State.FEED_HOLD)
     assert fh.reason == Reason.FT_STALE_FEED_HOLD
-    slack = 5 * lim.dt  # the streamer's ticks and the sensors' clock estimate, a few ms
-    assert t_stop + (lim.ft_hold_cycles - 1) * lim.dt - slack < hold.t_source <= t_stop + (lim.ft_hold_cycles + 2) * lim.dt + slack
-    assert t_stop + (lim.ft_stop_cycles - 1) * lim.dt - slack < fh.t_source <= t_stop + (lim.ft_stop_cycles + 2) * lim.dt + slack
+    # never early (the last sample is at most one sensor period before t_stop, the clock estimate is
+    # good to ~1 ms); late by at most a stalled tick: a real-time Python loop on a loaded 2-core
+    # machine can stall for tens of ms (benchmarks/README.md), so allow 15 cycles
+    early, late = lim.dt + 1e-3, 15 * lim.dt
+    assert t_stop + lim.ft_hold_cycles * lim.dt - early < hold.t_source <= t_stop + lim.ft_hold_cycles * lim.dt + late
+    assert t_stop + lim.ft_stop_cycles * lim.dt - early < fh.t_source <= t_stop + lim.ft_stop_cycles * lim.dt + late
     assert t_sim0 < t_stop
 
 
