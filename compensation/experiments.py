@@ -68,18 +68,22 @@ def simulate_push_experiment(cell, poses: list[np.ndarray], forces_T: np.ndarray
     return PushData(np.array(F_out), np.array(d_out), np.array(q_out))
 
 
+def _unloaded_at_nominal(cell: SimCell, seed: int):
+    """Start an experiment: the arm unloaded at the nominal pose; (rng, robot, q0, X_WT at q0)."""
+    robot = cell.robot
+    q0 = robot.nominal_q
+    cell.force = ConstantForce((0.0, 0.0, 0.0))
+    cell.reset(q0)
+    return np.random.default_rng(seed), robot, q0, robot.X_WT(q0)
+
+
 def simulate_tool_pivot(cell: SimCell, n_poses: int = 60, cone_deg: float = 20.0, hold_s: float = 0.1,
                         step: float = 5e-3, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The robot pivots the burr about its centre (tool axis within ``cone_deg`` of vertical, any
     rotation about it), then moves ``step`` (m) along tool x and back, and along tool y. Returns
     (X_OM poses of the pivot (N, 4, 4), marker origin before, after +x, after +y (m, O), and the
     marker orientation R_OM for the two motions)."""
-    rng = np.random.default_rng(seed)
-    robot = cell.robot
-    q0 = robot.nominal_q
-    X0 = robot.X_WT(q0)
-    cell.force = ConstantForce((0.0, 0.0, 0.0))
-    cell.reset(q0)
+    rng, robot, q0, X0 = _unloaded_at_nominal(cell, seed)
     q = q0
     poses = []
     for _ in range(n_poses):
@@ -114,12 +118,7 @@ def simulate_robot_tracker(cell: SimCell, X_MT: np.ndarray, n_points: int = 12, 
     """The burr visits ``n_points`` points in a cube of +/- half_size (m) about the nominal pose;
     each is seen by FK (p_W) and by the tracker through X_MT (p_O). Returns (registration X_WO,
     p_W, p_O)."""
-    rng = np.random.default_rng(seed)
-    robot = cell.robot
-    q0 = robot.nominal_q
-    X0 = robot.X_WT(q0)
-    cell.force = ConstantForce((0.0, 0.0, 0.0))
-    cell.reset(q0)
+    rng, robot, q0, X0 = _unloaded_at_nominal(cell, seed)
     p_W, p_O = [], []
     q = q0
     for _ in range(n_points):
@@ -136,12 +135,7 @@ def simulate_robot_tracker(cell: SimCell, X_MT: np.ndarray, n_points: int = 12, 
 def simulate_hand_eye(cell: SimCell, n_poses: int = 15, hold_s: float = 0.2, seed: int = 2) -> tuple[np.ndarray, np.ndarray]:
     """Robot poses about the nominal one (tool axis within 25 deg of vertical, +/- 40 mm), each seen
     by FK (flange X_WF) and by the tracker (tool marker X_OM, averaged). For ``hand_eye``."""
-    rng = np.random.default_rng(seed)
-    robot = cell.robot
-    q0 = robot.nominal_q
-    X0 = robot.X_WT(q0)
-    cell.force = ConstantForce((0.0, 0.0, 0.0))
-    cell.reset(q0)
+    rng, robot, q0, X0 = _unloaded_at_nominal(cell, seed)
     A, B = [], []
     q = q0
     for _ in range(n_poses):
