@@ -26,9 +26,9 @@ from compensation.experiments import calibrate_tool, simulate_push_experiment, s
 from compensation.identify import identify
 from compensation.online import CorrectorConfig, StreamPlan
 from compensation.registration import assess, paired_point
-from models.cell import PathForce, SimCell
+from models.cell import MillingForce, SimCell
 from models.errors import RonafValueError
-from models.milling import HeightMap
+from models.milling import MATERIALS, CuttingForceModel, HeightMap
 from models.poses import invert_pose, make_pose
 from models.sensors import TrackerConfig
 from models.stiffness import JointStiffness, Scaled
@@ -200,20 +200,32 @@ class VariantRun:
     misses: int
     finished: bool
     sim_time: float
+    milled: HeightMap  # the stock after the run: the milled surface (I)
+    corr_force_I: np.ndarray  # online corrections (m, I): from the measured force, from the tracker
+    corr_tracker_I: np.ndarray
+    F_meas_I: np.ndarray  # the corrector's filtered, tared measured force (N, I)
+
+
+def true_stock(plan: StreamPlan, r: float, res: float = 0.1e-3) -> HeightMap:
+    """Fresh bone (flat at z = 0 in I) over the bed plus a margin."""
+    lo, hi = plan.p_I[:, :2].min(0) - r - 1e-3, plan.p_I[:, :2].max(0) + r + 1e-3
+    return HeightMap.flat(lo, hi, res)
 
 
 def run_variant(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, config: CorrectorConfig,
-                port: int, progress=None) -> VariantRun:
+                port: int, progress=None, material: str = "bone", tool_radius: float = 2.25e-3) -> VariantRun:
     from compensation.wire import Command, State
 
     cell = make_cell(truth, X_WI_true, plan.dt)
-    # the true process: the plan's force on the true bed, scaled by the true force over nominal
-    X_true_plan = X_WI_true  # the plan was made in I; the world's I is X_WI_true
-    cell.force = PathForce(X_true_plan, plan.p_I, plan.F_I, plan.dt, truth.force_scale)
+    # the true process: the cutting model on the stock the burr really meets, true force over nominal
+    # force_scale; the bone moves with the patient's DRB
+    X_WI_at = lambda t: cell.X_WD(t) @ invert_pose(cell.X_WD0) @ X_WI_true  # noqa: E731
+    stock = true_stock(plan, tool_radius)
+    cell.force = MillingForce(stock, X_WI_at, CuttingForceModel(MATERIALS[material], tool_radius, truth.force_scale), plan.dt)
     cell.reset(plan.q[0])
     ls = Lockstep(plan, cell, config, port)
     X_IW = invert_pose(X_WI_true)
-    T, A, P, F, S, R = [], [], [], [], [], []
+    T, A, P, F, S, R, CF, CT, FM = [], [], [], [], [], [], [], [], []
     corr = ls.streamer.corrector
     max_cycles = int(plan.duration / plan.dt * 1.5) + 500
     finished = False
@@ -228,6 +240,9 @@ def run_variant(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndar
             F.append(X_IW[:3, :3] @ step.F_W)
             S.append(corr.state.mode)
             R.append(corr.state.index)
+            CF.append(X_IW[:3, :3] @ corr.state.corr_force)
+            CT.append(X_IW[:3, :3] @ corr.state.corr_tracker)
+            FM.append(X_IW[:3, :3] @ corr.state.F_W)
             if progress is not None and k % 100 == 0:
                 progress(min(corr.state.tau / plan.duration, 1.0))
             if corr.state.mode in (State.FINISHED, State.STOPPED, State.PAUSED) and k > 2:
@@ -235,25 +250,25 @@ def run_variant(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndar
                 break
     finally:
         ls.close()
-    return VariantRun(name, np.array(T), np.array(A), np.array(P), np.array(F), S, np.array(R), ls.misses, finished, float(T[-1]))
+    return VariantRun(name, np.array(T), np.array(A), np.array(P), np.array(F), S, np.array(R), ls.misses, finished,
+                      float(T[-1]), stock, np.array(CF), np.array(CT), np.array(FM))
 
 
 # ----------------------------------------------------------------------------- scoring
-def bed_heightmaps(plan: StreamPlan, actual_I: np.ndarray, r: float, res: float = 0.1e-3) -> tuple[HeightMap, HeightMap]:
-    lo, hi = plan.p_I[:, :2].min(0) - r - 1e-3, plan.p_I[:, :2].max(0) + r + 1e-3
-    planned, milled = HeightMap.flat(lo, hi, res), HeightMap.flat(lo, hi, res)
-    for p in plan.p_I[:: max(1, len(plan.p_I) // 40000)]:
-        planned.cut_ball(p, r)
-    for p in actual_I:
-        milled.cut_ball(p, r)
-    return planned, milled
+def planned_bed(plan: StreamPlan, r: float) -> HeightMap:
+    """The bed the plan mills, on the same grid as ``true_stock``."""
+    bed = true_stock(plan, r)
+    for p in plan.p_I:
+        bed.cut_ball(p, r)
+    return bed
 
 
-def score(run: VariantRun, plan: StreamPlan, tree: cKDTree, r: float) -> dict:
+def score(run: VariantRun, planned: HeightMap, tree: cKDTree, r: float) -> dict:
+    """Errors of the burr centre against the planned path while in the bone; overcut of the milled
+    surface below the planned bed (toward the dura)."""
     cutting = run.actual_I[:, 2] - r < 0  # the burr in the bone
     err = tree.query(run.actual_I[cutting])[0] if cutting.any() else np.zeros(1)
-    planned, milled = bed_heightmaps(plan, run.actual_I, r)
-    over = planned.h - milled.h  # > 0: deeper than planned, toward the dura
+    over = planned.h - run.milled.h  # > 0: deeper than planned, toward the dura
     return {"max_error_mm": float(err.max() * 1e3), "rms_error_mm": float(np.sqrt(np.mean(err**2)) * 1e3),
             "p95_error_mm": float(np.percentile(err, 95) * 1e3), "max_overcut_mm": float(max(over.max(), 0.0) * 1e3),
             "max_force_n": float(np.linalg.norm(run.F_true_I, axis=1).max()), "milling_time_s": run.sim_time,
@@ -271,7 +286,7 @@ def _png(fig) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
-def report_html(runs: dict, metrics: dict, plan: StreamPlan, r: float, title: str) -> str:
+def report_html(runs: dict, metrics: dict, plan: StreamPlan, planned: HeightMap, r: float, title: str) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -325,8 +340,7 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, r: float, title: st
     figs.append(("Error map on the bed (top view)", _png(fig)))
     # milled surface against the planned bed: a section through the middle
     fig, ax = plt.subplots(figsize=(12, 3.5))
-    planned, milled = bed_heightmaps(plan, full.actual_I, r)
-    _, milled_none = bed_heightmaps(plan, none.actual_I, r)
+    milled, milled_none = full.milled, none.milled
     x, y = planned.coords()
     j = int(np.argmin(np.abs(y - np.median(plan.p_I[:, 1]))))
     ax.plot(x * 1e3, planned.h[:, j] * 1e3, "k", lw=1, label="planned bed")

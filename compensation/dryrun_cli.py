@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from compensation import plan_cli
-    from compensation.dryrun import VARIANTS, SimTruth, calibrate, report_html, run_variant, score, true_X_WI
+    from compensation.dryrun import VARIANTS, SimTruth, calibrate, planned_bed, report_html, run_variant, score, true_X_WI
     from compensation.online import CorrectorConfig, StreamPlan
     from compensation.service import read_config
     from compensation.service_cli import corrector_config
@@ -94,16 +94,22 @@ def run(args: argparse.Namespace) -> int:
     base = corrector_config(cfg, None)
     lim = base.limits
     k = tuple(cal.stiffness["k"])
+    # against a force that depends on where the burr cuts, a measured-force loop also chases the force
+    # its own correction causes (a burr pushed into the wall cuts more): filter 30 ms, and let a
+    # shrinking correction unwind no faster than it grows
+    force_loop = {"force_filter_s": 0.03, "release_factor": 1.0}
     configs = {
         "none": (plans["none"], CorrectorConfig(limits=lim, use_force=False)),
-        "paper": (plans["none"], CorrectorConfig(limits=lim, use_force=True, model=ToolDiagonal(k))),
+        "paper": (plans["none"], CorrectorConfig(limits=lim, use_force=True, model=ToolDiagonal(k), **force_loop)),
         "precomp": (plans["full"], CorrectorConfig(limits=lim, use_force=False)),
-        "full": (plans["full"], CorrectorConfig(limits=lim, use_force=True, X_MT=cal.X_MT, X_DI=cal.X_DI)),
+        "full": (plans["full"], CorrectorConfig(limits=lim, use_force=True, X_MT=cal.X_MT, X_DI=cal.X_DI, **force_loop)),
     }
     # 3. stream each variant
     runs, metrics = {}, {"variants": {}}
-    r = json.loads((out / "plan-full" / "plan.json").read_text())["tool"]["radius"]
+    meta = json.loads((out / "plan-full" / "plan.json").read_text())
+    r, material = meta["tool"]["radius"], meta["material"]
     tree = cKDTree(plans["full"].p_I)
+    bed = planned_bed(plans["full"], r)
     total = sum(configs[name][0].duration for name in variants)
     with tqdm(total=round(total, 1), unit="s sim", desc="dry run", file=sys.stderr, disable=None) as bar:
         for name in variants:
@@ -117,14 +123,14 @@ def run(args: argparse.Namespace) -> int:
                     done[0] += step
 
             bar.set_postfix_str(name)
-            runs[name] = run_variant(name, p, truth, X_WI_true, c, _free_port(), progress)
-            metrics["variants"][name] = score(runs[name], p, tree, r)
+            runs[name] = run_variant(name, p, truth, X_WI_true, c, _free_port(), progress, material, r)
+            metrics["variants"][name] = score(runs[name], bed, tree, r)
     metrics["wall_time_s"] = time.perf_counter() - t_wall
     metrics["sim_time_s"] = float(sum(run.sim_time for run in runs.values()))
     metrics["sim"] = truth.__dict__
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     if all(v in runs for v in VARIANTS):
-        atomic_write_text(out / "report.html", report_html(runs, metrics, plans["full"], r, str(args.shape)))
+        atomic_write_text(out / "report.html", report_html(runs, metrics, plans["full"], bed, r, str(args.shape)))
     cols = ("max_error_mm", "rms_error_mm", "p95_error_mm", "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses")
     print(f"{'variant':8s} " + " ".join(f"{c:>15s}" for c in cols) + "  outcome")
     for name in variants:

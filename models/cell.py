@@ -19,6 +19,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from models.errors import RonafValueError
+from models.milling import CuttingForceModel, HeightMap
 from models.robot import Robot, invert_pose, make_pose, rot_z
 from models.sensors import FTConfig, FTSample, ServoController, SimFTSensor, SimTracker, TrackerConfig, TrackerFrame, wrench_at_sensor
 from models.stiffness import ComplianceModel, JointStiffness
@@ -27,9 +28,10 @@ from models.stiffness import ComplianceModel, JointStiffness
 class ForceSource(Protocol):
     """Force on the burr in W (N) at time t (s). ``p_WT`` (m) is where the burr centre is this period
     (the undeflected pose plus the deflection under the last force); ``X_WT`` is the undeflected
-    pose, whose motion is the machine's feed."""
+    pose, whose motion is the machine's feed; ``C_W`` (m/N, 3x3) the arm's true compliance there.
+    A source may also define ``moved(t, p_WT)``: the cell calls it with where the burr really was."""
 
-    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray) -> np.ndarray: ...
+    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -38,7 +40,7 @@ class ConstantForce:
 
     F_W: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
-    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray) -> np.ndarray:
+    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None) -> np.ndarray:
         return np.asarray(self.F_W, dtype=float)
 
 
@@ -56,7 +58,7 @@ class ForceProfile:
         object.__setattr__(self, "t", t)
         object.__setattr__(self, "F_W", F)
 
-    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray) -> np.ndarray:
+    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None) -> np.ndarray:
         return np.array([np.interp(t, self.t, self.F_W[:, i]) for i in range(3)])
 
 
@@ -125,6 +127,11 @@ class SimCell:
         X[:3, 3] += self.compliance.compliance_W(self.robot, q_act) @ F_W
         return X
 
+    def _kinematics(self, q_act: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(X_WS, X_WT undeflected, C_W true) at the actual joints, from one kinematics pass."""
+        X_WS, X_WT, J = self.robot.fk_sensor_jacobian(q_act)
+        return X_WS, X_WT, self.compliance.compliance_from_fk(X_WT, J)
+
     def step(self, q_set: np.ndarray) -> CellStep:
         """Advance one period dt with joint setpoint q_set (rad)."""
         if self._X_WT_actual is None:
@@ -133,11 +140,14 @@ class SimCell:
         t1 = self.t + self.dt
         # Semi-implicit coupling: the burr sits at the undeflected pose plus the deflection under the
         # last force; the force of this period follows from there.
-        X_nominal = self.robot.X_WT(q_act)
-        p_guess = X_nominal[:3, 3] + self.compliance.compliance_W(self.robot, q_act) @ self.F_W
-        F = np.asarray(self.force.force_W(t1, p_guess, X_nominal), dtype=float)
-        X_act = self.actual_X_WT(q_act, F)
-        X_WS = self.robot.X_WS(q_act)
+        X_WS, X_nominal, C_W = self._kinematics(q_act)
+        p_guess = X_nominal[:3, 3] + C_W @ self.F_W
+        F = np.asarray(self.force.force_W(t1, p_guess, X_nominal, C_W), dtype=float)
+        X_act = X_nominal.copy()
+        X_act[:3, 3] += C_W @ F
+        moved = getattr(self.force, "moved", None)
+        if moved is not None:
+            moved(t1, X_act[:3, 3])
         X_WS[:3, 3] += X_act[:3, 3] - X_nominal[:3, 3]
         w_true = wrench_at_sensor(F, X_WS, X_act[:3, 3])
         n_ft = max(1, int(round(self.dt * self.ft.config.rate_hz)))
@@ -175,7 +185,7 @@ class PathForce:
         self._speed = 0.0
         self.row = 0
 
-    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray) -> np.ndarray:
+    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None) -> np.ndarray:
         n_I = self.X_IW[:3, :3] @ X_WT[:3, 3] + self.X_IW[:3, 3]
         p_I = self.X_IW[:3, :3] @ p_WT + self.X_IW[:3, 3]
         last, self._last = self._last, n_I
@@ -188,3 +198,114 @@ class PathForce:
         self._speed += a * (float(np.linalg.norm(n_I - last)) / self.dt - self._speed)
         ratio = min(self._speed / self.v[j], 1.5)
         return self.X_WI[:3, :3] @ (self.scale * ratio**self.exponent * self.F_I[j])
+
+
+class MillingForce:
+    """The true cutting force from the stock the burr actually meets (frame I moves with the patient).
+
+    Force law: the cutting model of ``models.milling`` (feed-opposing part f along -u plus the axial
+    part k_axial f along +z of I, u the feed direction) with the cross-section A the burr really
+    engages and the chip thickness its real speed. A quasi-static compliant arm couples all three to
+    the force, and each period is solved so that none of them feeds back within the period:
+
+    - f (along u) follows  df/dt = (v_arm - v(f, A)) / c : the burr's real speed along u is v(f, A),
+      the cutting model inverted, and the arm's drive v_arm beyond it winds up the deflection
+      (c = compliance along u per unit of f). Integrated explicitly and clipped at the equilibrium
+      f(A, v_arm): no overshoot, and a rigid arm (c -> 0) gives the equilibrium at once. At a
+      standstill the rubbing (edge) force creeps away at ``v_creep``.
+    - u is the direction the burr really moves in, relative to the bone: it solves
+      p_k - p_(k-1) = lambda u, lambda >= 0, with p_k = the arm's position plus C F(f, u) (a 3x3
+      secular equation; kept from the last period while the burr does not advance). The axial part
+      fades out as the feed turns vertical (a plunge pushes straight back along the tool axis).
+    - A is the extra stock a short probe step along u from where the burr is would remove: a burr
+      pushed out of the bed cuts less.
+
+    The cut is committed where the cell says the burr was (``moved``), so ``stock`` ends as the milled
+    surface. ``model.scale`` is the true over nominal force."""
+
+    def __init__(self, stock: HeightMap, X_WI: np.ndarray | Callable[[float], np.ndarray], model: CuttingForceModel,
+                 dt: float, probe: float = 0.1e-3, v_creep: float = 0.05e-3) -> None:
+        if not (dt > 0 and probe > 0 and v_creep > 0):
+            raise RonafValueError("MillingForce: dt, probe and v_creep must be > 0")
+        self.stock, self.model, self.dt, self.probe, self.v_creep = stock, model, dt, probe, v_creep
+        self._X_WI = X_WI if callable(X_WI) else (lambda t, X=np.asarray(X_WI, float): X)
+        self._last: np.ndarray | None = None  # undeflected burr centre (I) last period
+        self._p_act: np.ndarray | None = None  # actual burr centre (I) last period
+        self.u = np.array([0.0, 0.0, -1.0])  # feed direction (I)
+        self.f = 0.0  # feed-opposing force magnitude, N
+        self.A = 0.0  # engagement, m^2
+
+    def _to_I(self, t: float, p_W: np.ndarray) -> np.ndarray:
+        X = self._X_WI(t)
+        return X[:3, :3].T @ (p_W - X[:3, 3])
+
+    def _speed_at(self, f: float, A: float) -> float:
+        """The feed (m/s) at which the cut of cross-section A needs the feed force f (N)."""
+        m, s = self.model.material, self.model.scale
+        edge = m.k_edge * A / self.model.tool_radius
+        cut = max(f / s - edge, 0.0) / (m.k_c * A)
+        return m.v_ref * cut ** (1.0 / m.exponent) + self.v_creep * f / (s * (edge + m.k_c * A) + 1e-12)
+
+    def _axial(self, u: np.ndarray) -> float:
+        """Axial force per unit of f for feed direction u: k_axial across the bed, none when sinking."""
+        return self.model.material.k_axial * max(1.0 - float(u[2]) ** 2, 0.0)
+
+    def _direction(self, n_I: np.ndarray, C_I: np.ndarray | None, f: float) -> np.ndarray:
+        """Feed direction (I): the burr's own step this period, solved together with the deflection the
+        force along that direction causes, so the direction cannot chase its own force:
+        p_k - p_(k-1) = lambda u (lambda >= 0), p_k = n_k + C f (-u + a z), a from the last u."""
+        if self._p_act is None:
+            return self.u
+        if C_I is None or f <= 0.0:
+            b = n_I - self._p_act
+            nb = float(np.linalg.norm(b))
+            return b / nb if nb > 1e-10 else self.u
+        b = n_I + f * self._axial(self.u) * C_I[:, 2] - self._p_act
+        w, Q = np.linalg.eigh(f * 0.5 * (C_I + C_I.T))
+        w = np.maximum(w, 1e-12)  # m: a direction without compliance
+        bq = Q.T @ b
+        # phi(l) = |(l + w)^-1 bq|^2 - 1, decreasing and convex in l >= 0; Newton from l = 0
+        if float(np.sum((bq / w) ** 2)) <= 1.0:
+            return self.u  # the arm does not carry the burr forward this period
+        lam = 0.0
+        for _ in range(30):
+            r = bq / (lam + w)
+            phi = float(r @ r) - 1.0
+            if phi < 1e-10:
+                break
+            lam += phi / float(2.0 * np.sum(r * r / (lam + w)))
+        u = Q @ (bq / (lam + w))
+        nu = float(np.linalg.norm(u))
+        return u / nu if nu > 1e-12 else self.u
+
+    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None) -> np.ndarray:
+        X_WI = self._X_WI(t)
+        R = X_WI[:3, :3]
+        n_I = R.T @ (X_WT[:3, 3] - X_WI[:3, 3])
+        p_I = R.T @ (p_WT - X_WI[:3, 3])
+        last, self._last = self._last, n_I
+        if last is None:
+            return np.zeros(3)
+        drive = n_I - last
+        C_I = R.T @ C_W @ R if C_W is not None else None
+        self.u = u = self._direction(n_I, C_I, self.f)
+        v = max(float(drive @ u) / self.dt, 0.0)  # the arm's drive along the feed
+        rb = self.model.tool_radius
+        self.A = A = max(self.stock.ball_volume(p_I + self.probe * u, rb) - self.stock.ball_volume(p_I, rb), 0.0) / self.probe
+        if A <= 1e-12:
+            self.f = 0.0
+            return np.zeros(3)
+        d_I = -u + self._axial(u) * np.array([0.0, 0.0, 1.0])  # dF/df
+        f_eq = float(self.model.magnitude_parts(np.array([A]), np.array([v]))[0][0])
+        c = -float(u @ (C_I @ d_I)) if C_I is not None else 0.0
+        if c <= 1e-9:  # (nearly) rigid along the feed: the equilibrium at once
+            self.f = f_eq
+        else:
+            f_new = self.f + self.dt * (v - self._speed_at(self.f, A)) / c
+            self.f = max(min(f_new, f_eq) if self.f <= f_eq else max(f_new, f_eq), 0.0)
+        return R @ (d_I * self.f)
+
+    def moved(self, t: float, p_WT: np.ndarray) -> None:
+        """Cut the stock where the burr centre really was (W, m)."""
+        self._p_act = self._to_I(t, p_WT)
+        self.stock.cut_ball(self._p_act, self.model.tool_radius)

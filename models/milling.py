@@ -56,6 +56,13 @@ class HeightMap:
     def cut_ball(self, c: np.ndarray, r: float) -> float:
         """Lower the surface under a ball of radius r (m) centred at c (m); return the removed
         volume (m^3)."""
+        return self._ball(c, r, commit=True)
+
+    def ball_volume(self, c: np.ndarray, r: float) -> float:
+        """The volume (m^3) a ball of radius r at c would remove, leaving the surface as it is."""
+        return self._ball(c, r, commit=False)
+
+    def _ball(self, c: np.ndarray, r: float, commit: bool) -> float:
         cx, cy, cz = float(c[0]), float(c[1]), float(c[2])
         if cz - r >= 0.0:  # the stock never rises above the skin z = 0
             return 0.0
@@ -73,7 +80,8 @@ class HeightMap:
         win = self.h[i0:i1, j0:j1]
         new = np.where(inside, np.minimum(win, zb), win)
         removed = float((win - new).sum()) * self.cell_area
-        self.h[i0:i1, j0:j1] = new
+        if commit:
+            self.h[i0:i1, j0:j1] = new
         return removed
 
     def cut_path(self, centres: np.ndarray, r: float) -> np.ndarray:

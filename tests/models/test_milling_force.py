@@ -1,0 +1,105 @@
+"""The stock-coupled cutting force of the simulated cell (models.cell.MillingForce), checked against
+the closed-form geometry of a ball burr cutting a straight slot."""
+
+import math
+
+import numpy as np
+import pytest
+
+from models.cell import MillingForce
+from models.errors import RonafValueError
+from models.milling import BONE, CuttingForceModel, HeightMap
+
+R = 2.25e-3  # burr radius, m
+DT = 0.004
+
+
+def segment_area(r: float, h: float) -> float:
+    """Cross-section (m^2) of a ball of radius r sunk h below a flat surface: a circular segment."""
+    return r * r * math.acos((r - h) / r) - (r - h) * math.sqrt(2 * r * h - h * h)
+
+
+def slot(C: np.ndarray, v: float, depth: float, T: float = 1.5, scale: float = 1.0):
+    """Drive the undeflected burr along +x at speed v (m/s), its bottom ``depth`` below the skin, on
+    an arm of compliance C (3x3, m/N, I = W); return the force source and the last force and
+    deflection."""
+    stock = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([15e-3, 5e-3]))
+    mf = MillingForce(stock, np.eye(4), CuttingForceModel(BONE, R, scale), DT)
+    F = np.zeros(3)
+    for k in range(int(T / DT)):
+        t = (k + 1) * DT
+        X = np.eye(4)
+        X[:3, 3] = (v * t, 0.0, R - depth)
+        F = mf.force_W(t, X[:3, 3] + C @ F, X, C)
+        mf.moved(t, X[:3, 3] + C @ F)
+    return mf, F, C @ F
+
+
+@pytest.mark.parametrize("v", [1e-3, 4e-3])
+def test_rigid_arm_meets_the_cutting_model(v):
+    """On a rigid arm the force is the planner's model at the slot's exact cross-section."""
+    depth = 1e-3
+    mf, F, _ = slot(np.zeros((3, 3)), v, depth)
+    A = segment_area(R, depth)
+    assert mf.A == pytest.approx(A, rel=0.01)  # 0.1 mm grid
+    expected = CuttingForceModel(BONE, R).force_I(np.array([A]), np.array([v]), np.array([[1.0, 0, 0]]))[0]
+    np.testing.assert_allclose(F, expected, rtol=0.01, atol=0.05)
+    assert F[0] < 0 and F[2] > 0  # opposes the feed, pushes the burr out of the bed
+
+
+def test_compliant_arm_settles_where_force_and_cut_agree():
+    """A compliant arm: the axial force lifts the burr, the shallower cut needs less force; the steady
+    state is self-consistent (deflection = C F, force = model at the reduced depth and at the feed)."""
+    depth, v = 1e-3, 3e-3
+    C = np.diag([1 / 17.5e3, 1 / 19.3e3, 1 / 50e3])
+    mf, F, d = slot(C, v, depth, T=2.5)
+    rise = d[2]
+    assert 0.1e-3 < rise < 0.5e-3
+    A = segment_area(R, depth - rise)
+    assert mf.A == pytest.approx(A, rel=0.03)
+    f = CuttingForceModel(BONE, R).magnitude_parts(np.array([A]), np.array([v]))[0][0]
+    assert -F[0] == pytest.approx(f, rel=0.03)
+    assert F[2] == pytest.approx(BONE.k_axial * f, rel=0.03)
+    # the milled slot is as deep as the deflected burr went, not as deep as commanded
+    x, y = mf.stock.coords()
+    floor = mf.stock.h[np.argmin(np.abs(x - 2e-3)), np.argmin(np.abs(y))]
+    assert floor == pytest.approx(-(depth - rise), abs=0.02e-3)
+
+
+def test_force_builds_up_with_the_feed_compliance():
+    """Along the feed the burr lags while the force winds up: the build-up takes about
+    tau = c dF/dv (c the compliance along the feed, dF/dv = e F / v from the model), not one period."""
+    C = np.diag([1 / 17.5e3, 1 / 19.3e3, 1 / 50e3])
+    v = 3e-3
+    stock = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([15e-3, 5e-3]))
+    mf = MillingForce(stock, np.eye(4), CuttingForceModel(BONE, R), DT)
+    F, f = np.zeros(3), []
+    for k in range(int(1.0 / DT)):
+        t = (k + 1) * DT
+        X = np.eye(4)
+        X[:3, 3] = (v * t, 0.0, R - 1e-3)
+        F = mf.force_W(t, X[:3, 3] + C @ F, X, C)
+        mf.moved(t, X[:3, 3] + C @ F)
+        f.append(mf.f)
+    f = np.array(f)
+    t63 = (np.argmax(f >= 0.63 * f[-1]) + 1) * DT
+    c = C[0, 0]  # along x (diagonal C: the axial part does not deflect along the feed)
+    tau = c * BONE.exponent * f[-1] / v
+    assert 0.5 * tau < t63 < 2.0 * tau, (t63, tau)
+    # winds up without chatter: at most a small overshoot while the rising burr's cut gets shallower
+    assert f.max() < 1.03 * f[-1]
+    rise = f[: np.argmax(f >= 0.95 * f[-1])]
+    assert np.all(np.diff(rise) > 0)
+
+
+def test_no_stock_no_force_and_bad_parameters():
+    stock = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([5e-3, 5e-3]))
+    mf = MillingForce(stock, np.eye(4), CuttingForceModel(BONE, R), DT)
+    X = np.eye(4)
+    for k in range(20):  # in the air, 1 mm above the skin
+        X[:3, 3] = (1e-4 * k, 0.0, R + 1e-3)
+        assert np.all(mf.force_W(k * DT, X[:3, 3], X, np.eye(3) * 1e-4) == 0.0)
+        mf.moved(k * DT, X[:3, 3])
+    assert np.all(stock.h == 0.0)
+    with pytest.raises(RonafValueError):
+        MillingForce(stock, np.eye(4), CuttingForceModel(BONE, R), 0.0)
