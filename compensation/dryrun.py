@@ -254,6 +254,19 @@ def run_variant(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndar
                       float(T[-1]), stock, np.array(CF), np.array(CT), np.array(FM))
 
 
+def variant_job(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, config: CorrectorConfig, port: int,
+                material: str, tool_radius: float, shared=None) -> VariantRun:
+    """run_variant in a worker process; progress (0..1) goes to ``shared[name]``."""
+
+    def progress(frac: float) -> None:
+        if shared is not None:
+            shared[name] = frac
+
+    run = run_variant(name, plan, truth, X_WI_true, config, port, progress, material, tool_radius)
+    progress(1.0)
+    return run
+
+
 # ----------------------------------------------------------------------------- scoring
 def planned_bed(plan: StreamPlan, r: float) -> HeightMap:
     """The bed the plan mills, on the same grid as ``true_stock``."""

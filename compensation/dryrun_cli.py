@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import sys
 import time
@@ -25,6 +26,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "[safety] and [plan] (flags of ronaf plan, e.g. layer_depth = 1.0)")
     p.add_argument("--out", type=Path, default=Path("ronaf-dry-run"), metavar="DIR", help="output directory (default ./ronaf-dry-run)")
     p.add_argument("--variants", default="none,paper,precomp,full", help="comma-separated subset to run (default all four)")
+    p.add_argument("--jobs", type=int, default=None, metavar="N",
+                   help="variants streamed at the same time, each in its own process (default: the number of cores)")
+
+
+def _run_parallel(variants, configs, truth, X_WI_true, material, r, jobs, bar) -> dict:
+    """Each variant in its own process (spawned: no inherited threads or sessions), each with its own
+    pair of loopback zenoh sessions; progress comes back through a shared dict."""
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from compensation.dryrun import variant_job
+
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() as manager:
+        shared = manager.dict({name: 0.0 for name in variants})
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+            futures = {name: pool.submit(variant_job, name, configs[name][0], truth, X_WI_true, configs[name][1],
+                                         _free_port(), material, r, shared) for name in variants}
+            shown = 0.0
+            while not all(f.done() for f in futures.values()):
+                time.sleep(0.5)
+                now = sum(shared[n] * configs[n][0].duration for n in variants)
+                if now > shown:
+                    bar.update(round(now - shown, 2))
+                    shown = now
+                bar.set_postfix_str(" ".join(f"{n} {100 * shared[n]:.0f}%" for n in variants))
+            return {name: f.result() for name, f in futures.items()}
 
 
 def _free_port() -> int:
@@ -95,14 +123,15 @@ def run(args: argparse.Namespace) -> int:
     lim = base.limits
     k = tuple(cal.stiffness["k"])
     # against a force that depends on where the burr cuts, a measured-force loop also chases the force
-    # its own correction causes (a burr pushed into the wall cuts more): filter 30 ms, and let a
-    # shrinking correction unwind no faster than it grows
+    # its own correction causes (a burr pushed into the wall cuts more): the paper's loop filters 30 ms
+    # and unwinds no faster than it grows; ronaf's full learns the true-over-predicted force scale and
+    # feeds the plan's force forward with it
     force_loop = {"force_filter_s": 0.03, "release_factor": 1.0}
     configs = {
         "none": (plans["none"], CorrectorConfig(limits=lim, use_force=False)),
         "paper": (plans["none"], CorrectorConfig(limits=lim, use_force=True, model=ToolDiagonal(k), **force_loop)),
         "precomp": (plans["full"], CorrectorConfig(limits=lim, use_force=False)),
-        "full": (plans["full"], CorrectorConfig(limits=lim, use_force=True, X_MT=cal.X_MT, X_DI=cal.X_DI, **force_loop)),
+        "full": (plans["full"], CorrectorConfig(limits=lim, use_force=True, X_MT=cal.X_MT, X_DI=cal.X_DI, force_correction="scale")),
     }
     # 3. stream each variant
     runs, metrics = {}, {"variants": {}}
@@ -111,20 +140,26 @@ def run(args: argparse.Namespace) -> int:
     tree = cKDTree(plans["full"].p_I)
     bed = planned_bed(plans["full"], r)
     total = sum(configs[name][0].duration for name in variants)
+    jobs = max(1, min(args.jobs or (os.cpu_count() or 1), len(variants)))
+    log(f"streaming {len(variants)} variants over embedded zenoh, {jobs} at a time ...")
     with tqdm(total=round(total, 1), unit="s sim", desc="dry run", file=sys.stderr, disable=None) as bar:
-        for name in variants:
-            p, c = configs[name]
-            done = [0.0]
+        if jobs == 1:
+            for name in variants:
+                p, c = configs[name]
+                done = [0.0]
 
-            def progress(frac, p=p, done=done):
-                step = frac * p.duration - done[0]
-                if step > 0:
-                    bar.update(round(step, 2))
-                    done[0] += step
+                def progress(frac, p=p, done=done):
+                    step = frac * p.duration - done[0]
+                    if step > 0:
+                        bar.update(round(step, 2))
+                        done[0] += step
 
-            bar.set_postfix_str(name)
-            runs[name] = run_variant(name, p, truth, X_WI_true, c, _free_port(), progress, material, r)
-            metrics["variants"][name] = score(runs[name], bed, tree, r)
+                bar.set_postfix_str(name)
+                runs[name] = run_variant(name, p, truth, X_WI_true, c, _free_port(), progress, material, r)
+        else:
+            runs.update(_run_parallel(variants, configs, truth, X_WI_true, material, r, jobs, bar))
+    for name in variants:
+        metrics["variants"][name] = score(runs[name], bed, tree, r)
     metrics["wall_time_s"] = time.perf_counter() - t_wall
     metrics["sim_time_s"] = float(sum(run.sim_time for run in runs.values()))
     metrics["sim"] = truth.__dict__

@@ -7,11 +7,17 @@ the service, the dry run, the tests and the benchmarks drive the same code.
 
 Per cycle:
 1. Plan time tau advances at rate r in [0, 1], smoothed by ruckig (velocity interface, jerk
-   limited): r -> 0 is a feed hold, a controlled stop on the path; r -> 1 runs.
-2. Force correction: the measured force (tared at start, low-pass filtered, in W) instead of the
+   limited): r -> 0 is a feed hold, a controlled stop on the path; r -> 1 runs. While running,
+   a feed override lowers r where the measured force exceeds the force the plan was limited to
+   (the paper's force-based speed control, online: force ~ feed^e).
+2. Force correction (held while the F/T is stale), one of two kinds:
+   "measured": the measured force (tared at start, low-pass filtered, in W) instead of the
    predicted one: delta_F = (p_plan - p_cmd) - C(q) F_meas, i.e. -C (F_meas - F_pred) for a
-   pre-compensated plan and -C F_meas (the paper) for an uncompensated one; across the feed
-   direction only, held while the F/T is stale.
+   pre-compensated plan and -C F_meas (the paper) for an uncompensated one; across the feed only,
+   rate limited. "scale": learn s = measured over predicted force (least squares with forgetting,
+   where the plan predicts a cut) and sit at p_plan - s C(q) F_pred: a feed-forward with the plan's
+   timing, in full, that does not chase the force its own correction causes (a burr pushed into
+   the wall cuts more); only its magnitude is bounded.
 3. Tracker correction: a slow integral loop on the geometric error of the tracked burr centre (to
    the nearest planned centre), in the implant frame via the patient DRB (so patient drift and
    registration error are corrected); off while the tracker is stale.
@@ -36,6 +42,7 @@ from compensation.registration import DRBMonitor
 from compensation.safety import Envelope, Reason, SafetyLimits, ft_sample_ok, ft_staleness, limit_rate, tracker_fresh
 from compensation.wire import Command, RobotState, State, TrackerPose, Wrench
 from models.errors import RonafValueError
+from models.milling import MATERIALS
 from models.poses import invert_pose
 from models.robot import Robot
 from models.stiffness import ComplianceModel, JointStiffness, ToolDiagonal, ToolMatrix
@@ -53,6 +60,9 @@ class StreamPlan:
     X_WI: np.ndarray
     model: ComplianceModel | None
     dt: float
+    material: str = "bone"
+    tool_radius: float = 2.25e-3
+    force_limit: float = 30.0  # N, what the plan's feeds were limited to
 
     @property
     def n(self) -> int:
@@ -80,6 +90,8 @@ class StreamPlan:
             F_I=np.column_stack([cols[k] for k in ("fx", "fy", "fz")]),
             q=np.column_stack([qs[f"q{i}"] for i in range(1, 7)]), X_WI=np.asarray(meta["X_WI"], float),
             model=model_from_meta(meta.get("compensation", {}).get("parameters")), dt=float(meta["dt"]),
+            material=str(meta.get("material", "bone")), tool_radius=float(meta.get("tool", {}).get("radius", 2.25e-3)),
+            force_limit=float(meta.get("force_limit", 30.0)),
         )
 
 
@@ -129,6 +141,21 @@ class CorrectorConfig:
     drb_filter_s: float = 0.25  # averaging of the DRB pose before the moved-check
     release_factor: float = 10.0  # a shrinking force correction may unwind this much faster
     drb_reference_frames: int = 30  # frames averaged into the reference at the start
+    feed_override: bool = True  # slow the plan where the measured force exceeds force_target
+    force_target: float | None = None  # N; None: the force limit the plan was made with
+    override_filter_s: float = 0.1
+    override_min: float = 0.2
+    force_correction: str = "measured"  # "measured" or "scale" (see the module docstring)
+    scale_filter_s: float = 0.3  # averaging of the measured-over-predicted force ratio
+    scale_min_force: float = 3.0  # N: the ratio is learnt only where the prediction is at least this
+
+    def __post_init__(self) -> None:
+        if self.force_correction not in ("measured", "scale"):
+            raise RonafValueError(f"force_correction must be measured or scale, got {self.force_correction!r}")
+        if not (self.force_filter_s >= 0 and self.scale_filter_s > 0 and self.scale_min_force > 0):
+            raise RonafValueError("force_filter_s >= 0, scale_filter_s > 0 and scale_min_force > 0 expected")
+        if not (0 < self.override_min <= 1 and self.override_filter_s >= 0 and (self.force_target is None or self.force_target > 0)):
+            raise RonafValueError("override_min in (0, 1], override_filter_s >= 0 and force_target > 0 expected")
 
 
 @dataclass
@@ -145,6 +172,11 @@ class CorrectorState:
     index: int = 0
     tare: np.ndarray | None = None
     F_W: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    F_pred_W: np.ndarray = field(default_factory=lambda: np.zeros(3))  # predicted force through the same filter
+    force_scale: float = 1.0  # learnt measured over predicted force
+    override: float = 1.0  # feed override from the measured force, (0, 1]
+    scale_num: float = 0.0
+    scale_den: float = 0.0
     corr_force: np.ndarray = field(default_factory=lambda: np.zeros(3))
     corr_tracker: np.ndarray = field(default_factory=lambda: np.zeros(3))
     retract: float = 0.0
@@ -182,6 +214,8 @@ class Corrector:
         self.cfg = config
         self.lim = config.limits
         self.model = config.model or plan.model or JointStiffness()
+        self.force_target = config.force_target or plan.force_limit
+        self._e = MATERIALS[plan.material].exponent if plan.material in MATERIALS else 0.6  # force ~ feed^e
         self.ik = DifferentialIK(self.robot, IKParams(dt=self.lim.dt))
         self.R_WI = plan.X_WI[:3, :3]
         self.z_W = self.R_WI @ np.array([0.0, 0.0, 1.0])
@@ -298,6 +332,15 @@ class Corrector:
                             f"|F| {np.linalg.norm(s.F_W):.1f} N above {lim.force_limit:g} N: feed hold, then retract")
             s.after_feed_hold = State.RETRACT
 
+        # --- force-based feed override: where the true force exceeds what the plan was limited to,
+        # slow the plan down (the force falls with the feed as v^e); recover toward full feed below it
+        if self.cfg.feed_override and s.mode in (State.RUNNING, State.HOLD) and s.target_rate > 0.0:
+            f = float(np.linalg.norm(s.F_W))
+            want = 1.0 if f < 1e-6 else min(1.0, max(s.rate, 1e-3) * (self.force_target / f) ** (1.0 / self._e))
+            b = lim.dt / (self.cfg.override_filter_s + lim.dt)
+            s.override = float(np.clip(s.override + b * (want - s.override), self.cfg.override_min, 1.0))
+            s.target_rate = s.override
+
         # --- plan time
         if s.mode not in (State.IDLE, State.STOPPED, State.FINISHED):
             self._advance_rate()
@@ -365,20 +408,34 @@ class Corrector:
             del s.history[:100]
 
         # --- force correction (held while the F/T is stale)
+        a = lim.dt / (self.cfg.force_filter_s + lim.dt)
+        s.F_pred_W = s.F_pred_W + a * (F_pred - s.F_pred_W)  # delayed like the measurement
         if self.cfg.use_force and s.ft_state == "fresh" and s.mode == State.RUNNING:  # frozen while holding or stopping
-            # the command should sit where the plan is minus the deflection under the measured force;
             # p_plan - p_cmd is what the plan already compensated (C F_pred, or nothing)
             p_plan_W = self.R_WI @ p_plan_I + self.plan.X_WI[:3, 3]
-            desired = (p_plan_W - p_cmd) - C_meas @ s.F_W
-            # only across the feed: a deflection along the path shifts timing, not the milled shape,
-            # and correcting it would change the feed, hence the force, hence the correction (a loop
-            # that oscillates with speed-dependent cutting forces)
-            u = self.p_cmd_W_rows[k + 1] - self.p_cmd_W_rows[k]
-            nu = float(np.linalg.norm(u))
-            if nu > 1e-9:
-                u = u / nu
-                desired = desired - (desired @ u) * u
-            s.corr_force = limit_rate(s.corr_force, desired, lim.max_correction_rate, lim.dt, self.cfg.release_factor)
+            if self.cfg.force_correction == "scale":
+                slow = s.rate**self._e  # the plan's force is at full feed; the override slows it
+                n2 = float(s.F_pred_W @ s.F_pred_W) * slow * slow
+                if n2 > self.cfg.scale_min_force**2:  # least squares with forgetting, weighted by |F_pred|^2
+                    b = lim.dt / (self.cfg.scale_filter_s + lim.dt)
+                    s.scale_num += b * (float(s.F_W @ s.F_pred_W) * slow - s.scale_num)
+                    s.scale_den += b * (n2 - s.scale_den)
+                    s.force_scale = float(np.clip(s.scale_num / s.scale_den, 0.5, 2.0))
+                # a model-based feed-forward like the plan's own compensation: in full (the arm must lead
+                # along the feed to wind up the deflection) and in time; bounded in magnitude (below)
+                s.corr_force = (p_plan_W - p_cmd) - s.force_scale * slow * (C_meas @ F_pred)
+            else:
+                # the command should sit where the plan is minus the deflection under the measured force
+                desired = (p_plan_W - p_cmd) - C_meas @ s.F_W
+                # only across the feed: a deflection along the path shifts timing, not the milled shape,
+                # and correcting it would change the feed, hence the force, hence the correction (a loop
+                # that oscillates with speed-dependent cutting forces)
+                u = self.p_cmd_W_rows[k + 1] - self.p_cmd_W_rows[k]
+                nu = float(np.linalg.norm(u))
+                if nu > 1e-9:
+                    u = u / nu
+                    desired = desired - (desired @ u) * u
+                s.corr_force = limit_rate(s.corr_force, desired, lim.max_correction_rate, lim.dt, self.cfg.release_factor)
         corr = s.corr_force + s.corr_tracker
         if np.linalg.norm(corr) > lim.max_correction and s.mode not in (State.STOPPED, State.FINISHED):
             self._event(events, State.STOPPED, Reason.CORRECTION_LIMIT,
