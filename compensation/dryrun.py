@@ -212,37 +212,63 @@ def true_stock(plan: StreamPlan, r: float, res: float = 0.1e-3) -> HeightMap:
     return HeightMap.flat(lo, hi, res)
 
 
+def attach_true_force(cell: SimCell, plan: StreamPlan, X_WI_true: np.ndarray, force_scale: float, material: str,
+                      tool_radius: float) -> HeightMap:
+    """Make the cell's force the cutting model on the stock the burr really meets (true over nominal
+    ``force_scale``), in the implant frame that moves with the patient's DRB; return the stock."""
+    X_DW0 = invert_pose(cell.X_WD0)
+    X_WI_at = lambda t: cell.X_WD(t) @ X_DW0 @ X_WI_true  # noqa: E731
+    stock = true_stock(plan, tool_radius)
+    cell.force = MillingForce(stock, X_WI_at, CuttingForceModel(MATERIALS[material], tool_radius, force_scale), plan.dt)
+    return stock
+
+
+class _Trace:
+    """Per-cycle record of a variant: the simulator's truth and the corrector's state (frame I)."""
+
+    def __init__(self, plan: StreamPlan, cell: SimCell, X_WI_true: np.ndarray) -> None:
+        self.plan, self.cell = plan, cell
+        self.X_IW, self.X_DW0 = invert_pose(X_WI_true), invert_pose(cell.X_WD0)
+        self.rows: dict[str, list] = {k: [] for k in ("t", "actual", "planned", "F", "state", "row", "cf", "ct", "fm")}
+
+    def add(self, step, corr) -> None:
+        st, plan, R = corr.state, self.plan, self.X_IW[:3, :3]
+        kk, w = corr._interp(st.tau)
+        drift = self.cell.X_WD(step.t) @ self.X_DW0  # the patient (and its bed) moved with the DRB
+        r = self.rows
+        r["t"].append(step.t)
+        r["actual"].append((self.X_IW @ invert_pose(drift) @ np.append(step.X_WT_actual[:3, 3], 1.0))[:3])
+        r["planned"].append((1 - w) * plan.p_I[kk] + w * plan.p_I[kk + 1])
+        r["F"].append(R @ step.F_W)
+        r["state"].append(st.mode)
+        r["row"].append(st.index)
+        r["cf"].append(R @ st.corr_force)
+        r["ct"].append(R @ st.corr_tracker)
+        r["fm"].append(R @ st.F_W)
+
+    def run(self, name: str, misses: int, finished: bool, stock: HeightMap) -> VariantRun:
+        r = {k: np.array(v) if k != "state" else v for k, v in self.rows.items()}
+        return VariantRun(name, r["t"], r["actual"], r["planned"], r["F"], r["state"], r["row"], misses, finished,
+                          float(r["t"][-1]) if len(r["t"]) else 0.0, stock, r["cf"], r["ct"], r["fm"])
+
+
 def run_variant(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, config: CorrectorConfig,
                 port: int, progress=None, material: str = "bone", tool_radius: float = 2.25e-3) -> VariantRun:
+    """One variant in lockstep with the simulated clock (faster than real time)."""
     from compensation.wire import Command, State
 
     cell = make_cell(truth, X_WI_true, plan.dt)
-    # the true process: the cutting model on the stock the burr really meets, true force over nominal
-    # force_scale; the bone moves with the patient's DRB
-    X_WI_at = lambda t: cell.X_WD(t) @ invert_pose(cell.X_WD0) @ X_WI_true  # noqa: E731
-    stock = true_stock(plan, tool_radius)
-    cell.force = MillingForce(stock, X_WI_at, CuttingForceModel(MATERIALS[material], tool_radius, truth.force_scale), plan.dt)
+    stock = attach_true_force(cell, plan, X_WI_true, truth.force_scale, material, tool_radius)
     cell.reset(plan.q[0])
     ls = Lockstep(plan, cell, config, port)
-    X_IW = invert_pose(X_WI_true)
-    T, A, P, F, S, R, CF, CT, FM = [], [], [], [], [], [], [], [], []
+    trace = _Trace(plan, cell, X_WI_true)
     corr = ls.streamer.corrector
     max_cycles = int(plan.duration / plan.dt * 1.5) + 500
     finished = False
     try:
         for k in range(max_cycles):
-            step, sp = ls.cycle(Command.START if k == 1 else None)
-            kk, w = corr._interp(corr.state.tau)
-            T.append(step.t)
-            drift = cell.X_WD(step.t) @ invert_pose(cell.X_WD0)  # the patient (and its bed) moved with the DRB
-            A.append((X_IW @ invert_pose(drift) @ np.append(step.X_WT_actual[:3, 3], 1.0))[:3])
-            P.append((1 - w) * plan.p_I[kk] + w * plan.p_I[kk + 1])
-            F.append(X_IW[:3, :3] @ step.F_W)
-            S.append(corr.state.mode)
-            R.append(corr.state.index)
-            CF.append(X_IW[:3, :3] @ corr.state.corr_force)
-            CT.append(X_IW[:3, :3] @ corr.state.corr_tracker)
-            FM.append(X_IW[:3, :3] @ corr.state.F_W)
+            step, _ = ls.cycle(Command.START if k == 1 else None)
+            trace.add(step, corr)
             if progress is not None and k % 100 == 0:
                 progress(min(corr.state.tau / plan.duration, 1.0))
             if corr.state.mode in (State.FINISHED, State.STOPPED, State.PAUSED) and k > 2:
@@ -250,8 +276,69 @@ def run_variant(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndar
                 break
     finally:
         ls.close()
-    return VariantRun(name, np.array(T), np.array(A), np.array(P), np.array(F), S, np.array(R), ls.misses, finished,
-                      float(T[-1]), stock, np.array(CF), np.array(CT), np.array(FM))
+    return trace.run(name, ls.misses, finished, stock)
+
+
+def run_variant_realtime(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, config: CorrectorConfig,
+                         listen: str, cell_name: str, progress=None, material: str = "bone",
+                         tool_radius: float = 2.25e-3) -> VariantRun:
+    """One variant at wall-clock pace: the simulated cell and the streamer each tick on their own
+    thread (as ``ronaf sim`` and ``ronaf serve`` do), the streamer's session listening on ``listen``,
+    so another process can connect there and watch ``ronaf/<cell>/...``. Deadline misses are the
+    streamer's and the cell's late ticks."""
+    import threading
+
+    import zenoh
+
+    from compensation.service import SimNode, Streamer, make_config
+    from compensation.wire import Command, State
+
+    cell = make_cell(truth, X_WI_true, plan.dt)
+    stock = attach_true_force(cell, plan, X_WI_true, truth.force_scale, material, tool_radius)
+    cell.reset(plan.q[0])
+    a = zenoh.open(make_config(listen=[listen]))
+    b = zenoh.open(make_config(connect=[listen]))
+    node = SimNode(b, cell, cell=cell_name)
+    streamer = Streamer(a, cell=cell_name, robot=cell.robot, config=config)
+    streamer.load(plan)
+    corr = streamer.corrector
+    trace = _Trace(plan, cell, X_WI_true)
+    tick = node.tick
+
+    def recorded_tick():
+        step = tick()
+        trace.add(step, corr)
+        return step
+
+    node.tick = recorded_tick
+    stop = threading.Event()
+    threads = [threading.Thread(target=node.run, args=(stop,), daemon=True),
+               threading.Thread(target=streamer.run, args=(stop,), daemon=True)]
+    for th in threads:
+        th.start()
+    try:
+        t_end = time.monotonic() + 5.0
+        while streamer.latest.ft is None and time.monotonic() < t_end:  # the sensors are flowing
+            time.sleep(0.01)
+        with streamer.lock:
+            streamer._command = Command.START
+        t_end = time.monotonic() + plan.duration * 1.5 + 10.0
+        while time.monotonic() < t_end:
+            time.sleep(0.1)
+            if progress is not None:
+                progress(min(corr.state.tau / plan.duration, 1.0))
+            if corr.state.mode in (State.FINISHED, State.STOPPED, State.PAUSED):
+                break
+    finally:
+        stop.set()
+        for th in threads:
+            th.join(timeout=2.0)
+        streamer.close()
+        node.close()
+        a.close()
+        b.close()
+    misses = streamer.stats.deadline_misses + node.stats.deadline_misses
+    return trace.run(name, misses, corr.state.mode == State.FINISHED, stock)
 
 
 def variant_job(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, config: CorrectorConfig, port: int,
@@ -267,6 +354,21 @@ def variant_job(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndar
     return run
 
 
+def save_trace(run: VariantRun, path) -> None:
+    """Everything a variant recorded per cycle, as compressed numpy arrays (SI, frame I), atomically:
+    t, actual_I (true burr centre), planned_I, F_true_I, F_meas_I, corr_force_I, corr_tracker_I,
+    plan_row, state (names), and the milled height map (h, x0, y0, res)."""
+    from models.io import atomic_write_bytes
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, t=run.t, actual_I=run.actual_I, planned_I=run.planned_I, F_true_I=run.F_true_I,
+                        F_meas_I=run.F_meas_I, corr_force_I=run.corr_force_I, corr_tracker_I=run.corr_tracker_I,
+                        plan_row=run.plan_rows, state=np.array([m.name.lower() for m in run.state]),
+                        milled_h=run.milled.h, milled_origin=np.array([run.milled.x0, run.milled.y0]),
+                        milled_res=np.array(run.milled.res))
+    atomic_write_bytes(path, buf.getvalue())
+
+
 # ----------------------------------------------------------------------------- scoring
 def planned_bed(plan: StreamPlan, r: float) -> HeightMap:
     """The bed the plan mills, on the same grid as ``true_stock``."""
@@ -276,14 +378,36 @@ def planned_bed(plan: StreamPlan, r: float) -> HeightMap:
     return bed
 
 
+def overcut_depth(planned: HeightMap, milled: HeightMap, search: float = 3e-3) -> float:
+    """How far (m) the milled surface reaches outside the planned bed, measured as the distance from
+    the deepest wrongly removed point to the planned cavity (so 0.5 mm into a vertical wall counts
+    0.5 mm, not the wall's height). Both maps on the same grid."""
+    excess = planned.h - milled.h
+    cand = np.argwhere(excess > 1e-7)
+    if not len(cand):
+        return 0.0
+    cand = cand[np.argsort(-excess[cand[:, 0], cand[:, 1]])]
+    n, res, best = int(np.ceil(search / planned.res)), planned.res, 0.0
+    nx, ny = planned.h.shape
+    for i, j in cand:
+        if excess[i, j] <= best:  # the distance is at most the vertical excess: nothing deeper follows
+            break
+        i0, i1, j0, j1 = max(0, i - n), min(nx, i + n + 1), max(0, j - n), min(ny, j + n + 1)
+        dx = res * (np.arange(i0, i1) - i)[:, None]
+        dy = res * (np.arange(j0, j1) - j)[None, :]
+        up = np.maximum(planned.h[i0:i1, j0:j1] - milled.h[i, j], 0.0)
+        best = max(best, float(np.sqrt((dx * dx + dy * dy + up * up).min())))
+    return best
+
+
 def score(run: VariantRun, planned: HeightMap, tree: cKDTree, r: float) -> dict:
     """Errors of the burr centre against the planned path while in the bone; overcut of the milled
     surface below the planned bed (toward the dura)."""
     cutting = run.actual_I[:, 2] - r < 0  # the burr in the bone
     err = tree.query(run.actual_I[cutting])[0] if cutting.any() else np.zeros(1)
-    over = planned.h - run.milled.h  # > 0: deeper than planned, toward the dura
+    over = overcut_depth(planned, run.milled)  # beyond the planned bed: toward the dura or into its walls
     return {"max_error_mm": float(err.max() * 1e3), "rms_error_mm": float(np.sqrt(np.mean(err**2)) * 1e3),
-            "p95_error_mm": float(np.percentile(err, 95) * 1e3), "max_overcut_mm": float(max(over.max(), 0.0) * 1e3),
+            "p95_error_mm": float(np.percentile(err, 95) * 1e3), "max_overcut_mm": float(over * 1e3),
             "max_force_n": float(np.linalg.norm(run.F_true_I, axis=1).max()), "milling_time_s": run.sim_time,
             "deadline_misses": int(run.misses), "finished": bool(run.finished),
             "final_state": run.state[-1].name.lower()}

@@ -26,6 +26,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "[safety] and [plan] (flags of ronaf plan, e.g. layer_depth = 1.0)")
     p.add_argument("--out", type=Path, default=Path("ronaf-dry-run"), metavar="DIR", help="output directory (default ./ronaf-dry-run)")
     p.add_argument("--variants", default="none,paper,precomp,full", help="comma-separated subset to run (default all four)")
+    p.add_argument("--realtime", action="store_true",
+                   help="run at wall-clock pace, the cell and the streamer ticking on their own threads, the streamer "
+                        "listening on --listen so another process can watch ronaf/<cell>/... (variants one after another)")
+    p.add_argument("--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT", help="with --realtime (default %(default)s)")
+    p.add_argument("--cell", default="ronaf", metavar="NAME", help="with --realtime: the key prefix ronaf/NAME (default ronaf)")
     p.add_argument("--jobs", type=int, default=None, metavar="N",
                    help="variants streamed at the same time, each in its own process (default: the number of cores)")
 
@@ -66,7 +71,8 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from compensation import plan_cli
-    from compensation.dryrun import VARIANTS, SimTruth, calibrate, planned_bed, report_html, run_variant, score, true_X_WI
+    from compensation.dryrun import (VARIANTS, SimTruth, calibrate, planned_bed, report_html, run_variant, run_variant_realtime,
+                                     save_trace, score, true_X_WI)
     from compensation.online import CorrectorConfig, StreamPlan
     from compensation.service import read_config
     from compensation.service_cli import corrector_config
@@ -140,8 +146,9 @@ def run(args: argparse.Namespace) -> int:
     tree = cKDTree(plans["full"].p_I)
     bed = planned_bed(plans["full"], r)
     total = sum(configs[name][0].duration for name in variants)
-    jobs = max(1, min(args.jobs or (os.cpu_count() or 1), len(variants)))
-    log(f"streaming {len(variants)} variants over embedded zenoh, {jobs} at a time ...")
+    jobs = 1 if args.realtime else max(1, min(args.jobs or (os.cpu_count() or 1), len(variants)))
+    log(f"streaming {len(variants)} variants over embedded zenoh, "
+        + (f"at wall-clock pace on {args.listen}, cell {args.cell!r} ..." if args.realtime else f"{jobs} at a time ..."))
     with tqdm(total=round(total, 1), unit="s sim", desc="dry run", file=sys.stderr, disable=None) as bar:
         if jobs == 1:
             for name in variants:
@@ -155,11 +162,15 @@ def run(args: argparse.Namespace) -> int:
                         done[0] += step
 
                 bar.set_postfix_str(name)
-                runs[name] = run_variant(name, p, truth, X_WI_true, c, _free_port(), progress, material, r)
+                if args.realtime:
+                    runs[name] = run_variant_realtime(name, p, truth, X_WI_true, c, args.listen, args.cell, progress, material, r)
+                else:
+                    runs[name] = run_variant(name, p, truth, X_WI_true, c, _free_port(), progress, material, r)
         else:
             runs.update(_run_parallel(variants, configs, truth, X_WI_true, material, r, jobs, bar))
     for name in variants:
         metrics["variants"][name] = score(runs[name], bed, tree, r)
+        save_trace(runs[name], out / "traces" / f"{name}.npz")
     metrics["wall_time_s"] = time.perf_counter() - t_wall
     metrics["sim_time_s"] = float(sum(run.sim_time for run in runs.values()))
     metrics["sim"] = truth.__dict__

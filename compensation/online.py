@@ -18,9 +18,11 @@ Per cycle:
    where the plan predicts a cut) and sit at p_plan - s C(q) F_pred: a feed-forward with the plan's
    timing, in full, that does not chase the force its own correction causes (a burr pushed into
    the wall cuts more); only its magnitude is bounded.
-3. Tracker correction: a slow integral loop on the geometric error of the tracked burr centre (to
-   the nearest planned centre), in the implant frame via the patient DRB (so patient drift and
-   registration error are corrected); off while the tracker is stale.
+3. Tracker correction: a slow first-order loop (gain tracker_gain, 1/s) on the frame error, the
+   tracked burr centre in the patient's implant frame (via the patient DRB) against the robot's
+   own estimate of it (measured joints plus the deflection under the measured force) in the
+   registered frame, matched at the frame's capture time. It corrects patient drift and
+   registration error but not the force errors, which both see alike; off while the tracker is stale.
 4. Both corrections are rate limited; their sum beyond max_correction stops the stream.
 5. Envelope: the expected burr centre must stay within the margin of a planned centre; a setpoint
    that would leave it is not sent and the stream stops.
@@ -144,6 +146,7 @@ class CorrectorConfig:
     feed_override: bool = True  # slow the plan where the measured force exceeds force_target
     force_target: float | None = None  # N; None: the force limit the plan was made with
     override_filter_s: float = 0.1
+    override_lookahead_s: float = 0.3  # the plan's force this far ahead (at full feed) also slows the feed
     override_min: float = 0.2
     force_correction: str = "measured"  # "measured" or "scale" (see the module docstring)
     scale_filter_s: float = 0.3  # averaging of the measured-over-predicted force ratio
@@ -189,7 +192,7 @@ class CorrectorState:
     drb_avg: np.ndarray | None = None
     drb_n: int = 0
     rejected: dict = field(default_factory=dict)
-    history: list = field(default_factory=list)  # (plan time at cycle, p_I planned) for latency matching
+    history: list = field(default_factory=list)  # (sensor time, robot's burr estimate in I) for latency matching
 
 
 @dataclass(frozen=True)
@@ -222,6 +225,8 @@ class Corrector:
         self.envelope = Envelope(plan.p_I, self.lim.envelope_margin)
         self.p_cmd_W_rows = plan.p_cmd_I @ self.R_WI.T + plan.X_WI[:3, 3]
         self.F_W_rows = plan.F_I @ self.R_WI.T
+        self._F_norm_rows = np.linalg.norm(plan.F_I, axis=1)
+        self._lookahead = max(1, int(round(config.override_lookahead_s / config.limits.dt)))
         self.X_IW = invert_pose(plan.X_WI)
         self._X_ID = invert_pose(config.X_DI) if config.X_DI is not None else None
         self.state = CorrectorState(q=plan.q[0].copy(), p_cmd_W=self.p_cmd_W_rows[0].copy())
@@ -289,6 +294,8 @@ class Corrector:
                 s.ft_last = ft
             else:
                 self._count("ft")
+        # the robot's own estimate of where the burr is (registered I): measured joints plus the deflection
+        p_est_I = self.X_IW[:3, :3] @ (X_meas[:3, 3] + C_meas @ s.F_W) + self.X_IW[:3, 3]
         # --- commands
         if command == Command.START and s.mode == State.IDLE:
             if s.ft_last is None:
@@ -337,6 +344,12 @@ class Corrector:
         if self.cfg.feed_override and s.mode in (State.RUNNING, State.HOLD) and s.target_rate > 0.0:
             f = float(np.linalg.norm(s.F_W))
             want = 1.0 if f < 1e-6 else min(1.0, max(s.rate, 1e-3) * (self.force_target / f) ** (1.0 / self._e))
+            # and ahead: the plan's force over the look-ahead times the learnt scale, so an entry into a
+            # full-width cut is met slowed down rather than caught after the force has risen
+            k0, _ = self._interp(s.tau)
+            ahead = float(self._F_norm_rows[k0:k0 + self._lookahead].max()) * s.force_scale
+            if ahead > self.force_target:
+                want = min(want, (self.force_target / ahead) ** (1.0 / self._e))
             b = lim.dt / (self.cfg.override_filter_s + lim.dt)
             s.override = float(np.clip(s.override + b * (want - s.override), self.cfg.override_min, 1.0))
             s.target_rate = s.override
@@ -392,50 +405,52 @@ class Corrector:
             if fresh and tool.frame != s.tracker_frame:
                 s.tracker_frame = tool.frame
                 X_IT = self._X_ID @ invert_pose(patient.X()) @ tool.X() @ self.cfg.X_MT
-                # the geometric error: to the nearest planned centre near where the plan was when the
-                # frame was taken (a lag along the path is timing, not shape)
-                p_tr = X_IT[:3, 3]
-                p_when = self._planned_at(tool.t_source, now, p_plan_I)
-                near = self.envelope.tree.query(p_tr, k=8)[1]
-                cand = self.plan.p_I[near]
-                cand = cand[np.linalg.norm(cand - p_when, axis=1) < 3e-3]  # not a neighbouring pass far along the path
-                p_expected = cand[np.argmin(np.linalg.norm(cand - p_tr, axis=1))] if len(cand) else p_when
-                e_W = self.R_WI @ (p_expected - p_tr)
-                desired = s.corr_tracker + self.cfg.tracker_gain * e_W * lim.tracker_period
+                # the frame error: where the tracker sees the burr in the patient's implant frame against
+                # where the robot puts it (measured joints plus the deflection under the measured force)
+                # in the registered one, both when the frame was taken. It does not contain the force
+                # errors (both see those alike), so the loop tracks registration and drift only.
+                e_W = self.R_WI @ (self._estimated_at(tool.t_source, p_est_I) - X_IT[:3, 3])
+                b = min(1.0, self.cfg.tracker_gain * lim.tracker_period)
+                desired = s.corr_tracker + b * (e_W - s.corr_tracker)
                 s.corr_tracker = limit_rate(s.corr_tracker, desired, lim.max_correction_rate, lim.tracker_period)
-        s.history.append((now, p_plan_I))
+        s.history.append((now, p_est_I))
         if len(s.history) > 200:
             del s.history[:100]
 
         # --- force correction (held while the F/T is stale)
         a = lim.dt / (self.cfg.force_filter_s + lim.dt)
         s.F_pred_W = s.F_pred_W + a * (F_pred - s.F_pred_W)  # delayed like the measurement
-        if self.cfg.use_force and s.ft_state == "fresh" and s.mode == State.RUNNING:  # frozen while holding or stopping
-            # p_plan - p_cmd is what the plan already compensated (C F_pred, or nothing)
-            p_plan_W = self.R_WI @ p_plan_I + self.plan.X_WI[:3, 3]
-            if self.cfg.force_correction == "scale":
-                slow = s.rate**self._e  # the plan's force is at full feed; the override slows it
-                n2 = float(s.F_pred_W @ s.F_pred_W) * slow * slow
-                if n2 > self.cfg.scale_min_force**2:  # least squares with forgetting, weighted by |F_pred|^2
-                    b = lim.dt / (self.cfg.scale_filter_s + lim.dt)
-                    s.scale_num += b * (float(s.F_W @ s.F_pred_W) * slow - s.scale_num)
-                    s.scale_den += b * (n2 - s.scale_den)
-                    s.force_scale = float(np.clip(s.scale_num / s.scale_den, 0.5, 2.0))
-                # a model-based feed-forward like the plan's own compensation: in full (the arm must lead
-                # along the feed to wind up the deflection) and in time; bounded in magnitude (below)
-                s.corr_force = (p_plan_W - p_cmd) - s.force_scale * slow * (C_meas @ F_pred)
-            else:
-                # the command should sit where the plan is minus the deflection under the measured force
-                desired = (p_plan_W - p_cmd) - C_meas @ s.F_W
-                # only across the feed: a deflection along the path shifts timing, not the milled shape,
-                # and correcting it would change the feed, hence the force, hence the correction (a loop
-                # that oscillates with speed-dependent cutting forces)
-                u = self.p_cmd_W_rows[k + 1] - self.p_cmd_W_rows[k]
-                nu = float(np.linalg.norm(u))
-                if nu > 1e-9:
-                    u = u / nu
-                    desired = desired - (desired @ u) * u
-                s.corr_force = limit_rate(s.corr_force, desired, lim.max_correction_rate, lim.dt, self.cfg.release_factor)
+        # p_plan - p_cmd is what the plan already compensated (C F_pred, or nothing), at full feed: the
+        # force falls with the feed as rate^e, so does what is needed (a feed hold unloads the tool)
+        p_plan_W = self.R_WI @ p_plan_I + self.plan.X_WI[:3, 3]
+        slow = s.rate**self._e if s.mode not in (State.IDLE, State.STOPPED, State.FINISHED, State.PAUSED) else 1.0
+        fresh_running = s.ft_state == "fresh" and s.mode == State.RUNNING
+        # learn s = measured over predicted force: least squares with forgetting, weighted by |F_pred|^2,
+        # where the plan predicts a real cut (for the "scale" correction and the feed override's look-ahead)
+        n2 = float(s.F_pred_W @ s.F_pred_W) * slow * slow
+        if fresh_running and n2 > self.cfg.scale_min_force**2:
+            b = lim.dt / (self.cfg.scale_filter_s + lim.dt)
+            s.scale_num += b * (float(s.F_W @ s.F_pred_W) * slow - s.scale_num)
+            s.scale_den += b * (n2 - s.scale_den)
+            s.force_scale = float(np.clip(s.scale_num / s.scale_den, 0.5, 2.0))
+        if self.cfg.use_force and self.cfg.force_correction == "scale":
+            # a model-based feed-forward like the plan's own compensation: in full (the arm must lead
+            # along the feed to wind up the deflection) and in time; bounded in magnitude (below)
+            s.corr_force = slow * ((p_plan_W - p_cmd) - s.force_scale * (C_meas @ F_pred))
+        elif self.cfg.use_force and fresh_running:  # frozen while holding or stopping
+            # the command should sit where the plan is minus the deflection under the measured force
+            desired = (p_plan_W - p_cmd) - C_meas @ s.F_W
+            # only across the feed: a deflection along the path shifts timing, not the milled shape,
+            # and correcting it would change the feed, hence the force, hence the correction (a loop
+            # that oscillates with speed-dependent cutting forces)
+            u = self.p_cmd_W_rows[k + 1] - self.p_cmd_W_rows[k]
+            nu = float(np.linalg.norm(u))
+            if nu > 1e-9:
+                u = u / nu
+                desired = desired - (desired @ u) * u
+            s.corr_force = limit_rate(s.corr_force, desired, lim.max_correction_rate, lim.dt, self.cfg.release_factor)
+        # the plan's own compensation at the current feed (a measured force falls with the feed by itself)
+        unload = (1.0 - slow) * (p_plan_W - p_cmd) if not (self.cfg.use_force and self.cfg.force_correction == "measured") else 0.0
         corr = s.corr_force + s.corr_tracker
         if np.linalg.norm(corr) > lim.max_correction and s.mode not in (State.STOPPED, State.FINISHED):
             self._event(events, State.STOPPED, Reason.CORRECTION_LIMIT,
@@ -448,7 +463,7 @@ class Corrector:
         if s.mode in (State.STOPPED, State.PAUSED, State.IDLE, State.FINISHED):  # hold the last setpoint
             return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, True, events)
 
-        target = p_cmd + corr + s.retract * self.z_W
+        target = p_cmd + unload + corr + s.retract * self.z_W
         # --- envelope: where the burr is expected to end up (measured force, or the predicted one)
         F_est = s.F_W if s.ft_state != "stop" else F_pred
         p_exp_W = target + C_meas @ F_est
@@ -467,8 +482,9 @@ class Corrector:
         s.q, s.p_cmd_W = q_new, target
         return StepOut(q_new.copy(), target.copy(), s.index, s.mode, True, events)
 
-    def _planned_at(self, t_capture: float, now: float, fallback: np.ndarray) -> np.ndarray:
-        """Planned burr centre (I) at the cycle closest to a tracker frame's capture time."""
+    def _estimated_at(self, t_capture: float, fallback: np.ndarray) -> np.ndarray:
+        """The robot's estimate of the burr centre (registered I) at the cycle closest to a tracker
+        frame's capture time."""
         h = self.state.history
         if not h:
             return fallback

@@ -72,29 +72,21 @@ def add_sim(p: argparse.ArgumentParser) -> None:
 
 def sim_cell_from_config(cfg: dict, plan=None):
     """The simulated cell with the [sim] table's true parameters (seed, force_scale, compliance_scale,
-    tracker_noise_mm, drift_mm over the run)."""
-    from models.cell import PathForce, SimCell
-    from models.poses import make_pose
-    from models.sensors import TrackerConfig
-    from models.stiffness import JointStiffness, Scaled
+    tracker_noise_mm, drift_mm over drift_time_s; absent: the nominal world, no drift). With a plan,
+    the bed sits at the plan's X_WI and the force is the cutting model on the simulated bone, as in
+    the dry run."""
+    from compensation.dryrun import SimTruth, attach_true_force, make_cell
+    from models.robot import Robot
 
-    sim = cfg.get("sim", {})
-    allowed = {"seed", "force_scale", "compliance_scale", "tracker_noise_mm", "drift_mm", "drift_time_s"}
-    unknown = set(sim) - allowed
-    if unknown:
-        raise RonafValueError(f"[sim]: unknown keys {sorted(unknown)} (known: {sorted(allowed)})")
-    drift_mm, drift_t = float(sim.get("drift_mm", 0.0)), float(sim.get("drift_time_s", 60.0))
-    drift = None
-    if drift_mm:
-        drift = lambda t: make_pose(np.eye(3), np.array([drift_mm * MM * min(t / drift_t, 1.0), 0.0, 0.0]))  # noqa: E731
-    cell = SimCell(compliance=Scaled(JointStiffness(), float(sim.get("compliance_scale", 1.0))),
-                   dt=plan.dt if plan is not None else 0.004, seed=int(sim.get("seed", 0)), drift=drift,
-                   tracker_config=TrackerConfig(noise_rms=float(sim.get("tracker_noise_mm", 0.05)) * MM))
+    nominal = {"force_scale": 1.0, "compliance_scale": 1.0, "drift_mm": 0.0}
+    truth = SimTruth.from_config({"sim": nominal | dict(cfg.get("sim", {}))})
     if plan is not None:
-        cell.X_WD0 = plan.X_WI @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))
-        cell.force = PathForce(plan.X_WI, plan.p_I, plan.F_I, plan.dt, float(sim.get("force_scale", 1.0)))
+        cell = make_cell(truth, plan.X_WI, plan.dt)
+        attach_true_force(cell, plan, plan.X_WI, truth.force_scale, plan.material, plan.tool_radius)
         cell.reset(plan.q[0])
     else:
+        robot = Robot()
+        cell = make_cell(truth, robot.X_WT(robot.nominal_q))
         cell.reset(cell.robot.nominal_q)
     return cell
 
@@ -148,7 +140,14 @@ def corrector_config(cfg: dict, calibration: Path | None):
     if calibration:
         c = json.loads(Path(calibration).read_text())
         X_MT, X_DI = np.asarray(c["X_MT"], float), np.asarray(c["X_DI"], float)
-    return CorrectorConfig(limits=SafetyLimits(**kw), X_MT=X_MT, X_DI=X_DI)
+    # [corrector]: the scalar settings of CorrectorConfig (force_correction, feed_override, force_target, ...)
+    scalar = {k for k, f in CorrectorConfig.__dataclass_fields__.items()
+              if k not in ("limits", "X_MT", "X_DI", "model")}
+    cor = dict(cfg.get("corrector", {}))
+    unknown = set(cor) - scalar
+    if unknown:
+        raise RonafValueError(f"[corrector]: unknown keys {sorted(unknown)} (known: {sorted(scalar)})")
+    return CorrectorConfig(limits=SafetyLimits(**kw), X_MT=X_MT, X_DI=X_DI, **cor)
 
 
 def run_serve(args) -> int:

@@ -215,8 +215,11 @@ class MillingForce:
       standstill the rubbing (edge) force creeps away at ``v_creep``.
     - u is the direction the burr really moves in, relative to the bone: it solves
       p_k - p_(k-1) = lambda u, lambda >= 0, with p_k = the arm's position plus C F(f, u) (a 3x3
-      secular equation; kept from the last period while the burr does not advance). The axial part
-      fades out as the feed turns vertical (a plunge pushes straight back along the tool axis).
+      secular equation; kept from the last period while the burr does not advance, and while it is
+      loaded above ``f_turn`` it cannot turn by more than 60 degrees: a loaded burr sits against the
+      stock, and an arm backing off along the feed unloads the spring (df = drive / c) instead of
+      moving the burr back). The axial part fades out as the feed turns vertical (a plunge pushes
+      straight back along the tool axis).
     - A is the extra stock a short probe step along u from where the burr is would remove: a burr
       pushed out of the bed cuts less.
 
@@ -224,10 +227,10 @@ class MillingForce:
     surface. ``model.scale`` is the true over nominal force."""
 
     def __init__(self, stock: HeightMap, X_WI: np.ndarray | Callable[[float], np.ndarray], model: CuttingForceModel,
-                 dt: float, probe: float = 0.1e-3, v_creep: float = 0.05e-3) -> None:
+                 dt: float, probe: float = 0.1e-3, v_creep: float = 0.05e-3, f_turn: float = 1.0) -> None:
         if not (dt > 0 and probe > 0 and v_creep > 0):
             raise RonafValueError("MillingForce: dt, probe and v_creep must be > 0")
-        self.stock, self.model, self.dt, self.probe, self.v_creep = stock, model, dt, probe, v_creep
+        self.stock, self.model, self.dt, self.probe, self.v_creep, self.f_turn = stock, model, dt, probe, v_creep, f_turn
         self._X_WI = X_WI if callable(X_WI) else (lambda t, X=np.asarray(X_WI, float): X)
         self._last: np.ndarray | None = None  # undeflected burr centre (I) last period
         self._p_act: np.ndarray | None = None  # actual burr centre (I) last period
@@ -288,8 +291,12 @@ class MillingForce:
             return np.zeros(3)
         drive = n_I - last
         C_I = R.T @ C_W @ R if C_W is not None else None
-        self.u = u = self._direction(n_I, C_I, self.f)
-        v = max(float(drive @ u) / self.dt, 0.0)  # the arm's drive along the feed
+        u = self._direction(n_I, C_I, self.f)
+        if self.f > self.f_turn and float(u @ self.u) < 0.5:
+            u = self.u  # a loaded burr sits against the stock: the arm backing off unloads it, not turns it
+        self.u = u
+        v_drive = float(drive @ u) / self.dt  # the arm's drive along the feed (negative: backing off)
+        v = max(v_drive, 0.0)
         rb = self.model.tool_radius
         self.A = A = max(self.stock.ball_volume(p_I + self.probe * u, rb) - self.stock.ball_volume(p_I, rb), 0.0) / self.probe
         if A <= 1e-12:
@@ -301,8 +308,11 @@ class MillingForce:
         if c <= 1e-9:  # (nearly) rigid along the feed: the equilibrium at once
             self.f = f_eq
         else:
-            f_new = self.f + self.dt * (v - self._speed_at(self.f, A)) / c
-            self.f = max(min(f_new, f_eq) if self.f <= f_eq else max(f_new, f_eq), 0.0)
+            f_new = self.f + self.dt * (v_drive - self._speed_at(self.f, A)) / c
+            if v_drive < 0.0:  # backing off unloads the spring below any cutting equilibrium
+                self.f = max(f_new, 0.0)
+            else:
+                self.f = max(min(f_new, f_eq) if self.f <= f_eq else max(f_new, f_eq), 0.0)
         return R @ (d_I * self.f)
 
     def moved(self, t: float, p_WT: np.ndarray) -> None:

@@ -41,3 +41,58 @@ def test_reduced_dry_run(tmp_path):
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") == 4 and "max_overcut_mm" in html
     assert json.loads((out / "stiffness.json").read_text())["kq"] is not None
+
+
+def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path):
+    """--realtime: wall-clock pace on a listening endpoint; a separate session sees the setpoints and
+    the status while it runs, and the run still scores."""
+    import socket
+    import threading
+    import time
+
+    import manifold3d as m3
+    import zenoh
+
+    from compensation.service import make_config
+    from planner.cavity import manifold_to_mesh
+
+    mesh = manifold_to_mesh(m3.Manifold.cylinder(0.5e-3, 2.5e-3, 2.5e-3, 64).translate((0, 0, -0.5e-3)))
+    mesh.apply_scale(1e3)
+    mesh.export(tmp_path / "tiny.stl")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    out = tmp_path / "rt"
+    rc = []
+    th = threading.Thread(target=lambda: rc.append(main(["dry-run", str(tmp_path / "tiny.stl"), "--variants", "none", "--realtime",
+                                                        "--listen", endpoint, "--cell", "watch", "--out", str(out)])))
+    th.start()
+    seen = {"setpoint": 0, "status": 0}
+    watcher = None
+    try:
+        t_end = time.monotonic() + 120
+        while th.is_alive() and time.monotonic() < t_end and watcher is None:
+            time.sleep(0.5)
+            try:
+                watcher = zenoh.open(make_config(connect=[endpoint]))
+            except Exception:  # noqa: BLE001 - not listening yet (still calibrating)
+                watcher = None
+        assert watcher is not None
+        subs = [watcher.declare_subscriber("ronaf/watch/robot/setpoint", lambda s: seen.__setitem__("setpoint", seen["setpoint"] + 1)),
+                watcher.declare_subscriber("ronaf/watch/status", lambda s: seen.__setitem__("status", seen["status"] + 1))]
+        th.join(timeout=180)
+        for sub in subs:
+            sub.undeclare()
+    finally:
+        if watcher is not None:
+            watcher.close()
+        th.join(timeout=60)
+    assert rc == [0]
+    m = json.loads((out / "metrics.json").read_text())
+    run = m["variants"]["none"]
+    assert run["finished"]
+    # real time: simulated milling time and wall time of the streaming agree (a few seconds of
+    # calibration and planning come on top of it)
+    assert m["wall_time_s"] > run["milling_time_s"]
+    assert seen["setpoint"] > 0.5 * run["milling_time_s"] / 0.004 and seen["status"] >= 1, seen

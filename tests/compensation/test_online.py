@@ -8,7 +8,8 @@ from compensation.online import Corrector, CorrectorConfig, StreamPlan
 from compensation.safety import Reason, SafetyLimits
 from compensation.sim_bridge import Latest, Sequencer, cell_messages
 from compensation.wire import Command, State, Wrench
-from models.cell import PathForce, SimCell
+from compensation.dryrun import attach_true_force
+from models.cell import SimCell
 from models.poses import invert_pose, make_pose
 from models.stiffness import JointStiffness, Scaled
 from tests.planner import shapes
@@ -28,7 +29,7 @@ def make_cell(plan, force_scale=1.3, compliance_scale=1.15, drift=None, seed=0):
     cell = SimCell(compliance=Scaled(JointStiffness(), compliance_scale), dt=plan.dt, seed=seed, drift=drift)
     # patient DRB and implant move together: put D near the implant
     cell.X_WD0 = plan.X_WI @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))
-    cell.force = PathForce(plan.X_WI, plan.p_I, plan.F_I, plan.dt, force_scale)
+    attach_true_force(cell, plan, plan.X_WI, force_scale, plan.material, plan.tool_radius)  # cuts simulated bone
     cell.reset(plan.q[0])
     return cell
 
@@ -79,11 +80,11 @@ def test_online_force_correction_beats_precompensation_alone(plan_dir):
         assert all(r[2] for r in rec)  # a setpoint every cycle
         assert {e[1] for e in rec} <= {State.RUNNING}
         res[use_force] = errors(rec, plan)
-    # true force 1.3x and true compliance 1.15x nominal: pre-compensation alone misses by about
-    # (1.3 * 1.15 - 1) C F = 0.5 C F; with the measured force only (1.15 - 1) * 1.3 C F = 0.2 C F
-    # remains (ideally 0.4 of it; across-feed correction only and transients at stops leave more)
+    # true force 1.3x and true compliance 1.15x nominal, on simulated bone: pre-compensation alone
+    # misses by the part of C F it did not predict; the measured force removes most of it across the
+    # feed (its transients at entries and stops remain: the max error is not better, see issue 8)
     p95 = {k: np.percentile(v, 95) for k, v in res.items()}
-    assert p95[True] < 0.75 * p95[False], p95
+    assert p95[True] < 0.85 * p95[False], p95
     assert p95[True] < 0.08e-3, p95
 
 
@@ -177,3 +178,49 @@ def test_stale_robot_state_feed_holds(plan_dir):
     t_fh = next(e[0] for e in ev if e[2] == Reason.ROBOT_STALE)
     assert 2.0 + (lim.robot_stale_cycles - 1) * lim.dt < t_fh <= 2.0 + (lim.robot_stale_cycles + 2) * lim.dt
     assert rec[-1][1] == State.PAUSED
+
+
+def test_feed_override_holds_the_force_at_the_plans_limit(plan_dir):
+    """The true force is 1.6x the prediction. Against a target of 0.8x the plan's peak prediction the
+    tool would see up to 2x the target at full feed; the override slows the plan (the force falls with
+    the feed as v^0.6) so the force stays near the target, and the run takes longer."""
+    plan = StreamPlan.from_dir(plan_dir)
+    target = 0.8 * float(np.linalg.norm(plan.F_I[plan.t < 10.0], axis=1).max())  # of what the 12 s run reaches
+    out = {}
+    for override in (False, True):
+        cell = make_cell(plan, force_scale=1.6)
+        forces = []
+        step = cell.step
+        cell.step = lambda q, step=step, forces=forces: (lambda r: (forces.append(np.linalg.norm(r.F_W)), r)[1])(step(q))
+        corr = Corrector(plan, cell.robot, CorrectorConfig(use_force=False, feed_override=override, force_target=target,
+                                                           limits=SafetyLimits(dt=plan.dt, force_limit=200.0)))
+        run(plan, cell, corr, 12.0)
+        out[override] = (np.array(forces), corr.state.tau)
+    F_off, tau_off = out[False]
+    F_on, tau_on = out[True]
+    assert F_off.max() > 1.5 * target  # the situation is real
+    # entries and plunges pass in short peaks while the override (0.1 s filter, ruckig ramp, and the
+    # force's own wind-up) catches up; once cutting steadily the force is held at the target
+    late = F_on[int(6.0 / plan.dt):]
+    assert abs(np.median(late) - target) < 0.1 * target and late.max() < 1.2 * target, (np.median(late), late.max(), target)
+    assert tau_on < 0.8 * tau_off
+
+
+def test_pause_unloads_the_precompensation(plan_dir):
+    """A pause stops the feed, the force decays with it, and so must the plan's compensation: the
+    burr must not spring into the wall by C F."""
+    plan = StreamPlan.from_dir(plan_dir)
+    cell = make_cell(plan, force_scale=1.0, compliance_scale=1.0)
+    corr = Corrector(plan, cell.robot, CorrectorConfig(use_force=False, feed_override=False, limits=SafetyLimits(dt=plan.dt)))
+    offsets = np.linalg.norm(plan.p_cmd_I - plan.p_I, axis=1)
+    k_cut = int(np.argmax(offsets > 0.4e-3))  # a row where the plan leans 0.4 mm against the force
+    t_pause = plan.t[k_cut] + 0.3
+    rec, ev = run(plan, cell, corr, t_pause + 1.5, commands={int(t_pause / plan.dt): Command.PAUSE})
+    assert any(e[1] == State.PAUSED for e in ev)
+    i_p = next(i for i, r in enumerate(rec) if r[1] == State.PAUSED)
+    k = min(int(rec[i_p][5] / plan.dt), plan.n - 1)
+    assert offsets[k] > 0.2e-3  # the plan still leans against a force where it stopped
+    # at rest: no force, and the burr where the plan is, not C F into the wall
+    assert np.linalg.norm(cell.F_W) < 1.0
+    err = errors(rec[-50:], plan)
+    assert err.max() < 0.05e-3, err.max()

@@ -103,3 +103,39 @@ def test_no_stock_no_force_and_bad_parameters():
     assert np.all(stock.h == 0.0)
     with pytest.raises(RonafValueError):
         MillingForce(stock, np.eye(4), CuttingForceModel(BONE, R), 0.0)
+
+
+def test_arm_backing_off_unloads_the_burr_without_a_jump():
+    """At a planned stop the pre-compensated command falls back along the feed while the tool is still
+    loaded. The burr stays against the stock and the spring unloads (by the arm's travel over the
+    compliance): no sudden loss of the force, no burr springing forward or back."""
+    C = np.diag([1 / 17.5e3, 1 / 19.3e3, 1 / 50e3])
+    v, depth = 3e-3, 1e-3
+    stock = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([15e-3, 5e-3]))
+    mf = MillingForce(stock, np.eye(4), CuttingForceModel(BONE, R), DT)
+    F, x_arm, p_prev, f_prev = np.zeros(3), 0.0, None, None
+    steps, forces = [], []
+    for k in range(int(2.5 / DT)):
+        t = (k + 1) * DT
+        x_arm += v * DT if t < 2.0 else -1.5e-3 * DT  # cut for 2 s, then back off at 1.5 mm/s
+        X = np.eye(4)
+        X[:3, 3] = (x_arm, 0.0, R - depth)
+        F = mf.force_W(t, X[:3, 3] + C @ F, X, C)
+        p = X[:3, 3] + C @ F
+        mf.moved(t, p)
+        if t > 2.0:
+            steps.append(p[0] - p_prev[0])
+            forces.append((f_prev, mf.f))
+        p_prev, f_prev = p, mf.f
+    steps = np.array(steps)
+    # no jump: the burr keeps cutting forward, ever slower, while the spring unloads, then follows the
+    # arm back once free; never faster than the feed it was cutting at
+    assert np.all(np.abs(steps) < 1.05 * v * DT), np.abs(steps).max()
+    assert steps[0] > 0 and steps[-1] < 0
+    # the unloading: until the spring is free (afterwards the burr, back at its undeflected depth,
+    # re-cuts the floor it left higher on the way in, which is real too)
+    n_unload = next(i for i, (a, b) in enumerate(forces) if b < 0.5)
+    df = np.array([a - b for a, b in forces[:n_unload]])
+    c = C[0, 0]
+    # the spring gives up the arm's travel plus what the burr still cuts, over the compliance: no sudden drop
+    assert len(df) > 10 and np.all(df < 1.05 * DT * (1.5e-3 + v) / c) and np.all(df > 0), (df.max(), df.min())

@@ -1,0 +1,66 @@
+"""Wall time of a dry run against its simulated time.
+
+    python benchmarks/bench_dryrun.py                 # the default dry run: the whole Soundbridge dummy bed
+    python benchmarks/bench_dryrun.py --small         # a 4 mm radius, 1 mm deep bed (about a minute)
+    python benchmarks/bench_dryrun.py --jobs 1        # the variants one after another
+
+Prints the wall time of each phase (calibration and planning, streaming, scoring and report), the
+simulated milling time of all variants, their ratio (goal for the default: the whole bed in under
+60 s), and the cost per simulated 4 ms cycle. The dry run's own figures (errors, forces) are in the
+metrics.json it writes; see the README.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def small_bed(d: Path) -> Path:
+    import manifold3d as m3
+
+    from planner.cavity import manifold_to_mesh
+
+    mesh = manifold_to_mesh(m3.Manifold.cylinder(2e-3, 4e-3, 4e-3, 128).translate((0, 0, -1e-3)))
+    mesh.apply_scale(1e3)
+    mesh.export(d / "small.stl")
+    return d / "small.stl"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--small", action="store_true", help="a small bed instead of the whole dummy")
+    ap.add_argument("--jobs", type=int, default=None, help="variants at a time (default: one per core)")
+    args = ap.parse_args()
+    from compensation.cli import main as ronaf
+
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        argv = ["dry-run", str(small_bed(d)) if args.small else "dummy", "--out", str(d / "run")]
+        if args.jobs:
+            argv += ["--jobs", str(args.jobs)]
+        t0 = time.perf_counter()
+        assert ronaf(argv) == 0
+        wall = time.perf_counter() - t0
+        m = json.loads((d / "run" / "metrics.json").read_text())
+    sim = m["sim_time_s"]
+    cycles = sim / 0.004
+    print(f"\nmachine: {os.cpu_count()} cores; shape: {'small bed' if args.small else 'Soundbridge dummy'}; "
+          f"jobs: {args.jobs or os.cpu_count()}")
+    print(f"wall time        {wall:8.1f} s  (dry-run's own figure {m['wall_time_s']:.1f} s)")
+    print(f"simulated        {sim:8.1f} s  over {len(m['variants'])} variants ({cycles:.0f} cycles of 4 ms)")
+    print(f"sim / wall       {sim / wall:8.2f}  (faster than real time when > 1)")
+    print(f"wall per cycle   {wall / cycles * 1e3:8.3f} ms  (all phases, over all variants)")
+    for name, v in m["variants"].items():
+        print(f"  {name:8s} milled {v['milling_time_s']:7.1f} s, {v['final_state']}")
+
+
+if __name__ == "__main__":
+    main()
