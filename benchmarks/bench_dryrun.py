@@ -38,18 +38,20 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--small", action="store_true", help="a small bed instead of the whole dummy")
     ap.add_argument("--jobs", type=int, default=None, help="variants at a time (default: one per core)")
+    ap.add_argument("--out", type=Path, default=None, help="keep the dry run's output here (default: a temporary folder)")
     args = ap.parse_args()
     from compensation.cli import main as ronaf
 
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
-        argv = ["dry-run", str(small_bed(d)) if args.small else "dummy", "--out", str(d / "run")]
+        out = args.out or d / "run"
+        argv = ["dry-run", str(small_bed(d)) if args.small else "dummy", "--out", str(out)]
         if args.jobs:
             argv += ["--jobs", str(args.jobs)]
         t0 = time.perf_counter()
         assert ronaf(argv) == 0
         wall = time.perf_counter() - t0
-        m = json.loads((d / "run" / "metrics.json").read_text())
+        m = json.loads((out / "metrics.json").read_text())
     sim = m["sim_time_s"]
     cycles = sim / 0.004
     print(f"\nmachine: {os.cpu_count()} cores; shape: {'small bed' if args.small else 'Soundbridge dummy'}; "

@@ -145,8 +145,9 @@ class CorrectorConfig:
     drb_reference_frames: int = 30  # frames averaged into the reference at the start
     feed_override: bool = True  # slow the plan where the measured force exceeds force_target
     force_target: float | None = None  # N; None: the force limit the plan was made with
-    override_filter_s: float = 0.1
-    override_lookahead_s: float = 0.3  # the plan's force this far ahead (at full feed) also slows the feed
+    override_filter_s: float = 0.05
+    override_lookahead_s: float = 0.5  # the plan's force this far ahead (at full feed) also slows the feed
+    override_lookahead_margin: float = 0.85  # ... aiming this far below force_target
     override_min: float = 0.2
     force_correction: str = "measured"  # "measured" or "scale" (see the module docstring)
     scale_filter_s: float = 0.3  # averaging of the measured-over-predicted force ratio
@@ -348,8 +349,9 @@ class Corrector:
             # full-width cut is met slowed down rather than caught after the force has risen
             k0, _ = self._interp(s.tau)
             ahead = float(self._F_norm_rows[k0:k0 + self._lookahead].max()) * s.force_scale
-            if ahead > self.force_target:
-                want = min(want, (self.force_target / ahead) ** (1.0 / self._e))
+            lead = self.cfg.override_lookahead_margin * self.force_target  # the learnt scale is an average
+            if ahead > lead:
+                want = min(want, (lead / ahead) ** (1.0 / self._e))
             b = lim.dt / (self.cfg.override_filter_s + lim.dt)
             s.override = float(np.clip(s.override + b * (want - s.override), self.cfg.override_min, 1.0))
             s.target_rate = s.override
