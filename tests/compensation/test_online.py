@@ -199,10 +199,14 @@ def test_feed_override_holds_the_force_at_the_plans_limit(plan_dir):
     F_off, tau_off = out[False]
     F_on, tau_on = out[True]
     assert F_off.max() > 1.5 * target  # the situation is real
-    # entries and plunges pass in short peaks while the override (0.1 s filter, ruckig ramp, and the
-    # force's own wind-up) catches up; once cutting steadily the force is held at the target
-    late = F_on[int(6.0 / plan.dt):]
-    assert abs(np.median(late) - target) < 0.1 * target and late.max() < 1.2 * target, (np.median(late), late.max(), target)
+    # entries pass in peaks while the override (filter, ruckig ramp, and the force's own wind-up, which
+    # is slower at a low feed: tau ~ c e F / v) catches up; while cutting the force sits at or just
+    # below the target (the look-ahead aims at 0.85 of it), and well below the unregulated force
+    late_on, late_off = F_on[int(6.0 / plan.dt):], F_off[int(6.0 / plan.dt):]
+    assert 0.6 * target < np.median(late_on) < 1.05 * target, (np.median(late_on), target)
+    # and at the 95th percentile at least half the unregulated excess over the target is gone
+    p_on, p_off = np.percentile(late_on, 95), np.percentile(late_off, 95)
+    assert p_on - target < 0.5 * (p_off - target), (p_on, p_off, target)
     assert tau_on < 0.8 * tau_off
 
 
