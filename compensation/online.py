@@ -242,7 +242,7 @@ class Corrector:
     # ------------------------------------------------------------------ helpers
     def _interp(self, tau: float) -> tuple[int, float]:
         k = min(int(tau / self.plan.dt), self.plan.n - 2)
-        return k, float(np.clip(tau / self.plan.dt - k, 0.0, 1.0))
+        return k, min(max(tau / self.plan.dt - k, 0.0), 1.0)
 
     def _event(self, events: list, mode: State, reason: Reason, text: str) -> None:
         s = self.state
@@ -269,7 +269,7 @@ class Corrector:
         inp.target_velocity = [s.target_rate]
         inp.target_acceleration = [0.0]
         self._otg.update(inp, out)
-        s.rate = float(np.clip(out.new_velocity[0], 0.0, 1.0))
+        s.rate = min(max(float(out.new_velocity[0]), 0.0), 1.0)
         s.rate_acc = float(out.new_acceleration[0])
         s.tau = min(s.tau + s.rate * self.lim.dt, self.plan.duration)
 
@@ -353,7 +353,7 @@ class Corrector:
             if ahead > lead:
                 want = min(want, (lead / ahead) ** (1.0 / self._e))
             b = lim.dt / (self.cfg.override_filter_s + lim.dt)
-            s.override = float(np.clip(s.override + b * (want - s.override), self.cfg.override_min, 1.0))
+            s.override = min(max(s.override + b * (want - s.override), self.cfg.override_min), 1.0)
             s.target_rate = s.override
 
         # --- plan time
@@ -434,7 +434,7 @@ class Corrector:
             b = lim.dt / (self.cfg.scale_filter_s + lim.dt)
             s.scale_num += b * (float(s.F_W @ s.F_pred_W) * slow - s.scale_num)
             s.scale_den += b * (n2 - s.scale_den)
-            s.force_scale = float(np.clip(s.scale_num / s.scale_den, 0.5, 2.0))
+            s.force_scale = min(max(s.scale_num / s.scale_den, 0.5), 2.0)
         if self.cfg.use_force and self.cfg.force_correction == "scale":
             # a model-based feed-forward like the plan's own compensation: in full (the arm must lead
             # along the feed to wind up the deflection) and in time; bounded in magnitude (below)
@@ -472,7 +472,7 @@ class Corrector:
         p_exp_I = self.X_IW[:3, :3] @ p_exp_W + self.X_IW[:3, 3]
         if s.retract > 0:
             p_exp_I = p_exp_I - np.array([0.0, 0.0, s.retract])  # straight up along the tool axis: inside the milled column
-        if not self.envelope.inside(p_exp_I):
+        if not self.envelope.inside(p_exp_I, near=k):
             self._event(events, State.STOPPED, Reason.ENVELOPE,
                         f"setpoint refused: burr expected {self.envelope.distance(p_exp_I) * 1e3:.2f} mm from the planned path "
                         f"(margin {lim.envelope_margin * 1e3:.2f} mm)")

@@ -119,13 +119,22 @@ class Envelope:
     it inside the cavity grown by the margin: a sufficient, conservative test (the planned
     centres are the plan's setpoints, micrometres apart)."""
 
-    def __init__(self, p_I: np.ndarray, margin: float) -> None:
-        self.tree = cKDTree(np.asarray(p_I, float))
-        self.margin = margin
+    def __init__(self, p_I: np.ndarray, margin: float, window: int = 64) -> None:
+        self.p_I = np.asarray(p_I, float)
+        self.tree = cKDTree(self.p_I)
+        self.margin, self.window = margin, window
 
     def distance(self, p_I: np.ndarray) -> float:
         return float(self.tree.query(p_I)[0])
 
-    def inside(self, p_I: np.ndarray) -> bool:
+    def inside(self, p_I: np.ndarray, near: int | None = None) -> bool:
+        """Within the margin of a planned centre. ``near``: a row index to look around first (the
+        streamer's current row); a centre found there decides it at once, else the tree does (the
+        answer is the same either way, only faster in the usual case)."""
+        if near is not None:
+            lo, hi = max(0, near - self.window), min(len(self.p_I), near + self.window)
+            d = self.p_I[lo:hi] - p_I
+            if len(d) and float(np.min(np.einsum("ij,ij->i", d, d))) <= self.margin * self.margin:
+                return True
         return self.distance(p_I) <= self.margin
 
