@@ -23,7 +23,8 @@ Per cycle:
    own estimate of it (measured joints plus the deflection under the measured force) in the
    registered frame, matched at the frame's capture time. It corrects patient drift and
    registration error but not the force errors, which both see alike; off while the tracker is stale.
-4. Both corrections are rate limited; their sum beyond max_correction stops the stream.
+4. The measured-force correction and the tracker loop are rate limited (the scale feed-forward, like
+   the plan's own compensation, is not); their sum beyond max_correction stops the stream.
 5. Envelope: the expected burr centre must stay within the margin of a planned centre; a setpoint
    that would leave it is not sent and the stream stops.
 6. One warm-started IK QP step from the last setpoint to the corrected target.
