@@ -123,13 +123,16 @@ def test_stalled_ft_hold_then_feed_hold(plans):
     finally:
         c.close()
     t_sim0 = next(s.t_source for s in c.status if s.state == State.RUNNING)  # sensor time at start
-    hold = next(s for s in c.status if s.state == State.HOLD)
-    fh = next(s for s in c.status if s.state == State.FEED_HOLD)
-    assert fh.reason == Reason.FT_STALE_FEED_HOLD
     # never early (the last sample is at most one sensor period before t_stop, the clock estimate is
     # good to ~1 ms); late by at most a stalled tick: a real-time Python loop on a loaded 2-core
-    # machine can stall for tens of ms (benchmarks/README.md), so allow 15 cycles
+    # machine can stall for tens of ms (benchmarks/README.md), so allow 15 cycles. A stall before
+    # t_stop can itself make a sample 3 cycles old and rightly hold for a moment: judge the
+    # transitions the silence causes, the first ones after it began
     early, late = lim.dt + 1e-3, 15 * lim.dt
+    after = t_stop + lim.dt - early
+    hold = next(s for s in c.status if s.state == State.HOLD and s.t_source > after)
+    fh = next(s for s in c.status if s.state == State.FEED_HOLD)
+    assert fh.reason == Reason.FT_STALE_FEED_HOLD
     assert t_stop + lim.ft_hold_cycles * lim.dt - early < hold.t_source <= t_stop + lim.ft_hold_cycles * lim.dt + late
     assert t_stop + lim.ft_stop_cycles * lim.dt - early < fh.t_source <= t_stop + lim.ft_stop_cycles * lim.dt + late
     assert t_sim0 < t_stop
