@@ -252,14 +252,21 @@ class _Trace:
                           float(r["t"][-1]) if len(r["t"]) else 0.0, stock, r["cf"], r["ct"], r["fm"])
 
 
+def variant_cell(plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, material: str,
+                 tool_radius: float) -> tuple[SimCell, HeightMap]:
+    """A fresh simulated cell cutting fresh bone, the arm at the plan's first setpoint."""
+    cell = make_cell(truth, X_WI_true, plan.dt)
+    stock = attach_true_force(cell, plan, X_WI_true, truth.force_scale, material, tool_radius)
+    cell.reset(plan.q[0])
+    return cell, stock
+
+
 def run_variant(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, config: CorrectorConfig,
                 port: int, progress=None, material: str = "bone", tool_radius: float = 2.25e-3) -> VariantRun:
     """One variant in lockstep with the simulated clock (faster than real time)."""
     from compensation.wire import Command, State
 
-    cell = make_cell(truth, X_WI_true, plan.dt)
-    stock = attach_true_force(cell, plan, X_WI_true, truth.force_scale, material, tool_radius)
-    cell.reset(plan.q[0])
+    cell, stock = variant_cell(plan, truth, X_WI_true, material, tool_radius)
     ls = Lockstep(plan, cell, config, port)
     trace = _Trace(plan, cell, X_WI_true)
     corr = ls.streamer.corrector
@@ -293,9 +300,7 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true
     from compensation.service import SimNode, Streamer, make_config
     from compensation.wire import Command, State
 
-    cell = make_cell(truth, X_WI_true, plan.dt)
-    stock = attach_true_force(cell, plan, X_WI_true, truth.force_scale, material, tool_radius)
-    cell.reset(plan.q[0])
+    cell, stock = variant_cell(plan, truth, X_WI_true, material, tool_radius)
     a = zenoh.open(make_config(listen=[listen]))
     b = zenoh.open(make_config(connect=[listen]))
     node = SimNode(b, cell, cell=cell_name)
