@@ -22,12 +22,19 @@ from models.errors import RonafValueError
 @dataclass(frozen=True)
 class TimingParams:
     """Controller period dt (s); limits along the path: a_max (m/s^2), j_max (m/s^3); stop at
-    corners turning more than corner_deg."""
+    corners turning more than corner_deg; on curves, the feed direction (and with it the cutting
+    force) turns at most turn_rate (rad/s) and the lateral acceleration v^2/R stays under a_max.
+
+    The turn rate matters because the compliant arm's force lags the feed by about a tenth of a
+    second: a force turning at omega is off by about omega * lag of its own size, and so is its
+    deflection. On the innermost rings (radius well under a millimetre) the plain feed would turn
+    the force at 10-30 rad/s."""
 
     dt: float = 0.004
     a_max: float = 0.02
     j_max: float = 0.2
     corner_deg: float = 30.0
+    turn_rate: float = 4.0
 
     def __post_init__(self) -> None:
         if not 1e-4 <= self.dt <= 0.1:
@@ -36,6 +43,8 @@ class TimingParams:
             raise RonafValueError("a_max must be in (0, 10] m/s^2 and j_max in (0, 1000] m/s^3")
         if not 0 < self.corner_deg < 180:
             raise RonafValueError("corner_deg must be in (0, 180)")
+        if not 0 < self.turn_rate <= 1e3:
+            raise RonafValueError(f"turn_rate must be in (0, 1000] rad/s, got {self.turn_rate}")
 
 
 def corner_stops(points: np.ndarray, corner_deg: float) -> np.ndarray:
@@ -48,6 +57,29 @@ def corner_stops(points: np.ndarray, corner_deg: float) -> np.ndarray:
     stop[0] = stop[-1] = True
     stop[1:-1] = cosang < math.cos(math.radians(corner_deg))
     return stop
+
+
+def turn_radius(points: np.ndarray, s: np.ndarray, span: float) -> np.ndarray:
+    """Radius (m) of the circle through the samples about ``span`` (m of arc length) before and
+    after each sample of a polyline (N, 3) with arc length s (N,); inf where it runs straight."""
+    i0 = np.clip(np.searchsorted(s, s - span, side="left"), 0, len(s) - 1)
+    i1 = np.clip(np.searchsorted(s, s + span, side="right") - 1, 0, len(s) - 1)
+    a = points - points[i0]
+    b = points[i1] - points
+    c = points[i1] - points[i0]
+    cross = np.linalg.norm(np.cross(a, b), axis=1)
+    lens = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) * np.linalg.norm(c, axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        R = lens / (2.0 * cross)
+    return np.where(cross > 1e-18, R, np.inf)
+
+
+def curve_limits(R: np.ndarray, p: TimingParams, v_floor: float) -> np.ndarray:
+    """Speed limit (m/s) on a curve of radius R (m): turn rate v/R <= turn_rate and lateral
+    acceleration v^2/R <= a_max, never below v_floor."""
+    with np.errstate(invalid="ignore"):
+        v = np.minimum(p.turn_rate * R, np.sqrt(p.a_max * R))
+    return np.maximum(np.nan_to_num(v, nan=np.inf, posinf=np.inf), v_floor)
 
 
 def envelope(s: np.ndarray, v_lim: np.ndarray, stops: np.ndarray, a: float) -> np.ndarray:

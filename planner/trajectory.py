@@ -10,7 +10,7 @@ import numpy as np
 from models.milling import MATERIALS, CuttingForceModel
 from planner.feeds import FeedParams, engagement, feed_limits
 from planner.path import Path
-from planner.timing import TimingParams, corner_stops, time_along
+from planner.timing import TimingParams, corner_stops, curve_limits, time_along, turn_radius
 
 
 @dataclass(frozen=True)
@@ -52,6 +52,9 @@ def time_path(path: Path, tool_radius: float, feeds: FeedParams = FeedParams(), 
     v_lim[:-1] = np.minimum(v_lim[:-1], v_lim[1:])
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
     stops = corner_stops(pts, timing.corner_deg)
+    # curves: the force must not turn faster than the arm's force can follow (3 samples each side
+    # see the curve, not the densification's corners)
+    v_lim = np.minimum(v_lim, curve_limits(turn_radius(pts, s, 3 * ds), timing, feeds.v_min))
     t, s_t, v_t, a_t = time_along(s, v_lim, stops, timing)
     # map back to space: sample index of the segment each s lies on (arriving at index j)
     j = np.clip(np.searchsorted(s, s_t, side="left"), 1, len(s) - 1)

@@ -89,3 +89,42 @@ def test_random_limit_profiles(levels, length):
     here = np.minimum(here, lim[np.clip(np.searchsorted(s, s_t, side="left"), 0, 399)])
     assert np.all(v <= here * (1 + 1e-4) + 1e-9)
     fd_limits_ok(t, s_t, lim.max(), TP)
+
+
+def test_turn_radius_of_a_sampled_circle():
+    from planner.timing import turn_radius
+
+    for R in (0.2e-3, 1e-3, 5e-3):
+        phi = np.arange(0, 2 * np.pi, 0.05e-3 / R)
+        pts = np.c_[R * np.cos(phi), R * np.sin(phi), np.zeros_like(phi)]
+        s = np.r_[0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+        got = turn_radius(pts, s, 0.3e-3)[20:-20]
+        np.testing.assert_allclose(got, R, rtol=0.01)
+    line = np.c_[np.linspace(0, 5e-3, 50), np.zeros(50), np.zeros(50)]
+    assert np.all(np.isinf(turn_radius(line, line[:, 0], 0.3e-3)))
+
+
+def test_feed_turns_no_faster_than_turn_rate(disc_traj):
+    """On curves the feed direction turns at most turn_rate and the lateral acceleration stays under
+    a_max: measured from the timed positions as the turn between the chords 0.1 s before and after
+    each sample (slack: the chords cut corners of the 0.1 mm polyline, which itself turns ~3 deg per
+    vertex on the rings)."""
+    path, tr = disc_traj
+    k = 25  # 0.1 s
+    P = tr.position
+    a, b = P[k:-k] - P[:-2 * k], P[2 * k:] - P[k:-k]
+    la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    moving = (la > 0.05e-3) & (lb > 0.05e-3) & (tr.kind[k:-k] == CUT)
+    cosang = np.einsum("ij,ij->i", a[moving], b[moving]) / (la[moving] * lb[moving])
+    omega = np.arccos(np.clip(cosang, -1, 1)) / (k * TP.dt)
+    assert moving.sum() > 1000
+    assert np.percentile(omega, 99) <= 1.15 * TP.turn_rate, np.percentile(omega, [50, 99, 100])
+    # without the limit the same path turns much faster somewhere (so the check above can fail)
+    free = time_path(path, 2.25e-3, FP, TimingParams(turn_rate=1e3))
+    Pf = free.position
+    a, b = Pf[k:-k] - Pf[:-2 * k], Pf[2 * k:] - Pf[k:-k]
+    la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    mv = (la > 0.05e-3) & (lb > 0.05e-3) & (free.kind[k:-k] == CUT)
+    om = np.arccos(np.clip(np.einsum("ij,ij->i", a[mv], b[mv]) / (la[mv] * lb[mv]), -1, 1)) / (k * TP.dt)
+    assert np.percentile(om, 99) > 1.5 * TP.turn_rate
+    assert tr.duration > free.duration
