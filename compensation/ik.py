@@ -52,12 +52,13 @@ class IKResult:
 def errors_at(X_WT: np.ndarray, J: np.ndarray, p_target: np.ndarray, z_target: np.ndarray):
     """(e_p (3,), e_a (2,), Jp (3x6), Ja (2x6)) at a burr pose X_WT with Jacobian J, for burr
     position p_target (m, W) and tool axis z_target: Ja holds the angular rows about x_T and y_T."""
-    x, y, z = X_WT[:3, 0], X_WT[:3, 1], X_WT[:3, 2]
+    z = X_WT[:3, 2]
     e_p = p_target - X_WT[:3, 3]
     w = np.array([z[1] * z_target[2] - z[2] * z_target[1], z[2] * z_target[0] - z[0] * z_target[2],
                   z[0] * z_target[1] - z[1] * z_target[0]])  # cross product (np.cross costs 15 us here)
-    e_a = np.array([x @ w, y @ w])
-    Ja = np.vstack([x @ J[3:], y @ J[3:]])
+    xy = X_WT[:3, :2].T  # rows x_T, y_T
+    e_a = xy @ w
+    Ja = xy @ J[3:]
     return e_p, e_a, J[:3], Ja
 
 
@@ -71,8 +72,12 @@ def qp_pieces_at(robot: Robot, q: np.ndarray, X_WT: np.ndarray, J: np.ndarray, p
     """(H, g, lb, ub, e_p, e_a) of one step from q (with FK X_WT, J already evaluated there):
     min 1/2 dq'H dq + g'dq subject to lb <= dq <= ub."""
     e_p, e_a, Jp, Ja = errors_at(X_WT, J, p_target, z_target)
-    H = 2 * (prm.w_position * Jp.T @ Jp + prm.w_axis * Ja.T @ Ja + (prm.w_posture + prm.damping) * np.eye(6))
-    g = -2 * (prm.w_position * Jp.T @ e_p + prm.w_axis * Ja.T @ e_a + prm.w_posture * (q_ref - q))
+    # the weighted task rows stacked: one product each for H and g (this runs every cycle)
+    A = np.vstack((Jp * np.sqrt(prm.w_position), Ja * np.sqrt(prm.w_axis)))
+    e = np.concatenate((e_p * np.sqrt(prm.w_position), e_a * np.sqrt(prm.w_axis)))
+    H = 2.0 * (A.T @ A)
+    H.flat[::7] += 2.0 * (prm.w_posture + prm.damping)
+    g = -2.0 * (A.T @ e + prm.w_posture * (q_ref - q))
     lo, hi = robot.q_bounds
     lb = lo + prm.limit_margin - q
     ub = hi - prm.limit_margin - q
@@ -136,6 +141,22 @@ class _Casadi:
         return x
 
 
+def box_qp_interior(H: np.ndarray, g: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray | None:
+    """The solution of min 1/2 x'H x + g'x s.t. lb <= x <= ub when no bound is active, else None.
+
+    For a convex QP the unconstrained minimiser -H^-1 g, when it satisfies the bounds, is the
+    constrained one too (no bound active, KKT with zero multipliers). A streaming step is almost
+    always of this kind (the step limit binds only in fast moves); the solver is needed only when a
+    bound would be active."""
+    try:
+        x = np.linalg.solve(H, -g)
+    except np.linalg.LinAlgError:
+        return None
+    if np.all(np.isfinite(x)) and np.all(x >= lb) and np.all(x <= ub):
+        return x
+    return None
+
+
 class _Dls:
     def solve(self, H, g, lb, ub):
         return np.linalg.solve(H, -g)
@@ -160,8 +181,12 @@ class DifferentialIK:
         H, g, lb, ub, e_p, e_a = qp_pieces(self.robot, q, p_target, z_target, self.q_ref, self.params)
         return self._apply(q, p_target, H, g, lb, ub), e_p, e_a
 
-    def _apply(self, q, p_target, H, g, lb, ub) -> np.ndarray:
-        dq = self._solver.solve(H, g, lb, ub)
+    def _apply(self, q, p_target, H, g, lb, ub, interior_first: bool = False) -> np.ndarray:
+        """q + the QP's step; ``interior_first``: try the exact no-active-bound solution first and
+        call the solver only when a bound would bind (the same answer, see box_qp_interior)."""
+        dq = box_qp_interior(H, g, lb, ub) if interior_first else None
+        if dq is None:
+            dq = self._solver.solve(H, g, lb, ub)
         if not np.all(np.isfinite(dq)):
             raise UnreachableError("IK QP returned no finite step", {"q": q.tolist(), "p_target": p_target.tolist()})
         return q + dq

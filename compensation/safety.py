@@ -6,6 +6,8 @@ them every cycle and publishes every state change with a reason code and a sente
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from enum import IntEnum
 
@@ -90,12 +92,17 @@ def tracker_fresh(age: float | None, lim: SafetyLimits) -> bool:
 
 def ft_sample_ok(force: np.ndarray, overrange: bool, prev: np.ndarray | None, dt_prev: float, lim: SafetyLimits) -> str | None:
     """None when the F/T sample may be used, else why it is rejected."""
-    if overrange or not np.all(np.isfinite(force)):
+    fx, fy, fz = (float(v) for v in force[:3])  # scalar math: this runs every cycle
+    if overrange or not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
         return "over-range or non-finite F/T sample"
-    if np.abs(force).max() > lim.ft_range:
-        return f"force {np.abs(force).max():.1f} N beyond the sensor range {lim.ft_range:g} N"
-    if prev is not None and dt_prev > 0 and np.linalg.norm(force - prev) > lim.max_force_rate * dt_prev + 5.0:
-        return f"force jumped {np.linalg.norm(force - prev):.1f} N in {dt_prev * 1e3:.1f} ms"
+    biggest = max(abs(fx), abs(fy), abs(fz))
+    if biggest > lim.ft_range:
+        return f"force {biggest:.1f} N beyond the sensor range {lim.ft_range:g} N"
+    if prev is not None and dt_prev > 0:
+        px, py, pz = (float(v) for v in prev[:3])
+        jump = math.sqrt((fx - px) ** 2 + (fy - py) ** 2 + (fz - pz) ** 2)
+        if jump > lim.max_force_rate * dt_prev + 5.0:
+            return f"force jumped {jump:.1f} N in {dt_prev * 1e3:.1f} ms"
     return None
 
 
@@ -105,9 +112,9 @@ def limit_rate(current: np.ndarray, desired: np.ndarray, max_rate: float, dt: fl
     faster: when the tool leaves the material its deflection vanishes within milliseconds, and a
     slowly unwinding correction would push the burr into the wall."""
     d = desired - current
-    n = float(np.linalg.norm(d))
+    n = math.sqrt(float(d @ d))
     step = max_rate * dt
-    if np.linalg.norm(desired) < np.linalg.norm(current):
+    if float(desired @ desired) < float(current @ current):
         step *= release_factor
     return desired.copy() if n <= step else current + d * (step / n)
 

@@ -93,13 +93,17 @@ class TrackerPose:
     quat: np.ndarray  # (4,) w, x, y, z
 
     def X(self) -> np.ndarray:
-        w, x, y, z = self.quat
-        R = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                      [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                      [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
-        X = np.eye(4)
-        X[:3, :3] = R
-        X[:3, 3] = self.p
+        """The pose X_OB (4x4, m), built once per message (read-only; copy to modify)."""
+        X = self.__dict__.get("_X")
+        if X is None:
+            w, x, y, z = (float(v) for v in self.quat)
+            px, py, pz = (float(v) for v in self.p)
+            X = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y), px],
+                          [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x), py],
+                          [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y), pz],
+                          [0.0, 0.0, 0.0, 1.0]])
+            X.setflags(write=False)
+            object.__setattr__(self, "_X", X)  # a cache, not a field: equality and hashing ignore it
         return X
 
 

@@ -127,15 +127,16 @@ class JointStiffness(_FromFk):
     tool_k: tuple[float, float, float] = DEFAULT_TOOL_K
     name: str = "joint"
     _C_tool: np.ndarray = field(init=False, repr=False, compare=False)
+    _inv_kq: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        _check_k(self.kq, len(self.kq), "JointStiffness.kq", allow_rigid=True)
+        object.__setattr__(self, "_inv_kq", 1.0 / _check_k(self.kq, len(self.kq), "JointStiffness.kq", allow_rigid=True))
         object.__setattr__(self, "_C_tool", np.diag(1.0 / _check_k(self.tool_k, 3, "JointStiffness.tool_k")))
 
     def compliance_from_fk(self, X_WT: np.ndarray, J: np.ndarray) -> np.ndarray:
         Jv = J[:3]
         R = X_WT[:3, :3]
-        return (Jv * (1.0 / np.asarray(self.kq))) @ Jv.T + R @ self._C_tool @ R.T
+        return (Jv * self._inv_kq) @ Jv.T + R @ self._C_tool @ R.T
 
 
 @dataclass(frozen=True)

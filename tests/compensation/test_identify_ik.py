@@ -48,3 +48,35 @@ def test_ik_reaches_target_and_reports_unreachable():
     with pytest.raises(UnreachableError) as e:
         DifferentialIK(r).solve(q0, np.array([2.0, 0.0, 0.0]))
     assert "p_target" in e.value.problem
+
+
+def test_interior_shortcut_equals_the_qp_solution():
+    """box_qp_interior answers only when no bound binds, and then with the QP's minimiser: the same
+    burr motion as OSQP's solution (within 1 nm) at an objective no higher. (The joint steps may
+    differ along the nearly free rotation about the tool axis, which only the 1e-6 posture weight
+    pins down and OSQP resolves to its tolerance.) With a binding bound it declines."""
+    from compensation.ik import IKParams, _Osqp, box_qp_interior, qp_pieces
+
+    robot = Robot()
+    prm = IKParams(dt=0.004)
+    rng = np.random.default_rng(4)
+    q0 = robot.nominal_q.copy()
+    X, _ = robot.fk_jacobian(q0)
+    z = X[:3, 2]
+    n_in = n_out = 0
+    for k in range(60):
+        # small targets (a streaming step) and large ones (the 4 ms step limit binds)
+        d = rng.normal(size=3) * (0.05e-3 if k % 2 else 20e-3)
+        H, g, lb, ub, _, _ = qp_pieces(robot, q0, X[:3, 3] + d, z, robot.nominal_q, prm)
+        ref = _Osqp().solve(H, g, lb, ub)
+        x = box_qp_interior(H, g, lb, ub)
+        if x is None:
+            n_out += 1
+            assert np.any(np.isclose(ref, lb, atol=1e-7) | np.isclose(ref, ub, atol=1e-7))
+        else:
+            n_in += 1
+            J = robot.fk_jacobian(q0)[1]
+            np.testing.assert_allclose(J[:3] @ x, J[:3] @ ref, atol=1e-9)
+            obj = lambda v: 0.5 * v @ H @ v + g @ v  # noqa: E731
+            assert obj(x) <= obj(ref) + 1e-16
+    assert n_in >= 25 and n_out >= 20
