@@ -152,13 +152,17 @@ class CorrectorConfig:
     override_min: float = 0.2
     force_correction: str = "measured"  # "measured" or "scale" (see the module docstring)
     scale_filter_s: float = 0.3  # averaging of the measured-over-predicted force ratio
+    # ... and a slow average of it: the look-ahead uses the larger of the two, because the fast one
+    # dips while the force winds up (the true force lags the prediction by ~0.1 s on the RX90)
+    scale_slow_filter_s: float = 5.0
     scale_min_force: float = 3.0  # N: the ratio is learnt only where the prediction is at least this
 
     def __post_init__(self) -> None:
         if self.force_correction not in ("measured", "scale"):
             raise RonafValueError(f"force_correction must be measured or scale, got {self.force_correction!r}")
-        if not (self.force_filter_s >= 0 and self.scale_filter_s > 0 and self.scale_min_force > 0):
-            raise RonafValueError("force_filter_s >= 0, scale_filter_s > 0 and scale_min_force > 0 expected")
+        if not (self.force_filter_s >= 0 and self.scale_filter_s > 0 and self.scale_slow_filter_s > 0
+                and self.scale_min_force > 0):
+            raise RonafValueError("force_filter_s >= 0, scale_filter_s > 0, scale_slow_filter_s > 0 and scale_min_force > 0 expected")
         if not (0 < self.override_min <= 1 and self.override_filter_s >= 0 and (self.force_target is None or self.force_target > 0)):
             raise RonafValueError("override_min in (0, 1], override_filter_s >= 0 and force_target > 0 expected")
 
@@ -182,6 +186,9 @@ class CorrectorState:
     override: float = 1.0  # feed override from the measured force, (0, 1]
     scale_num: float = 0.0
     scale_den: float = 0.0
+    force_scale_slow: float = 1.0  # the same ratio averaged over scale_slow_filter_s
+    slow_num: float = 0.0
+    slow_den: float = 0.0
     corr_force: np.ndarray = field(default_factory=lambda: np.zeros(3))
     corr_tracker: np.ndarray = field(default_factory=lambda: np.zeros(3))
     retract: float = 0.0
@@ -194,7 +201,11 @@ class CorrectorState:
     drb_avg: np.ndarray | None = None
     drb_n: int = 0
     rejected: dict = field(default_factory=dict)
-    history: list = field(default_factory=list)  # (sensor time, robot's burr estimate in I) for latency matching
+    # ring buffer of (sensor time s, the robot's burr estimate in I m) for matching tracker frames to
+    # the cycle they were captured in
+    hist_t: np.ndarray = field(default_factory=lambda: np.full(HISTORY, -np.inf))
+    hist_p: np.ndarray = field(default_factory=lambda: np.zeros((HISTORY, 3)))
+    hist_n: int = 0
 
 
 @dataclass(frozen=True)
@@ -208,6 +219,23 @@ class StepOut:
     state: State
     sent: bool
     events: list
+
+
+HISTORY = 256  # cycles of robot estimates kept (1 s at 4 ms: tracker latency is tens of ms)
+
+
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest a 3x3 matrix close to one (a blend of nearby rotations), by the
+    Newton iteration of the polar decomposition R <- (R + R^-T) / 2, to convergence: quadratic, so
+    the blend of a DRB average with a new frame (1e-7 off) takes two steps; it is what an SVD
+    would give, at a fraction of the cost."""
+    R = M
+    for _ in range(8):
+        R_next = 0.5 * (R + np.linalg.inv(R).T)
+        if np.abs(R_next - R).max() < 1e-13:
+            return R_next
+        R = R_next
+    return R
 
 
 class Corrector:
@@ -349,7 +377,7 @@ class Corrector:
             # and ahead: the plan's force over the look-ahead times the learnt scale, so an entry into a
             # full-width cut is met slowed down rather than caught after the force has risen
             k0, _ = self._interp(s.tau)
-            ahead = float(self._F_norm_rows[k0:k0 + self._lookahead].max()) * s.force_scale
+            ahead = float(self._F_norm_rows[k0:k0 + self._lookahead].max()) * max(s.force_scale, s.force_scale_slow)
             lead = self.cfg.override_lookahead_margin * self.force_target  # the learnt scale is an average
             if ahead > lead:
                 want = min(want, (lead / ahead) ** (1.0 / self._e))
@@ -390,8 +418,7 @@ class Corrector:
             else:
                 a = max(1.0 / (s.drb_n + 1), lim.tracker_period / (self.cfg.drb_filter_s + lim.tracker_period))
                 M = (1 - a) * s.drb_avg + a * X_BD
-                U, _, Vt = np.linalg.svd(M[:3, :3])
-                M[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+                M[:3, :3] = nearest_rotation(M[:3, :3])
                 s.drb_avg, s.drb_n = M, s.drb_n + 1
             if s.drb is None and s.drb_n >= self.cfg.drb_reference_frames:
                 s.drb = DRBMonitor(s.drb_avg.copy(), lim.drb_translation, lim.drb_rotation)
@@ -416,9 +443,10 @@ class Corrector:
                 b = min(1.0, self.cfg.tracker_gain * lim.tracker_period)
                 desired = s.corr_tracker + b * (e_W - s.corr_tracker)
                 s.corr_tracker = limit_rate(s.corr_tracker, desired, lim.max_correction_rate, lim.tracker_period)
-        s.history.append((now, p_est_I))
-        if len(s.history) > 200:
-            del s.history[:100]
+        i = s.hist_n % HISTORY
+        s.hist_t[i] = now
+        s.hist_p[i] = p_est_I
+        s.hist_n += 1
 
         # --- force correction (held while the F/T is stale)
         a = lim.dt / (self.cfg.force_filter_s + lim.dt)
@@ -436,6 +464,10 @@ class Corrector:
             s.scale_num += b * (float(s.F_W @ s.F_pred_W) * slow - s.scale_num)
             s.scale_den += b * (n2 - s.scale_den)
             s.force_scale = min(max(s.scale_num / s.scale_den, 0.5), 2.0)
+            b = lim.dt / (self.cfg.scale_slow_filter_s + lim.dt)
+            s.slow_num += b * (float(s.F_W @ s.F_pred_W) * slow - s.slow_num)
+            s.slow_den += b * (n2 - s.slow_den)
+            s.force_scale_slow = min(max(s.slow_num / s.slow_den, 0.5), 2.0)
         if self.cfg.use_force and self.cfg.force_correction == "scale":
             # a model-based feed-forward like the plan's own compensation: in full (the arm must lead
             # along the feed to wind up the deflection) and in time; bounded in magnitude (below)
@@ -481,16 +513,15 @@ class Corrector:
         # --- IK: one warm-started QP step
         X, J = self.robot.fk_jacobian(s.q)
         H, g, lb, ub, _, _ = qp_pieces_at(self.robot, s.q, X, J, target, self.z_W, self.ik.q_ref, self.ik.params)
-        q_new = self.ik._apply(s.q, target, H, g, lb, ub)
+        q_new = self.ik._apply(s.q, target, H, g, lb, ub, interior_first=True)
         s.q, s.p_cmd_W = q_new, target
         return StepOut(q_new.copy(), target.copy(), s.index, s.mode, True, events)
 
     def _estimated_at(self, t_capture: float, fallback: np.ndarray) -> np.ndarray:
         """The robot's estimate of the burr centre (registered I) at the cycle closest to a tracker
         frame's capture time."""
-        h = self.state.history
-        if not h:
+        s = self.state
+        if s.hist_n == 0:
             return fallback
-        ts = np.array([x[0] for x in h])
-        i = int(np.argmin(np.abs(ts - t_capture)))
-        return h[i][1]
+        i = int(np.argmin(np.abs(s.hist_t - t_capture)))  # unfilled slots are at -inf
+        return s.hist_p[i].copy()

@@ -228,3 +228,21 @@ def test_pause_unloads_the_precompensation(plan_dir):
     assert np.linalg.norm(cell.F_W) < 1.0
     err = errors(rec[-50:], plan)
     assert err.max() < 0.05e-3, err.max()
+
+
+def test_nearest_rotation_equals_the_svd_projection():
+    """The DRB pose average is projected back onto SO(3) by the polar Newton iteration: the same
+    rotation as the SVD projection for blends of rotations up to 10 deg apart."""
+    from scipy.spatial.transform import Rotation
+
+    from compensation.online import nearest_rotation
+
+    rng = np.random.default_rng(2)
+    for _ in range(200):
+        R1 = Rotation.from_rotvec(rng.normal(size=3) * 2.0).as_matrix()
+        R2 = R1 @ Rotation.from_rotvec(rng.normal(size=3) * np.radians(10.0) / np.sqrt(3)).as_matrix()
+        a = rng.uniform(0.0, 1.0)
+        M = (1 - a) * R1 + a * R2
+        U, _, Vt = np.linalg.svd(M)
+        ref = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+        np.testing.assert_allclose(nearest_rotation(M), ref, atol=1e-12)
