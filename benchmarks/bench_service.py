@@ -5,6 +5,7 @@ jitter over a long real-time run, each next to a raw zenoh ping-pong measured in
 """
 
 import argparse
+import gc
 import socket
 import tempfile
 import threading
@@ -21,6 +22,7 @@ from compensation.service import Streamer, lateness_summary, make_config
 from compensation.sim_bridge import Latest, Sequencer, cell_messages
 from compensation.wire import Command, Control, RobotState, Wrench, decode, encode, key
 from models.cell import PathForce, SimCell
+from models.poses import invert_pose
 
 
 def free_port():
@@ -69,29 +71,39 @@ def make_plan():
 
 
 def corrector_steps(plan, n=5000):
+    """The step alone, on a busy stretch, with the tracker correction on (calibrated as the cell is):
+    returns (all step times, those of cycles with a new tracker frame) in s."""
     cell = SimCell(dt=plan.dt)
     cell.force = PathForce(plan.X_WI, plan.p_I, plan.F_I, plan.dt)
     cell.reset(plan.q[0])
-    corr = Corrector(plan, cell.robot, CorrectorConfig(limits=SafetyLimits(dt=plan.dt)))
+    cfg = CorrectorConfig(limits=SafetyLimits(dt=plan.dt), X_MT=invert_pose(cell.X_TM), X_DI=invert_pose(cell.X_WD0) @ plan.X_WI)
+    corr = Corrector(plan, cell.robot, cfg)
     latest, seq = Latest(), Sequencer()
     out = corr.step(0.0)
-    ts = []
+    ts, frame = [], []
     start = int(np.argmax(np.linalg.norm(plan.F_I, axis=1))) - n  # a busy stretch
     corr.state.tau = max(start, 0) * plan.dt
+    last_frame = None
     for k in range(n):
         step = cell.step(out.q)
         for _, m in cell_messages(step, seq):
             latest.take(m)
+        tool = latest.tracker.get("tool")
         t0 = time.perf_counter()
         out = corr.step(step.t, latest.ft, latest.tracker, latest.robot, Command.START if k == 0 else None)
         ts.append(time.perf_counter() - t0)
-    return np.array(ts[10:])
+        frame.append(tool is not None and tool.frame != last_frame)
+        last_frame = tool.frame if tool is not None else None
+    ts, frame = np.array(ts[10:]), np.array(frame[10:])
+    return ts, ts[frame]
 
 
-def ft_to_setpoint(plan, a, b, n=2000):
-    """Event-driven: each F/T sample published by b wakes the streamer's tick thread on a; latency
-    until b receives the resulting setpoint (two zenoh hops + one corrector step)."""
-    st = Streamer(a, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt)))
+def ft_to_setpoint(plan, a, b, clock="timer", n=2000):
+    """Latency from an F/T sample published by b until b receives the setpoint computed with it
+    (two zenoh hops + one cycle). clock "timer": the sample wakes a tick thread (the timer's loop,
+    woken at once instead of at its next period); clock "ft": the streamer's own F/T clock runs the
+    cycle in the subscriber (one sample per period here, so every sample starts a cycle)."""
+    st = Streamer(a, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt)), clock=clock)
     st.load(plan)
     got = threading.Event()
     sub = b.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: got.set())
@@ -108,9 +120,10 @@ def ft_to_setpoint(plan, a, b, n=2000):
                 wake.clear()
                 st.tick(now=last_t[0])
 
-    trig = a.declare_subscriber(key("ronaf", "ft", "wrench"), on_ft)
+    trig = a.declare_subscriber(key("ronaf", "ft", "wrench"), on_ft) if clock == "timer" else None
     th = threading.Thread(target=ticker, daemon=True)
-    th.start()
+    if clock == "timer":
+        th.start()
     pub_ft = b.declare_publisher(key("ronaf", "ft", "wrench"))
     b.put(key("ronaf", "robot", "state"), encode(RobotState(1, 0.0, plan.q[0])))
     time.sleep(0.3)
@@ -121,14 +134,15 @@ def ft_to_setpoint(plan, a, b, n=2000):
     lat = []
     for k in range(n):
         got.clear()
-        t = (k + 2) * 0.001
+        t = (k + 2) * plan.dt
         b.put(key("ronaf", "robot", "state"), encode(RobotState(k + 2, t, plan.q[0])))
         t0 = time.perf_counter()
         pub_ft.put(encode(Wrench(k + 2, t, k + 2, False, np.array([0.5, 0, 2.0, 0, 0, 0]))))
         if got.wait(1.0):
             lat.append(time.perf_counter() - t0)
     quit_.set()
-    trig.undeclare()
+    if trig is not None:
+        trig.undeclare()
     sub.undeclare()
     st.close()
     return np.array(lat)
@@ -179,10 +193,14 @@ def main():
     a, b = sessions()
     pp = ping_pong(a, b)
     print(f"raw zenoh ping-pong 64 B (two hops)      {pct(pp)}")
-    cs = corrector_steps(plan)
+    gc.freeze()  # the plan and sessions are long-lived: keep them out of the cyclic collector's scans
+    cs, cs_frame = corrector_steps(plan)
     print(f"corrector step (busy stretch, dummy plan) {pct(cs)}")
-    lat = ft_to_setpoint(plan, a, b)
-    print(f"F/T published -> setpoint received       {pct(lat)}   (two hops + one step)")
+    print(f"  of which cycles with a tracker frame    {pct(cs_frame)}   ({len(cs_frame)} of {len(cs)})")
+    lat = ft_to_setpoint(plan, a, b, "timer")
+    print(f"F/T published -> setpoint received       {pct(lat)}   (timer clock: the sample wakes the tick thread)")
+    lat = ft_to_setpoint(plan, a, b, "ft")
+    print(f"F/T published -> setpoint received       {pct(lat)}   (F/T clock: the cycle runs in the subscriber)")
     pp2 = ping_pong(a, b)
     print(f"raw zenoh ping-pong again                {pct(pp2)}")
     a.close()

@@ -7,6 +7,7 @@ deadline monitoring. Bad messages are rejected, counted, and never stop the node
 
 from __future__ import annotations
 
+import gc
 import io
 import json
 import tempfile
@@ -113,13 +114,28 @@ class Stats:
     rejected: dict = field(default_factory=dict)
 
 
+CLOCKS = ("timer", "ft")
+
+
 class Streamer:
     """Subscribes tracker, F/T, robot state and control; publishes a setpoint every dt and every
-    state change on status; serves the ``plan`` (compute a plan) and ``run`` (load one) queryables."""
+    state change on status; serves the ``plan`` (compute a plan) and ``run`` (load one) queryables.
+
+    ``clock``: "timer" ticks every dt on the streamer's own clock (``run``); "ft" runs each cycle in the
+    F/T subscriber, on the first sample of each period (by the samples' source time; the sensor may
+    sample faster than the controller's cycle), so the setpoint carries that force without waiting
+    for the next tick. With "ft", ``run`` still ticks as a watchdog whenever no sample came for
+    1.5 dt, so a silent F/T sensor is held and fed-held as with the timer."""
 
     def __init__(self, session: zenoh.Session, cell: str = "ronaf", robot: Robot | None = None,
                  config: CorrectorConfig = CorrectorConfig(), recorder: Recorder | None = None,
-                 work_dir: str | Path | None = None) -> None:
+                 work_dir: str | Path | None = None, clock: str = "timer") -> None:
+        if clock not in CLOCKS:
+            raise RonafValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        self.clock = clock
+        self._tick_lock = threading.Lock()  # the F/T callback and the watchdog may both tick
+        self._last_ft_tick = -np.inf  # time.monotonic() of the last cycle run on an F/T sample
+        self._next_ft_cycle_t = -np.inf  # source time (s) of the next period on the F/T clock
         self.session, self.cell = session, cell
         self.robot = robot or Robot()
         self.config = config
@@ -170,6 +186,18 @@ class Streamer:
                 self.latest.take(msg)
                 if isinstance(msg, RobotState):
                     self._robot_arrival = time.monotonic()
+        dt = self.config.limits.dt
+        if self.clock == "ft" and isinstance(msg, Wrench) and msg.t_source >= self._next_ft_cycle_t - 0.5 * dt:
+            # the first sample of a new period: periods every dt on the samples' clock, re-anchored
+            # after a gap
+            nxt = self._next_ft_cycle_t + dt
+            self._next_ft_cycle_t = nxt if msg.t_source < nxt else msg.t_source + dt
+            try:
+                self._last_ft_tick = time.monotonic()
+                self.tick(now=msg.t_source)
+            except Exception as e:  # noqa: BLE001 - the subscriber must survive; the error is counted
+                with self.lock:
+                    self.stats.rejected["tick_error:" + type(e).__name__] = self.stats.rejected.get("tick_error:" + type(e).__name__, 0) + 1
 
     # --- queryables
     def _on_plan_query(self, query: zenoh.Query) -> None:
@@ -194,6 +222,10 @@ class Streamer:
         corrector = Corrector(plan, self.robot, self.config)  # built outside the lock: ticks go on meanwhile
         with self.lock:
             self.plan, self.corrector = plan, corrector
+        # the plan and the corrector live for the whole run: move them out of the cyclic collector's
+        # reach, so its full scans during the run stay short
+        gc.collect()
+        gc.freeze()
 
     # --- one cycle
     def sensor_now(self) -> float | None:
@@ -206,6 +238,17 @@ class Streamer:
 
     def tick(self, now: float | None = None) -> Setpoint | None:
         """One cycle; ``now`` on the sensors' clock (default: estimated from the robot state)."""
+        with self._tick_lock:
+            return self._tick(now)
+
+    def _watchdog_tick(self) -> Setpoint | None:
+        """The periodic tick of ``run``: every dt with the timer clock; with the F/T clock only
+        while the samples have stopped (none for 1.5 dt; then every dt)."""
+        if self.clock == "ft" and time.monotonic() - self._last_ft_tick < 1.5 * self.config.limits.dt:
+            return None
+        return self.tick()
+
+    def _tick(self, now: float | None) -> Setpoint | None:
         with self.lock:
             corr = self.corrector
             cmd, self._command = self._command, None
@@ -235,7 +278,7 @@ class Streamer:
     def run(self, stop: threading.Event, dt: float | None = None) -> Stats:
         """Tick at wall-clock pace until ``stop`` is set; counts deadline misses (a tick starting
         more than half a period late)."""
-        return _run_periodic(self.tick, stop, dt or self.config.limits.dt, self.stats)
+        return _run_periodic(self._watchdog_tick, stop, dt or self.config.limits.dt, self.stats)
 
     def close(self) -> None:
         for s in self._subs:

@@ -119,6 +119,10 @@ def add_serve(p: argparse.ArgumentParser) -> None:
                    help='JSON with "X_MT" (tool marker -> burr centre) and "X_DI" (patient DRB -> implant): '
                         "switches the tracker correction on")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after this long (default: until Ctrl-C)")
+    p.add_argument("--clock", choices=("timer", "ft"), default="timer",
+                   help="timer: a setpoint every dt on the streamer's clock (default); ft: one per F/T sample, computed "
+                        "as it arrives (for a controller clocked by its F/T sensor; a watchdog still ticks when the "
+                        "samples stop, so a silent sensor holds and feed-holds as with the timer)")
 
 
 def corrector_config(cfg: dict, calibration: Path | None):
@@ -157,12 +161,12 @@ def run_serve(args) -> int:
     cfg = read_config(args.config) if args.config else {}
     rec = Recorder(args.record) if args.record else None
     s = _session(args)
-    st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec)
+    st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec, clock=args.clock)
     stop = threading.Event()
     _wait_for_signal(stop)
     if args.duration:
         threading.Timer(args.duration, stop.set).start()
-    print(f"ronaf serve: cell {args.cell}, waiting for a plan (ronaf stream PLAN_DIR)", file=sys.stderr, flush=True)
+    print(f"ronaf serve: cell {args.cell}, clock {args.clock}, waiting for a plan (ronaf stream PLAN_DIR)", file=sys.stderr, flush=True)
     stats = st.run(stop)
     st.close()
     s.close()

@@ -50,7 +50,7 @@ def plans(tmp_path_factory):
 class Cell:
     """Streamer + SimNode on two peer sessions over loopback, ticking in threads."""
 
-    def __init__(self, plan_dir, config=None, drift=None, ft_enabled=None):
+    def __init__(self, plan_dir, config=None, drift=None, ft_enabled=None, clock="timer"):
         port = free_port()
         self.a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
         self.b = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
@@ -61,7 +61,7 @@ class Cell:
         sim.reset(self.plan.q[0])
         self.sim = sim
         self.node = SimNode(self.b, sim, ft_enabled=ft_enabled)
-        self.streamer = Streamer(self.a, config=config or CorrectorConfig(limits=SafetyLimits(dt=self.plan.dt)))
+        self.streamer = Streamer(self.a, config=config or CorrectorConfig(limits=SafetyLimits(dt=self.plan.dt)), clock=clock)
         self.streamer.load(self.plan)
         self.setpoints, self.status = [], []
         self._subs = [self.b.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: self.setpoints.append(decode(s.payload.to_bytes()))),
@@ -96,8 +96,11 @@ class Cell:
         self.b.close()
 
 
-def test_setpoints_every_cycle_without_gaps(plans):
-    c = Cell(plans / "short")
+@pytest.mark.parametrize("clock", ["timer", "ft"])
+def test_setpoints_every_cycle_without_gaps(plans, clock):
+    c = Cell(plans / "short", clock=clock)
+    ft_times = []
+    c._subs.append(c.b.declare_subscriber(key("ronaf", "ft", "wrench"), lambda s: ft_times.append(decode(s.payload.to_bytes()).t_source)))
     try:
         c.start()
         assert c.wait_for(lambda: any(s.state == State.FINISHED for s in c.status), 15.0), [s.text for s in c.status]
@@ -111,12 +114,18 @@ def test_setpoints_every_cycle_without_gaps(plans):
     # one setpoint per cycle on the sensors' clock (the streamer's own ticks may jitter)
     assert len(run) >= c.plan.n * 0.95
     assert all(np.all(np.isfinite(s.q)) for s in c.setpoints)
+    if clock == "ft":
+        # each cycle ran on an F/T sample as it arrived: the setpoint carries that sample's time
+        on_sample = np.isin(np.array([s.t_source for s in run]), np.array(ft_times))
+        assert on_sample.mean() > 0.99, on_sample.mean()
 
 
-def test_stalled_ft_hold_then_feed_hold(plans):
+@pytest.mark.parametrize("clock", ["timer", "ft"])
+def test_stalled_ft_hold_then_feed_hold(plans, clock):
+    """With the F/T clock the cycles stop with the samples; the watchdog tick takes over."""
     t_stop = 1.5
     lim = SafetyLimits(dt=0.004)
-    c = Cell(plans / "short", ft_enabled=lambda t: t < t_stop)
+    c = Cell(plans / "short", ft_enabled=lambda t: t < t_stop, clock=clock)
     try:
         c.start()
         assert c.wait_for(lambda: any(s.state == State.PAUSED for s in c.status), 10.0), [s.text for s in c.status]
