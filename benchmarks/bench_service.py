@@ -47,10 +47,10 @@ def sessions():
 def ping_pong(a, b, n=2000):
     """Raw zenoh: b publishes 64 B, a echoes, b receives; the round trip (two hops)."""
     got = threading.Event()
-    a_pub = a.declare_publisher("bench/pong")
+    a_pub = a.declare_publisher("bench/pong", express=True)  # express (no batching), as the sensor and setpoint publishers
     sub_a = a.declare_subscriber("bench/ping", lambda s: a_pub.put(s.payload.to_bytes()))
     sub_b = b.declare_subscriber("bench/pong", lambda s: got.set())
-    pub = b.declare_publisher("bench/ping")
+    pub = b.declare_publisher("bench/ping", express=True)
     time.sleep(0.3)
     rt = []
     for _ in range(n):
@@ -124,7 +124,8 @@ def ft_to_setpoint(plan, a, b, clock="timer", n=2000):
     th = threading.Thread(target=ticker, daemon=True)
     if clock == "timer":
         th.start()
-    pub_ft = b.declare_publisher(key("ronaf", "ft", "wrench"))
+    pub_ft = b.declare_publisher(key("ronaf", "ft", "wrench"), express=True)  # as ronaf sim publishes
+    pub_robot = b.declare_publisher(key("ronaf", "robot", "state"), express=True)
     b.put(key("ronaf", "robot", "state"), encode(RobotState(1, 0.0, plan.q[0])))
     time.sleep(0.3)
     b.put(key("ronaf", "ft", "wrench"), encode(Wrench(1, 0.0, 1, False, np.zeros(6))))
@@ -135,7 +136,7 @@ def ft_to_setpoint(plan, a, b, clock="timer", n=2000):
     for k in range(n):
         got.clear()
         t = (k + 2) * plan.dt
-        b.put(key("ronaf", "robot", "state"), encode(RobotState(k + 2, t, plan.q[0])))
+        pub_robot.put(encode(RobotState(k + 2, t, plan.q[0])))
         t0 = time.perf_counter()
         pub_ft.put(encode(Wrench(k + 2, t, k + 2, False, np.array([0.5, 0, 2.0, 0, 0, 0]))))
         if got.wait(1.0):

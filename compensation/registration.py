@@ -11,6 +11,8 @@ fiducials from that axis.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -136,9 +138,11 @@ class DRBMonitor:
 
     def check(self, X_now: np.ndarray) -> tuple[bool, float, float]:
         """(moved, translation m, rotation rad) of the current pose against the reference."""
-        D = invert_pose(self.X_ref) @ np.asarray(X_now, float)
-        dt = float(np.linalg.norm(self.X_ref[:3, :3] @ D[:3, 3]))
-        ang = float(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1.0, 1.0)))
+        X_now = np.asarray(X_now, float)
+        d = X_now[:3, 3] - self.X_ref[:3, 3]  # the origin's displacement (in the reference's parent frame)
+        dt = math.sqrt(float(d @ d))
+        cos = (float(np.sum(self.X_ref[:3, :3] * X_now[:3, :3])) - 1.0) / 2.0  # trace(R_ref^T R_now)
+        ang = math.acos(min(max(cos, -1.0), 1.0))
         return (dt > self.max_translation or ang > self.max_rotation), dt, ang
 
 

@@ -34,9 +34,14 @@ def test_reduced_dry_run(tmp_path):
     # always out of the bed: never deeper than planned
     assert V["none"]["max_error_mm"] > 0.15
     assert V["none"]["max_overcut_mm"] < 0.05
-    # compensation brings the burr closer to the plan on the whole
+    # compensation brings the burr closer to the plan on the whole and at its worst
     for name in ("precomp", "full"):
         assert V[name]["rms_error_mm"] < 0.9 * V["none"]["rms_error_mm"], (name, V[name], V["none"])
+        assert V[name]["max_error_mm"] < V["none"]["max_error_mm"], (name, V[name], V["none"])
+    # the overcut bound for the full correction: the pre-compensation pushes the burr toward
+    # the wall, the online correction must keep it from going through (0.05 mm, half a grid cell of
+    # the simulated stock)
+    assert V["full"]["max_overcut_mm"] <= 0.05, V["full"]
     assert m["wall_time_s"] > 0 and m["sim_time_s"] > 3 * 20.0
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") == 4 and "max_overcut_mm" in html
