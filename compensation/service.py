@@ -285,6 +285,7 @@ class Streamer:
             s.undeclare()
         for q in self._queryables:
             q.undeclare()
+        gc.unfreeze()  # what load() froze may be collected again
 
 
 def _run_periodic(fn, stop: threading.Event, dt: float, stats: Stats) -> Stats:
