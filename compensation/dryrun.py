@@ -153,7 +153,7 @@ class Lockstep:
 
         self.a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
         self.b = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
-        self.node = SimNode(self.b, cell)
+        self.node = SimNode(self.b, cell, ft_latest_only=True)  # the streamer's inputs are the same
         self.streamer = Streamer(self.a, robot=cell.robot, config=config)
         self.streamer.load(plan)
         self.misses = 0

@@ -345,10 +345,14 @@ def plan_from_request(req: dict, out_dir: Path) -> Path:
 # ----------------------------------------------------------------------------- the simulated cell
 class SimNode:
     """The simulated cell on zenoh: executes the newest setpoint each period and publishes what its
-    sensors produced. ``ft_enabled(t)`` can silence the F/T (to test staleness)."""
+    sensors produced. ``ft_enabled(t)`` can silence the F/T (to test staleness). ``ft_latest_only``
+    publishes only the newest of the period's F/T samples (the sensor samples at 1 kHz, four per
+    4 ms period): the streamer takes the newest sample each cycle and nothing else, so its inputs are
+    the same, with three messages fewer per period (the dry run's lockstep uses it)."""
 
     def __init__(self, session: zenoh.Session, sim: SimCell, cell: str = "ronaf", recorder: Recorder | None = None,
-                 ft_enabled=None) -> None:
+                 ft_enabled=None, ft_latest_only: bool = False) -> None:
+        self.ft_latest_only = ft_latest_only
         self.session, self.sim, self.cell = session, sim, cell
         self.recorder = recorder
         self.ft_enabled = ft_enabled or (lambda t: True)
@@ -384,8 +388,10 @@ class SimNode:
         with self.lock:
             q = self.q_set
         step = self.sim.step(q if q is not None else self.sim.servo.q)
-        for suffix, msg in cell_messages(step, self._seq):
-            if suffix == "ft/wrench" and not self.ft_enabled(step.t):
+        msgs = cell_messages(step, self._seq)
+        last_ft = max((i for i, (suffix, _) in enumerate(msgs) if suffix == "ft/wrench"), default=-1)
+        for i, (suffix, msg) in enumerate(msgs):
+            if suffix == "ft/wrench" and (not self.ft_enabled(step.t) or (self.ft_latest_only and i != last_ft)):
                 continue
             data = encode(msg)
             self._pub(suffix).put(data)
