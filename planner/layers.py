@@ -124,10 +124,27 @@ def concentric_loops(region: m3.CrossSection, stepover: float) -> list[list[np.n
             continue
         half = erode(comp, (k - 0.5) * stepover)
         if not half.is_empty() and half.area() > 1e-12:
-            rings.append(polygons(half))  # innermost
+            rings.append(_innermost(polygons(half), stepover))
         loops = [lp for ring in reversed(rings) for lp in ring]
         comps.append(loops)
     return comps
+
+
+def _innermost(loops: list[np.ndarray], stepover: float) -> list[np.ndarray]:
+    """The innermost (half-step) loops, or their centroid as a single point when they all fit
+    within stepover/4 of it.
+
+    Every point inside the last full ring lies within stepover/2 of that ring or of the half-step
+    region; when that region is that small, every point of it lies within stepover/2 of its centroid
+    too, so visiting the centroid keeps the scallop bound. A burr circling a ring of a few tenths of
+    a millimetre is fully engaged while its force turns round at the turn-rate limit, which the
+    compliant arm follows worst of all; a plunge at the centre instead cuts the same material
+    straight down."""
+    pts = np.vstack(loops)
+    c = pts.mean(axis=0)
+    if float(np.max(np.linalg.norm(pts - c, axis=1))) <= stepover / 4:
+        return [c[None, :]]
+    return loops
 
 
 def _shapely(region: m3.CrossSection):

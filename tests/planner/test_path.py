@@ -131,3 +131,37 @@ def test_retract_only_between_pockets():
     two, _ = plan_path(shapes.two_pockets().mesh, PARAMS)
     assert (two.kind[1:-1] == RETRACT).sum() >= 2
     assert (two.kind == LINK).sum() > 0
+
+
+def _max_gap(region_pts: np.ndarray, loops: list[np.ndarray]) -> float:
+    """Largest distance (m) from sample points to the nearest pass (closed loops; a 1-point loop is
+    a visit of that point)."""
+    best = np.full(len(region_pts), np.inf)
+    for lp in loops:
+        a = lp
+        b = np.roll(lp, -1, axis=0)
+        ab = b - a
+        for i in range(len(a)):
+            t = np.clip(((region_pts - a[i]) @ ab[i]) / max(float(ab[i] @ ab[i]), 1e-30), 0, 1)
+            best = np.minimum(best, np.linalg.norm(region_pts - (a[i] + t[:, None] * ab[i]), axis=1))
+    return float(best.max())
+
+
+@pytest.mark.parametrize("radius_mm, tiny", [(2.1, True), (2.35, False)])
+def test_tiny_innermost_ring_becomes_a_centre_visit(radius_mm, tiny):
+    """Rings every stepover (0.8 mm) from a disc's edge inward, then a half-step ring; when that ring
+    would fit within stepover/4 of its centre (0.1 mm radius here), the burr visits the centre
+    instead. Either way no point of the disc is more than stepover/2 from a pass."""
+    import manifold3d as m3
+
+    from planner.layers import concentric_loops
+
+    s, R = 0.8e-3, radius_mm * 1e-3
+    (loops,) = concentric_loops(m3.CrossSection.circle(R, 256), s)
+    assert (len(loops[0]) == 1) == tiny
+    if tiny:
+        assert np.linalg.norm(loops[0][0]) < 1e-5
+    rng = np.random.default_rng(1)
+    r, phi = R * np.sqrt(rng.uniform(0, 1, 4000)), rng.uniform(0, 2 * np.pi, 4000)
+    gap = _max_gap(np.c_[r * np.cos(phi), r * np.sin(phi)], loops)
+    assert gap <= s / 2 * 1.02, gap
