@@ -12,13 +12,12 @@ fiducials from that axis.
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 
 import numpy as np
 
 from models.errors import CalibrationError
-from models.poses import invert_pose, make_pose
+from models.poses import make_pose
 
 
 @dataclass(frozen=True)

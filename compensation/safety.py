@@ -7,7 +7,6 @@ them every cycle and publishes every state change with a reason code and a sente
 from __future__ import annotations
 
 import math
-
 from dataclasses import dataclass
 from enum import IntEnum
 

@@ -10,7 +10,13 @@ import numpy as np
 from models.milling import MATERIALS, CuttingForceModel
 from planner.feeds import FeedParams, engagement, feed_limits
 from planner.path import Path
-from planner.timing import TimingParams, corner_stops, curve_limits, time_along, turn_radius
+from planner.timing import (
+    TimingParams,
+    corner_stops,
+    curve_limits,
+    time_along,
+    turn_radius,
+)
 
 
 @dataclass(frozen=True)

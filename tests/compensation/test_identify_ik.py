@@ -77,6 +77,5 @@ def test_interior_shortcut_equals_the_qp_solution():
             n_in += 1
             J = robot.fk_jacobian(q0)[1]
             np.testing.assert_allclose(J[:3] @ x, J[:3] @ ref, atol=1e-9)
-            obj = lambda v: 0.5 * v @ H @ v + g @ v  # noqa: E731
-            assert obj(x) <= obj(ref) + 1e-16
+            assert 0.5 * x @ H @ x + g @ x <= 0.5 * ref @ H @ ref + g @ ref + 1e-16
     assert n_in >= 25 and n_out >= 20
