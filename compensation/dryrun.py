@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 
 from compensation.experiments import calibrate_tool, simulate_push_experiment, simulate_robot_tracker, simulate_tool_pivot
 from compensation.identify import identify
-from compensation.online import CorrectorConfig, StreamPlan
+from compensation.online import CorrectorConfig, StreamPlan, nearest_rotation
 from compensation.registration import assess, paired_point
 from models.cell import MillingForce, SimCell
 from models.errors import RonafValueError
@@ -127,16 +127,20 @@ def calibrate(truth: SimTruth, X_WI_true: np.ndarray, bed_I: np.ndarray, log=pri
         X_t[:3, :3] = robot.X_WT(q0)[:3, :3]
         q = robot.ik_pose(X_t, q)
         _, tool_poses = _hold(cell, q, 0.3, "tool")
-        _, drb = _hold(cell, q, 0.1, "patient")
+        _, drb = _hold(cell, q, 0.3, "patient")
         measured_W.append(np.mean([(X_WO @ X @ X_MT)[:3, 3] for X in tool_poses], axis=0))
-        X_OD.append(drb[-1])
+        X_OD.extend(drb)
     reg = paired_point(np.array(measured_W), L_I)
     verdict = assess(reg, L_I, np.zeros(3), fle=max(truth.tracker_noise_mm, 0.05) * MM / 3)
     log(f"patient         FRE {reg.fre * 1e3:.3f} mm, expected TRE {verdict.tre * 1e3:.3f} mm: {'GO' if verdict.go else 'NO-GO'}")
     if not verdict.go:
         raise RonafValueError(f"patient registration is a no-go: {verdict.reason}")
     X_WI = reg.X_AB
-    X_DI = invert_pose(X_OD[-1]) @ invert_pose(X_WO) @ X_WI
+    # the patient's DRB while it held still, averaged over every frame taken (one frame alone is off
+    # by the tracker's noise, ~0.05 mm, and the tracker loop would carry that offset all run)
+    X_OD_mean = np.mean(X_OD, axis=0)
+    X_OD_mean[:3, :3] = nearest_rotation(X_OD_mean[:3, :3])
+    X_DI = invert_pose(X_OD_mean) @ invert_pose(X_WO) @ X_WI
     return Calibration(ident.to_json(), X_MT, X_WO, X_WI, X_DI)
 
 
