@@ -197,7 +197,7 @@ class Streamer:
                 self.tick(now=msg.t_source)
             except Exception as e:  # noqa: BLE001 - the subscriber must survive; the error is counted
                 with self.lock:
-                    self.stats.rejected["tick_error:" + type(e).__name__] = self.stats.rejected.get("tick_error:" + type(e).__name__, 0) + 1
+                    _count_tick_error(self.stats, e)
 
     # --- queryables
     def _on_plan_query(self, query: zenoh.Query) -> None:
@@ -308,8 +308,13 @@ def _run_periodic(fn, stop: threading.Event, dt: float, stats: Stats) -> Stats:
         try:
             fn()
         except Exception as e:  # noqa: BLE001 - the loop must survive; the error is counted
-            stats.rejected["tick_error:" + type(e).__name__] = stats.rejected.get("tick_error:" + type(e).__name__, 0) + 1
+            _count_tick_error(stats, e)
     return stats
+
+
+def _count_tick_error(stats: Stats, e: Exception) -> None:
+    k = "tick_error:" + type(e).__name__
+    stats.rejected[k] = stats.rejected.get(k, 0) + 1
 
 
 def plan_from_request(req: dict, out_dir: Path) -> Path:
