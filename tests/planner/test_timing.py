@@ -104,27 +104,27 @@ def test_turn_radius_of_a_sampled_circle():
     assert np.all(np.isinf(turn_radius(line, line[:, 0], 0.3e-3)))
 
 
+def _turn_rates(tr, k: int = 25) -> np.ndarray:
+    """Turn rate (rad/s) of the feed while cutting: the angle between the chords k samples before
+    and after each sample, over k periods (chords shorter than 0.05 mm left out)."""
+    P = tr.position
+    a, b = P[k:-k] - P[:-2 * k], P[2 * k:] - P[k:-k]
+    la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
+    moving = (la > 0.05e-3) & (lb > 0.05e-3) & (tr.kind[k:-k] == CUT)
+    cosang = np.einsum("ij,ij->i", a[moving], b[moving]) / (la[moving] * lb[moving])
+    return np.arccos(np.clip(cosang, -1, 1)) / (k * TP.dt)
+
+
 def test_feed_turns_no_faster_than_turn_rate(disc_traj):
     """On curves the feed direction turns at most turn_rate and the lateral acceleration stays under
     a_max: measured from the timed positions as the turn between the chords 0.1 s before and after
     each sample (slack: the chords cut corners of the 0.1 mm polyline, which itself turns ~3 deg per
     vertex on the rings)."""
     path, tr = disc_traj
-    k = 25  # 0.1 s
-    P = tr.position
-    a, b = P[k:-k] - P[:-2 * k], P[2 * k:] - P[k:-k]
-    la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
-    moving = (la > 0.05e-3) & (lb > 0.05e-3) & (tr.kind[k:-k] == CUT)
-    cosang = np.einsum("ij,ij->i", a[moving], b[moving]) / (la[moving] * lb[moving])
-    omega = np.arccos(np.clip(cosang, -1, 1)) / (k * TP.dt)
-    assert moving.sum() > 1000
+    omega = _turn_rates(tr)
+    assert len(omega) > 1000
     assert np.percentile(omega, 99) <= 1.15 * TP.turn_rate, np.percentile(omega, [50, 99, 100])
     # without the limit the same path turns much faster somewhere (so the check above can fail)
     free = time_path(path, 2.25e-3, FP, TimingParams(turn_rate=1e3))
-    Pf = free.position
-    a, b = Pf[k:-k] - Pf[:-2 * k], Pf[2 * k:] - Pf[k:-k]
-    la, lb = np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1)
-    mv = (la > 0.05e-3) & (lb > 0.05e-3) & (free.kind[k:-k] == CUT)
-    om = np.arccos(np.clip(np.einsum("ij,ij->i", a[mv], b[mv]) / (la[mv] * lb[mv]), -1, 1)) / (k * TP.dt)
-    assert np.percentile(om, 99) > 1.5 * TP.turn_rate
+    assert np.percentile(_turn_rates(free), 99) > 1.5 * TP.turn_rate
     assert tr.duration > free.duration
