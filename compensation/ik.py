@@ -24,6 +24,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from models.errors import UnreachableError
+from models.kernels import box_qp_interior_kernel, qp_pieces_kernel
 from models.robot import Robot
 
 
@@ -71,22 +72,10 @@ def qp_pieces_at(robot: Robot, q: np.ndarray, X_WT: np.ndarray, J: np.ndarray, p
                  z_target: np.ndarray, q_ref: np.ndarray, prm: IKParams):
     """(H, g, lb, ub, e_p, e_a) of one step from q (with FK X_WT, J already evaluated there):
     min 1/2 dq'H dq + g'dq subject to lb <= dq <= ub."""
-    e_p, e_a, Jp, Ja = errors_at(X_WT, J, p_target, z_target)
-    # the weighted task rows stacked: one product each for H and g (this runs every cycle)
-    A = np.vstack((Jp * np.sqrt(prm.w_position), Ja * np.sqrt(prm.w_axis)))
-    e = np.concatenate((e_p * np.sqrt(prm.w_position), e_a * np.sqrt(prm.w_axis)))
-    H = 2.0 * (A.T @ A)
-    H.flat[::7] += 2.0 * (prm.w_posture + prm.damping)
-    g = -2.0 * (A.T @ e + prm.w_posture * (q_ref - q))
+    # compiled (models.kernels): this runs every cycle; errors_at is the same error in numpy
     lo, hi = robot.q_bounds
-    lb = lo + prm.limit_margin - q
-    ub = hi - prm.limit_margin - q
-    if prm.dt is not None:
-        step = robot.v_max * prm.dt
-        lb = np.maximum(lb, -step)
-        ub = np.minimum(ub, step)
-    lb = np.minimum(lb, ub)  # CasADi raises on crossed bounds even with error_on_fail off
-    return H, g, lb, ub, e_p, e_a
+    return qp_pieces_kernel(q, X_WT, J, p_target, z_target, q_ref, prm.w_position, prm.w_axis, prm.w_posture + prm.damping,
+                            prm.w_posture, lo, hi, prm.limit_margin, robot.v_max, -1.0 if prm.dt is None else prm.dt)
 
 
 def qp_pieces(robot: Robot, q: np.ndarray, p_target: np.ndarray, z_target: np.ndarray, q_ref: np.ndarray, prm: IKParams):
@@ -148,13 +137,8 @@ def box_qp_interior(H: np.ndarray, g: np.ndarray, lb: np.ndarray, ub: np.ndarray
     constrained one too (no bound active, KKT with zero multipliers). A streaming step is almost
     always of this kind (the step limit binds only in fast moves); the solver is needed only when a
     bound would be active."""
-    try:
-        x = np.linalg.solve(H, -g)
-    except np.linalg.LinAlgError:
-        return None
-    if np.all(np.isfinite(x)) and np.all(x >= lb) and np.all(x <= ub):
-        return x
-    return None
+    x, ok = box_qp_interior_kernel(H, g, lb, ub)  # Cholesky; not ok also when H is not positive definite
+    return x if ok else None
 
 
 class _Dls:

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,6 +46,7 @@ from compensation.registration import DRBMonitor
 from compensation.safety import Envelope, Reason, SafetyLimits, ft_sample_ok, ft_staleness, limit_rate, tracker_fresh
 from compensation.wire import Command, RobotState, State, TrackerPose, Wrench
 from models.errors import RonafValueError
+from models.kernels import blend_pose, nearest_index, nearest_rotation_kernel, point_in, relative_pose
 from models.milling import MATERIALS
 from models.poses import invert_pose
 from models.robot import Robot
@@ -229,13 +231,7 @@ def nearest_rotation(M: np.ndarray) -> np.ndarray:
     Newton iteration of the polar decomposition R <- (R + R^-T) / 2, to convergence: quadratic, so
     the blend of a DRB average with a new frame (1e-7 off) takes two steps; it is what an SVD
     would give, at a fraction of the cost."""
-    R = M
-    for _ in range(8):
-        R_next = 0.5 * (R + np.linalg.inv(R).T)
-        if np.abs(R_next - R).max() < 1e-13:
-            return R_next
-        R = R_next
-    return R
+    return nearest_rotation_kernel(np.asarray(M, dtype=float))  # compiled: it runs on every tracker frame
 
 
 class Corrector:
@@ -255,8 +251,15 @@ class Corrector:
         self.envelope = Envelope(plan.p_I, self.lim.envelope_margin)
         self.p_cmd_W_rows = plan.p_cmd_I @ self.R_WI.T + plan.X_WI[:3, 3]
         self.F_W_rows = plan.F_I @ self.R_WI.T
-        self._F_norm_rows = np.linalg.norm(plan.F_I, axis=1)
         self._lookahead = max(1, int(round(config.override_lookahead_s / config.limits.dt)))
+        # per row: the largest planned |F| over the look-ahead (rows k .. k + lookahead - 1), N
+        F_norm = np.linalg.norm(plan.F_I, axis=1)
+        padded = np.concatenate([F_norm, np.full(self._lookahead - 1, -np.inf)])
+        self._F_ahead_rows = np.lib.stride_tricks.sliding_window_view(padded, self._lookahead).max(axis=1)
+        # per row: the unit feed direction toward the next row (W; zero where the plan stands still)
+        du = np.diff(self.p_cmd_W_rows, axis=0)
+        nu = np.linalg.norm(du, axis=1, keepdims=True)
+        self._u_rows = np.where(nu > 1e-9, du / np.maximum(nu, 1e-300), 0.0)
         self.X_IW = invert_pose(plan.X_WI)
         self._X_ID = invert_pose(config.X_DI) if config.X_DI is not None else None
         self.state = CorrectorState(q=plan.q[0].copy(), p_cmd_W=self.p_cmd_W_rows[0].copy())
@@ -364,20 +367,21 @@ class Corrector:
                             f"robot state {(now - robot.t_source) * 1e3:.0f} ms old: feed hold")
 
         # --- force limit
-        if active and np.linalg.norm(s.F_W) > lim.force_limit and s.mode not in (State.FEED_HOLD, State.RETRACT):
+        f_norm = math.sqrt(float(s.F_W @ s.F_W))
+        if active and f_norm > lim.force_limit and s.mode not in (State.FEED_HOLD, State.RETRACT):
             self._feed_hold(events, State.RETRACT, Reason.FORCE_LIMIT,
-                            f"|F| {np.linalg.norm(s.F_W):.1f} N above {lim.force_limit:g} N: feed hold, then retract")
+                            f"|F| {f_norm:.1f} N above {lim.force_limit:g} N: feed hold, then retract")
             s.after_feed_hold = State.RETRACT
 
         # --- force-based feed override: where the true force exceeds what the plan was limited to,
         # slow the plan down (the force falls with the feed as v^e); recover toward full feed below it
         if self.cfg.feed_override and s.mode in (State.RUNNING, State.HOLD) and s.target_rate > 0.0:
-            f = float(np.linalg.norm(s.F_W))
+            f = f_norm
             want = 1.0 if f < 1e-6 else min(1.0, max(s.rate, 1e-3) * (self.force_target / f) ** (1.0 / self._e))
             # and ahead: the plan's force over the look-ahead times the learnt scale, so an entry into a
             # full-width cut is met slowed down rather than caught after the force has risen
             k0, _ = self._interp(s.tau)
-            ahead = float(self._F_norm_rows[k0:k0 + self._lookahead].max()) * max(s.force_scale, s.force_scale_slow)
+            ahead = float(self._F_ahead_rows[k0]) * max(s.force_scale, s.force_scale_slow)
             lead = self.cfg.override_lookahead_margin * self.force_target  # the learnt scale is an average
             if ahead > lead:
                 want = min(want, (lead / ahead) ** (1.0 / self._e))
@@ -410,16 +414,14 @@ class Corrector:
         if patient is not None and base is not None and patient.visible and base.visible and \
                 (patient.frame, base.frame) != s.drb_frames:
             s.drb_frames = (patient.frame, base.frame)
-            X_BD = invert_pose(base.X()) @ patient.X()
+            X_BD = relative_pose(base.X(), patient.X())
             # average over ~drb_filter_s: the base DRB is half a metre from the patient's, so the
             # tracker's rotation noise alone moves their relative position by ~0.25 mm per frame
             if s.drb_avg is None:
                 s.drb_avg, s.drb_n = X_BD.copy(), 1
             else:
                 a = max(1.0 / (s.drb_n + 1), lim.tracker_period / (self.cfg.drb_filter_s + lim.tracker_period))
-                M = (1 - a) * s.drb_avg + a * X_BD
-                M[:3, :3] = nearest_rotation(M[:3, :3])
-                s.drb_avg, s.drb_n = M, s.drb_n + 1
+                s.drb_avg, s.drb_n = blend_pose(s.drb_avg, X_BD, a), s.drb_n + 1
             if s.drb is None and s.drb_n >= self.cfg.drb_reference_frames:
                 s.drb = DRBMonitor(s.drb_avg.copy(), lim.drb_translation, lim.drb_rotation)
             elif s.drb is not None and active and s.mode not in (State.FEED_HOLD, State.RETRACT):
@@ -434,12 +436,12 @@ class Corrector:
                                "tracker correction on" if fresh else "tracker stale: tracker correction off"))
             if fresh and tool.frame != s.tracker_frame:
                 s.tracker_frame = tool.frame
-                X_IT = self._X_ID @ invert_pose(patient.X()) @ tool.X() @ self.cfg.X_MT
+                p_IT = point_in(self._X_ID, relative_pose(patient.X(), tool.X()), self.cfg.X_MT)  # X_ID X_DO X_OM X_MT
                 # the frame error: where the tracker sees the burr in the patient's implant frame against
                 # where the robot puts it (measured joints plus the deflection under the measured force)
                 # in the registered one, both when the frame was taken. It does not contain the force
                 # errors (both see those alike), so the loop tracks registration and drift only.
-                e_W = self.R_WI @ (self._estimated_at(tool.t_source, p_est_I) - X_IT[:3, 3])
+                e_W = self.R_WI @ (self._estimated_at(tool.t_source, p_est_I) - p_IT)
                 b = min(1.0, self.cfg.tracker_gain * lim.tracker_period)
                 desired = s.corr_tracker + b * (e_W - s.corr_tracker)
                 s.corr_tracker = limit_rate(s.corr_tracker, desired, lim.max_correction_rate, lim.tracker_period)
@@ -478,18 +480,16 @@ class Corrector:
             # only across the feed: a deflection along the path shifts timing, not the milled shape,
             # and correcting it would change the feed, hence the force, hence the correction (a loop
             # that oscillates with speed-dependent cutting forces)
-            u = self.p_cmd_W_rows[k + 1] - self.p_cmd_W_rows[k]
-            nu = float(np.linalg.norm(u))
-            if nu > 1e-9:
-                u = u / nu
-                desired = desired - (desired @ u) * u
+            u = self._u_rows[k]  # zero where the plan stands still
+            desired = desired - (desired @ u) * u
             s.corr_force = limit_rate(s.corr_force, desired, lim.max_correction_rate, lim.dt, self.cfg.release_factor)
         # the plan's own compensation at the current feed (a measured force falls with the feed by itself)
         unload = (1.0 - slow) * (p_plan_W - p_cmd) if not (self.cfg.use_force and self.cfg.force_correction == "measured") else 0.0
         corr = s.corr_force + s.corr_tracker
-        if np.linalg.norm(corr) > lim.max_correction and s.mode not in (State.STOPPED, State.FINISHED):
+        corr_norm = math.sqrt(float(corr @ corr))
+        if corr_norm > lim.max_correction and s.mode not in (State.STOPPED, State.FINISHED):
             self._event(events, State.STOPPED, Reason.CORRECTION_LIMIT,
-                        f"correction {np.linalg.norm(corr) * 1e3:.2f} mm beyond {lim.max_correction * 1e3:.2f} mm: stopped")
+                        f"correction {corr_norm * 1e3:.2f} mm beyond {lim.max_correction * 1e3:.2f} mm: stopped")
         # --- retract
         if s.mode == State.RETRACT:
             s.retract = min(s.retract + lim.retract_speed * lim.dt, lim.retract_distance)
@@ -523,5 +523,5 @@ class Corrector:
         s = self.state
         if s.hist_n == 0:
             return fallback
-        i = int(np.argmin(np.abs(s.hist_t - t_capture)))  # unfilled slots are at -inf
+        i = nearest_index(s.hist_t, t_capture)  # unfilled slots are at -inf
         return s.hist_p[i].copy()

@@ -14,6 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from models.errors import RonafValueError
+from models.kernels import min_sq_distance
 
 
 class Reason(IntEnum):
@@ -91,14 +92,14 @@ def tracker_fresh(age: float | None, lim: SafetyLimits) -> bool:
 
 def ft_sample_ok(force: np.ndarray, overrange: bool, prev: np.ndarray | None, dt_prev: float, lim: SafetyLimits) -> str | None:
     """None when the F/T sample may be used, else why it is rejected."""
-    fx, fy, fz = (float(v) for v in force[:3])  # scalar math: this runs every cycle
+    fx, fy, fz = np.asarray(force, dtype=float)[:3].tolist()  # scalar math: this runs every cycle
     if overrange or not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
         return "over-range or non-finite F/T sample"
     biggest = max(abs(fx), abs(fy), abs(fz))
     if biggest > lim.ft_range:
         return f"force {biggest:.1f} N beyond the sensor range {lim.ft_range:g} N"
     if prev is not None and dt_prev > 0:
-        px, py, pz = (float(v) for v in prev[:3])
+        px, py, pz = np.asarray(prev, dtype=float)[:3].tolist()
         jump = math.sqrt((fx - px) ** 2 + (fy - py) ** 2 + (fz - pz) ** 2)
         if jump > lim.max_force_rate * dt_prev + 5.0:
             return f"force jumped {jump:.1f} N in {dt_prev * 1e3:.1f} ms"
@@ -137,10 +138,7 @@ class Envelope:
         """Within the margin of a planned centre. ``near``: a row index to look around first (the
         streamer's current row); a centre found there decides it at once, else the tree does (the
         answer is the same either way, only faster in the usual case)."""
-        if near is not None:
-            lo, hi = max(0, near - self.window), min(len(self.p_I), near + self.window)
-            d = self.p_I[lo:hi] - p_I
-            if len(d) and float(np.min(np.einsum("ij,ij->i", d, d))) <= self.margin * self.margin:
-                return True
+        if near is not None and min_sq_distance(self.p_I, p_I, near - self.window, near + self.window) <= self.margin * self.margin:
+            return True
         return self.distance(p_I) <= self.margin
 

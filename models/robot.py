@@ -17,6 +17,7 @@ import numpy as np
 import pinocchio as pin
 
 from models.errors import RonafValueError
+from models.kernels import chain_fk_jacobian
 from models.poses import check_pose, invert_pose, make_pose, rot_x, rot_y, rot_z  # noqa: F401 (re-exported)
 
 RX90_URDF = Path(__file__).with_name("rx90.urdf")
@@ -193,6 +194,7 @@ class Robot:
     urdf: Path = RX90_URDF
     flange_frame: str = "link6"
     tool: ToolGeometry = field(default_factory=ToolGeometry)
+    compiled: bool = True  # use the compiled chain kernel where the arm is a revolute-z chain
 
     def __post_init__(self) -> None:
         path = Path(self.urdf)
@@ -211,6 +213,21 @@ class Robot:
         self.fid_flange = fid
         self.fid_sensor = self.model.getFrameId("sensor")
         self.fid_tcp = self.model.getFrameId("tcp")
+        self._chain = self._chain_constants() if self.compiled else None
+
+    def _chain_constants(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(M, X_NS, X_NT) for models.kernels.chain_fk_jacobian when the arm is a serial chain of
+        revolute joints about their z axes carrying the sensor and the burr on its last joint (the
+        RX90 and any DH-built URDF); None otherwise (Pinocchio then does the kinematics)."""
+        m = self.model
+        n = m.njoints - 1
+        if n < 1 or any(m.parents[j] != j - 1 for j in range(1, n + 1)) or \
+                any(m.joints[j].shortname() != "JointModelRZ" for j in range(1, n + 1)):
+            return None
+        if m.frames[self.fid_sensor].parentJoint != n or m.frames[self.fid_tcp].parentJoint != n:
+            return None
+        M = np.array([m.jointPlacements[j].homogeneous for j in range(1, n + 1)])
+        return M, m.frames[self.fid_sensor].placement.homogeneous.copy(), m.frames[self.fid_tcp].placement.homogeneous.copy()
 
     @property
     def nq(self) -> int:
@@ -264,24 +281,26 @@ class Robot:
 
     def X_WT(self, q: np.ndarray) -> np.ndarray:
         """Burr-centre pose in W (4x4, m)."""
-        self._update(self._q(q))
-        return self.data.oMf[self.fid_tcp].homogeneous.copy()
+        return self.fk_sensor_jacobian(q)[1]
 
     def X_WS(self, q: np.ndarray) -> np.ndarray:
         """Force/torque sensor frame in W (4x4, m)."""
-        self._update(self._q(q))
-        return self.data.oMf[self.fid_sensor].homogeneous.copy()
+        return self.fk_sensor_jacobian(q)[0]
 
     def fk_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(X_WT, J) with J the 6x6 Jacobian of T, world-aligned: rows v_WT (m/s) then w_WT (rad/s)."""
-        q = self._q(q)
-        pin.computeJointJacobians(self.model, self.data, q)
-        pin.updateFramePlacements(self.model, self.data)
-        J = pin.getFrameJacobian(self.model, self.data, self.fid_tcp, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
-        return self.data.oMf[self.fid_tcp].homogeneous.copy(), np.array(J)
+        _, X_WT, J = self.fk_sensor_jacobian(q)
+        return X_WT, J
 
     def fk_sensor_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(X_WS, X_WT, J at T) from one kinematics pass (for the streaming loop)."""
+        q = self._q(q)
+        if self._chain is not None:
+            return chain_fk_jacobian(q, *self._chain)
+        return self.fk_sensor_jacobian_pinocchio(q)
+
+    def fk_sensor_jacobian_pinocchio(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """fk_sensor_jacobian through Pinocchio (the reference the compiled kernel is tested against)."""
         q = self._q(q)
         pin.computeJointJacobians(self.model, self.data, q)
         pin.updateFramePlacements(self.model, self.data)

@@ -25,6 +25,7 @@ from typing import Protocol
 import numpy as np
 
 from models.errors import RonafValueError
+from models.kernels import joint_compliance
 
 # The paper's Table 1, N/m (17.52, 19.27, 86.66 N/mm).
 PAPER_K = (17.52e3, 19.27e3, 86.66e3)
@@ -134,9 +135,9 @@ class JointStiffness(_FromFk):
         object.__setattr__(self, "_C_tool", np.diag(1.0 / _check_k(self.tool_k, 3, "JointStiffness.tool_k")))
 
     def compliance_from_fk(self, X_WT: np.ndarray, J: np.ndarray) -> np.ndarray:
-        Jv = J[:3]
-        R = X_WT[:3, :3]
-        return (Jv * self._inv_kq) @ Jv.T + R @ self._C_tool @ R.T
+        if J.shape != (6, len(self._inv_kq)) or X_WT.shape != (4, 4):
+            raise RonafValueError(f"JointStiffness with {len(self._inv_kq)} joints got a Jacobian of shape {J.shape}")
+        return joint_compliance(X_WT, J, self._inv_kq, self._C_tool)  # compiled: it runs every cycle
 
 
 @dataclass(frozen=True)

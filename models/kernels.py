@@ -1,0 +1,279 @@
+"""Compiled kernels for the per-cycle hot path (numba; SI units, frames in the names).
+
+The streaming corrector and the simulated cell evaluate the arm's kinematics several times per
+4 ms cycle. Through Pinocchio's Python bindings one FK-plus-Jacobian costs 15-20 us, nearly all of
+it binding and array-conversion overhead around ~3 us of C++. A serial chain of revolute joints
+about their own z axes (the RX90, and any URDF built from a DH table) needs only 4x4 products per
+joint, which compiled here costs about 1 us per call. Pinocchio stays the model of record: the
+chain's constant placements are read from the Pinocchio model, and the tests hold both to 1e-12.
+
+Kernels are compiled on first use and cached next to this file (``cache=True``), so a process
+after the first one loads them in milliseconds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, fastmath=False)
+def chain_fk_jacobian(q: np.ndarray, M: np.ndarray, X_NS: np.ndarray, X_NT: np.ndarray):
+    """(X_WS, X_WT, J_T) of a serial chain of revolute-z joints.
+
+    q (n,) rad; M (n, 4, 4): joint j's placement in joint j-1's frame (joint 0's in W) before its
+    rotation RotZ(q_j); X_NS, X_NT: the sensor frame S and the burr centre T in the last joint's
+    frame. J_T (6, n) is world-aligned at T: rows v_WT (m/s) then w_WT (rad/s) per rad/s."""
+    n = q.shape[0]
+    X = np.eye(4)
+    P = np.empty((n, 3))
+    Z = np.empty((n, 3))
+    Y = np.empty((4, 4))
+    for j in range(n):
+        # X <- X @ M[j]
+        for r in range(3):
+            for c in range(4):
+                acc = 0.0
+                for k in range(4):
+                    acc += X[r, k] * M[j, k, c]
+                Y[r, c] = acc
+        c_, s_ = np.cos(q[j]), np.sin(q[j])
+        # X <- Y @ RotZ(q_j): columns 0 and 1 rotate, 2 and 3 stay
+        for r in range(3):
+            x0, x1 = Y[r, 0], Y[r, 1]
+            X[r, 0] = c_ * x0 + s_ * x1
+            X[r, 1] = -s_ * x0 + c_ * x1
+            X[r, 2] = Y[r, 2]
+            X[r, 3] = Y[r, 3]
+            P[j, r] = Y[r, 3]
+            Z[j, r] = Y[r, 2]
+    X_WS = np.zeros((4, 4))
+    X_WT = np.zeros((4, 4))
+    for r in range(3):
+        for c in range(4):
+            a = 0.0
+            b = 0.0
+            for k in range(4):
+                a += X[r, k] * X_NS[k, c]
+                b += X[r, k] * X_NT[k, c]
+            X_WS[r, c] = a
+            X_WT[r, c] = b
+    X_WS[3, 3] = 1.0
+    X_WT[3, 3] = 1.0
+    J = np.empty((6, n))
+    for j in range(n):
+        dx = X_WT[0, 3] - P[j, 0]
+        dy = X_WT[1, 3] - P[j, 1]
+        dz = X_WT[2, 3] - P[j, 2]
+        zx, zy, zz = Z[j, 0], Z[j, 1], Z[j, 2]
+        J[0, j] = zy * dz - zz * dy
+        J[1, j] = zz * dx - zx * dz
+        J[2, j] = zx * dy - zy * dx
+        J[3, j] = zx
+        J[4, j] = zy
+        J[5, j] = zz
+    return X_WS, X_WT, J
+
+
+@njit(cache=True)
+def joint_compliance(X_WT: np.ndarray, J: np.ndarray, inv_kq: np.ndarray, C_tool: np.ndarray) -> np.ndarray:
+    """C_W = Jv diag(inv_kq) Jv^T + R_WT C_tool R_WT^T (m/N), Jv the translational rows of J (m/rad),
+    inv_kq (n,) rad/(N m), C_tool (3x3, m/N) in the tool frame T."""
+    n = J.shape[1]
+    C = np.zeros((3, 3))
+    RC = np.zeros((3, 3))
+    for r in range(3):
+        for c in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += X_WT[r, k] * C_tool[k, c]
+            RC[r, c] = acc
+    for r in range(3):
+        for c in range(r, 3):
+            acc = 0.0
+            for j in range(n):
+                acc += J[r, j] * inv_kq[j] * J[c, j]
+            for k in range(3):
+                acc += RC[r, k] * X_WT[c, k]
+            C[r, c] = acc
+            C[c, r] = acc
+    return C
+
+
+@njit(cache=True)
+def qp_pieces_kernel(q, X_WT, J, p_target, z_target, q_ref, w_position, w_axis, w_reg, w_posture,
+                     q_min, q_max, margin, v_max, dt):
+    """The differential-IK QP of compensation.ik (see qp_pieces_at there): H (n x n), g, lb, ub on dq
+    (rad), and the errors e_p (3, m) and e_a (2, rad) before the step. ``w_reg`` = w_posture + damping;
+    joint limits q_min/q_max shrunk by ``margin`` (rad); per-step limit v_max * dt (rad; dt <= 0: none)."""
+    n = q.shape[0]
+    A = np.empty((5, n))
+    e = np.empty(5)
+    e_p = np.empty(3)
+    e_a = np.empty(2)
+    sp_, sa = np.sqrt(w_position), np.sqrt(w_axis)
+    zx, zy, zz = X_WT[0, 2], X_WT[1, 2], X_WT[2, 2]
+    wx = zy * z_target[2] - zz * z_target[1]
+    wy = zz * z_target[0] - zx * z_target[2]
+    wz = zx * z_target[1] - zy * z_target[0]
+    for r in range(3):
+        e_p[r] = p_target[r] - X_WT[r, 3]
+        e[r] = e_p[r] * sp_
+        for j in range(n):
+            A[r, j] = J[r, j] * sp_
+    for a in range(2):  # rows x_T, y_T of the angular part
+        e_a[a] = X_WT[0, a] * wx + X_WT[1, a] * wy + X_WT[2, a] * wz
+        e[3 + a] = e_a[a] * sa
+        for j in range(n):
+            A[3 + a, j] = (X_WT[0, a] * J[3, j] + X_WT[1, a] * J[4, j] + X_WT[2, a] * J[5, j]) * sa
+    H = np.empty((n, n))
+    g = np.empty(n)
+    lb = np.empty(n)
+    ub = np.empty(n)
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for r in range(5):
+                acc += A[r, i] * A[r, j]
+            H[i, j] = 2.0 * acc
+            H[j, i] = 2.0 * acc
+        H[i, i] += 2.0 * w_reg
+        acc = 0.0
+        for r in range(5):
+            acc += A[r, i] * e[r]
+        g[i] = -2.0 * (acc + w_posture * (q_ref[i] - q[i]))
+        lb[i] = q_min[i] + margin - q[i]
+        ub[i] = q_max[i] - margin - q[i]
+        if dt > 0.0:
+            lb[i] = max(lb[i], -v_max[i] * dt)
+            ub[i] = min(ub[i], v_max[i] * dt)
+        lb[i] = min(lb[i], ub[i])
+    return H, g, lb, ub, e_p, e_a
+
+
+@njit(cache=True)
+def box_qp_interior_kernel(H, g, lb, ub):
+    """(x, ok): x = -H^-1 g by Cholesky, ok when H is positive definite, x is finite and within
+    [lb, ub] (then x solves the box QP; see compensation.ik.box_qp_interior)."""
+    n = g.shape[0]
+    L = np.zeros((n, n))
+    x = np.zeros(n)
+    for j in range(n):
+        d = H[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return x, False
+        L[j, j] = np.sqrt(d)
+        for i in range(j + 1, n):
+            s = H[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    y = np.empty(n)
+    for i in range(n):  # L y = -g
+        s = -g[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):  # L^T x = y
+        s = y[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+    for i in range(n):
+        if not (np.isfinite(x[i]) and lb[i] <= x[i] <= ub[i]):
+            return x, False
+    return x, True
+
+
+@njit(cache=True)
+def min_sq_distance(P: np.ndarray, p: np.ndarray, lo: int, hi: int) -> float:
+    """Smallest squared distance (m^2) from p (3,) to the rows lo..hi-1 of P (n, 3); inf if none."""
+    best = np.inf
+    for i in range(max(lo, 0), min(hi, P.shape[0])):
+        dx, dy, dz = P[i, 0] - p[0], P[i, 1] - p[1], P[i, 2] - p[2]
+        d = dx * dx + dy * dy + dz * dz
+        if d < best:
+            best = d
+    return best
+
+
+@njit(cache=True)
+def _inv3(R: np.ndarray) -> np.ndarray:
+    """Inverse of a 3x3 by the adjugate (for near-rotations: well conditioned)."""
+    a, b, c = R[0, 0], R[0, 1], R[0, 2]
+    d, e, f = R[1, 0], R[1, 1], R[1, 2]
+    g, h, i = R[2, 0], R[2, 1], R[2, 2]
+    A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
+    det = a * A + b * B + c * C
+    out = np.empty((3, 3))
+    out[0, 0], out[1, 0], out[2, 0] = A / det, B / det, C / det
+    out[0, 1], out[1, 1], out[2, 1] = -(b * i - c * h) / det, (a * i - c * g) / det, -(a * h - b * g) / det
+    out[0, 2], out[1, 2], out[2, 2] = (b * f - c * e) / det, -(a * f - c * d) / det, (a * e - b * d) / det
+    return out
+
+
+@njit(cache=True)
+def nearest_rotation_kernel(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest a 3x3 close to one: Newton's polar iteration R <- (R + R^-T) / 2 to
+    convergence (quadratic; what an SVD projection gives)."""
+    R = M.copy()
+    for _ in range(8):
+        Ri = _inv3(R)
+        change = 0.0
+        for r in range(3):
+            for c in range(3):
+                v = 0.5 * (R[r, c] + Ri[c, r])
+                change = max(change, abs(v - R[r, c]))
+                R[r, c] = v
+        if change < 1e-13:
+            break
+    return R
+
+
+@njit(cache=True)
+def relative_pose(X_OA: np.ndarray, X_OB: np.ndarray) -> np.ndarray:
+    """X_AB = X_OA^-1 X_OB of two rigid 4x4 poses in a common frame O."""
+    X = np.zeros((4, 4))
+    for r in range(3):
+        for c in range(4):
+            acc = 0.0
+            for k in range(3):
+                acc += X_OA[k, r] * (X_OB[k, c] - (X_OA[k, 3] if c == 3 else 0.0))
+            X[r, c] = acc
+    X[3, 3] = 1.0
+    return X
+
+
+@njit(cache=True)
+def blend_pose(X_avg: np.ndarray, X_new: np.ndarray, a: float) -> np.ndarray:
+    """(1 - a) X_avg + a X_new with the rotation part projected back onto SO(3): one step of a
+    running average of nearby rigid poses."""
+    M = (1.0 - a) * X_avg + a * X_new
+    M[:3, :3] = nearest_rotation_kernel(M[:3, :3].copy())
+    return M
+
+
+@njit(cache=True)
+def point_in(X_AO: np.ndarray, X_OB: np.ndarray, X_BC: np.ndarray) -> np.ndarray:
+    """The origin of C in A, p_AC (3,), through X_AO X_OB X_BC."""
+    p_B = X_BC[:3, 3]
+    p_O = np.empty(3)
+    for r in range(3):
+        p_O[r] = X_OB[r, 0] * p_B[0] + X_OB[r, 1] * p_B[1] + X_OB[r, 2] * p_B[2] + X_OB[r, 3]
+    p_A = np.empty(3)
+    for r in range(3):
+        p_A[r] = X_AO[r, 0] * p_O[0] + X_AO[r, 1] * p_O[1] + X_AO[r, 2] * p_O[2] + X_AO[r, 3]
+    return p_A
+
+
+@njit(cache=True)
+def nearest_index(t: np.ndarray, t0: float) -> int:
+    """Index of the entry of t closest to t0 (entries at -inf never win against a finite one)."""
+    best, k = np.inf, 0
+    for i in range(t.shape[0]):
+        d = abs(t[i] - t0)
+        if d < best:
+            best, k = d, i
+    return k

@@ -1,0 +1,159 @@
+"""The compiled hot-path kernels against their numpy / Pinocchio references.
+
+Tolerances: the kernels do the same arithmetic in a different order, so they agree to rounding
+(1e-12 on metre-scale poses and Jacobians, relative 1e-9 on compliances of ~1e-5 m/N and on
+QP pieces whose entries span 1e-6..1)."""
+
+import numpy as np
+import pytest
+
+from compensation.ik import IKParams, box_qp_interior, errors_at, qp_pieces_at
+from models.kernels import (
+    blend_pose,
+    box_qp_interior_kernel,
+    min_sq_distance,
+    nearest_index,
+    point_in,
+    relative_pose,
+)
+from models.poses import invert_pose, make_pose, rot_x, rot_y, rot_z
+from models.robot import Robot
+from models.stiffness import JointStiffness
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return Robot()
+
+
+def random_qs(robot, n, seed=0):
+    lo, hi = robot.q_bounds
+    return np.random.default_rng(seed).uniform(lo, hi, size=(n, robot.nq))
+
+
+def test_chain_kinematics_match_pinocchio(robot):
+    assert robot._chain is not None  # the RX90 is a revolute-z chain: the kernel is used
+    worst = 0.0
+    for q in random_qs(robot, 300):
+        for a, b in zip(robot.fk_sensor_jacobian(q), robot.fk_sensor_jacobian_pinocchio(q)):
+            worst = max(worst, float(np.abs(a - b).max()))
+    assert worst < 1e-12
+    # and the Jacobian is the derivative of the burr position (a check independent of Pinocchio)
+    q = robot.nominal_q
+    X, J = robot.fk_jacobian(q)
+    h = 1e-7
+    for j in range(6):
+        dq = np.zeros(6)
+        dq[j] = h
+        dp = (robot.X_WT(q + dq)[:3, 3] - robot.X_WT(q - dq)[:3, 3]) / (2 * h)
+        assert np.allclose(dp, J[:3, j], atol=1e-8)
+
+
+def test_non_chain_urdf_falls_back_to_pinocchio(tmp_path):
+    urdf = tmp_path / "two.urdf"
+    urdf.write_text("""<?xml version="1.0"?>
+<robot name="two">
+  <link name="base_link"/>
+  <joint name="j1" type="revolute"><parent link="base_link"/><child link="l1"/>
+    <origin xyz="0 0 0.3" rpy="0 0 0"/><axis xyz="0 1 0"/><limit lower="-2" upper="2" velocity="3" effort="50"/></joint>
+  <link name="l1"><inertial><mass value="1"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial></link>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="l2"/>
+    <origin xyz="0.4 0 0" rpy="0 0 0"/><axis xyz="0 0 1"/><limit lower="-2" upper="2" velocity="3" effort="50"/></joint>
+  <link name="l2"><inertial><mass value="1"/><inertia ixx="0.01" ixy="0" ixz="0" iyy="0.01" iyz="0" izz="0.01"/></inertial></link>
+</robot>
+""")
+    r = Robot(urdf=urdf, flange_frame="l2")
+    assert r._chain is None  # joint 1 turns about y: Pinocchio does the kinematics
+    q = np.array([0.3, -0.7])
+    X_WT, J = r.fk_jacobian(q)
+    assert J.shape == (6, 2)
+    h = 1e-7
+    for j in range(2):  # the fallback's Jacobian is the derivative of its burr position
+        dq = np.zeros(2)
+        dq[j] = h
+        dp = (r.X_WT(q + dq)[:3, 3] - r.X_WT(q - dq)[:3, 3]) / (2 * h)
+        assert np.allclose(dp, J[:3, j], atol=1e-8)
+    # and the tool sits where the geometry puts it: sensor_to_tip from the flange's sensor frame
+    assert np.linalg.norm(X_WT[:3, 3] - r.X_WS(q)[:3, 3]) == pytest.approx(r.tool.sensor_to_tip, abs=1e-12)
+
+
+def test_nan_joints_are_refused_before_the_kernel(robot):
+    from models.errors import RonafValueError
+
+    with pytest.raises(RonafValueError, match="NaN"):
+        robot.fk_jacobian(np.array([0.0, np.nan, 0, 0, 0, 0]))
+
+
+def test_joint_compliance_matches_its_formula(robot):
+    model = JointStiffness()
+    for q in random_qs(robot, 50, seed=1):
+        X, J = robot.fk_jacobian(q)
+        R, Jv = X[:3, :3], J[:3]
+        ref = (Jv * model._inv_kq) @ Jv.T + R @ model._C_tool @ R.T
+        assert np.allclose(model.compliance_from_fk(X, J), ref, rtol=1e-9, atol=1e-15)
+
+
+def test_qp_pieces_match_the_numpy_formulation(robot):
+    prm = IKParams(dt=0.004)
+    rng = np.random.default_rng(2)
+    q_ref = robot.nominal_q
+    for q in random_qs(robot, 50, seed=3):
+        X, J = robot.fk_jacobian(q)
+        target = X[:3, 3] + rng.normal(scale=1e-3, size=3)
+        z_t = rng.normal(size=3)
+        z_t /= np.linalg.norm(z_t)
+        H, g, lb, ub, e_p, e_a = qp_pieces_at(robot, q, X, J, target, z_t, q_ref, prm)
+        r_ep, r_ea, Jp, Ja = errors_at(X, J, target, z_t)
+        A = np.vstack((Jp * np.sqrt(prm.w_position), Ja * np.sqrt(prm.w_axis)))
+        e = np.concatenate((r_ep * np.sqrt(prm.w_position), r_ea * np.sqrt(prm.w_axis)))
+        H_ref = 2 * A.T @ A + 2 * (prm.w_posture + prm.damping) * np.eye(6)
+        g_ref = -2 * (A.T @ e + prm.w_posture * (q_ref - q))
+        lo, hi = robot.q_bounds
+        step = robot.v_max * prm.dt
+        ub_ref = np.minimum(hi - prm.limit_margin - q, step)
+        lb_ref = np.minimum(np.maximum(lo + prm.limit_margin - q, -step), ub_ref)
+        assert np.allclose(H, H_ref, rtol=1e-9, atol=1e-15) and np.allclose(g, g_ref, rtol=1e-9, atol=1e-15)
+        assert np.allclose(lb, lb_ref, atol=1e-15) and np.allclose(ub, ub_ref, atol=1e-15)
+        assert np.allclose(e_p, r_ep, atol=1e-15) and np.allclose(e_a, r_ea, atol=1e-15)
+
+
+def test_box_qp_interior_is_the_unconstrained_minimiser_or_nothing():
+    rng = np.random.default_rng(4)
+    B = rng.normal(size=(6, 6))
+    H = B @ B.T + 0.1 * np.eye(6)
+    g = rng.normal(size=6)
+    x_ref = np.linalg.solve(H, -g)
+    x = box_qp_interior(H, g, x_ref - 1.0, x_ref + 1.0)
+    assert x is not None and np.allclose(x, x_ref, rtol=1e-10, atol=1e-12)
+    lb = x_ref - 1.0
+    lb[2] = x_ref[2] + 1e-6  # a bound that the minimiser violates
+    assert box_qp_interior(H, g, lb, x_ref + 1.0) is None
+    # an indefinite H has no minimiser: refused, so the caller's QP solver decides
+    x, ok = box_qp_interior_kernel(H - 10 * np.eye(6) * np.abs(np.linalg.eigvalsh(H)).max(), g, lb - 10, lb + 10)
+    assert not ok
+
+
+def test_pose_kernels_match_numpy():
+    X_OA = make_pose(rot_z(0.3) @ rot_x(-0.2), np.array([0.1, -0.4, 1.2]))
+    X_OB = make_pose(rot_y(1.1) @ rot_z(-0.5), np.array([-0.3, 0.2, 0.9]))
+    X_BC = make_pose(rot_x(0.7), np.array([0.01, 0.02, 0.13]))
+    assert np.allclose(relative_pose(X_OA, X_OB), invert_pose(X_OA) @ X_OB, atol=1e-15)
+    assert np.allclose(point_in(X_OA, X_OB, X_BC), (X_OA @ X_OB @ X_BC)[:3, 3], atol=1e-15)
+    # blending two nearby poses: a rotation again, between the two
+    X_near = X_OA @ make_pose(rot_z(1e-3), np.array([1e-4, 0, 0]))
+    M = blend_pose(X_OA, X_near, 0.5)
+    assert np.allclose(M[:3, :3].T @ M[:3, :3], np.eye(3), atol=1e-14)
+    mid = X_OA @ make_pose(rot_z(0.5e-3), np.array([0.5e-4, 0, 0]))
+    assert np.allclose(M, mid, atol=1e-9)
+
+
+def test_distance_and_index_kernels():
+    rng = np.random.default_rng(5)
+    P = rng.normal(size=(100, 3))
+    p = rng.normal(size=3)
+    d2 = ((P - p) ** 2).sum(axis=1)
+    assert min_sq_distance(P, p, 10, 30) == pytest.approx(d2[10:30].min(), rel=1e-14)
+    assert min_sq_distance(P, p, -20, 500) == pytest.approx(d2.min(), rel=1e-14)  # the window is clipped to P
+    assert min_sq_distance(P, p, 200, 300) == np.inf
+    t = np.array([-np.inf, -np.inf, 0.1, 0.2, 0.35])
+    assert nearest_index(t, 0.26) == 3 and nearest_index(t, -5.0) == 2
