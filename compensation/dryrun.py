@@ -148,40 +148,53 @@ def calibrate(truth: SimTruth, X_WI_true: np.ndarray, bed_I: np.ndarray, log=pri
 class Lockstep:
     """Streamer and SimNode over embedded zenoh, advanced one period at a time on the simulated
     clock: the cell publishes its sensors, the streamer ticks once they have arrived, the cell
-    waits for the setpoint. ``misses`` counts periods in which a message did not arrive in time."""
+    waits for the setpoint. ``misses`` counts periods in which a message did not arrive in time.
 
-    def __init__(self, plan: StreamPlan, cell: SimCell, config: CorrectorConfig, port: int) -> None:
+    ``shared_session``: both nodes on one embedded zenoh session (one peer; the default). Every
+    message still goes through zenoh (key expressions, encoding, the streamer's validation), but a
+    local delivery takes ~3 us where a hop between two sessions over loopback takes ~100 us, and the
+    lockstep waits for two per period. False: one session (peer) per node, connected over loopback."""
+
+    def __init__(self, plan: StreamPlan, cell: SimCell, config: CorrectorConfig, port: int,
+                 shared_session: bool = True) -> None:
         import zenoh
 
         from compensation.service import SimNode, Streamer, make_config
 
         self.a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
-        self.b = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
+        self.b = self.a if shared_session else zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
         self.node = SimNode(self.b, cell, ft_latest_only=True)  # the streamer's inputs are the same
         self.streamer = Streamer(self.a, robot=cell.robot, config=config)
         self.streamer.load(plan)
         self.misses = 0
         time.sleep(0.3)
 
-    def _wait(self, cond, timeout: float = 0.5) -> bool:
+    @staticmethod
+    def _wait(cond, arrived, timeout: float = 0.5) -> bool:
+        """Block until cond() holds, woken by the receiving node's ``arrived`` event (not polling:
+        a polling loop keeps the GIL from the zenoh thread that delivers the message)."""
         t_end = time.perf_counter() + timeout
         while not cond():
-            if time.perf_counter() > t_end:
-                return False
-            time.sleep(0)
+            arrived.clear()
+            if cond():
+                break
+            rest = t_end - time.perf_counter()
+            if rest <= 0 or not arrived.wait(rest):
+                return cond()
         return True
 
     def cycle(self, command=None):
         n_set = self.node.setpoints
         step = self.node.tick()
         seq_robot = self.node._seq.seq.get("robot", 0)
-        if not self._wait(lambda: self.streamer.latest.robot is not None and self.streamer.latest.robot.seq >= seq_robot):
+        if not self._wait(lambda: self.streamer.latest.robot is not None and self.streamer.latest.robot.seq >= seq_robot,
+                          self.streamer.arrived):
             self.misses += 1
         if command is not None:
             with self.streamer.lock:
                 self.streamer._command = command
         sp = self.streamer.tick(now=step.t)
-        if sp is not None and not self._wait(lambda: self.node.setpoints > n_set):
+        if sp is not None and not self._wait(lambda: self.node.setpoints > n_set, self.node.arrived):
             self.misses += 1
         return step, sp
 
@@ -189,7 +202,8 @@ class Lockstep:
         self.streamer.close()
         self.node.close()
         self.a.close()
-        self.b.close()
+        if self.b is not self.a:
+            self.b.close()
 
 
 @dataclass

@@ -148,6 +148,7 @@ class Streamer:
         self.plan: StreamPlan | None = None
         self._command: Command | None = None
         self._robot_arrival: float | None = None
+        self.arrived = threading.Event()  # set whenever an input was taken (for drivers that step in lockstep)
         self._seq = Sequencer()
         self._subs = [
             session.declare_subscriber(key(cell, "ft", "wrench"), self._on_input),
@@ -186,6 +187,7 @@ class Streamer:
                 self.latest.take(msg)
                 if isinstance(msg, RobotState):
                     self._robot_arrival = time.monotonic()
+        self.arrived.set()
         dt = self.config.limits.dt
         if self.clock == "ft" and isinstance(msg, Wrench) and msg.t_source >= self._next_ft_cycle_t - 0.5 * dt:
             # the first sample of a new period: periods every dt on the samples' clock, re-anchored
@@ -358,12 +360,15 @@ class SimNode:
     def __init__(self, session: zenoh.Session, sim: SimCell, cell: str = "ronaf", recorder: Recorder | None = None,
                  ft_enabled=None, ft_latest_only: bool = False) -> None:
         self.ft_latest_only = ft_latest_only
+        if ft_latest_only:
+            sim.ft_newest_only = True  # the samples that would not be published are not produced either
         self.session, self.sim, self.cell = session, sim, cell
         self.recorder = recorder
         self.ft_enabled = ft_enabled or (lambda t: True)
         self.q_set: np.ndarray | None = None
         self.setpoints = 0
         self.rejected = 0
+        self.arrived = threading.Event()  # set whenever a setpoint was taken (for drivers that step in lockstep)
         self.lock = threading.Lock()
         self._seq = Sequencer()
         self._pubs: dict[str, zenoh.Publisher] = {}
@@ -381,6 +386,7 @@ class SimNode:
         with self.lock:
             self.q_set = msg.q
             self.setpoints += 1
+        self.arrived.set()
 
     def _pub(self, suffix: str) -> zenoh.Publisher:
         p = self._pubs.get(suffix)

@@ -19,6 +19,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from models.errors import RonafValueError
+from models.kernels import secular_direction
 from models.milling import CuttingForceModel, HeightMap
 from models.robot import Robot, invert_pose, make_pose, rot_z
 from models.sensors import FTConfig, FTSample, ServoController, SimFTSensor, SimTracker, TrackerConfig, TrackerFrame, wrench_at_sensor
@@ -100,6 +101,10 @@ class SimCell:
     drift: Callable[[float], np.ndarray] | None = None
     servo_delay_cycles: int = 1
     servo_gain: float = 1.0
+    # produce only the newest F/T sample of each period (the others are skipped, their counters
+    # still advance): for consumers that read nothing else (the dry run's lockstep); the sample's
+    # distribution is the same (the bias walks over the whole period, the noise is per sample)
+    ft_newest_only: bool = False
 
     def __post_init__(self) -> None:
         ss = np.random.SeedSequence(self.seed)
@@ -151,7 +156,10 @@ class SimCell:
         X_WS[:3, 3] += X_act[:3, 3] - X_nominal[:3, 3]
         w_true = wrench_at_sensor(F, X_WS, X_act[:3, 3])
         n_ft = max(1, int(round(self.dt * self.ft.config.rate_hz)))
-        ft = [self.ft.sample(self.t + (k + 1) * self.dt / n_ft, w_true) for k in range(n_ft)]
+        if self.ft_newest_only:
+            ft = [self.ft.sample(t1, w_true, skipped=n_ft - 1)]
+        else:
+            ft = [self.ft.sample(self.t + (k + 1) * self.dt / n_ft, w_true) for k in range(n_ft)]
         X_OW = invert_pose(self.X_WO)
         poses = {
             "tool": X_OW @ X_act @ self.X_TM,
@@ -264,22 +272,7 @@ class MillingForce:
             nb = float(np.linalg.norm(b))
             return b / nb if nb > 1e-10 else self.u
         b = n_I + f * self._axial(self.u) * C_I[:, 2] - self._p_act
-        w, Q = np.linalg.eigh(f * 0.5 * (C_I + C_I.T))
-        w = np.maximum(w, 1e-12)  # m: a direction without compliance
-        bq = Q.T @ b
-        # phi(l) = |(l + w)^-1 bq|^2 - 1, decreasing and convex in l >= 0; Newton from l = 0
-        if float(np.sum((bq / w) ** 2)) <= 1.0:
-            return self.u  # the arm does not carry the burr forward this period
-        lam = 0.0
-        for _ in range(30):
-            r = bq / (lam + w)
-            phi = float(r @ r) - 1.0
-            if phi < 1e-10:
-                break
-            lam += phi / float(2.0 * np.sum(r * r / (lam + w)))
-        u = Q @ (bq / (lam + w))
-        nu = float(np.linalg.norm(u))
-        return u / nu if nu > 1e-12 else self.u
+        return secular_direction(f * 0.5 * (C_I + C_I.T), b, self.u)  # compiled (models.kernels)
 
     def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None) -> np.ndarray:
         X_WI = self._X_WI(t)

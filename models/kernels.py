@@ -193,9 +193,7 @@ def min_sq_distance(P: np.ndarray, p: np.ndarray, lo: int, hi: int) -> float:
     best = np.inf
     for i in range(max(lo, 0), min(hi, P.shape[0])):
         dx, dy, dz = P[i, 0] - p[0], P[i, 1] - p[1], P[i, 2] - p[2]
-        d = dx * dx + dy * dy + dz * dz
-        if d < best:
-            best = d
+        best = min(best, dx * dx + dy * dy + dz * dz)
     return best
 
 
@@ -277,3 +275,58 @@ def nearest_index(t: np.ndarray, t0: float) -> int:
         if d < best:
             best, k = d, i
     return k
+
+
+@njit(cache=True)
+def ball_cut(h: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float, cz: float, r: float,
+             commit: bool) -> float:
+    """Volume (m^3) a ball of radius r (m) centred at (cx, cy, cz) removes from the height map h
+    (cell (i, j) at x0 + i res, y0 + j res; surface heights in m); lowers h there when ``commit``."""
+    if cz - r >= 0.0:
+        return 0.0
+    nx, ny = h.shape
+    i0 = max(0, int(np.floor((cx - r - x0) / res)))
+    i1 = min(nx, int(np.ceil((cx + r - x0) / res)) + 1)
+    j0 = max(0, int(np.floor((cy - r - y0) / res)))
+    j1 = min(ny, int(np.ceil((cy + r - y0) / res)) + 1)
+    r2 = r * r
+    removed = 0.0
+    for i in range(i0, i1):
+        x = x0 + res * i - cx
+        for j in range(j0, j1):
+            y = y0 + res * j - cy
+            d2 = x * x + y * y
+            if d2 < r2:
+                zb = cz - np.sqrt(r2 - d2)
+                if zb < h[i, j]:
+                    removed += h[i, j] - zb
+                    if commit:
+                        h[i, j] = zb
+    return removed * res * res
+
+
+@njit(cache=True)
+def secular_direction(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray) -> np.ndarray:
+    """The unit u with b = lambda u + Cf u for some lambda >= 0 (Cf symmetric positive semidefinite,
+    m; b in m): the burr's own step solved together with the deflection along it (see
+    models.cell.MillingForce._direction). u_old when the step is shorter than the deflection
+    (no solution with lambda >= 0) or degenerate."""
+    w, Q = np.linalg.eigh(Cf)
+    w = np.maximum(w, 1e-12)  # m: a direction without compliance
+    bq = Q.T @ b
+    if np.sum((bq / w) ** 2) <= 1.0:
+        return u_old
+    # |r(l)| = 1 with r = (l + w)^-1 bq: Newton on psi(l) = 1/|r(l)| - 1, which is increasing, concave
+    # and nearly linear in l (the secular-equation form of trust-region solvers), from l = 0 where
+    # psi < 0: monotone, no overshoot, a few steps even when an eigenvalue is tiny (Newton on
+    # |r|^2 - 1 instead grows l by only ~1.5x per step there)
+    lam = 0.0
+    for _ in range(60):
+        rr = bq / (lam + w)
+        nr = np.sqrt(np.sum(rr * rr))
+        if nr - 1.0 < 1e-12:
+            break
+        lam += (nr - 1.0) * nr * nr / np.sum(rr * rr / (lam + w))
+    u = Q @ (bq / (lam + w))
+    nu = np.sqrt(np.sum(u * u))
+    return u / nu if nu > 1e-12 else u_old

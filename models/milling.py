@@ -24,6 +24,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from models.errors import RonafValueError
+from models.kernels import ball_cut
 
 
 @dataclass
@@ -63,26 +64,8 @@ class HeightMap:
         return self._ball(c, r, commit=False)
 
     def _ball(self, c: np.ndarray, r: float, commit: bool) -> float:
-        cx, cy, cz = float(c[0]), float(c[1]), float(c[2])
-        if cz - r >= 0.0:  # the stock never rises above the skin z = 0
-            return 0.0
-        i0 = max(0, int(math.floor((cx - r - self.x0) / self.res)))
-        i1 = min(self.h.shape[0], int(math.ceil((cx + r - self.x0) / self.res)) + 1)
-        j0 = max(0, int(math.floor((cy - r - self.y0) / self.res)))
-        j1 = min(self.h.shape[1], int(math.ceil((cy + r - self.y0) / self.res)) + 1)
-        if i0 >= i1 or j0 >= j1:
-            return 0.0
-        x = self.x0 + self.res * np.arange(i0, i1) - cx
-        y = self.y0 + self.res * np.arange(j0, j1) - cy
-        d2 = x[:, None] ** 2 + y[None, :] ** 2
-        inside = d2 < r * r
-        zb = cz - np.sqrt(np.where(inside, r * r - d2, 0.0))
-        win = self.h[i0:i1, j0:j1]
-        new = np.where(inside, np.minimum(win, zb), win)
-        removed = float((win - new).sum()) * self.cell_area
-        if commit:
-            self.h[i0:i1, j0:j1] = new
-        return removed
+        cx, cy, cz = (float(v) for v in c[:3])
+        return ball_cut(self.h, self.x0, self.y0, self.res, cx, cy, cz, float(r), commit)  # compiled (models.kernels)
 
     def cut_path(self, centres: np.ndarray, r: float) -> np.ndarray:
         """Cut along consecutive centres (N, 3); return the volume removed at each (m^3)."""

@@ -9,6 +9,7 @@ works the same way: give its path and the name of the flange frame.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -262,7 +263,9 @@ class Robot:
         q = np.asarray(q, dtype=float)
         if q.shape != (self.nq,):
             raise RonafValueError(f"q must have shape ({self.nq},), got {q.shape}")
-        if not np.all(np.isfinite(q)):
+        # q @ q is finite exactly when every entry is (joint angles are far below overflow); one
+        # scalar test instead of an array of flags: this runs several times per cycle
+        if not math.isfinite(float(q @ q)):
             raise RonafValueError("q contains NaN or inf")
         return q
 

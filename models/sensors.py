@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -208,27 +209,29 @@ class SimFTSensor:
         self.counter = 0
         self._t_last: float | None = None
         self.bias = np.concatenate([np.full(3, config.initial_bias), np.zeros(3)])
+        self._noise_sd = np.array([config.force_noise] * 3 + [config.torque_noise] * 3)
+        self._range = np.array([config.force_range] * 3 + [config.torque_range] * 3)
+        self._res = np.array([config.force_resolution] * 3 + [config.torque_resolution] * 3)
 
     @property
     def period(self) -> float:
         return 1.0 / self.config.rate_hz
 
-    def sample(self, t: float, wrench_true_S: np.ndarray) -> FTSample:
+    def sample(self, t: float, wrench_true_S: np.ndarray, skipped: int = 0) -> FTSample:
+        """One reading at time t (s) of the true wrench in S; ``skipped`` samples before it were
+        not produced (their counters are used up; the bias walks over the time since the last one)."""
         c = self.config
         w = np.asarray(wrench_true_S, dtype=float)
         if w.shape != (6,):
             raise RonafValueError(f"wrench must have 6 components, got {w.shape}")
+        z = self.rng.standard_normal(9)  # one draw: bias walk (3), noise (6)
         if self._t_last is not None and t > self._t_last:
-            self.bias[:3] += self.rng.normal(0, c.bias_walk * np.sqrt(t - self._t_last), 3)
+            self.bias[:3] += (c.bias_walk * math.sqrt(t - self._t_last)) * z[:3]
         self._t_last = t
-        noise = np.concatenate([self.rng.normal(0, c.force_noise, 3), self.rng.normal(0, c.torque_noise, 3)])
-        m = w + self.bias + noise
-        rng_lim = np.array([c.force_range] * 3 + [c.torque_range] * 3)
-        overrange = bool(np.any(np.abs(m) > rng_lim))
-        m = np.clip(m, -rng_lim, rng_lim)
-        res = np.array([c.force_resolution] * 3 + [c.torque_resolution] * 3)
-        m = np.round(m / res) * res
-        self.counter += 1
+        m = w + self.bias + self._noise_sd * z[3:]
+        overrange = bool(np.any(np.abs(m) > self._range))
+        m = np.round(np.clip(m, -self._range, self._range) / self._res) * self._res
+        self.counter += 1 + skipped
         return FTSample(self.counter, t, m, overrange)
 
 
@@ -238,7 +241,9 @@ def wrench_at_sensor(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray) -> np.
     R = X_WS[:3, :3]
     f_S = R.T @ F_W
     r_S = R.T @ (p_WT - X_WS[:3, 3])
-    return np.concatenate([f_S, np.cross(r_S, f_S)])
+    t_S = np.array([r_S[1] * f_S[2] - r_S[2] * f_S[1], r_S[2] * f_S[0] - r_S[0] * f_S[2],
+                    r_S[0] * f_S[1] - r_S[1] * f_S[0]])  # r x f (np.cross costs ~15 us here)
+    return np.concatenate([f_S, t_S])
 
 
 

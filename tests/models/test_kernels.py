@@ -40,7 +40,7 @@ def test_chain_kinematics_match_pinocchio(robot):
     assert worst < 1e-12
     # and the Jacobian is the derivative of the burr position (a check independent of Pinocchio)
     q = robot.nominal_q
-    X, J = robot.fk_jacobian(q)
+    _, J = robot.fk_jacobian(q)
     h = 1e-7
     for j in range(6):
         dq = np.zeros(6)
@@ -157,3 +157,58 @@ def test_distance_and_index_kernels():
     assert min_sq_distance(P, p, 200, 300) == np.inf
     t = np.array([-np.inf, -np.inf, 0.1, 0.2, 0.35])
     assert nearest_index(t, 0.26) == 3 and nearest_index(t, -5.0) == 2
+
+
+def _ball_reference(h, x0, y0, res, c, r):
+    """The height-map ball cut in plain numpy (what models.kernels.ball_cut compiles)."""
+    nx, ny = h.shape
+    x = x0 + res * np.arange(nx) - c[0]
+    y = y0 + res * np.arange(ny) - c[1]
+    d2 = x[:, None] ** 2 + y[None, :] ** 2
+    inside = d2 < r * r
+    zb = c[2] - np.sqrt(np.where(inside, r * r - d2, 0.0))
+    new = np.where(inside, np.minimum(h, zb), h)
+    return float((h - new).sum()) * res * res, new
+
+
+def test_ball_cut_matches_the_numpy_reference():
+    from models.milling import HeightMap
+
+    rng = np.random.default_rng(6)
+    hm = HeightMap.flat((-5e-3, -5e-3), (5e-3, 5e-3), 0.1e-3)
+    hm.h[:] = rng.uniform(-0.5e-3, 0.0, hm.h.shape)
+    r = 2.25e-3
+    for c in ([0.0, 0.0, 1e-3], [4.9e-3, -4.0e-3, 0.5e-3], [-7e-3, 0.0, 0.0], [1e-3, 2e-3, 3e-3]):
+        c = np.array(c)
+        vol_ref, new_ref = _ball_reference(hm.h, hm.x0, hm.y0, hm.res, c, r)
+        assert hm.ball_volume(c, r) == pytest.approx(vol_ref, rel=1e-12, abs=1e-20)
+        assert hm.cut_ball(c, r) == pytest.approx(vol_ref, rel=1e-12, abs=1e-20)
+        assert np.array_equal(hm.h, new_ref)
+    # a ball at 1 mm depth, fully inside a flat stock, removes a spherical cap's volume to grid accuracy
+    flat = HeightMap.flat((-5e-3, -5e-3), (5e-3, 5e-3), 0.05e-3)
+    depth = 1e-3
+    cap = np.pi * depth**2 * (3 * r - depth) / 3
+    assert flat.ball_volume(np.array([0.0, 0.0, r - depth]), r) == pytest.approx(cap, rel=0.01)
+
+
+def test_secular_direction_solves_the_step_equation():
+    from models.kernels import secular_direction
+
+    rng = np.random.default_rng(7)
+    u_old = np.array([0.0, 0.0, -1.0])
+    solved = 0
+    for _ in range(200):
+        B = rng.normal(size=(3, 3))
+        Cf = 1e-5 * (B @ B.T)  # m: compliance times force, PSD
+        b = rng.normal(scale=1e-4, size=3)
+        u = secular_direction(Cf, b, u_old)
+        assert np.linalg.norm(u) == pytest.approx(1.0, abs=1e-12)
+        if u is u_old or np.array_equal(u, u_old):
+            continue
+        solved += 1
+        lam_u = b - Cf @ u  # must be lambda u with lambda >= 0
+        lam = float(lam_u @ u)
+        assert lam >= -1e-12 and np.linalg.norm(lam_u - lam * u) < 1e-9 * max(np.linalg.norm(b), 1e-12)
+    assert solved > 100
+    # a step shorter than the deflection it would carry has no solution: the old direction is kept
+    assert np.array_equal(secular_direction(1e-3 * np.eye(3), np.array([1e-5, 0, 0]), u_old), u_old)
