@@ -197,8 +197,16 @@ def encode(msg) -> bytes:
 
 
 def _finite(kind_name: str, *vals: float) -> None:
-    if not all(math.isfinite(v) for v in vals):
+    # the sum is finite exactly when every value is (a NaN or an inf propagates; the values that could
+    # overflow it are far beyond every range check anyway): one C-level pass, this runs per message
+    if not math.isfinite(sum(vals)):
         raise WireError("nonfinite", f"{kind_name}: NaN or inf in the payload")
+
+
+_BODY = {MsgType.TRACKER_POSE: _TRACKER, MsgType.WRENCH: _WRENCH, MsgType.ROBOT_STATE: _ROBOT,
+         MsgType.SETPOINT: _SETPOINT, MsgType.CONTROL: _CONTROL, MsgType.STATUS: _STATUS}
+_MSG_TYPES = {int(m): m for m in MsgType}
+_MAX_STATE = max(State)
 
 
 def decode(data: bytes):
@@ -213,16 +221,14 @@ def decode(data: bytes):
         raise WireError("magic", f"bad magic {magic!r}")
     if ver != VERSION:
         raise WireError("version", f"schema version {ver}, this ronaf speaks {VERSION}")
-    try:
-        t = MsgType(typ)
-    except ValueError:
-        raise WireError("type", f"unknown message type {typ}") from None
+    t = _MSG_TYPES.get(typ)
+    if t is None:
+        raise WireError("type", f"unknown message type {typ}")
     _finite("timestamp", ts)
     if ts < 0:
         raise WireError("range", f"negative source timestamp {ts}")
     body = data[HEADER.size:]
-    expect = {MsgType.TRACKER_POSE: _TRACKER, MsgType.WRENCH: _WRENCH, MsgType.ROBOT_STATE: _ROBOT,
-              MsgType.SETPOINT: _SETPOINT, MsgType.CONTROL: _CONTROL, MsgType.STATUS: _STATUS}[t]
+    expect = _BODY[t]
     if t == MsgType.STATUS:
         if len(body) < expect.size:
             raise WireError("size", f"status: {len(body)} body bytes, at least {expect.size} expected")
@@ -234,38 +240,34 @@ def decode(data: bytes):
         _finite("tracker pose", *rest)
         if b >= len(BODIES) or vis > 1:
             raise WireError("range", f"tracker pose: body {b} / visible {vis} out of range")
-        p, q = np.array(rest[:3]), np.array(rest[3:])
-        if vis and (np.abs(p).max() > POS_LIMIT or abs(np.linalg.norm(q) - 1) > 1e-3):
+        if vis and (max(map(abs, rest[:3])) > POS_LIMIT or abs(math.hypot(*rest[3:]) - 1) > 1e-3):
             raise WireError("range", "tracker pose: position beyond 10 m or quaternion not of unit length")
-        return TrackerPose(seq, ts, BODIES[b], frame, bool(vis), p, q)
+        return TrackerPose(seq, ts, BODIES[b], frame, bool(vis), np.array(rest[:3]), np.array(rest[3:]))
     if t == MsgType.WRENCH:
         counter, flags, *w = v
         _finite("wrench", *w)
-        w = np.array(w)
-        if np.abs(w[:3]).max() > FORCE_LIMIT or np.abs(w[3:]).max() > TORQUE_LIMIT or flags > 1:
+        if max(map(abs, w[:3])) > FORCE_LIMIT or max(map(abs, w[3:])) > TORQUE_LIMIT or flags > 1:
             raise WireError("range", "wrench: beyond any physical sensor range")
-        return Wrench(seq, ts, counter, bool(flags & 1), w)
+        return Wrench(seq, ts, counter, bool(flags & 1), np.array(w))
     if t == MsgType.ROBOT_STATE:
         flags, *q = v
         _finite("robot state", *q)
-        q = np.array(q)
-        if np.abs(q).max() > Q_LIMIT:
+        if max(map(abs, q)) > Q_LIMIT:
             raise WireError("range", "robot state: joint angle beyond 4 pi")
-        return RobotState(seq, ts, q, flags)
+        return RobotState(seq, ts, np.array(q), flags)
     if t == MsgType.SETPOINT:
         index, state, *rest = v
         _finite("setpoint", *rest)
-        q, p = np.array(rest[:6]), np.array(rest[6:])
-        if np.abs(q).max() > Q_LIMIT or np.abs(p).max() > POS_LIMIT or state > max(State):
+        if max(map(abs, rest[:6])) > Q_LIMIT or max(map(abs, rest[6:])) > POS_LIMIT or state > _MAX_STATE:
             raise WireError("range", "setpoint: value out of range")
-        return Setpoint(seq, ts, index, State(state), q, p)
+        return Setpoint(seq, ts, index, State(state), np.array(rest[:6]), np.array(rest[6:]))
     if t == MsgType.CONTROL:
         try:
             return Control(seq, ts, Command(v[0]))
         except ValueError:
             raise WireError("range", f"control: unknown command {v[0]}") from None
     state, reason, index, n = v
-    if len(body) != expect.size + n or n > MAX_TEXT or state > max(State):
+    if len(body) != expect.size + n or n > MAX_TEXT or state > _MAX_STATE:
         raise WireError("size", "status: text length does not match the payload")
     try:
         text = body[expect.size:].decode("utf-8")
