@@ -6,8 +6,10 @@
 
 Prints the wall time of each phase (calibration and planning, streaming, scoring and report), the
 simulated milling time of all variants, their ratio (goal for the default: the whole bed in under
-60 s), and the cost per simulated 4 ms cycle. The dry run's own figures (errors, forces) are in the
-metrics.json it writes; see the README.
+60 s), and the cost per simulated 4 ms cycle. Then the lockstep alone on the run's full plan, per
+cycle, with the streamer and the cell on one shared zenoh session (the dry run's default) and on
+two sessions connected over loopback, side by side. The dry run's own figures (errors, forces) are
+in the metrics.json it writes; see the README.
 """
 
 from __future__ import annotations
@@ -34,6 +36,36 @@ def small_bed(d: Path) -> Path:
     return d / "small.stl"
 
 
+def lockstep_per_cycle(plan_dir: Path, shared: bool, n: int = 3000) -> float:
+    """Wall time (s) per lockstep cycle (cell step, messages, streamer cycle) over n cycles of the
+    plan from its start, on the default simulated world."""
+    import socket
+
+    from compensation import dryrun as D
+    from compensation.online import CorrectorConfig, StreamPlan
+    from compensation.safety import SafetyLimits
+    from compensation.wire import Command
+    from models.robot import Robot
+
+    plan = StreamPlan.from_dir(plan_dir)
+    truth = D.SimTruth.from_config({})
+    X = D.true_X_WI(Robot())
+    cell, _ = D.variant_cell(plan, truth, X, "bone", 2.25e-3)
+    with socket.socket() as so:
+        so.bind(("127.0.0.1", 0))
+        port = so.getsockname()[1]
+    ls = D.Lockstep(plan, cell, CorrectorConfig(limits=SafetyLimits(dt=plan.dt, envelope_margin=2e-3)), port, shared_session=shared)
+    try:
+        for k in range(200):  # warm up (kernels, caches)
+            ls.cycle(Command.START if k == 0 else None)
+        t0 = time.perf_counter()
+        for _ in range(n):
+            ls.cycle()
+        return (time.perf_counter() - t0) / n
+    finally:
+        ls.close()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--small", action="store_true", help="a small bed instead of the whole dummy")
@@ -52,6 +84,7 @@ def main() -> None:
         assert ronaf(argv) == 0
         wall = time.perf_counter() - t0
         m = json.loads((out / "metrics.json").read_text())
+        per_cycle = {shared: lockstep_per_cycle(out / "plan-full", shared) for shared in (True, False)}
     sim = m["sim_time_s"]
     cycles = sim / 0.004
     print(f"\nmachine: {os.cpu_count()} cores; shape: {'small bed' if args.small else 'Soundbridge dummy'}; "
@@ -62,6 +95,9 @@ def main() -> None:
     print(f"wall per cycle   {wall / cycles * 1e3:8.3f} ms  (all phases, over all variants)")
     for name, v in m["variants"].items():
         print(f"  {name:8s} milled {v['milling_time_s']:7.1f} s, {v['final_state']}")
+    print("lockstep alone, 3000 cycles of the full plan (one job):")
+    print(f"  one shared zenoh session (default) {per_cycle[True] * 1e3:6.3f} ms per cycle")
+    print(f"  two sessions over loopback         {per_cycle[False] * 1e3:6.3f} ms per cycle")
 
 
 if __name__ == "__main__":

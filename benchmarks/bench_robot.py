@@ -1,4 +1,5 @@
-"""FK and Jacobian timing of the RX90 model (Pinocchio). Prints per-call figures in microseconds."""
+"""FK and Jacobian timing of the RX90 model: the compiled chain kernel (models/kernels.py, what
+every caller uses) next to the same pass through Pinocchio's bindings. Per-call figures in us."""
 
 import time
 
@@ -24,6 +25,8 @@ def main() -> None:
     for name, fn in (
         ("fk (X_WF, X_WT)", lambda: r.fk(q)),
         ("fk + 6x6 Jacobian at T", lambda: r.fk_jacobian(q)),
+        ("X_WS, X_WT, J: kernel", lambda: r.fk_sensor_jacobian(q)),
+        ("X_WS, X_WT, J: Pinocchio", lambda: r.fk_sensor_jacobian_pinocchio(q)),
         ("joint compliance C_W(q)", lambda: C.compliance_W(r, q)),
     ):
         p50, p99 = per_call_us(fn)

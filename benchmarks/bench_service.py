@@ -98,13 +98,29 @@ def corrector_steps(plan, n=5000):
     return ts, ts[frame]
 
 
+class _TimedPublisher:
+    """Wraps the streamer's setpoint publisher: records when each put has returned (the setpoint
+    is published: handed to zenoh, which sends it on the caller's thread for express publishers)."""
+
+    def __init__(self, pub, stamps):
+        self.pub, self.stamps = pub, stamps
+
+    def put(self, data):
+        self.pub.put(data)
+        self.stamps.append(time.perf_counter())
+
+
 def ft_to_setpoint(plan, a, b, clock="timer", n=2000):
-    """Latency from an F/T sample published by b until b receives the setpoint computed with it
-    (two zenoh hops + one cycle). clock "timer": the sample wakes a tick thread (the timer's loop,
-    woken at once instead of at its next period); clock "ft": the streamer's own F/T clock runs the
-    cycle in the subscriber (one sample per period here, so every sample starts a cycle)."""
+    """Latency from an F/T sample published by b until the streamer (on a) has published the
+    setpoint computed with it (one hop + one cycle: the issue's measure), and until b has received
+    it (a second hop, as the robot would). clock "timer": the sample wakes a tick thread (the
+    timer's loop, woken at once instead of at its next period); clock "ft": the streamer's own F/T
+    clock runs the cycle in the subscriber (one sample per period here, so every sample starts a
+    cycle). Returns (to published, to received) in s."""
     st = Streamer(a, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt)), clock=clock)
     st.load(plan)
+    published = []
+    st._pub_set = _TimedPublisher(st._pub_set, published)
     got = threading.Event()
     sub = b.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: got.set())
     wake, quit_ = threading.Event(), threading.Event()
@@ -132,21 +148,24 @@ def ft_to_setpoint(plan, a, b, clock="timer", n=2000):
     time.sleep(0.1)
     b.put(key("ronaf", "control"), encode(Control(1, 0.0, Command.START)))
     time.sleep(0.1)
-    lat = []
+    lat, lat_pub = [], []
     for k in range(n):
         got.clear()
+        published.clear()
         t = (k + 2) * plan.dt
         pub_robot.put(encode(RobotState(k + 2, t, plan.q[0])))
         t0 = time.perf_counter()
         pub_ft.put(encode(Wrench(k + 2, t, k + 2, False, np.array([0.5, 0, 2.0, 0, 0, 0]))))
         if got.wait(1.0):
             lat.append(time.perf_counter() - t0)
+            if published:
+                lat_pub.append(published[0] - t0)
     quit_.set()
     if trig is not None:
         trig.undeclare()
     sub.undeclare()
     st.close()
-    return np.array(lat)
+    return np.array(lat_pub), np.array(lat)
 
 
 def realtime(plan_dir, plan, seconds):
@@ -198,10 +217,10 @@ def main():
     cs, cs_frame = corrector_steps(plan)
     print(f"corrector step (busy stretch, dummy plan) {pct(cs)}")
     print(f"  of which cycles with a tracker frame    {pct(cs_frame)}   ({len(cs_frame)} of {len(cs)})")
-    lat = ft_to_setpoint(plan, a, b, "timer")
-    print(f"F/T published -> setpoint received       {pct(lat)}   (timer clock: the sample wakes the tick thread)")
-    lat = ft_to_setpoint(plan, a, b, "ft")
-    print(f"F/T published -> setpoint received       {pct(lat)}   (F/T clock: the cycle runs in the subscriber)")
+    for clock, how in (("timer", "timer clock: the sample wakes the tick thread"), ("ft", "F/T clock: the cycle runs in the subscriber")):
+        lat_pub, lat = ft_to_setpoint(plan, a, b, clock)
+        print(f"F/T published -> setpoint published      {pct(lat_pub)}   ({how})")
+        print(f"F/T published -> setpoint received       {pct(lat)}   (... and one more hop to the robot side)")
     pp2 = ping_pong(a, b)
     print(f"raw zenoh ping-pong again                {pct(pp2)}")
     a.close()
