@@ -37,7 +37,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _run_parallel(variants, configs, truth, X_WI_true, material, r, jobs, bar) -> dict:
     """Each variant in its own process (spawned: no inherited threads or sessions), each with its own
-    pair of loopback zenoh sessions; progress comes back through a shared dict."""
+    embedded zenoh session (see Lockstep); progress comes back through a shared dict."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
