@@ -47,6 +47,7 @@ from compensation.safety import Envelope, Reason, SafetyLimits, ft_sample_ok, ft
 from compensation.wire import Command, RobotState, State, TrackerPose, Wrench
 from models.errors import RonafValueError
 from models.kernels import blend_pose, nearest_index, nearest_rotation_kernel, point_in, relative_pose
+from models.kernels import warm_up as warm_up_kernels
 from models.milling import MATERIALS
 from models.poses import invert_pose
 from models.robot import Robot
@@ -270,6 +271,26 @@ class Corrector:
         self._inp.max_velocity = [10.0]
         self._inp.max_acceleration = [config.feed_accel]
         self._inp.max_jerk = [config.feed_jerk]
+
+    def warm_up(self) -> None:
+        """Run a few cycles of a throwaway corrector on the plan's first rows (synthetic samples:
+        F/T, robot, tracker frames, a start), so that every compiled kernel the step uses is
+        compiled or loaded before a real cycle needs it. Leaves this corrector untouched."""
+        from dataclasses import replace
+
+        warm_up_kernels()
+        m = min(self.plan.n, 64)
+        head = replace(self.plan, t=self.plan.t[:m], p_I=self.plan.p_I[:m], p_cmd_I=self.plan.p_cmd_I[:m],
+                       F_I=self.plan.F_I[:m], q=self.plan.q[:m])
+        c = Corrector(head, self.robot, self.cfg)
+        X = self.robot.X_WT(self.plan.q[0])
+        p = X[:3, 3]
+        quat = np.array([1.0, 0.0, 0.0, 0.0])
+        for k in range(4):
+            t = k * self.lim.dt
+            frames = {b: TrackerPose(k + 1, t, b, k, True, p.copy(), quat) for b in ("tool", "patient", "base")}
+            c.step(t, Wrench(k + 1, t, k + 1, False, np.zeros(6)), frames, RobotState(k + 1, t, self.plan.q[0]),
+                   Command.START if k == 0 else None)
 
     # ------------------------------------------------------------------ helpers
     def _interp(self, tau: float) -> tuple[int, float]:

@@ -28,6 +28,7 @@ from compensation.wire import (BODIES, Command, Control, RobotState, Setpoint, S
                                Wrench, decode, encode, key)
 from models.cell import SimCell
 from models.errors import RonafValueError
+from models.kernels import warm_up as warm_up_kernels
 from models.robot import Robot
 
 PLAN_FILES = ("plan.csv", "joints.csv", "plan.json")
@@ -222,6 +223,7 @@ class Streamer:
 
     def load(self, plan: StreamPlan) -> None:
         corrector = Corrector(plan, self.robot, self.config)  # built outside the lock: ticks go on meanwhile
+        corrector.warm_up()  # no cycle of the run waits for a kernel to compile
         with self.lock:
             self.plan, self.corrector = plan, corrector
         # the plan and the corrector live for the whole run: move them out of the cyclic collector's
@@ -359,6 +361,7 @@ class SimNode:
 
     def __init__(self, session: zenoh.Session, sim: SimCell, cell: str = "ronaf", recorder: Recorder | None = None,
                  ft_enabled=None, ft_latest_only: bool = False) -> None:
+        warm_up_kernels()  # the cell's stock and feed-direction kernels, before the first period
         self.ft_latest_only = ft_latest_only
         if ft_latest_only:
             sim.ft_newest_only = True  # the samples that would not be published are not produced either

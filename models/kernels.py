@@ -330,3 +330,27 @@ def secular_direction(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray) -> np.nd
     u = Q @ (bq / (lam + w))
     nu = np.sqrt(np.sum(u * u))
     return u / nu if nu > 1e-12 else u_old
+
+
+def warm_up() -> None:
+    """Compile (or load from the cache) every kernel for the argument types the hot paths use, so
+    that no cycle of a running stream pays for it: a first compile takes seconds, a cache load
+    ~10 ms, either far beyond a 4 ms cycle. Call it before a stream starts."""
+    n = 6
+    q, M, X = np.zeros(n), np.tile(np.eye(4), (n, 1, 1)), np.eye(4)
+    X_WS, X_WT, J = chain_fk_jacobian(q, M, X, X)
+    joint_compliance(X_WT, J, np.ones(n), np.eye(3))
+    e3 = np.array([0.0, 0.0, 1.0])
+    H, g, lb, ub, _, _ = qp_pieces_kernel(q, X_WT, J, e3, e3, q, 1.0, 0.05, 1e-6, 1e-6, q - 1.0, q + 1.0, 0.0, np.ones(n), 0.004)
+    box_qp_interior_kernel(H, g, lb, ub)
+    min_sq_distance(np.zeros((2, 3)), e3, 0, 2)
+    nearest_index(np.zeros(4), 0.0)
+    ro = X.copy()
+    ro.setflags(write=False)  # tracker poses arrive read-only (wire.TrackerPose.X)
+    for A in (X, ro):
+        relative_pose(A, A)
+        point_in(X, A, X)
+    blend_pose(X, X, 0.5)
+    nearest_rotation_kernel(np.eye(3))
+    ball_cut(np.zeros((4, 4)), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0, 2e-4, False)
+    secular_direction(1e-5 * np.eye(3), np.array([1e-3, 0.0, 0.0]), -e3)

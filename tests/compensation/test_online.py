@@ -246,3 +246,42 @@ def test_nearest_rotation_equals_the_svd_projection():
         U, _, Vt = np.linalg.svd(M)
         ref = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
         np.testing.assert_allclose(nearest_rotation(M), ref, atol=1e-12)
+
+
+WARM_UP_CHECK = r"""
+import sys
+import numpy as np
+from models import kernels
+from compensation.online import Corrector, CorrectorConfig, StreamPlan
+from compensation.safety import SafetyLimits
+from models.poses import invert_pose
+from tests.compensation.test_online import make_cell, run
+
+plan = StreamPlan.from_dir(sys.argv[1])
+cell = make_cell(plan)
+cfg = CorrectorConfig(limits=SafetyLimits(dt=plan.dt), X_MT=invert_pose(cell.X_TM), X_DI=invert_pose(cell.X_WD0) @ plan.X_WI)
+corr = Corrector(plan, cell.robot, cfg)
+corr.warm_up()
+kernels.warm_up()  # what SimNode does for the cell
+dispatchers = {k: v for k, v in vars(kernels).items() if hasattr(v, "signatures")}
+before = {k: len(v.signatures) for k, v in dispatchers.items()}
+rec, _ = run(plan, cell, corr, 1.5)
+after = {k: len(v.signatures) for k, v in dispatchers.items()}
+assert len(rec) > 300 and corr.state.tracker_on and corr.state.drb is not None, (len(rec), corr.state)
+print({k: (before[k], after[k]) for k in before if after[k] != before[k]})
+"""
+
+
+def test_warm_up_leaves_nothing_to_compile_in_the_run(plan_dir):
+    """In a fresh process (no kernel loaded yet): after Corrector.warm_up and the cell's warm-up, a
+    closed-loop run with the tracker correction on adds no kernel signature, i.e. no cycle waits
+    for a compile (seconds) or a cache load (~10 ms), either far beyond a 4 ms cycle."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run([sys.executable, "-c", WARM_UP_CHECK, str(plan_dir)], cwd=root, capture_output=True, text=True,
+                         env={**__import__("os").environ, "PYTHONPATH": str(root)}, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "{}", f"kernels compiled during the run: {out.stdout}"
