@@ -163,38 +163,39 @@ class Lockstep:
 
         self.a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
         self.b = self.a if shared_session else zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
-        self.node = SimNode(self.b, cell, ft_latest_only=True)  # the streamer's inputs are the same
-        self.streamer = Streamer(self.a, robot=cell.robot, config=config)
+        # both nodes polled: the inputs queue in zenoh channels and this thread handles them, so the
+        # whole cycle runs on one Python thread
+        self.node = SimNode(self.b, cell, ft_latest_only=True, polled=True)  # the streamer's inputs are the same
+        self.streamer = Streamer(self.a, robot=cell.robot, config=config, polled=True)
         self.streamer.load(plan)
         self.misses = 0
         time.sleep(0.3)
 
     @staticmethod
-    def _wait(cond, arrived, timeout: float = 0.5) -> bool:
-        """Block until cond() holds, woken by the receiving node's ``arrived`` event (not polling:
-        a polling loop keeps the GIL from the zenoh thread that delivers the message)."""
+    def _wait(cond, poll, timeout: float = 0.5) -> bool:
+        """Handle queued messages until cond() holds (at once in a shared session, where a put
+        delivers into the channel before it returns; over loopback the message is on its way)."""
         t_end = time.perf_counter() + timeout
-        while not cond():
-            arrived.clear()
+        while True:
+            poll()
             if cond():
-                break
-            rest = t_end - time.perf_counter()
-            if rest <= 0 or not arrived.wait(rest):
-                return cond()
-        return True
+                return True
+            if time.perf_counter() > t_end:
+                return False
+            time.sleep(0)
 
     def cycle(self, command=None):
         n_set = self.node.setpoints
         step = self.node.tick()
         seq_robot = self.node._seq.seq.get("robot", 0)
         if not self._wait(lambda: self.streamer.latest.robot is not None and self.streamer.latest.robot.seq >= seq_robot,
-                          self.streamer.arrived):
+                          self.streamer.poll):
             self.misses += 1
         if command is not None:
             with self.streamer.lock:
                 self.streamer._command = command
         sp = self.streamer.tick(now=step.t)
-        if sp is not None and not self._wait(lambda: self.node.setpoints > n_set, self.node.arrived):
+        if sp is not None and not self._wait(lambda: self.node.setpoints > n_set, self.node.poll):
             self.misses += 1
         return step, sp
 

@@ -130,10 +130,14 @@ class Streamer:
 
     def __init__(self, session: zenoh.Session, cell: str = "ronaf", robot: Robot | None = None,
                  config: CorrectorConfig = CorrectorConfig(), recorder: Recorder | None = None,
-                 work_dir: str | Path | None = None, clock: str = "timer") -> None:
+                 work_dir: str | Path | None = None, clock: str = "timer", polled: bool = False) -> None:
         if clock not in CLOCKS:
             raise RonafValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
         self.clock = clock
+        # polled: inputs queue in zenoh FIFO channels and ``poll`` handles them on the caller's thread
+        # (for a driver that steps the streamer itself, the dry run's lockstep: no second Python
+        # thread, no GIL hand-over); otherwise zenoh's threads call ``_on_input`` as samples arrive
+        self.polled = polled
         self._tick_lock = threading.Lock()  # the F/T callback and the watchdog may both tick
         self._last_ft_tick = -np.inf  # time.monotonic() of the last cycle run on an F/T sample
         self._next_ft_cycle_t = -np.inf  # source time (s) of the next period on the F/T clock
@@ -149,13 +153,10 @@ class Streamer:
         self.plan: StreamPlan | None = None
         self._command: Command | None = None
         self._robot_arrival: float | None = None
-        self.arrived = threading.Event()  # set whenever an input was taken (for drivers that step in lockstep)
         self._seq = Sequencer()
-        self._subs = [
-            session.declare_subscriber(key(cell, "ft", "wrench"), self._on_input),
-            session.declare_subscriber(key(cell, "robot", "state"), self._on_input),
-            session.declare_subscriber(key(cell, "control"), self._on_input),
-        ] + [session.declare_subscriber(key(cell, "tracker", b, "pose"), self._on_input) for b in BODIES]
+        inputs = [key(cell, "ft", "wrench"), key(cell, "robot", "state"), key(cell, "control")] + \
+            [key(cell, "tracker", b, "pose") for b in BODIES]
+        self._subs = [session.declare_subscriber(k, _polled_handler() if polled else self._on_input) for k in inputs]
         # setpoints are never dropped by zenoh (BLOCK): a lost setpoint is a gap at the controller;
         # a blocked put shows up as a late tick, which the deadline monitor counts
         self._pub_set = session.declare_publisher(key(cell, "robot", "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK,
@@ -188,7 +189,6 @@ class Streamer:
                 self.latest.take(msg)
                 if isinstance(msg, RobotState):
                     self._robot_arrival = time.monotonic()
-        self.arrived.set()
         dt = self.config.limits.dt
         if self.clock == "ft" and isinstance(msg, Wrench) and msg.t_source >= self._next_ft_cycle_t - 0.5 * dt:
             # the first sample of a new period: periods every dt on the samples' clock, re-anchored
@@ -201,6 +201,15 @@ class Streamer:
             except Exception as e:  # noqa: BLE001 - the subscriber must survive; the error is counted
                 with self.lock:
                     _count_tick_error(self.stats, e)
+
+    def poll(self) -> int:
+        """Handle every queued input (``polled`` streamers); returns how many there were."""
+        n = 0
+        for sub in self._subs:
+            while (sample := sub.try_recv()) is not None:
+                self._on_input(sample)
+                n += 1
+        return n
 
     # --- queryables
     def _on_plan_query(self, query: zenoh.Query) -> None:
@@ -360,7 +369,7 @@ class SimNode:
     the same, with three messages fewer per period (the dry run's lockstep uses it)."""
 
     def __init__(self, session: zenoh.Session, sim: SimCell, cell: str = "ronaf", recorder: Recorder | None = None,
-                 ft_enabled=None, ft_latest_only: bool = False) -> None:
+                 ft_enabled=None, ft_latest_only: bool = False, polled: bool = False) -> None:
         warm_up_kernels()  # the cell's stock and feed-direction kernels, before the first period
         self.ft_latest_only = ft_latest_only
         if ft_latest_only:
@@ -371,11 +380,11 @@ class SimNode:
         self.q_set: np.ndarray | None = None
         self.setpoints = 0
         self.rejected = 0
-        self.arrived = threading.Event()  # set whenever a setpoint was taken (for drivers that step in lockstep)
         self.lock = threading.Lock()
         self._seq = Sequencer()
         self._pubs: dict[str, zenoh.Publisher] = {}
-        self._sub = session.declare_subscriber(key(cell, "robot", "setpoint"), self._on_setpoint)
+        self.polled = polled  # as Streamer: setpoints queue until ``poll``
+        self._sub = session.declare_subscriber(key(cell, "robot", "setpoint"), _polled_handler() if polled else self._on_setpoint)
         self.stats = Stats()
 
     def _on_setpoint(self, sample: zenoh.Sample) -> None:
@@ -389,7 +398,6 @@ class SimNode:
         with self.lock:
             self.q_set = msg.q
             self.setpoints += 1
-        self.arrived.set()
 
     def _pub(self, suffix: str) -> zenoh.Publisher:
         p = self._pubs.get(suffix)
@@ -416,8 +424,22 @@ class SimNode:
     def run(self, stop: threading.Event) -> Stats:
         return _run_periodic(self.tick, stop, self.sim.dt, self.stats)
 
+    def poll(self) -> int:
+        """Handle every queued setpoint (``polled`` nodes); returns how many there were."""
+        n = 0
+        while (sample := self._sub.try_recv()) is not None:
+            self._on_setpoint(sample)
+            n += 1
+        return n
+
     def close(self) -> None:
         self._sub.undeclare()
+
+
+def _polled_handler():
+    """A FIFO channel for a polled subscriber. Large: a full channel blocks the publisher, which in
+    a shared session is the polling thread itself."""
+    return zenoh.handlers.FifoChannel(4096)
 
 
 def lateness_summary(stats: Stats) -> dict:

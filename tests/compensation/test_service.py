@@ -260,3 +260,40 @@ def test_nodes_in_separate_processes(plans, tmp_path):
     assert rec.is_file()
     rep = subprocess.run([sys.executable, "-m", "compensation.cli", "replay", str(rec)], cwd=ROOT, env=env, capture_output=True, text=True)
     assert rep.returncode == 0 and "robot/setpoint" in rep.stdout and "status finished" in rep.stdout
+
+
+def test_polled_nodes_in_one_session_validate_like_the_callbacks(plans):
+    """The dry run's lockstep: streamer and sim node polled on one shared session. A put is handled
+    only when polled, in order, on the polling thread; garbage is rejected and counted as in the
+    callback path; setpoints come back to the node."""
+    plan = StreamPlan.from_dir(plans / "short")
+    s = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{free_port()}"]))
+    try:
+        sim = SimCell(dt=plan.dt)
+        sim.force = PathForce(plan.X_WI, plan.p_I, plan.F_I, plan.dt)
+        sim.reset(plan.q[0])
+        node = SimNode(s, sim, ft_latest_only=True, polled=True)
+        st = Streamer(s, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt)), polled=True)
+        st.load(plan)
+        step = node.tick()
+        assert st.latest.robot is None  # nothing handled before the poll
+        assert st.poll() >= 2 and st.latest.robot.seq == 1 and st.latest.ft is not None
+        assert len(step.ft) == 1  # only the published (newest) F/T sample is produced
+        nan = bytearray(encode(Wrench(9, 1.0, 9, False, np.zeros(6))))
+        nan[-8:] = np.float64(np.nan).tobytes()
+        for payload in (bytes(nan), b"", b"RN\x01\x02"):
+            s.put(key("ronaf", "ft", "wrench"), payload)
+        assert st.poll() == 3 and sum(st.stats.rejected.values()) == 3
+        assert st.latest.ft.counter == step.ft[0].counter  # the valid sample stays the newest
+        st._command = Command.START
+        sent = 0
+        for _ in range(20):
+            sp = st.tick(now=node.tick().t)
+            st.poll()
+            sent += node.poll()
+            assert sp is not None and np.allclose(node.q_set, sp.q)
+        assert sent == 20 and node.setpoints == 20
+        st.close()
+        node.close()
+    finally:
+        s.close()
