@@ -243,32 +243,44 @@ def attach_true_force(cell: SimCell, plan: StreamPlan, X_WI_true: np.ndarray, fo
 
 
 class _Trace:
-    """Per-cycle record of a variant: the simulator's truth and the corrector's state (frame I)."""
+    """Per-cycle record of a variant: the simulator's truth and the corrector's state. Each cycle
+    stores the raw values (W, plan time); ``run`` maps them into the implant frame I at once."""
 
     def __init__(self, plan: StreamPlan, cell: SimCell, X_WI_true: np.ndarray) -> None:
         self.plan, self.cell = plan, cell
         self.X_IW, self.X_DW0 = invert_pose(X_WI_true), invert_pose(cell.X_WD0)
-        self.rows: dict[str, list] = {k: [] for k in ("t", "actual", "planned", "F", "state", "row", "cf", "ct", "fm")}
+        self.rows: dict[str, list] = {k: [] for k in ("t", "p_W", "tau", "F_W", "state", "row", "cf", "ct", "fm")}
 
     def add(self, step, corr) -> None:
-        st, plan, R = corr.state, self.plan, self.X_IW[:3, :3]
-        kk, w = corr._interp(st.tau)
-        drift = self.cell.X_WD(step.t) @ self.X_DW0  # the patient (and its bed) moved with the DRB
-        r = self.rows
+        st, r = corr.state, self.rows
         r["t"].append(step.t)
-        r["actual"].append((self.X_IW @ invert_pose(drift) @ np.append(step.X_WT_actual[:3, 3], 1.0))[:3])
-        r["planned"].append((1 - w) * plan.p_I[kk] + w * plan.p_I[kk + 1])
-        r["F"].append(R @ step.F_W)
+        r["p_W"].append(step.X_WT_actual[:3, 3].copy())
+        r["tau"].append(st.tau)
+        r["F_W"].append(step.F_W.copy())
         r["state"].append(st.mode)
         r["row"].append(st.index)
-        r["cf"].append(R @ st.corr_force)
-        r["ct"].append(R @ st.corr_tracker)
-        r["fm"].append(R @ st.F_W)
+        r["cf"].append(st.corr_force.copy())
+        r["ct"].append(st.corr_tracker.copy())
+        r["fm"].append(st.F_W.copy())
 
     def run(self, name: str, misses: int, finished: bool, stock: HeightMap) -> VariantRun:
-        r = {k: np.array(v) if k != "state" else v for k, v in self.rows.items()}
-        return VariantRun(name, r["t"], r["actual"], r["planned"], r["F"], r["state"], r["row"], misses, finished,
-                          float(r["t"][-1]) if len(r["t"]) else 0.0, stock, r["cf"], r["ct"], r["fm"])
+        r, plan = self.rows, self.plan
+        t = np.array(r["t"])
+        R = self.X_IW[:3, :3]
+        to_I = lambda key: np.array(r[key]).reshape(-1, 3) @ R.T  # noqa: E731 - directions W -> I
+        # the true burr centre in the implant frame that moved with the patient's DRB: X_IW D(t)^-1 p_W
+        # with D(t) = X_WD(t) X_DW0
+        D = np.array([self.cell.X_WD(x) @ self.X_DW0 for x in t]).reshape(-1, 4, 4)
+        p_W = np.array(r["p_W"]).reshape(-1, 3)
+        p_undrifted = np.einsum("nji,nj->ni", D[:, :3, :3], p_W - D[:, :3, 3])
+        actual = p_undrifted @ R.T + self.X_IW[:3, 3]
+        # the planned centre at the corrector's plan time (as Corrector._interp interpolates)
+        tau = np.array(r["tau"]) / plan.dt
+        k = np.minimum(tau.astype(int), plan.n - 2)
+        w = np.clip(tau - k, 0.0, 1.0)[:, None]
+        planned = (1 - w) * plan.p_I[k] + w * plan.p_I[k + 1]
+        return VariantRun(name, t, actual, planned, to_I("F_W"), r["state"], np.array(r["row"]), misses, finished,
+                          float(t[-1]) if len(t) else 0.0, stock, to_I("cf"), to_I("ct"), to_I("fm"))
 
 
 def variant_cell(plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, material: str,

@@ -124,7 +124,19 @@ class SimCell:
 
     def X_WD(self, t: float) -> np.ndarray:
         """True patient DRB pose at time t (with the scripted drift, a 4x4 applied in W)."""
-        return self.X_WD0 if self.drift is None else self.drift(t) @ self.X_WD0
+        if self.drift is None:
+            return self.X_WD0
+        memo = self.__dict__.get("_X_WD_memo")
+        if memo is None or memo[0] != t or memo[1] is not self.X_WD0:  # asked several times per period
+            memo = self.__dict__["_X_WD_memo"] = (t, self.X_WD0, self.drift(t) @ self.X_WD0)
+        return memo[2]
+
+    def _X_OW(self) -> np.ndarray:
+        """The base in the tracker frame (the inverse of X_WO, kept while X_WO is the same object)."""
+        memo = self.__dict__.get("_X_OW_memo")
+        if memo is None or memo[0] is not self.X_WO:
+            memo = self.__dict__["_X_OW_memo"] = (self.X_WO, invert_pose(self.X_WO))
+        return memo[1]
 
     def actual_X_WT(self, q_act: np.ndarray, F_W: np.ndarray) -> np.ndarray:
         """Deflected burr pose: FK plus the true compliance times the force (translation only)."""
@@ -160,12 +172,10 @@ class SimCell:
             ft = [self.ft.sample(t1, w_true, skipped=n_ft - 1)]
         else:
             ft = [self.ft.sample(self.t + (k + 1) * self.dt / n_ft, w_true) for k in range(n_ft)]
-        X_OW = invert_pose(self.X_WO)
-        poses = {
-            "tool": X_OW @ X_act @ self.X_TM,
-            "patient": X_OW @ self.X_WD(t1),
-            "base": X_OW @ self.X_WB,
-        }
+        poses = {}
+        if self.tracker.due(t1):  # the true poses only when a frame is captured (60 Hz of 250 Hz)
+            X_OW = self._X_OW()
+            poses = {"tool": X_OW @ X_act @ self.X_TM, "patient": X_OW @ self.X_WD(t1), "base": X_OW @ self.X_WB}
         frames = self.tracker.step(t1, poses)
         self.t, self.F_W, self._X_WT_actual = t1, F, X_act
         return CellStep(t1, self.servo.encoders(), X_act, F, ft, frames)

@@ -51,6 +51,7 @@ class ServoController:
         if self.delay_cycles < 0:
             raise RonafValueError("servo delay_cycles must be >= 0")
         self.v_max = np.asarray(self.v_max, dtype=float)
+        self._step_max = self.v_max * self.dt  # rad per period
 
     def reset(self, q0: np.ndarray) -> None:
         self.q = np.array(q0, dtype=float)
@@ -61,11 +62,11 @@ class ServoController:
         q_set = np.asarray(q_set, dtype=float)
         if self.q is None:
             self.reset(q_set)
-        if not np.all(np.isfinite(q_set)):
+        if not math.isfinite(float(q_set @ q_set)):  # finite exactly when every entry is (angles never overflow)
             raise RonafValueError("servo setpoint contains NaN or inf")
         self._queue.append(q_set.copy())
         target = self._queue.pop(0)
-        dq = np.clip(self.gain * (target - self.q), -self.v_max * self.dt, self.v_max * self.dt)
+        dq = np.clip(self.gain * (target - self.q), -self._step_max, self._step_max)
         self.q = self.q + dq
         return self.q.copy()
 
@@ -142,8 +143,13 @@ class SimTracker:
         R = _rotvec_to_R(self.rng.normal(0, c.rot_noise_rms / np.sqrt(3), 3)) @ X_OB[:3, :3]
         return make_pose(R, p)
 
+    def due(self, t: float) -> bool:
+        """True when ``step(t, ...)`` will capture a frame (only then are the true poses needed)."""
+        return t + 1e-12 >= self._next_t
+
     def step(self, t: float, poses_O: dict[str, np.ndarray]) -> list[TrackerFrame]:
-        """Capture a frame if one is due at time t (s); return frames that became available by t."""
+        """Capture a frame if one is due at time t (s); return frames that became available by t.
+        ``poses_O`` (the true poses X_OB) is read only when a frame is due."""
         c = self.config
         while t + 1e-12 >= self._next_t:
             for body, X in poses_O.items():
