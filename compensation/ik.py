@@ -154,6 +154,9 @@ class DifferentialIK:
     params: IKParams = field(default_factory=IKParams)
     backend: str = "osqp"
     q_ref: np.ndarray | None = None
+    # take the exact no-active-bound solution when it is feasible and call the backend only when a
+    # bound would bind (the same answer, see box_qp_interior); False: the backend solves every step
+    interior_first: bool = True
 
     def __post_init__(self) -> None:
         self._solver = {"osqp": _Osqp, "casadi": _Casadi, "dls": _Dls}[self.backend]()
@@ -165,10 +168,9 @@ class DifferentialIK:
         H, g, lb, ub, e_p, e_a = qp_pieces(self.robot, q, p_target, z_target, self.q_ref, self.params)
         return self._apply(q, p_target, H, g, lb, ub), e_p, e_a
 
-    def _apply(self, q, p_target, H, g, lb, ub, interior_first: bool = False) -> np.ndarray:
-        """q + the QP's step; ``interior_first``: try the exact no-active-bound solution first and
-        call the solver only when a bound would bind (the same answer, see box_qp_interior)."""
-        dq = box_qp_interior(H, g, lb, ub) if interior_first else None
+    def _apply(self, q, p_target, H, g, lb, ub) -> np.ndarray:
+        """q + the QP's step (see ``interior_first``)."""
+        dq = box_qp_interior(H, g, lb, ub) if self.interior_first else None
         if dq is None:
             dq = self._solver.solve(H, g, lb, ub)
         if not np.all(np.isfinite(dq)):

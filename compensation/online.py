@@ -534,7 +534,7 @@ class Corrector:
         # --- IK: one warm-started QP step
         X, J = self.robot.fk_jacobian(s.q)
         H, g, lb, ub, _, _ = qp_pieces_at(self.robot, s.q, X, J, target, self.z_W, self.ik.q_ref, self.ik.params)
-        q_new = self.ik._apply(s.q, target, H, g, lb, ub, interior_first=True)
+        q_new = self.ik._apply(s.q, target, H, g, lb, ub)
         s.q, s.p_cmd_W = q_new, target
         return StepOut(q_new.copy(), target.copy(), s.index, s.mode, True, events)
 

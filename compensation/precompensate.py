@@ -31,10 +31,12 @@ class Compensated:
 def precompensate(robot: Robot, X_WI: np.ndarray, p_IT: np.ndarray, F_I: np.ndarray, model: ComplianceModel | None,
                   q0: np.ndarray | None = None, axis_I: np.ndarray = np.array([0.0, 0.0, 1.0]), passes: int = 2,
                   backend: str = "osqp", dt: float | None = None,
-                  progress: Callable[[int, int], None] | None = None, ik_params: IKParams | None = None) -> Compensated:
+                  progress: Callable[[int, int], None] | None = None, ik_params: IKParams | None = None,
+                  interior_first: bool = True) -> Compensated:
     """Pre-compensated commands and joint setpoints for planned burr positions p_IT (K, 3, m, frame I)
     under predicted forces F_I (K, 3, N, frame I); ``model`` None means no compensation. ``dt``
-    (s) limits each step to the joint speed limits; ``progress(k, K)`` is called now and then.
+    (s) limits each step to the joint speed limits; ``progress(k, K)`` is called now and then;
+    ``interior_first`` as in DifferentialIK (False: the backend solves every step).
 
     The first setpoint is solved to convergence with ``passes`` compensation passes. Along the path
     each setpoint then takes one QP step from the previous configuration, with C evaluated there
@@ -45,7 +47,7 @@ def precompensate(robot: Robot, X_WI: np.ndarray, p_IT: np.ndarray, F_I: np.ndar
     p_des = p_IT @ R.T + t
     F_W = F_I @ R.T
     z_W = R @ (axis_I / np.linalg.norm(axis_I))
-    ik = DifferentialIK(robot, ik_params or IKParams(dt=dt), backend=backend)
+    ik = DifferentialIK(robot, ik_params or IKParams(dt=dt), backend=backend, interior_first=interior_first)
     prm = ik.params
     q = robot.nominal_q.copy() if q0 is None else np.asarray(q0, float).copy()
     K = len(p_des)

@@ -40,8 +40,10 @@ def test_ik_reaches_target_and_reports_unreachable():
     r = Robot()
     q0 = r.nominal_q
     target = r.X_WT(q0)[:3, 3] + np.array([0.02, -0.01, 0.005])
-    for backend in ("osqp", "casadi", "dls"):
-        res = DifferentialIK(r, backend=backend).solve(q0, target)
+    for backend, interior_first in (("osqp", True), ("osqp", False), ("casadi", False), ("dls", False)):
+        # interior_first False: the backend solves every step (True, the default, calls it only
+        # when a bound binds)
+        res = DifferentialIK(r, backend=backend, interior_first=interior_first).solve(q0, target)
         X = r.X_WT(res.q)
         assert np.linalg.norm(X[:3, 3] - target) < 1e-6
         assert np.arccos(min(1.0, X[2, 2])) < 1e-5
