@@ -137,7 +137,6 @@ class Streamer:
         # polled: inputs queue in zenoh FIFO channels and ``poll`` handles them on the caller's thread
         # (for a driver that steps the streamer itself, the dry run's lockstep: no second Python
         # thread, no GIL hand-over); otherwise zenoh's threads call ``_on_input`` as samples arrive
-        self.polled = polled
         self._tick_lock = threading.Lock()  # the F/T callback and the watchdog may both tick
         self._last_ft_tick = -np.inf  # time.monotonic() of the last cycle run on an F/T sample
         self._next_ft_cycle_t = -np.inf  # source time (s) of the next period on the F/T clock
@@ -383,7 +382,7 @@ class SimNode:
         self.lock = threading.Lock()
         self._seq = Sequencer()
         self._pubs: dict[str, zenoh.Publisher] = {}
-        self.polled = polled  # as Streamer: setpoints queue until ``poll``
+        # polled as in Streamer: setpoints queue until ``poll``
         self._sub = session.declare_subscriber(key(cell, "robot", "setpoint"), _polled_handler() if polled else self._on_setpoint)
         self.stats = Stats()
 
