@@ -306,7 +306,7 @@ class MillingForce:
             self.f = 0.0
             return np.zeros(3)
         d_I = -u + self._axial(u) * np.array([0.0, 0.0, 1.0])  # dF/df
-        f_eq = float(self.model.magnitude_parts(np.array([A]), np.array([v]))[0][0])
+        f_eq = self.model.feed_force(A, v)
         c = -float(u @ (C_I @ d_I)) if C_I is not None else 0.0
         if c <= 1e-9:  # (nearly) rigid along the feed: the equilibrium at once
             self.f = f_eq

@@ -106,6 +106,15 @@ class CuttingForceModel:
     tool_radius: float = 2.25e-3
     scale: float = 1.0
 
+    def feed_force(self, A: float, v: float) -> float:
+        """The feed-opposing magnitude of ``magnitude_parts`` (N) for one engagement A (m^2) and feed
+        v (m/s), in scalar arithmetic (the simulated cell evaluates it every period)."""
+        m = self.material
+        A, v = max(float(A), 0.0), max(float(v), 0.0)
+        if not A > 0:
+            return 0.0
+        return self.scale * (m.k_c * A * (v / m.v_ref) ** m.exponent + m.k_edge * A / self.tool_radius)
+
     def magnitude_parts(self, A: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(F_feed, F_axial) magnitudes (N) for engagement A (m^2) at feed v (m/s)."""
         m = self.material

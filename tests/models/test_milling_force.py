@@ -139,3 +139,15 @@ def test_arm_backing_off_unloads_the_burr_without_a_jump():
     c = C[0, 0]
     # the spring gives up the arm's travel plus what the burr still cuts, over the compliance: no sudden drop
     assert len(df) > 10 and np.all(df < 1.05 * DT * (1.5e-3 + v) / c) and np.all(df > 0), (df.max(), df.min())
+
+
+def test_scalar_feed_force_equals_the_vectorised_one():
+    """The cell's per-period scalar form gives the model's force to rounding, including no force
+    without engagement and none below zero feed."""
+    m = CuttingForceModel(BONE, 2.25e-3, 1.25)
+    rng = np.random.default_rng(0)
+    A, v = rng.uniform(-1e-6, 6e-6, 2000), rng.uniform(-1e-3, 6e-3, 2000)
+    ref = m.magnitude_parts(A, v)[0]
+    got = np.array([m.feed_force(a, b) for a, b in zip(A, v)])
+    assert np.allclose(got, ref, rtol=1e-14, atol=0.0)
+    assert m.feed_force(0.0, 3e-3) == 0.0 and m.feed_force(4e-6, 0.0) == pytest.approx(1.25 * 1.0e3 * 4e-6 / 2.25e-3)
