@@ -2,7 +2,7 @@
 
     python benchmarks/bench_dryrun.py                 # the default dry run: the whole Soundbridge dummy bed
     python benchmarks/bench_dryrun.py --small         # a 4 mm radius, 1 mm deep bed (about a minute)
-    python benchmarks/bench_dryrun.py --jobs 1        # the variants one after another
+    python benchmarks/bench_dryrun.py --jobs 2        # two variants at a time (default: all at once)
 
 Prints the wall time of each phase (calibration and planning, streaming, scoring and report), the
 simulated milling time of all variants, their ratio (goal for the default: the whole bed in under
@@ -69,7 +69,7 @@ def lockstep_per_cycle(plan_dir: Path, shared: bool, n: int = 3000) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--small", action="store_true", help="a small bed instead of the whole dummy")
-    ap.add_argument("--jobs", type=int, default=None, help="variants at a time (default: one per core)")
+    ap.add_argument("--jobs", type=int, default=None, help="variants at a time (default: all, as ronaf dry-run)")
     ap.add_argument("--out", type=Path, default=None, help="keep the dry run's output here (default: a temporary folder)")
     args = ap.parse_args()
     from compensation.cli import main as ronaf
@@ -88,7 +88,7 @@ def main() -> None:
     sim = m["sim_time_s"]
     cycles = sim / 0.004
     print(f"\nmachine: {os.cpu_count()} cores; shape: {'small bed' if args.small else 'Soundbridge dummy'}; "
-          f"jobs: {args.jobs or os.cpu_count()}")
+          f"jobs: {args.jobs or 'all variants'}")
     print(f"wall time        {wall:8.1f} s  (dry-run's own figure {m['wall_time_s']:.1f} s)")
     print(f"simulated        {sim:8.1f} s  over {len(m['variants'])} variants ({cycles:.0f} cycles of 4 ms)")
     print(f"sim / wall       {sim / wall:8.2f}  (faster than real time when > 1)")

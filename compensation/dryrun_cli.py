@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import socket
 import sys
 import time
@@ -32,7 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT", help="with --realtime (default %(default)s)")
     p.add_argument("--cell", default="ronaf", metavar="NAME", help="with --realtime: the key prefix ronaf/NAME (default ronaf)")
     p.add_argument("--jobs", type=int, default=None, metavar="N",
-                   help="variants streamed at the same time, each in its own process (default: the number of cores)")
+                   help="variants streamed at the same time, each in its own process (default: all of them; the "
+                        "lockstep has no deadlines, and the variants differ in length, so sharing the cores finishes soonest)")
 
 
 def _run_parallel(variants, configs, truth, X_WI_true, material, r, jobs, bar) -> dict:
@@ -146,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
     tree = cKDTree(plans["full"].p_I)
     bed = planned_bed(plans["full"], r)
     total = sum(configs[name][0].duration for name in variants)
-    jobs = 1 if args.realtime else max(1, min(args.jobs or (os.cpu_count() or 1), len(variants)))
+    jobs = 1 if args.realtime else max(1, min(args.jobs or len(variants), len(variants)))
     log(f"streaming {len(variants)} variants over embedded zenoh, "
         + (f"at wall-clock pace on {args.listen}, cell {args.cell!r} ..." if args.realtime else f"{jobs} at a time ..."))
     with tqdm(total=round(total, 1), unit="s sim", desc="dry run", file=sys.stderr, disable=None) as bar:
