@@ -274,10 +274,9 @@ class _Trace:
         p_W = np.array(r["p_W"]).reshape(-1, 3)
         p_undrifted = np.einsum("nji,nj->ni", D[:, :3, :3], p_W - D[:, :3, 3])
         actual = p_undrifted @ R.T + self.X_IW[:3, 3]
-        # the planned centre at the corrector's plan time (as Corrector._interp interpolates)
-        tau = np.array(r["tau"]) / plan.dt
-        k = np.minimum(tau.astype(int), plan.n - 2)
-        w = np.clip(tau - k, 0.0, 1.0)[:, None]
+        # the planned centre at the corrector's plan time
+        kw = np.array([plan.row_at(x) for x in r["tau"]]).reshape(-1, 2)
+        k, w = kw[:, 0].astype(int), kw[:, 1:]
         planned = (1 - w) * plan.p_I[k] + w * plan.p_I[k + 1]
         return VariantRun(name, t, actual, planned, to_I("F_W"), r["state"], np.array(r["row"]), misses, finished,
                           float(t[-1]) if len(t) else 0.0, stock, to_I("cf"), to_I("ct"), to_I("fm"))

@@ -78,6 +78,11 @@ class StreamPlan:
     def duration(self) -> float:
         return float(self.t[-1])
 
+    def row_at(self, tau: float) -> tuple[int, float]:
+        """(k, w): plan time tau (s) lies between rows k and k + 1, at fraction w in [0, 1]."""
+        k = min(int(tau / self.dt), self.n - 2)
+        return k, min(max(tau / self.dt - k, 0.0), 1.0)
+
     @classmethod
     def from_dir(cls, path: str | Path) -> "StreamPlan":
         """Read plan.csv, joints.csv and plan.json as ``ronaf plan`` writes them."""
@@ -294,8 +299,7 @@ class Corrector:
 
     # ------------------------------------------------------------------ helpers
     def _interp(self, tau: float) -> tuple[int, float]:
-        k = min(int(tau / self.plan.dt), self.plan.n - 2)
-        return k, min(max(tau / self.plan.dt - k, 0.0), 1.0)
+        return self.plan.row_at(tau)
 
     def _event(self, events: list, mode: State, reason: Reason, text: str) -> None:
         s = self.state
