@@ -132,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
     # its own correction causes (a burr pushed into the wall cuts more): the paper's loop filters 30 ms
     # and unwinds no faster than it grows; ronaf's full learns the true-over-predicted force scale and
     # feeds the plan's force forward with it
-    force_loop = {"force_filter_s": 0.03, "release_factor": 1.0}
+    force_loop = {"force_filter_s": 0.03, "release_factor": 1.0, "force_correction": "measured"}
     configs = {
         "none": (plans["none"], CorrectorConfig(limits=lim, use_force=False)),
         "paper": (plans["none"], CorrectorConfig(limits=lim, use_force=True, model=ToolDiagonal(k), **force_loop)),

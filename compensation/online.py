@@ -10,14 +10,17 @@ Per cycle:
    limited): r -> 0 is a feed hold, a controlled stop on the path; r -> 1 runs. While running,
    a feed override lowers r where the measured force exceeds the force the plan was limited to
    (the paper's force-based speed control, online: force ~ feed^e).
-2. Force correction (held while the F/T is stale), one of two kinds:
-   "measured": the measured force (tared at start, low-pass filtered, in W) instead of the
+2. Force correction (held while the F/T is stale), one of two kinds ("scale" by default):
+   "measured" (the paper's): the measured force (tared at start, low-pass filtered, in W) instead of the
    predicted one: delta_F = (p_plan - p_cmd) - C(q) F_meas, i.e. -C (F_meas - F_pred) for a
    pre-compensated plan and -C F_meas (the paper) for an uncompensated one; across the feed only,
    rate limited. "scale": learn s = measured over predicted force (least squares with forgetting,
    where the plan predicts a cut) and sit at p_plan - s C(q) F_pred: a feed-forward with the plan's
    timing, in full, that does not chase the force its own correction causes (a burr pushed into
-   the wall cuts more); only its magnitude is bounded.
+   the wall cuts more); only its magnitude is bounded. "measured" is a positive feedback wherever
+   the force comes from the burr's own motion into the stock: the bone pushes back on a burr driven
+   into the wall, the correction drives it further in. On the simulated bone it runs into the
+   force limit within seconds on a pre-compensated plan, so it is not the default.
 3. Tracker correction: a slow first-order loop (gain tracker_gain, 1/s) on the frame error, the
    tracked burr centre in the patient's implant frame (via the patient DRB) against the robot's
    own estimate of it (measured joints plus the deflection under the measured force) in the
@@ -158,7 +161,7 @@ class CorrectorConfig:
     override_lookahead_s: float = 0.5  # the plan's force this far ahead (at full feed) also slows the feed
     override_lookahead_margin: float = 0.85  # ... aiming this far below force_target
     override_min: float = 0.2
-    force_correction: str = "measured"  # "measured" or "scale" (see the module docstring)
+    force_correction: str = "scale"  # "scale" or "measured" (see the module docstring)
     scale_filter_s: float = 0.3  # averaging of the measured-over-predicted force ratio
     # ... and a slow average of it: the look-ahead uses the larger of the two, because the fast one
     # dips while the force winds up (the true force lags the prediction by ~0.1 s on the RX90)
@@ -262,8 +265,11 @@ class Corrector:
         F_norm = np.linalg.norm(plan.F_I, axis=1)
         padded = np.concatenate([F_norm, np.full(self._lookahead - 1, -np.inf)])
         self._F_ahead_rows = np.lib.stride_tricks.sliding_window_view(padded, self._lookahead).max(axis=1)
-        # per row: the unit feed direction toward the next row (W; zero where the plan stands still)
-        du = np.diff(self.p_cmd_W_rows, axis=0)
+        # per row: the burr's planned feed direction toward the next row (W; zero where the plan stands
+        # still). The planned path, not the command's: the command also moves by the change of the
+        # compensated deflection, and where the force winds up (a link into the stock) that can turn
+        # it far off, or against, the way the burr goes
+        du = np.diff(plan.p_I, axis=0) @ self.R_WI.T
         nu = np.linalg.norm(du, axis=1, keepdims=True)
         self._u_rows = np.where(nu > 1e-9, du / np.maximum(nu, 1e-300), 0.0)
         self.X_IW = invert_pose(plan.X_WI)

@@ -3,8 +3,35 @@
 import json
 
 import numpy as np
+import pytest
 
 from compensation.cli import main
+
+
+def test_overcut_is_the_distance_to_the_planned_balls_not_to_the_grid():
+    """A pass milled 0.03 mm sideways of its plan, a shallow groove 0.5 mm deep. The surface it
+    leaves outside the planned groove lies, along the surface's normal, the shift times the normal's
+    sideways part beyond it; that part is largest at the rim, sqrt(r^2 - (r - depth)^2) / r. On the
+    stock's 0.1 mm grid alone the nearest planned column can be most of a cell away at a steep rim:
+    an upper bound only."""
+    from scipy.spatial import cKDTree
+
+    from compensation.dryrun import overcut_depth
+    from models.milling import HeightMap
+
+    r, shift, depth = 2.25e-3, 0.03e-3, 0.5e-3
+    xs = np.linspace(-2e-3, 2e-3, 81)
+    planned_c = np.column_stack([xs, np.zeros_like(xs), np.full_like(xs, r - depth)])
+    planned = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([5e-3, 5e-3]))
+    milled = planned.copy()
+    for c in planned_c:
+        planned.cut_ball(c, r)
+        milled.cut_ball(c + np.array([0.0, shift, 0.0]), r)
+    exact = overcut_depth(planned, milled, centres=cKDTree(planned_c), r=r)
+    expected = shift * np.sqrt(r * r - (r - depth) ** 2) / r  # 0.019 mm
+    assert exact == pytest.approx(expected, abs=0.002e-3), (exact, expected)  # grid nodes miss the rim by < a cell
+    assert overcut_depth(planned, milled) >= exact  # the grid's distance bounds it from above
+    assert overcut_depth(planned, planned, centres=cKDTree(planned_c), r=r) == 0.0
 
 
 def test_reduced_dry_run(tmp_path):

@@ -81,8 +81,8 @@ def test_online_force_correction_beats_precompensation_alone(plan_dir):
         assert {e[1] for e in rec} <= {State.RUNNING}
         res[use_force] = errors(rec, plan)
     # true force 1.3x and true compliance 1.15x nominal, on simulated bone: pre-compensation alone
-    # misses by the part of C F it did not predict; the measured force removes most of it across the
-    # feed (its transients at entries and stops remain: the max error is not better, see issue 8)
+    # misses by the part of C F it did not predict; the default online correction ("scale": the
+    # measured over predicted force, learnt, fed forward with the plan) removes part of it
     p95 = {k: np.percentile(v, 95) for k, v in res.items()}
     assert p95[True] < 0.85 * p95[False], p95
     assert p95[True] < 0.08e-3, p95

@@ -151,3 +151,54 @@ def test_scalar_feed_force_equals_the_vectorised_one():
     got = np.array([m.feed_force(a, b) for a, b in zip(A, v)])
     assert np.allclose(got, ref, rtol=1e-14, atol=0.0)
     assert m.feed_force(0.0, 3e-3) == 0.0 and m.feed_force(4e-6, 0.0) == pytest.approx(1.25 * 1.0e3 * 4e-6 / 2.25e-3)
+
+
+def _tilted_tool_compliance(deg: float) -> np.ndarray:
+    """The paper's diagonal tool compliance (17.5 / 19.3 / 86.7 N/mm) with the tool tilted ``deg``
+    about y: soft across the tool, stiff along it, so a force along z also deflects along x."""
+    a = math.radians(deg)
+    Ry = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+    return Ry @ np.diag([1 / 17.5e3, 1 / 19.3e3, 1 / 86.7e3]) @ Ry.T
+
+
+@pytest.mark.parametrize("compensate", [False, True])
+def test_cross_coupled_plunge_moves_the_burr_along_the_direction_its_force_opposes(compensate):
+    """A slow plunge (0.14 mm/s) on an arm whose compliance couples z into x. The burr's whole step
+    each period, the arm's drive plus the change of its deflection, lies along the feed direction the
+    cutting force opposes. So the deflection that winds up sideways is cut through against the bone,
+    and an arm that cancels it (here an oracle: the command minus C times the last force) keeps the
+    burr on the vertical, with no sideways force from the bone. Solved with the force of the period
+    before instead, the sideways deflection went through the bone for free. The cancelling arm then
+    appeared to cut sideways, with about as much lateral force as axial (about 6 N)."""
+    C = _tilted_tool_compliance(3.0)
+    v = 0.14e-3
+    stock = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([5e-3, 5e-3]))
+    mf = MillingForce(stock, np.eye(4), CuttingForceModel(BONE, R), DT)
+    F, p_prev, angles, lateral, axial, p = np.zeros(3), None, [], [], [], np.zeros(3)
+    for k in range(int(6.0 / DT)):
+        t = (k + 1) * DT
+        target = np.array([0.0, 0.0, R + 0.05e-3 - v * t])  # touches the skin after about 0.35 s
+        X = np.eye(4)
+        X[:3, 3] = target - (C @ F if compensate else 0.0)
+        F = mf.force_W(t, X[:3, 3] + C @ F, X, C)
+        p = X[:3, 3] + C @ F
+        mf.moved(t, p)
+        if p_prev is not None and mf.f > 1.0:
+            step = p - p_prev
+            angles.append(math.degrees(math.acos(min(1.0, float(step @ mf.u) / float(np.linalg.norm(step))))))
+            lateral.append(math.hypot(F[0], F[1]))
+            axial.append(F[2])
+        p_prev = p
+    angles, lateral, axial = np.array(angles), np.array(lateral), np.array(axial)
+    assert len(angles) > 500 and axial[-1] > 5.0  # a real plunge, several newtons deep
+    assert np.median(angles) < 0.1, np.median(angles)
+    # the force of a plunge pushes back along the tool: sideways only what the lag of the oracle's
+    # cancellation and the tilt leave (well below the 1x the inconsistent step gave)
+    assert np.max(lateral / axial) < 0.15, np.max(lateral / axial)
+    if compensate:
+        # the burr went straight down: its sideways position is the cancellation's one-period lag
+        assert abs(p[0]) < 2e-6, p
+    else:
+        # uncompensated, the z force deflects it sideways by about c_xz F_z
+        c_xz = C[0, 2]
+        assert p[0] == pytest.approx(c_xz * F[2], rel=0.25), (p[0], c_xz * F[2])
