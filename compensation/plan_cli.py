@@ -45,6 +45,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--turn-rate", type=float, default=4.0, metavar="RAD_S",
                    help="on curves, the feed direction (and the cutting force) turns at most this fast (default 4 rad/s; "
                         "the arm's force lags the feed by about 0.1 s)")
+    p.add_argument("--force-smoothing-ms", type=float, default=20.0, metavar="MS",
+                   help="smooth the predicted force along time (Gaussian sigma, default 20 ms; 0: off) so the "
+                        "pre-compensated command does not jump where the force turns at a corner stop")
     p.add_argument("--dt", type=float, default=0.004, metavar="S", help="controller period (default 0.004 s)")
     p.add_argument("--compensation", choices=COMPENSATIONS, default="joint",
                    help="deflection model the commands are pre-compensated with (default joint: pose-dependent "
@@ -69,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     )
     fp = FeedParams(force_limit=args.force_limit, plunge_force_limit=args.plunge_force_limit, v_max=args.v_max * MM,
                     material=args.material)
-    tp = TimingParams(dt=args.dt, turn_rate=args.turn_rate)
+    tp = TimingParams(dt=args.dt, turn_rate=args.turn_rate, force_smoothing=args.force_smoothing_ms / 1e3)
     robot = Robot()
     model = compliance_model(args.compensation, robot, read_stiffness(args.stiffness) if args.stiffness else None)
     X_WI = read_placement(args.placement) if args.placement else nominal_X_WI(robot)
@@ -109,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         "material": fp.material,
         "limits": {"v_max": fp.v_max, "a_max": tp.a_max, "j_max": tp.j_max, "v_min": fp.v_min,
                    "v_plunge_max": fp.v_plunge_max, "v_air": fp.v_air, "corner_deg": tp.corner_deg,
-                   "turn_rate": tp.turn_rate},
+                   "turn_rate": tp.turn_rate, "force_smoothing": tp.force_smoothing},
         "compensation": {"model": args.compensation, "stiffness_file": str(args.stiffness) if args.stiffness else None,
                          "parameters": _model_params(model), "max_expected_deflection_m": float(dmag.max())},
         "X_WI": X_WI,

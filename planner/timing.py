@@ -28,13 +28,20 @@ class TimingParams:
     The turn rate matters because the compliant arm's force lags the feed by about a tenth of a
     second: a force turning at omega is off by about omega * lag of its own size, and so is its
     deflection. On the innermost rings (radius well under a millimetre) the plain feed would turn
-    the force at 10-30 rad/s."""
+    the force at 10-30 rad/s.
+
+    force_smoothing (s): the predicted force is smoothed along time (Gaussian, this sigma). At a
+    corner stop the plain model turns it from one setpoint to the next (a plunge's axial force
+    becomes a link's feed force), and the pre-compensated command, p - C F, would jump with it by
+    tens of micrometres in one cycle, which the burr in the bone follows for that cycle. The real
+    force cannot turn faster than the arm winds up (about 0.1 s); 0 switches the smoothing off."""
 
     dt: float = 0.004
     a_max: float = 0.02
     j_max: float = 0.2
     corner_deg: float = 30.0
     turn_rate: float = 4.0
+    force_smoothing: float = 0.02
 
     def __post_init__(self) -> None:
         if not 1e-4 <= self.dt <= 0.1:
@@ -45,6 +52,8 @@ class TimingParams:
             raise RonafValueError("corner_deg must be in (0, 180)")
         if not 0 < self.turn_rate <= 1e3:
             raise RonafValueError(f"turn_rate must be in (0, 1000] rad/s, got {self.turn_rate}")
+        if not 0 <= self.force_smoothing <= 1.0:
+            raise RonafValueError(f"force_smoothing must be 0-1000 ms, got {self.force_smoothing * 1e3:g} ms")
 
 
 def corner_stops(points: np.ndarray, corner_deg: float) -> np.ndarray:

@@ -69,9 +69,19 @@ def time_path(path: Path, tool_radius: float, feeds: FeedParams = FeedParams(), 
     u = seg / L[:, None]
     frac = np.clip((s_t - s[j - 1]) / L, 0.0, 1.0)
     position = pts[j - 1] + frac[:, None] * seg
-    F = model.force_I(A[j], v_t, u)
+    F = smooth_force(model.force_I(A[j], v_t, u), timing.force_smoothing / timing.dt)
     return Trajectory(
         t=t, position=position, velocity=v_t[:, None] * u, acceleration=a_t[:, None] * u, force=F,
         feed_limit=np.minimum(v_lim[j - 1], v_lim[j]), v=v_t,
         kind=kind[j], layer=layer[j], s=s_t, compute_s=time.perf_counter() - t0,
     )
+
+
+def smooth_force(F: np.ndarray, sigma_rows: float) -> np.ndarray:
+    """The predicted force (K, 3, N) smoothed along its rows with a Gaussian of sigma_rows rows (the
+    ends held); sigma_rows <= 0 returns it unchanged."""
+    if sigma_rows <= 0 or len(F) < 2:
+        return F
+    from scipy.ndimage import gaussian_filter1d
+
+    return gaussian_filter1d(np.asarray(F, dtype=float), sigma_rows, axis=0, mode="nearest", truncate=3.0)

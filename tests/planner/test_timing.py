@@ -128,3 +128,26 @@ def test_feed_turns_no_faster_than_turn_rate(disc_traj):
     free = time_path(path, 2.25e-3, FP, TimingParams(turn_rate=1e3))
     assert np.percentile(_turn_rates(free), 99) > 1.5 * TP.turn_rate
     assert tr.duration > free.duration
+
+
+def test_predicted_force_turns_smoothly_at_corner_stops(disc_traj):
+    """At a corner stop the plain model turns the force from one setpoint to the next (a plunge's
+    axial force becomes the next cut's feed force, 3-4 N at once on this bed), and the
+    pre-compensated command p - C F would jump with it (about 0.2 mm on the RX90's 17.5 N/mm). Smoothed
+    (Gaussian, sigma 20 ms = 5 setpoints), an isolated step of size S changes by at most
+    S / (sigma sqrt(2 pi)), about S / 12.5, per setpoint; what remains are the ramps of the timing
+    itself (a deceleration into a stop drops the force by under 1 N per setpoint). Away from the
+    corners the force is the same: in steady cutting it changes little over 20 ms."""
+    path, tr = disc_traj
+    plain = time_path(path, 2.25e-3, FP, TimingParams(force_smoothing=0.0))
+    np.testing.assert_allclose(plain.t, tr.t)  # the smoothing leaves the timing alone
+    step_plain = np.linalg.norm(np.diff(plain.force, axis=0), axis=1)
+    step = np.linalg.norm(np.diff(tr.force, axis=0), axis=1)
+    assert step_plain.max() > 2.0, step_plain.max()  # the plain force does jump (N per setpoint)
+    assert step.max() < 1.0 and step.max() < 0.25 * step_plain.max(), (step.max(), step_plain.max())
+    f, f0 = np.linalg.norm(tr.force, axis=1), np.linalg.norm(plain.force, axis=1)
+    cutting = (tr.kind == CUT) & (f0 > 2.0)
+    assert np.median(np.abs(f[cutting] / f0[cutting] - 1.0)) < 0.02
+    assert f.max() <= f0.max() + 1e-9  # smoothing never raises the peak
+    with pytest.raises(Exception, match="force_smoothing"):
+        TimingParams(force_smoothing=-0.01)
