@@ -60,6 +60,29 @@ def _run_parallel(variants, configs, truth, X_WI_true, material, r, jobs, bar) -
             return {name: f.result() for name, f in futures.items()}
 
 
+def _plan_args(shape, units, out, compensation: str, stiffness, placement, plan_cfg: dict) -> argparse.Namespace:
+    """``ronaf plan``'s arguments for one of the dry run's plans ([plan] keys are its flags)."""
+    from compensation import plan_cli
+
+    p = argparse.ArgumentParser()
+    plan_cli.add_arguments(p)
+    a = p.parse_args([])
+    a.shape, a.units, a.out, a.no_picture = shape, units, out, not str(out).endswith("plan-full")
+    a.compensation, a.stiffness, a.placement = compensation, stiffness, placement
+    for k, v in plan_cfg.items():
+        if not hasattr(a, k):
+            raise RonafValueError(f"[plan]: unknown key {k!r}")
+        setattr(a, k, v)
+    return a
+
+
+def _make_plan(args: argparse.Namespace) -> None:
+    """``ronaf plan`` in a worker process (one of the dry run's two plans)."""
+    from compensation import plan_cli
+
+    plan_cli.run(args)
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -92,35 +115,29 @@ def run(args: argparse.Namespace) -> int:
     robot = Robot()
     X_WI_true = true_X_WI(robot)
 
-    def plan(compensation: str, stiffness: Path | None, placement: Path, name: str) -> StreamPlan:
-        p = argparse.ArgumentParser()
-        plan_cli.add_arguments(p)
-        a = p.parse_args([])
-        a.shape, a.units, a.out, a.no_picture = args.shape, args.units, out / name, name != "plan-full"
-        a.compensation, a.stiffness, a.placement = compensation, stiffness, placement
-        for k, v in cfg.get("plan", {}).items():
-            if not hasattr(a, k):
-                raise RonafValueError(f"[plan]: unknown key {k!r}")
-            setattr(a, k, v)
-        plan_cli.run(a)
-        return StreamPlan.from_dir(out / name)
-
+    plan_cfg = dict(cfg.get("plan", {}))
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
-    # 1. a provisional plan in I (the geometry does not depend on the calibration) for the landmarks
+    # 1. the path's geometry in I (it does not depend on the calibration) for the landmarks
     log("calibrating on the simulated cell ...")
-    tmp_place = out / "nominal_placement.json"
-    atomic_write_text(tmp_place, json.dumps({"X_WI": X_WI_true.tolist()}))  # only to get I-frame geometry
-    geom = plan("none", None, tmp_place, "plan-geometry")
-    cal = calibrate(truth, X_WI_true, geom.p_I, log)
+    bed_I = plan_cli.path_points(_plan_args(args.shape, args.units, out / "plan-geometry", "none", None, None, plan_cfg))
+    cal = calibrate(truth, X_WI_true, bed_I, log)
     atomic_write_text(out / "stiffness.json", json.dumps(cal.stiffness, indent=2) + "\n")
     atomic_write_text(out / "placement.json", json.dumps({"X_WI": cal.X_WI.tolist()}, indent=2) + "\n")
     atomic_write_text(out / "calibration.json", json.dumps({"X_MT": cal.X_MT.tolist(), "X_DI": cal.X_DI.tolist(),
                                                             "X_WO": cal.X_WO.tolist()}, indent=2) + "\n")
-    tmp_place.unlink()
-    # 2. plans with what was identified
+    # 2. plans with what was identified: the uncompensated one and the pre-compensated one, at the
+    # same time in two processes (each is mostly its own IK pass over every setpoint)
     log("planning with the identified stiffness and the registered placement ...")
-    plans = {"none": plan("none", None, out / "placement.json", "plan-none"),
-             "full": plan("joint", out / "stiffness.json", out / "placement.json", "plan-full")}
+    jobs = {"none": _plan_args(args.shape, args.units, out / "plan-none", "none", None, out / "placement.json", plan_cfg),
+            "full": _plan_args(args.shape, args.units, out / "plan-full", "joint", out / "stiffness.json",
+                               out / "placement.json", plan_cfg)}
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
+        for f in [pool.submit(_make_plan, a) for a in jobs.values()]:
+            f.result()
+    plans = {name: StreamPlan.from_dir(a.out) for name, a in jobs.items()}
     # the envelope protects the dura; to compare the variants to the end the dry run widens it to
     # 2 mm unless [safety] envelope_margin_mm says otherwise (the real default is 0.5 mm)
     cfg = dict(cfg)

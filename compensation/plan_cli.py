@@ -59,8 +59,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "default: the nominal milling pose")
 
 
-def run(args: argparse.Namespace) -> int:
-    t0 = time.perf_counter()
+def _shape_and_path_params(args: argparse.Namespace):
     if args.shape == "dummy":
         mesh, source = soundbridge_dummy(), "built-in Soundbridge-like dummy"
     else:
@@ -70,6 +69,21 @@ def run(args: argparse.Namespace) -> int:
         stepover=None if args.stepover is None else args.stepover * MM, scallop=args.scallop * MM,
         layer_depth=args.layer_depth * MM,
     )
+    return mesh, source, pp
+
+
+def path_points(args: argparse.Namespace) -> np.ndarray:
+    """The burr centres (N, 3, m, frame I) of the path ``run`` would plan with these arguments: its
+    geometry, without the timing, the pre-compensation or any file (the path does not depend on
+    where the implant is)."""
+    mesh, _, pp = _shape_and_path_params(args)
+    path, _ = plan_path(mesh, pp)
+    return path.points
+
+
+def run(args: argparse.Namespace) -> int:
+    t0 = time.perf_counter()
+    mesh, source, pp = _shape_and_path_params(args)
     fp = FeedParams(force_limit=args.force_limit, plunge_force_limit=args.plunge_force_limit, v_max=args.v_max * MM,
                     material=args.material)
     tp = TimingParams(dt=args.dt, turn_rate=args.turn_rate, force_smoothing=args.force_smoothing_ms / 1e3)
