@@ -19,11 +19,15 @@ from typing import Callable, Protocol
 import numpy as np
 
 from models.errors import RonafValueError
-from models.kernels import secular_direction
+from models.kernels import milling_period
 from models.milling import CuttingForceModel, HeightMap
 from models.robot import Robot, invert_pose, make_pose, rot_z
 from models.sensors import FTConfig, FTSample, ServoController, SimFTSensor, SimTracker, TrackerConfig, TrackerFrame, wrench_at_sensor
 from models.stiffness import ComplianceModel, JointStiffness
+
+
+_NO_C = np.zeros((3, 3))  # the compiled period's stand-in when there is no compliance (rigid)
+_ZERO3 = np.zeros(3)
 
 
 class ForceSource(Protocol):
@@ -251,6 +255,8 @@ class MillingForce:
             raise RonafValueError("MillingForce: dt, probe and v_creep must be > 0, iterations >= 1")
         self.stock, self.model, self.dt, self.probe, self.v_creep, self.f_turn = stock, model, dt, probe, v_creep, f_turn
         self.iterations = int(iterations)
+        m = model.material  # the cutting parameters as the compiled period takes them
+        self._mat = np.array([m.k_c, m.v_ref, m.exponent, m.k_axial, m.k_edge, model.scale, model.tool_radius, v_creep])
         self.unsettled = 0  # periods whose (u, f) did not settle within the iterations
         self._X_WI = X_WI if callable(X_WI) else (lambda t, X=np.asarray(X_WI, float): X)
         self._last: np.ndarray | None = None  # undeflected burr centre (I) last period
@@ -263,33 +269,9 @@ class MillingForce:
         X = self._X_WI(t)
         return X[:3, :3].T @ (p_W - X[:3, 3])
 
-    def _speed_at(self, f: float, A: float) -> float:
-        """The feed (m/s) at which the cut of cross-section A needs the feed force f (N)."""
-        m, s = self.model.material, self.model.scale
-        edge = m.k_edge * A / self.model.tool_radius
-        cut = max(f / s - edge, 0.0) / (m.k_c * A)
-        return m.v_ref * cut ** (1.0 / m.exponent) + self.v_creep * f / (s * (edge + m.k_c * A) + 1e-12)
-
     def _axial(self, u: np.ndarray) -> float:
         """Axial force per unit of f for feed direction u: k_axial across the bed, none when sinking."""
         return self.model.material.k_axial * max(1.0 - float(u[2]) ** 2, 0.0)
-
-    def _direction(self, n_I: np.ndarray, C_I: np.ndarray | None, f: float, u_keep: np.ndarray,
-                   f_axial: float) -> np.ndarray:
-        """Feed direction (I): the burr's own step this period, solved together with the deflection the
-        feed-opposing force f along that direction causes, so the direction cannot chase its own force:
-        p_k - p_(k-1) = lambda u (lambda >= 0), p_k = n_k + C (-f u + f_axial a z), a from the last u.
-        The axial part (f_axial: the force at the start of the period) lifts the burr toward the stock
-        it has already cut, which does not resist. ``u_keep`` where there is no such step (the arm's
-        drive is shorter than the deflection would take up: the burr does not advance)."""
-        if self._p_act is None:
-            return u_keep
-        if C_I is None or f <= 0.0:
-            b = n_I - self._p_act
-            nb = float(np.linalg.norm(b))
-            return b / nb if nb > 1e-10 else u_keep
-        b = n_I + f_axial * self._axial(self.u) * C_I[:, 2] - self._p_act
-        return secular_direction(f * 0.5 * (C_I + C_I.T), b, u_keep)  # compiled (models.kernels)
 
     def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None) -> np.ndarray:
         X_WI = self._X_WI(t)
@@ -299,58 +281,27 @@ class MillingForce:
         last, self._last = self._last, n_I
         if last is None:
             return np.zeros(3)
-        drive = n_I - last
-        C_I = R.T @ C_W @ R if C_W is not None else None
-        # u and f together: the direction is solved with the feed force it ends the period at, so that
-        # the burr's step (the arm's drive plus the change of its deflection under that force) lies
-        # along u. With the force of the period before instead, a force that winds up along one axis
-        # moves a cross-coupled arm sideways through the bone with no resistance, and an arm that
-        # moves to cancel that (a compensation) appears to cut sideways.
-        # A fixed point of (u, f); where it does not settle (a sharp turn under load), the one-pass
-        # solution with the force of the period before stands.
-        f_prev, f, u = self.f, self.f, self.u
-        first = None
-        for _ in range(self.iterations):
-            u = self._direction(n_I, C_I, f, u, f_prev)
-            if f_prev > self.f_turn and float(u @ self.u) < 0.5:
-                u = self.u  # a loaded burr sits against the stock: the arm backing off unloads it, not turns it
-            if first is None or float(u @ first[0]) < 0.9994:  # the engagement is re-probed past ~2 degrees
-                A = self._engagement(p_I, u)
-            f_new = self._feed_force(u, drive, C_I, A, f_prev)
-            if first is None:
-                first = (u, f_new, A)
-            done = abs(f_new - f) <= 1e-3 * max(f_new, 1e-3)
-            f = f_new
-            if done:
-                break
-        else:
-            u, f, A = first
+        has_C = C_W is not None
+        C_I = R.T @ C_W @ R if has_C else _NO_C
+        # u and f together (compiled: models.kernels.milling_period): the direction is solved with the
+        # feed force the period ends at, so that the burr's step (the arm's drive plus the change of
+        # its deflection under that force) lies along u; the axial part's change, which lifts the
+        # burr toward stock it has already cut, uses the force at the start. With the force of the
+        # period before for both, a force that winds up along one axis moved a cross-coupled arm
+        # sideways through the bone with no resistance, and an arm that moved to cancel that (a
+        # compensation) appeared to cut sideways. Where the fixed point does not settle within
+        # ``iterations`` passes (a sharp turn under load), the one-pass solution stands.
+        has_p = self._p_act is not None
+        st = self.stock
+        u, f, A, settled = milling_period(st.h, st.x0, st.y0, st.res, n_I, p_I, self._p_act if has_p else _ZERO3, has_p,
+                                          C_I, has_C, self.u, self.f, n_I - last, self._mat, self.dt, self.probe,
+                                          self.f_turn, self.iterations)
+        if not settled:
             self.unsettled += 1
         self.u, self.f, self.A = u, f, A
         if A <= 1e-12:
             return np.zeros(3)
         return R @ ((-u + self._axial(u) * np.array([0.0, 0.0, 1.0])) * f)  # dF/df times f
-
-    def _engagement(self, p_I: np.ndarray, u: np.ndarray) -> float:
-        """A (m^2): the extra stock a short probe step along u from p_I (I, m) would remove."""
-        rb = self.model.tool_radius
-        return max(self.stock.ball_volume(p_I + self.probe * u, rb) - self.stock.ball_volume(p_I, rb), 0.0) / self.probe
-
-    def _feed_force(self, u: np.ndarray, drive: np.ndarray, C_I: np.ndarray | None, A: float, f_prev: float) -> float:
-        """The feed-opposing force (N) at the end of the period for feed direction u (I), engagement A
-        (m^2) and the arm's drive this period (m, I), from f_prev at its start."""
-        if A <= 1e-12:
-            return 0.0
-        v_drive = float(drive @ u) / self.dt  # the arm's drive along the feed (negative: backing off)
-        d_I = -u + self._axial(u) * np.array([0.0, 0.0, 1.0])  # dF/df
-        f_eq = self.model.feed_force(A, max(v_drive, 0.0))
-        c = -float(u @ (C_I @ d_I)) if C_I is not None else 0.0
-        if c <= 1e-9:  # (nearly) rigid along the feed: the equilibrium at once
-            return f_eq
-        f_new = f_prev + self.dt * (v_drive - self._speed_at(f_prev, A)) / c
-        if v_drive < 0.0:  # backing off unloads the spring below any cutting equilibrium
-            return max(f_new, 0.0)
-        return max(min(f_new, f_eq) if f_prev <= f_eq else max(f_new, f_eq), 0.0)
 
     def moved(self, t: float, p_WT: np.ndarray) -> None:
         """Cut the stock where the burr centre really was (W, m)."""

@@ -332,6 +332,100 @@ def secular_direction(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray) -> np.nd
     return u / nu if nu > 1e-12 else u_old
 
 
+@njit(cache=True)
+def _cut_speed(f: float, A: float, mat: np.ndarray) -> float:
+    """The feed (m/s) at which a cut of cross-section A (m^2) needs the feed force f (N): the cutting
+    model inverted, plus the rubbing creep. mat = (k_c, v_ref, exponent, k_axial, k_edge, scale,
+    tool_radius, v_creep)."""
+    k_c, v_ref, e, k_edge, s, r, v_creep = mat[0], mat[1], mat[2], mat[4], mat[5], mat[6], mat[7]
+    edge = k_edge * A / r
+    cut = max(f / s - edge, 0.0) / (k_c * A)
+    return v_ref * cut ** (1.0 / e) + v_creep * f / (s * (edge + k_c * A) + 1e-12)
+
+
+@njit(cache=True)
+def _axial_part(u: np.ndarray, k_axial: float) -> float:
+    return k_axial * max(1.0 - u[2] * u[2], 0.0)
+
+
+@njit(cache=True)
+def _feed_force_end(u: np.ndarray, drive: np.ndarray, C: np.ndarray, has_C: bool, A: float, f_prev: float,
+                    dt: float, mat: np.ndarray) -> float:
+    """The feed-opposing force (N) at the end of the period for feed direction u, engagement A and
+    the arm's drive (m), from f_prev: df/dt = (v_drive - v(f, A)) / c along u, clipped at the
+    equilibrium; backing off unloads the spring."""
+    if A <= 1e-12:
+        return 0.0
+    k_c, v_ref, e, k_axial, k_edge, s, r = mat[0], mat[1], mat[2], mat[3], mat[4], mat[5], mat[6]
+    v_drive = (drive[0] * u[0] + drive[1] * u[1] + drive[2] * u[2]) / dt
+    a = _axial_part(u, k_axial)
+    f_eq = s * (k_c * A * (max(v_drive, 0.0) / v_ref) ** e + k_edge * A / r)
+    c = 0.0
+    if has_C:
+        d = np.array([-u[0], -u[1], -u[2] + a])
+        Cd = C @ d
+        c = -(u[0] * Cd[0] + u[1] * Cd[1] + u[2] * Cd[2])
+    if c <= 1e-9:
+        return f_eq
+    f_new = f_prev + dt * (v_drive - _cut_speed(f_prev, A, mat)) / c
+    if v_drive < 0.0:
+        return max(f_new, 0.0)
+    if f_prev <= f_eq:
+        return max(min(f_new, f_eq), 0.0)
+    return max(max(f_new, f_eq), 0.0)
+
+
+@njit(cache=True)
+def _feed_direction(n: np.ndarray, p_act: np.ndarray, has_p_act: bool, C: np.ndarray, has_C: bool, f: float,
+                    u_keep: np.ndarray, f_axial: float, a_prev: float) -> np.ndarray:
+    """The burr's feed direction for the feed force f (see models.cell.MillingForce)."""
+    if not has_p_act:
+        return u_keep
+    if not has_C or f <= 0.0:
+        b = n - p_act
+        nb = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+        return b / nb if nb > 1e-10 else u_keep
+    b = n + (f_axial * a_prev) * C[:, 2] - p_act
+    return secular_direction(f * 0.5 * (C + C.T), b, u_keep)
+
+
+@njit(cache=True)
+def _engagement(h: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray, probe: float,
+                r: float) -> float:
+    ahead = ball_cut(h, x0, y0, res, p[0] + probe * u[0], p[1] + probe * u[1], p[2] + probe * u[2], r, False)
+    here = ball_cut(h, x0, y0, res, p[0], p[1], p[2], r, False)
+    return max(ahead - here, 0.0) / probe
+
+
+@njit(cache=True)
+def milling_period(h: np.ndarray, x0: float, y0: float, res: float, n: np.ndarray, p: np.ndarray, p_act: np.ndarray,
+                   has_p_act: bool, C: np.ndarray, has_C: bool, u_prev: np.ndarray, f_prev: float, drive: np.ndarray,
+                   mat: np.ndarray, dt: float, probe: float, f_turn: float, iterations: int):
+    """One period of models.cell.MillingForce (frame I, SI): the feed direction u and the feed force f
+    at its end as a fixed point (u solved with the end force, f integrated along u), the engagement
+    A probed again when u turns by more than ~2 degrees. Returns (u, f, A, settled); unsettled, the
+    one-pass solution. n, p: the undeflected burr centre and where the burr is estimated to be;
+    p_act: where it was last period; mat as in _cut_speed."""
+    a_prev = _axial_part(u_prev, mat[3])
+    f, u = f_prev, u_prev
+    u1 = u_prev
+    f1, A1, A = 0.0, 0.0, 0.0
+    for it in range(iterations):
+        u = _feed_direction(n, p_act, has_p_act, C, has_C, f, u, f_prev, a_prev)
+        if f_prev > f_turn and u[0] * u_prev[0] + u[1] * u_prev[1] + u[2] * u_prev[2] < 0.5:
+            u = u_prev  # a loaded burr sits against the stock: the arm backing off unloads it, not turns it
+        if it == 0 or u[0] * u1[0] + u[1] * u1[1] + u[2] * u1[2] < 0.9994:
+            A = _engagement(h, x0, y0, res, p, u, probe, mat[6])
+        f_new = _feed_force_end(u, drive, C, has_C, A, f_prev, dt, mat)
+        if it == 0:
+            u1, f1, A1 = u, f_new, A
+        done = abs(f_new - f) <= 1e-3 * max(f_new, 1e-3)
+        f = f_new
+        if done:
+            return u, f, A, True
+    return u1, f1, A1, False
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the hot paths use, so
     that no cycle of a running stream pays for it: a first compile takes seconds, a cache load
@@ -354,3 +448,6 @@ def warm_up() -> None:
     nearest_rotation_kernel(np.eye(3))
     ball_cut(np.zeros((4, 4)), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0, 2e-4, False)
     secular_direction(1e-5 * np.eye(3), np.array([1e-3, 0.0, 0.0]), -e3)
+    mat = np.array([5e6, 3e-3, 0.6, 1.4, 1e3, 1.0, 2.25e-3, 5e-5])
+    milling_period(np.zeros((4, 4)), 0.0, 0.0, 1e-4, e3, e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0, e3, mat,
+                   0.004, 1e-4, 1.0, 4)
