@@ -259,14 +259,22 @@ class MillingForce:
         self._mat = np.array([m.k_c, m.v_ref, m.exponent, m.k_axial, m.k_edge, model.scale, model.tool_radius, v_creep])
         self.unsettled = 0  # periods whose (u, f) did not settle within the iterations
         self._X_WI = X_WI if callable(X_WI) else (lambda t, X=np.asarray(X_WI, float): X)
+        self._X_WI_memo: tuple[float, np.ndarray] | None = None
         self._last: np.ndarray | None = None  # undeflected burr centre (I) last period
         self._p_act: np.ndarray | None = None  # actual burr centre (I) last period
         self.u = np.array([0.0, 0.0, -1.0])  # feed direction (I)
         self.f = 0.0  # feed-opposing force magnitude, N
         self.A = 0.0  # engagement, m^2
 
+    def _X_WI_at(self, t: float) -> np.ndarray:
+        """X_WI at time t, kept for the period (force_W and moved ask for the same t)."""
+        memo = self._X_WI_memo
+        if memo is None or memo[0] != t:
+            memo = self._X_WI_memo = (t, self._X_WI(t))
+        return memo[1]
+
     def _to_I(self, t: float, p_W: np.ndarray) -> np.ndarray:
-        X = self._X_WI(t)
+        X = self._X_WI_at(t)
         return X[:3, :3].T @ (p_W - X[:3, 3])
 
     def _axial(self, u: np.ndarray) -> float:
@@ -274,7 +282,7 @@ class MillingForce:
         return self.model.material.k_axial * max(1.0 - float(u[2]) ** 2, 0.0)
 
     def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None) -> np.ndarray:
-        X_WI = self._X_WI(t)
+        X_WI = self._X_WI_at(t)
         R = X_WI[:3, :3]
         n_I = R.T @ (X_WT[:3, 3] - X_WI[:3, 3])
         p_I = R.T @ (p_WT - X_WI[:3, 3])

@@ -150,6 +150,8 @@ class SimTracker:
     def step(self, t: float, poses_O: dict[str, np.ndarray]) -> list[TrackerFrame]:
         """Capture a frame if one is due at time t (s); return frames that became available by t.
         ``poses_O`` (the true poses X_OB) is read only when a frame is due."""
+        if not self._pending and t + 1e-12 < self._next_t:  # nothing due, nothing in flight: most periods
+            return []
         c = self.config
         while t + 1e-12 >= self._next_t:
             for body, X in poses_O.items():
