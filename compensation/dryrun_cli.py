@@ -76,10 +76,33 @@ def _plan_args(shape, units, out, compensation: str, stiffness, placement, plan_
     return a
 
 
+class _Prefixed:
+    """A text stream that starts every line with a label (two plans report at the same time)."""
+
+    def __init__(self, stream, label: str) -> None:
+        self.stream, self.label, self.at_start = stream, label, True
+
+    def write(self, text: str) -> int:
+        for part in text.splitlines(keepends=True):
+            if self.at_start:
+                self.stream.write(self.label)
+            self.stream.write(part)
+            self.at_start = part.endswith("\n")
+        return len(text)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def isatty(self) -> bool:
+        return False  # progress as whole lines: a live counter would interleave with the other plan's
+
+
 def _make_plan(args: argparse.Namespace) -> None:
-    """``ronaf plan`` in a worker process (one of the dry run's two plans)."""
+    """``ronaf plan`` in a worker process (one of the dry run's two plans), its report lines labelled
+    with the plan's name."""
     from compensation import plan_cli
 
+    sys.stderr = _Prefixed(sys.__stderr__, f"{Path(args.out).name:10s} ")
     plan_cli.run(args)
 
 
