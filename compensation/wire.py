@@ -192,7 +192,7 @@ def encode(msg) -> bytes:
         out = _hdr(MsgType.STATUS, msg.seq, msg.t_source) + _STATUS.pack(int(msg.state), msg.reason, msg.index, len(text)) + text
     else:
         raise WireError("type", f"cannot encode {type(msg).__name__}")
-    decode(out)  # the sender validates too: never forward what a receiver would reject
+    _validated(out, build=False)  # the sender validates too: never forward what a receiver would reject
     return out
 
 
@@ -211,6 +211,12 @@ _MAX_STATE = max(State)
 
 def decode(data: bytes):
     """Validate and decode one message; raises WireError saying what was wrong."""
+    return _validated(data, build=True)
+
+
+def _validated(data: bytes, build: bool):
+    """Every check of ``decode``; the message object only when ``build`` (the sender's own check
+    needs no object)."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise WireError("type", "payload is not bytes")
     data = bytes(data)
@@ -242,24 +248,32 @@ def decode(data: bytes):
             raise WireError("range", f"tracker pose: body {b} / visible {vis} out of range")
         if vis and (max(map(abs, rest[:3])) > POS_LIMIT or abs(math.hypot(*rest[3:]) - 1) > 1e-3):
             raise WireError("range", "tracker pose: position beyond 10 m or quaternion not of unit length")
+        if not build:
+            return None
         return TrackerPose(seq, ts, BODIES[b], frame, bool(vis), np.array(rest[:3]), np.array(rest[3:]))
     if t == MsgType.WRENCH:
         counter, flags, *w = v
         _finite("wrench", *w)
         if max(map(abs, w[:3])) > FORCE_LIMIT or max(map(abs, w[3:])) > TORQUE_LIMIT or flags > 1:
             raise WireError("range", "wrench: beyond any physical sensor range")
+        if not build:
+            return None
         return Wrench(seq, ts, counter, bool(flags & 1), np.array(w))
     if t == MsgType.ROBOT_STATE:
         flags, *q = v
         _finite("robot state", *q)
         if max(map(abs, q)) > Q_LIMIT:
             raise WireError("range", "robot state: joint angle beyond 4 pi")
+        if not build:
+            return None
         return RobotState(seq, ts, np.array(q), flags)
     if t == MsgType.SETPOINT:
         index, state, *rest = v
         _finite("setpoint", *rest)
         if max(map(abs, rest[:6])) > Q_LIMIT or max(map(abs, rest[6:])) > POS_LIMIT or state > _MAX_STATE:
             raise WireError("range", "setpoint: value out of range")
+        if not build:
+            return None
         return Setpoint(seq, ts, index, State(state), np.array(rest[:6]), np.array(rest[6:]))
     if t == MsgType.CONTROL:
         try:
