@@ -244,6 +244,11 @@ class MillingForce:
       straight back along the tool axis).
     - A is the extra stock a short probe step along u from where the burr is would remove: a burr
       pushed out of the bed cuts less.
+    - u and f are one fixed point per period (``iterations`` passes at most): u is solved with the
+      feed force the period ends at, so the burr's whole step lies along the direction its force
+      opposes; where it does not settle, the one-pass solution stands and ``unsettled`` counts the
+      period (with ``iterations=1``, the one-pass solution of earlier versions, every period).
+      Compiled: ``models.kernels.milling_period``.
 
     The cut is committed where the cell says the burr was (``moved``), so ``stock`` ends as the milled
     surface. ``model.scale`` is the true over nominal force."""
