@@ -60,14 +60,15 @@ def _run_parallel(variants, configs, truth, X_WI_true, material, r, jobs, bar) -
             return {name: f.result() for name, f in futures.items()}
 
 
-def _plan_args(shape, units, out, compensation: str, stiffness, placement, plan_cfg: dict) -> argparse.Namespace:
+def _plan_args(shape, units, out, compensation: str, stiffness, placement, plan_cfg: dict,
+               picture: bool = False) -> argparse.Namespace:
     """``ronaf plan``'s arguments for one of the dry run's plans ([plan] keys are its flags)."""
     from compensation import plan_cli
 
     p = argparse.ArgumentParser()
     plan_cli.add_arguments(p)
     a = p.parse_args([])
-    a.shape, a.units, a.out, a.no_picture = shape, units, out, not str(out).endswith("plan-full")
+    a.shape, a.units, a.out, a.no_picture = shape, units, out, not picture
     a.compensation, a.stiffness, a.placement = compensation, stiffness, placement
     for k, v in plan_cfg.items():
         if not hasattr(a, k):
@@ -142,7 +143,7 @@ def run(args: argparse.Namespace) -> int:
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     # 1. the path's geometry in I (it does not depend on the calibration) for the landmarks
     log("calibrating on the simulated cell ...")
-    bed_I = plan_cli.path_points(_plan_args(args.shape, args.units, out / "plan-geometry", "none", None, None, plan_cfg))
+    bed_I = plan_cli.path_points(_plan_args(args.shape, args.units, None, "none", None, None, plan_cfg))
     cal = calibrate(truth, X_WI_true, bed_I, log)
     atomic_write_text(out / "stiffness.json", json.dumps(cal.stiffness, indent=2) + "\n")
     atomic_write_text(out / "placement.json", json.dumps({"X_WI": cal.X_WI.tolist()}, indent=2) + "\n")
@@ -153,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
     log("planning with the identified stiffness and the registered placement ...")
     jobs = {"none": _plan_args(args.shape, args.units, out / "plan-none", "none", None, out / "placement.json", plan_cfg),
             "full": _plan_args(args.shape, args.units, out / "plan-full", "joint", out / "stiffness.json",
-                               out / "placement.json", plan_cfg)}
+                               out / "placement.json", plan_cfg, picture=True)}
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
