@@ -17,9 +17,14 @@ Per cycle:
    rate limited. "scale": learn s = measured over predicted force (least squares with forgetting,
    where the plan predicts a cut) and sit at p_plan - s C(q) F_pred: a feed-forward with the plan's
    timing, in full, that does not chase the force its own correction causes (a burr pushed into
-   the wall cuts more); only its magnitude is bounded. "measured" is a positive feedback wherever
-   the force comes from the burr's own motion into the stock: the bone pushes back on a burr driven
-   into the wall, the correction drives it further in. On the simulated bone it runs into the
+   the wall cuts more); only its magnitude is bounded. Along the planned feed the lead is scaled by
+   the smaller of the fast ratio and its slow average (``along_feed_scale = "min"``): the bone only
+   resists a burr moving into it, so a lead along the feed beyond the true deflection is not taken
+   back by the cut. Where the feed stops or the burr breaks out of the stock, the burr springs
+   forward by the excess and stays there; a fast ratio that spikes where a link meets more stock
+   than planned would leave it ahead of the plan, in the wall the link ends at. "measured" is a
+   positive feedback wherever the force comes from the burr's own motion into the stock: the bone
+   pushes back on a burr driven into the wall, the correction drives it further in. On the simulated bone it runs into the
    force limit within seconds on a pre-compensated plan, so it is not the default.
 3. Tracker correction: a slow first-order loop (gain tracker_gain, 1/s) on the frame error, the
    tracked burr centre in the patient's implant frame (via the patient DRB) against the robot's
@@ -167,10 +172,15 @@ class CorrectorConfig:
     # dips while the force winds up (the true force lags the prediction by ~0.1 s on the RX90)
     scale_slow_filter_s: float = 5.0
     scale_min_force: float = 3.0  # N: the ratio is learnt only where the prediction is at least this
+    # "scale", along the planned feed: "min" scales the lead by the smaller of the fast and the slow
+    # ratio, "fast" by the fast one like the rest (see the module docstring)
+    along_feed_scale: str = "min"
 
     def __post_init__(self) -> None:
         if self.force_correction not in ("measured", "scale"):
             raise RonafValueError(f"force_correction must be measured or scale, got {self.force_correction!r}")
+        if self.along_feed_scale not in ("min", "fast"):
+            raise RonafValueError(f"along_feed_scale must be min or fast, got {self.along_feed_scale!r}")
         if not (self.force_filter_s >= 0 and self.scale_filter_s > 0 and self.scale_slow_filter_s > 0
                 and self.scale_min_force > 0):
             raise RonafValueError("force_filter_s >= 0, scale_filter_s > 0, scale_slow_filter_s > 0 and scale_min_force > 0 expected")
@@ -504,7 +514,12 @@ class Corrector:
         if self.cfg.use_force and self.cfg.force_correction == "scale":
             # a model-based feed-forward like the plan's own compensation: in full (the arm must lead
             # along the feed to wind up the deflection) and in time; bounded in magnitude (below)
-            s.corr_force = slow * ((p_plan_W - p_cmd) - s.force_scale * (C_meas @ F_pred))
+            lead = -(slow * s.force_scale) * (C_meas @ F_pred)  # where the plan is minus the deflection
+            along = min(s.force_scale, s.force_scale_slow) if self.cfg.along_feed_scale == "min" else s.force_scale
+            if along < s.force_scale:
+                u = self._u_rows[k]  # zero where the plan stands still
+                lead = lead - ((1.0 - along / s.force_scale) * float(lead @ u)) * u
+            s.corr_force = slow * (p_plan_W - p_cmd) + lead
         elif self.cfg.use_force and fresh_running:  # frozen while holding or stopping
             # the command should sit where the plan is minus the deflection under the measured force
             desired = (p_plan_W - p_cmd) - C_meas @ s.F_W

@@ -82,9 +82,13 @@ def test_online_force_correction_beats_precompensation_alone(plan_dir):
         res[use_force] = errors(rec, plan)
     # true force 1.3x and true compliance 1.15x nominal, on simulated bone: pre-compensation alone
     # misses by the part of C F it did not predict; the default online correction ("scale": the
-    # measured over predicted force, learnt, fed forward with the plan) removes part of it
+    # measured over predicted force, learnt, fed forward with the plan) removes part of it, at the
+    # 95th percentile and at the worst. Here the corrector has the nominal compliance (no
+    # identification), so the learnt ratio also carries the 1.15x: along the feed the smaller slow
+    # ratio lags it (p95 0.87x of precomp alone; 0.85x with along_feed_scale="fast")
     p95 = {k: np.percentile(v, 95) for k, v in res.items()}
-    assert p95[True] < 0.85 * p95[False], p95
+    assert p95[True] < 0.9 * p95[False], p95
+    assert res[True].max() < 0.9 * res[False].max(), (res[True].max(), res[False].max())
     assert p95[True] < 0.08e-3, p95
 
 
@@ -285,3 +289,47 @@ def test_warm_up_leaves_nothing_to_compile_in_the_run(plan_dir):
                          env={**__import__("os").environ, "PYTHONPATH": str(root)}, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip() == "{}", f"kernels compiled during the run: {out.stdout}"
+
+
+def test_the_lead_along_the_feed_follows_the_smaller_ratio(plan_dir):
+    """The "scale" correction leads by s C F_pred. Along the planned feed it uses the smaller of the
+    fast ratio and its slow average (the bone does not take back a lead it does not resist), across
+    the feed the fast one. With the ratios pinned (fast 1.8, slow 1.2; no learning), the command's
+    lead over the plan along the feed is 1.2/1.8 of the fast-only one, and across the feed the same."""
+    plan = StreamPlan.from_dir(plan_dir)
+    R_IW = plan.X_WI[:3, :3].T
+    u_I = np.zeros_like(plan.p_I)
+    u_I[:-1] = np.diff(plan.p_I, axis=0)
+    n = np.linalg.norm(u_I, axis=1)
+    u_I[n > 1e-9] /= n[n > 1e-9, None]
+    leads = {}
+    for mode in ("fast", "min"):
+        cell = make_cell(plan)
+        corr = Corrector(plan, cell.robot, CorrectorConfig(along_feed_scale=mode, scale_min_force=1e6, feed_override=False,
+                                                           limits=SafetyLimits(dt=plan.dt)))
+        latest, seq = Latest(), Sequencer()
+        out, rows = corr.step(0.0), []
+        for k in range(int(8.0 / plan.dt)):
+            step = cell.step(out.q)
+            for _, msg in cell_messages(step, seq):
+                latest.take(msg)
+            corr.state.force_scale, corr.state.force_scale_slow = 1.8, 1.2
+            out = corr.step(step.t, latest.ft, latest.tracker, latest.robot, Command.START if k == 0 else None)
+            kk, w = corr._interp(corr.state.tau)
+            if corr.state.rate > 0.999 and np.linalg.norm(plan.F_I[kk]) > 5.0 and w < 0.9:  # cutting at full feed
+                p_plan_I = (1 - w) * plan.p_I[kk] + w * plan.p_I[kk + 1]
+                lead_I = R_IW @ (out.p_cmd_W - plan.X_WI[:3, 3]) - p_plan_I
+                along = float(lead_I @ u_I[kk])
+                rows.append((kk, along, np.linalg.norm(lead_I - along * u_I[kk])))
+        leads[mode] = np.array(rows)
+    fast, low = leads["fast"], leads["min"]
+    assert len(fast) > 500 and len(low) > 500  # seconds of cutting at full feed
+    # the nominal lead along the feed is tenths of a millimetre here (C F_pred at up to ~15 N)
+    assert np.median(fast[:, 1]) > 0.1e-3, np.median(fast[:, 1])
+    # the same rows in both runs (the two arms differ by micrometres): compare row by row
+    common, ia, ib = np.intersect1d(fast[:, 0], low[:, 0], return_indices=True)
+    assert len(common) > 300
+    ratio = low[ib, 1] / fast[ia, 1]
+    assert abs(np.median(ratio) - 1.2 / 1.8) < 0.03, np.median(ratio)
+    across = low[ib, 2] - fast[ia, 2]
+    assert np.percentile(np.abs(across), 95) < 5e-6, np.percentile(np.abs(across), 95)
