@@ -445,13 +445,19 @@ def overcut_depth(planned: HeightMap, milled: HeightMap, search: float = 3e-3, c
 
 
 def score(run: VariantRun, planned: HeightMap, tree: cKDTree, r: float) -> dict:
-    """Errors of the burr centre against the planned path while in the bone; overcut of the milled
-    surface below the planned bed (toward the dura)."""
+    """Errors of the burr centre while in the bone: against the planned path (the distance to the
+    nearest planned centre: what shapes the bed; a lag along the path does not count) and, as
+    ``*_tracking_error_mm``, against the planned setpoint of the same cycle (the paper's Fig. 6
+    measure: expected against corrected position, lag included); overcut of the milled surface
+    below the planned bed (toward the dura)."""
     cutting = run.actual_I[:, 2] - r < 0  # the burr in the bone
     err = tree.query(run.actual_I[cutting])[0] if cutting.any() else np.zeros(1)
+    track = np.linalg.norm(run.actual_I[cutting] - run.planned_I[cutting], axis=1) if cutting.any() else np.zeros(1)
     over = overcut_depth(planned, run.milled, centres=tree, r=r)  # beyond the planned bed: toward the dura or into its walls
     return {"max_error_mm": float(err.max() * 1e3), "rms_error_mm": float(np.sqrt(np.mean(err**2)) * 1e3),
-            "p95_error_mm": float(np.percentile(err, 95) * 1e3), "max_overcut_mm": float(over * 1e3),
+            "p95_error_mm": float(np.percentile(err, 95) * 1e3),
+            "max_tracking_error_mm": float(track.max() * 1e3), "rms_tracking_error_mm": float(np.sqrt(np.mean(track**2)) * 1e3),
+            "max_overcut_mm": float(over * 1e3),
             "max_force_n": float(np.linalg.norm(run.F_true_I, axis=1).max()), "milling_time_s": run.sim_time,
             "deadline_misses": int(run.misses), "finished": bool(run.finished),
             "final_state": run.state[-1].name.lower()}
@@ -533,7 +539,7 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, planned: HeightMap,
     fig.suptitle(f"Milled surface against the planned bed (section at y = {y[j] * 1e3:.1f} mm)")
     fig.tight_layout()
     figs.append(("Milled surface against the planned bed", _png(fig)))
-    cols = ["max_error_mm", "rms_error_mm", "p95_error_mm", "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses", "final_state"]
+    cols = ["max_error_mm", "rms_error_mm", "p95_error_mm", "max_tracking_error_mm", "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses", "final_state"]
     rows = "".join("<tr><td>" + n + "</td>" + "".join(f"<td>{metrics['variants'][n][c]:.3f}</td>" if isinstance(metrics['variants'][n][c], float)
                                                      else f"<td>{metrics['variants'][n][c]}</td>" for c in cols) + "</tr>" for n in VARIANTS)
     head = "".join(f"<th>{c}</th>" for c in cols)

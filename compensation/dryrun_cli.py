@@ -218,11 +218,14 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
     if all(v in runs for v in VARIANTS):
         atomic_write_text(out / "report.html", report_html(runs, metrics, plans["full"], bed, r, str(args.shape)))
-    cols = ("max_error_mm", "rms_error_mm", "p95_error_mm", "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses")
-    print(f"{'variant':8s} " + " ".join(f"{c:>15s}" for c in cols) + "  outcome")
+    cols = ("max_error_mm", "rms_error_mm", "p95_error_mm", "max_tracking_error_mm", "max_overcut_mm", "max_force_n",
+            "milling_time_s", "deadline_misses")
+    wd = {c: max(15, len(c)) for c in cols}
+    print(f"{'variant':8s} " + " ".join(f"{c:>{wd[c]}s}" for c in cols) + "  outcome")
     for name in variants:
         m = metrics["variants"][name]
-        print(f"{name:8s} " + " ".join(f"{m[c]:15.3f}" if isinstance(m[c], float) else f"{m[c]:15d}" for c in cols) + f"  {m['final_state']}")
+        print(f"{name:8s} " + " ".join(f"{m[c]:{wd[c]}.3f}" if isinstance(m[c], float) else f"{m[c]:{wd[c]}d}" for c in cols)
+              + f"  {m['final_state']}")
     print(f"wall time {metrics['wall_time_s']:.1f} s for {metrics['sim_time_s']:.1f} s simulated; wrote {out}/metrics.json"
           + (f", {out}/report.html" if (out / 'report.html').exists() else ""))
     return 0

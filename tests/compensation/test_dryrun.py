@@ -50,7 +50,8 @@ def test_reduced_dry_run(tmp_path):
     assert set(m["variants"]) == {"none", "paper", "precomp", "full"}
     V = m["variants"]
     for name, v in V.items():
-        for k in ("max_error_mm", "rms_error_mm", "p95_error_mm", "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses"):
+        for k in ("max_error_mm", "rms_error_mm", "p95_error_mm", "max_tracking_error_mm", "rms_tracking_error_mm",
+                  "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses"):
             assert np.isfinite(v[k])
         assert v["max_force_n"] > 5.0
         # the paper's direct loop on the measured force may chase its own force into the limit;
@@ -61,6 +62,12 @@ def test_reduced_dry_run(tmp_path):
     # always out of the bed: never deeper than planned
     assert V["none"]["max_error_mm"] > 0.15
     assert V["none"]["max_overcut_mm"] < 0.05
+    # ... and behind the plan's setpoint along the feed, by the deflection under the feed force (5-10 N
+    # on ~18 N/mm): the paper's measure, expected against actual position, counts that lag
+    assert V["none"]["max_tracking_error_mm"] > 0.3, V["none"]
+    # the pre-compensation leads along the feed by C F_pred: it takes most of that lag away
+    for name in ("precomp", "full"):
+        assert V[name]["rms_tracking_error_mm"] < 0.5 * V["none"]["rms_tracking_error_mm"], (name, V[name], V["none"])
     # compensation brings the burr closer to the plan on the whole and at its worst
     for name in ("precomp", "full"):
         assert V[name]["rms_error_mm"] < 0.9 * V["none"]["rms_error_mm"], (name, V[name], V["none"])
