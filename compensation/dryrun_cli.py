@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import socket
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -35,29 +37,66 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "lockstep has no deadlines, and the variants differ in length, so sharing the cores finishes soonest)")
 
 
-def _run_parallel(variants, configs, truth, X_WI_true, material, r, jobs, bar) -> dict:
-    """Each variant in its own process (spawned: no inherited threads or sessions), each with its own
-    embedded zenoh session (see Lockstep); progress comes back through a shared dict."""
+_PROGRESS = None  # in a worker: the run's shared progress array (one slot per variant, 0..1)
+
+
+def _worker_init(parent_pid: int, progress=None) -> None:
+    """In each worker process: exit when the dry run that started it is gone (killed, or crashed),
+    instead of milling on for minutes with nobody to read the result; keep the progress array."""
+    global _PROGRESS
+    _PROGRESS = progress
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(0.5)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True, name="ronaf-parent-watch").start()
+
+
+def _pool(workers: int, progress=None):
+    """Spawned worker processes (no inherited threads or zenoh sessions) that end with this one."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
+    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
+                               initargs=(os.getpid(), progress))
+
+
+class _Slot:
+    """``shared[name] = frac`` for variant_job, into the worker's slot of the progress array."""
+
+    def __init__(self, i: int) -> None:
+        self.i = i
+
+    def __setitem__(self, name: str, frac: float) -> None:
+        _PROGRESS[self.i] = frac
+
+
+def _variant_in_worker(i: int, *args):
     from compensation.dryrun import variant_job
 
-    ctx = mp.get_context("spawn")
-    with ctx.Manager() as manager:
-        shared = manager.dict({name: 0.0 for name in variants})
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-            futures = {name: pool.submit(variant_job, name, configs[name][0], truth, X_WI_true, configs[name][1],
-                                         _free_port(), material, r, shared) for name in variants}
-            shown = 0.0
-            while not all(f.done() for f in futures.values()):
-                time.sleep(0.5)
-                now = sum(shared[n] * configs[n][0].duration for n in variants)
-                if now > shown:
-                    bar.update(round(now - shown, 2))
-                    shown = now
-                bar.set_postfix_str(" ".join(f"{n} {100 * shared[n]:.0f}%" for n in variants))
-            return {name: f.result() for name, f in futures.items()}
+    return variant_job(*args, shared=_Slot(i))
+
+
+def _run_parallel(variants, configs, truth, X_WI_true, material, r, jobs, bar) -> dict:
+    """Each variant in its own process, each with its own embedded zenoh session (see Lockstep);
+    progress comes back through shared memory."""
+    import multiprocessing as mp
+
+    progress = mp.get_context("spawn").Array("d", len(variants), lock=False)
+    with _pool(jobs, progress) as pool:
+        futures = {name: pool.submit(_variant_in_worker, i, name, configs[name][0], truth, X_WI_true, configs[name][1],
+                                     _free_port(), material, r) for i, name in enumerate(variants)}
+        shown = 0.0
+        while not all(f.done() for f in futures.values()):
+            time.sleep(0.5)
+            now = sum(progress[i] * configs[n][0].duration for i, n in enumerate(variants))
+            if now > shown:
+                bar.update(round(now - shown, 2))
+                shown = now
+            bar.set_postfix_str(" ".join(f"{n} {100 * progress[i]:.0f}%" for i, n in enumerate(variants)))
+        return {name: f.result() for name, f in futures.items()}
 
 
 def _plan_args(shape, units, out, compensation: str, stiffness, placement, plan_cfg: dict,
@@ -155,10 +194,7 @@ def run(args: argparse.Namespace) -> int:
     jobs = {"none": _plan_args(args.shape, args.units, out / "plan-none", "none", None, out / "placement.json", plan_cfg),
             "full": _plan_args(args.shape, args.units, out / "plan-full", "joint", out / "stiffness.json",
                                out / "placement.json", plan_cfg, picture=True)}
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
+    with _pool(2) as pool:
         for f in [pool.submit(_make_plan, a) for a in jobs.values()]:
             f.result()
     plans = {name: StreamPlan.from_dir(a.out) for name, a in jobs.items()}

@@ -1,6 +1,8 @@
 """A reduced dry run (small bed, one layer) on a config that is not the default one."""
 
 import json
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -140,3 +142,69 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path):
     # calibration and planning come on top of it)
     assert m["wall_time_s"] > run["milling_time_s"]
     assert seen["setpoint"] > 0.5 * run["milling_time_s"] / 0.004 and seen["status"] >= 1, seen
+
+
+def _children(pid: int) -> set[int]:
+    """Process ids whose parent is pid (from /proc)."""
+    import os
+
+    out = set()
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        out.add(int(d))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_killed_dry_run_leaves_no_worker_behind(tmp_path):
+    """A dry run killed while its variants stream (SIGTERM, as a CI timeout or kill sends it) takes
+    its worker processes with it; they do not mill on unseen for minutes."""
+    import os
+    import signal
+    import subprocess
+    import time
+
+    import manifold3d as m3
+
+    from planner.cavity import manifold_to_mesh
+
+    mesh = manifold_to_mesh(m3.Manifold.cylinder(1e-3, 4e-3, 4e-3, 64).translate((0, 0, -1e-3)))
+    mesh.apply_scale(1e3)
+    mesh.export(tmp_path / "small.stl")
+    proc = subprocess.Popen([sys.executable, "-m", "compensation.cli", "dry-run", str(tmp_path / "small.stl"),
+                             "--variants", "none,full", "--out", str(tmp_path / "dr")],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=Path(__file__).parents[2])
+    workers: set[int] = set()
+    try:
+        for line in proc.stdout:  # the variants stream in workers once this line is printed
+            if line.startswith("streaming"):
+                break
+        time.sleep(1.0)
+        workers = _children(proc.pid)
+        assert len(workers) >= 2, workers  # the two variants' processes (and multiprocessing's helpers)
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=10)
+        t_end = time.monotonic() + 10
+        while time.monotonic() < t_end and any(_alive(p) for p in workers):
+            time.sleep(0.2)
+        left = [p for p in workers if _alive(p)]
+        assert not left, left
+    finally:
+        proc.kill()
+        for p in workers:
+            if _alive(p):
+                os.kill(p, signal.SIGKILL)
+
+
+def _alive(pid: int) -> bool:
+    """True while pid runs (a zombie, finished but not yet reaped, does not count)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
