@@ -17,6 +17,7 @@ squares without limits ("dls", the baseline).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -24,7 +25,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from models.errors import UnreachableError
-from models.kernels import box_qp_interior_kernel, qp_pieces_kernel
+from models.kernels import box_qp_interior_kernel, ik_stream_step, qp_pieces_kernel
 from models.robot import Robot
 
 
@@ -167,6 +168,24 @@ class DifferentialIK:
         """One QP step from q; returns (q_new, e_p, e_a) with the errors before the step."""
         H, g, lb, ub, e_p, e_a = qp_pieces(self.robot, q, p_target, z_target, self.q_ref, self.params)
         return self._apply(q, p_target, H, g, lb, ub), e_p, e_a
+
+    def stream_step(self, q: np.ndarray, p_target: np.ndarray, z_target: np.ndarray) -> np.ndarray:
+        """``step``'s q_new alone (the streaming loop's one step per cycle): on a compiled chain with
+        ``interior_first``, FK, QP and its interior solution are one call, and the backend is asked
+        only when a bound binds; the same answer as ``step``."""
+        robot, prm = self.robot, self.params
+        if robot._chain is None or not self.interior_first:
+            return self.step(q, p_target, z_target)[0]
+        q = robot._q(q)
+        lo, hi = robot.q_bounds
+        dq, ok, H, g, lb, ub = ik_stream_step(q, *robot._chain, p_target, z_target, self.q_ref, prm.w_position, prm.w_axis,
+                                              prm.w_posture + prm.damping, prm.w_posture, lo, hi, prm.limit_margin,
+                                              robot.v_max, -1.0 if prm.dt is None else prm.dt)
+        if not ok:
+            dq = self._solver.solve(H, g, lb, ub)
+        if not math.isfinite(float(dq @ dq)):
+            raise UnreachableError("IK QP returned no finite step", {"q": q.tolist(), "p_target": p_target.tolist()})
+        return q + dq
 
     def _apply(self, q, p_target, H, g, lb, ub) -> np.ndarray:
         """q + the QP's step (see ``interior_first``)."""

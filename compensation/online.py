@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import ruckig
 
-from compensation.ik import DifferentialIK, IKParams, qp_pieces_at
+from compensation.ik import DifferentialIK, IKParams
 from compensation.registration import DRBMonitor
 from compensation.safety import Envelope, Reason, SafetyLimits, ft_sample_ok, ft_staleness, limit_rate, tracker_fresh
 from compensation.wire import Command, RobotState, State, TrackerPose, Wrench
@@ -557,9 +557,7 @@ class Corrector:
                         f"(margin {lim.envelope_margin * 1e3:.2f} mm)")
             return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, False, events)
         # --- IK: one warm-started QP step
-        X, J = self.robot.fk_jacobian(s.q)
-        H, g, lb, ub, _, _ = qp_pieces_at(self.robot, s.q, X, J, target, self.z_W, self.ik.q_ref, self.ik.params)
-        q_new = self.ik._apply(s.q, target, H, g, lb, ub)
+        q_new = self.ik.stream_step(s.q, target, self.z_W)
         s.q, s.p_cmd_W = q_new, target
         return StepOut(q_new.copy(), target.copy(), s.index, s.mode, True, events)
 

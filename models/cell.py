@@ -19,7 +19,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from models.errors import RonafValueError
-from models.kernels import milling_period
+from models.kernels import milling_period_W
 from models.milling import CuttingForceModel, HeightMap
 from models.robot import Robot, invert_pose, make_pose, rot_z
 from models.sensors import FTConfig, FTSample, ServoController, SimFTSensor, SimTracker, TrackerConfig, TrackerFrame, wrench_at_sensor
@@ -170,11 +170,11 @@ class SimCell:
         if moved is not None:
             moved(t1, X_act[:3, 3])
         X_WS[:3, 3] += X_act[:3, 3] - X_nominal[:3, 3]
-        w_true = wrench_at_sensor(F, X_WS, X_act[:3, 3])
         n_ft = max(1, int(round(self.dt * self.ft.config.rate_hz)))
         if self.ft_newest_only:
-            ft = [self.ft.sample(t1, w_true, skipped=n_ft - 1)]
+            ft = [self.ft.sample_force(t1, F, X_WS, X_act[:3, 3], skipped=n_ft - 1)]
         else:
+            w_true = wrench_at_sensor(F, X_WS, X_act[:3, 3])
             ft = [self.ft.sample(self.t + (k + 1) * self.dt / n_ft, w_true) for k in range(n_ft)]
         poses = {}
         if self.tracker.due(t1):  # the true poses only when a frame is captured (60 Hz of 250 Hz)
@@ -288,33 +288,26 @@ class MillingForce:
 
     def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None) -> np.ndarray:
         X_WI = self._X_WI_at(t)
-        R = X_WI[:3, :3]
-        n_I = R.T @ (X_WT[:3, 3] - X_WI[:3, 3])
-        p_I = R.T @ (p_WT - X_WI[:3, 3])
-        last, self._last = self._last, n_I
-        if last is None:
+        if self._last is None:
+            self._last = X_WI[:3, :3].T @ (X_WT[:3, 3] - X_WI[:3, 3])
             return np.zeros(3)
-        has_C = C_W is not None
-        C_I = R.T @ C_W @ R if has_C else _NO_C
-        # u and f together (compiled: models.kernels.milling_period): the direction is solved with the
-        # feed force the period ends at, so that the burr's step (the arm's drive plus the change of
-        # its deflection under that force) lies along u; the axial part's change, which lifts the
-        # burr toward stock it has already cut, uses the force at the start. With the force of the
-        # period before for both, a force that winds up along one axis moved a cross-coupled arm
-        # sideways through the bone with no resistance, and an arm that moved to cancel that (a
-        # compensation) appeared to cut sideways. Where the fixed point does not settle within
-        # ``iterations`` passes (a sharp turn under load), the one-pass solution stands.
-        has_p = self._p_act is not None
-        st = self.stock
-        u, f, A, settled = milling_period(st.h, st.x0, st.y0, st.res, n_I, p_I, self._p_act if has_p else _ZERO3, has_p,
-                                          C_I, has_C, self.u, self.f, n_I - last, self._mat, self.dt, self.probe,
-                                          self.f_turn, self.iterations)
+        # u and f together (compiled: models.kernels.milling_period, in W: milling_period_W): the
+        # direction is solved with the feed force the period ends at, so that the burr's step (the
+        # arm's drive plus the change of its deflection under that force) lies along u; the axial
+        # part's change, which lifts the burr toward stock it has already cut, uses the force at the
+        # start. With the force of the period before for both, a force that winds up along one axis
+        # moved a cross-coupled arm sideways through the bone with no resistance, and an arm that
+        # moved to cancel that (a compensation) appeared to cut sideways. Where the fixed point does
+        # not settle within ``iterations`` passes (a sharp turn under load), the one-pass solution stands.
+        has_p, has_C, st = self._p_act is not None, C_W is not None, self.stock
+        F, self._last, u, f, A, settled = milling_period_W(
+            st.h, st.x0, st.y0, st.res, X_WI, X_WT[:3, 3], p_WT, self._p_act if has_p else _ZERO3, has_p,
+            C_W if has_C else _NO_C, has_C, self.u, self.f, self._last, self._mat, self.dt, self.probe, self.f_turn,
+            self.iterations)
         if not settled:
             self.unsettled += 1
         self.u, self.f, self.A = u, f, A
-        if A <= 1e-12:
-            return np.zeros(3)
-        return R @ ((-u + self._axial(u) * np.array([0.0, 0.0, 1.0])) * f)  # dF/df times f
+        return F
 
     def moved(self, t: float, p_WT: np.ndarray) -> None:
         """Cut the stock where the burr centre really was (W, m)."""

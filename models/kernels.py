@@ -188,6 +188,19 @@ def box_qp_interior_kernel(H, g, lb, ub):
 
 
 @njit(cache=True)
+def ik_stream_step(q, M, X_NS, X_NT, p_target, z_target, q_ref, w_position, w_axis, w_reg, w_posture, q_min, q_max,
+                   margin, v_max, dt):
+    """One streaming IK step in one call: the chain's FK and Jacobian at q (chain_fk_jacobian), the
+    QP (qp_pieces_kernel, same arguments) and its no-active-bound solution (box_qp_interior_kernel).
+    Returns (dq, ok, H, g, lb, ub): with ok False a bound binds, and the caller solves the QP."""
+    X_WS, X_WT, J = chain_fk_jacobian(q, M, X_NS, X_NT)
+    H, g, lb, ub, e_p, e_a = qp_pieces_kernel(q, X_WT, J, p_target, z_target, q_ref, w_position, w_axis, w_reg,
+                                              w_posture, q_min, q_max, margin, v_max, dt)
+    dq, ok = box_qp_interior_kernel(H, g, lb, ub)
+    return dq, ok, H, g, lb, ub
+
+
+@njit(cache=True)
 def min_sq_distance(P: np.ndarray, p: np.ndarray, lo: int, hi: int) -> float:
     """Smallest squared distance (m^2) from p (3,) to the rows lo..hi-1 of P (n, 3); inf if none."""
     best = np.inf
@@ -306,6 +319,24 @@ def ball_cut(h: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: flo
 
 
 @njit(cache=True)
+def _mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """A @ x for a 3x3 A (loops: numba's @ goes through BLAS, ~1 us for a 3-vector)."""
+    out = np.zeros(3)
+    for i in range(3):
+        out[i] = A[i, 0] * x[0] + A[i, 1] * x[1] + A[i, 2] * x[2]
+    return out
+
+
+@njit(cache=True)
+def _mtv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """A.T @ x for a 3x3 A."""
+    out = np.zeros(3)
+    for i in range(3):
+        out[i] = A[0, i] * x[0] + A[1, i] * x[1] + A[2, i] * x[2]
+    return out
+
+
+@njit(cache=True)
 def secular_direction(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray) -> np.ndarray:
     """The unit u with b = lambda u + Cf u for some lambda >= 0 (Cf symmetric positive semidefinite,
     m; b in m): the burr's own step solved together with the deflection along it (see
@@ -313,7 +344,7 @@ def secular_direction(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray) -> np.nd
     (no solution with lambda >= 0) or degenerate."""
     w, Q = np.linalg.eigh(Cf)
     w = np.maximum(w, 1e-12)  # m: a direction without compliance
-    bq = Q.T @ b
+    bq = _mtv(Q, b)
     if np.sum((bq / w) ** 2) <= 1.0:
         return u_old
     # |r(l)| = 1 with r = (l + w)^-1 bq: Newton on psi(l) = 1/|r(l)| - 1, which is increasing, concave
@@ -327,7 +358,7 @@ def secular_direction(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray) -> np.nd
         if nr - 1.0 < 1e-12:
             break
         lam += (nr - 1.0) * nr * nr / np.sum(rr * rr / (lam + w))
-    u = Q @ (bq / (lam + w))
+    u = _mv(Q, bq / (lam + w))
     nu = np.sqrt(np.sum(u * u))
     return u / nu if nu > 1e-12 else u_old
 
@@ -363,7 +394,7 @@ def _feed_force_end(u: np.ndarray, drive: np.ndarray, C: np.ndarray, has_C: bool
     c = 0.0
     if has_C:
         d = np.array([-u[0], -u[1], -u[2] + a])
-        Cd = C @ d
+        Cd = _mv(C, d)
         c = -(u[0] * Cd[0] + u[1] * Cd[1] + u[2] * Cd[2])
     if c <= 1e-9:
         return f_eq
@@ -426,6 +457,100 @@ def milling_period(h: np.ndarray, x0: float, y0: float, res: float, n: np.ndarra
     return u1, f1, A1, False
 
 
+@njit(cache=True)
+def milling_period_W(h: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, n_W: np.ndarray,
+                     p_W: np.ndarray, p_act: np.ndarray, has_p_act: bool, C_W: np.ndarray, has_C: bool,
+                     u_prev: np.ndarray, f_prev: float, n_last: np.ndarray, mat: np.ndarray, dt: float, probe: float,
+                     f_turn: float, iterations: int):
+    """``milling_period`` with the burr in W: n_W the undeflected burr centre, p_W where it is
+    estimated to be, C_W the compliance in W; n_last, p_act (I) from the period before. Returns
+    (F_W (N, the force on the burr in W), n_I, u, f, A, settled)."""
+    n, p, C = np.empty(3), np.empty(3), np.zeros((3, 3))
+    for i in range(3):  # R^T (x - o), R^T C R with R = X_WI[:3, :3], o = X_WI[:3, 3] (3x3: loops beat BLAS)
+        n[i] = p[i] = 0.0
+        for k in range(3):
+            n[i] += X_WI[k, i] * (n_W[k] - X_WI[k, 3])
+            p[i] += X_WI[k, i] * (p_W[k] - X_WI[k, 3])
+    if has_C:
+        for i in range(3):
+            for j in range(3):
+                acc = 0.0
+                for k in range(3):
+                    for m in range(3):
+                        acc += X_WI[k, i] * C_W[k, m] * X_WI[m, j]
+                C[i, j] = acc
+    u, f, A, settled = milling_period(h, x0, y0, res, n, p, p_act, has_p_act, C, has_C, u_prev, f_prev, n - n_last,
+                                      mat, dt, probe, f_turn, iterations)
+    F = np.zeros(3)
+    if A > 1e-12:
+        d0, d1, d2 = -u[0] * f, -u[1] * f, (-u[2] + _axial_part(u, mat[3])) * f
+        for i in range(3):
+            F[i] = X_WI[i, 0] * d0 + X_WI[i, 1] * d1 + X_WI[i, 2] * d2
+    return F, n, u, f, A, settled
+
+
+@njit(cache=True)
+def wrench_in_S(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray) -> np.ndarray:
+    """Wrench (6,) in the sensor frame S (N, N m; torque about S's origin) of a pure force F_W (N, in
+    W) applied at the point p_WT (m)."""
+    f, r = np.zeros(3), np.zeros(3)
+    for i in range(3):  # R^T F, R^T (p - o) with R = X_WS[:3, :3], o = X_WS[:3, 3]
+        for k in range(3):
+            f[i] += X_WS[k, i] * F_W[k]
+            r[i] += X_WS[k, i] * (p_WT[k] - X_WS[k, 3])
+    w = np.empty(6)
+    w[0], w[1], w[2] = f[0], f[1], f[2]
+    w[3] = r[1] * f[2] - r[2] * f[1]
+    w[4] = r[2] * f[0] - r[0] * f[2]
+    w[5] = r[0] * f[1] - r[1] * f[0]
+    return w
+
+
+@njit(cache=True)
+def ft_reading(w: np.ndarray, bias: np.ndarray, z: np.ndarray, walk: float, noise_sd: np.ndarray, rng: np.ndarray,
+               res: np.ndarray):
+    """One F/T reading of the true wrench w (6,): plus the bias (its force part walked in place by
+    ``walk`` times z[:3], N) and the noise noise_sd times z[3:9], clipped to +-rng and quantised to
+    res. Returns (reading (6,), over range)."""
+    for i in range(3):
+        bias[i] += walk * z[i]
+    out = np.empty(6)
+    over = False
+    for i in range(6):
+        m = w[i] + bias[i] + noise_sd[i] * z[3 + i]
+        if abs(m) > rng[i]:
+            over = True
+            m = rng[i] if m > 0 else -rng[i]
+        out[i] = np.round(m / res[i]) * res[i]
+    return out, over
+
+
+@njit(cache=True)
+def ft_reading_of_force(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray, bias: np.ndarray, z: np.ndarray,
+                        walk: float, noise_sd: np.ndarray, rng: np.ndarray, res: np.ndarray):
+    """``ft_reading`` of the wrench a pure force F_W at p_WT exerts on the sensor (one call)."""
+    return ft_reading(wrench_in_S(F_W, X_WS, p_WT), bias, z, walk, noise_sd, rng, res)
+
+
+@njit(cache=True)
+def noisy_pose(X: np.ndarray, dp: np.ndarray, dw: np.ndarray) -> np.ndarray:
+    """X (4x4) with its position moved by dp (m) and its rotation turned by the rotation vector dw
+    (rad, applied on the left: R = Rot(dw) R_X)."""
+    th = np.sqrt(dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2])
+    D = np.eye(3)
+    if th >= 1e-15:
+        k = dw / th
+        K = np.zeros((3, 3))
+        K[0, 1], K[0, 2], K[1, 0], K[1, 2], K[2, 0], K[2, 1] = -k[2], k[1], k[2], -k[0], -k[1], k[0]
+        D = D + np.sin(th) * K + (1.0 - np.cos(th)) * (K @ K)
+    out = np.eye(4)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = D[i, 0] * X[0, j] + D[i, 1] * X[1, j] + D[i, 2] * X[2, j]
+        out[i, 3] = X[i, 3] + dp[i]
+    return out
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the hot paths use, so
     that no cycle of a running stream pays for it: a first compile takes seconds, a cache load
@@ -437,6 +562,7 @@ def warm_up() -> None:
     e3 = np.array([0.0, 0.0, 1.0])
     H, g, lb, ub, _, _ = qp_pieces_kernel(q, X_WT, J, e3, e3, q, 1.0, 0.05, 1e-6, 1e-6, q - 1.0, q + 1.0, 0.0, np.ones(n), 0.004)
     box_qp_interior_kernel(H, g, lb, ub)
+    ik_stream_step(q, M, X, X, e3, e3, q, 1.0, 0.05, 1e-6, 1e-6, q - 1.0, q + 1.0, 0.0, np.ones(n), 0.004)
     min_sq_distance(np.zeros((2, 3)), e3, 0, 2)
     nearest_index(np.zeros(4), 0.0)
     ro = X.copy()
@@ -451,3 +577,9 @@ def warm_up() -> None:
     mat = np.array([5e6, 3e-3, 0.6, 1.4, 1e3, 1.0, 2.25e-3, 5e-5])
     milling_period(np.zeros((4, 4)), 0.0, 0.0, 1e-4, e3, e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0, e3, mat,
                    0.004, 1e-4, 1.0, 4)
+    # the cell passes the burr's position as a column of its 4x4 pose (a strided view)
+    milling_period_W(np.zeros((4, 4)), 0.0, 0.0, 1e-4, X, X[:3, 3], e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0, e3,
+                     mat, 0.004, 1e-4, 1.0, 4)
+    ft_reading(np.zeros(6), np.zeros(6), np.zeros(9), 0.0, np.ones(6), np.ones(6), np.ones(6))
+    ft_reading_of_force(e3, X, X[:3, 3], np.zeros(6), np.zeros(9), 0.0, np.ones(6), np.ones(6), np.ones(6))
+    noisy_pose(X, e3, e3)

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models.errors import RonafValueError
+from models.kernels import ft_reading, ft_reading_of_force, noisy_pose
 from models.poses import make_pose
 
 
@@ -66,8 +67,11 @@ class ServoController:
             raise RonafValueError("servo setpoint contains NaN or inf")
         self._queue.append(q_set.copy())
         target = self._queue.pop(0)
-        dq = np.clip(self.gain * (target - self.q), -self._step_max, self._step_max)
-        self.q = self.q + dq
+        dq = target - self.q
+        if self.gain != 1.0:
+            dq *= self.gain
+        # np.clip costs several microseconds on a 6-vector; the two ufuncs do the same
+        self.q = self.q + np.minimum(np.maximum(dq, -self._step_max), self._step_max)
         return self.q.copy()
 
     def encoders(self) -> np.ndarray:
@@ -139,9 +143,10 @@ class SimTracker:
     def measure(self, X_OB: np.ndarray) -> np.ndarray:
         """One noisy measurement of a true pose."""
         c = self.config
-        p = X_OB[:3, 3] + self.field_error(X_OB[:3, 3]) + self.rng.normal(0, c.noise_rms / np.sqrt(3), 3)
-        R = _rotvec_to_R(self.rng.normal(0, c.rot_noise_rms / np.sqrt(3), 3)) @ X_OB[:3, :3]
-        return make_pose(R, p)
+        dp = self.rng.normal(0, c.noise_rms / np.sqrt(3), 3)
+        if c.absolute_error > 0:
+            dp = dp + self.field_error(X_OB[:3, 3])
+        return noisy_pose(X_OB, dp, self.rng.normal(0, c.rot_noise_rms / np.sqrt(3), 3))  # compiled (models.kernels)
 
     def due(self, t: float) -> bool:
         """True when ``step(t, ...)`` will capture a frame (only then are the true poses needed)."""
@@ -150,8 +155,8 @@ class SimTracker:
     def step(self, t: float, poses_O: dict[str, np.ndarray]) -> list[TrackerFrame]:
         """Capture a frame if one is due at time t (s); return frames that became available by t.
         ``poses_O`` (the true poses X_OB) is read only when a frame is due."""
-        if not self._pending and t + 1e-12 < self._next_t:  # nothing due, nothing in flight: most periods
-            return []
+        if t + 1e-12 < self._next_t and (not self._pending or t + 1e-12 < self._pending[0].t_available):
+            return []  # nothing due and nothing arrives yet (the frames in flight are in capture order): most periods
         c = self.config
         while t + 1e-12 >= self._next_t:
             for body, X in poses_O.items():
@@ -228,19 +233,29 @@ class SimFTSensor:
     def sample(self, t: float, wrench_true_S: np.ndarray, skipped: int = 0) -> FTSample:
         """One reading at time t (s) of the true wrench in S; ``skipped`` samples before it were
         not produced (their counters are used up; the bias walks over the time since the last one)."""
-        c = self.config
         w = np.asarray(wrench_true_S, dtype=float)
         if w.shape != (6,):
             raise RonafValueError(f"wrench must have 6 components, got {w.shape}")
-        z = self.rng.standard_normal(9)  # one draw: bias walk (3), noise (6)
-        if self._t_last is not None and t > self._t_last:
-            self.bias[:3] += (c.bias_walk * math.sqrt(t - self._t_last)) * z[:3]
+        m, over = ft_reading(w, self.bias, self.rng.standard_normal(9), self._walk(t), self._noise_sd, self._range, self._res)
+        return self._sample(t, m, over, skipped)
+
+    def sample_force(self, t: float, F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray, skipped: int = 0) -> FTSample:
+        """``sample`` of the wrench a pure force F_W (N, in W) applied at p_WT (m) exerts on the
+        sensor at X_WS (``wrench_at_sensor``), in one compiled call."""
+        m, over = ft_reading_of_force(F_W, X_WS, p_WT, self.bias, self.rng.standard_normal(9), self._walk(t),
+                                      self._noise_sd, self._range, self._res)
+        return self._sample(t, m, over, skipped)
+
+    def _walk(self, t: float) -> float:
+        """The bias walk's scale (N per unit normal draw) since the last reading; one draw per
+        reading: bias walk (3), noise (6)."""
+        walk = self.config.bias_walk * math.sqrt(t - self._t_last) if self._t_last is not None and t > self._t_last else 0.0
         self._t_last = t
-        m = w + self.bias + self._noise_sd * z[3:]
-        overrange = bool(np.any(np.abs(m) > self._range))
-        m = np.round(np.clip(m, -self._range, self._range) / self._res) * self._res
+        return walk
+
+    def _sample(self, t: float, m: np.ndarray, over: bool, skipped: int) -> FTSample:
         self.counter += 1 + skipped
-        return FTSample(self.counter, t, m, overrange)
+        return FTSample(self.counter, t, m, bool(over))
 
 
 def wrench_at_sensor(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray) -> np.ndarray:

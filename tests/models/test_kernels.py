@@ -212,3 +212,81 @@ def test_secular_direction_solves_the_step_equation():
     assert solved > 100
     # a step shorter than the deflection it would carry has no solution: the old direction is kept
     assert np.array_equal(secular_direction(1e-3 * np.eye(3), np.array([1e-5, 0, 0]), u_old), u_old)
+
+
+def test_sensor_kernels_match_numpy():
+    """The F/T reading (wrench at the sensor, bias walk, noise, clipping, quantisation) and the
+    tracker's noisy pose against the same arithmetic in numpy."""
+    from models.kernels import ft_reading, ft_reading_of_force, noisy_pose
+    from models.sensors import _rotvec_to_R, wrench_at_sensor
+
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        X_WS = make_pose(rot_z(rng.uniform(-3, 3)) @ rot_x(rng.uniform(-3, 3)), rng.normal(0, 0.5, 3))
+        p_WT = rng.normal(0, 0.5, 3)
+        F_W = rng.normal(0, 30.0, 3)  # now and then beyond the 63 N range
+        z = rng.standard_normal(9)
+        sd, rg = np.array([0.03] * 3 + [0.002] * 3), np.array([63.0] * 3 + [5.0] * 3)
+        res = rg / 4000
+        bias = rng.normal(0, 0.5, 6)
+        walk = 0.01 * np.sqrt(0.004)
+        w = wrench_at_sensor(F_W, X_WS, p_WT)
+        b_ref = bias.copy()
+        b_ref[:3] += walk * z[:3]
+        m = w + b_ref + sd * z[3:]
+        ref = np.round(np.clip(m, -rg, rg) / res) * res
+        for kernel, args in ((ft_reading, (w,)), (ft_reading_of_force, (F_W, X_WS, p_WT))):
+            b = bias.copy()
+            out, over = kernel(*args, b, z, walk, sd, rg, res)
+            np.testing.assert_allclose(out, ref, atol=1e-12)
+            np.testing.assert_allclose(b, b_ref, atol=1e-15)  # the bias walked in place
+            assert over == bool(np.any(np.abs(m) > rg))
+        X = make_pose(rot_y(rng.uniform(-3, 3)) @ rot_z(rng.uniform(-3, 3)), rng.normal(0, 1, 3))
+        dp, dw = rng.normal(0, 1e-4, 3), rng.normal(0, 1e-3, 3)
+        np.testing.assert_allclose(noisy_pose(X, dp, dw), make_pose(_rotvec_to_R(dw) @ X[:3, :3], X[:3, 3] + dp), atol=1e-14)
+    np.testing.assert_allclose(noisy_pose(X, dp, np.zeros(3)), make_pose(X[:3, :3], X[:3, 3] + dp), atol=1e-15)
+
+
+def test_milling_period_in_W_is_the_period_in_I():
+    """milling_period_W: the same period as milling_period on the burr, compliance and force mapped
+    between W and I by X_WI."""
+    from models.kernels import ball_cut, milling_period, milling_period_W
+
+    rng = np.random.default_rng(5)
+    res, x0, y0 = 1e-4, -4e-3, -4e-3
+    mat = np.array([5e6, 3e-3, 0.6, 1.4, 1e3, 1.2, 2.25e-3, 5e-5])
+    X_WI = make_pose(rot_z(0.7) @ rot_x(0.2), np.array([0.5, 0.1, 0.3]))
+    R, o = X_WI[:3, :3], X_WI[:3, 3]
+    for _ in range(20):
+        n_I = np.array([rng.uniform(-1e-3, 1e-3), rng.uniform(-1e-3, 1e-3), 1.5e-3])
+        last_I = n_I - rng.normal(0, 10e-6, 3)
+        p_I = n_I + rng.normal(0, 20e-6, 3)
+        p_act = last_I + rng.normal(0, 5e-6, 3)
+        h = np.zeros((80, 80))  # fresh bone, a slot milled along +x up to where the burr was
+        for x in np.linspace(-3e-3, p_act[0], 60):
+            ball_cut(h, x0, y0, res, x, p_act[1], p_act[2], 2.25e-3, True)
+        C_I = np.diag([5e-5, 5e-5, 1.2e-5])
+        u0 = np.array([1.0, 0.0, 0.0])
+        u, f, A, ok = milling_period(h, x0, y0, res, n_I, p_I, p_act, True, C_I, True, u0, 2.0, n_I - last_I, mat,
+                                     0.004, 1e-4, 1.0, 4)
+        F_W, n_out, u2, f2, A2, ok2 = milling_period_W(h, x0, y0, res, X_WI, R @ n_I + o, R @ p_I + o, p_act, True,
+                                                       R @ C_I @ R.T, True, u0, 2.0, last_I, mat, 0.004, 1e-4, 1.0, 4)
+        np.testing.assert_allclose(n_out, n_I, atol=1e-15)
+        np.testing.assert_allclose(u2, u, atol=1e-9)
+        assert abs(f2 - f) <= 1e-9 * max(f, 1.0) and abs(A2 - A) <= 1e-15 and ok2 == ok
+        F_I = (-u + np.array([0.0, 0.0, mat[3] * max(1 - u[2] ** 2, 0.0)])) * f if A > 1e-12 else np.zeros(3)
+        np.testing.assert_allclose(F_W, R @ F_I, atol=1e-9)
+        assert A > 0 and f > 0  # the burr cuts
+
+
+def test_streaming_ik_step_is_the_ik_step(robot):
+    """DifferentialIK.stream_step (FK, QP and its interior solution in one compiled call) gives the
+    same q as step, with and without an active bound."""
+    from compensation.ik import DifferentialIK
+
+    ik = DifferentialIK(robot)
+    for q in random_qs(robot, 20, seed=6):
+        X = robot.X_WT(q)
+        for d in (np.array([1e-4, -2e-4, 5e-5]), np.array([0.05, 0.02, -0.03])):  # small, and beyond the step limit
+            target = X[:3, 3] + d
+            np.testing.assert_allclose(ik.stream_step(q, target, X[:3, 2]), ik.step(q, target, X[:3, 2])[0], atol=1e-12)
