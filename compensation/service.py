@@ -105,6 +105,10 @@ def unpack_plan(data: bytes, dest: str | Path) -> Path:
 
 
 # ----------------------------------------------------------------------------- the streamer
+# the message type each input key ends with
+_EXPECTED = {"wrench": Wrench, "state": RobotState, "control": Control, "pose": TrackerPose}
+
+
 @dataclass
 class Stats:
     ticks: int = 0
@@ -172,7 +176,7 @@ class Streamer:
             self.recorder.write(k, data)
         try:
             msg = decode(data)
-            expected = {"wrench": Wrench, "state": RobotState, "control": Control, "pose": TrackerPose}[k.rsplit("/", 1)[-1]]
+            expected = _EXPECTED[k.rsplit("/", 1)[-1]]
             if not isinstance(msg, expected):
                 raise WireError("type", f"{type(msg).__name__} on {k}")
             if isinstance(msg, TrackerPose) and f"/tracker/{msg.body}/" not in k:

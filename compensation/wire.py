@@ -176,24 +176,35 @@ def _hdr(t: MsgType, seq: int, ts: float) -> bytes:
 
 def encode(msg) -> bytes:
     """Bytes of a message (see docs/PROTOCOL.md). Refuses NaN/inf: nothing non-finite is sent."""
-    if isinstance(msg, TrackerPose):
-        body = _TRACKER.pack(BODIES.index(msg.body), int(msg.visible), 0, msg.frame & 0xFFFFFFFF, *msg.p, *msg.quat)
-        out = _hdr(MsgType.TRACKER_POSE, msg.seq, msg.t_source) + body
-    elif isinstance(msg, Wrench):
-        out = _hdr(MsgType.WRENCH, msg.seq, msg.t_source) + _WRENCH.pack(msg.counter & 0xFFFFFFFF, int(msg.overrange), *msg.wrench)
+    if isinstance(msg, Wrench):
+        t, v = MsgType.WRENCH, (msg.counter & 0xFFFFFFFF, int(msg.overrange), *msg.wrench.tolist())
     elif isinstance(msg, RobotState):
-        out = _hdr(MsgType.ROBOT_STATE, msg.seq, msg.t_source) + _ROBOT.pack(msg.flags, *msg.q)
+        t, v = MsgType.ROBOT_STATE, (msg.flags, *np.asarray(msg.q, float).tolist())
     elif isinstance(msg, Setpoint):
-        out = _hdr(MsgType.SETPOINT, msg.seq, msg.t_source) + _SETPOINT.pack(msg.index, int(msg.state), *msg.q, *msg.p_cmd_W)
+        t, v = MsgType.SETPOINT, (msg.index, int(msg.state), *np.asarray(msg.q, float).tolist(),
+                                  *np.asarray(msg.p_cmd_W, float).tolist())
+    elif isinstance(msg, TrackerPose):
+        t, v = MsgType.TRACKER_POSE, (BODIES.index(msg.body), int(msg.visible), 0, msg.frame & 0xFFFFFFFF,
+                                      *np.asarray(msg.p, float).tolist(), *np.asarray(msg.quat, float).tolist())
     elif isinstance(msg, Control):
         out = _hdr(MsgType.CONTROL, msg.seq, msg.t_source) + _CONTROL.pack(int(msg.command))
+        _validated(out, build=False)
+        return out
     elif isinstance(msg, Status):
         text = msg.text.encode("utf-8")[:MAX_TEXT]
         out = _hdr(MsgType.STATUS, msg.seq, msg.t_source) + _STATUS.pack(int(msg.state), msg.reason, msg.index, len(text)) + text
+        _validated(out, build=False)
+        return out
     else:
         raise WireError("type", f"cannot encode {type(msg).__name__}")
-    _validated(out, build=False)  # the sender validates too: never forward what a receiver would reject
-    return out
+    # the sender validates too, on the very values it packs: never forward what a receiver would reject
+    ts = float(msg.t_source)
+    _check_timestamp(ts)
+    body = _BODY[t]
+    if len(v) != _NVALUES[t]:
+        raise WireError("size", f"{t.name.lower()}: {len(v)} values, {_NVALUES[t]} expected")
+    _check_values(t, v)
+    return _hdr(t, msg.seq, ts) + body.pack(*v)
 
 
 def _finite(kind_name: str, *vals: float) -> None:
@@ -207,6 +218,44 @@ _BODY = {MsgType.TRACKER_POSE: _TRACKER, MsgType.WRENCH: _WRENCH, MsgType.ROBOT_
          MsgType.SETPOINT: _SETPOINT, MsgType.CONTROL: _CONTROL, MsgType.STATUS: _STATUS}
 _MSG_TYPES = {int(m): m for m in MsgType}
 _MAX_STATE = max(State)
+_STATES = tuple(State)  # by value: the states are 0..7 (State(i) costs a microsecond)
+assert all(int(x) == i for i, x in enumerate(_STATES))
+
+
+_CHECKED = (MsgType.TRACKER_POSE, MsgType.WRENCH, MsgType.ROBOT_STATE, MsgType.SETPOINT)
+_NVALUES = {t: len(b.unpack(bytes(b.size))) for t, b in _BODY.items()}  # values per body
+
+
+def _check_timestamp(ts: float) -> None:
+    _finite("timestamp", ts)
+    if ts < 0:
+        raise WireError("range", f"negative source timestamp {ts}")
+
+
+def _check_values(t: MsgType, v: tuple) -> None:
+    """The checks of one body's values (as unpacked, or as about to be packed): finite, in range."""
+    if t == MsgType.TRACKER_POSE:
+        b, vis, _, frame, *rest = v
+        _finite("tracker pose", *rest)
+        if b >= len(BODIES) or vis > 1:
+            raise WireError("range", f"tracker pose: body {b} / visible {vis} out of range")
+        if vis and (max(map(abs, rest[:3])) > POS_LIMIT or abs(math.hypot(*rest[3:]) - 1) > 1e-3):
+            raise WireError("range", "tracker pose: position beyond 10 m or quaternion not of unit length")
+    elif t == MsgType.WRENCH:
+        counter, flags, *w = v
+        _finite("wrench", *w)
+        if max(map(abs, w[:3])) > FORCE_LIMIT or max(map(abs, w[3:])) > TORQUE_LIMIT or flags > 1:
+            raise WireError("range", "wrench: beyond any physical sensor range")
+    elif t == MsgType.ROBOT_STATE:
+        flags, *q = v
+        _finite("robot state", *q)
+        if max(map(abs, q)) > Q_LIMIT:
+            raise WireError("range", "robot state: joint angle beyond 4 pi")
+    elif t == MsgType.SETPOINT:
+        index, state, *rest = v
+        _finite("setpoint", *rest)
+        if max(map(abs, rest[:6])) > Q_LIMIT or max(map(abs, rest[6:])) > POS_LIMIT or state > _MAX_STATE:
+            raise WireError("range", "setpoint: value out of range")
 
 
 def decode(data: bytes):
@@ -219,7 +268,8 @@ def _validated(data: bytes, build: bool):
     needs no object)."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise WireError("type", "payload is not bytes")
-    data = bytes(data)
+    if type(data) is not bytes:
+        data = bytes(data)
     if len(data) < HEADER.size:
         raise WireError("size", f"{len(data)} bytes is shorter than the 16-byte header")
     magic, ver, typ, seq, ts = HEADER.unpack_from(data)
@@ -230,61 +280,36 @@ def _validated(data: bytes, build: bool):
     t = _MSG_TYPES.get(typ)
     if t is None:
         raise WireError("type", f"unknown message type {typ}")
-    _finite("timestamp", ts)
-    if ts < 0:
-        raise WireError("range", f"negative source timestamp {ts}")
-    body = data[HEADER.size:]
+    _check_timestamp(ts)
+    n_body = len(data) - HEADER.size
     expect = _BODY[t]
     if t == MsgType.STATUS:
-        if len(body) < expect.size:
-            raise WireError("size", f"status: {len(body)} body bytes, at least {expect.size} expected")
-    elif len(body) != expect.size:
-        raise WireError("size", f"{t.name.lower()}: {len(body)} body bytes, {expect.size} expected")
-    v = expect.unpack_from(body)
-    if t == MsgType.TRACKER_POSE:
-        b, vis, _, frame, *rest = v
-        _finite("tracker pose", *rest)
-        if b >= len(BODIES) or vis > 1:
-            raise WireError("range", f"tracker pose: body {b} / visible {vis} out of range")
-        if vis and (max(map(abs, rest[:3])) > POS_LIMIT or abs(math.hypot(*rest[3:]) - 1) > 1e-3):
-            raise WireError("range", "tracker pose: position beyond 10 m or quaternion not of unit length")
+        if n_body < expect.size:
+            raise WireError("size", f"status: {n_body} body bytes, at least {expect.size} expected")
+    elif n_body != expect.size:
+        raise WireError("size", f"{t.name.lower()}: {n_body} body bytes, {expect.size} expected")
+    v = expect.unpack_from(data, HEADER.size)
+    if t in _CHECKED:
+        _check_values(t, v)
         if not build:
             return None
-        return TrackerPose(seq, ts, BODIES[b], frame, bool(vis), np.array(rest[:3]), np.array(rest[3:]))
-    if t == MsgType.WRENCH:
-        counter, flags, *w = v
-        _finite("wrench", *w)
-        if max(map(abs, w[:3])) > FORCE_LIMIT or max(map(abs, w[3:])) > TORQUE_LIMIT or flags > 1:
-            raise WireError("range", "wrench: beyond any physical sensor range")
-        if not build:
-            return None
-        return Wrench(seq, ts, counter, bool(flags & 1), np.array(w))
-    if t == MsgType.ROBOT_STATE:
-        flags, *q = v
-        _finite("robot state", *q)
-        if max(map(abs, q)) > Q_LIMIT:
-            raise WireError("range", "robot state: joint angle beyond 4 pi")
-        if not build:
-            return None
-        return RobotState(seq, ts, np.array(q), flags)
-    if t == MsgType.SETPOINT:
-        index, state, *rest = v
-        _finite("setpoint", *rest)
-        if max(map(abs, rest[:6])) > Q_LIMIT or max(map(abs, rest[6:])) > POS_LIMIT or state > _MAX_STATE:
-            raise WireError("range", "setpoint: value out of range")
-        if not build:
-            return None
-        return Setpoint(seq, ts, index, State(state), np.array(rest[:6]), np.array(rest[6:]))
+        if t == MsgType.TRACKER_POSE:
+            return TrackerPose(seq, ts, BODIES[v[0]], v[3], bool(v[1]), np.array(v[4:7]), np.array(v[7:]))
+        if t == MsgType.WRENCH:
+            return Wrench(seq, ts, v[0], bool(v[1] & 1), np.array(v[2:]))
+        if t == MsgType.ROBOT_STATE:
+            return RobotState(seq, ts, np.array(v[1:]), v[0])
+        return Setpoint(seq, ts, v[0], _STATES[v[1]], np.array(v[2:8]), np.array(v[8:]))
     if t == MsgType.CONTROL:
         try:
             return Control(seq, ts, Command(v[0]))
         except ValueError:
             raise WireError("range", f"control: unknown command {v[0]}") from None
     state, reason, index, n = v
-    if len(body) != expect.size + n or n > MAX_TEXT or state > _MAX_STATE:
+    if n_body != expect.size + n or n > MAX_TEXT or state > _MAX_STATE:
         raise WireError("size", "status: text length does not match the payload")
     try:
-        text = body[expect.size:].decode("utf-8")
+        text = data[HEADER.size + expect.size:].decode("utf-8")
     except UnicodeDecodeError:
         raise WireError("range", "status: text is not UTF-8") from None
     return Status(seq, ts, State(state), reason, index, text)
