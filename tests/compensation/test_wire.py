@@ -64,6 +64,28 @@ def test_nan_version_magic_range():
         w.encode(w.RobotState(1, 0.0, np.array([0, 0, np.inf, 0, 0, 0])))
 
 
+def test_the_sender_refuses_what_a_receiver_would():
+    """encode checks the values it packs: every message decode would reject is refused before it is
+    sent, with the same kind of error."""
+    q, p = np.zeros(6), np.zeros(3)
+    bad = {
+        "nonfinite": [w.Setpoint(1, 0.0, 0, w.State.RUNNING, q, np.array([0.0, np.nan, 0.0])),
+                      w.TrackerPose(1, 0.0, "tool", 1, True, np.array([np.inf, 0, 0]), np.array([1.0, 0, 0, 0])),
+                      w.Wrench(1, float("nan"), 1, False, np.zeros(6))],
+        "range": [w.Setpoint(1, 0.0, 0, w.State.RUNNING, q + 20.0, p),
+                  w.TrackerPose(1, 0.0, "tool", 1, True, p, np.array([2.0, 0, 0, 0])),
+                  w.RobotState(1, -1.0, q)],
+        "size": [w.RobotState(1, 0.0, np.zeros(5)), w.Setpoint(1, 0.0, 0, w.State.RUNNING, q, np.zeros(4))],
+    }
+    for kind, msgs in bad.items():
+        for m in msgs:
+            with pytest.raises(w.WireError) as e:
+                w.encode(m)
+            assert e.value.kind == kind, (m, e.value)
+    # an invisible body carries no pose to check
+    assert w.decode(w.encode(w.TrackerPose(1, 0.0, "tool", 1, False, p, np.array([0.0, 0, 0, 0])))).visible is False
+
+
 @settings(max_examples=400, deadline=None)
 @given(st.binary(max_size=200))
 def test_random_bytes_never_crash(data):
