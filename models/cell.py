@@ -282,15 +282,11 @@ class MillingForce:
         X = self._X_WI_at(t)
         return X[:3, :3].T @ (p_W - X[:3, 3])
 
-    def _axial(self, u: np.ndarray) -> float:
-        """Axial force per unit of f for feed direction u: k_axial across the bed, none when sinking."""
-        return self.model.material.k_axial * max(1.0 - float(u[2]) ** 2, 0.0)
-
     def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None) -> np.ndarray:
-        X_WI = self._X_WI_at(t)
         if self._last is None:
-            self._last = X_WI[:3, :3].T @ (X_WT[:3, 3] - X_WI[:3, 3])
+            self._last = self._to_I(t, X_WT[:3, 3])
             return np.zeros(3)
+        X_WI = self._X_WI_at(t)
         # u and f together (compiled: models.kernels.milling_period, in W: milling_period_W): the
         # direction is solved with the feed force the period ends at, so that the burr's step (the
         # arm's drive plus the change of its deflection under that force) lies along u; the axial
