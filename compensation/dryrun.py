@@ -67,11 +67,26 @@ def true_X_WI(robot) -> np.ndarray:
     return make_pose(R, robot.X_WT(robot.nominal_q)[:3, 3] + np.array([0.004, -0.003, -0.002]))
 
 
+@dataclass(frozen=True)
+class LinearDrift:
+    """The patient's slow shift in W: along x by ``d`` (m), linearly over ``T`` (s), then held."""
+
+    d: float
+    T: float
+
+    def __call__(self, t: float) -> np.ndarray:
+        """The shift at time t (s) as a 4x4 applied in W."""
+        return make_pose(np.eye(3), np.array([self.d * min(t / self.T, 1.0), 0.0, 0.0]))
+
+    def many(self, t: np.ndarray) -> np.ndarray:
+        """The shifts at the times t (n,), (n, 4, 4) at once."""
+        X = np.tile(np.eye(4), (len(t), 1, 1))
+        X[:, 0, 3] = self.d * np.minimum(np.asarray(t, float) / self.T, 1.0)
+        return X
+
+
 def make_cell(truth: SimTruth, X_WI: np.ndarray, dt: float = 0.004) -> SimCell:
-    drift = None
-    if truth.drift_mm:
-        d, T = truth.drift_mm * MM, truth.drift_time_s
-        drift = lambda t: make_pose(np.eye(3), np.array([d * min(t / T, 1.0), 0.0, 0.0]))  # noqa: E731
+    drift = LinearDrift(truth.drift_mm * MM, truth.drift_time_s) if truth.drift_mm else None
     cell = SimCell(compliance=Scaled(JointStiffness(), truth.compliance_scale), dt=dt, seed=truth.seed, drift=drift,
                    tracker_config=TrackerConfig(noise_rms=truth.tracker_noise_mm * MM))
     cell.X_WD0 = X_WI @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))  # the patient DRB on the skull
@@ -270,13 +285,20 @@ class _Trace:
         to_I = lambda key: np.array(r[key]).reshape(-1, 3) @ R.T  # noqa: E731 - directions W -> I
         # the true burr centre in the implant frame that moved with the patient's DRB: X_IW D(t)^-1 p_W
         # with D(t) = X_WD(t) X_DW0
-        D = np.array([self.cell.X_WD(x) @ self.X_DW0 for x in t]).reshape(-1, 4, 4)
+        drift = self.cell.drift
+        if drift is None:
+            D = np.tile(self.cell.X_WD0 @ self.X_DW0, (len(t), 1, 1))
+        elif hasattr(drift, "many"):  # X_WD(t) = drift(t) X_WD0, for all t at once
+            D = drift.many(t) @ (self.cell.X_WD0 @ self.X_DW0)
+        else:
+            D = np.array([self.cell.X_WD(x) @ self.X_DW0 for x in t]).reshape(-1, 4, 4)
         p_W = np.array(r["p_W"]).reshape(-1, 3)
         p_undrifted = np.einsum("nji,nj->ni", D[:, :3, :3], p_W - D[:, :3, 3])
         actual = p_undrifted @ R.T + self.X_IW[:3, 3]
         # the planned centre at the corrector's plan time
-        kw = np.array([plan.row_at(x) for x in r["tau"]]).reshape(-1, 2)
-        k, w = kw[:, 0].astype(int), kw[:, 1:]
+        x = np.asarray(r["tau"], float) / plan.dt  # plan.row_at for every cycle at once
+        k = np.minimum(x.astype(int), plan.n - 2)
+        w = np.clip(x - k, 0.0, 1.0)[:, None]
         planned = (1 - w) * plan.p_I[k] + w * plan.p_I[k + 1]
         return VariantRun(name, t, actual, planned, to_I("F_W"), r["state"], np.array(r["row"]), misses, finished,
                           float(t[-1]) if len(t) else 0.0, stock, to_I("cf"), to_I("ct"), to_I("fm"))

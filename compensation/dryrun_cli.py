@@ -79,24 +79,21 @@ def _variant_in_worker(i: int, *args):
     return variant_job(*args, shared=_Slot(i))
 
 
-def _run_parallel(variants, configs, truth, X_WI_true, material, r, jobs, bar) -> dict:
-    """Each variant in its own process, each with its own embedded zenoh session (see Lockstep);
-    progress comes back through shared memory."""
-    import multiprocessing as mp
-
-    progress = mp.get_context("spawn").Array("d", len(variants), lock=False)
-    with _pool(jobs, progress) as pool:
-        futures = {name: pool.submit(_variant_in_worker, i, name, configs[name][0], truth, X_WI_true, configs[name][1],
-                                     _free_port(), material, r) for i, name in enumerate(variants)}
-        shown = 0.0
-        while not all(f.done() for f in futures.values()):
-            time.sleep(0.5)
-            now = sum(progress[i] * configs[n][0].duration for i, n in enumerate(variants))
-            if now > shown:
-                bar.update(round(now - shown, 2))
-                shown = now
-            bar.set_postfix_str(" ".join(f"{n} {100 * progress[i]:.0f}%" for i, n in enumerate(variants)))
-        return {name: f.result() for name, f in futures.items()}
+def _run_parallel(pool, progress, variants, configs, truth, X_WI_true, material, r, bar) -> dict:
+    """Each variant in a worker process of ``pool`` (made by ``_pool`` with ``progress``, one slot per
+    variant), each with its own embedded zenoh session (see Lockstep); progress comes back through
+    shared memory."""
+    futures = {name: pool.submit(_variant_in_worker, i, name, configs[name][0], truth, X_WI_true, configs[name][1],
+                                 _free_port(), material, r) for i, name in enumerate(variants)}
+    shown = 0.0
+    while not all(f.done() for f in futures.values()):
+        time.sleep(0.5)
+        now = sum(progress[i] * configs[n][0].duration for i, n in enumerate(variants))
+        if now > shown:
+            bar.update(round(now - shown, 2))
+            shown = now
+        bar.set_postfix_str(" ".join(f"{n} {100 * progress[i]:.0f}%" for i, n in enumerate(variants)))
+    return {name: f.result() for name, f in futures.items()}
 
 
 def _plan_args(shape, units, out, compensation: str, stiffness, placement, plan_cfg: dict,
@@ -153,6 +150,13 @@ def _free_port() -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    from contextlib import ExitStack
+
+    with ExitStack() as stack:  # the worker pool and the helper thread end with the run
+        return _run(args, stack)
+
+
+def _run(args: argparse.Namespace, stack) -> int:
     from scipy.spatial import cKDTree
     from tqdm import tqdm
 
@@ -194,9 +198,16 @@ def run(args: argparse.Namespace) -> int:
     jobs = {"none": _plan_args(args.shape, args.units, out / "plan-none", "none", None, out / "placement.json", plan_cfg),
             "full": _plan_args(args.shape, args.units, out / "plan-full", "joint", out / "stiffness.json",
                                out / "placement.json", plan_cfg, picture=True)}
-    with _pool(2) as pool:
-        for f in [pool.submit(_make_plan, a) for a in jobs.values()]:
-            f.result()
+    # one pool of workers for the plans and then the variants (a spawned worker costs about a second
+    # of imports); the variants report their progress through a shared array
+    import multiprocessing as mp
+    from concurrent.futures import ThreadPoolExecutor
+
+    n_jobs = 1 if args.realtime else max(1, min(args.jobs or len(variants), len(variants)))
+    progress = mp.get_context("spawn").Array("d", len(variants), lock=False)
+    pool = stack.enter_context(_pool(max(2, n_jobs), progress))
+    for f in [pool.submit(_make_plan, a) for a in jobs.values()]:
+        f.result()
     plans = {name: StreamPlan.from_dir(a.out) for name, a in jobs.items()}
     # the envelope protects the dura; to compare the variants to the end the dry run widens it to
     # 2 mm unless [safety] envelope_margin_mm says otherwise (the real default is 0.5 mm)
@@ -221,9 +232,9 @@ def run(args: argparse.Namespace) -> int:
     meta = json.loads((out / "plan-full" / "plan.json").read_text())
     r, material = meta["tool"]["radius"], meta["material"]
     tree = cKDTree(plans["full"].p_I)
-    bed = planned_bed(plans["full"], r)
+    bed_later = stack.enter_context(ThreadPoolExecutor(max_workers=1)).submit(planned_bed, plans["full"], r)  # while streaming
     total = sum(configs[name][0].duration for name in variants)
-    jobs = 1 if args.realtime else max(1, min(args.jobs or len(variants), len(variants)))
+    jobs = n_jobs
     log(f"streaming {len(variants)} variants over embedded zenoh, "
         + (f"at wall-clock pace on {args.listen}, cell {args.cell!r} ..." if args.realtime else f"{jobs} at a time ..."))
     with tqdm(total=round(total, 1), unit="s sim", desc="dry run", file=sys.stderr, disable=None) as bar:
@@ -244,16 +255,24 @@ def run(args: argparse.Namespace) -> int:
                 else:
                     runs[name] = run_variant(name, p, truth, X_WI_true, c, _free_port(), progress, material, r)
         else:
-            runs.update(_run_parallel(variants, configs, truth, X_WI_true, material, r, jobs, bar))
+            runs.update(_run_parallel(pool, progress, variants, configs, truth, X_WI_true, material, r, bar))
+    bed = bed_later.result()
     for name in variants:
         metrics["variants"][name] = score(runs[name], bed, tree, r)
-        save_trace(runs[name], out / "traces" / f"{name}.npz")
+    # wall_time_s: calibration, planning, streaming and scoring; the traces and the report follow
     metrics["wall_time_s"] = time.perf_counter() - t_wall
     metrics["sim_time_s"] = float(sum(run.sim_time for run in runs.values()))
     metrics["sim"] = truth.__dict__
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
-    if all(v in runs for v in VARIANTS):
-        atomic_write_text(out / "report.html", report_html(runs, metrics, plans["full"], bed, r, str(args.shape)))
+    from concurrent.futures import ThreadPoolExecutor
+
+    # the traces are compressed (zlib lets go of the GIL) on the other core while the report is drawn
+    with ThreadPoolExecutor(max_workers=2) as ex:
+        saved = [ex.submit(save_trace, runs[name], out / "traces" / f"{name}.npz") for name in variants]
+        if all(v in runs for v in VARIANTS):
+            atomic_write_text(out / "report.html", report_html(runs, metrics, plans["full"], bed, r, str(args.shape)))
+        for f in saved:
+            f.result()
     cols = ("max_error_mm", "rms_error_mm", "p95_error_mm", "max_tracking_error_mm", "max_overcut_mm", "max_force_n",
             "milling_time_s", "deadline_misses")
     wd = {c: max(15, len(c)) for c in cols}
