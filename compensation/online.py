@@ -336,6 +336,9 @@ class Corrector:
 
     def _advance_rate(self) -> None:
         s, inp, out = self.state, self._inp, self._out
+        if s.rate == s.target_rate and s.rate_acc == 0.0:  # at the target rate, at rest: ruckig keeps it (most cycles)
+            s.tau = min(s.tau + s.rate * self.lim.dt, self.plan.duration)
+            return
         inp.current_position = [s.tau]
         inp.current_velocity = [s.rate]
         inp.current_acceleration = [s.rate_acc]

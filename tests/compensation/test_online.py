@@ -333,3 +333,20 @@ def test_the_lead_along_the_feed_follows_the_smaller_ratio(plan_dir):
     assert abs(np.median(ratio) - 1.2 / 1.8) < 0.03, np.median(ratio)
     across = low[ib, 2] - fast[ia, 2]
     assert np.percentile(np.abs(across), 95) < 5e-6, np.percentile(np.abs(across), 95)
+
+
+def test_the_steady_feed_shortcut_is_what_ruckig_gives(plan_dir):
+    """At its target rate and at rest the corrector skips ruckig: ruckig itself keeps such a state
+    exactly (same rate, zero acceleration), so the plan time advances by rate * dt either way."""
+    plan = StreamPlan.from_dir(plan_dir)
+    corr = Corrector(plan, None, CorrectorConfig(limits=SafetyLimits(dt=plan.dt)))
+    inp, out = corr._inp, corr._out
+    for rate in (0.0, 1e-9, 0.2, 0.37, 1.0):
+        for tau in (0.0, 1.234, 0.5 * plan.duration):
+            inp.current_position, inp.current_velocity, inp.current_acceleration = [tau], [rate], [0.0]
+            inp.target_velocity, inp.target_acceleration = [rate], [0.0]
+            corr._otg.update(inp, out)
+            assert out.new_velocity[0] == rate and out.new_acceleration[0] == 0.0
+            corr.state.tau, corr.state.rate, corr.state.rate_acc, corr.state.target_rate = tau, rate, 0.0, rate
+            corr._advance_rate()
+            assert corr.state.tau == min(tau + rate * plan.dt, plan.duration) and corr.state.rate == rate
