@@ -204,8 +204,8 @@ def _run(args: argparse.Namespace, stack) -> int:
     from concurrent.futures import ThreadPoolExecutor
 
     n_jobs = 1 if args.realtime else max(1, min(args.jobs or len(variants), len(variants)))
-    progress = mp.get_context("spawn").Array("d", len(variants), lock=False)
-    pool = stack.enter_context(_pool(max(2, n_jobs), progress))
+    shared_progress = mp.get_context("spawn").Array("d", len(variants), lock=False)
+    pool = stack.enter_context(_pool(max(2, n_jobs), shared_progress))
     for f in [pool.submit(_make_plan, a) for a in jobs.values()]:
         f.result()
     plans = {name: StreamPlan.from_dir(a.out) for name, a in jobs.items()}
@@ -255,7 +255,7 @@ def _run(args: argparse.Namespace, stack) -> int:
                 else:
                     runs[name] = run_variant(name, p, truth, X_WI_true, c, _free_port(), progress, material, r)
         else:
-            runs.update(_run_parallel(pool, progress, variants, configs, truth, X_WI_true, material, r, bar))
+            runs.update(_run_parallel(pool, shared_progress, variants, configs, truth, X_WI_true, material, r, bar))
     bed = bed_later.result()
     for name in variants:
         metrics["variants"][name] = score(runs[name], bed, tree, r)
@@ -264,8 +264,6 @@ def _run(args: argparse.Namespace, stack) -> int:
     metrics["sim_time_s"] = float(sum(run.sim_time for run in runs.values()))
     metrics["sim"] = truth.__dict__
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
-    from concurrent.futures import ThreadPoolExecutor
-
     # the traces are compressed (zlib lets go of the GIL) on the other core while the report is drawn
     with ThreadPoolExecutor(max_workers=2) as ex:
         saved = [ex.submit(save_trace, runs[name], out / "traces" / f"{name}.npz") for name in variants]

@@ -24,8 +24,9 @@ Per cycle:
    forward by the excess and stays there; a fast ratio that spikes where a link meets more stock
    than planned would leave it ahead of the plan, in the wall the link ends at. "measured" is a
    positive feedback wherever the force comes from the burr's own motion into the stock: the bone
-   pushes back on a burr driven into the wall, the correction drives it further in. On the simulated bone it runs into the
-   force limit within seconds on a pre-compensated plan, so it is not the default.
+   pushes back on a burr driven into the wall, the correction drives it further in. On the
+   simulated bone it runs into the force limit within seconds on a pre-compensated plan, so it is
+   not the default.
 3. Tracker correction: a slow first-order loop (gain tracker_gain, 1/s) on the frame error, the
    tracked burr centre in the patient's implant frame (via the patient DRB) against the robot's
    own estimate of it (measured joints plus the deflection under the measured force) in the

@@ -177,7 +177,7 @@ def _hdr(t: MsgType, seq: int, ts: float) -> bytes:
 def encode(msg) -> bytes:
     """Bytes of a message (see docs/PROTOCOL.md). Refuses NaN/inf: nothing non-finite is sent."""
     if isinstance(msg, Wrench):
-        t, v = MsgType.WRENCH, (msg.counter & 0xFFFFFFFF, int(msg.overrange), *msg.wrench.tolist())
+        t, v = MsgType.WRENCH, (msg.counter & 0xFFFFFFFF, int(msg.overrange), *np.asarray(msg.wrench, float).tolist())
     elif isinstance(msg, RobotState):
         t, v = MsgType.ROBOT_STATE, (msg.flags, *np.asarray(msg.q, float).tolist())
     elif isinstance(msg, Setpoint):
