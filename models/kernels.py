@@ -582,4 +582,6 @@ def warm_up() -> None:
                      mat, 0.004, 1e-4, 1.0, 4)
     ft_reading(np.zeros(6), np.zeros(6), np.zeros(9), 0.0, np.ones(6), np.ones(6), np.ones(6))
     ft_reading_of_force(e3, X, X[:3, 3], np.zeros(6), np.zeros(9), 0.0, np.ones(6), np.ones(6), np.ones(6))
+    for p in (e3, X[:3, 3]):  # models.sensors.wrench_at_sensor: contiguous or a pose's column
+        wrench_in_S(e3, X, p)
     noisy_pose(X, e3, e3)

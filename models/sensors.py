@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from models.errors import RonafValueError
-from models.kernels import ft_reading, ft_reading_of_force, noisy_pose
+from models.kernels import ft_reading, ft_reading_of_force, noisy_pose, wrench_in_S
 from models.poses import make_pose
 
 
@@ -260,13 +260,8 @@ class SimFTSensor:
 
 def wrench_at_sensor(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray) -> np.ndarray:
     """Wrench in the sensor frame S (N, N m, torque about S's origin) of a pure force F_W (N)
-    applied at the point p_WT (m)."""
-    R = X_WS[:3, :3]
-    f_S = R.T @ F_W
-    r_S = R.T @ (p_WT - X_WS[:3, 3])
-    t_S = np.array([r_S[1] * f_S[2] - r_S[2] * f_S[1], r_S[2] * f_S[0] - r_S[0] * f_S[2],
-                    r_S[0] * f_S[1] - r_S[1] * f_S[0]])  # r x f (np.cross costs ~15 us here)
-    return np.concatenate([f_S, t_S])
+    applied at the point p_WT (m). Compiled: ``models.kernels.wrench_in_S``."""
+    return wrench_in_S(np.asarray(F_W, dtype=float), np.asarray(X_WS, dtype=float), np.asarray(p_WT, dtype=float))
 
 
 

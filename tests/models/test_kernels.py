@@ -218,7 +218,7 @@ def test_sensor_kernels_match_numpy():
     """The F/T reading (wrench at the sensor, bias walk, noise, clipping, quantisation) and the
     tracker's noisy pose against the same arithmetic in numpy."""
     from models.kernels import ft_reading, ft_reading_of_force, noisy_pose
-    from models.sensors import _rotvec_to_R, wrench_at_sensor
+    from models.sensors import _rotvec_to_R
 
     rng = np.random.default_rng(4)
     for _ in range(50):
@@ -230,7 +230,8 @@ def test_sensor_kernels_match_numpy():
         res = rg / 4000
         bias = rng.normal(0, 0.5, 6)
         walk = 0.01 * np.sqrt(0.004)
-        w = wrench_at_sensor(F_W, X_WS, p_WT)
+        R = X_WS[:3, :3]
+        w = np.concatenate([R.T @ F_W, np.cross(R.T @ (p_WT - X_WS[:3, 3]), R.T @ F_W)])  # r x f about S's origin
         b_ref = bias.copy()
         b_ref[:3] += walk * z[:3]
         m = w + b_ref + sd * z[3:]
