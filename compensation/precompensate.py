@@ -15,7 +15,8 @@ import numpy as np
 
 from compensation.ik import DifferentialIK, IKParams, errors_at, qp_pieces_at
 from models.robot import Robot
-from models.stiffness import ComplianceModel
+from models.kernels import precompensate_rows
+from models.stiffness import ComplianceModel, JointStiffness
 
 
 @dataclass(frozen=True)
@@ -32,11 +33,13 @@ def precompensate(robot: Robot, X_WI: np.ndarray, p_IT: np.ndarray, F_I: np.ndar
                   q0: np.ndarray | None = None, axis_I: np.ndarray = np.array([0.0, 0.0, 1.0]), passes: int = 2,
                   backend: str = "osqp", dt: float | None = None,
                   progress: Callable[[int, int], None] | None = None, ik_params: IKParams | None = None,
-                  interior_first: bool = True) -> Compensated:
+                  interior_first: bool = True, compiled: bool = True) -> Compensated:
     """Pre-compensated commands and joint setpoints for planned burr positions p_IT (K, 3, m, frame I)
     under predicted forces F_I (K, 3, N, frame I); ``model`` None means no compensation. ``dt``
     (s) limits each step to the joint speed limits; ``progress(k, K)`` is called now and then;
-    ``interior_first`` as in DifferentialIK (False: the backend solves every step).
+    ``interior_first`` as in DifferentialIK (False: the backend solves every step). On a compiled
+    chain with a joint-stiffness model (or none) the sweep is compiled (``compiled`` False: the
+    Python loop it is tested against; the same rows, to rounding).
 
     The first setpoint is solved to convergence with ``passes`` compensation passes. Along the path
     each setpoint then takes one QP step from the previous configuration, with C evaluated there
@@ -58,23 +61,57 @@ def precompensate(robot: Robot, X_WI: np.ndarray, p_IT: np.ndarray, F_I: np.ndar
     q = ik.solve(q, p_des[0], z_W).q
     for _ in range(passes if model is not None else 0):
         q = ik.solve(q, p_des[0] - model.compliance_W(robot, q) @ F_W[0], z_W).q
-    X, J = robot.fk_jacobian(q)
+    compiled = compiled and robot._chain is not None and interior_first and (model is None or isinstance(model, JointStiffness))
+    if compiled:
+        _sweep_compiled(robot, ik, model, q, p_des, F_W, z_W, Q, P, D, progress)
+        return Compensated(P, Q, D)
     for k in range(K):
-        if model is not None:
-            D[k] = model.compliance_from_fk(X, J) @ F_W[k]
-        p_cmd = p_des[k] - D[k]
-        H, g, lb, ub, e_p, e_a = qp_pieces_at(robot, q, X, J, p_cmd, z_W, ik.q_ref, prm)
-        if np.linalg.norm(e_p) >= prm.tol_position or np.linalg.norm(e_a) >= prm.tol_axis:
-            q = ik._apply(q, p_cmd, H, g, lb, ub)
-            X, J = robot.fk_jacobian(q)
-            e_p, e_a, _, _ = errors_at(X, J, p_cmd, z_W)
-            if np.linalg.norm(e_p) >= prm.tol_position or np.linalg.norm(e_a) >= prm.tol_axis:
-                q = ik.solve(q, p_cmd, z_W).q
-                X, J = robot.fk_jacobian(q)
-        Q[k], P[k] = q, p_cmd
+        q = _one_row(robot, ik, model, q, k, p_des, F_W, z_W, Q, P, D)
         if progress is not None and (k % 1000 == 0 or k == K - 1):
             progress(k, K)
     return Compensated(P, Q, D)
+
+
+def _sweep_compiled(robot: Robot, ik: DifferentialIK, model: JointStiffness | None, q: np.ndarray, p_des: np.ndarray,
+                    F_W: np.ndarray, z_W: np.ndarray, Q: np.ndarray, P: np.ndarray, D: np.ndarray, progress) -> None:
+    """The rows in compiled sweeps (models.kernels.precompensate_rows, in chunks for the progress);
+    a row a sweep cannot finish (a bound binds, or one step misses the tolerance) is done by
+    ``_one_row``, the same way as without the kernel."""
+    prm, K = ik.params, len(p_des)
+    lo, hi = robot.q_bounds
+    inv_kq, C_tool = (model._inv_kq, model._C_tool) if model is not None else (np.ones(robot.nq), np.zeros((3, 3)))
+    k0 = 0
+    while k0 < K:
+        k1 = min(K, k0 + 5000)
+        k, q = precompensate_rows(k0, k1, q, *robot._chain, p_des, F_W, model is not None, inv_kq, C_tool, z_W, ik.q_ref,
+                                  prm.w_position, prm.w_axis, prm.w_posture + prm.damping, prm.w_posture, lo, hi,
+                                  prm.limit_margin, robot.v_max, -1.0 if prm.dt is None else prm.dt, prm.tol_position,
+                                  prm.tol_axis, Q, P, D)
+        if k < k1:
+            q = _one_row(robot, ik, model, q, k, p_des, F_W, z_W, Q, P, D)
+            k += 1
+        k0 = k
+        if progress is not None:
+            progress(k0 - 1, K)
+
+
+def _one_row(robot: Robot, ik: DifferentialIK, model, q: np.ndarray, k: int, p_des: np.ndarray, F_W: np.ndarray,
+             z_W: np.ndarray, Q: np.ndarray, P: np.ndarray, D: np.ndarray) -> np.ndarray:
+    """Row k of the sweep from q, as the loop in ``precompensate`` does it; returns the new q."""
+    prm = ik.params
+    X, J = robot.fk_jacobian(q)
+    if model is not None:
+        D[k] = model.compliance_from_fk(X, J) @ F_W[k]
+    p_cmd = p_des[k] - D[k]
+    H, g, lb, ub, e_p, e_a = qp_pieces_at(robot, q, X, J, p_cmd, z_W, ik.q_ref, prm)
+    if np.linalg.norm(e_p) >= prm.tol_position or np.linalg.norm(e_a) >= prm.tol_axis:
+        q = ik._apply(q, p_cmd, H, g, lb, ub)
+        X, J = robot.fk_jacobian(q)
+        e_p, e_a, _, _ = errors_at(X, J, p_cmd, z_W)
+        if np.linalg.norm(e_p) >= prm.tol_position or np.linalg.norm(e_a) >= prm.tol_axis:
+            q = ik.solve(q, p_cmd, z_W).q
+    Q[k], P[k] = q, p_cmd
+    return q
 
 
 def nominal_X_WI(robot: Robot) -> np.ndarray:

@@ -101,3 +101,20 @@ def test_identified_model_lands_within_50um(robot, trajectory, which):
     actual = execute(robot, X_WI, comp.q, F_I, t, true)
     err = np.linalg.norm(actual - p_I, axis=1)
     assert err.max() <= 0.05e-3, err.max()
+
+
+def test_the_compiled_sweep_is_the_python_loop(robot, trajectory):
+    """On the RX90's compiled chain with a joint-stiffness model (and with none) the sweep runs in
+    models.kernels.precompensate_rows; it gives the Python loop's rows to rounding. A
+    2 mm jump in the path (one linearised step misses the tolerance there) sends that row back to the
+    loop's own code mid-sweep, and the sweep goes on after it."""
+    t, p_I, F_I = trajectory
+    X_WI = nominal_X_WI(robot)
+    jump = p_I.copy()
+    jump[len(jump) // 2:] += np.array([2e-3, -1e-3, 0.5e-3])
+    for model, p in ((JointStiffness(), p_I), (None, p_I), (JointStiffness(), jump)):
+        a = precompensate(robot, X_WI, p, F_I, model, dt=0.004)
+        b = precompensate(robot, X_WI, p, F_I, model, dt=0.004, compiled=False)
+        np.testing.assert_allclose(a.q, b.q, atol=1e-10)
+        np.testing.assert_allclose(a.p_cmd_W, b.p_cmd_W, atol=1e-12)
+        np.testing.assert_allclose(a.deflection_W, b.deflection_W, atol=1e-12)
