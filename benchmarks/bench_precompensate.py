@@ -30,12 +30,16 @@ def main() -> None:
     X_WI = nominal_X_WI(robot)
     model = JointStiffness()
     print(f"dummy plan: {len(tr.t)} setpoints ({tr.duration:.0f} s of milling)")
-    for backend, interior_first in (("osqp", True), ("osqp", False), ("casadi", False), ("dls", False)):
+    runs = (("default: compiled sweep (interior, else osqp)", "osqp", True, True),
+            ("the same in the Python loop", "osqp", True, False),
+            ("osqp, every step", "osqp", False, False), ("casadi, every step", "casadi", False, False),
+            ("dls, every step", "dls", False, False))
+    for name, backend, interior_first, compiled in runs:
         t0 = time.perf_counter()
-        c = precompensate(robot, X_WI, tr.position, tr.force, model, backend=backend, dt=0.004, interior_first=interior_first)
+        c = precompensate(robot, X_WI, tr.position, tr.force, model, backend=backend, dt=0.004, interior_first=interior_first,
+                          compiled=compiled)
         dt = time.perf_counter() - t0
-        name = "default (interior, else osqp)" if interior_first else f"{backend}, every step"
-        print(f"  {name:30s} {dt:6.1f} s  ({dt / len(tr.t) * 1e6:.0f} us per setpoint)")
+        print(f"  {name:46s} {dt:6.2f} s  ({dt / len(tr.t) * 1e6:.1f} us per setpoint)")
     print("redundancy objective (osqp), over the whole plan:")
     for w in (1e-5, 1e-6, 1e-7, 0.0):
         prm = IKParams(dt=0.004, w_posture=w, damping=1e-9)
