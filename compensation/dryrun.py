@@ -512,7 +512,7 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, planned: HeightMap,
         ax[i, 0].set_ylabel(f"{a} [mm]")
         ax[i, 1].plot(full.t, full.F_true_I[:, i], lw=0.6, color="tab:blue")
         ax[i, 1].set_ylabel(f"F{a} [N]")
-    ax[0, 0].legend(fontsize=7)
+    ax[0, 0].legend(fontsize=7, loc="upper right")  # "best" would search 400k points for a place
     ax[2, 0].set_xlabel("t [s]")
     ax[2, 1].set_xlabel("t [s]")
     fig.suptitle("Fig. 6: burr centre per axis (implant frame) and the force on the tool")
@@ -528,7 +528,7 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, planned: HeightMap,
     ax.plot(plan.p_I[sel, 0] * 1e3, plan.p_I[sel, 2] * 1e3, ".", ms=0.5, color="k", label="planned")
     ax.set_xlabel("x [mm]")
     ax.set_ylabel("z of the burr centre [mm]")
-    ax.legend(markerscale=10, fontsize=8)
+    ax.legend(markerscale=10, fontsize=8, loc="upper right")
     fig.suptitle("Fig. 7: side view, planned against effective path")
     fig.tight_layout()
     figs.append(("Side view X/Z (paper's Fig. 7)", _png(fig)))
@@ -537,9 +537,10 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, planned: HeightMap,
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
     for a, name in zip(ax, ("none", "full")):
         run = runs[name]
-        sel = run.actual_I[:, 2] - r < 0
-        e = tree.query(run.actual_I[sel])[0] * 1e3
-        sc = a.scatter(run.actual_I[sel, 0] * 1e3, run.actual_I[sel, 1] * 1e3, c=e, s=1, cmap="viridis", vmin=0,
+        p = run.actual_I[run.actual_I[:, 2] - r < 0]
+        p = p[::max(1, -(-len(p) // 60000))]  # at most ~60k dots: several per pixel still, and a second less to draw
+        e = tree.query(p)[0] * 1e3
+        sc = a.scatter(p[:, 0] * 1e3, p[:, 1] * 1e3, c=e, s=1, cmap="viridis", vmin=0,
                        vmax=max(0.05, metrics["variants"]["none"]["p95_error_mm"]))
         a.set_aspect("equal")
         a.set_title(f"{name}: distance to the planned path [mm]")
