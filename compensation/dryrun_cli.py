@@ -85,9 +85,11 @@ def _run_parallel(pool, progress, variants, configs, truth, X_WI_true, material,
     shared memory."""
     futures = {name: pool.submit(_variant_in_worker, i, name, configs[name][0], truth, X_WI_true, configs[name][1],
                                  _free_port(), material, r) for i, name in enumerate(variants)}
+    from concurrent.futures import ALL_COMPLETED, wait
+
     shown = 0.0
     while not all(f.done() for f in futures.values()):
-        time.sleep(0.5)
+        wait(futures.values(), timeout=0.5, return_when=ALL_COMPLETED)  # back at once when the last one ends
         now = sum(progress[i] * configs[n][0].duration for i, n in enumerate(variants))
         if now > shown:
             bar.update(round(now - shown, 2))
