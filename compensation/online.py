@@ -243,6 +243,7 @@ class StepOut:
     events: list
 
 
+_ZERO3 = np.zeros(3)
 HISTORY = 256  # cycles of robot estimates kept (1 s at 4 ms: tracker latency is tens of ms)
 
 
@@ -549,6 +550,8 @@ class Corrector:
             return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, True, events)
 
         target = p_cmd + unload + corr + s.retract * self.z_W
+        if lim.unloaded_margin is not None:  # a clamp on the lead, not a correction: outside the correction limit
+            target = target + self._unloaded_pull(p_cmd + unload + s.corr_force, k)
         # --- envelope: where the burr is expected to end up (measured force, or the predicted one)
         F_est = s.F_W if s.ft_state != "stop" else F_pred
         p_exp_W = target + C_meas @ F_est
@@ -564,6 +567,18 @@ class Corrector:
         q_new = self.ik.stream_step(s.q, target, self.z_W)
         s.q, s.p_cmd_W = q_new, target
         return StepOut(q_new.copy(), target.copy(), s.index, s.mode, True, events)
+
+    def _unloaded_pull(self, q_W: np.ndarray, k: int) -> np.ndarray:
+        """SafetyLimits.unloaded_margin: the move (m, W) that keeps q_W, where the command would put
+        the unloaded burr (the plan's command and the force correction; the tracker's frame
+        correction is not a lead), within the margin of a planned centre; zero where it already is.
+        Counted in ``rejected["unloaded_guard"]`` when it is not."""
+        q_I = self.X_IW[:3, :3] @ q_W + self.X_IW[:3, 3]
+        pulled = self.envelope.pull_within(q_I, self.lim.unloaded_margin, k)
+        if pulled is None:
+            return _ZERO3
+        self._count("unloaded_guard")
+        return self.R_WI @ (pulled - q_I)
 
     def _estimated_at(self, t_capture: float, fallback: np.ndarray) -> np.ndarray:
         """The robot's estimate of the burr centre (registered I) at the cycle closest to a tracker

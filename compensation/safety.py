@@ -47,7 +47,11 @@ class SafetyLimits:
     must stay within it of a planned burr centre. |F| above ``force_limit`` (N) -> feed hold, then
     retract ``retract_distance`` (m) along the tool axis at ``retract_speed`` (m/s). F/T samples above
     ``ft_range`` (N) or changing faster than ``max_force_rate`` (N/s) are rejected. DRB moved by more
-    than ``drb_translation`` (m) / ``drb_rotation`` (rad) -> pause."""
+    than ``drb_translation`` (m) / ``drb_rotation`` (rad) -> pause. ``unloaded_margin`` (m; None: off):
+    the command never puts the unloaded burr (where it goes when the force vanishes) farther than this
+    from a planned burr centre; a lead beyond it (pre-compensation and online correction together)
+    is pulled back toward the nearest planned centre, so a burr that breaks out of the stock springs
+    no farther than this beyond the planned bed, at the cost of the accuracy the lead was for."""
 
     dt: float = 0.004
     ft_hold_cycles: int = 3
@@ -65,6 +69,7 @@ class SafetyLimits:
     drb_translation: float = 1.0e-3
     drb_rotation: float = np.radians(1.0)
     robot_stale_cycles: int = 25
+    unloaded_margin: float | None = None
 
     def __post_init__(self) -> None:
         if not self.ft_stop_cycles > self.ft_hold_cycles >= 1:
@@ -72,6 +77,8 @@ class SafetyLimits:
         for k in ("dt", "max_correction", "max_correction_rate", "envelope_margin", "force_limit", "retract_speed"):
             if not getattr(self, k) > 0:
                 raise RonafValueError(f"safety limit {k} must be > 0")
+        if self.unloaded_margin is not None and not self.unloaded_margin > 0:
+            raise RonafValueError(f"safety limit unloaded_margin must be > 0 (or None: off), got {self.unloaded_margin}")
 
 
 def ft_staleness(age: float | None, lim: SafetyLimits) -> str:
@@ -133,6 +140,22 @@ class Envelope:
 
     def distance(self, p_I: np.ndarray) -> float:
         return float(self.tree.query(p_I)[0])
+
+    def pull_within(self, p_I: np.ndarray, margin: float, near: int) -> np.ndarray | None:
+        """p_I moved toward its nearest planned centre until within ``margin`` of it (m, frame I), or
+        None when it already is within the margin of one; ``near`` as in ``inside``."""
+        lo = max(near - self.window, 0)
+        P = self.p_I[lo:near + self.window]
+        d2 = ((P - p_I) ** 2).sum(axis=1)
+        j = int(np.argmin(d2))
+        if d2[j] <= margin * margin:
+            return None
+        d, i = self.tree.query(p_I)
+        if d <= margin:
+            return None
+        c = self.p_I[i] if d * d < d2[j] else P[j]
+        v = p_I - c
+        return c + v * (margin / float(np.sqrt(v @ v)))
 
     def inside(self, p_I: np.ndarray, near: int | None = None) -> bool:
         """Within the margin of a planned centre. ``near``: a row index to look around first (the

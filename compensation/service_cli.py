@@ -131,7 +131,8 @@ def corrector_config(cfg: dict, calibration: Path | None):
 
     saf = dict(cfg.get("safety", {}))
     mm_keys = {"max_correction_mm": "max_correction", "envelope_margin_mm": "envelope_margin",
-               "retract_distance_mm": "retract_distance", "drb_translation_mm": "drb_translation"}
+               "retract_distance_mm": "retract_distance", "drb_translation_mm": "drb_translation",
+               "unloaded_margin_mm": "unloaded_margin"}
     kw = {}
     for k, v in saf.items():
         if k in mm_keys:

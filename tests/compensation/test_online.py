@@ -350,3 +350,31 @@ def test_the_steady_feed_shortcut_is_what_ruckig_gives(plan_dir):
             corr.state.tau, corr.state.rate, corr.state.rate_acc, corr.state.target_rate = tau, rate, 0.0, rate
             corr._advance_rate()
             assert corr.state.tau == min(tau + rate * plan.dt, plan.duration) and corr.state.rate == rate
+
+
+def test_unloaded_margin_keeps_the_unloaded_burr_near_the_plan(plan_dir):
+    """SafetyLimits.unloaded_margin: wherever the command would leave the burr if the force vanished
+    (the lead of the pre-compensation and the online correction), it stays within the margin of a
+    planned centre, so a breakout springs it no farther than that beyond the planned bed. Without it
+    the lead puts the unloaded burr tenths of a millimetre off (down into the floor, into the wall)."""
+    from scipy.spatial import cKDTree
+
+    plan = StreamPlan.from_dir(plan_dir)
+    tree, X_IW = cKDTree(plan.p_I), invert_pose(plan.X_WI)
+    off = {}
+    for margin in (None, 0.05e-3):
+        cell = make_cell(plan)
+        corr = Corrector(plan, cell.robot, CorrectorConfig(limits=SafetyLimits(dt=plan.dt, unloaded_margin=margin)))
+        latest, seq = Latest(), Sequencer()
+        out, d = corr.step(0.0), []
+        for k in range(int(8.0 / plan.dt)):
+            step = cell.step(out.q)
+            for _, msg in cell_messages(step, seq):
+                latest.take(msg)
+            out = corr.step(step.t, latest.ft, latest.tracker, latest.robot, Command.START if k == 0 else None)
+            assert out.sent and out.state == State.RUNNING or k == 0
+            d.append(tree.query((X_IW @ np.append(out.p_cmd_W, 1.0))[:3])[0])  # the unloaded burr (no tracker loop here)
+        off[margin] = (np.array(d), corr.state.rejected.get("unloaded_guard", 0))
+    assert off[None][0].max() > 0.15e-3, off[None][0].max()  # the lead, unguarded
+    assert off[0.05e-3][0].max() <= 0.05e-3 + 1e-9, off[0.05e-3][0].max()
+    assert off[0.05e-3][1] > 100 and off[None][1] == 0
