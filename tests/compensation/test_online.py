@@ -34,8 +34,10 @@ def make_cell(plan, force_scale=1.3, compliance_scale=1.15, drift=None, seed=0):
     return cell
 
 
-def run(plan, cell, corr, seconds, drop_ft_after=None, fake_ft=None, commands=None, drop_robot_after=None):
-    """Closed loop; returns per-cycle records (t, state, sent, p_actual_I, p_plan_I, tau)."""
+def run(plan, cell, corr, seconds, drop_ft_after=None, fake_ft=None, commands=None, drop_robot_after=None,
+        before_step=None, after_step=None):
+    """Closed loop; returns per-cycle records (t, state, sent, p_actual_I, p_plan_I, tau).
+    ``before_step(k)`` and ``after_step(k, out)`` are called around each corrector step."""
     latest, seq = Latest(), Sequencer()
     X_IW = invert_pose(plan.X_WI)
     rec, events = [], []
@@ -51,7 +53,11 @@ def run(plan, cell, corr, seconds, drop_ft_after=None, fake_ft=None, commands=No
         if fake_ft is not None and step.t > fake_ft[0]:
             latest.ft = Wrench(10**6 + k, step.t, 10**6 + k, False, np.array(fake_ft[1]))
         cmd = Command.START if k == 0 else (commands or {}).get(k)
+        if before_step is not None:
+            before_step(k)
         out = corr.step(step.t, latest.ft, latest.tracker, latest.robot, cmd)
+        if after_step is not None:
+            after_step(k, out)
         events += [(step.t,) + e for e in out.events]
         p_act = (X_IW @ np.append(step.X_WT_actual[:3, 3], 1))[:3]
         kk, w = corr._interp(corr.state.tau)
@@ -307,20 +313,20 @@ def test_the_lead_along_the_feed_follows_the_smaller_ratio(plan_dir):
         cell = make_cell(plan)
         corr = Corrector(plan, cell.robot, CorrectorConfig(along_feed_scale=mode, scale_min_force=1e6, feed_override=False,
                                                            limits=SafetyLimits(dt=plan.dt)))
-        latest, seq = Latest(), Sequencer()
-        out, rows = corr.step(0.0), []
-        for k in range(int(8.0 / plan.dt)):
-            step = cell.step(out.q)
-            for _, msg in cell_messages(step, seq):
-                latest.take(msg)
+        rows = []
+
+        def pin(k, corr=corr):
             corr.state.force_scale, corr.state.force_scale_slow = 1.8, 1.2
-            out = corr.step(step.t, latest.ft, latest.tracker, latest.robot, Command.START if k == 0 else None)
+
+        def record(k, out, corr=corr, rows=rows):
             kk, w = corr._interp(corr.state.tau)
             if corr.state.rate > 0.999 and np.linalg.norm(plan.F_I[kk]) > 5.0 and w < 0.9:  # cutting at full feed
                 p_plan_I = (1 - w) * plan.p_I[kk] + w * plan.p_I[kk + 1]
                 lead_I = R_IW @ (out.p_cmd_W - plan.X_WI[:3, 3]) - p_plan_I
                 along = float(lead_I @ u_I[kk])
                 rows.append((kk, along, np.linalg.norm(lead_I - along * u_I[kk])))
+
+        run(plan, cell, corr, 8.0, before_step=pin, after_step=record)
         leads[mode] = np.array(rows)
     fast, low = leads["fast"], leads["min"]
     assert len(fast) > 500 and len(low) > 500  # seconds of cutting at full feed
@@ -365,15 +371,13 @@ def test_unloaded_margin_keeps_the_unloaded_burr_near_the_plan(plan_dir):
     for margin in (None, 0.05e-3):
         cell = make_cell(plan)
         corr = Corrector(plan, cell.robot, CorrectorConfig(limits=SafetyLimits(dt=plan.dt, unloaded_margin=margin)))
-        latest, seq = Latest(), Sequencer()
-        out, d = corr.step(0.0), []
-        for k in range(int(8.0 / plan.dt)):
-            step = cell.step(out.q)
-            for _, msg in cell_messages(step, seq):
-                latest.take(msg)
-            out = corr.step(step.t, latest.ft, latest.tracker, latest.robot, Command.START if k == 0 else None)
-            assert out.sent and out.state == State.RUNNING or k == 0
-            d.append(tree.query((X_IW @ np.append(out.p_cmd_W, 1.0))[:3])[0])  # the unloaded burr (no tracker loop here)
+        d = []
+
+        def unloaded(k, out, d=d):  # where the command leaves the burr when unloaded (no tracker loop here)
+            d.append(tree.query((X_IW @ np.append(out.p_cmd_W, 1.0))[:3])[0])
+
+        rec, _ = run(plan, cell, corr, 8.0, after_step=unloaded)
+        assert all(r[2] for r in rec) and {r[1] for r in rec} <= {State.RUNNING}
         off[margin] = (np.array(d), corr.state.rejected.get("unloaded_guard", 0))
     assert off[None][0].max() > 0.15e-3, off[None][0].max()  # the lead, unguarded
     assert off[0.05e-3][0].max() <= 0.05e-3 + 1e-9, off[0.05e-3][0].max()
