@@ -24,7 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--units", choices=("mm", "m"), default=None, help="units of the mesh file (default mm)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
                    help="TOML with [sim] (seed, force_scale, compliance_scale, tracker_noise_mm, drift_mm, drift_time_s), "
-                        "[safety] and [plan] (flags of ronaf plan, e.g. layer_depth = 1.0)")
+                        "[safety] and [corrector] (the stream's settings, as for ronaf serve) and [plan] (flags of ronaf plan, "
+                        "e.g. layer_depth = 1.0)")
     p.add_argument("--out", type=Path, default=Path("ronaf-dry-run"), metavar="DIR", help="output directory (default ./ronaf-dry-run)")
     p.add_argument("--variants", default="none,paper,precomp,full", help="comma-separated subset to run (default all four)")
     p.add_argument("--realtime", action="store_true",
@@ -98,6 +99,26 @@ def _run_parallel(pool, progress, variants, configs, truth, X_WI_true, material,
     return {name: f.result() for name, f in futures.items()}
 
 
+def variant_configs(base, k: tuple, X_MT, X_DI) -> dict:
+    """The four variants' corrector settings from ``base`` (the config's [safety] and [corrector]):
+    none and precomp without the online corrections, full with them (the F/T correction as [corrector]
+    says, "scale" by default, and the tracker loop with the calibration X_MT, X_DI), paper with the
+    paper's diagonal stiffness k (N/m) and its loop on the measured force."""
+    from dataclasses import replace
+
+    from models.stiffness import ToolDiagonal
+
+    # against a force that depends on where the burr cuts, a measured-force loop also chases the force
+    # its own correction causes (a burr pushed into the wall cuts more): the paper's loop filters 30 ms
+    # and unwinds no faster than it grows; ronaf's full learns the true-over-predicted force scale and
+    # feeds the plan's force forward with it
+    paper = {"force_filter_s": 0.03, "release_factor": 1.0, "force_correction": "measured"}
+    return {"none": replace(base, use_force=False, X_MT=None, X_DI=None),
+            "paper": replace(base, use_force=True, X_MT=None, X_DI=None, model=ToolDiagonal(k), **paper),
+            "precomp": replace(base, use_force=False, X_MT=None, X_DI=None),
+            "full": replace(base, use_force=True, X_MT=X_MT, X_DI=X_DI)}
+
+
 def _plan_args(shape, units, out, compensation: str, stiffness, placement, plan_cfg: dict,
                picture: bool = False) -> argparse.Namespace:
     """``ronaf plan``'s arguments for one of the dry run's plans ([plan] keys are its flags)."""
@@ -165,12 +186,11 @@ def _run(args: argparse.Namespace, stack) -> int:
     from compensation import plan_cli
     from compensation.dryrun import (VARIANTS, SimTruth, calibrate, planned_bed, report_html, run_variant, run_variant_realtime,
                                      save_trace, score, true_X_WI)
-    from compensation.online import CorrectorConfig, StreamPlan
+    from compensation.online import StreamPlan
     from compensation.service import read_config
     from compensation.service_cli import corrector_config
     from models.io import atomic_write_text
     from models.robot import Robot
-    from models.stiffness import ToolDiagonal
 
     t_wall = time.perf_counter()
     cfg = read_config(args.config) if args.config else {}
@@ -215,20 +235,8 @@ def _run(args: argparse.Namespace, stack) -> int:
     # 2 mm unless [safety] envelope_margin_mm says otherwise (the real default is 0.5 mm)
     cfg = dict(cfg)
     cfg["safety"] = {"envelope_margin_mm": 2.0} | dict(cfg.get("safety", {}))
-    base = corrector_config(cfg, None)
-    lim = base.limits
-    k = tuple(cal.stiffness["k"])
-    # against a force that depends on where the burr cuts, a measured-force loop also chases the force
-    # its own correction causes (a burr pushed into the wall cuts more): the paper's loop filters 30 ms
-    # and unwinds no faster than it grows; ronaf's full learns the true-over-predicted force scale and
-    # feeds the plan's force forward with it
-    force_loop = {"force_filter_s": 0.03, "release_factor": 1.0, "force_correction": "measured"}
-    configs = {
-        "none": (plans["none"], CorrectorConfig(limits=lim, use_force=False)),
-        "paper": (plans["none"], CorrectorConfig(limits=lim, use_force=True, model=ToolDiagonal(k), **force_loop)),
-        "precomp": (plans["full"], CorrectorConfig(limits=lim, use_force=False)),
-        "full": (plans["full"], CorrectorConfig(limits=lim, use_force=True, X_MT=cal.X_MT, X_DI=cal.X_DI, force_correction="scale")),
-    }
+    cc = variant_configs(corrector_config(cfg, None), tuple(cal.stiffness["k"]), cal.X_MT, cal.X_DI)
+    configs = {name: (plans["none" if name in ("none", "paper") else "full"], cc[name]) for name in cc}
     # 3. stream each variant
     runs, metrics = {}, {"variants": {}}
     meta = json.loads((out / "plan-full" / "plan.json").read_text())

@@ -208,3 +208,21 @@ def _alive(pid: int) -> bool:
             return f.read().rsplit(")", 1)[1].split()[0] != "Z"
     except OSError:
         return False
+
+
+def test_corrector_settings_of_the_config_reach_the_variants():
+    """The dry run's [corrector] and [safety] settings reach every variant it streams (they were read
+    and then dropped before); each variant keeps what defines it."""
+    from compensation.dryrun_cli import variant_configs
+    from compensation.service_cli import corrector_config
+    from models.stiffness import ToolDiagonal
+
+    base = corrector_config({"corrector": {"along_feed_scale": "fast", "feed_override": False},
+                             "safety": {"unloaded_margin_mm": 0.1}}, None)
+    X = np.eye(4)
+    cc = variant_configs(base, (17.5e3, 19.3e3, 86.7e3), X, X)
+    assert all(c.feed_override is False and abs(c.limits.unloaded_margin - 0.1e-3) < 1e-15 for c in cc.values())
+    assert cc["full"].along_feed_scale == "fast" and cc["full"].use_force and cc["full"].X_MT is X
+    assert cc["full"].force_correction == "scale"  # the default, as the config leaves it
+    assert not cc["none"].use_force and not cc["precomp"].use_force and cc["none"].X_MT is None and cc["precomp"].X_DI is None
+    assert cc["paper"].force_correction == "measured" and isinstance(cc["paper"].model, ToolDiagonal) and cc["paper"].X_MT is None
