@@ -84,10 +84,10 @@ def _run_parallel(pool, progress, variants, configs, truth, X_WI_true, material,
     """Each variant in a worker process of ``pool`` (made by ``_pool`` with ``progress``, one slot per
     variant), each with its own embedded zenoh session (see Lockstep); progress comes back through
     shared memory."""
-    futures = {name: pool.submit(_variant_in_worker, i, name, configs[name][0], truth, X_WI_true, configs[name][1],
-                                 _free_port(), material, r) for i, name in enumerate(variants)}
     from concurrent.futures import ALL_COMPLETED, wait
 
+    futures = {name: pool.submit(_variant_in_worker, i, name, configs[name][0], truth, X_WI_true, configs[name][1],
+                                 _free_port(), material, r) for i, name in enumerate(variants)}
     shown = 0.0
     while not all(f.done() for f in futures.values()):
         wait(futures.values(), timeout=0.5, return_when=ALL_COMPLETED)  # back at once when the last one ends

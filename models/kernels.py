@@ -101,6 +101,14 @@ def joint_compliance(X_WT: np.ndarray, J: np.ndarray, inv_kq: np.ndarray, C_tool
 
 
 @njit(cache=True)
+def _axis_cross(X_WT: np.ndarray, z_target: np.ndarray):
+    """z_T x z_target (the tool axis of the pose X_WT against the wanted one): the axis error is its
+    projection on x_T and y_T."""
+    zx, zy, zz = X_WT[0, 2], X_WT[1, 2], X_WT[2, 2]
+    return zy * z_target[2] - zz * z_target[1], zz * z_target[0] - zx * z_target[2], zx * z_target[1] - zy * z_target[0]
+
+
+@njit(cache=True)
 def qp_pieces_kernel(q, X_WT, J, p_target, z_target, q_ref, w_position, w_axis, w_reg, w_posture,
                      q_min, q_max, margin, v_max, dt):
     """The differential-IK QP of compensation.ik (see qp_pieces_at there): H (n x n), g, lb, ub on dq
@@ -112,10 +120,7 @@ def qp_pieces_kernel(q, X_WT, J, p_target, z_target, q_ref, w_position, w_axis, 
     e_p = np.empty(3)
     e_a = np.empty(2)
     sp_, sa = np.sqrt(w_position), np.sqrt(w_axis)
-    zx, zy, zz = X_WT[0, 2], X_WT[1, 2], X_WT[2, 2]
-    wx = zy * z_target[2] - zz * z_target[1]
-    wy = zz * z_target[0] - zx * z_target[2]
-    wz = zx * z_target[1] - zy * z_target[0]
+    wx, wy, wz = _axis_cross(X_WT, z_target)
     for r in range(3):
         e_p[r] = p_target[r] - X_WT[r, 3]
         e[r] = e_p[r] * sp_
@@ -226,10 +231,7 @@ def precompensate_rows(k0, k1, q, M, X_NS, X_NT, p_des, F_W, has_model, inv_kq, 
                 return k, q
             q_new = q + dq
             X_WS, X_new, J_new = chain_fk_jacobian(q_new, M, X_NS, X_NT)
-            zx, zy, zz = X_new[0, 2], X_new[1, 2], X_new[2, 2]
-            wx = zy * z_W[2] - zz * z_W[1]
-            wy = zz * z_W[0] - zx * z_W[2]
-            wz = zx * z_W[1] - zy * z_W[0]
+            wx, wy, wz = _axis_cross(X_new, z_W)
             ep2, ea2 = 0.0, 0.0
             for i in range(3):
                 ep2 += (p_cmd[i] - X_new[i, 3]) ** 2
