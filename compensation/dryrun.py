@@ -67,6 +67,10 @@ def true_X_WI(robot) -> np.ndarray:
     return make_pose(R, robot.X_WT(robot.nominal_q)[:3, 3] + np.array([0.004, -0.003, -0.002]))
 
 
+_EYE4 = np.eye(4)
+_EYE4.setflags(write=False)
+
+
 @dataclass(frozen=True)
 class LinearDrift:
     """The patient's slow shift in W: along x by ``d`` (m), linearly over ``T`` (s), then held."""
@@ -76,7 +80,9 @@ class LinearDrift:
 
     def __call__(self, t: float) -> np.ndarray:
         """The shift at time t (s) as a 4x4 applied in W."""
-        return make_pose(np.eye(3), np.array([self.d * min(t / self.T, 1.0), 0.0, 0.0]))
+        X = _EYE4.copy()  # asked once per period: np.eye alone costs 2 us
+        X[0, 3] = self.d * min(t / self.T, 1.0)
+        return X
 
     def many(self, t: np.ndarray) -> np.ndarray:
         """The shifts at the times t (n,), (n, 4, 4) at once."""

@@ -373,8 +373,11 @@ class Corrector:
                 s.ft_last = ft
             else:
                 self._count("ft")
-        # the robot's own estimate of where the burr is (registered I): measured joints plus the deflection
-        p_est_I = self.X_IW[:3, :3] @ (X_meas[:3, 3] + C_meas @ s.F_W) + self.X_IW[:3, 3]
+        # the robot's own estimate of where the burr is (registered I): measured joints plus the
+        # deflection; kept for the tracker loop alone (without it nothing reads it)
+        tracking = self.cfg.X_MT is not None and self.cfg.X_DI is not None
+        if tracking:
+            p_est_I = self.X_IW[:3, :3] @ (X_meas[:3, 3] + C_meas @ s.F_W) + self.X_IW[:3, 3]
         # --- commands
         if command == Command.START and s.mode == State.IDLE:
             if s.ft_last is None:
@@ -475,7 +478,7 @@ class Corrector:
                 if moved:
                     self._feed_hold(events, State.PAUSED, Reason.DRB_MOVED,
                                     f"patient DRB moved {dt_ * 1e3:.2f} mm / {np.degrees(ang):.2f} deg: re-register, then resume")
-        if self.cfg.X_MT is not None and self.cfg.X_DI is not None and active:
+        if tracking and active:
             if fresh != s.tracker_on:
                 s.tracker_on = fresh
                 events.append((s.mode, Reason.TRACKER_RECOVERED if fresh else Reason.TRACKER_STALE,
@@ -491,10 +494,11 @@ class Corrector:
                 b = min(1.0, self.cfg.tracker_gain * lim.tracker_period)
                 desired = s.corr_tracker + b * (e_W - s.corr_tracker)
                 s.corr_tracker = limit_rate(s.corr_tracker, desired, lim.max_correction_rate, lim.tracker_period)
-        i = s.hist_n % HISTORY
-        s.hist_t[i] = now
-        s.hist_p[i] = p_est_I
-        s.hist_n += 1
+        if tracking:
+            i = s.hist_n % HISTORY
+            s.hist_t[i] = now
+            s.hist_p[i] = p_est_I
+            s.hist_n += 1
 
         # --- force correction (held while the F/T is stale)
         a = lim.dt / (self.cfg.force_filter_s + lim.dt)

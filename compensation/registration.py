@@ -139,8 +139,8 @@ class DRBMonitor:
         """(moved, translation m, rotation rad) of the current pose against the reference."""
         X_now = np.asarray(X_now, float)
         d = X_now[:3, 3] - self.X_ref[:3, 3]  # the origin's displacement (in the reference's parent frame)
-        dt = math.sqrt(float(d @ d))
-        cos = (float(np.sum(self.X_ref[:3, :3] * X_now[:3, :3])) - 1.0) / 2.0  # trace(R_ref^T R_now)
+        dt = math.sqrt(d.dot(d))
+        cos = (float((self.X_ref[:3, :3] * X_now[:3, :3]).sum()) - 1.0) / 2.0  # trace(R_ref^T R_now)
         ang = math.acos(min(max(cos, -1.0), 1.0))
         return (dt > self.max_translation or ang > self.max_rotation), dt, ang
 

@@ -152,22 +152,24 @@ class Status:
 
 
 def quat_from_R(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix."""
-    t = np.trace(R)
+    """Unit quaternion (w, x, y, z) of a rotation matrix (its 3x3 part is read)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R[:3, :3].tolist()  # floats: a tracker frame's 3 poses
+    t = r00 + r11 + r22
     if t > 0:
         s = 2.0 * math.sqrt(t + 1.0)
-        q = [0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s]
+        q = np.array([0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s])
     else:
-        i = int(np.argmax(np.diag(R)))
+        M = ((r00, r01, r02), (r10, r11, r12), (r20, r21, r22))
+        i = 0 if r00 >= r11 and r00 >= r22 else (1 if r11 >= r22 else 2)  # the first largest, as argmax
         j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1.0 + R[i, i] - R[j, j] - R[k, k], 1e-300))
+        s = 2.0 * math.sqrt(max(1.0 + M[i][i] - M[j][j] - M[k][k], 1e-300))
         q = [0.0] * 4
-        q[0] = (R[k, j] - R[j, k]) / s
+        q[0] = (M[k][j] - M[j][k]) / s
         q[1 + i] = 0.25 * s
-        q[1 + j] = (R[j, i] + R[i, j]) / s
-        q[1 + k] = (R[k, i] + R[i, k]) / s
-    q = np.array(q)
-    return q / np.linalg.norm(q)
+        q[1 + j] = (M[j][i] + M[i][j]) / s
+        q[1 + k] = (M[k][i] + M[i][k]) / s
+        q = np.array(q)
+    return q / math.sqrt(q.dot(q))
 
 
 def _hdr(t: MsgType, seq: int, ts: float) -> bytes:
@@ -200,11 +202,10 @@ def encode(msg) -> bytes:
     # the sender validates too, on the very values it packs: never forward what a receiver would reject
     ts = float(msg.t_source)
     _check_timestamp(ts)
-    body = _BODY[t]
     if len(v) != _NVALUES[t]:
         raise WireError("size", f"{t.name.lower()}: {len(v)} values, {_NVALUES[t]} expected")
-    _check_values(t, v)
-    return _hdr(t, msg.seq, ts) + body.pack(*v)
+    _CHECK[t](v)
+    return _WHOLE[t].pack(MAGIC, VERSION, t, msg.seq & 0xFFFFFFFF, ts, *v)
 
 
 def _finite(kind_name: str, *vals: float) -> None:
@@ -216,13 +217,14 @@ def _finite(kind_name: str, *vals: float) -> None:
 
 _BODY = {MsgType.TRACKER_POSE: _TRACKER, MsgType.WRENCH: _WRENCH, MsgType.ROBOT_STATE: _ROBOT,
          MsgType.SETPOINT: _SETPOINT, MsgType.CONTROL: _CONTROL, MsgType.STATUS: _STATUS}
+# header and body as one struct: one pack or unpack per message
+_WHOLE = {t: struct.Struct(HEADER.format + b.format[1:]) for t, b in _BODY.items()}
 _MSG_TYPES = {int(m): m for m in MsgType}
 _MAX_STATE = max(State)
 _STATES = tuple(State)  # by value: the states are 0..7 (State(i) costs a microsecond)
 assert all(int(x) == i for i, x in enumerate(_STATES))
 
 
-_CHECKED = (MsgType.TRACKER_POSE, MsgType.WRENCH, MsgType.ROBOT_STATE, MsgType.SETPOINT)
 _NVALUES = {t: len(b.unpack(bytes(b.size))) for t, b in _BODY.items()}  # values per body
 
 
@@ -232,30 +234,45 @@ def _check_timestamp(ts: float) -> None:
         raise WireError("range", f"negative source timestamp {ts}")
 
 
-def _check_values(t: MsgType, v: tuple) -> None:
-    """The checks of one body's values (as unpacked, or as about to be packed): finite, in range."""
-    if t == MsgType.TRACKER_POSE:
-        b, vis, _, frame, *rest = v
-        _finite("tracker pose", *rest)
-        if b >= len(BODIES) or vis > 1:
-            raise WireError("range", f"tracker pose: body {b} / visible {vis} out of range")
-        if vis and (max(map(abs, rest[:3])) > POS_LIMIT or abs(math.hypot(*rest[3:]) - 1) > 1e-3):
-            raise WireError("range", "tracker pose: position beyond 10 m or quaternion not of unit length")
-    elif t == MsgType.WRENCH:
-        counter, flags, *w = v
-        _finite("wrench", *w)
-        if max(map(abs, w[:3])) > FORCE_LIMIT or max(map(abs, w[3:])) > TORQUE_LIMIT or flags > 1:
-            raise WireError("range", "wrench: beyond any physical sensor range")
-    elif t == MsgType.ROBOT_STATE:
-        flags, *q = v
-        _finite("robot state", *q)
-        if max(map(abs, q)) > Q_LIMIT:
-            raise WireError("range", "robot state: joint angle beyond 4 pi")
-    elif t == MsgType.SETPOINT:
-        index, state, *rest = v
-        _finite("setpoint", *rest)
-        if max(map(abs, rest[:6])) > Q_LIMIT or max(map(abs, rest[6:])) > POS_LIMIT or state > _MAX_STATE:
-            raise WireError("range", "setpoint: value out of range")
+# The checks of one body's values (as unpacked, or as about to be packed): finite, in range. One
+# function per type with the values unpacked by name: these run on every message, both ways.
+def _check_tracker(v: tuple) -> None:
+    b, vis, _, frame, px, py, pz, qw, qx, qy, qz = v
+    if not math.isfinite(px + py + pz + qw + qx + qy + qz):
+        raise WireError("nonfinite", "tracker pose: NaN or inf in the payload")
+    if b >= len(BODIES) or vis > 1:
+        raise WireError("range", f"tracker pose: body {b} / visible {vis} out of range")
+    if vis and (max(abs(px), abs(py), abs(pz)) > POS_LIMIT or abs(math.hypot(qw, qx, qy, qz) - 1) > 1e-3):
+        raise WireError("range", "tracker pose: position beyond 10 m or quaternion not of unit length")
+
+
+def _check_wrench(v: tuple) -> None:
+    counter, flags, fx, fy, fz, tx, ty, tz = v
+    if not math.isfinite(fx + fy + fz + tx + ty + tz):
+        raise WireError("nonfinite", "wrench: NaN or inf in the payload")
+    if max(abs(fx), abs(fy), abs(fz)) > FORCE_LIMIT or max(abs(tx), abs(ty), abs(tz)) > TORQUE_LIMIT or flags > 1:
+        raise WireError("range", "wrench: beyond any physical sensor range")
+
+
+def _check_robot(v: tuple) -> None:
+    flags, q1, q2, q3, q4, q5, q6 = v
+    if not math.isfinite(q1 + q2 + q3 + q4 + q5 + q6):
+        raise WireError("nonfinite", "robot state: NaN or inf in the payload")
+    if max(abs(q1), abs(q2), abs(q3), abs(q4), abs(q5), abs(q6)) > Q_LIMIT:
+        raise WireError("range", "robot state: joint angle beyond 4 pi")
+
+
+def _check_setpoint(v: tuple) -> None:
+    index, state, q1, q2, q3, q4, q5, q6, x, y, z = v
+    if not math.isfinite(q1 + q2 + q3 + q4 + q5 + q6 + x + y + z):
+        raise WireError("nonfinite", "setpoint: NaN or inf in the payload")
+    if max(abs(q1), abs(q2), abs(q3), abs(q4), abs(q5), abs(q6)) > Q_LIMIT or max(abs(x), abs(y), abs(z)) > POS_LIMIT \
+            or state > _MAX_STATE:
+        raise WireError("range", "setpoint: value out of range")
+
+
+_CHECK = {MsgType.TRACKER_POSE: _check_tracker, MsgType.WRENCH: _check_wrench, MsgType.ROBOT_STATE: _check_robot,
+          MsgType.SETPOINT: _check_setpoint}
 
 
 def decode(data: bytes):
@@ -266,20 +283,36 @@ def decode(data: bytes):
 def _validated(data: bytes, build: bool):
     """Every check of ``decode``; the message object only when ``build`` (the sender's own check
     needs no object)."""
-    if not isinstance(data, (bytes, bytearray, memoryview)):
-        raise WireError("type", "payload is not bytes")
     if type(data) is not bytes:
+        if not isinstance(data, (bytearray, memoryview)):
+            raise WireError("type", "payload is not bytes")
         data = bytes(data)
     if len(data) < HEADER.size:
         raise WireError("size", f"{len(data)} bytes is shorter than the 16-byte header")
-    magic, ver, typ, seq, ts = HEADER.unpack_from(data)
-    if magic != MAGIC:
-        raise WireError("magic", f"bad magic {magic!r}")
-    if ver != VERSION:
-        raise WireError("version", f"schema version {ver}, this ronaf speaks {VERSION}")
-    t = _MSG_TYPES.get(typ)
+    if data[:2] != MAGIC:
+        raise WireError("magic", f"bad magic {data[:2]!r}")
+    if data[2] != VERSION:
+        raise WireError("version", f"schema version {data[2]}, this ronaf speaks {VERSION}")
+    t = _MSG_TYPES.get(data[3])
     if t is None:
-        raise WireError("type", f"unknown message type {typ}")
+        raise WireError("type", f"unknown message type {data[3]}")
+    check = _CHECK.get(t)
+    whole = _WHOLE[t]
+    if check is not None and len(data) == whole.size:  # the four fixed-size messages, in one unpack
+        v = whole.unpack(data)
+        seq, ts = v[3], v[4]
+        _check_timestamp(ts)
+        check(v[5:])
+        if not build:
+            return None
+        if t == MsgType.WRENCH:
+            return Wrench(seq, ts, v[5], bool(v[6] & 1), np.array(v[7:]))
+        if t == MsgType.ROBOT_STATE:
+            return RobotState(seq, ts, np.array(v[6:]), v[5])
+        if t == MsgType.TRACKER_POSE:
+            return TrackerPose(seq, ts, BODIES[v[5]], v[8], bool(v[6]), np.array(v[9:12]), np.array(v[12:]))
+        return Setpoint(seq, ts, v[5], _STATES[v[6]], np.array(v[7:13]), np.array(v[13:]))
+    _, _, _, seq, ts = HEADER.unpack_from(data)
     _check_timestamp(ts)
     n_body = len(data) - HEADER.size
     expect = _BODY[t]
@@ -289,17 +322,6 @@ def _validated(data: bytes, build: bool):
     elif n_body != expect.size:
         raise WireError("size", f"{t.name.lower()}: {n_body} body bytes, {expect.size} expected")
     v = expect.unpack_from(data, HEADER.size)
-    if t in _CHECKED:
-        _check_values(t, v)
-        if not build:
-            return None
-        if t == MsgType.TRACKER_POSE:
-            return TrackerPose(seq, ts, BODIES[v[0]], v[3], bool(v[1]), np.array(v[4:7]), np.array(v[7:]))
-        if t == MsgType.WRENCH:
-            return Wrench(seq, ts, v[0], bool(v[1] & 1), np.array(v[2:]))
-        if t == MsgType.ROBOT_STATE:
-            return RobotState(seq, ts, np.array(v[1:]), v[0])
-        return Setpoint(seq, ts, v[0], _STATES[v[1]], np.array(v[2:8]), np.array(v[8:]))
     if t == MsgType.CONTROL:
         try:
             return Control(seq, ts, Command(v[0]))

@@ -211,6 +211,7 @@ class Robot:
             placement = base_placement * pin.SE3(X[:3, :3].copy(), X[:3, 3].copy())
             self.model.addFrame(pin.Frame(name, parent, fid, placement, pin.FrameType.OP_FRAME))
         self.data = self.model.createData()
+        self._q_shape = (int(self.model.nq),)
         self.fid_flange = fid
         self.fid_sensor = self.model.getFrameId("sensor")
         self.fid_tcp = self.model.getFrameId("tcp")
@@ -260,12 +261,13 @@ class Robot:
         return lo, hi
 
     def _q(self, q: np.ndarray) -> np.ndarray:
-        q = np.asarray(q, dtype=float)
-        if q.shape != (self.nq,):
+        if type(q) is not np.ndarray or q.dtype != np.float64:  # this runs several times per cycle
+            q = np.asarray(q, dtype=float)
+        if q.shape != self._q_shape:
             raise RonafValueError(f"q must have shape ({self.nq},), got {q.shape}")
-        # q @ q is finite exactly when every entry is (joint angles are far below overflow); one
-        # scalar test instead of an array of flags: this runs several times per cycle
-        if not math.isfinite(float(q @ q)):
+        # q . q is finite exactly when every entry is (joint angles are far below overflow); one
+        # scalar test instead of an array of flags
+        if not math.isfinite(q.dot(q)):
             raise RonafValueError("q contains NaN or inf")
         return q
 

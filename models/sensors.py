@@ -20,6 +20,8 @@ from models.errors import RonafValueError
 from models.kernels import ft_reading, ft_reading_of_force, noisy_pose, wrench_in_S
 from models.poses import make_pose
 
+_SQRT3 = math.sqrt(3.0)  # np.sqrt(3) per tracker measurement costs a microsecond; the same value
+
 
 def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
     th = float(np.linalg.norm(w))
@@ -76,7 +78,7 @@ class ServoController:
 
     def encoders(self) -> np.ndarray:
         """Measured joint positions (rad), quantised."""
-        return np.round(self.q / self.resolution) * self.resolution
+        return np.rint(self.q / self.resolution) * self.resolution  # np.round's own ufunc (half to even), called directly
 
 
 # ----------------------------------------------------------------------------------- tracker
@@ -143,10 +145,10 @@ class SimTracker:
     def measure(self, X_OB: np.ndarray) -> np.ndarray:
         """One noisy measurement of a true pose."""
         c = self.config
-        dp = self.rng.normal(0, c.noise_rms / np.sqrt(3), 3)
+        dp = self.rng.normal(0, c.noise_rms / _SQRT3, 3)
         if c.absolute_error > 0:
             dp = dp + self.field_error(X_OB[:3, 3])
-        return noisy_pose(X_OB, dp, self.rng.normal(0, c.rot_noise_rms / np.sqrt(3), 3))  # compiled (models.kernels)
+        return noisy_pose(X_OB, dp, self.rng.normal(0, c.rot_noise_rms / _SQRT3, 3))  # compiled (models.kernels)
 
     def due(self, t: float) -> bool:
         """True when ``step(t, ...)`` will capture a frame (only then are the true poses needed)."""
