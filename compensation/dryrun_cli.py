@@ -157,13 +157,16 @@ class _Prefixed:
         return False  # progress as whole lines: a live counter would interleave with the other plan's
 
 
-def _make_plan(args: argparse.Namespace) -> None:
+def _make_plan(args: argparse.Namespace):
     """``ronaf plan`` in a worker process (one of the dry run's two plans), its report lines labelled
-    with the plan's name."""
+    with the plan's name; returns the plan as the streamer reads it from the directory written (read
+    here, the two plans' CSVs are parsed at the same time)."""
     from compensation import plan_cli
+    from compensation.online import StreamPlan
 
     sys.stderr = _Prefixed(sys.__stderr__, f"{Path(args.out).name:10s} ")
     plan_cli.run(args)
+    return StreamPlan.from_dir(args.out)
 
 
 def _free_port() -> int:
@@ -186,7 +189,6 @@ def _run(args: argparse.Namespace, stack) -> int:
     from compensation import plan_cli
     from compensation.dryrun import (VARIANTS, SimTruth, calibrate, planned_bed, report_html, run_variant, run_variant_realtime,
                                      save_trace, score, true_X_WI)
-    from compensation.online import StreamPlan
     from compensation.service import read_config
     from compensation.service_cli import corrector_config
     from models.io import atomic_write_text
@@ -228,9 +230,8 @@ def _run(args: argparse.Namespace, stack) -> int:
     n_jobs = 1 if args.realtime else max(1, min(args.jobs or len(variants), len(variants)))
     shared_progress = mp.get_context("spawn").Array("d", len(variants), lock=False)
     pool = stack.enter_context(_pool(max(2, n_jobs), shared_progress))
-    for f in [pool.submit(_make_plan, a) for a in jobs.values()]:
-        f.result()
-    plans = {name: StreamPlan.from_dir(a.out) for name, a in jobs.items()}
+    futures = {name: pool.submit(_make_plan, a) for name, a in jobs.items()}
+    plans = {name: f.result() for name, f in futures.items()}
     # the envelope protects the dura; to compare the variants to the end the dry run widens it to
     # 2 mm unless [safety] envelope_margin_mm says otherwise (the real default is 0.5 mm)
     cfg = dict(cfg)

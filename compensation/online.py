@@ -117,12 +117,22 @@ class StreamPlan:
 
 def _read_csv(path: Path, need: tuple[str, ...]) -> dict[str, np.ndarray]:
     with open(path, newline="") as f:
-        r = csv.DictReader(f)
-        missing = [c for c in need if c not in (r.fieldnames or [])]
+        r = csv.reader(f)
+        header = next(r, [])
+        missing = [c for c in need if c not in header]
         if missing:
             raise RonafValueError(f"{path.name}: missing columns {missing}")
-        rows = list(r)
-    out = {k: np.array([float(row[k]) for row in rows]) for k in need}
+        rows = [row for row in r if row]  # blank lines skipped, as csv.DictReader does
+    bad = next((i for i, row in enumerate(rows) if len(row) != len(header)), None)
+    if bad is not None:
+        raise RonafValueError(f"{path.name}: row {bad + 2} has {len(rows[bad])} fields, the header {len(header)}")
+    cols = list(zip(*rows)) if rows else [()] * len(header)  # by column: a plan has 100k+ rows
+    out = {}
+    for k in need:
+        try:
+            out[k] = np.array(list(map(float, cols[header.index(k)])), dtype=float)
+        except ValueError as e:
+            raise RonafValueError(f"{path.name}: column {k}: {e}") from None
     for k, v in out.items():
         if not np.all(np.isfinite(v)):
             raise RonafValueError(f"{path.name}: column {k} has NaN or inf")

@@ -51,7 +51,6 @@ def precompensate(robot: Robot, X_WI: np.ndarray, p_IT: np.ndarray, F_I: np.ndar
     F_W = F_I @ R.T
     z_W = R @ (axis_I / np.linalg.norm(axis_I))
     ik = DifferentialIK(robot, ik_params or IKParams(dt=dt), backend=backend, interior_first=interior_first)
-    prm = ik.params
     q = robot.nominal_q.copy() if q0 is None else np.asarray(q0, float).copy()
     K = len(p_des)
     Q = np.empty((K, 6))

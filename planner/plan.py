@@ -119,10 +119,12 @@ def plan_csv(rows: dict[str, np.ndarray], fmt: dict[str, str] | None = None) -> 
     cols = []
     for k in names:
         col = rows[k]
+        col = col.tolist() if isinstance(col, np.ndarray) else list(col)  # Python scalars format 3x faster
         f = fmt.get(k)
-        cols.append([format(x, f) if f else str(x) for x in col])
-    for i in range(n):
-        w.writerow([c[i] for c in cols])
+        cols.append([format(x, f) for x in col] if f else [str(x) for x in col])
+        if len(cols[-1]) != n:
+            raise ValueError(f"plan_csv: column {k} has {len(cols[-1])} rows, {n} expected")
+    w.writerows(zip(*cols))
     return buf.getvalue()
 
 
