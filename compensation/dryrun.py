@@ -190,7 +190,8 @@ class Lockstep:
         self.streamer = Streamer(self.a, robot=cell.robot, config=config, polled=True)
         self.streamer.load(plan)
         self.misses = 0
-        time.sleep(0.3)
+        if not shared_session:
+            time.sleep(0.3)  # the second session's connection and its subscribers' routes (one session delivers at once)
 
     @staticmethod
     def _wait(cond, poll, timeout: float = 0.5) -> bool:
@@ -498,6 +499,19 @@ def score(run: VariantRun, planned: HeightMap, tree: cKDTree, r: float) -> dict:
 
 
 # ----------------------------------------------------------------------------- the report
+def error_grid(p: np.ndarray, e: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell: float = 0.1e-3) -> tuple[np.ndarray, list]:
+    """The largest of the errors ``e`` (any unit) of the points ``p`` (N, 3, m, frame I) in each
+    ``cell`` x ``cell`` square of the top view from ``lo`` to ``hi`` (x, y, m): (G (nx, ny), NaN where
+    no point fell; extent [x0, x1, y0, y1] in mm for imshow). Points outside are left out."""
+    n = np.maximum(np.ceil((np.asarray(hi) - lo) / cell).astype(int), 1)
+    ij = np.floor((p[:, :2] - lo) / cell).astype(int)
+    inside = np.all((ij >= 0) & (ij < n), axis=1)
+    G = np.full(n, np.nan)
+    np.fmax.at(G, (ij[inside, 0], ij[inside, 1]), np.asarray(e, float)[inside])  # fmax: NaN (no point yet) loses
+    x1, y1 = lo + n * cell
+    return G, [lo[0] * 1e3, x1 * 1e3, lo[1] * 1e3, y1 * 1e3]
+
+
 def _png(fig) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
@@ -544,20 +558,19 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, planned: HeightMap,
     fig.suptitle("Fig. 7: side view, planned against effective path")
     fig.tight_layout()
     figs.append(("Side view X/Z (paper's Fig. 7)", _png(fig)))
-    # error map (top view coloured by error) for none and full
+    # error map (top view coloured by error) for none and full: the worst distance in each 0.1 mm cell
     tree = cKDTree(plan.p_I)
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
+    lo, hi = plan.p_I[:, :2].min(0) - r, plan.p_I[:, :2].max(0) + r
     for a, name in zip(ax, ("none", "full")):
         run = runs[name]
         p = run.actual_I[run.actual_I[:, 2] - r < 0]
-        p = p[::max(1, -(-len(p) // 60000))]  # at most ~60k dots: several per pixel still, and a second less to draw
-        e = tree.query(p)[0] * 1e3
-        sc = a.scatter(p[:, 0] * 1e3, p[:, 1] * 1e3, c=e, s=1, cmap="viridis", vmin=0,
-                       vmax=max(0.05, metrics["variants"]["none"]["p95_error_mm"]))
-        a.set_aspect("equal")
-        a.set_title(f"{name}: distance to the planned path [mm]")
+        G, extent = error_grid(p, tree.query(p)[0] * 1e3, lo, hi)
+        im = a.imshow(G.T, origin="lower", extent=extent, cmap="viridis", vmin=0, interpolation="nearest",
+                      vmax=max(0.05, metrics["variants"]["none"]["p95_error_mm"]))
+        a.set_title(f"{name}: worst distance to the planned path [mm]")
         a.set_xlabel("x [mm]")
-        plt.colorbar(sc, ax=a)
+        plt.colorbar(im, ax=a)
     fig.tight_layout()
     figs.append(("Error map on the bed (top view)", _png(fig)))
     # milled surface against the planned bed: a section through the middle

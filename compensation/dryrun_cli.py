@@ -169,6 +169,13 @@ def _make_plan(args: argparse.Namespace):
     return StreamPlan.from_dir(args.out)
 
 
+def _import_pyplot() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -243,7 +250,9 @@ def _run(args: argparse.Namespace, stack) -> int:
     meta = json.loads((out / "plan-full" / "plan.json").read_text())
     r, material = meta["tool"]["radius"], meta["material"]
     tree = cKDTree(plans["full"].p_I)
-    bed_later = stack.enter_context(ThreadPoolExecutor(max_workers=1)).submit(planned_bed, plans["full"], r)  # while streaming
+    helper = stack.enter_context(ThreadPoolExecutor(max_workers=1))  # while streaming:
+    bed_later = helper.submit(planned_bed, plans["full"], r)
+    helper.submit(_import_pyplot)  # half a second the report would otherwise begin with
     total = sum(configs[name][0].duration for name in variants)
     jobs = n_jobs
     log(f"streaming {len(variants)} variants over embedded zenoh, "

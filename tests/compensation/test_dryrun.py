@@ -36,6 +36,17 @@ def test_overcut_is_the_distance_to_the_planned_balls_not_to_the_grid():
     assert overcut_depth(planned, planned, centres=cKDTree(planned_c), r=r) == 0.0
 
 
+def test_error_map_keeps_the_worst_error_of_each_cell():
+    from compensation.dryrun import error_grid
+
+    lo, hi = np.array([0.0, 0.0]), np.array([0.3e-3, 0.2e-3])  # 3 x 2 cells of 0.1 mm
+    p = np.array([[0.05e-3, 0.05e-3, 0], [0.06e-3, 0.02e-3, 0], [0.25e-3, 0.15e-3, 0], [0.5e-3, 0.05e-3, 0], [-1e-6, 0, 0]])
+    G, extent = error_grid(p, np.array([0.2, 0.7, 0.1, 9.0, 9.0]), lo, hi)
+    assert G.shape == (3, 2) and extent == pytest.approx([0.0, 0.3, 0.0, 0.2])
+    assert G[0, 0] == 0.7 and G[2, 1] == 0.1  # the larger of the two in the first cell
+    assert np.isnan(G).sum() == 4  # cells no point fell in; the two points outside are left out
+
+
 def test_reduced_dry_run(tmp_path):
     import manifold3d as m3
 
