@@ -44,6 +44,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -104,6 +105,8 @@ class StreamPlan:
         qs = _read_csv(path / "joints.csv", ("t", "q1", "q2", "q3", "q4", "q5", "q6"))
         if len(qs["t"]) != len(cols["t"]):
             raise RonafValueError(f"{path}: plan.csv and joints.csv have different lengths")
+        if len(cols["t"]) < 2:
+            raise RonafValueError(f"{path}: plan.csv has {len(cols['t'])} setpoints; a plan to stream needs at least two")
         return cls(
             t=cols["t"], p_I=np.column_stack([cols[k] for k in "xyz"]),
             p_cmd_I=np.column_stack([cols[k] for k in ("x_cmd", "y_cmd", "z_cmd")]),
@@ -117,22 +120,18 @@ class StreamPlan:
 
 def _read_csv(path: Path, need: tuple[str, ...]) -> dict[str, np.ndarray]:
     with open(path, newline="") as f:
-        r = csv.reader(f)
-        header = next(r, [])
-        missing = [c for c in need if c not in header]
-        if missing:
-            raise RonafValueError(f"{path.name}: missing columns {missing}")
-        rows = [row for row in r if row]  # blank lines skipped, as csv.DictReader does
-    bad = next((i for i, row in enumerate(rows) if len(row) != len(header)), None)
-    if bad is not None:
-        raise RonafValueError(f"{path.name}: row {bad + 2} has {len(rows[bad])} fields, the header {len(header)}")
-    cols = list(zip(*rows)) if rows else [()] * len(header)  # by column: a plan has 100k+ rows
-    out = {}
-    for k in need:
-        try:
-            out[k] = np.array(list(map(float, cols[header.index(k)])), dtype=float)
-        except ValueError as e:
-            raise RonafValueError(f"{path.name}: column {k}: {e}") from None
+        header = next(csv.reader(f), [])
+    missing = [c for c in need if c not in header]
+    if missing:
+        raise RonafValueError(f"{path.name}: missing columns {missing}")
+    try:  # numpy's C reader: a plan has 100k+ rows (10x csv.reader; the same correctly rounded floats)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "no data": an empty plan is refused below, by name
+            M = np.loadtxt(path, delimiter=",", skiprows=1, usecols=[header.index(k) for k in need], dtype=float,
+                           comments=None, ndmin=2, encoding="utf-8")
+    except ValueError as e:  # a field that is not a number, or a row with the wrong number of fields
+        raise RonafValueError(f"{path.name}: {e}") from None
+    out = {k: M[:, i].copy() for i, k in enumerate(need)}
     for k, v in out.items():
         if not np.all(np.isfinite(v)):
             raise RonafValueError(f"{path.name}: column {k} has NaN or inf")

@@ -382,3 +382,33 @@ def test_unloaded_margin_keeps_the_unloaded_burr_near_the_plan(plan_dir):
     assert off[None][0].max() > 0.15e-3, off[None][0].max()  # the lead, unguarded
     assert off[0.05e-3][0].max() <= 0.05e-3 + 1e-9, off[0.05e-3][0].max()
     assert off[0.05e-3][1] > 100 and off[None][1] == 0
+
+
+def test_a_broken_plan_directory_is_refused_naming_the_file(plan_dir, tmp_path):
+    import shutil
+
+    from models.errors import RonafValueError
+
+    ok = StreamPlan.from_dir(plan_dir)
+    lines = (plan_dir / "plan.csv").read_text().splitlines()
+    header, first = lines[0], lines[1].split(",")
+    cases = {
+        "not a number": [header, ",".join(["abc"] + first[1:])] + lines[2:],
+        "fields missing": [header, ",".join(first[:5])] + lines[2:],
+        "no setpoints": [header],
+        "NaN": [header, ",".join([first[0], "nan"] + first[2:])] + lines[2:],
+    }
+    for why, text in cases.items():
+        d = tmp_path / why.replace(" ", "_")
+        shutil.copytree(plan_dir, d)
+        (d / "plan.csv").write_text("\n".join(text) + "\n")
+        if why == "no setpoints":
+            (d / "joints.csv").write_text((plan_dir / "joints.csv").read_text().splitlines()[0] + "\n")
+        with pytest.raises(RonafValueError, match="plan.csv") as e:
+            StreamPlan.from_dir(d)
+        assert why != "no setpoints" or "at least two" in str(e.value)
+    # a blank line is no setpoint: the plan reads as without it
+    d = tmp_path / "blank"
+    shutil.copytree(plan_dir, d)
+    (d / "plan.csv").write_text("\n".join(lines[:2] + [""] + lines[2:]) + "\n")
+    np.testing.assert_array_equal(StreamPlan.from_dir(d).p_I, ok.p_I)
