@@ -276,6 +276,7 @@ def _run(args: argparse.Namespace, stack) -> int:
                     runs[name] = run_variant(name, p, truth, X_WI_true, c, _free_port(), progress, material, r)
         else:
             runs.update(_run_parallel(pool, shared_progress, variants, configs, truth, X_WI_true, material, r, bar))
+    pool.shutdown(wait=False)  # the workers wind down (about a second) while the run is scored and drawn
     bed = bed_later.result()
     for name in variants:
         metrics["variants"][name] = score(runs[name], bed, tree, r)
