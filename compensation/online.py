@@ -56,7 +56,7 @@ from compensation.registration import DRBMonitor
 from compensation.safety import Envelope, Reason, SafetyLimits, ft_sample_ok, ft_staleness, limit_rate, tracker_fresh
 from compensation.wire import Command, RobotState, State, TrackerPose, Wrench
 from models.errors import RonafValueError
-from models.kernels import blend_pose, nearest_index, nearest_rotation_kernel, point_in, relative_pose
+from models.kernels import blend_pose, force_correction, nearest_index, nearest_rotation_kernel, point_in, relative_pose
 from models.kernels import warm_up as warm_up_kernels
 from models.milling import MATERIALS
 from models.poses import invert_pose
@@ -294,6 +294,13 @@ class Corrector:
         nu = np.linalg.norm(du, axis=1, keepdims=True)
         self._u_rows = np.where(nu > 1e-9, du / np.maximum(nu, 1e-300), 0.0)
         self.X_IW = invert_pose(plan.X_WI)
+        self._R_WI_c, self._t_WI = np.ascontiguousarray(self.R_WI), np.ascontiguousarray(plan.X_WI[:3, 3])
+        # the force correction's constants (models.kernels.force_correction): 0 none, 1 scale, 2 measured
+        self._force_mode = 0 if not config.use_force else (1 if config.force_correction == "scale" else 2)
+        dt = self.lim.dt
+        self._a_force = dt / (config.force_filter_s + dt)
+        self._b_fast, self._b_slow = dt / (config.scale_filter_s + dt), dt / (config.scale_slow_filter_s + dt)
+        self._min_sq = config.scale_min_force**2
         self._X_ID = invert_pose(config.X_DI) if config.X_DI is not None else None
         self.state = CorrectorState(q=plan.q[0].copy(), p_cmd_W=self.p_cmd_W_rows[0].copy())
         self._otg = ruckig.Ruckig(1, self.lim.dt)
@@ -457,9 +464,6 @@ class Corrector:
                     State.STOPPED: "stopped on the path"}[nxt]
             self._event(events, nxt, s.reason, text)
         k, w = self._interp(s.tau)
-        p_plan_I = (1 - w) * self.plan.p_I[k] + w * self.plan.p_I[k + 1]
-        p_cmd = (1 - w) * self.p_cmd_W_rows[k] + w * self.p_cmd_W_rows[k + 1]
-        F_pred = (1 - w) * self.F_W_rows[k] + w * self.F_W_rows[k + 1]
         s.index = k + (w > 0.5)
         if s.tau >= self.plan.duration - 1e-12 and s.mode in (State.RUNNING, State.HOLD):
             self._event(events, State.FINISHED, Reason.FINISHED, "plan finished")
@@ -509,47 +513,32 @@ class Corrector:
             s.hist_p[i] = p_est_I
             s.hist_n += 1
 
-        # --- force correction (held while the F/T is stale)
-        a = lim.dt / (self.cfg.force_filter_s + lim.dt)
-        s.F_pred_W = s.F_pred_W + a * (F_pred - s.F_pred_W)  # delayed like the measurement
-        # p_plan - p_cmd is what the plan already compensated (C F_pred, or nothing), at full feed: the
-        # force falls with the feed as rate^e, so does what is needed (a feed hold unloads the tool)
-        p_plan_W = self.R_WI @ p_plan_I + self.plan.X_WI[:3, 3]
+        # --- force correction (held while the F/T is stale), one compiled call (models.kernels.force_correction):
+        # - the plan's command and force at tau; the predicted force through the measurement's filter
+        # - p_plan - p_cmd is what the plan already compensated (C F_pred, or nothing), at full feed: the
+        #   force falls with the feed as rate^e, so does what is needed (a feed hold unloads the tool)
+        # - learnt: measured over predicted force, least squares with forgetting weighted by |F_pred|^2,
+        #   where the plan predicts a real cut (for "scale" and the feed override's look-ahead); fast and
+        #   slow averages
+        # - "scale": a model-based feed-forward like the plan's own compensation, in full (the arm must
+        #   lead along the feed to wind up the deflection) and in time, where the plan is minus the
+        #   deflection; along the feed (the plan's feed direction: zero where it stands still) with the
+        #   smaller of the two ratios when along_feed_scale is "min"; bounded in magnitude (below)
+        # - "measured": the command sits where the plan is minus the deflection under the measured
+        #   force, only across the feed (a deflection along the path shifts timing, not the milled
+        #   shape, and correcting it would change the feed, hence the force, hence the correction: a
+        #   loop that oscillates with speed-dependent cutting forces), rate-limited, frozen while
+        #   holding or stopping
+        # - unload: the plan's own compensation at the current feed (not with "measured": a measured
+        #   force falls with the feed by itself)
         slow = s.rate**self._e if s.mode not in (State.IDLE, State.STOPPED, State.FINISHED, State.PAUSED) else 1.0
         fresh_running = s.ft_state == "fresh" and s.mode == State.RUNNING
-        # learn s = measured over predicted force: least squares with forgetting, weighted by |F_pred|^2,
-        # where the plan predicts a real cut (for the "scale" correction and the feed override's look-ahead)
-        n2 = float(s.F_pred_W @ s.F_pred_W) * slow * slow
-        if fresh_running and n2 > self.cfg.scale_min_force**2:
-            b = lim.dt / (self.cfg.scale_filter_s + lim.dt)
-            s.scale_num += b * (float(s.F_W @ s.F_pred_W) * slow - s.scale_num)
-            s.scale_den += b * (n2 - s.scale_den)
-            s.force_scale = min(max(s.scale_num / s.scale_den, 0.5), 2.0)
-            b = lim.dt / (self.cfg.scale_slow_filter_s + lim.dt)
-            s.slow_num += b * (float(s.F_W @ s.F_pred_W) * slow - s.slow_num)
-            s.slow_den += b * (n2 - s.slow_den)
-            s.force_scale_slow = min(max(s.slow_num / s.slow_den, 0.5), 2.0)
-        if self.cfg.use_force and self.cfg.force_correction == "scale":
-            # a model-based feed-forward like the plan's own compensation: in full (the arm must lead
-            # along the feed to wind up the deflection) and in time; bounded in magnitude (below)
-            lead = -(slow * s.force_scale) * (C_meas @ F_pred)  # where the plan is minus the deflection
-            along = min(s.force_scale, s.force_scale_slow) if self.cfg.along_feed_scale == "min" else s.force_scale
-            if along < s.force_scale:
-                u = self._u_rows[k]  # zero where the plan stands still
-                lead = lead - ((1.0 - along / s.force_scale) * float(lead @ u)) * u
-            s.corr_force = slow * (p_plan_W - p_cmd) + lead
-        elif self.cfg.use_force and fresh_running:  # frozen while holding or stopping
-            # the command should sit where the plan is minus the deflection under the measured force
-            desired = (p_plan_W - p_cmd) - C_meas @ s.F_W
-            # only across the feed: a deflection along the path shifts timing, not the milled shape,
-            # and correcting it would change the feed, hence the force, hence the correction (a loop
-            # that oscillates with speed-dependent cutting forces)
-            u = self._u_rows[k]  # zero where the plan stands still
-            desired = desired - (desired @ u) * u
-            s.corr_force = limit_rate(s.corr_force, desired, lim.max_correction_rate, lim.dt, self.cfg.release_factor)
-        # the plan's own compensation at the current feed (a measured force falls with the feed by itself)
-        unload = (1.0 - slow) * (p_plan_W - p_cmd) if not (self.cfg.use_force and self.cfg.force_correction == "measured") else 0.0
-        corr = s.corr_force + s.corr_tracker
+        (s.F_pred_W, p_cmd, F_pred, s.corr_force, unload, corr, s.scale_num, s.scale_den, s.slow_num, s.slow_den,
+         s.force_scale, s.force_scale_slow) = force_correction(
+            self.plan.p_I, self.p_cmd_W_rows, self.F_W_rows, self._u_rows, k, w, self._R_WI_c, self._t_WI, C_meas, s.F_W,
+            s.F_pred_W, s.corr_force, s.corr_tracker, self._a_force, slow, fresh_running, self._min_sq, self._b_fast,
+            self._b_slow, s.scale_num, s.scale_den, s.slow_num, s.slow_den, s.force_scale, s.force_scale_slow,
+            self._force_mode, self.cfg.along_feed_scale == "min", lim.max_correction_rate * lim.dt, self.cfg.release_factor)
         corr_norm = math.sqrt(float(corr @ corr))
         if corr_norm > lim.max_correction and s.mode not in (State.STOPPED, State.FINISHED):
             self._event(events, State.STOPPED, Reason.CORRECTION_LIMIT,

@@ -13,6 +13,8 @@ after the first one loads them in milliseconds.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit
 
@@ -598,6 +600,86 @@ def noisy_pose(X: np.ndarray, dp: np.ndarray, dw: np.ndarray) -> np.ndarray:
     return out
 
 
+@njit(cache=True)
+def force_correction(p_I: np.ndarray, p_cmd_rows: np.ndarray, F_rows: np.ndarray, u_rows: np.ndarray, k: int, w: float,
+                     R_WI: np.ndarray, t_WI: np.ndarray, C: np.ndarray, F_meas: np.ndarray, F_pred_f: np.ndarray,
+                     corr_force: np.ndarray, corr_tracker: np.ndarray, a: float, slow: float, fresh_running: bool,
+                     min_sq: float, b_fast: float, b_slow: float, scale_num: float, scale_den: float, slow_num: float,
+                     slow_den: float, force_scale: float, force_scale_slow: float, mode: int, along_min: bool,
+                     max_step: float, release_factor: float):
+    """One cycle of the online force correction of compensation.online.Corrector.step (see there),
+    compiled: the plan at (k, w) between rows k and k + 1 (rows: planned centres p_I in I, commands
+    p_cmd_rows and forces F_rows in W, feed directions u_rows in W), the predicted force through the
+    measurement's filter (gain a), the learnt measured-over-predicted ratios (least squares with
+    forgetting, gains b_fast / b_slow, learnt only when ``fresh_running`` and the predicted force
+    exceeds sqrt(min_sq)), and the correction of ``mode``: 0 none, 1 "scale" (the plan's force times
+    the learnt ratio through the compliance C at the measured joints; along the feed the smaller
+    ratio when ``along_min``), 2 "measured" (the deflection under the measured force across the feed,
+    rate-limited to max_step per cycle, release_factor times faster while shrinking; only when
+    ``fresh_running``). ``slow`` is the feed rate to the force exponent. Returns (F_pred_f, p_cmd,
+    F_pred, corr_force, unload, corr, scale_num, scale_den, slow_num, slow_den, force_scale,
+    force_scale_slow), vectors in W (m, N)."""
+    c0 = 1.0 - w
+    p_plan = np.empty(3)
+    p_cmd = np.empty(3)
+    F_pred = np.empty(3)
+    Ff = np.empty(3)
+    for i in range(3):
+        p_plan[i] = c0 * p_I[k, i] + w * p_I[k + 1, i]
+        p_cmd[i] = c0 * p_cmd_rows[k, i] + w * p_cmd_rows[k + 1, i]
+        F_pred[i] = c0 * F_rows[k, i] + w * F_rows[k + 1, i]
+        Ff[i] = F_pred_f[i] + a * (F_pred[i] - F_pred_f[i])  # delayed like the measurement
+    p_plan_W = _mv(R_WI, p_plan)
+    for i in range(3):
+        p_plan_W[i] += t_WI[i]
+    n2 = (Ff[0] * Ff[0] + Ff[1] * Ff[1] + Ff[2] * Ff[2]) * slow * slow
+    if fresh_running and n2 > min_sq:
+        m = (F_meas[0] * Ff[0] + F_meas[1] * Ff[1] + F_meas[2] * Ff[2]) * slow
+        scale_num += b_fast * (m - scale_num)
+        scale_den += b_fast * (n2 - scale_den)
+        force_scale = min(max(scale_num / scale_den, 0.5), 2.0)
+        slow_num += b_slow * (m - slow_num)
+        slow_den += b_slow * (n2 - slow_den)
+        force_scale_slow = min(max(slow_num / slow_den, 0.5), 2.0)
+    comp = p_plan_W - p_cmd  # what the plan already compensated (C F_pred, or nothing), at full feed
+    cf = corr_force.copy()
+    if mode == 1:
+        CF = _mv(C, F_pred)
+        g = -(slow * force_scale)
+        lead = np.empty(3)
+        for i in range(3):
+            lead[i] = g * CF[i]
+        along = min(force_scale, force_scale_slow) if along_min else force_scale
+        if along < force_scale:
+            lu = (1.0 - along / force_scale) * (lead[0] * u_rows[k, 0] + lead[1] * u_rows[k, 1] + lead[2] * u_rows[k, 2])
+            for i in range(3):
+                lead[i] -= lu * u_rows[k, i]
+        for i in range(3):
+            cf[i] = slow * comp[i] + lead[i]
+    elif mode == 2 and fresh_running:
+        CF = _mv(C, F_meas)
+        desired = np.empty(3)
+        for i in range(3):
+            desired[i] = comp[i] - CF[i]
+        du = desired[0] * u_rows[k, 0] + desired[1] * u_rows[k, 1] + desired[2] * u_rows[k, 2]
+        for i in range(3):
+            desired[i] -= du * u_rows[k, i]
+        d = desired - corr_force
+        n = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        step = max_step
+        if desired[0] ** 2 + desired[1] ** 2 + desired[2] ** 2 < corr_force[0] ** 2 + corr_force[1] ** 2 + corr_force[2] ** 2:
+            step *= release_factor
+        for i in range(3):
+            cf[i] = desired[i] if n <= step else corr_force[i] + d[i] * (step / n)
+    unload = np.zeros(3)
+    if mode != 2:  # the plan's own compensation at the current feed (a measured force falls with the feed by itself)
+        for i in range(3):
+            unload[i] = (1.0 - slow) * comp[i]
+    corr = cf + corr_tracker
+    return (Ff, p_cmd, F_pred, cf, unload, corr, scale_num, scale_den, slow_num, slow_den, force_scale,
+            force_scale_slow)
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) every kernel for the argument types the hot paths use, so
     that no cycle of a running stream pays for it: a first compile takes seconds, a cache load
@@ -635,3 +717,7 @@ def warm_up() -> None:
     for p in (e3, X[:3, 3]):  # models.sensors.wrench_at_sensor: contiguous or a pose's column
         wrench_in_S(e3, X, p)
     noisy_pose(X, e3, e3)
+    R3 = np.zeros((2, 3))
+    for mode in (0, 1, 2):
+        force_correction(R3, R3, R3, R3[:1], 0, 0.5, np.eye(3), e3, np.eye(3), e3, e3, e3, e3, 0.1, 1.0, True, 1.0, 0.1,
+                         0.01, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0, mode, True, 1e-5, 1.0)

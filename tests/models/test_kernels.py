@@ -291,3 +291,65 @@ def test_streaming_ik_step_is_the_ik_step(robot):
         for d in (np.array([1e-4, -2e-4, 5e-5]), np.array([0.05, 0.02, -0.03])):  # small, and beyond the step limit
             target = X[:3, 3] + d
             np.testing.assert_allclose(ik.stream_step(q, target, X[:3, 2]), ik.step(q, target, X[:3, 2])[0], atol=1e-12)
+
+
+def _force_correction_reference(p_I, p_cmd_rows, F_rows, u_rows, k, w, R_WI, t_WI, C, F_meas, F_pred_f, corr_force,
+                                corr_tracker, a, slow, fresh_running, min_sq, b_fast, b_slow, learnt, mode, along_min,
+                                max_step, release_factor):
+    """The corrector's force correction written out in numpy, as Corrector.step had it in Python."""
+    num, den, snum, sden, fs, fss = learnt
+    p_plan = (1 - w) * p_I[k] + w * p_I[k + 1]
+    p_cmd = (1 - w) * p_cmd_rows[k] + w * p_cmd_rows[k + 1]
+    F_pred = (1 - w) * F_rows[k] + w * F_rows[k + 1]
+    Ff = F_pred_f + a * (F_pred - F_pred_f)
+    p_plan_W = R_WI @ p_plan + t_WI
+    n2 = float(Ff @ Ff) * slow * slow
+    if fresh_running and n2 > min_sq:
+        m = float(F_meas @ Ff) * slow
+        num += b_fast * (m - num)
+        den += b_fast * (n2 - den)
+        fs = min(max(num / den, 0.5), 2.0)
+        snum += b_slow * (m - snum)
+        sden += b_slow * (n2 - sden)
+        fss = min(max(snum / sden, 0.5), 2.0)
+    cf = corr_force.copy()
+    if mode == 1:
+        lead = -(slow * fs) * (C @ F_pred)
+        along = min(fs, fss) if along_min else fs
+        if along < fs:
+            u = u_rows[k]
+            lead = lead - ((1.0 - along / fs) * float(lead @ u)) * u
+        cf = slow * (p_plan_W - p_cmd) + lead
+    elif mode == 2 and fresh_running:
+        from compensation.safety import limit_rate
+
+        desired = (p_plan_W - p_cmd) - C @ F_meas
+        u = u_rows[k]
+        desired = desired - (desired @ u) * u
+        cf = limit_rate(corr_force, desired, max_step, 1.0, release_factor)
+    unload = (1.0 - slow) * (p_plan_W - p_cmd) if mode != 2 else np.zeros(3)
+    return Ff, p_cmd, F_pred, cf, unload, cf + corr_tracker, num, den, snum, sden, fs, fss
+
+
+def test_force_correction_matches_the_numpy_reference():
+    from models.kernels import force_correction
+
+    rng = np.random.default_rng(4)
+    n = 6
+    p_I, p_cmd, F = rng.normal(0, 1e-3, (n, 3)), rng.normal(0, 1e-3, (n, 3)), rng.normal(0, 10.0, (n, 3))
+    u = rng.normal(size=(n - 1, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    u[2] = 0.0  # where the plan stands still
+    R = rot_z(0.3) @ rot_x(0.2)
+    A = rng.normal(size=(3, 3))
+    C = 1e-5 * (A @ A.T + np.eye(3))
+    for trial in range(60):
+        mode, k = trial % 3, trial % (n - 1)
+        args = (p_I, p_cmd, F, u, k, rng.uniform(), R, rng.normal(0, 0.5, 3), C, rng.normal(0, 10, 3), rng.normal(0, 10, 3),
+                rng.normal(0, 1e-4, 3), rng.normal(0, 1e-4, 3), 0.1, rng.uniform(0.2, 1.0), bool(trial % 4), 1.0, 0.02, 0.004)
+        learnt = tuple(rng.uniform(0.5, 50.0, 4)) + tuple(rng.uniform(0.5, 2.0, 2))
+        tail = (mode, bool(trial % 5), rng.uniform(1e-6, 1e-4), 3.0)
+        got = force_correction(*args, *learnt, *tail)
+        ref = _force_correction_reference(*args, learnt, *tail)
+        for g, r_ in zip(got, ref):
+            np.testing.assert_allclose(g, r_, rtol=1e-12, atol=1e-18)
