@@ -14,6 +14,7 @@ import tempfile
 import threading
 import time
 import tomllib
+import weakref
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -159,14 +160,14 @@ class Streamer:
         self._seq = Sequencer()
         inputs = [key(cell, "ft", "wrench"), key(cell, "robot", "state"), key(cell, "control")] + \
             [key(cell, "tracker", b, "pose") for b in BODIES]
-        self._subs = [session.declare_subscriber(k, _polled_handler() if polled else self._on_input) for k in inputs]
+        self._subs = [session.declare_subscriber(k, _polled_handler() if polled else _weak(self._on_input)) for k in inputs]
         # setpoints are never dropped by zenoh (BLOCK): a lost setpoint is a gap at the controller;
         # a blocked put shows up as a late tick, which the deadline monitor counts
         self._pub_set = session.declare_publisher(key(cell, "robot", "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK,
                                                   priority=zenoh.Priority.REAL_TIME, express=True)
         self._pub_status = session.declare_publisher(key(cell, "status"))
-        self._queryables = [session.declare_queryable(key(cell, "plan"), self._on_plan_query),
-                            session.declare_queryable(key(cell, "run"), self._on_run_query)]
+        self._queryables = [session.declare_queryable(key(cell, "plan"), _weak(self._on_plan_query)),
+                            session.declare_queryable(key(cell, "run"), _weak(self._on_run_query))]
 
     # --- inputs
     def _on_input(self, sample: zenoh.Sample) -> None:
@@ -387,7 +388,7 @@ class SimNode:
         self._seq = Sequencer()
         self._pubs: dict[str, zenoh.Publisher] = {}
         # polled as in Streamer: setpoints queue until ``poll``
-        self._sub = session.declare_subscriber(key(cell, "robot", "setpoint"), _polled_handler() if polled else self._on_setpoint)
+        self._sub = session.declare_subscriber(key(cell, "robot", "setpoint"), _polled_handler() if polled else _weak(self._on_setpoint))
         self.stats = Stats()
 
     def _on_setpoint(self, sample: zenoh.Sample) -> None:
@@ -437,6 +438,21 @@ class SimNode:
 
     def close(self) -> None:
         self._sub.undeclare()
+
+
+def _weak(method):
+    """A callback for zenoh that calls ``method`` while its object lives, without keeping it alive.
+    zenoh may hold a declared callback after ``undeclare`` returns (its threads drop it later, or
+    only with the session), and a bound method would keep the node with its corrector and ruckig's
+    objects alive that long (at exit nanobind reports them as leaked)."""
+    ref = weakref.WeakMethod(method)
+
+    def call(arg) -> None:
+        m = ref()
+        if m is not None:
+            m(arg)
+
+    return call
 
 
 def _polled_handler():

@@ -321,3 +321,44 @@ def test_lockstep_is_deterministic(plans):
         runs.append(np.array([s.q for s in q if s is not None]))
     assert len(runs[0]) == 400 and np.array_equal(runs[0], runs[1])
     assert np.ptp(runs[0], axis=0).max() > 1e-4  # the arm moved (rad)
+
+
+def test_a_closed_streamer_and_its_corrector_are_freed(plans):
+    """zenoh may hold a declared callback after undeclare returns (its threads drop it later); the
+    nodes give it weak ones, so a closed streamer, with its corrector and ruckig's objects, does not
+    outlive its last reference (nanobind reported those as leaked at exit). Here the session keeps
+    every callback it was given, for good."""
+    import gc
+    import weakref
+
+    class Holding:  # a session that never lets go of a callback
+        def __init__(self, session):
+            self.session, self.held = session, []
+
+        def __getattr__(self, name):
+            return getattr(self.session, name)
+
+        def declare_subscriber(self, k, handler, **kw):
+            self.held.append(handler)
+            return self.session.declare_subscriber(k, handler, **kw)
+
+        def declare_queryable(self, k, handler, **kw):
+            self.held.append(handler)
+            return self.session.declare_queryable(k, handler, **kw)
+
+    plan = StreamPlan.from_dir(plans / "short")
+    s = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{free_port()}"]))
+    try:
+        for polled in (False, True):
+            session = Holding(s)
+            st = Streamer(session, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt, envelope_margin=2e-3)), polled=polled)
+            st.load(plan)
+            node = SimNode(session, SimCell(seed=1), polled=polled)
+            refs = weakref.ref(st), weakref.ref(st.corrector), weakref.ref(node)
+            st.close()
+            node.close()
+            del st, node
+            gc.collect()
+            assert session.held and [r() for r in refs] == [None] * 3, polled
+    finally:
+        s.close()
