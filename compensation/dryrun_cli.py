@@ -169,6 +169,12 @@ def _make_plan(args: argparse.Namespace):
     return StreamPlan.from_dir(args.out)
 
 
+def _ready() -> None:
+    """A worker's first task: it exists, and has imported what the plans and variants need."""
+    import compensation.dryrun  # noqa: F401
+    import compensation.plan_cli  # noqa: F401
+
+
 def _import_pyplot() -> None:
     import matplotlib
 
@@ -215,6 +221,17 @@ def _run(args: argparse.Namespace, stack) -> int:
 
     plan_cfg = dict(cfg.get("plan", {}))
     log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    # one pool of workers for the plans and then the variants, started now: a spawned worker costs
+    # about a second of imports, spent while the calibration runs here; the variants report their
+    # progress through a shared array
+    import multiprocessing as mp
+    from concurrent.futures import ThreadPoolExecutor
+
+    n_jobs = 1 if args.realtime else max(1, min(args.jobs or len(variants), len(variants)))
+    shared_progress = mp.get_context("spawn").Array("d", len(variants), lock=False)
+    pool = stack.enter_context(_pool(max(2, n_jobs), shared_progress))
+    for _ in range(max(2, n_jobs)):  # every worker at once, not on demand when the variants start
+        pool.submit(_ready)
     # 1. the path's geometry in I (it does not depend on the calibration) for the landmarks
     log("calibrating on the simulated cell ...")
     bed_I = plan_cli.path_points(_plan_args(args.shape, args.units, None, "none", None, None, plan_cfg))
@@ -229,14 +246,6 @@ def _run(args: argparse.Namespace, stack) -> int:
     jobs = {"none": _plan_args(args.shape, args.units, out / "plan-none", "none", None, out / "placement.json", plan_cfg),
             "full": _plan_args(args.shape, args.units, out / "plan-full", "joint", out / "stiffness.json",
                                out / "placement.json", plan_cfg, picture=True)}
-    # one pool of workers for the plans and then the variants (a spawned worker costs about a second
-    # of imports); the variants report their progress through a shared array
-    import multiprocessing as mp
-    from concurrent.futures import ThreadPoolExecutor
-
-    n_jobs = 1 if args.realtime else max(1, min(args.jobs or len(variants), len(variants)))
-    shared_progress = mp.get_context("spawn").Array("d", len(variants), lock=False)
-    pool = stack.enter_context(_pool(max(2, n_jobs), shared_progress))
     futures = {name: pool.submit(_make_plan, a) for name, a in jobs.items()}
     plans = {name: f.result() for name, f in futures.items()}
     # the envelope protects the dura; to compare the variants to the end the dry run widens it to
