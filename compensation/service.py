@@ -415,7 +415,10 @@ class SimNode:
             q = self.q_set
         step = self.sim.step(q if q is not None else self.sim.servo.q)
         msgs = cell_messages(step, self._seq)
-        last_ft = max((i for i, (suffix, _) in enumerate(msgs) if suffix == "ft/wrench"), default=-1)
+        last_ft = -1
+        for i, (suffix, _) in enumerate(msgs):
+            if suffix == "ft/wrench":
+                last_ft = i
         for i, (suffix, msg) in enumerate(msgs):
             if suffix == "ft/wrench" and (not self.ft_enabled(step.t) or (self.ft_latest_only and i != last_ft)):
                 continue

@@ -96,8 +96,8 @@ class TrackerPose:
         """The pose X_OB (4x4, m), built once per message (read-only; copy to modify)."""
         X = self.__dict__.get("_X")
         if X is None:
-            w, x, y, z = (float(v) for v in self.quat)
-            px, py, pz = (float(v) for v in self.p)
+            w, x, y, z = np.asarray(self.quat, float).tolist()
+            px, py, pz = np.asarray(self.p, float).tolist()
             X = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y), px],
                           [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x), py],
                           [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y), pz],
