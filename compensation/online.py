@@ -295,7 +295,9 @@ class Corrector:
         self._u_rows = np.where(nu > 1e-9, du / np.maximum(nu, 1e-300), 0.0)
         self.X_IW = invert_pose(plan.X_WI)
         self._R_WI_c, self._t_WI = np.ascontiguousarray(self.R_WI), np.ascontiguousarray(plan.X_WI[:3, 3])
-        # the force correction's constants (models.kernels.force_correction): 0 none, 1 scale, 2 measured
+        self._tracking = config.X_MT is not None and config.X_DI is not None  # the tracker's frame loop is on
+        # the force filter's gain and the force correction's constants (models.kernels.force_correction):
+        # mode 0 none, 1 scale, 2 measured
         self._force_mode = 0 if not config.use_force else (1 if config.force_correction == "scale" else 2)
         dt = self.lim.dt
         self._a_force = dt / (config.force_filter_s + dt)
@@ -384,14 +386,13 @@ class Corrector:
                 if s.tare is None:
                     s.tare = f_S.copy()  # taken in the air before the first cut
                 F = X_WS[:3, :3] @ (f_S - s.tare)
-                a = lim.dt / (self.cfg.force_filter_s + lim.dt)
-                s.F_W = s.F_W + a * (F - s.F_W)
+                s.F_W = s.F_W + self._a_force * (F - s.F_W)
                 s.ft_last = ft
             else:
                 self._count("ft")
         # the robot's own estimate of where the burr is (registered I): measured joints plus the
         # deflection; kept for the tracker loop alone (without it nothing reads it)
-        tracking = self.cfg.X_MT is not None and self.cfg.X_DI is not None
+        tracking = self._tracking
         if tracking:
             p_est_I = self.X_IW[:3, :3] @ (X_meas[:3, 3] + C_meas @ s.F_W) + self.X_IW[:3, 3]
         # --- commands

@@ -64,7 +64,7 @@ class HeightMap:
         return self._ball(c, r, commit=False)
 
     def _ball(self, c: np.ndarray, r: float, commit: bool) -> float:
-        cx, cy, cz = c[:3].tolist() if isinstance(c, np.ndarray) else (float(v) for v in c[:3])
+        cx, cy, cz = np.asarray(c, dtype=float)[:3].tolist()
         return ball_cut(self.h, self.x0, self.y0, self.res, cx, cy, cz, float(r), commit)  # compiled (models.kernels)
 
     def cut_path(self, centres: np.ndarray, r: float) -> np.ndarray:
