@@ -15,7 +15,6 @@ in the metrics.json it writes; see the README.
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import os
 import sys
@@ -65,10 +64,6 @@ def lockstep_per_cycle(plan_dir: Path, shared: bool, n: int = 3000) -> float:
         return (time.perf_counter() - t0) / n
     finally:
         ls.close()
-        del ls
-        # the streamer's objects sit in reference cycles; collected now, they are not still alive when
-        # the interpreter tears down ruckig's bindings at exit (which nanobind reports as a leak)
-        gc.collect()
 
 
 def main() -> None:

@@ -415,12 +415,6 @@ def variant_job(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndar
 
     run = run_variant(name, plan, truth, X_WI_true, config, port, progress, material, tool_radius)
     progress(1.0)
-    # the closed streamer's objects sit in reference cycles (and the streamer froze the collector
-    # while it ran): collected now, they are not alive when the worker's interpreter tears ruckig's
-    # bindings down at exit (which nanobind reports as leaked instances)
-    import gc
-
-    gc.collect()
     return run
 
 
