@@ -353,3 +353,63 @@ def test_force_correction_matches_the_numpy_reference():
         ref = _force_correction_reference(*args, learnt, *tail)
         for g, r_ in zip(got, ref):
             np.testing.assert_allclose(g, r_, rtol=1e-12, atol=1e-18)
+
+
+# ----------------------------------------------------------------------------- where the kernels are cached
+def test_private_cache_dir_is_this_users_and_closed_to_others(tmp_path):
+    import os
+    import stat
+
+    from models.kernels import private_cache_dir
+
+    if not hasattr(os, "getuid"):
+        pytest.skip("no user ids on this system")
+    d = private_cache_dir(str(tmp_path / "a"))  # a missing base is created
+    assert d is not None and os.path.isdir(d) and stat.S_IMODE(os.stat(d).st_mode) == 0o700
+    assert private_cache_dir(str(tmp_path / "a")) == d  # the same one again
+    (tmp_path / "b" / f"ronaf-numba-{os.getuid()}").mkdir(parents=True)
+    os.chmod(tmp_path / "b" / f"ronaf-numba-{os.getuid()}", 0o777)  # others could plant cache files (code) in it
+    assert private_cache_dir(str(tmp_path / "b")) is None
+    (tmp_path / "c").mkdir()
+    os.symlink(d, tmp_path / "c" / f"ronaf-numba-{os.getuid()}")  # a link, even to a good directory, is refused
+    assert private_cache_dir(str(tmp_path / "c")) is None
+
+
+def _kernel_in_fresh_process(tmp_path, locators: str):
+    """Import models.kernels in a new interpreter where numba may only use the cache ``locators``,
+    with the temporary directory in tmp_path, and run one kernel."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    env |= {"NUMBA_CACHE_LOCATOR_CLASSES": locators, "TMPDIR": str(tmp_path),
+            "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    code = ("import numpy as np, models.kernels as k; "
+            "print(k.nearest_index(np.array([0.0, 0.25, 0.5, 0.75]), 0.6))")
+    return subprocess.run([sys.executable, "-W", "always", "-c", code], env=env, capture_output=True, text=True, timeout=120)
+
+
+def test_kernels_cache_in_a_private_directory_where_numba_has_none(tmp_path):
+    """A read-only install run by a user without a home: numba finds no location (here: it may only
+    use NUMBA_CACHE_DIR, which is unset) and would refuse to decorate; the kernels are cached in
+    the user's private directory under TMPDIR instead, and a second process finds them there."""
+    import os
+
+    if not hasattr(os, "getuid"):
+        pytest.skip("no user ids on this system")
+    for _ in range(2):
+        r = _kernel_in_fresh_process(tmp_path, "UserProvidedCacheLocator")
+        assert r.returncode == 0 and r.stdout.strip() == "2", r.stderr
+        assert "RuntimeWarning" not in r.stderr, r.stderr
+    d = tmp_path / f"ronaf-numba-{os.getuid()}"
+    assert list(d.rglob("*nearest_index*.nbi")) and list(d.rglob("*nearest_index*.nbc")), sorted(map(str, d.rglob("*")))
+
+
+def test_kernels_run_uncached_with_a_warning_where_nothing_is_writable(tmp_path):
+    """No location at all (numba may only use its IPython locator, outside IPython): compiled in
+    the process, with one warning that says what to set."""
+    r = _kernel_in_fresh_process(tmp_path, "IPythonCacheLocator")
+    assert r.returncode == 0 and r.stdout.strip() == "2", r.stderr
+    assert r.stderr.count("RuntimeWarning") == 1 and "NUMBA_CACHE_DIR" in r.stderr, r.stderr
