@@ -56,12 +56,10 @@ def njit(**options):
     """numba's ``njit(**options)``; with ``cache=True`` and no cache location numba can write to,
     cached in ``private_cache_dir()`` instead, else compiled without a cache (one warning)."""
     def decorate(fn):
-        if not options.get("cache"):
-            return _numba_njit(**options)(fn)
         try:
             return _numba_njit(**options)(fn)
         except RuntimeError as e:  # "cannot cache function ...: no locator available"
-            if "cannot cache" not in str(e):
+            if not options.get("cache") or "cannot cache" not in str(e):
                 raise
         if "dir" not in _fallback:
             _fallback["dir"] = private_cache_dir()
