@@ -36,6 +36,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="distance between concentric passes (default: from the scallop target)")
     p.add_argument("--scallop", type=float, default=0.05, metavar="MM", help="scallop-height target (default 0.05)")
     p.add_argument("--layer-depth", type=float, default=1.0, metavar="MM", help="depth of one sinking layer (default 1.0)")
+    p.add_argument("--entry", choices=("plunge", "ramp"), default="plunge",
+                   help="how the levels below the first are entered from the level above: plunge straight down "
+                        "(default), or ramp down along the level's first ring (a helix about the centre; the ball's "
+                        "tip, which barely cuts, meets the new layer moving sideways); see the README for what it "
+                        "measured")
+    p.add_argument("--ramp-slope", type=float, default=0.3, metavar="DZ_PER_LENGTH",
+                   help="with --entry ramp: depth per length travelled (default 0.3, about 17 degrees); the ramp "
+                        "keeps the plunge's force limit and its rate of descent")
     p.add_argument("--out", type=Path, default=Path("ronaf-plan"), metavar="DIR", help="plan directory to write (default ./ronaf-plan)")
     p.add_argument("--no-picture", action="store_true", help="skip path.png")
     p.add_argument("--force-limit", type=float, default=30.0, metavar="N", help="cutting force limit (default 30 N)")
@@ -67,7 +75,7 @@ def _shape_and_path_params(args: argparse.Namespace):
     pp = PathParams(
         tool_radius=args.tool_radius * MM, clearance=args.clearance * MM,
         stepover=None if args.stepover is None else args.stepover * MM, scallop=args.scallop * MM,
-        layer_depth=args.layer_depth * MM,
+        layer_depth=args.layer_depth * MM, entry=args.entry, ramp_slope=args.ramp_slope,
     )
     return mesh, source, pp
 

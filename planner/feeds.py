@@ -3,6 +3,7 @@ predicted cutting force stays within the limit (plunges with their own limit).""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -46,10 +47,24 @@ def engagement(points: np.ndarray, tool_radius: float, resolution: float = 0.1e-
     return vol / np.maximum(step, 1e-12)
 
 
-def feed_limits(A: np.ndarray, kind: np.ndarray, model: CuttingForceModel, p: FeedParams) -> np.ndarray:
-    """Largest feed (m/s) at each sample under the force limits."""
+def feed_limits(A: np.ndarray, kind: np.ndarray, model: CuttingForceModel, p: FeedParams,
+                sink: np.ndarray | None = None) -> np.ndarray:
+    """Largest feed (m/s) at each sample under the force limits. ``sink``: the downward part of each
+    sample's unit feed direction (1 for a vertical plunge, the default); a sink that is not vertical
+    (a ramp) keeps the plunge's force limit and its rate of descent, v_plunge_max, at up to v_max
+    along the path."""
     v = model.max_feed(A, p.force_limit, p.v_min, p.v_max)
-    vp = model.max_feed(A, p.plunge_force_limit, p.v_min, p.v_plunge_max)
+    if sink is None:
+        vp = model.max_feed(A, p.plunge_force_limit, p.v_min, p.v_plunge_max)
+    else:
+        d = np.minimum(np.abs(np.asarray(sink, dtype=float)), 1.0)
+        # |F| per unit feed-opposing force along a ramp (down part d) by CuttingForceModel.force_I:
+        # -u + k_axial z, whose vertical parts add up (sqrt((1 - d^2) + (d + k_axial)^2)), where
+        # max_feed assumes sqrt(1 + k_axial^2); a vertical plunge keeps that
+        ka = model.material.k_axial
+        k_dir = np.sqrt((1.0 - d * d) + (d + ka) ** 2)
+        limit = np.where(d > 0.99, p.plunge_force_limit, p.plunge_force_limit * math.sqrt(1.0 + ka * ka) / k_dir)
+        vp = np.minimum(model.max_feed(A, limit, p.v_min, p.v_max), p.v_plunge_max / np.maximum(d, p.v_plunge_max / p.v_max))
     v = np.where(kind == PLUNGE, vp, v)
     air = (A <= 0) & ((kind == RETRACT) | (kind == PLUNGE))
     return np.where(air, p.v_air, v)

@@ -5,7 +5,16 @@ the layer, then wall-finishing contours at intermediate heights where the wall i
 area level is cleared with concentric offsets of its allowed region by k x stepover, inside-out, and
 ends on the region's boundary (the finishing contour). A link is a straight move at cutting depth
 when it stays inside the level's allowed region; otherwise the tool retracts to the safe height.
-Every layer starts with a vertical sink. Stopping after any layer leaves a complete, shallower bed.
+Every layer starts with a vertical sink, or (``ramp_slope``) where the tool sinks from the level
+above inside the milled region, with a ramp down along the new level's first ring: a helix about
+the centre for the concentric levels, whose first ring is small. A ball burr cuts worst at its tip,
+where the cutting speed is zero, and a plunge leaves the arm's axial spring loaded when the feed
+turns sideways; a ramp meets the new layer moving mostly sideways. The ramp relies, like the
+vertical sink, on the burr being free at every height between the two levels wherever it is free
+at the lower one (a cavity that does not overhang). The first entry from the surface and entries
+from the safe height (a new component, a link that would leave the region) still plunge: ramping
+the first entry too made the test bed's worst error larger (0.077 -> 0.083-0.089 mm over three
+seeds). Stopping after any layer leaves a complete, shallower bed.
 """
 
 from __future__ import annotations
@@ -206,8 +215,40 @@ class _Builder:
         self.add([xy[0], xy[1], z], PLUNGE, layer)
 
 
-def build_path(regions: list[LevelRegion], stepover: float, z_safe: float) -> Path:
-    """Order the loops of every level and join them into one Path (positions of T in I)."""
+RAMP_MIN_LENGTH = 0.5e-3  # m: a first ring shorter than this (or a single point) is plunged into
+
+
+def ramp_down(b: _Builder, closed: np.ndarray, z0: float, z1: float, slope: float, layer: int) -> np.ndarray | None:
+    """Sink from z0 to z1 (m, burr centre in I) along the closed loop ``closed`` (M, 2) from its
+    start, at most ``slope`` per unit length: on a loop shorter than the ramp, in whole laps with the
+    depth falling evenly along them (the ramp ends at the loop's start); on a longer one, over the
+    ramp's length at ``slope``, ending part way round. Returns the point (xy, on the loop) where the
+    ramp reaches z1, from where the whole loop is then cut at depth; None (nothing added) where the
+    loop is shorter than RAMP_MIN_LENGTH."""
+    seg = np.linalg.norm(np.diff(closed, axis=0), axis=1)
+    lap = float(seg.sum())
+    if lap < RAMP_MIN_LENGTH or not z0 > z1:
+        return None
+    needed = (z0 - z1) / slope
+    laps = math.ceil(needed / lap - 1e-9)
+    length = laps * lap if laps > 1 else min(needed, lap)  # several laps evenly, or part of one at slope
+    s = 0.0
+    while True:
+        for a, p, ds in zip(closed[:-1], closed[1:], seg):
+            if ds <= 0.0:
+                continue
+            if s + ds >= length - 1e-12:
+                q = a + (p - a) * ((length - s) / ds)
+                b.add([q[0], q[1], z1], PLUNGE, layer)
+                return q
+            s += ds
+            b.add([p[0], p[1], z0 - (z0 - z1) * s / length], PLUNGE, layer)
+
+
+def build_path(regions: list[LevelRegion], stepover: float, z_safe: float, ramp_slope: float | None = None) -> Path:
+    """Order the loops of every level and join them into one Path (positions of T in I).
+    ``ramp_slope`` (depth per length): sink into the levels below the first by ramping along their
+    first ring (see the module docstring) instead of plunging."""
     b = _Builder(z_safe)
     prev_geom = None  # allowed region (shapely) of the level the tool is on
     for lr in regions:
@@ -224,7 +265,13 @@ def build_path(regions: list[LevelRegion], stepover: float, z_safe: float) -> Pa
             here = b.here[:2] if b.pts else np.zeros(2)
             j = int(np.argmin([np.min(np.linalg.norm(c[0] - here, axis=1)) for c in pending]))
             loops = pending.pop(j)
-            for loop in loops:
+            for i, loop in enumerate(loops):
+                if ramp_slope is not None and first_of_level and len(loop) == 1 and i + 1 < len(loops) and \
+                        float(np.max(np.linalg.norm(loops[i + 1] - loop[0], axis=1))) <= stepover / 2:
+                    # the centre point (see _innermost): the next ring lies within stepover/2 of it, so every
+                    # point inside that ring does too (the scallop bound holds without the centre); the ramp
+                    # goes round that ring
+                    continue
                 here = b.here[:2] if b.pts else loop[0]
                 closed = _rotate_to_nearest(loop, here)
                 start = closed[0]
@@ -236,7 +283,11 @@ def build_path(regions: list[LevelRegion], stepover: float, z_safe: float) -> Pa
                     inside = prev_geom is not None and abs(cur[2] - z_safe) > 1e-9 and _covers(prev_geom, cur[:2], start)
                     if inside:
                         b.add([start[0], start[1], cur[2]], LINK, layer)
-                        b.add([start[0], start[1], z], PLUNGE if z < cur[2] else LINK, layer)
+                        q = None if ramp_slope is None else ramp_down(b, closed, cur[2], z, ramp_slope, layer)
+                        if q is None:
+                            b.add([start[0], start[1], z], PLUNGE if z < cur[2] else LINK, layer)
+                        else:
+                            closed = _rotate_to_nearest(loop, q)  # the whole loop at depth, from where the ramp ended
                     else:
                         b.retract_and_go(start, z, layer)
                 elif _covers(geom, b.here[:2], start):

@@ -32,6 +32,10 @@ class PathParams:
     layer_depth: float = 1.0e-3
     wall_step: float | None = None
     safe_height: float = 2.0e-3  # ball bottom above the bone surface for air moves
+    # how a level is entered: "plunge" straight down, or "ramp" down along the level's first ring
+    # at ramp_slope (depth per length; 0.3 is about 17 degrees) where it can (planner/layers.py)
+    entry: str = "plunge"
+    ramp_slope: float = 0.3
 
     def __post_init__(self) -> None:
         checks = [
@@ -45,6 +49,10 @@ class PathParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and lo <= v <= hi):
                 raise GeometryError(f"{name} must be within {lo * 1e3:g}..{hi * 1e3:g} mm, got {v * 1e3:g} mm")
+        if self.entry not in ("plunge", "ramp"):
+            raise GeometryError(f"entry must be plunge or ramp, got {self.entry!r}")
+        if not (math.isfinite(self.ramp_slope) and 0.05 <= self.ramp_slope <= 1.0):
+            raise GeometryError(f"ramp_slope must be within 0.05..1 (depth per length), got {self.ramp_slope:g}")
         if self.clearance >= self.tool_radius:
             raise GeometryError("clearance must be smaller than the tool radius")
         so = self.stepover
@@ -98,7 +106,7 @@ def plan_path(shape: trimesh.Trimesh, params: PathParams = PathParams()) -> tupl
         warn.append(msg)
         warnings.warn(msg, stacklevel=2)
     z_safe = params.safe_height + params.tool_radius
-    path = build_path(regions, params.effective_stepover, z_safe)
+    path = build_path(regions, params.effective_stepover, z_safe, ramp_slope=params.ramp_slope if params.entry == "ramp" else None)
     lengths = {k: path.length((i,)) for i, k in enumerate(KINDS)}
     rep = PathReport(
         levels=len(regions), layers=path.n_layers, points=len(path), length_m=lengths,

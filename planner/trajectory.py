@@ -54,7 +54,9 @@ def time_path(path: Path, tool_radius: float, feeds: FeedParams = FeedParams(), 
     A = engagement(pts, tool_radius, feeds.stock_resolution)
     A[0] = 0.0
     # a sample's limit also binds the step leaving it (the force acts over the whole step)
-    v_lim = feed_limits(A, kind, model, feeds)
+    step = np.diff(pts, axis=0)
+    sink = np.concatenate([[1.0], np.abs(step[:, 2]) / np.maximum(np.linalg.norm(step, axis=1), 1e-15)])
+    v_lim = feed_limits(A, kind, model, feeds, sink)
     v_lim[:-1] = np.minimum(v_lim[:-1], v_lim[1:])
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
     stops = corner_stops(pts, timing.corner_deg)

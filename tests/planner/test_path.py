@@ -165,3 +165,60 @@ def test_tiny_innermost_ring_becomes_a_centre_visit(radius_mm, tiny):
     r, phi = R * np.sqrt(rng.uniform(0, 1, 4000)), rng.uniform(0, 2 * np.pi, 4000)
     gap = _max_gap(np.c_[r * np.cos(phi), r * np.sin(phi)], loops)
     assert gap <= s / 2 * 1.02, gap
+
+
+RAMP = PathParams(entry="ramp")
+
+
+@pytest.fixture(scope="module", params=[f.__name__ for f in shapes.ALL])
+def ramped(request):
+    shape = getattr(shapes, request.param)()
+    path, rep = plan_path(shape.mesh, RAMP)
+    return shape, path, rep
+
+
+def _ramp_segments(path):
+    """Indices i of PLUNGE segments (i - 1 -> i) that move sideways: the ramps."""
+    p = path.points
+    side = np.linalg.norm(p[1:, :2] - p[:-1, :2], axis=1)
+    return np.where((path.kind[1:] == PLUNGE) & (side > 1e-12))[0] + 1
+
+
+def test_ramped_entries_are_gouge_free_and_no_steeper_than_asked(ramped):
+    """With entry="ramp" the levels below the first are entered by sinking along their first ring:
+    never steeper than ramp_slope, always downward, and, like every other move, inside the shape
+    grown by the clearance (the exact check of test_gouge_free)."""
+    shape, path, rep = ramped
+    p = path.points
+    for i in _ramp_segments(path):
+        dz = p[i - 1, 2] - p[i, 2]
+        assert dz > 0 and dz <= RAMP.ramp_slope * np.linalg.norm(p[i, :2] - p[i - 1, :2]) * (1 + 1e-9) + 1e-12
+    pts, _, _ = path.densify(0.05e-3)
+    depth = -min(q[0] for q in shape.prisms) if shape.prisms else 2.5e-3
+    assert shapes.max_gouge(shape, pts, R - C, depth) <= GOUGE_TOL
+
+
+def test_ramps_mill_the_bed_the_plunges_mill():
+    """The dummy (4 layers): its lower levels are ramped into, and the bed milled by the ramped path
+    is the plunged path's bed to within the scallop target both ways: a ramp only takes cusp material
+    between the passes (where it goes deeper; that it never leaves the shape is
+    test_ramped_entries_are_gouge_free_and_no_steeper_than_asked), and the centre visits it makes
+    unneeded lie within stepover/2 of the ring it goes round (where it is higher)."""
+    shape = shapes.dummy()
+    plunged, _ = plan_path(shape.mesh, PARAMS)
+    ramped_path, rep = plan_path(shape.mesh, RAMP)
+    ramps = _ramp_segments(ramped_path)
+    assert set(ramped_path.layer[ramps].tolist()) >= {1, 2, 3}, "no ramp into the lower layers"
+    first = int(np.where(ramped_path.kind == PLUNGE)[0][0])  # the first entry, from the surface, still plunges
+    assert first < ramps.min()
+    np.testing.assert_allclose(ramped_path.points[first, :2], ramped_path.points[first - 1, :2], atol=1e-12)
+    a, b = milled(plunged, R), milled(ramped_path, R)
+    assert a.h.shape == b.h.shape and a.x0 == b.x0 and a.y0 == b.y0
+    assert np.abs(b.h - a.h).max() <= PARAMS.scallop
+
+
+def test_entry_is_checked():
+    with pytest.raises(Exception, match="entry"):
+        PathParams(entry="spiral")
+    with pytest.raises(Exception, match="ramp_slope"):
+        PathParams(entry="ramp", ramp_slope=2.0)

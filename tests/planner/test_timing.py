@@ -151,3 +151,19 @@ def test_predicted_force_turns_smoothly_at_corner_stops(disc_traj):
     assert f.max() <= f0.max() + 1e-9  # smoothing never raises the peak
     with pytest.raises(Exception, match="force_smoothing"):
         TimingParams(force_smoothing=-0.01)
+
+
+def test_ramps_keep_the_plunge_force_limit_and_rate_of_descent():
+    """A ramp (a sideways PLUNGE) is timed under the plunge's force limit, with the force as
+    CuttingForceModel.force_I predicts it along the slanted feed, and sinks no faster than a
+    vertical plunge (v_plunge_max) while moving up to v_max along the path."""
+    path, _ = plan_path(shapes.dummy().mesh, PathParams(entry="ramp"))
+    tr = time_path(path, 2.25e-3, FP, TP)
+    u = tr.velocity / np.maximum(tr.v, 1e-12)[:, None]
+    ramp = (tr.kind == 0) & (np.abs(u[:, 2]) < 0.99) & (tr.v > 1e-6)  # PLUNGE, moving sideways
+    f = np.linalg.norm(tr.force, axis=1)
+    assert ramp.sum() > 100 and f[ramp].max() > 0.5 * FP.plunge_force_limit
+    assert f[ramp].max() <= FP.plunge_force_limit * 1.02  # the tolerance of test_force_within_limit
+    sink = tr.v[ramp] * np.abs(u[ramp, 2])
+    assert sink.max() <= FP.v_plunge_max * (1 + 1e-4) + TP.a_max * TP.dt
+    assert tr.v[ramp].max() > 1.5 * FP.v_plunge_max  # faster along the path than a plunge sinks
