@@ -91,6 +91,9 @@ class Material:
             raise RonafValueError(f"material {self.name}: parameters out of range")
 
 
+VERTICAL = 0.99  # |feed_z| above which a feed is a vertical plunge: its opposing force is itself axial
+
+
 # Cortical skull bone and oak (the paper's test material). Calibrated so that the Soundbridge bed's
 # full-width first cuts (A about 4 mm^2) at 1-5 mm/s give 8-30 N (bone), less in oak.
 BONE = Material("bone", k_c=5.0e6, v_ref=3e-3, exponent=0.6, k_axial=1.4, k_edge=1.0e3)
@@ -131,7 +134,7 @@ class CuttingForceModel:
         itself axial."""
         f, fa = self.magnitude_parts(A, v)
         tangent_I = np.asarray(tangent_I, dtype=float)
-        vertical = np.abs(tangent_I[:, 2]) > 0.99
+        vertical = np.abs(tangent_I[:, 2]) > VERTICAL
         F = -f[:, None] * tangent_I
         F[:, 2] += np.where(vertical, 0.0, fa)
         return F

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from models.errors import RonafValueError
-from models.milling import MATERIALS, CuttingForceModel, HeightMap
+from models.milling import MATERIALS, VERTICAL, CuttingForceModel, HeightMap
 from planner.path import PLUNGE, RETRACT
 
 
@@ -54,17 +54,14 @@ def feed_limits(A: np.ndarray, kind: np.ndarray, model: CuttingForceModel, p: Fe
     (a ramp) keeps the plunge's force limit and its rate of descent, v_plunge_max, at up to v_max
     along the path."""
     v = model.max_feed(A, p.force_limit, p.v_min, p.v_max)
-    if sink is None:
-        vp = model.max_feed(A, p.plunge_force_limit, p.v_min, p.v_plunge_max)
-    else:
-        d = np.minimum(np.abs(np.asarray(sink, dtype=float)), 1.0)
-        # |F| per unit feed-opposing force along a ramp (down part d) by CuttingForceModel.force_I:
-        # -u + k_axial z, whose vertical parts add up (sqrt((1 - d^2) + (d + k_axial)^2)), where
-        # max_feed assumes sqrt(1 + k_axial^2); a vertical plunge keeps that
-        ka = model.material.k_axial
-        k_dir = np.sqrt((1.0 - d * d) + (d + ka) ** 2)
-        limit = np.where(d > 0.99, p.plunge_force_limit, p.plunge_force_limit * math.sqrt(1.0 + ka * ka) / k_dir)
-        vp = np.minimum(model.max_feed(A, limit, p.v_min, p.v_max), p.v_plunge_max / np.maximum(d, p.v_plunge_max / p.v_max))
+    d = 1.0 if sink is None else np.minimum(np.abs(np.asarray(sink, dtype=float)), 1.0)
+    # |F| per unit feed-opposing force along a ramp (down part d) by CuttingForceModel.force_I:
+    # -u + k_axial z, whose vertical parts add up (sqrt((1 - d^2) + (d + k_axial)^2)), where
+    # max_feed assumes sqrt(1 + k_axial^2); a vertical plunge keeps that
+    ka = model.material.k_axial
+    k_dir = np.sqrt((1.0 - d * d) + (d + ka) ** 2)
+    limit = np.where(d > VERTICAL, p.plunge_force_limit, p.plunge_force_limit * math.sqrt(1.0 + ka * ka) / k_dir)
+    vp = np.minimum(model.max_feed(A, limit, p.v_min, p.v_max), p.v_plunge_max / np.maximum(d, p.v_plunge_max / p.v_max))
     v = np.where(kind == PLUNGE, vp, v)
     air = (A <= 0) & ((kind == RETRACT) | (kind == PLUNGE))
     return np.where(air, p.v_air, v)

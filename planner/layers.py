@@ -231,7 +231,7 @@ def ramp_down(b: _Builder, closed: np.ndarray, z0: float, z1: float, slope: floa
         return None
     needed = (z0 - z1) / slope
     laps = math.ceil(needed / lap - 1e-9)
-    length = laps * lap if laps > 1 else min(needed, lap)  # several laps evenly, or part of one at slope
+    length = laps * lap if laps > 1 else needed  # several laps evenly, or part of one at slope
     s = 0.0
     while True:
         for a, p, ds in zip(closed[:-1], closed[1:], seg):

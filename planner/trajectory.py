@@ -55,10 +55,11 @@ def time_path(path: Path, tool_radius: float, feeds: FeedParams = FeedParams(), 
     A[0] = 0.0
     # a sample's limit also binds the step leaving it (the force acts over the whole step)
     step = np.diff(pts, axis=0)
-    sink = np.concatenate([[1.0], np.abs(step[:, 2]) / np.maximum(np.linalg.norm(step, axis=1), 1e-15)])
+    seg_len = np.linalg.norm(step, axis=1)
+    sink = np.concatenate([[1.0], np.abs(step[:, 2]) / np.maximum(seg_len, 1e-15)])  # the down part of each arriving step
     v_lim = feed_limits(A, kind, model, feeds, sink)
     v_lim[:-1] = np.minimum(v_lim[:-1], v_lim[1:])
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    s = np.concatenate([[0.0], np.cumsum(seg_len)])
     stops = corner_stops(pts, timing.corner_deg)
     # curves: the force must not turn faster than the arm's force can follow (3 samples each side
     # see the curve, not the densification's corners)
