@@ -31,13 +31,19 @@ def milled(path, r, upto_layer=None, res=0.1e-3):
     return hm
 
 
+def path_gouge(shape, path) -> float:
+    """How far (m) the ball of radius r - c reaches outside the bare shape anywhere along the path
+    sampled at 0.05 mm (exactly: shapes.max_gouge)."""
+    pts, _, _ = path.densify(0.05e-3)
+    depth = -min(p[0] for p in shape.prisms) if shape.prisms else 2.5e-3
+    return shapes.max_gouge(shape, pts, R - C, depth)
+
+
 def test_gouge_free(planned):
     """The burr (radius r) stays inside the shape grown by the clearance: equivalently the ball of
     radius r - c stays inside the bare shape, checked exactly along the path sampled at 0.05 mm."""
     shape, path, rep = planned
-    pts, _, _ = path.densify(0.05e-3)
-    depth = -min(p[0] for p in shape.prisms) if shape.prisms else 2.5e-3
-    assert shapes.max_gouge(shape, pts, R - C, depth) <= GOUGE_TOL
+    assert path_gouge(shape, path) <= GOUGE_TOL
 
 
 def interior_points(shape, hm, margin):
@@ -193,9 +199,7 @@ def test_ramped_entries_are_gouge_free_and_no_steeper_than_asked(ramped):
     for i in _ramp_segments(path):
         dz = p[i - 1, 2] - p[i, 2]
         assert dz > 0 and dz <= RAMP.ramp_slope * np.linalg.norm(p[i, :2] - p[i - 1, :2]) * (1 + 1e-9) + 1e-12
-    pts, _, _ = path.densify(0.05e-3)
-    depth = -min(q[0] for q in shape.prisms) if shape.prisms else 2.5e-3
-    assert shapes.max_gouge(shape, pts, R - C, depth) <= GOUGE_TOL
+    assert path_gouge(shape, path) <= GOUGE_TOL
 
 
 def test_ramps_mill_the_bed_the_plunges_mill():

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from models.milling import VERTICAL
 from planner.feeds import FeedParams
 from planner.path import CUT, PLUNGE
 from planner.plan import PathParams, plan_path
@@ -160,7 +161,7 @@ def test_ramps_keep_the_plunge_force_limit_and_rate_of_descent():
     path, _ = plan_path(shapes.dummy().mesh, PathParams(entry="ramp"))
     tr = time_path(path, 2.25e-3, FP, TP)
     u = tr.velocity / np.maximum(tr.v, 1e-12)[:, None]
-    ramp = (tr.kind == PLUNGE) & (np.abs(u[:, 2]) < 0.99) & (tr.v > 1e-6)  # sinking while moving sideways
+    ramp = (tr.kind == PLUNGE) & (np.abs(u[:, 2]) <= VERTICAL) & (tr.v > 1e-6)  # sinking while moving sideways
     f = np.linalg.norm(tr.force, axis=1)
     assert ramp.sum() > 100 and f[ramp].max() > 0.5 * FP.plunge_force_limit
     assert f[ramp].max() <= FP.plunge_force_limit * 1.02  # the tolerance of test_force_within_limit
