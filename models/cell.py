@@ -255,7 +255,7 @@ class MillingForce:
 
     def __init__(self, stock: HeightMap, X_WI: np.ndarray | Callable[[float], np.ndarray], model: CuttingForceModel,
                  dt: float, probe: float = 0.1e-3, v_creep: float = 0.05e-3, f_turn: float = 1.0,
-                 iterations: int = 4) -> None:
+                 iterations: int = 8) -> None:
         if not (dt > 0 and probe > 0 and v_creep > 0 and iterations >= 1):
             raise RonafValueError("MillingForce: dt, probe and v_creep must be > 0, iterations >= 1")
         self.stock, self.model, self.dt, self.probe, self.v_creep, self.f_turn = stock, model, dt, probe, v_creep, f_turn

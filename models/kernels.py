@@ -518,15 +518,16 @@ def _feed_force_end(u: np.ndarray, drive: np.ndarray, C: np.ndarray, has_C: bool
 
 @njit(cache=True)
 def _feed_direction(n: np.ndarray, p_act: np.ndarray, has_p_act: bool, C: np.ndarray, has_C: bool, f: float,
-                    u_keep: np.ndarray, f_axial: float, a_prev: float) -> np.ndarray:
-    """The burr's feed direction for the feed force f (see models.cell.MillingForce)."""
+                    u_keep: np.ndarray, f_axial: float) -> np.ndarray:
+    """The burr's feed direction for the feed force f and the axial force f_axial (N, along +z) it
+    ends the period with (see models.cell.MillingForce)."""
     if not has_p_act:
         return u_keep
     if not has_C or f <= 0.0:
         b = n - p_act
         nb = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
         return b / nb if nb > 1e-10 else u_keep
-    b = n + (f_axial * a_prev) * C[:, 2] - p_act
+    b = n + f_axial * C[:, 2] - p_act
     return secular_direction(f * 0.5 * (C + C.T), b, u_keep)
 
 
@@ -543,27 +544,31 @@ def milling_period(h: np.ndarray, x0: float, y0: float, res: float, n: np.ndarra
                    has_p_act: bool, C: np.ndarray, has_C: bool, u_prev: np.ndarray, f_prev: float, drive: np.ndarray,
                    mat: np.ndarray, dt: float, probe: float, f_turn: float, iterations: int):
     """One period of models.cell.MillingForce (frame I, SI): the feed direction u and the feed force f
-    at its end as a fixed point (u solved with the end force, f integrated along u), the engagement
-    A probed again when u turns by more than ~2 degrees. Returns (u, f, A, settled); unsettled, the
-    one-pass solution. n, p: the undeflected burr centre and where the burr is estimated to be;
-    p_act: where it was last period; mat as in _cut_speed."""
-    a_prev = _axial_part(u_prev, mat[3])
-    f, u = f_prev, u_prev
-    u1 = u_prev
+    at its end as a fixed point (u solved with the feed and the axial force the period ends at, f
+    integrated along u), the engagement A probed again when u turns by more than ~2 degrees from
+    where it was last probed. The first pass starts from the forces of the period before; the later
+    ones average the last two feed forces (the undamped iteration can alternate between a burr the
+    axial force lifts off the stock and one that cuts). Returns (u, f, A, settled); unsettled, the
+    first pass. n, p: the undeflected burr centre and where the burr is estimated to be; p_act:
+    where it was last period; mat as in _cut_speed."""
+    k_axial = mat[3]
+    f, f_ax, u = f_prev, f_prev * _axial_part(u_prev, k_axial), u_prev
+    u1, u_A = u_prev, u_prev
     f1, A1, A = 0.0, 0.0, 0.0
     for it in range(iterations):
-        u = _feed_direction(n, p_act, has_p_act, C, has_C, f, u, f_prev, a_prev)
+        u = _feed_direction(n, p_act, has_p_act, C, has_C, f, u, f_ax)
         if f_prev > f_turn and u[0] * u_prev[0] + u[1] * u_prev[1] + u[2] * u_prev[2] < 0.5:
             u = u_prev  # a loaded burr sits against the stock: the arm backing off unloads it, not turns it
-        if it == 0 or u[0] * u1[0] + u[1] * u1[1] + u[2] * u1[2] < 0.9994:
-            A = _engagement(h, x0, y0, res, p, u, probe, mat[6])
+        if it == 0 or u[0] * u_A[0] + u[1] * u_A[1] + u[2] * u_A[2] < 0.9994:
+            A, u_A = _engagement(h, x0, y0, res, p, u, probe, mat[6]), u
         f_new = _feed_force_end(u, drive, C, has_C, A, f_prev, dt, mat)
+        f_ax_new = f_new * _axial_part(u, k_axial)
         if it == 0:
             u1, f1, A1 = u, f_new, A
-        done = abs(f_new - f) <= 1e-3 * max(f_new, 1e-3)
-        f = f_new
-        if done:
-            return u, f, A, True
+        if abs(f_new - f) <= 1e-3 * max(f_new, 1e-3) and abs(f_ax_new - f_ax) <= 1e-3 * max(f_ax_new, 1e-3):
+            return u, f_new, A, True
+        f = f_new if it == 0 else 0.5 * (f + f_new)
+        f_ax = f * _axial_part(u, k_axial)
     return u1, f1, A1, False
 
 

@@ -66,26 +66,54 @@ def test_compliant_arm_settles_where_force_and_cut_agree():
     assert floor == pytest.approx(-(depth - rise), abs=0.02e-3)
 
 
-def test_force_builds_up_with_the_feed_compliance():
-    """Along the feed the burr lags while the force winds up: the build-up takes about
-    tau = c dF/dv (c the compliance along the feed, dF/dv = e F / v from the model), not one period."""
-    C = np.diag([1 / 17.5e3, 1 / 19.3e3, 1 / 50e3])
-    v = 3e-3
+def _wind_up(C: np.ndarray, v: float = 3e-3, T: float = 1.0):
+    """A slot entered at full depth (1 mm) at feed v on an arm of compliance C: per period the feed
+    force f, the feed direction u and the burr's whole step (m, I = W)."""
     stock = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([15e-3, 5e-3]))
     mf = MillingForce(stock, np.eye(4), CuttingForceModel(BONE, R), DT)
-    F, f = np.zeros(3), []
-    for k in range(int(1.0 / DT)):
+    F, f, u, steps, p_prev = np.zeros(3), [], [], [], None
+    for k in range(int(T / DT)):
         t = (k + 1) * DT
         X = np.eye(4)
         X[:3, 3] = (v * t, 0.0, R - 1e-3)
         F = mf.force_W(t, X[:3, 3] + C @ F, X, C)
-        mf.moved(t, X[:3, 3] + C @ F)
+        p = X[:3, 3] + C @ F
+        mf.moved(t, p)
         f.append(mf.f)
-    f = np.array(f)
+        u.append(mf.u.copy())
+        steps.append(np.zeros(3) if p_prev is None else p - p_prev)
+        p_prev = p
+    return np.array(f), np.array(u), np.array(steps)
+
+
+def test_force_builds_up_with_the_feed_compliance():
+    """Along the feed the burr lags while the force winds up: the build-up takes about
+    tau = c dF/dv (c the compliance along the feed, dF/dv = e F / v from the model), not one period.
+    The arm is stiff along z here, so the axial force does not lift the burr and the slot stays as
+    deep as commanded (the one-dimensional build-up the formula describes)."""
+    v = 3e-3
+    C = np.diag([1 / 17.5e3, 1 / 19.3e3, 1 / 5e6])
+    f, _, _ = _wind_up(C, v)
     t63 = (np.argmax(f >= 0.63 * f[-1]) + 1) * DT
-    c = C[0, 0]  # along x (diagonal C: the axial part does not deflect along the feed)
-    tau = c * BONE.exponent * f[-1] / v
+    tau = C[0, 0] * BONE.exponent * f[-1] / v
     assert 0.5 * tau < t63 < 2.0 * tau, (t63, tau)
+
+
+def test_wind_up_on_a_compliant_arm_cuts_along_the_burrs_own_step():
+    """The paper's arm (soft along z too): while the force winds up, its axial part lifts the burr,
+    so the burr climbs as it cuts. Each period's whole step (the arm's drive plus the change of the
+    deflection under the feed and the axial force it ends with) lies along the feed direction the
+    force opposes and the engagement is probed along. Solved with the axial force of the period
+    before, the step climbed up to 60 degrees off that direction (p95 29 degrees) while the burr was
+    taken to cut level. The build-up has no chatter."""
+    C = np.diag([1 / 17.5e3, 1 / 19.3e3, 1 / 50e3])
+    f, u, steps = _wind_up(C)
+    cutting = f > 1.0
+    cos = np.einsum("ij,ij->i", steps, u) / np.maximum(np.linalg.norm(steps, axis=1), 1e-15)
+    angle = np.degrees(np.arccos(np.clip(cos[cutting], -1.0, 1.0)))
+    assert np.median(angle) < 1.0 and np.percentile(angle, 95) < 3.0, (np.median(angle), np.percentile(angle, 95))
+    climbing = steps[cutting][:, 2] > 0
+    assert climbing[: int(0.2 / DT)].all()  # the first 0.2 s of the cut: the axial force grows, the burr rises
     # winds up without chatter: at most a small overshoot while the rising burr's cut gets shallower
     assert f.max() < 1.03 * f[-1]
     rise = f[: np.argmax(f >= 0.95 * f[-1])]
@@ -199,6 +227,14 @@ def test_cross_coupled_plunge_moves_the_burr_along_the_direction_its_force_oppos
         # the burr went straight down: its sideways position is the cancellation's one-period lag
         assert abs(p[0]) < 2e-6, p
     else:
-        # uncompensated, the z force deflects it sideways by about c_xz F_z
-        c_xz = C[0, 2]
-        assert p[0] == pytest.approx(c_xz * F[2], rel=0.25), (p[0], c_xz * F[2])
+        # uncompensated, the winding-up z force pushes the burr sideways (c_xz dF_z) and it cuts its
+        # way there through the bone, against a sideways force f u_x. With u = (u_x, 0, -1) constant
+        # and the step along u, the x and z parts of the step per unit time give
+        #   u_x = fdot c_xz / (v + fdot (c_xx - c_zz)),  x = c_xz F_z - c_xx f u_x
+        # (the sideways deflection less what the bone's resistance takes back)
+        fdot = float(np.polyfit(np.arange(len(axial[-250:])) * DT, axial[-250:], 1)[0])  # N/s over the last second
+        c_xx, c_xz, c_zz = C[0, 0], C[0, 2], C[2, 2]
+        u_x = fdot * c_xz / (v + fdot * (c_xx - c_zz))
+        assert mf.u[0] == pytest.approx(u_x, rel=0.1), (mf.u, u_x)
+        x = c_xz * F[2] - c_xx * mf.f * u_x
+        assert p[0] == pytest.approx(x, rel=0.1), (p[0], x)
