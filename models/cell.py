@@ -245,9 +245,10 @@ class MillingForce:
     - A is the extra stock a short probe step along u from where the burr is would remove: a burr
       pushed out of the bed cuts less.
     - u and f are one fixed point per period (``iterations`` passes at most): u is solved with the
-      feed force the period ends at, so the burr's whole step lies along the direction its force
-      opposes; where it does not settle, the one-pass solution stands and ``unsettled`` counts the
-      period (with ``iterations=1``, the one-pass solution of earlier versions, every period).
+      feed force and the axial force the period ends at, so the burr's whole step lies along the
+      direction its force opposes, also while the axial force lifts it; where it does not settle,
+      the first pass (from the forces of the period before) stands and ``unsettled`` counts the
+      period (with ``iterations=1``, that first pass every period).
       Compiled: ``models.kernels.milling_period``.
 
     The cut is committed where the cell says the burr was (``moved``), so ``stock`` ends as the milled
@@ -288,13 +289,13 @@ class MillingForce:
             return np.zeros(3)
         X_WI = self._X_WI_at(t)
         # u and f together (compiled: models.kernels.milling_period, in W: milling_period_W): the
-        # direction is solved with the feed force the period ends at, so that the burr's step (the
-        # arm's drive plus the change of its deflection under that force) lies along u; the axial
-        # part's change, which lifts the burr toward stock it has already cut, uses the force at the
-        # start. With the force of the period before for both, a force that winds up along one axis
-        # moved a cross-coupled arm sideways through the bone with no resistance, and an arm that
-        # moved to cancel that (a compensation) appeared to cut sideways. Where the fixed point does
-        # not settle within ``iterations`` passes (a sharp turn under load), the one-pass solution stands.
+        # direction is solved with the feed and the axial force the period ends at, so that the
+        # burr's step (the arm's drive plus the change of its deflection under both) lies along u.
+        # With the force of the period before for both, a force that winds up along one axis moved
+        # a cross-coupled arm sideways through the bone with no resistance, and an arm that moved to
+        # cancel that (a compensation) appeared to cut sideways; with the axial force of the period
+        # before, a burr its growing axial force lifted was cut as if it moved level. Where the
+        # fixed point does not settle within ``iterations`` passes, the first pass stands.
         has_p, has_C, st = self._p_act is not None, C_W is not None, self.stock
         F, self._last, u, f, A, settled = milling_period_W(
             st.h, st.x0, st.y0, st.res, X_WI, X_WT[:3, 3], p_WT, self._p_act if has_p else _ZERO3, has_p,
