@@ -245,6 +245,7 @@ class VariantRun:
     corr_force_I: np.ndarray  # online corrections (m, I): from the measured force, from the tracker
     corr_tracker_I: np.ndarray
     F_meas_I: np.ndarray  # the corrector's filtered, tared measured force (N, I)
+    sim_unsettled_pct: float = 0.0  # the simulated cut's periods whose fixed point did not settle (%)
 
 
 def true_stock(plan: StreamPlan, r: float, res: float = 0.1e-3) -> HeightMap:
@@ -307,8 +308,11 @@ class _Trace:
         k = np.minimum(x.astype(int), plan.n - 2)
         w = np.clip(x - k, 0.0, 1.0)[:, None]
         planned = (1 - w) * plan.p_I[k] + w * plan.p_I[k + 1]
+        force = self.cell.force  # MillingForce counts the periods its fixed point left unsettled
+        periods, unsettled = getattr(force, "periods", 0), getattr(force, "unsettled", 0)
         return VariantRun(name, t, actual, planned, to_I("F_W"), r["state"], np.array(r["row"]), misses, finished,
-                          float(t[-1]) if len(t) else 0.0, stock, to_I("cf"), to_I("ct"), to_I("fm"))
+                          float(t[-1]) if len(t) else 0.0, stock, to_I("cf"), to_I("ct"), to_I("fm"),
+                          100.0 * unsettled / periods if periods else 0.0)
 
 
 def variant_cell(plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, material: str,
@@ -489,7 +493,7 @@ def score(run: VariantRun, planned: HeightMap, tree: cKDTree, r: float) -> dict:
             "max_overcut_mm": float(over * 1e3),
             "max_force_n": float(np.linalg.norm(run.F_true_I, axis=1).max()), "milling_time_s": run.sim_time,
             "deadline_misses": int(run.misses), "finished": bool(run.finished),
-            "final_state": run.state[-1].name.lower()}
+            "final_state": run.state[-1].name.lower(), "sim_unsettled_pct": float(run.sim_unsettled_pct)}
 
 
 # ----------------------------------------------------------------------------- the report
@@ -581,7 +585,7 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, planned: HeightMap,
     fig.suptitle(f"Milled surface against the planned bed (section at y = {y[j] * 1e3:.1f} mm)")
     fig.tight_layout()
     figs.append(("Milled surface against the planned bed", _png(fig)))
-    cols = ["max_error_mm", "rms_error_mm", "p95_error_mm", "max_tracking_error_mm", "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses", "final_state"]
+    cols = ["max_error_mm", "rms_error_mm", "p95_error_mm", "max_tracking_error_mm", "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses", "sim_unsettled_pct", "final_state"]
     rows = "".join("<tr><td>" + n + "</td>" + "".join(f"<td>{metrics['variants'][n][c]:.3f}</td>" if isinstance(metrics['variants'][n][c], float)
                                                      else f"<td>{metrics['variants'][n][c]}</td>" for c in cols) + "</tr>" for n in VARIANTS)
     head = "".join(f"<th>{c}</th>" for c in cols)

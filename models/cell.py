@@ -264,6 +264,7 @@ class MillingForce:
         m = model.material  # the cutting parameters as the compiled period takes them
         self._mat = np.array([m.k_c, m.v_ref, m.exponent, m.k_axial, m.k_edge, model.scale, model.tool_radius, v_creep])
         self.unsettled = 0  # periods whose (u, f) did not settle within the iterations
+        self.periods = 0  # periods solved (all but the first)
         self._X_WI = X_WI if callable(X_WI) else (lambda t, X=np.asarray(X_WI, float): X)
         self._X_WI_memo: tuple[float, np.ndarray] | None = None
         self._last: np.ndarray | None = None  # undeflected burr centre (I) last period
@@ -301,6 +302,7 @@ class MillingForce:
             st.h, st.x0, st.y0, st.res, X_WI, X_WT[:3, 3], p_WT, self._p_act if has_p else _ZERO3, has_p,
             C_W if has_C else _NO_C, has_C, self.u, self.f, self._last, self._mat, self.dt, self.probe, self.f_turn,
             self.iterations)
+        self.periods += 1
         if not settled:
             self.unsettled += 1
         self.u, self.f, self.A = u, f, A

@@ -64,9 +64,13 @@ def test_reduced_dry_run(tmp_path):
     V = m["variants"]
     for name, v in V.items():
         for k in ("max_error_mm", "rms_error_mm", "p95_error_mm", "max_tracking_error_mm", "rms_tracking_error_mm",
-                  "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses"):
+                  "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses", "sim_unsettled_pct"):
             assert np.isfinite(v[k])
         assert v["max_force_n"] > 5.0
+        # the figures mean something only where the simulated contact solves its periods: its fixed
+        # point settles in all but a few percent of them (0.1-5 % measured), the rest fall back on
+        # the first pass
+        assert 0.0 <= v["sim_unsettled_pct"] < 10.0, (name, v)
         # the paper's direct loop on the measured force may chase its own force into the limit;
         # then the service must have stopped it (feed hold, retract), never run on
         assert v["finished"] or (name == "paper" and v["final_state"] == "stopped"), (name, v)

@@ -53,6 +53,7 @@ def test_compliant_arm_settles_where_force_and_cut_agree():
     depth, v = 1e-3, 3e-3
     C = np.diag([1 / 17.5e3, 1 / 19.3e3, 1 / 50e3])
     mf, F, d = slot(C, v, depth, T=2.5)
+    assert mf.periods == int(2.5 / DT) - 1 and mf.unsettled <= 0.05 * mf.periods  # only the entry's first periods
     rise = d[2]
     assert 0.1e-3 < rise < 0.5e-3
     A = segment_area(R, depth - rise)
