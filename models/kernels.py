@@ -452,11 +452,19 @@ def secular_direction(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray) -> np.nd
     m; b in m): the burr's own step solved together with the deflection along it (see
     models.cell.MillingForce._direction). u_old when the step is shorter than the deflection
     (no solution with lambda >= 0) or degenerate."""
+    return _secular(Cf, b, u_old)[0]
+
+
+@njit(cache=True)
+def _secular(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray):
+    """(u, s2): secular_direction's u, and s2 = |Cf^-1 b|^2, which is at most 1 where there is no
+    solution with lambda >= 0 (Cf = f C: at f sqrt(s2) the burr's step along u would be zero)."""
     w, Q = np.linalg.eigh(Cf)
     w = np.maximum(w, 1e-12)  # m: a direction without compliance
     bq = _mtv(Q, b)
-    if np.sum((bq / w) ** 2) <= 1.0:
-        return u_old
+    s2 = np.sum((bq / w) ** 2)
+    if s2 <= 1.0:
+        return u_old, s2
     # |r(l)| = 1 with r = (l + w)^-1 bq: Newton on psi(l) = 1/|r(l)| - 1, which is increasing, concave
     # and nearly linear in l (the secular-equation form of trust-region solvers), from l = 0 where
     # psi < 0: monotone, no overshoot, a few steps even when an eigenvalue is tiny (Newton on
@@ -470,7 +478,7 @@ def secular_direction(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray) -> np.nd
         lam += (nr - 1.0) * nr * nr / np.sum(rr * rr / (lam + w))
     u = _mv(Q, bq / (lam + w))
     nu = np.sqrt(np.sum(u * u))
-    return u / nu if nu > 1e-12 else u_old
+    return (u / nu if nu > 1e-12 else u_old), s2
 
 
 @njit(cache=True)
@@ -518,17 +526,20 @@ def _feed_force_end(u: np.ndarray, drive: np.ndarray, C: np.ndarray, has_C: bool
 
 @njit(cache=True)
 def _feed_direction(n: np.ndarray, p_act: np.ndarray, has_p_act: bool, C: np.ndarray, has_C: bool, f: float,
-                    u_keep: np.ndarray, f_axial: float) -> np.ndarray:
+                    u_keep: np.ndarray, f_axial: float):
     """The burr's feed direction for the feed force f and the axial force f_axial (N, along +z) it
-    ends the period with (see models.cell.MillingForce)."""
+    ends the period with (see models.cell.MillingForce), and the largest feed force (N) the spring
+    holds without the burr stepping back against its cut: inf where the step equation has a
+    solution, f |(f C)^-1 b| below f where it has none (u is then kept)."""
     if not has_p_act:
-        return u_keep
+        return u_keep, np.inf
     if not has_C or f <= 0.0:
         b = n - p_act
         nb = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
-        return b / nb if nb > 1e-10 else u_keep
+        return (b / nb if nb > 1e-10 else u_keep), np.inf
     b = n + f_axial * C[:, 2] - p_act
-    return secular_direction(f * 0.5 * (C + C.T), b, u_keep)
+    u, s2 = _secular(f * 0.5 * (C + C.T), b, u_keep)
+    return u, (f * np.sqrt(s2) if s2 < 1.0 else np.inf)
 
 
 @njit(cache=True)
@@ -556,12 +567,14 @@ def milling_period(h: np.ndarray, x0: float, y0: float, res: float, n: np.ndarra
     u1, u_A = u_prev, u_prev
     f1, A1, A = 0.0, 0.0, 0.0
     for it in range(iterations):
-        u = _feed_direction(n, p_act, has_p_act, C, has_C, f, u, f_ax)
+        u, f_hold = _feed_direction(n, p_act, has_p_act, C, has_C, f, u, f_ax)
         if f_prev > f_turn and u[0] * u_prev[0] + u[1] * u_prev[1] + u[2] * u_prev[2] < 0.5:
             u = u_prev  # a loaded burr sits against the stock: the arm backing off unloads it, not turns it
         if it == 0 or u[0] * u_A[0] + u[1] * u_A[1] + u[2] * u_A[2] < 0.9994:
             A, u_A = _engagement(h, x0, y0, res, p, u, probe, mat[6]), u
-        f_new = _feed_force_end(u, drive, C, has_C, A, f_prev, dt, mat)
+        # a burr whose step would go back against its cut at this force is not pressing into the
+        # stock: the force is what the spring holds with the burr at rest along u
+        f_new = min(_feed_force_end(u, drive, C, has_C, A, f_prev, dt, mat), f_hold)
         f_ax_new = f_new * _axial_part(u, k_axial)
         if it == 0:
             u1, f1, A1 = u, f_new, A

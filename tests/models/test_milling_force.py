@@ -239,3 +239,40 @@ def test_cross_coupled_plunge_moves_the_burr_along_the_direction_its_force_oppos
         assert mf.u[0] == pytest.approx(u_x, rel=0.1), (mf.u, u_x)
         x = c_xz * F[2] - c_xx * mf.f * u_x
         assert p[0] == pytest.approx(x, rel=0.1), (p[0], x)
+
+
+def _plunge_then_slot(plunge: bool, C: np.ndarray, T: float = 2.0):
+    """Sink 1 mm into fresh bone at 0.3 mm/s (or start in the cut at once), then feed sideways at
+    2 mm/s for T (1.25x force): the periods of the sideways feed in which the loaded burr stepped
+    back against its feed direction, how many were loaded, and the feed force at the end."""
+    stock = HeightMap.flat(np.array([-6e-3, -6e-3]), np.array([8e-3, 6e-3]))
+    mf = MillingForce(stock, np.eye(4), CuttingForceModel(BONE, R, 1.25), DT)
+    F, p_prev, back, loaded = np.zeros(3), None, 0, 0
+    v_sink, depth, v = 0.3e-3, 1e-3, 2e-3
+    T_sink = (depth + 0.05e-3) / v_sink if plunge else 0.0
+    for k in range(int((T_sink + T) / DT)):
+        t = (k + 1) * DT
+        X = np.eye(4)
+        X[:3, 3] = (0.0, 0.0, R + 0.05e-3 - v_sink * t) if t <= T_sink else (v * (t - T_sink), 0.0, R - depth)
+        F = mf.force_W(t, X[:3, 3] + C @ F, X, C)
+        p = X[:3, 3] + C @ F
+        mf.moved(t, p)
+        if p_prev is not None and t > T_sink and mf.f > 1.0:
+            loaded += 1
+            back += float((p - p_prev) @ mf.u) < 0.0
+        p_prev = p
+    return back, loaded, mf.f
+
+
+def test_burr_turning_out_of_a_plunge_does_not_step_back_against_its_cut():
+    """At the bottom of a plunge the spring holds the plunge's axial force and the arm starts
+    sideways at a few micrometres per period. While the feed turns, the axial force grows and lifts
+    the burr; in periods where its step cannot lie along a direction it cuts in, the force is what
+    the spring holds with the burr at rest along u, not more (more would push it back against its
+    own cut). Without that cap 9-10 % of the loaded periods of the turn stepped backward. After the
+    turn the slot is cut as if it had been entered sideways."""
+    C = np.diag([1 / 17.5e3, 1 / 19.3e3, 1 / 50e3])
+    back, loaded, f = _plunge_then_slot(True, C)
+    assert loaded > 400 and back <= 0.01 * loaded, (back, loaded)
+    _, _, f_slot = _plunge_then_slot(False, C)
+    assert f == pytest.approx(f_slot, rel=1e-3)
