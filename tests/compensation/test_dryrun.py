@@ -68,7 +68,7 @@ def test_reduced_dry_run(tmp_path):
             assert np.isfinite(v[k])
         assert v["max_force_n"] > 5.0
         # the figures mean something only where the simulated contact solves its periods: its fixed
-        # point settles in all but a few percent of them (0.1-5 % measured), the rest fall back on
+        # point settles in all but a few percent of them (0.1-5.3 % measured), the rest fall back on
         # the first pass
         assert 0.0 <= v["sim_unsettled_pct"] < 10.0, (name, v)
         # the paper's direct loop on the measured force may chase its own force into the limit;
@@ -90,13 +90,13 @@ def test_reduced_dry_run(tmp_path):
         assert V[name]["rms_error_mm"] < 0.9 * V["none"]["rms_error_mm"], (name, V[name], V["none"])
         assert V[name]["max_error_mm"] < V["none"]["max_error_mm"], (name, V[name], V["none"])
     # the accuracy goal for full: the burr centre within 0.1 mm of the plan wherever it is in
-    # the bone (0.087 mm measured on this config, rms 0.018), and well inside the uncompensated error on the whole
+    # the bone (0.039 mm measured on this config, rms 0.015), and well inside the uncompensated error on the whole
     assert V["full"]["max_error_mm"] <= 0.1, V["full"]
     assert V["full"]["rms_error_mm"] < 0.5 * V["none"]["rms_error_mm"], (V["full"], V["none"])
     # the pre-compensation pushes the burr toward the wall and the floor; with the online correction
     # it must not go through by more than the 0.05 mm, half the margin below which a drilling
-    # robot aborts (HEARO's 0.1 mm). 0.019 mm measured on this config; over seeds 1-3 of the same
-    # config 0.006-0.019 mm (see the README)
+    # robot aborts (HEARO's 0.1 mm). 0.014 mm measured on this config; over seeds 1-3 of the same
+    # config 0.005-0.014 mm (see the README)
     assert V["full"]["max_overcut_mm"] <= 0.05, V["full"]
     assert m["wall_time_s"] > 0 and m["sim_time_s"] > 3 * 20.0
     html = (out / "report.html").read_text()
