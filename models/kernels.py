@@ -458,7 +458,8 @@ def secular_direction(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray) -> np.nd
 @njit(cache=True)
 def _secular(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray):
     """(u, s2): secular_direction's u, and s2 = |Cf^-1 b|^2, which is at most 1 where there is no
-    solution with lambda >= 0 (Cf = f C: at f sqrt(s2) the burr's step along u would be zero)."""
+    solution with lambda >= 0 (Cf = f C: at the force f sqrt(s2) the solution is lambda = 0, the burr
+    at rest against the stock)."""
     w, Q = np.linalg.eigh(Cf)
     w = np.maximum(w, 1e-12)  # m: a direction without compliance
     bq = _mtv(Q, b)
@@ -573,7 +574,7 @@ def milling_period(h: np.ndarray, x0: float, y0: float, res: float, n: np.ndarra
         if it == 0 or u[0] * u_A[0] + u[1] * u_A[1] + u[2] * u_A[2] < 0.9994:
             A, u_A = _engagement(h, x0, y0, res, p, u, probe, mat[6]), u
         # a burr whose step would go back against its cut at this force is not pressing into the
-        # stock: the force is what the spring holds with the burr at rest along u
+        # stock: the force is at most what the spring holds with the burr at rest (lambda = 0)
         f_new = min(_feed_force_end(u, drive, C, has_C, A, f_prev, dt, mat), f_hold)
         f_ax_new = f_new * _axial_part(u, k_axial)
         if it == 0:

@@ -267,9 +267,9 @@ def _plunge_then_slot(plunge: bool, C: np.ndarray, T: float = 2.0):
 def test_burr_turning_out_of_a_plunge_does_not_step_back_against_its_cut():
     """At the bottom of a plunge the spring holds the plunge's axial force and the arm starts
     sideways at a few micrometres per period. While the feed turns, the axial force grows and lifts
-    the burr; in periods where its step cannot lie along a direction it cuts in, the force is what
-    the spring holds with the burr at rest along u, not more (more would push it back against its
-    own cut). Without that cap 9-10 % of the loaded periods of the turn stepped backward. After the
+    the burr; in periods where its step cannot lie along a direction it cuts in, the force is at
+    most what the spring holds with the burr at rest (more would push it back against its own
+    cut). Without that cap 9-10 % of the loaded periods of the turn stepped backward. After the
     turn the slot is cut as if it had been entered sideways."""
     C = np.diag([1 / 17.5e3, 1 / 19.3e3, 1 / 50e3])
     back, loaded, f = _plunge_then_slot(True, C)
