@@ -576,13 +576,14 @@ def milling_period(h: np.ndarray, x0: float, y0: float, res: float, n: np.ndarra
         # a burr whose step would go back against its cut at this force is not pressing into the
         # stock: the force is at most what the spring holds with the burr at rest (lambda = 0)
         f_new = min(_feed_force_end(u, drive, C, has_C, A, f_prev, dt, mat), f_hold)
-        f_ax_new = f_new * _axial_part(u, k_axial)
+        a = _axial_part(u, k_axial)
+        f_ax_new = f_new * a
         if it == 0:
             u1, f1, A1 = u, f_new, A
         if abs(f_new - f) <= 1e-3 * max(f_new, 1e-3) and abs(f_ax_new - f_ax) <= 1e-3 * max(f_ax_new, 1e-3):
             return u, f_new, A, True
         f = f_new if it == 0 else 0.5 * (f + f_new)
-        f_ax = f * _axial_part(u, k_axial)
+        f_ax = f * a
     return u1, f1, A1, False
 
 

@@ -19,19 +19,31 @@ def segment_area(r: float, h: float) -> float:
     return r * r * math.acos((r - h) / r) - (r - h) * math.sqrt(2 * r * h - h * h)
 
 
+def drive(mf: MillingForce, C: np.ndarray, arm, T: float):
+    """Run the force source for T (s) with the undeflected burr at arm(t) (m, I = W) on an arm of
+    compliance C (3x3, m/N): per period the time, the feed force f, the feed direction u and the
+    burr's whole step (zero in the first period); and the last force."""
+    F, p_prev, rows = np.zeros(3), None, []
+    for k in range(int(T / DT)):
+        t = (k + 1) * DT
+        X = np.eye(4)
+        X[:3, 3] = arm(t)
+        F = mf.force_W(t, X[:3, 3] + C @ F, X, C)
+        p = X[:3, 3] + C @ F
+        mf.moved(t, p)
+        rows.append((t, mf.f, mf.u.copy(), np.zeros(3) if p_prev is None else p - p_prev))
+        p_prev = p
+    t, f, u, steps = (np.array(c) for c in zip(*rows))
+    return t, f, u, steps, F
+
+
 def slot(C: np.ndarray, v: float, depth: float, T: float = 1.5, scale: float = 1.0):
     """Drive the undeflected burr along +x at speed v (m/s), its bottom ``depth`` below the skin, on
     an arm of compliance C (3x3, m/N, I = W); return the force source and the last force and
     deflection."""
     stock = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([15e-3, 5e-3]))
     mf = MillingForce(stock, np.eye(4), CuttingForceModel(BONE, R, scale), DT)
-    F = np.zeros(3)
-    for k in range(int(T / DT)):
-        t = (k + 1) * DT
-        X = np.eye(4)
-        X[:3, 3] = (v * t, 0.0, R - depth)
-        F = mf.force_W(t, X[:3, 3] + C @ F, X, C)
-        mf.moved(t, X[:3, 3] + C @ F)
+    F = drive(mf, C, lambda t: (v * t, 0.0, R - depth), T)[-1]
     return mf, F, C @ F
 
 
@@ -72,19 +84,8 @@ def _wind_up(C: np.ndarray, v: float = 3e-3, T: float = 1.0):
     force f, the feed direction u and the burr's whole step (m, I = W)."""
     stock = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([15e-3, 5e-3]))
     mf = MillingForce(stock, np.eye(4), CuttingForceModel(BONE, R), DT)
-    F, f, u, steps, p_prev = np.zeros(3), [], [], [], None
-    for k in range(int(T / DT)):
-        t = (k + 1) * DT
-        X = np.eye(4)
-        X[:3, 3] = (v * t, 0.0, R - 1e-3)
-        F = mf.force_W(t, X[:3, 3] + C @ F, X, C)
-        p = X[:3, 3] + C @ F
-        mf.moved(t, p)
-        f.append(mf.f)
-        u.append(mf.u.copy())
-        steps.append(np.zeros(3) if p_prev is None else p - p_prev)
-        p_prev = p
-    return np.array(f), np.array(u), np.array(steps)
+    _, f, u, steps, _ = drive(mf, C, lambda t: (v * t, 0.0, R - 1e-3), T)
+    return f, u, steps
 
 
 def test_force_builds_up_with_the_feed_compliance():
@@ -247,21 +248,14 @@ def _plunge_then_slot(plunge: bool, C: np.ndarray, T: float = 2.0):
     back against its feed direction, how many were loaded, and the feed force at the end."""
     stock = HeightMap.flat(np.array([-6e-3, -6e-3]), np.array([8e-3, 6e-3]))
     mf = MillingForce(stock, np.eye(4), CuttingForceModel(BONE, R, 1.25), DT)
-    F, p_prev, back, loaded = np.zeros(3), None, 0, 0
     v_sink, depth, v = 0.3e-3, 1e-3, 2e-3
     T_sink = (depth + 0.05e-3) / v_sink if plunge else 0.0
-    for k in range(int((T_sink + T) / DT)):
-        t = (k + 1) * DT
-        X = np.eye(4)
-        X[:3, 3] = (0.0, 0.0, R + 0.05e-3 - v_sink * t) if t <= T_sink else (v * (t - T_sink), 0.0, R - depth)
-        F = mf.force_W(t, X[:3, 3] + C @ F, X, C)
-        p = X[:3, 3] + C @ F
-        mf.moved(t, p)
-        if p_prev is not None and t > T_sink and mf.f > 1.0:
-            loaded += 1
-            back += float((p - p_prev) @ mf.u) < 0.0
-        p_prev = p
-    return back, loaded, mf.f
+    arm = lambda t: (0.0, 0.0, R + 0.05e-3 - v_sink * t) if t <= T_sink else (v * (t - T_sink), 0.0, R - depth)  # noqa: E731
+    t, f, u, steps, _ = drive(mf, C, arm, T_sink + T)
+    loaded = (t > T_sink) & (f > 1.0)
+    loaded[0] = False  # no step yet
+    back = np.einsum("ij,ij->i", steps[loaded], u[loaded]) < 0.0
+    return int(back.sum()), int(loaded.sum()), mf.f
 
 
 def test_burr_turning_out_of_a_plunge_does_not_step_back_against_its_cut():
