@@ -34,9 +34,15 @@ Per cycle:
    registration error but not the force errors, which both see alike; off while the tracker is stale.
 4. The measured-force correction and the tracker loop are rate limited (the scale feed-forward, like
    the plan's own compensation, is not); their sum beyond max_correction stops the stream.
-5. Envelope: the expected burr centre must stay within the margin of a planned centre; a setpoint
-   that would leave it is not sent and the stream stops.
+5. Envelope: the expected burr centre must stay within the margin of a planned centre. An online
+   correction that would take it beyond is clamped to the margin (counted, and said on the status);
+   only a plan setpoint that is itself outside (without correction) is refused and stops the stream.
+   The force limit is judged before it: over the limit the stream always feed-holds and retracts.
 6. One warm-started IK QP step from the last setpoint to the corrected target.
+
+An exception inside a cycle (``fault``) puts the stream into a safe state instead: feed hold, then
+stopped (retract where the force is over the limit), with Reason.INTERNAL_ERROR; a second one while
+that feed hold runs stops it at once, holding the last setpoint sent.
 """
 
 from __future__ import annotations
@@ -237,6 +243,7 @@ class CorrectorState:
     hist_t: np.ndarray = field(default_factory=lambda: np.full(HISTORY, -np.inf))
     hist_p: np.ndarray = field(default_factory=lambda: np.zeros((HISTORY, 3)))
     hist_n: int = 0
+    clamped: bool = False  # the online correction is being clamped to the envelope
 
 
 @dataclass(frozen=True)
@@ -428,13 +435,14 @@ class Corrector:
 
         # --- robot state: without fresh encoder readings the arm's pose is unknown
         if active and robot is not None and s.mode not in (State.FEED_HOLD, State.RETRACT) and \
-                now - robot.t_source > lim.robot_stale_cycles * lim.dt:
+                now - robot.t_source > (lim.robot_stale_cycles + 0.5) * lim.dt:  # whole periods, as ft_staleness
             self._feed_hold(events, State.PAUSED, Reason.ROBOT_STALE,
                             f"robot state {(now - robot.t_source) * 1e3:.0f} ms old: feed hold")
 
         # --- force limit
         f_norm = math.sqrt(float(s.F_W @ s.F_W))
-        if active and f_norm > lim.force_limit and s.mode not in (State.FEED_HOLD, State.RETRACT):
+        retracting = s.mode == State.RETRACT or s.after_feed_hold == State.RETRACT
+        if active and f_norm > lim.force_limit and not retracting:  # also out of a feed hold for another reason
             self._feed_hold(events, State.RETRACT, Reason.FORCE_LIMIT,
                             f"|F| {f_norm:.1f} N above {lim.force_limit:g} N: feed hold, then retract")
             s.after_feed_hold = State.RETRACT
@@ -541,7 +549,8 @@ class Corrector:
             self._b_slow, s.scale_num, s.scale_den, s.slow_num, s.slow_den, s.force_scale, s.force_scale_slow,
             self._force_mode, self.cfg.along_feed_scale == "min", lim.max_correction_rate * lim.dt, self.cfg.release_factor)
         corr_norm = math.sqrt(float(corr @ corr))
-        if corr_norm > lim.max_correction and s.mode not in (State.STOPPED, State.FINISHED):
+        if corr_norm > lim.max_correction and s.mode not in (State.STOPPED, State.FINISHED) and not (
+                s.mode == State.RETRACT or s.after_feed_hold == State.RETRACT):  # a retract runs to its end
             self._event(events, State.STOPPED, Reason.CORRECTION_LIMIT,
                         f"correction {corr_norm * 1e3:.2f} mm beyond {lim.max_correction * 1e3:.2f} mm: stopped")
         # --- retract
@@ -552,24 +561,44 @@ class Corrector:
         if s.mode in (State.STOPPED, State.PAUSED, State.IDLE, State.FINISHED):  # hold the last setpoint
             return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, True, events)
 
-        target = p_cmd + unload + corr + s.retract * self.z_W
+        lift = s.retract * self.z_W
+        plan_target = p_cmd + unload + lift  # the plan's own setpoint at the current feed, without online correction
+        target = plan_target + corr
         if lim.unloaded_margin is not None:  # a clamp on the lead, not a correction: outside the correction limit
             target = target + self._unloaded_pull(p_cmd + unload + s.corr_force, k)
-        # --- envelope: where the burr is expected to end up (measured force, or the predicted one)
+        # --- envelope: where the burr is expected to end up (measured force, or the predicted one). The
+        # online correction is clamped to the margin; only a plan setpoint that is itself outside stops
         F_est = s.F_W if s.ft_state != "stop" else F_pred
-        p_exp_W = target + C_meas @ F_est
-        p_exp_I = self.X_IW[:3, :3] @ p_exp_W + self.X_IW[:3, 3]
-        if s.retract > 0:
-            p_exp_I = p_exp_I - np.array([0.0, 0.0, s.retract])  # straight up along the tool axis: inside the milled column
-        if not self.envelope.inside(p_exp_I, near=k):
-            self._event(events, State.STOPPED, Reason.ENVELOPE,
-                        f"setpoint refused: burr expected {self.envelope.distance(p_exp_I) * 1e3:.2f} mm from the planned path "
-                        f"(margin {lim.envelope_margin * 1e3:.2f} mm)")
+        target, ok = self._envelope(events, plan_target, target, C_meas @ F_est, C_meas @ (slow * F_pred), k)
+        if not ok:
             return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, False, events)
         # --- IK: one warm-started QP step
         q_new = self.ik.stream_step(s.q, target, self.z_W)
         s.q, s.p_cmd_W = q_new, target
         return StepOut(q_new.copy(), target.copy(), s.index, s.mode, True, events)
+
+    def fault(self, now: float, error: BaseException) -> StepOut:
+        """The cycle at ``now`` raised ``error``: go to a safe state and return what to send instead.
+
+        Running (or holding): feed hold on the path, then stopped (Reason.INTERNAL_ERROR), or
+        retract along the tool axis where the filtered force is over the limit; the following cycles
+        run that feed hold through ``step``. Already in that feed hold or retract, or idle or paused:
+        stopped at once. The setpoint returned is the last one sent (s.q, which a failed step has
+        not changed), so the controller holds still and sees no gap."""
+        s, events = self.state, []
+        text = f"internal error in the cycle: {type(error).__name__}: {error}"
+        over = math.sqrt(float(s.F_W @ s.F_W)) > self.lim.force_limit
+        if s.mode in (State.RUNNING, State.HOLD) or (s.mode in (State.FEED_HOLD, State.RETRACT) and s.reason != Reason.INTERNAL_ERROR):
+            if s.mode == State.RETRACT or s.after_feed_hold == State.RETRACT or over:
+                s.target_rate, s.after_feed_hold = 0.0, State.RETRACT
+                self._event(events, State.RETRACT if s.mode == State.RETRACT else State.FEED_HOLD, Reason.INTERNAL_ERROR,
+                            text + "; feed hold, then retract")
+            else:
+                s.target_rate, s.after_feed_hold = 0.0, State.STOPPED
+                self._event(events, State.FEED_HOLD, Reason.INTERNAL_ERROR, text + "; feed hold, then stop")
+        elif s.mode not in (State.STOPPED, State.FINISHED):
+            self._event(events, State.STOPPED, Reason.INTERNAL_ERROR, text + "; stopped")
+        return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, True, events)
 
     def _unloaded_pull(self, q_W: np.ndarray, k: int) -> np.ndarray:
         """SafetyLimits.unloaded_margin: the move (m, W) that keeps q_W, where the command would put
@@ -582,6 +611,57 @@ class Corrector:
             return _ZERO3
         self._count("unloaded_guard")
         return self.R_WI @ (pulled - q_I)
+
+    def _expected_inside(self, target_W: np.ndarray, deflection_W: np.ndarray, k: int) -> bool:
+        """Whether the burr, commanded to target_W and deflected by deflection_W (m, W), lies within the
+        envelope margin of a planned centre. A retract goes straight up the tool axis, inside the
+        column the burr has milled: its lift does not count."""
+        p_I = self.X_IW[:3, :3] @ (target_W + deflection_W) + self.X_IW[:3, 3]
+        p_I[2] -= self.state.retract
+        return self.envelope.inside(p_I, near=k)
+
+    def _envelope(self, events: list, plan_target: np.ndarray, target: np.ndarray, deflection: np.ndarray,
+                  plan_deflection: np.ndarray, k: int) -> tuple[np.ndarray, bool]:
+        """The envelope check of one cycle: (the setpoint to send, whether it may be sent).
+
+        1. The corrected setpoint's expected burr (target + deflection under the measured force) within
+           the margin: sent as it is (nearly every cycle; one look-up).
+        2. Else, the plan's own setpoint (``plan_target``, no online correction) with the deflection the
+           plan predicts (``plan_deflection``) outside the margin: the plan itself would leave the bed;
+           nothing is sent and the stream stops (Reason.ENVELOPE).
+        3. Else the online correction is scaled back to the largest fraction that keeps the expected
+           burr inside (none at all where even the plan's setpoint under the measured force is outside:
+           the force, not ronaf's correction, moves the burr there), counted in
+           ``rejected["envelope_clamp"]`` and said once per episode (Reason.ENVELOPE_CLAMP)."""
+        s = self.state
+        if self._expected_inside(target, deflection, k):
+            if s.clamped:
+                s.clamped = False
+                events.append((s.mode, Reason.ENVELOPE_CLAMP, "online correction within the envelope again"))
+            return target, True
+        if not self._expected_inside(plan_target, plan_deflection, k):
+            p_I = self.X_IW[:3, :3] @ (plan_target + plan_deflection) + self.X_IW[:3, 3]
+            p_I[2] -= s.retract
+            self._event(events, State.STOPPED, Reason.ENVELOPE,
+                        f"setpoint refused: the plan's own setpoint puts the burr {self.envelope.distance(p_I) * 1e3:.2f} mm "
+                        f"from the planned path (margin {self.lim.envelope_margin * 1e3:.2f} mm)")
+            return target, False
+        online = target - plan_target
+        lo, hi = 0.0, 1.0  # the largest fraction of the correction that keeps the burr inside (bisection, ~1 um)
+        if self._expected_inside(plan_target, deflection, k):
+            for _ in range(10):
+                mid = 0.5 * (lo + hi)
+                if self._expected_inside(plan_target + mid * online, deflection, k):
+                    lo = mid
+                else:
+                    hi = mid
+        self._count("envelope_clamp")
+        if not s.clamped:
+            s.clamped = True
+            events.append((s.mode, Reason.ENVELOPE_CLAMP,
+                           f"online correction {math.sqrt(float(online @ online)) * 1e3:.2f} mm clamped to {lo:.0%} "
+                           f"to keep the burr within {self.lim.envelope_margin * 1e3:.2f} mm of the planned path"))
+        return plan_target + lo * online, True
 
     def _estimated_at(self, t_capture: float, fallback: np.ndarray) -> np.ndarray:
         """The robot's estimate of the burr centre (registered I) at the cycle closest to a tracker

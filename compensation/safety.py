@@ -36,6 +36,8 @@ class Reason(IntEnum):
     STOP_REQUEST = 15
     FINISHED = 16
     ROBOT_STALE = 17
+    INTERNAL_ERROR = 18  # an exception inside a cycle: feed hold, then stopped (retract over the force limit)
+    ENVELOPE_CLAMP = 19  # the online correction clamped to the envelope (the state does not change)
 
 
 @dataclass(frozen=True)
@@ -82,13 +84,15 @@ class SafetyLimits:
 
 
 def ft_staleness(age: float | None, lim: SafetyLimits) -> str:
-    """'fresh', 'hold' or 'stop' for an F/T sample of this age (s; None: never received)."""
+    """'fresh', 'hold' or 'stop' for an F/T sample of this age (s; None: never received). The age
+    counts in whole periods (rounded): a sensor on the cycle's clock gives ages of exact multiples
+    of dt, where comparing the raw quotient would leave the verdict to rounding."""
     if age is None:
         return "stop"
     cycles = age / lim.dt
-    if cycles > lim.ft_stop_cycles:
+    if cycles > lim.ft_stop_cycles + 0.5:
         return "stop"
-    if cycles > lim.ft_hold_cycles:
+    if cycles > lim.ft_hold_cycles + 0.5:
         return "hold"
     return "fresh"
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import gc
 import io
 import json
+import logging
 import tempfile
 import threading
 import time
@@ -33,6 +34,7 @@ from models.kernels import warm_up as warm_up_kernels
 from models.robot import Robot
 
 PLAN_FILES = ("plan.csv", "joints.csv", "plan.json")
+log = logging.getLogger("ronaf.service")
 
 
 # ----------------------------------------------------------------------------- sessions
@@ -121,6 +123,10 @@ class Stats:
 
 
 CLOCKS = ("timer", "ft")
+# --clock ft: how early (in periods) a sample may be and still start the next period. Small, so that
+# a sensor sampling at a multiple of the cycle (1 kHz against 4 ms) has no sample near the boundary,
+# where rounding would decide which sample starts the period
+FT_CLOCK_EARLY = 0.1
 
 
 class Streamer:
@@ -194,15 +200,16 @@ class Streamer:
                 if isinstance(msg, RobotState):
                     self._robot_arrival = time.monotonic()
         dt = self.config.limits.dt
-        if self.clock == "ft" and isinstance(msg, Wrench) and msg.t_source >= self._next_ft_cycle_t - 0.5 * dt:
+        if self.clock == "ft" and isinstance(msg, Wrench) and msg.t_source >= self._next_ft_cycle_t - FT_CLOCK_EARLY * dt:
             # the first sample of a new period: periods every dt on the samples' clock, re-anchored
-            # after a gap
+            # after a gap; a sample up to FT_CLOCK_EARLY dt early (time-stamp jitter) counts
             nxt = self._next_ft_cycle_t + dt
             self._next_ft_cycle_t = nxt if msg.t_source < nxt else msg.t_source + dt
             try:
                 self._last_ft_tick = time.monotonic()
                 self.tick(now=msg.t_source)
-            except Exception as e:  # noqa: BLE001 - the subscriber must survive; the error is counted
+            except Exception as e:  # noqa: BLE001 - the subscriber must survive (publishing failed): logged, counted
+                log.error("F/T-clocked cycle failed outside the corrector", exc_info=e)
                 with self.lock:
                     _count_tick_error(self.stats, e)
 
@@ -273,7 +280,12 @@ class Streamer:
             t = now if now is not None else self.sensor_now()
         if corr is None or t is None:
             return None
-        out = corr.step(t, ft, tracker, robot, cmd)
+        try:
+            out = corr.step(t, ft, tracker, robot, cmd)
+        except Exception as e:  # noqa: BLE001 - any error in a cycle ends in a safe state, never a running stream
+            log.error("cycle at t = %.3f s failed; the stream goes to a safe state", t, exc_info=e)
+            _count_tick_error(self.stats, e)
+            out = corr.fault(t, e)
         self.stats.ticks += 1
         for state, reason, text in out.events:
             msg = Status(self._seq.next("status"), t, state, int(reason), out.index, text)
@@ -324,7 +336,8 @@ def _run_periodic(fn, stop: threading.Event, dt: float, stats: Stats) -> Stats:
                 k += int(late / dt)
         try:
             fn()
-        except Exception as e:  # noqa: BLE001 - the loop must survive; the error is counted
+        except Exception as e:  # noqa: BLE001 - the loop must survive (the corrector's own errors are handled in the tick)
+            log.error("periodic tick failed", exc_info=e)
             _count_tick_error(stats, e)
     return stats
 

@@ -142,21 +142,47 @@ def test_drb_moved_pauses(plan_dir):
     assert 2.33 < t_p < 2.33 + 0.25 + 0.2
 
 
-def test_envelope_refuses_and_stops(plan_dir):
+def test_envelope_clamps_a_wrong_correction_and_keeps_cutting(plan_dir):
+    """A false tool calibration makes the tracker loop drag the burr 0.8 mm sideways against a
+    0.3 mm margin: the correction is clamped so the expected burr stays within the margin, the
+    clamp is counted and said on the status, and the stream goes on (the plan itself is fine)."""
     plan = StreamPlan.from_dir(plan_dir)
-    # a false tool calibration: the tracker loop drags the burr 0.8 mm sideways; margin 0.3 mm
     X_MT = make_pose(np.eye(3), np.array([0.0008, 0.0, 0.0])) @ invert_pose(SimCell().X_TM)
     cell = make_cell(plan)
     X_DI = invert_pose(cell.X_WD0) @ plan.X_WI
     lim = SafetyLimits(dt=plan.dt, envelope_margin=0.3e-3, max_correction=2e-3)
     corr = Corrector(plan, cell.robot, CorrectorConfig(limits=lim, X_MT=X_MT, X_DI=X_DI, tracker_gain=3.0))
     rec, ev = run(plan, cell, corr, 6.0)
-    refused = [r for r in rec if not r[2]]
-    assert refused and refused[0][1] == State.STOPPED
-    assert any(e[2] == Reason.ENVELOPE for e in ev)
-    # nothing sent ever put the expected burr beyond the margin: the last sent target is within it
-    sent = [r for r in rec if r[2]]
-    assert np.linalg.norm(sent[-1][3] - sent[-1][4]) < lim.envelope_margin + 0.1e-3
+    assert all(r[2] for r in rec) and rec[-1][1] == State.RUNNING
+    assert not any(e[2] == Reason.ENVELOPE for e in ev)
+    assert any(e[2] == Reason.ENVELOPE_CLAMP and "clamped" in e[3] for e in ev)
+    assert corr.state.rejected.get("envelope_clamp", 0) > 0
+    # the true burr is where the expected one is (within the margin) up to the deflection estimate's
+    # error: the cell's compliance is 15 % off the model's, of a deflection under 1.2 mm (< 20 N here)
+    err = errors(rec, plan)
+    assert err.max() < lim.envelope_margin + 0.15 * 1.2e-3 + 0.02e-3  # without the clamp: 0.8 mm
+    assert err.max() > 0.5 * lim.envelope_margin  # the clamp is what held it, not a correction that never came
+
+
+def test_envelope_stops_when_the_plans_own_setpoint_is_outside(plan_dir):
+    """A plan whose commands leave its own path (a corrupted pre-compensation: 2 mm sideways from
+    t = 2 s, margin 0.5 mm) is refused where it leaves and the stream stops; nothing after is sent."""
+    from dataclasses import replace
+
+    plan = StreamPlan.from_dir(plan_dir)
+    p_cmd = plan.p_cmd_I.copy()
+    p_cmd[plan.t >= 2.0, 1] += 2.0e-3
+    bad = replace(plan, p_cmd_I=p_cmd)
+    cell = make_cell(plan)
+    lim = SafetyLimits(dt=plan.dt)
+    corr = Corrector(bad, cell.robot, CorrectorConfig(limits=lim, use_force=False))  # the plan's commands as they are
+    rec, ev = run(bad, cell, corr, 4.0)
+    refused = [i for i, r in enumerate(rec) if not r[2]]
+    assert refused and rec[refused[0]][1] == State.STOPPED
+    assert all(not r[2] or r[1] == State.STOPPED for r in rec[refused[0]:])
+    assert any(e[2] == Reason.ENVELOPE and "plan's own setpoint" in e[3] for e in ev)
+    assert 2.0 <= rec[refused[0]][5] < 2.0 + 0.1  # refused at the plan time where the command leaves the path
+    assert errors(rec, plan).max() < lim.envelope_margin
 
 
 def test_tracker_loop_follows_patient_drift(plan_dir):

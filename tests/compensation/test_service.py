@@ -98,12 +98,13 @@ class Cell:
 
 @pytest.mark.parametrize("clock", ["timer", "ft"])
 def test_setpoints_every_cycle_without_gaps(plans, clock):
+    """Threads on two sessions, as ``ronaf serve`` and ``ronaf sim`` run: nothing is lost between
+    streamer and robot and the plan runs to its end, however the machine schedules the threads
+    (how many cycles a busy machine misses is measured in benchmarks/bench_realtime.py)."""
     c = Cell(plans / "short", clock=clock)
-    ft_times = []
-    c._subs.append(c.b.declare_subscriber(key("ronaf", "ft", "wrench"), lambda s: ft_times.append(decode(s.payload.to_bytes()).t_source)))
     try:
         c.start()
-        assert c.wait_for(lambda: any(s.state == State.FINISHED for s in c.status), 15.0), [s.text for s in c.status]
+        assert c.wait_for(lambda: any(s.state == State.FINISHED for s in c.status), 120.0), [s.text for s in c.status]
     finally:
         c.close()
     run = [s for s in c.setpoints if s.state in (State.RUNNING, State.HOLD)]
@@ -111,40 +112,173 @@ def test_setpoints_every_cycle_without_gaps(plans, clock):
     assert np.all(np.diff(seq) == 1)  # nothing lost between streamer and robot
     idx = np.array([s.index for s in run])
     assert np.all(np.diff(idx) >= 0) and idx[-1] >= c.plan.n - 2
-    # one setpoint per cycle on the sensors' clock (the streamer's own ticks may jitter)
-    assert len(run) >= c.plan.n * 0.95
     assert all(np.all(np.isfinite(s.q)) for s in c.setpoints)
-    if clock == "ft":
-        # each cycle ran on an F/T sample as it arrived: the setpoint carries that sample's time
-        on_sample = np.isin(np.array([s.t_source for s in run]), np.array(ft_times))
-        assert on_sample.mean() > 0.99, on_sample.mean()
+
+
+def lockstep_pair(plan, clock="timer", config=None, ft_latest_only=False):
+    """Streamer and sim node polled on one session (no threads: the outcome does not depend on the
+    machine's load); returns (session, node, streamer)."""
+    s = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{free_port()}"]))
+    sim = SimCell(dt=plan.dt)
+    sim.X_WD0 = plan.X_WI @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))
+    sim.force = PathForce(plan.X_WI, plan.p_I, plan.F_I, plan.dt)
+    sim.reset(plan.q[0])
+    node = SimNode(s, sim, ft_latest_only=ft_latest_only, polled=True)
+    st = Streamer(s, config=config or CorrectorConfig(limits=SafetyLimits(dt=plan.dt)), clock=clock, polled=True)
+    st.load(plan)
+    return s, node, st
+
+
+def test_the_ft_clock_runs_one_cycle_on_each_periods_first_sample(plans):
+    """--clock ft: a cycle starts in the F/T subscriber on the first sample of each period (the
+    sensor samples at 1 kHz, four per 4 ms period), so every setpoint carries a sample's time, one
+    per period, and none is lost (the subscriber path, polled: independent of scheduling)."""
+    plan = StreamPlan.from_dir(plans / "short")
+    s, node, st = lockstep_pair(plan, clock="ft")
+    got, ft_times = [], []
+    sub = s.declare_subscriber(key("ronaf", "robot", "setpoint"), zenoh.handlers.FifoChannel(4096))
+    try:
+        st._command = Command.START
+        for _ in range(600):
+            step = node.tick()
+            ft_times += [w.t for w in step.ft]
+            st.poll()  # the F/T samples arrive: the first of the period runs the cycle
+            node.poll()
+            while (smp := sub.try_recv()) is not None:
+                got.append(decode(smp.payload.to_bytes()))
+    finally:
+        sub.undeclare()
+        st.close()
+        node.close()
+        s.close()
+    t_sp = np.array([sp.t_source for sp in got])
+    assert len(got) >= 599 and np.all(np.diff([sp.seq for sp in got]) == 1)
+    assert np.isin(t_sp, np.array(ft_times)).all()  # each cycle ran on a sample as it arrived
+    np.testing.assert_allclose(np.diff(t_sp), plan.dt, atol=1e-9)  # one per period
+    assert any(sp.state == State.RUNNING for sp in got)
 
 
 @pytest.mark.parametrize("clock", ["timer", "ft"])
 def test_stalled_ft_hold_then_feed_hold(plans, clock):
-    """With the F/T clock the cycles stop with the samples; the watchdog tick takes over."""
+    """Threads: a silent F/T sensor holds the last correction, then feed-holds, in that order and
+    never early on the sensors' clock. With the F/T clock the cycles stop with the samples and the
+    watchdog tick takes over. (The exact cycle counts: the lockstep test below.)"""
     t_stop = 1.5
     lim = SafetyLimits(dt=0.004)
     c = Cell(plans / "short", ft_enabled=lambda t: t < t_stop, clock=clock)
     try:
         c.start()
-        assert c.wait_for(lambda: any(s.state == State.PAUSED for s in c.status), 10.0), [s.text for s in c.status]
+        assert c.wait_for(lambda: any(s.state == State.PAUSED for s in c.status), 60.0), [s.text for s in c.status]
     finally:
         c.close()
     t_sim0 = next(s.t_source for s in c.status if s.state == State.RUNNING)  # sensor time at start
-    # never early (the last sample is at most one sensor period before t_stop, the clock estimate is
-    # good to ~1 ms); late by at most a stalled tick: a real-time Python loop on a loaded 2-core
-    # machine can stall for tens of ms (benchmarks/README.md), so allow 15 cycles. A stall before
-    # t_stop can itself make a sample 3 cycles old and rightly hold for a moment: judge the
-    # transitions the silence causes, the first ones after it began
-    early, late = lim.dt + 1e-3, 15 * lim.dt
+    early = lim.dt + 1e-3  # the last sample is at most one sensor period before t_stop; the clock estimate ~1 ms
     after = t_stop + lim.dt - early
     hold = next(s for s in c.status if s.state == State.HOLD and s.t_source > after)
     fh = next(s for s in c.status if s.state == State.FEED_HOLD)
-    assert fh.reason == Reason.FT_STALE_FEED_HOLD
-    assert t_stop + lim.ft_hold_cycles * lim.dt - early < hold.t_source <= t_stop + lim.ft_hold_cycles * lim.dt + late
-    assert t_stop + lim.ft_stop_cycles * lim.dt - early < fh.t_source <= t_stop + lim.ft_stop_cycles * lim.dt + late
+    assert fh.reason == Reason.FT_STALE_FEED_HOLD and hold.t_source < fh.t_source
+    assert t_stop + lim.ft_hold_cycles * lim.dt - early < hold.t_source
+    assert t_stop + lim.ft_stop_cycles * lim.dt - early < fh.t_source
     assert t_sim0 < t_stop
+
+
+def test_stalled_ft_transitions_at_their_cycle_counts(plans):
+    """Polled lockstep (the sensors' clock, no threads): with the F/T silent from t_stop, the stream
+    holds after exactly ft_hold_cycles periods and feed-holds after ft_stop_cycles."""
+    plan = StreamPlan.from_dir(plans / "short")
+    lim = SafetyLimits(dt=plan.dt)
+    s, node, st = lockstep_pair(plan, ft_latest_only=True)
+    t_stop = 1.5
+    node.ft_enabled = lambda t: t < t_stop
+    status = []
+    sub = s.declare_subscriber(key("ronaf", "status"), zenoh.handlers.FifoChannel(4096))
+    try:
+        st._command = Command.START
+        for _ in range(int(2.0 / plan.dt)):
+            t = node.tick().t
+            st.poll()
+            st.tick(now=t)
+            node.poll()
+            while (smp := sub.try_recv()) is not None:
+                status.append(decode(smp.payload.to_bytes()))
+    finally:
+        sub.undeclare()
+        st.close()
+        node.close()
+        s.close()
+    t_last = st.latest.ft.t_source  # the newest sample the streamer took
+    hold = next(m for m in status if m.state == State.HOLD)
+    fh = next(m for m in status if m.state == State.FEED_HOLD)
+    assert fh.reason == Reason.FT_STALE_FEED_HOLD
+    # the first cycle at which the newest sample is more than N whole periods old
+    assert t_last < t_stop
+    assert hold.t_source == pytest.approx(t_last + (lim.ft_hold_cycles + 1) * lim.dt, abs=1e-6)
+    assert fh.t_source == pytest.approx(t_last + (lim.ft_stop_cycles + 1) * lim.dt, abs=1e-6)
+
+
+def test_a_failing_cycle_ends_in_a_safe_state_and_the_node_takes_a_new_plan(plans, caplog):
+    """An exception inside a cycle (injected into the IK) is not just counted: the stream feed-holds
+    and stops with Reason.INTERNAL_ERROR and a status naming the exception, the traceback is
+    logged, every cycle still sends a setpoint, and the streamer loads and runs a new plan."""
+    plan = StreamPlan.from_dir(plans / "short")
+    s, node, st = lockstep_pair(plan, ft_latest_only=True)
+    status = []
+    sub = s.declare_subscriber(key("ronaf", "status"), zenoh.handlers.FifoChannel(4096))
+
+    def cycles(n):
+        out = []
+        for _ in range(n):
+            t = node.tick().t
+            st.poll()
+            out.append(st.tick(now=t))
+            node.poll()
+            while (smp := sub.try_recv()) is not None:
+                status.append(decode(smp.payload.to_bytes()))
+        return out
+
+    try:
+        st._command = Command.START
+        cycles(250)  # 1 s: running
+        ik = st.corrector.ik
+        real, calls = ik.stream_step, []
+
+        def broken(*a, **k):
+            calls.append(1)
+            if len(calls) == 1:
+                raise FloatingPointError("injected: IK blew up")
+            return real(*a, **k)
+
+        ik.stream_step = broken
+        with caplog.at_level("ERROR", logger="ronaf.service"):
+            sent = cycles(250)
+        assert all(sp is not None and np.all(np.isfinite(sp.q)) for sp in sent)  # no gap at the controller
+        err = [m for m in status if m.reason == Reason.INTERNAL_ERROR]
+        assert err and err[0].state == State.FEED_HOLD and "FloatingPointError" in err[0].text and "injected" in err[0].text
+        assert status[-1].state == State.STOPPED and status[-1].reason == Reason.INTERNAL_ERROR
+        assert sent[-1].state == State.STOPPED and np.array_equal(sent[-1].q, sent[-2].q)  # standing still
+        assert "Traceback" in caplog.text and "FloatingPointError" in caplog.text
+        assert st.stats.rejected.get("tick_error:FloatingPointError") == 1
+        # an IK that fails on every call: the feed hold cannot run either, so the stream stops at once
+        st.load(plan)
+        st._command = Command.START
+        cycles(50)
+        ik = st.corrector.ik
+        ik.stream_step = lambda *a, **k: (_ for _ in ()).throw(RuntimeError("injected: always"))
+        n0 = len(status)
+        sent = cycles(5)
+        new = status[n0:]
+        assert [m.state for m in new] == [State.FEED_HOLD, State.STOPPED] and all(m.reason == Reason.INTERNAL_ERROR for m in new)
+        assert all(sp is not None for sp in sent)
+        # and the node takes a new plan and runs it
+        st.load(plan)
+        st._command = Command.START
+        cycles(25)
+        assert status[-1].state == State.RUNNING and st.corrector.state.tau > 0
+    finally:
+        sub.undeclare()
+        st.close()
+        node.close()
+        s.close()
 
 
 def test_bad_payloads_rejected_counted_and_stream_goes_on(plans):
@@ -172,7 +306,9 @@ def test_bad_payloads_rejected_counted_and_stream_goes_on(plans):
     assert all(s.state != State.PAUSED for s in c.status)  # the garbage "pause" never acted
 
 
-def test_setpoint_leaving_the_envelope_is_never_published(plans):
+def test_a_correction_beyond_the_envelope_is_clamped_before_it_is_published(plans):
+    """A wrong tool calibration drags the burr 0.8 mm sideways (margin 0.3 mm): every published
+    command keeps the expected burr within the margin of the plan, and the clamp is said."""
     plan = StreamPlan.from_dir(plans / "short")
     sim = SimCell()
     X_MT = make_pose(np.eye(3), np.array([0.0008, 0.0, 0.0])) @ invert_pose(sim.X_TM)  # a wrong tool calibration
@@ -182,11 +318,10 @@ def test_setpoint_leaving_the_envelope_is_never_published(plans):
     c = Cell(plans / "short", config=cfg)
     try:
         c.start()
-        assert c.wait_for(lambda: any(s.reason == Reason.ENVELOPE for s in c.status), 10.0), [s.text for s in c.status]
+        assert c.wait_for(lambda: any(s.reason == Reason.ENVELOPE_CLAMP for s in c.status), 60.0), [s.text for s in c.status]
         time.sleep(0.3)
     finally:
         c.close()
-    # every published command kept the expected burr within the margin of the plan
     from scipy.spatial import cKDTree
 
     tree = cKDTree(plan.p_I)
@@ -196,8 +331,7 @@ def test_setpoint_leaving_the_envelope_is_never_published(plans):
         kk = min(s.index, plan.n - 1)
         offset = plan.p_I[kk] - plan.p_cmd_I[kk]  # the expected deflection at that row
         assert tree.query(p_I + offset)[0] < cfg.limits.envelope_margin + 0.15e-3
-    after = [s for s in c.setpoints if s.state == State.STOPPED]
-    assert after and all(np.array_equal(s.q, after[0].q) for s in after)  # holding, nothing new
+    assert not any(s.reason == Reason.ENVELOPE for s in c.status)
 
 
 def test_moved_drb_pauses(plans):
