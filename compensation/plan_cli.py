@@ -19,7 +19,7 @@ from planner.feeds import FeedParams
 from planner.plan import PathParams, params_dict, path_picture, plan_csv, plan_path, write_plan_dir
 from planner.path import KINDS
 from planner.timing import TimingParams
-from planner.trajectory import time_path
+from planner.trajectory import cartesian_figures, command_jerk_bound, time_path
 
 MM = 1e-3
 
@@ -116,6 +116,15 @@ def run(args: argparse.Namespace) -> int:
         "fx": traj.force[:, 0], "fy": traj.force[:, 1], "fz": traj.force[:, 2], "v": traj.v,
         "kind": np.array([KINDS[k] for k in traj.kind]), "layer": traj.layer,
     }
+    fig_path = cartesian_figures(traj.t, traj.position)
+    fig_cmd = cartesian_figures(traj.t, p_cmd_I)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c_max = float(np.nan_to_num(dmag / fmag).max())  # m/N: the largest expected deflection per newton
+    j_cmd_bound = command_jerk_bound(tp.j_max, c_max, fp.force_limit, tp.force_smoothing)
+    print(f"cartesian burr centre max |v| {fig_path['v_max'] * 1e3:.2f} mm/s, |a| {fig_path['a_max']:.4f} m/s^2, "
+          f"|j| {fig_path['j_max']:.3f} m/s^3 (limits {fp.v_max * 1e3:g} mm/s in the cut, {tp.a_max:g}, {tp.j_max:g}); "
+          f"command |v| {fig_cmd['v_max'] * 1e3:.2f} mm/s, |a| {fig_cmd['a_max']:.3f} m/s^2, |j| {fig_cmd['j_max']:.2f} m/s^3 "
+          f"(bound {j_cmd_bound:.0f})", file=sys.stderr)
     fmt = {k: ".9g" for k in ("x", "y", "z", "x_cmd", "y_cmd", "z_cmd", "v")} | {k: ".5g" for k in ("fx", "fy", "fz")} | {"t": ".3f"}
     joints = plan_csv({"t": traj.t} | {f"q{i + 1}": comp.q[:, i] for i in range(6)}, {"t": ".3f"} | {f"q{i + 1}": ".12g" for i in range(6)})
     meta = {
@@ -140,6 +149,8 @@ def run(args: argparse.Namespace) -> int:
         "X_WI": X_WI,
         "robot": {"urdf": robot.urdf.name, "tool": asdict(robot.tool), "q_start": comp.q[0]},
         "milling_time_s": traj.duration,
+        "cartesian": {"path": fig_path, "command": fig_cmd | {"j_bound": j_cmd_bound, "compliance_max_m_per_n": c_max},
+                      "note": "finite differences at dt of the planned burr centre (x, y, z) and of the command (x_cmd, ...)"},
         "max_predicted_force_n": float(fmag.max()),
     }
     pic = None if args.no_picture else path_picture(path, f"{source}: {rep.layers} layers")

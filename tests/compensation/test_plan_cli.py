@@ -40,6 +40,38 @@ def test_plan_dummy_writes_plan_dir(tmp_path, capsys):
     assert (out / "path.png").stat().st_size > 10_000
 
 
+@pytest.mark.parametrize("dt", [0.002, 0.004])
+def test_plan_csv_keeps_its_declared_cartesian_limits(tmp_path, dt):
+    """By finite differences on plan.csv at the plan's dt: the planned burr centre keeps v_max in the
+    cut rows and v_air in air moves, |a| within 1.1 a_max and |j| within 1.25 j_max (plan.json's
+    limits); the command (x_cmd..) stays within the jerk bound plan.json states for it (the path's
+    j_max plus the largest compliance times the smoothed force's third derivative)."""
+    m = shapes.disc().mesh.copy()
+    m.apply_scale(1e3)
+    m.export(tmp_path / "disc.stl")
+    out = tmp_path / "p"
+    assert main(["plan", str(tmp_path / "disc.stl"), "--dt", str(dt), "--force-limit", "22", "--out", str(out), "--no-picture"]) == 0
+    names, rows = read_csv(out / "plan.csv")
+    meta = json.loads((out / "plan.json").read_text())
+    lim = meta["limits"]
+    col = lambda *ks: np.array([[float(r[k]) for k in ks] for r in rows])
+    kind = np.array([r["kind"] for r in rows])
+    for cols in (("x", "y", "z"), ("x_cmd", "y_cmd", "z_cmd")):
+        P = col(*cols)
+        v = np.linalg.norm(np.diff(P, axis=0), axis=1) / dt
+        a = np.linalg.norm(np.diff(P, 2, axis=0), axis=1) / dt**2
+        j = np.linalg.norm(np.diff(P, 3, axis=0), axis=1) / dt**3
+        if cols[0] == "x":
+            assert v[kind[1:] == "cut"].max() <= lim["v_max"] * (1 + 1e-3)
+            assert v.max() <= lim["v_air"] * (1 + 1e-3)
+            assert a.max() <= 1.1 * lim["a_max"] and j.max() <= 1.25 * lim["j_max"]
+            assert meta["cartesian"]["path"]["j_max"] == pytest.approx(j.max(), rel=1e-3)
+        else:
+            bound = meta["cartesian"]["command"]["j_bound"]
+            assert j.max() <= bound and bound < 1e4  # a finite bound that holds
+            assert meta["cartesian"]["command"]["j_max"] == pytest.approx(j.max(), rel=1e-3)
+
+
 def test_plan_reads_mesh_files_in_mm(tmp_path):
     mesh = shapes.disc().mesh.copy()
     mesh.apply_scale(1e3)

@@ -55,7 +55,9 @@ def test_force_within_limit(disc_traj):
 
 
 def test_follows_polyline(disc_traj):
-    """Every trajectory sample lies on the path polyline (within 0.01 mm)."""
+    """Every trajectory sample lies on the path polyline within the smoothing's own deviation: a
+    Gaussian of sigma along a loop of any radius R pulls it in by R (1 - exp(-sigma^2 / 2 R^2)),
+    at most 0.45 sigma; a corner of theta <= corner_deg is cut by about theta sigma / sqrt(2 pi)."""
     path, tr = disc_traj
     P = path.points
     a, b = P[:-1], P[1:]
@@ -65,7 +67,52 @@ def test_follows_polyline(disc_traj):
     for p in tr.position[idx]:
         t = np.clip(np.einsum("ij,ij->i", p - a, ab) / L2, 0, 1)
         d = np.linalg.norm(a + t[:, None] * ab - p, axis=1).min()
-        assert d <= 0.01e-3
+        assert d <= 0.5 * TP.path_smoothing
+
+
+def cartesian_figures(t, P):
+    """Largest |v|, |a|, |j| (m/s, m/s^2, m/s^3) of positions P (K, 3) sampled every dt, by finite
+    differences, per row (v at the row a step arrives at, a and j centred as well as they go)."""
+    dt = t[1] - t[0]
+    v = np.linalg.norm(np.diff(P, axis=0), axis=1) / dt
+    a = np.linalg.norm(np.diff(P, 2, axis=0), axis=1) / dt**2
+    j = np.linalg.norm(np.diff(P, 3, axis=0), axis=1) / dt**3
+    return v, a, j
+
+
+@pytest.fixture(scope="module", params=[(f.__name__, dt) for f in shapes.ALL for dt in (0.002, 0.004)],
+                ids=lambda p: f"{p[0]}-{p[1] * 1e3:g}ms")
+def timed_shape(request):
+    name, dt = request.param
+    shape = getattr(shapes, name)()
+    path, _ = plan_path(shape.mesh, PathParams())
+    tp = TimingParams(dt=dt)
+    return shape, path, tp, time_path(path, 2.25e-3, FP, tp)
+
+
+def test_cartesian_velocity_acceleration_and_jerk_within_the_declared_limits(timed_shape):
+    """The planned burr centre itself, by finite differences at the plan's dt, keeps v_max in the
+    cut (v_air in air moves), |a| within 1.1 a_max and |j| within 1.25 j_max on every test shape
+    and the dummy: the path is smoothed between stops and the speed limited by its curvature
+    (BUDGET keeps the continuous figures within 1.0 a_max and 1.0 j_max)."""
+    shape, path, tp, tr = timed_shape
+    v, a, j = cartesian_figures(tr.t, tr.position)
+    cut = tr.kind[1:] == CUT
+    assert v[cut].max() <= FP.v_max * (1 + 1e-3)
+    assert v.max() <= FP.v_air * (1 + 1e-3)
+    assert a.max() <= 1.1 * tp.a_max
+    assert j.max() <= 1.25 * tp.j_max
+    assert a.max() > 0.5 * tp.a_max  # the limits are what shapes the timing, not a path that never moves
+
+
+def test_the_smoothed_path_is_gouge_free(timed_shape):
+    """The timed positions (the smoothed path, every dt) keep the burr inside the shape grown by
+    the clearance, as the polyline does (test_path.test_gouge_free, the same exact check)."""
+    from tests.planner.test_path import C, GOUGE_TOL, R
+
+    shape, path, tp, tr = timed_shape
+    depth = -min(p[0] for p in shape.prisms) if shape.prisms else 2.5e-3
+    assert shapes.max_gouge(shape, tr.position, R - C, depth) <= GOUGE_TOL
 
 
 def test_force_limit_changes_milling_time():
@@ -125,8 +172,10 @@ def test_feed_turns_no_faster_than_turn_rate(disc_traj):
     omega = _turn_rates(tr)
     assert len(omega) > 1000
     assert np.percentile(omega, 99) <= 1.15 * TP.turn_rate, np.percentile(omega, [50, 99, 100])
-    # without the limit the same path turns much faster somewhere (so the check above can fail)
-    free = time_path(path, 2.25e-3, FP, TimingParams(turn_rate=1e3))
+    # without the limit the same path turns much faster somewhere (so the check above can fail); the
+    # Cartesian acceleration limit alone also bounds the turn rate (v kappa = a_n / v), so it is
+    # raised too
+    free = time_path(path, 2.25e-3, FP, TimingParams(turn_rate=1e3, a_max=0.2, j_max=20.0))
     assert np.percentile(_turn_rates(free), 99) > 1.5 * TP.turn_rate
     assert tr.duration > free.duration
 
