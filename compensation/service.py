@@ -24,6 +24,7 @@ import numpy as np
 import zenoh
 
 from compensation.online import Corrector, CorrectorConfig, StreamPlan
+from compensation.realtime import RealtimeSettings, collect_between_runs, enter_realtime, leave_realtime
 from compensation.recording import Recorder
 from compensation.sim_bridge import Latest, Sequencer, cell_messages
 from compensation.wire import (BODIES, Command, Control, RobotState, Setpoint, State, Status, TrackerPose, WireError,
@@ -119,10 +120,14 @@ class Stats:
     refused: int = 0
     deadline_misses: int = 0
     lateness: list = field(default_factory=list)
+    # the same while a plan runs (the streamer: RUNNING, HOLD, FEED_HOLD, RETRACT), where a late tick matters
+    run_deadline_misses: int = 0
+    run_lateness: list = field(default_factory=list)
     rejected: dict = field(default_factory=dict)
 
 
 CLOCKS = ("timer", "ft")
+ACTIVE = (State.RUNNING, State.HOLD, State.FEED_HOLD, State.RETRACT)  # a run in progress
 # --clock ft: how early (in periods) a sample may be and still start the next period. Small, so that
 # a sensor sampling at a multiple of the cycle (1 kHz against 4 ms) has no sample near the boundary,
 # where rounding would decide which sample starts the period
@@ -152,6 +157,7 @@ class Streamer:
         self._last_ft_tick = -np.inf  # time.monotonic() of the last cycle run on an F/T sample
         self._next_ft_cycle_t = -np.inf  # source time (s) of the next period on the F/T clock
         self.session, self.cell = session, cell
+        self.realtime: dict[str, str] = {}  # what enter_realtime did, when run with real-time settings
         self.robot = robot or Robot()
         self.config = config
         self.recorder = recorder
@@ -233,7 +239,7 @@ class Streamer:
 
     def _on_run_query(self, query: zenoh.Query) -> None:
         try:
-            if self.corrector is not None and self.corrector.state.mode in (State.RUNNING, State.HOLD, State.FEED_HOLD, State.RETRACT):
+            if self.corrector is not None and self.corrector.state.mode in ACTIVE:
                 raise RonafValueError("a plan is running: stop it first")
             d = unpack_plan(query.payload.to_bytes() if query.payload else b"", self.work_dir / f"run-{int(time.time() * 1e3)}")
             self.load(StreamPlan.from_dir(d))
@@ -304,10 +310,37 @@ class Streamer:
         self.stats.sent += 1
         return sp
 
-    def run(self, stop: threading.Event, dt: float | None = None) -> Stats:
+    def run(self, stop: threading.Event, dt: float | None = None, realtime: RealtimeSettings | None = None) -> Stats:
         """Tick at wall-clock pace until ``stop`` is set; counts deadline misses (a tick starting
-        more than half a period late)."""
-        return _run_periodic(self._watchdog_tick, stop, dt or self.config.limits.dt, self.stats)
+        more than half a period late). ``realtime``: what the OS offers a real-time loop, applied
+        to this thread (compensation/realtime.py); the verdicts go to ``self.realtime``. With the
+        garbage collector off, it collects once each time a run has ended (stopped or finished),
+        outside any cycle of a run."""
+        def active() -> bool:
+            c = self.corrector
+            return c is not None and c.state.mode in ACTIVE
+
+        if realtime is None:
+            return _run_periodic(self._watchdog_tick, stop, dt or self.config.limits.dt, self.stats, active=active)
+        self.realtime = enter_realtime(realtime)
+        ran = [False]
+
+        def between_runs() -> bool:
+            c = self.corrector
+            if c is None or not realtime.gc_off:
+                return False
+            if c.state.mode in ACTIVE:
+                ran[0] = True
+            elif ran[0]:
+                ran[0] = False
+                collect_between_runs()
+                return True
+            return False
+
+        try:
+            return _run_periodic(self._watchdog_tick, stop, dt or self.config.limits.dt, self.stats, between_runs, active)
+        finally:
+            leave_realtime(realtime)
 
     def close(self) -> None:
         for s in self._subs:
@@ -317,7 +350,10 @@ class Streamer:
         gc.unfreeze()  # what load() froze may be collected again
 
 
-def _run_periodic(fn, stop: threading.Event, dt: float, stats: Stats) -> Stats:
+def _run_periodic(fn, stop: threading.Event, dt: float, stats: Stats, housekeeping=None, active=None) -> Stats:
+    """Call ``fn`` every dt until ``stop``; ``housekeeping()`` after each call may do work that is
+    no cycle's (it returns True when it did): the next deadline is then taken afresh, not counted late.
+    ``active()``: whether a run is in progress (its ticks are also counted in ``run_*``)."""
     t0 = time.perf_counter()
     k = 0
     while not stop.is_set():
@@ -330,8 +366,12 @@ def _run_periodic(fn, stop: threading.Event, dt: float, stats: Stats) -> Stats:
             time.sleep(rest - 0.001 if rest > 0.0015 else 0.0)  # coarse sleep, then yield until the deadline
         late = time.perf_counter() - deadline
         stats.lateness.append(late)
+        running = active is not None and active()
+        if running:
+            stats.run_lateness.append(late)
         if late > dt / 2:
             stats.deadline_misses += 1
+            stats.run_deadline_misses += running
             if late > 5 * dt:  # far behind (e.g. the machine stalled): skip ahead rather than burst
                 k += int(late / dt)
         try:
@@ -339,6 +379,8 @@ def _run_periodic(fn, stop: threading.Event, dt: float, stats: Stats) -> Stats:
         except Exception as e:  # noqa: BLE001 - the loop must survive (the corrector's own errors are handled in the tick)
             log.error("periodic tick failed", exc_info=e)
             _count_tick_error(stats, e)
+        if housekeeping is not None and housekeeping():
+            t0, k = time.perf_counter(), 0
     return stats
 
 
@@ -394,6 +436,7 @@ class SimNode:
         self.session, self.sim, self.cell = session, sim, cell
         self.recorder = recorder
         self.ft_enabled = ft_enabled or (lambda t: True)
+        self.realtime: dict[str, str] = {}
         self.q_set: np.ndarray | None = None
         self.setpoints = 0
         self.rejected = 0
@@ -441,8 +484,15 @@ class SimNode:
                 self.recorder.write(f"ronaf/{self.cell}/{suffix}", data, msg.t_source)
         return step
 
-    def run(self, stop: threading.Event) -> Stats:
-        return _run_periodic(self.tick, stop, self.sim.dt, self.stats)
+    def run(self, stop: threading.Event, realtime: RealtimeSettings | None = None) -> Stats:
+        """Step the cell every period until ``stop``; ``realtime`` as in Streamer.run."""
+        if realtime is None:
+            return _run_periodic(self.tick, stop, self.sim.dt, self.stats)
+        self.realtime = enter_realtime(realtime)
+        try:
+            return _run_periodic(self.tick, stop, self.sim.dt, self.stats)
+        finally:
+            leave_realtime(realtime)
 
     def poll(self) -> int:
         """Handle every queued setpoint (``polled`` nodes); returns how many there were."""
@@ -478,8 +528,13 @@ def _polled_handler():
 
 
 def lateness_summary(stats: Stats) -> dict:
-    lat = np.array(stats.lateness) if stats.lateness else np.zeros(1)
-    return {"ticks": len(stats.lateness), "deadline_misses": stats.deadline_misses,
-            "late_p50_us": float(np.percentile(lat, 50) * 1e6), "late_p99_us": float(np.percentile(lat, 99) * 1e6),
-            "late_max_us": float(lat.max() * 1e6)}
+    """Ticks, deadline misses and lateness (us) over the whole loop, and (``run_*``) over the ticks
+    while a plan ran."""
+    out = {}
+    for prefix, lateness, misses in (("", stats.lateness, stats.deadline_misses), ("run_", stats.run_lateness, stats.run_deadline_misses)):
+        lat = np.array(lateness) if lateness else np.zeros(1)
+        out |= {f"{prefix}ticks": len(lateness), f"{prefix}deadline_misses": misses,
+                f"{prefix}late_p50_us": float(np.percentile(lat, 50) * 1e6), f"{prefix}late_p99_us": float(np.percentile(lat, 99) * 1e6),
+                f"{prefix}late_max_us": float(lat.max() * 1e6)}
+    return out
 

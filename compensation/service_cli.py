@@ -36,6 +36,35 @@ def _session(args, mode: str = "peer"):
     return zenoh.open(make_config(mode, args.listen, args.connect, args.config, args.scouting))
 
 
+def add_realtime(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--realtime-priority", type=int, default=None, metavar="1-99",
+                   help="SCHED_FIFO priority of the cycle thread (default 50, or [realtime] priority; zenoh's threads "
+                        "one below); where the OS does not permit it, a warning and normal scheduling")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="no real-time scheduling, no memory lock, the garbage collector left on (as a plain Python loop)")
+
+
+def realtime_settings(args, cfg: dict):
+    """RealtimeSettings from --no-realtime / --realtime-priority and the config's [realtime] table
+    (priority, lock_memory, gc_off)."""
+    from compensation.realtime import RealtimeSettings
+
+    if getattr(args, "no_realtime", False):
+        return RealtimeSettings.off()
+    table = dict(cfg.get("realtime", {}))
+    unknown = set(table) - {"priority", "lock_memory", "gc_off"}
+    if unknown:
+        raise RonafValueError(f"[realtime]: unknown keys {sorted(unknown)} (known: priority, lock_memory, gc_off)")
+    if getattr(args, "realtime_priority", None) is not None:
+        table["priority"] = args.realtime_priority
+    return RealtimeSettings(**table)
+
+
+def _print_realtime(verdicts: dict) -> None:
+    for what, v in verdicts.items():
+        print(f"  real-time {what}: {v}", file=sys.stderr, flush=True)
+
+
 def _wait_for_signal(stop: threading.Event) -> None:
     signal.signal(signal.SIGINT, lambda *a: stop.set())
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
@@ -68,6 +97,7 @@ def add_sim(p: argparse.ArgumentParser) -> None:
                         "without it the arm runs unloaded")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after this long (default: run until Ctrl-C)")
     p.add_argument("--no-ft-after", type=float, default=None, metavar="S", help="silence the F/T after this time (tests)")
+    add_realtime(p)
 
 
 def sim_cell_from_config(cfg: dict, plan=None):
@@ -105,7 +135,9 @@ def run_sim(args) -> int:
     if args.duration:
         threading.Timer(args.duration, stop.set).start()
     print(f"ronaf sim: cell {args.cell}, {1 / cell.dt:.0f} Hz, {'plan forces' if plan else 'unloaded'}", file=sys.stderr, flush=True)
-    node.run(stop)
+    rt = realtime_settings(args, cfg)
+    threading.Timer(0.5, lambda: _print_realtime(node.realtime)).start()
+    node.run(stop, realtime=rt)
     node.close()
     s.close()
     return 0
@@ -123,6 +155,7 @@ def add_serve(p: argparse.ArgumentParser) -> None:
                    help="timer: a setpoint every dt on the streamer's clock (default); ft: one per F/T sample, computed "
                         "as it arrives (for a controller clocked by its F/T sensor; a watchdog still ticks when the "
                         "samples stop, so a silent sensor holds and feed-holds as with the timer)")
+    add_realtime(p)
 
 
 def corrector_config(cfg: dict, calibration: Path | None):
@@ -168,7 +201,9 @@ def run_serve(args) -> int:
     if args.duration:
         threading.Timer(args.duration, stop.set).start()
     print(f"ronaf serve: cell {args.cell}, clock {args.clock}, waiting for a plan (ronaf stream PLAN_DIR)", file=sys.stderr, flush=True)
-    stats = st.run(stop)
+    rt = realtime_settings(args, cfg)
+    threading.Timer(0.5, lambda: _print_realtime(st.realtime)).start()
+    stats = st.run(stop, realtime=rt)
     st.close()
     s.close()
     if rec is not None:
