@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def small_bed(d: Path) -> Path:
     import manifold3d as m3
 
-    from planner.cavity import manifold_to_mesh
+    from ronaf.planner.cavity import manifold_to_mesh
 
     mesh = manifold_to_mesh(m3.Manifold.cylinder(2e-3, 4e-3, 4e-3, 128).translate((0, 0, -1e-3)))
     mesh.apply_scale(1e3)
@@ -41,11 +41,11 @@ def lockstep_per_cycle(plan_dir: Path, shared: bool, n: int = 3000) -> float:
     plan from its start, on the default simulated world."""
     import socket
 
-    from compensation import dryrun as D
-    from compensation.online import CorrectorConfig, StreamPlan
-    from compensation.safety import SafetyLimits
-    from compensation.wire import Command
-    from models.robot import Robot
+    from ronaf.compensation.dryrun import workflow as D
+    from ronaf.compensation.online.corrector import CorrectorConfig, StreamPlan
+    from ronaf.compensation.online.safety import SafetyLimits
+    from ronaf.compensation.service.wire import Command
+    from ronaf.models.robot import Robot
 
     plan = StreamPlan.from_dir(plan_dir)
     truth = D.SimTruth.from_config({})
@@ -72,7 +72,7 @@ def main() -> None:
     ap.add_argument("--jobs", type=int, default=None, help="variants at a time (default: all, as ronaf dry-run)")
     ap.add_argument("--out", type=Path, default=None, help="keep the dry run's output here (default: a temporary folder)")
     args = ap.parse_args()
-    from compensation.cli import main as ronaf
+    from ronaf.compensation.cli.main import main as ronaf
 
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)

@@ -7,8 +7,8 @@ import time
 
 import numpy as np
 
-from compensation.ik import DifferentialIK
-from models.robot import Robot
+from ronaf.compensation.precomp.ik import DifferentialIK
+from ronaf.models.robot import Robot
 
 
 def main(n: int = 2000) -> None:

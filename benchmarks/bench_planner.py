@@ -7,11 +7,11 @@ import time
 
 import numpy as np
 
-from models.milling import BONE, CuttingForceModel
-from planner.cavity import soundbridge_dummy
-from planner.feeds import FeedParams, engagement
-from planner.plan import PathParams, plan_path
-from planner.trajectory import time_path
+from ronaf.models.milling import BONE, CuttingForceModel
+from ronaf.planner.cavity import soundbridge_dummy
+from ronaf.planner.feeds import FeedParams, engagement
+from ronaf.planner.plan import PathParams, plan_path
+from ronaf.planner.trajectory import time_path
 
 
 def best_of(fn, n=3):

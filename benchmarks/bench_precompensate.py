@@ -5,13 +5,13 @@ import time
 
 import numpy as np
 
-from compensation.ik import IKParams
-from compensation.precompensate import nominal_X_WI, precompensate
-from models.robot import Robot
-from models.stiffness import JointStiffness
-from planner.cavity import soundbridge_dummy
-from planner.plan import PathParams, plan_path
-from planner.trajectory import time_path
+from ronaf.compensation.precomp.ik import IKParams
+from ronaf.compensation.precomp.precompensate import nominal_X_WI, precompensate
+from ronaf.models.robot import Robot
+from ronaf.models.stiffness import JointStiffness
+from ronaf.planner.cavity import soundbridge_dummy
+from ronaf.planner.plan import PathParams, plan_path
+from ronaf.planner.trajectory import time_path
 
 
 def heading_deg(robot, q):

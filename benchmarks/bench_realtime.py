@@ -30,9 +30,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from compensation.realtime import RealtimeSettings, enter_realtime, leave_realtime
-from compensation.service import make_config
-from compensation.wire import State, decode, key
+from ronaf.compensation.service.realtime import RealtimeSettings, enter_realtime, leave_realtime
+from ronaf.compensation.service.nodes import make_config
+from ronaf.compensation.service.wire import State, decode, key
 
 DT = 0.004
 

@@ -5,8 +5,8 @@ import time
 
 import numpy as np
 
-from models.robot import Robot
-from models.stiffness import JointStiffness
+from ronaf.models.robot import Robot
+from ronaf.models.stiffness import JointStiffness
 
 
 def per_call_us(fn, n: int = 20000) -> tuple[float, float]:

@@ -15,14 +15,14 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from compensation.cli import main as ronaf
-from compensation.online import Corrector, CorrectorConfig, StreamPlan
-from compensation.safety import SafetyLimits
-from compensation.service import Streamer, lateness_summary, make_config
-from compensation.sim_bridge import Latest, Sequencer, cell_messages
-from compensation.wire import Command, Control, RobotState, Wrench, decode, encode, key
-from models.cell import PathForce, SimCell
-from models.poses import invert_pose
+from ronaf.compensation.cli.main import main as ronaf
+from ronaf.compensation.online.corrector import Corrector, CorrectorConfig, StreamPlan
+from ronaf.compensation.online.safety import SafetyLimits
+from ronaf.compensation.service.nodes import Streamer, lateness_summary, make_config
+from ronaf.compensation.service.sim_bridge import Latest, Sequencer, cell_messages
+from ronaf.compensation.service.wire import Command, Control, RobotState, Wrench, decode, encode, key
+from ronaf.models.cell import PathForce, SimCell
+from ronaf.models.poses import invert_pose
 
 
 def free_port():
@@ -179,7 +179,7 @@ def realtime(plan_dir, plan, seconds):
     ep = f"tcp/127.0.0.1:{port}"
     root = Path(__file__).resolve().parents[1]
     a = zenoh.open(make_config(listen=[ep]))
-    sim = subprocess.Popen([sys.executable, "-m", "compensation.cli", "sim", "--connect", ep, "--plan", str(plan_dir),
+    sim = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "sim", "--connect", ep, "--plan", str(plan_dir),
                             "--duration", str(seconds + 10)], cwd=root, env=dict(os.environ, PYTHONPATH=str(root)),
                            stderr=subprocess.DEVNULL)
     st = Streamer(a, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt)))

@@ -1,8 +1,2 @@
-"""Calibration, identification, pre-compensation, online correction, streaming and the CLI."""
-
-from importlib.metadata import PackageNotFoundError, version
-
-try:
-    __version__ = version("ronaf")
-except PackageNotFoundError:  # running from a source tree without installation
-    __version__ = "0.0.0+unknown"
+"""Calibration, identification, pre-compensation, online correction, streaming, the dry run and the
+``ronaf`` command, in rooms: ``calibration``, ``precomp``, ``online``, ``service``, ``dryrun``, ``cli``."""

@@ -4,8 +4,8 @@ in millimetres: `python examples/make_dummy.py [OUT.stl]`. Then: `ronaf plan exa
 import sys
 from pathlib import Path
 
-from models.io import atomic_write_bytes
-from planner.cavity import soundbridge_dummy
+from ronaf.models.io import atomic_write_bytes
+from ronaf.planner.cavity import soundbridge_dummy
 
 
 def main() -> None:

@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from compensation.experiments import simulate_push_experiment
-from models.cell import SimCell
-from models.io import atomic_write_text
-from planner.plan import plan_csv
+from ronaf.compensation.calibration.experiments import simulate_push_experiment
+from ronaf.models.cell import SimCell
+from ronaf.models.io import atomic_write_text
+from ronaf.planner.plan import plan_csv
 
 
 def main() -> None:

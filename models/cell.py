@@ -18,12 +18,12 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from models.errors import RonafValueError
-from models.kernels import milling_period_W
-from models.milling import CuttingForceModel, HeightMap
-from models.robot import Robot, invert_pose, make_pose, rot_z
-from models.sensors import FTConfig, FTSample, ServoController, SimFTSensor, SimTracker, TrackerConfig, TrackerFrame, wrench_at_sensor
-from models.stiffness import ComplianceModel, JointStiffness
+from ronaf.models.errors import RonafValueError
+from ronaf.models.kernels import milling_period_W
+from ronaf.models.milling import CuttingForceModel, HeightMap
+from ronaf.models.robot import Robot, invert_pose, make_pose, rot_z
+from ronaf.models.sensors import FTConfig, FTSample, ServoController, SimFTSensor, SimTracker, TrackerConfig, TrackerFrame, wrench_at_sensor
+from ronaf.models.stiffness import ComplianceModel, JointStiffness
 
 
 _NO_C = np.zeros((3, 3))  # the compiled period's stand-in when there is no compliance (rigid)

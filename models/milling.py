@@ -23,8 +23,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from models.errors import RonafValueError
-from models.kernels import ball_cut
+from ronaf.models.errors import RonafValueError
+from ronaf.models.kernels import ball_cut
 
 
 @dataclass

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from models.errors import RonafValueError
+from ronaf.models.errors import RonafValueError
 
 
 def rot_x(a: float) -> np.ndarray:

@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from models.errors import RonafValueError
-from models.kernels import ft_reading, ft_reading_of_force, noisy_pose, wrench_in_S
-from models.poses import make_pose
+from ronaf.models.errors import RonafValueError
+from ronaf.models.kernels import ft_reading, ft_reading_of_force, noisy_pose, wrench_in_S
+from ronaf.models.poses import make_pose
 
 _SQRT3 = math.sqrt(3.0)  # np.sqrt(3) per tracker measurement costs a microsecond; the same value
 

@@ -24,8 +24,8 @@ from typing import Protocol
 
 import numpy as np
 
-from models.errors import RonafValueError
-from models.kernels import joint_compliance
+from ronaf.models.errors import RonafValueError
+from ronaf.models.kernels import joint_compliance
 
 # The paper's Table 1, N/m (17.52, 19.27, 86.66 N/mm).
 PAPER_K = (17.52e3, 19.27e3, 86.66e3)

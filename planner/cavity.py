@@ -26,7 +26,7 @@ import manifold3d as m3
 import numpy as np
 import trimesh
 
-from models.errors import GeometryError
+from ronaf.models.errors import GeometryError
 
 ARC_TOL = 0.5e-6  # m, sagitta of the polygonal arcs of offsets
 BIG = 1.0  # m, size of the clipping box

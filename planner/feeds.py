@@ -8,9 +8,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.errors import RonafValueError
-from models.milling import MATERIALS, VERTICAL, CuttingForceModel, HeightMap
-from planner.path import PLUNGE, RETRACT
+from ronaf.models.errors import RonafValueError
+from ronaf.models.milling import MATERIALS, VERTICAL, CuttingForceModel, HeightMap
+from ronaf.planner.path import PLUNGE, RETRACT
 
 
 @dataclass(frozen=True)

@@ -27,8 +27,8 @@ import numpy as np
 from shapely.geometry import LineString, Polygon
 from shapely.prepared import prep
 
-from planner.cavity import Cavity, erode, polygons
-from planner.path import CUT, LINK, PLUNGE, RETRACT, Path
+from ronaf.planner.cavity import Cavity, erode, polygons
+from ronaf.planner.path import CUT, LINK, PLUNGE, RETRACT, Path
 
 
 def scallop_stepover(tool_radius: float, scallop: float, corner_deg: float = 90.0) -> float:

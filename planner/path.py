@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.errors import RonafValueError
+from ronaf.models.errors import RonafValueError
 
 KINDS = ("plunge", "cut", "link", "retract")
 PLUNGE, CUT, LINK, RETRACT = range(4)

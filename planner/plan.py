@@ -14,11 +14,11 @@ from pathlib import Path as FsPath
 import numpy as np
 import trimesh
 
-from models.errors import GeometryError
-from models.io import atomic_write_bytes, atomic_write_text
-from planner.cavity import Cavity
-from planner.layers import build_path, level_regions, plan_levels, scallop_stepover
-from planner.path import KINDS, Path
+from ronaf.models.errors import GeometryError
+from ronaf.models.io import atomic_write_bytes, atomic_write_text
+from ronaf.planner.cavity import Cavity
+from ronaf.planner.layers import build_path, level_regions, plan_levels, scallop_stepover
+from ronaf.planner.path import KINDS, Path
 
 
 @dataclass(frozen=True)

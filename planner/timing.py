@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import ruckig
 
-from models.errors import RonafValueError
+from ronaf.models.errors import RonafValueError
 
 
 @dataclass(frozen=True)

@@ -8,10 +8,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.milling import MATERIALS, CuttingForceModel
-from planner.feeds import FeedParams, engagement, feed_limits
-from planner.path import Path
-from planner.timing import (
+from ronaf.models.milling import MATERIALS, CuttingForceModel
+from ronaf.planner.feeds import FeedParams, engagement, feed_limits
+from ronaf.planner.path import Path
+from ronaf.planner.timing import (
     PathSpline,
     TimingParams,
     corner_stops,

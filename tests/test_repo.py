@@ -35,10 +35,10 @@ def test_ci_runs_the_readme_commands_verbatim_in_a_fresh_venv():
 
 
 def test_cli_help_and_version():
-    out = subprocess.run([sys.executable, "-m", "compensation.cli", "--help"], capture_output=True, text=True, cwd=ROOT)
+    out = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "--help"], capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0
     assert "ronaf" in out.stdout and "info" in out.stdout
-    ver = subprocess.run([sys.executable, "-m", "compensation.cli", "--version"], capture_output=True, text=True, cwd=ROOT)
+    ver = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "--version"], capture_output=True, text=True, cwd=ROOT)
     assert ver.returncode == 0 and ver.stdout.startswith("ronaf ")
 
 

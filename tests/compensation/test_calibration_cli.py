@@ -5,10 +5,10 @@ import json
 import numpy as np
 import pytest
 
-from compensation.cli import main
-from compensation.models_io import read_placement
-from models.robot import make_pose, rot_x, rot_z
-from models.sensors import SimTracker, TrackerConfig, pivot_motion
+from ronaf.compensation.cli.main import main
+from ronaf.compensation.calibration.files import read_placement
+from ronaf.models.robot import make_pose, rot_x, rot_z
+from ronaf.models.sensors import SimTracker, TrackerConfig, pivot_motion
 
 
 def recording(rng, tip, n=120, cone=30.0):

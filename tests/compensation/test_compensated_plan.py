@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from compensation.cli import main
-from models.cell import ForceProfile, SimCell
-from models.robot import Robot, make_pose, rot_z
-from models.stiffness import PAPER_K, JointStiffness
+from ronaf.compensation.cli.main import main
+from ronaf.models.cell import ForceProfile, SimCell
+from ronaf.models.robot import Robot, make_pose, rot_z
+from ronaf.models.stiffness import PAPER_K, JointStiffness
 from tests.planner import shapes
 
 EXAMPLE_PUSH = Path(__file__).resolve().parents[2] / "examples" / "push_experiment.csv"

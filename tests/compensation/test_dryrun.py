@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from compensation.cli import main
+from ronaf.compensation.cli.main import main
 
 
 def test_overcut_is_the_distance_to_the_planned_balls_not_to_the_grid():
@@ -18,8 +18,8 @@ def test_overcut_is_the_distance_to_the_planned_balls_not_to_the_grid():
     an upper bound only."""
     from scipy.spatial import cKDTree
 
-    from compensation.dryrun import overcut_depth
-    from models.milling import HeightMap
+    from ronaf.compensation.dryrun.workflow import overcut_depth
+    from ronaf.models.milling import HeightMap
 
     r, shift, depth = 2.25e-3, 0.03e-3, 0.5e-3
     xs = np.linspace(-2e-3, 2e-3, 81)
@@ -37,7 +37,7 @@ def test_overcut_is_the_distance_to_the_planned_balls_not_to_the_grid():
 
 
 def test_error_map_keeps_the_worst_error_of_each_cell():
-    from compensation.dryrun import error_grid
+    from ronaf.compensation.dryrun.workflow import error_grid
 
     lo, hi = np.array([0.0, 0.0]), np.array([0.3e-3, 0.2e-3])  # 3 x 2 cells of 0.1 mm
     p = np.array([[0.05e-3, 0.05e-3, 0], [0.06e-3, 0.02e-3, 0], [0.25e-3, 0.15e-3, 0], [0.5e-3, 0.05e-3, 0], [-1e-6, 0, 0]])
@@ -50,7 +50,7 @@ def test_error_map_keeps_the_worst_error_of_each_cell():
 def test_reduced_dry_run(tmp_path):
     import manifold3d as m3
 
-    from planner.cavity import manifold_to_mesh
+    from ronaf.planner.cavity import manifold_to_mesh
 
     mesh = manifold_to_mesh(m3.Manifold.cylinder(2e-3, 4e-3, 4e-3, 128).translate((0, 0, -1e-3)))
     mesh.apply_scale(1e3)
@@ -114,8 +114,8 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path):
     import manifold3d as m3
     import zenoh
 
-    from compensation.service import make_config
-    from planner.cavity import manifold_to_mesh
+    from ronaf.compensation.service.nodes import make_config
+    from ronaf.planner.cavity import manifold_to_mesh
 
     mesh = manifold_to_mesh(m3.Manifold.cylinder(0.5e-3, 2.5e-3, 2.5e-3, 64).translate((0, 0, -0.5e-3)))
     mesh.apply_scale(1e3)
@@ -186,12 +186,12 @@ def test_killed_dry_run_leaves_no_worker_behind(tmp_path):
 
     import manifold3d as m3
 
-    from planner.cavity import manifold_to_mesh
+    from ronaf.planner.cavity import manifold_to_mesh
 
     mesh = manifold_to_mesh(m3.Manifold.cylinder(1e-3, 4e-3, 4e-3, 64).translate((0, 0, -1e-3)))
     mesh.apply_scale(1e3)
     mesh.export(tmp_path / "small.stl")
-    proc = subprocess.Popen([sys.executable, "-m", "compensation.cli", "dry-run", str(tmp_path / "small.stl"),
+    proc = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "dry-run", str(tmp_path / "small.stl"),
                              "--variants", "none,full", "--out", str(tmp_path / "dr")],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=Path(__file__).parents[2])
     workers: set[int] = set()
@@ -228,9 +228,9 @@ def _alive(pid: int) -> bool:
 def test_corrector_settings_of_the_config_reach_the_variants():
     """The dry run's [corrector] and [safety] settings reach every variant it streams (they were read
     and then dropped before); each variant keeps what defines it."""
-    from compensation.dryrun_cli import variant_configs
-    from compensation.service_cli import corrector_config
-    from models.stiffness import ToolDiagonal
+    from ronaf.compensation.cli.dryrun import variant_configs
+    from ronaf.compensation.cli.service import corrector_config
+    from ronaf.models.stiffness import ToolDiagonal
 
     base = corrector_config({"corrector": {"along_feed_scale": "fast", "feed_override": False},
                              "safety": {"unloaded_margin_mm": 0.1}}, None)

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from compensation.experiments import calibrate_tool, simulate_robot_tracker, simulate_tool_pivot
-from models.cell import SimCell
-from models.poses import invert_pose
+from ronaf.compensation.calibration.experiments import calibrate_tool, simulate_robot_tracker, simulate_tool_pivot
+from ronaf.models.cell import SimCell
+from ronaf.models.poses import invert_pose
 
 
 @pytest.fixture(scope="module")
@@ -40,8 +40,8 @@ def test_robot_tracker_registration(cell, tool):
 
 
 def test_hand_eye_alternative(cell):
-    from compensation.experiments import simulate_hand_eye
-    from compensation.registration import hand_eye
+    from ronaf.compensation.calibration.experiments import simulate_hand_eye
+    from ronaf.compensation.calibration.registration import hand_eye
 
     X_WF, X_OM = simulate_hand_eye(cell)
     X_FM, X_WO, rms = hand_eye(X_WF, X_OM)

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from compensation.identify import PushData, identify, read_push_csv
-from compensation.ik import DifferentialIK
-from models.errors import IdentificationError, UnreachableError
-from models.robot import Robot
+from ronaf.compensation.calibration.identify import PushData, identify, read_push_csv
+from ronaf.compensation.precomp.ik import DifferentialIK
+from ronaf.models.errors import IdentificationError, UnreachableError
+from ronaf.models.robot import Robot
 
 
 def synthetic(C, n=40, noise=0.0, seed=0):
@@ -57,7 +57,7 @@ def test_interior_shortcut_equals_the_qp_solution():
     burr motion as OSQP's solution (within 1 nm) at an objective no higher. (The joint steps may
     differ along the nearly free rotation about the tool axis, which only the 1e-6 posture weight
     pins down and OSQP resolves to its tolerance.) With a binding bound it declines."""
-    from compensation.ik import IKParams, _Osqp, box_qp_interior, qp_pieces
+    from ronaf.compensation.precomp.ik import IKParams, _Osqp, box_qp_interior, qp_pieces
 
     robot = Robot()
     prm = IKParams(dt=0.004)

@@ -3,15 +3,15 @@
 import numpy as np
 import pytest
 
-from compensation.cli import main
-from compensation.online import Corrector, CorrectorConfig, StreamPlan
-from compensation.safety import Reason, SafetyLimits
-from compensation.sim_bridge import Latest, Sequencer, cell_messages
-from compensation.wire import Command, State, Wrench
-from compensation.dryrun import attach_true_force
-from models.cell import SimCell
-from models.poses import invert_pose, make_pose
-from models.stiffness import JointStiffness, Scaled
+from ronaf.compensation.cli.main import main
+from ronaf.compensation.online.corrector import Corrector, CorrectorConfig, StreamPlan
+from ronaf.compensation.online.safety import Reason, SafetyLimits
+from ronaf.compensation.service.sim_bridge import Latest, Sequencer, cell_messages
+from ronaf.compensation.service.wire import Command, State, Wrench
+from ronaf.compensation.dryrun.workflow import attach_true_force
+from ronaf.models.cell import SimCell
+from ronaf.models.poses import invert_pose, make_pose
+from ronaf.models.stiffness import JointStiffness, Scaled
 from tests.planner import shapes
 
 
@@ -271,7 +271,7 @@ def test_nearest_rotation_equals_the_svd_projection():
     rotation as the SVD projection for blends of rotations up to 10 deg apart."""
     from scipy.spatial.transform import Rotation
 
-    from compensation.online import nearest_rotation
+    from ronaf.compensation.online.corrector import nearest_rotation
 
     rng = np.random.default_rng(2)
     for _ in range(200):
@@ -287,10 +287,10 @@ def test_nearest_rotation_equals_the_svd_projection():
 WARM_UP_CHECK = r"""
 import sys
 import numpy as np
-from models import kernels
-from compensation.online import Corrector, CorrectorConfig, StreamPlan
-from compensation.safety import SafetyLimits
-from models.poses import invert_pose
+from ronaf.models import kernels
+from ronaf.compensation.online.corrector import Corrector, CorrectorConfig, StreamPlan
+from ronaf.compensation.online.safety import SafetyLimits
+from ronaf.models.poses import invert_pose
 from tests.compensation.test_online import make_cell, run
 
 plan = StreamPlan.from_dir(sys.argv[1])
@@ -413,7 +413,7 @@ def test_unloaded_margin_keeps_the_unloaded_burr_near_the_plan(plan_dir):
 def test_a_broken_plan_directory_is_refused_naming_the_file(plan_dir, tmp_path):
     import shutil
 
-    from models.errors import RonafValueError
+    from ronaf.models.errors import RonafValueError
 
     ok = StreamPlan.from_dir(plan_dir)
     lines = (plan_dir / "plan.csv").read_text().splitlines()

@@ -5,10 +5,10 @@ import itertools
 import numpy as np
 import pytest
 
-from compensation.pivot import PivotDetector, pivot_calibration, sphere_fit_mls, sphere_fit_refined, tool_orientation
-from models.errors import CalibrationError
-from models.robot import make_pose, rot_x, rot_z
-from models.sensors import SimTracker, TrackerConfig, pivot_motion
+from ronaf.compensation.calibration.pivot import PivotDetector, pivot_calibration, sphere_fit_mls, sphere_fit_refined, tool_orientation
+from ronaf.models.errors import CalibrationError
+from ronaf.models.robot import make_pose, rot_x, rot_z
+from ronaf.models.sensors import SimTracker, TrackerConfig, pivot_motion
 
 
 def brute_force_mls(p):

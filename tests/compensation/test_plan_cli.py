@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from compensation.cli import main
+from ronaf.compensation.cli.main import main
 from tests.planner import shapes
 
 

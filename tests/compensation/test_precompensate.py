@@ -4,15 +4,15 @@ where it was planned (no zenoh)."""
 import numpy as np
 import pytest
 
-from compensation.experiments import simulate_push_experiment
-from compensation.identify import identify
-from compensation.precompensate import nominal_X_WI, precompensate
-from models.cell import ForceProfile, SimCell
-from models.robot import Robot
-from models.sensors import FTConfig, TrackerConfig
-from models.stiffness import JointStiffness
-from planner.plan import PathParams, plan_path
-from planner.trajectory import time_path
+from ronaf.compensation.calibration.experiments import simulate_push_experiment
+from ronaf.compensation.calibration.identify import identify
+from ronaf.compensation.precomp.precompensate import nominal_X_WI, precompensate
+from ronaf.models.cell import ForceProfile, SimCell
+from ronaf.models.robot import Robot
+from ronaf.models.sensors import FTConfig, TrackerConfig
+from ronaf.models.stiffness import JointStiffness
+from ronaf.planner.plan import PathParams, plan_path
+from ronaf.planner.trajectory import time_path
 from tests.planner import shapes
 
 

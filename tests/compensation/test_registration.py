@@ -1,9 +1,9 @@
 import numpy as np
 import pytest
 
-from compensation.registration import DRBMonitor, assess, expected_fre, expected_tre, frame_from_points, paired_point
-from models.errors import CalibrationError
-from models.robot import make_pose, rot_x, rot_y, rot_z
+from ronaf.compensation.calibration.registration import DRBMonitor, assess, expected_fre, expected_tre, frame_from_points, paired_point
+from ronaf.models.errors import CalibrationError
+from ronaf.models.robot import make_pose, rot_x, rot_y, rot_z
 
 
 def test_recovers_known_transform_and_fre_statistics():

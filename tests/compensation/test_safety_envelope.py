@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from compensation.safety import Envelope
+from ronaf.compensation.online.safety import Envelope
 
 
 def test_envelope_hint_gives_the_same_answer():

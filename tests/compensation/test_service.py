@@ -13,13 +13,13 @@ import numpy as np
 import pytest
 import zenoh
 
-from compensation.cli import main
-from compensation.online import CorrectorConfig, StreamPlan
-from compensation.safety import Reason, SafetyLimits
-from compensation.service import SimNode, Streamer, make_config, unpack_plan
-from compensation.wire import Command, Control, State, Wrench, decode, encode, key
-from models.cell import PathForce, SimCell
-from models.poses import invert_pose, make_pose
+from ronaf.compensation.cli.main import main
+from ronaf.compensation.online.corrector import CorrectorConfig, StreamPlan
+from ronaf.compensation.online.safety import Reason, SafetyLimits
+from ronaf.compensation.service.nodes import SimNode, Streamer, make_config, unpack_plan
+from ronaf.compensation.service.wire import Command, Control, State, Wrench, decode, encode, key
+from ronaf.models.cell import PathForce, SimCell
+from ronaf.models.poses import invert_pose, make_pose
 from tests.planner import shapes
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -376,13 +376,13 @@ def test_nodes_in_separate_processes(plans, tmp_path):
     ep = f"tcp/127.0.0.1:{port}"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     rec = tmp_path / "run.mcap"
-    serve = subprocess.Popen([sys.executable, "-m", "compensation.cli", "serve", "--listen", ep, "--record", str(rec), "--duration", "25"],
+    serve = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "serve", "--listen", ep, "--record", str(rec), "--duration", "25"],
                              cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
-    sim = subprocess.Popen([sys.executable, "-m", "compensation.cli", "sim", "--connect", ep, "--plan", str(plans / "short"), "--duration", "25"],
+    sim = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "sim", "--connect", ep, "--plan", str(plans / "short"), "--duration", "25"],
                            cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
     try:
         time.sleep(4.0)  # both started (Pinocchio import) and connected
-        out = subprocess.run([sys.executable, "-m", "compensation.cli", "stream", str(plans / "short"), "--connect", ep, "--timeout", "15"],
+        out = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "stream", str(plans / "short"), "--connect", ep, "--timeout", "15"],
                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
         assert out.returncode == 0, out.stderr[-2000:]
         assert "outcome: finished" in out.stderr
@@ -392,7 +392,7 @@ def test_nodes_in_separate_processes(plans, tmp_path):
         for p in (serve, sim):
             p.wait(timeout=20)
     assert rec.is_file()
-    rep = subprocess.run([sys.executable, "-m", "compensation.cli", "replay", str(rec)], cwd=ROOT, env=env, capture_output=True, text=True)
+    rep = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "replay", str(rec)], cwd=ROOT, env=env, capture_output=True, text=True)
     assert rep.returncode == 0 and "robot/setpoint" in rep.stdout and "status finished" in rep.stdout
 
 
@@ -436,7 +436,7 @@ def test_polled_nodes_in_one_session_validate_like_the_callbacks(plans):
 def test_lockstep_is_deterministic(plans):
     """Two lockstep runs of the same plan on the same simulated world give bit-identical setpoints
     (every input is handled before each tick, in publication order): a dry run reproduces."""
-    from compensation.dryrun import Lockstep
+    from ronaf.compensation.dryrun.workflow import Lockstep
 
     plan = StreamPlan.from_dir(plans / "short")
     runs = []

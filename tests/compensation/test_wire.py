@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from compensation import wire as w
+from ronaf.compensation.service import wire as w
 
 
 def samples():
@@ -96,7 +96,7 @@ def test_random_bytes_never_crash(data):
 
 
 def test_quaternion_roundtrip_rotation():
-    from models.poses import rot_x, rot_z
+    from ronaf.models.poses import rot_x, rot_z
     for R in (rot_z(2.0) @ rot_x(-0.4), rot_x(np.pi), rot_z(np.pi) @ rot_x(0.1)):
         m = w.TrackerPose(1, 0.0, "patient", 1, True, np.zeros(3), w.quat_from_R(R))
         np.testing.assert_allclose(w.decode(w.encode(m)).X()[:3, :3], R, atol=1e-12)

@@ -7,8 +7,8 @@ QP pieces whose entries span 1e-6..1)."""
 import numpy as np
 import pytest
 
-from compensation.ik import IKParams, box_qp_interior, errors_at, qp_pieces_at
-from models.kernels import (
+from ronaf.compensation.precomp.ik import IKParams, box_qp_interior, errors_at, qp_pieces_at
+from ronaf.models.kernels import (
     blend_pose,
     box_qp_interior_kernel,
     min_sq_distance,
@@ -16,9 +16,9 @@ from models.kernels import (
     point_in,
     relative_pose,
 )
-from models.poses import invert_pose, make_pose, rot_x, rot_y, rot_z
-from models.robot import Robot
-from models.stiffness import JointStiffness
+from ronaf.models.poses import invert_pose, make_pose, rot_x, rot_y, rot_z
+from ronaf.models.robot import Robot
+from ronaf.models.stiffness import JointStiffness
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +78,7 @@ def test_non_chain_urdf_falls_back_to_pinocchio(tmp_path):
 
 
 def test_nan_joints_are_refused_before_the_kernel(robot):
-    from models.errors import RonafValueError
+    from ronaf.models.errors import RonafValueError
 
     with pytest.raises(RonafValueError, match="NaN"):
         robot.fk_jacobian(np.array([0.0, np.nan, 0, 0, 0, 0]))
@@ -172,7 +172,7 @@ def _ball_reference(h, x0, y0, res, c, r):
 
 
 def test_ball_cut_matches_the_numpy_reference():
-    from models.milling import HeightMap
+    from ronaf.models.milling import HeightMap
 
     rng = np.random.default_rng(6)
     hm = HeightMap.flat((-5e-3, -5e-3), (5e-3, 5e-3), 0.1e-3)
@@ -192,7 +192,7 @@ def test_ball_cut_matches_the_numpy_reference():
 
 
 def test_secular_direction_solves_the_step_equation():
-    from models.kernels import secular_direction
+    from ronaf.models.kernels import secular_direction
 
     rng = np.random.default_rng(7)
     u_old = np.array([0.0, 0.0, -1.0])
@@ -217,8 +217,8 @@ def test_secular_direction_solves_the_step_equation():
 def test_sensor_kernels_match_numpy():
     """The F/T reading (wrench at the sensor, bias walk, noise, clipping, quantisation) and the
     tracker's noisy pose against the same arithmetic in numpy."""
-    from models.kernels import ft_reading, ft_reading_of_force, noisy_pose
-    from models.sensors import _rotvec_to_R
+    from ronaf.models.kernels import ft_reading, ft_reading_of_force, noisy_pose
+    from ronaf.models.sensors import _rotvec_to_R
 
     rng = np.random.default_rng(4)
     for _ in range(50):
@@ -251,7 +251,7 @@ def test_sensor_kernels_match_numpy():
 def test_milling_period_in_W_is_the_period_in_I():
     """milling_period_W: the same period as milling_period on the burr, compliance and force mapped
     between W and I by X_WI."""
-    from models.kernels import ball_cut, milling_period, milling_period_W
+    from ronaf.models.kernels import ball_cut, milling_period, milling_period_W
 
     rng = np.random.default_rng(5)
     res, x0, y0 = 1e-4, -4e-3, -4e-3
@@ -283,7 +283,7 @@ def test_milling_period_in_W_is_the_period_in_I():
 def test_streaming_ik_step_is_the_ik_step(robot):
     """DifferentialIK.stream_step (FK, QP and its interior solution in one compiled call) gives the
     same q as step, with and without an active bound."""
-    from compensation.ik import DifferentialIK
+    from ronaf.compensation.precomp.ik import DifferentialIK
 
     ik = DifferentialIK(robot)
     for q in random_qs(robot, 20, seed=6):
@@ -321,7 +321,7 @@ def _force_correction_reference(p_I, p_cmd_rows, F_rows, u_rows, k, w, R_WI, t_W
             lead = lead - ((1.0 - along / fs) * float(lead @ u)) * u
         cf = slow * (p_plan_W - p_cmd) + lead
     elif mode == 2 and fresh_running:
-        from compensation.safety import limit_rate
+        from ronaf.compensation.online.safety import limit_rate
 
         desired = (p_plan_W - p_cmd) - C @ F_meas
         u = u_rows[k]
@@ -332,7 +332,7 @@ def _force_correction_reference(p_I, p_cmd_rows, F_rows, u_rows, k, w, R_WI, t_W
 
 
 def test_force_correction_matches_the_numpy_reference():
-    from models.kernels import force_correction
+    from ronaf.models.kernels import force_correction
 
     rng = np.random.default_rng(4)
     n = 6
@@ -360,7 +360,7 @@ def test_private_cache_dir_is_this_users_and_closed_to_others(tmp_path):
     import os
     import stat
 
-    from models.kernels import private_cache_dir
+    from ronaf.models.kernels import private_cache_dir
 
     if not hasattr(os, "getuid"):
         pytest.skip("no user ids on this system")
@@ -386,7 +386,7 @@ def _kernel_in_fresh_process(tmp_path, locators: str):
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     env |= {"NUMBA_CACHE_LOCATOR_CLASSES": locators, "TMPDIR": str(tmp_path),
             "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
-    code = ("import numpy as np, models.kernels as k; "
+    code = ("import numpy as np, ronaf.models.kernels as k; "
             "print(k.nearest_index(np.array([0.0, 0.25, 0.5, 0.75]), 0.6))")
     return subprocess.run([sys.executable, "-W", "always", "-c", code], env=env, capture_output=True, text=True, timeout=120)
 

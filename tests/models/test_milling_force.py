@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from models.cell import MillingForce
-from models.errors import RonafValueError
-from models.milling import BONE, CuttingForceModel, HeightMap
+from ronaf.models.cell import MillingForce
+from ronaf.models.errors import RonafValueError
+from ronaf.models.milling import BONE, CuttingForceModel, HeightMap
 
 R = 2.25e-3  # burr radius, m
 DT = 0.004

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from models.errors import RonafValueError
-from models.robot import RX90_DH, RX90_URDF, Robot, rx90_urdf_text
+from ronaf.models.errors import RonafValueError
+from ronaf.models.robot import RX90_DH, RX90_URDF, Robot, rx90_urdf_text
 
 
 @pytest.fixture(scope="module")

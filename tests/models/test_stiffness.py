@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from models.cell import ConstantForce, SimCell
-from models.errors import RonafValueError
-from models.robot import Robot
-from models.stiffness import PAPER_K, JointStiffness, ToolDiagonal, ToolMatrix, to_tool_frame
+from ronaf.models.cell import ConstantForce, SimCell
+from ronaf.models.errors import RonafValueError
+from ronaf.models.robot import Robot
+from ronaf.models.stiffness import PAPER_K, JointStiffness, ToolDiagonal, ToolMatrix, to_tool_frame
 
 
 @pytest.fixture(scope="module")

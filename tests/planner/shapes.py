@@ -13,7 +13,7 @@ from typing import Callable
 import manifold3d as m3
 import numpy as np
 
-from planner.cavity import manifold_to_mesh, soundbridge_dummy
+from ronaf.planner.cavity import manifold_to_mesh, soundbridge_dummy
 
 MM = 1e-3
 SEG = 512

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from models.milling import HeightMap
-from planner.path import CUT, LINK, PLUNGE, RETRACT
-from planner.plan import PathParams, plan_path
+from ronaf.models.milling import HeightMap
+from ronaf.planner.path import CUT, LINK, PLUNGE, RETRACT
+from ronaf.planner.plan import PathParams, plan_path
 from tests.planner import shapes
 
 PARAMS = PathParams()  # burr 2.25 mm, clearance 0.1 mm, scallop 0.05 mm, 1 mm layers
@@ -160,7 +160,7 @@ def test_tiny_innermost_ring_becomes_a_centre_visit(radius_mm, tiny):
     instead. Either way no point of the disc is more than stepover/2 from a pass."""
     import manifold3d as m3
 
-    from planner.layers import concentric_loops
+    from ronaf.planner.layers import concentric_loops
 
     s, R = 0.8e-3, radius_mm * 1e-3
     (loops,) = concentric_loops(m3.CrossSection.circle(R, 256), s)

@@ -4,12 +4,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from models.milling import VERTICAL
-from planner.feeds import FeedParams
-from planner.path import CUT, PLUNGE
-from planner.plan import PathParams, plan_path
-from planner.timing import TimingParams, time_along
-from planner.trajectory import time_path
+from ronaf.models.milling import VERTICAL
+from ronaf.planner.feeds import FeedParams
+from ronaf.planner.path import CUT, PLUNGE
+from ronaf.planner.plan import PathParams, plan_path
+from ronaf.planner.timing import TimingParams, time_along
+from ronaf.planner.trajectory import time_path
 from tests.planner import shapes
 
 TP = TimingParams()
@@ -140,7 +140,7 @@ def test_random_limit_profiles(levels, length):
 
 
 def test_turn_radius_of_a_sampled_circle():
-    from planner.timing import turn_radius
+    from ronaf.planner.timing import turn_radius
 
     for R in (0.2e-3, 1e-3, 5e-3):
         phi = np.arange(0, 2 * np.pi, 0.05e-3 / R)

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from models.errors import CalibrationError
-from models.poses import make_pose
+from ronaf.models.errors import CalibrationError
+from ronaf.models.poses import make_pose
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from models.errors import RonafValueError
+from ronaf.models.errors import RonafValueError
 
 MAGIC = b"RN"
 VERSION = 1

@@ -22,16 +22,16 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from compensation.experiments import calibrate_tool, simulate_push_experiment, simulate_robot_tracker, simulate_tool_pivot
-from compensation.identify import identify
-from compensation.online import CorrectorConfig, StreamPlan, nearest_rotation
-from compensation.registration import assess, paired_point
-from models.cell import MillingForce, SimCell
-from models.errors import RonafValueError
-from models.milling import MATERIALS, CuttingForceModel, HeightMap
-from models.poses import invert_pose, make_pose
-from models.sensors import TrackerConfig
-from models.stiffness import JointStiffness, Scaled
+from ronaf.compensation.calibration.experiments import calibrate_tool, simulate_push_experiment, simulate_robot_tracker, simulate_tool_pivot
+from ronaf.compensation.calibration.identify import identify
+from ronaf.compensation.online.corrector import CorrectorConfig, StreamPlan, nearest_rotation
+from ronaf.compensation.calibration.registration import assess, paired_point
+from ronaf.models.cell import MillingForce, SimCell
+from ronaf.models.errors import RonafValueError
+from ronaf.models.milling import MATERIALS, CuttingForceModel, HeightMap
+from ronaf.models.poses import invert_pose, make_pose
+from ronaf.models.sensors import TrackerConfig
+from ronaf.models.stiffness import JointStiffness, Scaled
 
 MM = 1e-3
 VARIANTS = ("none", "paper", "precomp", "full")
@@ -140,7 +140,7 @@ def calibrate(truth: SimTruth, X_WI_true: np.ndarray, bed_I: np.ndarray, log=pri
     # patient: touch each landmark with the burr (a surgeon guides the robot there), read the tracker
     L_I = _landmarks_I(bed_I)
     measured_W, X_OD = [], []
-    from compensation.experiments import _hold  # the same settle-and-average as the other procedures
+    from ronaf.compensation.calibration.experiments import _hold  # the same settle-and-average as the other procedures
 
     q = q0
     for p in L_I:
@@ -180,7 +180,7 @@ class Lockstep:
                  shared_session: bool = True) -> None:
         import zenoh
 
-        from compensation.service import SimNode, Streamer, make_config
+        from ronaf.compensation.service.nodes import SimNode, Streamer, make_config
 
         self.a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
         self.b = self.a if shared_session else zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
@@ -327,7 +327,7 @@ def variant_cell(plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, mater
 def run_variant(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, config: CorrectorConfig,
                 port: int, progress=None, material: str = "bone", tool_radius: float = 2.25e-3) -> VariantRun:
     """One variant in lockstep with the simulated clock (faster than real time)."""
-    from compensation.wire import Command, State
+    from ronaf.compensation.service.wire import Command, State
 
     cell, stock = variant_cell(plan, truth, X_WI_true, material, tool_radius)
     ls = Lockstep(plan, cell, config, port)
@@ -360,8 +360,8 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true
 
     import zenoh
 
-    from compensation.service import SimNode, Streamer, make_config
-    from compensation.wire import Command, State
+    from ronaf.compensation.service.nodes import SimNode, Streamer, make_config
+    from ronaf.compensation.service.wire import Command, State
 
     cell, stock = variant_cell(plan, truth, X_WI_true, material, tool_radius)
     a = zenoh.open(make_config(listen=[listen]))
@@ -426,7 +426,7 @@ def save_trace(run: VariantRun, path) -> None:
     """Everything a variant recorded per cycle, as compressed numpy arrays (SI, frame I), atomically:
     t, actual_I (true burr centre), planned_I, F_true_I, F_meas_I, corr_force_I, corr_tracker_I,
     plan_row, state (names), and the milled height map (h, x0, y0, res)."""
-    from models.io import atomic_write_bytes
+    from ronaf.models.io import atomic_write_bytes
 
     buf = io.BytesIO()
     np.savez_compressed(buf, t=run.t, actual_I=run.actual_I, planned_I=run.planned_I, F_true_I=run.F_true_I,

@@ -13,8 +13,8 @@ from enum import IntEnum
 import numpy as np
 from scipy.spatial import cKDTree
 
-from models.errors import RonafValueError
-from models.kernels import min_sq_distance
+from ronaf.models.errors import RonafValueError
+from ronaf.models.kernels import min_sq_distance
 
 
 class Reason(IntEnum):

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.errors import RonafValueError
+from ronaf.models.errors import RonafValueError
 
 MM = 1e-3
 
@@ -31,7 +31,7 @@ def add_common(p: argparse.ArgumentParser) -> None:
 def _session(args, mode: str = "peer"):
     import zenoh
 
-    from compensation.service import make_config
+    from ronaf.compensation.service.nodes import make_config
 
     return zenoh.open(make_config(mode, args.listen, args.connect, args.config, args.scouting))
 
@@ -47,7 +47,7 @@ def add_realtime(p: argparse.ArgumentParser) -> None:
 def realtime_settings(args, cfg: dict):
     """RealtimeSettings from --no-realtime / --realtime-priority and the config's [realtime] table
     (priority, lock_memory, gc_off)."""
-    from compensation.realtime import RealtimeSettings
+    from ronaf.compensation.service.realtime import RealtimeSettings
 
     if getattr(args, "no_realtime", False):
         return RealtimeSettings.off()
@@ -105,8 +105,8 @@ def sim_cell_from_config(cfg: dict, plan=None):
     tracker_noise_mm, drift_mm over drift_time_s; absent: the nominal world, no drift). With a plan,
     the bed sits at the plan's X_WI and the force is the cutting model on the simulated bone, as in
     the dry run."""
-    from compensation.dryrun import SimTruth, attach_true_force, make_cell
-    from models.robot import Robot
+    from ronaf.compensation.dryrun.workflow import SimTruth, attach_true_force, make_cell
+    from ronaf.models.robot import Robot
 
     nominal = {"force_scale": 1.0, "compliance_scale": 1.0, "drift_mm": 0.0}
     truth = SimTruth.from_config({"sim": nominal | dict(cfg.get("sim", {}))})
@@ -122,8 +122,8 @@ def sim_cell_from_config(cfg: dict, plan=None):
 
 
 def run_sim(args) -> int:
-    from compensation.online import StreamPlan
-    from compensation.service import SimNode, read_config
+    from ronaf.compensation.online.corrector import StreamPlan
+    from ronaf.compensation.service.nodes import SimNode, read_config
 
     cfg = read_config(args.config) if args.config else {}
     plan = StreamPlan.from_dir(args.plan) if args.plan else None
@@ -159,8 +159,8 @@ def add_serve(p: argparse.ArgumentParser) -> None:
 
 
 def corrector_config(cfg: dict, calibration: Path | None):
-    from compensation.online import CorrectorConfig
-    from compensation.safety import SafetyLimits
+    from ronaf.compensation.online.corrector import CorrectorConfig
+    from ronaf.compensation.online.safety import SafetyLimits
 
     saf = dict(cfg.get("safety", {}))
     mm_keys = {"max_correction_mm": "max_correction", "envelope_margin_mm": "envelope_margin",
@@ -189,8 +189,8 @@ def corrector_config(cfg: dict, calibration: Path | None):
 
 
 def run_serve(args) -> int:
-    from compensation.recording import Recorder
-    from compensation.service import Streamer, lateness_summary, read_config
+    from ronaf.compensation.service.recording import Recorder
+    from ronaf.compensation.service.nodes import Streamer, lateness_summary, read_config
 
     cfg = read_config(args.config) if args.config else {}
     rec = Recorder(args.record) if args.record else None
@@ -221,8 +221,8 @@ def add_stream(p: argparse.ArgumentParser) -> None:
 
 
 def run_stream(args) -> int:
-    from compensation.service import pack_plan
-    from compensation.wire import Command, Control, State, decode, encode, key
+    from ronaf.compensation.service.nodes import pack_plan
+    from ronaf.compensation.service.wire import Command, Control, State, decode, encode, key
 
     data = pack_plan(args.plan)
     s = _session(args)
@@ -289,7 +289,7 @@ def add_replay(p: argparse.ArgumentParser) -> None:
 
 
 def run_replay(args) -> int:
-    from compensation.recording import read_recording, summarize
+    from ronaf.compensation.service.recording import read_recording, summarize
 
     summ = summarize(args.file)
     print(f"recording {args.file}: {sum(summ['counts'].values())} messages over {summ['span_s']:.2f} s, {summ['invalid']} invalid")
@@ -298,7 +298,7 @@ def run_replay(args) -> int:
     for t, state, text in summ["status"]:
         print(f"  status {state.lower():10s} {text}")
     if args.publish:
-        from compensation.wire import encode
+        from ronaf.compensation.service.wire import encode
 
         s = _session(args)
         t_first = None
@@ -317,12 +317,12 @@ def run_replay(args) -> int:
 
 # --------------------------------------------------------------------------- dry run
 def add_dry_run(p: argparse.ArgumentParser) -> None:
-    from compensation import dryrun_cli
+    from ronaf.compensation.cli import dryrun as dryrun_cli
 
     dryrun_cli.add_arguments(p)
 
 
 def run_dry_run(args) -> int:
-    from compensation import dryrun_cli
+    from ronaf.compensation.cli import dryrun as dryrun_cli
 
     return dryrun_cli.run(args)

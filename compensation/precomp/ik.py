@@ -24,9 +24,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from models.errors import UnreachableError
-from models.kernels import box_qp_interior_kernel, ik_stream_step, qp_pieces_kernel
-from models.robot import Robot
+from ronaf.models.errors import UnreachableError
+from ronaf.models.kernels import box_qp_interior_kernel, ik_stream_step, qp_pieces_kernel
+from ronaf.models.robot import Robot
 
 
 @dataclass(frozen=True)

@@ -22,9 +22,9 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import nnls
 
-from models.errors import IdentificationError
-from models.robot import Robot
-from models.stiffness import JointStiffness, ToolDiagonal, ToolMatrix
+from ronaf.models.errors import IdentificationError
+from ronaf.models.robot import Robot
+from ronaf.models.stiffness import JointStiffness, ToolDiagonal, ToolMatrix
 
 
 @dataclass(frozen=True)

@@ -23,16 +23,16 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from compensation.online import Corrector, CorrectorConfig, StreamPlan
-from compensation.realtime import RealtimeSettings, collect_between_runs, enter_realtime, leave_realtime
-from compensation.recording import Recorder
-from compensation.sim_bridge import Latest, Sequencer, cell_messages
-from compensation.wire import (BODIES, Command, Control, RobotState, Setpoint, State, Status, TrackerPose, WireError,
+from ronaf.compensation.online.corrector import Corrector, CorrectorConfig, StreamPlan
+from ronaf.compensation.service.realtime import RealtimeSettings, collect_between_runs, enter_realtime, leave_realtime
+from ronaf.compensation.service.recording import Recorder
+from ronaf.compensation.service.sim_bridge import Latest, Sequencer, cell_messages
+from ronaf.compensation.service.wire import (BODIES, Command, Control, RobotState, Setpoint, State, Status, TrackerPose, WireError,
                                Wrench, decode, encode, key)
-from models.cell import SimCell
-from models.errors import RonafValueError
-from models.kernels import warm_up as warm_up_kernels
-from models.robot import Robot
+from ronaf.models.cell import SimCell
+from ronaf.models.errors import RonafValueError
+from ronaf.models.kernels import warm_up as warm_up_kernels
+from ronaf.models.robot import Robot
 
 PLAN_FILES = ("plan.csv", "joints.csv", "plan.json")
 log = logging.getLogger("ronaf.service")
@@ -394,7 +394,7 @@ def plan_from_request(req: dict, out_dir: Path) -> Path:
     "params": {flag: value, ...}} (flags as on the command line, without dashes)."""
     import argparse
 
-    from compensation import plan_cli
+    from ronaf.compensation.cli import plan as plan_cli
 
     if not isinstance(req, dict):
         raise RonafValueError("plan request must be a JSON object")

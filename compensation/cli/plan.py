@@ -10,16 +10,16 @@ from pathlib import Path
 
 import numpy as np
 
-from compensation import __version__
-from compensation.models_io import COMPENSATIONS, compliance_model, read_placement, read_stiffness
-from compensation.precompensate import nominal_X_WI, precompensate
-from models.robot import Robot
-from planner.cavity import load_shape, soundbridge_dummy
-from planner.feeds import FeedParams
-from planner.plan import PathParams, params_dict, path_picture, plan_csv, plan_path, write_plan_dir
-from planner.path import KINDS
-from planner.timing import TimingParams
-from planner.trajectory import cartesian_figures, command_jerk_bound, time_path
+from ronaf import __version__
+from ronaf.compensation.calibration.files import COMPENSATIONS, compliance_model, read_placement, read_stiffness
+from ronaf.compensation.precomp.precompensate import nominal_X_WI, precompensate
+from ronaf.models.robot import Robot
+from ronaf.planner.cavity import load_shape, soundbridge_dummy
+from ronaf.planner.feeds import FeedParams
+from ronaf.planner.plan import PathParams, params_dict, path_picture, plan_csv, plan_path, write_plan_dir
+from ronaf.planner.path import KINDS
+from ronaf.planner.timing import TimingParams
+from ronaf.planner.trajectory import cartesian_figures, command_jerk_bound, time_path
 
 MM = 1e-3
 

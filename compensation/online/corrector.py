@@ -57,17 +57,17 @@ from pathlib import Path
 import numpy as np
 import ruckig
 
-from compensation.ik import DifferentialIK, IKParams
-from compensation.registration import DRBMonitor
-from compensation.safety import Envelope, Reason, SafetyLimits, ft_sample_ok, ft_staleness, limit_rate, tracker_fresh
-from compensation.wire import Command, RobotState, State, TrackerPose, Wrench
-from models.errors import RonafValueError
-from models.kernels import blend_pose, force_correction, nearest_index, nearest_rotation_kernel, point_in, relative_pose
-from models.kernels import warm_up as warm_up_kernels
-from models.milling import MATERIALS
-from models.poses import invert_pose
-from models.robot import Robot
-from models.stiffness import ComplianceModel, JointStiffness, ToolDiagonal, ToolMatrix
+from ronaf.compensation.precomp.ik import DifferentialIK, IKParams
+from ronaf.compensation.calibration.registration import DRBMonitor
+from ronaf.compensation.online.safety import Envelope, Reason, SafetyLimits, ft_sample_ok, ft_staleness, limit_rate, tracker_fresh
+from ronaf.compensation.service.wire import Command, RobotState, State, TrackerPose, Wrench
+from ronaf.models.errors import RonafValueError
+from ronaf.models.kernels import blend_pose, force_correction, nearest_index, nearest_rotation_kernel, point_in, relative_pose
+from ronaf.models.kernels import warm_up as warm_up_kernels
+from ronaf.models.milling import MATERIALS
+from ronaf.models.poses import invert_pose
+from ronaf.models.robot import Robot
+from ronaf.models.stiffness import ComplianceModel, JointStiffness, ToolDiagonal, ToolMatrix
 
 
 @dataclass(frozen=True)

@@ -9,8 +9,8 @@ import argparse
 import sys
 from typing import Callable, Sequence
 
-from compensation import __version__
-from models.errors import RonafError
+from ronaf import __version__
+from ronaf.models.errors import RonafError
 
 DESCRIPTION = """\
 ronaf plans, pre-compensates and streams the mill path of a surgical robot that cuts an implant
@@ -21,8 +21,8 @@ Lengths on the command line are in millimetres unless a flag says otherwise; fil
 def _cmd_info(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from models.robot import Robot
-    from models.stiffness import JointStiffness, to_tool_frame
+    from ronaf.models.robot import Robot
+    from ronaf.models.stiffness import JointStiffness, to_tool_frame
 
     robot = Robot()
     q = robot.nominal_q
@@ -42,7 +42,7 @@ Command = tuple[str, str, Callable[[argparse.ArgumentParser], None], Callable[[a
 
 
 def _commands() -> list[Command]:
-    from compensation import commands
+    from ronaf.compensation.cli import registry as commands
 
     return [("info", "show the robot, tool and nominal milling pose", lambda p: None, _cmd_info), *commands.COMMANDS]
 

@@ -13,10 +13,10 @@ from typing import Callable
 
 import numpy as np
 
-from compensation.ik import DifferentialIK, IKParams, errors_at, qp_pieces_at
-from models.robot import Robot
-from models.kernels import precompensate_rows
-from models.stiffness import ComplianceModel, JointStiffness
+from ronaf.compensation.precomp.ik import DifferentialIK, IKParams, errors_at, qp_pieces_at
+from ronaf.models.robot import Robot
+from ronaf.models.kernels import precompensate_rows
+from ronaf.models.stiffness import ComplianceModel, JointStiffness
 
 
 @dataclass(frozen=True)

@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from compensation.identify import PushData
-from compensation.pivot import PivotResult, pivot_calibration, tool_orientation
-from compensation.registration import Registration, robot_tracker
-from models.cell import ConstantForce, SimCell
-from models.poses import invert_pose, make_pose, rot_x, rot_z
+from ronaf.compensation.calibration.identify import PushData
+from ronaf.compensation.calibration.pivot import PivotResult, pivot_calibration, tool_orientation
+from ronaf.compensation.calibration.registration import Registration, robot_tracker
+from ronaf.models.cell import ConstantForce, SimCell
+from ronaf.models.poses import invert_pose, make_pose, rot_x, rot_z
 
 
 def _hold(cell: SimCell, q: np.ndarray, seconds: float, body: str = "tool") -> tuple[np.ndarray, list[np.ndarray]]:

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from models.errors import RonafValueError
-from models.robot import Robot, check_pose
-from models.stiffness import DEFAULT_KQ, DEFAULT_TOOL_K, PAPER_K, ComplianceModel, JointStiffness, ToolDiagonal, ToolMatrix, to_tool_frame
+from ronaf.models.errors import RonafValueError
+from ronaf.models.robot import Robot, check_pose
+from ronaf.models.stiffness import DEFAULT_KQ, DEFAULT_TOOL_K, PAPER_K, ComplianceModel, JointStiffness, ToolDiagonal, ToolMatrix, to_tool_frame
 
 COMPENSATIONS = ("none", "paper", "matrix", "joint")
 

@@ -7,8 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from compensation.wire import RobotState, TrackerPose, Wrench, quat_from_R
-from models.cell import CellStep
+from ronaf.compensation.service.wire import RobotState, TrackerPose, Wrench, quat_from_R
+from ronaf.models.cell import CellStep
 
 
 @dataclass

@@ -18,7 +18,7 @@ import threading
 import warnings
 from dataclasses import dataclass
 
-from models.errors import RonafValueError
+from ronaf.models.errors import RonafValueError
 
 MCL_CURRENT, MCL_FUTURE = 1, 2
 GIL_SWITCH_S = 0.0005

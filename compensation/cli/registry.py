@@ -6,49 +6,49 @@ import argparse
 
 
 def _add_plan(p: argparse.ArgumentParser) -> None:
-    from compensation import plan_cli
+    from ronaf.compensation.cli import plan as plan_cli
 
     plan_cli.add_arguments(p)
 
 
 def _run_plan(args: argparse.Namespace) -> int:
-    from compensation import plan_cli
+    from ronaf.compensation.cli import plan as plan_cli
 
     return plan_cli.run(args)
 
 
 def _add_calibrate(p: argparse.ArgumentParser) -> None:
-    from compensation import calibrate_cli
+    from ronaf.compensation.cli import calibrate as calibrate_cli
 
     calibrate_cli.add_arguments(p)
 
 
 def _run_calibrate(args: argparse.Namespace) -> int:
-    from compensation import calibrate_cli
+    from ronaf.compensation.cli import calibrate as calibrate_cli
 
     return calibrate_cli.run(args)
 
 
 def _add_register(p: argparse.ArgumentParser) -> None:
-    from compensation import register_cli
+    from ronaf.compensation.cli import register as register_cli
 
     register_cli.add_arguments(p)
 
 
 def _run_register(args: argparse.Namespace) -> int:
-    from compensation import register_cli
+    from ronaf.compensation.cli import register as register_cli
 
     return register_cli.run(args)
 
 
 def _service(name: str):
     def add(p: argparse.ArgumentParser) -> None:
-        from compensation import service_cli
+        from ronaf.compensation.cli import service as service_cli
 
         getattr(service_cli, f"add_{name}")(p)
 
     def run(args: argparse.Namespace) -> int:
-        from compensation import service_cli
+        from ronaf.compensation.cli import service as service_cli
 
         return getattr(service_cli, f"run_{name}")(args)
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from models.errors import CalibrationError
+from ronaf.models.errors import CalibrationError
 
 MIN_SPREAD_DEG = 15.0
 STATIC_DEG = 1.0

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import numpy as np
 
-from compensation.registration import assess, paired_point
-from models.errors import CalibrationError
-from models.io import atomic_write_text
+from ronaf.compensation.calibration.registration import assess, paired_point
+from ronaf.models.errors import CalibrationError
+from ronaf.models.io import atomic_write_text
 
 MM = 1e-3
 

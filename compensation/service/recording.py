@@ -17,8 +17,8 @@ from pathlib import Path
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from compensation.wire import WireError, decode
-from models.errors import RonafValueError
+from ronaf.compensation.service.wire import WireError, decode
+from ronaf.models.errors import RonafValueError
 
 ENCODING = "ronaf-v1"
 

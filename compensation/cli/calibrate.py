@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from compensation.identify import identify, read_push_csv
-from models.io import atomic_write_text
+from ronaf.compensation.calibration.identify import identify, read_push_csv
+from ronaf.models.io import atomic_write_text
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -42,8 +42,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _pivot(args: argparse.Namespace) -> int:
-    from compensation.models_io import read_poses
-    from compensation.pivot import pivot_calibration
+    from ronaf.compensation.calibration.files import read_poses
+    from ronaf.compensation.calibration.pivot import pivot_calibration
 
     X = read_poses(args.file, args.units)
     res = pivot_calibration(X, args.method, robust=not args.no_robust, min_spread_deg=args.min_spread)

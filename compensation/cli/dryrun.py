@@ -11,7 +11,7 @@ import threading
 import time
 from pathlib import Path
 
-from models.errors import RonafValueError
+from ronaf.models.errors import RonafValueError
 
 MM = 1e-3
 
@@ -75,7 +75,7 @@ class _Slot:
 
 
 def _variant_in_worker(i: int, *args):
-    from compensation.dryrun import variant_job
+    from ronaf.compensation.dryrun.workflow import variant_job
 
     return variant_job(*args, shared=_Slot(i))
 
@@ -106,7 +106,7 @@ def variant_configs(base, k: tuple, X_MT, X_DI) -> dict:
     paper's diagonal stiffness k (N/m) and its loop on the measured force."""
     from dataclasses import replace
 
-    from models.stiffness import ToolDiagonal
+    from ronaf.models.stiffness import ToolDiagonal
 
     # against a force that depends on where the burr cuts, a measured-force loop also chases the force
     # its own correction causes (a burr pushed into the wall cuts more): the paper's loop filters 30 ms
@@ -122,7 +122,7 @@ def variant_configs(base, k: tuple, X_MT, X_DI) -> dict:
 def _plan_args(shape, units, out, compensation: str, stiffness, placement, plan_cfg: dict,
                picture: bool = False) -> argparse.Namespace:
     """``ronaf plan``'s arguments for one of the dry run's plans ([plan] keys are its flags)."""
-    from compensation import plan_cli
+    from ronaf.compensation.cli import plan as plan_cli
 
     p = argparse.ArgumentParser()
     plan_cli.add_arguments(p)
@@ -161,8 +161,8 @@ def _make_plan(args: argparse.Namespace):
     """``ronaf plan`` in a worker process (one of the dry run's two plans), its report lines labelled
     with the plan's name; returns the plan as the streamer reads it from the directory written (read
     here, the two plans' CSVs are parsed at the same time)."""
-    from compensation import plan_cli
-    from compensation.online import StreamPlan
+    from ronaf.compensation.cli import plan as plan_cli
+    from ronaf.compensation.online.corrector import StreamPlan
 
     sys.stderr = _Prefixed(sys.__stderr__, f"{Path(args.out).name:10s} ")
     plan_cli.run(args)
@@ -171,8 +171,8 @@ def _make_plan(args: argparse.Namespace):
 
 def _ready() -> None:
     """A worker's first task: it exists, and has imported what the plans and variants need."""
-    import compensation.dryrun  # noqa: F401
-    import compensation.plan_cli  # noqa: F401
+    import ronaf.compensation.dryrun.workflow  # noqa: F401
+    import ronaf.compensation.cli.plan  # noqa: F401
 
 
 def _import_pyplot() -> None:
@@ -199,13 +199,13 @@ def _run(args: argparse.Namespace, stack) -> int:
     from scipy.spatial import cKDTree
     from tqdm import tqdm
 
-    from compensation import plan_cli
-    from compensation.dryrun import (VARIANTS, SimTruth, calibrate, planned_bed, report_html, run_variant, run_variant_realtime,
+    from ronaf.compensation.cli import plan as plan_cli
+    from ronaf.compensation.dryrun.workflow import (VARIANTS, SimTruth, calibrate, planned_bed, report_html, run_variant, run_variant_realtime,
                                      save_trace, score, true_X_WI)
-    from compensation.service import read_config
-    from compensation.service_cli import corrector_config
-    from models.io import atomic_write_text
-    from models.robot import Robot
+    from ronaf.compensation.service.nodes import read_config
+    from ronaf.compensation.cli.service import corrector_config
+    from ronaf.models.io import atomic_write_text
+    from ronaf.models.robot import Robot
 
     t_wall = time.perf_counter()
     cfg = read_config(args.config) if args.config else {}

@@ -1,0 +1,1 @@
+"""Pre-compensation: the IK QP on the burr pose and the pre-compensated plan."""
