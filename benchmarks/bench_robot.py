@@ -1,4 +1,4 @@
-"""FK and Jacobian timing of the RX90 model: the compiled chain kernel (models/kernels.py, what
+"""FK and Jacobian timing of the RX90 model: the compiled chain kernel (models/jit.py, what
 every caller uses) next to the same pass through Pinocchio's bindings. Per-call figures in us."""
 
 import time

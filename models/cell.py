@@ -19,7 +19,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from ronaf.models.errors import RonafValueError
-from ronaf.models.kernels import milling_period_W
+from ronaf.models.contact import ContactMaterial, milling_period_W
 from ronaf.models.milling import CuttingForceModel, HeightMap
 from ronaf.models.robot import Robot, invert_pose, make_pose, rot_z
 from ronaf.models.sensors import FTConfig, FTSample, ServoController, SimFTSensor, SimTracker, TrackerConfig, TrackerFrame, wrench_at_sensor
@@ -249,7 +249,7 @@ class MillingForce:
       direction its force opposes, also while the axial force lifts it; where it does not settle,
       the first pass (from the forces of the period before) stands and ``unsettled`` counts the
       period (with ``iterations=1``, that first pass every period).
-      Compiled: ``models.kernels.milling_period``.
+      Compiled: ``models.contact.milling_period``.
 
     The cut is committed where the cell says the burr was (``moved``), so ``stock`` ends as the milled
     surface. ``model.scale`` is the true over nominal force."""
@@ -262,7 +262,7 @@ class MillingForce:
         self.stock, self.model, self.dt, self.probe, self.v_creep, self.f_turn = stock, model, dt, probe, v_creep, f_turn
         self.iterations = int(iterations)
         m = model.material  # the cutting parameters as the compiled period takes them
-        self._mat = np.array([m.k_c, m.v_ref, m.exponent, m.k_axial, m.k_edge, model.scale, model.tool_radius, v_creep])
+        self._mat = ContactMaterial(m.k_c, m.v_ref, m.exponent, m.k_axial, m.k_edge, model.scale, model.tool_radius, v_creep)
         self.unsettled = 0  # periods whose (u, f) did not settle within the iterations
         self.periods = 0  # periods solved (all but the first)
         self._X_WI = X_WI if callable(X_WI) else (lambda t, X=np.asarray(X_WI, float): X)
@@ -289,7 +289,7 @@ class MillingForce:
             self._last = self._to_I(t, X_WT[:3, 3])
             return np.zeros(3)
         X_WI = self._X_WI_at(t)
-        # u and f together (compiled: models.kernels.milling_period, in W: milling_period_W): the
+        # u and f together (compiled: models.contact.milling_period, in W: milling_period_W): the
         # direction is solved with the feed and the axial force the period ends at, so that the
         # burr's step (the arm's drive plus the change of its deflection under both) lies along u.
         # With the force of the period before for both, a force that winds up along one axis moved

@@ -24,7 +24,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ronaf.models.errors import RonafValueError
-from ronaf.models.kernels import ball_cut
+from ronaf.models.jit import njit, warms_up
 
 
 @dataclass
@@ -65,7 +65,7 @@ class HeightMap:
 
     def _ball(self, c: np.ndarray, r: float, commit: bool) -> float:
         cx, cy, cz = np.asarray(c, dtype=float)[:3].tolist()
-        return ball_cut(self.h, self.x0, self.y0, self.res, cx, cy, cz, float(r), commit)  # compiled (models.kernels)
+        return ball_cut(self.h, self.x0, self.y0, self.res, cx, cy, cz, float(r), commit)  # compiled (compiled)
 
     def cut_path(self, centres: np.ndarray, r: float) -> np.ndarray:
         """Cut along consecutive centres (N, 3); return the volume removed at each (m^3)."""
@@ -150,3 +150,38 @@ class CuttingForceModel:
             ratio = np.where(A > 0, budget / (self.scale * m.k_c * A), np.inf)
             v = m.v_ref * np.power(np.maximum(ratio, 0.0), 1.0 / m.exponent)
         return np.clip(np.where(A > 0, v, v_max), v_min, v_max)
+
+
+# ---------------------------------------------------------------- compiled
+@njit(cache=True)
+def ball_cut(h: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float, cz: float, r: float,
+             commit: bool) -> float:
+    """Volume (m^3) a ball of radius r (m) centred at (cx, cy, cz) removes from the height map h
+    (cell (i, j) at x0 + i res, y0 + j res; surface heights in m); lowers h there when ``commit``."""
+    if cz - r >= 0.0:
+        return 0.0
+    nx, ny = h.shape
+    i0 = max(0, int(np.floor((cx - r - x0) / res)))
+    i1 = min(nx, int(np.ceil((cx + r - x0) / res)) + 1)
+    j0 = max(0, int(np.floor((cy - r - y0) / res)))
+    j1 = min(ny, int(np.ceil((cy + r - y0) / res)) + 1)
+    r2 = r * r
+    removed = 0.0
+    for i in range(i0, i1):
+        x = x0 + res * i - cx
+        for j in range(j0, j1):
+            y = y0 + res * j - cy
+            d2 = x * x + y * y
+            if d2 < r2:
+                zb = cz - np.sqrt(r2 - d2)
+                if zb < h[i, j]:
+                    removed += h[i, j] - zb
+                    if commit:
+                        h[i, j] = zb
+    return removed * res * res
+
+
+
+@warms_up
+def _warm_up() -> None:
+    ball_cut(np.zeros((4, 4)), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0, 2e-4, False)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ronaf.models.errors import RonafValueError
+from ronaf.models.jit import njit, warms_up
 
 
 def rot_x(a: float) -> np.ndarray:
@@ -49,3 +50,107 @@ def invert_pose(X: np.ndarray) -> np.ndarray:
     """Inverse of a rigid transform (X_AB -> X_BA)."""
     R, p = X[:3, :3], X[:3, 3]
     return make_pose(R.T, -R.T @ p)
+
+
+# ---------------------------------------------------------------- compiled (per-cycle) pose helpers
+@njit(cache=True)
+def inv3(R: np.ndarray) -> np.ndarray:
+    """Inverse of a 3x3 by the adjugate (for near-rotations: well conditioned)."""
+    a, b, c = R[0, 0], R[0, 1], R[0, 2]
+    d, e, f = R[1, 0], R[1, 1], R[1, 2]
+    g, h, i = R[2, 0], R[2, 1], R[2, 2]
+    A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
+    det = a * A + b * B + c * C
+    out = np.empty((3, 3))
+    out[0, 0], out[1, 0], out[2, 0] = A / det, B / det, C / det
+    out[0, 1], out[1, 1], out[2, 1] = -(b * i - c * h) / det, (a * i - c * g) / det, -(a * h - b * g) / det
+    out[0, 2], out[1, 2], out[2, 2] = (b * f - c * e) / det, -(a * f - c * d) / det, (a * e - b * d) / det
+    return out
+
+
+@njit(cache=True)
+def nearest_rotation_kernel(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest a 3x3 close to one: Newton's polar iteration R <- (R + R^-T) / 2 to
+    convergence (quadratic; what an SVD projection gives)."""
+    R = M.copy()
+    for _ in range(8):
+        Ri = inv3(R)
+        change = 0.0
+        for r in range(3):
+            for c in range(3):
+                v = 0.5 * (R[r, c] + Ri[c, r])
+                change = max(change, abs(v - R[r, c]))
+                R[r, c] = v
+        if change < 1e-13:
+            break
+    return R
+
+
+@njit(cache=True)
+def relative_pose(X_OA: np.ndarray, X_OB: np.ndarray) -> np.ndarray:
+    """X_AB = X_OA^-1 X_OB of two rigid 4x4 poses in a common frame O."""
+    X = np.zeros((4, 4))
+    for r in range(3):
+        for c in range(4):
+            acc = 0.0
+            for k in range(3):
+                acc += X_OA[k, r] * (X_OB[k, c] - (X_OA[k, 3] if c == 3 else 0.0))
+            X[r, c] = acc
+    X[3, 3] = 1.0
+    return X
+
+
+@njit(cache=True)
+def blend_pose(X_avg: np.ndarray, X_new: np.ndarray, a: float) -> np.ndarray:
+    """(1 - a) X_avg + a X_new with the rotation part projected back onto SO(3): one step of a
+    running average of nearby rigid poses."""
+    M = (1.0 - a) * X_avg + a * X_new
+    M[:3, :3] = nearest_rotation_kernel(M[:3, :3].copy())
+    return M
+
+
+@njit(cache=True)
+def point_in(X_AO: np.ndarray, X_OB: np.ndarray, X_BC: np.ndarray) -> np.ndarray:
+    """The origin of C in A, p_AC (3,), through X_AO X_OB X_BC."""
+    p_B = X_BC[:3, 3]
+    p_O = np.empty(3)
+    for r in range(3):
+        p_O[r] = X_OB[r, 0] * p_B[0] + X_OB[r, 1] * p_B[1] + X_OB[r, 2] * p_B[2] + X_OB[r, 3]
+    p_A = np.empty(3)
+    for r in range(3):
+        p_A[r] = X_AO[r, 0] * p_O[0] + X_AO[r, 1] * p_O[1] + X_AO[r, 2] * p_O[2] + X_AO[r, 3]
+    return p_A
+
+
+@njit(cache=True)
+def mv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """A @ x for a 3x3 A (loops: numba's @ goes through BLAS, ~1 us for a 3-vector)."""
+    out = np.zeros(3)
+    for i in range(3):
+        out[i] = A[i, 0] * x[0] + A[i, 1] * x[1] + A[i, 2] * x[2]
+    return out
+
+
+@njit(cache=True)
+def mtv(A: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """A.T @ x for a 3x3 A."""
+    out = np.zeros(3)
+    for i in range(3):
+        out[i] = A[0, i] * x[0] + A[1, i] * x[1] + A[2, i] * x[2]
+    return out
+
+
+
+@warms_up
+def _warm_up() -> None:
+    X = np.eye(4)
+    ro = X.copy()
+    ro.setflags(write=False)  # tracker poses arrive read-only (wire.TrackerPose.X)
+    for A in (X, ro):
+        relative_pose(A, A)
+        point_in(X, A, X)
+    blend_pose(X, X, 0.5)
+    nearest_rotation_kernel(np.eye(3))
+    e3 = np.array([0.0, 0.0, 1.0])
+    mv(np.eye(3), e3)
+    mtv(np.eye(3), e3)

@@ -18,7 +18,7 @@ import numpy as np
 import pinocchio as pin
 
 from ronaf.models.errors import RonafValueError
-from ronaf.models.kernels import chain_fk_jacobian
+from ronaf.models.chain import chain_fk_jacobian
 from ronaf.models.poses import check_pose, invert_pose, make_pose, rot_x, rot_y, rot_z  # noqa: F401 (re-exported)
 
 RX90_URDF = Path(__file__).with_name("rx90.urdf")
@@ -218,7 +218,7 @@ class Robot:
         self._chain = self._chain_constants() if self.compiled else None
 
     def _chain_constants(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """(M, X_NS, X_NT) for models.kernels.chain_fk_jacobian when the arm is a serial chain of
+        """(M, X_NS, X_NT) for models.chain.chain_fk_jacobian when the arm is a serial chain of
         revolute joints about their z axes carrying the sensor and the burr on its last joint (the
         RX90 and any DH-built URDF); None otherwise (Pinocchio then does the kinematics)."""
         m = self.model

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ronaf.models.errors import RonafValueError
-from ronaf.models.kernels import ft_reading, ft_reading_of_force, noisy_pose, wrench_in_S
 from ronaf.models.poses import make_pose
+from ronaf.models.jit import njit, warms_up
 
 _SQRT3 = math.sqrt(3.0)  # np.sqrt(3) per tracker measurement costs a microsecond; the same value
 
@@ -148,7 +148,7 @@ class SimTracker:
         dp = self.rng.normal(0, c.noise_rms / _SQRT3, 3)
         if c.absolute_error > 0:
             dp = dp + self.field_error(X_OB[:3, 3])
-        return noisy_pose(X_OB, dp, self.rng.normal(0, c.rot_noise_rms / _SQRT3, 3))  # compiled (models.kernels)
+        return noisy_pose(X_OB, dp, self.rng.normal(0, c.rot_noise_rms / _SQRT3, 3))  # compiled (compiled)
 
     def due(self, t: float) -> bool:
         """True when ``step(t, ...)`` will capture a frame (only then are the true poses needed)."""
@@ -262,7 +262,7 @@ class SimFTSensor:
 
 def wrench_at_sensor(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray) -> np.ndarray:
     """Wrench in the sensor frame S (N, N m, torque about S's origin) of a pure force F_W (N)
-    applied at the point p_WT (m). Compiled: ``models.kernels.wrench_in_S``."""
+    applied at the point p_WT (m). Compiled: ``models.sensors.wrench_in_S``."""
     return wrench_in_S(np.asarray(F_W, dtype=float), np.asarray(X_WS, dtype=float), np.asarray(p_WT, dtype=float))
 
 
@@ -286,3 +286,77 @@ def pivot_motion(tip_M: np.ndarray, pivot_O: np.ndarray, n: int, cone_deg: float
         R = R0 @ tilt @ _rotvec_to_R(np.array([0.0, 0.0, tw[i]]))
         X[i] = make_pose(R, pivot_O - R @ tip_M)
     return X
+
+
+# ---------------------------------------------------------------- compiled
+@njit(cache=True)
+def wrench_in_S(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray) -> np.ndarray:
+    """Wrench (6,) in the sensor frame S (N, N m; torque about S's origin) of a pure force F_W (N, in
+    W) applied at the point p_WT (m)."""
+    f, r = np.zeros(3), np.zeros(3)
+    for i in range(3):  # R^T F, R^T (p - o) with R = X_WS[:3, :3], o = X_WS[:3, 3]
+        for k in range(3):
+            f[i] += X_WS[k, i] * F_W[k]
+            r[i] += X_WS[k, i] * (p_WT[k] - X_WS[k, 3])
+    w = np.empty(6)
+    w[0], w[1], w[2] = f[0], f[1], f[2]
+    w[3] = r[1] * f[2] - r[2] * f[1]
+    w[4] = r[2] * f[0] - r[0] * f[2]
+    w[5] = r[0] * f[1] - r[1] * f[0]
+    return w
+
+
+@njit(cache=True)
+def ft_reading(w: np.ndarray, bias: np.ndarray, z: np.ndarray, walk: float, noise_sd: np.ndarray, rng: np.ndarray,
+               res: np.ndarray):
+    """One F/T reading of the true wrench w (6,): plus the bias (its force part walked in place by
+    ``walk`` times z[:3], N) and the noise noise_sd times z[3:9], clipped to +-rng and quantised to
+    res. Returns (reading (6,), over range)."""
+    for i in range(3):
+        bias[i] += walk * z[i]
+    out = np.empty(6)
+    over = False
+    for i in range(6):
+        m = w[i] + bias[i] + noise_sd[i] * z[3 + i]
+        if abs(m) > rng[i]:
+            over = True
+            m = rng[i] if m > 0 else -rng[i]
+        out[i] = np.round(m / res[i]) * res[i]
+    return out, over
+
+
+@njit(cache=True)
+def ft_reading_of_force(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray, bias: np.ndarray, z: np.ndarray,
+                        walk: float, noise_sd: np.ndarray, rng: np.ndarray, res: np.ndarray):
+    """``ft_reading`` of the wrench a pure force F_W at p_WT exerts on the sensor (one call)."""
+    return ft_reading(wrench_in_S(F_W, X_WS, p_WT), bias, z, walk, noise_sd, rng, res)
+
+
+@njit(cache=True)
+def noisy_pose(X: np.ndarray, dp: np.ndarray, dw: np.ndarray) -> np.ndarray:
+    """X (4x4) with its position moved by dp (m) and its rotation turned by the rotation vector dw
+    (rad, applied on the left: R = Rot(dw) R_X)."""
+    th = np.sqrt(dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2])
+    D = np.eye(3)
+    if th >= 1e-15:
+        k = dw / th
+        K = np.zeros((3, 3))
+        K[0, 1], K[0, 2], K[1, 0], K[1, 2], K[2, 0], K[2, 1] = -k[2], k[1], k[2], -k[0], -k[1], k[0]
+        D = D + np.sin(th) * K + (1.0 - np.cos(th)) * (K @ K)
+    out = np.eye(4)
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = D[i, 0] * X[0, j] + D[i, 1] * X[1, j] + D[i, 2] * X[2, j]
+        out[i, 3] = X[i, 3] + dp[i]
+    return out
+
+
+
+@warms_up
+def _warm_up() -> None:
+    X, e3 = np.eye(4), np.array([0.0, 0.0, 1.0])
+    ft_reading(np.zeros(6), np.zeros(6), np.zeros(9), 0.0, np.ones(6), np.ones(6), np.ones(6))
+    ft_reading_of_force(e3, X, X[:3, 3], np.zeros(6), np.zeros(9), 0.0, np.ones(6), np.ones(6), np.ones(6))
+    for p in (e3, X[:3, 3]):  # wrench_at_sensor: contiguous or a pose's column
+        wrench_in_S(e3, X, p)
+    noisy_pose(X, e3, e3)

@@ -25,7 +25,7 @@ from typing import Protocol
 import numpy as np
 
 from ronaf.models.errors import RonafValueError
-from ronaf.models.kernels import joint_compliance
+from ronaf.models.jit import njit, warms_up
 
 # The paper's Table 1, N/m (17.52, 19.27, 86.66 N/mm).
 PAPER_K = (17.52e3, 19.27e3, 86.66e3)
@@ -159,3 +159,36 @@ class Scaled(_FromFk):
 def deflection_W(model: ComplianceModel, robot: RobotLike, q: np.ndarray, F_W: np.ndarray) -> np.ndarray:
     """Displacement of T in W (m) under a force F_W (N) applied at T."""
     return model.compliance_W(robot, q) @ np.asarray(F_W, dtype=float)
+
+
+# ---------------------------------------------------------------- compiled
+@njit(cache=True)
+def joint_compliance(X_WT: np.ndarray, J: np.ndarray, inv_kq: np.ndarray, C_tool: np.ndarray) -> np.ndarray:
+    """C_W = Jv diag(inv_kq) Jv^T + R_WT C_tool R_WT^T (m/N), Jv the translational rows of J (m/rad),
+    inv_kq (n,) rad/(N m), C_tool (3x3, m/N) in the tool frame T."""
+    n = J.shape[1]
+    C = np.zeros((3, 3))
+    RC = np.zeros((3, 3))
+    for r in range(3):
+        for c in range(3):
+            acc = 0.0
+            for k in range(3):
+                acc += X_WT[r, k] * C_tool[k, c]
+            RC[r, c] = acc
+    for r in range(3):
+        for c in range(r, 3):
+            acc = 0.0
+            for j in range(n):
+                acc += J[r, j] * inv_kq[j] * J[c, j]
+            for k in range(3):
+                acc += RC[r, k] * X_WT[c, k]
+            C[r, c] = acc
+            C[c, r] = acc
+    return C
+
+
+
+@warms_up
+def _warm_up() -> None:
+    n = 6
+    joint_compliance(np.eye(4), np.zeros((6, n)), np.ones(n), np.eye(3))

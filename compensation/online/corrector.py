@@ -62,8 +62,9 @@ from ronaf.compensation.calibration.registration import DRBMonitor
 from ronaf.compensation.online.safety import Envelope, Reason, SafetyLimits, ft_sample_ok, ft_staleness, limit_rate, tracker_fresh
 from ronaf.compensation.service.wire import Command, RobotState, State, TrackerPose, Wrench
 from ronaf.models.errors import RonafValueError
-from ronaf.models.kernels import blend_pose, force_correction, nearest_index, nearest_rotation_kernel, point_in, relative_pose
-from ronaf.models.kernels import warm_up as warm_up_kernels
+from ronaf.compensation.online.force import ForceGains, LearntScale, PlanRows, force_correction, nearest_index
+from ronaf.models.poses import blend_pose, nearest_rotation_kernel, point_in, relative_pose
+from ronaf.models.jit import warm_up as warm_up_kernels
 from ronaf.models.milling import MATERIALS
 from ronaf.models.poses import invert_pose
 from ronaf.models.robot import Robot
@@ -301,15 +302,19 @@ class Corrector:
         nu = np.linalg.norm(du, axis=1, keepdims=True)
         self._u_rows = np.where(nu > 1e-9, du / np.maximum(nu, 1e-300), 0.0)
         self.X_IW = invert_pose(plan.X_WI)
-        self._R_WI_c, self._t_WI = np.ascontiguousarray(self.R_WI), np.ascontiguousarray(plan.X_WI[:3, 3])
+        self._rows = PlanRows(plan.p_I, self.p_cmd_W_rows, self.F_W_rows, self._u_rows, np.ascontiguousarray(self.R_WI),
+                              np.ascontiguousarray(plan.X_WI[:3, 3]))
         self._tracking = config.X_MT is not None and config.X_DI is not None  # the tracker's frame loop is on
-        # the force filter's gain and the force correction's constants (models.kernels.force_correction):
+        # the force filter's gain and the force correction's constants (online.force.force_correction):
         # mode 0 none, 1 scale, 2 measured
-        self._force_mode = 0 if not config.use_force else (1 if config.force_correction == "scale" else 2)
         dt = self.lim.dt
         self._a_force = dt / (config.force_filter_s + dt)
-        self._b_fast, self._b_slow = dt / (config.scale_filter_s + dt), dt / (config.scale_slow_filter_s + dt)
-        self._min_sq = config.scale_min_force**2
+        self._gains = ForceGains(
+            a=self._a_force, min_sq=config.scale_min_force**2, b_fast=dt / (config.scale_filter_s + dt),
+            b_slow=dt / (config.scale_slow_filter_s + dt),
+            mode=0 if not config.use_force else (1 if config.force_correction == "scale" else 2),
+            along_min=config.along_feed_scale == "min", max_step=self.lim.max_correction_rate * dt,
+            release_factor=config.release_factor)
         self._X_ID = invert_pose(config.X_DI) if config.X_DI is not None else None
         self.state = CorrectorState(q=plan.q[0].copy(), p_cmd_W=self.p_cmd_W_rows[0].copy())
         self._otg = ruckig.Ruckig(1, self.lim.dt)
@@ -522,7 +527,7 @@ class Corrector:
             s.hist_p[i] = p_est_I
             s.hist_n += 1
 
-        # --- force correction (held while the F/T is stale), one compiled call (models.kernels.force_correction):
+        # --- force correction (held while the F/T is stale), one compiled call (online.force.force_correction):
         # - the plan's command and force at tau; the predicted force through the measurement's filter
         # - p_plan - p_cmd is what the plan already compensated (C F_pred, or nothing), at full feed: the
         #   force falls with the feed as rate^e, so does what is needed (a feed hold unloads the tool)
@@ -542,12 +547,10 @@ class Corrector:
         #   force falls with the feed by itself)
         slow = s.rate**self._e if s.mode not in (State.IDLE, State.STOPPED, State.FINISHED, State.PAUSED) else 1.0
         fresh_running = s.ft_state == "fresh" and s.mode == State.RUNNING
-        (s.F_pred_W, p_cmd, F_pred, s.corr_force, unload, corr, s.scale_num, s.scale_den, s.slow_num, s.slow_den,
-         s.force_scale, s.force_scale_slow) = force_correction(
-            self.plan.p_I, self.p_cmd_W_rows, self.F_W_rows, self._u_rows, k, w, self._R_WI_c, self._t_WI, C_meas, s.F_W,
-            s.F_pred_W, s.corr_force, s.corr_tracker, self._a_force, slow, fresh_running, self._min_sq, self._b_fast,
-            self._b_slow, s.scale_num, s.scale_den, s.slow_num, s.slow_den, s.force_scale, s.force_scale_slow,
-            self._force_mode, self.cfg.along_feed_scale == "min", lim.max_correction_rate * lim.dt, self.cfg.release_factor)
+        s.F_pred_W, p_cmd, F_pred, s.corr_force, unload, corr, learnt = force_correction(
+            self._rows, k, w, C_meas, s.F_W, s.F_pred_W, s.corr_force, s.corr_tracker, slow, fresh_running, self._gains,
+            LearntScale(s.scale_num, s.scale_den, s.slow_num, s.slow_den, s.force_scale, s.force_scale_slow))
+        s.scale_num, s.scale_den, s.slow_num, s.slow_den, s.force_scale, s.force_scale_slow = learnt
         corr_norm = math.sqrt(float(corr @ corr))
         if corr_norm > lim.max_correction and s.mode not in (State.STOPPED, State.FINISHED) and not (
                 s.mode == State.RETRACT or s.after_feed_hold == State.RETRACT):  # a retract runs to its end

@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ronaf.models.errors import RonafValueError
-from ronaf.models.kernels import min_sq_distance
+from ronaf.models.jit import njit, warms_up
 
 
 class Reason(IntEnum):
@@ -169,3 +169,19 @@ class Envelope:
             return True
         return self.distance(p_I) <= self.margin
 
+
+# ---------------------------------------------------------------- compiled
+@njit(cache=True)
+def min_sq_distance(P: np.ndarray, p: np.ndarray, lo: int, hi: int) -> float:
+    """Smallest squared distance (m^2) from p (3,) to the rows lo..hi-1 of P (n, 3); inf if none."""
+    best = np.inf
+    for i in range(max(lo, 0), min(hi, P.shape[0])):
+        dx, dy, dz = P[i, 0] - p[0], P[i, 1] - p[1], P[i, 2] - p[2]
+        best = min(best, dx * dx + dy * dy + dz * dz)
+    return best
+
+
+
+@warms_up
+def _warm_up() -> None:
+    min_sq_distance(np.zeros((2, 3)), np.array([0.0, 0.0, 1.0]), 0, 2)

@@ -25,8 +25,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from ronaf.models.errors import UnreachableError
-from ronaf.models.kernels import box_qp_interior_kernel, ik_stream_step, qp_pieces_kernel
 from ronaf.models.robot import Robot
+from ronaf.models.chain import chain_fk_jacobian
+from ronaf.models.jit import njit, warms_up
 
 
 @dataclass(frozen=True)
@@ -73,7 +74,7 @@ def qp_pieces_at(robot: Robot, q: np.ndarray, X_WT: np.ndarray, J: np.ndarray, p
                  z_target: np.ndarray, q_ref: np.ndarray, prm: IKParams):
     """(H, g, lb, ub, e_p, e_a) of one step from q (with FK X_WT, J already evaluated there):
     min 1/2 dq'H dq + g'dq subject to lb <= dq <= ub."""
-    # compiled (models.kernels): this runs every cycle; errors_at is the same error in numpy
+    # compiled (compiled): this runs every cycle; errors_at is the same error in numpy
     lo, hi = robot.q_bounds
     return qp_pieces_kernel(q, X_WT, J, p_target, z_target, q_ref, prm.w_position, prm.w_axis, prm.w_posture + prm.damping,
                             prm.w_posture, lo, hi, prm.limit_margin, robot.v_max, -1.0 if prm.dt is None else prm.dt)
@@ -217,3 +218,121 @@ class DifferentialIK:
             f"{np.linalg.norm(e_p) * 1e3:.3f} mm, axis error {np.degrees(np.linalg.norm(e_a)):.3f} deg after {prm.max_iter} steps",
             {"q0": np.asarray(q0).tolist(), "p_target": p_target.tolist(), "z_target": z_target.tolist(), "q_last": q.tolist()},
         )
+
+
+# ---------------------------------------------------------------- compiled (the per-cycle QP step)
+@njit(cache=True)
+def axis_cross(X_WT: np.ndarray, z_target: np.ndarray):
+    """z_T x z_target (the tool axis of the pose X_WT against the wanted one): the axis error is its
+    projection on x_T and y_T."""
+    zx, zy, zz = X_WT[0, 2], X_WT[1, 2], X_WT[2, 2]
+    return zy * z_target[2] - zz * z_target[1], zz * z_target[0] - zx * z_target[2], zx * z_target[1] - zy * z_target[0]
+
+
+@njit(cache=True)
+def qp_pieces_kernel(q, X_WT, J, p_target, z_target, q_ref, w_position, w_axis, w_reg, w_posture,
+                     q_min, q_max, margin, v_max, dt):
+    """The differential-IK QP of compensation.ik (see qp_pieces_at there): H (n x n), g, lb, ub on dq
+    (rad), and the errors e_p (3, m) and e_a (2, rad) before the step. ``w_reg`` = w_posture + damping;
+    joint limits q_min/q_max shrunk by ``margin`` (rad); per-step limit v_max * dt (rad; dt <= 0: none)."""
+    n = q.shape[0]
+    A = np.empty((5, n))
+    e = np.empty(5)
+    e_p = np.empty(3)
+    e_a = np.empty(2)
+    sp_, sa = np.sqrt(w_position), np.sqrt(w_axis)
+    wx, wy, wz = axis_cross(X_WT, z_target)
+    for r in range(3):
+        e_p[r] = p_target[r] - X_WT[r, 3]
+        e[r] = e_p[r] * sp_
+        for j in range(n):
+            A[r, j] = J[r, j] * sp_
+    for a in range(2):  # rows x_T, y_T of the angular part
+        e_a[a] = X_WT[0, a] * wx + X_WT[1, a] * wy + X_WT[2, a] * wz
+        e[3 + a] = e_a[a] * sa
+        for j in range(n):
+            A[3 + a, j] = (X_WT[0, a] * J[3, j] + X_WT[1, a] * J[4, j] + X_WT[2, a] * J[5, j]) * sa
+    H = np.empty((n, n))
+    g = np.empty(n)
+    lb = np.empty(n)
+    ub = np.empty(n)
+    for i in range(n):
+        for j in range(i, n):
+            acc = 0.0
+            for r in range(5):
+                acc += A[r, i] * A[r, j]
+            H[i, j] = 2.0 * acc
+            H[j, i] = 2.0 * acc
+        H[i, i] += 2.0 * w_reg
+        acc = 0.0
+        for r in range(5):
+            acc += A[r, i] * e[r]
+        g[i] = -2.0 * (acc + w_posture * (q_ref[i] - q[i]))
+        lb[i] = q_min[i] + margin - q[i]
+        ub[i] = q_max[i] - margin - q[i]
+        if dt > 0.0:
+            lb[i] = max(lb[i], -v_max[i] * dt)
+            ub[i] = min(ub[i], v_max[i] * dt)
+        lb[i] = min(lb[i], ub[i])
+    return H, g, lb, ub, e_p, e_a
+
+
+@njit(cache=True)
+def box_qp_interior_kernel(H, g, lb, ub):
+    """(x, ok): x = -H^-1 g by Cholesky, ok when H is positive definite, x is finite and within
+    [lb, ub] (then x solves the box QP; see compensation.ik.box_qp_interior)."""
+    n = g.shape[0]
+    L = np.zeros((n, n))
+    x = np.zeros(n)
+    for j in range(n):
+        d = H[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return x, False
+        L[j, j] = np.sqrt(d)
+        for i in range(j + 1, n):
+            s = H[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / L[j, j]
+    y = np.empty(n)
+    for i in range(n):  # L y = -g
+        s = -g[i]
+        for k in range(i):
+            s -= L[i, k] * y[k]
+        y[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):  # L^T x = y
+        s = y[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
+    for i in range(n):
+        if not (np.isfinite(x[i]) and lb[i] <= x[i] <= ub[i]):
+            return x, False
+    return x, True
+
+
+@njit(cache=True)
+def ik_stream_step(q, M, X_NS, X_NT, p_target, z_target, q_ref, w_position, w_axis, w_reg, w_posture, q_min, q_max,
+                   margin, v_max, dt):
+    """One streaming IK step in one call: the chain's FK and Jacobian at q (chain_fk_jacobian), the
+    QP (qp_pieces_kernel, same arguments) and its no-active-bound solution (box_qp_interior_kernel).
+    Returns (dq, ok, H, g, lb, ub): with ok False a bound binds, and the caller solves the QP."""
+    X_WS, X_WT, J = chain_fk_jacobian(q, M, X_NS, X_NT)
+    H, g, lb, ub, e_p, e_a = qp_pieces_kernel(q, X_WT, J, p_target, z_target, q_ref, w_position, w_axis, w_reg,
+                                              w_posture, q_min, q_max, margin, v_max, dt)
+    dq, ok = box_qp_interior_kernel(H, g, lb, ub)
+    return dq, ok, H, g, lb, ub
+
+
+
+@warms_up
+def _warm_up() -> None:
+    n = 6
+    q, M, X = np.zeros(n), np.tile(np.eye(4), (n, 1, 1)), np.eye(4)
+    _, X_WT, J = chain_fk_jacobian(q, M, X, X)
+    e3 = np.array([0.0, 0.0, 1.0])
+    H, g, lb, ub, _, _ = qp_pieces_kernel(q, X_WT, J, e3, e3, q, 1.0, 0.05, 1e-6, 1e-6, q - 1.0, q + 1.0, 0.0, np.ones(n), 0.004)
+    box_qp_interior_kernel(H, g, lb, ub)
+    ik_stream_step(q, M, X, X, e3, e3, q, 1.0, 0.05, 1e-6, 1e-6, q - 1.0, q + 1.0, 0.0, np.ones(n), 0.004)

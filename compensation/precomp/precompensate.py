@@ -15,8 +15,11 @@ import numpy as np
 
 from ronaf.compensation.precomp.ik import DifferentialIK, IKParams, errors_at, qp_pieces_at
 from ronaf.models.robot import Robot
-from ronaf.models.kernels import precompensate_rows
 from ronaf.models.stiffness import ComplianceModel, JointStiffness
+from ronaf.compensation.precomp.ik import axis_cross, box_qp_interior_kernel, qp_pieces_kernel
+from ronaf.models.chain import chain_fk_jacobian
+from ronaf.models.jit import njit, warms_up
+from ronaf.models.stiffness import joint_compliance
 
 
 @dataclass(frozen=True)
@@ -73,7 +76,7 @@ def precompensate(robot: Robot, X_WI: np.ndarray, p_IT: np.ndarray, F_I: np.ndar
 
 def _sweep_compiled(robot: Robot, ik: DifferentialIK, model: JointStiffness | None, q: np.ndarray, p_des: np.ndarray,
                     F_W: np.ndarray, z_W: np.ndarray, Q: np.ndarray, P: np.ndarray, D: np.ndarray, progress) -> None:
-    """The rows in compiled sweeps (models.kernels.precompensate_rows, in chunks for the progress);
+    """The rows in compiled sweeps (the compiled precompensate_rows, in chunks for the progress);
     a row a sweep cannot finish (a bound binds, or one step misses the tolerance) is done by
     ``_one_row``, the same way as without the kernel."""
     prm, K = ik.params, len(p_des)
@@ -120,3 +123,55 @@ def nominal_X_WI(robot: Robot) -> np.ndarray:
     X = np.eye(4)
     X[:3, 3] = robot.X_WT(robot.nominal_q)[:3, 3]
     return X
+
+
+# ---------------------------------------------------------------- compiled (the sweep over the rows)
+@njit(cache=True)
+def precompensate_rows(k0, k1, q, M, X_NS, X_NT, p_des, F_W, has_model, inv_kq, C_tool, z_W, q_ref, w_position,
+                       w_axis, w_reg, w_posture, q_min, q_max, margin, v_max, dt, tol_p, tol_a, Q, P, D):
+    """compensation.precompensate's sweep over rows k0..k1-1 on a compiled chain with a joint-stiffness
+    model (``has_model``; inv_kq, C_tool as in joint_compliance) or none: per row the deflection
+    D = C(q) F_W at the current q, the command P = p_des - D, and one QP step from the previous q
+    (taken only when the errors exceed tol_p (m) / tol_a (rad), its interior solution). Fills Q, P, D
+    in place. Returns (k, q): k = k1 when all rows are done, else the first row the caller must
+    solve itself (a bound binds, or one step did not reach the tolerance), q where it stands."""
+    X_WS, X, J = chain_fk_jacobian(q, M, X_NS, X_NT)
+    p_cmd = np.empty(3)
+    for k in range(k0, k1):
+        if has_model:
+            C = joint_compliance(X, J, inv_kq, C_tool)
+            for i in range(3):
+                D[k, i] = C[i, 0] * F_W[k, 0] + C[i, 1] * F_W[k, 1] + C[i, 2] * F_W[k, 2]
+        for i in range(3):
+            p_cmd[i] = p_des[k, i] - D[k, i]
+        H, g, lb, ub, e_p, e_a = qp_pieces_kernel(q, X, J, p_cmd, z_W, q_ref, w_position, w_axis, w_reg, w_posture,
+                                                  q_min, q_max, margin, v_max, dt)
+        if np.sqrt(np.sum(e_p * e_p)) >= tol_p or np.sqrt(np.sum(e_a * e_a)) >= tol_a:
+            dq, ok = box_qp_interior_kernel(H, g, lb, ub)
+            if not ok:
+                return k, q
+            q_new = q + dq
+            X_WS, X_new, J_new = chain_fk_jacobian(q_new, M, X_NS, X_NT)
+            wx, wy, wz = axis_cross(X_new, z_W)
+            ep2, ea2 = 0.0, 0.0
+            for i in range(3):
+                ep2 += (p_cmd[i] - X_new[i, 3]) ** 2
+            for a in range(2):
+                ea2 += (X_new[0, a] * wx + X_new[1, a] * wy + X_new[2, a] * wz) ** 2
+            if np.sqrt(ep2) >= tol_p or np.sqrt(ea2) >= tol_a:
+                return k, q
+            q, X, J = q_new, X_new, J_new
+        for i in range(q.shape[0]):
+            Q[k, i] = q[i]
+        for i in range(3):
+            P[k, i] = p_cmd[i]
+    return k1, q
+
+
+
+@warms_up
+def _warm_up() -> None:
+    n = 6
+    q, M, X, e3, Z = np.zeros(n), np.tile(np.eye(4), (n, 1, 1)), np.eye(4), np.array([0.0, 0.0, 1.0]), np.zeros((2, 3))
+    precompensate_rows(0, 2, q, M, X, X, Z, Z, True, np.ones(n), np.eye(3), e3, q, 1.0, 0.05, 1e-6, 1e-6, q - 1.0,
+                       q + 1.0, 0.0, np.ones(n), 0.004, 1e-9, 1e-9, np.zeros((2, n)), np.zeros((2, 3)), np.zeros((2, 3)))

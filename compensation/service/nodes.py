@@ -31,7 +31,7 @@ from ronaf.compensation.service.wire import (BODIES, Command, Control, RobotStat
                                Wrench, decode, encode, key)
 from ronaf.models.cell import SimCell
 from ronaf.models.errors import RonafValueError
-from ronaf.models.kernels import warm_up as warm_up_kernels
+from ronaf.models.jit import warm_up as warm_up_kernels
 from ronaf.models.robot import Robot
 
 PLAN_FILES = ("plan.csv", "joints.csv", "plan.json")

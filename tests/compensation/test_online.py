@@ -287,7 +287,9 @@ def test_nearest_rotation_equals_the_svd_projection():
 WARM_UP_CHECK = r"""
 import sys
 import numpy as np
-from ronaf.models import kernels
+from ronaf.models import contact, jit, milling, poses, sensors, stiffness, chain
+from ronaf.compensation.online import force, safety
+from ronaf.compensation.precomp import ik
 from ronaf.compensation.online.corrector import Corrector, CorrectorConfig, StreamPlan
 from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.models.poses import invert_pose
@@ -298,8 +300,9 @@ cell = make_cell(plan)
 cfg = CorrectorConfig(limits=SafetyLimits(dt=plan.dt), X_MT=invert_pose(cell.X_TM), X_DI=invert_pose(cell.X_WD0) @ plan.X_WI)
 corr = Corrector(plan, cell.robot, cfg)
 corr.warm_up()
-kernels.warm_up()  # what SimNode does for the cell
-dispatchers = {k: v for k, v in vars(kernels).items() if hasattr(v, "signatures")}
+jit.warm_up()  # what SimNode does for the cell
+dispatchers = {f"{m.__name__}.{k}": v for m in (contact, milling, poses, sensors, stiffness, chain, force, safety, ik)
+               for k, v in vars(m).items() if hasattr(v, "signatures")}
 before = {k: len(v.signatures) for k, v in dispatchers.items()}
 rec, _ = run(plan, cell, corr, 1.5)
 after = {k: len(v.signatures) for k, v in dispatchers.items()}

@@ -105,7 +105,7 @@ def test_identified_model_lands_within_50um(robot, trajectory, which):
 
 def test_the_compiled_sweep_is_the_python_loop(robot, trajectory):
     """On the RX90's compiled chain with a joint-stiffness model (and with none) the sweep runs in
-    models.kernels.precompensate_rows; it gives the Python loop's rows to rounding. A
+    the compiled precompensate_rows; it gives the Python loop's rows to rounding. A
     2 mm jump in the path (one linearised step misses the tolerance there) sends that row back to the
     loop's own code mid-sweep, and the sweep goes on after it."""
     t, p_I, F_I = trajectory

@@ -8,14 +8,10 @@ import numpy as np
 import pytest
 
 from ronaf.compensation.precomp.ik import IKParams, box_qp_interior, errors_at, qp_pieces_at
-from ronaf.models.kernels import (
-    blend_pose,
-    box_qp_interior_kernel,
-    min_sq_distance,
-    nearest_index,
-    point_in,
-    relative_pose,
-)
+from ronaf.compensation.online.force import nearest_index
+from ronaf.compensation.online.safety import min_sq_distance
+from ronaf.compensation.precomp.ik import box_qp_interior_kernel
+from ronaf.models.poses import blend_pose, point_in, relative_pose
 from ronaf.models.poses import invert_pose, make_pose, rot_x, rot_y, rot_z
 from ronaf.models.robot import Robot
 from ronaf.models.stiffness import JointStiffness
@@ -160,7 +156,7 @@ def test_distance_and_index_kernels():
 
 
 def _ball_reference(h, x0, y0, res, c, r):
-    """The height-map ball cut in plain numpy (what models.kernels.ball_cut compiles)."""
+    """The height-map ball cut in plain numpy (what models.milling.ball_cut compiles)."""
     nx, ny = h.shape
     x = x0 + res * np.arange(nx) - c[0]
     y = y0 + res * np.arange(ny) - c[1]
@@ -192,7 +188,7 @@ def test_ball_cut_matches_the_numpy_reference():
 
 
 def test_secular_direction_solves_the_step_equation():
-    from ronaf.models.kernels import secular_direction
+    from ronaf.models.contact import secular_direction
 
     rng = np.random.default_rng(7)
     u_old = np.array([0.0, 0.0, -1.0])
@@ -217,7 +213,7 @@ def test_secular_direction_solves_the_step_equation():
 def test_sensor_kernels_match_numpy():
     """The F/T reading (wrench at the sensor, bias walk, noise, clipping, quantisation) and the
     tracker's noisy pose against the same arithmetic in numpy."""
-    from ronaf.models.kernels import ft_reading, ft_reading_of_force, noisy_pose
+    from ronaf.models.sensors import ft_reading, ft_reading_of_force, noisy_pose
     from ronaf.models.sensors import _rotvec_to_R
 
     rng = np.random.default_rng(4)
@@ -251,11 +247,12 @@ def test_sensor_kernels_match_numpy():
 def test_milling_period_in_W_is_the_period_in_I():
     """milling_period_W: the same period as milling_period on the burr, compliance and force mapped
     between W and I by X_WI."""
-    from ronaf.models.kernels import ball_cut, milling_period, milling_period_W
+    from ronaf.models.contact import ContactMaterial, milling_period, milling_period_W
+    from ronaf.models.milling import ball_cut
 
     rng = np.random.default_rng(5)
     res, x0, y0 = 1e-4, -4e-3, -4e-3
-    mat = np.array([5e6, 3e-3, 0.6, 1.4, 1e3, 1.2, 2.25e-3, 5e-5])
+    mat = ContactMaterial(5e6, 3e-3, 0.6, 1.4, 1e3, 1.2, 2.25e-3, 5e-5)
     X_WI = make_pose(rot_z(0.7) @ rot_x(0.2), np.array([0.5, 0.1, 0.3]))
     R, o = X_WI[:3, :3], X_WI[:3, 3]
     for _ in range(20):
@@ -275,7 +272,7 @@ def test_milling_period_in_W_is_the_period_in_I():
         np.testing.assert_allclose(n_out, n_I, atol=1e-15)
         np.testing.assert_allclose(u2, u, atol=1e-9)
         assert abs(f2 - f) <= 1e-9 * max(f, 1.0) and abs(A2 - A) <= 1e-15 and ok2 == ok
-        F_I = (-u + np.array([0.0, 0.0, mat[3] * max(1 - u[2] ** 2, 0.0)])) * f if A > 1e-12 else np.zeros(3)
+        F_I = (-u + np.array([0.0, 0.0, mat.k_axial * max(1 - u[2] ** 2, 0.0)])) * f if A > 1e-12 else np.zeros(3)
         np.testing.assert_allclose(F_W, R @ F_I, atol=1e-9)
         assert A > 0 and f > 0  # the burr cuts
 
@@ -332,7 +329,7 @@ def _force_correction_reference(p_I, p_cmd_rows, F_rows, u_rows, k, w, R_WI, t_W
 
 
 def test_force_correction_matches_the_numpy_reference():
-    from ronaf.models.kernels import force_correction
+    from ronaf.compensation.online.force import ForceGains, LearntScale, PlanRows, force_correction
 
     rng = np.random.default_rng(4)
     n = 6
@@ -349,7 +346,11 @@ def test_force_correction_matches_the_numpy_reference():
                 rng.normal(0, 1e-4, 3), rng.normal(0, 1e-4, 3), 0.1, rng.uniform(0.2, 1.0), bool(trial % 4), 1.0, 0.02, 0.004)
         learnt = tuple(rng.uniform(0.5, 50.0, 4)) + tuple(rng.uniform(0.5, 2.0, 2))
         tail = (mode, bool(trial % 5), rng.uniform(1e-6, 1e-4), 3.0)
-        got = force_correction(*args, *learnt, *tail)
+        p_I_, p_cmd_, F_, u_, k_, w_, R_, t_, C_, F_meas, F_pred_f, corr_force, corr_tracker, a, slow, fresh, min_sq, b_fast, b_slow = args
+        gains = ForceGains(a, min_sq, b_fast, b_slow, *tail)
+        got = force_correction(PlanRows(p_I_, p_cmd_, F_, u_, R_, t_), k_, w_, C_, F_meas, F_pred_f, corr_force, corr_tracker,
+                               slow, fresh, gains, LearntScale(*learnt))
+        got = got[:6] + tuple(got[6])
         ref = _force_correction_reference(*args, learnt, *tail)
         for g, r_ in zip(got, ref):
             np.testing.assert_allclose(g, r_, rtol=1e-12, atol=1e-18)
@@ -360,7 +361,7 @@ def test_private_cache_dir_is_this_users_and_closed_to_others(tmp_path):
     import os
     import stat
 
-    from ronaf.models.kernels import private_cache_dir
+    from ronaf.models.jit import private_cache_dir
 
     if not hasattr(os, "getuid"):
         pytest.skip("no user ids on this system")
@@ -376,7 +377,7 @@ def test_private_cache_dir_is_this_users_and_closed_to_others(tmp_path):
 
 
 def _kernel_in_fresh_process(tmp_path, locators: str):
-    """Import models.kernels in a new interpreter where numba may only use the cache ``locators``,
+    """Import a kernel module in a new interpreter where numba may only use the cache ``locators``,
     with the temporary directory in tmp_path, and run one kernel."""
     import os
     import subprocess
@@ -386,8 +387,8 @@ def _kernel_in_fresh_process(tmp_path, locators: str):
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     env |= {"NUMBA_CACHE_LOCATOR_CLASSES": locators, "TMPDIR": str(tmp_path),
             "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
-    code = ("import numpy as np, ronaf.models.kernels as k; "
-            "print(k.nearest_index(np.array([0.0, 0.25, 0.5, 0.75]), 0.6))")
+    code = ("import numpy as np; from ronaf.compensation.online.force import nearest_index; "
+            "print(nearest_index(np.array([0.0, 0.25, 0.5, 0.75]), 0.6))")
     return subprocess.run([sys.executable, "-W", "always", "-c", code], env=env, capture_output=True, text=True, timeout=120)
 
 

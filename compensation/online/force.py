@@ -1,0 +1,153 @@
+"""The online force correction of one cycle, compiled (numba): see ``corrector.Corrector.step``."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from typing import NamedTuple
+
+from ronaf.models.jit import njit, warms_up
+from ronaf.models.poses import mv
+
+
+class PlanRows(NamedTuple):
+    """The plan as the force correction reads it: planned burr centres p_I (N, 3; m, I), commands
+    p_cmd_W (N, 3; m, W), predicted forces F_W (N, 3; N, W), feed directions u_W (N - 1, 3; W, zero
+    where the plan stands still), and the registration R_WI (3, 3), t_WI (3,; m)."""
+
+    p_I: np.ndarray
+    p_cmd_W: np.ndarray
+    F_W: np.ndarray
+    u_W: np.ndarray
+    R_WI: np.ndarray
+    t_WI: np.ndarray
+
+
+class ForceGains(NamedTuple):
+    """The force correction's constants: the force filter's gain a per cycle, the square of the
+    least predicted force (N^2) the ratio is learnt at, the fast and slow learning gains per cycle,
+    the mode (0 none, 1 scale, 2 measured), whether the lead along the feed takes the smaller ratio,
+    the measured mode's largest step per cycle (m) and its release factor."""
+
+    a: float
+    min_sq: float
+    b_fast: float
+    b_slow: float
+    mode: int
+    along_min: bool
+    max_step: float
+    release_factor: float
+
+
+class LearntScale(NamedTuple):
+    """The learnt measured-over-predicted force ratio: the fast average's numerator and denominator,
+    the slow average's, and the two ratios (clipped to 0.5-2)."""
+
+    num: float
+    den: float
+    slow_num: float
+    slow_den: float
+    fast: float
+    slow: float
+
+
+@njit(cache=True)
+def nearest_index(t: np.ndarray, t0: float) -> int:
+    """Index of the entry of t closest to t0 (entries at -inf never win against a finite one)."""
+    best, k = np.inf, 0
+    for i in range(t.shape[0]):
+        d = abs(t[i] - t0)
+        if d < best:
+            best, k = d, i
+    return k
+
+
+@njit(cache=True)
+def force_correction(rows: PlanRows, k: int, w: float, C: np.ndarray, F_meas: np.ndarray, F_pred_f: np.ndarray,
+                     corr_force: np.ndarray, corr_tracker: np.ndarray, slow: float, fresh_running: bool, gains: ForceGains,
+                     learnt: LearntScale):
+    """One cycle of the online force correction of ``Corrector.step`` (see there), compiled: the
+    plan at (k, w) between rows k and k + 1, the predicted force through the measurement's filter,
+    the learnt measured-over-predicted ratios (learnt only when ``fresh_running`` and the predicted
+    force exceeds sqrt(gains.min_sq)), and the correction of ``gains.mode``: 0 none, 1 "scale" (the
+    plan's force times the learnt ratio through the compliance C (m/N, W) at the measured joints;
+    along the feed the smaller ratio when ``gains.along_min``), 2 "measured" (the deflection under
+    the measured force F_meas (N, W) across the feed, rate-limited to gains.max_step per cycle,
+    gains.release_factor times faster while shrinking; only when ``fresh_running``). ``slow`` is
+    the feed rate to the force exponent. Returns (F_pred_f, p_cmd, F_pred, corr_force, unload, corr,
+    learnt), vectors in W (m, N)."""
+    p_I, p_cmd_rows, F_rows, u_rows, R_WI, t_WI = rows
+    a, min_sq, b_fast, b_slow, mode, along_min, max_step, release_factor = gains
+    scale_num, scale_den, slow_num, slow_den, force_scale, force_scale_slow = learnt
+    c0 = 1.0 - w
+    p_plan = np.empty(3)
+    p_cmd = np.empty(3)
+    F_pred = np.empty(3)
+    Ff = np.empty(3)
+    for i in range(3):
+        p_plan[i] = c0 * p_I[k, i] + w * p_I[k + 1, i]
+        p_cmd[i] = c0 * p_cmd_rows[k, i] + w * p_cmd_rows[k + 1, i]
+        F_pred[i] = c0 * F_rows[k, i] + w * F_rows[k + 1, i]
+        Ff[i] = F_pred_f[i] + a * (F_pred[i] - F_pred_f[i])  # delayed like the measurement
+    p_plan_W = mv(R_WI, p_plan)
+    for i in range(3):
+        p_plan_W[i] += t_WI[i]
+    n2 = (Ff[0] * Ff[0] + Ff[1] * Ff[1] + Ff[2] * Ff[2]) * slow * slow
+    if fresh_running and n2 > min_sq:
+        m = (F_meas[0] * Ff[0] + F_meas[1] * Ff[1] + F_meas[2] * Ff[2]) * slow
+        scale_num += b_fast * (m - scale_num)
+        scale_den += b_fast * (n2 - scale_den)
+        force_scale = min(max(scale_num / scale_den, 0.5), 2.0)
+        slow_num += b_slow * (m - slow_num)
+        slow_den += b_slow * (n2 - slow_den)
+        force_scale_slow = min(max(slow_num / slow_den, 0.5), 2.0)
+    comp = p_plan_W - p_cmd  # what the plan already compensated (C F_pred, or nothing), at full feed
+    cf = corr_force.copy()
+    if mode == 1:
+        CF = mv(C, F_pred)
+        g = -(slow * force_scale)
+        lead = np.empty(3)
+        for i in range(3):
+            lead[i] = g * CF[i]
+        along = min(force_scale, force_scale_slow) if along_min else force_scale
+        if along < force_scale:
+            lu = (1.0 - along / force_scale) * (lead[0] * u_rows[k, 0] + lead[1] * u_rows[k, 1] + lead[2] * u_rows[k, 2])
+            for i in range(3):
+                lead[i] -= lu * u_rows[k, i]
+        for i in range(3):
+            cf[i] = slow * comp[i] + lead[i]
+    elif mode == 2 and fresh_running:
+        CF = mv(C, F_meas)
+        desired = np.empty(3)
+        for i in range(3):
+            desired[i] = comp[i] - CF[i]
+        du = desired[0] * u_rows[k, 0] + desired[1] * u_rows[k, 1] + desired[2] * u_rows[k, 2]
+        for i in range(3):
+            desired[i] -= du * u_rows[k, i]
+        d = desired - corr_force
+        n = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        step = max_step
+        if desired[0] ** 2 + desired[1] ** 2 + desired[2] ** 2 < corr_force[0] ** 2 + corr_force[1] ** 2 + corr_force[2] ** 2:
+            step *= release_factor
+        for i in range(3):
+            cf[i] = desired[i] if n <= step else corr_force[i] + d[i] * (step / n)
+    unload = np.zeros(3)
+    if mode != 2:  # the plan's own compensation at the current feed (a measured force falls with the feed by itself)
+        for i in range(3):
+            unload[i] = (1.0 - slow) * comp[i]
+    corr = cf + corr_tracker
+    return Ff, p_cmd, F_pred, cf, unload, corr, LearntScale(scale_num, scale_den, slow_num, slow_den, force_scale, force_scale_slow)
+
+
+
+@warms_up
+def _warm_up() -> None:
+    e3 = np.array([0.0, 0.0, 1.0])
+    nearest_index(np.zeros(4), 0.0)
+    R3 = np.zeros((2, 3))
+    rows = PlanRows(R3, R3, R3, R3[:1], np.eye(3), e3)
+    for mode in (0, 1, 2):
+        force_correction(rows, 0, 0.5, np.eye(3), e3, e3, e3, e3, 1.0, True, ForceGains(0.1, 1.0, 0.1, 0.01, mode, True, 1e-5, 1.0),
+                         LearntScale(0.0, 0.0, 0.0, 0.0, 1.0, 1.0))

@@ -1,0 +1,217 @@
+"""The simulated burr's contact with the stock, one controller period at a time (compiled, numba).
+
+The quasi-static compliant arm and the cutting force solved together each period: the feed
+direction the burr really steps along, the force it ends the period with (docs/MILLING.md). Used by
+the simulated cell (``models.cell.MillingForce``) only: this is the simulated world's truth.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from ronaf.models.jit import njit, warms_up
+from ronaf.models.milling import ball_cut
+from ronaf.models.poses import mtv, mv
+
+
+class ContactMaterial(NamedTuple):
+    """The cutting constants the contact kernels use: specific force k_c (N/m^2 at v_ref), reference
+    speed v_ref (m/s), speed exponent, axial ratio k_axial, edge force k_edge (N/m), the force scale
+    of the simulated world, the burr radius (m) and the creep speed v_creep (m/s)."""
+
+    k_c: float
+    v_ref: float
+    exponent: float
+    k_axial: float
+    k_edge: float
+    scale: float
+    tool_radius: float
+    v_creep: float
+
+
+@njit(cache=True)
+def secular_direction(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray) -> np.ndarray:
+    """The unit u with b = lambda u + Cf u for some lambda >= 0 (Cf symmetric positive semidefinite,
+    m; b in m): the burr's own step solved together with the deflection along it (see
+    models.cell.MillingForce._direction). u_old when the step is shorter than the deflection
+    (no solution with lambda >= 0) or degenerate."""
+    return _secular(Cf, b, u_old)[0]
+
+
+@njit(cache=True)
+def _secular(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray):
+    """(u, s2): secular_direction's u, and s2 = |Cf^-1 b|^2, which is at most 1 where there is no
+    solution with lambda >= 0 (Cf = f C: at the force f sqrt(s2) the solution is lambda = 0, the burr
+    at rest against the stock)."""
+    w, Q = np.linalg.eigh(Cf)
+    w = np.maximum(w, 1e-12)  # m: a direction without compliance
+    bq = mtv(Q, b)
+    s2 = np.sum((bq / w) ** 2)
+    if s2 <= 1.0:
+        return u_old, s2
+    # |r(l)| = 1 with r = (l + w)^-1 bq: Newton on psi(l) = 1/|r(l)| - 1, which is increasing, concave
+    # and nearly linear in l (the secular-equation form of trust-region solvers), from l = 0 where
+    # psi < 0: monotone, no overshoot, a few steps even when an eigenvalue is tiny (Newton on
+    # |r|^2 - 1 instead grows l by only ~1.5x per step there)
+    lam = 0.0
+    for _ in range(60):
+        rr = bq / (lam + w)
+        nr = np.sqrt(np.sum(rr * rr))
+        if nr - 1.0 < 1e-12:
+            break
+        lam += (nr - 1.0) * nr * nr / np.sum(rr * rr / (lam + w))
+    u = mv(Q, bq / (lam + w))
+    nu = np.sqrt(np.sum(u * u))
+    return (u / nu if nu > 1e-12 else u_old), s2
+
+
+@njit(cache=True)
+def _cut_speed(f: float, A: float, mat: np.ndarray) -> float:
+    """The feed (m/s) at which a cut of cross-section A (m^2) needs the feed force f (N): the cutting
+    model inverted, plus the rubbing creep. mat = (k_c, v_ref, exponent, k_axial, k_edge, scale,
+    tool_radius, v_creep)."""
+    k_c, v_ref, e, k_edge, s, r, v_creep = mat.k_c, mat.v_ref, mat.exponent, mat.k_edge, mat.scale, mat.tool_radius, mat.v_creep
+    edge = k_edge * A / r
+    cut = max(f / s - edge, 0.0) / (k_c * A)
+    return v_ref * cut ** (1.0 / e) + v_creep * f / (s * (edge + k_c * A) + 1e-12)
+
+
+@njit(cache=True)
+def _axial_part(u: np.ndarray, k_axial: float) -> float:
+    return k_axial * max(1.0 - u[2] * u[2], 0.0)
+
+
+@njit(cache=True)
+def _feed_force_end(u: np.ndarray, drive: np.ndarray, C: np.ndarray, has_C: bool, A: float, f_prev: float,
+                    dt: float, mat: np.ndarray) -> float:
+    """The feed-opposing force (N) at the end of the period for feed direction u, engagement A and
+    the arm's drive (m), from f_prev: df/dt = (v_drive - v(f, A)) / c along u, clipped at the
+    equilibrium; backing off unloads the spring."""
+    if A <= 1e-12:
+        return 0.0
+    k_c, v_ref, e, k_axial, k_edge, s, r = mat.k_c, mat.v_ref, mat.exponent, mat.k_axial, mat.k_edge, mat.scale, mat.tool_radius
+    v_drive = (drive[0] * u[0] + drive[1] * u[1] + drive[2] * u[2]) / dt
+    a = _axial_part(u, k_axial)
+    f_eq = s * (k_c * A * (max(v_drive, 0.0) / v_ref) ** e + k_edge * A / r)
+    c = 0.0
+    if has_C:
+        d = np.array([-u[0], -u[1], -u[2] + a])
+        Cd = mv(C, d)
+        c = -(u[0] * Cd[0] + u[1] * Cd[1] + u[2] * Cd[2])
+    if c <= 1e-9:
+        return f_eq
+    f_new = f_prev + dt * (v_drive - _cut_speed(f_prev, A, mat)) / c
+    if v_drive < 0.0:
+        return max(f_new, 0.0)
+    if f_prev <= f_eq:
+        return max(min(f_new, f_eq), 0.0)
+    return max(max(f_new, f_eq), 0.0)
+
+
+@njit(cache=True)
+def _feed_direction(n: np.ndarray, p_act: np.ndarray, has_p_act: bool, C: np.ndarray, has_C: bool, f: float,
+                    u_keep: np.ndarray, f_axial: float):
+    """The burr's feed direction for the feed force f and the axial force f_axial (N, along +z) it
+    ends the period with (see models.cell.MillingForce), and the largest feed force (N) the spring
+    holds without the burr stepping back against its cut: inf where the step equation has a
+    solution, f |(f C)^-1 b| below f where it has none (u is then kept)."""
+    if not has_p_act:
+        return u_keep, np.inf
+    if not has_C or f <= 0.0:
+        b = n - p_act
+        nb = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
+        return (b / nb if nb > 1e-10 else u_keep), np.inf
+    b = n + f_axial * C[:, 2] - p_act
+    u, s2 = _secular(f * 0.5 * (C + C.T), b, u_keep)
+    return u, (f * np.sqrt(s2) if s2 < 1.0 else np.inf)
+
+
+@njit(cache=True)
+def _engagement(h: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray, probe: float,
+                r: float) -> float:
+    ahead = ball_cut(h, x0, y0, res, p[0] + probe * u[0], p[1] + probe * u[1], p[2] + probe * u[2], r, False)
+    here = ball_cut(h, x0, y0, res, p[0], p[1], p[2], r, False)
+    return max(ahead - here, 0.0) / probe
+
+
+@njit(cache=True)
+def milling_period(h: np.ndarray, x0: float, y0: float, res: float, n: np.ndarray, p: np.ndarray, p_act: np.ndarray,
+                   has_p_act: bool, C: np.ndarray, has_C: bool, u_prev: np.ndarray, f_prev: float, drive: np.ndarray,
+                   mat: np.ndarray, dt: float, probe: float, f_turn: float, iterations: int):
+    """One period of models.cell.MillingForce (frame I, SI): the feed direction u and the feed force f
+    at its end as a fixed point (u solved with the feed and the axial force the period ends at, f
+    integrated along u), the engagement A probed again when u turns by more than ~2 degrees from
+    where it was last probed. The first pass starts from the forces of the period before; the later
+    ones average the last two feed forces (the undamped iteration can alternate between a burr the
+    axial force lifts off the stock and one that cuts). Returns (u, f, A, settled); unsettled, the
+    first pass. n, p: the undeflected burr centre and where the burr is estimated to be; p_act:
+    where it was last period; mat as in _cut_speed."""
+    k_axial = mat.k_axial
+    f, f_ax, u = f_prev, f_prev * _axial_part(u_prev, k_axial), u_prev
+    u1, u_A = u_prev, u_prev
+    f1, A1, A = 0.0, 0.0, 0.0
+    for it in range(iterations):
+        u, f_hold = _feed_direction(n, p_act, has_p_act, C, has_C, f, u, f_ax)
+        if f_prev > f_turn and u[0] * u_prev[0] + u[1] * u_prev[1] + u[2] * u_prev[2] < 0.5:
+            u = u_prev  # a loaded burr sits against the stock: the arm backing off unloads it, not turns it
+        if it == 0 or u[0] * u_A[0] + u[1] * u_A[1] + u[2] * u_A[2] < 0.9994:
+            A, u_A = _engagement(h, x0, y0, res, p, u, probe, mat.tool_radius), u
+        # a burr whose step would go back against its cut at this force is not pressing into the
+        # stock: the force is at most what the spring holds with the burr at rest (lambda = 0)
+        f_new = min(_feed_force_end(u, drive, C, has_C, A, f_prev, dt, mat), f_hold)
+        a = _axial_part(u, k_axial)
+        f_ax_new = f_new * a
+        if it == 0:
+            u1, f1, A1 = u, f_new, A
+        if abs(f_new - f) <= 1e-3 * max(f_new, 1e-3) and abs(f_ax_new - f_ax) <= 1e-3 * max(f_ax_new, 1e-3):
+            return u, f_new, A, True
+        f = f_new if it == 0 else 0.5 * (f + f_new)
+        f_ax = f * a
+    return u1, f1, A1, False
+
+
+@njit(cache=True)
+def milling_period_W(h: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, n_W: np.ndarray,
+                     p_W: np.ndarray, p_act: np.ndarray, has_p_act: bool, C_W: np.ndarray, has_C: bool,
+                     u_prev: np.ndarray, f_prev: float, n_last: np.ndarray, mat: np.ndarray, dt: float, probe: float,
+                     f_turn: float, iterations: int):
+    """``milling_period`` with the burr in W: n_W the undeflected burr centre, p_W where it is
+    estimated to be, C_W the compliance in W; n_last, p_act (I) from the period before. Returns
+    (F_W (N, the force on the burr in W), n_I, u, f, A, settled)."""
+    n, p, C = np.empty(3), np.empty(3), np.zeros((3, 3))
+    for i in range(3):  # R^T (x - o), R^T C R with R = X_WI[:3, :3], o = X_WI[:3, 3] (3x3: loops beat BLAS)
+        n[i] = p[i] = 0.0
+        for k in range(3):
+            n[i] += X_WI[k, i] * (n_W[k] - X_WI[k, 3])
+            p[i] += X_WI[k, i] * (p_W[k] - X_WI[k, 3])
+    if has_C:
+        for i in range(3):
+            for j in range(3):
+                acc = 0.0
+                for k in range(3):
+                    for m in range(3):
+                        acc += X_WI[k, i] * C_W[k, m] * X_WI[m, j]
+                C[i, j] = acc
+    u, f, A, settled = milling_period(h, x0, y0, res, n, p, p_act, has_p_act, C, has_C, u_prev, f_prev, n - n_last,
+                                      mat, dt, probe, f_turn, iterations)
+    F = np.zeros(3)
+    if A > 1e-12:
+        d0, d1, d2 = -u[0] * f, -u[1] * f, (-u[2] + _axial_part(u, mat.k_axial)) * f
+        for i in range(3):
+            F[i] = X_WI[i, 0] * d0 + X_WI[i, 1] * d1 + X_WI[i, 2] * d2
+    return F, n, u, f, A, settled
+
+
+
+@warms_up
+def _warm_up() -> None:
+    X, e3 = np.eye(4), np.array([0.0, 0.0, 1.0])
+    secular_direction(1e-5 * np.eye(3), np.array([1e-3, 0.0, 0.0]), -e3)
+    mat = ContactMaterial(5e6, 3e-3, 0.6, 1.4, 1e3, 1.0, 2.25e-3, 5e-5)
+    milling_period(np.zeros((4, 4)), 0.0, 0.0, 1e-4, e3, e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0, e3, mat,
+                   0.004, 1e-4, 1.0, 4)
+    # the cell passes the burr's position as a column of its 4x4 pose (a strided view)
+    milling_period_W(np.zeros((4, 4)), 0.0, 0.0, 1e-4, X, X[:3, 3], e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0, e3,
+                     mat, 0.004, 1e-4, 1.0, 4)
