@@ -42,7 +42,8 @@ def lockstep_per_cycle(plan_dir: Path, shared: bool, n: int = 3000) -> float:
     import socket
 
     from ronaf.compensation.dryrun import workflow as D
-    from ronaf.compensation.online.corrector import CorrectorConfig, StreamPlan
+    from ronaf.compensation.online.corrector import CorrectorConfig
+    from ronaf.compensation.precomp.plandir import StreamPlan
     from ronaf.compensation.online.safety import SafetyLimits
     from ronaf.compensation.service.wire import Command
     from ronaf.models.robot import Robot

@@ -16,7 +16,8 @@ import numpy as np
 import zenoh
 
 from ronaf.compensation.cli.main import main as ronaf
-from ronaf.compensation.online.corrector import Corrector, CorrectorConfig, StreamPlan
+from ronaf.compensation.online.corrector import Corrector, CorrectorConfig
+from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.compensation.service.nodes import Streamer, lateness_summary, make_config
 from ronaf.compensation.service.sim_bridge import Latest, Sequencer, cell_messages

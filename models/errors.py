@@ -29,3 +29,13 @@ class IdentificationError(RonafValueError):
 
 class CalibrationError(RonafValueError):
     """Calibration data are degenerate (static pivot, collinear points, too little spread)."""
+
+
+class InternalError(RonafError):
+    """ronaf broke one of its own rules (an illegal state change, an inconsistent plan): a bug, not
+    bad input; the stream goes to a safe state."""
+
+
+class FileFormatError(RonafValueError):
+    """A file ronaf reads (plan directory, calibration JSON, TOML, CSV, mesh) is missing, unreadable
+    or lacks a field; the message names the file and the field."""

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ronaf.models.errors import RonafValueError
@@ -50,6 +52,27 @@ def invert_pose(X: np.ndarray) -> np.ndarray:
     """Inverse of a rigid transform (X_AB -> X_BA)."""
     R, p = X[:3, :3], X[:3, 3]
     return make_pose(R.T, -R.T @ p)
+
+
+def quat_from_R(R: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix (its 3x3 part is read)."""
+    M = R[:3, :3].tolist()  # Python floats: this runs for a tracker frame's three poses
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = M
+    t = r00 + r11 + r22
+    if t > 0:
+        s = 2.0 * math.sqrt(t + 1.0)
+        q = np.array([0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s])
+    else:
+        i = 0 if r00 >= r11 and r00 >= r22 else (1 if r11 >= r22 else 2)  # the first largest, as argmax
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1.0 + M[i][i] - M[j][j] - M[k][k], 1e-300))
+        q = [0.0] * 4
+        q[0] = (M[k][j] - M[j][k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (M[j][i] + M[i][j]) / s
+        q[1 + k] = (M[k][i] + M[i][k]) / s
+        q = np.array(q)
+    return q / math.sqrt(q.dot(q))
 
 
 # ---------------------------------------------------------------- compiled (per-cycle) pose helpers

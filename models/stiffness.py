@@ -161,6 +161,39 @@ def deflection_W(model: ComplianceModel, robot: RobotLike, q: np.ndarray, F_W: n
     return model.compliance_W(robot, q) @ np.asarray(F_W, dtype=float)
 
 
+def model_to_params(model: ComplianceModel | None) -> dict | None:
+    """A compliance model as plan.json records it ({"name": ..., and its parameters in SI}); None
+    for none. ``model_from_params`` reads it back."""
+    if model is None:
+        return None
+    d = {"name": model.name}
+    for k in ("k", "C_T", "kq", "tool_k"):
+        v = getattr(model, k, None)
+        if v is not None:
+            d[k] = [None if not np.isfinite(x) else float(x) for x in np.ravel(v)] if k != "C_T" else np.asarray(v).tolist()
+    return d
+
+
+def model_from_params(p: dict | None) -> ComplianceModel | None:
+    """The compliance model a ``model_to_params`` record describes (None: no model). An unknown
+    name, or a missing or malformed parameter: RonafValueError naming it."""
+    if not p:
+        return None
+    name = p.get("name")
+    try:
+        if name == "joint":
+            return JointStiffness(tuple(np.inf if v is None else float(v) for v in p["kq"]), tuple(p["tool_k"]))
+        if name == "paper":
+            return ToolDiagonal(tuple(p["k"]))
+        if name == "matrix":
+            return ToolMatrix(np.asarray(p["C_T"], float))
+    except KeyError as e:
+        raise RonafValueError(f"compensation model {name!r}: parameter {e} is missing") from None
+    except (TypeError, ValueError) as e:
+        raise RonafValueError(f"compensation model {name!r}: {e}") from None
+    raise RonafValueError(f"unknown compensation model {name!r} (known: joint, paper, matrix)")
+
+
 # ---------------------------------------------------------------- compiled
 @njit(cache=True)
 def joint_compliance(X_WT: np.ndarray, J: np.ndarray, inv_kq: np.ndarray, C_tool: np.ndarray) -> np.ndarray:

@@ -4,21 +4,21 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import time
 import warnings
-from dataclasses import asdict, dataclass
-from pathlib import Path as FsPath
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import trimesh
 
 from ronaf.models.errors import GeometryError
-from ronaf.models.io import atomic_write_bytes, atomic_write_text
 from ronaf.planner.cavity import Cavity
 from ronaf.planner.layers import build_path, level_regions, plan_levels, scallop_stepover
+from ronaf.planner.feeds import FeedParams
 from ronaf.planner.path import KINDS, Path
+from ronaf.planner.timing import TimingParams
+from ronaf.planner.trajectory import Trajectory, time_path
 
 
 @dataclass(frozen=True)
@@ -176,32 +176,36 @@ def path_picture(path: Path, title: str = "") -> bytes:
     return buf.getvalue()
 
 
-def write_plan_dir(out: str | FsPath, rows: dict[str, np.ndarray], meta: dict, picture: bytes | None,
-                   fmt: dict[str, str] | None = None, extra: dict[str, str] | None = None) -> FsPath:
-    """Write plan.csv, plan.json, path.png and extra files into ``out``, each file atomically."""
-    out = FsPath(out)
-    if out.exists() and not out.is_dir():
-        raise GeometryError(f"--out {out} exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "plan.csv", plan_csv(rows, fmt))
-    for name, text in (extra or {}).items():
-        atomic_write_text(out / name, text)
-    if picture is not None:
-        atomic_write_bytes(out / "path.png", picture)
-    atomic_write_text(out / "plan.json", json.dumps(meta, indent=2, default=_json_default) + "\n")
-    return out
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o)}")
-
-
 def params_dict(params: PathParams) -> dict:
     d = asdict(params)
     d["effective_stepover"] = params.effective_stepover
     d["effective_wall_step"] = params.effective_wall_step
     return d
+
+
+@dataclass(frozen=True)
+class PlanParams:
+    """Everything the planner takes (SI): the path's geometry, the force-limited feeds, the timing."""
+
+    path: PathParams = field(default_factory=PathParams)
+    feeds: FeedParams = field(default_factory=FeedParams)
+    timing: TimingParams = field(default_factory=TimingParams)
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A planned and timed mill path: the path (vertices of T in I), its report, the trajectory at
+    the controller period, and the parameters it was made with."""
+
+    path: Path
+    report: PathReport
+    trajectory: Trajectory
+    params: PlanParams
+
+
+def make_plan(shape: trimesh.Trimesh, params: PlanParams = PlanParams()) -> Plan:
+    """Plan the layered concentric path for an implant shape (a mesh in m in the implant frame I)
+    and time it under the force-based feed limits and the Cartesian limits."""
+    path, rep = plan_path(shape, params.path)
+    traj = time_path(path, params.path.tool_radius, params.feeds, params.timing)
+    return Plan(path, rep, traj, params)

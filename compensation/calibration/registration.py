@@ -11,7 +11,6 @@ fiducials from that axis.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -124,25 +123,6 @@ def frame_from_points(origin: np.ndarray, on_x: np.ndarray, in_xy: np.ndarray) -
         raise CalibrationError("the three points are (nearly) collinear: the frame's plane is not determined")
     y /= np.linalg.norm(y)
     return make_pose(np.column_stack([x, y, np.cross(x, y)]), o)
-
-
-@dataclass
-class DRBMonitor:
-    """Watches a dynamic reference base: alarm when it moves from its pose at registration by more
-    than ``max_translation`` (m) or ``max_rotation`` (rad)."""
-
-    X_ref: np.ndarray
-    max_translation: float = 0.5e-3
-    max_rotation: float = np.radians(0.5)
-
-    def check(self, X_now: np.ndarray) -> tuple[bool, float, float]:
-        """(moved, translation m, rotation rad) of the current pose against the reference."""
-        X_now = np.asarray(X_now, float)
-        d = X_now[:3, 3] - self.X_ref[:3, 3]  # the origin's displacement (in the reference's parent frame)
-        dt = math.sqrt(d.dot(d))
-        cos = (float((self.X_ref[:3, :3] * X_now[:3, :3]).sum()) - 1.0) / 2.0  # trace(R_ref^T R_now)
-        ang = math.acos(min(max(cos, -1.0), 1.0))
-        return (dt > self.max_translation or ang > self.max_rotation), dt, ang
 
 
 def hand_eye(X_WF: np.ndarray, X_OM: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:

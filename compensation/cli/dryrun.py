@@ -11,6 +11,7 @@ import threading
 import time
 from pathlib import Path
 
+from ronaf.compensation.precomp.job import PlanJob, make_plan_dir, path_points
 from ronaf.models.errors import RonafValueError
 
 MM = 1e-3
@@ -119,21 +120,10 @@ def variant_configs(base, k: tuple, X_MT, X_DI) -> dict:
             "full": replace(base, use_force=True, X_MT=X_MT, X_DI=X_DI)}
 
 
-def _plan_args(shape, units, out, compensation: str, stiffness, placement, plan_cfg: dict,
-               picture: bool = False) -> argparse.Namespace:
-    """``ronaf plan``'s arguments for one of the dry run's plans ([plan] keys are its flags)."""
-    from ronaf.compensation.cli import plan as plan_cli
-
-    p = argparse.ArgumentParser()
-    plan_cli.add_arguments(p)
-    a = p.parse_args([])
-    a.shape, a.units, a.out, a.no_picture = shape, units, out, not picture
-    a.compensation, a.stiffness, a.placement = compensation, stiffness, placement
-    for k, v in plan_cfg.items():
-        if not hasattr(a, k):
-            raise RonafValueError(f"[plan]: unknown key {k!r}")
-        setattr(a, k, v)
-    return a
+def _plan_job(shape, units, compensation: str, stiffness, placement, plan_cfg: dict) -> PlanJob:
+    """One of the dry run's plans: the [plan] table's options (``ronaf plan``'s) and the calibration's files."""
+    job = PlanJob.from_options(dict(plan_cfg), "[plan]")
+    return job.with_(shape=shape, units=units, compensation=compensation, stiffness=stiffness, placement=placement)
 
 
 class _Prefixed:
@@ -157,22 +147,22 @@ class _Prefixed:
         return False  # progress as whole lines: a live counter would interleave with the other plan's
 
 
-def _make_plan(args: argparse.Namespace):
-    """``ronaf plan`` in a worker process (one of the dry run's two plans), its report lines labelled
-    with the plan's name; returns the plan as the streamer reads it from the directory written (read
-    here, the two plans' CSVs are parsed at the same time)."""
-    from ronaf.compensation.cli import plan as plan_cli
-    from ronaf.compensation.online.corrector import StreamPlan
+def _make_plan(job: PlanJob, out: Path, picture: bool):
+    """``make_plan_dir`` in a worker process (one of the dry run's two plans), its report lines
+    labelled with the plan's name; returns the plan as the streamer reads it from the directory
+    written (read here, the two plans' CSVs are parsed at the same time)."""
+    from ronaf.compensation.cli.plan import progress_lines
+    from ronaf.compensation.precomp.plandir import StreamPlan
 
-    sys.stderr = _Prefixed(sys.__stderr__, f"{Path(args.out).name:10s} ")
-    plan_cli.run(args)
-    return StreamPlan.from_dir(args.out)
+    sys.stderr = _Prefixed(sys.__stderr__, f"{Path(out).name:10s} ")
+    make_plan_dir(job, out, picture=picture, progress=progress_lines("pre-compensating"))
+    return StreamPlan.from_dir(out)
 
 
 def _ready() -> None:
     """A worker's first task: it exists, and has imported what the plans and variants need."""
     import ronaf.compensation.dryrun.workflow  # noqa: F401
-    import ronaf.compensation.cli.plan  # noqa: F401
+    import ronaf.compensation.precomp.job  # noqa: F401
 
 
 def _import_pyplot() -> None:
@@ -199,11 +189,10 @@ def _run(args: argparse.Namespace, stack) -> int:
     from scipy.spatial import cKDTree
     from tqdm import tqdm
 
-    from ronaf.compensation.cli import plan as plan_cli
     from ronaf.compensation.dryrun.workflow import (VARIANTS, SimTruth, calibrate, planned_bed, report_html, run_variant, run_variant_realtime,
                                      save_trace, score, true_X_WI)
     from ronaf.compensation.service.nodes import read_config
-    from ronaf.compensation.cli.service import corrector_config
+    from ronaf.compensation.online.config import corrector_config
     from ronaf.models.io import atomic_write_text
     from ronaf.models.robot import Robot
 
@@ -234,7 +223,7 @@ def _run(args: argparse.Namespace, stack) -> int:
         pool.submit(_ready)
     # 1. the path's geometry in I (it does not depend on the calibration) for the landmarks
     log("calibrating on the simulated cell ...")
-    bed_I = plan_cli.path_points(_plan_args(args.shape, args.units, None, "none", None, None, plan_cfg))
+    bed_I = path_points(_plan_job(args.shape, args.units, "none", None, None, plan_cfg))
     cal = calibrate(truth, X_WI_true, bed_I, log)
     atomic_write_text(out / "stiffness.json", json.dumps(cal.stiffness, indent=2) + "\n")
     atomic_write_text(out / "placement.json", json.dumps({"X_WI": cal.X_WI.tolist()}, indent=2) + "\n")
@@ -243,10 +232,10 @@ def _run(args: argparse.Namespace, stack) -> int:
     # 2. plans with what was identified: the uncompensated one and the pre-compensated one, at the
     # same time in two processes (each is mostly its own IK pass over every setpoint)
     log("planning with the identified stiffness and the registered placement ...")
-    jobs = {"none": _plan_args(args.shape, args.units, out / "plan-none", "none", None, out / "placement.json", plan_cfg),
-            "full": _plan_args(args.shape, args.units, out / "plan-full", "joint", out / "stiffness.json",
-                               out / "placement.json", plan_cfg, picture=True)}
-    futures = {name: pool.submit(_make_plan, a) for name, a in jobs.items()}
+    jobs = {"none": (_plan_job(args.shape, args.units, "none", None, out / "placement.json", plan_cfg), out / "plan-none", False),
+            "full": (_plan_job(args.shape, args.units, "joint", out / "stiffness.json", out / "placement.json", plan_cfg),
+                     out / "plan-full", True)}
+    futures = {name: pool.submit(_make_plan, *a) for name, a in jobs.items()}
     plans = {name: f.result() for name, f in futures.items()}
     # the envelope protects the dura; to compare the variants to the end the dry run widens it to
     # 2 mm unless [safety] envelope_margin_mm says otherwise (the real default is 0.5 mm)

@@ -4,22 +4,10 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
-from dataclasses import asdict
 from pathlib import Path
 
-import numpy as np
-
-from ronaf import __version__
-from ronaf.compensation.calibration.files import COMPENSATIONS, compliance_model, read_placement, read_stiffness
-from ronaf.compensation.precomp.precompensate import nominal_X_WI, precompensate
-from ronaf.models.robot import Robot
-from ronaf.planner.cavity import load_shape, soundbridge_dummy
-from ronaf.planner.feeds import FeedParams
-from ronaf.planner.plan import PathParams, params_dict, path_picture, plan_csv, plan_path, write_plan_dir
-from ronaf.planner.path import KINDS
-from ronaf.planner.timing import TimingParams
-from ronaf.planner.trajectory import cartesian_figures, command_jerk_bound, time_path
+from ronaf.compensation.calibration.files import COMPENSATIONS
+from ronaf.compensation.precomp.job import PlanJob, make_plan_dir
 
 MM = 1e-3
 
@@ -67,111 +55,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "default: the nominal milling pose")
 
 
-def _shape_and_path_params(args: argparse.Namespace):
-    if args.shape == "dummy":
-        mesh, source = soundbridge_dummy(), "built-in Soundbridge-like dummy"
-    else:
-        mesh, source = load_shape(args.shape, args.units), str(args.shape)
-    pp = PathParams(
-        tool_radius=args.tool_radius * MM, clearance=args.clearance * MM,
-        stepover=None if args.stepover is None else args.stepover * MM, scallop=args.scallop * MM,
-        layer_depth=args.layer_depth * MM, entry=args.entry, ramp_slope=args.ramp_slope,
-    )
-    return mesh, source, pp
-
-
-def path_points(args: argparse.Namespace) -> np.ndarray:
-    """The burr centres (N, 3, m, frame I) of the path ``run`` would plan with these arguments: its
-    geometry, without the timing, the pre-compensation or any file (the path does not depend on
-    where the implant is)."""
-    mesh, _, pp = _shape_and_path_params(args)
-    path, _ = plan_path(mesh, pp)
-    return path.points
+def job_from_args(args: argparse.Namespace) -> PlanJob:
+    """The plan job of the parsed flags (the flags are PlanJob's options)."""
+    opts = {f: getattr(args, f) for f in PlanJob.__dataclass_fields__ if f != "extra_meta" and hasattr(args, f)}
+    return PlanJob.from_options(opts, "ronaf plan")
 
 
 def run(args: argparse.Namespace) -> int:
-    t0 = time.perf_counter()
-    mesh, source, pp = _shape_and_path_params(args)
-    fp = FeedParams(force_limit=args.force_limit, plunge_force_limit=args.plunge_force_limit, v_max=args.v_max * MM,
-                    material=args.material)
-    tp = TimingParams(dt=args.dt, turn_rate=args.turn_rate, force_smoothing=args.force_smoothing_ms / 1e3)
-    robot = Robot()
-    model = compliance_model(args.compensation, robot, read_stiffness(args.stiffness) if args.stiffness else None)
-    X_WI = read_placement(args.placement) if args.placement else nominal_X_WI(robot)
-    path, rep = plan_path(mesh, pp)
-    print(f"path      {rep.layers} layers, {rep.levels} levels, {len(path)} vertices, "
-          f"{path.length() * 1e3:.0f} mm ({rep.compute_s:.2f} s)", file=sys.stderr)
-    traj = time_path(path, pp.tool_radius, fp, tp)
-    fmag = np.linalg.norm(traj.force, axis=1)
-    print(f"timing    {len(traj.t)} setpoints at {tp.dt * 1e3:g} ms, milling time {traj.duration:.1f} s, "
-          f"max predicted |F| {fmag.max():.1f} N ({traj.compute_s:.2f} s)", file=sys.stderr)
-    comp = precompensate(robot, X_WI, traj.position, traj.force, model, dt=tp.dt, progress=_progress("pre-compensating"))
-    p_cmd_I = (comp.p_cmd_W - X_WI[:3, 3]) @ X_WI[:3, :3]
-    dmag = np.linalg.norm(comp.deflection_W, axis=1)
-    print(f"compensate {args.compensation}: max expected deflection {dmag.max() * 1e3:.3f} mm, "
-          f"joint speed peak {np.abs(np.diff(comp.q, axis=0)).max() / tp.dt:.3f} rad/s", file=sys.stderr)
-    rows = {
-        "t": traj.t, "x": traj.position[:, 0], "y": traj.position[:, 1], "z": traj.position[:, 2],
-        "x_cmd": p_cmd_I[:, 0], "y_cmd": p_cmd_I[:, 1], "z_cmd": p_cmd_I[:, 2],
-        "fx": traj.force[:, 0], "fy": traj.force[:, 1], "fz": traj.force[:, 2], "v": traj.v,
-        "kind": np.array([KINDS[k] for k in traj.kind]), "layer": traj.layer,
-    }
-    fig_path = cartesian_figures(traj.t, traj.position)
-    fig_cmd = cartesian_figures(traj.t, p_cmd_I)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        c_max = float(np.nan_to_num(dmag / fmag).max())  # m/N: the largest expected deflection per newton
-    j_cmd_bound = command_jerk_bound(tp.j_max, c_max, fp.force_limit, tp.force_smoothing)
-    print(f"cartesian burr centre max |v| {fig_path['v_max'] * 1e3:.2f} mm/s, |a| {fig_path['a_max']:.4f} m/s^2, "
-          f"|j| {fig_path['j_max']:.3f} m/s^3 (limits {fp.v_max * 1e3:g} mm/s in the cut, {tp.a_max:g}, {tp.j_max:g}); "
-          f"command |v| {fig_cmd['v_max'] * 1e3:.2f} mm/s, |a| {fig_cmd['a_max']:.3f} m/s^2, |j| {fig_cmd['j_max']:.2f} m/s^3 "
-          f"(bound {j_cmd_bound:.0f})", file=sys.stderr)
-    fmt = {k: ".9g" for k in ("x", "y", "z", "x_cmd", "y_cmd", "z_cmd", "v")} | {k: ".5g" for k in ("fx", "fy", "fz")} | {"t": ".3f"}
-    joints = plan_csv({"t": traj.t} | {f"q{i + 1}": comp.q[:, i] for i in range(6)}, {"t": ".3f"} | {f"q{i + 1}": ".12g" for i in range(6)})
-    meta = {
-        "ronaf_version": __version__,
-        "shape": source,
-        "frame": "I (implant): origin on the bone surface, z out of the bone",
-        "units": {"length": "m", "time": "s", "force": "N", "speed": "m/s"},
-        "columns": {"t": "s", "x,y,z": "planned burr centre T in I [m]", "fx,fy,fz": "predicted force on the tool in I [N]",
-                    "v": "path speed [m/s]", "kind": "/".join(KINDS), "layer": "0-based, 0 = top"},
-        "tool": {"type": "spherical burr", "radius": pp.tool_radius},
-        "path": params_dict(pp) | {"layers": rep.layers, "levels": rep.levels, "length_m": rep.length_m,
-                                   "unreachable_area_mm2": rep.unreachable_area_mm2, "warnings": rep.warnings},
-        "dt": tp.dt,
-        "force_limit": fp.force_limit,
-        "plunge_force_limit": fp.plunge_force_limit,
-        "material": fp.material,
-        "limits": {"v_max": fp.v_max, "a_max": tp.a_max, "j_max": tp.j_max, "v_min": fp.v_min,
-                   "v_plunge_max": fp.v_plunge_max, "v_air": fp.v_air, "corner_deg": tp.corner_deg,
-                   "turn_rate": tp.turn_rate, "force_smoothing": tp.force_smoothing},
-        "compensation": {"model": args.compensation, "stiffness_file": str(args.stiffness) if args.stiffness else None,
-                         "parameters": _model_params(model), "max_expected_deflection_m": float(dmag.max())},
-        "X_WI": X_WI,
-        "robot": {"urdf": robot.urdf.name, "tool": asdict(robot.tool), "q_start": comp.q[0]},
-        "milling_time_s": traj.duration,
-        "cartesian": {"path": fig_path, "command": fig_cmd | {"j_bound": j_cmd_bound, "compliance_max_m_per_n": c_max},
-                      "note": "finite differences at dt of the planned burr centre (x, y, z) and of the command (x_cmd, ...)"},
-        "max_predicted_force_n": float(fmag.max()),
-    }
-    pic = None if args.no_picture else path_picture(path, f"{source}: {rep.layers} layers")
-    out = write_plan_dir(args.out, rows, meta, pic, fmt, extra={"joints.csv": joints})
-    print(f"wrote     {out}/plan.csv, joints.csv, plan.json{'' if pic is None else ', path.png'} "
-          f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr)
+    make_plan_dir(job_from_args(args), args.out, picture=not args.no_picture, progress=progress_lines("pre-compensating"))
     return 0
 
 
-def _model_params(model) -> dict | None:
-    if model is None:
-        return None
-    d = {"name": model.name}
-    for k in ("k", "C_T", "kq", "tool_k"):
-        v = getattr(model, k, None)
-        if v is not None:
-            d[k] = [None if not np.isfinite(x) else float(x) for x in np.ravel(v)] if k != "C_T" else np.asarray(v).tolist()
-    return d
-
-
-def _progress(label: str):
+def progress_lines(label: str):
     """A progress callback for long loops: a line on stderr every 10 % (a live counter on a tty)."""
     tty = sys.stderr.isatty()
     state = {"last": -1}

@@ -10,8 +10,8 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 
+from ronaf.compensation.online.config import corrector_config
 from ronaf.models.errors import RonafValueError
 
 MM = 1e-3
@@ -122,7 +122,7 @@ def sim_cell_from_config(cfg: dict, plan=None):
 
 
 def run_sim(args) -> int:
-    from ronaf.compensation.online.corrector import StreamPlan
+    from ronaf.compensation.precomp.plandir import StreamPlan
     from ronaf.compensation.service.nodes import SimNode, read_config
 
     cfg = read_config(args.config) if args.config else {}
@@ -156,36 +156,6 @@ def add_serve(p: argparse.ArgumentParser) -> None:
                         "as it arrives (for a controller clocked by its F/T sensor; a watchdog still ticks when the "
                         "samples stop, so a silent sensor holds and feed-holds as with the timer)")
     add_realtime(p)
-
-
-def corrector_config(cfg: dict, calibration: Path | None):
-    from ronaf.compensation.online.corrector import CorrectorConfig
-    from ronaf.compensation.online.safety import SafetyLimits
-
-    saf = dict(cfg.get("safety", {}))
-    mm_keys = {"max_correction_mm": "max_correction", "envelope_margin_mm": "envelope_margin",
-               "retract_distance_mm": "retract_distance", "drb_translation_mm": "drb_translation",
-               "unloaded_margin_mm": "unloaded_margin"}
-    kw = {}
-    for k, v in saf.items():
-        if k in mm_keys:
-            kw[mm_keys[k]] = float(v) * MM
-        elif k in SafetyLimits.__dataclass_fields__:
-            kw[k] = v
-        else:
-            raise RonafValueError(f"[safety]: unknown key {k!r}")
-    X_MT = X_DI = None
-    if calibration:
-        c = json.loads(Path(calibration).read_text())
-        X_MT, X_DI = np.asarray(c["X_MT"], float), np.asarray(c["X_DI"], float)
-    # [corrector]: the scalar settings of CorrectorConfig (force_correction, feed_override, force_target, ...)
-    scalar = {k for k, f in CorrectorConfig.__dataclass_fields__.items()
-              if k not in ("limits", "X_MT", "X_DI", "model")}
-    cor = dict(cfg.get("corrector", {}))
-    unknown = set(cor) - scalar
-    if unknown:
-        raise RonafValueError(f"[corrector]: unknown keys {sorted(unknown)} (known: {sorted(scalar)})")
-    return CorrectorConfig(limits=SafetyLimits(**kw), X_MT=X_MT, X_DI=X_DI, **cor)
 
 
 def run_serve(args) -> int:
@@ -313,16 +283,3 @@ def run_replay(args) -> int:
             s.put(k, encode(m))
         s.close()
     return 0
-
-
-# --------------------------------------------------------------------------- dry run
-def add_dry_run(p: argparse.ArgumentParser) -> None:
-    from ronaf.compensation.cli import dryrun as dryrun_cli
-
-    dryrun_cli.add_arguments(p)
-
-
-def run_dry_run(args) -> int:
-    from ronaf.compensation.cli import dryrun as dryrun_cli
-
-    return dryrun_cli.run(args)

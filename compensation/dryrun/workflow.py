@@ -24,7 +24,8 @@ from scipy.spatial import cKDTree
 
 from ronaf.compensation.calibration.experiments import calibrate_tool, simulate_push_experiment, simulate_robot_tracker, simulate_tool_pivot
 from ronaf.compensation.calibration.identify import identify
-from ronaf.compensation.online.corrector import CorrectorConfig, StreamPlan, nearest_rotation
+from ronaf.compensation.online.corrector import CorrectorConfig, nearest_rotation
+from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.calibration.registration import assess, paired_point
 from ronaf.models.cell import MillingForce, SimCell
 from ronaf.models.errors import RonafValueError

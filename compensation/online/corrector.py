@@ -47,116 +47,25 @@ that feed hold runs stops it at once, holding the last setpoint sent.
 
 from __future__ import annotations
 
-import csv
-import json
 import math
-import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import ruckig
 
 from ronaf.compensation.precomp.ik import DifferentialIK, IKParams
-from ronaf.compensation.calibration.registration import DRBMonitor
-from ronaf.compensation.online.safety import Envelope, Reason, SafetyLimits, ft_sample_ok, ft_staleness, limit_rate, tracker_fresh
-from ronaf.compensation.service.wire import Command, RobotState, State, TrackerPose, Wrench
-from ronaf.models.errors import RonafValueError
+from ronaf.compensation.precomp.plandir import StreamPlan
+from ronaf.compensation.online.safety import DRBMonitor, Envelope, Reason, SafetyLimits, ft_sample_ok, ft_staleness, limit_rate, tracker_fresh
+from ronaf.compensation.online.messages import (HOLDING, TERMINAL, TRANSITIONS, Command, RobotState, State, TrackerPose,
+                                                 Wrench)
+from ronaf.models.errors import InternalError, RonafValueError
 from ronaf.compensation.online.force import ForceGains, LearntScale, PlanRows, force_correction, nearest_index
 from ronaf.models.poses import blend_pose, nearest_rotation_kernel, point_in, relative_pose
 from ronaf.models.jit import warm_up as warm_up_kernels
 from ronaf.models.milling import MATERIALS
 from ronaf.models.poses import invert_pose
 from ronaf.models.robot import Robot
-from ronaf.models.stiffness import ComplianceModel, JointStiffness, ToolDiagonal, ToolMatrix
-
-
-@dataclass(frozen=True)
-class StreamPlan:
-    """A plan as the streamer uses it (arrays per setpoint row; SI, frames in the names)."""
-
-    t: np.ndarray
-    p_I: np.ndarray
-    p_cmd_I: np.ndarray
-    F_I: np.ndarray
-    q: np.ndarray
-    X_WI: np.ndarray
-    model: ComplianceModel | None
-    dt: float
-    material: str = "bone"
-    tool_radius: float = 2.25e-3
-    force_limit: float = 30.0  # N, what the plan's feeds were limited to
-
-    @property
-    def n(self) -> int:
-        return len(self.t)
-
-    @property
-    def duration(self) -> float:
-        return float(self.t[-1])
-
-    def row_at(self, tau: float) -> tuple[int, float]:
-        """(k, w): plan time tau (s) lies between rows k and k + 1, at fraction w in [0, 1]."""
-        k = min(int(tau / self.dt), self.n - 2)
-        return k, min(max(tau / self.dt - k, 0.0), 1.0)
-
-    @classmethod
-    def from_dir(cls, path: str | Path) -> "StreamPlan":
-        """Read plan.csv, joints.csv and plan.json as ``ronaf plan`` writes them."""
-        path = Path(path)
-        for f in ("plan.csv", "joints.csv", "plan.json"):
-            if not (path / f).is_file():
-                raise RonafValueError(f"{path} is not a plan directory: {f} is missing (make one with ronaf plan)")
-        meta = json.loads((path / "plan.json").read_text())
-        cols = _read_csv(path / "plan.csv", ("t", "x", "y", "z", "x_cmd", "y_cmd", "z_cmd", "fx", "fy", "fz"))
-        qs = _read_csv(path / "joints.csv", ("t", "q1", "q2", "q3", "q4", "q5", "q6"))
-        if len(qs["t"]) != len(cols["t"]):
-            raise RonafValueError(f"{path}: plan.csv and joints.csv have different lengths")
-        if len(cols["t"]) < 2:
-            raise RonafValueError(f"{path}: plan.csv has {len(cols['t'])} setpoints; a plan to stream needs at least two")
-        return cls(
-            t=cols["t"], p_I=np.column_stack([cols[k] for k in "xyz"]),
-            p_cmd_I=np.column_stack([cols[k] for k in ("x_cmd", "y_cmd", "z_cmd")]),
-            F_I=np.column_stack([cols[k] for k in ("fx", "fy", "fz")]),
-            q=np.column_stack([qs[f"q{i}"] for i in range(1, 7)]), X_WI=np.asarray(meta["X_WI"], float),
-            model=model_from_meta(meta.get("compensation", {}).get("parameters")), dt=float(meta["dt"]),
-            material=str(meta.get("material", "bone")), tool_radius=float(meta.get("tool", {}).get("radius", 2.25e-3)),
-            force_limit=float(meta.get("force_limit", 30.0)),
-        )
-
-
-def _read_csv(path: Path, need: tuple[str, ...]) -> dict[str, np.ndarray]:
-    with open(path, newline="") as f:
-        header = next(csv.reader(f), [])
-    missing = [c for c in need if c not in header]
-    if missing:
-        raise RonafValueError(f"{path.name}: missing columns {missing}")
-    try:  # numpy's C reader: a plan has 100k+ rows (10x csv.reader; the same correctly rounded floats)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "no data": an empty plan is refused below, by name
-            M = np.loadtxt(path, delimiter=",", skiprows=1, usecols=[header.index(k) for k in need], dtype=float,
-                           comments=None, ndmin=2, encoding="utf-8")
-    except ValueError as e:  # a field that is not a number, or a row with the wrong number of fields
-        raise RonafValueError(f"{path.name}: {e}") from None
-    out = {k: M[:, i].copy() for i, k in enumerate(need)}
-    for k, v in out.items():
-        if not np.all(np.isfinite(v)):
-            raise RonafValueError(f"{path.name}: column {k} has NaN or inf")
-    return out
-
-
-def model_from_meta(p: dict | None) -> ComplianceModel | None:
-    """The compliance model recorded in plan.json (None: the plan was not compensated)."""
-    if not p:
-        return None
-    name = p.get("name")
-    if name == "joint":
-        return JointStiffness(tuple(np.inf if v is None else v for v in p["kq"]), tuple(p["tool_k"]))
-    if name == "paper":
-        return ToolDiagonal(tuple(p["k"]))
-    if name == "matrix":
-        return ToolMatrix(np.asarray(p["C_T"], float))
-    raise RonafValueError(f"unknown compensation model {name!r} in plan.json")
+from ronaf.models.stiffness import ComplianceModel, JointStiffness
 
 
 @dataclass(frozen=True)
@@ -350,14 +259,18 @@ class Corrector:
         return self.plan.row_at(tau)
 
     def _event(self, events: list, mode: State, reason: Reason, text: str) -> None:
+        """Change to ``mode`` for ``reason`` (said once: nothing when both are as they are); only the
+        changes TRANSITIONS allows."""
         s = self.state
+        if s.mode != mode and mode not in TRANSITIONS[s.mode]:
+            raise InternalError(f"the stream cannot change from {s.mode.name} to {mode.name} ({reason.name}: {text})")
         if s.mode != mode or s.reason != reason:
             s.mode, s.reason = mode, reason
             events.append((mode, reason, text))
 
     def _feed_hold(self, events: list, then: State, reason: Reason, text: str) -> None:
         s = self.state
-        if s.mode in (State.STOPPED, State.FINISHED):
+        if s.mode in TERMINAL:
             return
         s.target_rate = 0.0
         s.after_feed_hold = then if s.after_feed_hold != State.RETRACT else State.RETRACT
@@ -384,30 +297,53 @@ class Corrector:
     # ------------------------------------------------------------------ the step
     def step(self, now: float, ft: Wrench | None = None, tracker: dict[str, TrackerPose] | None = None,
              robot: RobotState | None = None, command: Command | None = None) -> StepOut:
-        """One cycle at time ``now`` (s, the sensors' clock) with the latest samples."""
-        s, lim, events = self.state, self.lim, []
+        """One cycle at time ``now`` (s, the sensors' clock) with the latest samples, in named phases
+        (the module docstring says what each does; docs/PROTOCOL.md the order of the safety rules)."""
+        s, events = self.state, []
         q_meas = robot.q if robot is not None else s.q
-        # --- F/T: validate, tare, filter, staleness (one kinematics pass at the measured joints)
-        X_WS, X_meas, J_meas = self.robot.fk_sensor_jacobian(q_meas)
+        X_WS, X_meas, J_meas = self.robot.fk_sensor_jacobian(q_meas)  # one kinematics pass at the measured joints
         C_meas = self.model.compliance_from_fk(X_meas, J_meas)
-        if ft is not None and (s.ft_last is None or ft.counter != s.ft_last.counter):
-            f_S = ft.wrench[:3]
-            prev = s.ft_last.wrench[:3] if s.ft_last is not None else None
-            why = ft_sample_ok(f_S, ft.overrange, prev, ft.t_source - s.ft_last.t_source if s.ft_last else 0.0, lim)
-            if why is None:
-                if s.tare is None:
-                    s.tare = f_S.copy()  # taken in the air before the first cut
-                F = X_WS[:3, :3] @ (f_S - s.tare)
-                s.F_W = s.F_W + self._a_force * (F - s.F_W)
-                s.ft_last = ft
-            else:
-                self._count("ft")
+        self._phase_ft(ft, X_WS)
         # the robot's own estimate of where the burr is (registered I): measured joints plus the
         # deflection; kept for the tracker loop alone (without it nothing reads it)
-        tracking = self._tracking
-        if tracking:
-            p_est_I = self.X_IW[:3, :3] @ (X_meas[:3, 3] + C_meas @ s.F_W) + self.X_IW[:3, 3]
-        # --- commands
+        p_est_I = self.X_IW[:3, :3] @ (X_meas[:3, 3] + C_meas @ s.F_W) + self.X_IW[:3, 3] if self._tracking else None
+        self._phase_command(command, events)
+        active = s.mode not in HOLDING
+        self._phase_staleness(now, robot, active, events)
+        f_norm = self._phase_force_limit(active, events)
+        self._phase_feed_override(f_norm)
+        k, w = self._phase_plan_time(events)
+        self._phase_tracker(now, tracker or {}, active, p_est_I, events)
+        slow = s.rate**self._e if s.mode not in HOLDING else 1.0
+        p_cmd, F_pred, unload, corr = self._phase_force_correction(k, w, C_meas, slow)
+        self._phase_correction_limit(corr, events)
+        self._phase_retract(events)
+        if s.mode in HOLDING:  # hold the last setpoint
+            return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, True, events)
+        return self._phase_envelope_and_ik(k, p_cmd, F_pred, unload, corr, C_meas, slow, events)
+
+    # ------------------------------------------------------------------ the phases of a step
+    def _phase_ft(self, ft: Wrench | None, X_WS: np.ndarray) -> None:
+        """F/T: a new sample is validated, tared (the first one, in the air) and low-pass filtered
+        into F_W (N, W); a rejected one is counted."""
+        s, lim = self.state, self.lim
+        if ft is None or (s.ft_last is not None and ft.counter == s.ft_last.counter):
+            return
+        f_S = ft.wrench[:3]
+        prev = s.ft_last.wrench[:3] if s.ft_last is not None else None
+        why = ft_sample_ok(f_S, ft.overrange, prev, ft.t_source - s.ft_last.t_source if s.ft_last else 0.0, lim)
+        if why is None:
+            if s.tare is None:
+                s.tare = f_S.copy()  # taken in the air before the first cut
+            F = X_WS[:3, :3] @ (f_S - s.tare)
+            s.F_W = s.F_W + self._a_force * (F - s.F_W)
+            s.ft_last = ft
+        else:
+            self._count("ft")
+
+    def _phase_command(self, command: Command | None, events: list) -> None:
+        """start, pause, resume, stop from the control channel."""
+        s = self.state
         if command == Command.START and s.mode == State.IDLE:
             if s.ft_last is None:
                 events.append((State.IDLE, Reason.FT_STALE_FEED_HOLD, "cannot start: no F/T data yet"))
@@ -422,10 +358,13 @@ class Corrector:
             s.target_rate = 1.0
             s.after_feed_hold = State.PAUSED
             self._event(events, State.RUNNING, Reason.RESUME_REQUEST, "resumed")
-        elif command == Command.STOP and s.mode not in (State.STOPPED, State.FINISHED):
+        elif command == Command.STOP and s.mode not in TERMINAL:
             self._feed_hold(events, State.STOPPED, Reason.STOP_REQUEST, "stop requested")
-        active = s.mode not in (State.IDLE, State.STOPPED, State.FINISHED, State.PAUSED)
 
+    def _phase_staleness(self, now: float, robot: RobotState | None, active: bool, events: list) -> None:
+        """Stale F/T: hold the last correction, then feed hold; stale robot state: feed hold. Ages on
+        the sensors' clock, in whole periods."""
+        s, lim = self.state, self.lim
         age = None if s.ft_last is None else now - s.ft_last.t_source
         stale = ft_staleness(age, lim)
         if active:
@@ -437,38 +376,47 @@ class Corrector:
             elif stale == "fresh" and s.mode == State.HOLD:
                 self._event(events, State.RUNNING, Reason.FT_RECOVERED, "F/T fresh again")
         s.ft_state = stale
-
-        # --- robot state: without fresh encoder readings the arm's pose is unknown
+        # without fresh encoder readings the arm's pose is unknown
         if active and robot is not None and s.mode not in (State.FEED_HOLD, State.RETRACT) and \
                 now - robot.t_source > (lim.robot_stale_cycles + 0.5) * lim.dt:  # whole periods, as ft_staleness
             self._feed_hold(events, State.PAUSED, Reason.ROBOT_STALE,
                             f"robot state {(now - robot.t_source) * 1e3:.0f} ms old: feed hold")
 
-        # --- force limit
+    def _phase_force_limit(self, active: bool, events: list) -> float:
+        """Over the force limit: feed hold, then retract (also out of a feed hold for another
+        reason). Returns the filtered |F| (N)."""
+        s, lim = self.state, self.lim
         f_norm = math.sqrt(float(s.F_W @ s.F_W))
         retracting = s.mode == State.RETRACT or s.after_feed_hold == State.RETRACT
-        if active and f_norm > lim.force_limit and not retracting:  # also out of a feed hold for another reason
+        if active and f_norm > lim.force_limit and not retracting:
             self._feed_hold(events, State.RETRACT, Reason.FORCE_LIMIT,
                             f"|F| {f_norm:.1f} N above {lim.force_limit:g} N: feed hold, then retract")
             s.after_feed_hold = State.RETRACT
+        return f_norm
 
-        # --- force-based feed override: where the true force exceeds what the plan was limited to,
-        # slow the plan down (the force falls with the feed as v^e); recover toward full feed below it
-        if self.cfg.feed_override and s.mode in (State.RUNNING, State.HOLD) and s.target_rate > 0.0:
-            f = f_norm
-            want = 1.0 if f < 1e-6 else min(1.0, max(s.rate, 1e-3) * (self.force_target / f) ** (1.0 / self._e))
-            # and ahead: the plan's force over the look-ahead times the learnt scale, so an entry into a
-            # full-width cut is met slowed down rather than caught after the force has risen
-            k0, _ = self._interp(s.tau)
-            ahead = float(self._F_ahead_rows[k0]) * max(s.force_scale, s.force_scale_slow)
-            lead = self.cfg.override_lookahead_margin * self.force_target  # the learnt scale is an average
-            if ahead > lead:
-                want = min(want, (lead / ahead) ** (1.0 / self._e))
-            b = lim.dt / (self.cfg.override_filter_s + lim.dt)
-            s.override = min(max(s.override + b * (want - s.override), self.cfg.override_min), 1.0)
-            s.target_rate = s.override
+    def _phase_feed_override(self, f_norm: float) -> None:
+        """Force-based feed override: where the true force exceeds what the plan was limited to, slow
+        the plan down (the force falls with the feed as v^e); recover toward full feed below it."""
+        s, lim = self.state, self.lim
+        if not (self.cfg.feed_override and s.mode in (State.RUNNING, State.HOLD) and s.target_rate > 0.0):
+            return
+        f = f_norm
+        want = 1.0 if f < 1e-6 else min(1.0, max(s.rate, 1e-3) * (self.force_target / f) ** (1.0 / self._e))
+        # and ahead: the plan's force over the look-ahead times the learnt scale, so an entry into a
+        # full-width cut is met slowed down rather than caught after the force has risen
+        k0, _ = self._interp(s.tau)
+        ahead = float(self._F_ahead_rows[k0]) * max(s.force_scale, s.force_scale_slow)
+        lead = self.cfg.override_lookahead_margin * self.force_target  # the learnt scale is an average
+        if ahead > lead:
+            want = min(want, (lead / ahead) ** (1.0 / self._e))
+        b = lim.dt / (self.cfg.override_filter_s + lim.dt)
+        s.override = min(max(s.override + b * (want - s.override), self.cfg.override_min), 1.0)
+        s.target_rate = s.override
 
-        # --- plan time
+    def _phase_plan_time(self, events: list) -> tuple[int, float]:
+        """Plan time tau at the (ruckig-smoothed) rate; a feed hold that has come to rest moves on
+        to what it was for; the end of the plan finishes. Returns (k, w): tau between rows k, k + 1."""
+        s = self.state
         if s.mode not in (State.IDLE, State.STOPPED, State.FINISHED):
             self._advance_rate()
         if s.mode == State.FEED_HOLD and s.rate <= 1e-9:
@@ -481,31 +429,21 @@ class Corrector:
         s.index = k + (w > 0.5)
         if s.tau >= self.plan.duration - 1e-12 and s.mode in (State.RUNNING, State.HOLD):
             self._event(events, State.FINISHED, Reason.FINISHED, "plan finished")
+        return k, w
 
-        # --- tracker loop and DRB monitor
-        tr = tracker or {}
+    def _phase_tracker(self, now: float, tr: dict, active: bool, p_est_I: np.ndarray | None, events: list) -> None:
+        """The patient reference's moved check, and the tracker's frame loop (with its history of the
+        robot's burr estimates, to match a frame to the cycle it was captured in)."""
+        s, lim = self.state, self.lim
         tool, patient, base = tr.get("tool"), tr.get("patient"), tr.get("base")
-        fresh = (tool is not None and patient is not None and tool.visible and patient.visible
-                 and tracker_fresh(now - min(tool.t_source, patient.t_source), lim))
         if patient is not None and base is not None and patient.visible and base.visible and \
                 (patient.frame, base.frame) != s.drb_frames:
-            s.drb_frames = (patient.frame, base.frame)
-            X_BD = relative_pose(base.X(), patient.X())
-            # average over ~drb_filter_s: the base DRB is half a metre from the patient's, so the
-            # tracker's rotation noise alone moves their relative position by ~0.25 mm per frame
-            if s.drb_avg is None:
-                s.drb_avg, s.drb_n = X_BD.copy(), 1
-            else:
-                a = max(1.0 / (s.drb_n + 1), lim.tracker_period / (self.cfg.drb_filter_s + lim.tracker_period))
-                s.drb_avg, s.drb_n = blend_pose(s.drb_avg, X_BD, a), s.drb_n + 1
-            if s.drb is None and s.drb_n >= self.cfg.drb_reference_frames:
-                s.drb = DRBMonitor(s.drb_avg.copy(), lim.drb_translation, lim.drb_rotation)
-            elif s.drb is not None and active and s.mode not in (State.FEED_HOLD, State.RETRACT):
-                moved, dt_, ang = s.drb.check(s.drb_avg)
-                if moved:
-                    self._feed_hold(events, State.PAUSED, Reason.DRB_MOVED,
-                                    f"patient DRB moved {dt_ * 1e3:.2f} mm / {np.degrees(ang):.2f} deg: re-register, then resume")
-        if tracking and active:
+            self._drb_frame(patient, base, active, events)
+        if not self._tracking:
+            return
+        fresh = (tool is not None and patient is not None and tool.visible and patient.visible
+                 and tracker_fresh(now - min(tool.t_source, patient.t_source), lim))
+        if active:
             if fresh != s.tracker_on:
                 s.tracker_on = fresh
                 events.append((s.mode, Reason.TRACKER_RECOVERED if fresh else Reason.TRACKER_STALE,
@@ -521,61 +459,93 @@ class Corrector:
                 b = min(1.0, self.cfg.tracker_gain * lim.tracker_period)
                 desired = s.corr_tracker + b * (e_W - s.corr_tracker)
                 s.corr_tracker = limit_rate(s.corr_tracker, desired, lim.max_correction_rate, lim.tracker_period)
-        if tracking:
-            i = s.hist_n % HISTORY
-            s.hist_t[i] = now
-            s.hist_p[i] = p_est_I
-            s.hist_n += 1
+        i = s.hist_n % HISTORY
+        s.hist_t[i] = now
+        s.hist_p[i] = p_est_I
+        s.hist_n += 1
 
-        # --- force correction (held while the F/T is stale), one compiled call (online.force.force_correction):
-        # - the plan's command and force at tau; the predicted force through the measurement's filter
-        # - p_plan - p_cmd is what the plan already compensated (C F_pred, or nothing), at full feed: the
-        #   force falls with the feed as rate^e, so does what is needed (a feed hold unloads the tool)
-        # - learnt: measured over predicted force, least squares with forgetting weighted by |F_pred|^2,
-        #   where the plan predicts a real cut (for "scale" and the feed override's look-ahead); fast and
-        #   slow averages
-        # - "scale": a model-based feed-forward like the plan's own compensation, in full (the arm must
-        #   lead along the feed to wind up the deflection) and in time, where the plan is minus the
-        #   deflection; along the feed (the plan's feed direction: zero where it stands still) with the
-        #   smaller of the two ratios when along_feed_scale is "min"; bounded in magnitude (below)
-        # - "measured": the command sits where the plan is minus the deflection under the measured
-        #   force, only across the feed (a deflection along the path shifts timing, not the milled
-        #   shape, and correcting it would change the feed, hence the force, hence the correction: a
-        #   loop that oscillates with speed-dependent cutting forces), rate-limited, frozen while
-        #   holding or stopping
-        # - unload: the plan's own compensation at the current feed (not with "measured": a measured
-        #   force falls with the feed by itself)
-        slow = s.rate**self._e if s.mode not in (State.IDLE, State.STOPPED, State.FINISHED, State.PAUSED) else 1.0
+    def _drb_frame(self, patient: TrackerPose, base: TrackerPose, active: bool, events: list) -> None:
+        """A new frame of the patient reference relative to the base reference: averaged over
+        ~drb_filter_s (the base DRB is half a metre from the patient's, so the tracker's rotation
+        noise alone moves their relative position by ~0.25 mm per frame), the reference taken after
+        drb_reference_frames, then checked: moved beyond the limits -> feed hold, paused."""
+        s, lim = self.state, self.lim
+        s.drb_frames = (patient.frame, base.frame)
+        X_BD = relative_pose(base.X(), patient.X())
+        if s.drb_avg is None:
+            s.drb_avg, s.drb_n = X_BD.copy(), 1
+        else:
+            a = max(1.0 / (s.drb_n + 1), lim.tracker_period / (self.cfg.drb_filter_s + lim.tracker_period))
+            s.drb_avg, s.drb_n = blend_pose(s.drb_avg, X_BD, a), s.drb_n + 1
+        if s.drb is None and s.drb_n >= self.cfg.drb_reference_frames:
+            s.drb = DRBMonitor(s.drb_avg.copy(), lim.drb_translation, lim.drb_rotation)
+        elif s.drb is not None and active and s.mode not in (State.FEED_HOLD, State.RETRACT):
+            moved, d, ang = s.drb.check(s.drb_avg)
+            if moved:
+                self._feed_hold(events, State.PAUSED, Reason.DRB_MOVED,
+                                f"patient DRB moved {d * 1e3:.2f} mm / {np.degrees(ang):.2f} deg: re-register, then resume")
+
+    def _phase_force_correction(self, k: int, w: float, C_meas: np.ndarray, slow: float):
+        """The online force correction (held while the F/T is stale), one compiled call
+        (online.force.force_correction):
+        - the plan's command and force at tau; the predicted force through the measurement's filter
+        - p_plan - p_cmd is what the plan already compensated (C F_pred, or nothing), at full feed: the
+          force falls with the feed as rate^e, so does what is needed (a feed hold unloads the tool)
+        - learnt: measured over predicted force, least squares with forgetting weighted by |F_pred|^2,
+          where the plan predicts a real cut (for "scale" and the feed override's look-ahead); fast and
+          slow averages
+        - "scale": a model-based feed-forward like the plan's own compensation, in full (the arm must
+          lead along the feed to wind up the deflection) and in time, where the plan is minus the
+          deflection; along the feed (the plan's feed direction: zero where it stands still) with the
+          smaller of the two ratios when along_feed_scale is "min"; bounded in magnitude (below)
+        - "measured": the command sits where the plan is minus the deflection under the measured
+          force, only across the feed (a deflection along the path shifts timing, not the milled
+          shape, and correcting it would change the feed, hence the force, hence the correction: a
+          loop that oscillates with speed-dependent cutting forces), rate-limited, frozen while
+          holding or stopping
+        - unload: the plan's own compensation at the current feed (not with "measured": a measured
+          force falls with the feed by itself).
+        Returns (p_cmd, F_pred, unload, corr) in W (m, N)."""
+        s = self.state
         fresh_running = s.ft_state == "fresh" and s.mode == State.RUNNING
         s.F_pred_W, p_cmd, F_pred, s.corr_force, unload, corr, learnt = force_correction(
             self._rows, k, w, C_meas, s.F_W, s.F_pred_W, s.corr_force, s.corr_tracker, slow, fresh_running, self._gains,
             LearntScale(s.scale_num, s.scale_den, s.slow_num, s.slow_den, s.force_scale, s.force_scale_slow))
         s.scale_num, s.scale_den, s.slow_num, s.slow_den, s.force_scale, s.force_scale_slow = learnt
+        return p_cmd, F_pred, unload, corr
+
+    def _phase_correction_limit(self, corr: np.ndarray, events: list) -> None:
+        """The online correction beyond max_correction stops the stream (a retract runs to its end)."""
+        s, lim = self.state, self.lim
         corr_norm = math.sqrt(float(corr @ corr))
-        if corr_norm > lim.max_correction and s.mode not in (State.STOPPED, State.FINISHED) and not (
-                s.mode == State.RETRACT or s.after_feed_hold == State.RETRACT):  # a retract runs to its end
+        if corr_norm > lim.max_correction and s.mode not in TERMINAL and not (
+                s.mode == State.RETRACT or s.after_feed_hold == State.RETRACT):
             self._event(events, State.STOPPED, Reason.CORRECTION_LIMIT,
                         f"correction {corr_norm * 1e3:.2f} mm beyond {lim.max_correction * 1e3:.2f} mm: stopped")
-        # --- retract
+
+    def _phase_retract(self, events: list) -> None:
+        """A retract lifts the burr along the tool axis at retract_speed, then stops."""
+        s, lim = self.state, self.lim
         if s.mode == State.RETRACT:
             s.retract = min(s.retract + lim.retract_speed * lim.dt, lim.retract_distance)
             if s.retract >= lim.retract_distance:
                 self._event(events, State.STOPPED, Reason.RETRACTED, f"retracted {lim.retract_distance * 1e3:g} mm: stopped")
-        if s.mode in (State.STOPPED, State.PAUSED, State.IDLE, State.FINISHED):  # hold the last setpoint
-            return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, True, events)
 
+    def _phase_envelope_and_ik(self, k: int, p_cmd: np.ndarray, F_pred: np.ndarray, unload: np.ndarray, corr: np.ndarray,
+                               C_meas: np.ndarray, slow: float, events: list) -> StepOut:
+        """The setpoint: the plan's own (at the current feed, lifted by the retract) plus the online
+        correction, through the envelope (``_envelope``), then one warm-started IK QP step."""
+        s, lim = self.state, self.lim
         lift = s.retract * self.z_W
         plan_target = p_cmd + unload + lift  # the plan's own setpoint at the current feed, without online correction
         target = plan_target + corr
         if lim.unloaded_margin is not None:  # a clamp on the lead, not a correction: outside the correction limit
             target = target + self._unloaded_pull(p_cmd + unload + s.corr_force, k)
-        # --- envelope: where the burr is expected to end up (measured force, or the predicted one). The
-        # online correction is clamped to the margin; only a plan setpoint that is itself outside stops
+        # where the burr is expected to end up (measured force, or the predicted one)
         F_est = s.F_W if s.ft_state != "stop" else F_pred
         target, ok = self._envelope(events, plan_target, target, C_meas @ F_est, C_meas @ (slow * F_pred), k)
         if not ok:
             return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, False, events)
-        # --- IK: one warm-started QP step
         q_new = self.ik.stream_step(s.q, target, self.z_W)
         s.q, s.p_cmd_W = q_new, target
         return StepOut(q_new.copy(), target.copy(), s.index, s.mode, True, events)
@@ -599,7 +569,7 @@ class Corrector:
             else:
                 s.target_rate, s.after_feed_hold = 0.0, State.STOPPED
                 self._event(events, State.FEED_HOLD, Reason.INTERNAL_ERROR, text + "; feed hold, then stop")
-        elif s.mode not in (State.STOPPED, State.FINISHED):
+        elif s.mode not in TERMINAL:
             self._event(events, State.STOPPED, Reason.INTERNAL_ERROR, text + "; stopped")
         return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, True, events)
 

@@ -130,6 +130,25 @@ def limit_rate(current: np.ndarray, desired: np.ndarray, max_rate: float, dt: fl
     return desired.copy() if n <= step else current + d * (step / n)
 
 
+@dataclass
+class DRBMonitor:
+    """Watches a dynamic reference base: alarm when it moves from its pose at registration by more
+    than ``max_translation`` (m) or ``max_rotation`` (rad)."""
+
+    X_ref: np.ndarray
+    max_translation: float = 0.5e-3
+    max_rotation: float = np.radians(0.5)
+
+    def check(self, X_now: np.ndarray) -> tuple[bool, float, float]:
+        """(moved, translation m, rotation rad) of the current pose against the reference."""
+        X_now = np.asarray(X_now, float)
+        d = X_now[:3, 3] - self.X_ref[:3, 3]  # the origin's displacement (in the reference's parent frame)
+        dt = math.sqrt(d.dot(d))
+        cos = (float((self.X_ref[:3, :3] * X_now[:3, :3]).sum()) - 1.0) / 2.0  # trace(R_ref^T R_now)
+        ang = math.acos(min(max(cos, -1.0), 1.0))
+        return (dt > self.max_translation or ang > self.max_rotation), dt, ang
+
+
 class Envelope:
     """Expected burr centres must stay within ``margin`` of a planned burr centre (frame I).
 

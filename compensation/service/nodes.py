@@ -23,7 +23,9 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from ronaf.compensation.online.corrector import Corrector, CorrectorConfig, StreamPlan
+from ronaf.compensation.online.corrector import Corrector, CorrectorConfig
+from ronaf.compensation.precomp.plandir import StreamPlan
+from ronaf.compensation.precomp.job import PlanJob, make_plan_dir
 from ronaf.compensation.service.realtime import RealtimeSettings, collect_between_runs, enter_realtime, leave_realtime
 from ronaf.compensation.service.recording import Recorder
 from ronaf.compensation.service.sim_bridge import Latest, Sequencer, cell_messages
@@ -390,33 +392,23 @@ def _count_tick_error(stats: Stats, e: Exception) -> None:
 
 
 def plan_from_request(req: dict, out_dir: Path) -> Path:
-    """Run ``ronaf plan`` for a request {"shape": path|"dummy", "units": "mm", "placement": [[4x4]],
-    "params": {flag: value, ...}} (flags as on the command line, without dashes)."""
-    import argparse
-
-    from ronaf.compensation.cli import plan as plan_cli
-
+    """Plan for a request {"shape": path|"dummy", "units": "mm", "placement": [[4x4]], "params":
+    {option: value, ...}} (the options of ``ronaf plan``, in its units) into ``out_dir``."""
     if not isinstance(req, dict):
         raise RonafValueError("plan request must be a JSON object")
-    p = argparse.ArgumentParser()
-    plan_cli.add_arguments(p)
-    args = p.parse_args([])
-    args.shape = req.get("shape", "dummy")
-    args.units = req.get("units")
-    args.out = Path(out_dir)
-    args.no_picture = True
-    for k, v in (req.get("params") or {}).items():
-        a = k.replace("-", "_")
-        if not hasattr(args, a) or a in ("out", "shape"):
-            raise RonafValueError(f"unknown plan parameter {k!r}")
-        setattr(args, a, v)
+    unknown = set(req) - {"shape", "units", "placement", "params"}
+    if unknown:
+        raise RonafValueError(f"plan request: unknown fields {sorted(unknown)} (known: shape, units, placement, params)")
+    params = dict(req.get("params") or {})
+    if not isinstance(req.get("params") or {}, dict) or {"out", "shape", "placement", "stiffness"} & {k.replace("-", "_") for k in params}:
+        raise RonafValueError("plan request: params must be an object of plan options (not out, shape, placement or stiffness)")
+    job = PlanJob.from_options({"shape": req.get("shape", "dummy"), "units": req.get("units")} | params, "plan request")
     if req.get("placement") is not None:
         f = Path(out_dir).with_suffix(".placement.json")
         f.parent.mkdir(parents=True, exist_ok=True)
         f.write_text(json.dumps({"X_WI": req["placement"]}))
-        args.placement = f
-    plan_cli.run(args)
-    return Path(out_dir)
+        job = job.with_(placement=f)
+    return make_plan_dir(job, out_dir, picture=False)
 
 
 # ----------------------------------------------------------------------------- the simulated cell

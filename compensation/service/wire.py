@@ -10,12 +10,23 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass, field
 from enum import IntEnum
 
 import numpy as np
 
+from ronaf.compensation.online.messages import (  # noqa: F401 (the messages the wire carries, re-exported)
+    BODIES,
+    Command,
+    Control,
+    RobotState,
+    Setpoint,
+    State,
+    Status,
+    TrackerPose,
+    Wrench,
+)
 from ronaf.models.errors import RonafValueError
+from ronaf.models.poses import quat_from_R  # noqa: F401 (re-exported)
 
 MAGIC = b"RN"
 VERSION = 1
@@ -32,24 +43,6 @@ class MsgType(IntEnum):
     STATUS = 6
 
 
-class Command(IntEnum):
-    START = 1
-    PAUSE = 2
-    RESUME = 3
-    STOP = 4
-
-
-class State(IntEnum):
-    IDLE = 0
-    RUNNING = 1
-    HOLD = 2  # stale F/T: last correction held, still milling
-    FEED_HOLD = 3  # controlled stop on the path
-    RETRACT = 4  # backing out along the tool axis
-    PAUSED = 5  # stopped on request or by the DRB monitor; resume possible
-    STOPPED = 6  # stopped for good (stop command or a safety stop)
-    FINISHED = 7
-
-
 class WireError(RonafValueError):
     """A message failed validation; ``kind`` in size, magic, version, type, nonfinite, range."""
 
@@ -58,7 +51,6 @@ class WireError(RonafValueError):
         self.kind = kind
 
 
-BODIES = ("tool", "patient", "base", "pointer")
 
 # bodies (after the header)
 _TRACKER = struct.Struct("<BBHI3d4d")  # body, visible, pad, frame, p_OB (m), q_OB (w, x, y, z)
@@ -73,103 +65,6 @@ POS_LIMIT = 10.0  # m
 FORCE_LIMIT = 1000.0  # N (physical sanity; the sensor range is checked by the safety layer)
 TORQUE_LIMIT = 100.0  # N m
 Q_LIMIT = 4 * math.pi  # rad
-
-
-@dataclass(frozen=True)
-class Header:
-    type: MsgType
-    seq: int
-    t_source: float
-
-
-@dataclass(frozen=True)
-class TrackerPose:
-    seq: int
-    t_source: float
-    body: str
-    frame: int
-    visible: bool
-    p: np.ndarray  # (3,) m, in O
-    quat: np.ndarray  # (4,) w, x, y, z
-
-    def X(self) -> np.ndarray:
-        """The pose X_OB (4x4, m), built once per message (read-only; copy to modify)."""
-        X = self.__dict__.get("_X")
-        if X is None:
-            w, x, y, z = np.asarray(self.quat, float).tolist()
-            px, py, pz = np.asarray(self.p, float).tolist()
-            X = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y), px],
-                          [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x), py],
-                          [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y), pz],
-                          [0.0, 0.0, 0.0, 1.0]])
-            X.setflags(write=False)
-            object.__setattr__(self, "_X", X)  # a cache, not a field: equality and hashing ignore it
-        return X
-
-
-@dataclass(frozen=True)
-class Wrench:
-    seq: int
-    t_source: float
-    counter: int
-    overrange: bool
-    wrench: np.ndarray  # (6,) N, N m in the sensor frame
-
-
-@dataclass(frozen=True)
-class RobotState:
-    seq: int
-    t_source: float
-    q: np.ndarray
-    flags: int = 0
-
-
-@dataclass(frozen=True)
-class Setpoint:
-    seq: int
-    t_source: float
-    index: int
-    state: State
-    q: np.ndarray
-    p_cmd_W: np.ndarray
-
-
-@dataclass(frozen=True)
-class Control:
-    seq: int
-    t_source: float
-    command: Command
-
-
-@dataclass(frozen=True)
-class Status:
-    seq: int
-    t_source: float
-    state: State
-    reason: int
-    index: int
-    text: str = field(default="")
-
-
-def quat_from_R(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix (its 3x3 part is read)."""
-    M = R[:3, :3].tolist()  # Python floats: this runs for a tracker frame's three poses
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = M
-    t = r00 + r11 + r22
-    if t > 0:
-        s = 2.0 * math.sqrt(t + 1.0)
-        q = np.array([0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s])
-    else:
-        i = 0 if r00 >= r11 and r00 >= r22 else (1 if r11 >= r22 else 2)  # the first largest, as argmax
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1.0 + M[i][i] - M[j][j] - M[k][k], 1e-300))
-        q = [0.0] * 4
-        q[0] = (M[k][j] - M[j][k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (M[j][i] + M[i][j]) / s
-        q[1 + k] = (M[k][i] + M[i][k]) / s
-        q = np.array(q)
-    return q / math.sqrt(q.dot(q))
 
 
 def _hdr(t: MsgType, seq: int, ts: float) -> bytes:

@@ -229,7 +229,7 @@ def test_corrector_settings_of_the_config_reach_the_variants():
     """The dry run's [corrector] and [safety] settings reach every variant it streams (they were read
     and then dropped before); each variant keeps what defines it."""
     from ronaf.compensation.cli.dryrun import variant_configs
-    from ronaf.compensation.cli.service import corrector_config
+    from ronaf.compensation.online.config import corrector_config
     from ronaf.models.stiffness import ToolDiagonal
 
     base = corrector_config({"corrector": {"along_feed_scale": "fast", "feed_override": False},

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from ronaf.compensation.cli.main import main
-from ronaf.compensation.online.corrector import Corrector, CorrectorConfig, StreamPlan
+from ronaf.compensation.online.corrector import Corrector, CorrectorConfig
+from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.online.safety import Reason, SafetyLimits
 from ronaf.compensation.service.sim_bridge import Latest, Sequencer, cell_messages
 from ronaf.compensation.service.wire import Command, State, Wrench
@@ -290,7 +291,8 @@ import numpy as np
 from ronaf.models import contact, jit, milling, poses, sensors, stiffness, chain
 from ronaf.compensation.online import force, safety
 from ronaf.compensation.precomp import ik
-from ronaf.compensation.online.corrector import Corrector, CorrectorConfig, StreamPlan
+from ronaf.compensation.online.corrector import Corrector, CorrectorConfig
+from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.models.poses import invert_pose
 from tests.compensation.test_online import make_cell, run

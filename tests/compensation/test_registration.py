@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from ronaf.compensation.calibration.registration import DRBMonitor, assess, expected_fre, expected_tre, frame_from_points, paired_point
+from ronaf.compensation.online.safety import DRBMonitor
+from ronaf.compensation.calibration.registration import assess, expected_fre, expected_tre, frame_from_points, paired_point
 from ronaf.models.errors import CalibrationError
 from ronaf.models.robot import make_pose, rot_x, rot_y, rot_z
 

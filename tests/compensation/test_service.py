@@ -14,7 +14,8 @@ import pytest
 import zenoh
 
 from ronaf.compensation.cli.main import main
-from ronaf.compensation.online.corrector import CorrectorConfig, StreamPlan
+from ronaf.compensation.online.corrector import CorrectorConfig
+from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.online.safety import Reason, SafetyLimits
 from ronaf.compensation.service.nodes import SimNode, Streamer, make_config, unpack_plan
 from ronaf.compensation.service.wire import Command, Control, State, Wrench, decode, encode, key

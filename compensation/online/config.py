@@ -1,0 +1,63 @@
+"""The corrector's settings from a config file's tables: ``[safety]`` (SafetyLimits; lengths in mm where
+the key ends in _mm) and ``[corrector]`` (CorrectorConfig's scalar settings), and the tracker
+calibration (X_MT, X_DI) from a calibration JSON. docs/CONFIG.md lists every key."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ronaf.compensation.online.corrector import CorrectorConfig
+from ronaf.compensation.online.safety import SafetyLimits
+from ronaf.models.errors import FileFormatError, RonafValueError
+
+MM = 1e-3
+MM_KEYS = {"max_correction_mm": "max_correction", "envelope_margin_mm": "envelope_margin",
+           "retract_distance_mm": "retract_distance", "drb_translation_mm": "drb_translation",
+           "unloaded_margin_mm": "unloaded_margin"}
+
+
+def read_calibration(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(X_MT, X_DI) from a calibration JSON: the tool marker -> burr centre and the patient DRB ->
+    implant frame, 4x4 in m."""
+    path = Path(path)
+    try:
+        c = json.loads(path.read_text())
+        X_MT, X_DI = np.asarray(c["X_MT"], float), np.asarray(c["X_DI"], float)
+    except FileNotFoundError:
+        raise FileFormatError(f"calibration file not found: {path}") from None
+    except json.JSONDecodeError as e:
+        raise FileFormatError(f"{path}: not valid JSON ({e})") from None
+    except KeyError as e:
+        raise FileFormatError(f"{path}: field {e} is missing (a calibration needs X_MT and X_DI)") from None
+    except (TypeError, ValueError) as e:
+        raise FileFormatError(f"{path}: {e}") from None
+    for name, X in (("X_MT", X_MT), ("X_DI", X_DI)):
+        if X.shape != (4, 4) or not np.all(np.isfinite(X)):
+            raise FileFormatError(f"{path}: {name} must be a finite 4x4 pose")
+    return X_MT, X_DI
+
+
+def corrector_config(cfg: dict, calibration: str | Path | None = None) -> CorrectorConfig:
+    """CorrectorConfig from the config's [safety] and [corrector] tables and, when given, the tracker
+    calibration file (which switches the tracker correction on)."""
+    saf = dict(cfg.get("safety", {}))
+    kw = {}
+    for k, v in saf.items():
+        if k in MM_KEYS:
+            kw[MM_KEYS[k]] = float(v) * MM
+        elif k in SafetyLimits.__dataclass_fields__:
+            kw[k] = v
+        else:
+            raise RonafValueError(f"[safety]: unknown key {k!r}")
+    X_MT, X_DI = read_calibration(calibration) if calibration else (None, None)
+    # [corrector]: the scalar settings of CorrectorConfig (force_correction, feed_override, force_target, ...)
+    scalar = {k for k, f in CorrectorConfig.__dataclass_fields__.items()
+              if k not in ("limits", "X_MT", "X_DI", "model")}
+    cor = dict(cfg.get("corrector", {}))
+    unknown = set(cor) - scalar
+    if unknown:
+        raise RonafValueError(f"[corrector]: unknown keys {sorted(unknown)} (known: {sorted(scalar)})")
+    return CorrectorConfig(limits=SafetyLimits(**kw), X_MT=X_MT, X_DI=X_DI, **cor)

@@ -1,0 +1,142 @@
+"""A plan from an implant shape to a plan directory, as a library call: ``PlanJob`` holds every
+option (the same names and units as ``ronaf plan``'s flags: millimetres where the name says so),
+``make_plan_dir`` plans, times, pre-compensates and writes the directory (``plandir``).
+
+The command line (``ronaf plan``), the plan queryable of the streamer and the dry run all build a
+``PlanJob`` from their options (``PlanJob.from_options``) and call ``make_plan_dir``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ronaf.compensation.calibration.files import COMPENSATIONS, compliance_model, read_placement, read_stiffness
+from ronaf.compensation.precomp.plandir import write_plan
+from ronaf.compensation.precomp.precompensate import nominal_X_WI, precompensate
+from ronaf.models.errors import RonafValueError
+from ronaf.models.robot import Robot
+from ronaf.planner import Plan, PlanParams, make_plan
+from ronaf.planner.cavity import load_shape, soundbridge_dummy
+from ronaf.planner.feeds import FeedParams
+from ronaf.planner.plan import PathParams, plan_path
+from ronaf.planner.timing import TimingParams
+
+MM = 1e-3
+
+
+@dataclass(frozen=True)
+class PlanJob:
+    """Every option of a plan, in the units of ``ronaf plan``'s flags (mm, mm/s, N, s, rad/s, ms).
+    ``shape``: a mesh file in the implant frame I, or "dummy"; ``units``: the mesh file's ("mm",
+    "m", None: mm, refusing implausible sizes). ``compensation``: the deflection model of the
+    commands (``COMPENSATIONS``), ``stiffness``: an identified stiffness file, ``placement``: X_WI
+    (a file; None: the nominal milling pose)."""
+
+    shape: str | Path = "dummy"
+    units: str | None = None
+    clearance: float = 0.1
+    tool_radius: float = 2.25
+    stepover: float | None = None
+    scallop: float = 0.05
+    layer_depth: float = 1.0
+    entry: str = "plunge"
+    ramp_slope: float = 0.3
+    force_limit: float = 30.0
+    plunge_force_limit: float = 15.0
+    v_max: float = 5.0
+    material: str = "bone"
+    turn_rate: float = 4.0
+    force_smoothing_ms: float = 20.0
+    dt: float = 0.004
+    compensation: str = "joint"
+    stiffness: Path | None = None
+    placement: Path | None = None
+    extra_meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.compensation not in COMPENSATIONS:
+            raise RonafValueError(f"compensation must be one of {COMPENSATIONS}, got {self.compensation!r}")
+
+    @classmethod
+    def from_options(cls, options: dict, where: str = "plan options") -> "PlanJob":
+        """A job from a mapping of option names (``_`` or ``-``) to values; an unknown name is
+        refused, naming ``where`` it came from."""
+        names = {f.name for f in fields(cls)} - {"extra_meta"}
+        kw = {}
+        for k, v in dict(options).items():
+            name = str(k).replace("-", "_")
+            if name not in names:
+                raise RonafValueError(f"{where}: unknown option {k!r} (known: {', '.join(sorted(names))})")
+            kw[name] = Path(v) if name in ("stiffness", "placement") and v is not None else v
+        return cls(**kw)
+
+    def with_(self, **changes) -> "PlanJob":
+        return replace(self, **changes)
+
+    def mesh(self):
+        """(mesh in m in I, a description of where it came from)."""
+        if str(self.shape) == "dummy":
+            return soundbridge_dummy(), "built-in Soundbridge-like dummy"
+        return load_shape(self.shape, self.units), str(self.shape)
+
+    def params(self) -> PlanParams:
+        """The planner's parameters, SI."""
+        path = PathParams(tool_radius=self.tool_radius * MM, clearance=self.clearance * MM,
+                          stepover=None if self.stepover is None else self.stepover * MM, scallop=self.scallop * MM,
+                          layer_depth=self.layer_depth * MM, entry=self.entry, ramp_slope=self.ramp_slope)
+        feeds = FeedParams(force_limit=self.force_limit, plunge_force_limit=self.plunge_force_limit, v_max=self.v_max * MM,
+                           material=self.material)
+        timing = TimingParams(dt=self.dt, turn_rate=self.turn_rate, force_smoothing=self.force_smoothing_ms / 1e3)
+        return PlanParams(path, feeds, timing)
+
+
+def path_points(job: PlanJob) -> np.ndarray:
+    """The burr centres (N, 3; m, frame I) of the path ``make_plan_dir`` would plan: its geometry
+    alone, without timing, pre-compensation or files (it does not depend on where the implant is)."""
+    mesh, _ = job.mesh()
+    path, _ = plan_path(mesh, job.params().path)
+    return path.points
+
+
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def make_plan_dir(job: PlanJob, out: str | Path, picture: bool = True, log: Callable[[str], None] = _stderr,
+                  progress: Callable[[int, int], None] | None = None) -> Path:
+    """Plan, time and pre-compensate ``job`` and write its plan directory to ``out`` (every file
+    atomically); ``log`` gets one line per stage, ``progress(k, n)`` the pre-compensation's rows."""
+    t0 = time.perf_counter()
+    mesh, source = job.mesh()
+    robot = Robot()
+    model = compliance_model(job.compensation, robot, read_stiffness(job.stiffness) if job.stiffness else None)
+    X_WI = read_placement(job.placement) if job.placement else nominal_X_WI(robot)
+    plan = make_plan(mesh, job.params())
+    _log_plan(plan, log)
+    tp = plan.params.timing
+    comp = precompensate(robot, X_WI, plan.trajectory.position, plan.trajectory.force, model, dt=tp.dt, progress=progress)
+    dmag = np.linalg.norm(comp.deflection_W, axis=1)
+    log(f"compensate {job.compensation}: max expected deflection {dmag.max() * 1e3:.3f} mm, "
+        f"joint speed peak {np.abs(np.diff(comp.q, axis=0)).max() / tp.dt:.3f} rad/s")
+    written = write_plan(out, plan, comp, X_WI, robot, model,
+                         meta={"shape": source, "compensation_model": job.compensation,
+                               "stiffness_file": str(job.stiffness) if job.stiffness else None} | job.extra_meta,
+                         picture=picture, log=log)
+    log(f"wrote     {written}/plan.csv, joints.csv, plan.json{', path.png' if picture else ''} "
+        f"({time.perf_counter() - t0:.1f} s)")
+    return written
+
+
+def _log_plan(plan: Plan, log: Callable[[str], None]) -> None:
+    rep, path, traj = plan.report, plan.path, plan.trajectory
+    log(f"path      {rep.layers} layers, {rep.levels} levels, {len(path)} vertices, "
+        f"{path.length() * 1e3:.0f} mm ({rep.compute_s:.2f} s)")
+    fmag = np.linalg.norm(traj.force, axis=1)
+    log(f"timing    {len(traj.t)} setpoints at {plan.params.timing.dt * 1e3:g} ms, milling time {traj.duration:.1f} s, "
+        f"max predicted |F| {fmag.max():.1f} N ({traj.compute_s:.2f} s)")

@@ -1,0 +1,216 @@
+"""Plan directories: what ``ronaf plan`` writes and the streamer reads.
+
+A plan directory holds ``plan.csv`` (one row per setpoint: t, planned burr centre x,y,z in I [m],
+the pre-compensated command x_cmd.. [m], the predicted force fx.. [N, I], path speed v [m/s], kind,
+layer), ``joints.csv`` (t, q1..q6 [rad]), ``plan.json`` (every parameter, units, limits, the
+compensation model and X_WI) and optionally ``path.png``. ``write_plan`` writes one (each file
+atomically); ``StreamPlan.from_dir`` reads one back, refusing a broken one with a FileFormatError
+that names the file and the field.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from ronaf import __version__
+from ronaf.compensation.precomp.precompensate import Compensated
+from ronaf.models.errors import FileFormatError, GeometryError
+from ronaf.models.io import atomic_write_bytes, atomic_write_text
+from ronaf.models.robot import Robot
+from ronaf.models.stiffness import ComplianceModel, model_from_params, model_to_params
+from ronaf.planner import Plan
+from ronaf.planner.path import KINDS
+from ronaf.planner.plan import params_dict, path_picture, plan_csv
+from ronaf.planner.trajectory import cartesian_figures, command_jerk_bound
+
+PLAN_FILES = ("plan.csv", "joints.csv", "plan.json")
+_FMT = {k: ".9g" for k in ("x", "y", "z", "x_cmd", "y_cmd", "z_cmd", "v")} | {k: ".5g" for k in ("fx", "fy", "fz")} | {"t": ".3f"}
+
+
+def write_plan(out: str | Path, plan: Plan, comp: Compensated, X_WI: np.ndarray, robot: Robot,
+               model: ComplianceModel | None, meta: dict | None = None, picture: bool = True,
+               log: Callable[[str], None] | None = None) -> Path:
+    """Write the plan directory of a timed plan and its pre-compensation to ``out`` (m, s, N; X_WI
+    the implant frame in the robot base frame). ``meta``: further plan.json entries ("shape",
+    "compensation_model", "stiffness_file", ...). Returns the directory."""
+    traj, tp, fp, pp, rep = plan.trajectory, plan.params.timing, plan.params.feeds, plan.params.path, plan.report
+    p_cmd_I = (comp.p_cmd_W - X_WI[:3, 3]) @ X_WI[:3, :3]
+    rows = {
+        "t": traj.t, "x": traj.position[:, 0], "y": traj.position[:, 1], "z": traj.position[:, 2],
+        "x_cmd": p_cmd_I[:, 0], "y_cmd": p_cmd_I[:, 1], "z_cmd": p_cmd_I[:, 2],
+        "fx": traj.force[:, 0], "fy": traj.force[:, 1], "fz": traj.force[:, 2], "v": traj.v,
+        "kind": np.array([KINDS[k] for k in traj.kind]), "layer": traj.layer,
+    }
+    fmag = np.linalg.norm(traj.force, axis=1)
+    dmag = np.linalg.norm(comp.deflection_W, axis=1)
+    fig_path = cartesian_figures(traj.t, traj.position)
+    fig_cmd = cartesian_figures(traj.t, p_cmd_I)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c_max = float(np.nan_to_num(dmag / fmag).max())  # m/N: the largest expected deflection per newton
+    j_cmd_bound = command_jerk_bound(tp.j_max, c_max, fp.force_limit, tp.force_smoothing)
+    if log is not None:
+        log(f"cartesian burr centre max |v| {fig_path['v_max'] * 1e3:.2f} mm/s, |a| {fig_path['a_max']:.4f} m/s^2, "
+            f"|j| {fig_path['j_max']:.3f} m/s^3 (limits {fp.v_max * 1e3:g} mm/s in the cut, {tp.a_max:g}, {tp.j_max:g}); "
+            f"command |v| {fig_cmd['v_max'] * 1e3:.2f} mm/s, |a| {fig_cmd['a_max']:.3f} m/s^2, |j| {fig_cmd['j_max']:.2f} m/s^3 "
+            f"(bound {j_cmd_bound:.0f})")
+    extra = dict(meta or {})
+    joints = plan_csv({"t": traj.t} | {f"q{i + 1}": comp.q[:, i] for i in range(comp.q.shape[1])},
+                      {"t": ".3f"} | {f"q{i + 1}": ".12g" for i in range(comp.q.shape[1])})
+    doc = {
+        "ronaf_version": __version__,
+        "shape": extra.pop("shape", "unknown"),
+        "frame": "I (implant): origin on the bone surface, z out of the bone",
+        "units": {"length": "m", "time": "s", "force": "N", "speed": "m/s"},
+        "columns": {"t": "s", "x,y,z": "planned burr centre T in I [m]", "fx,fy,fz": "predicted force on the tool in I [N]",
+                    "v": "path speed [m/s]", "kind": "/".join(KINDS), "layer": "0-based, 0 = top"},
+        "tool": {"type": "spherical burr", "radius": pp.tool_radius},
+        "path": params_dict(pp) | {"layers": rep.layers, "levels": rep.levels, "length_m": rep.length_m,
+                                   "unreachable_area_mm2": rep.unreachable_area_mm2, "warnings": rep.warnings},
+        "dt": tp.dt,
+        "force_limit": fp.force_limit,
+        "plunge_force_limit": fp.plunge_force_limit,
+        "material": fp.material,
+        "limits": {"v_max": fp.v_max, "a_max": tp.a_max, "j_max": tp.j_max, "v_min": fp.v_min,
+                   "v_plunge_max": fp.v_plunge_max, "v_air": fp.v_air, "corner_deg": tp.corner_deg,
+                   "turn_rate": tp.turn_rate, "force_smoothing": tp.force_smoothing},
+        "compensation": {"model": extra.pop("compensation_model", None if model is None else model.name),
+                         "stiffness_file": extra.pop("stiffness_file", None),
+                         "parameters": model_to_params(model), "max_expected_deflection_m": float(dmag.max())},
+        "X_WI": X_WI,
+        "robot": {"urdf": robot.urdf.name, "tool": asdict(robot.tool), "q_start": comp.q[0]},
+        "milling_time_s": traj.duration,
+        "cartesian": {"path": fig_path, "command": fig_cmd | {"j_bound": j_cmd_bound, "compliance_max_m_per_n": c_max},
+                      "note": "finite differences at dt of the planned burr centre (x, y, z) and of the command (x_cmd, ...)"},
+        "max_predicted_force_n": float(fmag.max()),
+    } | extra
+    pic = path_picture(plan.path, f"{doc['shape']}: {rep.layers} layers") if picture else None
+    return _write_dir(out, rows, doc, pic, extra_files={"joints.csv": joints})
+
+
+def _write_dir(out: str | Path, rows: dict[str, np.ndarray], meta: dict, picture: bytes | None,
+               extra_files: dict[str, str]) -> Path:
+    """plan.csv, plan.json, path.png and extra files into ``out``, each file atomically (plan.json
+    last: a directory with a plan.json is complete)."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise GeometryError(f"the plan directory {out} exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "plan.csv", plan_csv(rows, _FMT))
+    for name, text in extra_files.items():
+        atomic_write_text(out / name, text)
+    if picture is not None:
+        atomic_write_bytes(out / "path.png", picture)
+    atomic_write_text(out / "plan.json", json.dumps(meta, indent=2, default=_json_default) + "\n")
+    return out
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+@dataclass(frozen=True)
+class StreamPlan:
+    """A plan as the streamer uses it (arrays per setpoint row; SI, frames in the names)."""
+
+    t: np.ndarray
+    p_I: np.ndarray
+    p_cmd_I: np.ndarray
+    F_I: np.ndarray
+    q: np.ndarray
+    X_WI: np.ndarray
+    model: ComplianceModel | None
+    dt: float
+    material: str = "bone"
+    tool_radius: float = 2.25e-3
+    force_limit: float = 30.0  # N, what the plan's feeds were limited to
+
+    @property
+    def n(self) -> int:
+        return len(self.t)
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+    def row_at(self, tau: float) -> tuple[int, float]:
+        """(k, w): plan time tau (s) lies between rows k and k + 1, at fraction w in [0, 1]."""
+        k = min(int(tau / self.dt), self.n - 2)
+        return k, min(max(tau / self.dt - k, 0.0), 1.0)
+
+    @classmethod
+    def from_dir(cls, path: str | Path) -> "StreamPlan":
+        """Read plan.csv, joints.csv and plan.json as ``write_plan`` writes them; a missing file,
+        column or field, a value that is not a number, NaN or inf: FileFormatError naming it."""
+        path = Path(path)
+        for f in PLAN_FILES:
+            if not (path / f).is_file():
+                raise FileFormatError(f"{path} is not a plan directory: {f} is missing (make one with ronaf plan)")
+        try:
+            meta = json.loads((path / "plan.json").read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise FileFormatError(f"{path / 'plan.json'}: not valid JSON ({e})") from None
+        if not isinstance(meta, dict):
+            raise FileFormatError(f"{path / 'plan.json'}: expected a JSON object")
+        cols = _read_csv(path / "plan.csv", ("t", "x", "y", "z", "x_cmd", "y_cmd", "z_cmd", "fx", "fy", "fz"))
+        with open(path / "joints.csv", newline="") as f:
+            header = next(csv.reader(f), [])
+        q_names = tuple(h for h in header if h.startswith("q") and h[1:].isdigit())
+        if not q_names:
+            raise FileFormatError(f"{path / 'joints.csv'}: no joint columns q1, q2, ...")
+        qs = _read_csv(path / "joints.csv", ("t",) + q_names)
+        if len(qs["t"]) != len(cols["t"]):
+            raise FileFormatError(f"{path}: plan.csv has {len(cols['t'])} rows and joints.csv {len(qs['t'])}")
+        if len(cols["t"]) < 2:
+            raise FileFormatError(f"{path}: plan.csv has {len(cols['t'])} setpoints; a plan to stream needs at least two")
+        try:
+            X_WI = np.asarray(meta["X_WI"], float)
+            dt = float(meta["dt"])
+            model = model_from_params(meta.get("compensation", {}).get("parameters"))
+            material = str(meta.get("material", "bone"))
+            tool_radius = float(meta.get("tool", {}).get("radius", 2.25e-3))
+            force_limit = float(meta.get("force_limit", 30.0))
+        except KeyError as e:
+            raise FileFormatError(f"{path / 'plan.json'}: field {e} is missing") from None
+        except (TypeError, ValueError) as e:
+            raise FileFormatError(f"{path / 'plan.json'}: {e}") from None
+        if X_WI.shape != (4, 4) or not np.all(np.isfinite(X_WI)) or not dt > 0:
+            raise FileFormatError(f"{path / 'plan.json'}: X_WI must be a finite 4x4 pose and dt > 0")
+        return cls(
+            t=cols["t"], p_I=np.column_stack([cols[k] for k in "xyz"]),
+            p_cmd_I=np.column_stack([cols[k] for k in ("x_cmd", "y_cmd", "z_cmd")]),
+            F_I=np.column_stack([cols[k] for k in ("fx", "fy", "fz")]),
+            q=np.column_stack([qs[k] for k in q_names]), X_WI=X_WI, model=model, dt=dt,
+            material=material, tool_radius=tool_radius, force_limit=force_limit,
+        )
+
+
+def _read_csv(path: Path, need: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The columns ``need`` of a numeric CSV file with a header row, as float arrays."""
+    with open(path, newline="") as f:
+        header = next(csv.reader(f), [])
+    missing = [c for c in need if c not in header]
+    if missing:
+        raise FileFormatError(f"{path}: missing columns {missing}")
+    try:  # numpy's C reader: a plan has 100k+ rows (10x csv.reader; the same correctly rounded floats)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # "no data": an empty plan is refused below, by name
+            M = np.loadtxt(path, delimiter=",", skiprows=1, usecols=[header.index(k) for k in need], dtype=float,
+                           comments=None, ndmin=2, encoding="utf-8")
+    except ValueError as e:  # a field that is not a number, or a row with the wrong number of fields
+        raise FileFormatError(f"{path}: {e}") from None
+    out = {k: M[:, i].copy() for i, k in enumerate(need)}
+    for k, v in out.items():
+        if not np.all(np.isfinite(v)):
+            raise FileFormatError(f"{path}: column {k} has NaN or inf")
+    return out
