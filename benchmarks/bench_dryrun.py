@@ -41,21 +41,21 @@ def lockstep_per_cycle(plan_dir: Path, shared: bool, n: int = 3000) -> float:
     plan from its start, on the default simulated world."""
     import socket
 
-    from ronaf.compensation.dryrun import workflow as D
-    from ronaf.compensation.online.corrector import CorrectorConfig
+    from ronaf.compensation.dryrun import lockstep, world
+    from ronaf.compensation.online.settings import CorrectorConfig
     from ronaf.compensation.precomp.plandir import StreamPlan
     from ronaf.compensation.online.safety import SafetyLimits
     from ronaf.compensation.service.wire import Command
     from ronaf.models.robot import Robot
 
     plan = StreamPlan.from_dir(plan_dir)
-    truth = D.SimTruth.from_config({})
-    X = D.true_X_WI(Robot())
-    cell, _ = D.variant_cell(plan, truth, X, "bone", 2.25e-3)
+    truth = world.SimTruth.from_config({})
+    X = world.true_X_WI(Robot())
+    cell, _ = world.variant_cell(plan, truth, X, "bone", 2.25e-3)
     with socket.socket() as so:
         so.bind(("127.0.0.1", 0))
         port = so.getsockname()[1]
-    ls = D.Lockstep(plan, cell, CorrectorConfig(limits=SafetyLimits(dt=plan.dt, envelope_margin=2e-3)), port, shared_session=shared)
+    ls = lockstep.Lockstep(plan, cell, CorrectorConfig(limits=SafetyLimits(dt=plan.dt, envelope_margin=2e-3)), port, shared_session=shared)
     try:
         for k in range(200):  # warm up (kernels, caches)
             ls.cycle(Command.START if k == 0 else None)

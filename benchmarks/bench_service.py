@@ -16,10 +16,13 @@ import numpy as np
 import zenoh
 
 from ronaf.compensation.cli.main import main as ronaf
-from ronaf.compensation.online.corrector import Corrector, CorrectorConfig
+from ronaf.compensation.online.corrector import Corrector
+from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.online.safety import SafetyLimits
-from ronaf.compensation.service.nodes import Streamer, lateness_summary, make_config
+from ronaf.compensation.service.streamer import Streamer
+from ronaf.compensation.service.loop import lateness_summary
+from ronaf.compensation.service.config import make_config
 from ronaf.compensation.service.sim_bridge import Latest, Sequencer, cell_messages
 from ronaf.compensation.service.wire import Command, Control, RobotState, Wrench, decode, encode, key
 from ronaf.models.cell import PathForce, SimCell

@@ -75,6 +75,14 @@ def quat_from_R(R: np.ndarray) -> np.ndarray:
     return q / math.sqrt(q.dot(q))
 
 
+def nearest_rotation(M: np.ndarray) -> np.ndarray:
+    """The rotation nearest a 3x3 matrix close to one (a blend of nearby rotations), by the
+    Newton iteration of the polar decomposition R <- (R + R^-T) / 2, to convergence: quadratic, so
+    the blend of a DRB average with a new frame (1e-7 off) takes two steps; it is what an SVD
+    would give, at a fraction of the cost."""
+    return nearest_rotation_kernel(np.asarray(M, dtype=float))  # compiled: it runs on every tracker frame
+
+
 # ---------------------------------------------------------------- compiled (per-cycle) pose helpers
 @njit(cache=True)
 def inv3(R: np.ndarray) -> np.ndarray:

@@ -215,7 +215,7 @@ class Robot:
         self.fid_flange = fid
         self.fid_sensor = self.model.getFrameId("sensor")
         self.fid_tcp = self.model.getFrameId("tcp")
-        self._chain = self._chain_constants() if self.compiled else None
+        self.chain = self._chain_constants() if self.compiled else None
 
     def _chain_constants(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """(M, X_NS, X_NT) for models.chain.chain_fk_jacobian when the arm is a serial chain of
@@ -300,8 +300,8 @@ class Robot:
     def fk_sensor_jacobian(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(X_WS, X_WT, J at T) from one kinematics pass (for the streaming loop)."""
         q = self._q(q)
-        if self._chain is not None:
-            return chain_fk_jacobian(q, *self._chain)
+        if self.chain is not None:
+            return chain_fk_jacobian(q, *self.chain)
         return self.fk_sensor_jacobian_pinocchio(q)
 
     def fk_sensor_jacobian_pinocchio(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

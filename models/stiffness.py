@@ -127,17 +127,17 @@ class JointStiffness(_FromFk):
     kq: tuple[float, ...] = DEFAULT_KQ
     tool_k: tuple[float, float, float] = DEFAULT_TOOL_K
     name: str = "joint"
-    _C_tool: np.ndarray = field(init=False, repr=False, compare=False)
-    _inv_kq: np.ndarray = field(init=False, repr=False, compare=False)
+    C_tool: np.ndarray = field(init=False, repr=False, compare=False)
+    inv_kq: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "_inv_kq", 1.0 / _check_k(self.kq, len(self.kq), "JointStiffness.kq", allow_rigid=True))
-        object.__setattr__(self, "_C_tool", np.diag(1.0 / _check_k(self.tool_k, 3, "JointStiffness.tool_k")))
+        object.__setattr__(self, "inv_kq", 1.0 / _check_k(self.kq, len(self.kq), "JointStiffness.kq", allow_rigid=True))
+        object.__setattr__(self, "C_tool", np.diag(1.0 / _check_k(self.tool_k, 3, "JointStiffness.tool_k")))
 
     def compliance_from_fk(self, X_WT: np.ndarray, J: np.ndarray) -> np.ndarray:
-        if J.shape != (6, len(self._inv_kq)) or X_WT.shape != (4, 4):
-            raise RonafValueError(f"JointStiffness with {len(self._inv_kq)} joints got a Jacobian of shape {J.shape}")
-        return joint_compliance(X_WT, J, self._inv_kq, self._C_tool)  # compiled: it runs every cycle
+        if J.shape != (6, len(self.inv_kq)) or X_WT.shape != (4, 4):
+            raise RonafValueError(f"JointStiffness with {len(self.inv_kq)} joints got a Jacobian of shape {J.shape}")
+        return joint_compliance(X_WT, J, self.inv_kq, self.C_tool)  # compiled: it runs every cycle
 
 
 @dataclass(frozen=True)

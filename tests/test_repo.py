@@ -47,3 +47,114 @@ def test_no_ruckig_intermediate_positions_anywhere():
     for pkg in ("models", "planner", "compensation", "examples", "benchmarks"):
         for f in (ROOT / pkg).rglob("*.py"):
             assert not re.search(r"intermediate_positions\s*=", f.read_text()), f
+
+
+# ----------------------------------------------------------------------------- the layout
+PACKAGES = ("models", "planner", "compensation")
+# layers, bottom up: a module may import its own layer and the ones below, never above
+LAYER = {"models": 0, "planner": 1, "compensation.calibration": 2, "compensation.precomp": 2, "compensation.online": 2,
+         "compensation.service": 3, "compensation.dryrun": 3, "compensation.cli": 4, "compensation": 2}
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for pkg in PACKAGES:
+        for f in (ROOT / pkg).rglob("*.py"):
+            rel = f.relative_to(ROOT).with_suffix("")
+            parts = list(rel.parts)
+            if parts[-1] == "__init__":
+                parts = parts[:-1]
+            out[".".join(parts)] = f
+    return out
+
+
+def _imports(path: Path) -> set[str]:
+    """ronaf modules a file imports (at any depth: a lazy import counts for the layers too)."""
+    import ast
+
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("ronaf."):
+            found.add(node.module[len("ronaf."):])
+            found.update(f"{node.module[len('ronaf.'):]}.{a.name}" for a in node.names)
+        elif isinstance(node, ast.Import):
+            found.update(a.name[len("ronaf."):] for a in node.names if a.name.startswith("ronaf."))
+    return found
+
+
+def _layer(mod: str) -> int:
+    return LAYER[max((k for k in LAYER if mod == k or mod.startswith(k + ".")), key=len)]
+
+
+def test_imports_point_downwards_and_form_no_cycle():
+    """cli -> dryrun, service -> online, precomp, calibration -> planner -> models: no module imports
+    a layer above its own, and the module graph (top-level imports) has no cycle."""
+    import ast
+
+    mods = _modules()
+    for mod, f in mods.items():
+        for imp in _imports(f):
+            target = next((m for m in (imp, imp.rsplit(".", 1)[0]) if m in mods), None)
+            if target is not None:
+                assert _layer(target) <= _layer(mod), f"{mod} imports {target}, a layer above it"
+    graph = {}
+    for mod, f in mods.items():
+        tree = ast.parse(f.read_text())
+        deps = set()
+        for node in tree.body:  # module level only: what runs at import
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("ronaf."):
+                m = node.module[len("ronaf."):]
+                deps.update(x for x in [m] + [f"{m}.{a.name}" for a in node.names] if x in mods and x != mod)
+        graph[mod] = deps
+    state: dict[str, int] = {}
+
+    def visit(m: str, stack: list[str]) -> None:
+        state[m] = 1
+        for d in graph[m]:
+            if state.get(d) == 1 and not mod_is_package_of(d, m):
+                raise AssertionError(f"import cycle: {' -> '.join(stack + [m, d])}")
+            if d not in state:
+                visit(d, stack + [m])
+        state[m] = 2
+
+    def mod_is_package_of(pkg: str, m: str) -> bool:  # a package's __init__ importing its own submodule
+        return m.startswith(pkg + ".")
+
+    for m in graph:
+        if m not in state:
+            visit(m, [])
+
+
+def test_modules_and_functions_stay_small():
+    """No module over 500 lines and no function over 100 lines in the packages."""
+    import ast
+
+    for mod, f in _modules().items():
+        text = f.read_text()
+        assert len(text.splitlines()) <= 500, f"{f.relative_to(ROOT)}: {len(text.splitlines())} lines"
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                assert n <= 100, f"{f.relative_to(ROOT)}:{node.lineno} {node.name}: {n} lines"
+
+
+def test_only_the_ronaf_namespace_is_installed(tmp_path):
+    """After the install the packages are ronaf.models, ronaf.planner and ronaf.compensation, with
+    ronaf.__version__ the project's version; the generic top-level names are not importable (run
+    from elsewhere than the repository, where the folders themselves would be found)."""
+    import tomllib
+
+    version = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["version"]
+    code = ("import importlib.util as u, ronaf, ronaf.models, ronaf.planner, ronaf.compensation; "
+            "print(ronaf.__version__, [u.find_spec(m) is None for m in ('models', 'planner', 'compensation')])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split()[0] == version and "[True, True, True]" in out.stdout
+
+
+def test_the_repository_speaks_to_users():
+    """The README and the docs hold no paths outside the repository and no development history."""
+    for f in [ROOT / "README.md", *(ROOT / "docs").glob("*.md"), ROOT / "benchmarks" / "README.md"]:
+        text = f.read_text()
+        assert "../" not in text, f"{f.name} points outside the repository"
+        assert not re.search(r"\bsession \d+|\bissue \d+", text, re.I), f"{f.name} names development history"

@@ -29,6 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "e.g. layer_depth = 1.0)")
     p.add_argument("--out", type=Path, default=Path("ronaf-dry-run"), metavar="DIR", help="output directory (default ./ronaf-dry-run)")
     p.add_argument("--variants", default="none,paper,precomp,full", help="comma-separated subset to run (default all four)")
+    p.add_argument("--seed", type=int, default=None, metavar="N",
+                   help="the simulated world's noise realisation (overrides [sim] seed; default 0)")
     p.add_argument("--realtime", action="store_true",
                    help="run at wall-clock pace, the cell and the streamer ticking on their own threads, the streamer "
                         "listening on --listen so another process can watch ronaf/<cell>/... (variants one after another)")
@@ -76,7 +78,7 @@ class _Slot:
 
 
 def _variant_in_worker(i: int, *args):
-    from ronaf.compensation.dryrun.workflow import variant_job
+    from ronaf.compensation.dryrun.lockstep import variant_job
 
     return variant_job(*args, shared=_Slot(i))
 
@@ -161,7 +163,7 @@ def _make_plan(job: PlanJob, out: Path, picture: bool):
 
 def _ready() -> None:
     """A worker's first task: it exists, and has imported what the plans and variants need."""
-    import ronaf.compensation.dryrun.workflow  # noqa: F401
+    import ronaf.compensation.dryrun.lockstep  # noqa: F401
     import ronaf.compensation.precomp.job  # noqa: F401
 
 
@@ -186,18 +188,19 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace, stack) -> int:
-    from scipy.spatial import cKDTree
-    from tqdm import tqdm
+    from concurrent.futures import ThreadPoolExecutor
 
-    from ronaf.compensation.dryrun.workflow import (VARIANTS, SimTruth, calibrate, planned_bed, report_html, run_variant, run_variant_realtime,
-                                     save_trace, score, true_X_WI)
-    from ronaf.compensation.service.nodes import read_config
-    from ronaf.compensation.online.config import corrector_config
-    from ronaf.models.io import atomic_write_text
+    from scipy.spatial import cKDTree
+
+    from ronaf.compensation.dryrun.scoring import planned_bed, score
+    from ronaf.compensation.dryrun.world import VARIANTS, SimTruth, true_X_WI
+    from ronaf.compensation.service.config import read_config
     from ronaf.models.robot import Robot
 
     t_wall = time.perf_counter()
     cfg = read_config(args.config) if args.config else {}
+    if args.seed is not None:
+        cfg = dict(cfg) | {"sim": dict(cfg.get("sim", {})) | {"seed": args.seed}}
     truth = SimTruth.from_config(cfg)
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     bad = [v for v in variants if v not in VARIANTS]
@@ -205,23 +208,48 @@ def _run(args: argparse.Namespace, stack) -> int:
         raise RonafValueError(f"--variants: unknown {bad} (known: {', '.join(VARIANTS)})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    robot = Robot()
-    X_WI_true = true_X_WI(robot)
-
-    plan_cfg = dict(cfg.get("plan", {}))
-    log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    X_WI_true = true_X_WI(Robot())
     # one pool of workers for the plans and then the variants, started now: a spawned worker costs
     # about a second of imports, spent while the calibration runs here; the variants report their
     # progress through a shared array
     import multiprocessing as mp
-    from concurrent.futures import ThreadPoolExecutor
 
     n_jobs = 1 if args.realtime else max(1, min(args.jobs or len(variants), len(variants)))
     shared_progress = mp.get_context("spawn").Array("d", len(variants), lock=False)
     pool = stack.enter_context(_pool(max(2, n_jobs), shared_progress))
     for _ in range(max(2, n_jobs)):  # every worker at once, not on demand when the variants start
         pool.submit(_ready)
-    # 1. the path's geometry in I (it does not depend on the calibration) for the landmarks
+    cal, plans, configs = _calibrate_and_plan(args, cfg, truth, X_WI_true, out, pool)
+    meta = json.loads((out / "plan-full" / "plan.json").read_text())
+    r, material = meta["tool"]["radius"], meta["material"]
+    tree = cKDTree(plans["full"].p_I)
+    helper = stack.enter_context(ThreadPoolExecutor(max_workers=1))  # while streaming:
+    bed_later = helper.submit(planned_bed, plans["full"], r)
+    helper.submit(_import_pyplot)  # half a second the report would otherwise begin with
+    runs = _stream_variants(args, variants, configs, truth, X_WI_true, material, r, n_jobs, pool, shared_progress)
+    pool.shutdown(wait=False)  # the workers wind down (about a second) while the run is scored and drawn
+    bed = bed_later.result()
+    metrics = {"variants": {name: score(runs[name], bed, tree, r) for name in variants}}
+    # wall_time_s: calibration, planning, streaming and scoring; the traces and the report follow
+    metrics["wall_time_s"] = time.perf_counter() - t_wall
+    metrics["sim_time_s"] = float(sum(run.sim_time for run in runs.values()))
+    metrics["sim"] = truth.__dict__
+    _write_results(out, metrics, runs, variants, plans["full"], bed, r, str(args.shape))
+    _print_table(metrics, variants, out)
+    return 0
+
+
+def _calibrate_and_plan(args, cfg: dict, truth, X_WI_true, out: Path, pool):
+    """1. calibrate on the simulated cell (the path's geometry in I, which does not depend on the
+    calibration, gives the landmarks); 2. the two plans with what was identified, the uncompensated
+    and the pre-compensated one, at the same time in two processes (each mostly its own IK pass).
+    Returns (calibration, plans by name, (plan, corrector config) by variant)."""
+    from ronaf.compensation.dryrun.calibrate import calibrate
+    from ronaf.compensation.online.config import corrector_config
+    from ronaf.models.io import atomic_write_text
+
+    plan_cfg = dict(cfg.get("plan", {}))
+    log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
     log("calibrating on the simulated cell ...")
     bed_I = path_points(_plan_job(args.shape, args.units, "none", None, None, plan_cfg))
     cal = calibrate(truth, X_WI_true, bed_I, log)
@@ -229,8 +257,6 @@ def _run(args: argparse.Namespace, stack) -> int:
     atomic_write_text(out / "placement.json", json.dumps({"X_WI": cal.X_WI.tolist()}, indent=2) + "\n")
     atomic_write_text(out / "calibration.json", json.dumps({"X_MT": cal.X_MT.tolist(), "X_DI": cal.X_DI.tolist(),
                                                             "X_WO": cal.X_WO.tolist()}, indent=2) + "\n")
-    # 2. plans with what was identified: the uncompensated one and the pre-compensated one, at the
-    # same time in two processes (each is mostly its own IK pass over every setpoint)
     log("planning with the identified stiffness and the registered placement ...")
     jobs = {"none": (_plan_job(args.shape, args.units, "none", None, out / "placement.json", plan_cfg), out / "plan-none", False),
             "full": (_plan_job(args.shape, args.units, "joint", out / "stiffness.json", out / "placement.json", plan_cfg),
@@ -242,54 +268,62 @@ def _run(args: argparse.Namespace, stack) -> int:
     cfg = dict(cfg)
     cfg["safety"] = {"envelope_margin_mm": 2.0} | dict(cfg.get("safety", {}))
     cc = variant_configs(corrector_config(cfg, None), tuple(cal.stiffness["k"]), cal.X_MT, cal.X_DI)
-    configs = {name: (plans["none" if name in ("none", "paper") else "full"], cc[name]) for name in cc}
-    # 3. stream each variant
-    runs, metrics = {}, {"variants": {}}
-    meta = json.loads((out / "plan-full" / "plan.json").read_text())
-    r, material = meta["tool"]["radius"], meta["material"]
-    tree = cKDTree(plans["full"].p_I)
-    helper = stack.enter_context(ThreadPoolExecutor(max_workers=1))  # while streaming:
-    bed_later = helper.submit(planned_bed, plans["full"], r)
-    helper.submit(_import_pyplot)  # half a second the report would otherwise begin with
+    return cal, plans, {name: (plans["none" if name in ("none", "paper") else "full"], cc[name]) for name in cc}
+
+
+def _stream_variants(args, variants, configs, truth, X_WI_true, material, r, n_jobs, pool, shared_progress) -> dict:
+    """3. stream each variant (in lockstep, n_jobs at a time; or one after another at wall-clock
+    pace with --realtime), with a progress bar over the simulated time."""
+    from tqdm import tqdm
+
+    from ronaf.compensation.dryrun.lockstep import run_variant, run_variant_realtime
+
+    runs = {}
     total = sum(configs[name][0].duration for name in variants)
-    jobs = n_jobs
-    log(f"streaming {len(variants)} variants over embedded zenoh, "
-        + (f"at wall-clock pace on {args.listen}, cell {args.cell!r} ..." if args.realtime else f"{jobs} at a time ..."))
+    print(f"streaming {len(variants)} variants over embedded zenoh, "
+          + (f"at wall-clock pace on {args.listen}, cell {args.cell!r} ..." if args.realtime else f"{n_jobs} at a time ..."),
+          file=sys.stderr, flush=True)
     with tqdm(total=round(total, 1), unit="s sim", desc="dry run", file=sys.stderr, disable=None) as bar:
-        if jobs == 1:
-            for name in variants:
-                p, c = configs[name]
-                done = [0.0]
+        if n_jobs > 1:
+            return _run_parallel(pool, shared_progress, variants, configs, truth, X_WI_true, material, r, bar)
+        for name in variants:
+            p, c = configs[name]
+            done = [0.0]
 
-                def progress(frac, p=p, done=done):
-                    step = frac * p.duration - done[0]
-                    if step > 0:
-                        bar.update(round(step, 2))
-                        done[0] += step
+            def progress(frac, p=p, done=done):
+                step = frac * p.duration - done[0]
+                if step > 0:
+                    bar.update(round(step, 2))
+                    done[0] += step
 
-                bar.set_postfix_str(name)
-                if args.realtime:
-                    runs[name] = run_variant_realtime(name, p, truth, X_WI_true, c, args.listen, args.cell, progress, material, r)
-                else:
-                    runs[name] = run_variant(name, p, truth, X_WI_true, c, _free_port(), progress, material, r)
-        else:
-            runs.update(_run_parallel(pool, shared_progress, variants, configs, truth, X_WI_true, material, r, bar))
-    pool.shutdown(wait=False)  # the workers wind down (about a second) while the run is scored and drawn
-    bed = bed_later.result()
-    for name in variants:
-        metrics["variants"][name] = score(runs[name], bed, tree, r)
-    # wall_time_s: calibration, planning, streaming and scoring; the traces and the report follow
-    metrics["wall_time_s"] = time.perf_counter() - t_wall
-    metrics["sim_time_s"] = float(sum(run.sim_time for run in runs.values()))
-    metrics["sim"] = truth.__dict__
+            bar.set_postfix_str(name)
+            if args.realtime:
+                runs[name] = run_variant_realtime(name, p, truth, X_WI_true, c, args.listen, args.cell, progress, material, r)
+            else:
+                runs[name] = run_variant(name, p, truth, X_WI_true, c, _free_port(), progress, material, r)
+    return runs
+
+
+def _write_results(out: Path, metrics: dict, runs: dict, variants, plan, bed, r: float, title: str) -> None:
+    """metrics.json, the traces (compressed on the other core: zlib lets go of the GIL) and, with all
+    four variants, report.html."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from ronaf.compensation.dryrun.lockstep import save_trace
+    from ronaf.compensation.dryrun.report import report_html
+    from ronaf.compensation.dryrun.world import VARIANTS
+    from ronaf.models.io import atomic_write_text
+
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2) + "\n")
-    # the traces are compressed (zlib lets go of the GIL) on the other core while the report is drawn
     with ThreadPoolExecutor(max_workers=2) as ex:
         saved = [ex.submit(save_trace, runs[name], out / "traces" / f"{name}.npz") for name in variants]
         if all(v in runs for v in VARIANTS):
-            atomic_write_text(out / "report.html", report_html(runs, metrics, plans["full"], bed, r, str(args.shape)))
+            atomic_write_text(out / "report.html", report_html(runs, metrics, plan, bed, r, title))
         for f in saved:
             f.result()
+
+
+def _print_table(metrics: dict, variants, out: Path) -> None:
     cols = ("max_error_mm", "rms_error_mm", "p95_error_mm", "max_tracking_error_mm", "max_overcut_mm", "max_force_n",
             "milling_time_s", "deadline_misses")
     wd = {c: max(15, len(c)) for c in cols}
@@ -300,4 +334,3 @@ def _run(args: argparse.Namespace, stack) -> int:
               + f"  {m['final_state']}")
     print(f"wall time {metrics['wall_time_s']:.1f} s for {metrics['sim_time_s']:.1f} s simulated; wrote {out}/metrics.json"
           + (f", {out}/report.html" if (out / 'report.html').exists() else ""))
-    return 0

@@ -31,7 +31,7 @@ def add_common(p: argparse.ArgumentParser) -> None:
 def _session(args, mode: str = "peer"):
     import zenoh
 
-    from ronaf.compensation.service.nodes import make_config
+    from ronaf.compensation.service.config import make_config
 
     return zenoh.open(make_config(mode, args.listen, args.connect, args.config, args.scouting))
 
@@ -105,7 +105,7 @@ def sim_cell_from_config(cfg: dict, plan=None):
     tracker_noise_mm, drift_mm over drift_time_s; absent: the nominal world, no drift). With a plan,
     the bed sits at the plan's X_WI and the force is the cutting model on the simulated bone, as in
     the dry run."""
-    from ronaf.compensation.dryrun.workflow import SimTruth, attach_true_force, make_cell
+    from ronaf.compensation.dryrun.world import SimTruth, attach_true_force, make_cell
     from ronaf.models.robot import Robot
 
     nominal = {"force_scale": 1.0, "compliance_scale": 1.0, "drift_mm": 0.0}
@@ -123,7 +123,8 @@ def sim_cell_from_config(cfg: dict, plan=None):
 
 def run_sim(args) -> int:
     from ronaf.compensation.precomp.plandir import StreamPlan
-    from ronaf.compensation.service.nodes import SimNode, read_config
+    from ronaf.compensation.service.simnode import SimNode
+    from ronaf.compensation.service.config import read_config
 
     cfg = read_config(args.config) if args.config else {}
     plan = StreamPlan.from_dir(args.plan) if args.plan else None
@@ -160,7 +161,9 @@ def add_serve(p: argparse.ArgumentParser) -> None:
 
 def run_serve(args) -> int:
     from ronaf.compensation.service.recording import Recorder
-    from ronaf.compensation.service.nodes import Streamer, lateness_summary, read_config
+    from ronaf.compensation.service.streamer import Streamer
+    from ronaf.compensation.service.loop import lateness_summary
+    from ronaf.compensation.service.config import read_config
 
     cfg = read_config(args.config) if args.config else {}
     rec = Recorder(args.record) if args.record else None
@@ -191,7 +194,7 @@ def add_stream(p: argparse.ArgumentParser) -> None:
 
 
 def run_stream(args) -> int:
-    from ronaf.compensation.service.nodes import pack_plan
+    from ronaf.compensation.service.plans import pack_plan
     from ronaf.compensation.service.wire import Command, Control, State, decode, encode, key
 
     data = pack_plan(args.plan)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ronaf.compensation.online.corrector import CorrectorConfig
+from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.models.errors import FileFormatError, RonafValueError
 

@@ -48,137 +48,27 @@ that feed hold runs stops it at once, holding the last setpoint sent.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
-import ruckig
 
 from ronaf.compensation.precomp.ik import DifferentialIK, IKParams
 from ronaf.compensation.precomp.plandir import StreamPlan
-from ronaf.compensation.online.safety import DRBMonitor, Envelope, Reason, SafetyLimits, ft_sample_ok, ft_staleness, limit_rate, tracker_fresh
+from ronaf.compensation.online.safety import DRBMonitor, Envelope, Reason, ft_sample_ok, ft_staleness, limit_rate, tracker_fresh
 from ronaf.compensation.online.messages import (HOLDING, TERMINAL, TRANSITIONS, Command, RobotState, State, TrackerPose,
                                                  Wrench)
-from ronaf.models.errors import InternalError, RonafValueError
+from ronaf.models.errors import InternalError
 from ronaf.compensation.online.force import ForceGains, LearntScale, PlanRows, force_correction, nearest_index
-from ronaf.models.poses import blend_pose, nearest_rotation_kernel, point_in, relative_pose
+from ronaf.models.poses import blend_pose, point_in, relative_pose
 from ronaf.models.jit import warm_up as warm_up_kernels
 from ronaf.models.milling import MATERIALS
 from ronaf.models.poses import invert_pose
 from ronaf.models.robot import Robot
-from ronaf.models.stiffness import ComplianceModel, JointStiffness
-
-
-@dataclass(frozen=True)
-class CorrectorConfig:
-    """What the corrector needs beyond the plan: the limits, the calibration (X_MT tool marker ->
-    burr centre, X_DI patient DRB -> implant; None switches the tracker loop off), gains and the
-    model used for the online force correction (None: the plan's; use_force False switches it off)."""
-
-    limits: SafetyLimits = field(default_factory=SafetyLimits)
-    X_MT: np.ndarray | None = None
-    X_DI: np.ndarray | None = None
-    use_force: bool = True
-    force_filter_s: float = 0.01
-    tracker_gain: float = 1.0  # 1/s, integral gain of the tracker loop
-    feed_accel: float = 4.0  # 1/s^2 on the plan-time rate (stop from full feed in ~0.35 s)
-    feed_jerk: float = 40.0
-    model: ComplianceModel | None = None  # for the online correction; None: the plan's (or the RX90 default)
-    drb_filter_s: float = 0.25  # averaging of the DRB pose before the moved-check
-    release_factor: float = 10.0  # a shrinking force correction may unwind this much faster
-    drb_reference_frames: int = 30  # frames averaged into the reference at the start
-    feed_override: bool = True  # slow the plan where the measured force exceeds force_target
-    force_target: float | None = None  # N; None: the force limit the plan was made with
-    override_filter_s: float = 0.05
-    override_lookahead_s: float = 0.5  # the plan's force this far ahead (at full feed) also slows the feed
-    override_lookahead_margin: float = 0.85  # ... aiming this far below force_target
-    override_min: float = 0.2
-    force_correction: str = "scale"  # "scale" or "measured" (see the module docstring)
-    scale_filter_s: float = 0.3  # averaging of the measured-over-predicted force ratio
-    # ... and a slow average of it: the look-ahead uses the larger of the two, because the fast one
-    # dips while the force winds up (the true force lags the prediction by ~0.1 s on the RX90)
-    scale_slow_filter_s: float = 5.0
-    scale_min_force: float = 3.0  # N: the ratio is learnt only where the prediction is at least this
-    # "scale", along the planned feed: "min" scales the lead by the smaller of the fast and the slow
-    # ratio, "fast" by the fast one like the rest (see the module docstring)
-    along_feed_scale: str = "min"
-
-    def __post_init__(self) -> None:
-        if self.force_correction not in ("measured", "scale"):
-            raise RonafValueError(f"force_correction must be measured or scale, got {self.force_correction!r}")
-        if self.along_feed_scale not in ("min", "fast"):
-            raise RonafValueError(f"along_feed_scale must be min or fast, got {self.along_feed_scale!r}")
-        if not (self.force_filter_s >= 0 and self.scale_filter_s > 0 and self.scale_slow_filter_s > 0
-                and self.scale_min_force > 0):
-            raise RonafValueError("force_filter_s >= 0, scale_filter_s > 0, scale_slow_filter_s > 0 and scale_min_force > 0 expected")
-        if not (0 < self.override_min <= 1 and self.override_filter_s >= 0 and (self.force_target is None or self.force_target > 0)):
-            raise RonafValueError("override_min in (0, 1], override_filter_s >= 0 and force_target > 0 expected")
-
-
-@dataclass
-class CorrectorState:
-    mode: State = State.IDLE
-    tau: float = 0.0
-    rate: float = 0.0
-    rate_acc: float = 0.0
-    target_rate: float = 0.0
-    after_feed_hold: State = State.PAUSED
-    reason: Reason = Reason.NONE
-    q: np.ndarray | None = None
-    p_cmd_W: np.ndarray | None = None
-    index: int = 0
-    tare: np.ndarray | None = None
-    F_W: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    F_pred_W: np.ndarray = field(default_factory=lambda: np.zeros(3))  # predicted force through the same filter
-    force_scale: float = 1.0  # learnt measured over predicted force
-    override: float = 1.0  # feed override from the measured force, (0, 1]
-    scale_num: float = 0.0
-    scale_den: float = 0.0
-    force_scale_slow: float = 1.0  # the same ratio averaged over scale_slow_filter_s
-    slow_num: float = 0.0
-    slow_den: float = 0.0
-    corr_force: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    corr_tracker: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    retract: float = 0.0
-    ft_last: Wrench | None = None
-    ft_state: str = "stop"
-    tracker_on: bool = False
-    tracker_frame: int = -1
-    drb: DRBMonitor | None = None
-    drb_frames: tuple = (-1, -1)
-    drb_avg: np.ndarray | None = None
-    drb_n: int = 0
-    rejected: dict = field(default_factory=dict)
-    # ring buffer of (sensor time s, the robot's burr estimate in I m) for matching tracker frames to
-    # the cycle they were captured in
-    hist_t: np.ndarray = field(default_factory=lambda: np.full(HISTORY, -np.inf))
-    hist_p: np.ndarray = field(default_factory=lambda: np.zeros((HISTORY, 3)))
-    hist_n: int = 0
-    clamped: bool = False  # the online correction is being clamped to the envelope
-
-
-@dataclass(frozen=True)
-class StepOut:
-    """q: the joint setpoint to send (the last one again while holding); sent False means the
-    setpoint was refused (envelope) and nothing may be sent; events: (state, reason, text)."""
-
-    q: np.ndarray
-    p_cmd_W: np.ndarray
-    index: int
-    state: State
-    sent: bool
-    events: list
+from ronaf.models.stiffness import JointStiffness
+from ronaf.compensation.online.settings import CorrectorConfig
+from ronaf.compensation.online.state import PlanClock, CorrectorState, HISTORY, StepOut
 
 
 _ZERO3 = np.zeros(3)
-HISTORY = 256  # cycles of robot estimates kept (1 s at 4 ms: tracker latency is tens of ms)
-
-
-def nearest_rotation(M: np.ndarray) -> np.ndarray:
-    """The rotation nearest a 3x3 matrix close to one (a blend of nearby rotations), by the
-    Newton iteration of the polar decomposition R <- (R + R^-T) / 2, to convergence: quadratic, so
-    the blend of a DRB average with a new frame (1e-7 off) takes two steps; it is what an SVD
-    would give, at a fraction of the cost."""
-    return nearest_rotation_kernel(np.asarray(M, dtype=float))  # compiled: it runs on every tracker frame
 
 
 class Corrector:
@@ -226,13 +116,7 @@ class Corrector:
             release_factor=config.release_factor)
         self._X_ID = invert_pose(config.X_DI) if config.X_DI is not None else None
         self.state = CorrectorState(q=plan.q[0].copy(), p_cmd_W=self.p_cmd_W_rows[0].copy())
-        self._otg = ruckig.Ruckig(1, self.lim.dt)
-        self._inp = ruckig.InputParameter(1)
-        self._out = ruckig.OutputParameter(1)
-        self._inp.control_interface = ruckig.ControlInterface.Velocity
-        self._inp.max_velocity = [10.0]
-        self._inp.max_acceleration = [config.feed_accel]
-        self._inp.max_jerk = [config.feed_jerk]
+        self._clock = PlanClock(self.lim.dt, config.feed_accel, config.feed_jerk, plan.duration)
 
     def warm_up(self) -> None:
         """Run a few cycles of a throwaway corrector on the plan's first rows (synthetic samples:
@@ -278,21 +162,6 @@ class Corrector:
 
     def _count(self, what: str) -> None:
         self.state.rejected[what] = self.state.rejected.get(what, 0) + 1
-
-    def _advance_rate(self) -> None:
-        s, inp, out = self.state, self._inp, self._out
-        if s.rate == s.target_rate and s.rate_acc == 0.0:  # at the target rate, at rest: ruckig keeps it (most cycles)
-            s.tau = min(s.tau + s.rate * self.lim.dt, self.plan.duration)
-            return
-        inp.current_position = [s.tau]
-        inp.current_velocity = [s.rate]
-        inp.current_acceleration = [s.rate_acc]
-        inp.target_velocity = [s.target_rate]
-        inp.target_acceleration = [0.0]
-        self._otg.update(inp, out)
-        s.rate = min(max(float(out.new_velocity[0]), 0.0), 1.0)
-        s.rate_acc = float(out.new_acceleration[0])
-        s.tau = min(s.tau + s.rate * self.lim.dt, self.plan.duration)
 
     # ------------------------------------------------------------------ the step
     def step(self, now: float, ft: Wrench | None = None, tracker: dict[str, TrackerPose] | None = None,
@@ -418,7 +287,7 @@ class Corrector:
         to what it was for; the end of the plan finishes. Returns (k, w): tau between rows k, k + 1."""
         s = self.state
         if s.mode not in (State.IDLE, State.STOPPED, State.FINISHED):
-            self._advance_rate()
+            self._clock.advance(self.state)
         if s.mode == State.FEED_HOLD and s.rate <= 1e-9:
             s.rate = s.rate_acc = 0.0
             nxt = s.after_feed_hold
@@ -585,56 +454,30 @@ class Corrector:
         self._count("unloaded_guard")
         return self.R_WI @ (pulled - q_I)
 
-    def _expected_inside(self, target_W: np.ndarray, deflection_W: np.ndarray, k: int) -> bool:
-        """Whether the burr, commanded to target_W and deflected by deflection_W (m, W), lies within the
-        envelope margin of a planned centre. A retract goes straight up the tool axis, inside the
-        column the burr has milled: its lift does not count."""
-        p_I = self.X_IW[:3, :3] @ (target_W + deflection_W) + self.X_IW[:3, 3]
-        p_I[2] -= self.state.retract
-        return self.envelope.inside(p_I, near=k)
-
     def _envelope(self, events: list, plan_target: np.ndarray, target: np.ndarray, deflection: np.ndarray,
                   plan_deflection: np.ndarray, k: int) -> tuple[np.ndarray, bool]:
-        """The envelope check of one cycle: (the setpoint to send, whether it may be sent).
-
-        1. The corrected setpoint's expected burr (target + deflection under the measured force) within
-           the margin: sent as it is (nearly every cycle; one look-up).
-        2. Else, the plan's own setpoint (``plan_target``, no online correction) with the deflection the
-           plan predicts (``plan_deflection``) outside the margin: the plan itself would leave the bed;
-           nothing is sent and the stream stops (Reason.ENVELOPE).
-        3. Else the online correction is scaled back to the largest fraction that keeps the expected
-           burr inside (none at all where even the plan's setpoint under the measured force is outside:
-           the force, not ronaf's correction, moves the burr there), counted in
-           ``rejected["envelope_clamp"]`` and said once per episode (Reason.ENVELOPE_CLAMP)."""
-        s = self.state
-        if self._expected_inside(target, deflection, k):
+        """The envelope check of one cycle (``Envelope.judge``): (the setpoint to send, whether it
+        may be sent). The plan's own setpoint outside: refused, the stream stops (Reason.ENVELOPE).
+        The online correction beyond the margin: scaled back, counted in
+        ``rejected["envelope_clamp"]`` and said once per episode (Reason.ENVELOPE_CLAMP)."""
+        s, margin_mm = self.state, self.lim.envelope_margin * 1e3
+        online = target - plan_target
+        keep, dist = self.envelope.judge(self.X_IW, plan_target, online, deflection, plan_deflection, s.retract, k)
+        if keep == 1.0:
             if s.clamped:
                 s.clamped = False
                 events.append((s.mode, Reason.ENVELOPE_CLAMP, "online correction within the envelope again"))
             return target, True
-        if not self._expected_inside(plan_target, plan_deflection, k):
-            p_I = self.X_IW[:3, :3] @ (plan_target + plan_deflection) + self.X_IW[:3, 3]
-            p_I[2] -= s.retract
-            self._event(events, State.STOPPED, Reason.ENVELOPE,
-                        f"setpoint refused: the plan's own setpoint puts the burr {self.envelope.distance(p_I) * 1e3:.2f} mm "
-                        f"from the planned path (margin {self.lim.envelope_margin * 1e3:.2f} mm)")
+        if keep is None:
+            self._event(events, State.STOPPED, Reason.ENVELOPE, f"setpoint refused: the plan's own setpoint puts the burr "
+                        f"{dist * 1e3:.2f} mm from the planned path (margin {margin_mm:.2f} mm)")
             return target, False
-        online = target - plan_target
-        lo, hi = 0.0, 1.0  # the largest fraction of the correction that keeps the burr inside (bisection, ~1 um)
-        if self._expected_inside(plan_target, deflection, k):
-            for _ in range(10):
-                mid = 0.5 * (lo + hi)
-                if self._expected_inside(plan_target + mid * online, deflection, k):
-                    lo = mid
-                else:
-                    hi = mid
         self._count("envelope_clamp")
         if not s.clamped:
             s.clamped = True
-            events.append((s.mode, Reason.ENVELOPE_CLAMP,
-                           f"online correction {math.sqrt(float(online @ online)) * 1e3:.2f} mm clamped to {lo:.0%} "
-                           f"to keep the burr within {self.lim.envelope_margin * 1e3:.2f} mm of the planned path"))
-        return plan_target + lo * online, True
+            events.append((s.mode, Reason.ENVELOPE_CLAMP, f"online correction {math.sqrt(float(online @ online)) * 1e3:.2f} mm "
+                           f"clamped to {keep:.0%} to keep the burr within {margin_mm:.2f} mm of the planned path"))
+        return plan_target + keep * online, True
 
     def _estimated_at(self, t_capture: float, fallback: np.ndarray) -> np.ndarray:
         """The robot's estimate of the burr centre (registered I) at the cycle closest to a tracker

@@ -180,6 +180,41 @@ class Envelope:
         v = p_I - c
         return c + v * (margin / float(np.sqrt(v @ v)))
 
+    def expected_inside(self, X_IW: np.ndarray, target_W: np.ndarray, deflection_W: np.ndarray, lift: float, near: int) -> bool:
+        """Whether the burr, commanded to target_W and deflected by deflection_W (m, W), lies within the
+        margin of a planned centre. A retract lifts it by ``lift`` (m) straight up the tool axis,
+        inside the column the burr has milled: the lift does not count."""
+        p_I = X_IW[:3, :3] @ (target_W + deflection_W) + X_IW[:3, 3]
+        p_I[2] -= lift
+        return self.inside(p_I, near=near)
+
+    def judge(self, X_IW: np.ndarray, plan_target: np.ndarray, online: np.ndarray, deflection: np.ndarray,
+              plan_deflection: np.ndarray, lift: float, near: int) -> tuple[float | None, float]:
+        """The envelope's verdict on one setpoint (W, m): (the fraction of the online correction that
+        may be kept, the distance (m) of the plan's own expected burr from the planned path).
+
+        1.0: the corrected setpoint (plan_target + online) with the deflection under the measured
+        force is inside (nearly every cycle; one look-up). None: the plan's own setpoint with the
+        deflection the plan predicts is outside; the setpoint must be refused. Else the largest
+        fraction (to 1/1024) that keeps the expected burr inside, 0 where even the plan's own
+        setpoint under the measured force is outside (the force, not ronaf's correction, moves the
+        burr there)."""
+        if self.expected_inside(X_IW, plan_target + online, deflection, lift, near):
+            return 1.0, 0.0
+        if not self.expected_inside(X_IW, plan_target, plan_deflection, lift, near):
+            p_I = X_IW[:3, :3] @ (plan_target + plan_deflection) + X_IW[:3, 3]
+            p_I[2] -= lift
+            return None, self.distance(p_I)
+        lo, hi = 0.0, 1.0
+        if self.expected_inside(X_IW, plan_target, deflection, lift, near):
+            for _ in range(10):
+                mid = 0.5 * (lo + hi)
+                if self.expected_inside(X_IW, plan_target + mid * online, deflection, lift, near):
+                    lo = mid
+                else:
+                    hi = mid
+        return lo, 0.0
+
     def inside(self, p_I: np.ndarray, near: int | None = None) -> bool:
         """Within the margin of a planned centre. ``near``: a row index to look around first (the
         streamer's current row); a centre found there decides it at once, else the tree does (the

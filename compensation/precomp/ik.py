@@ -168,18 +168,18 @@ class DifferentialIK:
     def step(self, q: np.ndarray, p_target: np.ndarray, z_target: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One QP step from q; returns (q_new, e_p, e_a) with the errors before the step."""
         H, g, lb, ub, e_p, e_a = qp_pieces(self.robot, q, p_target, z_target, self.q_ref, self.params)
-        return self._apply(q, p_target, H, g, lb, ub), e_p, e_a
+        return self.apply(q, p_target, H, g, lb, ub), e_p, e_a
 
     def stream_step(self, q: np.ndarray, p_target: np.ndarray, z_target: np.ndarray) -> np.ndarray:
         """``step``'s q_new alone (the streaming loop's one step per cycle): on a compiled chain with
         ``interior_first``, FK, QP and its interior solution are one call, and the backend is asked
         only when a bound binds; the same answer as ``step``."""
         robot, prm = self.robot, self.params
-        if robot._chain is None or not self.interior_first:
+        if robot.chain is None or not self.interior_first:
             return self.step(q, p_target, z_target)[0]
         q = robot._q(q)
         lo, hi = robot.q_bounds
-        dq, ok, H, g, lb, ub = ik_stream_step(q, *robot._chain, p_target, z_target, self.q_ref, prm.w_position, prm.w_axis,
+        dq, ok, H, g, lb, ub = ik_stream_step(q, *robot.chain, p_target, z_target, self.q_ref, prm.w_position, prm.w_axis,
                                               prm.w_posture + prm.damping, prm.w_posture, lo, hi, prm.limit_margin,
                                               robot.v_max, -1.0 if prm.dt is None else prm.dt)
         if not ok:
@@ -188,7 +188,7 @@ class DifferentialIK:
             raise UnreachableError("IK QP returned no finite step", {"q": q.tolist(), "p_target": p_target.tolist()})
         return q + dq
 
-    def _apply(self, q, p_target, H, g, lb, ub) -> np.ndarray:
+    def apply(self, q, p_target, H, g, lb, ub) -> np.ndarray:
         """q + the QP's step (see ``interior_first``)."""
         dq = box_qp_interior(H, g, lb, ub) if self.interior_first else None
         if dq is None:
@@ -211,7 +211,7 @@ class DifferentialIK:
                 return IKResult(q, float(np.linalg.norm(e_p)), float(np.linalg.norm(e_a)), it, (time.perf_counter() - t0) * 1e6)
             if it == prm.max_iter:
                 break
-            q = self._apply(q, p_target, H, g, lb, ub)
+            q = self.apply(q, p_target, H, g, lb, ub)
         e_p, e_a, _, _ = pose_errors(self.robot, q, p_target, z_target)
         raise UnreachableError(
             f"burr target {np.round(p_target * 1e3, 3).tolist()} mm not reached: position error "

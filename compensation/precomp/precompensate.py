@@ -63,7 +63,7 @@ def precompensate(robot: Robot, X_WI: np.ndarray, p_IT: np.ndarray, F_I: np.ndar
     q = ik.solve(q, p_des[0], z_W).q
     for _ in range(passes if model is not None else 0):
         q = ik.solve(q, p_des[0] - model.compliance_W(robot, q) @ F_W[0], z_W).q
-    compiled = compiled and robot._chain is not None and interior_first and (model is None or isinstance(model, JointStiffness))
+    compiled = compiled and robot.chain is not None and interior_first and (model is None or isinstance(model, JointStiffness))
     if compiled:
         _sweep_compiled(robot, ik, model, q, p_des, F_W, z_W, Q, P, D, progress)
         return Compensated(P, Q, D)
@@ -81,11 +81,11 @@ def _sweep_compiled(robot: Robot, ik: DifferentialIK, model: JointStiffness | No
     ``_one_row``, the same way as without the kernel."""
     prm, K = ik.params, len(p_des)
     lo, hi = robot.q_bounds
-    inv_kq, C_tool = (model._inv_kq, model._C_tool) if model is not None else (np.ones(robot.nq), np.zeros((3, 3)))
+    inv_kq, C_tool = (model.inv_kq, model.C_tool) if model is not None else (np.ones(robot.nq), np.zeros((3, 3)))
     k0 = 0
     while k0 < K:
         k1 = min(K, k0 + 5000)
-        k, q = precompensate_rows(k0, k1, q, *robot._chain, p_des, F_W, model is not None, inv_kq, C_tool, z_W, ik.q_ref,
+        k, q = precompensate_rows(k0, k1, q, *robot.chain, p_des, F_W, model is not None, inv_kq, C_tool, z_W, ik.q_ref,
                                   prm.w_position, prm.w_axis, prm.w_posture + prm.damping, prm.w_posture, lo, hi,
                                   prm.limit_margin, robot.v_max, -1.0 if prm.dt is None else prm.dt, prm.tol_position,
                                   prm.tol_axis, Q, P, D)
@@ -107,7 +107,7 @@ def _one_row(robot: Robot, ik: DifferentialIK, model, q: np.ndarray, k: int, p_d
     p_cmd = p_des[k] - D[k]
     H, g, lb, ub, e_p, e_a = qp_pieces_at(robot, q, X, J, p_cmd, z_W, ik.q_ref, prm)
     if np.linalg.norm(e_p) >= prm.tol_position or np.linalg.norm(e_a) >= prm.tol_axis:
-        q = ik._apply(q, p_cmd, H, g, lb, ub)
+        q = ik.apply(q, p_cmd, H, g, lb, ub)
         X, J = robot.fk_jacobian(q)
         e_p, e_a, _, _ = errors_at(X, J, p_cmd, z_W)
         if np.linalg.norm(e_p) >= prm.tol_position or np.linalg.norm(e_a) >= prm.tol_axis:

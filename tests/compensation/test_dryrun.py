@@ -18,7 +18,7 @@ def test_overcut_is_the_distance_to_the_planned_balls_not_to_the_grid():
     an upper bound only."""
     from scipy.spatial import cKDTree
 
-    from ronaf.compensation.dryrun.workflow import overcut_depth
+    from ronaf.compensation.dryrun.scoring import overcut_depth
     from ronaf.models.milling import HeightMap
 
     r, shift, depth = 2.25e-3, 0.03e-3, 0.5e-3
@@ -37,7 +37,7 @@ def test_overcut_is_the_distance_to_the_planned_balls_not_to_the_grid():
 
 
 def test_error_map_keeps_the_worst_error_of_each_cell():
-    from ronaf.compensation.dryrun.workflow import error_grid
+    from ronaf.compensation.dryrun.report import error_grid
 
     lo, hi = np.array([0.0, 0.0]), np.array([0.3e-3, 0.2e-3])  # 3 x 2 cells of 0.1 mm
     p = np.array([[0.05e-3, 0.05e-3, 0], [0.06e-3, 0.02e-3, 0], [0.25e-3, 0.15e-3, 0], [0.5e-3, 0.05e-3, 0], [-1e-6, 0, 0]])
@@ -114,7 +114,7 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path):
     import manifold3d as m3
     import zenoh
 
-    from ronaf.compensation.service.nodes import make_config
+    from ronaf.compensation.service.config import make_config
     from ronaf.planner.cavity import manifold_to_mesh
 
     mesh = manifold_to_mesh(m3.Manifold.cylinder(0.5e-3, 2.5e-3, 2.5e-3, 64).translate((0, 0, -0.5e-3)))

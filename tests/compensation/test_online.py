@@ -4,12 +4,13 @@ import numpy as np
 import pytest
 
 from ronaf.compensation.cli.main import main
-from ronaf.compensation.online.corrector import Corrector, CorrectorConfig
+from ronaf.compensation.online.corrector import Corrector
+from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.online.safety import Reason, SafetyLimits
 from ronaf.compensation.service.sim_bridge import Latest, Sequencer, cell_messages
 from ronaf.compensation.service.wire import Command, State, Wrench
-from ronaf.compensation.dryrun.workflow import attach_true_force
+from ronaf.compensation.dryrun.world import attach_true_force
 from ronaf.models.cell import SimCell
 from ronaf.models.poses import invert_pose, make_pose
 from ronaf.models.stiffness import JointStiffness, Scaled
@@ -61,7 +62,7 @@ def run(plan, cell, corr, seconds, drop_ft_after=None, fake_ft=None, commands=No
             after_step(k, out)
         events += [(step.t,) + e for e in out.events]
         p_act = (X_IW @ np.append(step.X_WT_actual[:3, 3], 1))[:3]
-        kk, w = corr._interp(corr.state.tau)
+        kk, w = corr.plan.row_at(corr.state.tau)
         p_plan = (1 - w) * plan.p_I[kk] + w * plan.p_I[kk + 1]
         rec.append((step.t, out.state, out.sent, p_act, p_plan, corr.state.tau))
     return rec, events
@@ -272,7 +273,7 @@ def test_nearest_rotation_equals_the_svd_projection():
     rotation as the SVD projection for blends of rotations up to 10 deg apart."""
     from scipy.spatial.transform import Rotation
 
-    from ronaf.compensation.online.corrector import nearest_rotation
+    from ronaf.models.poses import nearest_rotation
 
     rng = np.random.default_rng(2)
     for _ in range(200):
@@ -291,7 +292,8 @@ import numpy as np
 from ronaf.models import contact, jit, milling, poses, sensors, stiffness, chain
 from ronaf.compensation.online import force, safety
 from ronaf.compensation.precomp import ik
-from ronaf.compensation.online.corrector import Corrector, CorrectorConfig
+from ronaf.compensation.online.corrector import Corrector
+from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.models.poses import invert_pose
@@ -350,7 +352,7 @@ def test_the_lead_along_the_feed_follows_the_smaller_ratio(plan_dir):
             corr.state.force_scale, corr.state.force_scale_slow = 1.8, 1.2
 
         def record(k, out, corr=corr, rows=rows):
-            kk, w = corr._interp(corr.state.tau)
+            kk, w = corr.plan.row_at(corr.state.tau)
             if corr.state.rate > 0.999 and np.linalg.norm(plan.F_I[kk]) > 5.0 and w < 0.9:  # cutting at full feed
                 p_plan_I = (1 - w) * plan.p_I[kk] + w * plan.p_I[kk + 1]
                 lead_I = R_IW @ (out.p_cmd_W - plan.X_WI[:3, 3]) - p_plan_I
@@ -373,20 +375,27 @@ def test_the_lead_along_the_feed_follows_the_smaller_ratio(plan_dir):
 
 
 def test_the_steady_feed_shortcut_is_what_ruckig_gives(plan_dir):
-    """At its target rate and at rest the corrector skips ruckig: ruckig itself keeps such a state
+    """At its target rate and at rest the plan clock skips ruckig: ruckig itself keeps such a state
     exactly (same rate, zero acceleration), so the plan time advances by rate * dt either way."""
+    import ruckig
+
+    from ronaf.compensation.online.state import CorrectorState, PlanClock
+
     plan = StreamPlan.from_dir(plan_dir)
-    corr = Corrector(plan, None, CorrectorConfig(limits=SafetyLimits(dt=plan.dt)))
-    inp, out = corr._inp, corr._out
+    clock = PlanClock(plan.dt, 4.0, 40.0, plan.duration)
+    otg, inp, out = ruckig.Ruckig(1, plan.dt), ruckig.InputParameter(1), ruckig.OutputParameter(1)
+    inp.control_interface = ruckig.ControlInterface.Velocity
+    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [10.0], [4.0], [40.0]
+    s = CorrectorState()
     for rate in (0.0, 1e-9, 0.2, 0.37, 1.0):
         for tau in (0.0, 1.234, 0.5 * plan.duration):
             inp.current_position, inp.current_velocity, inp.current_acceleration = [tau], [rate], [0.0]
             inp.target_velocity, inp.target_acceleration = [rate], [0.0]
-            corr._otg.update(inp, out)
+            otg.update(inp, out)
             assert out.new_velocity[0] == rate and out.new_acceleration[0] == 0.0
-            corr.state.tau, corr.state.rate, corr.state.rate_acc, corr.state.target_rate = tau, rate, 0.0, rate
-            corr._advance_rate()
-            assert corr.state.tau == min(tau + rate * plan.dt, plan.duration) and corr.state.rate == rate
+            s.tau, s.rate, s.rate_acc, s.target_rate = tau, rate, 0.0, rate
+            clock.advance(s)
+            assert s.tau == min(tau + rate * plan.dt, plan.duration) and s.rate == rate
 
 
 def test_unloaded_margin_keeps_the_unloaded_burr_near_the_plan(plan_dir):

@@ -14,10 +14,13 @@ import pytest
 import zenoh
 
 from ronaf.compensation.cli.main import main
-from ronaf.compensation.online.corrector import CorrectorConfig
+from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.online.safety import Reason, SafetyLimits
-from ronaf.compensation.service.nodes import SimNode, Streamer, make_config, unpack_plan
+from ronaf.compensation.service.simnode import SimNode
+from ronaf.compensation.service.streamer import Streamer
+from ronaf.compensation.service.config import make_config
+from ronaf.compensation.service.plans import unpack_plan
 from ronaf.compensation.service.wire import Command, Control, State, Wrench, decode, encode, key
 from ronaf.models.cell import PathForce, SimCell
 from ronaf.models.poses import invert_pose, make_pose
@@ -139,7 +142,7 @@ def test_the_ft_clock_runs_one_cycle_on_each_periods_first_sample(plans):
     got, ft_times = [], []
     sub = s.declare_subscriber(key("ronaf", "robot", "setpoint"), zenoh.handlers.FifoChannel(4096))
     try:
-        st._command = Command.START
+        st.command(Command.START)
         for _ in range(600):
             step = node.tick()
             ft_times += [w.t for w in step.ft]
@@ -194,7 +197,7 @@ def test_stalled_ft_transitions_at_their_cycle_counts(plans):
     status = []
     sub = s.declare_subscriber(key("ronaf", "status"), zenoh.handlers.FifoChannel(4096))
     try:
-        st._command = Command.START
+        st.command(Command.START)
         for _ in range(int(2.0 / plan.dt)):
             t = node.tick().t
             st.poll()
@@ -238,7 +241,7 @@ def test_a_failing_cycle_ends_in_a_safe_state_and_the_node_takes_a_new_plan(plan
         return out
 
     try:
-        st._command = Command.START
+        st.command(Command.START)
         cycles(250)  # 1 s: running
         ik = st.corrector.ik
         real, calls = ik.stream_step, []
@@ -261,7 +264,7 @@ def test_a_failing_cycle_ends_in_a_safe_state_and_the_node_takes_a_new_plan(plan
         assert st.stats.rejected.get("tick_error:FloatingPointError") == 1
         # an IK that fails on every call: the feed hold cannot run either, so the stream stops at once
         st.load(plan)
-        st._command = Command.START
+        st.command(Command.START)
         cycles(50)
         ik = st.corrector.ik
         ik.stream_step = lambda *a, **k: (_ for _ in ()).throw(RuntimeError("injected: always"))
@@ -272,7 +275,7 @@ def test_a_failing_cycle_ends_in_a_safe_state_and_the_node_takes_a_new_plan(plan
         assert all(sp is not None for sp in sent)
         # and the node takes a new plan and runs it
         st.load(plan)
-        st._command = Command.START
+        st.command(Command.START)
         cycles(25)
         assert status[-1].state == State.RUNNING and st.corrector.state.tau > 0
     finally:
@@ -420,7 +423,7 @@ def test_polled_nodes_in_one_session_validate_like_the_callbacks(plans):
             s.put(key("ronaf", "ft", "wrench"), payload)
         assert st.poll() == 3 and sum(st.stats.rejected.values()) == 3
         assert st.latest.ft.counter == step.ft[0].counter  # the valid sample stays the newest
-        st._command = Command.START
+        st.command(Command.START)
         sent = 0
         for _ in range(20):
             sp = st.tick(now=node.tick().t)
@@ -437,7 +440,7 @@ def test_polled_nodes_in_one_session_validate_like_the_callbacks(plans):
 def test_lockstep_is_deterministic(plans):
     """Two lockstep runs of the same plan on the same simulated world give bit-identical setpoints
     (every input is handled before each tick, in publication order): a dry run reproduces."""
-    from ronaf.compensation.dryrun.workflow import Lockstep
+    from ronaf.compensation.dryrun.lockstep import Lockstep
 
     plan = StreamPlan.from_dir(plans / "short")
     runs = []

@@ -8,7 +8,7 @@ import time
 
 import zenoh
 
-from ronaf.compensation.service.nodes import make_config
+from ronaf.compensation.service.config import make_config
 
 
 def _free_port() -> int:

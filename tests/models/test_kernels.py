@@ -28,7 +28,7 @@ def random_qs(robot, n, seed=0):
 
 
 def test_chain_kinematics_match_pinocchio(robot):
-    assert robot._chain is not None  # the RX90 is a revolute-z chain: the kernel is used
+    assert robot.chain is not None  # the RX90 is a revolute-z chain: the kernel is used
     worst = 0.0
     for q in random_qs(robot, 300):
         for a, b in zip(robot.fk_sensor_jacobian(q), robot.fk_sensor_jacobian_pinocchio(q)):
@@ -59,7 +59,7 @@ def test_non_chain_urdf_falls_back_to_pinocchio(tmp_path):
 </robot>
 """)
     r = Robot(urdf=urdf, flange_frame="l2")
-    assert r._chain is None  # joint 1 turns about y: Pinocchio does the kinematics
+    assert r.chain is None  # joint 1 turns about y: Pinocchio does the kinematics
     q = np.array([0.3, -0.7])
     X_WT, J = r.fk_jacobian(q)
     assert J.shape == (6, 2)
@@ -85,7 +85,7 @@ def test_joint_compliance_matches_its_formula(robot):
     for q in random_qs(robot, 50, seed=1):
         X, J = robot.fk_jacobian(q)
         R, Jv = X[:3, :3], J[:3]
-        ref = (Jv * model._inv_kq) @ Jv.T + R @ model._C_tool @ R.T
+        ref = (Jv * model.inv_kq) @ Jv.T + R @ model.C_tool @ R.T
         assert np.allclose(model.compliance_from_fk(X, J), ref, rtol=1e-9, atol=1e-15)
 
 

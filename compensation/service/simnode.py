@@ -1,0 +1,101 @@
+"""The simulated cell on zenoh, it executes the newest setpoint each period and publishes what its sensors produced."""
+
+from __future__ import annotations
+
+import threading
+import numpy as np
+import zenoh
+from ronaf.compensation.service.realtime import RealtimeSettings, enter_realtime, leave_realtime
+from ronaf.compensation.service.recording import Recorder
+from ronaf.compensation.service.sim_bridge import Sequencer, cell_messages
+from ronaf.compensation.service.wire import (Setpoint, WireError,
+                               decode, encode, key)
+from ronaf.models.cell import SimCell
+from ronaf.models.jit import warm_up as warm_up_kernels
+from ronaf.compensation.service.loop import Stats, polled_handler, run_periodic, weak_callback
+
+
+class SimNode:
+    """The simulated cell on zenoh: executes the newest setpoint each period and publishes what its
+    sensors produced. ``ft_enabled(t)`` can silence the F/T (to test staleness). ``ft_latest_only``
+    publishes only the newest of the period's F/T samples (the sensor samples at 1 kHz, four per
+    4 ms period): the streamer takes the newest sample each cycle and nothing else, so its inputs are
+    the same, with three messages fewer per period (the dry run's lockstep uses it)."""
+
+    def __init__(self, session: zenoh.Session, sim: SimCell, cell: str = "ronaf", recorder: Recorder | None = None,
+                 ft_enabled=None, ft_latest_only: bool = False, polled: bool = False) -> None:
+        warm_up_kernels()  # the cell's stock and feed-direction kernels, before the first period
+        self.ft_latest_only = ft_latest_only
+        if ft_latest_only:
+            sim.ft_newest_only = True  # the samples that would not be published are not produced either
+        self.session, self.sim, self.cell = session, sim, cell
+        self.recorder = recorder
+        self.ft_enabled = ft_enabled or (lambda t: True)
+        self.realtime: dict[str, str] = {}
+        self.q_set: np.ndarray | None = None
+        self.setpoints = 0
+        self.rejected = 0
+        self.lock = threading.Lock()
+        self.sequencer = Sequencer()
+        self._pubs: dict[str, zenoh.Publisher] = {}
+        # polled as in Streamer: setpoints queue until ``poll``
+        self._sub = session.declare_subscriber(key(cell, "robot", "setpoint"), polled_handler() if polled else weak_callback(self._on_setpoint))
+        self.stats = Stats()
+
+    def _on_setpoint(self, sample: zenoh.Sample) -> None:
+        try:
+            msg = decode(sample.payload.to_bytes())
+            if not isinstance(msg, Setpoint):
+                raise WireError("type", "not a setpoint")
+        except WireError:
+            self.rejected += 1
+            return
+        with self.lock:
+            self.q_set = msg.q
+            self.setpoints += 1
+
+    def _pub(self, suffix: str) -> zenoh.Publisher:
+        p = self._pubs.get(suffix)
+        if p is None:
+            p = self._pubs[suffix] = self.session.declare_publisher(
+                f"ronaf/{self.cell}/{suffix}", express=True, congestion_control=zenoh.CongestionControl.BLOCK)
+        return p
+
+    def tick(self):
+        with self.lock:
+            q = self.q_set
+        step = self.sim.step(q if q is not None else self.sim.servo.q)
+        msgs = cell_messages(step, self.sequencer)
+        last_ft = -1
+        for i, (suffix, _) in enumerate(msgs):
+            if suffix == "ft/wrench":
+                last_ft = i
+        for i, (suffix, msg) in enumerate(msgs):
+            if suffix == "ft/wrench" and (not self.ft_enabled(step.t) or (self.ft_latest_only and i != last_ft)):
+                continue
+            data = encode(msg)
+            self._pub(suffix).put(data)
+            if self.recorder is not None:
+                self.recorder.write(f"ronaf/{self.cell}/{suffix}", data, msg.t_source)
+        return step
+
+    def run(self, stop: threading.Event, realtime: RealtimeSettings | None = None) -> Stats:
+        """Step the cell every period until ``stop``; ``realtime`` as in Streamer.run."""
+        if realtime is None:
+            return run_periodic(self.tick, stop, self.sim.dt, self.stats)
+        self.realtime = enter_realtime(realtime)
+        try:
+            return run_periodic(self.tick, stop, self.sim.dt, self.stats)
+        finally:
+            leave_realtime(realtime)
+
+    def poll(self) -> int:
+        """Handle every queued setpoint (``polled`` nodes); returns how many there were."""
+        n = 0
+        while (sample := self._sub.try_recv()) is not None:
+            self._on_setpoint(sample)
+            n += 1
+        return n
+
+    def close(self) -> None:
+        self._sub.undeclare()

@@ -1,0 +1,260 @@
+"""The streamer (next to the robot controller) subscribes tracker, F/T, robot state and control, runs the corrector every cycle, publishes setpoints and status, and serves the plan and run queryables. It is thin, it decodes and validates messages, hands them to the pure core and publishes what comes out. Bad messages are rejected, counted, and never stop it."""
+
+from __future__ import annotations
+
+import gc
+import json
+import tempfile
+import threading
+import time
+from pathlib import Path
+import numpy as np
+import zenoh
+from ronaf.compensation.online.corrector import Corrector
+from ronaf.compensation.online.settings import CorrectorConfig
+from ronaf.compensation.precomp.plandir import StreamPlan
+from ronaf.compensation.service.realtime import RealtimeSettings, collect_between_runs, enter_realtime, leave_realtime
+from ronaf.compensation.service.recording import Recorder
+from ronaf.compensation.service.sim_bridge import Latest, Sequencer
+from ronaf.compensation.service.wire import (BODIES, Command, Control, RobotState, Setpoint, Status, TrackerPose, WireError,
+                               Wrench, decode, encode, key)
+from ronaf.models.errors import RonafValueError
+from ronaf.models.robot import Robot
+from ronaf.compensation.service.loop import Stats, count_tick_error, log, polled_handler, run_periodic, weak_callback
+from ronaf.compensation.service.plans import pack_plan, plan_from_request, unpack_plan
+from ronaf.compensation.online.messages import ACTIVE
+
+
+# the message type each input key ends with
+_EXPECTED = {"wrench": Wrench, "state": RobotState, "control": Control, "pose": TrackerPose}
+
+
+CLOCKS = ("timer", "ft")
+
+
+# --clock ft: how early (in periods) a sample may be and still start the next period. Small, so that
+# a sensor sampling at a multiple of the cycle (1 kHz against 4 ms) has no sample near the boundary,
+# where rounding would decide which sample starts the period
+FT_CLOCK_EARLY = 0.1
+
+
+class Streamer:
+    """Subscribes tracker, F/T, robot state and control; publishes a setpoint every dt and every
+    state change on status; serves the ``plan`` (compute a plan) and ``run`` (load one) queryables.
+
+    ``clock``: "timer" ticks every dt on the streamer's own clock (``run``); "ft" runs each cycle in the
+    F/T subscriber, on the first sample of each period (by the samples' source time; the sensor may
+    sample faster than the controller's cycle), so the setpoint carries that force without waiting
+    for the next tick. With "ft", ``run`` still ticks as a watchdog whenever no sample came for
+    1.5 dt, so a silent F/T sensor is held and fed-held as with the timer."""
+
+    def __init__(self, session: zenoh.Session, cell: str = "ronaf", robot: Robot | None = None,
+                 config: CorrectorConfig = CorrectorConfig(), recorder: Recorder | None = None,
+                 work_dir: str | Path | None = None, clock: str = "timer", polled: bool = False) -> None:
+        if clock not in CLOCKS:
+            raise RonafValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
+        self.clock = clock
+        # polled: inputs queue in zenoh FIFO channels and ``poll`` handles them on the caller's thread
+        # (for a driver that steps the streamer itself, the dry run's lockstep: no second Python
+        # thread, no GIL hand-over); otherwise zenoh's threads call ``_on_input`` as samples arrive
+        self._tick_lock = threading.Lock()  # the F/T callback and the watchdog may both tick
+        self._last_ft_tick = -np.inf  # time.monotonic() of the last cycle run on an F/T sample
+        self._next_ft_cycle_t = -np.inf  # source time (s) of the next period on the F/T clock
+        self.session, self.cell = session, cell
+        self.realtime: dict[str, str] = {}  # what enter_realtime did, when run with real-time settings
+        self.robot = robot or Robot()
+        self.config = config
+        self.recorder = recorder
+        self.work_dir = Path(work_dir or tempfile.mkdtemp(prefix="ronaf-serve-"))
+        self.latest = Latest()
+        self.lock = threading.Lock()
+        self.stats = Stats()
+        self.corrector: Corrector | None = None
+        self.plan: StreamPlan | None = None
+        self._command: Command | None = None
+        self._robot_arrival: float | None = None
+        self._seq = Sequencer()
+        inputs = [key(cell, "ft", "wrench"), key(cell, "robot", "state"), key(cell, "control")] + \
+            [key(cell, "tracker", b, "pose") for b in BODIES]
+        self._subs = [session.declare_subscriber(k, polled_handler() if polled else weak_callback(self._on_input)) for k in inputs]
+        # setpoints are never dropped by zenoh (BLOCK): a lost setpoint is a gap at the controller;
+        # a blocked put shows up as a late tick, which the deadline monitor counts
+        self._pub_set = session.declare_publisher(key(cell, "robot", "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK,
+                                                  priority=zenoh.Priority.REAL_TIME, express=True)
+        self._pub_status = session.declare_publisher(key(cell, "status"))
+        self._queryables = [session.declare_queryable(key(cell, "plan"), weak_callback(self._on_plan_query)),
+                            session.declare_queryable(key(cell, "run"), weak_callback(self._on_run_query))]
+
+    # --- inputs
+    def _on_input(self, sample: zenoh.Sample) -> None:
+        k = str(sample.key_expr)
+        data = sample.payload.to_bytes()
+        if self.recorder is not None:
+            self.recorder.write(k, data)
+        try:
+            msg = decode(data)
+            expected = _EXPECTED[k.rsplit("/", 1)[-1]]
+            if not isinstance(msg, expected):
+                raise WireError("type", f"{type(msg).__name__} on {k}")
+            if isinstance(msg, TrackerPose) and f"/tracker/{msg.body}/" not in k:
+                raise WireError("range", f"tracker body {msg.body} on {k}")
+        except WireError as e:
+            with self.lock:
+                self.stats.rejected[e.kind] = self.stats.rejected.get(e.kind, 0) + 1
+            return
+        with self.lock:
+            if isinstance(msg, Control):
+                self._command = msg.command
+            else:
+                self.latest.take(msg)
+                if isinstance(msg, RobotState):
+                    self._robot_arrival = time.monotonic()
+        dt = self.config.limits.dt
+        if self.clock == "ft" and isinstance(msg, Wrench) and msg.t_source >= self._next_ft_cycle_t - FT_CLOCK_EARLY * dt:
+            # the first sample of a new period: periods every dt on the samples' clock, re-anchored
+            # after a gap; a sample up to FT_CLOCK_EARLY dt early (time-stamp jitter) counts
+            nxt = self._next_ft_cycle_t + dt
+            self._next_ft_cycle_t = nxt if msg.t_source < nxt else msg.t_source + dt
+            try:
+                self._last_ft_tick = time.monotonic()
+                self.tick(now=msg.t_source)
+            except Exception as e:  # noqa: BLE001 - the subscriber must survive (publishing failed): logged, counted
+                log.error("F/T-clocked cycle failed outside the corrector", exc_info=e)
+                with self.lock:
+                    count_tick_error(self.stats, e)
+
+    def command(self, command: Command) -> None:
+        """Queue a control command for the next cycle, as a ``control`` message would (the
+        lockstep's and a test's way in)."""
+        with self.lock:
+            self._command = command
+
+    def poll(self) -> int:
+        """Handle every queued input (``polled`` streamers); returns how many there were."""
+        n = 0
+        for sub in self._subs:
+            while (sample := sub.try_recv()) is not None:
+                self._on_input(sample)
+                n += 1
+        return n
+
+    # --- queryables
+    def _on_plan_query(self, query: zenoh.Query) -> None:
+        try:
+            req = json.loads(query.payload.to_bytes().decode("utf-8")) if query.payload else {}
+            out = plan_from_request(req, self.work_dir / f"plan-{int(time.time() * 1e3)}")
+            query.reply(query.key_expr, pack_plan(out))
+        except Exception as e:  # a bad request must never take the streamer down
+            query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
+
+    def _on_run_query(self, query: zenoh.Query) -> None:
+        try:
+            if self.corrector is not None and self.corrector.state.mode in ACTIVE:
+                raise RonafValueError("a plan is running: stop it first")
+            d = unpack_plan(query.payload.to_bytes() if query.payload else b"", self.work_dir / f"run-{int(time.time() * 1e3)}")
+            self.load(StreamPlan.from_dir(d))
+            query.reply(query.key_expr, json.dumps({"ok": True, "rows": self.plan.n, "duration_s": self.plan.duration}).encode())
+        except Exception as e:
+            query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
+
+    def load(self, plan: StreamPlan) -> None:
+        corrector = Corrector(plan, self.robot, self.config)  # built outside the lock: ticks go on meanwhile
+        corrector.warm_up()  # no cycle of the run waits for a kernel to compile
+        with self.lock:
+            self.plan, self.corrector = plan, corrector
+        # the plan and the corrector live for the whole run: move them out of the cyclic collector's
+        # reach, so its full scans during the run stay short
+        gc.collect()
+        gc.freeze()
+
+    # --- one cycle
+    def sensor_now(self) -> float | None:
+        """The sensors' clock now: the newest robot state's source time plus the local time since
+        it arrived (sample ages are judged on the sensors' clock, not by arrival)."""
+        r = self.latest.robot
+        if r is None or self._robot_arrival is None:
+            return None
+        return r.t_source + (time.monotonic() - self._robot_arrival)
+
+    def tick(self, now: float | None = None) -> Setpoint | None:
+        """One cycle; ``now`` on the sensors' clock (default: estimated from the robot state)."""
+        with self._tick_lock:
+            return self._tick(now)
+
+    def _watchdog_tick(self) -> Setpoint | None:
+        """The periodic tick of ``run``: every dt with the timer clock; with the F/T clock only
+        while the samples have stopped (none for 1.5 dt; then every dt)."""
+        if self.clock == "ft" and time.monotonic() - self._last_ft_tick < 1.5 * self.config.limits.dt:
+            return None
+        return self.tick()
+
+    def _tick(self, now: float | None) -> Setpoint | None:
+        with self.lock:
+            corr = self.corrector
+            cmd, self._command = self._command, None
+            ft, robot, tracker = self.latest.ft, self.latest.robot, dict(self.latest.tracker)
+            t = now if now is not None else self.sensor_now()
+        if corr is None or t is None:
+            return None
+        try:
+            out = corr.step(t, ft, tracker, robot, cmd)
+        except Exception as e:  # noqa: BLE001 - any error in a cycle ends in a safe state, never a running stream
+            log.error("cycle at t = %.3f s failed; the stream goes to a safe state", t, exc_info=e)
+            count_tick_error(self.stats, e)
+            out = corr.fault(t, e)
+        self.stats.ticks += 1
+        for state, reason, text in out.events:
+            msg = Status(self._seq.next("status"), t, state, int(reason), out.index, text)
+            data = encode(msg)
+            self._pub_status.put(data)
+            if self.recorder is not None:
+                self.recorder.write(key(self.cell, "status"), data, t)
+        if not out.sent:
+            self.stats.refused += 1
+            return None
+        sp = Setpoint(self._seq.next("setpoint"), t, out.index, out.state, out.q, out.p_cmd_W)
+        data = encode(sp)
+        self._pub_set.put(data)
+        if self.recorder is not None:
+            self.recorder.write(key(self.cell, "robot", "setpoint"), data, t)
+        self.stats.sent += 1
+        return sp
+
+    def run(self, stop: threading.Event, dt: float | None = None, realtime: RealtimeSettings | None = None) -> Stats:
+        """Tick at wall-clock pace until ``stop`` is set; counts deadline misses (a tick starting
+        more than half a period late). ``realtime``: what the OS offers a real-time loop, applied
+        to this thread (compensation/realtime.py); the verdicts go to ``self.realtime``. With the
+        garbage collector off, it collects once each time a run has ended (stopped or finished),
+        outside any cycle of a run."""
+        def active() -> bool:
+            c = self.corrector
+            return c is not None and c.state.mode in ACTIVE
+
+        if realtime is None:
+            return run_periodic(self._watchdog_tick, stop, dt or self.config.limits.dt, self.stats, active=active)
+        self.realtime = enter_realtime(realtime)
+        ran = [False]
+
+        def between_runs() -> bool:
+            c = self.corrector
+            if c is None or not realtime.gc_off:
+                return False
+            if c.state.mode in ACTIVE:
+                ran[0] = True
+            elif ran[0]:
+                ran[0] = False
+                collect_between_runs()
+                return True
+            return False
+
+        try:
+            return run_periodic(self._watchdog_tick, stop, dt or self.config.limits.dt, self.stats, between_runs, active)
+        finally:
+            leave_realtime(realtime)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        for q in self._queryables:
+            q.undeclare()
+        gc.unfreeze()  # what load() froze may be collected again
