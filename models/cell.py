@@ -142,12 +142,6 @@ class SimCell:
             memo = self.__dict__["_X_OW_memo"] = (self.X_WO, invert_pose(self.X_WO))
         return memo[1]
 
-    def actual_X_WT(self, q_act: np.ndarray, F_W: np.ndarray) -> np.ndarray:
-        """Deflected burr pose: FK plus the true compliance times the force (translation only)."""
-        X = self.robot.X_WT(q_act)
-        X[:3, 3] += self.compliance.compliance_W(self.robot, q_act) @ F_W
-        return X
-
     def _kinematics(self, q_act: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(X_WS, X_WT undeflected, C_W true) at the actual joints, from one kinematics pass."""
         X_WS, X_WT, J = self.robot.fk_sensor_jacobian(q_act)

@@ -45,10 +45,6 @@ class HeightMap:
             raise RonafValueError(f"height map of {n} cells is too large; coarsen the resolution")
         return cls(float(xy_min[0]), float(xy_min[1]), res, np.full(tuple(n), z0, dtype=float))
 
-    @property
-    def cell_area(self) -> float:
-        return self.res * self.res
-
     def coords(self) -> tuple[np.ndarray, np.ndarray]:
         """x (nx,) and y (ny,) of the cell centres (m)."""
         nx, ny = self.h.shape

@@ -54,6 +54,41 @@ def invert_pose(X: np.ndarray) -> np.ndarray:
     return make_pose(R.T, -R.T @ p)
 
 
+def check_poses(X: np.ndarray, name: str = "poses", tol: float = 1e-3, error: type[Exception] = RonafValueError) -> np.ndarray:
+    """Validate a stack of 4x4 rigid transforms (N, 4, 4): finite, rotations orthonormal within
+    ``tol`` (a tracker's poses carry rounding); return it as a float array or raise ``error``."""
+    X = np.asarray(X, dtype=float)
+    if X.ndim != 3 or X.shape[1:] != (4, 4):
+        raise error(f"{name} must be (N, 4, 4), got {X.shape}")
+    if not np.all(np.isfinite(X)):
+        raise error(f"{name} contain NaN or inf")
+    R = X[:, :3, :3]
+    err = np.abs(np.transpose(R, (0, 2, 1)) @ R - np.eye(3)).max(axis=(1, 2))
+    if np.any(err > tol):
+        raise error(f"{int(np.sum(err > tol))} {name} have a rotation that is not orthonormal")
+    return X
+
+
+def rotvec_to_R(w: np.ndarray) -> np.ndarray:
+    """The rotation (3, 3) of a rotation vector w (3,; rad about its direction), Rodrigues."""
+    th = float(np.linalg.norm(w))
+    if th < 1e-15:
+        return np.eye(3)
+    k = w / th
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
+
+
+def log_so3(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (N, 3) of rotation matrices (N, 3, 3), for angles below pi."""
+    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    ang = np.arccos(cos)
+    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    s = np.sin(ang)
+    k = np.where(s > 1e-9, ang / np.maximum(2.0 * s, 1e-300), 0.5)  # small angles: v / 2
+    return v * k[:, None]
+
+
 def quat_from_R(R: np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z) of a rotation matrix (its 3x3 part is read)."""
     M = R[:3, :3].tolist()  # Python floats: this runs for a tracker frame's three poses

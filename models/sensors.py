@@ -19,17 +19,9 @@ import numpy as np
 from ronaf.models.errors import RonafValueError
 from ronaf.models.poses import make_pose
 from ronaf.models.jit import njit, warms_up
+from ronaf.models.poses import rotvec_to_R
 
 _SQRT3 = math.sqrt(3.0)  # np.sqrt(3) per tracker measurement costs a microsecond; the same value
-
-
-def _rotvec_to_R(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    if th < 1e-15:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
 
 
 # ----------------------------------------------------------------------------------- servo
@@ -279,11 +271,11 @@ def pivot_motion(tip_M: np.ndarray, pivot_O: np.ndarray, n: int, cone_deg: float
     # base rotation taking z to axis_O
     z = np.array([0.0, 0.0, 1.0])
     v = np.cross(z, axis_O)
-    R0 = _rotvec_to_R(v / max(np.linalg.norm(v), 1e-15) * np.arccos(np.clip(z @ axis_O, -1, 1))) if np.linalg.norm(v) > 1e-12 else np.eye(3)
+    R0 = rotvec_to_R(v / max(np.linalg.norm(v), 1e-15) * np.arccos(np.clip(z @ axis_O, -1, 1))) if np.linalg.norm(v) > 1e-12 else np.eye(3)
     X = np.empty((n, 4, 4))
     for i in range(n):
-        tilt = _rotvec_to_R(a[i] * np.array([np.cos(b[i]), np.sin(b[i]), 0.0]))
-        R = R0 @ tilt @ _rotvec_to_R(np.array([0.0, 0.0, tw[i]]))
+        tilt = rotvec_to_R(a[i] * np.array([np.cos(b[i]), np.sin(b[i]), 0.0]))
+        R = R0 @ tilt @ rotvec_to_R(np.array([0.0, 0.0, tw[i]]))
         X[i] = make_pose(R, pivot_O - R @ tip_M)
     return X
 

@@ -156,11 +156,6 @@ class Scaled(_FromFk):
         return self.scale * self.base.compliance_from_fk(X_WT, J)
 
 
-def deflection_W(model: ComplianceModel, robot: RobotLike, q: np.ndarray, F_W: np.ndarray) -> np.ndarray:
-    """Displacement of T in W (m) under a force F_W (N) applied at T."""
-    return model.compliance_W(robot, q) @ np.asarray(F_W, dtype=float)
-
-
 def model_to_params(model: ComplianceModel | None) -> dict | None:
     """A compliance model as plan.json records it ({"name": ..., and its parameters in SI}); None
     for none. ``model_from_params`` reads it back."""

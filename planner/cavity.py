@@ -26,7 +26,7 @@ import manifold3d as m3
 import numpy as np
 import trimesh
 
-from ronaf.models.errors import GeometryError
+from ronaf.models.errors import FileFormatError, GeometryError, RonafValueError
 
 ARC_TOL = 0.5e-6  # m, sagitta of the polygonal arcs of offsets
 BIG = 1.0  # m, size of the clipping box
@@ -78,11 +78,11 @@ def load_shape(path: str | Path, units: str | None = None) -> trimesh.Trimesh:
     """
     path = Path(path)
     if not path.is_file():
-        raise GeometryError(f"shape file not found: {path}")
+        raise FileFormatError(f"shape file not found: {path}")
     try:
         loaded = trimesh.load(str(path), force="mesh", process=True)
     except Exception as e:  # trimesh raises many kinds for unreadable files
-        raise GeometryError(f"cannot read {path.name} as a mesh: {e}") from e
+        raise FileFormatError(f"cannot read {path} as a mesh: {e}") from e
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise GeometryError(f"{path.name} holds no triangles")
     return to_metres(loaded, units, path.name)
@@ -91,7 +91,7 @@ def load_shape(path: str | Path, units: str | None = None) -> trimesh.Trimesh:
 def to_metres(mesh: trimesh.Trimesh, units: str | None, name: str = "shape") -> trimesh.Trimesh:
     """Scale a mesh given in ``units`` to metres, check its size is plausible, repair if needed."""
     if units not in (None, "mm", "m"):
-        raise GeometryError(f"--units must be mm or m, got {units!r}")
+        raise RonafValueError(f"units must be mm or m, got {units!r}")
     scale = 1.0 if units == "m" else 1e-3
     mesh = mesh.copy()
     mesh.apply_scale(scale)

@@ -56,11 +56,6 @@ class Path:
         """Length (m) of the motion arriving at each point (0 for the first)."""
         return np.concatenate([[0.0], np.linalg.norm(np.diff(self.points, axis=0), axis=1)])
 
-    @property
-    def arc_length(self) -> np.ndarray:
-        """Cumulative path length (m) at each point."""
-        return np.cumsum(self.segment_lengths)
-
     def length(self, kinds: tuple[int, ...] = (PLUNGE, CUT, LINK, RETRACT)) -> float:
         """Total length (m) of the motions of the given kinds."""
         return float(self.segment_lengths[np.isin(self.kind, kinds)].sum())

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ronaf.models.errors import RonafValueError
+from ronaf.models.errors import FileFormatError, RonafValueError
 from ronaf.models.robot import Robot, check_pose
 from ronaf.models.stiffness import DEFAULT_KQ, DEFAULT_TOOL_K, PAPER_K, ComplianceModel, JointStiffness, ToolDiagonal, ToolMatrix, to_tool_frame
 
@@ -20,9 +20,9 @@ def read_stiffness(path: str | Path) -> dict:
     try:
         d = json.loads(path.read_text())
     except FileNotFoundError as e:
-        raise RonafValueError(f"stiffness file not found: {path}") from e
+        raise FileFormatError(f"stiffness file not found: {path}") from e
     except json.JSONDecodeError as e:
-        raise RonafValueError(f"{path.name} is not JSON: {e}") from e
+        raise FileFormatError(f"{path.name} is not JSON: {e}") from e
     if not isinstance(d, dict) or "k" not in d or "C" not in d:
         raise RonafValueError(f"{path.name}: expected at least 'k' (N/m) and 'C' (m/N, tool frame), as ronaf calibrate stiffness writes")
     return d
@@ -34,7 +34,7 @@ def compliance_model(which: str, robot: Robot, stiffness: dict | None = None) ->
     Without a stiffness file: paper = Table 1 of the paper; matrix = the tool-frame compliance of the
     default RX90 joint model at the nominal pose; joint = the default RX90 joint model."""
     if which not in COMPENSATIONS:
-        raise RonafValueError(f"--compensation must be one of {', '.join(COMPENSATIONS)}, got {which!r}")
+        raise RonafValueError(f"compensation must be one of {', '.join(COMPENSATIONS)}, got {which!r}")
     if which == "none":
         return None
     if which == "paper":
@@ -58,7 +58,7 @@ def read_placement(path: str | Path) -> np.ndarray:
     or text with 16 numbers (row-major 4x4, translation in metres)."""
     path = Path(path)
     if not path.is_file():
-        raise RonafValueError(f"placement file not found: {path}")
+        raise FileFormatError(f"placement file not found: {path}")
     text = path.read_text()
     try:
         d = json.loads(text)
@@ -67,7 +67,7 @@ def read_placement(path: str | Path) -> np.ndarray:
         try:
             X = np.array(text.replace(",", " ").split(), dtype=float)
         except ValueError as e:
-            raise RonafValueError(f"{path.name}: neither JSON with 'X_WI' nor 16 numbers") from e
+            raise FileFormatError(f"{path.name}: neither JSON with 'X_WI' nor 16 numbers") from e
     if X.size != 16:
         raise RonafValueError(f"{path.name}: a placement is a 4x4 transform (16 numbers), got {X.size}")
     X = check_pose(X.reshape(4, 4), f"{path.name} X_WI")
@@ -83,9 +83,9 @@ def read_poses(path: str | Path, units: str = "mm") -> np.ndarray:
     of either (a header line is skipped). Translations are in ``units`` (mm by default)."""
     path = Path(path)
     if units not in ("mm", "m"):
-        raise RonafValueError(f"--units must be mm or m, got {units!r}")
+        raise RonafValueError(f"units must be mm or m, got {units!r}")
     if not path.is_file():
-        raise RonafValueError(f"pose file not found: {path}")
+        raise FileFormatError(f"pose file not found: {path}")
     rows: list[list[float]] = []
     for no, line in enumerate(path.read_text().splitlines(), 1):
         line = line.strip()
@@ -96,10 +96,10 @@ def read_poses(path: str | Path, units: str = "mm") -> np.ndarray:
             rows.append([float(v) for v in parts])
         except ValueError:
             if rows:
-                raise RonafValueError(f"{path.name} line {no}: not numbers: {line[:60]!r}") from None
+                raise FileFormatError(f"{path.name} line {no}: not numbers: {line[:60]!r}") from None
             continue  # a header
     if not rows:
-        raise RonafValueError(f"{path.name}: no poses")
+        raise FileFormatError(f"{path.name}: no poses")
     widths = {len(r) for r in rows}
     if widths == {16}:
         X = np.array(rows).reshape(-1, 4, 4)

@@ -19,6 +19,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from ronaf.models.errors import CalibrationError
+from ronaf.models.poses import check_poses, log_so3
 
 MIN_SPREAD_DEG = 15.0
 STATIC_DEG = 1.0
@@ -115,29 +116,6 @@ class PivotResult:
                 "frames": {"tip_offset": "marker M", "pivot_point": "tracker O"}, "units": "m"}
 
 
-def check_poses(X: np.ndarray) -> np.ndarray:
-    X = np.asarray(X, dtype=float)
-    if X.ndim != 3 or X.shape[1:] != (4, 4):
-        raise CalibrationError(f"poses must be (N, 4, 4), got {X.shape}")
-    if not np.all(np.isfinite(X)):
-        raise CalibrationError("poses contain NaN or inf")
-    R = X[:, :3, :3]
-    err = np.abs(np.transpose(R, (0, 2, 1)) @ R - np.eye(3)).max(axis=(1, 2))
-    if np.any(err > 1e-3):
-        raise CalibrationError(f"{int(np.sum(err > 1e-3))} poses have a rotation that is not orthonormal")
-    return X
-
-
-def _log_so3(R: np.ndarray) -> np.ndarray:
-    """Rotation vectors (N, 3) of rotation matrices (N, 3, 3), for angles below pi."""
-    cos = np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    ang = np.arccos(cos)
-    v = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
-    s = np.sin(ang)
-    k = np.where(s > 1e-9, ang / np.maximum(2.0 * s, 1e-300), 0.5)  # small angles: v / 2
-    return v * k[:, None]
-
-
 def angular_spread_deg(R: np.ndarray) -> float:
     """How far the rotations R (N, 3, 3) spread about two axes (deg): the peak-to-peak range of the
     rotation vectors (relative to the mean rotation) along their second principal direction.
@@ -146,7 +124,7 @@ def angular_spread_deg(R: np.ndarray) -> float:
     measures (0 for static input or a single-axis twist)."""
     U, _, Vt = np.linalg.svd(R.mean(axis=0))  # chordal mean rotation
     M = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-    w = _log_so3(M.T @ R)
+    w = log_so3(M.T @ R)
     wc = w - w.mean(axis=0)
     _, V = np.linalg.eigh(wc.T @ wc)  # ascending: V[:, 1] is the second principal direction
     proj = wc @ V[:, 1]
@@ -204,7 +182,7 @@ def pivot_calibration(X_OM: np.ndarray, method: str = "mls-refined", robust: boo
     refits."""
     if method not in ("mls", "mls-refined", "algebraic"):
         raise CalibrationError(f"method must be mls, mls-refined or algebraic, got {method!r}")
-    X = check_poses(X_OM)
+    X = check_poses(X_OM, error=CalibrationError)
     if len(X) < 6:
         raise CalibrationError(f"{len(X)} poses are too few for a pivot calibration; record at least 6 (better 50+)")
     spread = angular_spread_deg(X[:, :3, :3])
@@ -260,7 +238,7 @@ class PivotDetector:
 
     def push(self, X_OM: np.ndarray) -> PivotResult | None:
         """Add one pose (4x4, m); returns the calibration once one is ready, else None."""
-        X = check_poses(np.asarray(X_OM, float)[None])[0]
+        X = check_poses(np.asarray(X_OM, float)[None], error=CalibrationError)[0]
         if self._collected:
             self._collected.append(X)
             if len(self._collected) >= self.collect:

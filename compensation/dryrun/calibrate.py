@@ -3,14 +3,20 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
 import numpy as np
-from ronaf.compensation.calibration.experiments import calibrate_tool, simulate_push_experiment, simulate_robot_tracker, simulate_tool_pivot
+
+from ronaf.compensation.calibration.experiments import (
+    calibrate_tool,
+    simulate_push_experiment,
+    simulate_robot_tracker,
+    simulate_tool_pivot,
+)
 from ronaf.compensation.calibration.identify import identify
-from ronaf.models.poses import nearest_rotation
 from ronaf.compensation.calibration.registration import assess, paired_point
-from ronaf.models.errors import RonafValueError
-from ronaf.models.poses import invert_pose, make_pose
 from ronaf.compensation.dryrun.world import MM, SimTruth, make_cell
+from ronaf.models.errors import RonafValueError
+from ronaf.models.poses import invert_pose, make_pose, nearest_rotation
 
 
 @dataclass

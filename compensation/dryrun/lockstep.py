@@ -5,13 +5,15 @@ from __future__ import annotations
 import io
 import time
 from dataclasses import dataclass
+
 import numpy as np
+
+from ronaf.compensation.dryrun.world import SimTruth, variant_cell
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.models.cell import SimCell
 from ronaf.models.milling import HeightMap
 from ronaf.models.poses import invert_pose
-from ronaf.compensation.dryrun.world import SimTruth, variant_cell
 
 
 class Lockstep:
@@ -28,9 +30,9 @@ class Lockstep:
                  shared_session: bool = True) -> None:
         import zenoh
 
+        from ronaf.compensation.service.config import make_config
         from ronaf.compensation.service.simnode import SimNode
         from ronaf.compensation.service.streamer import Streamer
-        from ronaf.compensation.service.config import make_config
 
         self.a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
         self.b = self.a if shared_session else zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
@@ -183,9 +185,9 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true
 
     import zenoh
 
+    from ronaf.compensation.service.config import make_config
     from ronaf.compensation.service.simnode import SimNode
     from ronaf.compensation.service.streamer import Streamer
-    from ronaf.compensation.service.config import make_config
     from ronaf.compensation.service.wire import Command, State
 
     cell, stock = variant_cell(plan, truth, X_WI_true, material, tool_radius)

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import base64
 import io
+
 import numpy as np
 from scipy.spatial import cKDTree
+
+from ronaf.compensation.dryrun.world import VARIANTS
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.models.milling import HeightMap
-from ronaf.compensation.dryrun.world import VARIANTS
 
 
 def error_grid(p: np.ndarray, e: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell: float = 0.1e-3) -> tuple[np.ndarray, list]:

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
+
+from ronaf.compensation.dryrun.lockstep import VariantRun
+from ronaf.compensation.dryrun.world import true_stock
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.models.milling import HeightMap
-from ronaf.compensation.dryrun.world import true_stock
-from ronaf.compensation.dryrun.lockstep import VariantRun
 
 
 def planned_bed(plan: StreamPlan, r: float) -> HeightMap:

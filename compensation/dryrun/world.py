@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+
 import numpy as np
+
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.models.cell import MillingForce, SimCell
 from ronaf.models.errors import RonafValueError
@@ -11,7 +13,6 @@ from ronaf.models.milling import MATERIALS, CuttingForceModel, HeightMap
 from ronaf.models.poses import invert_pose, make_pose
 from ronaf.models.sensors import TrackerConfig
 from ronaf.models.stiffness import JointStiffness, Scaled
-
 
 MM = 1e-3
 

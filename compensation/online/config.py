@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.online.safety import SafetyLimits
+from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.models.errors import FileFormatError, RonafValueError
 
 MM = 1e-3

@@ -101,19 +101,20 @@ class Corrector:
         nu = np.linalg.norm(du, axis=1, keepdims=True)
         self._u_rows = np.where(nu > 1e-9, du / np.maximum(nu, 1e-300), 0.0)
         self.X_IW = invert_pose(plan.X_WI)
-        self._rows = PlanRows(plan.p_I, self.p_cmd_W_rows, self.F_W_rows, self._u_rows, np.ascontiguousarray(self.R_WI),
-                              np.ascontiguousarray(plan.X_WI[:3, 3]))
+        self._rows = tuple(PlanRows(plan.p_I, self.p_cmd_W_rows, self.F_W_rows, self._u_rows, np.ascontiguousarray(self.R_WI),
+                                    np.ascontiguousarray(plan.X_WI[:3, 3])))
         self._tracking = config.X_MT is not None and config.X_DI is not None  # the tracker's frame loop is on
         # the force filter's gain and the force correction's constants (online.force.force_correction):
         # mode 0 none, 1 scale, 2 measured
         dt = self.lim.dt
         self._a_force = dt / (config.force_filter_s + dt)
-        self._gains = ForceGains(
+        # plain tuples of the records' fields: numba's dispatcher types a plain tuple faster (~3 us a call)
+        self._gains = tuple(ForceGains(
             a=self._a_force, min_sq=config.scale_min_force**2, b_fast=dt / (config.scale_filter_s + dt),
             b_slow=dt / (config.scale_slow_filter_s + dt),
             mode=0 if not config.use_force else (1 if config.force_correction == "scale" else 2),
             along_min=config.along_feed_scale == "min", max_step=self.lim.max_correction_rate * dt,
-            release_factor=config.release_factor)
+            release_factor=config.release_factor))
         self._X_ID = invert_pose(config.X_DI) if config.X_DI is not None else None
         self.state = CorrectorState(q=plan.q[0].copy(), p_cmd_W=self.p_cmd_W_rows[0].copy())
         self._clock = PlanClock(self.lim.dt, config.feed_accel, config.feed_jerk, plan.duration)
@@ -183,13 +184,13 @@ class Corrector:
         self._phase_feed_override(f_norm)
         k, w = self._phase_plan_time(events)
         self._phase_tracker(now, tracker or {}, active, p_est_I, events)
-        slow = s.rate**self._e if s.mode not in HOLDING else 1.0
-        p_cmd, F_pred, unload, corr = self._phase_force_correction(k, w, C_meas, slow)
+        feed_factor = s.rate**self._e if s.mode not in HOLDING else 1.0  # the force's fraction at this feed
+        p_cmd, F_pred, unload, corr = self._phase_force_correction(k, w, C_meas, feed_factor)
         self._phase_correction_limit(corr, events)
         self._phase_retract(events)
         if s.mode in HOLDING:  # hold the last setpoint
             return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, True, events)
-        return self._phase_envelope_and_ik(k, p_cmd, F_pred, unload, corr, C_meas, slow, events)
+        return self._phase_envelope_and_ik(k, p_cmd, F_pred, unload, corr, C_meas, feed_factor, events)
 
     # ------------------------------------------------------------------ the phases of a step
     def _phase_ft(self, ft: Wrench | None, X_WS: np.ndarray) -> None:
@@ -354,7 +355,7 @@ class Corrector:
                 self._feed_hold(events, State.PAUSED, Reason.DRB_MOVED,
                                 f"patient DRB moved {d * 1e3:.2f} mm / {np.degrees(ang):.2f} deg: re-register, then resume")
 
-    def _phase_force_correction(self, k: int, w: float, C_meas: np.ndarray, slow: float):
+    def _phase_force_correction(self, k: int, w: float, C_meas: np.ndarray, feed_factor: float):
         """The online force correction (held while the F/T is stale), one compiled call
         (online.force.force_correction):
         - the plan's command and force at tau; the predicted force through the measurement's filter
@@ -378,8 +379,8 @@ class Corrector:
         s = self.state
         fresh_running = s.ft_state == "fresh" and s.mode == State.RUNNING
         s.F_pred_W, p_cmd, F_pred, s.corr_force, unload, corr, learnt = force_correction(
-            self._rows, k, w, C_meas, s.F_W, s.F_pred_W, s.corr_force, s.corr_tracker, slow, fresh_running, self._gains,
-            LearntScale(s.scale_num, s.scale_den, s.slow_num, s.slow_den, s.force_scale, s.force_scale_slow))
+            self._rows, k, w, C_meas, s.F_W, s.F_pred_W, s.corr_force, s.corr_tracker, feed_factor, fresh_running, self._gains,
+            (s.scale_num, s.scale_den, s.slow_num, s.slow_den, s.force_scale, s.force_scale_slow))  # a LearntScale's fields
         s.scale_num, s.scale_den, s.slow_num, s.slow_den, s.force_scale, s.force_scale_slow = learnt
         return p_cmd, F_pred, unload, corr
 
@@ -401,7 +402,7 @@ class Corrector:
                 self._event(events, State.STOPPED, Reason.RETRACTED, f"retracted {lim.retract_distance * 1e3:g} mm: stopped")
 
     def _phase_envelope_and_ik(self, k: int, p_cmd: np.ndarray, F_pred: np.ndarray, unload: np.ndarray, corr: np.ndarray,
-                               C_meas: np.ndarray, slow: float, events: list) -> StepOut:
+                               C_meas: np.ndarray, feed_factor: float, events: list) -> StepOut:
         """The setpoint: the plan's own (at the current feed, lifted by the retract) plus the online
         correction, through the envelope (``_envelope``), then one warm-started IK QP step."""
         s, lim = self.state, self.lim
@@ -412,7 +413,7 @@ class Corrector:
             target = target + self._unloaded_pull(p_cmd + unload + s.corr_force, k)
         # where the burr is expected to end up (measured force, or the predicted one)
         F_est = s.F_W if s.ft_state != "stop" else F_pred
-        target, ok = self._envelope(events, plan_target, target, C_meas @ F_est, C_meas @ (slow * F_pred), k)
+        target, ok = self._envelope(events, plan_target, target, C_meas @ F_est, C_meas @ (feed_factor * F_pred), k)
         if not ok:
             return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, False, events)
         q_new = self.ik.stream_step(s.q, target, self.z_W)
@@ -442,17 +443,17 @@ class Corrector:
             self._event(events, State.STOPPED, Reason.INTERNAL_ERROR, text + "; stopped")
         return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, True, events)
 
-    def _unloaded_pull(self, q_W: np.ndarray, k: int) -> np.ndarray:
-        """SafetyLimits.unloaded_margin: the move (m, W) that keeps q_W, where the command would put
+    def _unloaded_pull(self, p_W: np.ndarray, k: int) -> np.ndarray:
+        """SafetyLimits.unloaded_margin: the move (m, W) that keeps p_W, where the command would put
         the unloaded burr (the plan's command and the force correction; the tracker's frame
         correction is not a lead), within the margin of a planned centre; zero where it already is.
         Counted in ``rejected["unloaded_guard"]`` when it is not."""
-        q_I = self.X_IW[:3, :3] @ q_W + self.X_IW[:3, 3]
-        pulled = self.envelope.pull_within(q_I, self.lim.unloaded_margin, k)
+        p_I = self.X_IW[:3, :3] @ p_W + self.X_IW[:3, 3]
+        pulled = self.envelope.pull_within(p_I, self.lim.unloaded_margin, k)
         if pulled is None:
             return _ZERO3
         self._count("unloaded_guard")
-        return self.R_WI @ (pulled - q_I)
+        return self.R_WI @ (pulled - p_I)
 
     def _envelope(self, events: list, plan_target: np.ndarray, target: np.ndarray, deflection: np.ndarray,
                   plan_deflection: np.ndarray, k: int) -> tuple[np.ndarray, bool]:

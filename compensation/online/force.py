@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
-
-from typing import NamedTuple
 
 from ronaf.models.jit import njit, warms_up
 from ronaf.models.poses import mv
@@ -66,7 +65,7 @@ def nearest_index(t: np.ndarray, t0: float) -> int:
 
 @njit(cache=True)
 def force_correction(rows: PlanRows, k: int, w: float, C: np.ndarray, F_meas: np.ndarray, F_pred_f: np.ndarray,
-                     corr_force: np.ndarray, corr_tracker: np.ndarray, slow: float, fresh_running: bool, gains: ForceGains,
+                     corr_force: np.ndarray, corr_tracker: np.ndarray, feed_factor: float, fresh_running: bool, gains: ForceGains,
                      learnt: LearntScale):
     """One cycle of the online force correction of ``Corrector.step`` (see there), compiled: the
     plan at (k, w) between rows k and k + 1, the predicted force through the measurement's filter,
@@ -75,9 +74,11 @@ def force_correction(rows: PlanRows, k: int, w: float, C: np.ndarray, F_meas: np
     plan's force times the learnt ratio through the compliance C (m/N, W) at the measured joints;
     along the feed the smaller ratio when ``gains.along_min``), 2 "measured" (the deflection under
     the measured force F_meas (N, W) across the feed, rate-limited to gains.max_step per cycle,
-    gains.release_factor times faster while shrinking; only when ``fresh_running``). ``slow`` is
-    the feed rate to the force exponent. Returns (F_pred_f, p_cmd, F_pred, corr_force, unload, corr,
-    learnt), vectors in W (m, N)."""
+    gains.release_factor times faster while shrinking; only when ``fresh_running``). ``feed_factor`` is
+    the feed rate to the force exponent (the force's fraction at this feed). Returns (F_pred_f, p_cmd, F_pred, corr_force, unload, corr,
+    learnt), vectors in W (m, N), learnt with a LearntScale's fields. ``rows``, ``gains`` and
+    ``learnt`` may be the records or plain tuples of their fields (the corrector passes plain
+    tuples, which numba's dispatcher types faster)."""
     p_I, p_cmd_rows, F_rows, u_rows, R_WI, t_WI = rows
     a, min_sq, b_fast, b_slow, mode, along_min, max_step, release_factor = gains
     scale_num, scale_den, slow_num, slow_den, force_scale, force_scale_slow = learnt
@@ -94,9 +95,9 @@ def force_correction(rows: PlanRows, k: int, w: float, C: np.ndarray, F_meas: np
     p_plan_W = mv(R_WI, p_plan)
     for i in range(3):
         p_plan_W[i] += t_WI[i]
-    n2 = (Ff[0] * Ff[0] + Ff[1] * Ff[1] + Ff[2] * Ff[2]) * slow * slow
+    n2 = (Ff[0] * Ff[0] + Ff[1] * Ff[1] + Ff[2] * Ff[2]) * feed_factor * feed_factor
     if fresh_running and n2 > min_sq:
-        m = (F_meas[0] * Ff[0] + F_meas[1] * Ff[1] + F_meas[2] * Ff[2]) * slow
+        m = (F_meas[0] * Ff[0] + F_meas[1] * Ff[1] + F_meas[2] * Ff[2]) * feed_factor
         scale_num += b_fast * (m - scale_num)
         scale_den += b_fast * (n2 - scale_den)
         force_scale = min(max(scale_num / scale_den, 0.5), 2.0)
@@ -107,7 +108,7 @@ def force_correction(rows: PlanRows, k: int, w: float, C: np.ndarray, F_meas: np
     cf = corr_force.copy()
     if mode == 1:
         CF = mv(C, F_pred)
-        g = -(slow * force_scale)
+        g = -(feed_factor * force_scale)
         lead = np.empty(3)
         for i in range(3):
             lead[i] = g * CF[i]
@@ -117,7 +118,7 @@ def force_correction(rows: PlanRows, k: int, w: float, C: np.ndarray, F_meas: np
             for i in range(3):
                 lead[i] -= lu * u_rows[k, i]
         for i in range(3):
-            cf[i] = slow * comp[i] + lead[i]
+            cf[i] = feed_factor * comp[i] + lead[i]
     elif mode == 2 and fresh_running:
         CF = mv(C, F_meas)
         desired = np.empty(3)
@@ -136,9 +137,9 @@ def force_correction(rows: PlanRows, k: int, w: float, C: np.ndarray, F_meas: np
     unload = np.zeros(3)
     if mode != 2:  # the plan's own compensation at the current feed (a measured force falls with the feed by itself)
         for i in range(3):
-            unload[i] = (1.0 - slow) * comp[i]
+            unload[i] = (1.0 - feed_factor) * comp[i]
     corr = cf + corr_tracker
-    return Ff, p_cmd, F_pred, cf, unload, corr, LearntScale(scale_num, scale_den, slow_num, slow_den, force_scale, force_scale_slow)
+    return Ff, p_cmd, F_pred, cf, unload, corr, (scale_num, scale_den, slow_num, slow_den, force_scale, force_scale_slow)
 
 
 
@@ -149,5 +150,5 @@ def _warm_up() -> None:
     R3 = np.zeros((2, 3))
     rows = PlanRows(R3, R3, R3, R3[:1], np.eye(3), e3)
     for mode in (0, 1, 2):
-        force_correction(rows, 0, 0.5, np.eye(3), e3, e3, e3, e3, 1.0, True, ForceGains(0.1, 1.0, 0.1, 0.01, mode, True, 1e-5, 1.0),
-                         LearntScale(0.0, 0.0, 0.0, 0.0, 1.0, 1.0))
+        force_correction(tuple(rows), 0, 0.5, np.eye(3), e3, e3, e3, e3, 1.0, True, tuple(ForceGains(0.1, 1.0, 0.1, 0.01, mode, True, 1e-5, 1.0)),
+                         (0.0, 0.0, 0.0, 0.0, 1.0, 1.0))

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
 import numpy as np
+
 from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.models.errors import RonafValueError
 from ronaf.models.stiffness import ComplianceModel

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
 import numpy as np
 import ruckig
+
+from ronaf.compensation.online.messages import State, Wrench
 from ronaf.compensation.online.safety import DRBMonitor, Reason
-from ronaf.compensation.online.messages import (State, Wrench)
 
 
 @dataclass

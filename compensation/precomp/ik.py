@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from ronaf.models.errors import UnreachableError
+from ronaf.models.errors import RonafValueError, UnreachableError
 from ronaf.models.robot import Robot
 from ronaf.models.chain import chain_fk_jacobian
 from ronaf.models.jit import njit, warms_up
@@ -85,26 +85,26 @@ def qp_pieces(robot: Robot, q: np.ndarray, p_target: np.ndarray, z_target: np.nd
     return qp_pieces_at(robot, q, *robot.fk_jacobian(q), p_target, z_target, q_ref, prm)
 
 
-# Upper triangle of a dense 6x6 in CSC order (column by column): OSQP's P pattern stays fixed, so
-# updates never change the sparsity even when an entry happens to be zero.
-_TRIL_R, _TRIL_C = np.tril_indices(6)
-_P_ROWS, _P_COLS = _TRIL_C, _TRIL_R
-
-
 class _Osqp:
-    def __init__(self) -> None:
+    """OSQP on the box QP of n joints. The upper triangle of the dense n x n H in CSC order (column by
+    column): OSQP's P pattern stays fixed, so updates never change the sparsity even when an entry
+    happens to be zero."""
+
+    def __init__(self, n: int) -> None:
         import osqp
 
-        self.osqp = osqp
+        self.osqp, self.n = osqp, n
+        tril_r, tril_c = np.tril_indices(n)
+        self.rows, self.cols = tril_c, tril_r
         self.solver = None
 
     def solve(self, H, g, lb, ub):
-        Px = H[_P_ROWS, _P_COLS]
+        Px = H[self.rows, self.cols]
         if self.solver is None:
-            P = sp.csc_matrix((Px, (_P_ROWS, _P_COLS)), shape=(6, 6))
+            P = sp.csc_matrix((Px, (self.rows, self.cols)), shape=(self.n, self.n))
             P.sort_indices()
             self.solver = self.osqp.OSQP()
-            self.solver.setup(P=P, q=g, A=sp.identity(6, format="csc"), l=lb, u=ub, verbose=False,
+            self.solver.setup(P=P, q=g, A=sp.identity(self.n, format="csc"), l=lb, u=ub, verbose=False,
                               eps_abs=1e-9, eps_rel=1e-9, polishing=False, warm_starting=True, max_iter=4000)
         else:
             self.solver.update(Px=Px, q=g, l=lb, u=ub)
@@ -113,20 +113,22 @@ class _Osqp:
 
 
 class _Casadi:
-    def __init__(self) -> None:
+    """CasADi's conic interface to OSQP on the box QP of n joints."""
+
+    def __init__(self, n: int) -> None:
         import casadi
 
-        self.ca = casadi
-        Hs = casadi.Sparsity.dense(6, 6)
-        As = casadi.Sparsity.dense(1, 6)
+        self.ca, self.n = casadi, n
+        Hs = casadi.Sparsity.dense(n, n)
+        As = casadi.Sparsity.dense(1, n)
         self.solver = casadi.conic("ik", "osqp", {"h": Hs, "a": As}, {
             "osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": False, "max_iter": 4000},
             "error_on_fail": False,
         })
-        self.x0 = np.zeros(6)
+        self.x0 = np.zeros(n)
 
     def solve(self, H, g, lb, ub):
-        r = self.solver(h=H, g=g, a=np.zeros((1, 6)), lba=-1.0, uba=1.0, lbx=lb, ubx=ub, x0=self.x0)
+        r = self.solver(h=H, g=g, a=np.zeros((1, self.n)), lba=-1.0, uba=1.0, lbx=lb, ubx=ub, x0=self.x0)
         x = np.asarray(r["x"]).ravel()
         self.x0 = x
         return x
@@ -144,6 +146,11 @@ def box_qp_interior(H: np.ndarray, g: np.ndarray, lb: np.ndarray, ub: np.ndarray
 
 
 class _Dls:
+    """Damped least squares: the unconstrained step (the bounds are ignored)."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+
     def solve(self, H, g, lb, ub):
         return np.linalg.solve(H, -g)
 
@@ -161,7 +168,10 @@ class DifferentialIK:
     interior_first: bool = True
 
     def __post_init__(self) -> None:
-        self._solver = {"osqp": _Osqp, "casadi": _Casadi, "dls": _Dls}[self.backend]()
+        backends = {"osqp": _Osqp, "casadi": _Casadi, "dls": _Dls}
+        if self.backend not in backends:
+            raise RonafValueError(f"IK backend must be one of {sorted(backends)}, got {self.backend!r}")
+        self._solver = backends[self.backend](self.robot.nq)
         if self.q_ref is None:
             self.q_ref = self.robot.nominal_q.copy()
 

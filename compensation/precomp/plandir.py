@@ -21,7 +21,7 @@ import numpy as np
 
 from ronaf import __version__
 from ronaf.compensation.precomp.precompensate import Compensated
-from ronaf.models.errors import FileFormatError, GeometryError
+from ronaf.models.errors import FileFormatError
 from ronaf.models.io import atomic_write_bytes, atomic_write_text
 from ronaf.models.robot import Robot
 from ronaf.models.stiffness import ComplianceModel, model_from_params, model_to_params
@@ -100,7 +100,7 @@ def _write_dir(out: str | Path, rows: dict[str, np.ndarray], meta: dict, picture
     last: a directory with a plan.json is complete)."""
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise GeometryError(f"the plan directory {out} exists and is not a directory")
+        raise FileFormatError(f"the plan directory {out} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "plan.csv", plan_csv(rows, _FMT))
     for name, text in extra_files.items():

@@ -24,7 +24,7 @@ from ronaf.models.stiffness import joint_compliance
 
 @dataclass(frozen=True)
 class Compensated:
-    """p_cmd_W (K, 3) commanded burr positions in W (m); q (K, 6) joint setpoints (rad);
+    """p_cmd_W (K, 3) commanded burr positions in W (m); q (K, n) joint setpoints (rad);
     deflection_W (K, 3) expected deflection C F (m)."""
 
     p_cmd_W: np.ndarray
@@ -56,7 +56,7 @@ def precompensate(robot: Robot, X_WI: np.ndarray, p_IT: np.ndarray, F_I: np.ndar
     ik = DifferentialIK(robot, ik_params or IKParams(dt=dt), backend=backend, interior_first=interior_first)
     q = robot.nominal_q.copy() if q0 is None else np.asarray(q0, float).copy()
     K = len(p_des)
-    Q = np.empty((K, 6))
+    Q = np.empty((K, robot.nq))
     P = np.empty((K, 3))
     D = np.zeros((K, 3))
     # first setpoint: converge, iterating the compensation because C depends on q

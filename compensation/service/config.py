@@ -5,8 +5,10 @@ from __future__ import annotations
 import json
 import tomllib
 from pathlib import Path
+
 import zenoh
-from ronaf.models.errors import RonafValueError
+
+from ronaf.models.errors import FileFormatError, RonafValueError
 
 
 def make_config(mode: str = "peer", listen: list[str] | tuple = (), connect: list[str] | tuple = (),
@@ -35,9 +37,9 @@ def read_config(path: str | Path) -> dict:
     try:
         return tomllib.loads(path.read_text())
     except FileNotFoundError as e:
-        raise RonafValueError(f"config file not found: {path}") from e
+        raise FileFormatError(f"config file not found: {path}") from e
     except tomllib.TOMLDecodeError as e:
-        raise RonafValueError(f"{path.name}: not valid TOML: {e}") from e
+        raise FileFormatError(f"{path.name}: not valid TOML: {e}") from e
 
 
 def flatten_table(d: dict, prefix: str = ""):

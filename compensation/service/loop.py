@@ -7,9 +7,9 @@ import threading
 import time
 import weakref
 from dataclasses import dataclass, field
+
 import numpy as np
 import zenoh
-
 
 log = logging.getLogger("ronaf.service")
 

@@ -6,9 +6,10 @@ import io
 import json
 import zipfile
 from pathlib import Path
+
 from ronaf.compensation.precomp.job import PlanJob, make_plan_dir
-from ronaf.models.errors import RonafValueError
 from ronaf.compensation.precomp.plandir import PLAN_FILES
+from ronaf.models.errors import RonafValueError
 
 
 def pack_plan(plan_dir: str | Path) -> bytes:

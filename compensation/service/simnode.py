@@ -3,16 +3,17 @@
 from __future__ import annotations
 
 import threading
+
 import numpy as np
 import zenoh
+
+from ronaf.compensation.service.loop import Stats, polled_handler, run_periodic, weak_callback
 from ronaf.compensation.service.realtime import RealtimeSettings, enter_realtime, leave_realtime
 from ronaf.compensation.service.recording import Recorder
 from ronaf.compensation.service.sim_bridge import Sequencer, cell_messages
-from ronaf.compensation.service.wire import (Setpoint, WireError,
-                               decode, encode, key)
+from ronaf.compensation.service.wire import Setpoint, WireError, decode, encode, key
 from ronaf.models.cell import SimCell
 from ronaf.models.jit import warm_up as warm_up_kernels
-from ronaf.compensation.service.loop import Stats, polled_handler, run_periodic, weak_callback
 
 
 class SimNode:

@@ -8,22 +8,35 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+
 import numpy as np
 import zenoh
+
 from ronaf.compensation.online.corrector import Corrector
+from ronaf.compensation.online.messages import ACTIVE
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
+from ronaf.compensation.service.loop import Stats, count_tick_error, log, polled_handler, run_periodic, weak_callback
+from ronaf.compensation.service.plans import pack_plan, plan_from_request, unpack_plan
 from ronaf.compensation.service.realtime import RealtimeSettings, collect_between_runs, enter_realtime, leave_realtime
 from ronaf.compensation.service.recording import Recorder
 from ronaf.compensation.service.sim_bridge import Latest, Sequencer
-from ronaf.compensation.service.wire import (BODIES, Command, Control, RobotState, Setpoint, Status, TrackerPose, WireError,
-                               Wrench, decode, encode, key)
+from ronaf.compensation.service.wire import (
+    BODIES,
+    Command,
+    Control,
+    RobotState,
+    Setpoint,
+    Status,
+    TrackerPose,
+    WireError,
+    Wrench,
+    decode,
+    encode,
+    key,
+)
 from ronaf.models.errors import RonafValueError
 from ronaf.models.robot import Robot
-from ronaf.compensation.service.loop import Stats, count_tick_error, log, polled_handler, run_periodic, weak_callback
-from ronaf.compensation.service.plans import pack_plan, plan_from_request, unpack_plan
-from ronaf.compensation.online.messages import ACTIVE
-
 
 # the message type each input key ends with
 _EXPECTED = {"wrench": Wrench, "state": RobotState, "control": Control, "pose": TrackerPose}

@@ -214,7 +214,7 @@ def test_sensor_kernels_match_numpy():
     """The F/T reading (wrench at the sensor, bias walk, noise, clipping, quantisation) and the
     tracker's noisy pose against the same arithmetic in numpy."""
     from ronaf.models.sensors import ft_reading, ft_reading_of_force, noisy_pose
-    from ronaf.models.sensors import _rotvec_to_R
+    from ronaf.models.poses import rotvec_to_R
 
     rng = np.random.default_rng(4)
     for _ in range(50):
@@ -240,7 +240,7 @@ def test_sensor_kernels_match_numpy():
             assert over == bool(np.any(np.abs(m) > rg))
         X = make_pose(rot_y(rng.uniform(-3, 3)) @ rot_z(rng.uniform(-3, 3)), rng.normal(0, 1, 3))
         dp, dw = rng.normal(0, 1e-4, 3), rng.normal(0, 1e-3, 3)
-        np.testing.assert_allclose(noisy_pose(X, dp, dw), make_pose(_rotvec_to_R(dw) @ X[:3, :3], X[:3, 3] + dp), atol=1e-14)
+        np.testing.assert_allclose(noisy_pose(X, dp, dw), make_pose(rotvec_to_R(dw) @ X[:3, :3], X[:3, 3] + dp), atol=1e-14)
     np.testing.assert_allclose(noisy_pose(X, dp, np.zeros(3)), make_pose(X[:3, :3], X[:3, 3] + dp), atol=1e-15)
 
 
@@ -392,6 +392,7 @@ def _kernel_in_fresh_process(tmp_path, locators: str):
     return subprocess.run([sys.executable, "-W", "always", "-c", code], env=env, capture_output=True, text=True, timeout=120)
 
 
+@pytest.mark.slow
 def test_kernels_cache_in_a_private_directory_where_numba_has_none(tmp_path):
     """A read-only install run by a user without a home: numba finds no location (here: it may only
     use NUMBA_CACHE_DIR, which is unset) and would refuse to decorate; the kernels are cached in
@@ -408,6 +409,7 @@ def test_kernels_cache_in_a_private_directory_where_numba_has_none(tmp_path):
     assert list(d.rglob("*nearest_index*.nbi")) and list(d.rglob("*nearest_index*.nbc")), sorted(map(str, d.rglob("*")))
 
 
+@pytest.mark.slow
 def test_kernels_run_uncached_with_a_warning_where_nothing_is_writable(tmp_path):
     """No location at all (numba may only use its IPython locator, outside IPython): compiled in
     the process, with one warning that says what to set."""

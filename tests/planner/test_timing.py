@@ -80,8 +80,9 @@ def cartesian_figures(t, P):
     return v, a, j
 
 
-@pytest.fixture(scope="module", params=[(f.__name__, dt) for f in shapes.ALL for dt in (0.002, 0.004)],
-                ids=lambda p: f"{p[0]}-{p[1] * 1e3:g}ms")
+@pytest.fixture(scope="module", params=[pytest.param((f.__name__, dt), marks=[pytest.mark.slow] if f.__name__ == "dummy" else [],
+                                                    id=f"{f.__name__}-{dt * 1e3:g}ms")
+                                       for f in shapes.ALL for dt in (0.002, 0.004)])
 def timed_shape(request):
     name, dt = request.param
     shape = getattr(shapes, name)()

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 import zenoh
 
-from ronaf.compensation.cli.main import main
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.online.safety import Reason, SafetyLimits
@@ -24,9 +23,8 @@ from ronaf.compensation.service.plans import unpack_plan
 from ronaf.compensation.service.wire import Command, Control, State, Wrench, decode, encode, key
 from ronaf.models.cell import PathForce, SimCell
 from ronaf.models.poses import invert_pose, make_pose
-from tests.planner import shapes
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 
 
 def free_port() -> int:
@@ -36,12 +34,12 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def plans(tmp_path_factory):
+def plans(tmp_path_factory, disc_plan_dir):
+    """plans / "full": the disc's plan; plans / "short": its first 4 s (1000 setpoints)."""
+    import shutil
+
     d = tmp_path_factory.mktemp("svc")
-    m = shapes.disc().mesh.copy()
-    m.apply_scale(1e3)
-    m.export(d / "disc.stl")
-    assert main(["plan", str(d / "disc.stl"), "--out", str(d / "full"), "--no-picture"]) == 0
+    shutil.copytree(disc_plan_dir, d / "full")
     short = d / "short"
     short.mkdir()
     for f in ("plan.csv", "joints.csv"):  # the first 4 s (1000 setpoints + header)
@@ -100,6 +98,7 @@ class Cell:
         self.b.close()
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("clock", ["timer", "ft"])
 def test_setpoints_every_cycle_without_gaps(plans, clock):
     """Threads on two sessions, as ``ronaf serve`` and ``ronaf sim`` run: nothing is lost between
@@ -162,6 +161,7 @@ def test_the_ft_clock_runs_one_cycle_on_each_periods_first_sample(plans):
     assert any(sp.state == State.RUNNING for sp in got)
 
 
+@pytest.mark.realtime
 @pytest.mark.parametrize("clock", ["timer", "ft"])
 def test_stalled_ft_hold_then_feed_hold(plans, clock):
     """Threads: a silent F/T sensor holds the last correction, then feed-holds, in that order and
@@ -285,6 +285,7 @@ def test_a_failing_cycle_ends_in_a_safe_state_and_the_node_takes_a_new_plan(plan
         s.close()
 
 
+@pytest.mark.realtime
 def test_bad_payloads_rejected_counted_and_stream_goes_on(plans):
     c = Cell(plans / "short")
     try:
@@ -310,6 +311,7 @@ def test_bad_payloads_rejected_counted_and_stream_goes_on(plans):
     assert all(s.state != State.PAUSED for s in c.status)  # the garbage "pause" never acted
 
 
+@pytest.mark.realtime
 def test_a_correction_beyond_the_envelope_is_clamped_before_it_is_published(plans):
     """A wrong tool calibration drags the burr 0.8 mm sideways (margin 0.3 mm): every published
     command keeps the expected burr within the margin of the plan, and the clamp is said."""
@@ -338,6 +340,7 @@ def test_a_correction_beyond_the_envelope_is_clamped_before_it_is_published(plan
     assert not any(s.reason == Reason.ENVELOPE for s in c.status)
 
 
+@pytest.mark.realtime
 def test_moved_drb_pauses(plans):
     shift = lambda t: make_pose(np.eye(3), np.array([0.0, 0.002 * min(max(t - 1.0, 0.0) / 0.5, 1.0), 0.0]))
     c = Cell(plans / "short", drift=shift)
@@ -373,6 +376,7 @@ def test_plan_queryable_returns_what_ronaf_plan_writes(plans, tmp_path):
         b.close()
 
 
+@pytest.mark.slow
 def test_nodes_in_separate_processes(plans, tmp_path):
     """ronaf serve and ronaf sim as processes; ronaf stream runs the plan to its end; the run is
     recorded to MCAP and ronaf replay reads it."""

@@ -15,7 +15,7 @@ from ronaf.models.robot import Robot, make_pose, rot_z
 from ronaf.models.stiffness import PAPER_K, JointStiffness
 from tests.planner import shapes
 
-EXAMPLE_PUSH = Path(__file__).resolve().parents[2] / "examples" / "push_experiment.csv"
+EXAMPLE_PUSH = Path(__file__).resolve().parents[3] / "examples" / "push_experiment.csv"
 
 
 def load(path):

@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 
-from ronaf.compensation.cli.main import main
 from ronaf.compensation.online.corrector import Corrector
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
@@ -14,17 +13,11 @@ from ronaf.compensation.dryrun.world import attach_true_force
 from ronaf.models.cell import SimCell
 from ronaf.models.poses import invert_pose, make_pose
 from ronaf.models.stiffness import JointStiffness, Scaled
-from tests.planner import shapes
 
 
 @pytest.fixture(scope="module")
-def plan_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("plan")
-    m = shapes.disc().mesh.copy()
-    m.apply_scale(1e3)
-    m.export(d / "disc.stl")
-    assert main(["plan", str(d / "disc.stl"), "--out", str(d / "p"), "--no-picture"]) == 0
-    return d / "p"
+def plan_dir(disc_plan_dir):
+    return disc_plan_dir
 
 
 def make_cell(plan, force_scale=1.3, compliance_scale=1.15, drift=None, seed=0):
@@ -297,7 +290,7 @@ from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.models.poses import invert_pose
-from tests.compensation.test_online import make_cell, run
+from tests.compensation.online.test_corrector import make_cell, run
 
 plan = StreamPlan.from_dir(sys.argv[1])
 cell = make_cell(plan)
@@ -315,6 +308,7 @@ print({k: (before[k], after[k]) for k in before if after[k] != before[k]})
 """
 
 
+@pytest.mark.slow
 def test_warm_up_leaves_nothing_to_compile_in_the_run(plan_dir):
     """In a fresh process (no kernel loaded yet): after Corrector.warm_up and the cell's warm-up, a
     closed-loop run with the tracker correction on adds no kernel signature, i.e. no cycle waits
@@ -323,7 +317,7 @@ def test_warm_up_leaves_nothing_to_compile_in_the_run(plan_dir):
     import sys
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[2]
+    root = Path(__file__).resolve().parents[3]
     out = subprocess.run([sys.executable, "-c", WARM_UP_CHECK, str(plan_dir)], cwd=root, capture_output=True, text=True,
                          env={**__import__("os").environ, "PYTHONPATH": str(root)}, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]

@@ -17,6 +17,7 @@ def read_csv(path):
     return r.fieldnames, rows
 
 
+@pytest.mark.slow
 def test_plan_dummy_writes_plan_dir(tmp_path, capsys):
     out = tmp_path / "plan"
     assert main(["plan", "dummy", "--out", str(out)]) == 0

@@ -10,6 +10,9 @@ import pytest
 from ronaf.compensation.cli.main import main
 
 
+pytestmark = pytest.mark.slow  # dry runs: seconds to tens of seconds each
+
+
 def test_overcut_is_the_distance_to_the_planned_balls_not_to_the_grid():
     """A pass milled 0.03 mm sideways of its plan, a shallow groove 0.5 mm deep. The surface it
     leaves outside the planned groove lies, along the surface's normal, the shift times the normal's
@@ -193,7 +196,7 @@ def test_killed_dry_run_leaves_no_worker_behind(tmp_path):
     mesh.export(tmp_path / "small.stl")
     proc = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "dry-run", str(tmp_path / "small.stl"),
                              "--variants", "none,full", "--out", str(tmp_path / "dr")],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=Path(__file__).parents[2])
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=Path(__file__).parents[3])
     workers: set[int] = set()
     try:
         for line in proc.stdout:  # the variants stream in workers once this line is printed
