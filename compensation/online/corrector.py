@@ -57,7 +57,7 @@ from ronaf.compensation.online.safety import DRBMonitor, Envelope, Reason, ft_sa
 from ronaf.compensation.online.messages import (HOLDING, TERMINAL, TRANSITIONS, Command, RobotState, State, TrackerPose,
                                                  Wrench)
 from ronaf.models.errors import InternalError
-from ronaf.compensation.online.force import ForceGains, LearntScale, PlanRows, force_correction, nearest_index
+from ronaf.compensation.online.force import ForceGains, PlanRows, force_correction, nearest_index
 from ronaf.models.poses import blend_pose, point_in, relative_pose
 from ronaf.models.jit import warm_up as warm_up_kernels
 from ronaf.models.milling import MATERIALS

@@ -70,7 +70,7 @@ def test_interior_shortcut_equals_the_qp_solution():
         # small targets (a streaming step) and large ones (the 4 ms step limit binds)
         d = rng.normal(size=3) * (0.05e-3 if k % 2 else 20e-3)
         H, g, lb, ub, _, _ = qp_pieces(robot, q0, X[:3, 3] + d, z, robot.nominal_q, prm)
-        ref = _Osqp().solve(H, g, lb, ub)
+        ref = _Osqp(robot.nq).solve(H, g, lb, ub)
         x = box_qp_interior(H, g, lb, ub)
         if x is None:
             n_out += 1

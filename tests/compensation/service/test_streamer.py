@@ -34,11 +34,13 @@ def free_port() -> int:
 
 
 @pytest.fixture(scope="module")
-def plans(tmp_path_factory, disc_plan_dir):
-    """plans / "full": the disc's plan; plans / "short": its first 4 s (1000 setpoints)."""
+def plans(tmp_path_factory, disc_stl, disc_plan_dir):
+    """plans / "disc.stl": the disc; plans / "full": its plan; plans / "short": the plan's first 4 s
+    (1000 setpoints)."""
     import shutil
 
     d = tmp_path_factory.mktemp("svc")
+    shutil.copy(disc_stl, d / "disc.stl")
     shutil.copytree(disc_plan_dir, d / "full")
     short = d / "short"
     short.mkdir()
