@@ -17,9 +17,11 @@ import numpy as np
 import trimesh
 
 from ronaf.compensation.calibration.experiments import simulate_tool_pivot
+from ronaf.compensation.precomp.precompensate import nominal_X_WI
 from ronaf.models.cell import SimCell
 from ronaf.models.io import atomic_write_bytes, atomic_write_text
 from ronaf.models.poses import make_pose, rot_z
+from ronaf.models.robot import Robot
 
 HERE = Path(__file__).resolve().parent
 
@@ -37,7 +39,8 @@ def tool_pivot() -> str:
 def landmarks() -> str:
     rng = np.random.default_rng(5)
     p_I = np.array([[0.0, 0.0, 0.0], [15.0, 0.0, 0.0], [0.0, 12.0, 0.0], [-14.0, -3.0, 0.0], [5.0, -11.0, 1.0]])  # mm
-    X_WI = make_pose(rot_z(np.radians(8.0)), np.array([620.0, 40.0, 310.0]))  # mm
+    X0 = nominal_X_WI(Robot())  # the nominal milling pose, turned 8 degrees and moved a few mm
+    X_WI = make_pose(X0[:3, :3] @ rot_z(np.radians(8.0)), X0[:3, 3] * 1e3 + np.array([4.0, -3.0, -2.0]))  # mm
     p_W = p_I @ X_WI[:3, :3].T + X_WI[:3, 3] + rng.normal(0.0, 0.3 / np.sqrt(3), p_I.shape)
     rows = ["x_W,y_W,z_W,x_I,y_I,z_I"] + [",".join(f"{v:.4f}" for v in np.concatenate([w, i])) for w, i in zip(p_W, p_I)]
     return "\n".join(rows) + "\n"
