@@ -100,6 +100,7 @@ class Cell:
         self.b.close()
 
 
+@pytest.mark.slow
 @pytest.mark.realtime
 @pytest.mark.parametrize("clock", ["timer", "ft"])
 def test_setpoints_every_cycle_without_gaps(plans, clock):
@@ -163,6 +164,7 @@ def test_the_ft_clock_runs_one_cycle_on_each_periods_first_sample(plans):
     assert any(sp.state == State.RUNNING for sp in got)
 
 
+@pytest.mark.slow
 @pytest.mark.realtime
 @pytest.mark.parametrize("clock", ["timer", "ft"])
 def test_stalled_ft_hold_then_feed_hold(plans, clock):
