@@ -65,6 +65,18 @@ def _print_realtime(verdicts: dict) -> None:
         print(f"  real-time {what}: {v}", file=sys.stderr, flush=True)
 
 
+def _run_until_stopped(args, cfg: dict, node):
+    """Run a node's periodic loop (``node.run``) with the real-time settings until Ctrl-C, SIGTERM
+    or --duration, saying what the OS granted; returns its stats."""
+    stop = threading.Event()
+    _wait_for_signal(stop)
+    if args.duration:
+        threading.Timer(args.duration, stop.set).start()
+    rt = realtime_settings(args, cfg)
+    threading.Timer(0.5, lambda: _print_realtime(node.realtime)).start()
+    return node.run(stop, realtime=rt)
+
+
 def _wait_for_signal(stop: threading.Event) -> None:
     signal.signal(signal.SIGINT, lambda *a: stop.set())
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
@@ -131,14 +143,8 @@ def run_sim(args) -> int:
     cell = sim_cell_from_config(cfg, plan)
     s = _session(args)
     node = SimNode(s, cell, args.cell, ft_enabled=(lambda t: t < args.no_ft_after) if args.no_ft_after is not None else None)
-    stop = threading.Event()
-    _wait_for_signal(stop)
-    if args.duration:
-        threading.Timer(args.duration, stop.set).start()
     print(f"ronaf sim: cell {args.cell}, {1 / cell.dt:.0f} Hz, {'plan forces' if plan else 'unloaded'}", file=sys.stderr, flush=True)
-    rt = realtime_settings(args, cfg)
-    threading.Timer(0.5, lambda: _print_realtime(node.realtime)).start()
-    node.run(stop, realtime=rt)
+    _run_until_stopped(args, cfg, node)
     node.close()
     s.close()
     return 0
@@ -169,14 +175,8 @@ def run_serve(args) -> int:
     rec = Recorder(args.record) if args.record else None
     s = _session(args)
     st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec, clock=args.clock)
-    stop = threading.Event()
-    _wait_for_signal(stop)
-    if args.duration:
-        threading.Timer(args.duration, stop.set).start()
     print(f"ronaf serve: cell {args.cell}, clock {args.clock}, waiting for a plan (ronaf stream PLAN_DIR)", file=sys.stderr, flush=True)
-    rt = realtime_settings(args, cfg)
-    threading.Timer(0.5, lambda: _print_realtime(st.realtime)).start()
-    stats = st.run(stop, realtime=rt)
+    stats = _run_until_stopped(args, cfg, st)
     st.close()
     s.close()
     if rec is not None:

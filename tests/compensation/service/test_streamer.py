@@ -135,6 +135,22 @@ def lockstep_pair(plan, clock="timer", config=None, ft_latest_only=False):
     return s, node, st
 
 
+def lockstep_cycles(node, st, n: int, sub=None, sink=None, tick: bool = True) -> list:
+    """n periods of the polled pair: the cell steps, the streamer takes its samples (and with
+    ``tick`` runs a cycle on the sensors' clock), the cell takes the setpoint; what arrives on
+    ``sub`` is decoded into ``sink``. Returns what each tick returned."""
+    out = []
+    for _ in range(n):
+        t = node.tick().t
+        st.poll()
+        if tick:
+            out.append(st.tick(now=t))
+        node.poll()
+        while sub is not None and (smp := sub.try_recv()) is not None:
+            sink.append(decode(smp.payload.to_bytes()))
+    return out
+
+
 def test_the_ft_clock_runs_one_cycle_on_each_periods_first_sample(plans):
     """--clock ft: a cycle starts in the F/T subscriber on the first sample of each period (the
     sensor samples at 1 kHz, four per 4 ms period), so every setpoint carries a sample's time, one
@@ -202,13 +218,7 @@ def test_stalled_ft_transitions_at_their_cycle_counts(plans):
     sub = s.declare_subscriber(key("ronaf", "status"), zenoh.handlers.FifoChannel(4096))
     try:
         st.command(Command.START)
-        for _ in range(int(2.0 / plan.dt)):
-            t = node.tick().t
-            st.poll()
-            st.tick(now=t)
-            node.poll()
-            while (smp := sub.try_recv()) is not None:
-                status.append(decode(smp.payload.to_bytes()))
+        lockstep_cycles(node, st, int(2.0 / plan.dt), sub, status)
     finally:
         sub.undeclare()
         st.close()
@@ -234,15 +244,7 @@ def test_a_failing_cycle_ends_in_a_safe_state_and_the_node_takes_a_new_plan(plan
     sub = s.declare_subscriber(key("ronaf", "status"), zenoh.handlers.FifoChannel(4096))
 
     def cycles(n):
-        out = []
-        for _ in range(n):
-            t = node.tick().t
-            st.poll()
-            out.append(st.tick(now=t))
-            node.poll()
-            while (smp := sub.try_recv()) is not None:
-                status.append(decode(smp.payload.to_bytes()))
-        return out
+        return lockstep_cycles(node, st, n, sub, status)
 
     try:
         st.command(Command.START)
