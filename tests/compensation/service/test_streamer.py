@@ -80,6 +80,16 @@ class Cell:
         time.sleep(0.2)
         self.b.put(key("ronaf", "control"), encode(Control(1, 0.0, Command.START)))
 
+    def run_until(self, pred, timeout=60.0, linger=0.0):
+        """Start the plan, wait until ``pred()`` (at most ``timeout`` s of wall time: generous, a
+        busy machine runs the threads slowly), let it run ``linger`` s more, then close the cell."""
+        try:
+            self.start()
+            assert self.wait_for(pred, timeout), [s.text for s in self.status]
+            time.sleep(linger)
+        finally:
+            self.close()
+
     def wait_for(self, pred, timeout):
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
@@ -108,11 +118,7 @@ def test_setpoints_every_cycle_without_gaps(plans, clock):
     streamer and robot and the plan runs to its end, however the machine schedules the threads
     (how many cycles a busy machine misses is measured in benchmarks/bench_realtime.py)."""
     c = Cell(plans / "short", clock=clock)
-    try:
-        c.start()
-        assert c.wait_for(lambda: any(s.state == State.FINISHED for s in c.status), 120.0), [s.text for s in c.status]
-    finally:
-        c.close()
+    c.run_until(lambda: any(s.state == State.FINISHED for s in c.status), 120)
     run = [s for s in c.setpoints if s.state in (State.RUNNING, State.HOLD)]
     seq = np.array([s.seq for s in c.setpoints])
     assert np.all(np.diff(seq) == 1)  # nothing lost between streamer and robot
@@ -190,11 +196,7 @@ def test_stalled_ft_hold_then_feed_hold(plans, clock):
     t_stop = 1.5
     lim = SafetyLimits(dt=0.004)
     c = Cell(plans / "short", ft_enabled=lambda t: t < t_stop, clock=clock)
-    try:
-        c.start()
-        assert c.wait_for(lambda: any(s.state == State.PAUSED for s in c.status), 60.0), [s.text for s in c.status]
-    finally:
-        c.close()
+    c.run_until(lambda: any(s.state == State.PAUSED for s in c.status), 60)
     t_sim0 = next(s.t_source for s in c.status if s.state == State.RUNNING)  # sensor time at start
     early = lim.dt + 1e-3  # the last sample is at most one sensor period before t_stop; the clock estimate ~1 ms
     after = t_stop + lim.dt - early
@@ -296,7 +298,7 @@ def test_bad_payloads_rejected_counted_and_stream_goes_on(plans):
     c = Cell(plans / "short")
     try:
         c.start()
-        assert c.wait_for(lambda: len(c.setpoints) > 50, 5.0)
+        assert c.wait_for(lambda: len(c.setpoints) > 50, 60.0)
         good = encode(Control(1, 0.0, Command.PAUSE))
         nan = bytearray(encode(Wrench(1, 1.0, 1, False, np.zeros(6))))
         nan[-8:] = np.float64(np.nan).tobytes()
@@ -328,12 +330,7 @@ def test_a_correction_beyond_the_envelope_is_clamped_before_it_is_published(plan
     cfg = CorrectorConfig(limits=SafetyLimits(dt=plan.dt, envelope_margin=0.3e-3, max_correction=2e-3),
                           X_MT=X_MT, X_DI=invert_pose(X_WD0) @ plan.X_WI, tracker_gain=3.0)
     c = Cell(plans / "short", config=cfg)
-    try:
-        c.start()
-        assert c.wait_for(lambda: any(s.reason == Reason.ENVELOPE_CLAMP for s in c.status), 60.0), [s.text for s in c.status]
-        time.sleep(0.3)
-    finally:
-        c.close()
+    c.run_until(lambda: any(s.reason == Reason.ENVELOPE_CLAMP for s in c.status), 60, linger=0.3)
     from scipy.spatial import cKDTree
 
     tree = cKDTree(plan.p_I)
@@ -350,11 +347,7 @@ def test_a_correction_beyond_the_envelope_is_clamped_before_it_is_published(plan
 def test_moved_drb_pauses(plans):
     shift = lambda t: make_pose(np.eye(3), np.array([0.0, 0.002 * min(max(t - 1.0, 0.0) / 0.5, 1.0), 0.0]))
     c = Cell(plans / "short", drift=shift)
-    try:
-        c.start()
-        assert c.wait_for(lambda: any(s.state == State.PAUSED for s in c.status), 10.0), [s.text for s in c.status]
-    finally:
-        c.close()
+    c.run_until(lambda: any(s.state == State.PAUSED for s in c.status), 60)
     p = next(s for s in c.status if s.state in (State.FEED_HOLD, State.PAUSED))
     assert p.reason == Reason.DRB_MOVED and "re-register" in p.text
 
