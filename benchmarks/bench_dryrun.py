@@ -49,7 +49,7 @@ def lockstep_per_cycle(plan_dir: Path, shared: bool, n: int = 3000) -> float:
     from ronaf.models.robot import Robot
 
     plan = StreamPlan.from_dir(plan_dir)
-    truth = world.SimTruth.from_config({})
+    truth = world.world_params({})
     X = world.true_X_WI(Robot())
     cell, _ = world.variant_cell(plan, truth, X, "bone", 2.25e-3)
     with socket.socket() as so:

@@ -5,7 +5,8 @@ nothing spawns threads; the same seed gives the same run.
 
 World model (frames of ARCHITECTURE.md):
 - the arm follows the joint setpoints through the servo; the burr centre actually sits at
-  p_WT = FK(q_act) + C_true(q_act) F_true, with F_true from a pluggable force source;
+  p_WT = FK_true(q_act) + C_true(q_act, F) F_true, with F_true from a pluggable force source and
+  FK_true the arm's true kinematics (``arm``; the nominal robot's when none is given);
 - the tool marker M is rigid with the burr (it sees the deflected tool), the optical tracker O is
   placed at X_WO, the patient DRB D at X_WD(t) (a slow drift can be scripted), a base DRB B at X_WB;
 - the F/T sensor S reports the wrench of F_true at T, 1 kHz, several samples per period.
@@ -69,9 +70,9 @@ class ForceProfile:
 
 @dataclass(frozen=True)
 class CellStep:
-    """What one period of the cell produced. ``q_meas`` are the encoders (rad); ``X_WT_actual``
-    and ``F_W`` are the simulator's truth (for scoring only); ``ft`` and ``tracker`` are what the
-    sensors delivered during the period."""
+    """What one period of the cell produced. ``q_meas`` are the encoders (rad); ``X_WT_actual``,
+    ``F_W`` and ``deflection_W`` (the burr's displacement under the force, m) are the simulator's
+    truth (for scoring only); ``ft`` and ``tracker`` are what the sensors delivered during the period."""
 
     t: float
     q_meas: np.ndarray
@@ -79,6 +80,7 @@ class CellStep:
     F_W: np.ndarray
     ft: list[FTSample]
     tracker: list[TrackerFrame]
+    deflection_W: np.ndarray | None = None
 
 
 def default_X_WO() -> np.ndarray:
@@ -89,9 +91,13 @@ def default_X_WO() -> np.ndarray:
 
 @dataclass
 class SimCell:
-    """The simulated cell. ``compliance`` is the true arm; ``force`` the true force source."""
+    """The simulated cell. ``robot`` is the nominal arm the controller and the encoders know;
+    ``arm`` its true kinematics (``models.truearm.TrueArm``; None: the nominal ones), ``compliance``
+    its true compliance (a model with ``compliance_under(X_WT, J, F_W)`` is asked for the secant
+    compliance under the last period's force); ``force`` the true force source."""
 
     robot: Robot = field(default_factory=Robot)
+    arm: object | None = None
     compliance: ComplianceModel = field(default_factory=JointStiffness)
     force: ForceSource = field(default_factory=ConstantForce)
     dt: float = 0.004
@@ -119,12 +125,27 @@ class SimCell:
         self.t = 0.0
         self.F_W = np.zeros(3)
         self._X_WT_actual: np.ndarray | None = None
+        self._kin = self.arm if self.arm is not None else self.robot
+        self._under = getattr(self.compliance, "compliance_under", None)
 
     def reset(self, q0: np.ndarray) -> None:
         """Put the arm at q0 (rad) at rest; the clock and the sensors run on."""
         self.servo.reset(q0)
         self.F_W = np.zeros(3)
-        self._X_WT_actual = self.robot.X_WT(self.servo.q)
+        self._X_WT_actual = self._kin.fk_sensor_jacobian(self.servo.q)[1]
+
+    def guide_burr_to(self, p_W: np.ndarray, R_WT: np.ndarray, q_seed: np.ndarray, iterations: int = 4,
+                      axis_only: bool = True) -> np.ndarray:
+        """Joint angles (rad) that put the unloaded burr's true centre on p_W (m) with the tool
+        orientation R_WT (with ``axis_only`` its axis only), as an operator hand-guiding the arm onto
+        a point sees it, or as a divot holds the burr (the arm's true kinematics, not the nominal ones
+        the controller knows)."""
+        target = np.asarray(p_W, float).copy()
+        q = np.asarray(q_seed, float)
+        for _ in range(iterations):
+            q = self.robot.ik_pose(make_pose(R_WT, target), q, axis_only=axis_only)
+            target -= self._kin.fk_sensor_jacobian(q)[1][:3, 3] - p_W
+        return q
 
     def X_WD(self, t: float) -> np.ndarray:
         """True patient DRB pose at time t (with the scripted drift, a 4x4 applied in W)."""
@@ -144,7 +165,9 @@ class SimCell:
 
     def _kinematics(self, q_act: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(X_WS, X_WT undeflected, C_W true) at the actual joints, from one kinematics pass."""
-        X_WS, X_WT, J = self.robot.fk_sensor_jacobian(q_act)
+        X_WS, X_WT, J = self._kin.fk_sensor_jacobian(q_act)
+        if self._under is not None:
+            return X_WS, X_WT, self._under(X_WT, J, self.F_W)
         return X_WS, X_WT, self.compliance.compliance_from_fk(X_WT, J)
 
     def step(self, q_set: np.ndarray) -> CellStep:
@@ -176,7 +199,7 @@ class SimCell:
             poses = {"tool": X_OW @ X_act @ self.X_TM, "patient": X_OW @ self.X_WD(t1), "base": X_OW @ self.X_WB}
         frames = self.tracker.step(t1, poses)
         self.t, self.F_W, self._X_WT_actual = t1, F, X_act
-        return CellStep(t1, self.servo.encoders(), X_act, F, ft, frames)
+        return CellStep(t1, self.servo.encoders(), X_act, F, ft, frames, X_act[:3, 3] - X_nominal[:3, 3])
 
 
 
@@ -220,8 +243,10 @@ class MillingForce:
     """The true cutting force from the stock the burr actually meets (frame I moves with the patient).
 
     Force law: the cutting model of ``models.milling`` (feed-opposing part f along -u plus the axial
-    part k_axial f along +z of I, u the feed direction) with the cross-section A the burr really
-    engages and the chip thickness its real speed. A quasi-static compliant arm couples all three to
+    part k_axial f along +z of I, u the feed direction), with the constants of the simulated world's
+    bone, the cross-section A the burr really engages (weighted by the bone's density where a
+    ``density`` grid or a cancellous layer below ``t_cort`` is given) and the chip thickness its real
+    speed, plus a wall-normal part ``k_radial`` f on side engagement (``models.contact._radial``). A quasi-static compliant arm couples all three to
     the force, and each period is solved so that none of them feeds back within the period:
 
     - f (along u) follows  df/dt = (v_arm - v(f, A)) / c : the burr's real speed along u is v(f, A),
@@ -250,13 +275,19 @@ class MillingForce:
 
     def __init__(self, stock: HeightMap, X_WI: np.ndarray | Callable[[float], np.ndarray], model: CuttingForceModel,
                  dt: float, probe: float = 0.1e-3, v_creep: float = 0.05e-3, f_turn: float = 1.0,
-                 iterations: int = 8) -> None:
+                 iterations: int = 8, k_radial: float = 0.0, density: np.ndarray | None = None, t_cort: float = 1.5e-3,
+                 rho_canc: float = 1.0) -> None:
         if not (dt > 0 and probe > 0 and v_creep > 0 and iterations >= 1):
             raise RonafValueError("MillingForce: dt, probe and v_creep must be > 0, iterations >= 1")
+        if density is not None and np.shape(density) != stock.h.shape:
+            raise RonafValueError(f"MillingForce: density grid {np.shape(density)} is not the stock's {stock.h.shape}")
         self.stock, self.model, self.dt, self.probe, self.v_creep, self.f_turn = stock, model, dt, probe, v_creep, f_turn
         self.iterations = int(iterations)
+        layered = density is not None or rho_canc != 1.0
+        self.density = np.ascontiguousarray(density, float) if density is not None else np.ones_like(stock.h)
         m = model.material  # the cutting parameters as the compiled period takes them
-        self._mat = ContactMaterial(m.k_c, m.v_ref, m.exponent, m.k_axial, m.k_edge, model.scale, model.tool_radius, v_creep)
+        self._mat = ContactMaterial(m.k_c, m.v_ref, m.exponent, m.k_axial, m.k_edge, model.scale, model.tool_radius, v_creep,
+                                    float(k_radial), 1.0 if layered else 0.0, float(t_cort), float(rho_canc))
         self.unsettled = 0  # periods whose (u, f) did not settle within the iterations
         self.periods = 0  # periods solved (all but the first)
         self._X_WI = X_WI if callable(X_WI) else (lambda t, X=np.asarray(X_WI, float): X)
@@ -293,7 +324,7 @@ class MillingForce:
         # fixed point does not settle within ``iterations`` passes, the first pass stands.
         has_p, has_C, st = self._p_act is not None, C_W is not None, self.stock
         F, self._last, u, f, A, settled = milling_period_W(
-            st.h, st.x0, st.y0, st.res, X_WI, X_WT[:3, 3], p_WT, self._p_act if has_p else _ZERO3, has_p,
+            st.h, self.density, st.x0, st.y0, st.res, X_WI, X_WT[:3, 3], p_WT, self._p_act if has_p else _ZERO3, has_p,
             C_W if has_C else _NO_C, has_C, self.u, self.f, self._last, self._mat, self.dt, self.probe, self.f_turn,
             self.iterations)
         self.periods += 1

@@ -19,7 +19,11 @@ from ronaf.models.poses import mtv, mv
 class ContactMaterial(NamedTuple):
     """The cutting constants the contact kernels use: specific force k_c (N/m^2 at v_ref), reference
     speed v_ref (m/s), speed exponent, axial ratio k_axial, edge force k_edge (N/m), the force scale
-    of the simulated world, the burr radius (m) and the creep speed v_creep (m/s)."""
+    of the simulated world, the burr radius (m) and the creep speed v_creep (m/s); the wall-normal
+    (radial) force on side engagement over the feed force ``k_radial``; the bone's structure: with
+    ``layered`` (1.0) the engagement is weighted by the density, 1 in the outer cortical table down
+    to ``t_cort`` (m) below the surface z = 0, ``rho_canc`` below it, times the local density grid
+    the kernels are given (0.0: every cell counts 1)."""
 
     k_c: float
     v_ref: float
@@ -29,6 +33,10 @@ class ContactMaterial(NamedTuple):
     scale: float
     tool_radius: float
     v_creep: float
+    k_radial: float = 0.0
+    layered: float = 0.0
+    t_cort: float = 1.5e-3
+    rho_canc: float = 1.0
 
 
 @njit(cache=True)
@@ -85,7 +93,7 @@ def _axial_part(u: np.ndarray, k_axial: float) -> float:
 
 @njit(cache=True)
 def _feed_force_end(u: np.ndarray, drive: np.ndarray, C: np.ndarray, has_C: bool, A: float, f_prev: float,
-                    dt: float, mat: np.ndarray) -> float:
+                    dt: float, mat: np.ndarray, rv: np.ndarray) -> float:
     """The feed-opposing force (N) at the end of the period for feed direction u, engagement A and
     the arm's drive (m), from f_prev: df/dt = (v_drive - v(f, A)) / c along u, clipped at the
     equilibrium; backing off unloads the spring."""
@@ -97,7 +105,7 @@ def _feed_force_end(u: np.ndarray, drive: np.ndarray, C: np.ndarray, has_C: bool
     f_eq = s * (k_c * A * (max(v_drive, 0.0) / v_ref) ** e + k_edge * A / r)
     c = 0.0
     if has_C:
-        d = np.array([-u[0], -u[1], -u[2] + a])
+        d = np.array([-u[0] + rv[0], -u[1] + rv[1], -u[2] + a + rv[2]])
         Cd = mv(C, d)
         c = -(u[0] * Cd[0] + u[1] * Cd[1] + u[2] * Cd[2])
     if c <= 1e-9:
@@ -112,7 +120,7 @@ def _feed_force_end(u: np.ndarray, drive: np.ndarray, C: np.ndarray, has_C: bool
 
 @njit(cache=True)
 def _feed_direction(n: np.ndarray, p_act: np.ndarray, has_p_act: bool, C: np.ndarray, has_C: bool, f: float,
-                    u_keep: np.ndarray, f_axial: float):
+                    u_keep: np.ndarray, f_axial: float, rv: np.ndarray):
     """The burr's feed direction for the feed force f and the axial force f_axial (N, along +z) it
     ends the period with (see models.cell.MillingForce), and the largest feed force (N) the spring
     holds without the burr stepping back against its cut: inf where the step equation has a
@@ -123,23 +131,83 @@ def _feed_direction(n: np.ndarray, p_act: np.ndarray, has_p_act: bool, C: np.nda
         b = n - p_act
         nb = np.sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2])
         return (b / nb if nb > 1e-10 else u_keep), np.inf
-    b = n + f_axial * C[:, 2] - p_act
+    b = n + f_axial * C[:, 2] + f * mv(C, rv) - p_act
     u, s2 = _secular(f * 0.5 * (C + C.T), b, u_keep)
     return u, (f * np.sqrt(s2) if s2 < 1.0 else np.inf)
 
 
 @njit(cache=True)
-def _engagement(h: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray, probe: float,
-                r: float) -> float:
-    ahead = ball_cut(h, x0, y0, res, p[0] + probe * u[0], p[1] + probe * u[1], p[2] + probe * u[2], r, False)
-    here = ball_cut(h, x0, y0, res, p[0], p[1], p[2], r, False)
+def ball_weighted(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float, cz: float,
+                  r: float, t_cort: float, rho_canc: float) -> float:
+    """The bone a ball of radius r at (cx, cy, cz) would remove from the height map h, weighted by
+    its density (m^3 of cortical-equivalent bone): each column's removed length counts rho[i, j]
+    above z = -t_cort and rho[i, j] rho_canc below."""
+    if cz - r >= 0.0:
+        return 0.0
+    nx, ny = h.shape
+    i0 = max(0, int(np.floor((cx - r - x0) / res)))
+    i1 = min(nx, int(np.ceil((cx + r - x0) / res)) + 1)
+    j0 = max(0, int(np.floor((cy - r - y0) / res)))
+    j1 = min(ny, int(np.ceil((cy + r - y0) / res)) + 1)
+    r2 = r * r
+    removed = 0.0
+    for i in range(i0, i1):
+        x = x0 + res * i - cx
+        for j in range(j0, j1):
+            y = y0 + res * j - cy
+            d2 = x * x + y * y
+            if d2 < r2:
+                zb = cz - np.sqrt(r2 - d2)
+                top = h[i, j]
+                if zb < top:
+                    cort = max(top - max(zb, -t_cort), 0.0)
+                    canc = max(min(top, -t_cort) - zb, 0.0)
+                    removed += rho[i, j] * (cort + rho_canc * canc)
+    return removed * res * res
+
+
+@njit(cache=True)
+def _volume(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, c: np.ndarray, mat) -> float:
+    if mat.layered > 0.0:
+        return ball_weighted(h, rho, x0, y0, res, c[0], c[1], c[2], mat.tool_radius, mat.t_cort, mat.rho_canc)
+    return ball_cut(h, x0, y0, res, c[0], c[1], c[2], mat.tool_radius, False)
+
+
+@njit(cache=True)
+def _engagement(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray,
+                probe: float, mat) -> float:
+    """The cross-section (m^2; density-weighted in a layered bone) a short step along u would cut."""
+    ahead = _volume(h, rho, x0, y0, res, p + probe * u, mat)
+    here = _volume(h, rho, x0, y0, res, p, mat)
     return max(ahead - here, 0.0) / probe
 
 
 @njit(cache=True)
-def milling_period(h: np.ndarray, x0: float, y0: float, res: float, n: np.ndarray, p: np.ndarray, p_act: np.ndarray,
-                   has_p_act: bool, C: np.ndarray, has_C: bool, u_prev: np.ndarray, f_prev: float, drive: np.ndarray,
-                   mat: np.ndarray, dt: float, probe: float, f_turn: float, iterations: int):
+def _radial(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray,
+            probe: float, mat) -> np.ndarray:
+    """The wall-normal force per unit of feed force (I, dimensionless): k_radial times the
+    imbalance of the bone either side of the feed, pushing the burr away from the side that holds
+    more (zero in a slot, and for a vertical feed)."""
+    rv = np.zeros(3)
+    nl = np.sqrt(u[0] * u[0] + u[1] * u[1])
+    if mat.k_radial <= 0.0 or nl < 0.1:
+        return rv
+    wl = np.array([-u[1] / nl, u[0] / nl, 0.0])  # left of the feed, horizontal
+    here = _volume(h, rho, x0, y0, res, p, mat)
+    a_l = max(_volume(h, rho, x0, y0, res, p + probe * wl, mat) - here, 0.0)
+    a_r = max(_volume(h, rho, x0, y0, res, p - probe * wl, mat) - here, 0.0)
+    if a_l + a_r <= 1e-18:
+        return rv
+    s = (a_l - a_r) / (a_l + a_r)
+    for i in range(3):
+        rv[i] = -mat.k_radial * s * wl[i]
+    return rv
+
+
+@njit(cache=True)
+def milling_period(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, n: np.ndarray, p: np.ndarray,
+                   p_act: np.ndarray, has_p_act: bool, C: np.ndarray, has_C: bool, u_prev: np.ndarray, f_prev: float,
+                   drive: np.ndarray, mat: np.ndarray, dt: float, probe: float, f_turn: float, iterations: int):
     """One period of models.cell.MillingForce (frame I, SI): the feed direction u and the feed force f
     at its end as a fixed point (u solved with the feed and the axial force the period ends at, f
     integrated along u), the engagement A probed again when u turns by more than ~2 degrees from
@@ -147,33 +215,35 @@ def milling_period(h: np.ndarray, x0: float, y0: float, res: float, n: np.ndarra
     ones average the last two feed forces (the undamped iteration can alternate between a burr the
     axial force lifts off the stock and one that cuts). Returns (u, f, A, settled); unsettled, the
     first pass. n, p: the undeflected burr centre and where the burr is estimated to be; p_act:
-    where it was last period; mat as in _cut_speed."""
+    where it was last period; mat as in _cut_speed; rho the bone's density grid (ContactMaterial).
+    Returns (u, f, A, settled, rv) with rv the radial force per unit of f (``_radial``)."""
     k_axial = mat.k_axial
+    rv = _radial(h, rho, x0, y0, res, p, u_prev, probe, mat)
     f, f_ax, u = f_prev, f_prev * _axial_part(u_prev, k_axial), u_prev
     u1, u_A = u_prev, u_prev
     f1, A1, A = 0.0, 0.0, 0.0
     for it in range(iterations):
-        u, f_hold = _feed_direction(n, p_act, has_p_act, C, has_C, f, u, f_ax)
+        u, f_hold = _feed_direction(n, p_act, has_p_act, C, has_C, f, u, f_ax, rv)
         if f_prev > f_turn and u[0] * u_prev[0] + u[1] * u_prev[1] + u[2] * u_prev[2] < 0.5:
             u = u_prev  # a loaded burr sits against the stock: the arm backing off unloads it, not turns it
         if it == 0 or u[0] * u_A[0] + u[1] * u_A[1] + u[2] * u_A[2] < 0.9994:
-            A, u_A = _engagement(h, x0, y0, res, p, u, probe, mat.tool_radius), u
+            A, u_A = _engagement(h, rho, x0, y0, res, p, u, probe, mat), u
         # a burr whose step would go back against its cut at this force is not pressing into the
         # stock: the force is at most what the spring holds with the burr at rest (lambda = 0)
-        f_new = min(_feed_force_end(u, drive, C, has_C, A, f_prev, dt, mat), f_hold)
+        f_new = min(_feed_force_end(u, drive, C, has_C, A, f_prev, dt, mat, rv), f_hold)
         a = _axial_part(u, k_axial)
         f_ax_new = f_new * a
         if it == 0:
             u1, f1, A1 = u, f_new, A
         if abs(f_new - f) <= 1e-3 * max(f_new, 1e-3) and abs(f_ax_new - f_ax) <= 1e-3 * max(f_ax_new, 1e-3):
-            return u, f_new, A, True
+            return u, f_new, A, True, rv
         f = f_new if it == 0 else 0.5 * (f + f_new)
         f_ax = f * a
-    return u1, f1, A1, False
+    return u1, f1, A1, False, rv
 
 
 @njit(cache=True)
-def milling_period_W(h: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, n_W: np.ndarray,
+def milling_period_W(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, n_W: np.ndarray,
                      p_W: np.ndarray, p_act: np.ndarray, has_p_act: bool, C_W: np.ndarray, has_C: bool,
                      u_prev: np.ndarray, f_prev: float, n_last: np.ndarray, mat: np.ndarray, dt: float, probe: float,
                      f_turn: float, iterations: int):
@@ -194,11 +264,11 @@ def milling_period_W(h: np.ndarray, x0: float, y0: float, res: float, X_WI: np.n
                     for m in range(3):
                         acc += X_WI[k, i] * C_W[k, m] * X_WI[m, j]
                 C[i, j] = acc
-    u, f, A, settled = milling_period(h, x0, y0, res, n, p, p_act, has_p_act, C, has_C, u_prev, f_prev, n - n_last,
-                                      mat, dt, probe, f_turn, iterations)
+    u, f, A, settled, rv = milling_period(h, rho, x0, y0, res, n, p, p_act, has_p_act, C, has_C, u_prev, f_prev,
+                                          n - n_last, mat, dt, probe, f_turn, iterations)
     F = np.zeros(3)
     if A > 1e-12:
-        d0, d1, d2 = -u[0] * f, -u[1] * f, (-u[2] + _axial_part(u, mat.k_axial)) * f
+        d0, d1, d2 = (-u[0] + rv[0]) * f, (-u[1] + rv[1]) * f, (-u[2] + _axial_part(u, mat.k_axial) + rv[2]) * f
         for i in range(3):
             F[i] = X_WI[i, 0] * d0 + X_WI[i, 1] * d1 + X_WI[i, 2] * d2
     return F, n, u, f, A, settled
@@ -209,9 +279,11 @@ def milling_period_W(h: np.ndarray, x0: float, y0: float, res: float, X_WI: np.n
 def _warm_up() -> None:
     X, e3 = np.eye(4), np.array([0.0, 0.0, 1.0])
     secular_direction(1e-5 * np.eye(3), np.array([1e-3, 0.0, 0.0]), -e3)
-    mat = ContactMaterial(5e6, 3e-3, 0.6, 1.4, 1e3, 1.0, 2.25e-3, 5e-5)
-    milling_period(np.zeros((4, 4)), 0.0, 0.0, 1e-4, e3, e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0, e3, mat,
-                   0.004, 1e-4, 1.0, 4)
-    # the cell passes the burr's position as a column of its 4x4 pose (a strided view)
-    milling_period_W(np.zeros((4, 4)), 0.0, 0.0, 1e-4, X, X[:3, 3], e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0, e3,
-                     mat, 0.004, 1e-4, 1.0, 4)
+    h = np.zeros((4, 4))
+    for mat in (ContactMaterial(5e6, 3e-3, 0.6, 1.4, 1e3, 1.0, 2.25e-3, 5e-5),
+                ContactMaterial(5e6, 3e-3, 0.6, 1.4, 1e3, 1.0, 2.25e-3, 5e-5, 0.3, 1.0, 1.5e-3, 0.5)):
+        milling_period(h, np.ones_like(h), 0.0, 0.0, 1e-4, e3, e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0, e3, mat,
+                       0.004, 1e-4, 1.0, 4)
+        # the cell passes the burr's position as a column of its 4x4 pose (a strided view)
+        milling_period_W(h, np.ones_like(h), 0.0, 0.0, 1e-4, X, X[:3, 3], e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0,
+                         e3, mat, 0.004, 1e-4, 1.0, 4)

@@ -87,6 +87,9 @@ class TrackerConfig:
     absolute_error: float = 0.0
     field_wavelength: float = 0.6
     dropout: float = 0.0
+    occlusion_rate: float = 0.0  # line-of-sight interruptions of the occluded bodies per second
+    occlusion_s: float = 0.5  # each one's length (s)
+    occluded_bodies: tuple[str, ...] = ("tool",)  # the bodies a hand or the drape can hide
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.rate_hz <= 1000.0:
@@ -96,6 +99,8 @@ class TrackerConfig:
                 raise RonafValueError(f"tracker {k} must be finite and >= 0")
         if not 0 <= self.dropout < 1:
             raise RonafValueError(f"tracker dropout probability must be in [0, 1), got {self.dropout}")
+        if not (self.occlusion_rate >= 0 and self.occlusion_s >= 0):
+            raise RonafValueError("tracker occlusion_rate and occlusion_s must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -123,6 +128,22 @@ class SimTracker:
         self.frame = 0
         self._next_t = 0.0
         self._pending: list[TrackerFrame] = []
+        self._hidden_until: dict[str, float] = {}
+        if config.occlusion_rate > 0:  # its own stream: without occlusions the other draws stay as they were
+            self._occ_rng = np.random.default_rng(self.rng.integers(2**32))
+
+    def _occluded(self, body: str, t: float) -> bool:
+        """Whether ``body`` is hidden at the frame captured at t: an occlusion starts with
+        probability rate x period per frame and lasts occlusion_s."""
+        c = self.config
+        if c.occlusion_rate <= 0 or body not in c.occluded_bodies:
+            return False
+        if t < self._hidden_until.get(body, -1.0):
+            return True
+        if self._occ_rng.random() < c.occlusion_rate * self.period:
+            self._hidden_until[body] = t + c.occlusion_s
+            return True
+        return False
 
     @property
     def period(self) -> float:
@@ -154,7 +175,7 @@ class SimTracker:
         c = self.config
         while t + 1e-12 >= self._next_t:
             for body, X in poses_O.items():
-                visible = self.rng.random() >= c.dropout
+                visible = self.rng.random() >= c.dropout and not self._occluded(body, self._next_t)
                 self._pending.append(
                     TrackerFrame(self.frame, self._next_t, self._next_t + c.latency, body,
                                  self.measure(X) if visible else None)
@@ -181,12 +202,16 @@ class FTConfig:
     torque_noise: float = 0.002
     bias_walk: float = 0.01
     initial_bias: float = 0.0
+    vibration_rms: float = 0.0  # spindle vibration seen by the sensor: RMS of its force vector (N)
+    vibration_hz: float = 483.0  # at the spindle's rotation frequency (Hz); its phase wanders
 
     def __post_init__(self) -> None:
         if self.rate_hz < 1000.0:
             raise RonafValueError(f"F/T rate must be >= 1 kHz, got {self.rate_hz}")
         if self.force_range <= 0 or self.torque_range <= 0 or self.counts < 1:
             raise RonafValueError("F/T ranges and counts must be positive")
+        if not (self.vibration_rms >= 0 and self.vibration_hz > 0):
+            raise RonafValueError("F/T vibration_rms must be >= 0 N and vibration_hz > 0")
 
     @property
     def force_resolution(self) -> float:
@@ -219,6 +244,25 @@ class SimFTSensor:
         self._noise_sd = np.array([config.force_noise] * 3 + [config.torque_noise] * 3)
         self._range = np.array([config.force_range] * 3 + [config.torque_range] * 3)
         self._res = np.array([config.force_resolution] * 3 + [config.torque_resolution] * 3)
+        self._extra = np.zeros(6)
+        if config.vibration_rms > 0:  # its own stream: without vibration the other draws stay as they were
+            self._vib_rng = np.random.default_rng(self.rng.integers(2**32))
+            self._vib_phase = self._vib_rng.uniform(0.0, 2 * np.pi, 3)
+            self._vib_dir = self._vib_rng.normal(size=3)
+            self._vib_dir *= config.vibration_rms * math.sqrt(2.0) / np.linalg.norm(self._vib_dir)  # a sine's peak
+            self._vib_t = 0.0
+
+    def _vibration(self, t: float) -> np.ndarray:
+        """The spindle's vibration force at time t (N, sensor frame) as a 6-vector (no torque): a sine
+        at vibration_hz whose phase wanders (0.5 rad/sqrt(s)), along a fixed elliptical pattern."""
+        if self.config.vibration_rms <= 0:
+            return self._extra
+        dt = max(t - self._vib_t, 0.0)
+        self._vib_t = t
+        self._vib_phase += 0.5 * math.sqrt(dt) * self._vib_rng.standard_normal(3)
+        w = 2 * np.pi * self.config.vibration_hz * t
+        self._extra[:3] = self._vib_dir * np.sin(w + self._vib_phase)
+        return self._extra
 
     @property
     def period(self) -> float:
@@ -230,14 +274,15 @@ class SimFTSensor:
         w = np.asarray(wrench_true_S, dtype=float)
         if w.shape != (6,):
             raise RonafValueError(f"wrench must have 6 components, got {w.shape}")
-        m, over = ft_reading(w, self.bias, self.rng.standard_normal(9), self._walk(t), self._noise_sd, self._range, self._res)
+        m, over = ft_reading(w, self.bias, self.rng.standard_normal(9), self._walk(t), self._noise_sd, self._range, self._res,
+                             self._vibration(t))
         return self._sample(t, m, over, skipped)
 
     def sample_force(self, t: float, F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray, skipped: int = 0) -> FTSample:
         """``sample`` of the wrench a pure force F_W (N, in W) applied at p_WT (m) exerts on the
         sensor at X_WS (``wrench_at_sensor``), in one compiled call."""
         m, over = ft_reading_of_force(F_W, X_WS, p_WT, self.bias, self.rng.standard_normal(9), self._walk(t),
-                                      self._noise_sd, self._range, self._res)
+                                      self._noise_sd, self._range, self._res, self._vibration(t))
         return self._sample(t, m, over, skipped)
 
     def _walk(self, t: float) -> float:
@@ -300,16 +345,16 @@ def wrench_in_S(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray) -> np.ndarr
 
 @njit(cache=True)
 def ft_reading(w: np.ndarray, bias: np.ndarray, z: np.ndarray, walk: float, noise_sd: np.ndarray, rng: np.ndarray,
-               res: np.ndarray):
+               res: np.ndarray, extra: np.ndarray):
     """One F/T reading of the true wrench w (6,): plus the bias (its force part walked in place by
-    ``walk`` times z[:3], N) and the noise noise_sd times z[3:9], clipped to +-rng and quantised to
-    res. Returns (reading (6,), over range)."""
+    ``walk`` times z[:3], N), the vibration ``extra`` (6,) and the noise noise_sd times z[3:9],
+    clipped to +-rng and quantised to res. Returns (reading (6,), over range)."""
     for i in range(3):
         bias[i] += walk * z[i]
     out = np.empty(6)
     over = False
     for i in range(6):
-        m = w[i] + bias[i] + noise_sd[i] * z[3 + i]
+        m = w[i] + bias[i] + extra[i] + noise_sd[i] * z[3 + i]
         if abs(m) > rng[i]:
             over = True
             m = rng[i] if m > 0 else -rng[i]
@@ -319,9 +364,9 @@ def ft_reading(w: np.ndarray, bias: np.ndarray, z: np.ndarray, walk: float, nois
 
 @njit(cache=True)
 def ft_reading_of_force(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray, bias: np.ndarray, z: np.ndarray,
-                        walk: float, noise_sd: np.ndarray, rng: np.ndarray, res: np.ndarray):
+                        walk: float, noise_sd: np.ndarray, rng: np.ndarray, res: np.ndarray, extra: np.ndarray):
     """``ft_reading`` of the wrench a pure force F_W at p_WT exerts on the sensor (one call)."""
-    return ft_reading(wrench_in_S(F_W, X_WS, p_WT), bias, z, walk, noise_sd, rng, res)
+    return ft_reading(wrench_in_S(F_W, X_WS, p_WT), bias, z, walk, noise_sd, rng, res, extra)
 
 
 @njit(cache=True)
@@ -347,8 +392,8 @@ def noisy_pose(X: np.ndarray, dp: np.ndarray, dw: np.ndarray) -> np.ndarray:
 @warms_up
 def _warm_up() -> None:
     X, e3 = np.eye(4), np.array([0.0, 0.0, 1.0])
-    ft_reading(np.zeros(6), np.zeros(6), np.zeros(9), 0.0, np.ones(6), np.ones(6), np.ones(6))
-    ft_reading_of_force(e3, X, X[:3, 3], np.zeros(6), np.zeros(9), 0.0, np.ones(6), np.ones(6), np.ones(6))
+    ft_reading(np.zeros(6), np.zeros(6), np.zeros(9), 0.0, np.ones(6), np.ones(6), np.ones(6), np.zeros(6))
+    ft_reading_of_force(e3, X, X[:3, 3], np.zeros(6), np.zeros(9), 0.0, np.ones(6), np.ones(6), np.ones(6), np.zeros(6))
     for p in (e3, X[:3, 3]):  # wrench_at_sensor: contiguous or a pose's column
         wrench_in_S(e3, X, p)
     noisy_pose(X, e3, e3)

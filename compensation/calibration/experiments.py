@@ -17,38 +17,48 @@ from ronaf.compensation.calibration.identify import PushData
 from ronaf.compensation.calibration.pivot import PivotResult, pivot_calibration, tool_orientation
 from ronaf.compensation.calibration.registration import Registration, robot_tracker
 from ronaf.models.cell import ConstantForce, SimCell
-from ronaf.models.poses import invert_pose, make_pose, rot_x, rot_z
+from ronaf.models.errors import CalibrationError
+from ronaf.models.poses import make_pose, rot_x, rot_z
 
 
-def _hold(cell: SimCell, q: np.ndarray, seconds: float, body: str = "tool") -> tuple[np.ndarray, list[np.ndarray]]:
+def _hold(cell: SimCell, q: np.ndarray, seconds: float, body: str = "tool", min_frames: int = 3,
+          wait_s: float = 5.0) -> tuple[np.ndarray, list[np.ndarray]]:
     """Move to q and wait until the encoders are there (at most 2 s), then hold for ``seconds``; mean
     F/T force (sensor frame) and the tracker poses of ``body`` taken over the second half of the hold
-    (judged by when the samples were taken, not when they arrived)."""
+    (judged by when the samples were taken, not when they arrived). While the body was seen in fewer
+    than ``min_frames`` frames (occluded) the hold goes on, up to ``wait_s`` more, as a user would wait
+    for the marker; CalibrationError when it never shows."""
     for _ in range(int(2.0 / cell.dt)):
         if np.abs(cell.step(q).q_meas - q).max() < 1e-5:
             break
     n = max(2, int(round(seconds / cell.dt)))
     t_settled = cell.t + (n // 2) * cell.dt
     fs, poses = [], []
-    for _ in range(n):
+    k = 0
+    while k < n or (len(poses) < min_frames and k < n + int(wait_s / cell.dt)):
         s = cell.step(q)
         fs += [x.wrench_S[:3] for x in s.ft if x.t > t_settled]
         poses += [f.X_OB for f in s.tracker if f.body == body and f.X_OB is not None and f.t_capture > t_settled]
+        k += 1
+    if not poses:
+        raise CalibrationError(f"the {body} marker was not seen for {k * cell.dt:.1f} s: clear the line of sight")
     return np.mean(fs, axis=0), poses
 
 
-def simulate_push_experiment(cell, poses: list[np.ndarray], forces_T: np.ndarray, hold_s: float = 0.5) -> PushData:
+def simulate_push_experiment(cell, poses: list[np.ndarray], forces_T: np.ndarray, X_MT: np.ndarray, X_WO: np.ndarray,
+                             hold_s: float = 0.5) -> PushData:
     """The paper's experiment on the simulated cell: at each pose push the burr with each force
     (tool frame, N) against a rigid obstacle, hold, and record the averaged F/T force and the
     tracker-measured burr displacement from the unloaded position (tool frame).
 
-    The tracker pose X_WO is taken as known (it comes from registration in a real cell)."""
+    The displacement is what the tracker sees of the burr through the calibrated ``X_MT`` (marker ->
+    burr centre), turned into W by the registered tracker pose ``X_WO`` and into the tool frame by
+    the nominal kinematics: what a user has, not the simulator's truth."""
     F_out, d_out, q_out = [], [], []
-    X_MT = invert_pose(cell.X_TM)
 
     def hold(q):
         f, poses = _hold(cell, q, hold_s)
-        return f, np.mean([(cell.X_WO @ X @ X_MT)[:3, 3] for X in poses], axis=0)
+        return f, np.mean([(X_WO @ X @ X_MT)[:3, 3] for X in poses], axis=0)
 
     for q in poses:
         q = np.asarray(q, float)
@@ -78,18 +88,20 @@ def _unloaded_at_nominal(cell: SimCell, seed: int):
 
 
 def simulate_tool_pivot(cell: SimCell, n_poses: int = 60, cone_deg: float = 20.0, hold_s: float = 0.1,
-                        step: float = 5e-3, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The robot pivots the burr about its centre (tool axis within ``cone_deg`` of vertical, any
-    rotation about it), then moves ``step`` (m) along tool x and back, and along tool y. Returns
-    (X_OM poses of the pivot (N, 4, 4), marker origin before, after +x, after +y (m, O), and the
-    marker orientation R_OM for the two motions)."""
+                        step: float = 20e-3, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The robot pivots the burr in a divot (tool axis within ``cone_deg`` of vertical, any rotation
+    about it: the divot holds the burr's centre where it is, whatever the arm's kinematic errors),
+    then moves ``step`` (m) along tool x and back, and along tool y. Returns (X_OM poses of the pivot
+    (N, 4, 4), marker origin before, after +x, after +y (m, O), and the marker orientation R_OM for
+    the two motions)."""
     rng, robot, q0, X0 = _unloaded_at_nominal(cell, seed)
     q = q0
     poses = []
+    c_W = X0[:3, 3]  # the divot
     for _ in range(n_poses):
         a, b, c = np.radians(cone_deg) * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi), rng.uniform(-0.6, 0.6)
         R = rot_z(b) @ rot_x(a) @ rot_z(-b + c)
-        q = robot.ik_pose(make_pose(X0[:3, :3] @ R, X0[:3, 3]), q)
+        q = cell.guide_burr_to(c_W, X0[:3, :3] @ R, q, axis_only=False)
         _, seen = _hold(cell, q, hold_s)
         poses += seen
     X_start = robot.X_WT(q0)

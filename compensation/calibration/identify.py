@@ -87,6 +87,22 @@ class Identified:
     rms_residual_joint: float | None = None
     r2_joint: np.ndarray | None = None
     notes: list = field(default_factory=list)
+    max_residual: float = 0.0  # m, the matrix model's largest residual over the samples
+    max_residual_joint: float | None = None
+
+    @property
+    def choice(self) -> tuple[str, str]:
+        """(model, why): the model a user should compensate with, judged by the residual. The joint
+        model where it was fitted and explains the pushes at least as well as the constant 3x3 (it
+        also follows the pose); else the 3x3 matrix, with the reason."""
+        if self.kq is None:
+            why = next((n for n in self.notes if "joint model" in n), "the joint model was not fitted")
+            return "matrix", why
+        if self.rms_residual_joint <= self.rms_residual:
+            return "joint", (f"joint model residual {self.rms_residual_joint * 1e3:.4f} mm RMS <= 3x3 "
+                             f"{self.rms_residual * 1e3:.4f} mm")
+        return "matrix", (f"the 3x3 model fits better ({self.rms_residual * 1e3:.4f} mm RMS against the joint model's "
+                          f"{self.rms_residual_joint * 1e3:.4f} mm)")
 
     def model(self, which: str):
         """The compliance model of a kind: 'paper' (diagonal), 'matrix' or 'joint'."""
@@ -101,7 +117,11 @@ class Identified:
         raise IdentificationError(f"unknown model {which!r}")
 
     def to_json(self) -> dict:
-        d = {"model": "joint" if self.kq is not None else "matrix", "units": {"k": "N/m", "C": "m/N", "kq": "N m/rad"},
+        model, why = self.choice
+        r2 = self.r2_joint if model == "joint" else self.r2
+        d = {"model": model, "model_reason": why, "r2_model": float(np.min(r2)),
+             "max_residual_model_m": float(self.max_residual_joint if model == "joint" else self.max_residual),
+             "units": {"k": "N/m", "C": "m/N", "kq": "N m/rad"},
              "frame": "T (tool)", "k": self.k.tolist(), "C": self.C.tolist(), "r2": self.r2.tolist(),
              "rms_residual_m": self.rms_residual, "rms_residual_diag_m": self.rms_residual_diag,
              "linearity": self.linearity, "n_samples": self.n, "notes": self.notes}
@@ -147,6 +167,7 @@ def identify(data: PushData, robot: Robot | None = None, min_samples: int = 6) -
     if quad > 0.02:
         notes.append(f"non-linear: a quadratic term explains {quad * 100:.1f} % of the displacement")
     out = dict(k=k, C=C, r2=r2, rms_residual=float(np.sqrt(np.mean(np.sum(res**2, 1)))),
+               max_residual=float(np.linalg.norm(res, axis=1).max()),
                rms_residual_diag=float(np.sqrt(np.mean(np.sum(res_diag**2, 1)))), linearity=float(quad), n=n, notes=notes)
     if data.q is not None:
         q = np.asarray(data.q, float)
@@ -176,7 +197,8 @@ def identify(data: PushData, robot: Robot | None = None, min_samples: int = 6) -
                     rj = (b - M @ x).reshape(-1, 3)
                     r2j = 1.0 - np.sum(rj**2, axis=0) / np.maximum(ss_tot, 1e-30)
                     out |= dict(kq=np.append(1.0 / c_j, np.inf), tool_k=1.0 / c_t, r2_joint=r2j,
-                                rms_residual_joint=float(np.sqrt(np.mean(np.sum(rj**2, 1)))))
+                                rms_residual_joint=float(np.sqrt(np.mean(np.sum(rj**2, 1)))),
+                                max_residual_joint=float(np.linalg.norm(rj, axis=1).max()))
         else:
             notes.append("all samples from one pose: the joint model needs at least two")
     return Identified(**out)

@@ -72,6 +72,8 @@ def _stiffness(args: argparse.Namespace) -> int:
         print(f"joint kq        {kq} kN m/rad; tool {' '.join(f'{v / 1e3:.2f}' for v in ident.tool_k)} N/mm")
         print(f"                R^2 {' '.join(f'{v:.4f}' for v in ident.r2_joint)}   RMS residual {ident.rms_residual_joint * 1e3:.4f} mm")
     print(f"linearity       {ident.linearity * 100:.2f} % of the displacement only a quadratic term explains")
+    model, why = ident.choice
+    print(f"use             --compensation {model}: {why}")
     for n in ident.notes:
         print(f"note            {n}", file=sys.stderr)
     atomic_write_text(args.out, json.dumps(ident.to_json(), indent=2) + "\n")

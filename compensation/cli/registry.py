@@ -30,5 +30,5 @@ COMMANDS: list = [
     ("stream", "have the serving streamer execute a plan; shows progress, returns with the outcome",
      *_lazy("service", "add_stream", "run_stream")),
     ("replay", "summarise (and re-publish) an MCAP recording of a run", *_lazy("service", "add_replay", "run_replay")),
-    ("dry-run", "calibrate, plan and stream four ways against the simulated arm; metrics and report", *_lazy("dryrun")),
+    ("dry-run", "calibrate, plan and stream five ways against the simulated arm (one seed or several); metrics and report", *_lazy("dryrun")),
 ]

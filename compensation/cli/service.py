@@ -105,30 +105,32 @@ def run_router(args) -> int:
 def add_sim(p: argparse.ArgumentParser) -> None:
     add_common(p)
     p.add_argument("--plan", type=Path, default=None, metavar="DIR",
-                   help="plan whose predicted forces (times [sim] force_scale) the simulated process applies; "
-                        "without it the arm runs unloaded")
+                   help="plan whose bed the simulated arm cuts (the cutting law of the [sim] world on fresh bone "
+                        "at the plan's placement); without it the arm runs unloaded")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after this long (default: run until Ctrl-C)")
     p.add_argument("--no-ft-after", type=float, default=None, metavar="S", help="silence the F/T after this time (tests)")
     add_realtime(p)
 
 
 def sim_cell_from_config(cfg: dict, plan=None):
-    """The simulated cell with the [sim] table's true parameters (seed, force_scale, compliance_scale,
-    tracker_noise_mm, drift_mm over drift_time_s; absent: the nominal world, no drift). With a plan,
-    the bed sits at the plan's X_WI and the force is the cutting model on the simulated bone, as in
-    the dry run."""
-    from ronaf.compensation.dryrun.world import SimTruth, attach_true_force, make_cell
+    """The simulated cell of the [sim] table (docs/SIMULATOR.md). Without a ``world`` key it is the
+    ``ideal`` world with the planner's own force and compliance (force_scale and compliance_scale 1)
+    and no drift, so a stream against it shows the controller's behaviour alone; ``world =
+    "realistic"`` gives the dry run's. With a plan, the bed sits at the plan's X_WI and the force is
+    the cutting law on the simulated bone, as in the dry run."""
+    from ronaf.compensation.dryrun.world import attach_true_force, make_cell, world_params
     from ronaf.models.robot import Robot
 
-    nominal = {"force_scale": 1.0, "compliance_scale": 1.0, "drift_mm": 0.0}
-    truth = SimTruth.from_config({"sim": nominal | dict(cfg.get("sim", {}))})
+    sim = dict(cfg.get("sim", {}))
+    nominal = {} if "world" in sim else {"force_scale": 1.0, "compliance_scale": 1.0, "drift_mm": 0.0}
+    world = world_params(nominal | sim, default_world="ideal")
     if plan is not None:
-        cell = make_cell(truth, plan.X_WI, plan.dt)
-        attach_true_force(cell, plan, plan.X_WI, truth.force_scale, plan.material, plan.tool_radius)
+        cell = make_cell(world, plan.X_WI, plan.dt)
+        attach_true_force(cell, plan, plan.X_WI, world, plan.material, plan.tool_radius)
         cell.reset(plan.q[0])
     else:
         robot = Robot()
-        cell = make_cell(truth, robot.X_WT(robot.nominal_q))
+        cell = make_cell(world, robot.X_WT(robot.nominal_q), robot=robot)
         cell.reset(cell.robot.nominal_q)
     return cell
 

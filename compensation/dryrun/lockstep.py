@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ronaf.compensation.dryrun.world import SimTruth, variant_cell
+from ronaf.compensation.dryrun.world import WorldParams, variant_cell
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.models.cell import SimCell
@@ -97,6 +97,10 @@ class VariantRun:
     corr_tracker_I: np.ndarray
     F_meas_I: np.ndarray  # the corrector's filtered, tared measured force (N, I)
     sim_unsettled_pct: float = 0.0  # the simulated cut's periods whose fixed point did not settle (%)
+    q_meas: np.ndarray | None = None  # encoders per cycle (rad)
+    ft_S: np.ndarray | None = None  # the newest raw F/T force of each cycle (N, sensor frame)
+    deflection_W: np.ndarray | None = None  # the burr's true displacement under the force (m, W)
+    reason: str = "none"  # the corrector's last reason (why it stopped, where it did)
 
 
 class _Trace:
@@ -106,7 +110,8 @@ class _Trace:
     def __init__(self, plan: StreamPlan, cell: SimCell, X_WI_true: np.ndarray) -> None:
         self.plan, self.cell = plan, cell
         self.X_IW, self.X_DW0 = invert_pose(X_WI_true), invert_pose(cell.X_WD0)
-        self.rows: dict[str, list] = {k: [] for k in ("t", "p_W", "tau", "F_W", "state", "row", "cf", "ct", "fm")}
+        self.rows: dict[str, list] = {k: [] for k in ("t", "p_W", "tau", "F_W", "state", "row", "cf", "ct", "fm", "q",
+                                                      "fs", "dfl")}
 
     def add(self, step, corr) -> None:
         st, r = corr.state, self.rows
@@ -119,8 +124,11 @@ class _Trace:
         r["cf"].append(st.corr_force.copy())
         r["ct"].append(st.corr_tracker.copy())
         r["fm"].append(st.F_W.copy())
+        r["q"].append(step.q_meas)
+        r["fs"].append(step.ft[-1].wrench_S[:3] if step.ft else np.full(3, np.nan))
+        r["dfl"].append(step.deflection_W if step.deflection_W is not None else np.zeros(3))
 
-    def run(self, name: str, misses: int, finished: bool, stock: HeightMap) -> VariantRun:
+    def run(self, name: str, misses: int, finished: bool, stock: HeightMap, reason: str = "none") -> VariantRun:
         r, plan = self.rows, self.plan
         t = np.array(r["t"])
         R = self.X_IW[:3, :3]
@@ -146,10 +154,11 @@ class _Trace:
         periods, unsettled = getattr(force, "periods", 0), getattr(force, "unsettled", 0)
         return VariantRun(name, t, actual, planned, to_I("F_W"), r["state"], np.array(r["row"]), misses, finished,
                           float(t[-1]) if len(t) else 0.0, stock, to_I("cf"), to_I("ct"), to_I("fm"),
-                          100.0 * unsettled / periods if periods else 0.0)
+                          100.0 * unsettled / periods if periods else 0.0, np.array(r["q"]).reshape(len(t), -1),
+                          np.array(r["fs"]).reshape(-1, 3), np.array(r["dfl"]).reshape(-1, 3), reason)
 
 
-def run_variant(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, config: CorrectorConfig,
+def run_variant(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig,
                 port: int, progress=None, material: str = "bone", tool_radius: float = 2.25e-3) -> VariantRun:
     """One variant in lockstep with the simulated clock (faster than real time)."""
     from ronaf.compensation.service.wire import Command, State
@@ -171,10 +180,10 @@ def run_variant(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndar
                 break
     finally:
         ls.close()
-    return trace.run(name, ls.misses, finished, stock)
+    return trace.run(name, ls.misses, finished, stock, corr.state.reason.name.lower())
 
 
-def run_variant_realtime(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, config: CorrectorConfig,
+def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig,
                          listen: str, cell_name: str, progress=None, material: str = "bone",
                          tool_radius: float = 2.25e-3) -> VariantRun:
     """One variant at wall-clock pace: the simulated cell and the streamer each tick on their own
@@ -232,10 +241,10 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true
         a.close()
         b.close()
     misses = streamer.stats.deadline_misses + node.stats.deadline_misses
-    return trace.run(name, misses, corr.state.mode == State.FINISHED, stock)
+    return trace.run(name, misses, corr.state.mode == State.FINISHED, stock, corr.state.reason.name.lower())
 
 
-def variant_job(name: str, plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, config: CorrectorConfig, port: int,
+def variant_job(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig, port: int,
                 material: str, tool_radius: float, shared=None) -> VariantRun:
     """run_variant in a worker process; progress (0..1) goes to ``shared[name]``."""
 

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import base64
 import io
+import json
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ronaf.compensation.dryrun.world import VARIANTS
 from ronaf.compensation.precomp.plandir import StreamPlan
-from ronaf.models.milling import HeightMap
 
 
 def error_grid(p: np.ndarray, e: np.ndarray, lo: np.ndarray, hi: np.ndarray, cell: float = 0.1e-3) -> tuple[np.ndarray, list]:
@@ -35,35 +34,85 @@ def _png(fig) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
-def report_html(runs: dict, metrics: dict, plan: StreamPlan, planned: HeightMap, r: float, title: str) -> str:
+_COLOURS = {"none": "tab:red", "paper": "tab:orange", "paper-tip": "tab:brown", "precomp": "tab:purple", "full": "tab:green"}
+
+_ABOUT = {"none": "the plan without compensation; force-limited feeds",
+          "paper": "the paper's system: as none (the position estimate is corrected, not the tip); its estimator below",
+          "paper-tip": "the paper's next step: the tip corrected online from the measured force with its diagonal stiffness",
+          "precomp": "ronaf's pre-compensated plan alone",
+          "full": "pre-compensation plus online correction from the F/T sensor and the tracker"}
+
+_ROWS = (("max_error_mm", "max compensation error [mm]"), ("rms_error_mm", "rms compensation error [mm]"),
+         ("p95_error_mm", "p95 compensation error [mm]"), ("max_overcut_mm", "overcut toward the dura [mm]"),
+         ("max_tracking_error_mm", "max tracking error [mm]"), ("rms_tracking_error_mm", "rms tracking error [mm]"),
+         ("anatomical_max_error_mm", "max anatomical error [mm]"), ("anatomical_rms_error_mm", "rms anatomical error [mm]"),
+         ("anatomical_max_overcut_mm", "anatomical overcut [mm]"), ("max_force_n", "max force [N]"),
+         ("milling_time_s", "milling time [s]"), ("deadline_misses", "deadline misses"),
+         ("sim_unsettled_pct", "unsettled contact periods [%]"))
+
+
+def _fmt(v) -> str:
+    if isinstance(v, bool) or v is None:
+        return str(v)
+    if isinstance(v, float):
+        return f"{v:.3f}"
+    if isinstance(v, list):
+        return "(" + ", ".join(f"{x:.2f}" if isinstance(x, float) else str(x) for x in v) + ")"
+    return str(v)
+
+
+def _table(header: list[str], rows: list[list]) -> str:
+    head = "".join(f"<th>{h}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{_fmt(c)}</td>" for c in row) + "</tr>" for row in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _goals_table(goals: list[dict], seeds: bool = False) -> str:
+    rows = [[("met" if g["passed"] else "<b>missed</b>"), g["goal"], f"{g['op']} {g['target']}", g["value"]]
+            + ([g["over_seeds"], g["median"], g["worst"]] if seeds else []) for g in goals]
+    return _table(["", "goal", "target", "value"] + (["judged on", "median", "worst"] if seeds else []), rows)
+
+
+def _page(title: str, body: str) -> str:
+    return f"""<!doctype html><html><head><meta charset="utf-8"><title>ronaf dry run: {title}</title>
+<style>body{{font-family:sans-serif;max-width:1100px;margin:auto;padding:0 1em}}table{{border-collapse:collapse;margin:0.5em 0}}
+td,th{{border:1px solid #999;padding:3px 7px;text-align:right;font-size:90%}}td:first-child,th:first-child{{text-align:left}}
+img{{max-width:100%}}</style></head><body><h1>ronaf dry run: {title}</h1>{body}</body></html>"""
+
+
+def _figures(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float) -> list[tuple[str, str]]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    X_PI = np.linalg.inv(bed.X_IP)  # the true implant frame into the plan's as registered
+    to_P = lambda p: p @ X_PI[:3, :3].T + X_PI[:3, 3]  # noqa: E731
+    names = [n for n in _COLOURS if n in runs]
+    ref = next(n for n in ("full", "precomp", "paper-tip", "none", "paper") if n in runs)
+    base = "none" if "none" in runs and ref != "none" else None
     figs = []
-    full, none = runs["full"], runs["none"]
     # Fig. 6: per axis planned (expected) position, force, corrected (actual) position over time
-    fig, ax = plt.subplots(3, 2, figsize=(12, 8), sharex=True)
+    fig, ax = plt.subplots(3, 2, figsize=(11, 7), sharex=True)
     for i, a in enumerate("xyz"):
-        ax[i, 0].plot(none.t, none.actual_I[:, i] * 1e3, lw=0.6, label="none (uncorrected)", color="tab:red")
-        ax[i, 0].plot(full.t, full.actual_I[:, i] * 1e3, lw=0.6, label="full (corrected)", color="tab:green")
-        ax[i, 0].plot(full.t, full.planned_I[:, i] * 1e3, lw=0.6, ls="--", label="planned (expected)", color="k")
+        for n in filter(None, (base, ref)):
+            ax[i, 0].plot(runs[n].t, to_P(runs[n].actual_I)[:, i] * 1e3, lw=0.6, label=n, color=_COLOURS[n])
+        ax[i, 0].plot(runs[ref].t, runs[ref].planned_I[:, i] * 1e3, lw=0.6, ls="--", label="planned (expected)", color="k")
         ax[i, 0].set_ylabel(f"{a} [mm]")
-        ax[i, 1].plot(full.t, full.F_true_I[:, i], lw=0.6, color="tab:blue")
+        ax[i, 1].plot(runs[ref].t, runs[ref].F_true_I[:, i], lw=0.6, color="tab:blue")
         ax[i, 1].set_ylabel(f"F{a} [N]")
     ax[0, 0].legend(fontsize=7, loc="upper right")  # "best" would search 400k points for a place
     ax[2, 0].set_xlabel("t [s]")
     ax[2, 1].set_xlabel("t [s]")
-    fig.suptitle("Fig. 6: burr centre per axis (implant frame) and the force on the tool")
+    fig.suptitle(f"Fig. 6: burr centre per axis (implant frame as registered) and the force on the tool ({ref})")
     fig.tight_layout()
     figs.append(("Position and force over time (paper's Fig. 6)", _png(fig)))
     # Fig. 7: side view X/Z, planned against effective
-    fig, ax = plt.subplots(figsize=(12, 4))
-    for name, c in (("none", "tab:red"), ("paper", "tab:orange"), ("precomp", "tab:purple"), ("full", "tab:green")):
-        run = runs[name]
-        sel = run.actual_I[:, 2] - r < 0.5e-3
-        ax.plot(run.actual_I[sel, 0] * 1e3, run.actual_I[sel, 2] * 1e3, ".", ms=0.5, color=c, label=name)
+    fig, ax = plt.subplots(figsize=(11, 4))
+    for name in names:
+        p = to_P(runs[name].actual_I)
+        sel = runs[name].actual_I[:, 2] - r < 0.5e-3
+        ax.plot(p[sel, 0] * 1e3, p[sel, 2] * 1e3, ".", ms=0.5, color=_COLOURS[name], label=name)
     sel = plan.p_I[:, 2] - r < 0.5e-3
     ax.plot(plan.p_I[sel, 0] * 1e3, plan.p_I[sel, 2] * 1e3, ".", ms=0.5, color="k", label="planned")
     ax.set_xlabel("x [mm]")
@@ -72,47 +121,97 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, planned: HeightMap,
     fig.suptitle("Fig. 7: side view, planned against effective path")
     fig.tight_layout()
     figs.append(("Side view X/Z (paper's Fig. 7)", _png(fig)))
-    # error map (top view coloured by error) for none and full: the worst distance in each 0.1 mm cell
+    # error map (top view coloured by the compensation error), the worst error and overcut marked
     tree = cKDTree(plan.p_I)
-    fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
+    shown = list(dict.fromkeys(filter(None, (base, ref))))
+    fig, ax = plt.subplots(1, len(shown), figsize=(5.5 * len(shown) + 0.5, 4.5), squeeze=False)
     lo, hi = plan.p_I[:, :2].min(0) - r, plan.p_I[:, :2].max(0) + r
-    for a, name in zip(ax, ("none", "full")):
+    vmax = max(0.05, max(metrics["variants"][n]["p95_error_mm"] for n in shown))
+    for a, name in zip(ax[0], shown):
         run = runs[name]
-        p = run.actual_I[run.actual_I[:, 2] - r < 0]
-        G, extent = error_grid(p, tree.query(p)[0] * 1e3, lo, hi)
-        im = a.imshow(G.T, origin="lower", extent=extent, cmap="viridis", vmin=0, interpolation="nearest",
-                      vmax=max(0.05, metrics["variants"]["none"]["p95_error_mm"]))
-        a.set_title(f"{name}: worst distance to the planned path [mm]")
+        p = to_P(run.actual_I[run.actual_I[:, 2] - r < 0])
+        G, extent = error_grid(p, tree.query(p)[0] * 1e3 if len(p) else np.zeros(0), lo, hi)
+        im = a.imshow(G.T, origin="lower", extent=extent, cmap="viridis", vmin=0, vmax=vmax, interpolation="nearest")
+        m = metrics["variants"][name]
+        for key, mark, label in (("worst_error_at_mm", "rx", "worst error"), ("worst_overcut_at_mm", "w^", "worst overcut")):
+            if m.get(key):
+                a.plot(m[key][0], m[key][1], mark, ms=9, mew=2, label=f"{label} {m[key.replace('worst_', 'max_').replace('_at_mm', '_mm')]:.3f} mm")
+        a.legend(fontsize=7, loc="upper right")
+        a.set_title(f"{name}: worst distance to the planned path [mm]", fontsize=9)
         a.set_xlabel("x [mm]")
         plt.colorbar(im, ax=a)
     fig.tight_layout()
-    figs.append(("Error map on the bed (top view)", _png(fig)))
+    figs.append(("Error map on the bed (top view, the worst error and overcut marked)", _png(fig)))
     # milled surface against the planned bed: a section through the middle
-    fig, ax = plt.subplots(figsize=(12, 3.5))
-    milled, milled_none = full.milled, none.milled
-    x, y = planned.coords()
+    fig, ax = plt.subplots(figsize=(11, 3.5))
+    x, y = bed.map.coords()
     j = int(np.argmin(np.abs(y - np.median(plan.p_I[:, 1]))))
-    ax.plot(x * 1e3, planned.h[:, j] * 1e3, "k", lw=1, label="planned bed")
-    ax.plot(x * 1e3, milled_none.h[:, j] * 1e3, color="tab:red", lw=0.8, label="milled, none")
-    ax.plot(x * 1e3, milled.h[:, j] * 1e3, color="tab:green", lw=0.8, label="milled, full")
-    ax.set_xlabel("x [mm]")
+    ax.plot(x * 1e3, bed.map.h[:, j] * 1e3, "k", lw=1, label="planned bed (as registered)")
+    for n in shown:
+        ax.plot(x * 1e3, runs[n].milled.h[:, j] * 1e3, color=_COLOURS[n], lw=0.8, label=f"milled, {n}")
+    ax.set_xlabel("x [mm] (true implant frame)")
     ax.set_ylabel("bone surface z [mm]")
     ax.legend(fontsize=8)
     fig.suptitle(f"Milled surface against the planned bed (section at y = {y[j] * 1e3:.1f} mm)")
     fig.tight_layout()
     figs.append(("Milled surface against the planned bed", _png(fig)))
-    cols = ["max_error_mm", "rms_error_mm", "p95_error_mm", "max_tracking_error_mm", "max_overcut_mm", "max_force_n", "milling_time_s", "deadline_misses", "sim_unsettled_pct", "final_state"]
-    rows = "".join("<tr><td>" + n + "</td>" + "".join(f"<td>{metrics['variants'][n][c]:.3f}</td>" if isinstance(metrics['variants'][n][c], float)
-                                                     else f"<td>{metrics['variants'][n][c]}</td>" for c in cols) + "</tr>" for n in VARIANTS)
-    head = "".join(f"<th>{c}</th>" for c in cols)
-    imgs = "".join(f"<h2>{t}</h2><img src='data:image/png;base64,{b}' style='max-width:100%'>" for t, b in figs)
-    return f"""<!doctype html><html><head><meta charset="utf-8"><title>ronaf dry run</title>
-<style>body{{font-family:sans-serif;max-width:1250px;margin:auto}}table{{border-collapse:collapse}}td,th{{border:1px solid #999;padding:4px 8px;text-align:right}}</style>
-</head><body><h1>ronaf dry run: {title}</h1>
-<p>Errors are distances of the actual burr centre from the planned path while the burr is in the bone (a lag along the
-path only shifts timing); overcut is how much deeper than the planned bed the burr cut (toward the dura). Variants:
-<b>none</b> no compensation; <b>paper</b> diagonal stiffness, correction from the measured force only; <b>precomp</b>
-ronaf's pre-compensation alone; <b>full</b> pre-compensation plus online correction from F/T and tracker.</p>
-<table><tr><th>variant</th>{head}</tr>{rows}</table>
-<p>wall time {metrics['wall_time_s']:.1f} s for {metrics['sim_time_s']:.1f} s of simulated milling (all variants).</p>
-{imgs}</body></html>"""
+    return figs
+
+
+def report_html(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float, title: str) -> str:
+    """One seed's report: the verdict on the goals, the variants and why each ended, the metrics
+    (rows) by variant (columns), where the worst error and overcut are, the estimators, the
+    calibration, the world, and the figures."""
+    names = [n for n in _COLOURS if n in metrics["variants"]]
+    V = metrics["variants"]
+    parts = ["<h2>Verdict</h2>", _goals_table(metrics["goals"]),
+             "<p>The <b>compensation error</b> is the burr centre's distance from the planned path in the implant frame as "
+             "the system registered it (what ronaf controls); the <b>anatomical error</b> the same against the bed where "
+             "it truly belongs in the bone (it adds the registration's error). Errors count while the burr is in the bone; "
+             "the tracking error is against the same cycle's setpoint (the paper's Fig. 6 measure). The overcut is how far "
+             "the milled surface reaches beyond the planned bed (toward the dura).</p>",
+             "<h2>Variants</h2>", _table(["variant", "what it is", "outcome"],
+                                         [[n, _ABOUT[n], V[n]["final_state"] + ("" if V[n]["finished"] else f" ({V[n]['stop_reason']})")]
+                                          for n in names]),
+             "<h2>Metrics</h2>", _table(["metric"] + names, [[label] + [V[n][k] for n in names] for k, label in _ROWS]),
+             "<h2>Where the worst are</h2>",
+             _table(["variant", "worst error at (x, y, z) mm", "worst overcut at (x, y, z) mm"],
+                    [[n, V[n]["worst_error_at_mm"], V[n]["worst_overcut_at_mm"]] for n in names])]
+    e = metrics.get("estimator")
+    if e:
+        parts += ["<h2>The deflection estimate (the paper's measure)</h2>",
+                  "<p>The same measured force through the paper's diagonal tool-frame stiffness (identified at the milling "
+                  "pose) and through ronaf's identified model, against the burr's true deflection while it cuts (paper row's "
+                  "stream).</p>",
+                  _table(["estimate", "rms [mm]", "p95 [mm]", "max [mm]"],
+                         [[k, e[k]["rms_mm"], e[k]["p95_mm"], e[k]["max_mm"]] for k in ("paper", "ronaf", "uncorrected")])]
+    cal = metrics.get("calibration", {})
+    parts += ["<h2>Calibration</h2>", _table(["figure", "value"], [[k, v] for k, v in cal.items()]),
+              "<h2>World, seed, version</h2>",
+              f"<p>seed {metrics.get('seed')}, ronaf {metrics.get('version', '')}; wall time {metrics['wall_time_s']:.1f} s "
+              f"for {metrics['sim_time_s']:.1f} s of simulated milling.</p>",
+              _table(["[sim]", "value"], [[k, v] for k, v in metrics.get("world", {}).items()]),
+              f"<p>config: <code>{json.dumps(metrics.get('config', {}))}</code></p>"]
+    parts += [f"<h2>{t}</h2><img src='data:image/png;base64,{b}'>" for t, b in _figures(runs, metrics, plan, bed, r)]
+    return _page(title, "".join(parts))
+
+
+def summary_html(summary: dict, per_seed: list[dict], variants, title: str) -> str:
+    """The report over seeds: the goals on the spread, each metric's median and worst, links to each seed's report."""
+    s = summary["spread"]
+    names = [n for n in _COLOURS if n in variants]
+    rows = [[label] + [f"{s[n][k]['median']:.3f} ({s[n][k]['worst']:.3f})" for n in names] for k, label in _ROWS]
+    rows.append(["outcomes"] + [", ".join(sorted(set(s[n]["final_states"]))) for n in names])
+    parts = [f"<p>seeds {summary['seeds']}, {summary['world']['world']} world, ronaf {summary['version']}; "
+             f"wall time {summary['wall_time_s']:.0f} s in all.</p>", "<h2>Verdict over the seeds</h2>",
+             _goals_table(summary["goals"], seeds=True), "<h2>Metrics: median (worst) over the seeds</h2>",
+             _table(["metric"] + names, rows)]
+    if "estimator" in s:
+        parts += ["<h2>The deflection estimate</h2>",
+                  _table(["estimate", "median rms [mm]", "worst rms [mm]"],
+                         [[k, v["median_rms_mm"], v["worst_rms_mm"]] for k, v in s["estimator"].items()])]
+    parts += ["<h2>Each seed</h2><ul>" + "".join(f"<li><a href='seed-{m['seed']}/report.html'>seed {m['seed']}</a>: "
+                                                 + ", ".join(f"{n} {m['variants'][n]['max_error_mm']:.3f} mm" for n in names)
+                                                 + "</li>" for m in per_seed) + "</ul>",
+              _table(["[sim]", "value"], [[k, v] for k, v in summary["world"].items()])]
+    return _page(f"{title} over {len(per_seed)} seeds", "".join(parts))

@@ -1,6 +1,8 @@
-"""Scoring a variant: the planned bed, the overcut of the milled surface beyond it, the errors of the burr centre."""
+"""Scoring a variant: the planned bed, the overcut of the milled surface beyond it, the errors of the burr centre, each twice: against the implant as the system registered it (the compensation error: what ronaf controls) and against the bed where it truly is in the bone (the anatomical error, which adds the registration's)."""
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -11,29 +13,50 @@ from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.models.milling import HeightMap
 
 
-def planned_bed(plan: StreamPlan, r: float) -> HeightMap:
-    """The bed the plan mills, on the same grid as ``true_stock``."""
+def planned_bed(plan: StreamPlan, r: float, X_IP: np.ndarray | None = None) -> HeightMap:
+    """The bed the plan mills, on the same grid as ``true_stock``; with ``X_IP`` the plan's frame P
+    placed in the true implant frame (the plan's centres mapped by it)."""
     bed = true_stock(plan, r)
-    for p in plan.p_I:
+    for p in _centres(plan, X_IP):
         bed.cut_ball(p, r)
     return bed
 
 
+def _centres(plan: StreamPlan, X_IP: np.ndarray | None) -> np.ndarray:
+    return plan.p_I if X_IP is None else plan.p_I @ X_IP[:3, :3].T + X_IP[:3, 3]
+
+
+@dataclass(frozen=True)
+class Bed:
+    """The planned bed placed in the true implant frame: its height map and a tree of its centres
+    (m), and the placement X_IP of the plan's frame (identity: the bed where it truly belongs)."""
+
+    map: HeightMap
+    tree: cKDTree
+    X_IP: np.ndarray
+
+    @classmethod
+    def of(cls, plan: StreamPlan, r: float, X_IP: np.ndarray | None = None) -> "Bed":
+        X = np.eye(4) if X_IP is None else np.asarray(X_IP, float)
+        return cls(planned_bed(plan, r, X), cKDTree(_centres(plan, X)), X)
+
+
 def overcut_depth(planned: HeightMap, milled: HeightMap, search: float = 3e-3, centres: cKDTree | None = None,
-                  r: float = 0.0) -> float:
+                  r: float = 0.0, where: bool = False):
     """How far (m) the milled surface reaches outside the planned bed: the distance from the deepest
     wrongly removed point to the planned cavity (so 0.5 mm into a vertical wall counts 0.5 mm, not
     the wall's height). Both maps on the same grid. Each wrongly removed surface point (a grid node
     at its milled height) is measured to the nearest planned column on the grid, and, with
     ``centres`` (a tree of the planned burr centres, m) and the burr radius ``r``, also exactly to
     the union of the planned balls; the smaller is its distance. The grid alone is coarse at a
-    steep rim: the nearest planned column can be a whole cell (0.1 mm) away horizontally."""
+    steep rim: the nearest planned column can be a whole cell (0.1 mm) away horizontally. With
+    ``where``: (depth, the point (x, y, z) m of the worst one, or None)."""
     excess = planned.h - milled.h
     cand = np.argwhere(excess > 1e-7)
     if not len(cand):
-        return 0.0
+        return (0.0, None) if where else 0.0
     cand = cand[np.argsort(-excess[cand[:, 0], cand[:, 1]])]
-    n, res, best = int(np.ceil(search / planned.res)), planned.res, 0.0
+    n, res, best, at = int(np.ceil(search / planned.res)), planned.res, 0.0, None
     nx, ny = planned.h.shape
     for i, j in cand:
         if excess[i, j] <= best:  # the distance is at most the vertical excess: nothing deeper follows
@@ -43,27 +66,51 @@ def overcut_depth(planned: HeightMap, milled: HeightMap, search: float = 3e-3, c
         dy = res * (np.arange(j0, j1) - j)[None, :]
         up = np.maximum(planned.h[i0:i1, j0:j1] - milled.h[i, j], 0.0)
         d = float(np.sqrt((dx * dx + dy * dy + up * up).min()))
+        q = np.array([planned.x0 + res * i, planned.y0 + res * j, milled.h[i, j]])
         if centres is not None:
-            q = np.array([planned.x0 + res * i, planned.y0 + res * j, milled.h[i, j]])
             d = min(d, max(float(centres.query(q)[0]) - r, 0.0))
-        best = max(best, d)
-    return best
+        if d > best:
+            best, at = d, q
+    return (best, at) if where else best
 
 
-def score(run: VariantRun, planned: HeightMap, tree: cKDTree, r: float) -> dict:
+def _errors(actual: np.ndarray, planned: np.ndarray, bed: Bed) -> tuple[np.ndarray, np.ndarray]:
+    """Distance to the nearest planned centre, and to the same cycle's setpoint (m), in ``bed``'s placement."""
+    if not len(actual):
+        return np.zeros(1), np.zeros(1)
+    setpoint = planned @ bed.X_IP[:3, :3].T + bed.X_IP[:3, 3]
+    return bed.tree.query(actual)[0], np.linalg.norm(actual - setpoint, axis=1)
+
+
+def _mm(p: np.ndarray | None, X_PI: np.ndarray) -> list | None:
+    """A point of the true implant frame in the plan's frame, mm."""
+    return None if p is None else [round(float(v) * 1e3, 3) for v in X_PI[:3, :3] @ p + X_PI[:3, 3]]
+
+
+def score(run: VariantRun, registered: Bed, true: Bed, r: float) -> dict:
     """Errors of the burr centre while in the bone: against the planned path (the distance to the
     nearest planned centre: what shapes the bed; a lag along the path does not count) and, as
     ``*_tracking_error_mm``, against the planned setpoint of the same cycle (the paper's Fig. 6
     measure: expected against corrected position, lag included); overcut of the milled surface
-    below the planned bed (toward the dura)."""
+    beyond the planned bed (toward the dura). The plain names are the compensation error (the plan
+    in the implant frame as the system registered it: ``registered``), ``anatomical_*`` the same
+    against the bed where it truly belongs (``true``). Where the worst error and overcut are: in the
+    plan's frame, mm."""
     cutting = run.actual_I[:, 2] - r < 0  # the burr in the bone
-    err = tree.query(run.actual_I[cutting])[0] if cutting.any() else np.zeros(1)
-    track = np.linalg.norm(run.actual_I[cutting] - run.planned_I[cutting], axis=1) if cutting.any() else np.zeros(1)
-    over = overcut_depth(planned, run.milled, centres=tree, r=r)  # beyond the planned bed: toward the dura or into its walls
-    return {"max_error_mm": float(err.max() * 1e3), "rms_error_mm": float(np.sqrt(np.mean(err**2)) * 1e3),
-            "p95_error_mm": float(np.percentile(err, 95) * 1e3),
-            "max_tracking_error_mm": float(track.max() * 1e3), "rms_tracking_error_mm": float(np.sqrt(np.mean(track**2)) * 1e3),
+    act, plan = run.actual_I[cutting], run.planned_I[cutting]
+    err, track = _errors(act, plan, registered)
+    a_err, a_track = _errors(act, plan, true)
+    over, at = overcut_depth(registered.map, run.milled, centres=registered.tree, r=r, where=True)
+    a_over = overcut_depth(true.map, run.milled, centres=true.tree, r=r)
+    X_PI = np.linalg.inv(registered.X_IP)
+    rms = lambda x: float(np.sqrt(np.mean(x**2)) * 1e3)  # noqa: E731
+    return {"max_error_mm": float(err.max() * 1e3), "rms_error_mm": rms(err), "p95_error_mm": float(np.percentile(err, 95) * 1e3),
+            "max_tracking_error_mm": float(track.max() * 1e3), "rms_tracking_error_mm": rms(track),
             "max_overcut_mm": float(over * 1e3),
+            "anatomical_max_error_mm": float(a_err.max() * 1e3), "anatomical_rms_error_mm": rms(a_err),
+            "anatomical_max_overcut_mm": float(a_over * 1e3),
+            "worst_error_at_mm": _mm(act[int(np.argmax(err))] if len(act) else None, X_PI),
+            "worst_overcut_at_mm": _mm(at, X_PI),
             "max_force_n": float(np.linalg.norm(run.F_true_I, axis=1).max()), "milling_time_s": run.sim_time,
             "deadline_misses": int(run.misses), "finished": bool(run.finished),
             "final_state": run.state[-1].name.lower(), "sim_unsettled_pct": float(run.sim_unsettled_pct)}

@@ -1,46 +1,27 @@
-"""The simulated world of a dry run: its true parameters ([sim]), where the implant really is, the patient's drift, the simulated cell with the cutting force on the true stock."""
+"""The simulated world of a dry run: its parameters ([sim], ``models.simworld``), where the implant really is, the patient's drift, the simulated cell with its true arm and the cutting force on the true bone."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ronaf.compensation.precomp.plandir import StreamPlan
+from ronaf.models.bone import density_grid, true_material
 from ronaf.models.cell import MillingForce, SimCell
-from ronaf.models.errors import RonafValueError
-from ronaf.models.milling import MATERIALS, CuttingForceModel, HeightMap
+from ronaf.models.milling import CuttingForceModel, HeightMap
 from ronaf.models.poses import invert_pose, make_pose
-from ronaf.models.sensors import TrackerConfig
-from ronaf.models.stiffness import JointStiffness, Scaled
+from ronaf.models.robot import Robot
+from ronaf.models.sensors import FTConfig, TrackerConfig
+from ronaf.models.simworld import WorldParams, world_params
+from ronaf.models.truearm import TrueArm, TrueCompliance
 
 MM = 1e-3
 
 
-VARIANTS = ("none", "paper", "precomp", "full")
+VARIANTS = ("none", "paper", "paper-tip", "precomp", "full")
 
-
-@dataclass(frozen=True)
-class SimTruth:
-    """The simulated world's true parameters ([sim] table)."""
-
-    seed: int = 0
-    force_scale: float = 1.2
-    compliance_scale: float = 1.1
-    tracker_noise_mm: float = 0.05
-    drift_mm: float = 0.1
-    drift_time_s: float = 60.0
-
-    @classmethod
-    def from_config(cls, cfg: dict) -> "SimTruth":
-        sim = cfg.get("sim", {})
-        unknown = set(sim) - set(cls.__dataclass_fields__)
-        if unknown:
-            raise RonafValueError(f"[sim]: unknown keys {sorted(unknown)} (known: {sorted(cls.__dataclass_fields__)})")
-        t = cls(**sim)
-        if not (t.force_scale > 0 and t.compliance_scale > 0 and t.tracker_noise_mm >= 0 and t.drift_time_s > 0):
-            raise RonafValueError("[sim]: force_scale and compliance_scale must be > 0, tracker_noise_mm >= 0")
-        return t
+__all__ = ["MM", "VARIANTS", "WorldParams", "world_params", "true_X_WI", "make_cell", "true_stock", "variant_cell"]
 
 
 def true_X_WI(robot) -> np.ndarray:
@@ -73,12 +54,38 @@ class LinearDrift:
         return X
 
 
-def make_cell(truth: SimTruth, X_WI: np.ndarray, dt: float = 0.004) -> SimCell:
-    drift = LinearDrift(truth.drift_mm * MM, truth.drift_time_s) if truth.drift_mm else None
-    cell = SimCell(compliance=Scaled(JointStiffness(), truth.compliance_scale), dt=dt, seed=truth.seed, drift=drift,
-                   tracker_config=TrackerConfig(noise_rms=truth.tracker_noise_mm * MM))
-    cell.X_WD0 = X_WI @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))  # the patient DRB on the skull
+def _streams(world: WorldParams) -> list[np.random.Generator]:
+    """The world's fixed properties drawn from its seed: the arm's geometry, its compliance, the bone."""
+    return [np.random.default_rng(s) for s in np.random.SeedSequence([world.seed, 21]).spawn(3)]
+
+
+def make_cell(world: WorldParams, X_WI: np.ndarray, dt: float = 0.004, robot: Robot | None = None) -> SimCell:
+    """The simulated cell of a world: the nominal robot the controller knows, the arm as it truly is,
+    the sensors with the world's errors, the patient's DRB on the skull near the implant."""
+    robot = robot or Robot()
+    r_arm, r_comp, _ = _streams(world)
+    drift = LinearDrift(world.drift_mm * MM, world.drift_time_s) if world.drift_mm else None
+    exact = world.joint_offset_deg == world.link_length_mm == world.twist_deg == world.tool_offset_mm == 0
+    tracker = TrackerConfig(noise_rms=world.tracker_noise_mm * MM, absolute_error=world.tracker_abs_mm * MM,
+                            dropout=world.tracker_dropout, occlusion_rate=world.occlusions_per_min / 60.0,
+                            occlusion_s=world.occlusion_s)
+    ft = FTConfig(force_noise=world.ft_noise_n, bias_walk=world.ft_bias_walk, vibration_rms=world.ft_vibration_n,
+                  vibration_hz=world.ft_vibration_hz)
+    cell = SimCell(robot=robot, arm=None if exact else TrueArm.from_world(world, robot, r_arm),
+                   compliance=TrueCompliance.from_world(world, r_comp), dt=dt, seed=world.seed, drift=drift,
+                   tracker_config=tracker, ft_config=ft)
+    cell.X_WD0 = drb_pose(X_WI)
     return cell
+
+
+def drb_pose(X_WI_true: np.ndarray) -> np.ndarray:
+    """Where the patient's DRB truly sits at the start (W): on the skull, 3 cm and 2 cm from the implant."""
+    return X_WI_true @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))
+
+
+def still(world: WorldParams) -> WorldParams:
+    """The same world with the patient holding still (while it is registered)."""
+    return replace(world, drift_mm=0.0)
 
 
 def true_stock(plan: StreamPlan, r: float, res: float = 0.1e-3) -> HeightMap:
@@ -87,21 +94,24 @@ def true_stock(plan: StreamPlan, r: float, res: float = 0.1e-3) -> HeightMap:
     return HeightMap.flat(lo, hi, res)
 
 
-def attach_true_force(cell: SimCell, plan: StreamPlan, X_WI_true: np.ndarray, force_scale: float, material: str,
+def attach_true_force(cell: SimCell, plan: StreamPlan, X_WI_true: np.ndarray, world: WorldParams, material: str,
                       tool_radius: float) -> HeightMap:
-    """Make the cell's force the cutting model on the stock the burr really meets (true over nominal
-    ``force_scale``), in the implant frame that moves with the patient's DRB; return the stock."""
+    """Make the cell's force the world's cutting law on the bone the burr really meets, in the
+    implant frame that moves with the patient's DRB; return the stock."""
     X_DW0 = invert_pose(cell.X_WD0)
     X_WI_at = lambda t: cell.X_WD(t) @ X_DW0 @ X_WI_true  # noqa: E731
     stock = true_stock(plan, tool_radius)
-    cell.force = MillingForce(stock, X_WI_at, CuttingForceModel(MATERIALS[material], tool_radius, force_scale), plan.dt)
+    model = CuttingForceModel(true_material(world, material), tool_radius, world.force_scale)
+    cell.force = MillingForce(stock, X_WI_at, model, plan.dt, k_radial=world.radial_ratio,
+                              density=density_grid(stock, world, _streams(world)[2]), t_cort=world.cortical_mm * MM,
+                              rho_canc=world.cancellous_density)
     return stock
 
 
-def variant_cell(plan: StreamPlan, truth: SimTruth, X_WI_true: np.ndarray, material: str,
+def variant_cell(plan: StreamPlan, world: WorldParams, X_WI_true: np.ndarray, material: str,
                  tool_radius: float) -> tuple[SimCell, HeightMap]:
     """A fresh simulated cell cutting fresh bone, the arm at the plan's first setpoint."""
-    cell = make_cell(truth, X_WI_true, plan.dt)
-    stock = attach_true_force(cell, plan, X_WI_true, truth.force_scale, material, tool_radius)
+    cell = make_cell(world, X_WI_true, plan.dt)
+    stock = attach_true_force(cell, plan, X_WI_true, world, material, tool_radius)
     cell.reset(plan.q[0])
     return cell, stock

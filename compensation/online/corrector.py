@@ -194,8 +194,8 @@ class Corrector:
 
     # ------------------------------------------------------------------ the phases of a step
     def _phase_ft(self, ft: Wrench | None, X_WS: np.ndarray) -> None:
-        """F/T: a new sample is validated, tared (the first one, in the air) and low-pass filtered
-        into F_W (N, W); a rejected one is counted."""
+        """F/T: a new sample is validated, tared (``_tare``) and low-pass filtered into F_W (N, W); a
+        rejected one is counted."""
         s, lim = self.state, self.lim
         if ft is None or (s.ft_last is not None and ft.counter == s.ft_last.counter):
             return
@@ -203,13 +203,26 @@ class Corrector:
         prev = s.ft_last.wrench[:3] if s.ft_last is not None else None
         why = ft_sample_ok(f_S, ft.overrange, prev, ft.t_source - s.ft_last.t_source if s.ft_last else 0.0, lim)
         if why is None:
-            if s.tare is None:
-                s.tare = f_S.copy()  # taken in the air before the first cut
+            self._tare(f_S, ft.t_source)
             F = X_WS[:3, :3] @ (f_S - s.tare)
             s.F_W = s.F_W + self._a_force * (F - s.F_W)
             s.ft_last = ft
         else:
             self._count("ft")
+
+    def _tare(self, f_S: np.ndarray, t: float) -> None:
+        """The sensor's zero: the mean of the samples of its first ``tare_s`` seconds, in the air (one
+        sample alone carries the spindle's vibration, ~1 N); frozen then, or as soon as the plan
+        predicts a force (the burr is about to touch)."""
+        s = self.state
+        in_air = s.mode == State.IDLE or float(s.F_pred_W @ s.F_pred_W) < 0.25  # |F_pred| < 0.5 N
+        if s.tare is None:
+            s.tare, s.tare_n, s.tare_t0 = f_S.copy(), 1, t
+        elif s.tare_n > 0 and in_air and t - s.tare_t0 < self.cfg.tare_s:
+            s.tare_n += 1
+            s.tare = s.tare + (f_S - s.tare) / s.tare_n
+        else:
+            s.tare_n = 0  # frozen
 
     def _phase_command(self, command: Command | None, events: list) -> None:
         """start, pause, resume, stop from the control channel."""

@@ -22,6 +22,7 @@ class CorrectorConfig:
     X_DI: np.ndarray | None = None
     use_force: bool = True
     force_filter_s: float = 0.01
+    tare_s: float = 0.25  # the F/T zero: the mean of the samples of this long, in the air before the start
     tracker_gain: float = 1.0  # 1/s, integral gain of the tracker loop
     feed_accel: float = 4.0  # 1/s^2 on the plan-time rate (stop from full feed in ~0.35 s)
     feed_jerk: float = 40.0
@@ -50,6 +51,8 @@ class CorrectorConfig:
             raise RonafValueError(f"force_correction must be measured or scale, got {self.force_correction!r}")
         if self.along_feed_scale not in ("min", "fast"):
             raise RonafValueError(f"along_feed_scale must be min or fast, got {self.along_feed_scale!r}")
+        if not self.tare_s >= 0:
+            raise RonafValueError(f"tare_s must be >= 0 s, got {self.tare_s}")
         if not (self.force_filter_s >= 0 and self.scale_filter_s > 0 and self.scale_slow_filter_s > 0
                 and self.scale_min_force > 0):
             raise RonafValueError("force_filter_s >= 0, scale_filter_s > 0, scale_slow_filter_s > 0 and scale_min_force > 0 expected")

@@ -24,6 +24,8 @@ class CorrectorState:
     p_cmd_W: np.ndarray | None = None
     index: int = 0
     tare: np.ndarray | None = None
+    tare_n: int = 0  # samples averaged into the tare so far (0: frozen)
+    tare_t0: float = 0.0
     F_W: np.ndarray = field(default_factory=lambda: np.zeros(3))
     F_pred_W: np.ndarray = field(default_factory=lambda: np.zeros(3))  # predicted force through the same filter
     force_scale: float = 1.0  # learnt measured over predicted force

@@ -230,11 +230,12 @@ def test_sensor_kernels_match_numpy():
         w = np.concatenate([R.T @ F_W, np.cross(R.T @ (p_WT - X_WS[:3, 3]), R.T @ F_W)])  # r x f about S's origin
         b_ref = bias.copy()
         b_ref[:3] += walk * z[:3]
-        m = w + b_ref + sd * z[3:]
+        vib = np.concatenate([rng.normal(0, 1.0, 3), np.zeros(3)])
+        m = w + b_ref + vib + sd * z[3:]
         ref = np.round(np.clip(m, -rg, rg) / res) * res
         for kernel, args in ((ft_reading, (w,)), (ft_reading_of_force, (F_W, X_WS, p_WT))):
             b = bias.copy()
-            out, over = kernel(*args, b, z, walk, sd, rg, res)
+            out, over = kernel(*args, b, z, walk, sd, rg, res, vib)
             np.testing.assert_allclose(out, ref, atol=1e-12)
             np.testing.assert_allclose(b, b_ref, atol=1e-15)  # the bias walked in place
             assert over == bool(np.any(np.abs(m) > rg))
@@ -265,9 +266,11 @@ def test_milling_period_in_W_is_the_period_in_I():
             ball_cut(h, x0, y0, res, x, p_act[1], p_act[2], 2.25e-3, True)
         C_I = np.diag([5e-5, 5e-5, 1.2e-5])
         u0 = np.array([1.0, 0.0, 0.0])
-        u, f, A, ok = milling_period(h, x0, y0, res, n_I, p_I, p_act, True, C_I, True, u0, 2.0, n_I - last_I, mat,
-                                     0.004, 1e-4, 1.0, 4)
-        F_W, n_out, u2, f2, A2, ok2 = milling_period_W(h, x0, y0, res, X_WI, R @ n_I + o, R @ p_I + o, p_act, True,
+        rho = np.ones_like(h)
+        u, f, A, ok, rv = milling_period(h, rho, x0, y0, res, n_I, p_I, p_act, True, C_I, True, u0, 2.0, n_I - last_I,
+                                         mat, 0.004, 1e-4, 1.0, 4)
+        assert not rv.any()  # no radial part in this material
+        F_W, n_out, u2, f2, A2, ok2 = milling_period_W(h, rho, x0, y0, res, X_WI, R @ n_I + o, R @ p_I + o, p_act, True,
                                                        R @ C_I @ R.T, True, u0, 2.0, last_I, mat, 0.004, 1e-4, 1.0, 4)
         np.testing.assert_allclose(n_out, n_I, atol=1e-15)
         np.testing.assert_allclose(u2, u, atol=1e-9)

@@ -1,0 +1,110 @@
+"""The dry run's goals, judged on one seed's metrics and on the spread over seeds (median and worst)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Goal:
+    """A goal on a figure of the metrics: ``value(metrics)`` (None where the run lacks it) compared
+    with ``target`` by ``op`` ('<=', '>', '>='); over seeds judged on the median or on every seed."""
+
+    name: str
+    value: Callable[[dict], float | None]
+    op: str
+    target: float
+    over_seeds: str  # "median" or "every"
+
+
+def _v(variant: str, key: str):
+    return lambda m: m["variants"].get(variant, {}).get(key)
+
+
+def _ratio(m: dict, other: str) -> float | None:
+    v = m["variants"]
+    if "full" not in v or other not in v or not v["full"]["rms_error_mm"] > 0:
+        return None
+    return v[other]["rms_error_mm"] / v["full"]["rms_error_mm"]
+
+
+def _estimator_ratio(m: dict) -> float | None:
+    e = m.get("estimator")
+    if not e or not e["ronaf"]["rms_mm"] > 0:
+        return None
+    return e["paper"]["rms_mm"] / e["ronaf"]["rms_mm"]
+
+
+GOALS = (
+    Goal("full: max compensation error [mm]", _v("full", "max_error_mm"), "<=", 0.1, "median"),
+    Goal("full: rms compensation error [mm]", _v("full", "rms_error_mm"), "<=", 0.03, "median"),
+    Goal("full: overcut toward the dura [mm]", _v("full", "max_overcut_mm"), "<=", 0.05, "every"),
+    Goal("none: max tracking error [mm]", _v("none", "max_tracking_error_mm"), ">", 0.3, "median"),
+    Goal("estimator: paper rms / ronaf rms", _estimator_ratio, ">=", 3.0, "median"),
+    Goal("rms error: paper / full", lambda m: _ratio(m, "paper"), ">", 1.0, "every"),
+    Goal("rms error: paper-tip / full", lambda m: _ratio(m, "paper-tip"), ">", 1.0, "every"),
+)
+
+_OPS = {"<=": lambda a, b: a <= b, ">": lambda a, b: a > b, ">=": lambda a, b: a >= b}
+
+
+def judge(metrics: dict) -> list[dict]:
+    """Each goal on one seed's metrics: {goal, value, target, op, passed} (goals the run cannot
+    judge, e.g. without the variants they need, are left out)."""
+    out = []
+    for g in GOALS:
+        v = g.value(metrics)
+        if v is not None:
+            out.append({"goal": g.name, "value": float(v), "op": g.op, "target": g.target, "passed": bool(_OPS[g.op](v, g.target))})
+    return out
+
+
+def _worst(values: list[float], op: str) -> float:
+    return float(max(values) if op == "<=" else min(values))
+
+
+def judge_seeds(per_seed: list[dict]) -> list[dict]:
+    """Each goal over seeds: on the median, or on the worst seed, as the goal says."""
+    out = []
+    for g in GOALS:
+        vals = [g.value(m) for m in per_seed]
+        vals = [float(v) for v in vals if v is not None]
+        if not vals:
+            continue
+        v = float(np.median(vals)) if g.over_seeds == "median" else _worst(vals, g.op)
+        out.append({"goal": g.name, "value": v, "op": g.op, "target": g.target, "passed": bool(_OPS[g.op](v, g.target)),
+                    "over_seeds": g.over_seeds, "median": float(np.median(vals)), "worst": _worst(vals, g.op)})
+    return out
+
+
+# which way is worse, per metric: larger for errors, forces, times and misses; "finished" is worst False
+_LOWER_IS_WORSE = ("finished",)
+
+
+def spread(per_seed: list[dict]) -> dict:
+    """Per variant and numeric metric: {"median", "worst", "values"} over the seeds; per variant also
+    the stop states seen."""
+    out: dict = {}
+    names = per_seed[0]["variants"].keys()
+    for name in names:
+        rows = [m["variants"][name] for m in per_seed]
+        d = {}
+        for key, v0 in rows[0].items():
+            if isinstance(v0, bool) or not isinstance(v0, (int, float)):
+                continue
+            vals = [float(r[key]) for r in rows]
+            d[key] = {"median": float(np.median(vals)), "worst": float(min(vals) if key in _LOWER_IS_WORSE else max(vals)),
+                      "values": vals}
+        d["final_states"] = [r["final_state"] for r in rows]
+        d["finished_all"] = all(r["finished"] for r in rows)
+        out[name] = d
+    if all("estimator" in m for m in per_seed):
+        est = {}
+        for k in per_seed[0]["estimator"]:
+            vals = [m["estimator"][k]["rms_mm"] for m in per_seed]
+            est[k] = {"median_rms_mm": float(np.median(vals)), "worst_rms_mm": float(max(vals))}
+        out["estimator"] = est
+    return out

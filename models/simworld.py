@@ -1,0 +1,132 @@
+"""The simulated world's parameters: what the simulated cell's truth is made of, as presets.
+
+Only the simulated cell reads these (``models.truearm``, ``models.cell``, ``models.contact``,
+``models.sensors``); the planner and the compensation never do. Three presets:
+
+- ``ideal``: the world earlier dry runs used: exact kinematics, the true compliance a scalar times
+  the joint model ronaf identifies, the planner's cutting law times a scalar, sensors without
+  absolute error, landmarks touched exactly. Kept for comparison: a result that holds only here
+  holds only because truth and model share a structure.
+- ``realistic`` (the default of ``ronaf dry-run``): an uncalibrated arm, a compliance and a cutting
+  force of other structures than ronaf's models, sensors with the errors their datasheets give.
+- ``harsh``: the same, at the upper end of each range.
+
+Every field can be overridden in the ``[sim]`` table of a dry-run config. Units in the names
+(``_mm``, ``_deg``, ``_n`` ...) are the config's; the models convert to SI once. Each value's
+source is in docs/SIMULATOR.md.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields, replace
+
+from ronaf.models.errors import RonafValueError
+
+
+@dataclass(frozen=True)
+class WorldParams:
+    """The simulated world's truth ([sim] table). See docs/SIMULATOR.md for each value's source."""
+
+    world: str = "realistic"
+    seed: int = 0
+    # --- kinematics: the arm's true geometry differs from the nominal DH table (1-sigma per parameter)
+    joint_offset_deg: float = 0.01  # joint zero offsets
+    link_length_mm: float = 0.15  # DH a and d
+    twist_deg: float = 0.01  # DH alpha
+    tool_offset_mm: float = 0.2  # burr centre in the flange frame (tool length and mounting)
+    # --- compliance: joints with their own stiffnesses, a coupled tilted tool, gear backlash
+    compliance_scale: float = 1.1  # the true arm's overall compliance over the nominal joint table
+    joint_spread: float = 0.15  # per-joint log-normal spread of the true joint stiffnesses
+    tool_coupling: float = 0.3  # x-z correlation of the tool/holder compliance (0: uncoupled)
+    tool_tilt_deg: float = 5.0  # principal axes of the tool compliance turned about tool y
+    backlash_urad: float = 30.0  # joints 1-3: lost motion either side of zero torque
+    backlash_torque_nm: float = 2.0  # torque over which the backlash is taken up
+    # --- cutting force: another law than the planner's
+    force_scale: float = 1.15  # specific cutting force, true over the planner's bone
+    axial_ratio: float = 1.7  # axial over feed-opposing force (the planner assumes 1.4)
+    speed_exponent: float = 0.7  # the feed's exponent (the planner assumes 0.6)
+    radial_ratio: float = 0.3  # wall-normal force on side engagement, over the feed-opposing force
+    cortical_mm: float = 1.5  # outer cortical table of the skull
+    cancellous_density: float = 0.55  # diploe's cutting force over the cortex's
+    density_variation: float = 0.1  # RMS of the bone's local density variation (relative)
+    density_wavelength_mm: float = 6.0  # its length scale
+    # --- sensors
+    ft_noise_n: float = 0.03  # white noise per axis
+    ft_vibration_n: float = 1.0  # spindle vibration at the sensor, RMS of |F| over the axes
+    ft_vibration_hz: float = 483.0  # its frequency (a 30 000 rpm spindle slowed under load)
+    ft_bias_walk: float = 0.02  # bias random walk, N / sqrt(s)
+    tracker_noise_mm: float = 0.05  # 3-D RMS jitter of a body
+    tracker_abs_mm: float = 0.25  # 3-D RMS volumetric (absolute) error
+    tracker_dropout: float = 0.01  # probability a body is missing from a frame
+    occlusions_per_min: float = 2.0  # line-of-sight interruptions of the tool marker
+    occlusion_s: float = 0.5  # each one's length
+    fle_mm: float = 0.5  # fiducial localisation error of a touched landmark (3-D RMS)
+    # --- the patient
+    drift_mm: float = 0.1  # the patient drifts this far along x ...
+    drift_time_s: float = 60.0  # ... over this time
+
+    def __post_init__(self) -> None:
+        if self.world not in PRESETS_KNOWN:
+            raise RonafValueError(f"[sim] world = {self.world!r}: known worlds are {', '.join(PRESETS_KNOWN)}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if f.name in ("world", "seed"):
+                continue
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
+                raise RonafValueError(f"[sim] {f.name} must be a finite number >= 0, got {v!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise RonafValueError(f"[sim] seed must be an integer >= 0, got {self.seed!r}")
+        for k in ("compliance_scale", "force_scale", "speed_exponent", "cancellous_density", "drift_time_s",
+                  "density_wavelength_mm", "ft_vibration_hz", "backlash_torque_nm"):
+            if not getattr(self, k) > 0:
+                raise RonafValueError(f"[sim] {k} must be > 0, got {getattr(self, k)!r}")
+        if self.speed_exponent > 1 or self.tool_coupling >= 1 or self.tracker_dropout >= 1 or self.density_variation >= 0.5:
+            raise RonafValueError("[sim] speed_exponent must be <= 1, tool_coupling < 1, tracker_dropout < 1 and "
+                                  "density_variation < 0.5")
+
+    @property
+    def shares_ronaf_models(self) -> bool:
+        """True for a world whose compliance and cutting law have the structure of ronaf's models."""
+        return (self.tool_coupling == 0 and self.tool_tilt_deg == 0 and self.backlash_urad == 0 and self.joint_spread == 0
+                and self.radial_ratio == 0 and self.density_variation == 0 and self.cancellous_density == 1
+                and self.axial_ratio == 1.4 and self.speed_exponent == 0.6)
+
+
+PRESETS_KNOWN = ("ideal", "realistic", "harsh")
+
+_IDEAL = dict(joint_offset_deg=0.0, link_length_mm=0.0, twist_deg=0.0, tool_offset_mm=0.0, compliance_scale=1.1,
+              joint_spread=0.0, tool_coupling=0.0, tool_tilt_deg=0.0, backlash_urad=0.0, force_scale=1.2, axial_ratio=1.4,
+              speed_exponent=0.6, radial_ratio=0.0, cortical_mm=1.5, cancellous_density=1.0, density_variation=0.0,
+              ft_noise_n=0.03, ft_vibration_n=0.0, ft_bias_walk=0.01, tracker_noise_mm=0.05, tracker_abs_mm=0.0,
+              tracker_dropout=0.0, occlusions_per_min=0.0, fle_mm=0.0)
+_HARSH = dict(joint_offset_deg=0.03, link_length_mm=0.3, twist_deg=0.02, tool_offset_mm=0.4, compliance_scale=1.25,
+              joint_spread=0.3, tool_coupling=0.5, tool_tilt_deg=10.0, backlash_urad=80.0, force_scale=1.35,
+              axial_ratio=2.0, speed_exponent=0.8, radial_ratio=0.5, cortical_mm=1.0, cancellous_density=0.4,
+              density_variation=0.2, ft_vibration_n=2.0, ft_bias_walk=0.05, tracker_noise_mm=0.1, tracker_abs_mm=0.35,
+              tracker_dropout=0.05, occlusions_per_min=6.0, occlusion_s=1.0, fle_mm=0.7)
+PRESETS: dict[str, dict] = {"ideal": _IDEAL, "realistic": {}, "harsh": _HARSH}
+
+
+def world_params(sim: dict | None = None, default_world: str = "realistic") -> WorldParams:
+    """The world a ``[sim]`` table describes: its ``world`` preset (default ``default_world``) with
+    the table's other keys overriding the preset's values. An unknown key or a bad value:
+    RonafValueError naming it. ``seeds`` (a list) is the dry run's, not the world's, and is ignored."""
+    sim = dict(sim or {})
+    sim.pop("seeds", None)
+    known = {f.name for f in fields(WorldParams)}
+    unknown = set(sim) - known
+    if unknown:
+        raise RonafValueError(f"[sim]: unknown keys {sorted(unknown)} (known: {sorted(known)})")
+    name = sim.pop("world", default_world)
+    if name not in PRESETS:
+        raise RonafValueError(f"[sim] world = {name!r}: known worlds are {', '.join(PRESETS)}")
+    try:
+        return replace(WorldParams(world=name), **(PRESETS[name] | sim))
+    except TypeError as e:
+        raise RonafValueError(f"[sim]: {e}") from None
+
+
+def as_table(p: WorldParams) -> dict:
+    """The parameters as a plain dict (for metrics.json and the report)."""
+    return {f.name: getattr(p, f.name) for f in fields(p)}
