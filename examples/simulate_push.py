@@ -1,27 +1,41 @@
-"""2. Simulate the paper's stiffness experiment on the simulated RX90 and write the push data:
-`python examples/simulate_push.py [OUT.csv]`, then `ronaf calibrate stiffness OUT.csv --out k.json`
-and `ronaf plan --stiffness k.json --compensation joint`."""
+"""2. Simulate the paper's stiffness experiment on the simulated RX90 (the dry run's realistic world,
+seed 7) and write the push data: `python examples/simulate_push.py [OUT.csv]`, then
+`ronaf calibrate stiffness OUT.csv --out k.json` and `ronaf plan --stiffness k.json --compensation joint`.
+
+The displacements are measured as on a real cell: the tracker sees the tool marker, the tool is
+calibrated by pivoting in a divot and the tracker registered to the robot from tool-tip points first."""
 
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from ronaf.compensation.calibration.experiments import simulate_push_experiment
-from ronaf.models.cell import SimCell
+from ronaf.compensation.calibration.experiments import (
+    calibrate_tool,
+    simulate_push_experiment,
+    simulate_robot_tracker,
+    simulate_tool_pivot,
+)
+from ronaf.compensation.dryrun.world import make_cell, true_X_WI, world_params
 from ronaf.models.io import atomic_write_text
+from ronaf.models.robot import Robot
 from ronaf.planner.plan import plan_csv
+
+SEED = 7
 
 
 def main() -> None:
     out = Path(sys.argv[1]) if len(sys.argv) > 1 else Path(__file__).with_name("push_experiment.csv")
-    cell = SimCell(seed=7)
-    q0 = cell.robot.nominal_q
+    robot = Robot()
+    cell = make_cell(world_params({"world": "realistic", "seed": SEED, "drift_mm": 0.0}), true_X_WI(robot), robot=robot)
+    X_MT, _ = calibrate_tool(*simulate_tool_pivot(cell))
+    X_WO = simulate_robot_tracker(cell, X_MT)[0].X_AB
+    q0 = robot.nominal_q
     # five poses that move joints 4-6 enough for the joint model to be identifiable
     poses = [q0 + np.deg2rad(d) for d in ([0, 0, 0, 0, 0, 0], [20, -10, 10, 30, 10, -30], [-20, 10, -15, -30, -10, 30],
                                           [10, 15, -20, 60, 20, 45], [-10, -15, 20, -45, -15, -60])]
     dirs = np.vstack([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [0, 1, 1], [1, 0, 1]]) / np.sqrt(2)])
-    data = simulate_push_experiment(cell, poses, 25.0 * dirs)
+    data = simulate_push_experiment(cell, poses, 25.0 * dirs, X_MT, X_WO)
     cols = {n: data.F[:, i] for i, n in enumerate(("fx", "fy", "fz"))} | {n: data.d[:, i] for i, n in enumerate(("dx", "dy", "dz"))}
     cols |= {f"q{i + 1}": data.q[:, i] for i in range(6)}
     atomic_write_text(out, plan_csv(cols, {k: ".9g" for k in cols}))

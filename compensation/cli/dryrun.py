@@ -6,7 +6,9 @@ import argparse
 import json
 import os
 import shutil
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -80,6 +82,17 @@ def _staging(out: Path) -> Path:
     return stage
 
 
+def _terminated(stage: Path):
+    """SIGTERM during a run: remove the half-written directory and end at once (the workers end
+    with this process: they watch it)."""
+
+    def handler(signum, frame) -> None:
+        shutil.rmtree(stage, ignore_errors=True)
+        os._exit(128 + signum)
+
+    return handler
+
+
 def _publish(stage: Path, out: Path) -> None:
     """Replace ``out`` by ``stage`` (two renames; the old run is removed after)."""
     old = out.parent / f".{out.name}.old-{os.getpid()}"
@@ -106,6 +119,8 @@ def run(args: argparse.Namespace) -> int:
                          args.cell, args.jobs)
     out = Path(args.out)
     stage = _staging(out)
+    main_thread = threading.current_thread() is threading.main_thread()  # only there can a handler be set
+    previous = signal.signal(signal.SIGTERM, _terminated(stage)) if main_thread else None  # a kill leaves nothing half-written
     try:
         with ExitStack() as stack:  # the worker pool ends with the run
             per_seed = _run_seeds(opts, cfg, worlds, stage, stack)
@@ -115,6 +130,9 @@ def run(args: argparse.Namespace) -> int:
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
         raise
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
     for m in per_seed:
         _print_table(m, opts.variants, f"seed {m['seed']}")
     if len(per_seed) > 1:

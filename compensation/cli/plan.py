@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from ronaf.compensation.calibration.files import COMPENSATIONS
-from ronaf.compensation.precomp.job import PlanJob, make_plan_dir
+from ronaf.compensation.precomp.job import PlanJob, make_plan_dir, progress_lines
 
 MM = 1e-3
 
@@ -64,19 +63,3 @@ def job_from_args(args: argparse.Namespace) -> PlanJob:
 def run(args: argparse.Namespace) -> int:
     make_plan_dir(job_from_args(args), args.out, picture=not args.no_picture, progress=progress_lines("pre-compensating"))
     return 0
-
-
-def progress_lines(label: str):
-    """A progress callback for long loops: a line on stderr every 10 % (a live counter on a tty)."""
-    tty = sys.stderr.isatty()
-    state = {"last": -1}
-
-    def report(k: int, n: int) -> None:
-        pct = int(100 * (k + 1) / max(n, 1))
-        if tty and pct != state["last"]:
-            print(f"\r{label} {pct:3d} %", end="" if pct < 100 else "\n", file=sys.stderr, flush=True)
-        elif not tty and pct // 10 != state["last"] // 10:
-            print(f"{label} {pct:3d} %", file=sys.stderr, flush=True)
-        state["last"] = pct
-
-    return report

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ronaf.compensation.precomp.job import PlanJob, make_plan_dir, path_points
+from ronaf.compensation.precomp.job import PlanJob, make_plan_dir, path_points, progress_lines
 from ronaf.models.errors import RonafValueError
 
 MM = 1e-3
@@ -139,7 +139,6 @@ def _make_plan(job: PlanJob, out: Path, picture: bool):
     """``make_plan_dir`` in a worker process (one of the dry run's two plans), its report lines
     labelled with the plan's name; returns the plan as the streamer reads it from the directory
     written."""
-    from ronaf.compensation.cli.plan import progress_lines
     from ronaf.compensation.precomp.plandir import StreamPlan
 
     sys.stderr = _Prefixed(sys.__stderr__, f"{Path(out).name:10s} ")
@@ -249,7 +248,7 @@ def run_seed(opts: DryRunOptions, cfg: dict, world, out: Path, pool, shared_prog
     cal, plans, configs = calibrate_and_plan(opts, cfg, world, X_WI_true, out, pool)
     meta = json.loads((out / "plan-full" / "plan.json").read_text())
     r, material = meta["tool"]["radius"], meta["material"]
-    X_IP = registered_placement(world, cal, X_WI_true, plans["full"])
+    X_IP = registered_placement(world, cal, X_WI_true, plans["full"], r)
     with ThreadPoolExecutor(max_workers=2) as helper:  # while streaming: the beds, and matplotlib's import
         beds = [helper.submit(Bed.of, plans["full"], r, X) for X in (X_IP, None)]
         helper.submit(_import_pyplot)
@@ -277,7 +276,7 @@ def run_seed(opts: DryRunOptions, cfg: dict, world, out: Path, pool, shared_prog
     return metrics
 
 
-def registered_placement(world, cal, X_WI_true: np.ndarray, plan, n_points: int = 8) -> np.ndarray:
+def registered_placement(world, cal, X_WI_true: np.ndarray, plan, r: float, n_points: int = 8) -> np.ndarray:
     """Where the implant as the system registered it sits in the true implant frame (4x4): the frame
     in which the system's own measurement of the burr (tracker, tool calibration X_MT, patient
     registration X_DI through the DRB) reads the burr where it truly is. Found as a user would check
@@ -293,7 +292,7 @@ def registered_placement(world, cal, X_WI_true: np.ndarray, plan, n_points: int 
 
     cell = make_cell(still(world), X_WI_true)
     X_IW, X_ID = invert_pose(X_WI_true), invert_pose(cal.X_DI)
-    cut = np.flatnonzero(plan.p_I[:, 2] < 0)  # setpoints in the bed, spread over it
+    cut = np.flatnonzero(plan.p_I[:, 2] < r)  # setpoints in the bed (the burr of radius r in the bone), spread over it
     rows = cut[np.linspace(0, len(cut) - 1, n_points).astype(int)] if len(cut) >= n_points else \
         np.linspace(0, plan.n - 1, n_points).astype(int)
     true_I, meas_P = [], []

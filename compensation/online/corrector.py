@@ -57,7 +57,7 @@ from ronaf.compensation.online.safety import DRBMonitor, Envelope, Reason, ft_sa
 from ronaf.compensation.online.messages import (HOLDING, TERMINAL, TRANSITIONS, Command, RobotState, State, TrackerPose,
                                                  Wrench)
 from ronaf.models.errors import InternalError
-from ronaf.compensation.online.force import ForceGains, PlanRows, force_correction, nearest_index
+from ronaf.compensation.online.force import ForceGains, PlanRows, force_correction, nearest_index, tare_update
 from ronaf.models.poses import blend_pose, point_in, relative_pose
 from ronaf.models.jit import warm_up as warm_up_kernels
 from ronaf.models.milling import MATERIALS
@@ -114,7 +114,7 @@ class Corrector:
             b_slow=dt / (config.scale_slow_filter_s + dt),
             mode=0 if not config.use_force else (1 if config.force_correction == "scale" else 2),
             along_min=config.along_feed_scale == "min", max_step=self.lim.max_correction_rate * dt,
-            release_factor=config.release_factor))
+            release_factor=config.release_factor, measured_gain=config.measured_gain))
         self._X_ID = invert_pose(config.X_DI) if config.X_DI is not None else None
         self.state = CorrectorState(q=plan.q[0].copy(), p_cmd_W=self.p_cmd_W_rows[0].copy())
         self._clock = PlanClock(self.lim.dt, config.feed_accel, config.feed_jerk, plan.duration)
@@ -194,8 +194,8 @@ class Corrector:
 
     # ------------------------------------------------------------------ the phases of a step
     def _phase_ft(self, ft: Wrench | None, X_WS: np.ndarray) -> None:
-        """F/T: a new sample is validated, tared (``_tare``) and low-pass filtered into F_W (N, W); a
-        rejected one is counted."""
+        """F/T: a new sample is validated, tared (``tare_update``: the mean of the first tare_s in the
+        air) and low-pass filtered into F_W (N, W); a rejected one is counted."""
         s, lim = self.state, self.lim
         if ft is None or (s.ft_last is not None and ft.counter == s.ft_last.counter):
             return
@@ -203,26 +203,13 @@ class Corrector:
         prev = s.ft_last.wrench[:3] if s.ft_last is not None else None
         why = ft_sample_ok(f_S, ft.overrange, prev, ft.t_source - s.ft_last.t_source if s.ft_last else 0.0, lim)
         if why is None:
-            self._tare(f_S, ft.t_source)
+            in_air = s.mode == State.IDLE or float(s.F_pred_W @ s.F_pred_W) < 0.25  # |F_pred| < 0.5 N
+            s.tare, s.tare_n, s.tare_t0 = tare_update(s.tare, s.tare_n, s.tare_t0, f_S, ft.t_source, in_air, self.cfg.tare_s)
             F = X_WS[:3, :3] @ (f_S - s.tare)
             s.F_W = s.F_W + self._a_force * (F - s.F_W)
             s.ft_last = ft
         else:
             self._count("ft")
-
-    def _tare(self, f_S: np.ndarray, t: float) -> None:
-        """The sensor's zero: the mean of the samples of its first ``tare_s`` seconds, in the air (one
-        sample alone carries the spindle's vibration, ~1 N); frozen then, or as soon as the plan
-        predicts a force (the burr is about to touch)."""
-        s = self.state
-        in_air = s.mode == State.IDLE or float(s.F_pred_W @ s.F_pred_W) < 0.25  # |F_pred| < 0.5 N
-        if s.tare is None:
-            s.tare, s.tare_n, s.tare_t0 = f_S.copy(), 1, t
-        elif s.tare_n > 0 and in_air and t - s.tare_t0 < self.cfg.tare_s:
-            s.tare_n += 1
-            s.tare = s.tare + (f_S - s.tare) / s.tare_n
-        else:
-            s.tare_n = 0  # frozen
 
     def _phase_command(self, command: Command | None, events: list) -> None:
         """start, pause, resume, stop from the control channel."""

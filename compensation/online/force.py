@@ -28,7 +28,8 @@ class ForceGains(NamedTuple):
     """The force correction's constants: the force filter's gain a per cycle, the square of the
     least predicted force (N^2) the ratio is learnt at, the fast and slow learning gains per cycle,
     the mode (0 none, 1 scale, 2 measured), whether the lead along the feed takes the smaller ratio,
-    the measured mode's largest step per cycle (m) and its release factor."""
+    the measured mode's largest step per cycle (m), its release factor and its gain (the fraction of
+    the measured deflection it corrects)."""
 
     a: float
     min_sq: float
@@ -38,6 +39,7 @@ class ForceGains(NamedTuple):
     along_min: bool
     max_step: float
     release_factor: float
+    measured_gain: float = 1.0
 
 
 class LearntScale(NamedTuple):
@@ -80,7 +82,7 @@ def force_correction(rows: PlanRows, k: int, w: float, C: np.ndarray, F_meas: np
     ``learnt`` may be the records or plain tuples of their fields (the corrector passes plain
     tuples, which numba's dispatcher types faster)."""
     p_I, p_cmd_rows, F_rows, u_rows, R_WI, t_WI = rows
-    a, min_sq, b_fast, b_slow, mode, along_min, max_step, release_factor = gains
+    a, min_sq, b_fast, b_slow, mode, along_min, max_step, release_factor, kappa = gains
     scale_num, scale_den, slow_num, slow_den, force_scale, force_scale_slow = learnt
     c0 = 1.0 - w
     p_plan = np.empty(3)
@@ -123,7 +125,7 @@ def force_correction(rows: PlanRows, k: int, w: float, C: np.ndarray, F_meas: np
         CF = mv(C, F_meas)
         desired = np.empty(3)
         for i in range(3):
-            desired[i] = comp[i] - CF[i]
+            desired[i] = comp[i] - kappa * CF[i]
         du = desired[0] * u_rows[k, 0] + desired[1] * u_rows[k, 1] + desired[2] * u_rows[k, 2]
         for i in range(3):
             desired[i] -= du * u_rows[k, i]
@@ -150,5 +152,18 @@ def _warm_up() -> None:
     R3 = np.zeros((2, 3))
     rows = PlanRows(R3, R3, R3, R3[:1], np.eye(3), e3)
     for mode in (0, 1, 2):
-        force_correction(tuple(rows), 0, 0.5, np.eye(3), e3, e3, e3, e3, 1.0, True, tuple(ForceGains(0.1, 1.0, 0.1, 0.01, mode, True, 1e-5, 1.0)),
+        force_correction(tuple(rows), 0, 0.5, np.eye(3), e3, e3, e3, e3, 1.0, True, tuple(ForceGains(0.1, 1.0, 0.1, 0.01, mode, True, 1e-5, 1.0, 1.0)),
                          (0.0, 0.0, 0.0, 0.0, 1.0, 1.0))
+
+
+def tare_update(tare: np.ndarray | None, n: int, t0: float, f_S: np.ndarray, t: float, in_air: bool,
+                tare_s: float) -> tuple[np.ndarray, int, float]:
+    """The F/T sensor's zero (N, sensor frame) after the sample f_S taken at t (s): the mean of the
+    samples of the first ``tare_s`` seconds while the burr is in the air (one sample alone carries
+    the spindle's vibration, ~1 N), then frozen (n = 0), also as soon as it is no longer in the air.
+    Returns (tare, samples in it or 0 once frozen, time of the first)."""
+    if tare is None:
+        return f_S.copy(), 1, t
+    if n > 0 and in_air and t - t0 < tare_s:
+        return tare + (f_S - tare) / (n + 1), n + 1, t0
+    return tare, 0, t0

@@ -29,6 +29,7 @@ class CorrectorConfig:
     model: ComplianceModel | None = None  # for the online correction; None: the plan's (or the RX90 default)
     drb_filter_s: float = 0.25  # averaging of the DRB pose before the moved-check
     release_factor: float = 10.0  # a shrinking force correction may unwind this much faster
+    measured_gain: float = 1.0  # "measured": the fraction of the measured deflection corrected (the paper: 1)
     drb_reference_frames: int = 30  # frames averaged into the reference at the start
     feed_override: bool = True  # slow the plan where the measured force exceeds force_target
     force_target: float | None = None  # N; None: the force limit the plan was made with
@@ -51,6 +52,8 @@ class CorrectorConfig:
             raise RonafValueError(f"force_correction must be measured or scale, got {self.force_correction!r}")
         if self.along_feed_scale not in ("min", "fast"):
             raise RonafValueError(f"along_feed_scale must be min or fast, got {self.along_feed_scale!r}")
+        if not 0 < self.measured_gain <= 2:
+            raise RonafValueError(f"measured_gain must be in (0, 2], got {self.measured_gain}")
         if not self.tare_s >= 0:
             raise RonafValueError(f"tare_s must be >= 0 s, got {self.tare_s}")
         if not (self.force_filter_s >= 0 and self.scale_filter_s > 0 and self.scale_slow_filter_s > 0

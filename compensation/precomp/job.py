@@ -140,3 +140,19 @@ def _log_plan(plan: Plan, log: Callable[[str], None]) -> None:
     fmag = np.linalg.norm(traj.force, axis=1)
     log(f"timing    {len(traj.t)} setpoints at {plan.params.timing.dt * 1e3:g} ms, milling time {traj.duration:.1f} s, "
         f"max predicted |F| {fmag.max():.1f} N ({traj.compute_s:.2f} s)")
+
+
+def progress_lines(label: str):
+    """A progress callback for long loops: a line on stderr every 10 % (a live counter on a tty)."""
+    tty = sys.stderr.isatty()
+    state = {"last": -1}
+
+    def report(k: int, n: int) -> None:
+        pct = int(100 * (k + 1) / max(n, 1))
+        if tty and pct != state["last"]:
+            print(f"\r{label} {pct:3d} %", end="" if pct < 100 else "\n", file=sys.stderr, flush=True)
+        elif not tty and pct // 10 != state["last"] // 10:
+            print(f"{label} {pct:3d} %", file=sys.stderr, flush=True)
+        state["last"] = pct
+
+    return report

@@ -295,7 +295,7 @@ def test_streaming_ik_step_is_the_ik_step(robot):
 
 def _force_correction_reference(p_I, p_cmd_rows, F_rows, u_rows, k, w, R_WI, t_WI, C, F_meas, F_pred_f, corr_force,
                                 corr_tracker, a, slow, fresh_running, min_sq, b_fast, b_slow, learnt, mode, along_min,
-                                max_step, release_factor):
+                                max_step, release_factor, kappa=1.0):
     """The corrector's force correction written out in numpy, as Corrector.step had it in Python."""
     num, den, snum, sden, fs, fss = learnt
     p_plan = (1 - w) * p_I[k] + w * p_I[k + 1]
@@ -323,7 +323,7 @@ def _force_correction_reference(p_I, p_cmd_rows, F_rows, u_rows, k, w, R_WI, t_W
     elif mode == 2 and fresh_running:
         from ronaf.compensation.online.safety import limit_rate
 
-        desired = (p_plan_W - p_cmd) - C @ F_meas
+        desired = (p_plan_W - p_cmd) - kappa * (C @ F_meas)
         u = u_rows[k]
         desired = desired - (desired @ u) * u
         cf = limit_rate(corr_force, desired, max_step, 1.0, release_factor)
@@ -348,7 +348,7 @@ def test_force_correction_matches_the_numpy_reference():
         args = (p_I, p_cmd, F, u, k, rng.uniform(), R, rng.normal(0, 0.5, 3), C, rng.normal(0, 10, 3), rng.normal(0, 10, 3),
                 rng.normal(0, 1e-4, 3), rng.normal(0, 1e-4, 3), 0.1, rng.uniform(0.2, 1.0), bool(trial % 4), 1.0, 0.02, 0.004)
         learnt = tuple(rng.uniform(0.5, 50.0, 4)) + tuple(rng.uniform(0.5, 2.0, 2))
-        tail = (mode, bool(trial % 5), rng.uniform(1e-6, 1e-4), 3.0)
+        tail = (mode, bool(trial % 5), rng.uniform(1e-6, 1e-4), 3.0, rng.uniform(0.3, 1.0))
         p_I_, p_cmd_, F_, u_, k_, w_, R_, t_, C_, F_meas, F_pred_f, corr_force, corr_tracker, a, slow, fresh, min_sq, b_fast, b_slow = args
         gains = ForceGains(a, min_sq, b_fast, b_slow, *tail)
         got = force_correction(PlanRows(p_I_, p_cmd_, F_, u_, R_, t_), k_, w_, C_, F_meas, F_pred_f, corr_force, corr_tracker,

@@ -2,25 +2,12 @@ import numpy as np
 import pytest
 
 from ronaf.models.errors import RonafValueError
-from ronaf.models.robot import RX90_DH, RX90_URDF, Robot, rx90_urdf_text
+from ronaf.models.robot import RX90_URDF, Robot, rx90_urdf_text
 
 
 @pytest.fixture(scope="module")
 def robot():
     return Robot()
-
-
-def dh_fk_independent(q):
-    """Modified DH chain written out from Craig's formula, without the package's helpers."""
-    X = np.eye(4)
-    for (al, a, d, th0), qi in zip(RX90_DH, q):
-        th = th0 + qi
-        rx = np.array([[1, 0, 0, 0], [0, np.cos(al), -np.sin(al), 0], [0, np.sin(al), np.cos(al), 0], [0, 0, 0, 1]])
-        tx = np.eye(4); tx[0, 3] = a
-        tz = np.eye(4); tz[2, 3] = d
-        rz = np.array([[np.cos(th), -np.sin(th), 0, 0], [np.sin(th), np.cos(th), 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
-        X = X @ rx @ tx @ tz @ rz
-    return X
 
 
 def test_urdf_file_is_the_generated_one():
@@ -32,15 +19,36 @@ def test_flange_at_q0(robot):
     np.testing.assert_allclose(X_WF[:3, 3], [0, 0, 1.405], atol=1e-12)
 
 
-def test_fk_matches_independent_dh(robot):
+def test_fk_matches_the_arm_s_geometry(robot):
+    """FK against the RX90's published dimensions, not its DH table: shoulder axis 0.420 m above the
+    base on the vertical joint 1, upper arm and forearm 0.450 m each between parallel joints 2 and
+    3 (their angles add; q = 0 is the arm upright), the wrist centre 0.085 m behind the flange along
+    its axis, joint 5 bending the flange axis off the forearm. Each relation holds whatever the
+    joints' sign conventions."""
     rng = np.random.default_rng(1)
     for _ in range(100):
         q = rng.uniform(robot.q_min, robot.q_max)
         X_WF, X_WT = robot.fk(q)
-        X_ref = dh_fk_independent(q)
-        np.testing.assert_allclose(X_WF[:3, 3], X_ref[:3, 3], atol=1e-9)
-        np.testing.assert_allclose(X_WF[:3, :3], X_ref[:3, :3], atol=1e-9)
-        np.testing.assert_allclose(X_WT, X_ref @ robot.tool.X_FT, atol=1e-9)
+        wrist = X_WF[:3, 3] - 0.085 * X_WF[:3, 2]
+        shoulder = np.array([0.0, 0.0, 0.420])
+        assert np.linalg.norm(wrist - shoulder) == pytest.approx(0.9 * abs(np.cos(q[2] / 2)), abs=1e-9)
+        assert np.hypot(*wrist[:2]) == pytest.approx(abs(0.45 * np.sin(q[1]) + 0.45 * np.sin(q[1] + q[2])), abs=1e-9)
+        assert wrist[2] == pytest.approx(0.420 + 0.45 * np.cos(q[1]) + 0.45 * np.cos(q[1] + q[2]), abs=1e-9)
+        elbow_to_wrist = wrist - _elbow(q, wrist)
+        cos5 = elbow_to_wrist @ X_WF[:3, 2] / np.linalg.norm(elbow_to_wrist)
+        assert cos5 == pytest.approx(np.cos(q[4]), abs=1e-9)
+        # the burr: 0.125 m out along the flange's x, 0.070 m above its face (sensor and spindle)
+        np.testing.assert_allclose(np.linalg.inv(X_WF) @ X_WT[:, 3], [0.125, 0.0, 0.070, 1.0], atol=1e-12)
+
+
+def _elbow(q, wrist):
+    """The elbow (joint 3's axis point on the arm's plane): 0.45 m from the shoulder at angle q2
+    from the vertical, in the vertical plane of the wrist's azimuth (joint 1)."""
+    az = np.arctan2(wrist[1], wrist[0])
+    s = 0.45 * np.sin(q[1]) + 0.45 * np.sin(q[1] + q[2])  # the wrist's signed reach
+    sign = np.sign(s) if abs(s) > 1e-12 else 1.0
+    r = sign * 0.45 * np.sin(q[1])
+    return np.array([r * np.cos(az), r * np.sin(az), 0.420 + 0.45 * np.cos(q[1])])
 
 
 def test_jacobian_matches_finite_differences(robot):

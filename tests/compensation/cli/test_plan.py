@@ -35,8 +35,15 @@ def test_plan_dummy_writes_plan_dir(tmp_path, capsys):
     assert abs(z.min() - (-4.1e-3 + 2.25e-3)) < 1e-6
     F = np.array([[float(r[k]) for k in ("fx", "fy", "fz")] for r in rows])
     assert np.linalg.norm(F, axis=1).max() <= meta["force_limit"] * 1.02
-    for k in ("v_max", "a_max", "j_max"):
-        assert meta["limits"][k] > 0
+    # the limits it states are the defaults it was made with, and the planned path keeps them (finite
+    # differences at dt, as plan.json reports them)
+    from ronaf.planner.feeds import FeedParams
+    from ronaf.planner.timing import TimingParams
+
+    assert meta["limits"]["v_max"] == FeedParams().v_max and meta["limits"]["a_max"] == TimingParams().a_max
+    assert meta["limits"]["j_max"] == TimingParams().j_max
+    v = np.array([float(r["v"]) for r in rows])
+    assert v.max() <= meta["limits"]["v_air"] * (1 + 1e-3) and meta["cartesian"]["path"]["j_max"] <= 1.25 * meta["limits"]["j_max"]
     assert meta["units"]["length"] == "m"
     assert (out / "path.png").stat().st_size > 10_000
 

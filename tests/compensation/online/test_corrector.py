@@ -9,10 +9,9 @@ from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.online.safety import Reason, SafetyLimits
 from ronaf.compensation.service.sim_bridge import Latest, Sequencer, cell_messages
 from ronaf.compensation.service.wire import Command, State, Wrench
-from ronaf.compensation.dryrun.world import attach_true_force
+from ronaf.compensation.dryrun import world as sim_world
 from ronaf.models.cell import SimCell
 from ronaf.models.poses import invert_pose, make_pose
-from ronaf.models.stiffness import JointStiffness, Scaled
 
 
 @pytest.fixture(scope="module")
@@ -20,11 +19,18 @@ def plan_dir(disc_plan_dir):
     return disc_plan_dir
 
 
-def make_cell(plan, force_scale=1.3, compliance_scale=1.15, drift=None, seed=0):
-    cell = SimCell(compliance=Scaled(JointStiffness(), compliance_scale), dt=plan.dt, seed=seed, drift=drift)
-    # patient DRB and implant move together: put D near the implant
-    cell.X_WD0 = plan.X_WI @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))
-    attach_true_force(cell, plan, plan.X_WI, force_scale, plan.material, plan.tool_radius)  # cuts simulated bone
+EXACT_KINEMATICS = {"joint_offset_deg": 0.0, "link_length_mm": 0.0, "twist_deg": 0.0, "tool_offset_mm": 0.0}
+
+
+def make_cell(plan, force_scale=1.3, compliance_scale=1.15, drift=None, seed=0, world="ideal", **sim):
+    """The simulated cell cutting bone at the plan's placement. The safety tests run on the ideal
+    world (a truth of the shape of ronaf's models: what they check is the stream's logic); the
+    accuracy tests pass world="realistic" (a compliance and a cutting law of their own)."""
+    w = sim_world.world_params({"world": world, "seed": seed, "force_scale": force_scale,
+                                "compliance_scale": compliance_scale, "drift_mm": 0.0} | sim)
+    cell = sim_world.make_cell(w, plan.X_WI, plan.dt)  # the patient DRB near the implant, moving with it
+    cell.drift = drift
+    sim_world.attach_true_force(cell, plan, plan.X_WI, w, plan.material, plan.tool_radius)  # cuts simulated bone
     cell.reset(plan.q[0])
     return cell
 
@@ -70,26 +76,30 @@ def errors(rec, plan):
     return cKDTree(plan.p_I).query(act)[0]
 
 
-def test_online_force_correction_beats_precompensation_alone(plan_dir):
+@pytest.mark.parametrize("mode", ["scale", "measured"])
+def test_online_force_correction_beats_precompensation_alone(plan_dir, mode):
+    """Both online force corrections in closed loop on a world of its own: the realistic world's
+    compliance (joints of their own stiffness with backlash, a coupled tilted tool) and cutting law
+    (another axial ratio and feed exponent, a radial force, cortical over cancellous bone), with
+    exact kinematics (no tracker here). The plan is pre-compensated with the nominal joint model."""
     plan = StreamPlan.from_dir(plan_dir)
     secs = 12.0  # air moves, the first plunge and 9 s of cutting at up to ~15 N
     res = {}
     for use_force in (False, True):
-        cell = make_cell(plan)
-        corr = Corrector(plan, cell.robot, CorrectorConfig(use_force=use_force, limits=SafetyLimits(dt=plan.dt)))
+        cell = make_cell(plan, world="realistic", force_scale=1.15, compliance_scale=1.1, **EXACT_KINEMATICS)
+        corr = Corrector(plan, cell.robot, CorrectorConfig(use_force=use_force, force_correction=mode,
+                                                           limits=SafetyLimits(dt=plan.dt)))
         rec, ev = run(plan, cell, corr, secs)
         assert all(r[2] for r in rec)  # a setpoint every cycle
-        assert {e[1] for e in rec} <= {State.RUNNING}
+        assert {e[1] for e in rec} <= {State.RUNNING}  # neither runs into the force limit
         res[use_force] = errors(rec, plan)
-    # true force 1.3x and true compliance 1.15x nominal, on simulated bone: pre-compensation alone
-    # misses by the part of C F it did not predict; the default online correction ("scale": the
-    # measured over predicted force, learnt, fed forward with the plan) removes part of it, at the
-    # 95th percentile and at the worst. Here the corrector has the nominal compliance (no
-    # identification), so the learnt ratio also carries the 1.15x: along the feed the smaller slow
-    # ratio lags it (p95 0.87x of precomp alone; 0.85x with along_feed_scale="fast")
+    # pre-compensation alone misses by the part of C F it did not predict (a force 1.15x, in other
+    # directions, on an arm of another compliance): 0.06 mm at the 95th percentile. The online
+    # correction removes part of it at the 95th percentile and at the worst: "scale" 0.78x,
+    # "measured" 0.65x of precomp alone at p95 (0.78-0.94x and 0.65-0.78x over seeds 0-2)
     p95 = {k: np.percentile(v, 95) for k, v in res.items()}
     assert p95[True] < 0.9 * p95[False], p95
-    assert res[True].max() < 0.9 * res[False].max(), (res[True].max(), res[False].max())
+    assert res[True].max() < 0.95 * res[False].max(), (res[True].max(), res[False].max())
     assert p95[True] < 0.08e-3, p95
 
 
@@ -289,7 +299,8 @@ from ronaf.compensation.online.corrector import Corrector
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.online.safety import SafetyLimits
-from ronaf.models.poses import invert_pose
+from ronaf.models.cell import SimCell
+from ronaf.models.poses import invert_pose, make_pose
 from tests.compensation.online.test_corrector import make_cell, run
 
 plan = StreamPlan.from_dir(sys.argv[1])

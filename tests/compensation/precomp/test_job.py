@@ -4,6 +4,7 @@ the planned path."""
 
 import csv
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -42,14 +43,42 @@ def identified(tmp_path_factory):
     return out
 
 
+def true_arm():
+    """The simulated arm examples/simulate_push.py pushed: the realistic world of its seed (its
+    compliance is of another structure than ronaf's models), exact kinematics."""
+    from ronaf.compensation.dryrun.world import make_cell, world_params
+    from ronaf.models.robot import Robot
+
+    sys.path.insert(0, str(EXAMPLE_PUSH.parent))
+    from simulate_push import SEED
+
+    robot = Robot()
+    return make_cell(world_params({"world": "realistic", "seed": SEED}), np.eye(4), robot=robot).compliance
+
+
 def test_calibrate_stiffness_writes_the_model(identified):
+    """The identified joint model against the arm the pushes were made on, at poses around the
+    pushed ones, for 25 N (the pushes' force) in any direction: within 10 % of the true deflection
+    (3 % measured; at 5 N the arm's backlash, which no linear model has, makes it up to 24 %)."""
+    from ronaf.compensation.calibration.files import compliance_model
+
     d = json.loads(identified.read_text())
-    assert d["model"] == "joint"
-    # pose-averaged diagonal near the paper's table; joint model close to the simulator's truth
-    np.testing.assert_allclose(d["k"], PAPER_K, rtol=0.06)
-    np.testing.assert_allclose(d["kq"][:5], JointStiffness().kq[:5], rtol=0.1)
-    assert d["kq"][5] is None  # folded into the tool term
+    assert d["model"] == "joint" and d["kq"][5] is None  # the last joint folded into the tool term
     assert np.asarray(d["C"]).shape == (3, 3) and min(d["r2"]) > 0.9
+    # the pose-averaged diagonal is of the paper's order (17.5, 19.3, 86.7 N/mm; Table 1)
+    np.testing.assert_allclose(d["k"], PAPER_K, rtol=0.25)
+    robot, true = Robot(), true_arm()
+    model = compliance_model("joint", robot, d)
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for _ in range(20):
+        q = robot.nominal_q + np.deg2rad(rng.uniform(-15, 15, 6))
+        X_WT, J = robot.fk_jacobian(q)
+        for u in rng.normal(size=(5, 3)):
+            F = 25.0 * u / np.linalg.norm(u)
+            d_true = true.deflection(X_WT, J, F)
+            worst = max(worst, np.linalg.norm(model.compliance_from_fk(X_WT, J) @ F - d_true) / np.linalg.norm(d_true))
+    assert worst < 0.1, worst
 
 
 def test_calibrate_refuses_bad_files(tmp_path, capsys):
@@ -60,8 +89,9 @@ def test_calibrate_refuses_bad_files(tmp_path, capsys):
     assert not (tmp_path / "k.json").exists()
 
 
-def run_on_sim(robot, q, F_W, t):
-    cell = SimCell(robot=robot, compliance=JointStiffness(), force=ForceProfile(t + 0.004, F_W), servo_delay_cycles=0)
+def run_on_sim(robot, q, F_W, t, compliance=None):
+    cell = SimCell(robot=robot, compliance=compliance or JointStiffness(), force=ForceProfile(t + 0.004, F_W),
+                   servo_delay_cycles=0)
     cell.reset(q[0])
     return np.array([cell.step(qk).X_WT_actual[:3, 3] for qk in q])
 
@@ -97,8 +127,19 @@ def test_plan_joints_land_on_the_path(tmp_path, disc_file, identified, variant):
     k = int(np.argmax(np.linalg.norm(F_I, axis=1)))
     sl = slice(max(0, k - 750), k + 750)
     F_W = F_I[sl] @ X_WI[:3, :3].T
-    actual_W = run_on_sim(robot, q[sl], F_W, t[sl] - t[sl][0])
     planned_W = p_I[sl] @ X_WI[:3, :3].T + X_WI[:3, 3]
+    if variant == "identified":
+        # accuracy: the model identified from the example's pushes, on the arm that made them (a
+        # compliance of its own structure, with backlash): at least 90 % of its deflection compensated
+        # (0.050 mm left of 0.77 mm measured)
+        true = true_arm()
+        err = np.linalg.norm(run_on_sim(robot, q[sl], F_W, t[sl] - t[sl][0], true) - planned_W, axis=1)
+        undone = np.array([np.linalg.norm(true.deflection(*robot.fk_jacobian(qk), f)) for qk, f in zip(q[sl], F_W)])
+        assert undone.max() > 0.5e-3 and err.max() <= 0.1 * undone.max(), (err.max(), undone.max())
+        return
+    # the other variants are checks of the pipeline (files, placement, joints): the plan's joints
+    # carry out its own model exactly, run on an arm of that model
+    actual_W = run_on_sim(robot, q[sl], F_W, t[sl] - t[sl][0])
     err = np.linalg.norm(actual_W - planned_W, axis=1)
     if variant == "none":
         deflection = np.array([JointStiffness().compliance_W(robot, qk) @ f for qk, f in zip(q[sl], F_W)])
@@ -106,8 +147,7 @@ def test_plan_joints_land_on_the_path(tmp_path, disc_file, identified, variant):
         assert err.max() > 0.5e-3
         np.testing.assert_allclose(np.column_stack([plan[c].astype(float) for c in ("x_cmd", "y_cmd", "z_cmd")]), p_I, atol=1e-9)
     else:
-        limit = 0.02e-3 if variant in ("default", "placement") else 0.05e-3
-        assert err.max() <= limit, err.max()
+        assert err.max() <= 0.02e-3, err.max()
         # x_cmd moves against the force: the command is offset opposite to the expected deflection
         d_I = np.column_stack([plan[c].astype(float) for c in ("x_cmd", "y_cmd", "z_cmd")])[sl] - p_I[sl]
         assert np.median(np.einsum("ij,ij->i", d_I, F_I[sl])) < 0

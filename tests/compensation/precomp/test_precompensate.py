@@ -75,24 +75,35 @@ def test_30N_lateral_uncompensated_error_over_1mm(robot):
     assert np.linalg.norm(d) > 1e-3
 
 
+def _true_arm(seed: int = 11):
+    """A compliance of the simulated world's own (joints of their own stiffness with backlash, a
+    coupled and tilted tool): not a model ronaf identifies."""
+    from ronaf.models.simworld import world_params
+    from ronaf.models.truearm import TrueCompliance
+
+    return TrueCompliance.from_world(world_params({"world": "realistic", "seed": seed}), np.random.default_rng(seed))
+
+
 @pytest.mark.parametrize("which", ["matrix", "joint"])
-def test_identified_model_lands_within_50um(robot, trajectory, which):
+def test_identified_model_takes_90_percent_of_the_deflection(robot, trajectory, which):
+    """Identify from pushes measured as a user measures them (tool calibrated by pivoting, tracker
+    registered from tool points), on an arm whose compliance ronaf's models do not share; the
+    identified model then pre-compensates a cut on that arm."""
+    from ronaf.compensation.calibration.experiments import calibrate_tool, simulate_robot_tracker, simulate_tool_pivot
+
     t, p_I, F_I = trajectory
-    true = JointStiffness()
+    true = _true_arm()
     cell = SimCell(robot=robot, compliance=true, seed=11)
+    X_MT, _ = calibrate_tool(*simulate_tool_pivot(cell))
+    X_WO = simulate_robot_tracker(cell, X_MT)[0].X_AB
     q0 = robot.nominal_q
     poses = [q0 + np.deg2rad(d) for d in ([0, 0, 0, 0, 0, 0], [20, -10, 10, 30, 10, -30], [-20, 10, -15, -30, -10, 30],
                                           [10, 15, -20, 60, 20, 45], [-10, -15, 20, -45, -15, -60])]
     dirs = np.vstack([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [0, 1, 1], [1, 0, 1]]) / np.sqrt(2)])
-    data = simulate_push_experiment(cell, poses, 25.0 * dirs)
+    data = simulate_push_experiment(cell, poses, 25.0 * dirs, X_MT, X_WO)
     ident = identify(data, robot)
-    # across poses only the joint model fits; it does so within the measurement noise
-    assert ident.kq is not None and ident.r2_joint.min() > 0.99, ident.notes
-    assert ident.linearity < 0.02
-    # the joint model predicts the true compliance at the nominal pose (within noise)
-    C_true = true.compliance_W(robot, q0)
-    C_id = ident.model("joint").compliance_W(robot, q0)
-    assert np.abs(C_id - C_true).max() < 0.05 * np.abs(C_true).max()
+    assert ident.choice[0] == "joint", ident.choice  # the pose-dependent model explains the pushes best
+    assert ident.kq is not None and ident.r2_joint.min() > 0.98, ident.notes
     X_WI = nominal_X_WI(robot)
     # the matrix model is fitted over all poses: at a single pose it is only as good as the spread
     model = ident.model("joint") if which == "joint" else identify(
@@ -100,7 +111,13 @@ def test_identified_model_lands_within_50um(robot, trajectory, which):
     comp = precompensate(robot, X_WI, p_I, F_I, model)
     actual = execute(robot, X_WI, comp.q, F_I, t, true)
     err = np.linalg.norm(actual - p_I, axis=1)
-    assert err.max() <= 0.05e-3, err.max()
+    uncompensated = np.linalg.norm(execute(robot, X_WI, precompensate(robot, X_WI, p_I, F_I, None).q, F_I, t, true) - p_I,
+                                   axis=1)
+    # uncompensated the burr misses by the arm's deflection, 0.77 mm at worst on this stretch; a
+    # joint-stiffness model compensates up to ~95 % of an arm's deflection (the literature's figure):
+    # at least 90 % of it must go, on an arm with backlash and a coupled tool the model does not have
+    assert uncompensated.max() > 0.5e-3, uncompensated.max()
+    assert err.max() <= 0.1 * uncompensated.max(), (err.max(), uncompensated.max())  # 0.072x measured, both models
 
 
 def test_the_compiled_sweep_is_the_python_loop(robot, trajectory):
