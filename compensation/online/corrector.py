@@ -114,7 +114,7 @@ class Corrector:
             b_slow=dt / (config.scale_slow_filter_s + dt),
             mode=0 if not config.use_force else (1 if config.force_correction == "scale" else 2),
             along_min=config.along_feed_scale == "min", max_step=self.lim.max_correction_rate * dt,
-            release_factor=config.release_factor, measured_gain=config.measured_gain))
+            release_factor=config.release_factor, measured_gain=config.measured_gain, lateral_gain=config.lateral_gain))
         self._X_ID = invert_pose(config.X_DI) if config.X_DI is not None else None
         self.state = CorrectorState(q=plan.q[0].copy(), p_cmd_W=self.p_cmd_W_rows[0].copy())
         self._clock = PlanClock(self.lim.dt, config.feed_accel, config.feed_jerk, plan.duration)
@@ -378,9 +378,9 @@ class Corrector:
         Returns (p_cmd, F_pred, unload, corr) in W (m, N)."""
         s = self.state
         fresh_running = s.ft_state == "fresh" and s.mode == State.RUNNING
-        s.F_pred_W, p_cmd, F_pred, s.corr_force, unload, corr, learnt = force_correction(
+        s.F_pred_W, p_cmd, F_pred, s.corr_force, unload, corr, learnt, s.corr_lateral = force_correction(
             self._rows, k, w, C_meas, s.F_W, s.F_pred_W, s.corr_force, s.corr_tracker, feed_factor, fresh_running, self._gains,
-            (s.scale_num, s.scale_den, s.slow_num, s.slow_den, s.force_scale, s.force_scale_slow))  # a LearntScale's fields
+            (s.scale_num, s.scale_den, s.slow_num, s.slow_den, s.force_scale, s.force_scale_slow), s.corr_lateral)
         s.scale_num, s.scale_den, s.slow_num, s.slow_den, s.force_scale, s.force_scale_slow = learnt
         return p_cmd, F_pred, unload, corr
 

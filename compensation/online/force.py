@@ -29,7 +29,8 @@ class ForceGains(NamedTuple):
     least predicted force (N^2) the ratio is learnt at, the fast and slow learning gains per cycle,
     the mode (0 none, 1 scale, 2 measured), whether the lead along the feed takes the smaller ratio,
     the measured mode's largest step per cycle (m), its release factor and its gain (the fraction of
-    the measured deflection it corrects)."""
+    the measured deflection it corrects), and "scale"'s lateral gain (the fraction of the deflection
+    under the measured lateral force it corrects; 0: off)."""
 
     a: float
     min_sq: float
@@ -40,6 +41,7 @@ class ForceGains(NamedTuple):
     max_step: float
     release_factor: float
     measured_gain: float = 1.0
+    lateral_gain: float = 0.0
 
 
 class LearntScale(NamedTuple):
@@ -68,7 +70,7 @@ def nearest_index(t: np.ndarray, t0: float) -> int:
 @njit(cache=True)
 def force_correction(rows: PlanRows, k: int, w: float, C: np.ndarray, F_meas: np.ndarray, F_pred_f: np.ndarray,
                      corr_force: np.ndarray, corr_tracker: np.ndarray, feed_factor: float, fresh_running: bool, gains: ForceGains,
-                     learnt: LearntScale):
+                     learnt: LearntScale, corr_lateral: np.ndarray):
     """One cycle of the online force correction of ``Corrector.step`` (see there), compiled: the
     plan at (k, w) between rows k and k + 1, the predicted force through the measurement's filter,
     the learnt measured-over-predicted ratios (learnt only when ``fresh_running`` and the predicted
@@ -77,12 +79,19 @@ def force_correction(rows: PlanRows, k: int, w: float, C: np.ndarray, F_meas: np
     along the feed the smaller ratio when ``gains.along_min``), 2 "measured" (the deflection under
     the measured force F_meas (N, W) across the feed, rate-limited to gains.max_step per cycle,
     gains.release_factor times faster while shrinking; only when ``fresh_running``). ``feed_factor`` is
-    the feed rate to the force exponent (the force's fraction at this feed). Returns (F_pred_f, p_cmd, F_pred, corr_force, unload, corr,
-    learnt), vectors in W (m, N), learnt with a LearntScale's fields. ``rows``, ``gains`` and
+    the feed rate to the force exponent (the force's fraction at this feed). With "scale" and
+    gains.lateral_gain > 0 also the lateral part: the plan predicts no force across the feed in the
+    bone's plane (a ball's feed force opposes the feed, its axial part is along the tool axis), so the
+    measured force there (the wall-normal push of a side cut) is corrected from the measurement:
+    corr_lateral moves toward -lateral_gain C F_lat at gains.max_step per cycle (release_factor times
+    faster while shrinking), frozen unless ``fresh_running``; it is a loop on a measured force, stable
+    where lateral_gain times the model's over the arm's compliance stays below 1 (docs/SIMULATOR.md).
+    Returns (F_pred_f, p_cmd, F_pred, corr_force, unload, corr, learnt, corr_lateral), vectors in W
+    (m, N), learnt with a LearntScale's fields. ``rows``, ``gains`` and
     ``learnt`` may be the records or plain tuples of their fields (the corrector passes plain
     tuples, which numba's dispatcher types faster)."""
     p_I, p_cmd_rows, F_rows, u_rows, R_WI, t_WI = rows
-    a, min_sq, b_fast, b_slow, mode, along_min, max_step, release_factor, kappa = gains
+    a, min_sq, b_fast, b_slow, mode, along_min, max_step, release_factor, kappa, lateral_gain = gains
     scale_num, scale_den, slow_num, slow_den, force_scale, force_scale_slow = learnt
     c0 = 1.0 - w
     p_plan = np.empty(3)
@@ -121,6 +130,11 @@ def force_correction(rows: PlanRows, k: int, w: float, C: np.ndarray, F_meas: np
                 lead[i] -= lu * u_rows[k, i]
         for i in range(3):
             cf[i] = feed_factor * comp[i] + lead[i]
+        if lateral_gain > 0.0:
+            lat = _lateral(R_WI, u_rows[k], C, F_meas, corr_lateral, fresh_running, lateral_gain, max_step, release_factor)
+            for i in range(3):
+                cf[i] += lat[i]
+            corr_lateral = lat
     elif mode == 2 and fresh_running:
         CF = mv(C, F_meas)
         desired = np.empty(3)
@@ -141,7 +155,35 @@ def force_correction(rows: PlanRows, k: int, w: float, C: np.ndarray, F_meas: np
         for i in range(3):
             unload[i] = (1.0 - feed_factor) * comp[i]
     corr = cf + corr_tracker
-    return Ff, p_cmd, F_pred, cf, unload, corr, (scale_num, scale_den, slow_num, slow_den, force_scale, force_scale_slow)
+    return (Ff, p_cmd, F_pred, cf, unload, corr, (scale_num, scale_den, slow_num, slow_den, force_scale, force_scale_slow),
+            corr_lateral)
+
+
+@njit(cache=True)
+def _lateral(R_WI: np.ndarray, u: np.ndarray, C: np.ndarray, F_meas: np.ndarray, last: np.ndarray, fresh_running: bool,
+             gain: float, max_step: float, release_factor: float) -> np.ndarray:
+    """The lateral correction of one cycle (m, W): toward -gain C F_lat, F_lat the measured force
+    across the feed u in the plane normal to the tool axis (z of I), rate-limited; ``last`` held where
+    the stream is not running fresh or the plan stands still."""
+    z = R_WI[:, 2]
+    wv = np.array([z[1] * u[2] - z[2] * u[1], z[2] * u[0] - z[0] * u[2], z[0] * u[1] - z[1] * u[0]])
+    nw = math.sqrt(wv[0] * wv[0] + wv[1] * wv[1] + wv[2] * wv[2])
+    if not fresh_running or nw < 0.1:
+        return last.copy()
+    f = (F_meas[0] * wv[0] + F_meas[1] * wv[1] + F_meas[2] * wv[2]) / (nw * nw)
+    CF = mv(C, wv)
+    d = np.empty(3)
+    for i in range(3):
+        d[i] = -gain * f * CF[i] - last[i]
+    n = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+    step = max_step
+    desired_sq = gain * gain * f * f * (CF[0] * CF[0] + CF[1] * CF[1] + CF[2] * CF[2])
+    if desired_sq < last[0] * last[0] + last[1] * last[1] + last[2] * last[2]:
+        step *= release_factor
+    out = last.copy()
+    for i in range(3):
+        out[i] = last[i] + d[i] if n <= step else last[i] + d[i] * (step / n)
+    return out
 
 
 
@@ -152,8 +194,9 @@ def _warm_up() -> None:
     R3 = np.zeros((2, 3))
     rows = PlanRows(R3, R3, R3, R3[:1], np.eye(3), e3)
     for mode in (0, 1, 2):
-        force_correction(tuple(rows), 0, 0.5, np.eye(3), e3, e3, e3, e3, 1.0, True, tuple(ForceGains(0.1, 1.0, 0.1, 0.01, mode, True, 1e-5, 1.0, 1.0)),
-                         (0.0, 0.0, 0.0, 0.0, 1.0, 1.0))
+        force_correction(tuple(rows), 0, 0.5, np.eye(3), e3, e3, e3, e3, 1.0, True,
+                         tuple(ForceGains(0.1, 1.0, 0.1, 0.01, mode, True, 1e-5, 1.0, 1.0, 0.5)), (0.0, 0.0, 0.0, 0.0, 1.0, 1.0),
+                         np.zeros(3))
 
 
 def tare_update(tare: np.ndarray | None, n: int, t0: float, f_S: np.ndarray, t: float, in_air: bool,

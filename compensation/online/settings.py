@@ -30,6 +30,7 @@ class CorrectorConfig:
     drb_filter_s: float = 0.25  # averaging of the DRB pose before the moved-check
     release_factor: float = 10.0  # a shrinking force correction may unwind this much faster
     measured_gain: float = 1.0  # "measured": the fraction of the measured deflection corrected (the paper: 1)
+    lateral_gain: float = 0.7  # "scale": the fraction of the deflection under the measured lateral force corrected
     drb_reference_frames: int = 30  # frames averaged into the reference at the start
     feed_override: bool = True  # slow the plan where the measured force exceeds force_target
     force_target: float | None = None  # N; None: the force limit the plan was made with
@@ -52,6 +53,8 @@ class CorrectorConfig:
             raise RonafValueError(f"force_correction must be measured or scale, got {self.force_correction!r}")
         if self.along_feed_scale not in ("min", "fast"):
             raise RonafValueError(f"along_feed_scale must be min or fast, got {self.along_feed_scale!r}")
+        if not 0 <= self.lateral_gain <= 1:
+            raise RonafValueError(f"lateral_gain must be in [0, 1], got {self.lateral_gain}")
         if not 0 < self.measured_gain <= 2:
             raise RonafValueError(f"measured_gain must be in (0, 2], got {self.measured_gain}")
         if not self.tare_s >= 0:

@@ -37,6 +37,7 @@ class CorrectorState:
     slow_den: float = 0.0
     corr_force: np.ndarray = field(default_factory=lambda: np.zeros(3))
     corr_tracker: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    corr_lateral: np.ndarray = field(default_factory=lambda: np.zeros(3))  # "scale": the measured lateral part (m, W)
     retract: float = 0.0
     ft_last: Wrench | None = None
     ft_state: str = "stop"

@@ -295,7 +295,7 @@ def test_streaming_ik_step_is_the_ik_step(robot):
 
 def _force_correction_reference(p_I, p_cmd_rows, F_rows, u_rows, k, w, R_WI, t_WI, C, F_meas, F_pred_f, corr_force,
                                 corr_tracker, a, slow, fresh_running, min_sq, b_fast, b_slow, learnt, mode, along_min,
-                                max_step, release_factor, kappa=1.0):
+                                max_step, release_factor, kappa=1.0, lateral_gain=0.0, corr_lateral=None):
     """The corrector's force correction written out in numpy, as Corrector.step had it in Python."""
     num, den, snum, sden, fs, fss = learnt
     p_plan = (1 - w) * p_I[k] + w * p_I[k + 1]
@@ -320,6 +320,14 @@ def _force_correction_reference(p_I, p_cmd_rows, F_rows, u_rows, k, w, R_WI, t_W
             u = u_rows[k]
             lead = lead - ((1.0 - along / fs) * float(lead @ u)) * u
         cf = slow * (p_plan_W - p_cmd) + lead
+        if lateral_gain > 0:
+            from ronaf.compensation.online.safety import limit_rate
+
+            wv = np.cross(R_WI[:, 2], u_rows[k])
+            if fresh_running and np.linalg.norm(wv) >= 0.1:
+                wv = wv / np.linalg.norm(wv)
+                corr_lateral = limit_rate(corr_lateral, -lateral_gain * (C @ ((F_meas @ wv) * wv)), max_step, 1.0, release_factor)
+            cf = cf + corr_lateral
     elif mode == 2 and fresh_running:
         from ronaf.compensation.online.safety import limit_rate
 
@@ -328,7 +336,7 @@ def _force_correction_reference(p_I, p_cmd_rows, F_rows, u_rows, k, w, R_WI, t_W
         desired = desired - (desired @ u) * u
         cf = limit_rate(corr_force, desired, max_step, 1.0, release_factor)
     unload = (1.0 - slow) * (p_plan_W - p_cmd) if mode != 2 else np.zeros(3)
-    return Ff, p_cmd, F_pred, cf, unload, cf + corr_tracker, num, den, snum, sden, fs, fss
+    return Ff, p_cmd, F_pred, cf, unload, cf + corr_tracker, num, den, snum, sden, fs, fss, corr_lateral
 
 
 def test_force_correction_matches_the_numpy_reference():
@@ -348,13 +356,14 @@ def test_force_correction_matches_the_numpy_reference():
         args = (p_I, p_cmd, F, u, k, rng.uniform(), R, rng.normal(0, 0.5, 3), C, rng.normal(0, 10, 3), rng.normal(0, 10, 3),
                 rng.normal(0, 1e-4, 3), rng.normal(0, 1e-4, 3), 0.1, rng.uniform(0.2, 1.0), bool(trial % 4), 1.0, 0.02, 0.004)
         learnt = tuple(rng.uniform(0.5, 50.0, 4)) + tuple(rng.uniform(0.5, 2.0, 2))
-        tail = (mode, bool(trial % 5), rng.uniform(1e-6, 1e-4), 3.0, rng.uniform(0.3, 1.0))
+        tail = (mode, bool(trial % 5), rng.uniform(1e-6, 1e-4), 3.0, rng.uniform(0.3, 1.0), rng.uniform(0.0, 1.0))
+        lateral = rng.normal(0, 2e-5, 3)
         p_I_, p_cmd_, F_, u_, k_, w_, R_, t_, C_, F_meas, F_pred_f, corr_force, corr_tracker, a, slow, fresh, min_sq, b_fast, b_slow = args
         gains = ForceGains(a, min_sq, b_fast, b_slow, *tail)
         got = force_correction(PlanRows(p_I_, p_cmd_, F_, u_, R_, t_), k_, w_, C_, F_meas, F_pred_f, corr_force, corr_tracker,
-                               slow, fresh, gains, LearntScale(*learnt))
-        got = got[:6] + tuple(got[6])
-        ref = _force_correction_reference(*args, learnt, *tail)
+                               slow, fresh, gains, LearntScale(*learnt), lateral.copy())
+        got = got[:6] + tuple(got[6]) + (got[7],)
+        ref = _force_correction_reference(*args, learnt, *tail, corr_lateral=lateral.copy())
         for g, r_ in zip(got, ref):
             np.testing.assert_allclose(g, r_, rtol=1e-12, atol=1e-18)
 

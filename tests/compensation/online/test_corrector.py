@@ -339,7 +339,8 @@ def test_the_lead_along_the_feed_follows_the_smaller_ratio(plan_dir):
     """The "scale" correction leads by s C F_pred. Along the planned feed it uses the smaller of the
     fast ratio and its slow average (the bone does not take back a lead it does not resist), across
     the feed the fast one. With the ratios pinned (fast 1.8, slow 1.2; no learning), the command's
-    lead over the plan along the feed is 1.2/1.8 of the fast-only one, and across the feed the same."""
+    lead over the plan along the feed is 1.2/1.8 of the fast-only one, and across the feed the same.
+    (The lateral correction from the measured force is off: this is the lead alone.)"""
     plan = StreamPlan.from_dir(plan_dir)
     R_IW = plan.X_WI[:3, :3].T
     u_I = np.zeros_like(plan.p_I)
@@ -350,7 +351,7 @@ def test_the_lead_along_the_feed_follows_the_smaller_ratio(plan_dir):
     for mode in ("fast", "min"):
         cell = make_cell(plan)
         corr = Corrector(plan, cell.robot, CorrectorConfig(along_feed_scale=mode, scale_min_force=1e6, feed_override=False,
-                                                           limits=SafetyLimits(dt=plan.dt)))
+                                                           lateral_gain=0.0, limits=SafetyLimits(dt=plan.dt)))
         rows = []
 
         def pin(k, corr=corr):
