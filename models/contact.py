@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ronaf.models.jit import njit, warms_up
-from ronaf.models.milling import ball_cut
+from ronaf.models.milling import ball_cells, ball_cut
 from ronaf.models.poses import mtv, mv
 
 
@@ -144,11 +144,7 @@ def ball_weighted(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: flo
     above z = -t_cort and rho[i, j] rho_canc below."""
     if cz - r >= 0.0:
         return 0.0
-    nx, ny = h.shape
-    i0 = max(0, int(np.floor((cx - r - x0) / res)))
-    i1 = min(nx, int(np.ceil((cx + r - x0) / res)) + 1)
-    j0 = max(0, int(np.floor((cy - r - y0) / res)))
-    j1 = min(ny, int(np.ceil((cy + r - y0) / res)) + 1)
+    i0, i1, j0, j1 = ball_cells(h.shape[0], h.shape[1], x0, y0, res, cx, cy, r)
     r2 = r * r
     removed = 0.0
     for i in range(i0, i1):

@@ -150,17 +150,24 @@ class CuttingForceModel:
 
 # ---------------------------------------------------------------- compiled
 @njit(cache=True)
+def ball_cells(nx: int, ny: int, x0: float, y0: float, res: float, cx: float, cy: float, r: float):
+    """The index ranges [i0, i1) x [j0, j1) of the grid cells a ball of radius r (m) centred over
+    (cx, cy) can reach (cell (i, j) at x0 + i res, y0 + j res), clipped to the nx x ny grid."""
+    i0 = max(0, int(np.floor((cx - r - x0) / res)))
+    i1 = min(nx, int(np.ceil((cx + r - x0) / res)) + 1)
+    j0 = max(0, int(np.floor((cy - r - y0) / res)))
+    j1 = min(ny, int(np.ceil((cy + r - y0) / res)) + 1)
+    return i0, i1, j0, j1
+
+
+@njit(cache=True)
 def ball_cut(h: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float, cz: float, r: float,
              commit: bool) -> float:
     """Volume (m^3) a ball of radius r (m) centred at (cx, cy, cz) removes from the height map h
     (cell (i, j) at x0 + i res, y0 + j res; surface heights in m); lowers h there when ``commit``."""
     if cz - r >= 0.0:
         return 0.0
-    nx, ny = h.shape
-    i0 = max(0, int(np.floor((cx - r - x0) / res)))
-    i1 = min(nx, int(np.ceil((cx + r - x0) / res)) + 1)
-    j0 = max(0, int(np.floor((cy - r - y0) / res)))
-    j1 = min(ny, int(np.ceil((cy + r - y0) / res)) + 1)
+    i0, i1, j0, j1 = ball_cells(h.shape[0], h.shape[1], x0, y0, res, cx, cy, r)
     r2 = r * r
     removed = 0.0
     for i in range(i0, i1):

@@ -30,7 +30,7 @@ class CorrectorConfig:
     drb_filter_s: float = 0.25  # averaging of the DRB pose before the moved-check
     release_factor: float = 10.0  # a shrinking force correction may unwind this much faster
     measured_gain: float = 1.0  # "measured": the fraction of the measured deflection corrected (the paper: 1)
-    lateral_gain: float = 0.7  # "scale": the fraction of the deflection under the measured lateral force corrected
+    lateral_gain: float = 0.4  # "scale": the fraction of the deflection under the measured lateral force corrected
     drb_reference_frames: int = 30  # frames averaged into the reference at the start
     feed_override: bool = True  # slow the plan where the measured force exceeds force_target
     force_target: float | None = None  # N; None: the force limit the plan was made with
