@@ -1,0 +1,117 @@
+"""ROS 2 names on zenoh as rmw_zenoh writes them: message types, their DDS names and RIHS01 hashes,
+topic names and the data key expressions (the ros2 wire profile, docs/ROS2.md).
+
+rmw_zenoh puts a topic's samples on ``<domain_id>/<topic without its leading slash>/<DDS type
+name>/<RIHS01 type hash>``, e.g. ``0/joint_states/sensor_msgs::msg::dds_::JointState_/RIHS01_a13e...``.
+The type hashes come from the message definitions of ROS 2 Jazzy (rosbags' type store computes them
+from the definitions it ships: no hash is written down here).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+from ronaf.models.errors import RonafValueError
+
+# what each of ronaf's roles carries on the ros2 profile, and the ros2_control conventions' topics
+ROS_TYPES = {"setpoint": "std_msgs/msg/Float64MultiArray", "joint_state": "sensor_msgs/msg/JointState",
+             "wrench": "geometry_msgs/msg/WrenchStamped", "pose": "geometry_msgs/msg/PoseStamped",
+             "burr": "geometry_msgs/msg/PointStamped", "status": "diagnostic_msgs/msg/DiagnosticArray"}
+DEFAULT_TOPICS = {"setpoint": "/forward_position_controller/commands", "joint_state": "/joint_states",
+                  "wrench": "/force_torque_sensor_broadcaster/wrench", "pose": "/tracker/{body}/pose",
+                  "burr": "/ronaf/burr_command", "status": "/diagnostics"}
+
+_TYPE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*)/(msg|srv)/([A-Z][A-Za-z0-9]*)$")
+_TOPIC = re.compile(r"^/([A-Za-z_][A-Za-z0-9_]*)(/[A-Za-z_][A-Za-z0-9_]*)*$")
+
+
+@lru_cache(maxsize=1)
+def typestore():
+    """rosbags' type store of ROS 2 Jazzy (message definitions, CDR, RIHS01)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS2_JAZZY)
+
+
+def dds_type_name(ros_type: str) -> str:
+    """``pkg/msg/Name`` -> ``pkg::msg::dds_::Name_`` (the type field of rmw_zenoh's key expressions)."""
+    m = _TYPE.match(ros_type)
+    if not m:
+        raise RonafValueError(f"not a ROS 2 type name (pkg/msg/Name): {ros_type!r}")
+    return f"{m.group(1)}::{m.group(2)}::dds_::{m.group(3)}_"
+
+
+@lru_cache(maxsize=None)
+def type_hash(ros_type: str) -> str:
+    """The RIHS01 hash of a message type (``RIHS01_`` and 64 hex digits), from its definition."""
+    dds_type_name(ros_type)
+    try:
+        return typestore().hash_rihs01(ros_type)
+    except KeyError:
+        raise RonafValueError(f"unknown ROS 2 message type {ros_type!r}") from None
+
+
+def check_topic(name: str) -> str:
+    """A fully qualified ROS 2 topic name (``/a/b_c``): RonafValueError naming what is wrong."""
+    if not isinstance(name, str) or not _TOPIC.match(name):
+        raise RonafValueError(f"not a fully qualified ROS 2 topic name: {name!r} (expected /name or /ns/name: "
+                              "letters, digits and _, each part starting with a letter or _)")
+    return name
+
+
+def topic_key(domain_id: int, topic: str, ros_type: str) -> str:
+    """The key expression rmw_zenoh publishes ``topic`` of ``ros_type`` on in ``domain_id``."""
+    if not isinstance(domain_id, int) or isinstance(domain_id, bool) or not 0 <= domain_id <= 232:
+        raise RonafValueError(f"ROS_DOMAIN_ID must be an integer 0-232, got {domain_id!r}")
+    return f"{domain_id}/{check_topic(topic)[1:]}/{dds_type_name(ros_type)}/{type_hash(ros_type)}"
+
+
+def qualify(topic: str, namespace: str = "") -> str:
+    """A topic under a node's namespace: absolute names stay, relative ones go below ``namespace``."""
+    if topic.startswith("/"):
+        return check_topic(topic)
+    ns = namespace.rstrip("/")
+    return check_topic(f"{ns}/{topic}" if ns.startswith("/") else f"/{ns}/{topic}" if ns else f"/{topic}")
+
+
+@dataclass(frozen=True)
+class Ros2Settings:
+    """The ``[ros2]`` table: the domain, the node's name and namespace, the robot's joint names in
+    the order the setpoint carries them (None: the URDF's), the topics by role, and the frame ids the
+    F/T wrench and the tracker poses must carry."""
+
+    domain_id: int = 0
+    node_name: str = "ronaf"
+    namespace: str = ""
+    joint_names: tuple[str, ...] | None = None
+    topics: dict = field(default_factory=lambda: dict(DEFAULT_TOPICS))
+    sensor_frame: str = "ft_sensor"
+    tracker_frame: str = "tracker"
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> "Ros2Settings":
+        t = dict(cfg.get("ros2", {}))
+        topics = dict(t.pop("topics", {}))
+        unknown = (set(t) - set(cls.__dataclass_fields__)) | {"topics." + k for k in set(topics) - set(DEFAULT_TOPICS)}
+        if unknown:
+            raise RonafValueError(f"[ros2]: unknown keys {sorted(unknown)} (known: {sorted(cls.__dataclass_fields__)}, "
+                                  f"topics.{{{', '.join(DEFAULT_TOPICS)}}})")
+        if "joint_names" in t:
+            names = t["joint_names"]
+            if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names) \
+                    or len(set(names)) != len(names):
+                raise RonafValueError(f"[ros2] joint_names must be a list of distinct names, got {names!r}")
+            t["joint_names"] = tuple(names)
+        s = cls(**t, topics=DEFAULT_TOPICS | topics)
+        if not re.match(r"^[A-Za-z_][A-Za-z0-9_]*$", s.node_name):
+            raise RonafValueError(f"[ros2] node_name {s.node_name!r}: letters, digits and _, not starting with a digit")
+        for role, name in s.topics.items():
+            qualify(name.format(body="tool"), s.namespace)
+        topic_key(s.domain_id, "/x", ROS_TYPES["setpoint"])  # checks the domain
+        return s
+
+    def key(self, role: str, body: str = "tool") -> str:
+        """The data key expression of a role (and, for poses, a tracked body)."""
+        return topic_key(self.domain_id, qualify(self.topics[role].format(body=body), self.namespace), ROS_TYPES[role])

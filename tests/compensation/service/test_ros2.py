@@ -1,0 +1,123 @@
+"""The ros2 profile's names and CDR codec, against the documented formats and CDR written by hand."""
+
+import re
+import struct
+
+import numpy as np
+import pytest
+
+from ronaf.compensation.online.messages import State, Status
+from ronaf.compensation.service import ros2_codec as codec
+from ronaf.compensation.service.ros2_names import ROS_TYPES, Ros2Settings, dds_type_name, topic_key, type_hash, typestore
+from ronaf.models.errors import RonafValueError
+
+JOINTS = ("joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6")
+
+
+def test_type_hashes_and_key_expressions_follow_rmw_zenoh():
+    """RIHS01 hashes as published for ROS 2 Jazzy (first and last digits), and data keys of the form
+    <domain>/<topic without leading slash>/<pkg>::msg::dds_::<Name>_/RIHS01_<64 hex>."""
+    published = {"std_msgs/msg/Float64MultiArray": ("1025ddc6", "397f"), "geometry_msgs/msg/WrenchStamped": ("8dc3deaf", "8f77"),
+                 "sensor_msgs/msg/JointState": ("a13ee3a3", "260e"), "geometry_msgs/msg/PoseStamped": ("10f3786d", "4cd8"),
+                 "diagnostic_msgs/msg/DiagnosticArray": ("5a8a36ef", "333e")}
+    for t, (head, tail) in published.items():
+        h = type_hash(t)
+        assert re.fullmatch(r"RIHS01_[0-9a-f]{64}", h) and h[7:15] == head and h.endswith(tail), (t, h)
+    assert dds_type_name("sensor_msgs/msg/JointState") == "sensor_msgs::msg::dds_::JointState_"
+    key = topic_key(3, "/force_torque_sensor_broadcaster/wrench", ROS_TYPES["wrench"])
+    assert key == f"3/force_torque_sensor_broadcaster/wrench/geometry_msgs::msg::dds_::WrenchStamped_/{type_hash(ROS_TYPES['wrench'])}"
+    for bad in ("joint_states", "/a//b", "/a/", "/1a"):
+        with pytest.raises(RonafValueError, match="topic name"):
+            topic_key(0, bad, ROS_TYPES["joint_state"])
+    with pytest.raises(RonafValueError, match="DOMAIN"):
+        topic_key(300, "/joint_states", ROS_TYPES["joint_state"])
+
+
+def test_settings_from_the_ros2_table():
+    s = Ros2Settings.from_config({"ros2": {"domain_id": 7, "joint_names": list(JOINTS), "topics": {"setpoint": "/arm/commands"}}})
+    assert s.key("setpoint").startswith("7/arm/commands/std_msgs::msg::dds_::Float64MultiArray_/RIHS01_")
+    assert s.key("pose", "patient").startswith("7/tracker/patient/pose/geometry_msgs::msg::dds_::PoseStamped_/")
+    assert s.joint_names == JOINTS and s.topics["joint_state"] == "/joint_states"
+    for bad, word in (({"domian_id": 1}, "unknown keys"), ({"topics": {"setpiont": "/x"}}, "unknown keys"),
+                      ({"joint_names": ["a", "a"]}, "distinct"), ({"node_name": "9x"}, "node_name"),
+                      ({"topics": {"status": "/bad topic"}}, "topic name")):
+        with pytest.raises(RonafValueError, match=word):
+            Ros2Settings.from_config({"ros2": bad})
+
+
+def test_setpoint_cdr_read_by_hand():
+    """The setpoint's bytes parsed with the CDR rules alone (little-endian encapsulation, 4-byte
+    string and sequence lengths, doubles aligned to 8 from the start of the payload after the
+    4-byte header): one dimension 'joints' of 6, then the six angles in the configured order."""
+    q = np.array([0.1, -0.2, 0.3, -0.4, 0.5, -0.6])
+    b = codec.encode_setpoint(q, JOINTS)
+    assert b[:4] == b"\x00\x01\x00\x00"  # CDR_LE
+    body = b[4:]
+    o = 0
+    (n_dim,) = struct.unpack_from("<I", body, o); o += 4
+    (n_label,) = struct.unpack_from("<I", body, o); o += 4
+    label = body[o:o + n_label].rstrip(b"\x00").decode(); o += n_label
+    o = (o + 3) // 4 * 4
+    size, stride, offset, n_data = struct.unpack_from("<IIII", body, o); o += 16
+    o = (o + 7) // 8 * 8
+    data = struct.unpack_from("<6d", body, o)
+    assert (n_dim, label, size, stride, offset, n_data) == (1, "joints", 6, 6, 0, 6)
+    np.testing.assert_array_equal(data, q)
+    with pytest.raises(RonafValueError, match="finite"):
+        codec.encode_setpoint(np.array([0, 0, np.nan, 0, 0, 0.0]), JOINTS)
+
+
+def _wrench_cdr(t_sec: int, t_ns: int, frame: str, w) -> bytes:
+    """A geometry_msgs/WrenchStamped written with the CDR rules by hand."""
+    fid = frame.encode() + b"\x00"
+    body = struct.pack("<iI", t_sec, t_ns) + struct.pack("<I", len(fid)) + fid
+    body += b"\x00" * ((-len(body)) % 8)
+    body += struct.pack("<6d", *w)
+    return b"\x00\x01\x00\x00" + body
+
+
+def test_wrench_from_hand_written_cdr_is_validated():
+    w = [1.5, -2.0, 30.0, 0.1, -0.2, 0.05]
+    got = codec.decode_wrench(_wrench_cdr(12, 500_000_000, "ft_sensor", w), "ft_sensor", seq=4, now=13.0)
+    np.testing.assert_array_equal(got.wrench, w)
+    assert got.t_source == pytest.approx(12.5) and got.seq == 4
+    for payload, word in ((_wrench_cdr(12, 0, "tool0", w), "frame"),
+                          (_wrench_cdr(12, 0, "ft_sensor", [np.nan, 0, 0, 0, 0, 0]), "NaN"),
+                          (_wrench_cdr(20, 0, "ft_sensor", w), "future"),
+                          (_wrench_cdr(12, 0, "ft_sensor", w)[:30], "malformed")):
+        with pytest.raises(codec.Ros2Rejected, match=word):
+            codec.decode_wrench(payload, "ft_sensor", seq=5, now=13.0)
+
+
+def test_joint_state_is_matched_by_name_and_pose_checked():
+    T = typestore().types
+    hdr = T["std_msgs/msg/Header"](stamp=codec.stamp(3.25), frame_id="")
+    order = [5, 2, 0, 4, 1, 3]
+    js = T["sensor_msgs/msg/JointState"](header=hdr, name=[JOINTS[i] for i in order], position=np.array([float(i) for i in order]),
+                                         velocity=np.zeros(0), effort=np.zeros(0))
+    b = bytes(typestore().serialize_cdr(js, ROS_TYPES["joint_state"]))
+    rs = codec.decode_joint_state(b, JOINTS, seq=1, now=3.3)
+    np.testing.assert_array_equal(rs.q, np.arange(6.0))
+    assert rs.t_source == pytest.approx(3.25)
+    with pytest.raises(codec.Ros2Rejected, match="missing"):
+        codec.decode_joint_state(b, JOINTS[:5] + ("elbow",), seq=2)
+    pose = T["geometry_msgs/msg/PoseStamped"](header=T["std_msgs/msg/Header"](stamp=codec.stamp(1.0), frame_id="tracker"),
+                                              pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=0.1, y=0.2, z=1.0),
+                                                                               orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.6, w=0.8)))
+    pb = bytes(typestore().serialize_cdr(pose, ROS_TYPES["pose"]))
+    tp = codec.decode_pose(pb, "tracker", "tool", seq=3)
+    np.testing.assert_allclose(tp.quat, [0.8, 0.0, 0.0, 0.6])
+    np.testing.assert_allclose(tp.p, [0.1, 0.2, 1.0])
+    with pytest.raises(codec.Ros2Rejected, match="frame"):
+        codec.decode_pose(pb, "world", "tool", seq=3)
+
+
+def test_status_and_burr_read_back_with_the_library():
+    b = codec.encode_status(Status(9, 4.5, State.FEED_HOLD, 7, 1234, "F/T stale"), "ronaf", 1)
+    m = typestore().deserialize_cdr(b, ROS_TYPES["status"])
+    st = m.status[0]
+    assert st.level == 1 and st.message == "F/T stale" and {(v.key, v.value) for v in st.values} == {
+        ("state", "feed_hold"), ("reason", "7"), ("plan_index", "1234")}
+    assert m.header.stamp.sec == 4 and m.header.stamp.nanosec == 500_000_000
+    p = typestore().deserialize_cdr(codec.encode_burr(np.array([0.58, -0.01, 0.25]), 2.0, "implant"), ROS_TYPES["burr"])
+    assert (p.point.x, p.point.y, p.point.z, p.header.frame_id) == (0.58, -0.01, 0.25, "implant")
