@@ -115,3 +115,75 @@ class Ros2Settings:
     def key(self, role: str, body: str = "tool") -> str:
         """The data key expression of a role (and, for poses, a tracked body)."""
         return topic_key(self.domain_id, qualify(self.topics[role].format(body=body), self.namespace), ROS_TYPES[role])
+
+
+# ------------------------------------------------------------------ the graph: liveliness tokens
+ENTITY_KINDS = {"node": "NN", "publisher": "MP", "subscription": "MS", "service": "SS", "client": "SC"}
+DEFAULT_QOS = "::,:,:,:,,"  # every field at rmw_zenoh's default: reliable, volatile, keep last 10, no deadline
+
+
+def mangle(name: str) -> str:
+    """A name as one key-expression chunk: every ``/`` written ``%`` (so an empty namespace ``/``
+    is ``%``)."""
+    return name.replace("/", "%")
+
+
+def liveliness_token(domain_id: int, zid: str, node_id: int, entity_id: int, kind: str, node: str,
+                     namespace: str = "/", enclave: str = "/", topic: str | None = None, ros_type: str | None = None,
+                     qos: str = DEFAULT_QOS) -> str:
+    """The liveliness token rmw_zenoh declares for an entity of the graph:
+    ``@ros2_lv/<domain>/<zid>/<node id>/<entity id>/<NN|MP|MS|SS|SC>/<enclave>/<namespace>/<node>``
+    and, for a publisher, subscription, service or client, ``/<topic>/<DDS type>/<hash>/<qos>``,
+    names mangled (``/`` -> ``%``). ``ros2 node list`` and ``ros2 topic list`` are built from these."""
+    if kind not in ENTITY_KINDS:
+        raise RonafValueError(f"entity kind must be one of {', '.join(ENTITY_KINDS)}, got {kind!r}")
+    parts = ["@ros2_lv", str(domain_id), zid, str(node_id), str(entity_id), ENTITY_KINDS[kind], mangle(enclave),
+             mangle(namespace or "/"), mangle(node)]
+    if kind != "node":
+        if topic is None or ros_type is None:
+            raise RonafValueError(f"a {kind}'s token needs its topic and type")
+        parts += [mangle(check_topic(topic)), dds_type_name(ros_type), type_hash(ros_type), qos]
+    return "/".join(parts)
+
+
+# ------------------------------------------------------------------ the attachment of every sample
+GID_SIZE = 16
+
+
+def encode_attachment(sequence_number: int, source_timestamp_ns: int, gid: bytes) -> bytes:
+    """What rmw_zenoh attaches to every sample: zenoh's own serialization of ("sequence_number",
+    int64, "source_timestamp", int64 ns, "source_gid", 16 bytes)."""
+    import zenoh.ext as ze
+
+    if len(gid) != GID_SIZE:
+        raise RonafValueError(f"a source gid has {GID_SIZE} bytes, got {len(gid)}")
+    return ze.z_serialize(("sequence_number", ze.Int64(sequence_number), "source_timestamp", ze.Int64(source_timestamp_ns),
+                           "source_gid", tuple(ze.UInt8(b) for b in gid))).to_bytes()
+
+
+def decode_attachment(data: bytes) -> tuple[int, int, bytes]:
+    """(sequence number, source timestamp in ns, source gid) from an rmw_zenoh attachment;
+    RonafValueError when it is not one."""
+    data, o, out = bytes(data), 0, []
+    for key, kind in (("sequence_number", "q"), ("source_timestamp", "q"), ("source_gid", "gid")):
+        n, shift = 0, 0
+        while True:  # the key's length, LEB128
+            if o >= len(data):
+                raise RonafValueError("attachment: truncated")
+            b = data[o]
+            o += 1
+            n |= (b & 0x7F) << shift
+            shift += 7
+            if not b & 0x80:
+                break
+        if data[o:o + n] != key.encode():
+            raise RonafValueError(f"attachment: {key!r} expected, got {data[o:o + n]!r}")
+        o += n
+        size = 8 if kind == "q" else GID_SIZE
+        if o + size > len(data):
+            raise RonafValueError("attachment: truncated")
+        out.append(int.from_bytes(data[o:o + 8], "little", signed=True) if kind == "q" else data[o:o + size])
+        o += size
+    if o != len(data):
+        raise RonafValueError(f"attachment: {len(data) - o} bytes after the gid")
+    return out[0], out[1], out[2]

@@ -121,3 +121,27 @@ def test_status_and_burr_read_back_with_the_library():
     assert m.header.stamp.sec == 4 and m.header.stamp.nanosec == 500_000_000
     p = typestore().deserialize_cdr(codec.encode_burr(np.array([0.58, -0.01, 0.25]), 2.0, "implant"), ROS_TYPES["burr"])
     assert (p.point.x, p.point.y, p.point.z, p.header.frame_id) == (0.58, -0.01, 0.25, "implant")
+
+
+def test_liveliness_tokens_and_attachments_as_rmw_zenoh_writes_them():
+    from ronaf.compensation.service.ros2_names import decode_attachment, encode_attachment, liveliness_token
+
+    node = liveliness_token(0, "aabbccdd", 0, 0, "node", "ronaf")
+    assert node == "@ros2_lv/0/aabbccdd/0/0/NN/%/%/ronaf"
+    pub = liveliness_token(0, "aabbccdd", 0, 3, "publisher", "ronaf", namespace="/cell1",
+                           topic="/forward_position_controller/commands", ros_type=ROS_TYPES["setpoint"])
+    parts = pub.split("/")
+    assert parts[:9] == ["@ros2_lv", "0", "aabbccdd", "0", "3", "MP", "%", "%cell1", "ronaf"]
+    assert parts[9:12] == ["%forward_position_controller%commands", "std_msgs::msg::dds_::Float64MultiArray_",
+                           type_hash(ROS_TYPES["setpoint"])]
+    assert parts[12] == "::,:,:,:,," and len(parts) == 13
+    gid = bytes(range(16))
+    a = encode_attachment(42, 1_700_000_000_123_456_789, gid)
+    # zenoh's serialization written out: LEB128 lengths, little-endian int64, the gid's 16 bytes
+    by_hand = (b"\x0fsequence_number" + (42).to_bytes(8, "little") + b"\x10source_timestamp"
+               + (1_700_000_000_123_456_789).to_bytes(8, "little") + b"\x0asource_gid" + gid)
+    assert a == by_hand
+    assert decode_attachment(a) == (42, 1_700_000_000_123_456_789, gid)
+    for bad in (a[:-1], a + b"\x00", a.replace(b"source_gid", b"source_gjd")):
+        with pytest.raises(RonafValueError, match="attachment"):
+            decode_attachment(bad)
