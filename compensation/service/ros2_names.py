@@ -53,6 +53,13 @@ def type_hash(ros_type: str) -> str:
         raise RonafValueError(f"unknown ROS 2 message type {ros_type!r}") from None
 
 
+def schema_text(ros_type: str) -> str:
+    """The message definition as MCAP's ``ros2msg`` schema encoding wants it: the type's own fields,
+    then every type it uses after a line of ``=`` and ``MSG: pkg/Name``."""
+    type_hash(ros_type)
+    return typestore().generate_msgdef(ros_type, ros_version=2)[0]
+
+
 def check_topic(name: str) -> str:
     """A fully qualified ROS 2 topic name (``/a/b_c``): RonafValueError naming what is wrong."""
     if not isinstance(name, str) or not _TOPIC.match(name):

@@ -145,3 +145,32 @@ def test_liveliness_tokens_and_attachments_as_rmw_zenoh_writes_them():
     for bad in (a[:-1], a + b"\x00", a.replace(b"source_gid", b"source_gjd")):
         with pytest.raises(RonafValueError, match="attachment"):
             decode_attachment(bad)
+
+
+def test_cdr_with_its_ros2msg_schema_opens_with_the_mcap_ros2_decoder(tmp_path):
+    """An MCAP of ronaf's CDR under the ros2msg schema the type store writes, read back with MCAP's
+    own ROS 2 decoder (an implementation other than the one that wrote it)."""
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+    from mcap_ros2.decoder import DecoderFactory
+
+    from ronaf.compensation.service.ros2_names import schema_text
+
+    path = tmp_path / "ros2.mcap"
+    payloads = {"setpoint": codec.encode_setpoint(np.arange(6.0) / 10, JOINTS),
+                "status": codec.encode_status(Status(1, 2.0, State.RUNNING, 2, 77, "started"), "ronaf", 0),
+                "burr": codec.encode_burr(np.array([0.5, 0.0, 0.25]), 2.0, "world")}
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="ronaf test")
+        for i, (role, data) in enumerate(payloads.items()):
+            sid = w.register_schema(name=ROS_TYPES[role], encoding="ros2msg", data=schema_text(ROS_TYPES[role]).encode())
+            cid = w.register_channel(topic=f"/{role}", message_encoding="cdr", schema_id=sid)
+            w.add_message(channel_id=cid, log_time=i, publish_time=i, data=data, sequence=i)
+        w.finish()
+    with open(path, "rb") as f:
+        got = {ch.topic[1:]: msg for _, ch, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()}
+    np.testing.assert_allclose(got["setpoint"].data, np.arange(6.0) / 10)
+    assert got["setpoint"].layout.dim[0].label == "joints"
+    assert got["status"].status[0].message == "started" and got["status"].status[0].values[2].value == "77"
+    assert (got["burr"].point.x, got["burr"].header.frame_id) == (0.5, "world")
