@@ -8,10 +8,10 @@ calibrated by pivoting in a divot and the tracker registered to the robot from t
 import sys
 from pathlib import Path
 
-import numpy as np
-
 from ronaf.compensation.calibration.experiments import (
+    PUSH_DIRECTIONS,
     calibrate_tool,
+    push_poses,
     simulate_push_experiment,
     simulate_robot_tracker,
     simulate_tool_pivot,
@@ -30,12 +30,9 @@ def main() -> None:
     cell = make_cell(world_params({"world": "realistic", "seed": SEED, "drift_mm": 0.0}), true_X_WI(robot), robot=robot)
     X_MT, _ = calibrate_tool(*simulate_tool_pivot(cell))
     X_WO = simulate_robot_tracker(cell, X_MT)[0].X_AB
-    q0 = robot.nominal_q
-    # five poses that move joints 4-6 enough for the joint model to be identifiable
-    poses = [q0 + np.deg2rad(d) for d in ([0, 0, 0, 0, 0, 0], [20, -10, 10, 30, 10, -30], [-20, 10, -15, -30, -10, 30],
-                                          [10, 15, -20, 60, 20, 45], [-10, -15, 20, -45, -15, -60])]
-    dirs = np.vstack([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [0, 1, 1], [1, 0, 1]]) / np.sqrt(2)])
-    data = simulate_push_experiment(cell, poses, 25.0 * dirs, X_MT, X_WO)
+    # five poses that move joints 4-6 enough for the joint model to be identifiable, nine directions
+    poses = push_poses(robot.nominal_q)
+    data = simulate_push_experiment(cell, poses, 25.0 * PUSH_DIRECTIONS, X_MT, X_WO)
     cols = {n: data.F[:, i] for i, n in enumerate(("fx", "fy", "fz"))} | {n: data.d[:, i] for i, n in enumerate(("dx", "dy", "dz"))}
     cols |= {f"q{i + 1}": data.q[:, i] for i in range(6)}
     atomic_write_text(out, plan_csv(cols, {k: ".9g" for k in cols}))

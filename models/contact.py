@@ -12,7 +12,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ronaf.models.jit import njit, warms_up
-from ronaf.models.milling import ball_cells, ball_cut
+from ronaf.models.milling import ball_cut, ball_removal
 from ronaf.models.poses import mtv, mv
 
 
@@ -141,25 +141,8 @@ def ball_weighted(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: flo
                   r: float, t_cort: float, rho_canc: float) -> float:
     """The bone a ball of radius r at (cx, cy, cz) would remove from the height map h, weighted by
     its density (m^3 of cortical-equivalent bone): each column's removed length counts rho[i, j]
-    above z = -t_cort and rho[i, j] rho_canc below."""
-    if cz - r >= 0.0:
-        return 0.0
-    i0, i1, j0, j1 = ball_cells(h.shape[0], h.shape[1], x0, y0, res, cx, cy, r)
-    r2 = r * r
-    removed = 0.0
-    for i in range(i0, i1):
-        x = x0 + res * i - cx
-        for j in range(j0, j1):
-            y = y0 + res * j - cy
-            d2 = x * x + y * y
-            if d2 < r2:
-                zb = cz - np.sqrt(r2 - d2)
-                top = h[i, j]
-                if zb < top:
-                    cort = max(top - max(zb, -t_cort), 0.0)
-                    canc = max(min(top, -t_cort) - zb, 0.0)
-                    removed += rho[i, j] * (cort + rho_canc * canc)
-    return removed * res * res
+    above z = -t_cort and rho[i, j] rho_canc below (``models.milling.ball_removal``)."""
+    return ball_removal(h, rho, x0, y0, res, cx, cy, cz, r, False, True, t_cort, rho_canc)
 
 
 @njit(cache=True)

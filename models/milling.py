@@ -165,6 +165,19 @@ def ball_cut(h: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: flo
              commit: bool) -> float:
     """Volume (m^3) a ball of radius r (m) centred at (cx, cy, cz) removes from the height map h
     (cell (i, j) at x0 + i res, y0 + j res; surface heights in m); lowers h there when ``commit``."""
+    return ball_removal(h, _UNIFORM, x0, y0, res, cx, cy, cz, r, commit, False, 0.0, 1.0)
+
+
+_UNIFORM = np.ones((1, 1))  # ball_cut's density grid: unread (not weighted)
+
+
+@njit(cache=True)
+def ball_removal(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float, cz: float,
+                 r: float, commit: bool, weighted: bool, t_cort: float, rho_canc: float) -> float:
+    """What a ball of radius r (m) at (cx, cy, cz) removes from the height map h: its volume (m^3),
+    or with ``weighted`` the stock's weight of it (each column's removed length counting rho[i, j]
+    above z = -t_cort and rho[i, j] rho_canc below: a layered stock of varying density); lowers h
+    when ``commit``."""
     if cz - r >= 0.0:
         return 0.0
     i0, i1, j0, j1 = ball_cells(h.shape[0], h.shape[1], x0, y0, res, cx, cy, r)
@@ -177,8 +190,12 @@ def ball_cut(h: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: flo
             d2 = x * x + y * y
             if d2 < r2:
                 zb = cz - np.sqrt(r2 - d2)
-                if zb < h[i, j]:
-                    removed += h[i, j] - zb
+                top = h[i, j]
+                if zb < top:
+                    if weighted:
+                        removed += rho[i, j] * (max(top - max(zb, -t_cort), 0.0) + rho_canc * max(min(top, -t_cort) - zb, 0.0))
+                    else:
+                        removed += top - zb
                     if commit:
                         h[i, j] = zb
     return removed * res * res

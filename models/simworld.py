@@ -24,6 +24,20 @@ from dataclasses import dataclass, fields, replace
 from ronaf.models.errors import RonafValueError
 
 
+# Each preset as its changes to the realistic defaults of WorldParams below.
+_IDEAL = dict(joint_offset_deg=0.0, link_length_mm=0.0, twist_deg=0.0, tool_offset_mm=0.0, compliance_scale=1.1,
+              joint_spread=0.0, tool_coupling=0.0, tool_tilt_deg=0.0, backlash_urad=0.0, force_scale=1.2, axial_ratio=1.4,
+              speed_exponent=0.6, radial_ratio=0.0, cortical_mm=1.5, cancellous_density=1.0, density_variation=0.0,
+              ft_noise_n=0.03, ft_vibration_n=0.0, ft_bias_walk=0.01, tracker_noise_mm=0.05, tracker_abs_mm=0.0,
+              tracker_dropout=0.0, occlusions_per_min=0.0, fle_mm=0.0)
+_HARSH = dict(joint_offset_deg=0.03, link_length_mm=0.3, twist_deg=0.02, tool_offset_mm=0.4, compliance_scale=1.25,
+              joint_spread=0.3, tool_coupling=0.5, tool_tilt_deg=10.0, backlash_urad=80.0, force_scale=1.35,
+              axial_ratio=2.0, speed_exponent=0.8, radial_ratio=0.5, cortical_mm=1.0, cancellous_density=0.4,
+              density_variation=0.2, ft_vibration_n=2.0, ft_bias_walk=0.05, tracker_noise_mm=0.1, tracker_abs_mm=0.35,
+              tracker_dropout=0.05, occlusions_per_min=6.0, occlusion_s=1.0, fle_mm=0.7)
+PRESETS: dict[str, dict] = {"ideal": _IDEAL, "realistic": {}, "harsh": _HARSH}
+
+
 @dataclass(frozen=True)
 class WorldParams:
     """The simulated world's truth ([sim] table). See docs/SIMULATOR.md for each value's source."""
@@ -67,8 +81,8 @@ class WorldParams:
     drift_time_s: float = 60.0  # ... over this time
 
     def __post_init__(self) -> None:
-        if self.world not in PRESETS_KNOWN:
-            raise RonafValueError(f"[sim] world = {self.world!r}: known worlds are {', '.join(PRESETS_KNOWN)}")
+        if self.world not in PRESETS:
+            raise RonafValueError(f"[sim] world = {self.world!r}: known worlds are {', '.join(PRESETS)}")
         for f in fields(self):
             v = getattr(self, f.name)
             if f.name in ("world", "seed"):
@@ -93,21 +107,6 @@ class WorldParams:
                 and self.axial_ratio == 1.4 and self.speed_exponent == 0.6)
 
 
-PRESETS_KNOWN = ("ideal", "realistic", "harsh")
-
-_IDEAL = dict(joint_offset_deg=0.0, link_length_mm=0.0, twist_deg=0.0, tool_offset_mm=0.0, compliance_scale=1.1,
-              joint_spread=0.0, tool_coupling=0.0, tool_tilt_deg=0.0, backlash_urad=0.0, force_scale=1.2, axial_ratio=1.4,
-              speed_exponent=0.6, radial_ratio=0.0, cortical_mm=1.5, cancellous_density=1.0, density_variation=0.0,
-              ft_noise_n=0.03, ft_vibration_n=0.0, ft_bias_walk=0.01, tracker_noise_mm=0.05, tracker_abs_mm=0.0,
-              tracker_dropout=0.0, occlusions_per_min=0.0, fle_mm=0.0)
-_HARSH = dict(joint_offset_deg=0.03, link_length_mm=0.3, twist_deg=0.02, tool_offset_mm=0.4, compliance_scale=1.25,
-              joint_spread=0.3, tool_coupling=0.5, tool_tilt_deg=10.0, backlash_urad=80.0, force_scale=1.35,
-              axial_ratio=2.0, speed_exponent=0.8, radial_ratio=0.5, cortical_mm=1.0, cancellous_density=0.4,
-              density_variation=0.2, ft_vibration_n=2.0, ft_bias_walk=0.05, tracker_noise_mm=0.1, tracker_abs_mm=0.35,
-              tracker_dropout=0.05, occlusions_per_min=6.0, occlusion_s=1.0, fle_mm=0.7)
-PRESETS: dict[str, dict] = {"ideal": _IDEAL, "realistic": {}, "harsh": _HARSH}
-
-
 def world_params(sim: dict | None = None, default_world: str = "realistic") -> WorldParams:
     """The world a ``[sim]`` table describes: its ``world`` preset (default ``default_world``) with
     the table's other keys overriding the preset's values. An unknown key or a bad value:
@@ -119,10 +118,8 @@ def world_params(sim: dict | None = None, default_world: str = "realistic") -> W
     if unknown:
         raise RonafValueError(f"[sim]: unknown keys {sorted(unknown)} (known: {sorted(known)})")
     name = sim.pop("world", default_world)
-    if name not in PRESETS:
-        raise RonafValueError(f"[sim] world = {name!r}: known worlds are {', '.join(PRESETS)}")
     try:
-        return replace(WorldParams(world=name), **(PRESETS[name] | sim))
+        return replace(WorldParams(), world=name, **(PRESETS.get(name, {}) | sim))
     except TypeError as e:
         raise RonafValueError(f"[sim]: {e}") from None
 

@@ -41,8 +41,8 @@ class TrueArm:
         d_d = rng.normal(0.0, p.link_length_mm * MM, n)
         d_th = rng.normal(0.0, p.joint_offset_deg * DEG, n)
         dh = tuple((al + d_alpha[j], a + d_a[j], d + d_d[j], th + d_th[j]) for j, (al, a, d, th) in enumerate(RX90_DH))
-        _, X_NS, X_NT = robot.chain if robot.chain is not None else (None, *_flange_frames(robot))
-        X_NT = X_NT.copy()
+        # sensor and burr in the last joint's frame (the flange is that frame for a DH-built arm)
+        X_NS, X_NT = (robot.chain[1], robot.chain[2].copy()) if robot.chain is not None else (robot.tool.X_FS, robot.tool.X_FT)
         X_NT[:3, 3] += rng.normal(0.0, p.tool_offset_mm * MM, 3)
         return cls(dh, X_NS, X_NT)
 
@@ -53,12 +53,6 @@ class TrueArm:
     def X_WT(self, q: np.ndarray) -> np.ndarray:
         """The burr's true pose in W (4x4, m)."""
         return self.fk_sensor_jacobian(q)[1]
-
-
-def _flange_frames(robot: Robot) -> tuple[np.ndarray, np.ndarray]:
-    """Sensor and burr frames in the last joint's frame for a robot without the compiled chain."""
-    X_FS, X_FT = robot.tool.X_FS, robot.tool.X_FT
-    return X_FS, X_FT
 
 
 class TrueCompliance:

@@ -21,7 +21,19 @@ from ronaf.models.errors import CalibrationError
 from ronaf.models.poses import make_pose, rot_x, rot_z
 
 
-def _hold(cell: SimCell, q: np.ndarray, seconds: float, body: str = "tool", min_frames: int = 3,
+# The stiffness experiment's plan: five poses about the milling pose that move joints 4-6 enough for
+# the joint model to be identifiable (offsets in degrees), and nine push directions in the tool frame.
+PUSH_OFFSETS_DEG = ((0, 0, 0, 0, 0, 0), (20, -10, 10, 30, 10, -30), (-20, 10, -15, -30, -10, 30),
+                    (10, 15, -20, 60, 20, 45), (-10, -15, 20, -45, -15, -60))
+PUSH_DIRECTIONS = np.vstack([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [0, 1, 1], [1, 0, 1]]) / np.sqrt(2)])
+
+
+def push_poses(q0: np.ndarray) -> list[np.ndarray]:
+    """The experiment's poses (rad) about q0."""
+    return [np.asarray(q0, float) + np.deg2rad(d) for d in PUSH_OFFSETS_DEG]
+
+
+def hold_still(cell: SimCell, q: np.ndarray, seconds: float, body: str = "tool", min_frames: int = 3,
           wait_s: float = 5.0) -> tuple[np.ndarray, list[np.ndarray]]:
     """Move to q and wait until the encoders are there (at most 2 s), then hold for ``seconds``; mean
     F/T force (sensor frame) and the tracker poses of ``body`` taken over the second half of the hold
@@ -57,7 +69,7 @@ def simulate_push_experiment(cell, poses: list[np.ndarray], forces_T: np.ndarray
     F_out, d_out, q_out = [], [], []
 
     def hold(q):
-        f, poses = _hold(cell, q, hold_s)
+        f, poses = hold_still(cell, q, hold_s)
         return f, np.mean([(X_WO @ X @ X_MT)[:3, 3] for X in poses], axis=0)
 
     for q in poses:
@@ -102,16 +114,16 @@ def simulate_tool_pivot(cell: SimCell, n_poses: int = 60, cone_deg: float = 20.0
         a, b, c = np.radians(cone_deg) * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi), rng.uniform(-0.6, 0.6)
         R = rot_z(b) @ rot_x(a) @ rot_z(-b + c)
         q = cell.guide_burr_to(c_W, X0[:3, :3] @ R, q, axis_only=False)
-        _, seen = _hold(cell, q, hold_s)
+        _, seen = hold_still(cell, q, hold_s)
         poses += seen
     X_start = robot.X_WT(q0)
-    _, seen0 = _hold(cell, q0, 0.3)
+    _, seen0 = hold_still(cell, q0, 0.3)
     moved = []
     for axis in (0, 1):
         Xt = X_start.copy()
         Xt[:3, 3] += step * X_start[:3, axis]
         qa = robot.ik_pose(Xt, q0, axis_only=False)
-        _, seen = _hold(cell, qa, 0.3)
+        _, seen = hold_still(cell, qa, 0.3)
         moved.append(np.mean([X[:3, 3] for X in seen], axis=0))
     p0 = np.mean([X[:3, 3] for X in seen0], axis=0)
     R_OM = seen0[-1][:3, :3]
@@ -137,7 +149,7 @@ def simulate_robot_tracker(cell: SimCell, X_MT: np.ndarray, n_points: int = 12, 
         Xt = X0.copy()
         Xt[:3, 3] += rng.uniform(-half_size, half_size, 3)
         q = robot.ik_pose(Xt, q)
-        _, seen = _hold(cell, q, hold_s)
+        _, seen = hold_still(cell, q, hold_s)
         p_W.append(robot.X_WT(q)[:3, 3])
         p_O.append(np.mean([(X @ X_MT)[:3, 3] for X in seen], axis=0))
     p_W, p_O = np.array(p_W), np.array(p_O)
@@ -154,7 +166,7 @@ def simulate_hand_eye(cell: SimCell, n_poses: int = 15, hold_s: float = 0.2, see
         a, b, c = np.radians(25) * np.sqrt(rng.uniform()), rng.uniform(0, 2 * np.pi), rng.uniform(-0.8, 0.8)
         Xt = make_pose(X0[:3, :3] @ rot_z(b) @ rot_x(a) @ rot_z(-b + c), X0[:3, 3] + rng.uniform(-0.04, 0.04, 3))
         q = robot.ik_pose(Xt, q, axis_only=False)
-        _, seen = _hold(cell, q, hold_s)
+        _, seen = hold_still(cell, q, hold_s)
         A.append(robot.fk(q)[0])
         p = np.mean([X[:3, 3] for X in seen], axis=0)
         U, _, Wt = np.linalg.svd(np.mean([X[:3, :3] for X in seen], axis=0))

@@ -7,8 +7,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ronaf.compensation.calibration.experiments import (
-    _hold,
+    PUSH_DIRECTIONS,
     calibrate_tool,
+    hold_still,
+    push_poses,
     simulate_push_experiment,
     simulate_robot_tracker,
     simulate_tool_pivot,
@@ -58,8 +60,8 @@ def _touch_landmarks(cell, X_WI_true: np.ndarray, L_I: np.ndarray, fle: float, X
     for p in L_I:
         miss = rng.normal(0.0, fle / np.sqrt(3), 3)
         q = cell.guide_burr_to((X_WI_true @ np.append(p + miss, 1.0))[:3], R, q)
-        _, tool_poses = _hold(cell, q, 0.3, "tool")
-        _, drb = _hold(cell, q, 0.3, "patient")
+        _, tool_poses = hold_still(cell, q, 0.3, "tool")
+        _, drb = hold_still(cell, q, 0.3, "patient")
         measured_W.append(np.mean([(X_WO @ X @ X_MT)[:3, 3] for X in tool_poses], axis=0))
         X_OD.extend(drb)
     return np.array(measured_W), X_OD
@@ -77,10 +79,7 @@ def calibrate(world: WorldParams, X_WI_true: np.ndarray, bed_I: np.ndarray, log=
     reg_rt, _, _ = simulate_robot_tracker(cell, X_MT, n_points=15, half_size=0.05)
     X_WO = reg_rt.X_AB
     log(f"robot-tracker   FRE {reg_rt.fre * 1e3:.3f} mm over {reg_rt.n} points")
-    poses = [q0 + np.deg2rad(d) for d in ([0, 0, 0, 0, 0, 0], [20, -10, 10, 30, 10, -30], [-20, 10, -15, -30, -10, 30],
-                                          [10, 15, -20, 60, 20, 45], [-10, -15, 20, -45, -15, -60])]
-    dirs = np.vstack([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [0, 1, 1], [1, 0, 1]]) / np.sqrt(2)])
-    pushes = simulate_push_experiment(cell, poses, 25.0 * dirs, X_MT, X_WO)
+    pushes = simulate_push_experiment(cell, push_poses(q0), 25.0 * PUSH_DIRECTIONS, X_MT, X_WO)
     ident = identify(pushes, robot)
     stiffness = ident.to_json()
     # the paper's experiment: the pushes at the milling pose alone, its diagonal tool-frame stiffness

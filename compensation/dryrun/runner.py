@@ -285,7 +285,7 @@ def registered_placement(world, cal, X_WI_true: np.ndarray, plan, r: float, n_po
     static errors of the chain (the tool calibration's offset, the tracker's volumetric error
     between the tool marker and the DRB, the landmarks' FLE) are the registration's share of the
     error; what is left, the compensation's."""
-    from ronaf.compensation.calibration.experiments import _hold
+    from ronaf.compensation.calibration.experiments import hold_still
     from ronaf.compensation.calibration.registration import paired_point
     from ronaf.compensation.dryrun.world import make_cell, still
     from ronaf.models.poses import invert_pose
@@ -299,8 +299,8 @@ def registered_placement(world, cal, X_WI_true: np.ndarray, plan, r: float, n_po
     for k in rows:
         q = plan.q[k]
         cell.reset(q)
-        _, tools = _hold(cell, q, 0.4, "tool")
-        _, drbs = _hold(cell, q, 0.4, "patient")
+        _, tools = hold_still(cell, q, 0.4, "tool")
+        _, drbs = hold_still(cell, q, 0.4, "patient")
         X_OD = np.mean(drbs, axis=0)
         true_I.append((X_IW @ cell.step(q).X_WT_actual)[:3, 3])
         meas_P.append(np.mean([(X_ID @ invert_pose(X_OD) @ X @ cal.X_MT)[:3, 3] for X in tools], axis=0))

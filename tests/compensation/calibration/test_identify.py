@@ -2,6 +2,7 @@
 
 import numpy as np
 
+from ronaf.compensation.calibration.experiments import PUSH_DIRECTIONS, push_poses
 from ronaf.compensation.calibration.identify import PushData, identify
 from ronaf.models.robot import Robot
 from ronaf.models.stiffness import JointStiffness
@@ -10,14 +11,10 @@ from ronaf.models.stiffness import JointStiffness
 def _pushes(robot, compliance_T, noise=2e-6, seed=0):
     """25 N pushes along 9 directions at 5 poses; displacement = compliance_T(q) F (tool frame) + noise."""
     rng = np.random.default_rng(seed)
-    q0 = robot.nominal_q
-    poses = [q0 + np.deg2rad(d) for d in ([0, 0, 0, 0, 0, 0], [20, -10, 10, 30, 10, -30], [-20, 10, -15, -30, -10, 30],
-                                          [10, 15, -20, 60, 20, 45], [-10, -15, 20, -45, -15, -60])]
-    dirs = np.vstack([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [0, 1, 1], [1, 0, 1]]) / np.sqrt(2)])
     F, d, q = [], [], []
-    for qi in poses:
+    for qi in push_poses(robot.nominal_q):
         C = compliance_T(qi)
-        for u in dirs:
+        for u in PUSH_DIRECTIONS:
             F.append(25.0 * u)
             d.append(C @ F[-1] + rng.normal(0, noise, 3))
             q.append(qi)

@@ -4,7 +4,7 @@ where it was planned (no zenoh)."""
 import numpy as np
 import pytest
 
-from ronaf.compensation.calibration.experiments import simulate_push_experiment
+from ronaf.compensation.calibration.experiments import PUSH_DIRECTIONS, push_poses, simulate_push_experiment
 from ronaf.compensation.calibration.identify import identify
 from ronaf.compensation.precomp.precompensate import nominal_X_WI, precompensate
 from ronaf.models.cell import ForceProfile, SimCell
@@ -96,11 +96,7 @@ def test_identified_model_takes_90_percent_of_the_deflection(robot, trajectory, 
     cell = SimCell(robot=robot, compliance=true, seed=11)
     X_MT, _ = calibrate_tool(*simulate_tool_pivot(cell))
     X_WO = simulate_robot_tracker(cell, X_MT)[0].X_AB
-    q0 = robot.nominal_q
-    poses = [q0 + np.deg2rad(d) for d in ([0, 0, 0, 0, 0, 0], [20, -10, 10, 30, 10, -30], [-20, 10, -15, -30, -10, 30],
-                                          [10, 15, -20, 60, 20, 45], [-10, -15, 20, -45, -15, -60])]
-    dirs = np.vstack([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [0, 1, 1], [1, 0, 1]]) / np.sqrt(2)])
-    data = simulate_push_experiment(cell, poses, 25.0 * dirs, X_MT, X_WO)
+    data = simulate_push_experiment(cell, push_poses(robot.nominal_q), 25.0 * PUSH_DIRECTIONS, X_MT, X_WO)
     ident = identify(data, robot)
     assert ident.choice[0] == "joint", ident.choice  # the pose-dependent model explains the pushes best
     assert ident.kq is not None and ident.r2_joint.min() > 0.98, ident.notes
