@@ -236,6 +236,11 @@ class Robot:
         return int(self.model.nq)
 
     @property
+    def joint_names(self) -> tuple[str, ...]:
+        """The URDF's joint names, in the order of q."""
+        return tuple(str(n) for n in self.model.names[1:])
+
+    @property
     def q_min(self) -> np.ndarray:
         """Lower joint limits (rad)."""
         return np.array(self.model.lowerPositionLimit)

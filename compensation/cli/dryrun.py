@@ -46,6 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "listening on --listen so another process can watch ronaf/<cell>/... (variants one after another)")
     p.add_argument("--listen", default="tcp/127.0.0.1:7447", metavar="ENDPOINT", help="with --realtime (default %(default)s)")
     p.add_argument("--cell", default="ronaf", metavar="NAME", help="with --realtime: the key prefix ronaf/NAME (default ronaf)")
+    p.add_argument("--wire", choices=("ronaf", "ros2"), default=None,
+                   help="with --realtime: the wire profile of the cell and the streamer (default: [wire] profile, else "
+                        "ronaf); ros2 puts them on the ROS 2 topics of docs/ROS2.md, for RViz or Foxglove to watch")
     p.add_argument("--jobs", type=int, default=None, metavar="N",
                    help="variants streamed at the same time, each in its own process (default: all of them; the "
                         "lockstep has no deadlines, and the variants differ in length, so sharing the cores finishes soonest)")
@@ -115,8 +118,17 @@ def run(args: argparse.Namespace) -> int:
     if args.world is not None:
         sim["world"] = args.world
     worlds = [world_params(sim | {"seed": s}) for s in seeds]  # every seed's world checked before anything runs
+    wire = None
+    if args.realtime:
+        from ronaf.compensation.service.profiles import WireProfile
+        from ronaf.models.robot import Robot
+
+        names = () if cfg.get("ros2", {}).get("joint_names") else Robot().joint_names
+        wire = WireProfile.from_config(cfg, args.wire, args.cell, names)
+    elif args.wire is not None:
+        raise RonafValueError("--wire needs --realtime (the lockstep dry run speaks ronaf's own wire in one process)")
     opts = DryRunOptions(str(args.shape), args.units, check_variants(args.variants), args.realtime, args.listen,
-                         args.cell, args.jobs)
+                         args.cell, args.jobs, wire)
     out = Path(args.out)
     stage = _staging(out)
     main_thread = threading.current_thread() is threading.main_thread()  # only there can a handler be set

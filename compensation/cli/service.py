@@ -28,6 +28,22 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scouting", action="store_true", help="enable multicast scouting (off by default)")
 
 
+def add_wire(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--wire", choices=("ronaf", "ros2"), default=None,
+                   help="wire profile: ronaf (ronaf's own messages on ronaf/<cell>/..., docs/PROTOCOL.md) or ros2 (a ROS 2 "
+                        "node of an rmw_zenoh graph: CDR on the ros2_control topics, docs/ROS2.md); default: the config's "
+                        "[wire] profile, else ronaf")
+
+
+def wire_profile(args, cfg: dict):
+    """The WireProfile of --wire, [wire] and [ros2], with the URDF's joint names as the default."""
+    from ronaf.compensation.service.profiles import WireProfile
+    from ronaf.models.robot import Robot
+
+    names = () if cfg.get("ros2", {}).get("joint_names") else Robot().joint_names
+    return WireProfile.from_config(cfg, getattr(args, "wire", None), args.cell, names)
+
+
 def _session(args, mode: str = "peer"):
     import zenoh
 
@@ -109,6 +125,7 @@ def add_sim(p: argparse.ArgumentParser) -> None:
                         "at the plan's placement); without it the arm runs unloaded")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after this long (default: run until Ctrl-C)")
     p.add_argument("--no-ft-after", type=float, default=None, metavar="S", help="silence the F/T after this time (tests)")
+    add_wire(p)
     add_realtime(p)
 
 
@@ -143,9 +160,12 @@ def run_sim(args) -> int:
     cfg = read_config(args.config) if args.config else {}
     plan = StreamPlan.from_dir(args.plan) if args.plan else None
     cell = sim_cell_from_config(cfg, plan)
+    wire = wire_profile(args, cfg)
     s = _session(args)
-    node = SimNode(s, cell, args.cell, ft_enabled=(lambda t: t < args.no_ft_after) if args.no_ft_after is not None else None)
-    print(f"ronaf sim: cell {args.cell}, {1 / cell.dt:.0f} Hz, {'plan forces' if plan else 'unloaded'}", file=sys.stderr, flush=True)
+    node = SimNode(s, cell, args.cell, ft_enabled=(lambda t: t < args.no_ft_after) if args.no_ft_after is not None else None,
+                   wire=wire)
+    print(f"ronaf sim: cell {args.cell}, wire {wire.name}, {1 / cell.dt:.0f} Hz, {'plan forces' if plan else 'unloaded'}",
+          file=sys.stderr, flush=True)
     _run_until_stopped(args, cfg, node)
     node.close()
     s.close()
@@ -164,6 +184,10 @@ def add_serve(p: argparse.ArgumentParser) -> None:
                    help="timer: a setpoint every dt on the streamer's clock (default); ft: one per F/T sample, computed "
                         "as it arrives (for a controller clocked by its F/T sensor; a watchdog still ticks when the "
                         "samples stop, so a silent sensor holds and feed-holds as with the timer)")
+    p.add_argument("--plan", type=Path, default=None, metavar="DIR",
+                   help="a plan directory (ronaf plan) loaded at start, so a start command or service call runs it "
+                        "without ronaf stream")
+    add_wire(p)
     add_realtime(p)
 
 
@@ -173,11 +197,18 @@ def run_serve(args) -> int:
     from ronaf.compensation.service.loop import lateness_summary
     from ronaf.compensation.service.config import read_config
 
+    from ronaf.compensation.precomp.plandir import StreamPlan
+
     cfg = read_config(args.config) if args.config else {}
+    wire = wire_profile(args, cfg)
+    plan = StreamPlan.from_dir(args.plan) if args.plan else None
     rec = Recorder(args.record) if args.record else None
     s = _session(args)
-    st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec, clock=args.clock)
-    print(f"ronaf serve: cell {args.cell}, clock {args.clock}, waiting for a plan (ronaf stream PLAN_DIR)", file=sys.stderr, flush=True)
+    st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec, clock=args.clock, wire=wire)
+    if plan is not None:
+        st.load(plan)
+    waiting = f"plan {args.plan} loaded, waiting for start" if plan is not None else "waiting for a plan (ronaf stream PLAN_DIR)"
+    print(f"ronaf serve: cell {args.cell}, wire {wire.name}, clock {args.clock}, {waiting}", file=sys.stderr, flush=True)
     stats = _run_until_stopped(args, cfg, st)
     st.close()
     s.close()
@@ -192,67 +223,125 @@ def run_serve(args) -> int:
 def add_stream(p: argparse.ArgumentParser) -> None:
     p.add_argument("plan", type=Path, metavar="PLAN_DIR", help="a plan directory from ronaf plan")
     add_common(p)
+    add_wire(p)
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="give up after this long (default: plan duration + 60 s)")
 
 
 def run_stream(args) -> int:
+    """Load a plan into the streamer (ronaf/<cell>/run on either profile), start it (a control
+    message, or the start service on ros2), follow the status until the run ends."""
+    from ronaf.compensation.service.config import read_config
     from ronaf.compensation.service.plans import pack_plan
-    from ronaf.compensation.service.wire import Command, Control, State, decode, encode, key
+    from ronaf.compensation.service.wire import key
 
+    cfg = read_config(args.config) if args.config else {}
+    wire = wire_profile(args, cfg)
     data = pack_plan(args.plan)
     s = _session(args)
-    done = threading.Event()
-    last = {"index": 0, "state": None, "text": ""}
-    outcome = {}
+    try:
+        client = _StreamClient(s, wire)
+        replies = list(s.get(key(args.cell, "run"), payload=data, timeout=30.0))
+        if not replies:
+            print(f"ronaf stream: no streamer answered on {key(args.cell, 'run')} (is ronaf serve running and connected?)",
+                  file=sys.stderr)
+            return 2
+        r = replies[0]
+        if r.err is not None:
+            print(f"ronaf stream: the streamer refused the plan: {json.loads(r.err.payload.to_bytes()).get('error')}", file=sys.stderr)
+            return 2
+        info = json.loads(r.ok.payload.to_bytes())
+        ok, why = client.command("start")
+        if not ok:
+            print(f"ronaf stream: the streamer refused the start: {why}", file=sys.stderr)
+            return 2
+        return client.follow(info["rows"], args.timeout or info["duration_s"] + 60.0)
+    finally:
+        s.close()
 
-    def on_status(sample):
+
+class _StreamClient:
+    """``ronaf stream``'s view of a streamer: its status and setpoints (counted, for the progress),
+    and its commands, on either wire profile. On ros2 it listens without liveliness tokens, so it
+    never counts as a subscriber of the setpoints (which is what the streamer's start check asks)."""
+
+    def __init__(self, session, wire) -> None:
+        from ronaf.compensation.service.wire import State
+
+        self.s, self.wire = session, wire
+        self.done = threading.Event()
+        self.last = {"index": 0, "state": None, "text": ""}
+        self.final = (State.FINISHED, State.STOPPED, State.PAUSED)
+        if wire.name == "ros2":
+            r2 = wire.ros2
+            keys = (r2.key("status"), r2.key("setpoint"))
+        else:
+            from ronaf.compensation.service.wire import key
+
+            keys = (key(wire.cell, "status"), key(wire.cell, "robot", "setpoint"))
+        self.subs = [session.declare_subscriber(keys[0], self._on_status), session.declare_subscriber(keys[1], self._on_setpoint)]
+        self._seq = 0
+
+    def _on_status(self, sample) -> None:
+        from ronaf.compensation.service.wire import State, decode
+
         try:
-            m = decode(sample.payload.to_bytes())
-        except Exception:  # noqa: BLE001
+            if self.wire.name == "ros2":
+                from ronaf.compensation.service.ros2_codec import decode_status
+
+                name, _, index, text, _ = decode_status(sample.payload.to_bytes())
+                state = State[name.upper()]
+            else:
+                m = decode(sample.payload.to_bytes())
+                state, text = m.state, m.text
+        except Exception:  # noqa: BLE001 - not a status this client reads: ignored
             return
-        print(f"\n[{m.state.name.lower()}] {m.text}", file=sys.stderr, flush=True)
-        last["state"], last["text"] = m.state, m.text
-        if m.state in (State.FINISHED, State.STOPPED, State.PAUSED):
-            outcome["state"] = m.state
-            done.set()
+        print(f"\n[{state.name.lower()}] {text}", file=sys.stderr, flush=True)
+        self.last["state"], self.last["text"] = state, text
+        if state in self.final:
+            self.done.set()
 
-    def on_setpoint(sample):
+    def _on_setpoint(self, sample) -> None:
+        from ronaf.compensation.service.wire import decode
+
+        if self.wire.name == "ros2":
+            self.last["index"] += 1  # the ROS 2 setpoint carries no plan index: counted
+            return
         try:
-            last["index"] = decode(sample.payload.to_bytes()).index
+            self.last["index"] = decode(sample.payload.to_bytes()).index
         except Exception:  # noqa: BLE001
             pass
 
-    subs = [s.declare_subscriber(key(args.cell, "status"), on_status),
-            s.declare_subscriber(key(args.cell, "robot", "setpoint"), on_setpoint)]
-    replies = list(s.get(key(args.cell, "run"), payload=data, timeout=30.0))
-    if not replies:
-        print(f"ronaf stream: no streamer answered on {key(args.cell, 'run')} (is ronaf serve running and connected?)", file=sys.stderr)
-        s.close()
-        return 2
-    r = replies[0]
-    if r.err is not None:
-        print(f"ronaf stream: the streamer refused the plan: {json.loads(r.err.payload.to_bytes()).get('error')}", file=sys.stderr)
-        s.close()
-        return 2
-    info = json.loads(r.ok.payload.to_bytes())
-    rows = info["rows"]
-    s.put(key(args.cell, "control"), encode(Control(1, time.monotonic(), Command.START)))
-    stop_requested = threading.Event()
-    signal.signal(signal.SIGINT, lambda *a: stop_requested.set())
-    deadline = time.monotonic() + (args.timeout or info["duration_s"] + 60.0)
-    while not done.wait(0.25):
-        print(f"\rstreaming {last['index']}/{rows} setpoints ({100 * last['index'] / max(rows, 1):5.1f} %)",
-              end="", file=sys.stderr, flush=True)
-        if stop_requested.is_set() or time.monotonic() > deadline:
-            s.put(key(args.cell, "control"), encode(Control(2, time.monotonic(), Command.STOP)))
-            stop_requested.clear()
-            deadline = time.monotonic() + 10.0
-    for x in subs:
-        x.undeclare()
-    s.close()
-    state = outcome.get("state")
-    print(f"outcome: {state.name.lower() if state else 'unknown'} at setpoint {last['index']}/{rows}: {last['text']}", file=sys.stderr)
-    return 0 if state == State.FINISHED else 1
+    def command(self, name: str) -> tuple[bool, str]:
+        from ronaf.compensation.service.wire import Command, Control, encode, key
+
+        self._seq += 1
+        if self.wire.name == "ros2":
+            from ronaf.compensation.service.ros2_node import call_trigger
+
+            r2 = self.wire.ros2
+            return call_trigger(self.s, r2.domain_id, r2.topics[name], r2.namespace)
+        self.s.put(key(self.wire.cell, "control"), encode(Control(self._seq, time.monotonic(), Command[name.upper()])))
+        return True, "sent"
+
+    def follow(self, rows: int, timeout: float) -> int:
+        from ronaf.compensation.service.wire import State
+
+        stop_requested = threading.Event()
+        signal.signal(signal.SIGINT, lambda *a: stop_requested.set())
+        deadline = time.monotonic() + timeout
+        while not self.done.wait(0.25):
+            i = min(self.last["index"], rows)
+            print(f"\rstreaming {i}/{rows} setpoints ({100 * i / max(rows, 1):5.1f} %)", end="", file=sys.stderr, flush=True)
+            if stop_requested.is_set() or time.monotonic() > deadline:
+                self.command("stop")
+                stop_requested.clear()
+                deadline = time.monotonic() + 10.0
+        for x in self.subs:
+            x.undeclare()
+        state = self.last["state"]
+        print(f"outcome: {state.name.lower() if state else 'unknown'} at setpoint {min(self.last['index'], rows)}/{rows}: "
+              f"{self.last['text']}", file=sys.stderr)
+        return 0 if state == State.FINISHED else 1
 
 
 # --------------------------------------------------------------------------- replay
@@ -264,27 +353,36 @@ def add_replay(p: argparse.ArgumentParser) -> None:
 
 
 def run_replay(args) -> int:
-    from ronaf.compensation.service.recording import read_recording, summarize
+    from ronaf.compensation.service.recording import ENCODING, read_recording, recording_in_progress, summarize
 
-    summ = summarize(args.file)
+    path, in_progress = args.file, False
+    if not path.is_file() and (tmp := recording_in_progress(path)) is not None:
+        print(f"{path} is still being recorded (the run is still going): reading what {tmp.name} holds so far, "
+              "up to its last complete chunk", file=sys.stderr)
+        path, in_progress = tmp, True
+    summ = summarize(path, in_progress)
     print(f"recording {args.file}: {sum(summ['counts'].values())} messages over {summ['span_s']:.2f} s, {summ['invalid']} invalid")
     for k, n in sorted(summ["counts"].items()):
         print(f"  {n:8d}  {k}")
     for t, state, text in summ["status"]:
         print(f"  status {state.lower():10s} {text}")
     if args.publish:
-        from ronaf.compensation.service.wire import encode
+        import os
+
+        from ronaf.compensation.service.ros2_names import encode_attachment
 
         s = _session(args)
         t_first = None
         t_start = time.monotonic()
-        for k, t, m in read_recording(args.file):
-            if isinstance(m, Exception):
+        gid, seq = os.urandom(16), 0
+        for r in read_recording(path, in_progress):
+            if isinstance(r.msg, Exception):
                 continue
-            t_first = t if t_first is None else t_first
-            wait = (t - t_first) / args.speed - (time.monotonic() - t_start)
+            t_first = r.log_time_s if t_first is None else t_first
+            wait = (r.log_time_s - t_first) / args.speed - (time.monotonic() - t_start)
             if wait > 0:
                 time.sleep(wait)
-            s.put(k, encode(m))
+            seq += 1  # CDR samples carry rmw_zenoh's attachment, as their subscribers expect
+            s.put(r.key, r.data, attachment=None if r.encoding == ENCODING else encode_attachment(seq, time.time_ns(), gid))
         s.close()
     return 0

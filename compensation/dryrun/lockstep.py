@@ -185,11 +185,11 @@ def run_variant(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.n
 
 def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig,
                          listen: str, cell_name: str, progress=None, material: str = "bone",
-                         tool_radius: float = 2.25e-3) -> VariantRun:
+                         tool_radius: float = 2.25e-3, wire=None) -> VariantRun:
     """One variant at wall-clock pace: the simulated cell and the streamer each tick on their own
     thread (as ``ronaf sim`` and ``ronaf serve`` do), the streamer's session listening on ``listen``,
-    so another process can connect there and watch ``ronaf/<cell>/...``. Deadline misses are the
-    streamer's and the cell's late ticks."""
+    so another process can connect there and watch ``ronaf/<cell>/...`` (or, with the ros2 ``wire``
+    profile, the ROS 2 topics). Deadline misses are the streamer's and the cell's late ticks."""
     import threading
 
     import zenoh
@@ -202,8 +202,8 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
     cell, stock = variant_cell(plan, truth, X_WI_true, material, tool_radius)
     a = zenoh.open(make_config(listen=[listen]))
     b = zenoh.open(make_config(connect=[listen]))
-    node = SimNode(b, cell, cell=cell_name)
-    streamer = Streamer(a, cell=cell_name, robot=cell.robot, config=config)
+    node = SimNode(b, cell, cell=cell_name, wire=wire)
+    streamer = Streamer(a, cell=cell_name, robot=cell.robot, config=config, wire=wire)
     streamer.load(plan)
     corr = streamer.corrector
     trace = _Trace(plan, cell, X_WI_true)

@@ -22,7 +22,8 @@ MM = 1e-3
 @dataclass(frozen=True)
 class DryRunOptions:
     """What a dry run is asked for: the implant shape (a mesh path or 'dummy') and its units, the
-    variants, and for a wall-clock run the endpoint and cell name the streamer uses."""
+    variants, and for a wall-clock run the endpoint and cell name the streamer uses and the wire
+    profile it and the cell speak (None: ronaf's own)."""
 
     shape: str = "dummy"
     units: str | None = None
@@ -31,6 +32,7 @@ class DryRunOptions:
     listen: str = "tcp/127.0.0.1:7447"
     cell: str = "ronaf"
     jobs: int | None = None
+    wire: object = None  # a WireProfile, with --realtime
 
 
 _PROGRESS = None  # in a worker: the run's shared progress array (one slot per variant, 0..1)
@@ -212,7 +214,8 @@ def stream_variants(opts: DryRunOptions, configs, world, X_WI_true, material, r,
     names = streamed(opts.variants)
     bar.start(sum(configs[n][0].duration for n in names))
     _log(f"streaming {len(names)} variants over embedded zenoh, "
-         + (f"at wall-clock pace on {opts.listen}, cell {opts.cell!r} ..." if opts.realtime else "in lockstep ..."))
+         + (f"at wall-clock pace on {opts.listen}, cell {opts.cell!r}, wire {getattr(opts.wire, 'name', 'ronaf')} ..."
+            if opts.realtime else "in lockstep ..."))
     if not opts.realtime:
         runs = _run_parallel(pool, shared_progress, names, configs, world, X_WI_true, material, r, bar)
     else:
@@ -221,7 +224,7 @@ def stream_variants(opts: DryRunOptions, configs, world, X_WI_true, material, r,
             p, c = configs[name]
             runs[name] = run_variant_realtime(name, p, world, X_WI_true, c, opts.listen, opts.cell,
                                               lambda frac, p=p, d=done, n=name: bar.show(d + frac * p.duration, n),
-                                              material, r)
+                                              material, r, wire=opts.wire)
             done += p.duration
     bar.close()
     if "paper" in opts.variants and "paper" not in runs:

@@ -73,10 +73,9 @@ def weak_callback(method):
     objects alive that long (at exit nanobind reports them as leaked)."""
     ref = weakref.WeakMethod(method)
 
-    def call(arg) -> None:
+    def call(arg):
         m = ref()
-        if m is not None:
-            m(arg)
+        return m(arg) if m is not None else None
 
     return call
 

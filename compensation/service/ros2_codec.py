@@ -17,13 +17,15 @@ import numpy as np
 
 from ronaf.compensation.online.messages import RobotState, Status, TrackerPose, Wrench
 from ronaf.compensation.service.ros2_names import ROS_TYPES, typestore
+from ronaf.compensation.service.wire import FORCE_LIMIT, POS_LIMIT, Q_LIMIT, TORQUE_LIMIT, WireError
 from ronaf.models.errors import RonafValueError
 
 FUTURE_TOLERANCE_S = 0.5  # a stamp further ahead of the receiver's clock than this is refused
 
 
-class Ros2Rejected(RonafValueError):
-    """An incoming ROS 2 message ronaf does not take (the text says why)."""
+class Ros2Rejected(WireError):
+    """An incoming ROS 2 message ronaf does not take; ``kind`` (cdr, frame, joints, nonfinite,
+    future, range) is what the streamer counts, the text says why."""
 
 
 def _types():
@@ -48,7 +50,7 @@ def _decode(payload: bytes, role: str):
     try:
         return typestore().deserialize_cdr(bytes(payload), ROS_TYPES[role])
     except Exception as e:  # noqa: BLE001 - any malformed CDR: rosbags raises several kinds
-        raise Ros2Rejected(f"{ROS_TYPES[role]}: malformed CDR ({type(e).__name__}: {e})") from None
+        raise Ros2Rejected("cdr", f"{ROS_TYPES[role]}: malformed CDR ({type(e).__name__}: {e})") from None
 
 
 def _encode(msg, role: str) -> bytes:
@@ -57,9 +59,11 @@ def _encode(msg, role: str) -> bytes:
 
 def _check_time(t: float, now: float | None, what: str) -> None:
     if not math.isfinite(t):
-        raise Ros2Rejected(f"{what}: stamp is not finite")
+        raise Ros2Rejected("nonfinite", f"{what}: stamp is not finite")
     if now is not None and t > now + FUTURE_TOLERANCE_S:
-        raise Ros2Rejected(f"{what}: stamp {t:.3f} s is {t - now:.3f} s in the future")
+        raise Ros2Rejected("future", f"{what}: stamp {t:.3f} s is {t - now:.3f} s in the future")
+    if t < 0:
+        raise Ros2Rejected("range", f"{what}: negative stamp {t}")
 
 
 def encode_setpoint(q: np.ndarray, joint_names: tuple[str, ...]) -> bytes:
@@ -80,13 +84,15 @@ def decode_joint_state(payload: bytes, joint_names: tuple[str, ...], seq: int, n
     names = list(m.name)
     pos = np.asarray(m.position, float)
     if len(pos) != len(names):
-        raise Ros2Rejected(f"JointState: {len(names)} names but {len(pos)} positions")
+        raise Ros2Rejected("joints", f"JointState: {len(names)} names but {len(pos)} positions")
     missing = [n for n in joint_names if n not in names]
     if missing:
-        raise Ros2Rejected(f"JointState: joints {missing} missing (got {names})")
+        raise Ros2Rejected("joints", f"JointState: joints {missing} missing (got {names})")
     q = np.array([pos[names.index(n)] for n in joint_names])
     if not np.all(np.isfinite(q)):
-        raise Ros2Rejected("JointState: a position is NaN or inf")
+        raise Ros2Rejected("nonfinite", "JointState: a position is NaN or inf")
+    if np.max(np.abs(q)) > Q_LIMIT:
+        raise Ros2Rejected("range", "JointState: a joint angle beyond 4 pi")
     t = _seconds(m.header)
     _check_time(t, now, "JointState")
     return RobotState(seq, t, q)
@@ -96,11 +102,13 @@ def decode_wrench(payload: bytes, frame_id: str, seq: int, now: float | None = N
     """The F/T wrench (N, N m) in the sensor frame; its header's frame must be ``frame_id``."""
     m = _decode(payload, "wrench")
     if m.header.frame_id != frame_id:
-        raise Ros2Rejected(f"WrenchStamped: frame {m.header.frame_id!r}, expected {frame_id!r}")
+        raise Ros2Rejected("frame", f"WrenchStamped: frame {m.header.frame_id!r}, expected {frame_id!r}")
     f, tq = m.wrench.force, m.wrench.torque
     w = np.array([f.x, f.y, f.z, tq.x, tq.y, tq.z], float)
     if not np.all(np.isfinite(w)):
-        raise Ros2Rejected("WrenchStamped: a component is NaN or inf")
+        raise Ros2Rejected("nonfinite", "WrenchStamped: a component is NaN or inf")
+    if np.max(np.abs(w[:3])) > FORCE_LIMIT or np.max(np.abs(w[3:])) > TORQUE_LIMIT:
+        raise Ros2Rejected("range", "WrenchStamped: beyond any physical sensor range")
     t = _seconds(m.header)
     _check_time(t, now, "WrenchStamped")
     return Wrench(seq, t, seq, False, w)
@@ -110,15 +118,17 @@ def decode_pose(payload: bytes, frame_id: str, body: str, seq: int, now: float |
     """A tracked body's pose in the tracker frame (m; quaternion w, x, y, z, unit)."""
     m = _decode(payload, "pose")
     if m.header.frame_id != frame_id:
-        raise Ros2Rejected(f"PoseStamped ({body}): frame {m.header.frame_id!r}, expected {frame_id!r}")
+        raise Ros2Rejected("frame", f"PoseStamped ({body}): frame {m.header.frame_id!r}, expected {frame_id!r}")
     p = np.array([m.pose.position.x, m.pose.position.y, m.pose.position.z], float)
     o = m.pose.orientation
     quat = np.array([o.w, o.x, o.y, o.z], float)
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(quat))):
-        raise Ros2Rejected(f"PoseStamped ({body}): a value is NaN or inf")
+        raise Ros2Rejected("nonfinite", f"PoseStamped ({body}): a value is NaN or inf")
     n = float(np.linalg.norm(quat))
     if abs(n - 1.0) > 1e-3:
-        raise Ros2Rejected(f"PoseStamped ({body}): quaternion norm {n:.4f}, not 1")
+        raise Ros2Rejected("range", f"PoseStamped ({body}): quaternion norm {n:.4f}, not 1")
+    if np.max(np.abs(p)) > POS_LIMIT:
+        raise Ros2Rejected("range", f"PoseStamped ({body}): position beyond 10 m")
     t = _seconds(m.header)
     _check_time(t, now, "PoseStamped")
     return TrackerPose(seq, t, body, seq, True, p, quat / n)
@@ -142,3 +152,71 @@ def encode_status(s: Status, node_name: str, level: int) -> bytes:
     st = T["diagnostic_msgs/msg/DiagnosticStatus"](level=int(level), name=f"{node_name}: stream",
                                                    message=s.text, hardware_id=node_name, values=values)
     return _encode(T["diagnostic_msgs/msg/DiagnosticArray"](header=_header(s.t_source, ""), status=[st]), "status")
+
+
+def decode_status(payload: bytes) -> tuple[str, int, int, str, int]:
+    """(state, reason code, plan index, text, level) from a DiagnosticArray ``encode_status`` made."""
+    m = _decode(payload, "status")
+    if len(m.status) != 1:
+        raise Ros2Rejected("range", f"DiagnosticArray: {len(m.status)} statuses, 1 expected")
+    st = m.status[0]
+    kv = {v.key: v.value for v in st.values}
+    try:
+        return kv["state"], int(kv["reason"]), int(kv["plan_index"]), st.message, int(st.level)
+    except (KeyError, ValueError) as e:
+        raise Ros2Rejected("range", f"DiagnosticArray: not a ronaf stream status ({e})") from None
+
+
+# ------------------------------------------------------------------ the simulated cell's side
+def decode_setpoint(payload: bytes, n_joints: int) -> np.ndarray:
+    """The joint setpoint (rad) from a Float64MultiArray of ``n_joints`` finite values in range."""
+    m = _decode(payload, "setpoint")
+    q = np.asarray(m.data, float)
+    if q.shape != (n_joints,):
+        raise Ros2Rejected("joints", f"Float64MultiArray: {q.size} values, {n_joints} joints expected")
+    if not np.all(np.isfinite(q)):
+        raise Ros2Rejected("nonfinite", "Float64MultiArray: a value is NaN or inf")
+    if np.max(np.abs(q)) > Q_LIMIT:
+        raise Ros2Rejected("range", "Float64MultiArray: a joint angle beyond 4 pi")
+    return q
+
+
+def encode_joint_state(q: np.ndarray, joint_names: tuple[str, ...], t: float) -> bytes:
+    """The robot's measured joint positions (rad) as joint_state_broadcaster publishes them."""
+    return _encode(_types()["sensor_msgs/msg/JointState"](
+        header=_header(t, ""), name=list(joint_names), position=np.asarray(q, float),
+        velocity=np.zeros(0), effort=np.zeros(0)), "joint_state")
+
+
+def encode_wrench(w: np.ndarray, t: float, frame_id: str) -> bytes:
+    """A wrench (N, N m) in ``frame_id`` as force_torque_sensor_broadcaster publishes it."""
+    T = _types()
+    fx, fy, fz, tx, ty, tz = (float(v) for v in np.asarray(w, float))
+    V = T["geometry_msgs/msg/Vector3"]
+    return _encode(T["geometry_msgs/msg/WrenchStamped"](header=_header(t, frame_id), wrench=T["geometry_msgs/msg/Wrench"](
+        force=V(x=fx, y=fy, z=fz), torque=V(x=tx, y=ty, z=tz))), "wrench")
+
+
+def encode_pose(p: np.ndarray, quat: np.ndarray, t: float, frame_id: str) -> bytes:
+    """A tracked body's pose (m; quaternion w, x, y, z) in ``frame_id``."""
+    T = _types()
+    x, y, z = (float(v) for v in np.asarray(p, float))
+    qw, qx, qy, qz = (float(v) for v in np.asarray(quat, float))
+    return _encode(T["geometry_msgs/msg/PoseStamped"](header=_header(t, frame_id), pose=T["geometry_msgs/msg/Pose"](
+        position=T["geometry_msgs/msg/Point"](x=x, y=y, z=z),
+        orientation=T["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw))), "pose")
+
+
+def encode_trigger_request() -> bytes:
+    """An std_srvs/srv/Trigger request (it has no fields)."""
+    return bytes(typestore().serialize_cdr(_types()["std_srvs/srv/Trigger_Request"](structure_needs_at_least_one_member=0),
+                                           "std_srvs/srv/Trigger_Request"))
+
+
+def decode_trigger_response(payload: bytes) -> tuple[bool, str]:
+    """(success, message) of an std_srvs/srv/Trigger response."""
+    try:
+        m = typestore().deserialize_cdr(bytes(payload), "std_srvs/srv/Trigger_Response")
+    except Exception as e:  # noqa: BLE001 - malformed CDR
+        raise Ros2Rejected("cdr", f"Trigger response: malformed CDR ({e})") from None
+    return bool(m.success), str(m.message)

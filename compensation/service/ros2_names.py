@@ -27,12 +27,67 @@ _TYPE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*)/(msg|srv)/([A-Z][A-Za-z0-9]*)$")
 _TOPIC = re.compile(r"^/([A-Za-z_][A-Za-z0-9_]*)(/[A-Za-z_][A-Za-z0-9_]*)*$")
 
 
+SERVICE_TYPE = "std_srvs/srv/Trigger"
+DEFAULT_SERVICES = {"start": "/ronaf/start", "pause": "/ronaf/pause", "resume": "/ronaf/resume", "stop": "/ronaf/stop"}
+
+# std_srvs/srv/Trigger, which rosbags' store lacks: the request, the response, the event rosidl
+# generates for every service, and the service itself as rosidl describes it for its hash
+_TRIGGER = {"Trigger_Request": "uint8 structure_needs_at_least_one_member",
+            "Trigger_Response": "bool success\nstring message",
+            "Trigger_Event": "service_msgs/ServiceEventInfo info\n{p}/Trigger_Request[<=1] request\n"
+                             "{p}/Trigger_Response[<=1] response",
+            "Trigger": "{p}/Trigger_Request request_message\n{p}/Trigger_Response response_message\n"
+                       "{p}/Trigger_Event event_message"}
+# service_msgs/msg/ServiceEventInfo as Jazzy defines it: its client_gid is uint8[16] (rosbags' Jazzy
+# store has char[16], which gives another hash than the one every Jazzy service carries)
+_SERVICE_EVENT_INFO = ("uint8 REQUEST_SENT=0\nuint8 REQUEST_RECEIVED=1\nuint8 RESPONSE_SENT=2\nuint8 RESPONSE_RECEIVED=3\n"
+                       "uint8 event_type\nbuiltin_interfaces/Time stamp\nuint8[16] client_gid\nint64 sequence_number")
+
+
+def _service_defs(pkg: str, parts: dict) -> dict:
+    """Field definitions of a service's types under ``pkg/srv/`` (rosbags parses ``pkg/msg/`` names
+    only: they are parsed there and renamed)."""
+    from rosbags.typesys import get_types_from_msg
+
+    def rename(x):
+        if isinstance(x, str):
+            return x.replace(f"{pkg}/msg/", f"{pkg}/srv/", 1) if x.startswith(f"{pkg}/msg/") else x
+        if isinstance(x, (tuple, list)):
+            return type(x)(rename(i) for i in x)
+        return x
+
+    defs = {}
+    for name, text in parts.items():
+        defs.update(get_types_from_msg(text.format(p=f"{pkg}/msg"), f"{pkg}/msg/{name}"))
+    return {rename(k): rename(v) for k, v in defs.items()}
+
+
 @lru_cache(maxsize=1)
 def typestore():
-    """rosbags' type store of ROS 2 Jazzy (message definitions, CDR, RIHS01)."""
+    """rosbags' type store of ROS 2 Jazzy (message definitions, CDR, RIHS01), with std_srvs'
+    Trigger request and response."""
     from rosbags.typesys import Stores, get_typestore
 
-    return get_typestore(Stores.ROS2_JAZZY)
+    store = get_typestore(Stores.ROS2_JAZZY)
+    defs = _service_defs("std_srvs", _TRIGGER)
+    store.register({k: v for k, v in defs.items() if not k.endswith(("_Event", "/Trigger"))})
+    return store
+
+
+@lru_cache(maxsize=None)
+def service_type_hash(pkg: str = "std_srvs", parts: tuple[tuple[str, str], ...] = ()) -> str:
+    """The RIHS01 hash of a service type (default std_srvs/srv/Trigger; else ``parts``: (name,
+    definition) of its Request, Response, Event and the service, as in ``_TRIGGER``), over the type
+    description rosidl builds for it, with ServiceEventInfo as Jazzy has it."""
+    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+
+    parts = dict(parts) or _TRIGGER
+    store = get_typestore(Stores.EMPTY)
+    store.register({"builtin_interfaces/msg/Time": typestore().fielddefs["builtin_interfaces/msg/Time"]})
+    store.register(get_types_from_msg(_SERVICE_EVENT_INFO, "service_msgs/msg/ServiceEventInfo"))
+    store.register(_service_defs(pkg, parts))
+    name = next(k for k in parts if "_" not in k)
+    return store.hash_rihs01(f"{pkg}/srv/{name}")
 
 
 def dds_type_name(ros_type: str) -> str:
@@ -85,33 +140,39 @@ def qualify(topic: str, namespace: str = "") -> str:
 
 @dataclass(frozen=True)
 class Ros2Settings:
-    """The ``[ros2]`` table: the domain, the node's name and namespace, the robot's joint names in
-    the order the setpoint carries them (None: the URDF's), the topics by role, and the frame ids the
-    F/T wrench and the tracker poses must carry."""
+    """The ``[ros2]`` table: the domain, the node's name and namespace; the robot's joint names as
+    the controller knows them, in ronaf's joint order from base to wrist (None: the URDF's), and the
+    order the setpoint's data carries them in (``command_joints``, forward_command_controller's
+    ``joints``; None: that same order); the topics by role; and the frame ids the F/T wrench and the
+    tracker poses must carry and the commanded burr is given in (the robot's base)."""
 
     domain_id: int = 0
     node_name: str = "ronaf"
     namespace: str = ""
     joint_names: tuple[str, ...] | None = None
-    topics: dict = field(default_factory=lambda: dict(DEFAULT_TOPICS))
+    command_joints: tuple[str, ...] | None = None
+    topics: dict = field(default_factory=lambda: DEFAULT_TOPICS | DEFAULT_SERVICES)
     sensor_frame: str = "ft_sensor"
     tracker_frame: str = "tracker"
+    world_frame: str = "world"
 
     @classmethod
     def from_config(cls, cfg: dict) -> "Ros2Settings":
         t = dict(cfg.get("ros2", {}))
         topics = dict(t.pop("topics", {}))
-        unknown = (set(t) - set(cls.__dataclass_fields__)) | {"topics." + k for k in set(topics) - set(DEFAULT_TOPICS)}
+        unknown = (set(t) - set(cls.__dataclass_fields__)) | \
+            {"topics." + k for k in set(topics) - set(DEFAULT_TOPICS) - set(DEFAULT_SERVICES)}
         if unknown:
             raise RonafValueError(f"[ros2]: unknown keys {sorted(unknown)} (known: {sorted(cls.__dataclass_fields__)}, "
-                                  f"topics.{{{', '.join(DEFAULT_TOPICS)}}})")
-        if "joint_names" in t:
-            names = t["joint_names"]
-            if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names) \
-                    or len(set(names)) != len(names):
-                raise RonafValueError(f"[ros2] joint_names must be a list of distinct names, got {names!r}")
-            t["joint_names"] = tuple(names)
-        s = cls(**t, topics=DEFAULT_TOPICS | topics)
+                                  f"topics.{{{', '.join(list(DEFAULT_TOPICS) + list(DEFAULT_SERVICES))}}})")
+        for k in ("joint_names", "command_joints"):
+            if k in t:
+                names = t[k]
+                if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names) \
+                        or len(set(names)) != len(names):
+                    raise RonafValueError(f"[ros2] {k} must be a list of distinct names, got {names!r}")
+                t[k] = tuple(names)
+        s = cls(**t, topics=DEFAULT_TOPICS | DEFAULT_SERVICES | topics)
         if not re.match(r"^[A-Za-z_][A-Za-z0-9_]*$", s.node_name):
             raise RonafValueError(f"[ros2] node_name {s.node_name!r}: letters, digits and _, not starting with a digit")
         for role, name in s.topics.items():
@@ -137,11 +198,12 @@ def mangle(name: str) -> str:
 
 def liveliness_token(domain_id: int, zid: str, node_id: int, entity_id: int, kind: str, node: str,
                      namespace: str = "/", enclave: str = "/", topic: str | None = None, ros_type: str | None = None,
-                     qos: str = DEFAULT_QOS) -> str:
+                     qos: str = DEFAULT_QOS, hash_: str | None = None) -> str:
     """The liveliness token rmw_zenoh declares for an entity of the graph:
     ``@ros2_lv/<domain>/<zid>/<node id>/<entity id>/<NN|MP|MS|SS|SC>/<enclave>/<namespace>/<node>``
     and, for a publisher, subscription, service or client, ``/<topic>/<DDS type>/<hash>/<qos>``,
-    names mangled (``/`` -> ``%``). ``ros2 node list`` and ``ros2 topic list`` are built from these."""
+    names mangled (``/`` -> ``%``). ``ros2 node list`` and ``ros2 topic list`` are built from these.
+    ``hash_``: the type hash when it is not a message type's (a service's, ``service_type_hash``)."""
     if kind not in ENTITY_KINDS:
         raise RonafValueError(f"entity kind must be one of {', '.join(ENTITY_KINDS)}, got {kind!r}")
     parts = ["@ros2_lv", str(domain_id), zid, str(node_id), str(entity_id), ENTITY_KINDS[kind], mangle(enclave),
@@ -149,7 +211,7 @@ def liveliness_token(domain_id: int, zid: str, node_id: int, entity_id: int, kin
     if kind != "node":
         if topic is None or ros_type is None:
             raise RonafValueError(f"a {kind}'s token needs its topic and type")
-        parts += [mangle(check_topic(topic)), dds_type_name(ros_type), type_hash(ros_type), qos]
+        parts += [mangle(check_topic(topic)), dds_type_name(ros_type), hash_ or type_hash(ros_type), qos]
     return "/".join(parts)
 
 

@@ -10,8 +10,9 @@ import zenoh
 from ronaf.compensation.service.loop import Stats, polled_handler, run_periodic, weak_callback
 from ronaf.compensation.service.realtime import RealtimeSettings, enter_realtime, leave_realtime
 from ronaf.compensation.service.recording import Recorder
+from ronaf.compensation.service.profiles import WireProfile
 from ronaf.compensation.service.sim_bridge import Sequencer, cell_messages
-from ronaf.compensation.service.wire import Setpoint, WireError, decode, encode, key
+from ronaf.compensation.service.wire import WireError
 from ronaf.models.cell import SimCell
 from ronaf.models.jit import warm_up as warm_up_kernels
 
@@ -21,10 +22,13 @@ class SimNode:
     sensors produced. ``ft_enabled(t)`` can silence the F/T (to test staleness). ``ft_latest_only``
     publishes only the newest of the period's F/T samples (the sensor samples at 1 kHz, four per
     4 ms period): the streamer takes the newest sample each cycle and nothing else, so its inputs are
-    the same, with three messages fewer per period (the dry run's lockstep uses it)."""
+    the same, with three messages fewer per period (the dry run's lockstep uses it). ``wire``: the
+    profile it speaks (ronaf's own by default; on ros2 it is a ROS 2 node playing the robot, the F/T
+    and the tracker on their topics)."""
 
     def __init__(self, session: zenoh.Session, sim: SimCell, cell: str = "ronaf", recorder: Recorder | None = None,
-                 ft_enabled=None, ft_latest_only: bool = False, polled: bool = False) -> None:
+                 ft_enabled=None, ft_latest_only: bool = False, polled: bool = False,
+                 wire: WireProfile | None = None) -> None:
         warm_up_kernels()  # the cell's stock and feed-direction kernels, before the first period
         self.ft_latest_only = ft_latest_only
         if ft_latest_only:
@@ -38,29 +42,22 @@ class SimNode:
         self.rejected = 0
         self.lock = threading.Lock()
         self.sequencer = Sequencer()
-        self._pubs: dict[str, zenoh.Publisher] = {}
+        self.port = (wire or WireProfile(cell=cell)).sim_port(session)
+        if recorder is not None:
+            recorder.describe = self.port.channel
         # polled as in Streamer: setpoints queue until ``poll``
-        self._sub = session.declare_subscriber(key(cell, "robot", "setpoint"), polled_handler() if polled else weak_callback(self._on_setpoint))
+        self._sub = self.port.subscribe_setpoint(polled_handler() if polled else weak_callback(self._on_setpoint))
         self.stats = Stats()
 
     def _on_setpoint(self, sample: zenoh.Sample) -> None:
         try:
-            msg = decode(sample.payload.to_bytes())
-            if not isinstance(msg, Setpoint):
-                raise WireError("type", "not a setpoint")
+            q = self.port.decode_setpoint(sample.payload.to_bytes())
         except WireError:
             self.rejected += 1
             return
         with self.lock:
-            self.q_set = msg.q
+            self.q_set = q
             self.setpoints += 1
-
-    def _pub(self, suffix: str) -> zenoh.Publisher:
-        p = self._pubs.get(suffix)
-        if p is None:
-            p = self._pubs[suffix] = self.session.declare_publisher(
-                f"ronaf/{self.cell}/{suffix}", express=True, congestion_control=zenoh.CongestionControl.BLOCK)
-        return p
 
     def tick(self):
         with self.lock:
@@ -74,10 +71,9 @@ class SimNode:
         for i, (suffix, msg) in enumerate(msgs):
             if suffix == "ft/wrench" and (not self.ft_enabled(step.t) or (self.ft_latest_only and i != last_ft)):
                 continue
-            data = encode(msg)
-            self._pub(suffix).put(data)
-            if self.recorder is not None:
-                self.recorder.write(f"ronaf/{self.cell}/{suffix}", data, msg.t_source)
+            sent = self.port.publish(suffix, msg)
+            if sent is not None and self.recorder is not None:
+                self.recorder.write(*sent, msg.t_source)
         return step
 
     def run(self, stop: threading.Event, realtime: RealtimeSettings | None = None) -> Stats:
@@ -100,3 +96,4 @@ class SimNode:
 
     def close(self) -> None:
         self._sub.undeclare()
+        self.port.close()

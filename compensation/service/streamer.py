@@ -18,29 +18,13 @@ from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.service.loop import Stats, count_tick_error, log, polled_handler, run_periodic, weak_callback
 from ronaf.compensation.service.plans import pack_plan, plan_from_request, unpack_plan
+from ronaf.compensation.service.profiles import WireProfile
 from ronaf.compensation.service.realtime import RealtimeSettings, collect_between_runs, enter_realtime, leave_realtime
 from ronaf.compensation.service.recording import Recorder
 from ronaf.compensation.service.sim_bridge import Latest, Sequencer
-from ronaf.compensation.service.wire import (
-    BODIES,
-    Command,
-    Control,
-    RobotState,
-    Setpoint,
-    Status,
-    TrackerPose,
-    WireError,
-    Wrench,
-    decode,
-    encode,
-    key,
-)
+from ronaf.compensation.service.wire import Command, Control, RobotState, Setpoint, Status, WireError, Wrench, key
 from ronaf.models.errors import RonafValueError
 from ronaf.models.robot import Robot
-
-# the message type each input key ends with
-_EXPECTED = {"wrench": Wrench, "state": RobotState, "control": Control, "pose": TrackerPose}
-
 
 CLOCKS = ("timer", "ft")
 
@@ -63,7 +47,8 @@ class Streamer:
 
     def __init__(self, session: zenoh.Session, cell: str = "ronaf", robot: Robot | None = None,
                  config: CorrectorConfig = CorrectorConfig(), recorder: Recorder | None = None,
-                 work_dir: str | Path | None = None, clock: str = "timer", polled: bool = False) -> None:
+                 work_dir: str | Path | None = None, clock: str = "timer", polled: bool = False,
+                 wire: WireProfile | None = None) -> None:
         if clock not in CLOCKS:
             raise RonafValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
         self.clock = clock
@@ -87,14 +72,18 @@ class Streamer:
         self._command: Command | None = None
         self._robot_arrival: float | None = None
         self._seq = Sequencer()
-        inputs = [key(cell, "ft", "wrench"), key(cell, "robot", "state"), key(cell, "control")] + \
-            [key(cell, "tracker", b, "pose") for b in BODIES]
-        self._subs = [session.declare_subscriber(k, polled_handler() if polled else weak_callback(self._on_input)) for k in inputs]
-        # setpoints are never dropped by zenoh (BLOCK): a lost setpoint is a gap at the controller;
-        # a blocked put shows up as a late tick, which the deadline monitor counts
-        self._pub_set = session.declare_publisher(key(cell, "robot", "setpoint"), congestion_control=zenoh.CongestionControl.BLOCK,
-                                                  priority=zenoh.Priority.REAL_TIME, express=True)
-        self._pub_status = session.declare_publisher(key(cell, "status"))
+        # the wire profile's names and encodings (ronaf's own by default); the plan and run
+        # queryables are ronaf's on either profile
+        self.wire = wire or WireProfile(cell=cell)
+        self.port = self.wire.streamer_port(session)
+        if recorder is not None:
+            recorder.describe = self.port.channel
+        self._inputs = {k: (role, body) for k, role, body in self.port.inputs}
+        self._subs = [self.port.subscribe(k, role, body, polled_handler() if polled else weak_callback(self._on_input))
+                      for k, role, body in self.port.inputs]
+        self._pubs = self.port.publishers
+        self._controls = self.port.declare_controls(weak_callback(self._on_service))
+        self.port.on_listeners_lost = weak_callback(self._on_listeners_lost)
         self._queryables = [session.declare_queryable(key(cell, "plan"), weak_callback(self._on_plan_query)),
                             session.declare_queryable(key(cell, "run"), weak_callback(self._on_run_query))]
 
@@ -105,19 +94,15 @@ class Streamer:
         if self.recorder is not None:
             self.recorder.write(k, data)
         try:
-            msg = decode(data)
-            expected = _EXPECTED[k.rsplit("/", 1)[-1]]
-            if not isinstance(msg, expected):
-                raise WireError("type", f"{type(msg).__name__} on {k}")
-            if isinstance(msg, TrackerPose) and f"/tracker/{msg.body}/" not in k:
-                raise WireError("range", f"tracker body {msg.body} on {k}")
+            role, body = self._inputs[k]
+            msg = self.port.decode(role, body, data, self.sensor_now())
         except WireError as e:
             with self.lock:
                 self.stats.rejected[e.kind] = self.stats.rejected.get(e.kind, 0) + 1
             return
         with self.lock:
             if isinstance(msg, Control):
-                self._command = msg.command
+                self._command = self._checked_command(msg.command)
             else:
                 self.latest.take(msg)
                 if isinstance(msg, RobotState):
@@ -141,6 +126,38 @@ class Streamer:
         lockstep's and a test's way in)."""
         with self.lock:
             self._command = command
+
+    def _checked_command(self, command: Command) -> Command | None:
+        """The command to queue: a start is dropped (and logged) when the profile refuses it (on the
+        ros2 profile: nobody subscribes to the setpoints)."""
+        if command == Command.START and (why := self.port.start_refusal()) is not None:
+            log.warning("start refused: %s", why)
+            with self.lock:
+                self.stats.rejected["start_refused"] = self.stats.rejected.get("start_refused", 0) + 1
+            return None
+        return command
+
+    def _on_service(self, command: Command) -> tuple[bool, str]:
+        """A start, pause, resume or stop service call: (success, message) for its response."""
+        if command == Command.START:
+            if self.corrector is None:
+                return False, "no plan loaded (ronaf stream PLAN_DIR, or ronaf serve --plan DIR)"
+            if (why := self.port.start_refusal()) is not None:
+                with self.lock:
+                    self.stats.rejected["start_refused"] = self.stats.rejected.get("start_refused", 0) + 1
+                return False, why
+        with self.lock:
+            self._command = command
+        return True, f"{command.name.lower()} queued for the next cycle"
+
+    def _on_listeners_lost(self) -> None:
+        """The setpoints' last subscriber went (the controller stopped listening): a running plan
+        is paused (feed hold, then paused; resume when it listens again)."""
+        c = self.corrector
+        if c is not None and c.state.mode in ACTIVE:
+            log.warning("the setpoints' last subscriber went: pausing the run")
+            with self.lock:
+                self._command = Command.PAUSE
 
     def poll(self) -> int:
         """Handle every queued input (``polled`` streamers); returns how many there were."""
@@ -217,21 +234,21 @@ class Streamer:
             out = corr.fault(t, e)
         self.stats.ticks += 1
         for state, reason, text in out.events:
-            msg = Status(self._seq.next("status"), t, state, int(reason), out.index, text)
-            data = encode(msg)
-            self._pub_status.put(data)
-            if self.recorder is not None:
-                self.recorder.write(key(self.cell, "status"), data, t)
+            self._publish(Status(self._seq.next("status"), t, state, int(reason), out.index, text), t)
         if not out.sent:
             self.stats.refused += 1
             return None
         sp = Setpoint(self._seq.next("setpoint"), t, out.index, out.state, out.q, out.p_cmd_W)
-        data = encode(sp)
-        self._pub_set.put(data)
-        if self.recorder is not None:
-            self.recorder.write(key(self.cell, "robot", "setpoint"), data, t)
+        self._publish(sp, t)
         self.stats.sent += 1
         return sp
+
+    def _publish(self, msg: Setpoint | Status, t: float) -> None:
+        for role, data in self.port.outputs(msg):
+            pub = self._pubs[role]
+            pub.put(data)
+            if self.recorder is not None:
+                self.recorder.write(self.port.keys[role], data, t)
 
     def run(self, stop: threading.Event, dt: float | None = None, realtime: RealtimeSettings | None = None) -> Stats:
         """Tick at wall-clock pace until ``stop`` is set; counts deadline misses (a tick starting
@@ -268,6 +285,7 @@ class Streamer:
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
-        for q in self._queryables:
+        for q in self._queryables + self._controls:
             q.undeclare()
+        self.port.close()
         gc.unfreeze()  # what load() froze may be collected again

@@ -2,7 +2,6 @@
 
 import json
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -23,32 +22,9 @@ from ronaf.compensation.service.plans import unpack_plan
 from ronaf.compensation.service.wire import Command, Control, State, Wrench, decode, encode, key
 from ronaf.models.cell import PathForce, SimCell
 from ronaf.models.poses import invert_pose, make_pose
+from tests.compensation.service.conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[3]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def plans(tmp_path_factory, disc_stl, disc_plan_dir):
-    """plans / "disc.stl": the disc; plans / "full": its plan; plans / "short": the plan's first 4 s
-    (1000 setpoints)."""
-    import shutil
-
-    d = tmp_path_factory.mktemp("svc")
-    shutil.copy(disc_stl, d / "disc.stl")
-    shutil.copytree(disc_plan_dir, d / "full")
-    short = d / "short"
-    short.mkdir()
-    for f in ("plan.csv", "joints.csv"):  # the first 4 s (1000 setpoints + header)
-        lines = (d / "full" / f).read_text().splitlines()[:1001]
-        (short / f).write_text("\n".join(lines) + "\n")
-    (short / "plan.json").write_text((d / "full" / "plan.json").read_text())
-    return d
 
 
 class Cell:
