@@ -202,7 +202,7 @@ def run_serve(args) -> int:
     cfg = read_config(args.config) if args.config else {}
     wire = wire_profile(args, cfg)
     plan = StreamPlan.from_dir(args.plan) if args.plan else None
-    rec = Recorder(args.record) if args.record else None
+    rec = Recorder(args.record, profile="ros2" if wire.name == "ros2" else "") if args.record else None
     s = _session(args)
     st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec, clock=args.clock, wire=wire)
     if plan is not None:

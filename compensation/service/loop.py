@@ -73,9 +73,9 @@ def weak_callback(method):
     objects alive that long (at exit nanobind reports them as leaked)."""
     ref = weakref.WeakMethod(method)
 
-    def call(arg):
+    def call(*args):
         m = ref()
-        return m(arg) if m is not None else None
+        return m(*args) if m is not None else None
 
     return call
 

@@ -38,15 +38,15 @@ CHUNK_SIZE = 256 * 1024  # bytes: a run still going is readable up to its last c
 class Recorder:
     """Thread-safe MCAP writer: ``write(key, payload)`` from any callback; ``close()`` finishes.
     ``describe(key)``: the channel a key is recorded under (the node's wire profile sets it;
-    default ronaf's own)."""
+    default ronaf's own); ``profile``: the MCAP profile ("ros2" for a recording of the ros2 profile)."""
 
-    def __init__(self, path: str | Path, describe=ronaf_channel) -> None:
+    def __init__(self, path: str | Path, describe=ronaf_channel, profile: str = "") -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
         self._f = open(self._tmp, "wb")  # noqa: SIM115 - closed in close()
         self._w = Writer(self._f, chunk_size=CHUNK_SIZE)
-        self._w.start(profile="", library="ronaf")
+        self._w.start(profile=profile, library="ronaf")
         self.describe = describe
         self._schemas: dict[tuple, int] = {}
         self._channels: dict[str, int] = {}

@@ -174,3 +174,47 @@ def test_cdr_with_its_ros2msg_schema_opens_with_the_mcap_ros2_decoder(tmp_path):
     assert got["setpoint"].layout.dim[0].label == "joints"
     assert got["status"].status[0].message == "started" and got["status"].status[0].values[2].value == "77"
     assert (got["burr"].point.x, got["burr"].header.frame_id) == (0.5, "world")
+
+
+def test_service_type_hashes_match_the_generated_code():
+    """std_srvs/srv/Trigger's hash, and example_interfaces/srv/Trigger's (the same definitions in
+    another package), as ROS 2 Jazzy's rosidl generated code carries them."""
+    from ronaf.compensation.service.ros2_names import _TRIGGER, service_type_hash
+
+    assert service_type_hash() == "RIHS01_eeff2cd6fa5ad9d27cdf4dec64818317839b62f212a91e6b5304b634b2062c5f"
+    assert service_type_hash("example_interfaces", tuple(_TRIGGER.items())) == \
+        "RIHS01_cfeeee47f8105dd7685e4c92d46d4074669cb1c477402be1dea37486542a69e0"
+    assert typestore().hash_rihs01("std_srvs/srv/Trigger_Response").startswith("RIHS01_2d946c21")  # registered for CDR
+    assert dds_type_name("std_srvs/srv/Trigger") == "std_srvs::srv::dds_::Trigger_"
+
+
+def test_a_recording_still_being_written_reads_up_to_its_last_chunk(tmp_path):
+    """While a run records, only the temporary file exists; it reads as far as its complete chunks
+    go, in both encodings; after close the final file holds everything."""
+    from ronaf.compensation.service.profiles import ros2_channel, ronaf_channel
+    from ronaf.compensation.service.recording import CHUNK_SIZE, Recorder, read_recording, recording_in_progress
+    from ronaf.compensation.service.wire import Setpoint, encode
+
+    path = tmp_path / "run.mcap"
+    ros_key = "0/forward_position_controller/commands/x"
+    rec = Recorder(path, describe=lambda k: ros2_channel(k, "/forward_position_controller/commands", "setpoint")
+                   if k == ros_key else ronaf_channel(k))
+    sp = encode(Setpoint(1, 0.5, 3, State.RUNNING, np.zeros(6), np.zeros(3)))
+    cdr = codec.encode_setpoint(np.arange(6.0), JOINTS)
+    n = 2 * CHUNK_SIZE // (len(sp) + len(cdr)) + 10  # a little over two chunks
+    for i in range(n):
+        rec.write("ronaf/ronaf/robot/setpoint", sp, i * 0.004)
+        rec.write(ros_key, cdr, i * 0.004)
+    rec._f.flush()
+    assert not path.exists()
+    tmp = recording_in_progress(path)
+    assert tmp is not None
+    partial = list(read_recording(tmp, in_progress=True))
+    assert 0 < len(partial) < 2 * n  # what the complete chunks hold, without the open one
+    assert {r.encoding for r in partial} == {"ronaf-v1", "cdr"}
+    assert all(not isinstance(r.msg, Exception) for r in partial)
+    assert rec.close() == path and recording_in_progress(path) is None
+    whole = list(read_recording(path))
+    assert len(whole) == 2 * n
+    r = next(r for r in whole if r.encoding == "cdr")
+    assert r.key == ros_key and r.topic == "/forward_position_controller/commands" and list(r.msg.data) == list(range(6))

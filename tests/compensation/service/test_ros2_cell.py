@@ -17,7 +17,7 @@ import zenoh.ext as ze
 from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from rosbags.typesys import Stores, get_typestore
 
-from ronaf.compensation.online.safety import SafetyLimits
+from ronaf.compensation.online.safety import Reason, SafetyLimits
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.service.config import make_config
@@ -63,13 +63,15 @@ class Ros2Client:
 
     def __init__(self, endpoint: str) -> None:
         self.s = zenoh.open(make_config(connect=[endpoint]))
-        self.setpoints, self.arrivals, self.status, self.joint_stamp = [], [], [], None
+        self.setpoints, self.arrivals, self.status, self.joint_stamp, self.sequence = [], [], [], None, []
         dec_sp, dec_js, dec_diag = (decoder(t) for t in ("std_msgs/msg/Float64MultiArray", "sensor_msgs/msg/JointState",
                                                          "diagnostic_msgs/msg/DiagnosticArray"))
 
         def on_sp(sample):
             self.setpoints.append(list(dec_sp(sample.payload.to_bytes()).data))
             self.arrivals.append(time.monotonic())
+            att = sample.attachment.to_bytes()  # rmw_zenoh's: the sequence number comes first
+            self.sequence.append(int.from_bytes(att[1 + att[0]:9 + att[0]], "little"))
 
         def on_js(sample):
             m = dec_js(sample.payload.to_bytes())
@@ -187,11 +189,13 @@ def test_a_ros2_client_runs_the_cell_and_a_60_N_wrench_retracts(ros2_cell):
         time.sleep(0.5)  # the streamer's F/T tare
         ok, text = client.call("/ronaf/start")
         assert ok, text
+        assert wait_for(lambda: any(s[0]["state"] == "running" for s in client.status), 10.0)
         assert wait_for(lambda: len(client.setpoints) > 300, 30.0)
         intervals = np.diff(client.arrivals[-250:])
         assert 0.5 * plan.dt < np.median(intervals) < 1.5 * plan.dt  # the plan's rate
         # joint order as asked: the first setpoints are the plan's start (URDF order) reversed
         assert np.allclose(client.setpoints[0], plan.q[0][::-1], atol=2e-3)
+        assert np.all(np.diff(client.sequence[:300]) == 1)  # every sample's attachment, numbered in order
         for f in np.linspace(12.0, 60.0, 5):  # a ramp the F/T rate check takes (12 N per 4 ms)
             force[0] = f
             time.sleep(0.004)
@@ -229,6 +233,61 @@ def test_start_is_refused_while_nobody_subscribes_the_setpoints(plans):
         client.close()
         streamer.close()
         a.close()
+
+
+@pytest.mark.realtime
+def test_the_run_pauses_when_the_controller_stops_listening(plans):
+    """The client plays the whole cell by hand: a controller's subscription token for the setpoints,
+    joint states and wrenches on their topics, start by the service. When the token goes, the
+    running plan pauses (feed hold, then paused) and /diagnostics says it was a pause request."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    wire = WireProfile.from_config({"wire": {"profile": "ros2"}}, joint_names=tuple(f"joint{i}" for i in range(1, 7)))
+    a = zenoh.open(make_config(listen=[ep]))
+    plan = StreamPlan.from_dir(plans / "short")
+    streamer = Streamer(a, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt)), wire=wire)
+    streamer.load(plan)
+    client = Ros2Client(ep)
+    sp_type = "std_msgs/msg/Float64MultiArray"
+    token = client.s.liveliness().declare_token(
+        f"@ros2_lv/0/{client.s.info.zid()}/0/1/MS/%/%/forward_position_controller/%forward_position_controller%commands/"
+        f"std_msgs::msg::dds_::Float64MultiArray_/{JAZZY.hash_rihs01(sp_type)}/::,10:,:,:,,")
+    js_pub = client.s.declare_publisher(data_key(0, "/joint_states", "sensor_msgs/msg/JointState"))
+    enc_js = encoder("sensor_msgs/msg/JointState")
+    stop = threading.Event()
+    t_sensor = [1000.0]
+
+    def robot():  # the robot holding still at the plan's start, and a quiet F/T
+        while not stop.is_set():
+            t_sensor[0] += plan.dt
+            t = t_sensor[0]
+            js_pub.put(enc_js({"header": {"stamp": {"sec": int(t), "nanosec": int((t % 1) * 1e9)}, "frame_id": ""},
+                               "name": [f"joint{i}" for i in range(1, 7)], "position": list(plan.q[0]), "velocity": [], "effort": []}),
+                       attachment=attachment(1))
+            client.joint_stamp = t
+            client.publish_wrench(0.0)
+            time.sleep(plan.dt)
+
+    threads = [threading.Thread(target=robot), threading.Thread(target=streamer.run, args=(stop,))]
+    for th in threads:
+        th.start()
+    try:
+        time.sleep(0.6)
+        ok, text = client.call("/ronaf/start")
+        assert ok, text
+        assert wait_for(lambda: any(s[0]["state"] == "running" for s in client.status), 10.0)
+        time.sleep(0.2)
+        token.undeclare()
+        assert wait_for(lambda: any(s[0]["state"] == "paused" for s in client.status), 10.0), client.status
+    finally:
+        stop.set()
+        for th in threads:
+            th.join()
+        js_pub.undeclare()
+        client.close()
+        streamer.close()
+        a.close()
+    paused = next(s for s in client.status if s[0]["state"] == "paused")
+    assert paused[0]["reason"] == str(int(Reason.PAUSE_REQUEST))
 
 
 @pytest.mark.slow
