@@ -124,7 +124,7 @@ def ft_to_setpoint(plan, a, b, clock="timer", n=2000):
     st = Streamer(a, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt)), clock=clock)
     st.load(plan)
     published = []
-    st._pub_set = _TimedPublisher(st._pub_set, published)
+    st._pubs["setpoint"] = _TimedPublisher(st._pubs["setpoint"], published)
     got = threading.Event()
     sub = b.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: got.set())
     wake, quit_ = threading.Event(), threading.Event()

@@ -12,6 +12,7 @@ caller counts it and forwards nothing.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numpy as np
 
@@ -70,12 +71,17 @@ def encode_setpoint(q: np.ndarray, joint_names: tuple[str, ...]) -> bytes:
     """The joint setpoint (rad) for ros2_control's forward_command_controller: Float64MultiArray
     with one dimension labelled ``joints`` of len(joint_names), data in that order."""
     q = np.asarray(q, float)
-    if q.shape != (len(joint_names),) or not np.all(np.isfinite(q)):
+    if q.shape != (len(joint_names),) or not math.isfinite(float(q.sum())):
         raise RonafValueError(f"setpoint: {len(joint_names)} finite joint angles expected, got {q}")
+    return _encode(_types()["std_msgs/msg/Float64MultiArray"](layout=_layout(len(q)), data=q), "setpoint")
+
+
+@lru_cache(maxsize=8)
+def _layout(n: int):
+    """The setpoint's layout: one dimension ``joints`` of n (the same every cycle)."""
     T = _types()
-    layout = T["std_msgs/msg/MultiArrayLayout"](dim=[T["std_msgs/msg/MultiArrayDimension"](
-        label="joints", size=len(q), stride=len(q))], data_offset=0)
-    return _encode(T["std_msgs/msg/Float64MultiArray"](layout=layout, data=q), "setpoint")
+    return T["std_msgs/msg/MultiArrayLayout"](dim=[T["std_msgs/msg/MultiArrayDimension"](
+        label="joints", size=n, stride=n)], data_offset=0)
 
 
 def decode_joint_state(payload: bytes, joint_names: tuple[str, ...], seq: int, now: float | None = None) -> RobotState:
@@ -104,11 +110,12 @@ def decode_wrench(payload: bytes, frame_id: str, seq: int, now: float | None = N
     if m.header.frame_id != frame_id:
         raise Ros2Rejected("frame", f"WrenchStamped: frame {m.header.frame_id!r}, expected {frame_id!r}")
     f, tq = m.wrench.force, m.wrench.torque
-    w = np.array([f.x, f.y, f.z, tq.x, tq.y, tq.z], float)
-    if not np.all(np.isfinite(w)):
+    fx, fy, fz, tx, ty, tz = float(f.x), float(f.y), float(f.z), float(tq.x), float(tq.y), float(tq.z)
+    if not math.isfinite(fx + fy + fz + tx + ty + tz):  # finite exactly when every component is
         raise Ros2Rejected("nonfinite", "WrenchStamped: a component is NaN or inf")
-    if np.max(np.abs(w[:3])) > FORCE_LIMIT or np.max(np.abs(w[3:])) > TORQUE_LIMIT:
+    if max(abs(fx), abs(fy), abs(fz)) > FORCE_LIMIT or max(abs(tx), abs(ty), abs(tz)) > TORQUE_LIMIT:
         raise Ros2Rejected("range", "WrenchStamped: beyond any physical sensor range")
+    w = np.array((fx, fy, fz, tx, ty, tz))
     t = _seconds(m.header)
     _check_time(t, now, "WrenchStamped")
     return Wrench(seq, t, seq, False, w)

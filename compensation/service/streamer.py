@@ -81,7 +81,7 @@ class Streamer:
         self._inputs = {k: (role, body) for k, role, body in self.port.inputs}
         self._subs = [self.port.subscribe(k, role, body, polled_handler() if polled else weak_callback(self._on_input))
                       for k, role, body in self.port.inputs]
-        self._pubs = self.port.publishers
+        self._pubs = dict(self.port.publishers)  # what the cycle puts to (a benchmark may wrap one)
         self._controls = self.port.declare_controls(weak_callback(self._on_service))
         self.port.on_listeners_lost = weak_callback(self._on_listeners_lost)
         self._queryables = [session.declare_queryable(key(cell, "plan"), weak_callback(self._on_plan_query)),

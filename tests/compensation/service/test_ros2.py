@@ -218,3 +218,25 @@ def test_a_recording_still_being_written_reads_up_to_its_last_chunk(tmp_path):
     assert len(whole) == 2 * n
     r = next(r for r in whole if r.encoding == "cdr")
     assert r.key == ros_key and r.topic == "/forward_position_controller/commands" and list(r.msg.data) == list(range(6))
+
+
+def test_the_example_ros2_table_is_every_default_and_bad_tables_are_named():
+    """examples/ros2/ronaf.toml spells out every [ros2] key at its default; unknown keys, a command
+    order that is not the joints', an unknown profile are refused by name."""
+    from pathlib import Path
+
+    from ronaf.compensation.service.config import read_config
+    from ronaf.compensation.service.profiles import WireProfile
+
+    cfg = read_config(Path(__file__).resolve().parents[3] / "examples" / "ros2" / "ronaf.toml")
+    names = tuple(f"joint{i}" for i in range(1, 7))
+    example = WireProfile.from_config(cfg, joint_names=names)
+    default = WireProfile.from_config({"wire": {"profile": "ros2"}}, joint_names=names)
+    from dataclasses import replace
+
+    assert replace(example, ros2=replace(example.ros2, joint_names=None, command_joints=None)) == default
+    assert example.name == "ros2" and list(example.command_order) == list(range(6))
+    for bad, what in (({"ros2": {"topic": {}}}, "unknown keys"), ({"wire": {"profile": "dds"}}, "wire profile"),
+                      ({"ros2": {"command_joints": ["joint1"]}}, "command_joints"), ({"wire": {"x": 1}}, r"\[wire\]")):
+        with pytest.raises(RonafValueError, match=what):
+            WireProfile.from_config(bad, joint_names=names)
