@@ -147,9 +147,11 @@ def test_seeds_report_spreads_and_a_new_run_replaces_the_old(tmp_path):
     assert (theirs / "notes.txt").read_text() == "keep me"
 
 
-def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path):
+@pytest.mark.parametrize("wire", ["ronaf", "ros2"])
+def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
     """--realtime: wall-clock pace on a listening endpoint; a separate session sees the setpoints and
-    the status while it runs, and the run still scores."""
+    the status while it runs (ronaf's keys, or the ROS 2 topics with --wire ros2), and the run still
+    scores."""
     import socket
     import threading
     import time
@@ -169,8 +171,11 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path):
     endpoint = f"tcp/127.0.0.1:{port}"
     out = tmp_path / "rt"
     rc = []
-    th = threading.Thread(target=lambda: rc.append(main(["dry-run", str(tmp_path / "tiny.stl"), "--variants", "none", "--realtime",
-                                                        "--listen", endpoint, "--cell", "watch", "--out", str(out)])))
+    args = ["dry-run", str(tmp_path / "tiny.stl"), "--variants", "none", "--realtime", "--listen", endpoint, "--cell", "watch",
+            "--out", str(out), "--wire", wire]
+    keys = ("ronaf/watch/robot/setpoint", "ronaf/watch/status") if wire == "ronaf" else \
+        ("0/forward_position_controller/commands/std_msgs::msg::dds_::Float64MultiArray_/*", "0/diagnostics/*/*")
+    th = threading.Thread(target=lambda: rc.append(main(args)))
     th.start()
     seen = {"setpoint": 0, "status": 0}
     watcher = None
@@ -183,8 +188,8 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path):
             except Exception:  # noqa: BLE001 - not listening yet (still calibrating)
                 watcher = None
         assert watcher is not None
-        subs = [watcher.declare_subscriber("ronaf/watch/robot/setpoint", lambda s: seen.__setitem__("setpoint", seen["setpoint"] + 1)),
-                watcher.declare_subscriber("ronaf/watch/status", lambda s: seen.__setitem__("status", seen["status"] + 1))]
+        subs = [watcher.declare_subscriber(keys[0], lambda s: seen.__setitem__("setpoint", seen["setpoint"] + 1)),
+                watcher.declare_subscriber(keys[1], lambda s: seen.__setitem__("status", seen["status"] + 1))]
         th.join(timeout=180)
         for sub in subs:
             sub.undeclare()
