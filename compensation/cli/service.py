@@ -86,10 +86,13 @@ def _run_until_stopped(args, cfg: dict, node):
     or --duration, saying what the OS granted; returns its stats."""
     stop = threading.Event()
     _wait_for_signal(stop)
+    timers = [threading.Timer(0.5, lambda: _print_realtime(node.realtime))]
     if args.duration:
-        threading.Timer(args.duration, stop.set).start()
+        timers.append(threading.Timer(args.duration, stop.set))
+    for t in timers:  # daemons: a stop before --duration ends the process at once
+        t.daemon = True
+        t.start()
     rt = realtime_settings(args, cfg)
-    threading.Timer(0.5, lambda: _print_realtime(node.realtime)).start()
     return node.run(stop, realtime=rt)
 
 

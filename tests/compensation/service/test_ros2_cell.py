@@ -302,21 +302,24 @@ def test_serve_sim_stream_on_ros2_as_processes_and_the_recording_opens_in_ros2_t
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     rec = tmp_path / "run.mcap"
     cli = [sys.executable, "-m", "ronaf.compensation.cli.main"]
+    logs = [open(tmp_path / f"{n}.log", "w") for n in ("serve", "sim")]  # noqa: SIM115 - closed below
     serve = subprocess.Popen(cli + ["serve", "--wire", "ros2", "--listen", ep, "--record", str(rec), "--duration", "30"],
-                             cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+                             cwd=ROOT, env=env, stderr=logs[0], text=True)
     sim = subprocess.Popen(cli + ["sim", "--wire", "ros2", "--connect", ep, "--plan", str(plans / "short"), "--duration", "30"],
-                           cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+                           cwd=ROOT, env=env, stderr=logs[1], text=True)
     try:
         time.sleep(5.0)  # both started and connected
         out = subprocess.run(cli + ["stream", "--wire", "ros2", str(plans / "short"), "--connect", ep, "--timeout", "20"],
                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=90)
-        assert out.returncode == 0, out.stderr[-2000:]
-        assert "outcome: finished" in out.stderr
+        assert out.returncode == 0 and "outcome: finished" in out.stderr, \
+            out.stderr[-2000:] + (tmp_path / "serve.log").read_text()[-2000:]
     finally:
         for p in (serve, sim):
             p.send_signal(2)
         for p in (serve, sim):
             p.wait(timeout=20)
+        for f in logs:
+            f.close()
     with open(rec, "rb") as f:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         topics, n_setpoints = {}, 0

@@ -360,9 +360,9 @@ def test_nodes_in_separate_processes(plans, tmp_path):
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     rec = tmp_path / "run.mcap"
     serve = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "serve", "--listen", ep, "--record", str(rec), "--duration", "25"],
-                             cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+                             cwd=ROOT, env=env, stderr=subprocess.DEVNULL, text=True)
     sim = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "sim", "--connect", ep, "--plan", str(plans / "short"), "--duration", "25"],
-                           cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True)
+                           cwd=ROOT, env=env, stderr=subprocess.DEVNULL, text=True)
     try:
         time.sleep(4.0)  # both started (Pinocchio import) and connected
         out = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "stream", str(plans / "short"), "--connect", ep, "--timeout", "15"],
