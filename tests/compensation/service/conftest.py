@@ -1,8 +1,19 @@
 """Fixtures of the service tests: a free loopback port, and the test disc's plans."""
 
 import socket
+import time
 
 import pytest
+
+
+def wait_for(pred, timeout: float) -> bool:
+    """Poll ``pred()`` until it holds (True) or ``timeout`` s of wall time have passed (False)."""
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return False
 
 
 def free_port() -> int:

@@ -26,7 +26,7 @@ from ronaf.compensation.service.simnode import SimNode
 from ronaf.compensation.service.streamer import Streamer
 from ronaf.models.cell import PathForce, SimCell
 from ronaf.models.poses import make_pose
-from tests.compensation.service.conftest import free_port
+from tests.compensation.service.conftest import free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[3]
 JAZZY = get_typestore(Stores.ROS2_JAZZY)
@@ -115,15 +115,6 @@ class Ros2Client:
             x.undeclare()
         self.wrench_pub.undeclare()
         self.s.close()
-
-
-def wait_for(pred, timeout: float) -> bool:
-    t_end = time.monotonic() + timeout
-    while time.monotonic() < t_end:
-        if pred():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 @pytest.fixture

@@ -22,7 +22,7 @@ from ronaf.compensation.service.plans import unpack_plan
 from ronaf.compensation.service.wire import Command, Control, State, Wrench, decode, encode, key
 from ronaf.models.cell import PathForce, SimCell
 from ronaf.models.poses import invert_pose, make_pose
-from tests.compensation.service.conftest import free_port
+from tests.compensation.service.conftest import free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[3]
 
@@ -67,12 +67,7 @@ class Cell:
             self.close()
 
     def wait_for(self, pred, timeout):
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            if pred():
-                return True
-            time.sleep(0.02)
-        return False
+        return wait_for(pred, timeout)
 
     def close(self):
         self.stop.set()
