@@ -53,7 +53,7 @@ def test_no_ruckig_intermediate_positions_anywhere():
 PACKAGES = ("models", "planner", "compensation")
 # layers, bottom up: a module may import its own layer and the ones below, never above
 LAYER = {"models": 0, "planner": 1, "compensation.calibration": 2, "compensation.precomp": 2, "compensation.online": 2,
-         "compensation.service": 3, "compensation.dryrun": 3, "compensation.cli": 4, "compensation": 2}
+         "compensation.service": 3, "compensation.drivers": 3, "compensation.dryrun": 3, "compensation.cli": 4, "compensation": 2}
 
 
 def _modules() -> dict[str, Path]:

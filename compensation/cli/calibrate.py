@@ -25,8 +25,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     pv = sub.add_parser("pivot", help="tip offset of a pointer or tool marker by pivoting",
                         description="Pivot calibration: the tip offset in the marker frame and the pivot point in the "
                                     "tracker frame. FILE holds tracker poses of the marker: one per line as 16 numbers "
-                                    "(row-major 4x4), or stacked 4x4 blocks, or CSV of either.")
-    pv.add_argument("file", type=Path, metavar="FILE", help="marker poses")
+                                    "(row-major 4x4), or stacked 4x4 blocks, or CSV of either; or --live takes them from "
+                                    "the tracker's stream (the pointer pivoted in a divot; for the tool, the burr held in "
+                                    "a divot or the robot pivoting about the burr centre).")
+    pv.add_argument("file", type=Path, nargs="?", metavar="FILE", help="marker poses (or --live)")
+    pv.add_argument("--body", choices=("pointer", "tool"), default=None,
+                    help="what is calibrated: written into the output, so ronaf calibrate assemble knows it (tool: X_MT)")
+    pv.add_argument("--live", action="store_true", help="collect the poses of --body from the tracker stream")
+    pv.add_argument("--seconds", type=float, default=30.0, metavar="S", help="with --live: how long to collect (default 30)")
     pv.add_argument("--units", choices=("mm", "m"), default="mm", help="translation units in FILE (default mm)")
     pv.add_argument("--method", choices=("mls", "mls-refined", "algebraic"), default="algebraic",
                     help="algebraic ([R | -I] least squares, default: the most accurate in benchmarks/README.md), "
@@ -34,7 +40,47 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     pv.add_argument("--no-robust", action="store_true", help="keep every pose (default: reject outliers and count them)")
     pv.add_argument("--min-spread", type=float, default=15.0, metavar="DEG", help="least rotation about two axes (default 15)")
     pv.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the result")
+    _add_live_connection(pv)
     pv.set_defaults(_calibrate=_pivot)
+    a = sub.add_parser("assemble", help="one calibration file for ronaf serve --calibration from the outputs of each step",
+                       description="Assemble the calibration ronaf serve --calibration reads: X_MT from the tool's pivot "
+                                   "(ronaf calibrate pivot --body tool), X_DI from the patient registration (ronaf register "
+                                   "with frames D and I, or --live patient), and where given X_WO (ronaf register, frames W "
+                                   "and O) and the pointer's pivot. Each file's kind is read from its content.")
+    a.add_argument("files", type=Path, nargs="+", metavar="FILE.json", help="calibration outputs, in any order")
+    a.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the calibration")
+    a.set_defaults(_calibrate=_assemble)
+
+
+def _add_live_connection(p: argparse.ArgumentParser) -> None:
+    from ronaf.compensation.cli.service import add_common, add_wire
+
+    add_common(p)
+    add_wire(p)
+
+
+def _assemble(args: argparse.Namespace) -> int:
+    from ronaf.compensation.calibration.collect import assemble
+    from ronaf.models.errors import FileFormatError
+
+    docs = {}
+    for f in args.files:
+        try:
+            docs[f] = json.loads(Path(f).read_text())
+        except FileNotFoundError:
+            raise FileFormatError(f"file not found: {f}") from None
+        except json.JSONDecodeError as e:
+            raise FileFormatError(f"{f}: not valid JSON ({e})") from None
+    out = assemble(docs)
+    for name, src in out["sources"].items():
+        print(f"{name:15s} from {src}")
+    c = out["checks"]
+    print(f"checks          tool RMS {c['tool_rms_error_m'] * 1e3:.3f} mm ({c['tool_quality']}), registration FRE "
+          f"{c['registration_fre_m'] * 1e3:.3f} mm, expected TRE {c['registration_tre_m'] * 1e3:.3f} mm, "
+          f"{'GO' if c['registration_go'] else 'NO-GO'}")
+    atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")
+    print(f"wrote           {args.out} (ronaf serve --calibration {args.out})")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,7 +91,14 @@ def _pivot(args: argparse.Namespace) -> int:
     from ronaf.compensation.calibration.files import read_poses
     from ronaf.compensation.calibration.pivot import pivot_calibration
 
-    X = read_poses(args.file, args.units)
+    if args.live:
+        X = _live_pivot(args)
+    elif args.file is None:
+        from ronaf.models.errors import RonafValueError
+
+        raise RonafValueError("give FILE (marker poses) or --live --body BODY")
+    else:
+        X = read_poses(args.file, args.units)
     res = pivot_calibration(X, args.method, robust=not args.no_robust, min_spread_deg=args.min_spread)
     mm = 1e3
     print(f"poses           {res.n_poses} used, {res.n_outliers} rejected as outliers, spread {res.angular_spread_deg:.1f} deg")
@@ -54,9 +107,29 @@ def _pivot(args: argparse.Namespace) -> int:
     print(f"RMS error       {res.rms_error * mm:.3f} mm (RMS of the tip spread)   centre std error "
           + " ".join(f"{v * mm:.3f}" for v in res.centre_std_error) + " mm")
     print(f"quality         {res.quality} ({res.method})")
-    atomic_write_text(args.out, json.dumps(res.to_json(), indent=2) + "\n")
+    doc = res.to_json() | ({"body": args.body} if args.body else {})
+    atomic_write_text(args.out, json.dumps(doc, indent=2) + "\n")
     print(f"wrote           {args.out}")
     return 0
+
+
+def _live_pivot(args: argparse.Namespace) -> np.ndarray:
+    from ronaf.compensation.cli.service import _session, wire_profile
+    from ronaf.compensation.drivers.live import LiveFeed, pivot_poses
+    from ronaf.compensation.service.config import read_config
+    from ronaf.models.errors import RonafValueError
+
+    if args.body is None:
+        raise RonafValueError("--live needs --body pointer or --body tool (whose marker the tracker reports)")
+    cfg = read_config(args.config) if args.config else {}
+    s = _session(args)
+    feed = LiveFeed(s, wire_profile(args, cfg), bodies=(args.body,))
+    try:
+        print(f"pivot the {args.body} about its tip for {args.seconds:g} s ...", file=sys.stderr, flush=True)
+        return pivot_poses(feed, args.body, args.seconds, lambda text: print(text, file=sys.stderr, flush=True))
+    finally:
+        feed.close()
+        s.close()
 
 
 def _stiffness(args: argparse.Namespace) -> int:

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ronaf.compensation.calibration.registration import assess, paired_point
-from ronaf.models.errors import FileFormatError
+from ronaf.models.errors import FileFormatError, RonafValueError
 from ronaf.models.io import atomic_write_text
 
 MM = 1e-3
@@ -24,13 +24,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "pointed in the robot frame and their planned positions in the implant frame. Writes X_AB (e.g. X_WI, the "
         "placement 'ronaf plan --placement' reads) with the FRE and the expected TRE at the B origin, and refuses "
         "a no-go result unless --force.")
-    p.add_argument("file", type=Path, metavar="FILE", help="point pairs (CSV)")
+    p.description += (
+        " With --live the points come from the cell's streams: 'patient' asks for each planned landmark in turn, takes "
+        "it when the pointer tip holds still in the patient reference's frame (within 0.25 mm for 0.5 s) and writes "
+        "X_DI (with X_WI when --robot-tracker is given); 'robot' takes the burr centre in both frames at each still "
+        "robot pose and writes X_WO.")
+    p.add_argument("file", type=Path, nargs="?", metavar="FILE", help="point pairs (CSV), or --live")
+    p.add_argument("--live", choices=("patient", "robot"), default=None,
+                   help="register from the live streams: the patient (pointer on landmarks) or the robot (tool marker)")
+    p.add_argument("--pointer", type=Path, default=None, metavar="FILE.json", help="--live patient: the pointer's pivot")
+    p.add_argument("--landmarks", type=Path, default=None, metavar="FILE.csv",
+                   help="--live patient: the planned landmarks, columns x_I,y_I,z_I (mm)")
+    p.add_argument("--robot-tracker", type=Path, default=None, metavar="X_WO.json",
+                   help="--live patient: the robot-tracker registration, to write X_WI (ronaf plan --placement) too")
+    p.add_argument("--tool", type=Path, default=None, metavar="FILE.json", help="--live robot: the tool's pivot (X_MT)")
+    p.add_argument("--poses", type=int, default=8, metavar="N", help="--live robot: robot poses to take (default 8)")
+    p.add_argument("--timeout", type=float, default=300.0, metavar="S", help="--live: give up after this long per step")
+    p.add_argument("--yes", action="store_true", help="--live: write a GO result without asking")
     p.add_argument("--units", choices=("mm", "m"), default="mm", help="coordinates in FILE (default mm)")
     p.add_argument("--fle", type=float, default=0.35, metavar="MM", help="fiducial localisation error, RMS (default 0.35, NDI Polaris)")
     p.add_argument("--max-fre", type=float, default=1.0, metavar="MM", help="go/no-go threshold on the FRE (default 1.0)")
     p.add_argument("--max-tre", type=float, default=0.5, metavar="MM", help="go/no-go threshold on the expected TRE at the target (default 0.5)")
     p.add_argument("--force", action="store_true", help="write the result even when it is a no-go")
     p.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the registration")
+    from ronaf.compensation.cli.service import add_common, add_wire
+
+    add_common(p)
+    add_wire(p)
 
 
 def read_pairs(path: Path, units: str) -> tuple[str, str, np.ndarray, np.ndarray]:
@@ -56,7 +76,20 @@ def read_pairs(path: Path, units: str) -> tuple[str, str, np.ndarray, np.ndarray
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.live is not None:
+        from ronaf.compensation.cli.register_live import run_live
+
+        return run_live(args)
+    if args.file is None:
+        raise RonafValueError("give FILE (point pairs) or --live patient|robot")
     A, B, P_A, P_B = read_pairs(args.file, args.units)
+    return report_and_write(args, A, B, P_A, P_B)
+
+
+def report_and_write(args, A: str, B: str, P_A: np.ndarray, P_B: np.ndarray, extra: dict | None = None,
+                     confirm=None) -> int:
+    """Register P_B onto P_A (X_AB), print the FRE, the expected TRE and the verdict, and write the
+    result on a GO (or with --force); ``confirm()`` (live) asks before writing."""
     reg = paired_point(P_A, P_B)
     verdict = assess(reg, P_B, np.zeros(3), args.fle * MM, args.max_fre * MM, args.max_tre * MM)
     X_AB = reg.X_AB
@@ -69,8 +102,13 @@ def run(args: argparse.Namespace) -> int:
     if not verdict.go and not args.force:
         print("not written (a no-go); --force writes it anyway")
         return 3
+    if confirm is not None and not confirm():
+        print("not written")
+        return 4
     out = {f"X_{A}{B}": X_AB.tolist(), "frames": {"A": A, "B": B}, "units": "m", "fre": reg.fre, "tre_at_origin": verdict.tre,
            "fle": args.fle * MM, "go": verdict.go, "reason": verdict.reason, "n": reg.n, "residuals": reg.residuals.tolist()}
+    for k, v in (extra or {}).items():
+        out[k] = v(X_AB) if callable(v) else v
     atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")
     print(f"wrote           {args.out}")
     return 0

@@ -190,6 +190,12 @@ def add_serve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plan", type=Path, default=None, metavar="DIR",
                    help="a plan directory (ronaf plan) loaded at start, so a start command or service call runs it "
                         "without ronaf stream")
+    p.add_argument("--igtl-port", type=int, default=None, metavar="PORT",
+                   help="serve OpenIGTLink on PORT (Slicer's default 18944) for 3D Slicer: the commanded and the estimated "
+                        "burr (BurrCommandToImplant, BurrToImplant), the status (RonafStatus) and the planned bed "
+                        "(PlannedBed); docs/CELL.md")
+    p.add_argument("--igtl-any", action="store_true",
+                   help="with --igtl-port: accept OpenIGTLink clients from other hosts (default: this host only)")
     add_wire(p)
     add_realtime(p)
 
@@ -208,6 +214,7 @@ def run_serve(args) -> int:
     rec = Recorder(args.record, profile="ros2" if wire.name == "ros2" else "") if args.record else None
     s = _session(args)
     st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec, clock=args.clock, wire=wire)
+    feed = _slicer_feed(args, st)
     if plan is not None:
         st.load(plan)
     waiting = f"plan {args.plan} loaded, waiting for start" if plan is not None else "waiting for a plan (ronaf stream PLAN_DIR)"
@@ -215,11 +222,48 @@ def run_serve(args) -> int:
     stats = _run_until_stopped(args, cfg, st)
     st.close()
     s.close()
+    if feed is not None:
+        feed[1].set()
+        feed[0].close()
     if rec is not None:
         print(f"recorded {rec.count} messages to {rec.close()}", file=sys.stderr)
     print(json.dumps({"sent": stats.sent, "refused": stats.refused, "rejected": stats.rejected} | lateness_summary(stats)),
           file=sys.stderr)
     return 0
+
+
+def _slicer_feed(args, st):
+    """With --igtl-port: the OpenIGTLink server for 3D Slicer on its own thread, the bed of each
+    plan loaded (the plan's shape, in the implant frame); (feed, its stop event) or None."""
+    if args.igtl_port is None:
+        return None
+    from ronaf.compensation.drivers.igtl import SlicerFeed
+
+    feed = SlicerFeed(args.igtl_port, st.shown, local_only=not args.igtl_any)
+
+    def show_bed(plan) -> None:
+        try:
+            feed.bed = _plan_bed(plan)
+            feed.resend_bed()
+        except RonafValueError as e:
+            print(f"ronaf serve: the plan's bed is not shown in Slicer: {e}", file=sys.stderr)
+
+    st.on_load = show_bed
+    stop = threading.Event()
+    threading.Thread(target=feed.run, args=(stop,), daemon=True).start()
+    print(f"  OpenIGTLink for 3D Slicer on port {args.igtl_port}", file=sys.stderr, flush=True)
+    return feed, stop
+
+
+def _plan_bed(plan):
+    """(vertices in m, triangles) of the implant shape a plan was made for, in the implant frame."""
+    from ronaf.planner.cavity import load_shape, soundbridge_dummy
+
+    shape = plan.shape
+    mesh = soundbridge_dummy() if shape == "dummy" else load_shape(shape) if Path(shape).is_file() else None
+    if mesh is None:
+        raise RonafValueError(f"the plan's shape {shape!r} is not a file on this host")
+    return mesh.vertices, mesh.faces
 
 
 # --------------------------------------------------------------------------- stream

@@ -175,15 +175,16 @@ class Corrector:
         C_meas = self.model.compliance_from_fk(X_meas, J_meas)
         self._phase_ft(ft, X_WS)
         # the robot's own estimate of where the burr is (registered I): measured joints plus the
-        # deflection; kept for the tracker loop alone (without it nothing reads it)
-        p_est_I = self.X_IW[:3, :3] @ (X_meas[:3, 3] + C_meas @ s.F_W) + self.X_IW[:3, 3] if self._tracking else None
+        # deflection; for the tracker loop, and kept for what shows the cut (ronaf serve --igtl-port)
+        p_est_I = self.X_IW[:3, :3] @ (X_meas[:3, 3] + C_meas @ s.F_W) + self.X_IW[:3, 3]
+        s.p_est_I = p_est_I
         self._phase_command(command, events)
         active = s.mode not in HOLDING
         self._phase_staleness(now, robot, active, events)
         f_norm = self._phase_force_limit(active, events)
         self._phase_feed_override(f_norm)
         k, w = self._phase_plan_time(events)
-        self._phase_tracker(now, tracker or {}, active, p_est_I, events)
+        self._phase_tracker(now, tracker or {}, active, p_est_I if self._tracking else None, events)
         feed_factor = s.rate**self._e if s.mode not in HOLDING else 1.0  # the force's fraction at this feed
         p_cmd, F_pred, unload, corr = self._phase_force_correction(k, w, C_meas, feed_factor)
         self._phase_correction_limit(corr, events)

@@ -22,6 +22,7 @@ class CorrectorState:
     reason: Reason = Reason.NONE
     q: np.ndarray | None = None
     p_cmd_W: np.ndarray | None = None
+    p_est_I: np.ndarray | None = None  # the burr where the encoders and the deflection put it (m, registered I)
     index: int = 0
     tare: np.ndarray | None = None
     tare_n: int = 0  # samples averaged into the tare so far (0: frozen)

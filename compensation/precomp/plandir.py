@@ -134,6 +134,7 @@ class StreamPlan:
     material: str = "bone"
     tool_radius: float = 2.25e-3
     force_limit: float = 30.0  # N, what the plan's feeds were limited to
+    shape: str = "unknown"  # the implant shape it was planned for ("dummy" or the mesh file's path)
 
     @property
     def n(self) -> int:
@@ -180,6 +181,7 @@ class StreamPlan:
             material = str(meta.get("material", "bone"))
             tool_radius = float(meta.get("tool", {}).get("radius", 2.25e-3))
             force_limit = float(meta.get("force_limit", 30.0))
+            shape = str(meta.get("shape", "unknown"))
         except KeyError as e:
             raise FileFormatError(f"{path / 'plan.json'}: field {e} is missing") from None
         except (TypeError, ValueError) as e:
@@ -191,7 +193,7 @@ class StreamPlan:
             p_cmd_I=np.column_stack([cols[k] for k in ("x_cmd", "y_cmd", "z_cmd")]),
             F_I=np.column_stack([cols[k] for k in ("fx", "fy", "fz")]),
             q=np.column_stack([qs[k] for k in q_names]), X_WI=X_WI, model=model, dt=dt,
-            material=material, tool_radius=tool_radius, force_limit=force_limit,
+            material=material, tool_radius=tool_radius, force_limit=force_limit, shape=shape,
         )
 
 

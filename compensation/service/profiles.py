@@ -11,9 +11,8 @@ publishers, and the MCAP channel each key is recorded under.
 from __future__ import annotations
 
 import itertools
-import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import zenoh
@@ -85,8 +84,12 @@ class WireProfile:
     def streamer_port(self, session: zenoh.Session) -> "RonafStreamerPort | Ros2StreamerPort":
         return Ros2StreamerPort(session, self) if self.name == "ros2" else RonafStreamerPort(session, self.cell)
 
-    def sim_port(self, session: zenoh.Session) -> "RonafSimPort | Ros2SimPort":
-        return Ros2SimPort(session, self) if self.name == "ros2" else RonafSimPort(session, self.cell)
+    def sim_port(self, session: zenoh.Session, node: str = "sim", stamp_offset: float = 0.0) -> "RonafSimPort | Ros2SimPort":
+        """The port of a source of sensor messages: the simulated cell, or a driver (``node``: the
+        ROS 2 node's name after ``<node_name>_``); ``stamp_offset`` (s) is added to every stamp."""
+        if self.name == "ros2":
+            return Ros2SimPort(session, self, node, stamp_offset)
+        return RonafSimPort(session, self.cell, stamp_offset)
 
 
 # ------------------------------------------------------------------ ronaf's own wire
@@ -140,12 +143,13 @@ class RonafStreamerPort:
 
 
 class RonafSimPort:
-    """The simulated cell on ronaf's wire: takes ``robot/setpoint``, publishes its sensors' messages."""
+    """The simulated cell (or a sensor driver) on ronaf's wire: takes ``robot/setpoint``, publishes
+    its sensors' messages."""
 
     name = "ronaf"
 
-    def __init__(self, session: zenoh.Session, cell: str) -> None:
-        self.session, self.cell = session, cell
+    def __init__(self, session: zenoh.Session, cell: str, stamp_offset: float = 0.0) -> None:
+        self.session, self.cell, self.stamp_offset = session, cell, stamp_offset
         self.setpoint_key = key(cell, "robot", "setpoint")
         self._pubs: dict[str, zenoh.Publisher] = {}
 
@@ -162,6 +166,8 @@ class RonafSimPort:
         """Publish one of the cell's messages (``ft/wrench``, ``robot/state``, ``tracker/<body>/pose``);
         returns (key, bytes) for the recording."""
         k = f"ronaf/{self.cell}/{suffix}"
+        if self.stamp_offset:
+            msg = replace(msg, t_source=msg.t_source + self.stamp_offset)
         p = self._pubs.get(k)
         if p is None:
             p = self._pubs[k] = self.session.declare_publisher(k, express=True, congestion_control=zenoh.CongestionControl.BLOCK)
@@ -280,19 +286,22 @@ class Ros2StreamerPort:
 class Ros2SimPort:
     """The simulated cell as the ROS 2 node ``<node_name>_sim``: the robot (subscribes the setpoint,
     publishes /joint_states), the F/T (the wrench in the sensor frame) and the tracker (each visible
-    body's pose in the tracker frame; an occluded body is not published, as a tracker driver does).
-    Stamps are the cell's time from the wall-clock time the node started (ROS time)."""
+    body's pose in the tracker frame; an occluded body is not published, as a tracker driver does;
+    an over-range wrench is not published either: WrenchStamped cannot say it, and the streamer
+    treats the missing samples as stale). Also the port of a sensor driver (node ``<node_name>_<node>``).
+    Stamps are the messages' plus ``stamp_offset`` (the simulated cell: the wall-clock time it
+    started, so stamps are ROS time)."""
 
     name = "ros2"
 
-    def __init__(self, session: zenoh.Session, profile: WireProfile) -> None:
+    def __init__(self, session: zenoh.Session, profile: WireProfile, node: str = "sim", stamp_offset: float = 0.0) -> None:
         from ronaf.compensation.service.ros2_node import Ros2Node
 
         self.settings = s = profile.ros2
         self.joint_names, self.order = profile.joint_names, profile.command_order
-        self.node = Ros2Node(session, s.domain_id, s.node_name + "_sim", s.namespace)
+        self.node = Ros2Node(session, s.domain_id, f"{s.node_name}_{node}", s.namespace)
         self.setpoint_key = self.node.key(s.topics["setpoint"], ROS_TYPES["setpoint"])
-        self.stamp_offset = float(int(time.time()))
+        self.stamp_offset = stamp_offset
         self._pubs: dict[str, object] = {}
         self._topics: dict[str, tuple[str, str]] = {}
 
@@ -316,6 +325,8 @@ class Ros2SimPort:
     def publish(self, suffix: str, msg) -> tuple[str, bytes] | None:
         s, t = self.settings, msg.t_source + self.stamp_offset
         if isinstance(msg, Wrench):
+            if msg.overrange:
+                return None
             p, data = self._pub("wrench", None), rc.encode_wrench(msg.wrench, t, s.sensor_frame)
         elif isinstance(msg, RobotState):
             p, data = self._pub("joint_state", None), rc.encode_joint_state(msg.q, self.joint_names, t)
@@ -337,3 +348,57 @@ class Ros2SimPort:
             p.undeclare()
         self.node.close()
 
+
+
+class Listener:
+    """A client's view of the cell's sensors on either profile: the tracker poses of ``bodies`` and
+    the robot's joint state, decoded and validated as the streamer does, handed to ``on_msg``
+    (TrackerPose or RobotState) from zenoh's threads; what does not decode is counted in
+    ``rejected``. On ros2 it is the node ``<node_name>_<node>``."""
+
+    def __init__(self, session: zenoh.Session, profile: WireProfile, on_msg, bodies=BODIES, robot: bool = False,
+                 node: str = "calibrate") -> None:
+        self.on_msg, self.rejected, self.subs, self.node = on_msg, {}, [], None
+        self._seq = itertools.count(1)
+        if profile.name == "ros2":
+            from ronaf.compensation.service.ros2_node import Ros2Node
+
+            s = profile.ros2
+            self.node = Ros2Node(session, s.domain_id, f"{s.node_name}_{node}", s.namespace)
+            for b in bodies:
+                self.subs.append(self.node.subscriber(s.topics["pose"].format(body=b), ROS_TYPES["pose"], self._cb(
+                    lambda d, b=b: rc.decode_pose(d, s.tracker_frame, b, next(self._seq)))))
+            if robot:
+                self.subs.append(self.node.subscriber(s.topics["joint_state"], ROS_TYPES["joint_state"], self._cb(
+                    lambda d: rc.decode_joint_state(d, profile.joint_names, next(self._seq)))))
+        else:
+            for b in bodies:
+                self.subs.append(session.declare_subscriber(key(profile.cell, "tracker", b, "pose"), self._cb(
+                    lambda d, b=b: self._ronaf(d, TrackerPose, b))))
+            if robot:
+                self.subs.append(session.declare_subscriber(key(profile.cell, "robot", "state"), self._cb(
+                    lambda d: self._ronaf(d, RobotState, None))))
+
+    @staticmethod
+    def _ronaf(data: bytes, kind, body):
+        msg = decode(data)
+        if not isinstance(msg, kind) or (body is not None and msg.body != body):
+            raise WireError("type", f"{type(msg).__name__} where a {kind.__name__} was expected")
+        return msg
+
+    def _cb(self, decoder):
+        def on_sample(sample) -> None:
+            try:
+                msg = decoder(sample.payload.to_bytes())
+            except WireError as e:
+                self.rejected[e.kind] = self.rejected.get(e.kind, 0) + 1
+                return
+            self.on_msg(msg)
+
+        return on_sample
+
+    def close(self) -> None:
+        for s in self.subs:
+            s.undeclare()
+        if self.node is not None:
+            self.node.close()

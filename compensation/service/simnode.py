@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import zenoh
@@ -24,11 +25,12 @@ class SimNode:
     4 ms period): the streamer takes the newest sample each cycle and nothing else, so its inputs are
     the same, with three messages fewer per period (the dry run's lockstep uses it). ``wire``: the
     profile it speaks (ronaf's own by default; on ros2 it is a ROS 2 node playing the robot, the F/T
-    and the tracker on their topics)."""
+    and the tracker on their topics). ``wall_clock``: stamps on the wall clock (default on the ros2
+    profile), so the cell's robot can run beside real sensors' drivers."""
 
     def __init__(self, session: zenoh.Session, sim: SimCell, cell: str = "ronaf", recorder: Recorder | None = None,
                  ft_enabled=None, ft_latest_only: bool = False, polled: bool = False,
-                 wire: WireProfile | None = None) -> None:
+                 wire: WireProfile | None = None, wall_clock: bool | None = None) -> None:
         warm_up_kernels()  # the cell's stock and feed-direction kernels, before the first period
         self.ft_latest_only = ft_latest_only
         if ft_latest_only:
@@ -42,7 +44,13 @@ class SimNode:
         self.rejected = 0
         self.lock = threading.Lock()
         self.sequencer = Sequencer()
-        self.port = (wire or WireProfile(cell=cell)).sim_port(session)
+        wire = wire or WireProfile(cell=cell)
+        if wall_clock is None:
+            wall_clock = wire.name == "ros2"
+        # stamps: the cell's time, or (wall_clock) the wall clock's, re-anchored every period, as
+        # sensors on a real cell's host stamp (ROS time on the ros2 profile)
+        self.wall_clock = wall_clock
+        self.port = wire.sim_port(session, "sim")
         if recorder is not None:
             recorder.describe = self.port.channel
         # polled as in Streamer: setpoints queue until ``poll``
@@ -63,6 +71,8 @@ class SimNode:
         with self.lock:
             q = self.q_set
         step = self.sim.step(q if q is not None else self.sim.servo.q)
+        if self.wall_clock:
+            self.port.stamp_offset = time.time() - step.t
         msgs = cell_messages(step, self.sequencer)
         last_ft = -1
         for i, (suffix, _) in enumerate(msgs):

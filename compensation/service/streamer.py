@@ -70,6 +70,9 @@ class Streamer:
         self.corrector: Corrector | None = None
         self.plan: StreamPlan | None = None
         self._command: Command | None = None
+        self.last_setpoint: Setpoint | None = None
+        self.last_status: Status | None = None
+        self.on_load = None  # called with each plan loaded (e.g. to show its bed)
         self._robot_arrival: float | None = None
         self._seq = Sequencer()
         # the wire profile's names and encodings (ronaf's own by default); the plan and run
@@ -192,6 +195,8 @@ class Streamer:
         corrector.warm_up()  # no cycle of the run waits for a kernel to compile
         with self.lock:
             self.plan, self.corrector = plan, corrector
+        if self.on_load is not None:
+            self.on_load(plan)
         # the plan and the corrector live for the whole run: move them out of the cyclic collector's
         # reach, so its full scans during the run stay short
         gc.collect()
@@ -244,6 +249,10 @@ class Streamer:
         return sp
 
     def _publish(self, msg: Setpoint | Status, t: float) -> None:
+        if isinstance(msg, Setpoint):
+            self.last_setpoint = msg
+        else:
+            self.last_status = msg
         for role, data in self.port.outputs(msg):
             pub = self._pubs[role]
             pub.put(data)
@@ -281,6 +290,16 @@ class Streamer:
             return run_periodic(self._watchdog_tick, stop, dt or self.config.limits.dt, self.stats, between_runs, active)
         finally:
             leave_realtime(realtime)
+
+    def shown(self):
+        """(commanded burr, estimated burr, status text) of the latest cycle in the plan's implant
+        frame (m), or None before a plan runs: what ``SlicerFeed`` shows."""
+        sp, c, plan, st = self.last_setpoint, self.corrector, self.plan, self.last_status
+        if sp is None or c is None or plan is None:
+            return None
+        X_IW = np.linalg.inv(plan.X_WI)
+        text = f"{st.state.name.lower()}: {st.text}" if st is not None else "idle"
+        return X_IW[:3, :3] @ sp.p_cmd_W + X_IW[:3, 3], c.state.p_est_I, text
 
     def close(self) -> None:
         for s in self._subs:
