@@ -15,12 +15,14 @@ import numpy as np
 
 from ronaf.compensation.calibration.collect import StillTaker
 from ronaf.compensation.calibration.pivot import angular_spread_deg
+from ronaf.compensation.calibration.registration import paired_point
 from ronaf.compensation.online.messages import RobotState, TrackerPose
 from ronaf.compensation.service.profiles import Listener
 from ronaf.models.errors import CalibrationError
 from ronaf.models.poses import invert_pose
 
 FRESH_S = 0.1  # two bodies' poses pair up when their source times are this close (s)
+MISPLACED = 10e-3  # m: from the fourth landmark on, a take this far from where the others put it is refused
 
 
 class LiveFeed:
@@ -75,7 +77,9 @@ def pivot_poses(feed: LiveFeed, body: str, seconds: float, say, report_s: float 
 def landmarks_in_drb(feed: LiveFeed, tip_P: np.ndarray, landmarks_I: np.ndarray, say, timeout_s: float = 120.0,
                      taker: StillTaker | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Each landmark touched with the pointer in turn, taken when the tip holds still in the patient
-    DRB's frame D (``StillTaker``): (the tips in D (N, 3; m), the DRB's mean pose X_OD over the takes)."""
+    DRB's frame D (``StillTaker``): (the tips in D (N, 3; m), the DRB's mean pose X_OD over the takes).
+    From the fourth on, a still point farther than MISPLACED from where the first ones put the
+    landmark is refused (a pause on the way, or the wrong landmark)."""
     tip = np.append(np.asarray(tip_P, float), 1.0)
     P_D, X_OD = [], []
     t = taker or StillTaker()  # one for all: after a take the tip must move away before the next
@@ -96,6 +100,14 @@ def landmarks_in_drb(feed: LiveFeed, tip_P: np.ndarray, landmarks_I: np.ndarray,
                 continue
             p_D = (invert_pose(drb.X()) @ msg.X() @ tip)[:3]
             got = t.add(msg.t_source, p_D)
+            if got is not None and len(P_D) >= 3:  # where the landmarks so far put this one
+                X_DI = paired_point(np.array(P_D), np.asarray(landmarks_I, float)[:len(P_D)]).X_AB
+                miss = float(np.linalg.norm(got - (X_DI[:3, :3] @ p_I + X_DI[:3, 3])))
+                if miss > MISPLACED:
+                    say(f"  that point is {miss * 1e3:.0f} mm from where landmark {i + 1} should be: not taken, "
+                        f"touch landmark {i + 1}")
+                    t.armed = True
+                    got = None
             if got is not None:
                 P_D.append(got)
                 X_OD.append(drb.X().copy())
