@@ -128,6 +128,9 @@ def add_sim(p: argparse.ArgumentParser) -> None:
                         "at the plan's placement); without it the arm runs unloaded")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after this long (default: run until Ctrl-C)")
     p.add_argument("--no-ft-after", type=float, default=None, metavar="S", help="silence the F/T after this time (tests)")
+    p.add_argument("--sensors", default="robot,ft,tracker", metavar="LIST",
+                   help="which of the cell's robot, ft and tracker it publishes (default all); with fewer the others come "
+                        "from real sensors' drivers (ronaf ft, ronaf tracker) and the stamps are the wall clock's, as theirs")
     add_wire(p)
     add_realtime(p)
 
@@ -165,9 +168,11 @@ def run_sim(args) -> int:
     cell = sim_cell_from_config(cfg, plan)
     wire = wire_profile(args, cfg)
     s = _session(args)
+    sensors = tuple(x.strip() for x in args.sensors.split(",") if x.strip())
     node = SimNode(s, cell, args.cell, ft_enabled=(lambda t: t < args.no_ft_after) if args.no_ft_after is not None else None,
-                   wire=wire)
-    print(f"ronaf sim: cell {args.cell}, wire {wire.name}, {1 / cell.dt:.0f} Hz, {'plan forces' if plan else 'unloaded'}",
+                   wire=wire, sensors=sensors, wall_clock=True if len(sensors) < 3 else None)
+    print(f"ronaf sim: cell {args.cell}, wire {wire.name}, {1 / cell.dt:.0f} Hz, {'plan forces' if plan else 'unloaded'}, "
+          f"publishing {', '.join(sensors)}",
           file=sys.stderr, flush=True)
     _run_until_stopped(args, cfg, node)
     node.close()

@@ -208,9 +208,10 @@ class Corrector:
             s.tare, s.tare_n, s.tare_t0 = tare_update(s.tare, s.tare_n, s.tare_t0, f_S, ft.t_source, in_air, self.cfg.tare_s)
             F = X_WS[:3, :3] @ (f_S - s.tare)
             s.F_W = s.F_W + self._a_force * (F - s.F_W)
-            s.ft_last = ft
+            s.ft_last, s.ft_rejected = ft, None
         else:
             self._count("ft")
+            s.ft_rejected = why
 
     def _phase_command(self, command: Command | None, events: list) -> None:
         """start, pause, resume, stop from the control channel."""
@@ -240,8 +241,9 @@ class Corrector:
         stale = ft_staleness(age, lim)
         if active:
             if stale == "stop" and s.mode != State.FEED_HOLD:
+                what = "silent" if s.ft_rejected is None else f"samples rejected ({s.ft_rejected})"
                 self._feed_hold(events, State.PAUSED, Reason.FT_STALE_FEED_HOLD,
-                                f"F/T silent for {'ever' if age is None else f'{age * 1e3:.0f} ms'}: feed hold")
+                                f"F/T {what} for {'ever' if age is None else f'{age * 1e3:.0f} ms'}: feed hold")
             elif stale == "hold" and s.mode == State.RUNNING:
                 self._event(events, State.HOLD, Reason.FT_STALE_HOLD, f"F/T {age * 1e3:.0f} ms old: holding the last correction")
             elif stale == "fresh" and s.mode == State.HOLD:

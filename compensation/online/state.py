@@ -25,6 +25,7 @@ class CorrectorState:
     p_est_I: np.ndarray | None = None  # the burr where the encoders and the deflection put it (m, registered I)
     index: int = 0
     tare: np.ndarray | None = None
+    ft_rejected: str | None = None  # why the newest F/T sample was refused (None: it was taken)
     tare_n: int = 0  # samples averaged into the tare so far (0: frozen)
     tare_t0: float = 0.0
     F_W: np.ndarray = field(default_factory=lambda: np.zeros(3))

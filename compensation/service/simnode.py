@@ -15,6 +15,7 @@ from ronaf.compensation.service.profiles import WireProfile
 from ronaf.compensation.service.sim_bridge import Sequencer, cell_messages
 from ronaf.compensation.service.wire import WireError
 from ronaf.models.cell import SimCell
+from ronaf.models.errors import RonafValueError
 from ronaf.models.jit import warm_up as warm_up_kernels
 
 
@@ -26,11 +27,13 @@ class SimNode:
     the same, with three messages fewer per period (the dry run's lockstep uses it). ``wire``: the
     profile it speaks (ronaf's own by default; on ros2 it is a ROS 2 node playing the robot, the F/T
     and the tracker on their topics). ``wall_clock``: stamps on the wall clock (default on the ros2
-    profile), so the cell's robot can run beside real sensors' drivers."""
+    profile), so the cell's robot can run beside real sensors' drivers; ``sensors``: which of the
+    cell's robot, ft and tracker it publishes."""
 
     def __init__(self, session: zenoh.Session, sim: SimCell, cell: str = "ronaf", recorder: Recorder | None = None,
                  ft_enabled=None, ft_latest_only: bool = False, polled: bool = False,
-                 wire: WireProfile | None = None, wall_clock: bool | None = None) -> None:
+                 wire: WireProfile | None = None, wall_clock: bool | None = None,
+                 sensors: tuple[str, ...] = ("robot", "ft", "tracker")) -> None:
         warm_up_kernels()  # the cell's stock and feed-direction kernels, before the first period
         self.ft_latest_only = ft_latest_only
         if ft_latest_only:
@@ -38,6 +41,10 @@ class SimNode:
         self.session, self.sim, self.cell = session, sim, cell
         self.recorder = recorder
         self.ft_enabled = ft_enabled or (lambda t: True)
+        unknown = set(sensors) - {"robot", "ft", "tracker"}
+        if unknown or not sensors:
+            raise RonafValueError(f"sensors: some of robot, ft, tracker, got {sorted(sensors)}")
+        self.sensors = tuple(sensors)  # what it publishes (the rest comes from real sensors' drivers)
         self.realtime: dict[str, str] = {}
         self.q_set: np.ndarray | None = None
         self.setpoints = 0
@@ -80,6 +87,8 @@ class SimNode:
                 last_ft = i
         for i, (suffix, msg) in enumerate(msgs):
             if suffix == "ft/wrench" and (not self.ft_enabled(step.t) or (self.ft_latest_only and i != last_ft)):
+                continue
+            if suffix.split("/", 1)[0] not in self.sensors:
                 continue
             sent = self.port.publish(suffix, msg)
             if sent is not None and self.recorder is not None:
