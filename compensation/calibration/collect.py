@@ -114,7 +114,7 @@ def assemble(docs: dict) -> dict:
     out = {"X_MT": X_MT.tolist(), "X_DI": _pose(reg, "X_DI", reg_path).tolist(), "units": "m",
            "sources": {"X_MT": str(tool_path), "X_DI": str(reg_path)},
            "checks": {"tool_rms_error_m": tool.get("rms_error"), "tool_quality": tool.get("quality"),
-                      "registration_fre_m": reg.get("fre"), "registration_tre_m": reg.get("tre_at_origin"),
+                      "registration_fre_m": reg.get("fre"), "registration_tre_m": reg.get("tre"),
                       "registration_go": reg.get("go")}}
     if "X_WO" in found:
         p, d = found["X_WO"]

@@ -103,5 +103,6 @@ def run_live(args: argparse.Namespace) -> int:
     finally:
         feed.close()
         s.close()
+    # judged where it is used: the working volume the poses spanned, not the tracker's origin metres away
     return report_and_write(args, "W", "O", P_W, P_O, {"pairs_W": P_W.tolist(), "pairs_O": P_O.tolist()},
-                            confirm=lambda: _confirm(args))
+                            confirm=lambda: _confirm(args), target_B=P_O.mean(axis=0), target="the poses' centroid")

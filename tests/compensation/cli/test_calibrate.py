@@ -74,7 +74,7 @@ def test_register_writes_a_placement_plan_reads(tmp_path):
     assert d["go"] and d["frames"] == {"A": "W", "B": "I"}
     X = read_placement(out)
     assert np.linalg.norm(X[:3, 3] - X_WI[:3, 3]) < 1e-3  # ~FLE / sqrt(N) and the expected TRE
-    assert np.linalg.norm(X[:3, 3] - X_WI[:3, 3]) < 4 * d["tre_at_origin"]
+    assert np.linalg.norm(X[:3, 3] - X_WI[:3, 3]) < 4 * d["tre"]
 
 
 def test_register_no_go_is_not_written(tmp_path, capsys):

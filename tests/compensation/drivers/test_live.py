@@ -24,9 +24,10 @@ JITTER = 0.05e-3  # m, RMS per axis of the fake tracker's positions
 class FakeTracker:
     """Publishes, at 60 Hz on the ronaf wire, the poses ``poses(t)`` returns: {body: X_OB or None}."""
 
-    def __init__(self, endpoint, poses, seed=0):
+    def __init__(self, endpoint, poses, seed=0, wire="ronaf"):
         self.s = zenoh.open(make_config(connect=[endpoint]))
-        self.port = WireProfile().sim_port(self.s, "tracker")
+        self.port = WireProfile.from_config({"wire": {"profile": wire}}, joint_names=tuple(f"joint{i}" for i in range(1, 7))
+                                            ).sim_port(self.s, "tracker")
         self.poses, self.rng, self.stop = poses, np.random.default_rng(seed), threading.Event()
         self.frames = 0
         self.th = threading.Thread(target=self._run)
@@ -72,7 +73,8 @@ def test_the_still_taker_takes_a_still_tip_once_and_refuses_a_moving_one():
     assert np.linalg.norm(taken[0][1] - [0.005, 0, 0]) < 0.1e-3
 
 
-def test_live_pivot_recovers_the_pointer_tip(tmp_path, endpoint):
+@pytest.mark.parametrize("wire", ["ronaf", "ros2"])
+def test_live_pivot_recovers_the_pointer_tip(tmp_path, endpoint, wire):
     tip_P = np.array([0.002, -0.001, 0.12])  # m, the tip in the pointer's marker frame
     c_O = np.array([0.1, 0.05, -1.2])  # the divot, in the tracker frame
 
@@ -80,11 +82,11 @@ def test_live_pivot_recovers_the_pointer_tip(tmp_path, endpoint):
         R = rot_z(0.8 * np.sin(1.1 * t)) @ rot_x(0.45 * np.sin(0.7 * t + 0.3)) @ rot_y(0.4 * np.cos(1.3 * t))
         return {"pointer": make_pose(R, c_O - R @ tip_P)}
 
-    fake = FakeTracker(endpoint, poses)
+    fake = FakeTracker(endpoint, poses, wire=wire)
     try:
         out = tmp_path / "pointer.json"
         assert main(["calibrate", "pivot", "--live", "--body", "pointer", "--seconds", "4", "--out", str(out),
-                     "--connect", endpoint]) == 0
+                     "--connect", endpoint, "--wire", wire]) == 0
     finally:
         fake.close()
     doc = json.loads(out.read_text())
@@ -138,7 +140,7 @@ def test_live_patient_registration_takes_each_landmark_when_the_tip_is_still(tmp
 
 def test_assemble_takes_the_outputs_of_each_step_and_names_what_is_missing(tmp_path):
     tool = {"tip_offset": [0.0, 0.01, 0.2], "body": "tool", "rms_error": 1e-4, "quality": "good"}
-    reg = {"X_DI": np.eye(4).tolist(), "frames": {"A": "D", "B": "I"}, "fre": 2e-4, "tre_at_origin": 3e-4, "go": True}
+    reg = {"X_DI": np.eye(4).tolist(), "frames": {"A": "D", "B": "I"}, "fre": 2e-4, "tre": 3e-4, "go": True}
     wo = {"X_WO": np.eye(4).tolist(), "frames": {"A": "W", "B": "O"}, "fre": 3e-4}
     out = assemble({"tool.json": tool, "X_DI.json": reg, "X_WO.json": wo})
     assert np.allclose(np.array(out["X_MT"])[:3, 3], [0.0, 0.01, 0.2]) and out["sources"]["X_WO"] == "X_WO.json"
@@ -148,3 +150,55 @@ def test_assemble_takes_the_outputs_of_each_step_and_names_what_is_missing(tmp_p
         assemble({"tool.json": tool, "X_WI.json": {"X_WI": np.eye(4).tolist(), "frames": {"A": "W", "B": "I"}}})
     with pytest.raises(FileFormatError, match="--body"):
         assemble({"tool.json": {"tip_offset": [0, 0, 0.2]}, "X_DI.json": reg})
+
+
+def test_live_robot_tracker_registration_from_still_robot_poses(tmp_path, endpoint):
+    """The simulated cell (its tracker sees the tool marker, ideal world) moved through 6 poses by
+    setpoints: each still pose pairs the burr by the kinematics with the burr through the marker;
+    X_WO comes out within the tracker's noise share of the cell's own."""
+    from ronaf.compensation.online.messages import Setpoint, State
+    from ronaf.compensation.service.simnode import SimNode
+    from ronaf.compensation.service.wire import encode
+    from ronaf.models.cell import SimCell
+    from ronaf.models.poses import invert_pose
+
+    cell = SimCell(seed=3)
+    cell.reset(cell.robot.nominal_q)
+    (tmp_path / "tool.json").write_text(json.dumps({"tip_offset": invert_pose(cell.X_TM)[:3, 3].tolist(), "body": "tool"}))
+    s = zenoh.open(make_config(connect=[endpoint]))
+    node = SimNode(s, cell, wall_clock=True)
+    q0 = cell.robot.nominal_q
+    targets = [q0 + np.radians(d) for d in ([0, 0, 0, 0, 0, 0], [6, 0, 0, 0, 0, 0], [-6, 4, 0, 0, 0, 0], [0, -4, 5, 0, 0, 0],
+                                            [4, 3, -5, 0, 8, 0], [-4, -3, 4, 10, -8, 0])]
+    stop = threading.Event()
+
+    def mover():  # each pose held 2 s, moved between in 0.5 s
+        t0, k = time.monotonic(), 0
+        while not stop.is_set():
+            t = time.monotonic() - t0
+            i, ph = min(int(t // 2.5), len(targets) - 1), (t % 2.5) / 0.5
+            q = targets[i] if ph >= 1 or i == 0 else targets[i - 1] + min(ph, 1.0) * (targets[i] - targets[i - 1])
+            k += 1
+            s.put("ronaf/ronaf/robot/setpoint", encode(Setpoint(k, t, 0, State.RUNNING, q, np.zeros(3))))
+            time.sleep(0.004)
+
+    threads = [threading.Thread(target=node.run, args=(stop,)), threading.Thread(target=mover)]
+    for th in threads:
+        th.start()
+    try:
+        out = tmp_path / "X_WO.json"
+        rc = main(["register", "--live", "robot", "--tool", str(tmp_path / "tool.json"), "--poses", "6", "--yes",
+                   "--timeout", "40", "--out", str(out), "--connect", endpoint])
+    finally:
+        stop.set()
+        for th in threads:
+            th.join()
+        node.close()
+        s.close()
+    assert rc == 0
+    X = np.array(json.loads(out.read_text())["X_WO"])
+    # the cell's tracker: ~0.1 mm of noise per marker pose, averaged over a still window; 6 poses
+    # spread by ~100 mm: the tracker's origin (1-2 m away) to about a millimetre, its rotation to a milliradian
+    assert np.allclose(X[:3, :3], cell.X_WO[:3, :3], atol=3e-3)
+    p_work = cell.robot.X_WT(q0)[:3, 3]  # where it matters: the working volume
+    assert np.linalg.norm((X @ invert_pose(cell.X_WO) @ np.append(p_work, 1))[:3] - p_work) < 0.5e-3
