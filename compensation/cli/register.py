@@ -46,6 +46,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-fre", type=float, default=1.0, metavar="MM", help="go/no-go threshold on the FRE (default 1.0)")
     p.add_argument("--max-tre", type=float, default=0.5, metavar="MM", help="go/no-go threshold on the expected TRE at the target (default 0.5)")
     p.add_argument("--force", action="store_true", help="write the result even when it is a no-go")
+    p.add_argument("--target", choices=("auto", "origin", "centroid"), default="auto",
+                   help="where the expected TRE is judged: the B frame's origin (the implant's, for a patient "
+                        "registration) or the points' centroid (the working volume, for a robot-tracker registration); "
+                        "auto: the centroid for frames W and O, the origin otherwise")
     p.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the registration")
     from ronaf.compensation.cli.service import add_common, add_wire
 
@@ -83,6 +87,8 @@ def run(args: argparse.Namespace) -> int:
     if args.file is None:
         raise RonafValueError("give FILE (point pairs) or --live patient|robot")
     A, B, P_A, P_B = read_pairs(args.file, args.units)
+    if args.target == "centroid" or (args.target == "auto" and (A, B) == ("W", "O")):
+        return report_and_write(args, A, B, P_A, P_B, target_B=P_B.mean(axis=0), target="the points' centroid")
     return report_and_write(args, A, B, P_A, P_B)
 
 

@@ -348,13 +348,18 @@ def test_plan_queryable_returns_what_ronaf_plan_writes(plans, tmp_path):
 
 @pytest.mark.slow
 def test_nodes_in_separate_processes(plans, tmp_path):
-    """ronaf serve and ronaf sim as processes; ronaf stream runs the plan to its end; the run is
-    recorded to MCAP and ronaf replay reads it."""
+    """ronaf serve (calibrated from the example files, as the README) and ronaf sim as processes;
+    ronaf stream runs the plan to its end with the tracker correction on; the run is recorded to
+    MCAP and ronaf replay reads it."""
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     rec = tmp_path / "run.mcap"
-    serve = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "serve", "--listen", ep, "--record", str(rec), "--duration", "25"],
+    from tests.compensation.drivers.test_walkthrough import walkthrough
+
+    cal = walkthrough(tmp_path)  # the example files' calibration: the tracker correction on, as the README's serve
+    serve = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "serve", "--listen", ep, "--record", str(rec),
+                              "--duration", "25", "--calibration", str(cal)],
                              cwd=ROOT, env=env, stderr=subprocess.DEVNULL, text=True)
     sim = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "sim", "--connect", ep, "--plan", str(plans / "short"), "--duration", "25"],
                            cwd=ROOT, env=env, stderr=subprocess.DEVNULL, text=True)
@@ -372,6 +377,7 @@ def test_nodes_in_separate_processes(plans, tmp_path):
     assert rec.is_file()
     rep = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "replay", str(rec)], cwd=ROOT, env=env, capture_output=True, text=True)
     assert rep.returncode == 0 and "robot/setpoint" in rep.stdout and "status finished" in rep.stdout
+    assert "tracker correction on" in rep.stdout and "tracker stale" not in rep.stdout.lower(), rep.stdout
 
 
 def test_polled_nodes_in_one_session_validate_like_the_callbacks(plans):
