@@ -143,3 +143,43 @@ def test_when_the_samples_stop_it_says_so_asks_again_and_goes_on():
     assert any("no samples" in t for t in logs) and any("samples again" in t for t in logs)
     assert fake.requests.count(0x0002) >= 2  # streaming requested again
     assert len(msgs) > 60 and msgs[-1].wrench[2] == pytest.approx(2.0)
+
+
+def test_on_the_ros2_profile_wrenches_go_to_the_topic_and_overrange_ones_do_not():
+    """The driver's samples as WrenchStamped on /force_torque_sensor_broadcaster/wrench in the sensor
+    frame (read back with rosbags' CDR); WrenchStamped cannot flag an over-range sample, so it is not
+    published (the streamer holds, then feed-holds, on the missing samples)."""
+    import zenoh
+    from rosbags.typesys import Stores, get_typestore
+
+    from ronaf.compensation.service.config import make_config
+    from ronaf.compensation.service.profiles import WireProfile
+
+    store = get_typestore(Stores.ROS2_JAZZY)
+    wire = WireProfile.from_config({"wire": {"profile": "ros2"}}, joint_names=tuple(f"joint{i}" for i in range(1, 7)))
+    s = zenoh.open(make_config())
+    got = []
+    key = "0/force_torque_sensor_broadcaster/wrench/geometry_msgs::msg::dds_::WrenchStamped_/" + \
+        store.hash_rihs01("geometry_msgs/msg/WrenchStamped")
+    sub = s.declare_subscriber(key, lambda smp: got.append(store.deserialize_cdr(smp.payload.to_bytes(),
+                                                                                 "geometry_msgs/msg/WrenchStamped")))
+    port = wire.sim_port(s, "netft")
+    fake = FakeNetFT(lambda k: (k, 0x80000000 if k % 2 else 0, (0, 0, 4_000_000, 0, 0, 0)))
+    drv = NetFTDriver(fake.address, port, CPF, CPT, log=lambda t: None)
+    stop = threading.Event()
+    th = threading.Thread(target=drv.run, args=(stop,))
+    th.start()
+    try:
+        time.sleep(0.4)
+    finally:
+        stop.set()
+        th.join()
+        drv.close()
+        fake.close()
+        time.sleep(0.1)
+        sub.undeclare()
+        port.close()
+        s.close()
+    assert len(got) > 10 and drv.stats.overrange > 10
+    assert all(m.header.frame_id == "ft_sensor" and m.wrench.force.z == pytest.approx(4.0) for m in got)
+    assert drv.stats.published == len(got) and drv.stats.published <= drv.stats.overrange + 1  # every other sample
