@@ -58,13 +58,19 @@ def add_ft(p: argparse.ArgumentParser) -> None:
     n.add_argument("--bias", action="store_true", help="set the software bias at start (the tool unloaded!)")
     n.add_argument("--mount", default=None, metavar="X,Y,Z,RX,RY,RZ",
                    help="the sensor's frame in ronaf's sensor frame (mm, degrees about x, y, z; default: the same)")
-    n.add_argument("--duration", type=float, default=None, metavar="S", help="stop after this long (default: until Ctrl-C)")
-    add_common(n)
-    add_wire(n)
-    n.set_defaults(_driver=run_netft)
+    _driver_options(n, run_netft)
 
 
-def run_ft(args) -> int:
+def _driver_options(p: argparse.ArgumentParser, run) -> None:
+    """What every driver takes: --duration, the connection and the wire profile."""
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after this long (default: until Ctrl-C)")
+    add_common(p)
+    add_wire(p)
+    p.set_defaults(_driver=run)
+
+
+def run_driver(args) -> int:
+    """``ronaf ft DRIVER`` and ``ronaf tracker DRIVER``: the chosen driver's run."""
     return args._driver(args)
 
 
@@ -113,14 +119,7 @@ def add_tracker(p: argparse.ArgumentParser) -> None:
                         "tool=ToolToTracker (repeatable)")
     g.add_argument("--stale", type=float, default=200.0, metavar="MS",
                    help="without a transform status: a pose older than this counts as not seen (default 200)")
-    g.add_argument("--duration", type=float, default=None, metavar="S", help="stop after this long (default: until Ctrl-C)")
-    add_common(g)
-    add_wire(g)
-    g.set_defaults(_driver=run_igtl)
-
-
-def run_tracker(args) -> int:
-    return args._driver(args)
+    _driver_options(g, run_igtl)
 
 
 def run_igtl(args) -> int:

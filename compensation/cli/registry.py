@@ -29,9 +29,9 @@ COMMANDS: list = [
      *_lazy("service", "add_serve", "run_serve")),
     ("stream", "have the serving streamer execute a plan; shows progress, returns with the outcome",
      *_lazy("service", "add_stream", "run_stream")),
-    ("ft", "F/T sensor drivers: ATI Net F/T (RDT over UDP) onto the F/T key or topic", *_lazy("drivers", "add_ft", "run_ft")),
+    ("ft", "F/T sensor drivers: ATI Net F/T (RDT over UDP) onto the F/T key or topic", *_lazy("drivers", "add_ft", "run_driver")),
     ("tracker", "tracker drivers: an OpenIGTLink server (PLUS) onto the tracker keys or topics",
-     *_lazy("drivers", "add_tracker", "run_tracker")),
+     *_lazy("drivers", "add_tracker", "run_driver")),
     ("replay", "summarise (and re-publish) an MCAP recording of a run", *_lazy("service", "add_replay", "run_replay")),
     ("dry-run", "calibrate, plan and stream five ways against the simulated arm (one seed or several); metrics and report", *_lazy("dryrun")),
 ]

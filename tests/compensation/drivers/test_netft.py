@@ -183,3 +183,14 @@ def test_on_the_ros2_profile_wrenches_go_to_the_topic_and_overrange_ones_do_not(
     assert len(got) > 10 and drv.stats.overrange > 10
     assert all(m.header.frame_id == "ft_sensor" and m.wrench.force.z == pytest.approx(4.0) for m in got)
     assert drv.stats.published == len(got) and drv.stats.published <= drv.stats.overrange + 1  # every other sample
+
+
+def test_bad_addresses_and_mounts_are_named(capsys):
+    from ronaf.compensation.cli.main import main
+
+    assert main(["ft", "netft", "sensor:http"]) == 2
+    assert "the port must be a number" in capsys.readouterr().err
+    assert main(["ft", "netft", "127.0.0.1", "--mount", "1,2,3"]) == 2
+    assert "six numbers" in capsys.readouterr().err
+    assert main(["tracker", "igtl", "127.0.0.1", "--body", "drill=ToolToTracker"]) == 2
+    assert "BODY=DEVICE" in capsys.readouterr().err
