@@ -195,6 +195,9 @@ def add_serve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plan", type=Path, default=None, metavar="DIR",
                    help="a plan directory (ronaf plan) loaded at start, so a start command or service call runs it "
                         "without ronaf stream")
+    p.add_argument("--plans-dir", type=Path, default=None, metavar="DIR",
+                   help="meshes the plan queryable may plan by name (a request may also carry its mesh; nothing else on "
+                        "this host is opened)")
     p.add_argument("--igtl-port", type=int, default=None, metavar="PORT",
                    help="serve OpenIGTLink on PORT (Slicer's default 18944) for 3D Slicer: the commanded and the estimated "
                         "burr (BurrCommandToImplant, BurrToImplant), the status (RonafStatus) and the planned bed "
@@ -218,7 +221,10 @@ def run_serve(args) -> int:
     plan = StreamPlan.from_dir(args.plan) if args.plan else None
     rec = Recorder(args.record, profile="ros2" if wire.name == "ros2" else "") if args.record else None
     s = _session(args)
-    st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec, clock=args.clock, wire=wire)
+    if args.plans_dir is not None and not args.plans_dir.is_dir():
+        raise RonafValueError(f"--plans-dir {args.plans_dir}: not a directory")
+    st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec, clock=args.clock, wire=wire,
+                  plans_dir=args.plans_dir)
     feed = _slicer_feed(args, st)
     if plan is not None:
         st.load(plan)

@@ -17,7 +17,7 @@ from ronaf.compensation.online.messages import ACTIVE
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.service.loop import Stats, count_tick_error, log, polled_handler, run_periodic, weak_callback
-from ronaf.compensation.service.plans import pack_plan, plan_from_request, unpack_plan
+from ronaf.compensation.service.plans import PLAN_REQUEST_MAX, check_size, pack_plan, plan_from_request, unpack_plan
 from ronaf.compensation.service.profiles import WireProfile
 from ronaf.compensation.service.realtime import RealtimeSettings, collect_between_runs, enter_realtime, leave_realtime
 from ronaf.compensation.service.recording import Recorder
@@ -48,7 +48,7 @@ class Streamer:
     def __init__(self, session: zenoh.Session, cell: str = "ronaf", robot: Robot | None = None,
                  config: CorrectorConfig = CorrectorConfig(), recorder: Recorder | None = None,
                  work_dir: str | Path | None = None, clock: str = "timer", polled: bool = False,
-                 wire: WireProfile | None = None) -> None:
+                 wire: WireProfile | None = None, plans_dir: str | Path | None = None) -> None:
         if clock not in CLOCKS:
             raise RonafValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
         self.clock = clock
@@ -64,6 +64,7 @@ class Streamer:
         self.config = config
         self.recorder = recorder
         self.work_dir = Path(work_dir or tempfile.mkdtemp(prefix="ronaf-serve-"))
+        self.plans_dir = Path(plans_dir) if plans_dir is not None else None  # what plan requests may name
         self.latest = Latest()
         self.lock = threading.Lock()
         self.stats = Stats()
@@ -174,11 +175,23 @@ class Streamer:
     # --- queryables
     def _on_plan_query(self, query: zenoh.Query) -> None:
         try:
-            req = json.loads(query.payload.to_bytes().decode("utf-8")) if query.payload else {}
-            out = plan_from_request(req, self.work_dir / f"plan-{int(time.time() * 1e3)}")
+            data = query.payload.to_bytes() if query.payload else b""
+            check_size(data, PLAN_REQUEST_MAX, "plan request")
+            try:
+                req = json.loads(data.decode("utf-8")) if data else {}
+            except (UnicodeDecodeError, json.JSONDecodeError) as e:
+                raise RonafValueError(f"plan request is not JSON ({e})") from None
+            out = plan_from_request(req, self.work_dir / f"plan-{int(time.time() * 1e3)}", self.plans_dir)
             query.reply(query.key_expr, pack_plan(out))
         except Exception as e:  # a bad request must never take the streamer down
+            self._count_request("plan", e)
             query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
+
+    def _count_request(self, what: str, e: Exception) -> None:
+        log.warning("%s request refused: %s", what, e)
+        with self.lock:
+            k = f"{what}_request"
+            self.stats.rejected[k] = self.stats.rejected.get(k, 0) + 1
 
     def _on_run_query(self, query: zenoh.Query) -> None:
         try:
@@ -188,6 +201,7 @@ class Streamer:
             self.load(StreamPlan.from_dir(d))
             query.reply(query.key_expr, json.dumps({"ok": True, "rows": self.plan.n, "duration_s": self.plan.duration}).encode())
         except Exception as e:
+            self._count_request("run", e)
             query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
 
     def load(self, plan: StreamPlan) -> None:

@@ -18,7 +18,7 @@ from ronaf.compensation.online.safety import Reason, SafetyLimits
 from ronaf.compensation.service.simnode import SimNode
 from ronaf.compensation.service.streamer import Streamer
 from ronaf.compensation.service.config import make_config
-from ronaf.compensation.service.plans import unpack_plan
+from ronaf.compensation.service.plans import pack_plan, unpack_plan
 from ronaf.compensation.service.wire import Command, Control, State, Wrench, decode, encode, key
 from ronaf.models.cell import PathForce, SimCell
 from ronaf.models.poses import invert_pose, make_pose
@@ -324,22 +324,50 @@ def test_moved_drb_pauses(plans):
 
 
 def test_plan_queryable_returns_what_ronaf_plan_writes(plans, tmp_path):
+    """A plan request names a mesh in the plans directory, or carries it; the reply is what ronaf
+    plan writes. Nothing outside the plans directory is opened, oversize requests are refused, every
+    refusal is answered and counted, and the streamer goes on."""
+    import base64
+    import os
+
     port = free_port()
     a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
     b = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
-    st = Streamer(a, work_dir=tmp_path / "work")
+    served = tmp_path / "served"
+    served.mkdir()
+    (served / "disc.stl").write_bytes((plans / "disc.stl").read_bytes())
+    os.symlink("/etc/hostname", served / "out.stl")
+    st = Streamer(a, work_dir=tmp_path / "work", plans_dir=served)
+
+    def ask(k, payload, timeout=120.0):
+        r = list(b.get(key("ronaf", k), payload=payload, timeout=timeout))
+        assert r, f"no reply to {k}"
+        return r[0]
+
+    def error(k, payload):
+        r = ask(k, payload, 30.0)
+        assert r.err is not None
+        return json.loads(r.err.payload.to_bytes())["error"]
+
     try:
         time.sleep(0.5)
-        req = {"shape": str(plans / "disc.stl"), "units": "mm"}
-        replies = list(b.get(key("ronaf", "plan"), payload=json.dumps(req).encode(), timeout=120.0))
-        assert replies and replies[0].ok is not None
-        got = unpack_plan(replies[0].ok.payload.to_bytes(), tmp_path / "got")
+        got = unpack_plan(ask("plan", json.dumps({"shape": "disc.stl", "units": "mm"}).encode()).ok.payload.to_bytes(), tmp_path / "got")
         for f in ("plan.csv", "joints.csv"):
             assert (got / f).read_text() == (plans / "full" / f).read_text()
-        bad = list(b.get(key("ronaf", "plan"), payload=b"{not json", timeout=10.0))
-        assert bad and bad[0].err is not None and "error" in json.loads(bad[0].err.payload.to_bytes())
-        wrong = list(b.get(key("ronaf", "plan"), payload=json.dumps({"params": {"bogus": 1}}).encode(), timeout=10.0))
-        assert "bogus" in json.loads(wrong[0].err.payload.to_bytes())["error"]
+        mesh = base64.b64encode((plans / "disc.stl").read_bytes()).decode()
+        got2 = unpack_plan(ask("plan", json.dumps({"mesh": mesh, "format": "stl", "units": "mm"}).encode()).ok.payload.to_bytes(),
+                           tmp_path / "got2")
+        assert (got2 / "plan.csv").read_text() == (plans / "full" / "plan.csv").read_text()
+        assert "not JSON" in error("plan", b"{not json")
+        assert "bogus" in error("plan", json.dumps({"params": {"bogus": 1}}).encode())
+        assert "no absolute path" in error("plan", json.dumps({"shape": "/etc/passwd"}).encode())
+        assert "no absolute path" in error("plan", json.dumps({"shape": "../x.stl"}).encode())
+        assert "out of the plans directory" in error("plan", json.dumps({"shape": "out.stl"}).encode())
+        assert "limit" in error("plan", b" " * (17 * 2**20))
+        assert "limit" in error("run", b"\0" * (65 * 2**20))
+        assert st.stats.rejected["plan_request"] == 6 and st.stats.rejected["run_request"] == 1
+        r = ask("run", pack_plan(plans / "short"), 60.0)  # and it still takes a good one
+        assert r.ok is not None and json.loads(r.ok.payload.to_bytes())["rows"] == 1000
     finally:
         st.close()
         a.close()
