@@ -23,6 +23,7 @@ COMMANDS: list = [
     ("calibrate", "calibrate what compensation needs: stiffness, pivot (pointer or tool tip)", *_lazy("calibrate")),
     ("register", "rigid registration from paired points (writes X_WI for ronaf plan --placement)", *_lazy("register")),
     ("router", "a zenoh router for multi-host use", *_lazy("service", "add_router", "run_router")),
+    ("certs", "a cell's certificates (mutual TLS) and each role's [zenoh] table with its access control", *_lazy("certs")),
     ("sim", "the simulated cell on zenoh (tracker, F/T, robot state), executing the setpoints it receives",
      *_lazy("service", "add_sim", "run_sim")),
     ("serve", "the streamer: setpoints every cycle with online correction and safety, plan and run queryables",

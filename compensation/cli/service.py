@@ -26,6 +26,9 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
                    help="TOML: [zenoh] settings (TLS, authentication, access control), [sim], [safety]")
     p.add_argument("--scouting", action="store_true", help="enable multicast scouting (off by default)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow endpoints beyond this host without mutual TLS or user/password authentication (refused "
+                        "by default: anyone on the network could start the robot); a warning at start and in the status")
 
 
 def add_wire(p: argparse.ArgumentParser) -> None:
@@ -47,9 +50,15 @@ def wire_profile(args, cfg: dict):
 def _session(args, mode: str = "peer"):
     import zenoh
 
-    from ronaf.compensation.service.config import make_config
+    from ronaf.compensation.service.config import exposed_endpoints, make_config
 
-    return zenoh.open(make_config(mode, args.listen, args.connect, args.config, args.scouting))
+    cfg = make_config(mode, args.listen, args.connect, args.config, args.scouting, getattr(args, "insecure", False))
+    exposed = exposed_endpoints(args.listen, args.connect, args.config)
+    if exposed:
+        print(f"WARNING: {', '.join(exposed)} without mutual TLS or authentication (--insecure): any host that reaches "
+              "it can start the robot and feed the corrector", file=sys.stderr, flush=True)
+    args.insecure_note = f"insecure: {', '.join(exposed)} unauthenticated" if exposed else ""
+    return zenoh.open(cfg)
 
 
 def add_realtime(p: argparse.ArgumentParser) -> None:
@@ -224,7 +233,7 @@ def run_serve(args) -> int:
     if args.plans_dir is not None and not args.plans_dir.is_dir():
         raise RonafValueError(f"--plans-dir {args.plans_dir}: not a directory")
     st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec, clock=args.clock, wire=wire,
-                  plans_dir=args.plans_dir)
+                  plans_dir=args.plans_dir, status_note=args.insecure_note)
     feed = _slicer_feed(args, st)
     if plan is not None:
         st.load(plan)

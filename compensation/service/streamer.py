@@ -48,7 +48,7 @@ class Streamer:
     def __init__(self, session: zenoh.Session, cell: str = "ronaf", robot: Robot | None = None,
                  config: CorrectorConfig = CorrectorConfig(), recorder: Recorder | None = None,
                  work_dir: str | Path | None = None, clock: str = "timer", polled: bool = False,
-                 wire: WireProfile | None = None, plans_dir: str | Path | None = None) -> None:
+                 wire: WireProfile | None = None, plans_dir: str | Path | None = None, status_note: str = "") -> None:
         if clock not in CLOCKS:
             raise RonafValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
         self.clock = clock
@@ -65,6 +65,7 @@ class Streamer:
         self.recorder = recorder
         self.work_dir = Path(work_dir or tempfile.mkdtemp(prefix="ronaf-serve-"))
         self.plans_dir = Path(plans_dir) if plans_dir is not None else None  # what plan requests may name
+        self.status_note = status_note  # said with every status (e.g. that the wire is insecure)
         self.latest = Latest()
         self.lock = threading.Lock()
         self.stats = Stats()
@@ -253,7 +254,8 @@ class Streamer:
             out = corr.fault(t, e)
         self.stats.ticks += 1
         for state, reason, text in out.events:
-            self._publish(Status(self._seq.next("status"), t, state, int(reason), out.index, text), t)
+            note = f" [{self.status_note}]" if self.status_note else ""
+            self._publish(Status(self._seq.next("status"), t, state, int(reason), out.index, text + note), t)
         if not out.sent:
             self.stats.refused += 1
             return None

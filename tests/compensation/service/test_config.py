@@ -127,3 +127,33 @@ subjects = ["everyone"]
     # the same without the table: both arrive (so the denial above is the ACL's doing)
     endpoint2 = f"tcp/127.0.0.1:{_free_port()}"
     assert _received(make_config(listen=[endpoint2]), make_config(connect=[endpoint2]), keys) == set(keys)
+
+
+def test_exposure_beyond_this_host_needs_mutual_tls_or_authentication():
+    from ronaf.compensation.service.config import exposure, is_local
+
+    assert all(is_local(e) for e in ("tcp/127.0.0.1:7447", "tcp/localhost:7447", "tcp/[::1]:7447", "tls/localhost:1",
+                                     "unixsock-stream//tmp/ronaf.sock"))
+    assert not any(is_local(e) for e in ("tcp/0.0.0.0:7447", "tcp/192.168.1.5:7447", "tcp/robot.lab:7447", "tcp/[::]:7447"))
+    mtls = {"transport": {"link": {"tls": {"enable_mtls": True}}}}
+    usrpwd = {"transport": {"auth": {"usrpwd": {"user": "ft", "password": "x"}}}}
+    assert exposure(["tcp/0.0.0.0:7447"], {}) == ["tcp/0.0.0.0:7447"]
+    assert exposure(["tcp/0.0.0.0:7447"], mtls) == ["tcp/0.0.0.0:7447"]  # mutual TLS needs a tls/ endpoint
+    assert exposure(["tls/0.0.0.0:7447"], mtls) == []
+    assert exposure(["tls/0.0.0.0:7447"], {"transport": {"link": {"tls": {"root_ca_certificate": "ca.pem"}}}}) != []
+    assert exposure(["tcp/0.0.0.0:7447"], usrpwd) == []
+
+
+def test_serve_refuses_to_listen_beyond_this_host_unless_insecure(tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[3]
+    cli = [sys.executable, "-m", "ronaf.compensation.cli.main", "serve", "--listen", f"tcp/0.0.0.0:{_free_port()}",
+           "--duration", "1", "--no-realtime"]
+    out = subprocess.run(cli, cwd=root, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "refused" in out.stderr and "ronaf certs init" in out.stderr and "--insecure" in out.stderr
+    out = subprocess.run(cli[:-4] + [f"tcp/0.0.0.0:{_free_port()}", "--duration", "1", "--no-realtime", "--insecure"], cwd=root,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and "WARNING" in out.stderr and "--insecure" in out.stderr, out.stderr
