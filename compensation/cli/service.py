@@ -232,8 +232,11 @@ def run_serve(args) -> int:
     s = _session(args)
     if args.plans_dir is not None and not args.plans_dir.is_dir():
         raise RonafValueError(f"--plans-dir {args.plans_dir}: not a directory")
+    acl = cfg.get("zenoh", {}).get("access_control", {})
+    vouched = "the operator's certificate (ronaf certs access control)" if acl.get("enabled") and \
+        acl.get("default_permission") == "deny" else ""
     st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec, clock=args.clock, wire=wire,
-                  plans_dir=args.plans_dir, status_note=args.insecure_note)
+                  plans_dir=args.plans_dir, status_note=args.insecure_note, authenticated=vouched)
     feed = _slicer_feed(args, st)
     if plan is not None:
         st.load(plan)
@@ -307,7 +310,9 @@ def run_stream(args) -> int:
     s = _session(args)
     try:
         client = _StreamClient(s, wire)
-        replies = list(s.get(key(args.cell, "run"), payload=data, timeout=30.0))
+        from ronaf.compensation.service.audit import client_attachment
+
+        replies = list(s.get(key(args.cell, "run"), payload=data, timeout=30.0, attachment=client_attachment(s, "ronaf stream")))
         if not replies:
             print(f"ronaf stream: no streamer answered on {key(args.cell, 'run')} (is ronaf serve running and connected?)",
                   file=sys.stderr)
@@ -387,7 +392,10 @@ class _StreamClient:
 
             r2 = self.wire.ros2
             return call_trigger(self.s, r2.domain_id, r2.topics[name], r2.namespace)
-        self.s.put(key(self.wire.cell, "control"), encode(Control(self._seq, time.monotonic(), Command[name.upper()])))
+        from ronaf.compensation.service.audit import client_attachment
+
+        self.s.put(key(self.wire.cell, "control"), encode(Control(self._seq, time.monotonic(), Command[name.upper()])),
+                   attachment=client_attachment(self.s, "ronaf stream"))
         return True, "sent"
 
     def follow(self, rows: int, timeout: float) -> int:
@@ -433,6 +441,11 @@ def run_replay(args) -> int:
         print(f"  {n:8d}  {k}")
     for t, state, text in summ["status"]:
         print(f"  status {state.lower():10s} {text}")
+    for a in summ["audit"]:
+        who = a.get("requester", {})
+        print(f"  audit  {a.get('what', '?'):8s} {a.get('detail', ''):20s} {'accepted' if a.get('accepted') else 'refused'} "
+              f"from {who.get('user', '?')}@{who.get('host', '?')} ({who.get('zid') or who.get('ros2_gid') or 'unknown'})"
+              + (f": {a['reason']}" if a.get("reason") else ""))
     if args.publish:
         import os
 

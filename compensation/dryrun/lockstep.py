@@ -221,8 +221,8 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
     for th in threads:
         th.start()
     try:
-        t_end = time.monotonic() + 5.0
-        while streamer.latest.ft is None and time.monotonic() < t_end:  # the sensors are flowing
+        t_end = time.monotonic() + 20.0  # at once on an idle machine; discovery takes longer on a busy one
+        while (streamer.latest.ft is None or streamer.latest.robot is None) and time.monotonic() < t_end:  # sensors flowing
             time.sleep(0.01)
         streamer.command(Command.START)
         t_end = time.monotonic() + plan.duration * 1.5 + 10.0

@@ -131,7 +131,7 @@ class RonafStreamerPort:
     def channel(self, k: str) -> RecordChannel:
         return ronaf_channel(k)
 
-    def declare_controls(self, on_command: Callable[[Command], tuple[bool, str]]) -> list:
+    def declare_controls(self, on_command: Callable[[Command, dict], tuple[bool, str]]) -> list:
         return []  # the control key is one of the inputs
 
     def start_refusal(self) -> str | None:
@@ -250,15 +250,16 @@ class Ros2StreamerPort:
         topic, role = self._topics.get(k, (None, None))
         return ronaf_channel(k) if topic is None else ros2_channel(k, self.node.qualified(topic), role)
 
-    def declare_controls(self, on_command: Callable[[Command], tuple[bool, str]]) -> list:
-        """The Trigger services; each calls ``on_command`` and answers with its (success, message).
+    def declare_controls(self, on_command: Callable[[Command, dict], tuple[bool, str]]) -> list:
+        """The Trigger services; each calls ``on_command(command, requester)`` and answers with its
+        (success, message).
         The setpoint's subscribers are watched from here on: when the last one goes during a run,
         ``on_listeners_lost`` is called."""
         services = []
         for name, command in (("start", Command.START), ("pause", Command.PAUSE), ("resume", Command.RESUME),
                               ("stop", Command.STOP)):
             services.append(self.node.service(self.settings.topics.get(name, DEFAULT_SERVICES[name]),
-                                              lambda _req, c=command: on_command(c)))
+                                              lambda _req, who, c=command: on_command(c, who)))
         self._watch = self.node.watch_subscribers(self.settings.topics["setpoint"], ROS_TYPES["setpoint"], self._on_listeners)
         return services
 

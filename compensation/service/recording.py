@@ -11,6 +11,7 @@ name; ``read_recording`` on a run still going reads the complete chunks written 
 
 from __future__ import annotations
 
+import json
 import os
 import struct
 import threading
@@ -27,7 +28,7 @@ from mcap.writer import Writer
 
 from ronaf.compensation.service.profiles import RecordChannel, ronaf_channel
 from ronaf.compensation.service.ros2_codec import decode_status
-from ronaf.compensation.service.ros2_names import ROS_TYPES, typestore
+from ronaf.compensation.service.ros2_names import ROS_TYPES, schema_text, typestore
 from ronaf.compensation.service.wire import WireError, decode
 from ronaf.models.errors import RonafValueError
 
@@ -47,6 +48,7 @@ class Recorder:
         self._f = open(self._tmp, "wb")  # noqa: SIM115 - closed in close()
         self._w = Writer(self._f, chunk_size=CHUNK_SIZE)
         self._w.start(profile=profile, library="ronaf")
+        self.profile = profile
         self.describe = describe
         self._schemas: dict[tuple, int] = {}
         self._channels: dict[str, int] = {}
@@ -66,6 +68,25 @@ class Recorder:
             pub = int(publish_time_s * 1e9) if publish_time_s is not None and publish_time_s >= 0 else now
             self._w.add_message(ch, log_time=now, data=bytes(payload), publish_time=pub, sequence=self._seq)
             self.count += 1
+
+    def write_json(self, key: str, obj: dict, schema_name: str, schema: bytes) -> None:
+        """One JSON record on the channel ``key``: message encoding json under a jsonschema; in a
+        ros2 recording a std_msgs/msg/String of the JSON text on the ROS 2 topic /ronaf/<last part>,
+        so every ROS 2 tool reads the whole file."""
+        text = json.dumps(obj)
+        ros2 = self.profile == "ros2"
+        if key not in self._channels:
+            with self._lock:
+                if self._w is None:
+                    return
+                if key not in self._channels:
+                    c = RecordChannel(f"/ronaf/{key.rsplit('/', 1)[-1]}", "cdr", "std_msgs/msg/String", "ros2msg",
+                                      schema_text("std_msgs/msg/String").encode(), {"zenoh_key": key}) if ros2 else \
+                        RecordChannel(key, "json", schema_name, "jsonschema", schema)
+                    self._channels[key] = self._register(c)
+        data = bytes(typestore().serialize_cdr(typestore().types["std_msgs/msg/String"](data=text), "std_msgs/msg/String")) \
+            if ros2 else text.encode()
+        self.write(key, data, obj.get("t"))
 
     def _register(self, c: RecordChannel) -> int:
         sid = self._schemas.get((c.schema_name, c.schema_encoding))
@@ -110,12 +131,17 @@ def _decode_record(encoding: str, schema: str, data: bytes):
     try:
         if encoding == ENCODING:
             return decode(data)
+        if encoding == "json":
+            try:
+                return json.loads(data.decode("utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError):
+                raise WireError("type", "a json record that is not JSON") from None
         if encoding == "cdr":
             try:
                 return typestore().deserialize_cdr(data, schema)
             except Exception as e:  # noqa: BLE001 - any malformed CDR
                 raise WireError("cdr", f"{schema}: malformed CDR ({type(e).__name__})") from None
-        raise WireError("type", f"message encoding {encoding!r} is neither {ENCODING} nor cdr")
+        raise WireError("type", f"message encoding {encoding!r} is none of {ENCODING}, cdr, json")
     except WireError as e:
         return e
 
@@ -157,7 +183,7 @@ def summarize(path: str | Path, in_progress: bool = False) -> dict:
     counts: Counter = Counter()
     bad = 0
     t0 = t1 = None
-    statuses = []
+    statuses, audit = [], []
     for r in read_recording(path, in_progress):
         counts[r.topic] += 1
         t = r.log_time_s
@@ -165,6 +191,13 @@ def summarize(path: str | Path, in_progress: bool = False) -> dict:
         t1 = t if t1 is None else max(t1, t)
         if isinstance(r.msg, WireError):
             bad += 1
+        elif r.encoding == "json" and r.key.endswith("/audit"):
+            audit.append(r.msg)
+        elif r.schema == "std_msgs/msg/String" and r.key.endswith("/audit"):
+            try:
+                audit.append(json.loads(r.msg.data))
+            except json.JSONDecodeError:
+                bad += 1
         elif r.encoding == ENCODING and r.key.endswith("/status"):
             statuses.append((t, r.msg.state.name, r.msg.text))
         elif r.schema == ROS_TYPES["status"]:
@@ -173,4 +206,5 @@ def summarize(path: str | Path, in_progress: bool = False) -> dict:
                 statuses.append((t, state.upper(), text))
             except WireError:
                 bad += 1
-    return {"counts": dict(counts), "invalid": bad, "span_s": 0.0 if t0 is None else t1 - t0, "status": statuses}
+    return {"counts": dict(counts), "invalid": bad, "span_s": 0.0 if t0 is None else t1 - t0, "status": statuses,
+            "audit": audit}

@@ -94,8 +94,9 @@ class Ros2Node:
         self._entities.append(token)
         return sub
 
-    def service(self, name: str, handler: Callable[[bytes], tuple[bool, str]]):
-        """A std_srvs/srv/Trigger server: ``handler(request CDR)`` returns (success, message), sent
+    def service(self, name: str, handler: Callable[[bytes, dict], tuple[bool, str]]):
+        """A std_srvs/srv/Trigger server: ``handler(request CDR, requester)`` (the client's gid and
+        sequence number from the attachment) returns (success, message), sent
         back as the Trigger response with the request's sequence number and the client's gid."""
         name = self.qualified(name)
         h = service_type_hash()
@@ -111,7 +112,7 @@ class Ros2Node:
                     seq, _, client_gid = decode_attachment(query.attachment.to_bytes())
                 request = query.payload.to_bytes() if query.payload is not None else b""
                 store.deserialize_cdr(request, SERVICE_TYPE + "_Request")
-                ok, text = handler(request)
+                ok, text = handler(request, {"ros2_gid": client_gid.hex(), "sequence_number": seq})
             except Exception as e:  # noqa: BLE001 - a bad request gets a refusal, never an exception in zenoh's thread
                 log.warning("service %s: bad request (%s)", name, e)
                 ok, text = False, f"bad request: {e}"

@@ -16,6 +16,7 @@ from ronaf.compensation.online.corrector import Corrector
 from ronaf.compensation.online.messages import ACTIVE
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
+from ronaf.compensation.service.audit import Audit, requester_of
 from ronaf.compensation.service.loop import Stats, count_tick_error, log, polled_handler, run_periodic, weak_callback
 from ronaf.compensation.service.plans import PLAN_REQUEST_MAX, check_size, pack_plan, plan_from_request, unpack_plan
 from ronaf.compensation.service.profiles import WireProfile
@@ -48,7 +49,8 @@ class Streamer:
     def __init__(self, session: zenoh.Session, cell: str = "ronaf", robot: Robot | None = None,
                  config: CorrectorConfig = CorrectorConfig(), recorder: Recorder | None = None,
                  work_dir: str | Path | None = None, clock: str = "timer", polled: bool = False,
-                 wire: WireProfile | None = None, plans_dir: str | Path | None = None, status_note: str = "") -> None:
+                 wire: WireProfile | None = None, plans_dir: str | Path | None = None, status_note: str = "",
+                 authenticated: str = "") -> None:
         if clock not in CLOCKS:
             raise RonafValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
         self.clock = clock
@@ -66,6 +68,7 @@ class Streamer:
         self.work_dir = Path(work_dir or tempfile.mkdtemp(prefix="ronaf-serve-"))
         self.plans_dir = Path(plans_dir) if plans_dir is not None else None  # what plan requests may name
         self.status_note = status_note  # said with every status (e.g. that the wire is insecure)
+        self.audit = Audit(cell, recorder, authenticated)  # who asked for what
         self.latest = Latest()
         self.lock = threading.Lock()
         self.stats = Stats()
@@ -105,13 +108,17 @@ class Streamer:
             with self.lock:
                 self.stats.rejected[e.kind] = self.stats.rejected.get(e.kind, 0) + 1
             return
+        if isinstance(msg, Control):
+            command = self._checked_command(msg.command)
+            self.audit("control", msg.command.name.lower(), command is not None,
+                       "" if command is not None else "start refused", requester_of(sample.attachment))
+            with self.lock:
+                self._command = command
+            return
         with self.lock:
-            if isinstance(msg, Control):
-                self._command = self._checked_command(msg.command)
-            else:
-                self.latest.take(msg)
-                if isinstance(msg, RobotState):
-                    self._robot_arrival = time.monotonic()
+            self.latest.take(msg)
+            if isinstance(msg, RobotState):
+                self._robot_arrival = time.monotonic()
         dt = self.config.limits.dt
         if self.clock == "ft" and isinstance(msg, Wrench) and msg.t_source >= self._next_ft_cycle_t - FT_CLOCK_EARLY * dt:
             # the first sample of a new period: periods every dt on the samples' clock, re-anchored
@@ -142,18 +149,21 @@ class Streamer:
             return None
         return command
 
-    def _on_service(self, command: Command) -> tuple[bool, str]:
+    def _on_service(self, command: Command, requester: dict | None = None) -> tuple[bool, str]:
         """A start, pause, resume or stop service call: (success, message) for its response."""
+        ok, text = True, f"{command.name.lower()} queued for the next cycle"
         if command == Command.START:
             if self.corrector is None:
-                return False, "no plan loaded (ronaf stream PLAN_DIR, or ronaf serve --plan DIR)"
-            if (why := self.port.start_refusal()) is not None:
+                ok, text = False, "no plan loaded (ronaf stream PLAN_DIR, or ronaf serve --plan DIR)"
+            elif (why := self.port.start_refusal()) is not None:
                 with self.lock:
                     self.stats.rejected["start_refused"] = self.stats.rejected.get("start_refused", 0) + 1
-                return False, why
-        with self.lock:
-            self._command = command
-        return True, f"{command.name.lower()} queued for the next cycle"
+                ok, text = False, why
+        self.audit("service", command.name.lower(), ok, "" if ok else text, requester or {})
+        if ok:
+            with self.lock:
+                self._command = command
+        return ok, text
 
     def _on_listeners_lost(self) -> None:
         """The setpoints' last subscriber went (the controller stopped listening): a running plan
@@ -183,9 +193,12 @@ class Streamer:
             except (UnicodeDecodeError, json.JSONDecodeError) as e:
                 raise RonafValueError(f"plan request is not JSON ({e})") from None
             out = plan_from_request(req, self.work_dir / f"plan-{int(time.time() * 1e3)}", self.plans_dir)
+            self.audit("plan", str(req.get("shape", "mesh" if "mesh" in req else "dummy"))[:100], True, "",
+                       requester_of(query.attachment))
             query.reply(query.key_expr, pack_plan(out))
         except Exception as e:  # a bad request must never take the streamer down
             self._count_request("plan", e)
+            self.audit("plan", "", False, str(e)[:200], requester_of(query.attachment))
             query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
 
     def _count_request(self, what: str, e: Exception) -> None:
@@ -200,9 +213,11 @@ class Streamer:
                 raise RonafValueError("a plan is running: stop it first")
             d = unpack_plan(query.payload.to_bytes() if query.payload else b"", self.work_dir / f"run-{int(time.time() * 1e3)}")
             self.load(StreamPlan.from_dir(d))
+            self.audit("run", f"{self.plan.n} setpoints", True, "", requester_of(query.attachment))
             query.reply(query.key_expr, json.dumps({"ok": True, "rows": self.plan.n, "duration_s": self.plan.duration}).encode())
         except Exception as e:
             self._count_request("run", e)
+            self.audit("run", "", False, str(e)[:200], requester_of(query.attachment))
             query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
 
     def load(self, plan: StreamPlan) -> None:
@@ -241,11 +256,11 @@ class Streamer:
     def _tick(self, now: float | None) -> Setpoint | None:
         with self.lock:
             corr = self.corrector
+            t = now if now is not None else self.sensor_now()
+            if corr is None or t is None:  # no cycle yet (no plan, or no robot state): a command waits for one
+                return None
             cmd, self._command = self._command, None
             ft, robot, tracker = self.latest.ft, self.latest.robot, dict(self.latest.tracker)
-            t = now if now is not None else self.sensor_now()
-        if corr is None or t is None:
-            return None
         try:
             out = corr.step(t, ft, tracker, robot, cmd)
         except Exception as e:  # noqa: BLE001 - any error in a cycle ends in a safe state, never a running stream

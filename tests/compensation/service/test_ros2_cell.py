@@ -325,3 +325,4 @@ def test_serve_sim_stream_on_ros2_as_processes_and_the_recording_opens_in_ros2_t
     assert n_setpoints >= 1000  # the plan's 1000 setpoints, and the held ones after
     rep = subprocess.run(cli + ["replay", str(rec)], cwd=ROOT, env=env, capture_output=True, text=True)
     assert rep.returncode == 0 and "/joint_states" in rep.stdout and "status finished" in rep.stdout, rep.stdout + rep.stderr
+    assert "audit  run" in rep.stdout and "audit  service  start" in rep.stdout, rep.stdout  # who asked, recorded

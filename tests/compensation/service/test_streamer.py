@@ -406,6 +406,7 @@ def test_nodes_in_separate_processes(plans, tmp_path):
     rep = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "replay", str(rec)], cwd=ROOT, env=env, capture_output=True, text=True)
     assert rep.returncode == 0 and "robot/setpoint" in rep.stdout and "status finished" in rep.stdout
     assert "tracker correction on" in rep.stdout and "tracker stale" not in rep.stdout.lower(), rep.stdout
+    assert "audit  run" in rep.stdout and "audit  control  start" in rep.stdout and "accepted from" in rep.stdout, rep.stdout
 
 
 def test_polled_nodes_in_one_session_validate_like_the_callbacks(plans):
