@@ -12,7 +12,7 @@ from ronaf.models.io import atomic_write_text
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="what", metavar="WHAT", required=True)
     i = sub.add_parser("init", help="a CA and a certificate for each role of a cell",
-                       description="Make the cell's CA and one certificate per role (streamer, robot, ft, tracker, operator; "
+                       description="Make the cell's CA and one certificate per role (streamer, robot, ft, tracker, operator, sim; "
                                    "common name <cell>-<role>), valid for localhost, 127.0.0.1 and every --host. Copy the "
                                    "CA, and each role's certificate and key, to the host that plays the role; keep ca-key.pem "
                                    "offline.")
@@ -27,7 +27,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                    "the role's certificate; for the streamer also a default-deny access-control policy "
                                    "(docs/SECURITY.md). Endpoints are then tls/HOST:PORT.")
     c.add_argument("dir", type=Path, metavar="DIR", help="the directory of ronaf certs init")
-    c.add_argument("--role", required=True, choices=("streamer", "robot", "ft", "tracker", "operator"))
+    c.add_argument("--role", required=True, choices=("streamer", "robot", "ft", "tracker", "operator", "sim"),
+                   help="the role of the host the table is for (sim: ronaf sim playing robot, F/T and tracker at once)")
     c.add_argument("--ros2", action="store_true", help="also allow the ros2 profile's topics, services and graph")
     c.add_argument("--ros2-config", type=Path, default=None, metavar="FILE",
                    help="with --ros2: a TOML whose [ros2] table names the domain and topics (default: ronaf's defaults)")

@@ -29,7 +29,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
                    help="TOML with [sim] (world = ideal|realistic|harsh and any of its parameters, seed, seeds; "
                         "docs/SIMULATOR.md), [safety] and [corrector] (the stream's settings, as for ronaf serve) and "
-                        "[plan] (flags of ronaf plan, e.g. layer_depth = 1.0)")
+                        "[plan] (flags of ronaf plan, e.g. layer_depth = 1.0); with --realtime also [zenoh] (e.g. the "
+                        "streamer's table of ronaf certs config, with a tls/ --listen)")
     p.add_argument("--out", type=Path, default=Path("ronaf-dry-run"), metavar="DIR",
                    help="output directory (default ./ronaf-dry-run); an earlier dry run there is replaced whole")
     p.add_argument("--variants", default="none,paper,paper-tip,precomp,full",
@@ -128,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
     elif args.wire is not None:
         raise RonafValueError("--wire needs --realtime (the lockstep dry run speaks ronaf's own wire in one process)")
     opts = DryRunOptions(str(args.shape), args.units, check_variants(args.variants), args.realtime, args.listen,
-                         args.cell, args.jobs, wire)
+                         args.cell, args.jobs, wire, str(args.config) if args.config and "zenoh" in cfg else None)
     out = Path(args.out)
     stage = _staging(out)
     main_thread = threading.current_thread() is threading.main_thread()  # only there can a handler be set

@@ -185,11 +185,12 @@ def run_variant(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.n
 
 def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig,
                          listen: str, cell_name: str, progress=None, material: str = "bone",
-                         tool_radius: float = 2.25e-3, wire=None) -> VariantRun:
+                         tool_radius: float = 2.25e-3, wire=None, zenoh_config=None) -> VariantRun:
     """One variant at wall-clock pace: the simulated cell and the streamer each tick on their own
     thread (as ``ronaf sim`` and ``ronaf serve`` do), the streamer's session listening on ``listen``,
     so another process can connect there and watch ``ronaf/<cell>/...`` (or, with the ros2 ``wire``
-    profile, the ROS 2 topics). Deadline misses are the streamer's and the cell's late ticks."""
+    profile, the ROS 2 topics). ``zenoh_config``: a file whose [zenoh] table both sessions take
+    (TLS and access control). Deadline misses are the streamer's and the cell's late ticks."""
     import threading
 
     import zenoh
@@ -200,8 +201,8 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
     from ronaf.compensation.service.wire import Command, State
 
     cell, stock = variant_cell(plan, truth, X_WI_true, material, tool_radius)
-    a = zenoh.open(make_config(listen=[listen]))
-    b = zenoh.open(make_config(connect=[listen]))
+    a = zenoh.open(make_config(listen=[listen], config_file=zenoh_config))
+    b = zenoh.open(make_config(connect=[listen], config_file=zenoh_config))
     node = SimNode(b, cell, cell=cell_name, wire=wire)
     streamer = Streamer(a, cell=cell_name, robot=cell.robot, config=config, wire=wire)
     streamer.load(plan)

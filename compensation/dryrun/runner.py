@@ -33,6 +33,7 @@ class DryRunOptions:
     cell: str = "ronaf"
     jobs: int | None = None
     wire: object = None  # a WireProfile, with --realtime
+    zenoh_config: str | None = None  # with --realtime: the file whose [zenoh] table both sessions take (TLS, access control)
 
 
 _PROGRESS = None  # in a worker: the run's shared progress array (one slot per variant, 0..1)
@@ -224,7 +225,7 @@ def stream_variants(opts: DryRunOptions, configs, world, X_WI_true, material, r,
             p, c = configs[name]
             runs[name] = run_variant_realtime(name, p, world, X_WI_true, c, opts.listen, opts.cell,
                                               lambda frac, p=p, d=done, n=name: bar.show(d + frac * p.duration, n),
-                                              material, r, wire=opts.wire)
+                                              material, r, wire=opts.wire, zenoh_config=opts.zenoh_config)
             done += p.duration
     bar.close()
     if "paper" in opts.variants and "paper" not in runs:

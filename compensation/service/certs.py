@@ -5,7 +5,8 @@ a default-deny access-control policy that lets each role do only its own part (d
 Roles: ``streamer`` (ronaf serve: publishes setpoints and status, serves plan and run), ``robot``
 (the robot controller's bridge, or ronaf sim: publishes the robot state, takes setpoints), ``ft``
 (the F/T driver: publishes the wrench), ``tracker`` (the tracker driver: publishes the poses),
-``operator`` (ronaf stream and the control: may start, pause, resume, stop, plan and run).
+``operator`` (ronaf stream and the control: may start, pause, resume, stop, plan and run), ``sim``
+(ronaf sim playing robot, F/T and tracker at once: for a simulated cell only).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from ronaf.compensation.service.wire import BODIES, key
 from ronaf.models.errors import RonafValueError
 from ronaf.models.io import atomic_write_bytes, atomic_write_text
 
-ROLES = ("streamer", "robot", "ft", "tracker", "operator")
+ROLES = ("streamer", "robot", "ft", "tracker", "operator", "sim")
 DAYS = 825  # certificate lifetime (the longest a TLS client accepts for a leaf certificate)
 
 
@@ -151,7 +152,9 @@ def access_policy(cell: str, ros2: Ros2Settings | None = None) -> dict:
                 {"id": "robot", "rules": ["robot publishes", "robot takes setpoints", "see the inputs"], "subjects": ["robot"]},
                 {"id": "operator", "rules": ["operator controls", "operator queries", "operator is answered", "see the inputs",
                                              "robot takes setpoints"], "subjects": ["operator"]},  # setpoints: stream's progress
-                {"id": "streamer", "rules": ["everything"], "subjects": ["streamer"]}]
+                {"id": "streamer", "rules": ["everything"], "subjects": ["streamer"]},
+                {"id": "sim", "rules": ["ft publishes", "tracker publishes", "robot publishes", "robot takes setpoints",
+                                        "see the inputs"], "subjects": ["sim"]}]
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies}
 
 

@@ -114,10 +114,11 @@ class Ros2Node:
                 store.deserialize_cdr(request, SERVICE_TYPE + "_Request")
                 ok, text = handler(request, {"ros2_gid": client_gid.hex(), "sequence_number": seq})
             except Exception as e:  # noqa: BLE001 - a bad request gets a refusal, never an exception in zenoh's thread
-                log.warning("service %s: bad request (%s)", name, e)
+                log.warning("service %s: bad request (%s)", name, str(e))
                 ok, text = False, f"bad request: {e}"
             payload = bytes(store.serialize_cdr(response_type(success=bool(ok), message=str(text)), SERVICE_TYPE + "_Response"))
             query.reply(query.key_expr, payload, attachment=encode_attachment(seq, time.time_ns(), client_gid))
+            query.drop()  # final: nothing that still refers to it may hold the client waiting
 
         self._entities.append(token)
         return self.session.declare_queryable(key, on_query, complete=True)

@@ -200,9 +200,11 @@ class Streamer:
             self._count_request("plan", e)
             self.audit("plan", "", False, str(e)[:200], requester_of(query.attachment))
             query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
+        finally:
+            query.drop()  # the reply is final now, whatever still refers to the query
 
     def _count_request(self, what: str, e: Exception) -> None:
-        log.warning("%s request refused: %s", what, e)
+        log.warning("%s request refused: %s", what, str(e))  # the text: a kept record must not keep the query alive
         with self.lock:
             k = f"{what}_request"
             self.stats.rejected[k] = self.stats.rejected.get(k, 0) + 1
@@ -219,6 +221,8 @@ class Streamer:
             self._count_request("run", e)
             self.audit("run", "", False, str(e)[:200], requester_of(query.attachment))
             query.reply_err(json.dumps({"ok": False, "error": str(e)}).encode())
+        finally:
+            query.drop()
 
     def load(self, plan: StreamPlan) -> None:
         corrector = Corrector(plan, self.robot, self.config)  # built outside the lock: ticks go on meanwhile

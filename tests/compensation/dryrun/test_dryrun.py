@@ -151,7 +151,8 @@ def test_seeds_report_spreads_and_a_new_run_replaces_the_old(tmp_path):
 def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
     """--realtime: wall-clock pace on a listening endpoint; a separate session sees the setpoints and
     the status while it runs (ronaf's keys, or the ROS 2 topics with --wire ros2), and the run still
-    scores."""
+    scores. On ronaf's wire the cell is secured as docs/SECURITY.md sets it up: mutual TLS, the
+    streamer's default-deny policy, the watcher with the operator's certificate."""
     import socket
     import threading
     import time
@@ -169,10 +170,16 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     endpoint = f"tcp/127.0.0.1:{port}"
+    extra, watch_cfg = [], None
+    if wire == "ronaf":
+        assert main(["certs", "init", str(tmp_path / "pki"), "--cell", "watch"]) == 0
+        for role in ("streamer", "operator"):
+            assert main(["certs", "config", str(tmp_path / "pki"), "--role", role, "--out", str(tmp_path / f"{role}.toml")]) == 0
+        endpoint, extra, watch_cfg = f"tls/localhost:{port}", ["--config", str(tmp_path / "streamer.toml")], tmp_path / "operator.toml"
     out = tmp_path / "rt"
     rc = []
     args = ["dry-run", str(tmp_path / "tiny.stl"), "--variants", "none", "--realtime", "--listen", endpoint, "--cell", "watch",
-            "--out", str(out), "--wire", wire]
+            "--out", str(out), "--wire", wire] + extra
     keys = ("ronaf/watch/robot/setpoint", "ronaf/watch/status") if wire == "ronaf" else \
         ("0/forward_position_controller/commands/std_msgs::msg::dds_::Float64MultiArray_/*", "0/diagnostics/*/*")
     th = threading.Thread(target=lambda: rc.append(main(args)))
@@ -184,7 +191,7 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
         while th.is_alive() and time.monotonic() < t_end and watcher is None:
             time.sleep(0.5)
             try:
-                watcher = zenoh.open(make_config(connect=[endpoint]))
+                watcher = zenoh.open(make_config(connect=[endpoint], config_file=watch_cfg))
             except Exception:  # noqa: BLE001 - not listening yet (still calibrating)
                 watcher = None
         assert watcher is not None

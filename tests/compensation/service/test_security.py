@@ -19,7 +19,7 @@ from tests.compensation.service.conftest import free_port, wait_for
 def cell_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("certs")
     assert main(["certs", "init", str(d / "pki"), "--cell", "lab"]) == 0
-    for role in ("streamer", "robot", "ft", "tracker", "operator"):
+    for role in ("streamer", "robot", "ft", "tracker", "operator", "sim"):
         assert main(["certs", "config", str(d / "pki"), "--role", role, "--out", str(d / f"{role}.toml")]) == 0
     (d / "anonymous.toml").write_text(f'[zenoh.transport.link.tls]\nroot_ca_certificate = "{d / "pki" / "ca.pem"}"\n')
     return d
@@ -82,6 +82,78 @@ def test_only_the_operator_may_ask_for_a_run(cell_dir):
             finally:
                 b.close()
         assert st.stats.rejected.get("run_request") == 1  # the operator's (a bad plan); the ft's never came
+    finally:
+        st.close()
+        a.close()
+
+
+@pytest.mark.slow
+def test_a_secured_cell_streams_a_plan_to_its_end(cell_dir, plans):
+    """ronaf serve, sim and stream as processes, each with its role's table from ronaf certs config:
+    mutual TLS and the streamer's default-deny policy on, the plan runs to its end."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[3]
+    assert main(["certs", "config", str(cell_dir / "pki"), "--role", "sim", "--out", str(cell_dir / "sim.toml")]) == 0
+    ep = f"tls/localhost:{free_port()}"
+    cli = [sys.executable, "-m", "ronaf.compensation.cli.main"]
+    env = dict(os.environ, PYTHONPATH=str(root))
+    serve = subprocess.Popen(cli + ["serve", "--cell", "lab", "--config", str(cell_dir / "streamer.toml"), "--listen", ep,
+                                    "--duration", "40"], cwd=root, env=env, stderr=subprocess.DEVNULL)
+    sim = subprocess.Popen(cli + ["sim", "--cell", "lab", "--config", str(cell_dir / "sim.toml"), "--connect", ep, "--plan",
+                                  str(plans / "short"), "--duration", "40"], cwd=root, env=env, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(5.0)
+        out = subprocess.run(cli + ["stream", str(plans / "short"), "--cell", "lab", "--config", str(cell_dir / "operator.toml"),
+                                    "--connect", ep, "--timeout", "20"], cwd=root, env=env, capture_output=True, text=True,
+                             timeout=90)
+        assert out.returncode == 0 and "outcome: finished" in out.stderr, out.stderr[-2000:]
+    finally:
+        for p in (serve, sim):
+            p.send_signal(2)
+        for p in (serve, sim):
+            p.wait(timeout=20)
+
+
+def test_the_policy_on_the_ros2_profile(cell_dir):
+    """With --ros2 the same roles hold on the ROS 2 topics and services: the operator's start call
+    is answered, the F/T driver's is not; the F/T driver's wrench is taken, the operator's is not."""
+    from ronaf.compensation.service import ros2_codec
+    from ronaf.compensation.service.profiles import WireProfile
+    from ronaf.compensation.service.ros2_node import call_trigger
+
+    assert main(["certs", "config", str(cell_dir / "pki"), "--role", "streamer", "--ros2",
+                 "--out", str(cell_dir / "streamer-ros2.toml")]) == 0
+    wire = WireProfile.from_config({"wire": {"profile": "ros2"}}, cell="lab", joint_names=tuple(f"joint{i}" for i in range(1, 7)))
+    ep = f"tls/localhost:{free_port()}"
+    a = zenoh.open(make_config(listen=[ep], config_file=cell_dir / "streamer-ros2.toml"))
+    st = Streamer(a, cell="lab", wire=wire)
+    wrench_key = wire.ros2.key("wrench")
+    data = ros2_codec.encode_wrench(np.array([0.0, 0, 5.0, 0, 0, 0]), 1.0, "ft_sensor")
+    try:
+        time.sleep(0.3)
+        clients = {r: zenoh.open(make_config(connect=[ep], config_file=cell_dir / f"{r}.toml")) for r in ("ft", "operator")}
+        try:
+            time.sleep(0.5)
+            ok, text = call_trigger(clients["operator"], 0, "/ronaf/start", timeout=3.0)
+            assert not ok and "no plan loaded" in text  # answered: the streamer took the call
+            ok, text = call_trigger(clients["ft"], 0, "/ronaf/start", timeout=2.0)
+            assert not ok and "no server" in text  # the ft role may not call it: never reaches the streamer
+            for _ in range(5):
+                clients["operator"].put(wrench_key, data)
+                time.sleep(0.05)
+            time.sleep(0.3)
+            assert st.latest.ft is None
+            for _ in range(5):
+                clients["ft"].put(wrench_key, data)
+                time.sleep(0.05)
+            assert wait_for(lambda: st.latest.ft is not None, 5.0)
+        finally:
+            for c in clients.values():
+                c.close()
     finally:
         st.close()
         a.close()

@@ -323,7 +323,7 @@ def test_moved_drb_pauses(plans):
     assert p.reason == Reason.DRB_MOVED and "re-register" in p.text
 
 
-def test_plan_queryable_returns_what_ronaf_plan_writes(plans, tmp_path):
+def test_plan_queryable_returns_what_ronaf_plan_writes(plans, tmp_path, monkeypatch):
     """A plan request names a mesh in the plans directory, or carries it; the reply is what ronaf
     plan writes. Nothing outside the plans directory is opened, oversize requests are refused, every
     refusal is answered and counted, and the streamer goes on."""
@@ -363,10 +363,17 @@ def test_plan_queryable_returns_what_ronaf_plan_writes(plans, tmp_path):
         assert "no absolute path" in error("plan", json.dumps({"shape": "/etc/passwd"}).encode())
         assert "no absolute path" in error("plan", json.dumps({"shape": "../x.stl"}).encode())
         assert "out of the plans directory" in error("plan", json.dumps({"shape": "out.stl"}).encode())
-        assert "limit" in error("plan", b" " * (17 * 2**20))
-        assert "limit" in error("run", b"\0" * (65 * 2**20))
+        # the size limits, scaled down for the wire (tens of MB through loopback take minutes)
+        import ronaf.compensation.service.plans as plans_mod
+        import ronaf.compensation.service.streamer as streamer_mod
+
+        monkeypatch.setattr(streamer_mod, "PLAN_REQUEST_MAX", 4096)
+        monkeypatch.setattr(plans_mod, "RUN_REQUEST_MAX", 4096)
+        assert "limit" in error("plan", b" " * 5000)
+        assert "limit" in error("run", b"\0" * 5000)
+        monkeypatch.undo()
         assert st.stats.rejected["plan_request"] == 6 and st.stats.rejected["run_request"] == 1
-        r = ask("run", pack_plan(plans / "short"), 60.0)  # and it still takes a good one
+        r = ask("run", pack_plan(plans / "short"), 60.0)  # and it still takes a good one (at the real limits)
         assert r.ok is not None and json.loads(r.ok.payload.to_bytes())["rows"] == 1000
     finally:
         st.close()
