@@ -40,12 +40,7 @@ HERE = Path(__file__).resolve().parent
 
 def tool_pivot() -> str:
     poses, *_ = simulate_tool_pivot(SimCell(seed=11), n_poses=40, cone_deg=25.0, seed=11)
-    lines = ["# X_OM, the tool marker in the tracker frame, row-major 4x4, translation in mm"]
-    for X in poses:
-        Y = X.copy()
-        Y[:3, 3] *= 1e3
-        lines.append(",".join(f"{v:.6f}" for v in Y.ravel()))
-    return "\n".join(lines) + "\n"
+    return "# X_OM, the tool marker in the tracker frame, row-major 4x4, translation in mm\n" + _pose_rows(poses)
 
 
 def landmarks() -> str:
