@@ -251,3 +251,21 @@ def test_request_limits_are_what_the_docs_say():
         check_size(b"\0" * (PLAN_REQUEST_MAX + 1), PLAN_REQUEST_MAX, "plan request")
     with pytest.raises(RonafValueError, match="over the 64 MB limit"):
         unpack_plan(b"\0" * (RUN_REQUEST_MAX + 1), "/nonexistent/never-written")
+
+
+def test_replay_of_a_run_still_going_says_so(tmp_path, capsys):
+    from ronaf.compensation.cli.main import main
+    from ronaf.compensation.service.recording import CHUNK_SIZE, Recorder
+    from ronaf.compensation.service.wire import Setpoint, encode
+
+    rec = Recorder(tmp_path / "run.mcap")
+    sp = encode(Setpoint(1, 0.5, 3, State.RUNNING, np.zeros(6), np.zeros(3)))
+    for i in range(2 * CHUNK_SIZE // len(sp)):
+        rec.write("ronaf/ronaf/robot/setpoint", sp, i * 0.004)
+    rec._f.flush()
+    try:
+        assert main(["replay", str(tmp_path / "run.mcap")]) == 0
+        out = capsys.readouterr()
+        assert "still being recorded (the run is still going)" in out.err and "ronaf/ronaf/robot/setpoint" in out.out
+    finally:
+        rec.close()

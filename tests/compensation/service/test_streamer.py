@@ -516,3 +516,26 @@ def test_a_closed_streamer_and_its_corrector_are_freed(plans):
             assert session.held and [r() for r in refs] == [None] * 3, polled
     finally:
         s.close()
+
+
+def test_an_insecure_streamer_says_so_in_every_status(plans):
+    """--insecure: every status the stream publishes carries the note (lockstep, no threads)."""
+    from ronaf.compensation.service.loop import polled_handler
+
+    plan = StreamPlan.from_dir(plans / "short")
+    s, node, st = lockstep_pair(plan)
+    st.status_note = "insecure: tcp/0.0.0.0:7447 unauthenticated"
+    sub = s.declare_subscriber(key("ronaf", "status"), polled_handler())
+    got = []
+    try:
+        lockstep_cycles(node, st, 100)  # the tare
+        st.command(Command.START)
+        lockstep_cycles(node, st, 50, sub, got)
+        st.command(Command.STOP)
+        lockstep_cycles(node, st, 400, sub, got)
+    finally:
+        sub.undeclare()
+        st.close()
+        node.close()
+        s.close()
+    assert len(got) >= 2 and all(m.text.endswith("[insecure: tcp/0.0.0.0:7447 unauthenticated]") for m in got), [m.text for m in got]
