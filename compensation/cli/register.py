@@ -22,8 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "Rigid registration from corresponding points. FILE is CSV with columns x_A,y_A,z_A,x_B,y_B,z_B where A and B "
         "are frame letters (W robot base, O tracker, I implant, ...): e.g. x_W,y_W,z_W,x_I,y_I,z_I for landmarks "
         "pointed in the robot frame and their planned positions in the implant frame. Writes X_AB (e.g. X_WI, the "
-        "placement 'ronaf plan --placement' reads) with the FRE and the expected TRE at the B origin, and refuses "
-        "a no-go result unless --force.")
+        "placement 'ronaf plan --placement' reads) with the FRE and the expected TRE (at the B origin, or for frames W "
+        "and O at the points' centroid: --target), and refuses a no-go result unless --force.")
     p.description += (
         " With --live the points come from the cell's streams: 'patient' asks for each planned landmark in turn, takes "
         "it when the pointer tip holds still in the patient reference's frame (within 0.25 mm for 0.5 s) and writes "

@@ -20,8 +20,9 @@ def _lazy(module: str, add: str = "add_arguments", run: str = "run"):
 
 COMMANDS: list = [
     ("plan", "plan a layered, concentric, force-limited, pre-compensated mill path for an implant shape", *_lazy("plan")),
-    ("calibrate", "calibrate what compensation needs: stiffness, pivot (pointer or tool tip)", *_lazy("calibrate")),
-    ("register", "rigid registration from paired points (writes X_WI for ronaf plan --placement)", *_lazy("register")),
+    ("calibrate", "calibrate what compensation needs: stiffness, pivot (pointer or tool tip, from a file or live), "
+                  "assemble (the one file ronaf serve --calibration reads)", *_lazy("calibrate")),
+    ("register", "rigid registration from paired points or live (patient X_DI and X_WI, robot-tracker X_WO)", *_lazy("register")),
     ("router", "a zenoh router for multi-host use", *_lazy("service", "add_router", "run_router")),
     ("certs", "a cell's certificates (mutual TLS) and each role's [zenoh] table with its access control", *_lazy("certs")),
     ("sim", "the simulated cell on zenoh (tracker, F/T, robot state), executing the setpoints it receives",
