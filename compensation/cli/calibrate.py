@@ -40,7 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     pv.add_argument("--no-robust", action="store_true", help="keep every pose (default: reject outliers and count them)")
     pv.add_argument("--min-spread", type=float, default=15.0, metavar="DEG", help="least rotation about two axes (default 15)")
     pv.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the result")
-    _add_live_connection(pv)
+    from ronaf.compensation.cli.service import add_connection
+
+    add_connection(pv)
     pv.set_defaults(_calibrate=_pivot)
     a = sub.add_parser("assemble", help="one calibration file for ronaf serve --calibration from the outputs of each step",
                        description="Assemble the calibration ronaf serve --calibration reads: X_MT from the tool's pivot "
@@ -50,13 +52,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a.add_argument("files", type=Path, nargs="+", metavar="FILE.json", help="calibration outputs, in any order")
     a.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the calibration")
     a.set_defaults(_calibrate=_assemble)
-
-
-def _add_live_connection(p: argparse.ArgumentParser) -> None:
-    from ronaf.compensation.cli.service import add_common, add_wire
-
-    add_common(p)
-    add_wire(p)
 
 
 def _assemble(args: argparse.Namespace) -> int:

@@ -9,7 +9,7 @@ import threading
 
 import numpy as np
 
-from ronaf.compensation.cli.service import _session, _wait_for_signal, add_common, add_wire, wire_profile
+from ronaf.compensation.cli.service import _session, _wait_for_signal, add_connection, wire_profile
 from ronaf.models.errors import RonafValueError
 
 
@@ -64,8 +64,7 @@ def add_ft(p: argparse.ArgumentParser) -> None:
 def _driver_options(p: argparse.ArgumentParser, run) -> None:
     """What every driver takes: --duration, the connection and the wire profile."""
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after this long (default: until Ctrl-C)")
-    add_common(p)
-    add_wire(p)
+    add_connection(p)
     p.set_defaults(_driver=run)
 
 
@@ -76,21 +75,30 @@ def run_driver(args) -> int:
 
 def run_netft(args) -> int:
     from ronaf.compensation.drivers.netft import RDT_PORT, NetFTDriver
-    from ronaf.compensation.service.config import read_config
 
-    cfg = read_config(args.config) if args.config else {}
-    wire = wire_profile(args, cfg)
     address = _host_port(args.address, RDT_PORT)
     R, p = parse_mount(args.mount)
+    return _drive(args, "netft", f"ronaf ft netft: {address[0]}:{address[1]}",
+                  lambda port: NetFTDriver(address, port, args.counts_per_force, args.counts_per_torque, args.bias, R, p))
+
+
+def _drive(args, node: str, what: str, make) -> int:
+    """Open the session and the sensor port of the wire profile, run the driver ``make(port)``
+    until Ctrl-C or --duration, close everything, print its counts."""
+    from ronaf.compensation.service.config import read_config
+
+    wire = wire_profile(args, read_config(args.config) if args.config else {})
     s = _session(args)
-    port = wire.sim_port(s, "netft")
-    drv = NetFTDriver(address, port, args.counts_per_force, args.counts_per_torque, args.bias, R, p)
-    print(f"ronaf ft netft: {address[0]}:{address[1]} -> wire {wire.name}, cell {args.cell} (Ctrl-C to stop)",
-          file=sys.stderr, flush=True)
-    stats = _run(args, drv.run)
-    drv.close()
-    port.close()
-    s.close()
+    port = wire.sim_port(s, node)
+    drv = make(port)
+    print(f"{what} -> wire {wire.name}, cell {args.cell} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+    try:
+        stats = _run(args, drv.run)
+    finally:
+        if hasattr(drv, "close"):
+            drv.close()
+        port.close()
+        s.close()
     print(json.dumps({k: v for k, v in vars(stats).items() if k != "last_rdt"}), file=sys.stderr)
     return 0
 
@@ -124,19 +132,8 @@ def add_tracker(p: argparse.ArgumentParser) -> None:
 
 def run_igtl(args) -> int:
     from ronaf.compensation.drivers.igtl import IGTL_PORT, IgtlTracker, parse_bodies
-    from ronaf.compensation.service.config import read_config
 
-    cfg = read_config(args.config) if args.config else {}
-    wire = wire_profile(args, cfg)
     devices = parse_bodies(args.body)
     host, igtl_port = _host_port(args.address, IGTL_PORT)
-    s = _session(args)
-    port = wire.sim_port(s, "tracker")
-    trk = IgtlTracker(host, igtl_port, devices, port, stale_s=args.stale * 1e-3)
-    print(f"ronaf tracker igtl: {host}:{igtl_port} ({', '.join(f'{b}={d}' for d, b in devices.items())}) -> wire {wire.name}",
-          file=sys.stderr, flush=True)
-    stats = _run(args, trk.run)
-    port.close()
-    s.close()
-    print(json.dumps(vars(stats)), file=sys.stderr)
-    return 0
+    return _drive(args, "tracker", f"ronaf tracker igtl: {host}:{igtl_port} ({', '.join(f'{b}={d}' for d, b in devices.items())})",
+                  lambda port: IgtlTracker(host, igtl_port, devices, port, stale_s=args.stale * 1e-3))

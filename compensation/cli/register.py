@@ -51,10 +51,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "registration) or the points' centroid (the working volume, for a robot-tracker registration); "
                         "auto: the centroid for frames W and O, the origin otherwise")
     p.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the registration")
-    from ronaf.compensation.cli.service import add_common, add_wire
+    from ronaf.compensation.cli.service import add_connection
 
-    add_common(p)
-    add_wire(p)
+    add_connection(p)
 
 
 def read_pairs(path: Path, units: str) -> tuple[str, str, np.ndarray, np.ndarray]:

@@ -38,6 +38,12 @@ def add_wire(p: argparse.ArgumentParser) -> None:
                         "[wire] profile, else ronaf")
 
 
+def add_connection(p: argparse.ArgumentParser) -> None:
+    """What a command on the cell's wire takes: the zenoh connection and the wire profile."""
+    add_common(p)
+    add_wire(p)
+
+
 def wire_profile(args, cfg: dict):
     """The WireProfile of --wire, [wire] and [ros2], with the URDF's joint names as the default."""
     from ronaf.compensation.service.profiles import WireProfile

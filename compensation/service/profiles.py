@@ -228,9 +228,7 @@ class Ros2StreamerPort:
         self.on_listeners_lost: Callable[[], None] | None = None
 
     def subscribe(self, k: str, role: str, body: str | None, handler):
-        s = self.settings
-        topic = s.topics[role].format(body=body or "")
-        return self.node.subscriber(topic, ROS_TYPES[role], handler)
+        return self.node.subscriber(self._topics[k][0], ROS_TYPES[role], handler)
 
     def decode(self, role: str, body: str | None, data: bytes, now: float | None):
         s, seq = self.settings, next(self._seq)

@@ -105,8 +105,7 @@ class Streamer:
             role, body = self._inputs[k]
             msg = self.port.decode(role, body, data, self.sensor_now())
         except WireError as e:
-            with self.lock:
-                self.stats.rejected[e.kind] = self.stats.rejected.get(e.kind, 0) + 1
+            self._reject(e.kind)
             return
         if isinstance(msg, Control):
             command = self._checked_command(msg.command)
@@ -139,31 +138,35 @@ class Streamer:
         with self.lock:
             self._command = command
 
-    def _checked_command(self, command: Command) -> Command | None:
-        """The command to queue: a start is dropped (and logged) when the profile refuses it (on the
-        ros2 profile: nobody subscribes to the setpoints)."""
-        if command == Command.START and (why := self.port.start_refusal()) is not None:
+    def _reject(self, kind: str) -> None:
+        with self.lock:
+            self.stats.rejected[kind] = self.stats.rejected.get(kind, 0) + 1
+
+    def _start_refusal(self, command: Command) -> str | None:
+        """Why a start is refused (on the ros2 profile: nobody subscribes to the setpoints), counted
+        and logged; None for any other command, or a start that may go."""
+        why = self.port.start_refusal() if command == Command.START else None
+        if why is not None:
             log.warning("start refused: %s", why)
-            with self.lock:
-                self.stats.rejected["start_refused"] = self.stats.rejected.get("start_refused", 0) + 1
-            return None
-        return command
+            self._reject("start_refused")
+        return why
+
+    def _checked_command(self, command: Command) -> Command | None:
+        """The command to queue: None when it is a start the profile refuses."""
+        return None if self._start_refusal(command) is not None else command
 
     def _on_service(self, command: Command, requester: dict | None = None) -> tuple[bool, str]:
         """A start, pause, resume or stop service call: (success, message) for its response."""
-        ok, text = True, f"{command.name.lower()} queued for the next cycle"
-        if command == Command.START:
-            if self.corrector is None:
-                ok, text = False, "no plan loaded (ronaf stream PLAN_DIR, or ronaf serve --plan DIR)"
-            elif (why := self.port.start_refusal()) is not None:
-                with self.lock:
-                    self.stats.rejected["start_refused"] = self.stats.rejected.get("start_refused", 0) + 1
-                ok, text = False, why
-        self.audit("service", command.name.lower(), ok, "" if ok else text, requester or {})
-        if ok:
-            with self.lock:
-                self._command = command
-        return ok, text
+        if command == Command.START and self.corrector is None:
+            why = "no plan loaded (ronaf stream PLAN_DIR, or ronaf serve --plan DIR)"
+        else:
+            why = self._start_refusal(command)
+        self.audit("service", command.name.lower(), why is None, why or "", requester or {})
+        if why is not None:
+            return False, why
+        with self.lock:
+            self._command = command
+        return True, f"{command.name.lower()} queued for the next cycle"
 
     def _on_listeners_lost(self) -> None:
         """The setpoints' last subscriber went (the controller stopped listening): a running plan
@@ -205,9 +208,7 @@ class Streamer:
 
     def _count_request(self, what: str, e: Exception) -> None:
         log.warning("%s request refused: %s", what, str(e))  # the text: a kept record must not keep the query alive
-        with self.lock:
-            k = f"{what}_request"
-            self.stats.rejected[k] = self.stats.rejected.get(k, 0) + 1
+        self._reject(f"{what}_request")
 
     def _on_run_query(self, query: zenoh.Query) -> None:
         try:
@@ -329,12 +330,11 @@ class Streamer:
     def shown(self):
         """(commanded burr, estimated burr, status text) of the latest cycle in the plan's implant
         frame (m), or None before a plan runs: what ``SlicerFeed`` shows."""
-        sp, c, plan, st = self.last_setpoint, self.corrector, self.plan, self.last_status
-        if sp is None or c is None or plan is None:
+        sp, c, st = self.last_setpoint, self.corrector, self.last_status
+        if sp is None or c is None:
             return None
-        X_IW = np.linalg.inv(plan.X_WI)
         text = f"{st.state.name.lower()}: {st.text}" if st is not None else "idle"
-        return X_IW[:3, :3] @ sp.p_cmd_W + X_IW[:3, 3], c.state.p_est_I, text
+        return c.X_IW[:3, :3] @ sp.p_cmd_W + c.X_IW[:3, 3], c.state.p_est_I, text
 
     def close(self) -> None:
         for s in self._subs:
