@@ -164,7 +164,8 @@ def test_on_the_ros2_profile_wrenches_go_to_the_topic_and_overrange_ones_do_not(
     sub = s.declare_subscriber(key, lambda smp: got.append(store.deserialize_cdr(smp.payload.to_bytes(),
                                                                                  "geometry_msgs/msg/WrenchStamped")))
     port = wire.sim_port(s, "netft")
-    fake = FakeNetFT(lambda k: (k, 0x80000000 if k % 2 else 0, (0, 0, 4_000_000, 0, 0, 0)))
+    # every other sample over-range, and 9 N instead of 4 N: a 9 N sample on the topic would be one
+    fake = FakeNetFT(lambda k: (k, 0x80000000, (0, 0, 9_000_000, 0, 0, 0)) if k % 2 else (k, 0, (0, 0, 4_000_000, 0, 0, 0)))
     drv = NetFTDriver(fake.address, port, CPF, CPT, log=lambda t: None)
     stop = threading.Event()
     th = threading.Thread(target=drv.run, args=(stop,))
@@ -182,7 +183,7 @@ def test_on_the_ros2_profile_wrenches_go_to_the_topic_and_overrange_ones_do_not(
         s.close()
     assert len(got) > 10 and drv.stats.overrange > 10
     assert all(m.header.frame_id == "ft_sensor" and m.wrench.force.z == pytest.approx(4.0) for m in got)
-    assert drv.stats.published == len(got) and drv.stats.published <= drv.stats.overrange + 1  # every other sample
+    assert drv.stats.published == len(got)  # none of the over-range ones (all 4 N above)
 
 
 def test_bad_addresses_and_mounts_are_named(capsys):
