@@ -3,7 +3,8 @@
 The planner's cutting law (``models.milling``) is one homogeneous material. The simulated bone has
 an outer cortical table over softer cancellous bone (diploe), a smooth local variation of its
 density, and constants of its own: another axial ratio and feed exponent, a wall-normal force on
-side engagement. ``models.cell.MillingForce`` takes them.
+side engagement; and an inside: an inner cortical table over soft tissue, at ``skull_depth_mm``
+except where ``thin_spots`` raise it. ``models.cell.MillingForce`` takes them.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from ronaf.models.jit import njit
 from ronaf.models.milling import MATERIALS, HeightMap, Material
 from ronaf.models.simworld import WorldParams
 
@@ -37,3 +39,46 @@ def density_grid(stock: HeightMap, p: WorldParams, rng: np.random.Generator) -> 
         field += np.sin(k * (np.cos(a) * X + np.sin(a) * Y) + rng.uniform(0, 2 * np.pi))
     field *= p.density_variation / np.sqrt(4 * 0.5)  # four unit sines: RMS sqrt(2)
     return np.clip(1.0 + field, 0.2, None)
+
+
+TRANSITION_MM = 1.0  # the width over which a thin spot's inner surface rises
+
+
+def inner_surface_grid(stock: HeightMap, p: WorldParams) -> np.ndarray:
+    """The skull's inner surface (z of I, m; negative) under each cell of the stock's grid: at
+    ``skull_depth_mm`` below the bone surface, risen to ``depth_mm`` inside each thin spot, over a
+    smooth (cubic) transition ``TRANSITION_MM`` wide centred on the spot's radius; where spots
+    overlap, the highest."""
+    x, y = stock.coords()
+    X, Y = np.meshgrid(x, y, indexing="ij")
+    z = np.full(X.shape, -p.skull_depth_mm * 1e-3)
+    for sx, sy, radius, depth in p.thin_spots:
+        d = np.hypot(X - sx * 1e-3, Y - sy * 1e-3)
+        s = np.clip((radius * 1e-3 + 0.5 * TRANSITION_MM * 1e-3 - d) / (TRANSITION_MM * 1e-3), 0.0, 1.0)
+        s = s * s * (3.0 - 2.0 * s)  # smoothstep: 1 inside, 0 outside
+        z = np.maximum(z, -p.skull_depth_mm * 1e-3 + s * (p.skull_depth_mm - depth) * 1e-3)
+    return z
+
+
+@njit(cache=True)
+def penetration(zin: np.ndarray, x0: float, y0: float, res: float, centres: np.ndarray, r: float) -> np.ndarray:
+    """For each ball centre (n, 3; m, I) of radius r: how far (m) the ball reaches below the inner
+    surface zin (grid as ``HeightMap``'s): the largest zin - ball bottom over the cells under it,
+    negative when the ball stays above (its clearance; -inf off the grid)."""
+    nx, ny = zin.shape
+    out = np.full(centres.shape[0], -np.inf)
+    r2 = r * r
+    for k in range(centres.shape[0]):
+        cx, cy, cz = centres[k, 0], centres[k, 1], centres[k, 2]
+        i0, i1 = max(0, int(np.floor((cx - r - x0) / res))), min(nx, int(np.ceil((cx + r - x0) / res)) + 1)
+        j0, j1 = max(0, int(np.floor((cy - r - y0) / res))), min(ny, int(np.ceil((cy + r - y0) / res)) + 1)
+        best = -np.inf
+        for i in range(i0, i1):
+            dx = x0 + res * i - cx
+            for j in range(j0, j1):
+                dy = y0 + res * j - cy
+                d2 = dx * dx + dy * dy
+                if d2 < r2:
+                    best = max(best, zin[i, j] - (cz - np.sqrt(r2 - d2)))
+        out[k] = best
+    return out

@@ -245,7 +245,8 @@ class MillingForce:
     Force law: the cutting model of ``models.milling`` (feed-opposing part f along -u plus the axial
     part k_axial f along +z of I, u the feed direction), with the constants of the simulated world's
     bone, the cross-section A the burr really engages (weighted by the bone's density where a
-    ``density`` grid or a cancellous layer below ``t_cort`` is given) and the chip thickness its real
+    ``density`` grid, a cancellous layer below ``t_cort`` or the skull's ``inner`` surface with its
+    inner table ``t_inner`` thick over soft tissue of relative density ``rho_soft`` is given) and the chip thickness its real
     speed, plus a wall-normal part ``k_radial`` f on side engagement (``models.contact._radial``). A quasi-static compliant arm couples all three to
     the force, and each period is solved so that none of them feeds back within the period:
 
@@ -276,18 +277,24 @@ class MillingForce:
     def __init__(self, stock: HeightMap, X_WI: np.ndarray | Callable[[float], np.ndarray], model: CuttingForceModel,
                  dt: float, probe: float = 0.1e-3, v_creep: float = 0.05e-3, f_turn: float = 1.0,
                  iterations: int = 8, k_radial: float = 0.0, density: np.ndarray | None = None, t_cort: float = 1.5e-3,
-                 rho_canc: float = 1.0) -> None:
+                 rho_canc: float = 1.0, inner: np.ndarray | None = None, t_inner: float = 1.0e-3,
+                 rho_soft: float = 0.02) -> None:
         if not (dt > 0 and probe > 0 and v_creep > 0 and iterations >= 1):
             raise RonafValueError("MillingForce: dt, probe and v_creep must be > 0, iterations >= 1")
         if density is not None and np.shape(density) != stock.h.shape:
             raise RonafValueError(f"MillingForce: density grid {np.shape(density)} is not the stock's {stock.h.shape}")
+        if inner is not None and np.shape(inner) != stock.h.shape:
+            raise RonafValueError(f"MillingForce: inner-surface grid {np.shape(inner)} is not the stock's {stock.h.shape}")
         self.stock, self.model, self.dt, self.probe, self.v_creep, self.f_turn = stock, model, dt, probe, v_creep, f_turn
         self.iterations = int(iterations)
-        layered = density is not None or rho_canc != 1.0
+        layered = density is not None or rho_canc != 1.0 or inner is not None
         self.density = np.ascontiguousarray(density, float) if density is not None else np.ones_like(stock.h)
+        # the skull's inner surface (z of I, m) under each cell; a metre down where there is none
+        self.inner = np.ascontiguousarray(inner, float) if inner is not None else np.full_like(stock.h, -1.0)
         m = model.material  # the cutting parameters as the compiled period takes them
         self._mat = ContactMaterial(m.k_c, m.v_ref, m.exponent, m.k_axial, m.k_edge, model.scale, model.tool_radius, v_creep,
-                                    float(k_radial), 1.0 if layered else 0.0, float(t_cort), float(rho_canc))
+                                    float(k_radial), 1.0 if layered else 0.0, float(t_cort), float(rho_canc), float(t_inner),
+                                    float(rho_soft))
         self.unsettled = 0  # periods whose (u, f) did not settle within the iterations
         self.periods = 0  # periods solved (all but the first)
         self._X_WI = X_WI if callable(X_WI) else (lambda t, X=np.asarray(X_WI, float): X)
@@ -324,7 +331,7 @@ class MillingForce:
         # fixed point does not settle within ``iterations`` passes, the first pass stands.
         has_p, has_C, st = self._p_act is not None, C_W is not None, self.stock
         F, self._last, u, f, A, settled = milling_period_W(
-            st.h, self.density, st.x0, st.y0, st.res, X_WI, X_WT[:3, 3], p_WT, self._p_act if has_p else _ZERO3, has_p,
+            st.h, self.density, self.inner, st.x0, st.y0, st.res, X_WI, X_WT[:3, 3], p_WT, self._p_act if has_p else _ZERO3, has_p,
             C_W if has_C else _NO_C, has_C, self.u, self.f, self._last, self._mat, self.dt, self.probe, self.f_turn,
             self.iterations)
         self.periods += 1

@@ -21,9 +21,11 @@ class ContactMaterial(NamedTuple):
     speed v_ref (m/s), speed exponent, axial ratio k_axial, edge force k_edge (N/m), the force scale
     of the simulated world, the burr radius (m) and the creep speed v_creep (m/s); the wall-normal
     (radial) force on side engagement over the feed force ``k_radial``; the bone's structure: with
-    ``layered`` (1.0) the engagement is weighted by the density, 1 in the outer cortical table down
-    to ``t_cort`` (m) below the surface z = 0, ``rho_canc`` below it, times the local density grid
-    the kernels are given (0.0: every cell counts 1)."""
+    ``layered`` (1.0) the engagement is weighted by the density (``models.milling.column_weight``):
+    1 in the outer cortical table down to ``t_cort`` (m) below the surface z = 0 and in the inner
+    one ``t_in`` (m) thick over the inner surface (the grid ``zin`` the kernels are given),
+    ``rho_canc`` in the diploe between them, times the local density grid ``rho``; ``rho_soft``
+    below the inner surface (0.0: every cell counts 1)."""
 
     k_c: float
     v_ref: float
@@ -37,6 +39,8 @@ class ContactMaterial(NamedTuple):
     layered: float = 0.0
     t_cort: float = 1.5e-3
     rho_canc: float = 1.0
+    t_in: float = 1.0e-3
+    rho_soft: float = 1.0
 
 
 @njit(cache=True)
@@ -137,32 +141,33 @@ def _feed_direction(n: np.ndarray, p_act: np.ndarray, has_p_act: bool, C: np.nda
 
 
 @njit(cache=True)
-def ball_weighted(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float, cz: float,
-                  r: float, t_cort: float, rho_canc: float) -> float:
+def ball_weighted(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float,
+                  cz: float, r: float, t_cort: float, rho_canc: float, t_in: float = 1e-3, rho_soft: float = 1.0) -> float:
     """The bone a ball of radius r at (cx, cy, cz) would remove from the height map h, weighted by
-    its density (m^3 of cortical-equivalent bone): each column's removed length counts rho[i, j]
-    above z = -t_cort and rho[i, j] rho_canc below (``models.milling.ball_removal``)."""
-    return ball_removal(h, rho, x0, y0, res, cx, cy, cz, r, False, True, t_cort, rho_canc)
+    its density (m^3 of cortical-equivalent bone; ``models.milling.column_weight`` per column, with
+    the density grid rho and the inner surface zin)."""
+    return ball_removal(h, rho, zin, x0, y0, res, cx, cy, cz, r, False, True, t_cort, rho_canc, t_in, rho_soft)
 
 
 @njit(cache=True)
-def _volume(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, c: np.ndarray, mat) -> float:
+def _volume(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, c: np.ndarray, mat) -> float:
     if mat.layered > 0.0:
-        return ball_weighted(h, rho, x0, y0, res, c[0], c[1], c[2], mat.tool_radius, mat.t_cort, mat.rho_canc)
+        return ball_weighted(h, rho, zin, x0, y0, res, c[0], c[1], c[2], mat.tool_radius, mat.t_cort, mat.rho_canc, mat.t_in,
+                             mat.rho_soft)
     return ball_cut(h, x0, y0, res, c[0], c[1], c[2], mat.tool_radius, False)
 
 
 @njit(cache=True)
-def _engagement(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray,
+def _engagement(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray,
                 probe: float, mat) -> float:
     """The cross-section (m^2; density-weighted in a layered bone) a short step along u would cut."""
-    ahead = _volume(h, rho, x0, y0, res, p + probe * u, mat)
-    here = _volume(h, rho, x0, y0, res, p, mat)
+    ahead = _volume(h, rho, zin, x0, y0, res, p + probe * u, mat)
+    here = _volume(h, rho, zin, x0, y0, res, p, mat)
     return max(ahead - here, 0.0) / probe
 
 
 @njit(cache=True)
-def _radial(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray,
+def _radial(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray,
             probe: float, mat) -> np.ndarray:
     """The wall-normal force per unit of feed force (I, dimensionless): k_radial times the
     imbalance of the bone either side of the feed, pushing the burr away from the side that holds
@@ -172,9 +177,9 @@ def _radial(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, p:
     if mat.k_radial <= 0.0 or nl < 0.1:
         return rv
     wl = np.array([-u[1] / nl, u[0] / nl, 0.0])  # left of the feed, horizontal
-    here = _volume(h, rho, x0, y0, res, p, mat)
-    a_l = max(_volume(h, rho, x0, y0, res, p + probe * wl, mat) - here, 0.0)
-    a_r = max(_volume(h, rho, x0, y0, res, p - probe * wl, mat) - here, 0.0)
+    here = _volume(h, rho, zin, x0, y0, res, p, mat)
+    a_l = max(_volume(h, rho, zin, x0, y0, res, p + probe * wl, mat) - here, 0.0)
+    a_r = max(_volume(h, rho, zin, x0, y0, res, p - probe * wl, mat) - here, 0.0)
     if a_l + a_r <= 1e-18:
         return rv
     s = (a_l - a_r) / (a_l + a_r)
@@ -184,7 +189,7 @@ def _radial(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, p:
 
 
 @njit(cache=True)
-def milling_period(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, n: np.ndarray, p: np.ndarray,
+def milling_period(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, n: np.ndarray, p: np.ndarray,
                    p_act: np.ndarray, has_p_act: bool, C: np.ndarray, has_C: bool, u_prev: np.ndarray, f_prev: float,
                    drive: np.ndarray, mat: np.ndarray, dt: float, probe: float, f_turn: float, iterations: int):
     """One period of models.cell.MillingForce (frame I, SI): the feed direction u and the feed force f
@@ -197,7 +202,7 @@ def milling_period(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: fl
     where it was last period; mat as in _cut_speed; rho the bone's density grid (ContactMaterial).
     Returns (u, f, A, settled, rv) with rv the radial force per unit of f (``_radial``)."""
     k_axial = mat.k_axial
-    rv = _radial(h, rho, x0, y0, res, p, u_prev, probe, mat)
+    rv = _radial(h, rho, zin, x0, y0, res, p, u_prev, probe, mat)
     f, f_ax, u = f_prev, f_prev * _axial_part(u_prev, k_axial), u_prev
     u1, u_A = u_prev, u_prev
     f1, A1, A = 0.0, 0.0, 0.0
@@ -206,7 +211,7 @@ def milling_period(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: fl
         if f_prev > f_turn and u[0] * u_prev[0] + u[1] * u_prev[1] + u[2] * u_prev[2] < 0.5:
             u = u_prev  # a loaded burr sits against the stock: the arm backing off unloads it, not turns it
         if it == 0 or u[0] * u_A[0] + u[1] * u_A[1] + u[2] * u_A[2] < 0.9994:
-            A, u_A = _engagement(h, rho, x0, y0, res, p, u, probe, mat), u
+            A, u_A = _engagement(h, rho, zin, x0, y0, res, p, u, probe, mat), u
         # a burr whose step would go back against its cut at this force is not pressing into the
         # stock: the force is at most what the spring holds with the burr at rest (lambda = 0)
         f_new = min(_feed_force_end(u, drive, C, has_C, A, f_prev, dt, mat, rv), f_hold)
@@ -222,7 +227,7 @@ def milling_period(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: fl
 
 
 @njit(cache=True)
-def milling_period_W(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, n_W: np.ndarray,
+def milling_period_W(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, n_W: np.ndarray,
                      p_W: np.ndarray, p_act: np.ndarray, has_p_act: bool, C_W: np.ndarray, has_C: bool,
                      u_prev: np.ndarray, f_prev: float, n_last: np.ndarray, mat: np.ndarray, dt: float, probe: float,
                      f_turn: float, iterations: int):
@@ -243,7 +248,7 @@ def milling_period_W(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: 
                     for m in range(3):
                         acc += X_WI[k, i] * C_W[k, m] * X_WI[m, j]
                 C[i, j] = acc
-    u, f, A, settled, rv = milling_period(h, rho, x0, y0, res, n, p, p_act, has_p_act, C, has_C, u_prev, f_prev,
+    u, f, A, settled, rv = milling_period(h, rho, zin, x0, y0, res, n, p, p_act, has_p_act, C, has_C, u_prev, f_prev,
                                           n - n_last, mat, dt, probe, f_turn, iterations)
     F = np.zeros(3)
     if A > 1e-12:
@@ -260,9 +265,9 @@ def _warm_up() -> None:
     secular_direction(1e-5 * np.eye(3), np.array([1e-3, 0.0, 0.0]), -e3)
     h = np.zeros((4, 4))
     for mat in (ContactMaterial(5e6, 3e-3, 0.6, 1.4, 1e3, 1.0, 2.25e-3, 5e-5),
-                ContactMaterial(5e6, 3e-3, 0.6, 1.4, 1e3, 1.0, 2.25e-3, 5e-5, 0.3, 1.0, 1.5e-3, 0.5)):
-        milling_period(h, np.ones_like(h), 0.0, 0.0, 1e-4, e3, e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0, e3, mat,
+                ContactMaterial(5e6, 3e-3, 0.6, 1.4, 1e3, 1.0, 2.25e-3, 5e-5, 0.3, 1.0, 1.5e-3, 0.5, 1e-3, 0.02)):
+        milling_period(h, np.ones_like(h), np.full_like(h, -1.0), 0.0, 0.0, 1e-4, e3, e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0, e3, mat,
                        0.004, 1e-4, 1.0, 4)
         # the cell passes the burr's position as a column of its 4x4 pose (a strided view)
-        milling_period_W(h, np.ones_like(h), 0.0, 0.0, 1e-4, X, X[:3, 3], e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0,
+        milling_period_W(h, np.ones_like(h), np.full_like(h, -1.0), 0.0, 0.0, 1e-4, X, X[:3, 3], e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0,
                          e3, mat, 0.004, 1e-4, 1.0, 4)

@@ -165,19 +165,34 @@ def ball_cut(h: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: flo
              commit: bool) -> float:
     """Volume (m^3) a ball of radius r (m) centred at (cx, cy, cz) removes from the height map h
     (cell (i, j) at x0 + i res, y0 + j res; surface heights in m); lowers h there when ``commit``."""
-    return ball_removal(h, _UNIFORM, x0, y0, res, cx, cy, cz, r, commit, False, 0.0, 1.0)
+    return ball_removal(h, _UNIFORM, _UNIFORM, x0, y0, res, cx, cy, cz, r, commit, False, 0.0, 1.0, 0.0, 1.0)
 
 
-_UNIFORM = np.ones((1, 1))  # ball_cut's density grid: unread (not weighted)
+_UNIFORM = np.ones((1, 1))  # ball_cut's density and inner-surface grids: unread (not weighted)
 
 
 @njit(cache=True)
-def ball_removal(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float, cz: float,
-                 r: float, commit: bool, weighted: bool, t_cort: float, rho_canc: float) -> float:
+def column_weight(top: float, zb: float, rho: float, z_in: float, t_cort: float, rho_canc: float, t_in: float,
+                  rho_soft: float) -> float:
+    """The weight (m of cortical-equivalent bone) of one column of the skull from zb up to top (m, z
+    of I; the bone surface at z = 0): the outer cortical table down to -t_cort and the inner one
+    t_in above the inner surface z_in count rho, the diploe between them rho rho_canc, the soft
+    tissue below z_in rho_soft (the two tables overlap where the skull is thinner than both)."""
+    soft = max(min(top, z_in) - zb, 0.0)
+    lo = max(zb, z_in)
+    if top <= lo:
+        return rho_soft * soft
+    diploe = max(min(top, -t_cort) - max(lo, z_in + t_in), 0.0)
+    return rho_soft * soft + rho * (top - lo - diploe + rho_canc * diploe)
+
+
+@njit(cache=True)
+def ball_removal(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float,
+                 cz: float, r: float, commit: bool, weighted: bool, t_cort: float, rho_canc: float, t_in: float,
+                 rho_soft: float) -> float:
     """What a ball of radius r (m) at (cx, cy, cz) removes from the height map h: its volume (m^3),
-    or with ``weighted`` the stock's weight of it (each column's removed length counting rho[i, j]
-    above z = -t_cort and rho[i, j] rho_canc below: a layered stock of varying density); lowers h
-    when ``commit``."""
+    or with ``weighted`` the stock's weight of it (``column_weight``: a skull of varying density
+    rho[i, j] with its inner surface at zin[i, j]); lowers h when ``commit``."""
     if cz - r >= 0.0:
         return 0.0
     i0, i1, j0, j1 = ball_cells(h.shape[0], h.shape[1], x0, y0, res, cx, cy, r)
@@ -193,7 +208,7 @@ def ball_removal(h: np.ndarray, rho: np.ndarray, x0: float, y0: float, res: floa
                 top = h[i, j]
                 if zb < top:
                     if weighted:
-                        removed += rho[i, j] * (max(top - max(zb, -t_cort), 0.0) + rho_canc * max(min(top, -t_cort) - zb, 0.0))
+                        removed += column_weight(top, zb, rho[i, j], zin[i, j], t_cort, rho_canc, t_in, rho_soft)
                     else:
                         removed += top - zb
                     if commit:

@@ -65,6 +65,13 @@ class WorldParams:
     cancellous_density: float = 0.55  # diploe's cutting force over the cortex's
     density_variation: float = 0.1  # RMS of the bone's local density variation (relative)
     density_wavelength_mm: float = 6.0  # its length scale
+    # --- the skull's inside: an inner cortical table over soft tissue (dura), unknown to the planner
+    skull_depth_mm: float = 6.0  # the inner surface below the bone surface z = 0 of I
+    inner_cortex_mm: float = 1.0  # the inner cortical table's thickness above it
+    soft_tissue_density: float = 0.02  # the soft tissue's cutting force over the cortex's
+    # where the inner surface rises: (x_mm, y_mm, radius_mm, depth_mm) in I, a smooth transition of
+    # about a millimetre at the radius
+    thin_spots: tuple = ()
     # --- sensors
     ft_noise_n: float = 0.03  # white noise per axis
     ft_vibration_n: float = 1.0  # spindle vibration at the sensor, RMS of |F| over the axes
@@ -83,16 +90,17 @@ class WorldParams:
     def __post_init__(self) -> None:
         if self.world not in PRESETS:
             raise RonafValueError(f"[sim] world = {self.world!r}: known worlds are {', '.join(PRESETS)}")
+        object.__setattr__(self, "thin_spots", _thin_spots(self.thin_spots))
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name in ("world", "seed"):
+            if f.name in ("world", "seed", "thin_spots"):
                 continue
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
                 raise RonafValueError(f"[sim] {f.name} must be a finite number >= 0, got {v!r}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise RonafValueError(f"[sim] seed must be an integer >= 0, got {self.seed!r}")
         for k in ("compliance_scale", "force_scale", "speed_exponent", "cancellous_density", "drift_time_s",
-                  "density_wavelength_mm", "ft_vibration_hz", "backlash_torque_nm"):
+                  "density_wavelength_mm", "ft_vibration_hz", "backlash_torque_nm", "skull_depth_mm"):
             if not getattr(self, k) > 0:
                 raise RonafValueError(f"[sim] {k} must be > 0, got {getattr(self, k)!r}")
         if self.speed_exponent > 1 or self.tool_coupling >= 1 or self.tracker_dropout >= 1 or self.density_variation >= 0.5:
@@ -105,6 +113,21 @@ class WorldParams:
         return (self.tool_coupling == 0 and self.tool_tilt_deg == 0 and self.backlash_urad == 0 and self.joint_spread == 0
                 and self.radial_ratio == 0 and self.density_variation == 0 and self.cancellous_density == 1
                 and self.axial_ratio == 1.4 and self.speed_exponent == 0.6)
+
+
+def _thin_spots(spots) -> tuple:
+    """[sim] thin_spots as a tuple of (x_mm, y_mm, radius_mm, depth_mm), checked."""
+    if not isinstance(spots, (list, tuple)):
+        raise RonafValueError(f"[sim] thin_spots must be a list of [x_mm, y_mm, radius_mm, depth_mm], got {spots!r}")
+    out = []
+    for i, sp in enumerate(spots):
+        ok = isinstance(sp, (list, tuple)) and len(sp) == 4 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in sp)
+        if not ok or not (sp[2] > 0 and sp[3] > 0):
+            raise RonafValueError(f"[sim] thin_spots[{i}] = {sp!r}: need [x_mm, y_mm, radius_mm > 0, depth_mm > 0] "
+                                  "(the inner surface's depth below the bone surface there)")
+        out.append(tuple(float(v) for v in sp))
+    return tuple(out)
 
 
 def world_params(sim: dict | None = None, default_world: str = "realistic") -> WorldParams:
@@ -126,4 +149,4 @@ def world_params(sim: dict | None = None, default_world: str = "realistic") -> W
 
 def as_table(p: WorldParams) -> dict:
     """The parameters as a plain dict (for metrics.json and the report)."""
-    return {f.name: getattr(p, f.name) for f in fields(p)}
+    return {f.name: [list(s) for s in p.thin_spots] if f.name == "thin_spots" else getattr(p, f.name) for f in fields(p)}

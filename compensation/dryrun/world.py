@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ronaf.compensation.precomp.plandir import StreamPlan
-from ronaf.models.bone import density_grid, true_material
+from ronaf.models.bone import density_grid, inner_surface_grid, true_material
 from ronaf.models.cell import MillingForce, SimCell
 from ronaf.models.milling import CuttingForceModel, HeightMap
 from ronaf.models.poses import invert_pose, make_pose
@@ -104,7 +104,8 @@ def attach_true_force(cell: SimCell, plan: StreamPlan, X_WI_true: np.ndarray, wo
     model = CuttingForceModel(true_material(world, material), tool_radius, world.force_scale)
     cell.force = MillingForce(stock, X_WI_at, model, plan.dt, k_radial=world.radial_ratio,
                               density=density_grid(stock, world, _streams(world)[2]), t_cort=world.cortical_mm * MM,
-                              rho_canc=world.cancellous_density)
+                              rho_canc=world.cancellous_density, inner=inner_surface_grid(stock, world),
+                              t_inner=world.inner_cortex_mm * MM, rho_soft=world.soft_tissue_density)
     return stock
 
 

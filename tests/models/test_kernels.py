@@ -266,11 +266,11 @@ def test_milling_period_in_W_is_the_period_in_I():
             ball_cut(h, x0, y0, res, x, p_act[1], p_act[2], 2.25e-3, True)
         C_I = np.diag([5e-5, 5e-5, 1.2e-5])
         u0 = np.array([1.0, 0.0, 0.0])
-        rho = np.ones_like(h)
-        u, f, A, ok, rv = milling_period(h, rho, x0, y0, res, n_I, p_I, p_act, True, C_I, True, u0, 2.0, n_I - last_I,
+        rho, zin = np.ones_like(h), np.full_like(h, -1.0)
+        u, f, A, ok, rv = milling_period(h, rho, zin, x0, y0, res, n_I, p_I, p_act, True, C_I, True, u0, 2.0, n_I - last_I,
                                          mat, 0.004, 1e-4, 1.0, 4)
         assert not rv.any()  # no radial part in this material
-        F_W, n_out, u2, f2, A2, ok2 = milling_period_W(h, rho, x0, y0, res, X_WI, R @ n_I + o, R @ p_I + o, p_act, True,
+        F_W, n_out, u2, f2, A2, ok2 = milling_period_W(h, rho, zin, x0, y0, res, X_WI, R @ n_I + o, R @ p_I + o, p_act, True,
                                                        R @ C_I @ R.T, True, u0, 2.0, last_I, mat, 0.004, 1e-4, 1.0, 4)
         np.testing.assert_allclose(n_out, n_I, atol=1e-15)
         np.testing.assert_allclose(u2, u, atol=1e-9)

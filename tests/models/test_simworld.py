@@ -87,17 +87,48 @@ def test_layered_bone_weights_the_engagement():
     from ronaf.models.milling import HeightMap, ball_cut
 
     hm = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([5e-3, 5e-3]))
-    ones = np.ones_like(hm.h)
+    ones, deep_inside = np.ones_like(hm.h), np.full_like(hm.h, -1.0)
     r = 2.25e-3
     shallow = ball_cut(hm.h, hm.x0, hm.y0, hm.res, 0.0, 0.0, 1.5e-3, r, False)
-    assert ball_weighted(hm.h, ones, hm.x0, hm.y0, hm.res, 0.0, 0.0, 1.5e-3, r, 1.5e-3, 1.0) == pytest.approx(shallow, rel=1e-12)
+    assert ball_weighted(hm.h, ones, deep_inside, hm.x0, hm.y0, hm.res, 0.0, 0.0, 1.5e-3, r, 1.5e-3, 1.0) == pytest.approx(shallow, rel=1e-12)
     hm.h[:] = -2e-3  # the cortex milled away already: only diploe below
     deep = ball_cut(hm.h, hm.x0, hm.y0, hm.res, 0.0, 0.0, -1e-3, r, False)
-    assert ball_weighted(hm.h, ones, hm.x0, hm.y0, hm.res, 0.0, 0.0, -1e-3, r, 1.5e-3, 0.55) == pytest.approx(0.55 * deep, rel=1e-12)
+    assert ball_weighted(hm.h, ones, deep_inside, hm.x0, hm.y0, hm.res, 0.0, 0.0, -1e-3, r, 1.5e-3, 0.55) == pytest.approx(0.55 * deep, rel=1e-12)
     big = HeightMap.flat(np.array([-30e-3, -30e-3]), np.array([30e-3, 30e-3]))
     g = density_grid(big, world_params({"density_variation": 0.1}), np.random.default_rng(1))
     assert abs(g.mean() - 1.0) < 0.03 and 0.07 < g.std() < 0.13
     assert density_grid(big, world_params({"world": "ideal"}), np.random.default_rng(1)) is None
+
+
+def test_the_skull_has_an_inside():
+    """Under the bed the inner table counts as cortex and the soft tissue below it almost nothing; a
+    thin spot raises the inner surface to its depth with a transition about a millimetre wide; the
+    truth's penetration is how far the ball reaches below it."""
+    from ronaf.models.bone import inner_surface_grid, penetration
+    from ronaf.models.contact import ball_weighted
+    from ronaf.models.milling import HeightMap, ball_cut
+
+    w = world_params({"thin_spots": [[2.0, 0.0, 1.5, 3.0]], "skull_depth_mm": 6.0, "inner_cortex_mm": 1.0})
+    hm = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([5e-3, 5e-3]))
+    zin = inner_surface_grid(hm, w)
+    x, y = hm.coords()
+    i = lambda v: int(round((v - hm.x0) / hm.res))  # noqa: E731
+    assert zin[i(2e-3), i(0.0)] == pytest.approx(-3e-3) and zin[i(-3e-3), i(0.0)] == pytest.approx(-6e-3)
+    assert zin[i(2e-3 + 1.5e-3 + 0.5e-3), i(0.0)] == pytest.approx(-6e-3)  # the transition ends half a mm out
+    assert -6e-3 < zin[i(2e-3 + 1.5e-3), i(0.0)] < -3e-3
+    r, ones = 2.25e-3, np.ones_like(hm.h)
+    hm.h[:] = -5.5e-3  # milled down into the inner table far from the spot: a ball there cuts cortex
+    vol = ball_cut(hm.h, hm.x0, hm.y0, hm.res, -2.5e-3, 0.0, -5.6e-3 + r, r, False)
+    assert ball_weighted(hm.h, ones, zin, hm.x0, hm.y0, hm.res, -2.5e-3, 0.0, -5.6e-3 + r, r, 1.5e-3, 0.55, 1e-3, 0.02) \
+        == pytest.approx(vol, rel=1e-9)
+    # over the thin spot the same cut is in soft tissue: 2 % of it
+    vol = ball_cut(hm.h, hm.x0, hm.y0, hm.res, 2e-3, 0.0, -5.6e-3 + r, r, False)
+    soft = ball_weighted(hm.h, ones, zin, hm.x0, hm.y0, hm.res, 2e-3, 0.0, -5.6e-3 + r, r, 1.5e-3, 0.55, 1e-3, 0.02)
+    assert soft == pytest.approx(0.02 * vol, rel=1e-9)
+    pen = penetration(zin, hm.x0, hm.y0, hm.res, np.array([[2e-3, 0.0, -3.2e-3 + r], [-2.5e-3, 0.0, -5.6e-3 + r]]), r)
+    assert pen[0] == pytest.approx(0.2e-3, abs=1e-9) and pen[1] == pytest.approx(-0.4e-3, abs=0.02e-3)
+    with pytest.raises(RonafValueError, match="thin_spots"):
+        world_params({"thin_spots": [[1.0, 2.0, -1.0, 3.0]]})
 
 
 def test_radial_force_pushes_the_burr_away_from_the_wall():
@@ -111,10 +142,10 @@ def test_radial_force_pushes_the_burr_away_from_the_wall():
     x, y = hm.coords()
     hm.h[:, y < 0.5e-3] = -3e-3  # the right side (-y) already milled down
     p, u = np.array([0.0, 0.0, 1.0e-3]), np.array([1.0, 0.0, 0.0])
-    rv = _radial(hm.h, np.ones_like(hm.h), hm.x0, hm.y0, hm.res, p, u, 0.1e-3, mat)
+    rv = _radial(hm.h, np.ones_like(hm.h), np.full_like(hm.h, -1.0), hm.x0, hm.y0, hm.res, p, u, 0.1e-3, mat)
     assert rv[1] < -0.1 and abs(rv[0]) < 1e-12 and abs(rv[2]) < 1e-12 and np.linalg.norm(rv) <= 0.3 + 1e-12
     fresh = HeightMap.flat(np.array([-6e-3, -6e-3]), np.array([6e-3, 6e-3]))
-    assert np.linalg.norm(_radial(fresh.h, np.ones_like(fresh.h), fresh.x0, fresh.y0, fresh.res, p, u, 0.1e-3, mat)) < 0.02
+    assert np.linalg.norm(_radial(fresh.h, np.ones_like(fresh.h), np.full_like(fresh.h, -1.0), fresh.x0, fresh.y0, fresh.res, p, u, 0.1e-3, mat)) < 0.02
 
 
 def test_ft_vibration_and_tracker_occlusions():
