@@ -101,6 +101,11 @@ class VariantRun:
     ft_S: np.ndarray | None = None  # the newest raw F/T force of each cycle (N, sensor frame)
     deflection_W: np.ndarray | None = None  # the burr's true displacement under the force (m, W)
     reason: str = "none"  # the corrector's last reason (why it stopped, where it did)
+    detections: np.ndarray | None = None  # the breakthrough detector's running count per cycle
+    map: dict | None = None  # the corrector's local map at the end (online.localmap.LocalMap.arrays)
+    resumes: int = 0  # the operator's resumes after a breakthrough
+    material_index: np.ndarray | None = None  # measured over predicted force per cycle (NaN: no cut predicted)
+    lift: np.ndarray | None = None  # the plan's lift per cycle (m, retract and excluded regions)
 
 
 class _Trace:
@@ -111,7 +116,7 @@ class _Trace:
         self.plan, self.cell = plan, cell
         self.X_IW, self.X_DW0 = invert_pose(X_WI_true), invert_pose(cell.X_WD0)
         self.rows: dict[str, list] = {k: [] for k in ("t", "p_W", "tau", "F_W", "state", "row", "cf", "ct", "fm", "q",
-                                                      "fs", "dfl")}
+                                                      "fs", "dfl", "bt", "mi", "up")}
 
     def add(self, step, corr) -> None:
         st, r = corr.state, self.rows
@@ -127,8 +132,12 @@ class _Trace:
         r["q"].append(step.q_meas)
         r["fs"].append(step.ft[-1].wrench_S[:3] if step.ft else np.full(3, np.nan))
         r["dfl"].append(step.deflection_W if step.deflection_W is not None else np.zeros(3))
+        r["bt"].append(st.breakthroughs)
+        r["mi"].append(corr.detector.index)
+        r["up"].append(st.retract + corr.lift_at())
 
-    def run(self, name: str, misses: int, finished: bool, stock: HeightMap, reason: str = "none") -> VariantRun:
+    def run(self, name: str, misses: int, finished: bool, stock: HeightMap, reason: str = "none", corrector=None,
+            resumes: int = 0) -> VariantRun:
         r, plan = self.rows, self.plan
         t = np.array(r["t"])
         R = self.X_IW[:3, :3]
@@ -155,7 +164,9 @@ class _Trace:
         return VariantRun(name, t, actual, planned, to_I("F_W"), r["state"], np.array(r["row"]), misses, finished,
                           float(t[-1]) if len(t) else 0.0, stock, to_I("cf"), to_I("ct"), to_I("fm"),
                           100.0 * unsettled / periods if periods else 0.0, np.array(r["q"]).reshape(len(t), -1),
-                          np.array(r["fs"]).reshape(-1, 3), np.array(r["dfl"]).reshape(-1, 3), reason)
+                          np.array(r["fs"]).reshape(-1, 3), np.array(r["dfl"]).reshape(-1, 3), reason,
+                          np.array(r["bt"], int), corrector.map.arrays() if corrector is not None else None, resumes,
+                          np.array(r["mi"], float), np.array(r["up"], float))
 
 
 def run_variant(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig,
@@ -167,20 +178,54 @@ def run_variant(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.n
     ls = Lockstep(plan, cell, config, port)
     trace = _Trace(plan, cell, X_WI_true)
     corr = ls.streamer.corrector
+    operator = Operator(plan.dt)
     max_cycles = int(plan.duration / plan.dt * 1.5) + 500
     finished = False
     try:
         for k in range(max_cycles):
-            step, _ = ls.cycle(Command.START if k == 1 else None)
+            step, _ = ls.cycle(Command.START if k == 1 else operator.command(corr.state))
             trace.add(step, corr)
             if progress is not None and k % 100 == 0:
                 progress(min(corr.state.tau / plan.duration, 1.0))
-            if corr.state.mode in (State.FINISHED, State.STOPPED, State.PAUSED) and k > 2:
+            if operator.ended(corr.state) and k > 2:
                 finished = corr.state.mode == State.FINISHED
                 break
     finally:
         ls.close()
-    return trace.run(name, ls.misses, finished, stock, corr.state.reason.name.lower())
+    return trace.run(name, ls.misses, finished, stock, corr.state.reason.name.lower(), corr, operator.resumes)
+
+
+class Operator:
+    """The dry run's operator: after a breakthrough the stream pauses, retracted; the operator looks
+    for ``wait_s`` and resumes (the plan goes on with the region lifted over), at most
+    ``max_resumes`` times. Any other pause or stop ends the run."""
+
+    def __init__(self, dt: float, wait_s: float = 0.5, max_resumes: int = 20) -> None:
+        self.wait, self.max_resumes, self.resumes, self._paused = int(round(wait_s / dt)), max_resumes, 0, 0
+
+    def _breakthrough_pause(self, st) -> bool:
+        from ronaf.compensation.online.safety import Reason
+        from ronaf.compensation.service.wire import State
+
+        return st.mode == State.PAUSED and st.reason == Reason.BREAKTHROUGH and self.resumes < self.max_resumes
+
+    def command(self, st):
+        """RESUME once a breakthrough pause has lasted ``wait_s``; else None."""
+        from ronaf.compensation.service.wire import Command
+
+        if not self._breakthrough_pause(st):
+            self._paused = 0
+            return None
+        self._paused += 1
+        if self._paused < self.wait:
+            return None
+        self._paused, self.resumes = 0, self.resumes + 1
+        return Command.RESUME
+
+    def ended(self, st) -> bool:
+        from ronaf.compensation.service.wire import State
+
+        return st.mode in (State.FINISHED, State.STOPPED) or (st.mode == State.PAUSED and not self._breakthrough_pause(st))
 
 
 def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig,
@@ -226,12 +271,15 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
         while (streamer.latest.ft is None or streamer.latest.robot is None) and time.monotonic() < t_end:  # sensors flowing
             time.sleep(0.01)
         streamer.command(Command.START)
+        operator = Operator(0.1)
         t_end = time.monotonic() + plan.duration * 1.5 + 10.0
         while time.monotonic() < t_end:
             time.sleep(0.1)
             if progress is not None:
                 progress(min(corr.state.tau / plan.duration, 1.0))
-            if corr.state.mode in (State.FINISHED, State.STOPPED, State.PAUSED):
+            if (cmd := operator.command(corr.state)) is not None:
+                streamer.command(cmd)
+            if operator.ended(corr.state):
                 break
     finally:
         stop.set()
@@ -242,7 +290,8 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
         a.close()
         b.close()
     misses = streamer.stats.deadline_misses + node.stats.deadline_misses
-    return trace.run(name, misses, corr.state.mode == State.FINISHED, stock, corr.state.reason.name.lower())
+    return trace.run(name, misses, corr.state.mode == State.FINISHED, stock, corr.state.reason.name.lower(), corr,
+                     operator.resumes)
 
 
 def variant_job(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig, port: int,
@@ -261,7 +310,8 @@ def variant_job(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.n
 def save_trace(run: VariantRun, path) -> None:
     """Everything a variant recorded per cycle, as compressed numpy arrays (SI, frame I), atomically:
     t, actual_I (true burr centre), planned_I, F_true_I, F_meas_I, corr_force_I, corr_tracker_I,
-    plan_row, state (names), and the milled height map (h, x0, y0, res)."""
+    plan_row, state (names), the milled height map (h, x0, y0, res), material_index, lift (m) and
+    breakthroughs (the detector's running count)."""
     from ronaf.models.io import atomic_write_bytes
 
     buf = io.BytesIO()
@@ -269,5 +319,6 @@ def save_trace(run: VariantRun, path) -> None:
                         F_meas_I=run.F_meas_I, corr_force_I=run.corr_force_I, corr_tracker_I=run.corr_tracker_I,
                         plan_row=run.plan_rows, state=np.array([m.name.lower() for m in run.state]),
                         milled_h=run.milled.h, milled_origin=np.array([run.milled.x0, run.milled.y0]),
-                        milled_res=np.array(run.milled.res))
+                        milled_res=np.array(run.milled.res), material_index=run.material_index, lift=run.lift,
+                        breakthroughs=run.detections)
     atomic_write_bytes(path, buf.getvalue())

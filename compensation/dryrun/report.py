@@ -48,7 +48,13 @@ _ROWS = (("max_error_mm", "max compensation error [mm]"), ("rms_error_mm", "rms 
          ("anatomical_max_error_mm", "max anatomical error [mm]"), ("anatomical_rms_error_mm", "rms anatomical error [mm]"),
          ("anatomical_max_overcut_mm", "anatomical overcut [mm]"), ("max_force_n", "max force [N]"),
          ("milling_time_s", "milling time [s]"), ("deadline_misses", "deadline misses"),
-         ("sim_unsettled_pct", "unsettled contact periods [%]"))
+         ("sim_unsettled_pct", "unsettled contact periods [%]"),
+         ("map_rms_error_mm", "local map: rms error of its surface [mm]"),
+         ("map_max_error_mm", "local map: max error of its surface [mm]"),
+         ("breakthrough_mm", "breakthrough below the inner surface [mm]"),
+         ("breakthrough_detected", "breakthrough detected"), ("detection_latency_ms", "detection latency [ms]"),
+         ("penetration_at_detection_mm", "penetration at detection [mm]"), ("detections", "detections"),
+         ("false_alarms", "false alarms"))
 
 
 def _fmt(v) -> str:
@@ -155,7 +161,41 @@ def _figures(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float) -> list
     fig.suptitle(f"Milled surface against the planned bed (section at y = {y[j] * 1e3:.1f} mm)")
     fig.tight_layout()
     figs.append(("Milled surface against the planned bed", _png(fig)))
+    if runs[ref].map is not None:
+        figs.append(_map_figure(runs[ref], ref, metrics["variants"][ref], bed, plt))
     return figs
+
+
+def _map_figure(run, name: str, m: dict, bed, plt) -> tuple[str, str]:
+    """The local map beside the true milled surface: the map's depth, its material index, and a
+    section through both (the breakthrough regions outlined)."""
+    mp = run.map
+    h, idx, breach = mp["surface"], mp["index"], mp["breach"]
+    (x0, y0), res = mp["origin"] * 1e3, float(mp["res"]) * 1e3
+    extent = [x0, x0 + res * h.shape[0], y0, y0 + res * h.shape[1]]
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
+    im = ax[0].imshow(-h.T * 1e3, origin="lower", extent=extent, cmap="viridis")
+    plt.colorbar(im, ax=ax[0], label="milled depth [mm]")
+    im = ax[1].imshow(idx.T, origin="lower", extent=extent, cmap="RdYlGn", vmin=0.0, vmax=1.5)
+    plt.colorbar(im, ax=ax[1], label="material index")
+    for a in ax[:2]:
+        if breach.any():
+            a.contour(breach.T.astype(float), levels=[0.5], colors="red", extent=extent, linewidths=1.2)
+        a.set_xlabel("x [mm] (implant frame as registered)")
+    ax[0].set_title(f"{name}: the map's milled surface", fontsize=9)
+    ax[1].set_title("measured over predicted force (red: breakthrough regions)", fontsize=9)
+    x = x0 + res * np.arange(h.shape[0])
+    j = h.shape[1] // 2
+    mx, my = run.milled.coords()
+    jt = int(np.argmin(np.abs(my - (y0 + res * j) * 1e-3)))
+    ax[2].plot(mx * 1e3, run.milled.h[:, jt] * 1e3, "k", lw=1, label="true milled surface")
+    ax[2].plot(x, h[:, j] * 1e3, color="tab:orange", lw=0.8, label="the map")
+    ax[2].set(xlabel="x [mm]", ylabel="z [mm]", title=f"section at y = {y0 + res * j:.1f} mm: map error rms "
+              f"{m.get('map_rms_error_mm', float('nan')):.3f} mm, max {m.get('map_max_error_mm', float('nan')):.3f} mm")
+    ax[2].title.set_fontsize(9)
+    ax[2].legend(fontsize=8)
+    fig.tight_layout()
+    return "The local map (what the cell measured) beside the true milled surface", _png(fig)
 
 
 def report_html(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float, title: str) -> str:
@@ -173,7 +213,7 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float, titl
              "<h2>Variants</h2>", _table(["variant", "what it is", "outcome"],
                                          [[n, _ABOUT[n], V[n]["final_state"] + ("" if V[n]["finished"] else f" ({V[n]['stop_reason']})")]
                                           for n in names]),
-             "<h2>Metrics</h2>", _table(["metric"] + names, [[label] + [V[n][k] for n in names] for k, label in _ROWS]),
+             "<h2>Metrics</h2>", _table(["metric"] + names, [[label] + [V[n].get(k) for n in names] for k, label in _ROWS]),
              "<h2>Where the worst are</h2>",
              _table(["variant", "worst error at (x, y, z) mm", "worst overcut at (x, y, z) mm"],
                     [[n, V[n]["worst_error_at_mm"], V[n]["worst_overcut_at_mm"]] for n in names])]

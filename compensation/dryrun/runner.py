@@ -261,6 +261,7 @@ def run_seed(opts: DryRunOptions, cfg: dict, world, out: Path, pool, shared_prog
     metrics = {"variants": {name: score(runs[name], registered, true, r) for name in opts.variants}}
     for name in opts.variants:
         metrics["variants"][name]["stop_reason"] = runs[name].reason
+        metrics["variants"][name] |= navigation_metrics(runs[name], world, X_IP, r)
     if "paper" in runs:  # the paper's estimator and ronaf's on the same measured force
         run = runs["paper"]
         F = estimators.measured_force_W(run.q_meas, run.ft_S, robot, plans["none"].dt, 0.03)
@@ -278,6 +279,17 @@ def run_seed(opts: DryRunOptions, cfg: dict, world, out: Path, pool, shared_prog
     metrics["goals"] = judge(metrics)
     write_results(out, metrics, runs, opts, plans["full"], registered, r)
     return metrics
+
+
+def navigation_metrics(run, world, X_IP: np.ndarray, r: float) -> dict:
+    """The local map's error and the breakthrough figures of one variant (``dryrun.navigation``)."""
+    from ronaf.compensation.dryrun.navigation import breakthrough_metrics, map_error
+
+    out = breakthrough_metrics(run.t, run.actual_I, run.detections, run.milled, world, r)
+    m = run.map
+    out["map_rms_error_mm"], out["map_max_error_mm"] = map_error(m["surface"], m["origin"], float(m["res"]), run.milled, X_IP)
+    out["resumes"] = int(run.resumes)
+    return out
 
 
 def registered_placement(world, cal, X_WI_true: np.ndarray, plan, r: float, n_points: int = 8) -> np.ndarray:
@@ -325,13 +337,17 @@ def write_results(out: Path, metrics: dict, runs: dict, opts: DryRunOptions, pla
     from ronaf import __version__
     from ronaf.compensation.dryrun.lockstep import save_trace
     from ronaf.compensation.dryrun.report import report_html
+    from ronaf.compensation.online.localmap import save_arrays, save_picture
     from ronaf.models.io import atomic_write_text
 
     metrics["version"] = __version__
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
     with ThreadPoolExecutor(max_workers=2) as ex:
         saved = [ex.submit(save_trace, runs[name], out / "traces" / f"{name}.npz") for name in opts.variants]
+        saved += [ex.submit(save_arrays, runs[name].map, out / "maps" / f"{name}.npz") for name in opts.variants]
         atomic_write_text(out / "report.html", report_html(runs, metrics, plan, bed, r, str(opts.shape)))
+        for name in opts.variants:  # pyplot on this thread only
+            save_picture(runs[name].map, out / "maps" / f"{name}.png", f"local map ({name})")
         for f in saved:
             f.result()
 

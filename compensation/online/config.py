@@ -1,5 +1,5 @@
 """The corrector's settings from a config file's tables: ``[safety]`` (SafetyLimits; lengths in mm where
-the key ends in _mm) and ``[corrector]`` (CorrectorConfig's scalar settings), and the tracker
+the key ends in _mm), ``[corrector]`` (CorrectorConfig's scalar settings), ``[breakthrough]``, and the tracker
 calibration (X_MT, X_DI) from a calibration JSON. docs/CONFIG.md lists every key."""
 
 from __future__ import annotations
@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ronaf.compensation.online.breakthrough import breakthrough_config
 from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.models.errors import FileFormatError, RonafValueError
@@ -55,9 +56,10 @@ def corrector_config(cfg: dict, calibration: str | Path | None = None) -> Correc
     X_MT, X_DI = read_calibration(calibration) if calibration else (None, None)
     # [corrector]: the scalar settings of CorrectorConfig (force_correction, feed_override, force_target, ...)
     scalar = {k for k, f in CorrectorConfig.__dataclass_fields__.items()
-              if k not in ("limits", "X_MT", "X_DI", "model")}
+              if k not in ("limits", "X_MT", "X_DI", "model", "breakthrough")}
     cor = dict(cfg.get("corrector", {}))
     unknown = set(cor) - scalar
     if unknown:
         raise RonafValueError(f"[corrector]: unknown keys {sorted(unknown)} (known: {sorted(scalar)})")
-    return CorrectorConfig(limits=SafetyLimits(**kw), X_MT=X_MT, X_DI=X_DI, **cor)
+    return CorrectorConfig(limits=SafetyLimits(**kw), X_MT=X_MT, X_DI=X_DI,
+                           breakthrough=breakthrough_config(cfg.get("breakthrough", {})), **cor)

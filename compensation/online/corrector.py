@@ -57,7 +57,9 @@ from ronaf.compensation.online.safety import DRBMonitor, Envelope, Reason, ft_sa
 from ronaf.compensation.online.messages import (HOLDING, TERMINAL, TRANSITIONS, Command, RobotState, State, TrackerPose,
                                                  Wrench)
 from ronaf.models.errors import InternalError
+from ronaf.compensation.online.breakthrough import Detector, ramped, region_lift
 from ronaf.compensation.online.force import ForceGains, PlanRows, force_correction, nearest_index, tare_update
+from ronaf.compensation.online.localmap import LocalMap
 from ronaf.models.poses import blend_pose, point_in, relative_pose
 from ronaf.models.jit import warm_up as warm_up_kernels
 from ronaf.models.milling import MATERIALS
@@ -69,6 +71,7 @@ from ronaf.compensation.online.state import PlanClock, CorrectorState, HISTORY, 
 
 
 _ZERO3 = np.zeros(3)
+BREAKTHROUGH_ACCEL, BREAKTHROUGH_JERK = 50.0, 5000.0  # 1/s^2, 1/s^3 on the plan-time rate: a stop in ~30 ms
 
 
 class Corrector:
@@ -118,6 +121,13 @@ class Corrector:
         self._X_ID = invert_pose(config.X_DI) if config.X_DI is not None else None
         self.state = CorrectorState(q=plan.q[0].copy(), p_cmd_W=self.p_cmd_W_rows[0].copy())
         self._clock = PlanClock(self.lim.dt, config.feed_accel, config.feed_jerk, plan.duration)
+        # a breakthrough stops the plan within ~30 ms: the compensation's lead, which scales with the
+        # feed, goes with it, so the burr the soft tissue no longer holds does not spring on
+        self._stop_clock = PlanClock(self.lim.dt, BREAKTHROUGH_ACCEL, BREAKTHROUGH_JERK, plan.duration)
+        self.r = plan.tool_radius
+        self.map = LocalMap.over(plan.p_I, self.r)  # what the cell measured, where the burr was (I)
+        self.detector = Detector(config.breakthrough, dt)
+        self.lift_rows = np.zeros(plan.n)  # m along the tool axis: the plan lifted over excluded regions
 
     def warm_up(self) -> None:
         """Run a few cycles of a throwaway corrector on the plan's first rows (synthetic samples:
@@ -187,6 +197,7 @@ class Corrector:
         self._phase_tracker(now, tracker or {}, active, p_est_I if self._tracking else None, events)
         feed_factor = s.rate**self._e if s.mode not in HOLDING else 1.0  # the force's fraction at this feed
         p_cmd, F_pred, unload, corr = self._phase_force_correction(k, w, C_meas, feed_factor)
+        self._phase_map(k, w, p_est_I, feed_factor, events)
         self._phase_correction_limit(corr, events)
         self._phase_retract(events)
         if s.mode in HOLDING:  # hold the last setpoint
@@ -227,9 +238,10 @@ class Corrector:
         elif command == Command.RESUME and s.mode == State.PAUSED:
             if s.reason in (Reason.DRB_MOVED,) and s.drb is not None:
                 s.drb, s.drb_avg, s.drb_n = None, None, 0  # re-referenced: the operator re-registered
-            s.target_rate = 1.0
+            s.target_rate = 1.0 if s.retract <= 0.0 else 0.0  # retracted: the burr comes down first (_phase_retract)
             s.after_feed_hold = State.PAUSED
-            self._event(events, State.RUNNING, Reason.RESUME_REQUEST, "resumed")
+            self._event(events, State.RUNNING, Reason.RESUME_REQUEST, "resumed" if s.retract <= 0.0 else
+                        f"resumed: coming down {s.retract * 1e3:.1f} mm, then on with the excluded region lifted over")
         elif command == Command.STOP and s.mode not in TERMINAL:
             self._feed_hold(events, State.STOPPED, Reason.STOP_REQUEST, "stop requested")
 
@@ -291,7 +303,7 @@ class Corrector:
         to what it was for; the end of the plan finishes. Returns (k, w): tau between rows k, k + 1."""
         s = self.state
         if s.mode not in (State.IDLE, State.STOPPED, State.FINISHED):
-            self._clock.advance(self.state)
+            (self._stop_clock if s.mode == State.RETRACT and s.retract_then == State.PAUSED else self._clock).advance(s)
         if s.mode == State.FEED_HOLD and s.rate <= 1e-9:
             s.rate = s.rate_acc = 0.0
             nxt = s.after_feed_hold
@@ -397,26 +409,73 @@ class Corrector:
                         f"correction {corr_norm * 1e3:.2f} mm beyond {lim.max_correction * 1e3:.2f} mm: stopped")
 
     def _phase_retract(self, events: list) -> None:
-        """A retract lifts the burr along the tool axis at retract_speed, then stops."""
+        """A retract lifts the burr along the tool axis at retract_speed, then stops (paused, out of
+        a breakthrough); resumed after one, the burr comes down at the same speed before the plan
+        goes on."""
         s, lim = self.state, self.lim
         if s.mode == State.RETRACT:
             s.retract = min(s.retract + lim.retract_speed * lim.dt, lim.retract_distance)
             if s.retract >= lim.retract_distance:
-                self._event(events, State.STOPPED, Reason.RETRACTED, f"retracted {lim.retract_distance * 1e3:g} mm: stopped")
+                if s.retract_then == State.PAUSED:
+                    x, y, z, _ = self.map.breaches[-1]
+                    self._event(events, State.PAUSED, Reason.BREAKTHROUGH,
+                                f"retracted {lim.retract_distance * 1e3:g} mm after the breakthrough at ({x * 1e3:.2f}, "
+                                f"{y * 1e3:.2f}, {z * 1e3:.2f}) mm in I: paused; resume goes on with the region lifted over")
+                else:
+                    self._event(events, State.STOPPED, Reason.RETRACTED, f"retracted {lim.retract_distance * 1e3:g} mm: stopped")
+        elif s.mode in (State.RUNNING, State.HOLD) and s.retract > 0.0:
+            s.retract = max(s.retract - lim.retract_speed * lim.dt, 0.0)
+            if s.retract == 0.0:
+                s.retract_then, s.target_rate = State.STOPPED, 1.0
+
+    def _phase_map(self, k: int, w: float, p_est_I: np.ndarray, feed_factor: float, events: list) -> None:
+        """The local map and the breakthrough detector (``online.breakthrough``): the burr where the
+        encoders, the deflection under the measured force and the tracker's frame correction put it
+        enters the map with the force met and the material index; the detector fires -> retract."""
+        s = self.state
+        if s.mode == State.IDLE:
+            return
+        p_I = p_est_I - self.R_WI.T @ s.corr_tracker if self._tracking else p_est_I
+        f_meas = math.sqrt(float(s.F_W @ s.F_W))
+        f_pred = math.sqrt(float(s.F_pred_W @ s.F_pred_W)) * feed_factor
+        lifted = self.lift_rows[k] > 0.0 or self.lift_rows[min(k + 1, self.plan.n - 1)] > 0.0
+        cutting = (s.mode in (State.RUNNING, State.HOLD) and s.target_rate > 0.0 and s.retract == 0.0 and not lifted
+                   and self.cfg.breakthrough.enabled)
+        fired = self.detector.step(f_meas, f_pred, cutting)
+        self.map.enter(p_I, self.r, f_meas, self.detector.index)
+        if fired:
+            self._breakthrough(events, k, p_I, f_meas, f_pred)
+
+    def _breakthrough(self, events: list, k: int, p_I: np.ndarray, f_meas: float, f_pred: float) -> None:
+        """The burr left bone at p_I (I): mark the region, lift the rest of the plan over it, stop
+        within ~30 ms and retract along the tool axis; paused at the end of the retract."""
+        s, bc = self.state, self.cfg.breakthrough
+        bottom = float(p_I[2]) - self.r
+        self.map.mark(p_I, bottom, bc.exclude_radius)
+        lift = region_lift(self.plan.p_I[k:], p_I, bottom, self.r, bc)
+        self.lift_rows[k:] = ramped(np.maximum(self.lift_rows[k:], lift), bc.lift_speed * self.plan.dt)
+        s.breakthroughs += 1
+        s.target_rate, s.after_feed_hold, s.retract_then = 0.0, State.RETRACT, State.PAUSED
+        x, y, z = (float(v) * 1e3 for v in p_I)
+        self._event(events, State.RETRACT, Reason.BREAKTHROUGH,
+                    f"breakthrough at ({x:.2f}, {y:.2f}, {z - self.r * 1e3:.2f}) mm in I: material index "
+                    f"{f_meas / f_pred:.2f} against {self.detector.baseline:.2f} (|F| {f_meas:.1f} N, predicted "
+                    f"{f_pred:.1f} N): retracting along the tool axis")
 
     def _phase_envelope_and_ik(self, k: int, p_cmd: np.ndarray, F_pred: np.ndarray, unload: np.ndarray, corr: np.ndarray,
                                C_meas: np.ndarray, feed_factor: float, events: list) -> StepOut:
         """The setpoint: the plan's own (at the current feed, lifted by the retract) plus the online
         correction, through the envelope (``_envelope``), then one warm-started IK QP step."""
         s, lim = self.state, self.lim
-        lift = s.retract * self.z_W
+        up = s.retract + self.lift_at()
+        lift = up * self.z_W
         plan_target = p_cmd + unload + lift  # the plan's own setpoint at the current feed, without online correction
         target = plan_target + corr
         if lim.unloaded_margin is not None:  # a clamp on the lead, not a correction: outside the correction limit
             target = target + self._unloaded_pull(p_cmd + unload + s.corr_force, k)
         # where the burr is expected to end up (measured force, or the predicted one)
         F_est = s.F_W if s.ft_state != "stop" else F_pred
-        target, ok = self._envelope(events, plan_target, target, C_meas @ F_est, C_meas @ (feed_factor * F_pred), k)
+        target, ok = self._envelope(events, plan_target, target, C_meas @ F_est, C_meas @ (feed_factor * F_pred), k, up)
         if not ok:
             return StepOut(s.q.copy(), s.p_cmd_W.copy(), s.index, s.mode, False, events)
         q_new = self.ik.stream_step(s.q, target, self.z_W)
@@ -459,14 +518,14 @@ class Corrector:
         return self.R_WI @ (pulled - p_I)
 
     def _envelope(self, events: list, plan_target: np.ndarray, target: np.ndarray, deflection: np.ndarray,
-                  plan_deflection: np.ndarray, k: int) -> tuple[np.ndarray, bool]:
+                  plan_deflection: np.ndarray, k: int, lift: float) -> tuple[np.ndarray, bool]:
         """The envelope check of one cycle (``Envelope.judge``): (the setpoint to send, whether it
         may be sent). The plan's own setpoint outside: refused, the stream stops (Reason.ENVELOPE).
         The online correction beyond the margin: scaled back, counted in
         ``rejected["envelope_clamp"]`` and said once per episode (Reason.ENVELOPE_CLAMP)."""
         s, margin_mm = self.state, self.lim.envelope_margin * 1e3
         online = target - plan_target
-        keep, dist = self.envelope.judge(self.X_IW, plan_target, online, deflection, plan_deflection, s.retract, k)
+        keep, dist = self.envelope.judge(self.X_IW, plan_target, online, deflection, plan_deflection, lift, k)
         if keep == 1.0:
             if s.clamped:
                 s.clamped = False
@@ -482,6 +541,13 @@ class Corrector:
             events.append((s.mode, Reason.ENVELOPE_CLAMP, f"online correction {math.sqrt(float(online @ online)) * 1e3:.2f} mm "
                            f"clamped to {keep:.0%} to keep the burr within {margin_mm:.2f} mm of the planned path"))
         return plan_target + keep * online, True
+
+    def lift_at(self) -> float:
+        """The plan's lift over excluded regions (m) at plan time tau (rows k, k + 1)."""
+        if not self.state.breakthroughs:
+            return 0.0
+        k, w = self._interp(self.state.tau)
+        return float((1.0 - w) * self.lift_rows[k] + w * self.lift_rows[k + 1])
 
     def _estimated_at(self, t_capture: float, fallback: np.ndarray) -> np.ndarray:
         """The robot's estimate of the burr centre (registered I) at the cycle closest to a tracker

@@ -32,10 +32,10 @@ class State(IntEnum):
 # always allowed). The corrector refuses any other change (ronaf.models.errors.InternalError).
 TRANSITIONS: dict[State, frozenset[State]] = {
     State.IDLE: frozenset({State.RUNNING, State.FEED_HOLD, State.STOPPED}),
-    State.RUNNING: frozenset({State.HOLD, State.FEED_HOLD, State.FINISHED, State.STOPPED}),
-    State.HOLD: frozenset({State.RUNNING, State.FEED_HOLD, State.FINISHED, State.STOPPED}),
+    State.RUNNING: frozenset({State.HOLD, State.FEED_HOLD, State.RETRACT, State.FINISHED, State.STOPPED}),
+    State.HOLD: frozenset({State.RUNNING, State.FEED_HOLD, State.RETRACT, State.FINISHED, State.STOPPED}),
     State.FEED_HOLD: frozenset({State.PAUSED, State.STOPPED, State.RETRACT}),
-    State.RETRACT: frozenset({State.STOPPED}),
+    State.RETRACT: frozenset({State.STOPPED, State.PAUSED}),  # paused: out of a breakthrough
     State.PAUSED: frozenset({State.RUNNING, State.FEED_HOLD, State.STOPPED}),
     State.STOPPED: frozenset(),
     State.FINISHED: frozenset(),

@@ -38,6 +38,7 @@ class Reason(IntEnum):
     ROBOT_STALE = 17
     INTERNAL_ERROR = 18  # an exception inside a cycle: feed hold, then stopped (retract over the force limit)
     ENVELOPE_CLAMP = 19  # the online correction clamped to the envelope (the state does not change)
+    BREAKTHROUGH = 20  # the burr left bone: retract along the tool axis, then paused; resume skips the region
 
 
 @dataclass(frozen=True)

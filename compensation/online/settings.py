@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ronaf.compensation.online.breakthrough import BreakthroughConfig
 from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.models.errors import RonafValueError
 from ronaf.models.stiffness import ComplianceModel
@@ -47,6 +48,7 @@ class CorrectorConfig:
     # "scale", along the planned feed: "min" scales the lead by the smaller of the fast and the slow
     # ratio, "fast" by the fast one like the rest (see the module docstring)
     along_feed_scale: str = "min"
+    breakthrough: BreakthroughConfig = field(default_factory=BreakthroughConfig)  # [breakthrough]
 
     def __post_init__(self) -> None:
         if self.force_correction not in ("measured", "scale"):

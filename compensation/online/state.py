@@ -56,6 +56,8 @@ class CorrectorState:
     hist_p: np.ndarray = field(default_factory=lambda: np.zeros((HISTORY, 3)))
     hist_n: int = 0
     clamped: bool = False  # the online correction is being clamped to the envelope
+    retract_then: State = State.STOPPED  # where a retract ends: stopped, or paused out of a breakthrough
+    breakthroughs: int = 0
 
 
 @dataclass(frozen=True)

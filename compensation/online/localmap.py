@@ -1,0 +1,161 @@
+"""The local map of the cut: what the cell measured while milling, entered where the burr really was.
+
+A height map over the plan's bed in the registered implant frame I (0.1 mm cells, like the
+simulated stock), initially the untouched bone surface z = 0. Every cycle the burr's corrected
+centre (the encoders plus the deflection under the measured force, and the tracker's frame
+correction where it is on) lowers it under the ball, and the cells it lowers keep the force met
+there (|F|, N) and the material index (measured over predicted force, 1 in the bone the plan
+expected; NaN where the plan predicted no cut). Cells of a breakthrough region are marked. Nothing
+here reads the simulator's truth: the map is what the corrector knows.
+"""
+
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ronaf.models.jit import njit, warms_up
+from ronaf.models.milling import HeightMap
+
+MAP_RES = 0.1e-3  # m: the map's cell
+
+
+@dataclass
+class LocalMap:
+    """The map's grids (nx, ny) over [x0, x0 + nx res) x [y0, y0 + ny res) in I: ``surface`` (the
+    milled surface, m), ``force`` (N) and ``index`` of the last cut in each cell (NaN where none
+    was measured), ``breach`` (cells of a breakthrough region), ``changed`` (lowered since the last
+    ``take_changes``)."""
+
+    surface: HeightMap
+    force: np.ndarray
+    index: np.ndarray
+    breach: np.ndarray
+    changed: np.ndarray
+    breaches: list = field(default_factory=list)  # (x, y, z of the ball's bottom (m, I), radius m) of each region
+
+    @classmethod
+    def over(cls, p_I: np.ndarray, r: float, res: float = MAP_RES) -> "LocalMap":
+        """An empty map over the burr centres p_I (n, 3; m, I) of a ball of radius r, plus 1 mm."""
+        p_I = np.asarray(p_I, float)
+        surface = HeightMap.flat(p_I[:, :2].min(0) - r - 1e-3, p_I[:, :2].max(0) + r + 1e-3, res)
+        shape = surface.h.shape
+        return cls(surface, np.full(shape, np.nan), np.full(shape, np.nan), np.zeros(shape, bool), np.zeros(shape, bool))
+
+    def enter(self, p_I: np.ndarray, r: float, force: float, index: float) -> int:
+        """The ball of radius r (m) at p_I (m, I) cut what lies above it: lower the surface there
+        and keep ``force`` (N) and ``index`` in the cells lowered. Returns how many cells were."""
+        s = self.surface
+        return map_ball(s.h, self.force, self.index, self.changed, s.x0, s.y0, s.res, float(p_I[0]), float(p_I[1]),
+                        float(p_I[2]), r, force, index)
+
+    def mark(self, p_I: np.ndarray, bottom_z: float, radius: float) -> None:
+        """A breakthrough region: the cells within ``radius`` (m) of p_I's xy, with the depth
+        ``bottom_z`` (m, z of I) at which the burr left bone."""
+        x, y = self.surface.coords()
+        self.breach |= ((x[:, None] - p_I[0]) ** 2 + (y[None, :] - p_I[1]) ** 2) <= radius * radius
+        self.breaches.append((float(p_I[0]), float(p_I[1]), float(bottom_z), float(radius)))
+        self.changed |= self.breach
+
+    def take_changes(self) -> np.ndarray:
+        """The cells changed since the last call as points (n, 6) float32: x, y, z (m, I), force (N),
+        index, breach (0/1); and forget them."""
+        i, j = np.nonzero(self.changed)
+        self.changed[i, j] = False
+        s = self.surface
+        return np.column_stack([s.x0 + s.res * i, s.y0 + s.res * j, s.h[i, j], self.force[i, j], self.index[i, j],
+                                self.breach[i, j]]).astype(np.float32)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The map as named arrays (map.npz): the grids, their origin and cell (m) and the regions."""
+        s = self.surface
+        return {"surface": s.h, "force": self.force, "index": self.index, "breach": self.breach,
+                "origin": np.array([s.x0, s.y0]), "res": np.array(s.res),
+                "breaches": np.array(self.breaches, float).reshape(-1, 4)}
+
+    def save(self, path: str | Path) -> Path:
+        """map.npz (compressed, atomically)."""
+        return save_arrays(self.arrays(), path)
+
+
+def save_arrays(arrays: dict[str, np.ndarray], path: str | Path) -> Path:
+    """A map's arrays (``LocalMap.arrays``) as a compressed .npz, atomically."""
+    from ronaf.models.io import atomic_write_bytes
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+    return Path(path)
+
+
+def load_map(path: str | Path) -> dict[str, np.ndarray]:
+    """The arrays of a map.npz (``LocalMap.arrays``)."""
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def save_picture(m: dict[str, np.ndarray], path: str | Path, title: str = "local map") -> Path:
+    """The map as a picture (PNG, atomically): the milled depth and the material index side by
+    side, breakthrough regions outlined."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ronaf.models.io import atomic_write_bytes
+
+    h, idx, breach = m["surface"], m["index"], m["breach"]
+    x0, y0 = m["origin"] * 1e3
+    res = float(m["res"]) * 1e3
+    extent = [x0, x0 + res * h.shape[0], y0, y0 + res * h.shape[1]]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), constrained_layout=True)
+    im = axes[0].imshow(-h.T * 1e3, origin="lower", extent=extent, cmap="viridis")
+    fig.colorbar(im, ax=axes[0], label="milled depth [mm]")
+    im = axes[1].imshow(idx.T, origin="lower", extent=extent, cmap="RdYlGn", vmin=0.0, vmax=1.5)
+    fig.colorbar(im, ax=axes[1], label="material index (measured / predicted force)")
+    for ax, what in zip(axes, ("milled surface", "material index")):
+        if breach.any():
+            ax.contour(breach.T.astype(float), levels=[0.5], colors="red", extent=extent, linewidths=1.5)
+        ax.set(xlabel="x in I [mm]", ylabel="y in I [mm]", title=f"{title}: {what}")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+    return Path(path)
+
+
+# ---------------------------------------------------------------- compiled
+@njit(cache=True)
+def map_ball(h: np.ndarray, force: np.ndarray, index: np.ndarray, changed: np.ndarray, x0: float, y0: float, res: float,
+             cx: float, cy: float, cz: float, r: float, f: float, idx: float) -> int:
+    """Lower h under a ball of radius r at (cx, cy, cz) (m; cell (i, j) at x0 + i res, y0 + j res),
+    writing f and idx into the cells lowered and flagging them in ``changed``; how many were."""
+    if cz - r >= 0.0:
+        return 0
+    nx, ny = h.shape
+    i0, i1 = max(0, int(np.floor((cx - r - x0) / res))), min(nx, int(np.ceil((cx + r - x0) / res)) + 1)
+    j0, j1 = max(0, int(np.floor((cy - r - y0) / res))), min(ny, int(np.ceil((cy + r - y0) / res)) + 1)
+    r2, n = r * r, 0
+    for i in range(i0, i1):
+        dx = x0 + res * i - cx
+        for j in range(j0, j1):
+            dy = y0 + res * j - cy
+            d2 = dx * dx + dy * dy
+            if d2 < r2:
+                zb = cz - np.sqrt(r2 - d2)
+                if zb < h[i, j]:
+                    h[i, j] = zb
+                    force[i, j] = f
+                    index[i, j] = idx
+                    changed[i, j] = True
+                    n += 1
+    return n
+
+
+@warms_up
+def _warm_up() -> None:
+    z = np.zeros((4, 4))
+    map_ball(z, z.copy(), z.copy(), np.zeros((4, 4), np.bool_), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0, 2e-4, 1.0, 1.0)
