@@ -219,6 +219,9 @@ def add_serve(p: argparse.ArgumentParser) -> None:
                         "(PlannedBed); docs/CELL.md")
     p.add_argument("--igtl-any", action="store_true",
                    help="with --igtl-port: accept OpenIGTLink clients from other hosts (default: this host only)")
+    p.add_argument("--map-dir", type=Path, default=None, metavar="DIR",
+                   help="where each run's local map goes when it ends (map.npz and map.png; default: beside --record, "
+                        "else not saved); it is published live on ronaf/<cell>/map either way (docs/NAVIGATION.md)")
     add_wire(p)
     add_realtime(p)
 
@@ -242,7 +245,8 @@ def run_serve(args) -> int:
     vouched = "the operator's certificate (ronaf certs access control)" if acl.get("enabled") and \
         acl.get("default_permission") == "deny" else ""
     st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec, clock=args.clock, wire=wire,
-                  plans_dir=args.plans_dir, status_note=args.insecure_note, authenticated=vouched)
+                  plans_dir=args.plans_dir, status_note=args.insecure_note, authenticated=vouched,
+                  map_dir=args.map_dir or (args.record.resolve().parent if args.record else None))
     feed = _slicer_feed(args, st)
     if plan is not None:
         st.load(plan)

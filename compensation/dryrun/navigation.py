@@ -2,6 +2,7 @@
 
 - ``breakthrough_mm``: how far the burr reached below the skull's true inner surface (the deepest
   point of the ball under it, over the run; 0 if never).
+- ``breached_area_mm2``: the area where the milled surface ends below the inner surface.
 - A detection is true when the ball reaches below the inner surface at the time, or did within
   ``RECENT_S`` before (the retract is under way); every other detection is a false alarm.
   ``breakthrough_detected``: a breakthrough happened and a true detection came in it;
@@ -40,7 +41,9 @@ def breakthrough_metrics(t: np.ndarray, actual_I: np.ndarray, detections: np.nda
             true_hits.append(i)
         else:
             false_alarms += 1
+    breached = milled.h < zin  # cells milled below the inner surface
     out = {"breakthrough_mm": float(max(pen.max(), 0.0) * 1e3) if len(pen) else 0.0,
+           "breached_area_mm2": float(breached.sum() * (milled.res * 1e3) ** 2),
            "breakthrough_detected": bool(below.any() and true_hits), "detections": int(len(fired)),
            "false_alarms": int(false_alarms), "detection_latency_ms": None, "penetration_at_detection_mm": None}
     if true_hits:

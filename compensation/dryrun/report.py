@@ -52,6 +52,7 @@ _ROWS = (("max_error_mm", "max compensation error [mm]"), ("rms_error_mm", "rms 
          ("map_rms_error_mm", "local map: rms error of its surface [mm]"),
          ("map_max_error_mm", "local map: max error of its surface [mm]"),
          ("breakthrough_mm", "breakthrough below the inner surface [mm]"),
+         ("breached_area_mm2", "area milled below the inner surface [mm^2]"),
          ("breakthrough_detected", "breakthrough detected"), ("detection_latency_ms", "detection latency [ms]"),
          ("penetration_at_detection_mm", "penetration at detection [mm]"), ("detections", "detections"),
          ("false_alarms", "false alarms"))

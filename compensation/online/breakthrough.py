@@ -47,7 +47,7 @@ class BreakthroughConfig:
     are published."""
 
     enabled: bool = True
-    min_force: float = 3.0
+    min_force: float = 5.0
     settle_s: float = 0.15
     baseline_s: float = 0.3
     drift: float = 0.3

@@ -116,3 +116,14 @@ class Status:
     text: str = field(default="")
 
 
+
+
+@dataclass(frozen=True)
+class MapUpdate:
+    """The local map's cells changed since the last update (online.localmap): points (n, 6)
+    float32 of x, y, z (m, the implant frame I), force (N), material index (NaN: no cut predicted)
+    and breach (1: in a breakthrough region)."""
+
+    seq: int
+    t_source: float
+    points: np.ndarray

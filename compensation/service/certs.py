@@ -97,7 +97,7 @@ def _write_secret(path: Path, data: bytes) -> None:
 def _ronaf_keys(cell: str) -> dict[str, list[str]]:
     return {"wrench": [key(cell, "ft", "wrench")], "poses": [key(cell, "tracker", b, "pose") for b in BODIES],
             "state": [key(cell, "robot", "state")], "setpoint": [key(cell, "robot", "setpoint")],
-            "control": [key(cell, "control")], "status": [key(cell, "status")],
+            "control": [key(cell, "control")], "status": [key(cell, "status"), key(cell, "map")],
             "queries": [key(cell, "plan"), key(cell, "run")]}
 
 
@@ -108,7 +108,7 @@ def _ros2_keys(s: Ros2Settings) -> dict[str, list[str]]:
 
     services = [f"{s.domain_id}/{qualify(s.topics.get(n, DEFAULT_SERVICES[n]), s.namespace)[1:]}/**" for n in DEFAULT_SERVICES]
     return {"wrench": [k("wrench")], "poses": [k("pose", b) for b in BODIES], "state": [k("joint_state")],
-            "setpoint": [k("setpoint")], "status": [k("status"), k("burr")], "services": services}
+            "setpoint": [k("setpoint")], "status": [k("status"), k("burr"), k("map")], "services": services}
 
 
 def access_policy(cell: str, ros2: Ros2Settings | None = None) -> dict:

@@ -17,7 +17,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import zenoh
 
-from ronaf.compensation.online.messages import BODIES, Command, Control, RobotState, Setpoint, State, Status, TrackerPose, Wrench
+from ronaf.compensation.online.messages import (BODIES, Command, Control, MapUpdate, RobotState, Setpoint, State, Status,
+                                                 TrackerPose, Wrench)
 from ronaf.compensation.service import ros2_codec as rc
 from ronaf.compensation.service.ros2_names import DEFAULT_SERVICES, ROS_TYPES, Ros2Settings, schema_text
 from ronaf.compensation.service.wire import WireError, decode, encode, key
@@ -111,8 +112,9 @@ class RonafStreamerPort:
         # setpoints are never dropped by zenoh (BLOCK): a lost setpoint is a gap at the controller;
         # a blocked put shows up as a late tick, which the deadline monitor counts
         self.publishers = {"setpoint": session.declare_publisher(key(cell, "robot", "setpoint"), **_SETPOINT_QOS),
-                           "status": session.declare_publisher(key(cell, "status"))}
-        self.keys = {"setpoint": key(cell, "robot", "setpoint"), "status": key(cell, "status")}
+                           "status": session.declare_publisher(key(cell, "status")),
+                           "map": session.declare_publisher(key(cell, "map"))}
+        self.keys = {"setpoint": key(cell, "robot", "setpoint"), "status": key(cell, "status"), "map": key(cell, "map")}
 
     def subscribe(self, k: str, role: str, body: str | None, handler):
         return self.session.declare_subscriber(k, handler)
@@ -125,8 +127,9 @@ class RonafStreamerPort:
             raise WireError("range", f"tracker body {msg.body} on the {body} key")
         return msg
 
-    def outputs(self, msg: Setpoint | Status) -> list[tuple[str, bytes]]:
-        return [("setpoint" if isinstance(msg, Setpoint) else "status", encode(msg))]
+    def outputs(self, msg: Setpoint | Status | MapUpdate) -> list[tuple[str, bytes]]:
+        role = "setpoint" if isinstance(msg, Setpoint) else ("map" if isinstance(msg, MapUpdate) else "status")
+        return [(role, encode(msg))]
 
     def channel(self, k: str) -> RecordChannel:
         return ronaf_channel(k)
@@ -220,7 +223,7 @@ class Ros2StreamerPort:
             [(self.node.key(s.topics["pose"].format(body=b), ROS_TYPES["pose"]), "pose", b) for b in BODIES]
         self._topics = {k: (s.topics[r].format(body=b or ""), r) for k, r, b in self.inputs}
         self.publishers = {r: self.node.publisher(s.topics[r], ROS_TYPES[r], **(_SETPOINT_QOS if r == "setpoint" else {}))
-                           for r in ("setpoint", "burr", "status")}
+                           for r in ("setpoint", "burr", "status", "map")}
         self.keys = {r: p.key for r, p in self.publishers.items()}
         self._topics |= {p.key: (p.topic, r) for r, p in self.publishers.items()}
         self._listeners = 0
@@ -238,7 +241,9 @@ class Ros2StreamerPort:
             return rc.decode_joint_state(data, self.joint_names, seq, now)
         return rc.decode_pose(data, s.tracker_frame, body, seq, now)
 
-    def outputs(self, msg: Setpoint | Status) -> list[tuple[str, bytes]]:
+    def outputs(self, msg: Setpoint | Status | MapUpdate) -> list[tuple[str, bytes]]:
+        if isinstance(msg, MapUpdate):
+            return [("map", rc.encode_map(msg.points, msg.t_source, self.settings.implant_frame))]
         if isinstance(msg, Setpoint):
             return [("setpoint", rc.encode_setpoint(np.asarray(msg.q)[self.order], self.command_joints)),
                     ("burr", rc.encode_burr(msg.p_cmd_W, msg.t_source, self.settings.world_frame))]

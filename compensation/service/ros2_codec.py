@@ -161,6 +161,32 @@ def encode_status(s: Status, node_name: str, level: int) -> bytes:
     return _encode(T["diagnostic_msgs/msg/DiagnosticArray"](header=_header(s.t_source, ""), status=[st]), "status")
 
 
+MAP_FIELDS = ("x", "y", "z", "force", "index", "breach")  # float32 each, in this order
+
+
+def encode_map(points: np.ndarray, t: float, frame_id: str) -> bytes:
+    """The local map's changed cells as a sensor_msgs/PointCloud2 (one row, unordered) in
+    ``frame_id`` (the implant frame): float32 fields x, y, z (m), force (N), index (measured over
+    predicted force, NaN where no cut was predicted), breach (1 in a breakthrough region)."""
+    T = _types()
+    P = np.ascontiguousarray(points, dtype="<f4").reshape(-1, len(MAP_FIELDS))
+    pf = T["sensor_msgs/msg/PointField"]
+    fields = [pf(name=n, offset=4 * i, datatype=7, count=1) for i, n in enumerate(MAP_FIELDS)]  # 7: FLOAT32
+    msg = T["sensor_msgs/msg/PointCloud2"](header=_header(t, frame_id), height=1, width=len(P), fields=fields,
+                                           is_bigendian=False, point_step=4 * len(MAP_FIELDS),
+                                           row_step=4 * len(MAP_FIELDS) * len(P), data=np.frombuffer(P.tobytes(), np.uint8),
+                                           is_dense=False)
+    return _encode(msg, "map")
+
+
+def decode_map(payload: bytes) -> np.ndarray:
+    """The points (n, 6) of a PointCloud2 ``encode_map`` made."""
+    m = _decode(payload, "map")
+    if [f.name for f in m.fields] != list(MAP_FIELDS) or m.point_step != 4 * len(MAP_FIELDS):
+        raise Ros2Rejected("range", "PointCloud2: not a ronaf map (fields x, y, z, force, index, breach as float32)")
+    return np.frombuffer(bytes(m.data), "<f4").reshape(-1, len(MAP_FIELDS)).astype(float)
+
+
 def decode_status(payload: bytes) -> tuple[str, int, int, str, int]:
     """(state, reason code, plan index, text, level) from a DiagnosticArray ``encode_status`` made."""
     m = _decode(payload, "status")

@@ -18,10 +18,11 @@ from ronaf.models.errors import RonafValueError
 # what each of ronaf's roles carries on the ros2 profile, and the ros2_control conventions' topics
 ROS_TYPES = {"setpoint": "std_msgs/msg/Float64MultiArray", "joint_state": "sensor_msgs/msg/JointState",
              "wrench": "geometry_msgs/msg/WrenchStamped", "pose": "geometry_msgs/msg/PoseStamped",
-             "burr": "geometry_msgs/msg/PointStamped", "status": "diagnostic_msgs/msg/DiagnosticArray"}
+             "burr": "geometry_msgs/msg/PointStamped", "status": "diagnostic_msgs/msg/DiagnosticArray",
+             "map": "sensor_msgs/msg/PointCloud2"}
 DEFAULT_TOPICS = {"setpoint": "/forward_position_controller/commands", "joint_state": "/joint_states",
                   "wrench": "/force_torque_sensor_broadcaster/wrench", "pose": "/tracker/{body}/pose",
-                  "burr": "/ronaf/burr_command", "status": "/diagnostics"}
+                  "burr": "/ronaf/burr_command", "status": "/diagnostics", "map": "/ronaf/map"}
 
 _TYPE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*)/(msg|srv)/([A-Z][A-Za-z0-9]*)$")
 _TOPIC = re.compile(r"^/([A-Za-z_][A-Za-z0-9_]*)(/[A-Za-z_][A-Za-z0-9_]*)*$")
@@ -144,7 +145,8 @@ class Ros2Settings:
     the controller knows them, in ronaf's joint order from base to wrist (None: the URDF's), and the
     order the setpoint's data carries them in (``command_joints``, forward_command_controller's
     ``joints``; None: that same order); the topics by role; and the frame ids the F/T wrench and the
-    tracker poses must carry and the commanded burr is given in (the robot's base)."""
+    tracker poses must carry and the commanded burr is given in (the robot's base), and the local map's
+    (the implant frame)."""
 
     domain_id: int = 0
     node_name: str = "ronaf"
@@ -155,6 +157,7 @@ class Ros2Settings:
     sensor_frame: str = "ft_sensor"
     tracker_frame: str = "tracker"
     world_frame: str = "world"
+    implant_frame: str = "implant"  # the local map's frame id (the implant frame I)
 
     @classmethod
     def from_config(cls, cfg: dict) -> "Ros2Settings":

@@ -13,7 +13,7 @@ import numpy as np
 import zenoh
 
 from ronaf.compensation.online.corrector import Corrector
-from ronaf.compensation.online.messages import ACTIVE
+from ronaf.compensation.online.messages import ACTIVE, TERMINAL, MapUpdate
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.service.audit import Audit, requester_of
@@ -50,7 +50,7 @@ class Streamer:
                  config: CorrectorConfig = CorrectorConfig(), recorder: Recorder | None = None,
                  work_dir: str | Path | None = None, clock: str = "timer", polled: bool = False,
                  wire: WireProfile | None = None, plans_dir: str | Path | None = None, status_note: str = "",
-                 authenticated: str = "") -> None:
+                 authenticated: str = "", map_dir: str | Path | None = None) -> None:
         if clock not in CLOCKS:
             raise RonafValueError(f"clock must be one of {CLOCKS}, got {clock!r}")
         self.clock = clock
@@ -69,6 +69,9 @@ class Streamer:
         self.plans_dir = Path(plans_dir) if plans_dir is not None else None  # what plan requests may name
         self.status_note = status_note  # said with every status (e.g. that the wire is insecure)
         self.audit = Audit(cell, recorder, authenticated)  # who asked for what
+        self.map_dir = Path(map_dir) if map_dir is not None else None  # where a run's map.npz and map.png go
+        self._next_map_t = -np.inf  # sensors' time of the next map update
+        self._map_saved = False
         self.latest = Latest()
         self.lock = threading.Lock()
         self.stats = Stats()
@@ -230,6 +233,7 @@ class Streamer:
         corrector.warm_up()  # no cycle of the run waits for a kernel to compile
         with self.lock:
             self.plan, self.corrector = plan, corrector
+            self._next_map_t, self._map_saved = -np.inf, False
         if self.on_load is not None:
             self.on_load(plan)
         # the plan and the corrector live for the whole run: move them out of the cyclic collector's
@@ -282,12 +286,35 @@ class Streamer:
         sp = Setpoint(self._seq.next("setpoint"), t, out.index, out.state, out.q, out.p_cmd_W)
         self._publish(sp, t)
         self.stats.sent += 1
+        self._publish_map(corr, t, out)
         return sp
 
-    def _publish(self, msg: Setpoint | Status, t: float) -> None:
+    def _publish_map(self, corr: Corrector, t: float, out) -> None:
+        """Every [breakthrough] map_period, and at a state change, the map's cells changed since the
+        last update; the whole map saved (map.npz, map.png in ``map_dir``) when a run ends."""
+        if t >= self._next_map_t or out.events:
+            self._next_map_t = t + self.config.breakthrough.map_period
+            pts = corr.map.take_changes()
+            if len(pts):
+                self._publish(MapUpdate(self._seq.next("map"), t, pts), t)
+        if self.map_dir is not None and corr.state.mode in TERMINAL and not self._map_saved:
+            self._map_saved = True
+            threading.Thread(target=self._save_map, args=(corr.map.arrays(),), daemon=True, name="ronaf-map").start()
+
+    def _save_map(self, arrays: dict) -> None:
+        from ronaf.compensation.online.localmap import save_arrays, save_picture
+
+        try:
+            save_arrays(arrays, self.map_dir / "map.npz")
+            save_picture(arrays, self.map_dir / "map.png", f"local map ({self.cell})")
+            log.info("wrote %s and map.png", self.map_dir / "map.npz")
+        except Exception as e:  # noqa: BLE001 - a full disk must not take the streamer down
+            log.error("could not save the map to %s: %s", self.map_dir, e)
+
+    def _publish(self, msg: Setpoint | Status | MapUpdate, t: float) -> None:
         if isinstance(msg, Setpoint):
             self.last_setpoint = msg
-        else:
+        elif isinstance(msg, Status):
             self.last_status = msg
         for role, data in self.port.outputs(msg):
             pub = self._pubs[role]

@@ -18,6 +18,7 @@ from ronaf.compensation.online.messages import (  # noqa: F401 (the messages the
     BODIES,
     Command,
     Control,
+    MapUpdate,
     RobotState,
     Setpoint,
     State,
@@ -41,6 +42,7 @@ class MsgType(IntEnum):
     SETPOINT = 4
     CONTROL = 5
     STATUS = 6
+    MAP = 7
 
 
 class WireError(RonafValueError):
@@ -87,6 +89,8 @@ def encode(msg) -> bytes:
         out = _hdr(MsgType.CONTROL, msg.seq, msg.t_source) + _CONTROL.pack(int(msg.command))
         _validated(out, build=False)
         return out
+    elif isinstance(msg, MapUpdate):
+        return _encode_map(msg)
     elif isinstance(msg, Status):
         text = msg.text.encode("utf-8")[:MAX_TEXT]
         out = _hdr(MsgType.STATUS, msg.seq, msg.t_source) + _STATUS.pack(int(msg.state), msg.reason, msg.index, len(text)) + text
@@ -191,6 +195,8 @@ def _validated(data: bytes, build: bool):
     t = _MSG_TYPES.get(data[3])
     if t is None:
         raise WireError("type", f"unknown message type {data[3]}")
+    if t == MsgType.MAP:
+        return _decode_map(data, build)
     check = _CHECK.get(t)
     whole = _WHOLE[t]
     if check is not None and len(data) == whole.size:  # the four fixed-size messages, in one unpack
@@ -230,6 +236,35 @@ def _validated(data: bytes, build: bool):
     except UnicodeDecodeError:
         raise WireError("range", "status: text is not UTF-8") from None
     return Status(seq, ts, State(state), reason, index, text)
+
+
+_MAP = struct.Struct("<I")  # point count; then count x 6 float32: x, y, z (m, I), force (N), index, breach
+MAP_MAX_POINTS = 1_000_000
+
+
+def _encode_map(msg: MapUpdate) -> bytes:
+    P = np.ascontiguousarray(msg.points, dtype="<f4").reshape(-1, 6)
+    if len(P) > MAP_MAX_POINTS:
+        raise WireError("size", f"map update: {len(P)} points, at most {MAP_MAX_POINTS}")
+    xyz = P[:, :3]
+    if not np.isfinite(xyz).all() or not np.isfinite(P[:, 3]).all() or (np.abs(xyz) > POS_LIMIT).any():
+        raise WireError("nonfinite", "map update: a point's position or force is not finite or beyond 10 m")
+    _check_timestamp(float(msg.t_source))
+    return _hdr(MsgType.MAP, msg.seq, msg.t_source) + _MAP.pack(len(P)) + P.tobytes()
+
+
+def _decode_map(data: bytes, build: bool):
+    _, _, _, seq, ts = HEADER.unpack_from(data)
+    _check_timestamp(ts)
+    if len(data) < HEADER.size + _MAP.size:
+        raise WireError("size", "map update: no point count")
+    (n,) = _MAP.unpack_from(data, HEADER.size)
+    if n > MAP_MAX_POINTS or len(data) != HEADER.size + _MAP.size + 24 * n:
+        raise WireError("size", f"map update: {len(data)} bytes for {n} points")
+    P = np.frombuffer(data, dtype="<f4", count=6 * n, offset=HEADER.size + _MAP.size).reshape(n, 6)
+    if not np.isfinite(P[:, :4]).all() or (np.abs(P[:, :3]) > POS_LIMIT).any():
+        raise WireError("nonfinite", "map update: a point's position or force is not finite or beyond 10 m")
+    return MapUpdate(seq, ts, P.astype(np.float64)) if build else None
 
 
 def key(cell: str, *parts: str) -> str:

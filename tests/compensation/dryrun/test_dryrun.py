@@ -89,6 +89,8 @@ def test_reduced_dry_run(tmp_path):
         # the measured-force loop through the paper's diagonal model runs away on this arm (its loop
         # gain 1.35-1.5, docs/SIMULATOR.md); then the service must have stopped it, never run on
         assert v["finished"] or (name == "paper-tip" and v["final_state"] == "stopped"), (name, v)
+        # no thin spot, the skull's inner surface 6 mm under a 1 mm bed: nothing to detect
+        assert v["false_alarms"] == 0 and v["detections"] == 0 and v["breakthrough_mm"] == 0.0, (name, v)
     assert V["paper"]["max_error_mm"] == V["none"]["max_error_mm"]  # one stream: the paper corrects the estimate only
     # uncompensated the burr lags its setpoint by the deflection along the feed: the paper's measure
     # (> 0.3 mm, the issue's goal; 0.45-0.73 mm over seeds 1-5 of the example bed)
@@ -107,6 +109,10 @@ def test_reduced_dry_run(tmp_path):
     # this seed, see the README)
     assert V["full"]["max_error_mm"] < 0.25, V["full"]
     assert V["full"]["max_overcut_mm"] < 0.2, V["full"]
+    # the local map, from what the cell measured, against the true milled surface: within the
+    # 0.05 mm rms the paper's local navigation needs (0.02 mm here)
+    assert V["full"]["map_rms_error_mm"] < 0.05, V["full"]
+    assert (out / "maps" / "full.npz").is_file() and (out / "maps" / "full.png").is_file()
     # the registration: the FLE makes the landmarks' FRE 0.2-0.5 mm, and the true TRE is what it is
     cal = m["calibration"]
     assert 0.1 < cal["patient_fre_mm"] < 0.8 and cal["patient_true_tre_mm"] > 0.0 and cal["stiffness_model"] in ("joint", "matrix")
@@ -119,6 +125,30 @@ def test_reduced_dry_run(tmp_path):
     assert json.loads((out / "stiffness.json").read_text())["model"] == cal["stiffness_model"]
 
 
+def test_a_thin_spot_is_detected_and_the_rest_of_the_bed_is_milled(tmp_path):
+    """A thin spot under the bed's centre, its inner surface 0.4 mm above the planned floor (the
+    planner does not know it): the burr's plunge meets soft tissue, the detector fires, the stream
+    retracts and pauses, the operator resumes, and the plan goes on with the region lifted over."""
+    small = _small_bed(tmp_path)
+    (tmp_path / "spot.toml").write_text("[sim]\nworld = \"realistic\"\nseed = 0\nthin_spots = [[0.0, 0.0, 2.0, 0.6]]\n")
+    out = tmp_path / "dr"
+    assert main(["dry-run", str(small), "--variants", "full", "--config", str(tmp_path / "spot.toml"), "--out", str(out)]) == 0
+    v = json.loads((out / "metrics.json").read_text())["variants"]["full"]
+    assert v["breakthrough_detected"] and v["false_alarms"] == 0 and v["resumes"] == v["detections"] >= 1, v
+    assert v["finished"], v  # the rest of the bed is milled
+    # the breach stays inside the spot (4 mm across; 8.1 mm^2 on this seed, 9.0 with the detector
+    # off), and the burr no deeper than the floor's 0.4 mm plus the plunge's overshoot (0.47 mm
+    # here, 0.62 with the detector off). That it is not caught sooner is the force's limit: the
+    # material index falls below the diploe's only once most of the burr's cut is soft
+    assert v["breached_area_mm2"] < np.pi * 2.0**2, v
+    assert 0.0 < v["breakthrough_mm"] < 0.8 and v["penetration_at_detection_mm"] <= v["breakthrough_mm"], v
+    assert v["map_rms_error_mm"] < 0.05, v
+    m = np.load(out / "maps" / "full.npz")
+    assert m["breach"].any() and len(m["breaches"]) == v["detections"]
+    x, y, z, radius = m["breaches"][0]
+    assert np.hypot(x, y) < 2.0e-3 and -1.3e-3 < z < -0.5e-3, m["breaches"]  # where the plunge met the soft tissue
+
+
 def test_seeds_report_spreads_and_a_new_run_replaces_the_old(tmp_path):
     """--seeds 2 on a subset of the variants: each seed's results under seed-N/, the summary's
     median and worst per metric; then one seed into the same directory replaces it whole; a
@@ -128,6 +158,9 @@ def test_seeds_report_spreads_and_a_new_run_replaces_the_old(tmp_path):
     assert main(["dry-run", str(small), "--variants", "full,none", "--seeds", "2", "--seed", "4", "--out", str(out)]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["seeds"] == [4, 5] and set(m["spread"]) == {"none", "full"}
+    for s in (4, 5):  # the realistic world without a thin spot: no false alarm on either seed
+        v = json.loads((out / f"seed-{s}" / "metrics.json").read_text())["variants"]
+        assert v["full"]["false_alarms"] == 0 and v["none"]["false_alarms"] == 0, v
     per = [json.loads((out / f"seed-{s}" / "metrics.json").read_text()) for s in (4, 5)]
     for name in ("none", "full"):
         vals = [p["variants"][name]["max_error_mm"] for p in per]
@@ -180,11 +213,21 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
     rc = []
     args = ["dry-run", str(tmp_path / "tiny.stl"), "--variants", "none", "--realtime", "--listen", endpoint, "--cell", "watch",
             "--out", str(out), "--wire", wire] + extra
-    keys = ("ronaf/watch/robot/setpoint", "ronaf/watch/status") if wire == "ronaf" else \
-        ("0/forward_position_controller/commands/std_msgs::msg::dds_::Float64MultiArray_/*", "0/diagnostics/*/*")
+    keys = ("ronaf/watch/robot/setpoint", "ronaf/watch/status", "ronaf/watch/map") if wire == "ronaf" else \
+        ("0/forward_position_controller/commands/std_msgs::msg::dds_::Float64MultiArray_/*", "0/diagnostics/*/*",
+         "0/ronaf/map/sensor_msgs::msg::dds_::PointCloud2_/*")
     th = threading.Thread(target=lambda: rc.append(main(args)))
     th.start()
     seen = {"setpoint": 0, "status": 0}
+    map_z = []  # the milled surface's heights the map updates carry (m, I)
+
+    def on_map(sample) -> None:
+        from ronaf.compensation.service import ros2_codec, wire as ronaf_wire
+
+        data = sample.payload.to_bytes()
+        pts = ronaf_wire.decode(data).points if wire == "ronaf" else ros2_codec.decode_map(data)
+        map_z.extend(pts[:, 2].tolist())
+
     watcher = None
     try:
         t_end = time.monotonic() + 120
@@ -196,7 +239,8 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
                 watcher = None
         assert watcher is not None
         subs = [watcher.declare_subscriber(keys[0], lambda s: seen.__setitem__("setpoint", seen["setpoint"] + 1)),
-                watcher.declare_subscriber(keys[1], lambda s: seen.__setitem__("status", seen["status"] + 1))]
+                watcher.declare_subscriber(keys[1], lambda s: seen.__setitem__("status", seen["status"] + 1)),
+                watcher.declare_subscriber(keys[2], on_map)]
         th.join(timeout=180)
         for sub in subs:
             sub.undeclare()
@@ -212,6 +256,9 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
     # calibration and planning come on top of it)
     assert m["wall_time_s"] > run["milling_time_s"]
     assert seen["setpoint"] > 0.5 * run["milling_time_s"] / 0.004 and seen["status"] >= 1, seen
+    # the local map arrives live: the milled surface, down to about the bed's 0.5 mm (the burr's
+    # deflection and the registration move it by a tenth or two)
+    assert map_z and max(map_z) <= 0.0 and -0.8e-3 < min(map_z) < -0.3e-3, (len(map_z), min(map_z, default=None))
 
 
 def _children(pid: int) -> set[int]:

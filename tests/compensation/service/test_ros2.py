@@ -269,3 +269,19 @@ def test_replay_of_a_run_still_going_says_so(tmp_path, capsys):
         assert "still being recorded (the run is still going)" in out.err and "ronaf/ronaf/robot/setpoint" in out.out
     finally:
         rec.close()
+
+
+def test_the_map_as_a_point_cloud_reads_back_with_rosbags():
+    """sensor_msgs/PointCloud2 in the implant frame: six float32 fields, one unordered row, read back
+    by rosbags' own deserializer (what a ROS 2 tool sees)."""
+    from ronaf.compensation.service import ros2_codec as rc
+    from ronaf.compensation.service.ros2_names import typestore
+
+    pts = np.array([[1e-3, -2e-3, -0.5e-3, 12.0, 0.9, 0.0], [0.0, 0.0, -0.1e-3, 0.0, np.nan, 1.0]])
+    data = rc.encode_map(pts, 12.25, "implant")
+    msg = typestore().deserialize_cdr(data, "sensor_msgs/msg/PointCloud2")
+    assert msg.header.frame_id == "implant" and msg.width == 2 and msg.height == 1 and msg.point_step == 24
+    assert [(f.name, f.offset, f.datatype) for f in msg.fields][:3] == [("x", 0, 7), ("y", 4, 7), ("z", 8, 7)]
+    back = np.frombuffer(bytes(msg.data), "<f4").reshape(2, 6)
+    np.testing.assert_allclose(back[:, :4], pts[:, :4], rtol=1e-6)
+    np.testing.assert_allclose(rc.decode_map(data)[:, :4], pts[:, :4], rtol=1e-6)

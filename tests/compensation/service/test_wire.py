@@ -106,3 +106,30 @@ def test_key_expressions():
     assert w.key("cell1", "ft", "wrench") == "ronaf/cell1/ft/wrench"
     with pytest.raises(ValueError):
         w.key("a/b", "x")
+
+
+def test_map_update_round_trip_and_refusals():
+    """The local map's update: n points of six float32 after the header; a NaN position, a count
+    that does not match the bytes, are refused naming why."""
+    from ronaf.compensation.online.messages import MapUpdate
+
+    pts = np.array([[1e-3, -2e-3, -0.5e-3, 12.0, 0.9, 0.0], [1.1e-3, -2e-3, -0.4e-3, 11.0, np.nan, 1.0]])
+    data = w.encode(MapUpdate(7, 1.5, pts))
+    assert len(data) == 16 + 4 + 2 * 24
+    back = w.decode(data)
+    assert back.seq == 7 and back.t_source == 1.5
+    np.testing.assert_allclose(back.points[:, :4], pts[:, :4], rtol=1e-6)
+    assert np.isnan(back.points[1, 4]) and back.points[1, 5] == 1.0  # index NaN: no cut predicted there
+    with pytest.raises(w.WireError) as e:
+        w.decode(data[:-4])
+    assert e.value.kind == "size"
+    bad = pts.copy()
+    bad[0, 2] = np.nan
+    with pytest.raises(w.WireError) as e:
+        w.encode(MapUpdate(8, 1.5, bad))
+    assert e.value.kind == "nonfinite"
+    raw = bytearray(data)
+    raw[20 + 8:20 + 12] = struct.pack("<f", np.nan)  # z of the first point, on the wire
+    with pytest.raises(w.WireError) as e:
+        w.decode(bytes(raw))
+    assert e.value.kind == "nonfinite"
