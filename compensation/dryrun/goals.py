@@ -81,7 +81,7 @@ def judge_seeds(per_seed: list[dict]) -> list[dict]:
 
 
 # which way is worse, per metric: larger for errors, forces, times and misses; "finished" is worst False
-_LOWER_IS_WORSE = ("finished",)
+_LOWER_IS_WORSE = ("finished", "breakthrough_detected")  # true is better: the worst seed is the smallest
 
 
 def spread(per_seed: list[dict]) -> dict:
@@ -92,10 +92,10 @@ def spread(per_seed: list[dict]) -> dict:
     for name in names:
         rows = [m["variants"][name] for m in per_seed]
         d = {}
-        for key, v0 in rows[0].items():
-            if isinstance(v0, bool) or not isinstance(v0, (int, float)):
+        for key in dict.fromkeys(k for r in rows for k in r):  # a figure some seeds have none of (None) counts where it is
+            vals = [float(r[key]) for r in rows if isinstance(r.get(key), (int, float))]
+            if not vals:
                 continue
-            vals = [float(r[key]) for r in rows]
             d[key] = {"median": float(np.median(vals)), "worst": float(min(vals) if key in _LOWER_IS_WORSE else max(vals)),
                       "values": vals}
         d["final_states"] = [r["final_state"] for r in rows]

@@ -241,7 +241,8 @@ def summary_html(summary: dict, per_seed: list[dict], variants, title: str) -> s
     """The report over seeds: the goals on the spread, each metric's median and worst, links to each seed's report."""
     s = summary["spread"]
     names = [n for n in _COLOURS if n in variants]
-    rows = [[label] + [f"{s[n][k]['median']:.3f} ({s[n][k]['worst']:.3f})" for n in names] for k, label in _ROWS]
+    rows = [[label] + [f"{s[n][k]['median']:.3f} ({s[n][k]['worst']:.3f})" if k in s[n] else "-" for n in names]
+            for k, label in _ROWS]
     rows.append(["outcomes"] + [", ".join(sorted(set(s[n]["final_states"]))) for n in names])
     parts = [f"<p>seeds {summary['seeds']}, {summary['world']['world']} world, ronaf {summary['version']}; "
              f"wall time {summary['wall_time_s']:.0f} s in all.</p>", "<h2>Verdict over the seeds</h2>",

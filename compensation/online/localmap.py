@@ -26,8 +26,8 @@ MAP_RES = 0.1e-3  # m: the map's cell
 @dataclass
 class LocalMap:
     """The map's grids (nx, ny) over [x0, x0 + nx res) x [y0, y0 + ny res) in I: ``surface`` (the
-    milled surface, m), ``force`` (N) and ``index`` of the last cut in each cell (NaN where none
-    was measured), ``breach`` (cells of a breakthrough region), ``changed`` (lowered since the last
+    milled surface, m), ``force`` (N; 0 where nothing was cut) and ``index`` of the last cut in each
+    cell (NaN where none was measured), ``breach`` (cells of a breakthrough region), ``changed`` (lowered since the last
     ``take_changes``)."""
 
     surface: HeightMap
@@ -43,7 +43,7 @@ class LocalMap:
         p_I = np.asarray(p_I, float)
         surface = HeightMap.flat(p_I[:, :2].min(0) - r - 1e-3, p_I[:, :2].max(0) + r + 1e-3, res)
         shape = surface.h.shape
-        return cls(surface, np.full(shape, np.nan), np.full(shape, np.nan), np.zeros(shape, bool), np.zeros(shape, bool))
+        return cls(surface, np.zeros(shape), np.full(shape, np.nan), np.zeros(shape, bool), np.zeros(shape, bool))
 
     def enter(self, p_I: np.ndarray, r: float, force: float, index: float) -> int:
         """The ball of radius r (m) at p_I (m, I) cut what lies above it: lower the surface there

@@ -286,7 +286,11 @@ class Streamer:
         sp = Setpoint(self._seq.next("setpoint"), t, out.index, out.state, out.q, out.p_cmd_W)
         self._publish(sp, t)
         self.stats.sent += 1
-        self._publish_map(corr, t, out)
+        try:
+            self._publish_map(corr, t, out)
+        except Exception as e:  # noqa: BLE001 - the map is not worth a cycle: logged, counted
+            log.error("map update at t = %.3f s failed: %s", t, e)
+            self._reject("map_update")
         return sp
 
     def _publish_map(self, corr: Corrector, t: float, out) -> None:

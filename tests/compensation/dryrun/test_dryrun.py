@@ -89,8 +89,10 @@ def test_reduced_dry_run(tmp_path):
         # the measured-force loop through the paper's diagonal model runs away on this arm (its loop
         # gain 1.35-1.5, docs/SIMULATOR.md); then the service must have stopped it, never run on
         assert v["finished"] or (name == "paper-tip" and v["final_state"] == "stopped"), (name, v)
-        # no thin spot, the skull's inner surface 6 mm under a 1 mm bed: nothing to detect
-        assert v["false_alarms"] == 0 and v["detections"] == 0 and v["breakthrough_mm"] == 0.0, (name, v)
+        # no thin spot, the skull's inner surface 6 mm under a 1 mm bed: nothing to detect. Not so for
+        # paper-tip: its runaway loop pulls the burr off the planned cut, which reads as softer bone
+        assert v["breakthrough_mm"] == 0.0, (name, v)
+        assert name == "paper-tip" or v["false_alarms"] == v["detections"] == 0, (name, v)
     assert V["paper"]["max_error_mm"] == V["none"]["max_error_mm"]  # one stream: the paper corrects the estimate only
     # uncompensated the burr lags its setpoint by the deflection along the feed: the paper's measure
     # (> 0.3 mm, the goal; 0.45-0.73 mm over seeds 1-5 of the example bed)
@@ -121,7 +123,7 @@ def test_reduced_dry_run(tmp_path):
     assert e["ronaf"]["rms_mm"] < 0.7 * e["paper"]["rms_mm"] < e["uncorrected"]["rms_mm"], e
     assert {g["goal"] for g in m["goals"]} >= {"full: overcut toward the dura [mm]", "none: max tracking error [mm]"}
     html = (out / "report.html").read_text()
-    assert html.count("data:image/png;base64,") == 4 and "Verdict" in html and "anatomical" in html
+    assert html.count("data:image/png;base64,") == 5 and "Verdict" in html and "anatomical" in html and "local map" in html
     assert json.loads((out / "stiffness.json").read_text())["model"] == cal["stiffness_model"]
 
 

@@ -88,7 +88,12 @@ def test_setpoints_every_cycle_without_gaps(plans, clock):
     """Threads on two sessions, as ``ronaf serve`` and ``ronaf sim`` run: nothing is lost between
     streamer and robot and the plan runs to its end, however the machine schedules the threads
     (how many cycles a busy machine misses is measured in benchmarks/bench_realtime.py)."""
-    c = Cell(plans / "short", clock=clock)
+    # the synthetic force follows the burr's speed, which a starved thread makes jerky: not bone, so
+    # the breakthrough detector (which would read a stalled burr's falling force as soft tissue) is off
+    from ronaf.compensation.online.breakthrough import BreakthroughConfig
+
+    c = Cell(plans / "short", clock=clock, config=CorrectorConfig(limits=SafetyLimits(dt=0.004),
+                                                                   breakthrough=BreakthroughConfig(enabled=False)))
     c.run_until(lambda: any(s.state == State.FINISHED for s in c.status), 120)
     run = [s for s in c.setpoints if s.state in (State.RUNNING, State.HOLD)]
     seq = np.array([s.seq for s in c.setpoints])
