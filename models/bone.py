@@ -14,7 +14,7 @@ from dataclasses import replace
 import numpy as np
 
 from ronaf.models.jit import njit
-from ronaf.models.milling import MATERIALS, HeightMap, Material
+from ronaf.models.milling import MATERIALS, HeightMap, Material, ball_cells
 from ronaf.models.simworld import WorldParams
 
 
@@ -70,8 +70,7 @@ def penetration(zin: np.ndarray, x0: float, y0: float, res: float, centres: np.n
     r2 = r * r
     for k in range(centres.shape[0]):
         cx, cy, cz = centres[k, 0], centres[k, 1], centres[k, 2]
-        i0, i1 = max(0, int(np.floor((cx - r - x0) / res))), min(nx, int(np.ceil((cx + r - x0) / res)) + 1)
-        j0, j1 = max(0, int(np.floor((cy - r - y0) / res))), min(ny, int(np.ceil((cy + r - y0) / res)) + 1)
+        i0, i1, j0, j1 = ball_cells(nx, ny, x0, y0, res, cx, cy, r)
         best = -np.inf
         for i in range(i0, i1):
             dx = x0 + res * i - cx

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ronaf.models.jit import njit, warms_up
-from ronaf.models.milling import HeightMap
+from ronaf.models.milling import HeightMap, ball_cells
 
 MAP_RES = 0.1e-3  # m: the map's cell
 
@@ -135,9 +135,7 @@ def map_ball(h: np.ndarray, force: np.ndarray, index: np.ndarray, changed: np.nd
     writing f and idx into the cells lowered and flagging them in ``changed``; how many were."""
     if cz - r >= 0.0:
         return 0
-    nx, ny = h.shape
-    i0, i1 = max(0, int(np.floor((cx - r - x0) / res))), min(nx, int(np.ceil((cx + r - x0) / res)) + 1)
-    j0, j1 = max(0, int(np.floor((cy - r - y0) / res))), min(ny, int(np.ceil((cy + r - y0) / res)) + 1)
+    i0, i1, j0, j1 = ball_cells(h.shape[0], h.shape[1], x0, y0, res, cx, cy, r)
     r2, n = r * r, 0
     for i in range(i0, i1):
         dx = x0 + res * i - cx
