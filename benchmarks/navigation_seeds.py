@@ -2,7 +2,7 @@
 
     python benchmarks/navigation_seeds.py [--seeds 5] [--dummy] [--out DIR]
 
-Runs ``ronaf dry-run --variants full`` on the test bed (examples/small_bed.stl: 8 mm across, 1 mm
+Runs ``ronaf dry-run --variants full`` with the breakthrough detector on, on the test bed (examples/small_bed.stl: 8 mm across, 1 mm
 deep) without a thin spot, and with a thin spot under its centre whose inner surface lies 0.4 mm
 above the planned floor, with the detector on and off; with ``--dummy`` also the whole dummy bed
 (4 mm deep, through the diploe) without a thin spot. Prints the median and the worst over the
@@ -22,9 +22,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 SPOT = "thin_spots = [[0.0, 0.0, 2.0, 0.6]]\n"  # the small bed's floor is at -1 mm: the spot's inner surface 0.4 mm above it
-CASES = {"test bed": ("examples/small_bed.stl", ""), "test bed, thin spot": ("examples/small_bed.stl", SPOT),
-         "test bed, thin spot, detector off": ("examples/small_bed.stl", SPOT + "\n[breakthrough]\nenabled = false\n"),
-         "dummy": ("dummy", "")}
+ON, OFF = "\n[breakthrough]\nenabled = true\n", "\n[breakthrough]\nenabled = false\n"
+CASES = {"test bed": ("examples/small_bed.stl", ON), "test bed, thin spot": ("examples/small_bed.stl", SPOT + ON),
+         "test bed, thin spot, detector off": ("examples/small_bed.stl", SPOT + OFF), "dummy": ("dummy", ON)}
 KEYS = ("map_rms_error_mm", "map_max_error_mm", "breakthrough_mm", "breached_area_mm2", "detection_latency_ms",
         "detections", "false_alarms")
 
@@ -34,9 +34,10 @@ def run_case(shape: str, extra: str, seeds: int, out: Path) -> list[dict]:
     cfg = out / "dry-run.toml"
     cfg.write_text('[sim]\nworld = "realistic"\n' + extra)
     shape_arg = [] if shape == "dummy" else [str(ROOT / shape)]
-    subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "dry-run", *shape_arg, "--variants", "full",
-                    "--config", str(cfg), "--seeds", str(seeds), "--seed", "0", "--out", str(out / "dr")], check=True,
-                   stdout=subprocess.DEVNULL)
+    with open(out / "dry-run.log", "w") as log:  # the dry run's progress and report lines
+        subprocess.run([sys.executable, "-m", "ronaf.compensation.cli", "dry-run", *shape_arg, "--variants", "full",
+                        "--config", str(cfg), "--seeds", str(seeds), "--seed", "0", "--out", str(out / "dr")], check=True,
+                       stdout=log, stderr=subprocess.STDOUT)
     return [json.loads((out / "dr" / f"seed-{s}" / "metrics.json").read_text())["variants"]["full"] for s in range(seeds)]
 
 

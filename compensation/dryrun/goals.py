@@ -38,6 +38,11 @@ def _estimator_ratio(m: dict) -> float | None:
     return e["paper"]["rms_mm"] / e["ronaf"]["rms_mm"]
 
 
+def _with_thin_spot(key: str):
+    """full's ``key`` where the simulated skull has a thin spot (else the goal does not apply)."""
+    return lambda m: m["variants"].get("full", {}).get(key) if m.get("world", {}).get("thin_spots") else None
+
+
 GOALS = (
     Goal("full: max compensation error [mm]", _v("full", "max_error_mm"), "<=", 0.1, "median"),
     Goal("full: rms compensation error [mm]", _v("full", "rms_error_mm"), "<=", 0.03, "median"),
@@ -46,6 +51,10 @@ GOALS = (
     Goal("estimator: paper rms / ronaf rms", _estimator_ratio, ">=", 3.0, "median"),
     Goal("rms error: paper / full", lambda m: _ratio(m, "paper"), ">", 1.0, "every"),
     Goal("rms error: paper-tip / full", lambda m: _ratio(m, "paper-tip"), ">", 1.0, "every"),
+    Goal("full: local map rms error [mm]", _v("full", "map_rms_error_mm"), "<=", 0.05, "every"),
+    Goal("full: false alarms of the breakthrough detector", _v("full", "false_alarms"), "<=", 0, "every"),
+    Goal("full: breakthrough below the inner surface [mm]", _with_thin_spot("breakthrough_mm"), "<=", 0.2, "every"),
+    Goal("full: detection latency [ms]", _with_thin_spot("detection_latency_ms"), "<=", 20.0, "every"),
 )
 
 _OPS = {"<=": lambda a, b: a <= b, ">": lambda a, b: a > b, ">=": lambda a, b: a >= b}

@@ -14,8 +14,11 @@ accumulates that drop and fires after threshold / (drop - drift) periods: a drop
 baseline (drift 0.3, threshold 0.5) in 3 periods, 12 ms at 4 ms, on top of the force filter's
 10 ms; a drop within the drift (the density's slow variation, the noise) never. It runs only in a
 steady cut: the prediction above ``min_force`` for ``settle_s`` without a break (a burr entering the
-stock builds its force over ~0.1 s on a compliant arm, which would read as a drop), and not where
-the plan has been lifted out of a region already excluded. The baseline follows the index with
+stock builds its force over ~0.1 s on a compliant arm, which would read as a drop) and over the
+plan's next ``ahead_s`` (a burr that leads the plan along the feed leaves the stock at a cut's end
+before the plan says so), deeper than ``min_depth`` (a shallow cut's engagement is what the axial
+force's lift of the burr makes it, not what the plan expects), and not where the plan has been
+lifted out of a region already excluded. The baseline follows the index with
 ``baseline_s`` only while g is zero, so the drop does not drag it down.
 
 A cut that starts in soft tissue has no bone baseline to drop from (the settle period takes the
@@ -38,7 +41,9 @@ from ronaf.models.jit import njit, warms_up
 
 @dataclass(frozen=True)
 class BreakthroughConfig:
-    """[breakthrough]: the detector (``enabled``; ``min_force`` N, ``settle_s``, ``baseline_s`` s;
+    """[breakthrough]: the detector (``enabled``; ``min_force`` N, also over the plan's next
+    ``ahead_s`` s, and the plan's burr bottom ``min_depth`` (m) below the bone surface or deeper;
+    ``settle_s``, ``baseline_s`` s;
     ``drift`` and ``threshold`` of the CUSUM, per period; ``soft_index``: an index below it for
     ``soft_cycles`` periods fires as well, whatever the baseline) and the region it excludes: cells within
     ``exclude_radius`` (m) of where it fired, which the rest of the plan does not cut deeper than
@@ -46,8 +51,10 @@ class BreakthroughConfig:
     ``lift_speed`` (m/s) along the tool axis. ``map_period`` (s): how often the map's new cells
     are published."""
 
-    enabled: bool = True
+    enabled: bool = False  # off unless asked for: see docs/NAVIGATION.md, "What limits it"
     min_force: float = 5.0
+    ahead_s: float = 0.1
+    min_depth: float = 0.5e-3
     settle_s: float = 0.15
     baseline_s: float = 0.3
     drift: float = 0.3
@@ -66,13 +73,14 @@ class BreakthroughConfig:
                 raise RonafValueError(f"[breakthrough] {k} must be > 0, got {v!r}")
         if not (isinstance(self.soft_cycles, int) and self.soft_cycles >= 1):
             raise RonafValueError(f"[breakthrough] soft_cycles must be an integer >= 1, got {self.soft_cycles!r}")
-        for k in ("settle_s", "drift", "clearance", "soft_index"):
+        for k in ("settle_s", "drift", "clearance", "soft_index", "ahead_s", "min_depth"):
             v = getattr(self, k)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise RonafValueError(f"[breakthrough] {k} must be >= 0, got {v!r}")
 
 
-MM_KEYS = {"exclude_radius_mm": "exclude_radius", "clearance_mm": "clearance", "lift_speed_mm_s": "lift_speed"}
+MM_KEYS = {"exclude_radius_mm": "exclude_radius", "clearance_mm": "clearance", "lift_speed_mm_s": "lift_speed",
+           "min_depth_mm": "min_depth"}
 
 
 def breakthrough_config(table: dict) -> BreakthroughConfig:
@@ -125,6 +133,15 @@ class Detector:
             self.g, self.engaged_s = 0.0, 0.0
             return True
         return False
+
+
+def watched_rows(p_I: np.ndarray, F_norm: np.ndarray, r: float, dt: float, cfg: BreakthroughConfig) -> np.ndarray:
+    """Per plan row (p_I (n, 3) m in I, F_norm (n,) the planned |F| N, rows dt s apart): whether the
+    detector may watch there, the planned force at least min_force over the next ahead_s and the
+    burr's bottom at least min_depth below the bone surface."""
+    n = max(1, int(round(cfg.ahead_s / dt)))
+    F_min = np.lib.stride_tricks.sliding_window_view(np.concatenate([F_norm, np.zeros(n - 1)]), n).min(axis=1)
+    return (F_min >= cfg.min_force) & (p_I[:, 2] - r <= -cfg.min_depth)
 
 
 def region_lift(p_I: np.ndarray, centre_I: np.ndarray, bottom_z: float, r: float, cfg: BreakthroughConfig) -> np.ndarray:

@@ -57,7 +57,7 @@ from ronaf.compensation.online.safety import DRBMonitor, Envelope, Reason, ft_sa
 from ronaf.compensation.online.messages import (HOLDING, TERMINAL, TRANSITIONS, Command, RobotState, State, TrackerPose,
                                                  Wrench)
 from ronaf.models.errors import InternalError
-from ronaf.compensation.online.breakthrough import Detector
+from ronaf.compensation.online.breakthrough import Detector, watched_rows
 from ronaf.compensation.online.force import ForceGains, PlanRows, force_correction, nearest_index, tare_update
 from ronaf.compensation.online.localmap import LocalMap
 from ronaf.compensation.online.navigation import LocalNavigation
@@ -128,6 +128,7 @@ class Corrector(LocalNavigation):
         self.r = plan.tool_radius
         self.map = LocalMap.over(plan.p_I, self.r)  # what the cell measured, where the burr was (I)
         self.detector = Detector(config.breakthrough, dt)
+        self.watch_rows = watched_rows(plan.p_I, F_norm, self.r, plan.dt, config.breakthrough)
         self.lift_rows = np.zeros(plan.n)  # m along the tool axis: the plan lifted over excluded regions
 
     def warm_up(self) -> None:

@@ -27,7 +27,7 @@ class LocalNavigation:
         f_pred = math.sqrt(float(s.F_pred_W @ s.F_pred_W)) * feed_factor
         lifted = self.lift_rows[k] > 0.0 or self.lift_rows[min(k + 1, self.plan.n - 1)] > 0.0
         cutting = (s.mode == State.RUNNING and s.ft_state == "fresh" and s.target_rate > 0.0 and s.retract == 0.0
-                   and not lifted and self.cfg.breakthrough.enabled)  # a held (stale) force says nothing of the bone
+                   and not lifted and self.watch_rows[k] and self.cfg.breakthrough.enabled)  # a held (stale) force says nothing of the bone
         fired = self.detector.step(f_meas, f_pred, cutting)
         self.map.enter(p_I, self.r, f_meas, self.detector.index)
         if fired:

@@ -70,7 +70,8 @@ def test_reduced_dry_run(tmp_path):
     """The realistic world (an uncalibrated arm, a compliance and a cutting law of their own, sensors
     with their datasheet errors) on a small bed: every variant, the goals it can judge."""
     small = _small_bed(tmp_path)
-    (tmp_path / "dr.toml").write_text("[sim]\nworld = \"realistic\"\nseed = 3\ndrift_mm = 0.1\ndrift_time_s = 20.0\n")
+    (tmp_path / "dr.toml").write_text("[sim]\nworld = \"realistic\"\nseed = 3\ndrift_mm = 0.1\ndrift_time_s = 20.0\n"
+                                      "[breakthrough]\nenabled = true\n")
     out = tmp_path / "dr"
     assert main(["dry-run", str(small), "--config", str(tmp_path / "dr.toml"), "--out", str(out)]) == 0
     m = json.loads((out / "metrics.json").read_text())
@@ -132,7 +133,8 @@ def test_a_thin_spot_is_detected_and_the_rest_of_the_bed_is_milled(tmp_path):
     planner does not know it): the burr's plunge meets soft tissue, the detector fires, the stream
     retracts and pauses, the operator resumes, and the plan goes on with the region lifted over."""
     small = _small_bed(tmp_path)
-    (tmp_path / "spot.toml").write_text("[sim]\nworld = \"realistic\"\nseed = 0\nthin_spots = [[0.0, 0.0, 2.0, 0.6]]\n")
+    (tmp_path / "spot.toml").write_text("[sim]\nworld = \"realistic\"\nseed = 0\nthin_spots = [[0.0, 0.0, 2.0, 0.6]]\n"
+                                        "[breakthrough]\nenabled = true\n")
     out = tmp_path / "dr"
     assert main(["dry-run", str(small), "--variants", "full", "--config", str(tmp_path / "spot.toml"), "--out", str(out)]) == 0
     v = json.loads((out / "metrics.json").read_text())["variants"]["full"]
@@ -157,7 +159,9 @@ def test_seeds_report_spreads_and_a_new_run_replaces_the_old(tmp_path):
     directory of someone else's files is refused."""
     small = _small_bed(tmp_path, radius=2.5e-3, name="tiny.stl")
     out = tmp_path / "dr"
-    assert main(["dry-run", str(small), "--variants", "full,none", "--seeds", "2", "--seed", "4", "--out", str(out)]) == 0
+    (tmp_path / "bt.toml").write_text("[breakthrough]\nenabled = true\n")
+    assert main(["dry-run", str(small), "--variants", "full,none", "--seeds", "2", "--seed", "4", "--out", str(out),
+                 "--config", str(tmp_path / "bt.toml")]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert m["seeds"] == [4, 5] and set(m["spread"]) == {"none", "full"}
     for s in (4, 5):  # the realistic world without a thin spot: no false alarm on either seed

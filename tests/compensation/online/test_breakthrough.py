@@ -21,7 +21,7 @@ def test_a_drop_to_soft_tissue_fires_within_a_few_periods_and_the_scatter_never(
     """In a steady cut at index 1.1 (+-15 % scatter, a slow 30 % swell), nothing; the index falling
     to 0.1 (soft tissue) fires within 3 periods (threshold / (drop - drift))."""
     rng = np.random.default_rng(0)
-    cfg = BreakthroughConfig()
+    cfg = BreakthroughConfig(enabled=True)
     det = Detector(cfg, DT)
     steady = 1.1 * (1 + 0.15 * np.clip(rng.standard_normal(5000), -1, 1)) * (1 + 0.3 * np.sin(np.arange(5000) * DT))
     assert _feed(det, steady) == []
