@@ -20,15 +20,16 @@ MARKER = ".ronaf-dry-run"  # in every directory a dry run wrote: only such a dir
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.description = ("Mill an implant bed on the simulated RX90: calibrate (tool, robot-tracker, stiffness, patient) with the "
                      "simulated sensors, plan with what was identified, stream it five ways (none, paper, paper-tip, precomp, "
-                     "full) through the service over embedded zenoh, faster than real time, and write metrics.json and "
-                     "report.html. The simulated world (docs/SIMULATOR.md) is not built from ronaf's models: an uncalibrated "
+                     "full) through the service over embedded zenoh, faster than real time, and write metrics.json, "
+                     "report.html, the traces and each variant's local map (maps/, docs/NAVIGATION.md). The simulated world (docs/SIMULATOR.md) is not built from ronaf's models: an uncalibrated "
                      "arm, its own compliance and cutting law, sensors with their datasheet errors. With --seeds N the whole "
                      "run is repeated on N noise realisations and the figures are reported as median and worst.")
     p.add_argument("shape", nargs="?", default="dummy", help="implant mesh, or 'dummy' (default: the Soundbridge-like body)")
     p.add_argument("--units", choices=("mm", "m"), default=None, help="units of the mesh file (default mm)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
                    help="TOML with [sim] (world = ideal|realistic|harsh and any of its parameters, seed, seeds; "
-                        "docs/SIMULATOR.md), [safety] and [corrector] (the stream's settings, as for ronaf serve) and "
+                        "docs/SIMULATOR.md; thin_spots for a skull thinner than the plan knows), [safety], [corrector] and "
+                        "[breakthrough] (the stream's settings, as for ronaf serve) and "
                         "[plan] (flags of ronaf plan, e.g. layer_depth = 1.0); with --realtime also [zenoh] (e.g. the "
                         "streamer's table of ronaf certs config, with a tls/ --listen)")
     p.add_argument("--out", type=Path, default=Path("ronaf-dry-run"), metavar="DIR",
