@@ -45,6 +45,13 @@ class HeightMap:
             raise RonafValueError(f"height map of {n} cells is too large; coarsen the resolution")
         return cls(float(xy_min[0]), float(xy_min[1]), res, np.full(tuple(n), z0, dtype=float))
 
+    @classmethod
+    def over(cls, centres: np.ndarray, r: float, res: float = 0.1e-3, margin: float = 1e-3) -> "HeightMap":
+        """Fresh stock, flat at z = 0, under balls of radius r (m) at the centres (n, 3; m), plus
+        ``margin`` (m) all round."""
+        c = np.asarray(centres, float)[:, :2]
+        return cls.flat(c.min(0) - r - margin, c.max(0) + r + margin, res)
+
     def coords(self) -> tuple[np.ndarray, np.ndarray]:
         """x (nx,) and y (ny,) of the cell centres (m)."""
         nx, ny = self.h.shape

@@ -168,30 +168,22 @@ def _figures(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float) -> list
 
 
 def _map_figure(run, name: str, m: dict, bed, plt) -> tuple[str, str]:
-    """The local map beside the true milled surface: the map's depth, its material index, and a
-    section through both (the breakthrough regions outlined)."""
+    """The local map (``online.localmap.draw_map``) beside a section through it and the true milled
+    surface."""
+    from ronaf.compensation.online.localmap import draw_map, extent_mm
+
     mp = run.map
-    h, idx, breach = mp["surface"], mp["index"], mp["breach"]
-    (x0, y0), res = mp["origin"] * 1e3, float(mp["res"]) * 1e3
-    extent = [x0, x0 + res * h.shape[0], y0, y0 + res * h.shape[1]]
     fig, ax = plt.subplots(1, 3, figsize=(15, 4.2))
-    im = ax[0].imshow(-h.T * 1e3, origin="lower", extent=extent, cmap="viridis")
-    plt.colorbar(im, ax=ax[0], label="milled depth [mm]")
-    im = ax[1].imshow(idx.T, origin="lower", extent=extent, cmap="RdYlGn", vmin=0.0, vmax=1.5)
-    plt.colorbar(im, ax=ax[1], label="material index")
-    for a in ax[:2]:
-        if breach.any():
-            a.contour(breach.T.astype(float), levels=[0.5], colors="red", extent=extent, linewidths=1.2)
-        a.set_xlabel("x [mm] (implant frame as registered)")
-    ax[0].set_title(f"{name}: the map's milled surface", fontsize=9)
-    ax[1].set_title("measured over predicted force (red: breakthrough regions)", fontsize=9)
-    x = x0 + res * np.arange(h.shape[0])
+    draw_map(fig, ax[:2], mp, name)
+    x0, x1, y0, _ = extent_mm(mp)
+    h = mp["surface"]
     j = h.shape[1] // 2
+    y = y0 + float(mp["res"]) * 1e3 * j
     mx, my = run.milled.coords()
-    jt = int(np.argmin(np.abs(my - (y0 + res * j) * 1e-3)))
+    jt = int(np.argmin(np.abs(my - y * 1e-3)))
     ax[2].plot(mx * 1e3, run.milled.h[:, jt] * 1e3, "k", lw=1, label="true milled surface")
-    ax[2].plot(x, h[:, j] * 1e3, color="tab:orange", lw=0.8, label="the map")
-    ax[2].set(xlabel="x [mm]", ylabel="z [mm]", title=f"section at y = {y0 + res * j:.1f} mm: map error rms "
+    ax[2].plot(np.linspace(x0, x1, h.shape[0], endpoint=False), h[:, j] * 1e3, color="tab:orange", lw=0.8, label="the map")
+    ax[2].set(xlabel="x [mm]", ylabel="z [mm]", title=f"section at y = {y:.1f} mm: map error rms "
               f"{m.get('map_rms_error_mm', float('nan')):.3f} mm, max {m.get('map_max_error_mm', float('nan')):.3f} mm")
     ax[2].title.set_fontsize(9)
     ax[2].legend(fontsize=8)

@@ -90,8 +90,7 @@ def still(world: WorldParams) -> WorldParams:
 
 def true_stock(plan: StreamPlan, r: float, res: float = 0.1e-3) -> HeightMap:
     """Fresh bone (flat at z = 0 in I) over the bed plus a margin."""
-    lo, hi = plan.p_I[:, :2].min(0) - r - 1e-3, plan.p_I[:, :2].max(0) + r + 1e-3
-    return HeightMap.flat(lo, hi, res)
+    return HeightMap.over(plan.p_I, r, res)
 
 
 def attach_true_force(cell: SimCell, plan: StreamPlan, X_WI_true: np.ndarray, world: WorldParams, material: str,

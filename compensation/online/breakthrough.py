@@ -67,34 +67,15 @@ class BreakthroughConfig:
     map_period: float = 0.1
 
     def __post_init__(self) -> None:
-        for k in ("min_force", "baseline_s", "threshold", "exclude_radius", "lift_speed", "map_period"):
-            v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise RonafValueError(f"[breakthrough] {k} must be > 0, got {v!r}")
         if not (isinstance(self.soft_cycles, int) and self.soft_cycles >= 1):
             raise RonafValueError(f"[breakthrough] soft_cycles must be an integer >= 1, got {self.soft_cycles!r}")
-        for k in ("settle_s", "drift", "clearance", "soft_index", "ahead_s", "min_depth"):
+        for k, f in self.__dataclass_fields__.items():
             v = getattr(self, k)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise RonafValueError(f"[breakthrough] {k} must be >= 0, got {v!r}")
-
-
-MM_KEYS = {"exclude_radius_mm": "exclude_radius", "clearance_mm": "clearance", "lift_speed_mm_s": "lift_speed",
-           "min_depth_mm": "min_depth"}
-
-
-def breakthrough_config(table: dict) -> BreakthroughConfig:
-    """BreakthroughConfig from a config's [breakthrough] table (lengths in mm where the key says)."""
-    kw = {}
-    for k, v in dict(table).items():
-        if k in MM_KEYS:
-            kw[MM_KEYS[k]] = float(v) * 1e-3
-        elif k in BreakthroughConfig.__dataclass_fields__ and k not in MM_KEYS.values():
-            kw[k] = v
-        else:
-            known = sorted(set(BreakthroughConfig.__dataclass_fields__) - set(MM_KEYS.values()) | set(MM_KEYS))
-            raise RonafValueError(f"[breakthrough]: unknown key {k!r} (known: {', '.join(known)})")
-    return BreakthroughConfig(**kw)
+            if f.type != "float":
+                continue
+            positive = k in ("min_force", "baseline_s", "threshold", "exclude_radius", "lift_speed", "map_period")
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and (v > 0 if positive else v >= 0)):
+                raise RonafValueError(f"[breakthrough] {k} must be {'>' if positive else '>='} 0, got {v!r}")
 
 
 @dataclass

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ronaf.compensation.online.breakthrough import breakthrough_config
+from ronaf.compensation.online.breakthrough import BreakthroughConfig
 from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.models.errors import FileFormatError, RonafValueError
@@ -18,6 +18,29 @@ MM = 1e-3
 MM_KEYS = {"max_correction_mm": "max_correction", "envelope_margin_mm": "envelope_margin",
            "retract_distance_mm": "retract_distance", "drb_translation_mm": "drb_translation",
            "unloaded_margin_mm": "unloaded_margin"}
+BREAKTHROUGH_MM_KEYS = {"exclude_radius_mm": "exclude_radius", "clearance_mm": "clearance",
+                        "lift_speed_mm_s": "lift_speed", "min_depth_mm": "min_depth"}
+
+
+def table_kwargs(table: dict, cls, mm_keys: dict[str, str], section: str) -> dict:
+    """The keyword arguments of the dataclass ``cls`` a config table gives: a key in ``mm_keys`` is
+    in millimetres and sets its field in m, the others are the fields themselves; anything else is
+    refused naming the known keys."""
+    fields = set(cls.__dataclass_fields__) - set(mm_keys.values())
+    kw = {}
+    for k, v in dict(table).items():
+        if k in mm_keys:
+            kw[mm_keys[k]] = float(v) * MM
+        elif k in fields:
+            kw[k] = v
+        else:
+            raise RonafValueError(f"[{section}]: unknown key {k!r} (known: {', '.join(sorted(fields | set(mm_keys)))})")
+    return kw
+
+
+def breakthrough_config(table: dict) -> BreakthroughConfig:
+    """BreakthroughConfig from a config's [breakthrough] table (lengths in mm where the key says)."""
+    return BreakthroughConfig(**table_kwargs(table, BreakthroughConfig, BREAKTHROUGH_MM_KEYS, "breakthrough"))
 
 
 def read_calibration(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
@@ -44,15 +67,7 @@ def read_calibration(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 def corrector_config(cfg: dict, calibration: str | Path | None = None) -> CorrectorConfig:
     """CorrectorConfig from the config's [safety] and [corrector] tables and, when given, the tracker
     calibration file (which switches the tracker correction on)."""
-    saf = dict(cfg.get("safety", {}))
-    kw = {}
-    for k, v in saf.items():
-        if k in MM_KEYS:
-            kw[MM_KEYS[k]] = float(v) * MM
-        elif k in SafetyLimits.__dataclass_fields__:
-            kw[k] = v
-        else:
-            raise RonafValueError(f"[safety]: unknown key {k!r}")
+    kw = table_kwargs(cfg.get("safety", {}), SafetyLimits, MM_KEYS, "safety")
     X_MT, X_DI = read_calibration(calibration) if calibration else (None, None)
     # [corrector]: the scalar settings of CorrectorConfig (force_correction, feed_override, force_target, ...)
     scalar = {k for k, f in CorrectorConfig.__dataclass_fields__.items()

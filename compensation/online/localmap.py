@@ -40,8 +40,7 @@ class LocalMap:
     @classmethod
     def over(cls, p_I: np.ndarray, r: float, res: float = MAP_RES) -> "LocalMap":
         """An empty map over the burr centres p_I (n, 3; m, I) of a ball of radius r, plus 1 mm."""
-        p_I = np.asarray(p_I, float)
-        surface = HeightMap.flat(p_I[:, :2].min(0) - r - 1e-3, p_I[:, :2].max(0) + r + 1e-3, res)
+        surface = HeightMap.over(p_I, r, res)  # the simulated stock's grid over the same plan
         shape = surface.h.shape
         return cls(surface, np.zeros(shape), np.full(shape, np.nan), np.zeros(shape, bool), np.zeros(shape, bool))
 
@@ -97,9 +96,29 @@ def load_map(path: str | Path) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
+def extent_mm(m: dict[str, np.ndarray]) -> list[float]:
+    """The map's grid as imshow's extent (x0, x1, y0, y1), mm."""
+    (x0, y0), res, (nx, ny) = m["origin"] * 1e3, float(m["res"]) * 1e3, m["surface"].shape
+    return [x0, x0 + res * nx, y0, y0 + res * ny]
+
+
+def draw_map(fig, axes, m: dict[str, np.ndarray], title: str) -> None:
+    """The milled depth and the material index on two axes, breakthrough regions outlined."""
+    extent = extent_mm(m)
+    im = axes[0].imshow(-m["surface"].T * 1e3, origin="lower", extent=extent, cmap="viridis")
+    fig.colorbar(im, ax=axes[0], label="milled depth [mm]")
+    im = axes[1].imshow(m["index"].T, origin="lower", extent=extent, cmap="RdYlGn", vmin=0.0, vmax=1.5)
+    fig.colorbar(im, ax=axes[1], label="material index (measured / predicted force)")
+    for ax, what in zip(axes, ("milled surface", "material index (red: breakthrough regions)")):
+        if m["breach"].any():
+            ax.contour(m["breach"].T.astype(float), levels=[0.5], colors="red", extent=extent, linewidths=1.2)
+        ax.set_xlabel("x in I [mm]")
+        ax.set_title(f"{title}: {what}", fontsize=9)
+    axes[0].set_ylabel("y in I [mm]")
+
+
 def save_picture(m: dict[str, np.ndarray], path: str | Path, title: str = "local map") -> Path:
-    """The map as a picture (PNG, atomically): the milled depth and the material index side by
-    side, breakthrough regions outlined."""
+    """The map as a picture (PNG, atomically): ``draw_map``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -107,19 +126,8 @@ def save_picture(m: dict[str, np.ndarray], path: str | Path, title: str = "local
 
     from ronaf.models.io import atomic_write_bytes
 
-    h, idx, breach = m["surface"], m["index"], m["breach"]
-    x0, y0 = m["origin"] * 1e3
-    res = float(m["res"]) * 1e3
-    extent = [x0, x0 + res * h.shape[0], y0, y0 + res * h.shape[1]]
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), constrained_layout=True)
-    im = axes[0].imshow(-h.T * 1e3, origin="lower", extent=extent, cmap="viridis")
-    fig.colorbar(im, ax=axes[0], label="milled depth [mm]")
-    im = axes[1].imshow(idx.T, origin="lower", extent=extent, cmap="RdYlGn", vmin=0.0, vmax=1.5)
-    fig.colorbar(im, ax=axes[1], label="material index (measured / predicted force)")
-    for ax, what in zip(axes, ("milled surface", "material index")):
-        if breach.any():
-            ax.contour(breach.T.astype(float), levels=[0.5], colors="red", extent=extent, linewidths=1.5)
-        ax.set(xlabel="x in I [mm]", ylabel="y in I [mm]", title=f"{title}: {what}")
+    draw_map(fig, axes, m, title)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)

@@ -13,7 +13,7 @@ from ronaf.compensation.online.safety import Reason
 
 
 class LocalNavigation:
-    """Mixed into Corrector: uses its state, plan, map, detector, lift_rows and _event."""
+    """Mixed into Corrector: uses its state, plan, map, detector, lift_rows, watch_rows and _event."""
 
     def _phase_map(self, k: int, w: float, p_est_I: np.ndarray, feed_factor: float, events: list) -> None:
         """The local map and the breakthrough detector (``online.breakthrough``): the burr where the
@@ -25,9 +25,8 @@ class LocalNavigation:
         p_I = p_est_I - self.R_WI.T @ s.corr_tracker if self._tracking else p_est_I
         f_meas = math.sqrt(float(s.F_W @ s.F_W))
         f_pred = math.sqrt(float(s.F_pred_W @ s.F_pred_W)) * feed_factor
-        lifted = self.lift_rows[k] > 0.0 or self.lift_rows[min(k + 1, self.plan.n - 1)] > 0.0
         cutting = (s.mode == State.RUNNING and s.ft_state == "fresh" and s.target_rate > 0.0 and s.retract == 0.0
-                   and not lifted and self.watch_rows[k] and self.cfg.breakthrough.enabled)  # a held (stale) force says nothing of the bone
+                   and self.watch_rows[k] and self.cfg.breakthrough.enabled)  # a held (stale) force says nothing of the bone
         fired = self.detector.step(f_meas, f_pred, cutting)
         self.map.enter(p_I, self.r, f_meas, self.detector.index)
         if fired:
@@ -41,6 +40,8 @@ class LocalNavigation:
         self.map.mark(p_I, bottom, bc.exclude_radius)
         lift = region_lift(self.plan.p_I[k:], p_I, bottom, self.r, bc)
         self.lift_rows[k:] = ramped(np.maximum(self.lift_rows[k:], lift), bc.lift_speed * self.plan.dt)
+        flat = self.lift_rows <= 0.0  # a lifted row's predicted force is not what the burr meets
+        self.watch_rows &= flat & np.append(flat[1:], True)
         s.breakthroughs += 1
         s.target_rate, s.after_feed_hold, s.retract_then = 0.0, State.RETRACT, State.PAUSED
         x, y, z = (float(v) * 1e3 for v in p_I)

@@ -242,13 +242,17 @@ _MAP = struct.Struct("<I")  # point count; then count x 6 float32: x, y, z (m, I
 MAP_MAX_POINTS = 1_000_000
 
 
+def _check_map_points(P: np.ndarray) -> None:
+    """Every point's position and force finite, the position within 10 m (the index may be NaN)."""
+    if not np.isfinite(P[:, :4]).all() or (np.abs(P[:, :3]) > POS_LIMIT).any():
+        raise WireError("nonfinite", "map update: a point's position or force is not finite or beyond 10 m")
+
+
 def _encode_map(msg: MapUpdate) -> bytes:
     P = np.ascontiguousarray(msg.points, dtype="<f4").reshape(-1, 6)
     if len(P) > MAP_MAX_POINTS:
         raise WireError("size", f"map update: {len(P)} points, at most {MAP_MAX_POINTS}")
-    xyz = P[:, :3]
-    if not np.isfinite(xyz).all() or not np.isfinite(P[:, 3]).all() or (np.abs(xyz) > POS_LIMIT).any():
-        raise WireError("nonfinite", "map update: a point's position or force is not finite or beyond 10 m")
+    _check_map_points(P)
     _check_timestamp(float(msg.t_source))
     return _hdr(MsgType.MAP, msg.seq, msg.t_source) + _MAP.pack(len(P)) + P.tobytes()
 
@@ -262,8 +266,7 @@ def _decode_map(data: bytes, build: bool):
     if n > MAP_MAX_POINTS or len(data) != HEADER.size + _MAP.size + 24 * n:
         raise WireError("size", f"map update: {len(data)} bytes for {n} points")
     P = np.frombuffer(data, dtype="<f4", count=6 * n, offset=HEADER.size + _MAP.size).reshape(n, 6)
-    if not np.isfinite(P[:, :4]).all() or (np.abs(P[:, :3]) > POS_LIMIT).any():
-        raise WireError("nonfinite", "map update: a point's position or force is not finite or beyond 10 m")
+    _check_map_points(P)
     return MapUpdate(seq, ts, P.astype(np.float64)) if build else None
 
 

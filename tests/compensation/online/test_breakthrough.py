@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from ronaf.compensation.online.breakthrough import BreakthroughConfig, Detector, breakthrough_config, ramped, region_lift
+from ronaf.compensation.online.breakthrough import BreakthroughConfig, Detector, ramped, region_lift
+from ronaf.compensation.online.config import breakthrough_config
 from ronaf.compensation.online.localmap import LocalMap
 from ronaf.models.errors import RonafValueError
 
