@@ -11,7 +11,7 @@ import time
 import numpy as np
 
 from ronaf.compensation.calibration.pivot import pivot_calibration
-from ronaf.models.sensors import SimTracker, TrackerConfig, pivot_motion
+from ronaf.compensation.sim.sensors import SimTracker, TrackerConfig, pivot_motion
 
 try:
     from sksurgerycalibration.algorithms.pivot import pivot_calibration as peer_pivot

@@ -23,9 +23,10 @@ from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.compensation.service.streamer import Streamer
 from ronaf.compensation.service.loop import lateness_summary
 from ronaf.compensation.service.config import make_config
-from ronaf.compensation.service.sim_bridge import Latest, Sequencer, cell_messages
+from ronaf.compensation.service.inputs import Latest, Sequencer
+from ronaf.compensation.sim.simnode import cell_messages
 from ronaf.compensation.service.wire import Command, Control, RobotState, Wrench, decode, encode, key
-from ronaf.models.cell import PathForce, SimCell
+from ronaf.compensation.sim.cell import PathForce, SimCell
 from ronaf.models.poses import invert_pose
 
 

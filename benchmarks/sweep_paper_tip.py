@@ -28,7 +28,7 @@ def loop_gains(world, cal, plan, X_WI_true) -> np.ndarray:
     """Generalized eigenvalues of the paper's diagonal model over the true compliance (ascending)."""
     from scipy.linalg import eigh
 
-    from ronaf.compensation.dryrun.world import make_cell
+    from ronaf.compensation.sim.world import make_cell
     from ronaf.models.stiffness import ToolDiagonal
 
     cell = make_cell(world, X_WI_true)
@@ -51,7 +51,7 @@ def main() -> None:
     from ronaf.compensation.dryrun.lockstep import run_variant
     from ronaf.compensation.dryrun.runner import DryRunOptions, calibrate_and_plan, free_port, make_pool, registered_placement
     from ronaf.compensation.dryrun.scoring import Bed, score
-    from ronaf.compensation.dryrun.world import true_X_WI, world_params
+    from ronaf.compensation.sim.world import true_X_WI, world_params
     from ronaf.compensation.service.config import read_config
     from ronaf.models.robot import Robot
 

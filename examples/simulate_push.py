@@ -8,7 +8,7 @@ calibrated by pivoting in a divot and the tracker registered to the robot from t
 import sys
 from pathlib import Path
 
-from ronaf.compensation.calibration.experiments import (
+from ronaf.compensation.sim.experiments import (
     PUSH_DIRECTIONS,
     calibrate_tool,
     push_poses,
@@ -16,7 +16,7 @@ from ronaf.compensation.calibration.experiments import (
     simulate_robot_tracker,
     simulate_tool_pivot,
 )
-from ronaf.compensation.dryrun.world import make_cell, true_X_WI, world_params
+from ronaf.compensation.sim.world import make_cell, true_X_WI, world_params
 from ronaf.models.io import atomic_write_text
 from ronaf.models.robot import Robot
 from ronaf.planner.plan import plan_csv

@@ -1,1 +1,1 @@
-"""Pure physical models: the robot, compliance, milling force and stock, sensors, the simulated cell."""
+"""What ronaf believes, as pure models: the robot (Pinocchio), compliance, the milling force and the stock, poses."""

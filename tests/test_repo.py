@@ -53,7 +53,10 @@ def test_no_ruckig_intermediate_positions_anywhere():
 PACKAGES = ("models", "planner", "compensation")
 # layers, bottom up: a module may import its own layer and the ones below, never above
 LAYER = {"models": 0, "planner": 1, "compensation.calibration": 2, "compensation.precomp": 2, "compensation.online": 2,
-         "compensation.service": 3, "compensation.drivers": 3, "compensation.dryrun": 3, "compensation.cli": 4, "compensation": 2}
+         "compensation.service": 3, "compensation.drivers": 3, "compensation.sim": 4, "compensation.dryrun": 5,
+         "compensation.cli": 6, "compensation": 2}
+# the simulated world's truth: only these rooms (and the tests, benchmarks and examples) may import it
+SIM_IMPORTERS = ("compensation.sim", "compensation.dryrun", "compensation.cli")
 
 
 def _modules() -> dict[str, Path]:
@@ -123,6 +126,17 @@ def test_imports_point_downwards_and_form_no_cycle():
     for m in graph:
         if m not in state:
             visit(m, [])
+
+
+def test_only_the_dry_run_and_the_command_line_import_the_simulated_world():
+    """The planner, the estimators, the corrector and the service never see the simulated world's
+    truth: no module outside the dry run, the command line and the sim room itself imports it, at
+    any depth (a lazy import counts too)."""
+    for mod, f in _modules().items():
+        if any(mod == k or mod.startswith(k + ".") for k in SIM_IMPORTERS):
+            continue
+        sim = sorted(i for i in _imports(f) if i == "compensation.sim" or i.startswith("compensation.sim."))
+        assert not sim, f"{mod} imports the simulated world ({', '.join(sim)})"
 
 
 def test_modules_and_functions_stay_small():

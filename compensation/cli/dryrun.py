@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
 
     from ronaf.compensation.dryrun.runner import DryRunOptions, check_variants
     from ronaf.compensation.service.config import read_config
-    from ronaf.models.simworld import world_params
+    from ronaf.compensation.sim.simworld import world_params
 
     cfg = read_config(args.config) if args.config else {}
     sim = dict(cfg.get("sim", {}))
@@ -184,7 +184,7 @@ def _write_summary(stage: Path, per_seed: list[dict], worlds: list, opts) -> Non
     from ronaf.compensation.dryrun.goals import judge_seeds, spread
     from ronaf.compensation.dryrun.report import summary_html
     from ronaf.models.io import atomic_write_text
-    from ronaf.models.simworld import as_table
+    from ronaf.compensation.sim.simworld import as_table
 
     world = as_table(worlds[0])
     world.pop("seed")

@@ -156,7 +156,7 @@ def sim_cell_from_config(cfg: dict, plan=None):
     and no drift, so a stream against it shows the controller's behaviour alone; ``world =
     "realistic"`` gives the dry run's. With a plan, the bed sits at the plan's X_WI and the force is
     the cutting law on the simulated bone, as in the dry run."""
-    from ronaf.compensation.dryrun.world import attach_true_force, make_cell, world_params
+    from ronaf.compensation.sim.world import attach_true_force, make_cell, world_params
     from ronaf.models.robot import Robot
 
     sim = dict(cfg.get("sim", {}))
@@ -175,7 +175,7 @@ def sim_cell_from_config(cfg: dict, plan=None):
 
 def run_sim(args) -> int:
     from ronaf.compensation.precomp.plandir import StreamPlan
-    from ronaf.compensation.service.simnode import SimNode
+    from ronaf.compensation.sim.simnode import SimNode
     from ronaf.compensation.service.config import read_config
 
     cfg = read_config(args.config) if args.config else {}

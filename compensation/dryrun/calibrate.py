@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ronaf.compensation.calibration.experiments import (
+from ronaf.compensation.sim.experiments import (
     PUSH_DIRECTIONS,
     calibrate_tool,
     hold_still,
@@ -17,7 +17,7 @@ from ronaf.compensation.calibration.experiments import (
 )
 from ronaf.compensation.calibration.identify import PushData, identify
 from ronaf.compensation.calibration.registration import assess, paired_point
-from ronaf.compensation.dryrun.world import MM, WorldParams, make_cell, still
+from ronaf.compensation.sim.world import MM, WorldParams, make_cell, still
 from ronaf.models.errors import RonafValueError
 from ronaf.models.poses import invert_pose, nearest_rotation
 

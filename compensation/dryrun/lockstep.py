@@ -8,10 +8,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ronaf.compensation.dryrun.world import WorldParams, variant_cell
+from ronaf.compensation.sim.world import WorldParams, variant_cell
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
-from ronaf.models.cell import SimCell
+from ronaf.compensation.sim.cell import SimCell
 from ronaf.models.milling import HeightMap
 from ronaf.models.poses import invert_pose
 
@@ -31,7 +31,7 @@ class Lockstep:
         import zenoh
 
         from ronaf.compensation.service.config import make_config
-        from ronaf.compensation.service.simnode import SimNode
+        from ronaf.compensation.sim.simnode import SimNode
         from ronaf.compensation.service.streamer import Streamer
 
         self.a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
@@ -241,7 +241,7 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
     import zenoh
 
     from ronaf.compensation.service.config import make_config
-    from ronaf.compensation.service.simnode import SimNode
+    from ronaf.compensation.sim.simnode import SimNode
     from ronaf.compensation.service.streamer import Streamer
     from ronaf.compensation.service.wire import Command, State
 

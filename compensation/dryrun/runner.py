@@ -17,6 +17,7 @@ from ronaf.compensation.precomp.job import PlanJob, make_plan_dir, path_points, 
 from ronaf.models.errors import RonafValueError
 
 MM = 1e-3
+VARIANTS = ("none", "paper", "paper-tip", "precomp", "full")
 
 
 @dataclass(frozen=True)
@@ -241,9 +242,9 @@ def run_seed(opts: DryRunOptions, cfg: dict, world, out: Path, pool, shared_prog
     from ronaf.compensation.dryrun import estimators
     from ronaf.compensation.dryrun.goals import judge
     from ronaf.compensation.dryrun.scoring import Bed, score
-    from ronaf.compensation.dryrun.world import true_X_WI
+    from ronaf.compensation.sim.world import true_X_WI
     from ronaf.models.robot import Robot
-    from ronaf.models.simworld import as_table
+    from ronaf.compensation.sim.simworld import as_table
     from ronaf.models.stiffness import ToolDiagonal
 
     t_wall = time.perf_counter()
@@ -301,9 +302,9 @@ def registered_placement(world, cal, X_WI_true: np.ndarray, plan, r: float, n_po
     static errors of the chain (the tool calibration's offset, the tracker's volumetric error
     between the tool marker and the DRB, the landmarks' FLE) are the registration's share of the
     error; what is left, the compensation's."""
-    from ronaf.compensation.calibration.experiments import hold_still
+    from ronaf.compensation.sim.experiments import hold_still
     from ronaf.compensation.calibration.registration import paired_point
-    from ronaf.compensation.dryrun.world import make_cell, still
+    from ronaf.compensation.sim.world import make_cell, still
     from ronaf.models.poses import invert_pose
 
     cell = make_cell(still(world), X_WI_true)
@@ -364,8 +365,6 @@ def _json_default(o):
 
 def check_variants(text: str) -> tuple[str, ...]:
     """The --variants list, checked."""
-    from ronaf.compensation.dryrun.world import VARIANTS
-
     variants = tuple(v.strip() for v in text.split(",") if v.strip())
     bad = [v for v in variants if v not in VARIANTS]
     if bad or not variants:

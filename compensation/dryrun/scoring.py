@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ronaf.compensation.dryrun.lockstep import VariantRun
-from ronaf.compensation.dryrun.world import true_stock
+from ronaf.compensation.sim.world import true_stock
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.models.milling import HeightMap
 

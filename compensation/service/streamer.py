@@ -22,7 +22,7 @@ from ronaf.compensation.service.plans import PLAN_REQUEST_MAX, check_size, pack_
 from ronaf.compensation.service.profiles import WireProfile
 from ronaf.compensation.service.realtime import RealtimeSettings, collect_between_runs, enter_realtime, leave_realtime
 from ronaf.compensation.service.recording import Recorder
-from ronaf.compensation.service.sim_bridge import Latest, Sequencer
+from ronaf.compensation.service.inputs import Latest, Sequencer
 from ronaf.compensation.service.wire import Command, Control, RobotState, Setpoint, Status, WireError, Wrench, key
 from ronaf.models.errors import RonafValueError
 from ronaf.models.robot import Robot

@@ -188,7 +188,7 @@ def test_ball_cut_matches_the_numpy_reference():
 
 
 def test_secular_direction_solves_the_step_equation():
-    from ronaf.models.contact import secular_direction
+    from ronaf.compensation.sim.contact import secular_direction
 
     rng = np.random.default_rng(7)
     u_old = np.array([0.0, 0.0, -1.0])
@@ -213,7 +213,7 @@ def test_secular_direction_solves_the_step_equation():
 def test_sensor_kernels_match_numpy():
     """The F/T reading (wrench at the sensor, bias walk, noise, clipping, quantisation) and the
     tracker's noisy pose against the same arithmetic in numpy."""
-    from ronaf.models.sensors import ft_reading, ft_reading_of_force, noisy_pose
+    from ronaf.compensation.sim.sensors import ft_reading, ft_reading_of_force, noisy_pose
     from ronaf.models.poses import rotvec_to_R
 
     rng = np.random.default_rng(4)
@@ -248,7 +248,7 @@ def test_sensor_kernels_match_numpy():
 def test_milling_period_in_W_is_the_period_in_I():
     """milling_period_W: the same period as milling_period on the burr, compliance and force mapped
     between W and I by X_WI."""
-    from ronaf.models.contact import ContactMaterial, milling_period, milling_period_W
+    from ronaf.compensation.sim.contact import ContactMaterial, milling_period, milling_period_W
     from ronaf.models.milling import ball_cut
 
     rng = np.random.default_rng(5)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from ronaf.models.cell import ConstantForce, SimCell
+from ronaf.compensation.sim.cell import ConstantForce, SimCell
 from ronaf.models.errors import RonafValueError
 from ronaf.models.robot import Robot
 from ronaf.models.stiffness import PAPER_K, JointStiffness, ToolDiagonal, ToolMatrix, to_tool_frame

@@ -8,7 +8,7 @@ import numpy as np
 
 from ronaf.compensation.cli.main import main
 from ronaf.compensation.online.config import corrector_config
-from ronaf.models.cell import SimCell
+from ronaf.compensation.sim.cell import SimCell
 from ronaf.models.poses import invert_pose, make_pose
 
 EX = Path(__file__).resolve().parents[3] / "examples"

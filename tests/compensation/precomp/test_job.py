@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from ronaf.compensation.cli.main import main
-from ronaf.models.cell import ForceProfile, SimCell
+from ronaf.compensation.sim.cell import ForceProfile, SimCell
 from ronaf.models.robot import Robot, make_pose, rot_z
 from ronaf.models.stiffness import PAPER_K, JointStiffness
 from tests.planner import shapes
@@ -46,7 +46,7 @@ def identified(tmp_path_factory):
 def true_arm():
     """The simulated arm examples/simulate_push.py pushed: the realistic world of its seed (its
     compliance is of another structure than ronaf's models), exact kinematics."""
-    from ronaf.compensation.dryrun.world import make_cell, world_params
+    from ronaf.compensation.sim.world import make_cell, world_params
     from ronaf.models.robot import Robot
 
     sys.path.insert(0, str(EXAMPLE_PUSH.parent))

@@ -4,12 +4,12 @@ where it was planned (no zenoh)."""
 import numpy as np
 import pytest
 
-from ronaf.compensation.calibration.experiments import PUSH_DIRECTIONS, push_poses, simulate_push_experiment
+from ronaf.compensation.sim.experiments import PUSH_DIRECTIONS, push_poses, simulate_push_experiment
 from ronaf.compensation.calibration.identify import identify
 from ronaf.compensation.precomp.precompensate import nominal_X_WI, precompensate
-from ronaf.models.cell import ForceProfile, SimCell
+from ronaf.compensation.sim.cell import ForceProfile, SimCell
 from ronaf.models.robot import Robot
-from ronaf.models.sensors import FTConfig, TrackerConfig
+from ronaf.compensation.sim.sensors import FTConfig, TrackerConfig
 from ronaf.models.stiffness import JointStiffness
 from ronaf.planner.plan import PathParams, plan_path
 from ronaf.planner.trajectory import time_path
@@ -78,8 +78,8 @@ def test_30N_lateral_uncompensated_error_over_1mm(robot):
 def _true_arm(seed: int = 11):
     """A compliance of the simulated world's own (joints of their own stiffness with backlash, a
     coupled and tilted tool): not a model ronaf identifies."""
-    from ronaf.models.simworld import world_params
-    from ronaf.models.truearm import TrueCompliance
+    from ronaf.compensation.sim.simworld import world_params
+    from ronaf.compensation.sim.truearm import TrueCompliance
 
     return TrueCompliance.from_world(world_params({"world": "realistic", "seed": seed}), np.random.default_rng(seed))
 
@@ -89,7 +89,7 @@ def test_identified_model_takes_90_percent_of_the_deflection(robot, trajectory, 
     """Identify from pushes measured as a user measures them (tool calibrated by pivoting, tracker
     registered from tool points), on an arm whose compliance ronaf's models do not share; the
     identified model then pre-compensates a cut on that arm."""
-    from ronaf.compensation.calibration.experiments import calibrate_tool, simulate_robot_tracker, simulate_tool_pivot
+    from ronaf.compensation.sim.experiments import calibrate_tool, simulate_robot_tracker, simulate_tool_pivot
 
     t, p_I, F_I = trajectory
     true = _true_arm()

@@ -22,9 +22,9 @@ from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.service.config import make_config
 from ronaf.compensation.service.profiles import WireProfile
-from ronaf.compensation.service.simnode import SimNode
+from ronaf.compensation.sim.simnode import SimNode
 from ronaf.compensation.service.streamer import Streamer
-from ronaf.models.cell import PathForce, SimCell
+from ronaf.compensation.sim.cell import PathForce, SimCell
 from ronaf.models.poses import make_pose
 from tests.compensation.service.conftest import free_port, wait_for
 

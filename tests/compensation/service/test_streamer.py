@@ -15,12 +15,12 @@ import zenoh
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.online.safety import Reason, SafetyLimits
-from ronaf.compensation.service.simnode import SimNode
+from ronaf.compensation.sim.simnode import SimNode
 from ronaf.compensation.service.streamer import Streamer
 from ronaf.compensation.service.config import make_config
 from ronaf.compensation.service.plans import pack_plan, unpack_plan
 from ronaf.compensation.service.wire import Command, Control, State, Wrench, decode, encode, key
-from ronaf.models.cell import PathForce, SimCell
+from ronaf.compensation.sim.cell import PathForce, SimCell
 from ronaf.models.poses import invert_pose, make_pose
 from tests.compensation.service.conftest import free_port, wait_for
 

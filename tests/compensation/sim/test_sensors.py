@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from ronaf.models.cell import SimCell
+from ronaf.compensation.sim.cell import SimCell
 from ronaf.models.errors import RonafValueError
 from ronaf.models.robot import make_pose
-from ronaf.models.sensors import FTConfig, ServoController, SimFTSensor, SimTracker, TrackerConfig, wrench_at_sensor
+from ronaf.compensation.sim.sensors import FTConfig, ServoController, SimFTSensor, SimTracker, TrackerConfig, wrench_at_sensor
 
 
 def test_tracker_noise_matches_setting():

@@ -20,10 +20,10 @@ from typing import Callable, Protocol
 import numpy as np
 
 from ronaf.models.errors import RonafValueError
-from ronaf.models.contact import ContactMaterial, milling_period_W
+from ronaf.compensation.sim.contact import ContactMaterial, milling_period_W
 from ronaf.models.milling import CuttingForceModel, HeightMap
 from ronaf.models.robot import Robot, invert_pose, make_pose, rot_z
-from ronaf.models.sensors import FTConfig, FTSample, ServoController, SimFTSensor, SimTracker, TrackerConfig, TrackerFrame, wrench_at_sensor
+from ronaf.compensation.sim.sensors import FTConfig, FTSample, ServoController, SimFTSensor, SimTracker, TrackerConfig, TrackerFrame, wrench_at_sensor
 from ronaf.models.stiffness import ComplianceModel, JointStiffness
 
 
@@ -92,7 +92,7 @@ def default_X_WO() -> np.ndarray:
 @dataclass
 class SimCell:
     """The simulated cell. ``robot`` is the nominal arm the controller and the encoders know;
-    ``arm`` its true kinematics (``models.truearm.TrueArm``; None: the nominal ones), ``compliance``
+    ``arm`` its true kinematics (``sim.truearm.TrueArm``; None: the nominal ones), ``compliance``
     its true compliance (a model with ``compliance_under(X_WT, J, F_W)`` is asked for the secant
     compliance under the last period's force); ``force`` the true force source."""
 
@@ -247,7 +247,7 @@ class MillingForce:
     bone, the cross-section A the burr really engages (weighted by the bone's density where a
     ``density`` grid, a cancellous layer below ``t_cort`` or the skull's ``inner`` surface with its
     inner table ``t_inner`` thick over soft tissue of relative density ``rho_soft`` is given) and the chip thickness its real
-    speed, plus a wall-normal part ``k_radial`` f on side engagement (``models.contact._radial``). A quasi-static compliant arm couples all three to
+    speed, plus a wall-normal part ``k_radial`` f on side engagement (``sim.contact._radial``). A quasi-static compliant arm couples all three to
     the force, and each period is solved so that none of them feeds back within the period:
 
     - f (along u) follows  df/dt = (v_arm - v(f, A)) / c : the burr's real speed along u is v(f, A),
@@ -269,7 +269,7 @@ class MillingForce:
       direction its force opposes, also while the axial force lifts it; where it does not settle,
       the first pass (from the forces of the period before) stands and ``unsettled`` counts the
       period (with ``iterations=1``, that first pass every period).
-      Compiled: ``models.contact.milling_period``.
+      Compiled: ``sim.contact.milling_period``.
 
     The cut is committed where the cell says the burr was (``moved``), so ``stock`` ends as the milled
     surface. ``model.scale`` is the true over nominal force."""
@@ -321,7 +321,7 @@ class MillingForce:
             self._last = self._to_I(t, X_WT[:3, 3])
             return np.zeros(3)
         X_WI = self._X_WI_at(t)
-        # u and f together (compiled: models.contact.milling_period, in W: milling_period_W): the
+        # u and f together (compiled: sim.contact.milling_period, in W: milling_period_W): the
         # direction is solved with the feed and the axial force the period ends at, so that the
         # burr's step (the arm's drive plus the change of its deflection under both) lies along u.
         # With the force of the period before for both, a force that winds up along one axis moved

@@ -2,7 +2,7 @@
 
 The quasi-static compliant arm and the cutting force solved together each period: the feed
 direction the burr really steps along, the force it ends the period with (docs/MILLING.md). Used by
-the simulated cell (``models.cell.MillingForce``) only: this is the simulated world's truth.
+the simulated cell (``sim.cell.MillingForce``) only: this is the simulated world's truth.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ class ContactMaterial(NamedTuple):
 def secular_direction(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray) -> np.ndarray:
     """The unit u with b = lambda u + Cf u for some lambda >= 0 (Cf symmetric positive semidefinite,
     m; b in m): the burr's own step solved together with the deflection along it (see
-    models.cell.MillingForce._direction). u_old when the step is shorter than the deflection
+    sim.cell.MillingForce._direction). u_old when the step is shorter than the deflection
     (no solution with lambda >= 0) or degenerate."""
     return _secular(Cf, b, u_old)[0]
 
@@ -126,7 +126,7 @@ def _feed_force_end(u: np.ndarray, drive: np.ndarray, C: np.ndarray, has_C: bool
 def _feed_direction(n: np.ndarray, p_act: np.ndarray, has_p_act: bool, C: np.ndarray, has_C: bool, f: float,
                     u_keep: np.ndarray, f_axial: float, rv: np.ndarray):
     """The burr's feed direction for the feed force f and the axial force f_axial (N, along +z) it
-    ends the period with (see models.cell.MillingForce), and the largest feed force (N) the spring
+    ends the period with (see sim.cell.MillingForce), and the largest feed force (N) the spring
     holds without the burr stepping back against its cut: inf where the step equation has a
     solution, f |(f C)^-1 b| below f where it has none (u is then kept)."""
     if not has_p_act:
@@ -192,7 +192,7 @@ def _radial(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: floa
 def milling_period(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, n: np.ndarray, p: np.ndarray,
                    p_act: np.ndarray, has_p_act: bool, C: np.ndarray, has_C: bool, u_prev: np.ndarray, f_prev: float,
                    drive: np.ndarray, mat: np.ndarray, dt: float, probe: float, f_turn: float, iterations: int):
-    """One period of models.cell.MillingForce (frame I, SI): the feed direction u and the feed force f
+    """One period of sim.cell.MillingForce (frame I, SI): the feed direction u and the feed force f
     at its end as a fixed point (u solved with the feed and the axial force the period ends at, f
     integrated along u), the engagement A probed again when u turns by more than ~2 degrees from
     where it was last probed. The first pass starts from the forces of the period before; the later

@@ -5,8 +5,8 @@ import pytest
 
 from ronaf.models.errors import RonafValueError
 from ronaf.models.robot import Robot
-from ronaf.models.simworld import PRESETS, world_params
-from ronaf.models.truearm import TrueArm, TrueCompliance
+from ronaf.compensation.sim.simworld import PRESETS, world_params
+from ronaf.compensation.sim.truearm import TrueArm, TrueCompliance
 
 
 @pytest.fixture(scope="module")
@@ -82,8 +82,8 @@ def test_ideal_compliance_is_the_scaled_joint_model(robot):
 def test_layered_bone_weights_the_engagement():
     """ball_weighted: with uniform density it is ball_cut's volume; a ball wholly in the diploe
     counts rho_canc of it; the density grid has mean 1 and the asked-for RMS."""
-    from ronaf.models.bone import density_grid
-    from ronaf.models.contact import ball_weighted
+    from ronaf.compensation.sim.bone import density_grid
+    from ronaf.compensation.sim.contact import ball_weighted
     from ronaf.models.milling import HeightMap, ball_cut
 
     hm = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([5e-3, 5e-3]))
@@ -104,8 +104,8 @@ def test_the_skull_has_an_inside():
     """Under the bed the inner table counts as cortex and the soft tissue below it almost nothing; a
     thin spot raises the inner surface to its depth with a transition about a millimetre wide; the
     truth's penetration is how far the ball reaches below it."""
-    from ronaf.models.bone import inner_surface_grid, penetration
-    from ronaf.models.contact import ball_weighted
+    from ronaf.compensation.sim.bone import inner_surface_grid, penetration
+    from ronaf.compensation.sim.contact import ball_weighted
     from ronaf.models.milling import HeightMap, ball_cut
 
     w = world_params({"thin_spots": [[2.0, 0.0, 1.5, 3.0]], "skull_depth_mm": 6.0, "inner_cortex_mm": 1.0})
@@ -134,7 +134,7 @@ def test_the_skull_has_an_inside():
 def test_radial_force_pushes_the_burr_away_from_the_wall():
     """A burr cutting along +x with bone only on its left (+y) feels a force toward -y; with the
     bone on both sides (a slot in fresh bone) none."""
-    from ronaf.models.contact import ContactMaterial, _radial
+    from ronaf.compensation.sim.contact import ContactMaterial, _radial
     from ronaf.models.milling import HeightMap
 
     mat = ContactMaterial(5e6, 3e-3, 0.7, 1.7, 1e3, 1.0, 2.25e-3, 5e-5, 0.3, 0.0, 1.5e-3, 1.0)
@@ -151,7 +151,7 @@ def test_radial_force_pushes_the_burr_away_from_the_wall():
 def test_ft_vibration_and_tracker_occlusions():
     """The F/T at rest reads the spindle's vibration (its RMS as set, zero mean); the tool marker is
     hidden for about rate x length of the time, the patient's DRB never."""
-    from ronaf.models.sensors import FTConfig, SimFTSensor, SimTracker, TrackerConfig
+    from ronaf.compensation.sim.sensors import FTConfig, SimFTSensor, SimTracker, TrackerConfig
 
     ft = SimFTSensor(FTConfig(vibration_rms=1.0, force_noise=0.0, bias_walk=0.0), np.random.default_rng(3))
     f = np.array([ft.sample(k * 1e-3, np.zeros(6)).wrench_S[:3] for k in range(20000)])

@@ -299,7 +299,7 @@ class SimFTSensor:
 
 def wrench_at_sensor(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray) -> np.ndarray:
     """Wrench in the sensor frame S (N, N m, torque about S's origin) of a pure force F_W (N)
-    applied at the point p_WT (m). Compiled: ``models.sensors.wrench_in_S``."""
+    applied at the point p_WT (m). Compiled: ``sim.sensors.wrench_in_S``."""
     return wrench_in_S(np.asarray(F_W, dtype=float), np.asarray(X_WS, dtype=float), np.asarray(p_WT, dtype=float))
 
 

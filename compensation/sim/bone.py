@@ -4,7 +4,7 @@ The planner's cutting law (``models.milling``) is one homogeneous material. The 
 an outer cortical table over softer cancellous bone (diploe), a smooth local variation of its
 density, and constants of its own: another axial ratio and feed exponent, a wall-normal force on
 side engagement; and an inside: an inner cortical table over soft tissue, at ``skull_depth_mm``
-except where ``thin_spots`` raise it. ``models.cell.MillingForce`` takes them.
+except where ``thin_spots`` raise it. ``sim.cell.MillingForce`` takes them.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import numpy as np
 
 from ronaf.models.jit import njit
 from ronaf.models.milling import MATERIALS, HeightMap, Material, ball_cells
-from ronaf.models.simworld import WorldParams
+from ronaf.compensation.sim.simworld import WorldParams
 
 
 def true_material(p: WorldParams, nominal: str = "bone") -> Material:

@@ -18,7 +18,7 @@ import numpy as np
 
 from ronaf.models.chain import chain_fk_jacobian
 from ronaf.models.robot import RX90_DH, Robot, dh_transform, rot_y
-from ronaf.models.simworld import WorldParams
+from ronaf.compensation.sim.simworld import WorldParams
 from ronaf.models.stiffness import DEFAULT_KQ, DEFAULT_TOOL_K, joint_compliance
 
 MM, DEG = 1e-3, np.pi / 180.0

@@ -12,11 +12,26 @@ from ronaf.compensation.service.loop import Stats, polled_handler, run_periodic,
 from ronaf.compensation.service.realtime import RealtimeSettings, enter_realtime, leave_realtime
 from ronaf.compensation.service.recording import Recorder
 from ronaf.compensation.service.profiles import WireProfile
-from ronaf.compensation.service.sim_bridge import Sequencer, cell_messages
+from ronaf.compensation.service.inputs import Sequencer
+from ronaf.compensation.service.wire import RobotState, TrackerPose, Wrench, quat_from_R
 from ronaf.compensation.service.wire import WireError
-from ronaf.models.cell import SimCell
+from ronaf.compensation.sim.cell import CellStep, SimCell
 from ronaf.models.errors import RonafValueError
 from ronaf.models.jit import warm_up as warm_up_kernels
+
+
+def cell_messages(step: CellStep, seq: Sequencer) -> list[tuple[str, object]]:
+    """(key suffix, message) for everything the cell's sensors produced in one period."""
+    out: list[tuple[str, object]] = []
+    for s in step.ft:
+        out.append(("ft/wrench", Wrench(seq.next("ft"), s.t, s.counter, s.overrange, s.wrench_S)))
+    for f in step.tracker:
+        vis = f.X_OB is not None
+        p = f.X_OB[:3, 3] if vis else np.zeros(3)
+        q = quat_from_R(f.X_OB[:3, :3]) if vis else np.array([1.0, 0, 0, 0])
+        out.append((f"tracker/{f.body}/pose", TrackerPose(seq.next(f.body), f.t_capture, f.body, f.frame, vis, p, q)))
+    out.append(("robot/state", RobotState(seq.next("robot"), step.t, step.q_meas)))
+    return out
 
 
 class SimNode:

@@ -1,4 +1,4 @@
-"""The stock-coupled cutting force of the simulated cell (models.cell.MillingForce), checked against
+"""The stock-coupled cutting force of the simulated cell (sim.cell.MillingForce), checked against
 the closed-form geometry of a ball burr cutting a straight slot."""
 
 import math
@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from ronaf.models.cell import MillingForce
+from ronaf.compensation.sim.cell import MillingForce
 from ronaf.models.errors import RonafValueError
 from ronaf.models.milling import BONE, CuttingForceModel, HeightMap
 

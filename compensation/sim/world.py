@@ -1,4 +1,4 @@
-"""The simulated world of a dry run: its parameters ([sim], ``models.simworld``), where the implant really is, the patient's drift, the simulated cell with its true arm and the cutting force on the true bone."""
+"""The simulated world of a dry run: its parameters ([sim], ``sim.simworld``), where the implant really is, the patient's drift, the simulated cell with its true arm and the cutting force on the true bone."""
 
 from __future__ import annotations
 
@@ -7,21 +7,19 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ronaf.compensation.precomp.plandir import StreamPlan
-from ronaf.models.bone import density_grid, inner_surface_grid, true_material
-from ronaf.models.cell import MillingForce, SimCell
+from ronaf.compensation.sim.bone import density_grid, inner_surface_grid, true_material
+from ronaf.compensation.sim.cell import MillingForce, SimCell
 from ronaf.models.milling import CuttingForceModel, HeightMap
 from ronaf.models.poses import invert_pose, make_pose
 from ronaf.models.robot import Robot
-from ronaf.models.sensors import FTConfig, TrackerConfig
-from ronaf.models.simworld import WorldParams, world_params
-from ronaf.models.truearm import TrueArm, TrueCompliance
+from ronaf.compensation.sim.sensors import FTConfig, TrackerConfig
+from ronaf.compensation.sim.simworld import WorldParams, world_params
+from ronaf.compensation.sim.truearm import TrueArm, TrueCompliance
 
 MM = 1e-3
 
 
-VARIANTS = ("none", "paper", "paper-tip", "precomp", "full")
-
-__all__ = ["MM", "VARIANTS", "WorldParams", "world_params", "true_X_WI", "make_cell", "true_stock", "variant_cell"]
+__all__ = ["MM", "WorldParams", "world_params", "true_X_WI", "make_cell", "true_stock", "variant_cell"]
 
 
 def true_X_WI(robot) -> np.ndarray:

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from ronaf.compensation.calibration.experiments import calibrate_tool, simulate_robot_tracker, simulate_tool_pivot
-from ronaf.models.cell import SimCell
+from ronaf.compensation.sim.experiments import calibrate_tool, simulate_robot_tracker, simulate_tool_pivot
+from ronaf.compensation.sim.cell import SimCell
 from ronaf.models.poses import invert_pose
 
 
@@ -40,7 +40,7 @@ def test_robot_tracker_registration(cell, tool):
 
 
 def test_hand_eye_alternative(cell):
-    from ronaf.compensation.calibration.experiments import simulate_hand_eye
+    from ronaf.compensation.sim.experiments import simulate_hand_eye
     from ronaf.compensation.calibration.registration import hand_eye
 
     X_WF, X_OM = simulate_hand_eye(cell)

@@ -16,7 +16,7 @@ import numpy as np
 from ronaf.compensation.calibration.identify import PushData
 from ronaf.compensation.calibration.pivot import PivotResult, pivot_calibration, tool_orientation
 from ronaf.compensation.calibration.registration import Registration, robot_tracker
-from ronaf.models.cell import ConstantForce, SimCell
+from ronaf.compensation.sim.cell import ConstantForce, SimCell
 from ronaf.models.errors import CalibrationError
 from ronaf.models.poses import make_pose, rot_x, rot_z
 
