@@ -78,42 +78,37 @@ class BreakthroughConfig:
                 raise RonafValueError(f"[breakthrough] {k} must be {'>' if positive else '>='} 0, got {v!r}")
 
 
-@dataclass
-class Detector:
-    """The CUSUM's state (see the module docstring); ``step`` once per cycle."""
+_DETECTOR = np.dtype([("dt", "f8"), ("bt_min_force", "f8"), ("bt_settle_s", "f8"), ("bt_baseline_s", "f8"),
+                      ("bt_drift", "f8"), ("bt_threshold", "f8"), ("bt_soft_index", "f8"), ("bt_soft_cycles", "i8"),
+                      ("det_engaged", "f8"), ("det_baseline", "f8"), ("det_g", "f8"), ("det_index", "f8"),
+                      ("det_soft_n", "i8")])
 
-    cfg: BreakthroughConfig
-    dt: float
-    engaged_s: float = 0.0
-    baseline: float = 1.0
-    g: float = 0.0
-    index: float = math.nan  # the newest material index (NaN: no cut predicted)
-    soft_n: int = 0  # periods in a row below soft_index
+
+class Detector:
+    """The detector on its own (the corrector runs the same ``detector_step`` on its state record):
+    ``step`` once per period."""
+
+    def __init__(self, cfg: BreakthroughConfig, dt: float) -> None:
+        self.cfg, self.dt = cfg, dt
+        self._r = np.zeros(1, _DETECTOR)
+        r = self._r[0]
+        r["dt"], r["det_baseline"], r["det_index"] = dt, 1.0, math.nan
+        for k in ("min_force", "settle_s", "baseline_s", "drift", "threshold", "soft_index", "soft_cycles"):
+            r[f"bt_{k}"] = getattr(cfg, k)
+
+    @property
+    def index(self) -> float:
+        """The newest material index (NaN: no cut predicted)."""
+        return float(self._r[0]["det_index"])
+
+    @property
+    def baseline(self) -> float:
+        return float(self._r[0]["det_baseline"])
 
     def step(self, f_meas: float, f_pred: float, cutting: bool) -> bool:
-        """One period: f_meas, f_pred (N) the filtered measured and predicted |F| at the current feed;
-        ``cutting``: the stream runs on the plan and the plan is not lifted here. True when it fires."""
-        self.index = f_meas / f_pred if f_pred >= self.cfg.min_force else math.nan
-        if not (cutting and f_pred >= self.cfg.min_force):
-            self.engaged_s, self.g, self.soft_n = 0.0, 0.0, 0
-            return False
-        if self.engaged_s < self.cfg.settle_s:
-            self.engaged_s += self.dt
-            self.baseline = self.index if self.engaged_s <= self.dt else self.baseline + (
-                self.index - self.baseline) * min(1.0, self.dt / (0.25 * self.cfg.settle_s + self.dt))
-            return False
-        self.soft_n = self.soft_n + 1 if self.index < self.cfg.soft_index else 0
-        if self.soft_n >= self.cfg.soft_cycles:
-            self.g, self.engaged_s, self.soft_n = 0.0, 0.0, 0
-            return True
-        drop = 1.0 - self.index / max(self.baseline, 1e-6)
-        self.g = max(0.0, self.g + drop - self.cfg.drift)
-        if self.g == 0.0:
-            self.baseline += (self.index - self.baseline) * self.dt / (self.cfg.baseline_s + self.dt)
-        if self.g > self.cfg.threshold:
-            self.g, self.engaged_s = 0.0, 0.0
-            return True
-        return False
+        """One period (see ``detector_step``). True when it fires."""
+        r = self._r[0]
+        return bool(detector_step(r, r, float(f_meas), float(f_pred), bool(cutting)))
 
 
 def watched_rows(p_I: np.ndarray, F_norm: np.ndarray, r: float, dt: float, cfg: BreakthroughConfig) -> np.ndarray:
@@ -128,14 +123,59 @@ def watched_rows(p_I: np.ndarray, F_norm: np.ndarray, r: float, dt: float, cfg: 
 def region_lift(p_I: np.ndarray, centre_I: np.ndarray, bottom_z: float, r: float, cfg: BreakthroughConfig) -> np.ndarray:
     """How far (m, along +z of I) each planned burr centre p_I (n, 3) must be lifted so that no part
     of the ball of radius r reaches below bottom_z + clearance within exclude_radius of centre_I's
-    xy: a ball whose footprint comes within rho of the region's edge reaches sqrt(r^2 - rho^2)
-    below its centre there."""
-    R = cfg.exclude_radius
-    d = np.hypot(p_I[:, 0] - centre_I[0], p_I[:, 1] - centre_I[1])
-    rho = np.maximum(d - R, 0.0)
-    keep = bottom_z + cfg.clearance
-    need = keep + np.sqrt(np.maximum(r * r - rho * rho, 0.0)) - p_I[:, 2]
-    return np.where(rho < r, np.maximum(need, 0.0), 0.0)
+    xy (``region_lift_rows``)."""
+    return region_lift_rows(np.ascontiguousarray(p_I, float), float(centre_I[0]), float(centre_I[1]), float(bottom_z),
+                            float(r), cfg.exclude_radius, cfg.clearance)
+
+
+@njit(cache=True)
+def detector_step(st, cfg, f_meas: float, f_pred: float, cutting: bool) -> bool:
+    """One period of the breakthrough detector (online.breakthrough's module docstring): the material
+    index f_meas / f_pred (the filtered measured and predicted |F|, N, at the current feed) into a
+    one-sided CUSUM on its drop against a slowly following baseline, and a soft-tissue floor.
+    ``cutting``: the stream runs on the plan, the plan is not lifted here and the detector is on.
+    True when it fires."""
+    dt = cfg.dt
+    st.det_index = f_meas / f_pred if f_pred >= cfg.bt_min_force else math.nan
+    if not (cutting and f_pred >= cfg.bt_min_force):
+        st.det_engaged, st.det_g, st.det_soft_n = 0.0, 0.0, 0
+        return False
+    index = st.det_index
+    if st.det_engaged < cfg.bt_settle_s:
+        st.det_engaged += dt
+        if st.det_engaged <= dt:
+            st.det_baseline = index
+        else:
+            st.det_baseline += (index - st.det_baseline) * min(1.0, dt / (0.25 * cfg.bt_settle_s + dt))
+        return False
+    st.det_soft_n = st.det_soft_n + 1 if index < cfg.bt_soft_index else 0
+    if st.det_soft_n >= cfg.bt_soft_cycles:
+        st.det_g, st.det_engaged, st.det_soft_n = 0.0, 0.0, 0
+        return True
+    drop = 1.0 - index / max(st.det_baseline, 1e-6)
+    st.det_g = max(0.0, st.det_g + drop - cfg.bt_drift)
+    if st.det_g == 0.0:
+        st.det_baseline += (index - st.det_baseline) * dt / (cfg.bt_baseline_s + dt)
+    if st.det_g > cfg.bt_threshold:
+        st.det_g, st.det_engaged = 0.0, 0.0
+        return True
+    return False
+
+
+@njit(cache=True)
+def region_lift_rows(p_I: np.ndarray, cx: float, cy: float, bottom_z: float, r: float, radius: float, clearance: float) -> np.ndarray:
+    """How far (m, along +z of I) each planned burr centre p_I (n, 3) must be lifted so that no part of
+    the ball of radius r reaches below bottom_z + clearance within ``radius`` of (cx, cy): a ball
+    whose footprint comes within rho of the region's edge reaches sqrt(r^2 - rho^2) below its centre
+    there."""
+    n = p_I.shape[0]
+    out = np.zeros(n)
+    keep = bottom_z + clearance
+    for i in range(n):
+        rho = max(math.hypot(p_I[i, 0] - cx, p_I[i, 1] - cy) - radius, 0.0)
+        if rho < r:
+            out[i] = max(keep + math.sqrt(max(r * r - rho * rho, 0.0)) - p_I[i, 2], 0.0)
+    return out
 
 
 @njit(cache=True)
@@ -154,3 +194,5 @@ def ramped(lift: np.ndarray, max_step: float) -> np.ndarray:
 @warms_up
 def _warm_up() -> None:
     ramped(np.zeros(3), 1e-5)
+    region_lift_rows(np.zeros((2, 3)), 0.0, 0.0, -1e-3, 2e-3, 1e-3, 1e-4)
+    Detector(BreakthroughConfig(), 0.004).step(1.0, 10.0, True)

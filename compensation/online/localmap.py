@@ -54,10 +54,9 @@ class LocalMap:
     def mark(self, p_I: np.ndarray, bottom_z: float, radius: float) -> None:
         """A breakthrough region: the cells within ``radius`` (m) of p_I's xy, with the depth
         ``bottom_z`` (m, z of I) at which the burr left bone."""
-        x, y = self.surface.coords()
-        self.breach |= ((x[:, None] - p_I[0]) ** 2 + (y[None, :] - p_I[1]) ** 2) <= radius * radius
+        s = self.surface
+        mark_disc(self.breach, self.changed, s.x0, s.y0, s.res, float(p_I[0]), float(p_I[1]), float(radius))
         self.breaches.append((float(p_I[0]), float(p_I[1]), float(bottom_z), float(radius)))
-        self.changed |= self.breach
 
     def take_changes(self) -> np.ndarray:
         """The cells changed since the last call as points (n, 6) float32: x, y, z (m, I), force (N),
@@ -161,7 +160,24 @@ def map_ball(h: np.ndarray, force: np.ndarray, index: np.ndarray, changed: np.nd
     return n
 
 
+@njit(cache=True)
+def mark_disc(breach: np.ndarray, changed: np.ndarray, x0: float, y0: float, res: float, x: float, y: float,
+              radius: float) -> None:
+    """Mark the cells within ``radius`` (m) of (x, y) as a breakthrough region (grid as ``map_ball``'s);
+    every cell of a region is flagged changed (the whole region goes out with the next update)."""
+    nx, ny = breach.shape
+    for i in range(nx):
+        dx = x0 + res * i - x
+        for j in range(ny):
+            dy = y0 + res * j - y
+            if dx * dx + dy * dy <= radius * radius:
+                breach[i, j] = True
+            if breach[i, j]:
+                changed[i, j] = True
+
+
 @warms_up
 def _warm_up() -> None:
     z = np.zeros((4, 4))
     map_ball(z, z.copy(), z.copy(), np.zeros((4, 4), np.bool_), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0, 2e-4, 1.0, 1.0)
+    mark_disc(np.zeros((4, 4), np.bool_), np.zeros((4, 4), np.bool_), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 2e-4)

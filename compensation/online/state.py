@@ -1,63 +1,55 @@
-"""What the corrector remembers between cycles (explicit, so a step is a pure function of it and the samples), and what a step returns."""
+"""What the corrector remembers, as Python reads it (``StateView`` over the compiled step's state
+record), and what a step returns (``StepOut``)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
-import ruckig
 
-from ronaf.compensation.online.messages import State, Wrench
-from ronaf.compensation.online.safety import DRBMonitor, Reason
+from ronaf.compensation.online.messages import State
+from ronaf.compensation.online.records import REJECTED
+from ronaf.compensation.online.safety import Reason
+
+_FT_STATES = ("stop", "hold", "fresh")  # online.phases FT_STOP, FT_HOLD, FT_FRESH
+_ENUMS = {"mode": State, "after_feed_hold": State, "retract_then": State, "reason": Reason}
 
 
-@dataclass
-class CorrectorState:
-    mode: State = State.IDLE
-    tau: float = 0.0
-    rate: float = 0.0
-    rate_acc: float = 0.0
-    target_rate: float = 0.0
-    after_feed_hold: State = State.PAUSED
-    reason: Reason = Reason.NONE
-    q: np.ndarray | None = None
-    p_cmd_W: np.ndarray | None = None
-    p_est_I: np.ndarray | None = None  # the burr where the encoders and the deflection put it (m, registered I)
-    index: int = 0
-    tare: np.ndarray | None = None
-    ft_rejected: str | None = None  # why the newest F/T sample was refused (None: it was taken)
-    tare_n: int = 0  # samples averaged into the tare so far (0: frozen)
-    tare_t0: float = 0.0
-    F_W: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    F_pred_W: np.ndarray = field(default_factory=lambda: np.zeros(3))  # predicted force through the same filter
-    force_scale: float = 1.0  # learnt measured over predicted force
-    override: float = 1.0  # feed override from the measured force, (0, 1]
-    scale_num: float = 0.0
-    scale_den: float = 0.0
-    force_scale_slow: float = 1.0  # the same ratio averaged over scale_slow_filter_s
-    slow_num: float = 0.0
-    slow_den: float = 0.0
-    corr_force: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    corr_tracker: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    corr_lateral: np.ndarray = field(default_factory=lambda: np.zeros(3))  # "scale": the measured lateral part (m, W)
-    retract: float = 0.0
-    ft_last: Wrench | None = None
-    ft_state: str = "stop"
-    tracker_on: bool = False
-    tracker_frame: int = -1
-    drb: DRBMonitor | None = None
-    drb_frames: tuple = (-1, -1)
-    drb_avg: np.ndarray | None = None
-    drb_n: int = 0
-    rejected: dict = field(default_factory=dict)
-    # ring buffer of (sensor time s, the robot's burr estimate in I m) for matching tracker frames to
-    # the cycle they were captured in
-    hist_t: np.ndarray = field(default_factory=lambda: np.full(HISTORY, -np.inf))
-    hist_p: np.ndarray = field(default_factory=lambda: np.zeros((HISTORY, 3)))
-    hist_n: int = 0
-    clamped: bool = False  # the online correction is being clamped to the envelope
-    retract_then: State = State.STOPPED  # where a retract ends: stopped, or paused out of a breakthrough
-    breakthroughs: int = 0
+class StateView:
+    """Read access to the corrector's state record (records.state_dtype) by its field names: the
+    states and reasons as their enums, ``ft_state`` as "fresh", "hold" or "stop", ``rejected`` as a
+    dict by kind, ``tare`` None until the first sample, ``drb`` the patient reference's pose once
+    taken (else None), vectors as copies. ``record`` is the record itself."""
+
+    def __init__(self, record: np.ndarray) -> None:
+        object.__setattr__(self, "record", record)
+
+    def __getattr__(self, name: str):
+        s = self.record[0]
+        if name in _ENUMS:
+            return _ENUMS[name](int(s[name]))
+        if name == "ft_state":
+            return _FT_STATES[int(s["ft_state"])]
+        if name == "rejected":
+            return {k: int(v) for k, v in zip(REJECTED, s["rejected"]) if v}
+        if name == "tare":
+            return s["tare"].copy() if s["tare_set"] else None
+        if name == "drb":
+            return s["drb_ref"].copy() if s["drb_set"] else None
+        if name not in self.record.dtype.names:
+            raise AttributeError(f"the corrector's state has no {name!r}")
+        v = s[name]
+        if isinstance(v, np.ndarray):
+            return v.copy()
+        if self.record.dtype[name] == np.uint8:
+            return bool(v)
+        return v.item() if hasattr(v, "item") else v
+
+    def __setattr__(self, name: str, value) -> None:
+        self.record[0][name] = value
+
+    def __repr__(self) -> str:
+        return f"StateView(mode={self.mode.name}, tau={self.tau:.3f}, reason={self.reason.name})"
 
 
 @dataclass(frozen=True)
@@ -71,38 +63,3 @@ class StepOut:
     state: State
     sent: bool
     events: list
-
-
-HISTORY = 256  # cycles of robot estimates kept (1 s at 4 ms: tracker latency is tens of ms)
-
-
-class PlanClock:
-    """Plan time tau advancing at the rate r in [0, 1] (1: the plan's own pace, 0: feed hold),
-    smoothed toward the state's target rate by ruckig (velocity interface, limits on the rate's
-    change ``accel`` 1/s^2 and ``jerk`` 1/s^3), tau clipped to the plan's duration (s)."""
-
-    def __init__(self, dt: float, accel: float, jerk: float, duration: float) -> None:
-        self.dt, self.duration = dt, duration
-        self._otg = ruckig.Ruckig(1, dt)
-        self._inp = ruckig.InputParameter(1)
-        self._out = ruckig.OutputParameter(1)
-        self._inp.control_interface = ruckig.ControlInterface.Velocity
-        self._inp.max_velocity = [10.0]
-        self._inp.max_acceleration = [accel]
-        self._inp.max_jerk = [jerk]
-
-    def advance(self, s: CorrectorState) -> None:
-        """One period: s.rate and s.rate_acc toward s.target_rate, s.tau on by rate * dt."""
-        inp, out = self._inp, self._out
-        if s.rate == s.target_rate and s.rate_acc == 0.0:  # at the target rate, at rest: ruckig keeps it (most cycles)
-            s.tau = min(s.tau + s.rate * self.dt, self.duration)
-            return
-        inp.current_position = [s.tau]
-        inp.current_velocity = [s.rate]
-        inp.current_acceleration = [s.rate_acc]
-        inp.target_velocity = [s.target_rate]
-        inp.target_acceleration = [0.0]
-        self._otg.update(inp, out)
-        s.rate = min(max(float(out.new_velocity[0]), 0.0), 1.0)
-        s.rate_acc = float(out.new_acceleration[0])
-        s.tau = min(s.tau + s.rate * self.dt, self.duration)

@@ -324,6 +324,91 @@ def box_qp_interior_kernel(H, g, lb, ub):
 
 
 @njit(cache=True)
+def _solve_free(H, g, x, free):
+    """x with its free entries replaced by the minimiser of the QP over them, the others held:
+    H_FF x_F = -(g_F + H_FB x_B) by Cholesky; ok False when H_FF is not positive definite."""
+    n = g.shape[0]
+    idx = np.empty(n, np.int64)
+    m = 0
+    for i in range(n):
+        if free[i]:
+            idx[m] = i
+            m += 1
+    Hf = np.empty((m, m))
+    rhs = np.empty(m)
+    for a in range(m):
+        i = idx[a]
+        s = -g[i]
+        for j in range(n):
+            if not free[j]:
+                s -= H[i, j] * x[j]
+        rhs[a] = s
+        for b in range(m):
+            Hf[a, b] = H[i, idx[b]]
+    y, ok = box_qp_interior_kernel(Hf, -rhs, np.full(m, -np.inf), np.full(m, np.inf))
+    out = x.copy()
+    for a in range(m):
+        out[idx[a]] = y[a]
+    return out, ok
+
+
+@njit(cache=True)
+def box_qp_active_set(H, g, lb, ub):
+    """min 1/2 x'H x + g'x subject to lb <= x <= ub, H positive definite (a few variables): the
+    primal active-set method from the feasible point nearest 0. Each pass solves the free
+    variables with the others at their bounds; a solution beyond a bound is cut back to it (that
+    bound joins the set), and at a solution within them the bound whose multiplier has the wrong
+    sign leaves. Returns (x, ok); ok False when H is not positive definite or it does not settle
+    (it settles in at most a few passes per variable)."""
+    n = g.shape[0]
+    x = np.minimum(np.maximum(np.zeros(n), lb), ub)
+    free = np.ones(n, np.bool_)
+    for i in range(n):
+        if lb[i] >= ub[i] or lb[i] > 0.0 or ub[i] < 0.0:
+            free[i] = False
+    for _ in range(10 * n + 10):
+        y, ok = _solve_free(H, g, x, free)
+        if not ok:
+            return x, False
+        # the longest step from x toward y that stays within the bounds
+        alpha, hit = 1.0, -1
+        for i in range(n):
+            if free[i]:
+                d = y[i] - x[i]
+                if d > 0.0 and y[i] > ub[i]:
+                    a = (ub[i] - x[i]) / d
+                elif d < 0.0 and y[i] < lb[i]:
+                    a = (lb[i] - x[i]) / d
+                else:
+                    continue
+                if a < alpha:
+                    alpha, hit = a, i
+        if hit >= 0:
+            for i in range(n):
+                if free[i]:
+                    x[i] += alpha * (y[i] - x[i])
+            x[hit] = ub[hit] if y[hit] > ub[hit] else lb[hit]
+            free[hit] = False
+            continue
+        x = y
+        # multipliers of the bounds held: the gradient there must push against its bound
+        worst, leave = 0.0, -1
+        for i in range(n):
+            if free[i] or lb[i] >= ub[i]:
+                continue
+            grad = g[i]
+            for j in range(n):
+                grad += H[i, j] * x[j]
+            wrong = -grad if x[i] <= lb[i] else grad  # at lb the gradient must be >= 0, at ub <= 0
+            if wrong > worst:
+                worst, leave = wrong, i
+        if leave < 0:
+            return x, True
+        free[leave] = True
+    return x, False
+
+
+@njit(cache=True)
 def ik_stream_step(q, M, X_NS, X_NT, p_target, z_target, q_ref, w_position, w_axis, w_reg, w_posture, q_min, q_max,
                    margin, v_max, dt):
     """One streaming IK step in one call: the chain's FK and Jacobian at q (chain_fk_jacobian), the
@@ -336,6 +421,22 @@ def ik_stream_step(q, M, X_NS, X_NT, p_target, z_target, q_ref, w_position, w_ax
     return dq, ok, H, g, lb, ub
 
 
+@njit(cache=True)
+def ik_stream_step_solved(q, M, X_NS, X_NT, p_target, z_target, q_ref, w_position, w_axis, w_reg, w_posture, q_min,
+                          q_max, margin, v_max, dt):
+    """``ik_stream_step`` solved to the end in one call: where a bound binds, the box QP by the
+    active-set method (``box_qp_active_set``). Returns (dq, ok): ok False only where no finite
+    step was found (H not positive definite)."""
+    dq, ok, H, g, lb, ub = ik_stream_step(q, M, X_NS, X_NT, p_target, z_target, q_ref, w_position, w_axis, w_reg, w_posture,
+                                          q_min, q_max, margin, v_max, dt)
+    if not ok:
+        dq, ok = box_qp_active_set(H, g, lb, ub)
+    for i in range(dq.shape[0]):
+        if not np.isfinite(dq[i]):
+            ok = False
+    return dq, ok
+
+
 
 @warms_up
 def _warm_up() -> None:
@@ -346,3 +447,4 @@ def _warm_up() -> None:
     H, g, lb, ub, _, _ = qp_pieces_kernel(q, X_WT, J, e3, e3, q, 1.0, 0.05, 1e-6, 1e-6, q - 1.0, q + 1.0, 0.0, np.ones(n), 0.004)
     box_qp_interior_kernel(H, g, lb, ub)
     ik_stream_step(q, M, X, X, e3, e3, q, 1.0, 0.05, 1e-6, 1e-6, q - 1.0, q + 1.0, 0.0, np.ones(n), 0.004)
+    box_qp_active_set(H, g, lb, ub)

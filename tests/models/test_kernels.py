@@ -9,7 +9,7 @@ import pytest
 
 from ronaf.compensation.precomp.ik import IKParams, box_qp_interior, errors_at, qp_pieces_at
 from ronaf.compensation.online.force import nearest_index
-from ronaf.compensation.online.safety import min_sq_distance
+from ronaf.compensation.online.envelope import min_sq_distance
 from ronaf.compensation.precomp.ik import box_qp_interior_kernel
 from ronaf.models.poses import blend_pose, point_in, relative_pose
 from ronaf.models.poses import invert_pose, make_pose, rot_x, rot_y, rot_z
@@ -293,6 +293,15 @@ def test_streaming_ik_step_is_the_ik_step(robot):
             np.testing.assert_allclose(ik.stream_step(q, target, X[:3, 2]), ik.step(q, target, X[:3, 2])[0], atol=1e-12)
 
 
+def limit_rate(current, desired, max_rate, dt, release_factor=1.0):
+    """current moved toward desired by at most max_rate dt (Euclidean), release_factor times more
+    where the correction shrinks: the rate limit of the force correction in numpy."""
+    d = desired - current
+    n = float(np.sqrt(d @ d))
+    step = max_rate * dt * (release_factor if float(desired @ desired) < float(current @ current) else 1.0)
+    return desired.copy() if n <= step else current + d * (step / n)
+
+
 def _force_correction_reference(p_I, p_cmd_rows, F_rows, u_rows, k, w, R_WI, t_WI, C, F_meas, F_pred_f, corr_force,
                                 corr_tracker, a, slow, fresh_running, min_sq, b_fast, b_slow, learnt, mode, along_min,
                                 max_step, release_factor, kappa=1.0, lateral_gain=0.0, corr_lateral=None):
@@ -321,16 +330,12 @@ def _force_correction_reference(p_I, p_cmd_rows, F_rows, u_rows, k, w, R_WI, t_W
             lead = lead - ((1.0 - along / fs) * float(lead @ u)) * u
         cf = slow * (p_plan_W - p_cmd) + lead
         if lateral_gain > 0:
-            from ronaf.compensation.online.safety import limit_rate
-
             wv = np.cross(R_WI[:, 2], u_rows[k])
             if fresh_running and np.linalg.norm(wv) >= 0.1:
                 wv = wv / np.linalg.norm(wv)
                 corr_lateral = limit_rate(corr_lateral, -lateral_gain * (C @ ((F_meas @ wv) * wv)), max_step, 1.0, release_factor)
             cf = cf + corr_lateral
     elif mode == 2 and fresh_running:
-        from ronaf.compensation.online.safety import limit_rate
-
         desired = (p_plan_W - p_cmd) - kappa * (C @ F_meas)
         u = u_rows[k]
         desired = desired - (desired @ u) * u

@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 
-from ronaf.compensation.online.safety import DRBMonitor
 from ronaf.compensation.calibration.registration import assess, expected_fre, expected_tre, frame_from_points, paired_point
 from ronaf.models.errors import CalibrationError
 from ronaf.models.robot import make_pose, rot_x, rot_y, rot_z
@@ -60,15 +59,3 @@ def test_frame_from_points_and_go_no_go():
     reg = paired_point(F, F)
     assert assess(reg, F, np.zeros(3), fle=0.2e-3).go
     assert not assess(reg, F, np.array([0.5, 0.5, 0]), fle=0.2e-3).go  # target far outside the fiducials
-
-
-def test_drb_monitor():
-    X = make_pose(rot_z(0.3), np.array([0.6, 0.1, 0.2]))
-    mon = DRBMonitor(X, max_translation=0.5e-3, max_rotation=np.radians(0.5))
-    assert not mon.check(X)[0]
-    moved = X.copy()
-    moved[:3, 3] += [0.0, 0.0006, 0.0]
-    ok, dt, _ = mon.check(moved)
-    assert ok and abs(dt - 0.6e-3) < 1e-12
-    turned = X @ make_pose(rot_x(np.radians(0.6)), np.zeros(3))
-    assert mon.check(turned)[0]

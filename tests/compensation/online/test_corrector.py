@@ -293,9 +293,7 @@ def test_nearest_rotation_equals_the_svd_projection():
 WARM_UP_CHECK = r"""
 import sys
 import numpy as np
-from ronaf.models import contact, jit, milling, poses, sensors, stiffness, chain
-from ronaf.compensation.online import force, safety
-from ronaf.compensation.precomp import ik
+from ronaf.models import jit
 from ronaf.compensation.online.corrector import Corrector
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
@@ -310,7 +308,7 @@ cfg = CorrectorConfig(limits=SafetyLimits(dt=plan.dt), X_MT=invert_pose(cell.X_T
 corr = Corrector(plan, cell.robot, cfg)
 corr.warm_up()
 jit.warm_up()  # what SimNode does for the cell
-dispatchers = {f"{m.__name__}.{k}": v for m in (contact, milling, poses, sensors, stiffness, chain, force, safety, ik)
+dispatchers = {f"{m.__name__}.{k}": v for m in list(sys.modules.values()) if m.__name__.startswith("ronaf.")
                for k, v in vars(m).items() if hasattr(v, "signatures")}
 before = {k: len(v.signatures) for k, v in dispatchers.items()}
 rec, _ = run(plan, cell, corr, 1.5)
@@ -379,30 +377,6 @@ def test_the_lead_along_the_feed_follows_the_smaller_ratio(plan_dir):
     assert abs(np.median(ratio) - 1.2 / 1.8) < 0.03, np.median(ratio)
     across = low[ib, 2] - fast[ia, 2]
     assert np.percentile(np.abs(across), 95) < 5e-6, np.percentile(np.abs(across), 95)
-
-
-def test_the_steady_feed_shortcut_is_what_ruckig_gives(plan_dir):
-    """At its target rate and at rest the plan clock skips ruckig: ruckig itself keeps such a state
-    exactly (same rate, zero acceleration), so the plan time advances by rate * dt either way."""
-    import ruckig
-
-    from ronaf.compensation.online.state import CorrectorState, PlanClock
-
-    plan = StreamPlan.from_dir(plan_dir)
-    clock = PlanClock(plan.dt, 4.0, 40.0, plan.duration)
-    otg, inp, out = ruckig.Ruckig(1, plan.dt), ruckig.InputParameter(1), ruckig.OutputParameter(1)
-    inp.control_interface = ruckig.ControlInterface.Velocity
-    inp.max_velocity, inp.max_acceleration, inp.max_jerk = [10.0], [4.0], [40.0]
-    s = CorrectorState()
-    for rate in (0.0, 1e-9, 0.2, 0.37, 1.0):
-        for tau in (0.0, 1.234, 0.5 * plan.duration):
-            inp.current_position, inp.current_velocity, inp.current_acceleration = [tau], [rate], [0.0]
-            inp.target_velocity, inp.target_acceleration = [rate], [0.0]
-            otg.update(inp, out)
-            assert out.new_velocity[0] == rate and out.new_acceleration[0] == 0.0
-            s.tau, s.rate, s.rate_acc, s.target_rate = tau, rate, 0.0, rate
-            clock.advance(s)
-            assert s.tau == min(tau + rate * plan.dt, plan.duration) and s.rate == rate
 
 
 def test_unloaded_margin_keeps_the_unloaded_burr_near_the_plan(plan_dir):

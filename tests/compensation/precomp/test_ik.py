@@ -81,3 +81,40 @@ def test_interior_shortcut_equals_the_qp_solution():
             np.testing.assert_allclose(J[:3] @ x, J[:3] @ ref, atol=1e-9)
             assert 0.5 * x @ H @ x + g @ x <= 0.5 * ref @ H @ ref + g @ ref + 1e-16
     assert n_in >= 25 and n_out >= 20
+
+
+def test_the_compiled_active_set_solves_the_box_qp_as_osqp_does():
+    """box_qp_active_set (the streaming step's solver where a bound binds): on the IK's own QPs
+    with the 4 ms step limit binding, and on random positive definite ones with bounds on both
+    sides and fixed variables, a feasible point at an objective no higher than OSQP's (to its
+    tolerance, 1e-9), the same burr motion within 1 nm on the IK's QPs."""
+    from ronaf.compensation.precomp.ik import IKParams, _Osqp, box_qp_active_set, qp_pieces
+
+    robot = Robot()
+    prm = IKParams(dt=0.004)
+    rng = np.random.default_rng(7)
+    q0 = robot.nominal_q.copy()
+    X, J = robot.fk_jacobian(q0)
+    f = lambda x, H, g: 0.5 * x @ H @ x + g @ x  # noqa: E731
+    bound = 0
+    for _ in range(40):
+        H, g, lb, ub, _, _ = qp_pieces(robot, q0, X[:3, 3] + rng.normal(size=3) * 60e-3, X[:3, 2], robot.nominal_q, prm)
+        x, ok = box_qp_active_set(H, g, lb, ub)
+        ref = np.clip(_Osqp(robot.nq).solve(H, g, lb, ub), lb, ub)  # OSQP meets its bounds to its tolerance
+        assert ok and np.all(x >= lb) and np.all(x <= ub)
+        bound += bool(np.any(np.isclose(x, lb) | np.isclose(x, ub)))
+        np.testing.assert_allclose(J[:3] @ x, J[:3] @ ref, atol=1e-9)
+        assert f(x, H, g) <= f(ref, H, g) + 1e-9 * abs(f(ref, H, g))
+    assert bound >= 30  # the step limit binds on most of these
+    for k in range(300):
+        A = rng.normal(size=(6, 6))
+        H = A @ A.T + 1e-3 * np.eye(6)
+        g = rng.normal(size=6) * 10.0
+        lb, ub = -rng.uniform(0, 1, 6), rng.uniform(0, 1, 6)
+        if k % 5 == 0:
+            lb[2] = ub[2] = 0.0  # a joint at its limit with no room either way
+        x, ok = box_qp_active_set(H, g, lb, ub)
+        ref = np.clip(_Osqp(6).solve(H, g, lb, ub), lb, ub)
+        assert ok and np.all(x >= lb) and np.all(x <= ub)
+        assert f(x, H, g) <= f(ref, H, g) + 1e-7 * (1.0 + abs(f(ref, H, g)))
+        np.testing.assert_allclose(x, ref, atol=1e-4)

@@ -213,7 +213,7 @@ def test_stalled_ft_transitions_at_their_cycle_counts(plans):
 
 
 def test_a_failing_cycle_ends_in_a_safe_state_and_the_node_takes_a_new_plan(plans, caplog):
-    """An exception inside a cycle (injected into the IK) is not just counted: the stream feed-holds
+    """An exception inside a cycle (injected into the compiled step) is not just counted: the stream feed-holds
     and stops with Reason.INTERNAL_ERROR and a status naming the exception, the traceback is
     logged, every cycle still sends a setpoint, and the streamer loads and runs a new plan."""
     plan = StreamPlan.from_dir(plans / "short")
@@ -227,8 +227,8 @@ def test_a_failing_cycle_ends_in_a_safe_state_and_the_node_takes_a_new_plan(plan
     try:
         st.command(Command.START)
         cycles(250)  # 1 s: running
-        ik = st.corrector.ik
-        real, calls = ik.stream_step, []
+        corr = st.corrector
+        real, calls = corr._kernel, []
 
         def broken(*a, **k):
             calls.append(1)
@@ -236,7 +236,7 @@ def test_a_failing_cycle_ends_in_a_safe_state_and_the_node_takes_a_new_plan(plan
                 raise FloatingPointError("injected: IK blew up")
             return real(*a, **k)
 
-        ik.stream_step = broken
+        corr._kernel = broken
         with caplog.at_level("ERROR", logger="ronaf.service"):
             sent = cycles(250)
         assert all(sp is not None and np.all(np.isfinite(sp.q)) for sp in sent)  # no gap at the controller
@@ -250,8 +250,7 @@ def test_a_failing_cycle_ends_in_a_safe_state_and_the_node_takes_a_new_plan(plan
         st.load(plan)
         st.command(Command.START)
         cycles(50)
-        ik = st.corrector.ik
-        ik.stream_step = lambda *a, **k: (_ for _ in ()).throw(RuntimeError("injected: always"))
+        st.corrector._kernel = lambda *a, **k: (_ for _ in ()).throw(RuntimeError("injected: always"))
         n0 = len(status)
         sent = cycles(5)
         new = status[n0:]

@@ -1,8 +1,8 @@
-"""The envelope test answers the same with or without the row hint (the hint only makes it faster)."""
+"""The envelope: the same answer with or without the row hint (the hint only makes it faster), and a point pulled back to its margin."""
 
 import numpy as np
 
-from ronaf.compensation.online.safety import Envelope
+from ronaf.compensation.online.envelope import Envelope
 
 
 def test_envelope_hint_gives_the_same_answer():
