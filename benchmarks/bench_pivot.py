@@ -11,7 +11,8 @@ import time
 import numpy as np
 
 from ronaf.compensation.calibration.pivot import pivot_calibration
-from ronaf.compensation.sim.sensors import SimTracker, TrackerConfig, pivot_motion
+from ronaf.compensation.sim.experiments import pivot_motion
+from ronaf.compensation.sim.tracker import SimTracker, TrackerConfig
 
 try:
     from sksurgerycalibration.algorithms.pivot import pivot_calibration as peer_pivot

@@ -1,15 +1,19 @@
 """The simulated milling cell: a compliant RX90 under a force, with servo, tracker and F/T sensor.
 
-Stepped with explicit time: ``step(q_set)`` advances one controller period dt. Nothing sleeps,
-nothing spawns threads; the same seed gives the same run.
+Stepped with explicit time: ``step(q_set)`` advances one controller period dt (compiled:
+``sim.step``). Nothing sleeps, nothing spawns threads; the same seed gives the same run.
 
 World model (frames of ARCHITECTURE.md):
 - the arm follows the joint setpoints through the servo; the burr centre actually sits at
-  p_WT = FK_true(q_act) + C_true(q_act, F) F_true, with F_true from a pluggable force source and
-  FK_true the arm's true kinematics (``arm``; the nominal robot's when none is given);
+  p_WT = FK_true(q_act) + C_true(q_act, F) F_true, with F_true from a force source and FK_true the
+  arm's true kinematics (``arm``; the nominal robot's when none is given);
 - the tool marker M is rigid with the burr (it sees the deflected tool), the optical tracker O is
   placed at X_WO, the patient DRB D at X_WD(t) (a slow drift can be scripted), a base DRB B at X_WB;
 - the F/T sensor S reports the wrench of F_true at T, 1 kHz, several samples per period.
+
+The force source is the stock the burr cuts (``MillingForce``, compiled with the rest of the period)
+or a force given from Python (``ConstantForce``, ``ForceProfile``, ``PathForce``) between the two
+compiled halves of the period.
 """
 
 from __future__ import annotations
@@ -19,23 +23,26 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from ronaf.compensation.sim.arm import arm_kinematics, arm_record
+from ronaf.compensation.sim.contact import MILL_DTYPE, milling_force, milling_moved
+from ronaf.compensation.sim.ftsensor import FTConfig, FTSample, SimFTSensor
+from ronaf.compensation.sim.servo import ServoController
+from ronaf.compensation.sim.step import (BODIES, CELL_DTYPE, CellRecords, Stock, cell_post, cell_pre, cell_reset, cell_step,
+                                         out_dtype)
+from ronaf.compensation.sim.tracker import DRAWS, MAX_BODIES, SimTracker, TrackerConfig, TrackerFrame, frames_per_cycle
 from ronaf.models.errors import RonafValueError
-from ronaf.compensation.sim.contact import ContactMaterial, milling_period_W
+from ronaf.models.jit import warms_up
 from ronaf.models.milling import CuttingForceModel, HeightMap
 from ronaf.models.robot import Robot, invert_pose, make_pose, rot_z
-from ronaf.compensation.sim.sensors import FTConfig, FTSample, ServoController, SimFTSensor, SimTracker, TrackerConfig, TrackerFrame, wrench_at_sensor
 from ronaf.models.stiffness import ComplianceModel, JointStiffness
 
-
-_NO_C = np.zeros((3, 3))  # the compiled period's stand-in when there is no compliance (rigid)
-_ZERO3 = np.zeros(3)
+BLOCK = 256  # periods of random draws taken at once
 
 
 class ForceSource(Protocol):
     """Force on the burr in W (N) at time t (s). ``p_WT`` (m) is where the burr centre is this period
     (the undeflected pose plus the deflection under the last force); ``X_WT`` is the undeflected
-    pose, whose motion is the machine's feed; ``C_W`` (m/N, 3x3) the arm's true compliance there.
-    A source may also define ``moved(t, p_WT)``: the cell calls it with where the burr really was."""
+    pose, whose motion is the machine's feed; ``C_W`` (m/N, 3x3) the arm's true compliance there."""
 
     def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None) -> np.ndarray: ...
 
@@ -89,12 +96,39 @@ def default_X_WO() -> np.ndarray:
     return make_pose(rot_z(np.pi), np.array([1.6, 0.3, 1.2]))
 
 
+class Draws:
+    """The random numbers a cell's periods draw, taken a block of periods at a time from the
+    sensors' own generators (the same sequence as one period at a time): per period the F/T's normals
+    (samples x 9), its vibration's (samples x 3) and the tracker's (frames x bodies x DRAWS)."""
+
+    def __init__(self, ft: SimFTSensor, tracker: SimTracker, n_ft: int, frames: int, block: int = BLOCK) -> None:
+        self.ft, self.tracker, self.n_ft, self.frames, self.block = ft, tracker, n_ft, frames, block
+        self.k = block
+
+    def refill(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The next n periods' numbers (z_ft (n, samples, 9), z_vib (n, samples, 3), d_tr (n, frames,
+        MAX_BODIES, DRAWS))."""
+        z_ft = self.ft.rng.standard_normal((n, self.n_ft, 9))
+        z_vib = self.ft.vib_rng.standard_normal((n, self.n_ft, 3)) if self.ft.vib_rng is not None else np.zeros((n, self.n_ft, 3))
+        d = np.empty((n, self.frames, MAX_BODIES, DRAWS))
+        d[..., :2] = self.tracker.rng.random((n, self.frames, MAX_BODIES, 2))
+        d[..., 2:] = self.tracker.rng.standard_normal((n, self.frames, MAX_BODIES, 6))
+        return z_ft, z_vib, d
+
+    def next(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One period's numbers."""
+        if self.k >= self.block:
+            self._blk, self.k = self.refill(self.block), 0
+        k, self.k = self.k, self.k + 1
+        return self._blk[0][k], self._blk[1][k], self._blk[2][k]
+
+
 @dataclass
 class SimCell:
     """The simulated cell. ``robot`` is the nominal arm the controller and the encoders know;
     ``arm`` its true kinematics (``sim.truearm.TrueArm``; None: the nominal ones), ``compliance``
-    its true compliance (a model with ``compliance_under(X_WT, J, F_W)`` is asked for the secant
-    compliance under the last period's force); ``force`` the true force source."""
+    its true compliance (``sim.truearm.TrueCompliance``, or one of ronaf's own models for a world of
+    ronaf's structure); ``force`` the true force source."""
 
     robot: Robot = field(default_factory=Robot)
     arm: object | None = None
@@ -111,28 +145,55 @@ class SimCell:
     drift: Callable[[float], np.ndarray] | None = None
     servo_delay_cycles: int = 1
     servo_gain: float = 1.0
-    # produce only the newest F/T sample of each period (the others are skipped, their counters
-    # still advance): for consumers that read nothing else (the dry run's lockstep); the sample's
-    # distribution is the same (the bias walks over the whole period, the noise is per sample)
-    ft_newest_only: bool = False
 
     def __post_init__(self) -> None:
         ss = np.random.SeedSequence(self.seed)
         r_tr, r_ft = (np.random.default_rng(s) for s in ss.spawn(2))
         self.servo = ServoController(self.dt, self.robot.v_max, self.servo_delay_cycles, self.servo_gain)
-        self.tracker = SimTracker(self.tracker_config, r_tr)
+        self.tracker = SimTracker(self.tracker_config, r_tr, bodies=BODIES)
         self.ft = SimFTSensor(self.ft_config, r_ft)
-        self.t = 0.0
-        self.F_W = np.zeros(3)
-        self._X_WT_actual: np.ndarray | None = None
-        self._kin = self.arm if self.arm is not None else self.robot
-        self._under = getattr(self.compliance, "compliance_under", None)
+        self.n_ft = max(1, int(round(self.dt * self.ft_config.rate_hz)))
+        self.draws = Draws(self.ft, self.tracker, self.n_ft, frames_per_cycle(self.tracker_config, self.dt))
+        self._cell = np.zeros(1, CELL_DTYPE)
+        self._out = np.zeros(1, out_dtype(self.robot.nq, self.n_ft))
+        self._arm_for = None
+
+    # the cell's records: what the compiled period reads (the placements are the fields' current values)
+    def records(self) -> CellRecords:
+        """The cell's parts as records for the compiled period (sim.step.CellRecords), the cell's
+        settings taken from its fields as they are now."""
+        c = self._cell[0]
+        c["dt"], c["X_WO"], c["X_OW"], c["X_TM"], c["X_WB"], c["X_WD0"] = (
+            self.dt, self.X_WO, invert_pose(self.X_WO), self.X_TM, self.X_WB, self.X_WD0)
+        c["n_ft"] = self.n_ft
+        d = self.drift
+        linear = d is not None and hasattr(d, "d") and hasattr(d, "T")
+        c["drift_on"] = linear
+        if linear:
+            c["drift_d"], c["drift_T"] = d.d, d.T
+        key = (id(self.arm), id(self.compliance))
+        if self._arm_for != key:
+            self._arm = arm_record(self.robot, self.arm, self.compliance)
+            self._arm_for = key
+        mill = self.force.record if isinstance(self.force, MillingForce) else np.zeros(1, MILL_DTYPE)
+        return CellRecords(self._cell, self.servo.record, self._arm, self.ft.record, self.tracker.record, mill)
+
+    @property
+    def t(self) -> float:
+        return float(self._cell[0]["t"])
+
+    @property
+    def F_W(self) -> np.ndarray:
+        return self._cell[0]["F_W"].copy()
 
     def reset(self, q0: np.ndarray) -> None:
         """Put the arm at q0 (rad) at rest; the clock and the sensors run on."""
-        self.servo.reset(q0)
-        self.F_W = np.zeros(3)
-        self._X_WT_actual = self._kin.fk_sensor_jacobian(self.servo.q)[1]
+        r = self.records()
+        cell_reset(r.cell[0], r.servo[0], r.arm[0], np.asarray(q0, float))
+
+    def true_fk(self, q: np.ndarray) -> np.ndarray:
+        """The burr's true pose X_WT (4x4, m) at the joints q (the arm's true kinematics)."""
+        return arm_kinematics(self.records().arm[0], np.asarray(q, float))[1]
 
     def guide_burr_to(self, p_W: np.ndarray, R_WT: np.ndarray, q_seed: np.ndarray, iterations: int = 4,
                       axis_only: bool = True) -> np.ndarray:
@@ -144,63 +205,42 @@ class SimCell:
         q = np.asarray(q_seed, float)
         for _ in range(iterations):
             q = self.robot.ik_pose(make_pose(R_WT, target), q, axis_only=axis_only)
-            target -= self._kin.fk_sensor_jacobian(q)[1][:3, 3] - p_W
+            target -= self.true_fk(q)[:3, 3] - p_W
         return q
 
     def X_WD(self, t: float) -> np.ndarray:
         """True patient DRB pose at time t (with the scripted drift, a 4x4 applied in W)."""
-        if self.drift is None:
-            return self.X_WD0
-        memo = self.__dict__.get("_X_WD_memo")
-        if memo is None or memo[0] != t or memo[1] is not self.X_WD0:  # asked several times per period
-            memo = self.__dict__["_X_WD_memo"] = (t, self.X_WD0, self.drift(t) @ self.X_WD0)
-        return memo[2]
-
-    def _X_OW(self) -> np.ndarray:
-        """The base in the tracker frame (the inverse of X_WO, kept while X_WO is the same object)."""
-        memo = self.__dict__.get("_X_OW_memo")
-        if memo is None or memo[0] is not self.X_WO:
-            memo = self.__dict__["_X_OW_memo"] = (self.X_WO, invert_pose(self.X_WO))
-        return memo[1]
-
-    def _kinematics(self, q_act: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(X_WS, X_WT undeflected, C_W true) at the actual joints, from one kinematics pass."""
-        X_WS, X_WT, J = self._kin.fk_sensor_jacobian(q_act)
-        if self._under is not None:
-            return X_WS, X_WT, self._under(X_WT, J, self.F_W)
-        return X_WS, X_WT, self.compliance.compliance_from_fk(X_WT, J)
+        return self.X_WD0 if self.drift is None else self.drift(t) @ self.X_WD0
 
     def step(self, q_set: np.ndarray) -> CellStep:
         """Advance one period dt with joint setpoint q_set (rad)."""
-        if self._X_WT_actual is None:
-            self.reset(q_set)
-        q_act = self.servo.step(q_set)
-        t1 = self.t + self.dt
-        # Semi-implicit coupling: the burr sits at the undeflected pose plus the deflection under the
-        # last force; the force of this period follows from there.
-        X_WS, X_nominal, C_W = self._kinematics(q_act)
-        p_guess = X_nominal[:3, 3] + C_W @ self.F_W
-        F = np.asarray(self.force.force_W(t1, p_guess, X_nominal, C_W), dtype=float)
-        X_act = X_nominal.copy()
-        X_act[:3, 3] += C_W @ F
-        moved = getattr(self.force, "moved", None)
-        if moved is not None:
-            moved(t1, X_act[:3, 3])
-        X_WS[:3, 3] += X_act[:3, 3] - X_nominal[:3, 3]
-        n_ft = max(1, int(round(self.dt * self.ft.config.rate_hz)))
-        if self.ft_newest_only:
-            ft = [self.ft.sample_force(t1, F, X_WS, X_act[:3, 3], skipped=n_ft - 1)]
+        q_set = np.asarray(q_set, float)
+        if not np.isfinite(q_set).all():
+            raise RonafValueError("the simulated cell's setpoint contains NaN or inf")
+        r = self.records()
+        c, out = r.cell[0], self._out[0]
+        z_ft, z_vib, d_tr = self.draws.next()
+        t1 = float(c["t"]) + self.dt
+        X_WD = np.asarray(self.X_WD(t1), float)
+        if isinstance(self.force, MillingForce):
+            cell_step(r, self.force.stock_arrays(), q_set, X_WD, z_ft, z_vib, d_tr, out)
         else:
-            w_true = wrench_at_sensor(F, X_WS, X_act[:3, 3])
-            ft = [self.ft.sample(self.t + (k + 1) * self.dt / n_ft, w_true) for k in range(n_ft)]
-        poses = {}
-        if self.tracker.due(t1):  # the true poses only when a frame is captured (60 Hz of 250 Hz)
-            X_OW = self._X_OW()
-            poses = {"tool": X_OW @ X_act @ self.X_TM, "patient": X_OW @ self.X_WD(t1), "base": X_OW @ self.X_WB}
-        frames = self.tracker.step(t1, poses)
-        self.t, self.F_W, self._X_WT_actual = t1, F, X_act
-        return CellStep(t1, self.servo.encoders(), X_act, F, ft, frames, X_act[:3, 3] - X_nominal[:3, 3])
+            cell_pre(c, r.servo[0], r.arm[0], q_set)
+            F = np.asarray(self.force.force_W(t1, c["p_guess"].copy(), c["X_nom"].copy(), c["C_W"].copy()), float)
+            cell_post(r, _NO_STOCK, False, F, X_WD, z_ft, z_vib, d_tr, out)
+        return self._cell_step(out)
 
+    def _cell_step(self, o) -> CellStep:
+        ft = [FTSample(int(o["ft_counter"][k]), float(o["ft_t"][k]), o["ft_w"][k].copy(), bool(o["ft_over"][k]))
+              for k in range(self.n_ft)]
+        lat = self.tracker_config.latency
+        frames = [TrackerFrame(int(o["tr_frame"][i]), float(o["tr_t"][i]), float(o["tr_t"][i]) + lat, BODIES[int(o["tr_body"][i])],
+                               o["tr_X"][i].copy() if o["tr_visible"][i] else None) for i in range(int(o["n_tr"]))]
+        return CellStep(float(o["t"]), o["q_meas"].copy(), o["X_act"].copy(), o["F_W"].copy(), ft, frames,
+                        o["deflection"].copy())
+
+
+_NO_STOCK = Stock(np.zeros((1, 1)), np.ones((1, 1)), np.full((1, 1), -1.0), np.array([0.0, 0.0, 1e-4]))
 
 
 class PathForce:
@@ -246,101 +286,102 @@ class MillingForce:
     part k_axial f along +z of I, u the feed direction), with the constants of the simulated world's
     bone, the cross-section A the burr really engages (weighted by the bone's density where a
     ``density`` grid, a cancellous layer below ``t_cort`` or the skull's ``inner`` surface with its
-    inner table ``t_inner`` thick over soft tissue of relative density ``rho_soft`` is given) and the chip thickness its real
-    speed, plus a wall-normal part ``k_radial`` f on side engagement (``sim.contact._radial``). A quasi-static compliant arm couples all three to
-    the force, and each period is solved so that none of them feeds back within the period:
+    inner table ``t_inner`` thick over soft tissue of relative density ``rho_soft`` is given) and the
+    chip thickness its real speed, plus a wall-normal part ``k_radial`` f on side engagement
+    (``sim.contact._radial``). A quasi-static compliant arm couples all three to the force, and each
+    period is solved so that none of them feeds back within the period (sim.contact.milling_period,
+    docs/MILLING.md): f follows df/dt = (v_arm - v(f, A)) / c along the direction u the burr really
+    moves in relative to the bone, A is the extra stock a short probe step along u would remove, and
+    u and f are one fixed point per period (``iterations`` passes at most; where it does not settle
+    the first pass stands and ``unsettled`` counts the period).
 
-    - f (along u) follows  df/dt = (v_arm - v(f, A)) / c : the burr's real speed along u is v(f, A),
-      the cutting model inverted, and the arm's drive v_arm beyond it winds up the deflection
-      (c = compliance along u per unit of f). Integrated explicitly and clipped at the equilibrium
-      f(A, v_arm): no overshoot, and a rigid arm (c -> 0) gives the equilibrium at once. At a
-      standstill the rubbing (edge) force creeps away at ``v_creep``.
-    - u is the direction the burr really moves in, relative to the bone: it solves
-      p_k - p_(k-1) = lambda u, lambda >= 0, with p_k = the arm's position plus C F(f, u) (a 3x3
-      secular equation; kept from the last period while the burr does not advance, and while it is
-      loaded above ``f_turn`` it cannot turn by more than 60 degrees: a loaded burr sits against the
-      stock, and an arm backing off along the feed unloads the spring (df = drive / c) instead of
-      moving the burr back). The axial part fades out as the feed turns vertical (a plunge pushes
-      straight back along the tool axis).
-    - A is the extra stock a short probe step along u from where the burr is would remove: a burr
-      pushed out of the bed cuts less.
-    - u and f are one fixed point per period (``iterations`` passes at most): u is solved with the
-      feed force and the axial force the period ends at, so the burr's whole step lies along the
-      direction its force opposes, also while the axial force lifts it; where it does not settle,
-      the first pass (from the forces of the period before) stands and ``unsettled`` counts the
-      period (with ``iterations=1``, that first pass every period).
-      Compiled: ``sim.contact.milling_period``.
+    ``X_DI``: the implant frame in the patient reference's (its pose X_WI(t) = X_WD(t) X_DI follows
+    the reference the cell moves; for a cell without one, X_WI itself). The cut is committed where
+    the cell says the burr was (``moved``), so ``stock`` ends as the milled surface.
+    ``model.scale`` is the true over nominal force."""
 
-    The cut is committed where the cell says the burr was (``moved``), so ``stock`` ends as the milled
-    surface. ``model.scale`` is the true over nominal force."""
-
-    def __init__(self, stock: HeightMap, X_WI: np.ndarray | Callable[[float], np.ndarray], model: CuttingForceModel,
-                 dt: float, probe: float = 0.1e-3, v_creep: float = 0.05e-3, f_turn: float = 1.0,
-                 iterations: int = 8, k_radial: float = 0.0, density: np.ndarray | None = None, t_cort: float = 1.5e-3,
-                 rho_canc: float = 1.0, inner: np.ndarray | None = None, t_inner: float = 1.0e-3,
-                 rho_soft: float = 0.02) -> None:
+    def __init__(self, stock: HeightMap, X_DI: np.ndarray, model: CuttingForceModel, dt: float, probe: float = 0.1e-3,
+                 v_creep: float = 0.05e-3, f_turn: float = 1.0, iterations: int = 8, k_radial: float = 0.0,
+                 density: np.ndarray | None = None, t_cort: float = 1.5e-3, rho_canc: float = 1.0,
+                 inner: np.ndarray | None = None, t_inner: float = 1.0e-3, rho_soft: float = 0.02) -> None:
         if not (dt > 0 and probe > 0 and v_creep > 0 and iterations >= 1):
             raise RonafValueError("MillingForce: dt, probe and v_creep must be > 0, iterations >= 1")
         if density is not None and np.shape(density) != stock.h.shape:
             raise RonafValueError(f"MillingForce: density grid {np.shape(density)} is not the stock's {stock.h.shape}")
         if inner is not None and np.shape(inner) != stock.h.shape:
             raise RonafValueError(f"MillingForce: inner-surface grid {np.shape(inner)} is not the stock's {stock.h.shape}")
-        self.stock, self.model, self.dt, self.probe, self.v_creep, self.f_turn = stock, model, dt, probe, v_creep, f_turn
-        self.iterations = int(iterations)
+        self.stock, self.model = stock, model
         layered = density is not None or rho_canc != 1.0 or inner is not None
         self.density = np.ascontiguousarray(density, float) if density is not None else np.ones_like(stock.h)
         # the skull's inner surface (z of I, m) under each cell; a metre down where there is none
         self.inner = np.ascontiguousarray(inner, float) if inner is not None else np.full_like(stock.h, -1.0)
-        m = model.material  # the cutting parameters as the compiled period takes them
-        self._mat = ContactMaterial(m.k_c, m.v_ref, m.exponent, m.k_axial, m.k_edge, model.scale, model.tool_radius, v_creep,
-                                    float(k_radial), 1.0 if layered else 0.0, float(t_cort), float(rho_canc), float(t_inner),
-                                    float(rho_soft))
-        self.unsettled = 0  # periods whose (u, f) did not settle within the iterations
-        self.periods = 0  # periods solved (all but the first)
-        self._X_WI = X_WI if callable(X_WI) else (lambda t, X=np.asarray(X_WI, float): X)
-        self._X_WI_memo: tuple[float, np.ndarray] | None = None
-        self._last: np.ndarray | None = None  # undeflected burr centre (I) last period
-        self._p_act: np.ndarray | None = None  # actual burr centre (I) last period
-        self.u = np.array([0.0, 0.0, -1.0])  # feed direction (I)
-        self.f = 0.0  # feed-opposing force magnitude, N
-        self.A = 0.0  # engagement, m^2
+        self.record = np.zeros(1, MILL_DTYPE)
+        r, m = self.record[0], model.material
+        for k, v in (("k_c", m.k_c), ("v_ref", m.v_ref), ("exponent", m.exponent), ("k_axial", m.k_axial),
+                     ("k_edge", m.k_edge), ("scale", model.scale), ("tool_radius", model.tool_radius), ("v_creep", v_creep),
+                     ("k_radial", k_radial), ("layered", 1.0 if layered else 0.0), ("t_cort", t_cort), ("rho_canc", rho_canc),
+                     ("t_in", t_inner), ("rho_soft", rho_soft), ("dt", dt), ("probe", probe), ("f_turn", f_turn),
+                     ("iterations", iterations)):
+            r[k] = v
+        r["X_DI"] = np.asarray(X_DI, float)
+        r["u"] = (0.0, 0.0, -1.0)
 
-    def _X_WI_at(self, t: float) -> np.ndarray:
-        """X_WI at time t, kept for the period (force_W and moved ask for the same t)."""
-        memo = self._X_WI_memo
-        if memo is None or memo[0] != t:
-            memo = self._X_WI_memo = (t, self._X_WI(t))
-        return memo[1]
+    def stock_arrays(self) -> Stock:
+        s = self.stock
+        return Stock(s.h, self.density, self.inner, np.array([s.x0, s.y0, s.res]))
 
-    def _to_I(self, t: float, p_W: np.ndarray) -> np.ndarray:
-        X = self._X_WI_at(t)
-        return X[:3, :3].T @ (p_W - X[:3, 3])
+    @property
+    def unsettled(self) -> int:
+        """Periods whose (u, f) did not settle within the iterations."""
+        return int(self.record[0]["unsettled"])
 
-    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None) -> np.ndarray:
-        if self._last is None:
-            self._last = self._to_I(t, X_WT[:3, 3])
-            return np.zeros(3)
-        X_WI = self._X_WI_at(t)
-        # u and f together (compiled: sim.contact.milling_period, in W: milling_period_W): the
-        # direction is solved with the feed and the axial force the period ends at, so that the
-        # burr's step (the arm's drive plus the change of its deflection under both) lies along u.
-        # With the force of the period before for both, a force that winds up along one axis moved
-        # a cross-coupled arm sideways through the bone with no resistance, and an arm that moved to
-        # cancel that (a compensation) appeared to cut sideways; with the axial force of the period
-        # before, a burr its growing axial force lifted was cut as if it moved level. Where the
-        # fixed point does not settle within ``iterations`` passes, the first pass stands.
-        has_p, has_C, st = self._p_act is not None, C_W is not None, self.stock
-        F, self._last, u, f, A, settled = milling_period_W(
-            st.h, self.density, self.inner, st.x0, st.y0, st.res, X_WI, X_WT[:3, 3], p_WT, self._p_act if has_p else _ZERO3, has_p,
-            C_W if has_C else _NO_C, has_C, self.u, self.f, self._last, self._mat, self.dt, self.probe, self.f_turn,
-            self.iterations)
-        self.periods += 1
-        if not settled:
-            self.unsettled += 1
-        self.u, self.f, self.A = u, f, A
-        return F
+    @property
+    def periods(self) -> int:
+        """Periods solved (all but the first)."""
+        return int(self.record[0]["periods"])
 
-    def moved(self, t: float, p_WT: np.ndarray) -> None:
+    @property
+    def u(self) -> np.ndarray:
+        """The feed direction (I)."""
+        return self.record[0]["u"].copy()
+
+    @property
+    def f(self) -> float:
+        """The feed-opposing force magnitude (N)."""
+        return float(self.record[0]["f"])
+
+    @property
+    def A(self) -> float:
+        """The engagement (m^2)."""
+        return float(self.record[0]["A"])
+
+    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None,
+                X_WD: np.ndarray | None = None) -> np.ndarray:
+        """The period's force (N, W) for a burr undeflected at X_WT, expected at p_WT (m, W), on an arm
+        of compliance C_W; ``X_WD`` the patient reference's pose (None: it stays at the identity)."""
+        s = self.stock_arrays()
+        X_WI = (np.eye(4) if X_WD is None else np.asarray(X_WD, float)) @ self.record[0]["X_DI"]
+        has_C = C_W is not None
+        return milling_force(self.record[0], s.h, s.rho, s.zin, s.grid[0], s.grid[1], s.grid[2], X_WI,
+                             np.asarray(X_WT, float)[:3, 3].copy(), np.asarray(p_WT, float), np.asarray(C_W, float)
+                             if has_C else np.zeros((3, 3)), has_C)
+
+    def moved(self, t: float, p_WT: np.ndarray, X_WD: np.ndarray | None = None) -> None:
         """Cut the stock where the burr centre really was (W, m)."""
-        self._p_act = self._to_I(t, p_WT)
-        self.stock.cut_ball(self._p_act, self.model.tool_radius)
+        s = self.stock
+        X_WI = (np.eye(4) if X_WD is None else np.asarray(X_WD, float)) @ self.record[0]["X_DI"]
+        milling_moved(self.record[0], s.h, s.x0, s.y0, s.res, X_WI, np.asarray(p_WT, float))
+
+
+@warms_up
+def _warm_up() -> None:
+    """The cell's period with a force from Python and with the stock, compiled or loaded."""
+    from ronaf.models.milling import BONE
+
+    cell = SimCell(tracker_config=TrackerConfig(absolute_error=1e-4), ft_config=FTConfig(vibration_rms=1.0))
+    q = cell.robot.nominal_q
+    cell.step(q)
+    stock = HeightMap.flat(np.array([-1e-3, -1e-3]), np.array([1e-3, 1e-3]))
+    cell.force = MillingForce(stock, np.eye(4), CuttingForceModel(BONE), cell.dt, density=np.ones_like(stock.h))
+    cell.step(q)
+    cell.step(q)

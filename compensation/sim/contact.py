@@ -259,6 +259,55 @@ def milling_period_W(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float,
 
 
 
+# The burr's contact with the stock as the cell keeps it: the cutting constants (ContactMaterial's
+# fields, so the kernels above read either), the period's solver settings and the implant frame in
+# the patient reference's (X_DI: the stock moves with the patient), and the state carried from period
+# to period (the undeflected burr centre and the actual one in I, the feed direction, the feed force,
+# the engagement, the periods solved and those whose fixed point did not settle).
+MILL_DTYPE = np.dtype([(k, "f8") for k in ContactMaterial._fields] + [
+    ("dt", "f8"), ("probe", "f8"), ("f_turn", "f8"), ("iterations", "i8"), ("X_DI", "f8", (4, 4)),
+    ("last", "f8", (3,)), ("has_last", "u1"), ("p_act", "f8", (3,)), ("has_p", "u1"), ("u", "f8", (3,)), ("f", "f8"),
+    ("A", "f8"), ("periods", "i8"), ("unsettled", "i8")], align=True)
+
+
+@njit(cache=True)
+def _to_I(X_WI: np.ndarray, p_W: np.ndarray) -> np.ndarray:
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = X_WI[0, i] * (p_W[0] - X_WI[0, 3]) + X_WI[1, i] * (p_W[1] - X_WI[1, 3]) + X_WI[2, i] * (p_W[2] - X_WI[2, 3])
+    return out
+
+
+@njit(cache=True)
+def milling_force(m, h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray,
+                  n_W: np.ndarray, p_W: np.ndarray, C_W: np.ndarray, has_C: bool) -> np.ndarray:
+    """The true cutting force (N, W) of one period (sim.cell.MillingForce): n_W the undeflected burr
+    centre, p_W where it is estimated to be, C_W the arm's compliance (m/N, W), X_WI the implant frame
+    this period; the contact state carried in the record m (MILL_DTYPE)."""
+    if not m.has_last:
+        m.last[:] = _to_I(X_WI, n_W)
+        m.has_last = True
+        return np.zeros(3)
+    C = C_W if has_C else np.zeros((3, 3))
+    F, n_I, u, f, A, settled = milling_period_W(h, rho, zin, x0, y0, res, X_WI, n_W, p_W, m.p_act.copy(), m.has_p, C, has_C,
+                                                m.u.copy(), m.f, m.last.copy(), m, m.dt, m.probe, m.f_turn, m.iterations)
+    m.last[:] = n_I
+    m.periods += 1
+    if not settled:
+        m.unsettled += 1
+    m.u[:] = u
+    m.f, m.A = f, A
+    return F
+
+
+@njit(cache=True)
+def milling_moved(m, h: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, p_W: np.ndarray) -> None:
+    """Cut the stock where the burr centre really was (W, m) this period."""
+    m.p_act[:] = _to_I(X_WI, p_W)
+    m.has_p = True
+    ball_cut(h, x0, y0, res, m.p_act[0], m.p_act[1], m.p_act[2], m.tool_radius, True)
+
+
 @warms_up
 def _warm_up() -> None:
     X, e3 = np.eye(4), np.array([0.0, 0.0, 1.0])

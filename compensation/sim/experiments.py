@@ -18,7 +18,7 @@ from ronaf.compensation.calibration.pivot import PivotResult, pivot_calibration,
 from ronaf.compensation.calibration.registration import Registration, robot_tracker
 from ronaf.compensation.sim.cell import ConstantForce, SimCell
 from ronaf.models.errors import CalibrationError
-from ronaf.models.poses import make_pose, rot_x, rot_z
+from ronaf.models.poses import make_pose, rot_x, rot_z, rotvec_to_R
 
 
 # The stiffness experiment's plan: five poses about the milling pose that move joints 4-6 enough for
@@ -26,6 +26,27 @@ from ronaf.models.poses import make_pose, rot_x, rot_z
 PUSH_OFFSETS_DEG = ((0, 0, 0, 0, 0, 0), (20, -10, 10, 30, 10, -30), (-20, 10, -15, -30, -10, 30),
                     (10, 15, -20, 60, 20, 45), (-10, -15, 20, -45, -15, -60))
 PUSH_DIRECTIONS = np.vstack([np.eye(3), -np.eye(3), np.array([[1, 1, 0], [0, 1, 1], [1, 0, 1]]) / np.sqrt(2)])
+
+
+def pivot_motion(tip_M: np.ndarray, pivot_O: np.ndarray, n: int, cone_deg: float, rng: np.random.Generator,
+                 axis_O: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+    """True marker poses X_OM (n, 4, 4) of a tool pivoting about its tip: orientations drawn within
+    a cone of half-angle ``cone_deg`` about ``axis_O`` (the marker's z), with a random twist, and the
+    marker placed so that X_OM @ tip_M = pivot_O (m)."""
+    axis_O = np.asarray(axis_O, float) / np.linalg.norm(axis_O)
+    a = rng.uniform(0, 1, n) ** 0.5 * np.radians(cone_deg)
+    b = rng.uniform(0, 2 * np.pi, n)
+    tw = rng.uniform(-0.5, 0.5, n)
+    # base rotation taking z to axis_O
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(z, axis_O)
+    R0 = rotvec_to_R(v / max(np.linalg.norm(v), 1e-15) * np.arccos(np.clip(z @ axis_O, -1, 1))) if np.linalg.norm(v) > 1e-12 else np.eye(3)
+    X = np.empty((n, 4, 4))
+    for i in range(n):
+        tilt = rotvec_to_R(a[i] * np.array([np.cos(b[i]), np.sin(b[i]), 0.0]))
+        R = R0 @ tilt @ rotvec_to_R(np.array([0.0, 0.0, tw[i]]))
+        X[i] = make_pose(R, pivot_O - R @ tip_M)
+    return X
 
 
 def push_poses(q0: np.ndarray) -> list[np.ndarray]:

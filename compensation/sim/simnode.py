@@ -51,8 +51,6 @@ class SimNode:
                  sensors: tuple[str, ...] = ("robot", "ft", "tracker")) -> None:
         warm_up_kernels()  # the cell's stock and feed-direction kernels, before the first period
         self.ft_latest_only = ft_latest_only
-        if ft_latest_only:
-            sim.ft_newest_only = True  # the samples that would not be published are not produced either
         self.session, self.sim, self.cell = session, sim, cell
         self.recorder = recorder
         self.ft_enabled = ft_enabled or (lambda t: True)

@@ -1,7 +1,7 @@
 """The simulated world's parameters: what the simulated cell's truth is made of, as presets.
 
 Only the simulated cell reads these (``sim.truearm``, ``sim.cell``, ``sim.contact``,
-``sim.sensors``); the planner and the compensation never do. Three presets:
+``sim.ftsensor``, ``sim.tracker``); the planner and the compensation never do. Three presets:
 
 - ``ideal``: the world earlier dry runs used: exact kinematics, the true compliance a scalar times
   the joint model ronaf identifies, the planner's cutting law times a scalar, sensors without

@@ -12,7 +12,8 @@ from ronaf.compensation.sim.cell import MillingForce, SimCell
 from ronaf.models.milling import CuttingForceModel, HeightMap
 from ronaf.models.poses import invert_pose, make_pose
 from ronaf.models.robot import Robot
-from ronaf.compensation.sim.sensors import FTConfig, TrackerConfig
+from ronaf.compensation.sim.ftsensor import FTConfig
+from ronaf.compensation.sim.tracker import TrackerConfig
 from ronaf.compensation.sim.simworld import WorldParams, world_params
 from ronaf.compensation.sim.truearm import TrueArm, TrueCompliance
 
@@ -95,11 +96,9 @@ def attach_true_force(cell: SimCell, plan: StreamPlan, X_WI_true: np.ndarray, wo
                       tool_radius: float) -> HeightMap:
     """Make the cell's force the world's cutting law on the bone the burr really meets, in the
     implant frame that moves with the patient's DRB; return the stock."""
-    X_DW0 = invert_pose(cell.X_WD0)
-    X_WI_at = lambda t: cell.X_WD(t) @ X_DW0 @ X_WI_true  # noqa: E731
     stock = true_stock(plan, tool_radius)
     model = CuttingForceModel(true_material(world, material), tool_radius, world.force_scale)
-    cell.force = MillingForce(stock, X_WI_at, model, plan.dt, k_radial=world.radial_ratio,
+    cell.force = MillingForce(stock, invert_pose(cell.X_WD0) @ X_WI_true, model, plan.dt, k_radial=world.radial_ratio,
                               density=density_grid(stock, world, _streams(world)[2]), t_cort=world.cortical_mm * MM,
                               rho_canc=world.cancellous_density, inner=inner_surface_grid(stock, world),
                               t_inner=world.inner_cortex_mm * MM, rho_soft=world.soft_tissue_density)

@@ -211,9 +211,10 @@ def test_secular_direction_solves_the_step_equation():
 
 
 def test_sensor_kernels_match_numpy():
-    """The F/T reading (wrench at the sensor, bias walk, noise, clipping, quantisation) and the
-    tracker's noisy pose against the same arithmetic in numpy."""
-    from ronaf.compensation.sim.sensors import ft_reading, ft_reading_of_force, noisy_pose
+    """The F/T reading (wrench at the sensor, bias walk, vibration, noise, clipping, quantisation) and
+    the tracker's noisy pose against the same arithmetic in numpy."""
+    from ronaf.compensation.sim.ftsensor import FT_DTYPE, ft_sample, wrench_in_S
+    from ronaf.compensation.sim.tracker import noisy_pose
     from ronaf.models.poses import rotvec_to_R
 
     rng = np.random.default_rng(4)
@@ -221,24 +222,29 @@ def test_sensor_kernels_match_numpy():
         X_WS = make_pose(rot_z(rng.uniform(-3, 3)) @ rot_x(rng.uniform(-3, 3)), rng.normal(0, 0.5, 3))
         p_WT = rng.normal(0, 0.5, 3)
         F_W = rng.normal(0, 30.0, 3)  # now and then beyond the 63 N range
-        z = rng.standard_normal(9)
+        z, zv = rng.standard_normal(9), rng.standard_normal(3)
         sd, rg = np.array([0.03] * 3 + [0.002] * 3), np.array([63.0] * 3 + [5.0] * 3)
         res = rg / 4000
-        bias = rng.normal(0, 0.5, 6)
-        walk = 0.01 * np.sqrt(0.004)
+        rec = np.zeros(1, FT_DTYPE)
+        s = rec[0]
+        s["noise_sd"], s["range"], s["res"], s["bias_walk"] = sd, rg, res, 0.01
+        s["bias"] = bias = rng.normal(0, 0.5, 6)
+        s["t_last"], s["has_last"], s["vib_t"] = 0.1, True, 0.1
+        s["vib_on"], s["vib_dir"], s["vib_phase"], s["vib_hz"] = True, rng.normal(0, 1.0, 3), rng.uniform(0, 6, 3), 483.0
+        t = 0.104
         R = X_WS[:3, :3]
         w = np.concatenate([R.T @ F_W, np.cross(R.T @ (p_WT - X_WS[:3, 3]), R.T @ F_W)])  # r x f about S's origin
+        np.testing.assert_allclose(wrench_in_S(F_W, X_WS, p_WT), w, atol=1e-12)
         b_ref = bias.copy()
-        b_ref[:3] += walk * z[:3]
-        vib = np.concatenate([rng.normal(0, 1.0, 3), np.zeros(3)])
+        b_ref[:3] += 0.01 * np.sqrt(0.004) * z[:3]
+        phase = s["vib_phase"] + 0.5 * np.sqrt(0.004) * zv
+        vib = np.concatenate([s["vib_dir"] * np.sin(2 * np.pi * 483.0 * t + phase), np.zeros(3)])
         m = w + b_ref + vib + sd * z[3:]
         ref = np.round(np.clip(m, -rg, rg) / res) * res
-        for kernel, args in ((ft_reading, (w,)), (ft_reading_of_force, (F_W, X_WS, p_WT))):
-            b = bias.copy()
-            out, over = kernel(*args, b, z, walk, sd, rg, res, vib)
-            np.testing.assert_allclose(out, ref, atol=1e-12)
-            np.testing.assert_allclose(b, b_ref, atol=1e-15)  # the bias walked in place
-            assert over == bool(np.any(np.abs(m) > rg))
+        out, over = ft_sample(rec[0], t, w, z, zv)
+        np.testing.assert_allclose(out, ref, atol=1e-12)
+        np.testing.assert_allclose(rec[0]["bias"], b_ref, atol=1e-15)  # the bias walked in place
+        assert over == bool(np.any(np.abs(m) > rg)) and rec[0]["counter"] == 1
         X = make_pose(rot_y(rng.uniform(-3, 3)) @ rot_z(rng.uniform(-3, 3)), rng.normal(0, 1, 3))
         dp, dw = rng.normal(0, 1e-4, 3), rng.normal(0, 1e-3, 3)
         np.testing.assert_allclose(noisy_pose(X, dp, dw), make_pose(rotvec_to_R(dw) @ X[:3, :3], X[:3, 3] + dp), atol=1e-14)

@@ -8,7 +8,8 @@ import pytest
 from ronaf.compensation.calibration.pivot import PivotDetector, pivot_calibration, sphere_fit_mls, sphere_fit_refined, tool_orientation
 from ronaf.models.errors import CalibrationError
 from ronaf.models.robot import make_pose, rot_x, rot_z
-from ronaf.compensation.sim.sensors import SimTracker, TrackerConfig, pivot_motion
+from ronaf.compensation.sim.experiments import pivot_motion
+from ronaf.compensation.sim.tracker import SimTracker, TrackerConfig
 
 
 def brute_force_mls(p):

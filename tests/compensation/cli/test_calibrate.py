@@ -8,7 +8,8 @@ import pytest
 from ronaf.compensation.cli.main import main
 from ronaf.compensation.calibration.files import read_placement
 from ronaf.models.robot import make_pose, rot_x, rot_z
-from ronaf.compensation.sim.sensors import SimTracker, TrackerConfig, pivot_motion
+from ronaf.compensation.sim.experiments import pivot_motion
+from ronaf.compensation.sim.tracker import SimTracker, TrackerConfig
 
 
 def recording(rng, tip, n=120, cone=30.0):

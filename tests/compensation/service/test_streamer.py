@@ -436,13 +436,13 @@ def test_polled_nodes_in_one_session_validate_like_the_callbacks(plans):
         step = node.tick()
         assert st.latest.robot is None  # nothing handled before the poll
         assert st.poll() >= 2 and st.latest.robot.seq == 1 and st.latest.ft is not None
-        assert len(step.ft) == 1  # only the published (newest) F/T sample is produced
+        assert len(step.ft) == 4  # the sensor's four samples of the period; only the newest is published
         nan = bytearray(encode(Wrench(9, 1.0, 9, False, np.zeros(6))))
         nan[-8:] = np.float64(np.nan).tobytes()
         for payload in (bytes(nan), b"", b"RN\x01\x02"):
             s.put(key("ronaf", "ft", "wrench"), payload)
         assert st.poll() == 3 and sum(st.stats.rejected.values()) == 3
-        assert st.latest.ft.counter == step.ft[0].counter  # the valid sample stays the newest
+        assert st.latest.ft.counter == step.ft[-1].counter  # the valid sample stays the newest
         st.command(Command.START)
         sent = 0
         for _ in range(20):

@@ -151,7 +151,8 @@ def test_radial_force_pushes_the_burr_away_from_the_wall():
 def test_ft_vibration_and_tracker_occlusions():
     """The F/T at rest reads the spindle's vibration (its RMS as set, zero mean); the tool marker is
     hidden for about rate x length of the time, the patient's DRB never."""
-    from ronaf.compensation.sim.sensors import FTConfig, SimFTSensor, SimTracker, TrackerConfig
+    from ronaf.compensation.sim.ftsensor import FTConfig, SimFTSensor
+    from ronaf.compensation.sim.tracker import SimTracker, TrackerConfig
 
     ft = SimFTSensor(FTConfig(vibration_rms=1.0, force_noise=0.0, bias_walk=0.0), np.random.default_rng(3))
     f = np.array([ft.sample(k * 1e-3, np.zeros(6)).wrench_S[:3] for k in range(20000)])
