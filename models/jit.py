@@ -1,32 +1,45 @@
-"""numba for the per-cycle kernels: the cache location, and the warm-up registry.
+"""numba for the per-cycle kernels: where they are cached, and the warm-up registry.
 
-The streaming corrector and the simulated cell evaluate the arm's kinematics several times per
-4 ms cycle. Through Pinocchio's Python bindings one FK-plus-Jacobian costs 15-20 us, nearly all of
-it binding and array-conversion overhead around ~3 us of C++. A serial chain of revolute joints
-about their own z axes (the RX90, and any URDF built from a DH table) needs only 4x4 products per
-joint, which compiled here costs about 1 us per call. Pinocchio stays the model of record: the
-chain's constant placements are read from the Pinocchio model, and the tests hold both to 1e-12.
+The streaming corrector and the simulated cell run whole cycles as compiled code (numba). Kernels
+are compiled on first use and cached (``cache=True``), so a process after the first one loads them
+in about a second instead of compiling for a minute.
 
-Kernels are compiled on first use and cached (``cache=True``), so a process after the first one
-loads them in about a second instead of compiling for ~15 s. numba caches next to this file, or in
-the user's cache directory, or in ``NUMBA_CACHE_DIR`` when it is set. Where none of them is
-writable (a read-only install run by a service account without a home) numba refuses to decorate
-at all; ronaf then caches in a directory of its own under the system's temporary directory, one
-per user, created 0700 and used only if it is owned by the user and closed to others (a cache file
-is code the process loads). If that fails too, the kernels are compiled in every process, with a
-warning.
+numba keys a cached kernel by its own source file only: a kernel that calls a kernel of another
+module keeps the old callee compiled in after that module changes. ronaf therefore keeps its cache
+in a directory of its own named by a hash of all of ronaf's sources (``source_hash``): any change of
+ronaf, an edit or an upgrade, starts a fresh cache, and an old one is never loaded. The directory
+lies in ``NUMBA_CACHE_DIR`` when it is set, else in the user's cache directory
+(``$XDG_CACHE_HOME/ronaf``, by default ``~/.cache/ronaf``), else, where neither is writable (a
+service account without a home), in a directory of ronaf's own under the system's temporary
+directory, one per user, created 0700 and used only if it is owned by the user and closed to others
+(a cache file is code the process loads). If that fails too, the kernels are compiled in every
+process, with a warning.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 import stat
 import tempfile
 import warnings
+from pathlib import Path
 from typing import Callable
 
 from numba import config as _numba_config
 from numba import njit as _numba_njit
+
+_ROOT = Path(__file__).resolve().parents[1]  # the ronaf package: models/, planner/, compensation/
+KEEP_CACHES = 4  # cache directories of other sources kept beside the current one
+
+
+def source_hash(root: Path = _ROOT) -> str:
+    """A short hash of every Python source of ronaf (paths and contents): the cache's name."""
+    h = hashlib.sha256()
+    for f in sorted(p for d in ("models", "planner", "compensation") for p in (root / d).rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
 
 
 def private_cache_dir(base: str | None = None) -> str | None:
@@ -48,33 +61,74 @@ def private_cache_dir(base: str | None = None) -> str | None:
     return path
 
 
-_fallback: dict = {}  # the private directory once chosen, or None when there is none
+def _writable_dir(path: Path) -> str | None:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / f".ronaf-probe-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+        return str(path)
+    except OSError:
+        return None
+
+
+def cache_base() -> str | None:
+    """Where ronaf's kernel caches live (see the module docstring); None where nothing is writable."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return _writable_dir(Path(os.environ["NUMBA_CACHE_DIR"]))
+    xdg = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return _writable_dir(Path(xdg) / "ronaf") or private_cache_dir()
+
+
+def _prune(base: Path, keep: str) -> None:
+    """Remove all but the KEEP_CACHES newest other ronaf caches under base."""
+    try:
+        old = sorted((d for d in base.glob("numba-*") if d.is_dir() and d.name != keep), key=lambda d: d.stat().st_mtime)
+        import shutil
+
+        for d in old[:max(len(old) - KEEP_CACHES, 0)]:
+            shutil.rmtree(d, ignore_errors=True)
+    except OSError:
+        pass
+
+
+_cache: dict = {}  # the directory once chosen ("dir": str or None)
+
+
+def cache_dir() -> str | None:
+    """This version of ronaf's kernel cache directory (created; None: none is writable)."""
+    if "dir" not in _cache:
+        base = cache_base()
+        d = None
+        if base is not None:
+            name = f"numba-{source_hash()}"
+            d = _writable_dir(Path(base) / name)
+            if d is not None:
+                _prune(Path(base), name)
+        _cache["dir"] = d
+    return _cache["dir"]
 
 
 def njit(**options):
-    """numba's ``njit(**options)``; with ``cache=True`` and no cache location numba can write to,
-    cached in ``private_cache_dir()`` instead, else compiled without a cache (one warning)."""
+    """numba's ``njit(**options)``; with ``cache=True`` cached in ``cache_dir()``, else (nothing
+    writable) compiled without a cache (one warning)."""
     def decorate(fn):
-        try:
+        if not options.get("cache"):
             return _numba_njit(**options)(fn)
-        except RuntimeError as e:  # "cannot cache function ...: no locator available"
-            if not options.get("cache") or "cannot cache" not in str(e):
-                raise
-        if "dir" not in _fallback:
-            _fallback["dir"] = private_cache_dir()
-        if _fallback["dir"] is not None:
+        d = cache_dir()
+        if d is not None:
             old = _numba_config.CACHE_DIR  # the locator is chosen while decorating: only this function
-            _numba_config.CACHE_DIR = _fallback["dir"]
+            _numba_config.CACHE_DIR = d
             try:
                 return _numba_njit(**options)(fn)
-            except RuntimeError:
+            except RuntimeError:  # "cannot cache function ...: no locator available"
                 pass
             finally:
                 _numba_config.CACHE_DIR = old
-        if not _fallback.get("warned"):
-            _fallback["warned"] = True
+        if not _cache.get("warned"):
+            _cache["warned"] = True
             warnings.warn("ronaf: no writable cache directory for the compiled kernels (set NUMBA_CACHE_DIR); "
-                          "each process compiles them, about 15 s", RuntimeWarning, stacklevel=2)
+                          "each process compiles them, about a minute", RuntimeWarning, stacklevel=2)
         return _numba_njit(**{**options, "cache": False})(fn)
     return decorate
 

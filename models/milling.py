@@ -168,6 +168,94 @@ def ball_cells(nx: int, ny: int, x0: float, y0: float, res: float, cx: float, cy
 
 
 @njit(cache=True)
+def chord(ny: int, y0: float, res: float, cy: float, w2: float):
+    """The cells [j0, j1) of a grid row (cells at y0 + j res, clipped to ny) that a disc reaches whose
+    chord on the row has half-width sqrt(w2) about cy (w2 <= 0: none). The footprint of a ball on a
+    row i: w2 = r^2 - (x0 + i res - cx)^2, and a cell j of it lies at w2 - (y0 + j res - cy)^2 > 0."""
+    if w2 <= 0.0:
+        return 0, 0
+    half = math.sqrt(w2)
+    return max(0, int(np.ceil((cy - half - y0) / res))), min(ny, int(np.floor((cy + half - y0) / res)) + 1)
+
+
+@njit(cache=True, inline="always")
+def column_weight(top: float, zb: float, rho: float, z_in: float, t_cort: float, rho_canc: float, t_in: float,
+                  rho_soft: float) -> float:
+    """The weight (m of cortical-equivalent bone) of one column of the skull from zb up to top (m, z
+    of I; the bone surface at z = 0; none where zb >= top): the outer cortical table down to -t_cort
+    and the inner one t_in above the inner surface z_in count rho, the diploe between them rho
+    rho_canc, the soft tissue below z_in rho_soft (the two tables overlap where the skull is thinner
+    than both). Without branches, so that a row of columns compiles to vector instructions."""
+    soft = max(min(top, z_in) - zb, 0.0)
+    lo = max(zb, z_in)
+    diploe = max(min(top, -t_cort) - max(lo, z_in + t_in), 0.0)
+    return rho_soft * soft + rho * (max(top - lo, 0.0) - (1.0 - rho_canc) * diploe)
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _row_volume(hr: np.ndarray, j0: int, j1: int, y0: float, res: float, cy: float, cz: float, w2: float) -> float:
+    """The volume a ball's chord of half-width sqrt(w2) removes from the row hr (cells j0..j1), per
+    unit of area: sum of the columns above the ball (a vectorised loop: no branch in it)."""
+    acc = 0.0
+    for j in range(j0, j1):
+        y = y0 + res * j - cy
+        s = w2 - y * y
+        v = max(hr[j] - (cz - math.sqrt(max(s, 0.0))), 0.0)
+        acc += v if s > 0.0 else 0.0
+    return acc
+
+
+@njit(cache=True, fastmath=True, inline="always")
+def _row_weight(hr: np.ndarray, rr: np.ndarray, zr: np.ndarray, j0: int, j1: int, y0: float, res: float, cy: float, cz: float,
+                w2: float, t_cort: float, rho_canc: float, t_in: float, rho_soft: float) -> float:
+    """``_row_volume`` weighted by the skull's structure (``column_weight``)."""
+    acc = 0.0
+    for j in range(j0, j1):
+        y = y0 + res * j - cy
+        s = w2 - y * y
+        v = column_weight(hr[j], cz - math.sqrt(max(s, 0.0)), rr[j], zr[j], t_cort, rho_canc, t_in, rho_soft)
+        acc += v if s > 0.0 else 0.0
+    return acc
+
+
+@njit(cache=True, inline="always")
+def _row_cut(hr: np.ndarray, j0: int, j1: int, y0: float, res: float, cy: float, cz: float, w2: float) -> None:
+    """Lower the row hr (cells j0..j1) to the ball's chord of half-width sqrt(w2)."""
+    for j in range(j0, j1):
+        y = y0 + res * j - cy
+        s = w2 - y * y
+        if s > 0.0:
+            hr[j] = min(hr[j], cz - math.sqrt(s))
+
+
+@njit(cache=True, fastmath=True)
+def ball_removal(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float,
+                 cz: float, r: float, commit: bool, weighted: bool, t_cort: float, rho_canc: float, t_in: float,
+                 rho_soft: float) -> float:
+    """What a ball of radius r (m) at (cx, cy, cz) removes from the height map h: its volume (m^3),
+    or with ``weighted`` the stock's weight of it (``column_weight``: a skull of varying density
+    rho[i, j] with its inner surface at zin[i, j]); lowers h when ``commit``. The ball's footprint row
+    by row (``chord``), each row one vectorised loop."""
+    if cz - r >= 0.0:
+        return 0.0
+    nx, ny = h.shape
+    i0, i1, _, _ = ball_cells(nx, ny, x0, y0, res, cx, cy, r)
+    r2 = r * r
+    removed = 0.0
+    for i in range(i0, i1):
+        x = x0 + res * i - cx
+        w2 = r2 - x * x
+        j0, j1 = chord(ny, y0, res, cy, w2)
+        if weighted:
+            removed += _row_weight(h[i], rho[i], zin[i], j0, j1, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
+        else:
+            removed += _row_volume(h[i], j0, j1, y0, res, cy, cz, w2)
+        if commit:
+            _row_cut(h[i], j0, j1, y0, res, cy, cz, w2)
+    return removed * res * res
+
+
+@njit(cache=True)
 def ball_cut(h: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float, cz: float, r: float,
              commit: bool) -> float:
     """Volume (m^3) a ball of radius r (m) centred at (cx, cy, cz) removes from the height map h
@@ -178,52 +266,9 @@ def ball_cut(h: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: flo
 _UNIFORM = np.ones((1, 1))  # ball_cut's density and inner-surface grids: unread (not weighted)
 
 
-@njit(cache=True)
-def column_weight(top: float, zb: float, rho: float, z_in: float, t_cort: float, rho_canc: float, t_in: float,
-                  rho_soft: float) -> float:
-    """The weight (m of cortical-equivalent bone) of one column of the skull from zb up to top (m, z
-    of I; the bone surface at z = 0): the outer cortical table down to -t_cort and the inner one
-    t_in above the inner surface z_in count rho, the diploe between them rho rho_canc, the soft
-    tissue below z_in rho_soft (the two tables overlap where the skull is thinner than both)."""
-    soft = max(min(top, z_in) - zb, 0.0)
-    lo = max(zb, z_in)
-    if top <= lo:
-        return rho_soft * soft
-    diploe = max(min(top, -t_cort) - max(lo, z_in + t_in), 0.0)
-    return rho_soft * soft + rho * (top - lo - diploe + rho_canc * diploe)
-
-
-@njit(cache=True)
-def ball_removal(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float,
-                 cz: float, r: float, commit: bool, weighted: bool, t_cort: float, rho_canc: float, t_in: float,
-                 rho_soft: float) -> float:
-    """What a ball of radius r (m) at (cx, cy, cz) removes from the height map h: its volume (m^3),
-    or with ``weighted`` the stock's weight of it (``column_weight``: a skull of varying density
-    rho[i, j] with its inner surface at zin[i, j]); lowers h when ``commit``."""
-    if cz - r >= 0.0:
-        return 0.0
-    i0, i1, j0, j1 = ball_cells(h.shape[0], h.shape[1], x0, y0, res, cx, cy, r)
-    r2 = r * r
-    removed = 0.0
-    for i in range(i0, i1):
-        x = x0 + res * i - cx
-        for j in range(j0, j1):
-            y = y0 + res * j - cy
-            d2 = x * x + y * y
-            if d2 < r2:
-                zb = cz - np.sqrt(r2 - d2)
-                top = h[i, j]
-                if zb < top:
-                    if weighted:
-                        removed += column_weight(top, zb, rho[i, j], zin[i, j], t_cort, rho_canc, t_in, rho_soft)
-                    else:
-                        removed += top - zb
-                    if commit:
-                        h[i, j] = zb
-    return removed * res * res
-
-
-
 @warms_up
 def _warm_up() -> None:
-    ball_cut(np.zeros((4, 4)), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0, 2e-4, False)
+    z = np.zeros((4, 4))
+    ball_cut(z, 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0, 2e-4, False)
+    for w in (False, True):
+        ball_removal(z, z + 1.0, z - 1.0, 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0, 2e-4, False, w, 1e-3, 0.5, 1e-3, 0.02)

@@ -90,24 +90,8 @@ def log_so3(R: np.ndarray) -> np.ndarray:
 
 
 def quat_from_R(R: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z) of a rotation matrix (its 3x3 part is read)."""
-    M = R[:3, :3].tolist()  # Python floats: this runs for a tracker frame's three poses
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = M
-    t = r00 + r11 + r22
-    if t > 0:
-        s = 2.0 * math.sqrt(t + 1.0)
-        q = np.array([0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s])
-    else:
-        i = 0 if r00 >= r11 and r00 >= r22 else (1 if r11 >= r22 else 2)  # the first largest, as argmax
-        j, k = (i + 1) % 3, (i + 2) % 3
-        s = 2.0 * math.sqrt(max(1.0 + M[i][i] - M[j][j] - M[k][k], 1e-300))
-        q = [0.0] * 4
-        q[0] = (M[k][j] - M[j][k]) / s
-        q[1 + i] = 0.25 * s
-        q[1 + j] = (M[j][i] + M[i][j]) / s
-        q[1 + k] = (M[k][i] + M[i][k]) / s
-        q = np.array(q)
-    return q / math.sqrt(q.dot(q))
+    """Unit quaternion (w, x, y, z) of a rotation matrix (its 3x3 part is read; ``quat_of``)."""
+    return quat_of(np.ascontiguousarray(np.asarray(R, float)[:3, :3]))
 
 
 def nearest_rotation(M: np.ndarray) -> np.ndarray:
@@ -150,6 +134,25 @@ def nearest_rotation_kernel(M: np.ndarray) -> np.ndarray:
         if change < 1e-13:
             break
     return R
+
+
+@njit(cache=True)
+def quat_of(M: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z) of a rotation matrix M (3x3), from its largest component."""
+    t = M[0, 0] + M[1, 1] + M[2, 2]
+    q = np.zeros(4)
+    if t > 0:
+        s = 2.0 * math.sqrt(t + 1.0)
+        q[0], q[1], q[2], q[3] = 0.25 * s, (M[2, 1] - M[1, 2]) / s, (M[0, 2] - M[2, 0]) / s, (M[1, 0] - M[0, 1]) / s
+    else:
+        i = 0 if M[0, 0] >= M[1, 1] and M[0, 0] >= M[2, 2] else (1 if M[1, 1] >= M[2, 2] else 2)  # the first largest
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * math.sqrt(max(1.0 + M[i, i] - M[j, j] - M[k, k], 1e-300))
+        q[0] = (M[k, j] - M[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (M[j, i] + M[i, j]) / s
+        q[1 + k] = (M[k, i] + M[i, k]) / s
+    return q / math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
 
 
 @njit(cache=True)
@@ -216,6 +219,7 @@ def _warm_up() -> None:
         relative_pose(A, A)
         point_in(X, A, X)
     blend_pose(X, X, 0.5)
+    quat_of(np.eye(3))
     nearest_rotation_kernel(np.eye(3))
     e3 = np.array([0.0, 0.0, 1.0])
     mv(np.eye(3), e3)

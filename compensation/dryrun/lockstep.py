@@ -1,83 +1,190 @@
-"""Running one variant: the streamer and the simulated cell in lockstep over embedded zenoh (or as separate nodes in real time), with a trace of every cycle."""
+"""Running one variant: the simulated cell and the corrector in lockstep, compiled whole (or as
+separate nodes over zenoh at wall-clock pace), with a trace of every cycle.
+
+The lockstep runs the streamer's own corrector step (``online.step``) against the simulated cell's
+own period (``sim.step``) in one compiled loop, a block of cycles per call: each cycle the cell
+executes the newest setpoint and its sensors sample, the cycle's input is what the streamer's
+``Latest`` would hold (the newest F/T sample of the period, the robot state, per tracked body the
+newest frame, its pose through a quaternion as on the wire), the corrector steps, and the simulated
+operator decides. No message is lost and nothing waits: faster than real time, the same run for the
+same seed in any process.
+"""
 
 from __future__ import annotations
 
 import io
-import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-from ronaf.compensation.sim.world import WorldParams, variant_cell
+from ronaf.compensation.online.corrector import Corrector
+from ronaf.compensation.online.navigation import lift_at
 from ronaf.compensation.online.settings import CorrectorConfig
+from ronaf.compensation.online.statemachine import FINISHED, PAUSED, R_BREAKTHROUGH, RESUME, START, STOPPED
+from ronaf.compensation.online.step import corrector_fault, cycle
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.sim.cell import SimCell
+from ronaf.compensation.sim.simworld import WorldParams
+from ronaf.compensation.sim.step import X_WD_at, cell_step
+from ronaf.compensation.sim.world import variant_cell
+from ronaf.models.jit import njit
 from ronaf.models.milling import HeightMap
-from ronaf.models.poses import invert_pose
+from ronaf.models.poses import invert_pose, quat_of
+
+BLOCK = 2048  # cycles per compiled call (progress is reported between calls)
+MAX_EVENTS = 4096  # state changes a run keeps (the last one always)
+
+# the dry run's operator: after a breakthrough the stream pauses, retracted; the operator looks for
+# ``wait`` cycles and resumes (the plan goes on with the region lifted over), at most max_resumes
+# times; any other pause or stop ends the run
+OPERATOR_DTYPE = np.dtype([("wait", "i8"), ("max_resumes", "i8"), ("resumes", "i8"), ("paused", "i8")])
 
 
-class Lockstep:
-    """Streamer and SimNode over embedded zenoh, advanced one period at a time on the simulated
-    clock: the cell publishes its sensors, the streamer ticks once they have arrived, the cell
-    waits for the setpoint. ``misses`` counts periods in which a message did not arrive in time.
+def operator_record(dt: float, wait_s: float = 0.5, max_resumes: int = 20) -> np.ndarray:
+    """The simulated operator (one-element record array) polled every dt (s)."""
+    op = np.zeros(1, OPERATOR_DTYPE)
+    op["wait"], op["max_resumes"] = int(round(wait_s / dt)), max_resumes
+    return op
 
-    ``shared_session``: both nodes on one embedded zenoh session (one peer; the default). Every
-    message still goes through zenoh (key expressions, encoding, the streamer's validation), but a
-    local delivery takes ~3 us where a hop between two sessions over loopback takes ~100 us, and the
-    lockstep waits for two per period. False: one session (peer) per node, connected over loopback."""
 
-    def __init__(self, plan: StreamPlan, cell: SimCell, config: CorrectorConfig, port: int,
-                 shared_session: bool = True) -> None:
-        import zenoh
+@njit(cache=True)
+def _breakthrough_pause(op, mode: int, reason: int) -> bool:
+    return mode == PAUSED and reason == R_BREAKTHROUGH and op.resumes < op.max_resumes
 
-        from ronaf.compensation.service.config import make_config
-        from ronaf.compensation.sim.simnode import SimNode
-        from ronaf.compensation.service.streamer import Streamer
 
-        self.a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
-        self.b = self.a if shared_session else zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
-        # both nodes polled: the inputs queue in zenoh channels and this thread handles them, so the
-        # whole cycle runs on one Python thread
-        self.node = SimNode(self.b, cell, ft_latest_only=True, polled=True)  # the streamer's inputs are the same
-        self.streamer = Streamer(self.a, robot=cell.robot, config=config, polled=True)
-        self.streamer.load(plan)
-        self.misses = 0
-        if not shared_session:
-            time.sleep(0.3)  # the second session's connection and its subscribers' routes (one session delivers at once)
+@njit(cache=True)
+def operator_command(op, mode: int, reason: int) -> int:
+    """RESUME (messages.Command) once a breakthrough pause has lasted ``wait`` polls; else 0."""
+    if not _breakthrough_pause(op, mode, reason):
+        op.paused = 0
+        return 0
+    op.paused += 1
+    if op.paused < op.wait:
+        return 0
+    op.paused, op.resumes = 0, op.resumes + 1
+    return RESUME
 
-    @staticmethod
-    def _wait(cond, poll, timeout: float = 0.5) -> bool:
-        """Handle queued messages until cond() holds (at once in a shared session, where a put
-        delivers into the channel before it returns; over loopback the message is on its way)."""
-        t_end = time.perf_counter() + timeout
-        while True:
-            poll()
-            if cond():
-                return True
-            if time.perf_counter() > t_end:
-                return False
-            time.sleep(0)
 
-    def cycle(self, command=None):
-        n_set = self.node.setpoints
-        step = self.node.tick()
-        seq_robot = self.node.sequencer.seq.get("robot", 0)
-        if not self._wait(lambda: self.streamer.latest.robot is not None and self.streamer.latest.robot.seq >= seq_robot,
-                          self.streamer.poll):
-            self.misses += 1
-        if command is not None:
-            self.streamer.command(command)
-        sp = self.streamer.tick(now=step.t)
-        if sp is not None and not self._wait(lambda: self.node.setpoints > n_set, self.node.poll):
-            self.misses += 1
-        return step, sp
+@njit(cache=True)
+def operator_ended(op, mode: int, reason: int) -> bool:
+    """The run has ended: finished, stopped, or paused for anything but a breakthrough."""
+    return mode == FINISHED or mode == STOPPED or (mode == PAUSED and not _breakthrough_pause(op, mode, reason))
 
-    def close(self) -> None:
-        self.streamer.close()
-        self.node.close()
-        self.a.close()
-        if self.b is not self.a:
-            self.b.close()
+
+class Trace(NamedTuple):
+    """Every cycle of a variant (SI, the simulated truth in W, the corrector's state): time t, the
+    true burr centre p_W, plan time tau, the true force F_W, the stream's state and plan row, the
+    corrector's force and tracker corrections (W), its filtered measured force (W), the encoders q,
+    the newest raw F/T force (sensor frame), the burr's true deflection (W), the breakthrough
+    detector's count and material index, and the plan's lift (retract and excluded regions, m)."""
+
+    t: np.ndarray
+    p_W: np.ndarray
+    tau: np.ndarray
+    F_W: np.ndarray
+    mode: np.ndarray
+    row: np.ndarray
+    cf: np.ndarray
+    ct: np.ndarray
+    fm: np.ndarray
+    q: np.ndarray
+    fs: np.ndarray
+    dfl: np.ndarray
+    bt: np.ndarray
+    mi: np.ndarray
+    up: np.ndarray
+
+
+def empty_trace(n: int, nq: int) -> Trace:
+    """A trace of room for n cycles."""
+    v3 = lambda: np.zeros((n, 3))  # noqa: E731
+    return Trace(np.zeros(n), v3(), np.zeros(n), v3(), np.zeros(n, np.int64), np.zeros(n, np.int64), v3(), v3(), v3(),
+                 np.zeros((n, nq)), v3(), v3(), np.zeros(n, np.int64), np.zeros(n), np.zeros(n))
+
+
+def cut_trace(tr: Trace, n: int) -> Trace:
+    """The first n cycles of a trace."""
+    return Trace(*(a[:n].copy() for a in tr))
+
+
+@njit(cache=True)
+def take_sensors(inp, w, n_ft: int) -> None:
+    """The cycle's input as the streamer's ``Latest`` holds it after the cell's period ``w``: the
+    period's newest F/T sample, the robot state, per body the newest frame (a pose through its
+    quaternion, as on the wire; an unseen body's pose as the wire sends it)."""
+    j = n_ft - 1
+    inp.now = w.t
+    inp.has_ft, inp.ft_counter, inp.ft_t, inp.ft_over = True, w.ft_counter[j], w.ft_t[j], w.ft_over[j]
+    inp.ft_w[:] = w.ft_w[j]
+    inp.has_robot, inp.robot_t = True, w.t
+    inp.robot_q[:] = w.q_meas
+    for i in range(w.n_tr):
+        b = w.tr_body[i]
+        if b >= inp.has_tr.shape[0] or (inp.has_tr[b] and w.tr_frame[i] < inp.tr_frame[b]):
+            continue
+        inp.has_tr[b], inp.tr_t[b], inp.tr_frame[b], inp.tr_visible[b] = True, w.tr_t[i], w.tr_frame[i], w.tr_visible[i]
+        if w.tr_visible[i]:
+            X = w.tr_X[i]
+            inp.tr_p[b, :] = X[:3, 3]
+            inp.tr_quat[b, :] = quat_of(X[:3, :3].copy())
+        else:
+            inp.tr_p[b, :] = 0.0
+            inp.tr_quat[b, 0], inp.tr_quat[b, 1], inp.tr_quat[b, 2], inp.tr_quat[b, 3] = 1.0, 0.0, 0.0, 0.0
+
+
+@njit(cache=True)
+def _record(tr: Trace, k: int, w, st, cfg, plan, n_ft: int) -> None:
+    tr.t[k] = w.t
+    tr.p_W[k, :] = w.X_act[:3, 3]
+    tr.tau[k] = st.tau
+    tr.F_W[k, :] = w.F_W
+    tr.mode[k], tr.row[k] = st.mode, st.index
+    tr.cf[k, :], tr.ct[k, :], tr.fm[k, :] = st.corr_force, st.corr_tracker, st.F_W
+    tr.q[k, :] = w.q_meas
+    tr.fs[k, :] = w.ft_w[n_ft - 1, :3]
+    tr.dfl[k, :] = w.deflection
+    tr.bt[k], tr.mi[k] = st.breakthroughs, st.det_index
+    tr.up[k] = st.retract + lift_at(st, cfg, plan)
+
+
+@njit(cache=True)
+def run_block(cell, stock, corr_state, corr_config, plan, inp_a, out_a, wout_a, q_set, z_ft, z_vib, d_tr, tr: Trace,
+              events, counts, op_a, k0: int) -> int:
+    """Up to len(z_ft) cycles from cycle k0 (the cell's draws for each): the cell's period on the
+    newest setpoint q_set, the cycle's input from what it produced, the corrector's cycle (its fault
+    after an internal error), the setpoint kept where it was sent, the trace row, the state changes
+    into ``events`` (cycle, then the output's event row; counts[0] of them, counts[1] all told), the
+    operator's decision. Returns the next cycle's index, or -(it + 1) once the run has ended."""
+    st, cfg, inp, out, w, op = corr_state[0], corr_config[0], inp_a[0], out_a[0], wout_a[0], op_a[0]
+    c, n_ft = cell.cell[0], cell.cell[0].n_ft
+    k = k0
+    for b in range(z_ft.shape[0]):
+        if k >= tr.t.shape[0]:
+            return -(k + 1)
+        command = START if k == 1 else operator_command(op, st.mode, st.reason)
+        X_WD = X_WD_at(c, c.t + c.dt)
+        cell_step(cell, stock, q_set, X_WD, z_ft[b], z_vib[b], d_tr[b], w)
+        take_sensors(inp, w, n_ft)
+        inp.command = command
+        if cycle(st, cfg, plan, inp, out) != 0:
+            corrector_fault(st, cfg, out, st.error)
+        if out.sent:
+            q_set[:] = out.q
+        _record(tr, k, w, st, cfg, plan, n_ft)
+        for e in range(out.n_events):
+            n = counts[0]
+            if n >= events.shape[0]:
+                n = events.shape[0] - 1  # full: the last row keeps the newest
+            else:
+                counts[0] = n + 1
+            events[n, 0] = k
+            events[n, 1:] = out.ev[e]
+            counts[1] += 1
+        k += 1
+        if k > 3 and operator_ended(op, st.mode, st.reason):
+            return -(k + 1)
+    return k
 
 
 @dataclass
@@ -106,126 +213,67 @@ class VariantRun:
     resumes: int = 0  # the operator's resumes after a breakthrough
     material_index: np.ndarray | None = None  # measured over predicted force per cycle (NaN: no cut predicted)
     lift: np.ndarray | None = None  # the plan's lift per cycle (m, retract and excluded regions)
+    events: list | None = None  # (t s, state, reason, text) of every state change (the last MAX_EVENTS)
 
 
-class _Trace:
-    """Per-cycle record of a variant: the simulator's truth and the corrector's state. Each cycle
-    stores the raw values (W, plan time); ``run`` maps them into the implant frame I at once."""
+def variant_run(name: str, tr: Trace, plan: StreamPlan, cell: SimCell, X_WI_true: np.ndarray, corr: Corrector,
+                stock: HeightMap, misses: int, resumes: int, events: list) -> VariantRun:
+    """The run of a variant from its trace: the true burr centre in the implant frame that moved with
+    the patient's DRB, the plan at the corrector's plan time, forces and corrections in I."""
+    from ronaf.compensation.online.messages import State
 
-    def __init__(self, plan: StreamPlan, cell: SimCell, X_WI_true: np.ndarray) -> None:
-        self.plan, self.cell = plan, cell
-        self.X_IW, self.X_DW0 = invert_pose(X_WI_true), invert_pose(cell.X_WD0)
-        self.rows: dict[str, list] = {k: [] for k in ("t", "p_W", "tau", "F_W", "state", "row", "cf", "ct", "fm", "q",
-                                                      "fs", "dfl", "bt", "mi", "up")}
-
-    def add(self, step, corr) -> None:
-        st, r = corr.state, self.rows
-        r["t"].append(step.t)
-        r["p_W"].append(step.X_WT_actual[:3, 3].copy())
-        r["tau"].append(st.tau)
-        r["F_W"].append(step.F_W.copy())
-        r["state"].append(st.mode)
-        r["row"].append(st.index)
-        r["cf"].append(st.corr_force.copy())
-        r["ct"].append(st.corr_tracker.copy())
-        r["fm"].append(st.F_W.copy())
-        r["q"].append(step.q_meas)
-        r["fs"].append(step.ft[-1].wrench_S[:3] if step.ft else np.full(3, np.nan))
-        r["dfl"].append(step.deflection_W if step.deflection_W is not None else np.zeros(3))
-        r["bt"].append(st.breakthroughs)
-        r["mi"].append(corr.detector.index)
-        r["up"].append(st.retract + corr.lift_at())
-
-    def run(self, name: str, misses: int, finished: bool, stock: HeightMap, reason: str = "none", corrector=None,
-            resumes: int = 0) -> VariantRun:
-        r, plan = self.rows, self.plan
-        t = np.array(r["t"])
-        R = self.X_IW[:3, :3]
-        to_I = lambda key: np.array(r[key]).reshape(-1, 3) @ R.T  # noqa: E731 - directions W -> I
-        # the true burr centre in the implant frame that moved with the patient's DRB: X_IW D(t)^-1 p_W
-        # with D(t) = X_WD(t) X_DW0
-        drift = self.cell.drift
-        if drift is None:
-            D = np.tile(self.cell.X_WD0 @ self.X_DW0, (len(t), 1, 1))
-        elif hasattr(drift, "many"):  # X_WD(t) = drift(t) X_WD0, for all t at once
-            D = drift.many(t) @ (self.cell.X_WD0 @ self.X_DW0)
-        else:
-            D = np.array([self.cell.X_WD(x) @ self.X_DW0 for x in t]).reshape(-1, 4, 4)
-        p_W = np.array(r["p_W"]).reshape(-1, 3)
-        p_undrifted = np.einsum("nji,nj->ni", D[:, :3, :3], p_W - D[:, :3, 3])
-        actual = p_undrifted @ R.T + self.X_IW[:3, 3]
-        # the planned centre at the corrector's plan time
-        x = np.asarray(r["tau"], float) / plan.dt  # plan.row_at for every cycle at once
-        k = np.minimum(x.astype(int), plan.n - 2)
-        w = np.clip(x - k, 0.0, 1.0)[:, None]
-        planned = (1 - w) * plan.p_I[k] + w * plan.p_I[k + 1]
-        force = self.cell.force  # MillingForce counts the periods its fixed point left unsettled
-        periods, unsettled = getattr(force, "periods", 0), getattr(force, "unsettled", 0)
-        return VariantRun(name, t, actual, planned, to_I("F_W"), r["state"], np.array(r["row"]), misses, finished,
-                          float(t[-1]) if len(t) else 0.0, stock, to_I("cf"), to_I("ct"), to_I("fm"),
-                          100.0 * unsettled / periods if periods else 0.0, np.array(r["q"]).reshape(len(t), -1),
-                          np.array(r["fs"]).reshape(-1, 3), np.array(r["dfl"]).reshape(-1, 3), reason,
-                          np.array(r["bt"], int), corrector.map.arrays() if corrector is not None else None, resumes,
-                          np.array(r["mi"], float), np.array(r["up"], float))
+    t, X_IW, X_DW0 = tr.t, invert_pose(X_WI_true), invert_pose(cell.X_WD0)
+    R = X_IW[:3, :3]
+    # the true burr centre in the implant frame that moved with the patient's DRB: X_IW D(t)^-1 p_W
+    # with D(t) = X_WD(t) X_DW0
+    drift = cell.drift
+    if drift is None:
+        D = np.tile(cell.X_WD0 @ X_DW0, (len(t), 1, 1))
+    elif hasattr(drift, "many"):  # X_WD(t) = drift(t) X_WD0, for all t at once
+        D = drift.many(t) @ (cell.X_WD0 @ X_DW0)
+    else:
+        D = np.array([cell.X_WD(x) @ X_DW0 for x in t]).reshape(-1, 4, 4)
+    p_undrifted = np.einsum("nji,nj->ni", D[:, :3, :3], tr.p_W - D[:, :3, 3])
+    actual = p_undrifted @ R.T + X_IW[:3, 3]
+    x = tr.tau / plan.dt  # plan.row_at for every cycle at once
+    k = np.minimum(x.astype(int), plan.n - 2)
+    w = np.clip(x - k, 0.0, 1.0)[:, None]
+    planned = (1 - w) * plan.p_I[k] + w * plan.p_I[k + 1]
+    force = cell.force
+    periods, unsettled = getattr(force, "periods", 0), getattr(force, "unsettled", 0)
+    states = [State(int(m)) for m in tr.mode]
+    return VariantRun(name, t, actual, planned, tr.F_W @ R.T, states, tr.row, misses,
+                      bool(states) and states[-1] == State.FINISHED, float(t[-1]) if len(t) else 0.0, stock,
+                      tr.cf @ R.T, tr.ct @ R.T, tr.fm @ R.T, 100.0 * unsettled / periods if periods else 0.0, tr.q, tr.fs,
+                      tr.dfl, corr.state.reason.name.lower(), tr.bt, corr.map.arrays(), resumes, tr.mi, tr.up, events)
 
 
 def run_variant(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig,
-                port: int, progress=None, material: str = "bone", tool_radius: float = 2.25e-3) -> VariantRun:
-    """One variant in lockstep with the simulated clock (faster than real time)."""
-    from ronaf.compensation.service.wire import Command, State
+                progress=None, material: str = "bone", tool_radius: float = 2.25e-3) -> VariantRun:
+    """One variant in lockstep with the simulated clock (faster than real time), compiled a block of
+    cycles at a time."""
+    from ronaf.compensation.online.corrector import events_of
 
     cell, stock = variant_cell(plan, truth, X_WI_true, material, tool_radius)
-    ls = Lockstep(plan, cell, config, port)
-    trace = _Trace(plan, cell, X_WI_true)
-    corr = ls.streamer.corrector
-    operator = Operator(plan.dt)
+    corr = Corrector(plan, cell.robot, config)
+    recs, arrays = cell.records(), cell.force.stock_arrays()
     max_cycles = int(plan.duration / plan.dt * 1.5) + 500
-    finished = False
-    try:
-        for k in range(max_cycles):
-            step, _ = ls.cycle(Command.START if k == 1 else operator.command(corr.state))
-            trace.add(step, corr)
-            if progress is not None and k % 100 == 0:
-                progress(min(corr.state.tau / plan.duration, 1.0))
-            if operator.ended(corr.state) and k > 2:
-                finished = corr.state.mode == State.FINISHED
-                break
-    finally:
-        ls.close()
-    return trace.run(name, ls.misses, finished, stock, corr.state.reason.name.lower(), corr, operator.resumes)
-
-
-class Operator:
-    """The dry run's operator: after a breakthrough the stream pauses, retracted; the operator looks
-    for ``wait_s`` and resumes (the plan goes on with the region lifted over), at most
-    ``max_resumes`` times. Any other pause or stop ends the run."""
-
-    def __init__(self, dt: float, wait_s: float = 0.5, max_resumes: int = 20) -> None:
-        self.wait, self.max_resumes, self.resumes, self._paused = int(round(wait_s / dt)), max_resumes, 0, 0
-
-    def _breakthrough_pause(self, st) -> bool:
-        from ronaf.compensation.online.safety import Reason
-        from ronaf.compensation.service.wire import State
-
-        return st.mode == State.PAUSED and st.reason == Reason.BREAKTHROUGH and self.resumes < self.max_resumes
-
-    def command(self, st):
-        """RESUME once a breakthrough pause has lasted ``wait_s``; else None."""
-        from ronaf.compensation.service.wire import Command
-
-        if not self._breakthrough_pause(st):
-            self._paused = 0
-            return None
-        self._paused += 1
-        if self._paused < self.wait:
-            return None
-        self._paused, self.resumes = 0, self.resumes + 1
-        return Command.RESUME
-
-    def ended(self, st) -> bool:
-        from ronaf.compensation.service.wire import State
-
-        return st.mode in (State.FINISHED, State.STOPPED) or (st.mode == State.PAUSED and not self._breakthrough_pause(st))
+    tr = empty_trace(max_cycles, cell.robot.nq)
+    events, counts = np.zeros((MAX_EVENTS, 1 + corr._out.dtype["ev"].shape[1])), np.zeros(2, np.int64)
+    op = operator_record(plan.dt)
+    wout = cell._out
+    q_set = plan.q[0].copy()
+    k = 0
+    while k >= 0:
+        z_ft, z_vib, d_tr = cell.draws.refill(BLOCK)
+        k = run_block(recs, arrays, corr._state, corr.config, corr.rows, corr._inp, corr._out, wout, q_set, z_ft, z_vib, d_tr,
+                      tr, events, counts, op, k)
+        if progress is not None:
+            progress(min(corr.state.tau / plan.duration, 1.0))
+    n = -k - 1
+    ev = events[:int(counts[0])]
+    said = [(float(tr.t[int(e[0])]),) + x for e, x in zip(ev, events_of(ev[:, 1:]))]
+    return variant_run(name, cut_trace(tr, n), plan, cell, X_WI_true, corr, stock, 0, int(op[0]["resumes"]), said)
 
 
 def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig,
@@ -237,13 +285,14 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
     profile, the ROS 2 topics). ``zenoh_config``: a file whose [zenoh] table both sessions take
     (TLS and access control). Deadline misses are the streamer's and the cell's late ticks."""
     import threading
+    import time
 
     import zenoh
 
     from ronaf.compensation.service.config import make_config
-    from ronaf.compensation.sim.simnode import SimNode
     from ronaf.compensation.service.streamer import Streamer
-    from ronaf.compensation.service.wire import Command, State
+    from ronaf.compensation.service.wire import Command
+    from ronaf.compensation.sim.simnode import SimNode
 
     cell, stock = variant_cell(plan, truth, X_WI_true, material, tool_radius)
     a = zenoh.open(make_config(listen=[listen], config_file=zenoh_config))
@@ -252,12 +301,15 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
     streamer = Streamer(a, cell=cell_name, robot=cell.robot, config=config, wire=wire)
     streamer.load(plan)
     corr = streamer.corrector
-    trace = _Trace(plan, cell, X_WI_true)
+    tr = empty_trace(int(plan.duration / plan.dt * 1.5) + 5000, cell.robot.nq)
+    n = [0]
     tick = node.tick
 
     def recorded_tick():
         step = tick()
-        trace.add(step, corr)
+        if n[0] < len(tr.t):
+            _record(tr, n[0], cell._out[0], corr._state[0], corr.config[0], corr.rows, cell.n_ft)
+            n[0] += 1
         return step
 
     node.tick = recorded_tick
@@ -266,20 +318,21 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
                threading.Thread(target=streamer.run, args=(stop,), daemon=True)]
     for th in threads:
         th.start()
+    op = operator_record(0.1)
     try:
         t_end = time.monotonic() + 20.0  # at once on an idle machine; discovery takes longer on a busy one
         while (streamer.latest.ft is None or streamer.latest.robot is None) and time.monotonic() < t_end:  # sensors flowing
             time.sleep(0.01)
         streamer.command(Command.START)
-        operator = Operator(0.1)
         t_end = time.monotonic() + plan.duration * 1.5 + 10.0
         while time.monotonic() < t_end:
             time.sleep(0.1)
             if progress is not None:
                 progress(min(corr.state.tau / plan.duration, 1.0))
-            if (cmd := operator.command(corr.state)) is not None:
-                streamer.command(cmd)
-            if operator.ended(corr.state):
+            s = corr._state[0]
+            if (cmd := operator_command(op[0], int(s["mode"]), int(s["reason"]))) != 0:
+                streamer.command(Command(cmd))
+            if operator_ended(op[0], int(s["mode"]), int(s["reason"])):
                 break
     finally:
         stop.set()
@@ -290,11 +343,10 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
         a.close()
         b.close()
     misses = streamer.stats.deadline_misses + node.stats.deadline_misses
-    return trace.run(name, misses, corr.state.mode == State.FINISHED, stock, corr.state.reason.name.lower(), corr,
-                     operator.resumes)
+    return variant_run(name, cut_trace(tr, n[0]), plan, cell, X_WI_true, corr, stock, misses, int(op[0]["resumes"]), [])
 
 
-def variant_job(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig, port: int,
+def variant_job(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig,
                 material: str, tool_radius: float, shared=None) -> VariantRun:
     """run_variant in a worker process; progress (0..1) goes to ``shared[name]``."""
 
@@ -302,7 +354,7 @@ def variant_job(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.n
         if shared is not None:
             shared[name] = frac
 
-    run = run_variant(name, plan, truth, X_WI_true, config, port, progress, material, tool_radius)
+    run = run_variant(name, plan, truth, X_WI_true, config, progress, material, tool_radius)
     progress(1.0)
     return run
 

@@ -200,7 +200,7 @@ def _run_parallel(pool, progress, names, configs, world, X_WI_true, material, r,
     for i in range(len(names)):
         progress[i] = 0.0
     futures = {name: pool.submit(_variant_in_worker, i, name, configs[name][0], world, X_WI_true, configs[name][1],
-                                 free_port(), material, r) for i, name in enumerate(names)}
+                                 material, r) for i, name in enumerate(names)}
     while not all(f.done() for f in futures.values()):
         wait(futures.values(), timeout=0.5, return_when=ALL_COMPLETED)  # back at once when the last one ends
         bar.show(sum(progress[i] * configs[n][0].duration for i, n in enumerate(names)),
@@ -215,9 +215,8 @@ def stream_variants(opts: DryRunOptions, configs, world, X_WI_true, material, r,
 
     names = streamed(opts.variants)
     bar.start(sum(configs[n][0].duration for n in names))
-    _log(f"streaming {len(names)} variants over embedded zenoh, "
-         + (f"at wall-clock pace on {opts.listen}, cell {opts.cell!r}, wire {getattr(opts.wire, 'name', 'ronaf')} ..."
-            if opts.realtime else "in lockstep ..."))
+    _log(f"streaming {len(names)} variants " + (f"over zenoh at wall-clock pace on {opts.listen}, cell {opts.cell!r}, wire "
+                                                 f"{getattr(opts.wire, 'name', 'ronaf')} ..." if opts.realtime else "in lockstep ..."))
     if not opts.realtime:
         runs = _run_parallel(pool, shared_progress, names, configs, world, X_WI_true, material, r, bar)
     else:

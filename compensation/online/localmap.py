@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ronaf.models.jit import njit, warms_up
-from ronaf.models.milling import HeightMap, ball_cells
+from ronaf.models.milling import HeightMap, ball_cells, chord
 
 MAP_RES = 0.1e-3  # m: the map's cell
 
@@ -139,18 +139,22 @@ def save_picture(m: dict[str, np.ndarray], path: str | Path, title: str = "local
 def map_ball(h: np.ndarray, force: np.ndarray, index: np.ndarray, changed: np.ndarray, x0: float, y0: float, res: float,
              cx: float, cy: float, cz: float, r: float, f: float, idx: float) -> int:
     """Lower h under a ball of radius r at (cx, cy, cz) (m; cell (i, j) at x0 + i res, y0 + j res),
-    writing f and idx into the cells lowered and flagging them in ``changed``; how many were."""
+    writing f and idx into the cells lowered and flagging them in ``changed``; how many were. The
+    ball's footprint row by row (``models.milling.chord``)."""
     if cz - r >= 0.0:
         return 0
-    i0, i1, j0, j1 = ball_cells(h.shape[0], h.shape[1], x0, y0, res, cx, cy, r)
+    nx, ny = h.shape
+    i0, i1, _, _ = ball_cells(nx, ny, x0, y0, res, cx, cy, r)
     r2, n = r * r, 0
     for i in range(i0, i1):
         dx = x0 + res * i - cx
+        w2 = r2 - dx * dx
+        j0, j1 = chord(ny, y0, res, cy, w2)
         for j in range(j0, j1):
             dy = y0 + res * j - cy
-            d2 = dx * dx + dy * dy
-            if d2 < r2:
-                zb = cz - np.sqrt(r2 - d2)
+            s = w2 - dy * dy
+            if s > 0.0:
+                zb = cz - np.sqrt(s)
                 if zb < h[i, j]:
                     h[i, j] = zb
                     force[i, j] = f

@@ -14,7 +14,7 @@ from dataclasses import replace
 import numpy as np
 
 from ronaf.models.jit import njit
-from ronaf.models.milling import MATERIALS, HeightMap, Material, ball_cells
+from ronaf.models.milling import MATERIALS, HeightMap, Material, ball_cells, chord
 from ronaf.compensation.sim.simworld import WorldParams
 
 
@@ -70,14 +70,16 @@ def penetration(zin: np.ndarray, x0: float, y0: float, res: float, centres: np.n
     r2 = r * r
     for k in range(centres.shape[0]):
         cx, cy, cz = centres[k, 0], centres[k, 1], centres[k, 2]
-        i0, i1, j0, j1 = ball_cells(nx, ny, x0, y0, res, cx, cy, r)
+        i0, i1, _, _ = ball_cells(nx, ny, x0, y0, res, cx, cy, r)
         best = -np.inf
         for i in range(i0, i1):
             dx = x0 + res * i - cx
+            w2 = r2 - dx * dx
+            j0, j1 = chord(ny, y0, res, cy, w2)
             for j in range(j0, j1):
                 dy = y0 + res * j - cy
-                d2 = dx * dx + dy * dy
-                if d2 < r2:
-                    best = max(best, zin[i, j] - (cz - np.sqrt(r2 - d2)))
+                s = w2 - dy * dy
+                if s > 0.0:
+                    best = max(best, zin[i, j] - (cz - np.sqrt(s)))
         out[k] = best
     return out

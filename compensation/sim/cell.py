@@ -288,7 +288,7 @@ class MillingForce:
     ``density`` grid, a cancellous layer below ``t_cort`` or the skull's ``inner`` surface with its
     inner table ``t_inner`` thick over soft tissue of relative density ``rho_soft`` is given) and the
     chip thickness its real speed, plus a wall-normal part ``k_radial`` f on side engagement
-    (``sim.contact._radial``). A quasi-static compliant arm couples all three to the force, and each
+    (``sim.contact._probes``). A quasi-static compliant arm couples all three to the force, and each
     period is solved so that none of them feeds back within the period (sim.contact.milling_period,
     docs/MILLING.md): f follows df/dt = (v_arm - v(f, A)) / c along the direction u the burr really
     moves in relative to the bone, A is the extra stock a short probe step along u would remove, and

@@ -7,6 +7,7 @@ the simulated cell (``sim.cell.MillingForce``) only: this is the simulated world
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -53,14 +54,58 @@ def secular_direction(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray) -> np.nd
 
 
 @njit(cache=True)
+def eigh3(A: np.ndarray):
+    """(w (3,), Q (3, 3)): the eigenvalues and orthonormal eigenvectors (columns) of a symmetric 3x3,
+    by cyclic Jacobi rotations to convergence (scalar arithmetic: no allocation in the loop)."""
+    a00, a01, a02, a11, a12, a22 = A[0, 0], 0.5 * (A[0, 1] + A[1, 0]), 0.5 * (A[0, 2] + A[2, 0]), A[1, 1], \
+        0.5 * (A[1, 2] + A[2, 1]), A[2, 2]
+    Q = np.eye(3)
+    scale = abs(a00) + abs(a11) + abs(a22) + 1e-300
+    for _ in range(32):
+        off = abs(a01) + abs(a02) + abs(a12)
+        if off <= 1e-15 * scale:
+            break
+        for p, q in ((0, 1), (0, 2), (1, 2)):
+            if p == 0 and q == 1:
+                apq, app, aqq = a01, a00, a11
+            elif p == 0:
+                apq, app, aqq = a02, a00, a22
+            else:
+                apq, app, aqq = a12, a11, a22
+            if abs(apq) <= 1e-300:
+                continue
+            theta = (aqq - app) / (2.0 * apq)
+            t = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+            c = 1.0 / math.sqrt(t * t + 1.0)
+            sn = t * c
+            # the rotation in the (p, q) plane zeroes a_pq
+            if p == 0 and q == 1:
+                a02, a12 = c * a02 - sn * a12, sn * a02 + c * a12
+                a00, a11, a01 = app - t * apq, aqq + t * apq, 0.0
+            elif p == 0:
+                a01, a12 = c * a01 - sn * a12, sn * a01 + c * a12
+                a00, a22, a02 = app - t * apq, aqq + t * apq, 0.0
+            else:
+                a01, a02 = c * a01 - sn * a02, sn * a01 + c * a02
+                a11, a22, a12 = app - t * apq, aqq + t * apq, 0.0
+            for k in range(3):
+                qp, qq = Q[k, p], Q[k, q]
+                Q[k, p], Q[k, q] = c * qp - sn * qq, sn * qp + c * qq
+    w = np.empty(3)
+    w[0], w[1], w[2] = a00, a11, a22
+    return w, Q
+
+
+@njit(cache=True)
 def _secular(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray):
     """(u, s2): secular_direction's u, and s2 = |Cf^-1 b|^2, which is at most 1 where there is no
     solution with lambda >= 0 (Cf = f C: at the force f sqrt(s2) the solution is lambda = 0, the burr
     at rest against the stock)."""
-    w, Q = np.linalg.eigh(Cf)
-    w = np.maximum(w, 1e-12)  # m: a direction without compliance
+    w, Q = eigh3(Cf)
+    w0, w1, w2 = max(w[0], 1e-12), max(w[1], 1e-12), max(w[2], 1e-12)  # m: a direction without compliance
     bq = mtv(Q, b)
-    s2 = np.sum((bq / w) ** 2)
+    b0, b1, b2 = bq[0], bq[1], bq[2]
+    s2 = (b0 / w0) ** 2 + (b1 / w1) ** 2 + (b2 / w2) ** 2
     if s2 <= 1.0:
         return u_old, s2
     # |r(l)| = 1 with r = (l + w)^-1 bq: Newton on psi(l) = 1/|r(l)| - 1, which is increasing, concave
@@ -69,13 +114,16 @@ def _secular(Cf: np.ndarray, b: np.ndarray, u_old: np.ndarray):
     # |r|^2 - 1 instead grows l by only ~1.5x per step there)
     lam = 0.0
     for _ in range(60):
-        rr = bq / (lam + w)
-        nr = np.sqrt(np.sum(rr * rr))
+        r0, r1, r2 = b0 / (lam + w0), b1 / (lam + w1), b2 / (lam + w2)
+        n2 = r0 * r0 + r1 * r1 + r2 * r2
+        nr = math.sqrt(n2)
         if nr - 1.0 < 1e-12:
             break
-        lam += (nr - 1.0) * nr * nr / np.sum(rr * rr / (lam + w))
-    u = mv(Q, bq / (lam + w))
-    nu = np.sqrt(np.sum(u * u))
+        lam += (nr - 1.0) * n2 / (r0 * r0 / (lam + w0) + r1 * r1 / (lam + w1) + r2 * r2 / (lam + w2))
+    y = np.empty(3)
+    y[0], y[1], y[2] = b0 / (lam + w0), b1 / (lam + w1), b2 / (lam + w2)
+    u = mv(Q, y)
+    nu = math.sqrt(u[0] * u[0] + u[1] * u[1] + u[2] * u[2])
     return (u / nu if nu > 1e-12 else u_old), s2
 
 
@@ -158,34 +206,26 @@ def _volume(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: floa
 
 
 @njit(cache=True)
-def _engagement(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray,
-                probe: float, mat) -> float:
-    """The cross-section (m^2; density-weighted in a layered bone) a short step along u would cut."""
-    ahead = _volume(h, rho, zin, x0, y0, res, p + probe * u, mat)
-    here = _volume(h, rho, zin, x0, y0, res, p, mat)
-    return max(ahead - here, 0.0) / probe
-
-
-@njit(cache=True)
-def _radial(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray,
-            probe: float, mat) -> np.ndarray:
-    """The wall-normal force per unit of feed force (I, dimensionless): k_radial times the
-    imbalance of the bone either side of the feed, pushing the burr away from the side that holds
-    more (zero in a slot, and for a vertical feed)."""
-    rv = np.zeros(3)
+def _probes(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray,
+            probe: float, mat):
+    """The stock a ball at p meets, probed: (the stock it removes here,
+    the cross-section a step ``probe`` along u would cut (m^2), the wall-normal force per unit of
+    feed force (I, dimensionless): k_radial times the imbalance of the bone either side of the feed,
+    pushing the burr away from the side that holds more; zero in a slot, and for a vertical feed))."""
     nl = np.sqrt(u[0] * u[0] + u[1] * u[1])
-    if mat.k_radial <= 0.0 or nl < 0.1:
-        return rv
-    wl = np.array([-u[1] / nl, u[0] / nl, 0.0])  # left of the feed, horizontal
-    here = _volume(h, rho, zin, x0, y0, res, p, mat)
-    a_l = max(_volume(h, rho, zin, x0, y0, res, p + probe * wl, mat) - here, 0.0)
-    a_r = max(_volume(h, rho, zin, x0, y0, res, p - probe * wl, mat) - here, 0.0)
-    if a_l + a_r <= 1e-18:
-        return rv
-    s = (a_l - a_r) / (a_l + a_r)
+    wl = np.array([-u[1] / nl, u[0] / nl, 0.0]) if nl >= 0.1 else np.zeros(3)  # left of the feed, horizontal
+    C = np.empty((4, 3))
     for i in range(3):
-        rv[i] = -mat.k_radial * s * wl[i]
-    return rv
+        C[0, i], C[1, i], C[2, i], C[3, i] = p[i], p[i] + probe * u[i], p[i] + probe * wl[i], p[i] - probe * wl[i]
+    here, ahead, left, right = (_volume(h, rho, zin, x0, y0, res, C[0], mat), _volume(h, rho, zin, x0, y0, res, C[1], mat),
+                                _volume(h, rho, zin, x0, y0, res, C[2], mat), _volume(h, rho, zin, x0, y0, res, C[3], mat))
+    rv = np.zeros(3)
+    a_l, a_r = max(left - here, 0.0), max(right - here, 0.0)
+    if mat.k_radial > 0.0 and nl >= 0.1 and a_l + a_r > 1e-18:
+        k = -mat.k_radial * (a_l - a_r) / (a_l + a_r)
+        for i in range(3):
+            rv[i] = k * wl[i]
+    return here, max(ahead - here, 0.0) / probe, rv
 
 
 @njit(cache=True)
@@ -200,18 +240,20 @@ def milling_period(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y
     axial force lifts off the stock and one that cuts). Returns (u, f, A, settled); unsettled, the
     first pass. n, p: the undeflected burr centre and where the burr is estimated to be; p_act:
     where it was last period; mat as in _cut_speed; rho the bone's density grid (ContactMaterial).
-    Returns (u, f, A, settled, rv) with rv the radial force per unit of f (``_radial``)."""
+    Returns (u, f, A, settled, rv) with rv the radial force per unit of f. The stock
+    here, the engagement along u_prev and the radial force are probed in one pass (``_probes``); the
+    engagement is probed again along u where u turns by more than ~2 degrees from it."""
     k_axial = mat.k_axial
-    rv = _radial(h, rho, zin, x0, y0, res, p, u_prev, probe, mat)
+    here, A, rv = _probes(h, rho, zin, x0, y0, res, p, u_prev, probe, mat)
     f, f_ax, u = f_prev, f_prev * _axial_part(u_prev, k_axial), u_prev
     u1, u_A = u_prev, u_prev
-    f1, A1, A = 0.0, 0.0, 0.0
+    f1, A1 = 0.0, 0.0
     for it in range(iterations):
         u, f_hold = _feed_direction(n, p_act, has_p_act, C, has_C, f, u, f_ax, rv)
         if f_prev > f_turn and u[0] * u_prev[0] + u[1] * u_prev[1] + u[2] * u_prev[2] < 0.5:
             u = u_prev  # a loaded burr sits against the stock: the arm backing off unloads it, not turns it
-        if it == 0 or u[0] * u_A[0] + u[1] * u_A[1] + u[2] * u_A[2] < 0.9994:
-            A, u_A = _engagement(h, rho, zin, x0, y0, res, p, u, probe, mat), u
+        if u[0] * u_A[0] + u[1] * u_A[1] + u[2] * u_A[2] < 0.9994:
+            A, u_A = max(_volume(h, rho, zin, x0, y0, res, p + probe * u, mat) - here, 0.0) / probe, u
         # a burr whose step would go back against its cut at this force is not pressing into the
         # stock: the force is at most what the spring holds with the burr at rest (lambda = 0)
         f_new = min(_feed_force_end(u, drive, C, has_C, A, f_prev, dt, mat, rv), f_hold)

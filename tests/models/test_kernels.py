@@ -179,7 +179,7 @@ def test_ball_cut_matches_the_numpy_reference():
         vol_ref, new_ref = _ball_reference(hm.h, hm.x0, hm.y0, hm.res, c, r)
         assert hm.ball_volume(c, r) == pytest.approx(vol_ref, rel=1e-12, abs=1e-20)
         assert hm.cut_ball(c, r) == pytest.approx(vol_ref, rel=1e-12, abs=1e-20)
-        assert np.array_equal(hm.h, new_ref)
+        np.testing.assert_allclose(hm.h, new_ref, rtol=0, atol=1e-15)  # the same heights to rounding (1e-15 m)
     # a ball at 1 mm depth, fully inside a flat stock, removes a spherical cap's volume to grid accuracy
     flat = HeightMap.flat((-5e-3, -5e-3), (5e-3, 5e-3), 0.05e-3)
     depth = 1e-3
@@ -399,43 +399,70 @@ def test_private_cache_dir_is_this_users_and_closed_to_others(tmp_path):
     assert private_cache_dir(str(tmp_path / "c")) is None
 
 
-def _kernel_in_fresh_process(tmp_path, locators: str):
-    """Import a kernel module in a new interpreter where numba may only use the cache ``locators``,
-    with the temporary directory in tmp_path, and run one kernel."""
+def _kernel_in_fresh_process(tmp_path, home: str):
+    """Import a kernel module in a new interpreter with HOME at ``home``, no NUMBA_CACHE_DIR and the
+    temporary directory in tmp_path, and run one kernel."""
     import os
     import subprocess
     import sys
     from pathlib import Path
 
-    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
-    env |= {"NUMBA_CACHE_LOCATOR_CLASSES": locators, "TMPDIR": str(tmp_path),
-            "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
+    env = {k: v for k, v in os.environ.items() if k not in ("NUMBA_CACHE_DIR", "XDG_CACHE_HOME")}
+    env |= {"HOME": home, "TMPDIR": str(tmp_path), "PYTHONPATH": str(Path(__file__).resolve().parents[2])}
     code = ("import numpy as np; from ronaf.compensation.online.force import nearest_index; "
             "print(nearest_index(np.array([0.0, 0.25, 0.5, 0.75]), 0.6))")
-    return subprocess.run([sys.executable, "-W", "always", "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-W", "always", "-c", code], env=env, capture_output=True, text=True, timeout=300)
 
 
 @pytest.mark.slow
-def test_kernels_cache_in_a_private_directory_where_numba_has_none(tmp_path):
-    """A read-only install run by a user without a home: numba finds no location (here: it may only
-    use NUMBA_CACHE_DIR, which is unset) and would refuse to decorate; the kernels are cached in
-    the user's private directory under TMPDIR instead, and a second process finds them there."""
+def test_kernels_cache_in_a_private_directory_where_the_user_has_no_home(tmp_path):
+    """A service account without a home (HOME where no directory can be made): the kernels are
+    cached in the user's private directory under TMPDIR, named by ronaf's sources, and a second
+    process finds them there."""
     import os
+
+    from ronaf.models.jit import source_hash
 
     if not hasattr(os, "getuid"):
         pytest.skip("no user ids on this system")
+    (tmp_path / "home").write_text("a file, not a directory")
     for _ in range(2):
-        r = _kernel_in_fresh_process(tmp_path, "UserProvidedCacheLocator")
+        r = _kernel_in_fresh_process(tmp_path, str(tmp_path / "home" / "user"))
         assert r.returncode == 0 and r.stdout.strip() == "2", r.stderr
         assert "RuntimeWarning" not in r.stderr, r.stderr
-    d = tmp_path / f"ronaf-numba-{os.getuid()}"
+    d = tmp_path / f"ronaf-numba-{os.getuid()}" / f"numba-{source_hash()}"
     assert list(d.rglob("*nearest_index*.nbi")) and list(d.rglob("*nearest_index*.nbc")), sorted(map(str, d.rglob("*")))
 
 
 @pytest.mark.slow
 def test_kernels_run_uncached_with_a_warning_where_nothing_is_writable(tmp_path):
-    """No location at all (numba may only use its IPython locator, outside IPython): compiled in
-    the process, with one warning that says what to set."""
-    r = _kernel_in_fresh_process(tmp_path, "IPythonCacheLocator")
+    """No home and no usable private directory (something else sits where it would be): compiled
+    in the process, with one warning that says what to set."""
+    import os
+
+    if not hasattr(os, "getuid"):
+        pytest.skip("no user ids on this system")
+    (tmp_path / "home").write_text("a file, not a directory")
+    (tmp_path / f"ronaf-numba-{os.getuid()}").write_text("not a directory either")
+    r = _kernel_in_fresh_process(tmp_path, str(tmp_path / "home" / "user"))
     assert r.returncode == 0 and r.stdout.strip() == "2", r.stderr
     assert r.stderr.count("RuntimeWarning") == 1 and "NUMBA_CACHE_DIR" in r.stderr, r.stderr
+
+
+def test_the_cache_is_named_by_every_source_of_ronaf(tmp_path):
+    """A kernel calling another module's kernel keeps it compiled in; numba only watches a kernel's
+    own file. The cache directory is named by a hash of all of ronaf's sources, so a change anywhere
+    starts a fresh one."""
+    import shutil
+    from pathlib import Path
+
+    from ronaf.models.jit import source_hash
+
+    root = Path(__file__).resolve().parents[2]
+    copy = tmp_path / "ronaf"
+    for d in ("models", "planner", "compensation"):
+        shutil.copytree(root / d, copy / d, ignore=shutil.ignore_patterns("__pycache__"))
+    assert source_hash(copy) == source_hash(root)
+    f = copy / "compensation" / "sim" / "contact.py"
+    f.write_text(f.read_text() + "\n# an edit\n")
+    assert source_hash(copy) != source_hash(root)
