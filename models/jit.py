@@ -6,8 +6,9 @@ in about a second instead of compiling for a minute.
 
 numba keys a cached kernel by its own source file only: a kernel that calls a kernel of another
 module keeps the old callee compiled in after that module changes. ronaf therefore keeps its cache
-in a directory of its own named by a hash of all of ronaf's sources (``source_hash``): any change of
-ronaf, an edit or an upgrade, starts a fresh cache, and an old one is never loaded. The directory
+in a directory of its own named by a hash of every source the kernels are made of
+(``kernel_sources``, ``source_hash``): any change there, an edit or an upgrade, starts a fresh cache,
+and an old one is never loaded. The directory
 lies in ``NUMBA_CACHE_DIR`` when it is set, else in the user's cache directory
 (``$XDG_CACHE_HOME/ronaf``, by default ``~/.cache/ronaf``), else, where neither is writable (a
 service account without a home), in a directory of ronaf's own under the system's temporary
@@ -33,10 +34,42 @@ _ROOT = Path(__file__).resolve().parents[1]  # the ronaf package: models/, plann
 KEEP_CACHES = 4  # cache directories of other sources kept beside the current one
 
 
+def kernel_sources(root: Path = _ROOT) -> list[Path]:
+    """The sources the compiled kernels are made of: every module of ronaf that compiles a kernel
+    (it names ``njit``), and every ronaf module those import, at any depth (a lazy import counts:
+    its constants may be frozen into a kernel)."""
+    import ast
+
+    files = {}
+    for d in ("models", "planner", "compensation"):
+        for f in (root / d).rglob("*.py"):
+            parts = list(f.relative_to(root).with_suffix("").parts)
+            files[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = f
+    texts = {m: f.read_text() for m, f in files.items()}
+
+    def deps(m: str) -> set[str]:
+        out = set()
+        for node in ast.walk(ast.parse(texts[m])):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("ronaf."):
+                base = node.module[len("ronaf."):]
+                out |= {base} | {f"{base}.{a.name}" for a in node.names}
+            elif isinstance(node, ast.Import):
+                out |= {a.name[len("ronaf."):] for a in node.names if a.name.startswith("ronaf.")}
+        return out & files.keys()
+
+    todo = [m for m, t in texts.items() if "njit" in t]
+    seen = set(todo)
+    while todo:
+        for d in deps(todo.pop()) - seen:
+            seen.add(d)
+            todo.append(d)
+    return sorted(files[m] for m in seen)
+
+
 def source_hash(root: Path = _ROOT) -> str:
-    """A short hash of every Python source of ronaf (paths and contents): the cache's name."""
+    """A short hash of the kernels' sources (``kernel_sources``: paths and contents): the cache's name."""
     h = hashlib.sha256()
-    for f in sorted(p for d in ("models", "planner", "compensation") for p in (root / d).rglob("*.py")):
+    for f in kernel_sources(root):
         h.update(str(f.relative_to(root)).encode())
         h.update(f.read_bytes())
     return h.hexdigest()[:16]
@@ -95,13 +128,37 @@ def _prune(base: Path, keep: str) -> None:
 _cache: dict = {}  # the directory once chosen ("dir": str or None)
 
 
+def _known_hash(base: Path) -> str:
+    """``source_hash``, remembered in ``base`` against the size and time of every ronaf source (the
+    import graph is parsed only when one of them changed)."""
+    import json
+
+    files = sorted(p for d in ("models", "planner", "compensation") for p in (_ROOT / d).rglob("*.py"))
+    sig = hashlib.sha256("".join(f"{f}:{f.stat().st_size}:{f.stat().st_mtime_ns};" for f in files).encode()).hexdigest()
+    memo = base / "source-hash.json"
+    try:
+        known = json.loads(memo.read_text())
+        if known.get("signature") == sig:
+            return str(known["hash"])
+    except (OSError, ValueError, KeyError):
+        pass
+    h = source_hash()
+    try:
+        tmp = memo.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"signature": sig, "hash": h}))
+        os.replace(tmp, memo)
+    except OSError:
+        pass
+    return h
+
+
 def cache_dir() -> str | None:
     """This version of ronaf's kernel cache directory (created; None: none is writable)."""
     if "dir" not in _cache:
         base = cache_base()
         d = None
         if base is not None:
-            name = f"numba-{source_hash()}"
+            name = f"numba-{_known_hash(Path(base))}"
             d = _writable_dir(Path(base) / name)
             if d is not None:
                 _prune(Path(base), name)
@@ -149,3 +206,26 @@ def warm_up() -> None:
     seconds, a cache load ~10 ms, either far beyond a 4 ms cycle. Call it before a stream starts."""
     for fn in list(_WARM_UPS):
         fn()
+
+
+def cached(modules: tuple[str, ...], log: Callable[[str], None] | None = None) -> None:
+    """Make sure the kernels of ``modules`` (imported here) are in the cache before several processes
+    need them: compiled once in this process where they are not (about a minute, said through
+    ``log``), instead of in each process at the same time. A marker in the cache directory says they
+    are."""
+    import importlib
+
+    d = cache_dir()
+    marker = None if d is None else Path(d) / (".warm-" + hashlib.sha256(",".join(modules).encode()).hexdigest()[:12])
+    if marker is not None and marker.exists():
+        return
+    if log is not None:
+        log("compiling the kernels for this version of ronaf (once, about a minute) ...")
+    for m in modules:
+        importlib.import_module(m)
+    warm_up()
+    if marker is not None:
+        try:
+            marker.write_text("")
+        except OSError:
+            pass

@@ -189,6 +189,21 @@ def model_from_params(p: dict | None) -> ComplianceModel | None:
     raise RonafValueError(f"unknown compensation model {name!r} (known: joint, paper, matrix)")
 
 
+def compliance_fields(model) -> tuple[np.ndarray, np.ndarray, float]:
+    """(inv_kq (nq,), C_T (3, 3), scale) of a compliance model for the compiled step:
+    C_W = scale (Jv diag(inv_kq) Jv^T + R_WT C_T R_WT^T)."""
+    scale = 1.0
+    while hasattr(model, "base") and hasattr(model, "scale"):  # models.stiffness.Scaled
+        scale *= float(model.scale)
+        model = model.base
+    if isinstance(model, JointStiffness):
+        return np.asarray(model.inv_kq, float), np.asarray(model.C_tool, float), scale
+    if isinstance(model, (ToolDiagonal, ToolMatrix)):
+        return None, np.asarray(model.C_T, float), scale
+    raise RonafValueError(f"no compiled form of the compliance model {getattr(model, 'name', model)!r} "
+                          "(joint, paper, matrix, or one of them scaled)")
+
+
 # ---------------------------------------------------------------- compiled
 @njit(cache=True)
 def joint_compliance(X_WT: np.ndarray, J: np.ndarray, inv_kq: np.ndarray, C_tool: np.ndarray) -> np.ndarray:

@@ -7,9 +7,7 @@ import json
 import os
 import shutil
 import signal
-import sys
 import threading
-import time
 from pathlib import Path
 
 from ronaf.models.errors import RonafValueError
@@ -20,7 +18,8 @@ MARKER = ".ronaf-dry-run"  # in every directory a dry run wrote: only such a dir
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.description = ("Mill an implant bed on the simulated RX90: calibrate (tool, robot-tracker, stiffness, patient) with the "
                      "simulated sensors, plan with what was identified, stream it five ways (none, paper, paper-tip, precomp, "
-                     "full) through the service over embedded zenoh, faster than real time, and write metrics.json, "
+                     "full) through the service's corrector in lockstep with the simulated cell, compiled and faster than "
+                     "real time, and write metrics.json, "
                      "report.html, the traces and each variant's local map (maps/, docs/NAVIGATION.md). The simulated world (docs/SIMULATOR.md) is not built from ronaf's models: an uncalibrated "
                      "arm, its own compliance and cutting law, sensors with their datasheet errors. With --seeds N the whole "
                      "run is repeated on N noise realisations and the figures are reported as median and worst.")
@@ -52,8 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="with --realtime: the wire profile of the cell and the streamer (default: [wire] profile, else "
                         "ronaf); ros2 puts them on the ROS 2 topics of docs/ROS2.md, for RViz or Foxglove to watch")
     p.add_argument("--jobs", type=int, default=None, metavar="N",
-                   help="variants streamed at the same time, each in its own process (default: all of them; the "
-                        "lockstep has no deadlines, and the variants differ in length, so sharing the cores finishes soonest)")
+                   help="worker processes the seeds' stages (calibration and planning, each variant, scoring) are spread "
+                        "over (default: one per core; 1: everything in this process). The results do not depend on it")
 
 
 def seeds_of(args: argparse.Namespace, sim: dict) -> list[int]:
@@ -108,8 +107,6 @@ def _publish(stage: Path, out: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from contextlib import ExitStack
-
     from ronaf.compensation.dryrun.runner import DryRunOptions, check_variants
     from ronaf.compensation.service.config import read_config
     from ronaf.compensation.sim.simworld import world_params
@@ -129,6 +126,8 @@ def run(args: argparse.Namespace) -> int:
         wire = WireProfile.from_config(cfg, args.wire, args.cell, names)
     elif args.wire is not None:
         raise RonafValueError("--wire needs --realtime (the lockstep dry run speaks ronaf's own wire in one process)")
+    if args.jobs is not None and args.jobs < 1:
+        raise RonafValueError(f"--jobs must be >= 1, got {args.jobs}")
     opts = DryRunOptions(str(args.shape), args.units, check_variants(args.variants), args.realtime, args.listen,
                          args.cell, args.jobs, wire, str(args.config) if args.config and "zenoh" in cfg else None)
     out = Path(args.out)
@@ -136,8 +135,10 @@ def run(args: argparse.Namespace) -> int:
     main_thread = threading.current_thread() is threading.main_thread()  # only there can a handler be set
     previous = signal.signal(signal.SIGTERM, _terminated(stage)) if main_thread else None  # a kill leaves nothing half-written
     try:
-        with ExitStack() as stack:  # the worker pool ends with the run
-            per_seed = _run_seeds(opts, cfg, worlds, stage, stack)
+        from ronaf.compensation.dryrun.progress import Progress
+        from ronaf.compensation.dryrun.runner import run_seeds
+
+        per_seed = run_seeds(opts, cfg, worlds, stage, Progress("dry run" if len(worlds) == 1 else f"{len(worlds)} seeds"))
         if len(worlds) > 1:
             _write_summary(stage, per_seed, worlds, opts)
         _publish(stage, out)
@@ -153,30 +154,6 @@ def run(args: argparse.Namespace) -> int:
         _print_spread(json.loads((out / "metrics.json").read_text()), opts.variants)
     print(f"wrote {out}/metrics.json, {out}/report.html" + (" (and seed-*/ per seed)" if len(per_seed) > 1 else ""))
     return 0
-
-
-def _run_seeds(opts, cfg: dict, worlds: list, stage: Path, stack) -> list[dict]:
-    import multiprocessing as mp
-
-    from ronaf.compensation.dryrun.progress import Progress
-    from ronaf.compensation.dryrun.runner import make_pool, ready, run_seed, streamed
-
-    n = len(streamed(opts.variants))
-    workers = 2 if opts.realtime else max(2, min(opts.jobs or n, n))
-    shared_progress = mp.get_context("spawn").Array("d", n, lock=False)
-    pool = stack.enter_context(make_pool(workers, shared_progress))
-    for _ in range(workers):  # every worker at once, not on demand: spawning costs about a second each
-        pool.submit(ready)
-    per_seed = []
-    for i, world in enumerate(worlds):
-        out = stage if len(worlds) == 1 else stage / f"seed-{world.seed}"
-        out.mkdir(parents=True, exist_ok=True)
-        label = "dry run" if len(worlds) == 1 else f"seed {world.seed} ({i + 1}/{len(worlds)})"
-        t0 = time.perf_counter()
-        per_seed.append(run_seed(opts, cfg, world, out, pool, shared_progress, Progress(label)))
-        print(f"{label}: done in {time.perf_counter() - t0:.0f} s", file=sys.stderr, flush=True)
-    pool.shutdown(wait=False)
-    return per_seed
 
 
 def _write_summary(stage: Path, per_seed: list[dict], worlds: list, opts) -> None:
@@ -214,15 +191,16 @@ def _print_table(m: dict, variants, title: str) -> None:
               f"(uncorrected {e['uncorrected']['rms_mm']:.3f} mm)")
     failed = [g["goal"] for g in m["goals"] if not g["passed"]]
     print(f"goals: {len(m['goals']) - len(failed)}/{len(m['goals'])} met" + (f"; missed: {'; '.join(failed)}" if failed else ""))
-    print(f"wall time {m['wall_time_s']:.1f} s for {m['sim_time_s']:.1f} s simulated")
+    print(f"wall time {m['wall_time_s']:.1f} s for {m['sim_time_s']:.1f} s simulated (calibration, planning, streaming, scoring)")
 
 
 def _print_spread(summary: dict, variants) -> None:
     s = summary["spread"]
-    print(f"over seeds {summary['seeds']}: median (worst)")
-    print(f"{'variant':10s} " + " ".join(f"{c.removesuffix('_mm'):>17s}" for c in _COLS))
+    print(f"over seeds {summary['seeds']}: median / p95 / worst")
+    print(f"{'variant':10s} " + " ".join(f"{c.removesuffix('_mm'):>23s}" for c in _COLS))
     for name in variants:
-        print(f"{name:10s} " + " ".join(f"{s[name][c]['median']:8.3f} ({s[name][c]['worst']:6.3f})" for c in _COLS))
+        print(f"{name:10s} " + " ".join(f"{s[name][c]['median']:7.3f}/{s[name][c]['p95']:7.3f}/{s[name][c]['worst']:7.3f}"
+                                         for c in _COLS))
     for g in summary["goals"]:
         print(f"{'met ' if g['passed'] else 'MISSED'} {g['goal']}: {g['value']:.3f} {g['op']} {g['target']} "
               f"({g['over_seeds']}; median {g['median']:.3f}, worst {g['worst']:.3f})")

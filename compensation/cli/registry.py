@@ -36,4 +36,6 @@ COMMANDS: list = [
      *_lazy("drivers", "add_tracker", "run_driver")),
     ("replay", "summarise (and re-publish) an MCAP recording of a run", *_lazy("service", "add_replay", "run_replay")),
     ("dry-run", "calibrate, plan and stream five ways against the simulated arm (one seed or several); metrics and report", *_lazy("dryrun")),
+    ("study", "the dry run over many seeds and a grid of settings on dask.distributed; a table, bounded overcut rates",
+     *_lazy("study")),
 ]

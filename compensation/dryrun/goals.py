@@ -90,12 +90,12 @@ def judge_seeds(per_seed: list[dict]) -> list[dict]:
 
 
 # which way is worse, per metric: larger for errors, forces, times and misses; "finished" is worst False
-_LOWER_IS_WORSE = ("finished", "breakthrough_detected")  # true is better: the worst seed is the smallest
+LOWER_IS_WORSE = ("finished", "breakthrough_detected")  # true is better: the worst seed is the smallest
 
 
 def spread(per_seed: list[dict]) -> dict:
-    """Per variant and numeric metric: {"median", "worst", "values"} over the seeds; per variant also
-    the stop states seen."""
+    """Per variant and numeric metric: {"median", "p95", "worst", "values"} over the seeds (p95: the
+    95th percentile, toward the worse side); per variant also the stop states seen."""
     out: dict = {}
     names = per_seed[0]["variants"].keys()
     for name in names:
@@ -105,8 +105,9 @@ def spread(per_seed: list[dict]) -> dict:
             vals = [float(r[key]) for r in rows if isinstance(r.get(key), (int, float))]
             if not vals:
                 continue
-            d[key] = {"median": float(np.median(vals)), "worst": float(min(vals) if key in _LOWER_IS_WORSE else max(vals)),
-                      "values": vals}
+            low = key in LOWER_IS_WORSE
+            d[key] = {"median": float(np.median(vals)), "p95": float(np.percentile(vals, 5 if low else 95)),
+                      "worst": float(min(vals) if low else max(vals)), "values": vals}
         d["final_states"] = [r["final_state"] for r in rows]
         d["finished_all"] = all(r["finished"] for r in rows)
         out[name] = d

@@ -28,7 +28,7 @@ from ronaf.compensation.sim.cell import SimCell
 from ronaf.compensation.sim.simworld import WorldParams
 from ronaf.compensation.sim.step import X_WD_at, cell_step
 from ronaf.compensation.sim.world import variant_cell
-from ronaf.models.jit import njit
+from ronaf.models.jit import njit, warms_up
 from ronaf.models.milling import HeightMap
 from ronaf.models.poses import invert_pose, quat_of
 
@@ -346,31 +346,38 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
     return variant_run(name, cut_trace(tr, n[0]), plan, cell, X_WI_true, corr, stock, misses, int(op[0]["resumes"]), [])
 
 
-def variant_job(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig,
-                material: str, tool_radius: float, shared=None) -> VariantRun:
-    """run_variant in a worker process; progress (0..1) goes to ``shared[name]``."""
-
-    def progress(frac: float) -> None:
-        if shared is not None:
-            shared[name] = frac
-
-    run = run_variant(name, plan, truth, X_WI_true, config, progress, material, tool_radius)
-    progress(1.0)
-    return run
-
-
 def save_trace(run: VariantRun, path) -> None:
-    """Everything a variant recorded per cycle, as compressed numpy arrays (SI, frame I), atomically:
-    t, actual_I (true burr centre), planned_I, F_true_I, F_meas_I, corr_force_I, corr_tracker_I,
-    plan_row, state (names), the milled height map (h, x0, y0, res), material_index, lift (m) and
-    breakthroughs (the detector's running count)."""
+    """Everything a variant recorded per cycle, as compressed numpy arrays (SI, frame I; an .npz
+    ``numpy.load`` reads), atomically: t, actual_I (true burr centre), planned_I, F_true_I, F_meas_I,
+    corr_force_I, corr_tracker_I, plan_row, state (names), the milled height map (h, x0, y0, res),
+    material_index, lift (m) and breakthroughs (the detector's running count)."""
+    import zipfile
+
     from ronaf.models.io import atomic_write_bytes
 
+    arrays = dict(t=run.t, actual_I=run.actual_I, planned_I=run.planned_I, F_true_I=run.F_true_I, F_meas_I=run.F_meas_I,
+                  corr_force_I=run.corr_force_I, corr_tracker_I=run.corr_tracker_I, plan_row=run.plan_rows,
+                  state=np.array([m.name.lower() for m in run.state]), milled_h=run.milled.h,
+                  milled_origin=np.array([run.milled.x0, run.milled.y0]), milled_res=np.array(run.milled.res),
+                  material_index=run.material_index, lift=run.lift, breakthroughs=run.detections)
     buf = io.BytesIO()
-    np.savez_compressed(buf, t=run.t, actual_I=run.actual_I, planned_I=run.planned_I, F_true_I=run.F_true_I,
-                        F_meas_I=run.F_meas_I, corr_force_I=run.corr_force_I, corr_tracker_I=run.corr_tracker_I,
-                        plan_row=run.plan_rows, state=np.array([m.name.lower() for m in run.state]),
-                        milled_h=run.milled.h, milled_origin=np.array([run.milled.x0, run.milled.y0]),
-                        milled_res=np.array(run.milled.res), material_index=run.material_index, lift=run.lift,
-                        breakthroughs=run.detections)
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as z:  # level 1: a third of the time of 6
+        for k, v in arrays.items():
+            with z.open(f"{k}.npy", "w") as f:
+                np.lib.format.write_array(f, np.asanyarray(v), allow_pickle=False)
     atomic_write_bytes(path, buf.getvalue())
+
+
+@warms_up
+def _warm_up() -> None:
+    """The lockstep on a plan of a few rows at the nominal pose, above the bone and into it."""
+    from ronaf.compensation.sim.simworld import world_params
+    from ronaf.models.robot import Robot
+
+    robot = Robot()
+    X_WI = robot.X_WT(robot.nominal_q)
+    n = 64
+    p_I = np.column_stack([np.zeros(n), np.linspace(0.0, 1e-3, n), np.linspace(3e-3, 1.5e-3, n)])
+    q = np.tile(robot.nominal_q, (n, 1))
+    plan = StreamPlan(np.arange(n) * 0.004, p_I, p_I.copy(), np.zeros((n, 3)), q, X_WI, None, 0.004)
+    run_variant("warm-up", plan, world_params({"drift_mm": 0.1}), X_WI, CorrectorConfig())

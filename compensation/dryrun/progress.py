@@ -7,11 +7,11 @@ import time
 
 
 class Progress:
-    """``start(total)`` then ``show(done, note)`` (simulated seconds) and ``close()``. On a terminal a
-    tqdm bar; otherwise a line at every tenth of the total, and at least every ``every_s`` seconds."""
+    """``start(total)`` then ``show(done, note)`` (in ``unit``s) and ``close()``. On a terminal a tqdm
+    bar; otherwise a line at every tenth of the total, and at least every ``every_s`` seconds."""
 
-    def __init__(self, label: str = "dry run", stream=None, every_s: float = 30.0) -> None:
-        self.label, self.stream, self.every_s = label, stream or sys.stderr, every_s
+    def __init__(self, label: str = "dry run", stream=None, every_s: float = 30.0, unit: str = "variants") -> None:
+        self.label, self.stream, self.every_s, self.unit = label, stream or sys.stderr, every_s, unit
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self._bar = None
         self.total, self.done = 0.0, 0.0
@@ -22,7 +22,7 @@ class Progress:
         if self.tty:
             from tqdm import tqdm
 
-            self._bar = tqdm(total=round(self.total, 1), unit="s sim", desc=self.label, file=self.stream)
+            self._bar = tqdm(total=round(self.total, 1), unit=f" {self.unit}", desc=self.label, file=self.stream)
 
     def show(self, done: float, note: str = "") -> None:
         done = min(float(done), self.total)
@@ -35,7 +35,7 @@ class Progress:
             frac = done / self.total
             now = time.monotonic()
             if frac >= self._next_frac or now - self._t_last >= self.every_s:
-                print(f"{self.label}: {100 * frac:3.0f}% of {self.total:.0f} s simulated" + (f" ({note})" if note else ""),
+                print(f"{self.label}: {100 * frac:3.0f}% of {self.total:.0f} {self.unit}" + (f" ({note})" if note else ""),
                       file=self.stream, flush=True)
                 self._next_frac = (int(frac * 10) + 1) / 10
                 self._t_last = now

@@ -25,6 +25,21 @@ def error_grid(p: np.ndarray, e: np.ndarray, lo: np.ndarray, hi: np.ndarray, cel
     return G, [lo[0] * 1e3, x1 * 1e3, lo[1] * 1e3, y1 * 1e3]
 
 
+def decimated(t: np.ndarray, y: np.ndarray, n: int = 3000) -> tuple[np.ndarray, np.ndarray]:
+    """A long series (t, y) as at most 2 n points that keep its envelope: the smallest and the largest
+    value of each of n equal spans of samples, in time order (a line drawn of them looks like the
+    whole series at a report's resolution)."""
+    m = len(t)
+    if m <= 2 * n:
+        return t, y
+    b = -(-m // n)  # samples per span (the last one padded with its last value)
+    Y = np.concatenate([y, np.full(n * b - m, y[-1])]).reshape(n, b)
+    start = np.arange(n) * b
+    i, j = start + np.argmin(Y, axis=1), start + np.argmax(Y, axis=1)
+    idx = np.minimum(np.column_stack([np.minimum(i, j), np.maximum(i, j)]).ravel(), m - 1)
+    return t[idx], y[idx]
+
+
 def _png(fig) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
@@ -103,10 +118,11 @@ def _figures(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float) -> list
     fig, ax = plt.subplots(3, 2, figsize=(11, 7), sharex=True)
     for i, a in enumerate("xyz"):
         for n in filter(None, (base, ref)):
-            ax[i, 0].plot(runs[n].t, to_P(runs[n].actual_I)[:, i] * 1e3, lw=0.6, label=n, color=_COLOURS[n])
-        ax[i, 0].plot(runs[ref].t, runs[ref].planned_I[:, i] * 1e3, lw=0.6, ls="--", label="planned (expected)", color="k")
+            ax[i, 0].plot(*decimated(runs[n].t, to_P(runs[n].actual_I)[:, i] * 1e3), lw=0.6, label=n, color=_COLOURS[n])
+        ax[i, 0].plot(*decimated(runs[ref].t, runs[ref].planned_I[:, i] * 1e3), lw=0.6, ls="--", label="planned (expected)",
+                      color="k")
         ax[i, 0].set_ylabel(f"{a} [mm]")
-        ax[i, 1].plot(runs[ref].t, runs[ref].F_true_I[:, i], lw=0.6, color="tab:blue")
+        ax[i, 1].plot(*decimated(runs[ref].t, runs[ref].F_true_I[:, i]), lw=0.6, color="tab:blue")
         ax[i, 1].set_ylabel(f"F{a} [N]")
     ax[0, 0].legend(fontsize=7, loc="upper right")  # "best" would search 400k points for a place
     ax[2, 0].set_xlabel("t [s]")
@@ -118,9 +134,11 @@ def _figures(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float) -> list
     fig, ax = plt.subplots(figsize=(11, 4))
     for name in names:
         p = to_P(runs[name].actual_I)
-        sel = runs[name].actual_I[:, 2] - r < 0.5e-3
+        sel = np.flatnonzero(runs[name].actual_I[:, 2] - r < 0.5e-3)
+        sel = sel[::max(1, len(sel) // 30000)]  # points 20 um apart at most: the picture stays the same
         ax.plot(p[sel, 0] * 1e3, p[sel, 2] * 1e3, ".", ms=0.5, color=_COLOURS[name], label=name)
-    sel = plan.p_I[:, 2] - r < 0.5e-3
+    sel = np.flatnonzero(plan.p_I[:, 2] - r < 0.5e-3)
+    sel = sel[::max(1, len(sel) // 30000)]
     ax.plot(plan.p_I[sel, 0] * 1e3, plan.p_I[sel, 2] * 1e3, ".", ms=0.5, color="k", label="planned")
     ax.set_xlabel("x [mm]")
     ax.set_ylabel("z of the burr centre [mm]")
@@ -233,12 +251,12 @@ def summary_html(summary: dict, per_seed: list[dict], variants, title: str) -> s
     """The report over seeds: the goals on the spread, each metric's median and worst, links to each seed's report."""
     s = summary["spread"]
     names = [n for n in _COLOURS if n in variants]
-    rows = [[label] + [f"{s[n][k]['median']:.3f} ({s[n][k]['worst']:.3f})" if k in s[n] else "-" for n in names]
-            for k, label in _ROWS]
+    rows = [[label] + [f"{s[n][k]['median']:.3f} / {s[n][k]['p95']:.3f} / {s[n][k]['worst']:.3f}" if k in s[n] else "-"
+                       for n in names] for k, label in _ROWS]
     rows.append(["outcomes"] + [", ".join(sorted(set(s[n]["final_states"]))) for n in names])
     parts = [f"<p>seeds {summary['seeds']}, {summary['world']['world']} world, ronaf {summary['version']}; "
              f"wall time {summary['wall_time_s']:.0f} s in all.</p>", "<h2>Verdict over the seeds</h2>",
-             _goals_table(summary["goals"], seeds=True), "<h2>Metrics: median (worst) over the seeds</h2>",
+             _goals_table(summary["goals"], seeds=True), "<h2>Metrics: median / p95 / worst over the seeds</h2>",
              _table(["metric"] + names, rows)]
     if "estimator" in s:
         parts += ["<h2>The deflection estimate</h2>",

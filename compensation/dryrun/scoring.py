@@ -17,8 +17,7 @@ def planned_bed(plan: StreamPlan, r: float, X_IP: np.ndarray | None = None) -> H
     """The bed the plan mills, on the same grid as ``true_stock``; with ``X_IP`` the plan's frame P
     placed in the true implant frame (the plan's centres mapped by it)."""
     bed = true_stock(plan, r)
-    for p in _centres(plan, X_IP):
-        bed.cut_ball(p, r)
+    bed.cut_path(_centres(plan, X_IP), r)
     return bed
 
 

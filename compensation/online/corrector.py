@@ -82,24 +82,9 @@ from ronaf.models.jit import warm_up as warm_up_kernels
 from ronaf.models.milling import MATERIALS
 from ronaf.models.poses import invert_pose
 from ronaf.models.robot import Robot
-from ronaf.models.stiffness import JointStiffness, ToolDiagonal, ToolMatrix
+from ronaf.models.stiffness import JointStiffness, compliance_fields
 
 BREAKTHROUGH_ACCEL, BREAKTHROUGH_JERK = 50.0, 5000.0  # 1/s^2, 1/s^3 on the plan-time rate: a stop in ~30 ms
-
-
-def compliance_fields(model) -> tuple[np.ndarray, np.ndarray, float]:
-    """(inv_kq (nq,), C_T (3, 3), scale) of a compliance model for the compiled step:
-    C_W = scale (Jv diag(inv_kq) Jv^T + R_WT C_T R_WT^T)."""
-    scale = 1.0
-    while hasattr(model, "base") and hasattr(model, "scale"):  # models.stiffness.Scaled
-        scale *= float(model.scale)
-        model = model.base
-    if isinstance(model, JointStiffness):
-        return np.asarray(model.inv_kq, float), np.asarray(model.C_tool, float), scale
-    if isinstance(model, (ToolDiagonal, ToolMatrix)):
-        return None, np.asarray(model.C_T, float), scale
-    raise RonafValueError(f"the streaming corrector cannot use the compliance model {getattr(model, 'name', model)!r} "
-                          "(joint, paper, matrix, or one of them scaled)")
 
 
 def config_record(plan: StreamPlan, robot: Robot, config: CorrectorConfig, model) -> np.ndarray:

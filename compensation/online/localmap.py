@@ -135,12 +135,12 @@ def save_picture(m: dict[str, np.ndarray], path: str | Path, title: str = "local
 
 
 # ---------------------------------------------------------------- compiled
-@njit(cache=True)
+@njit(cache=True, fastmath={"contract", "arcp", "afn", "reassoc"})  # no nnan: the index may be NaN
 def map_ball(h: np.ndarray, force: np.ndarray, index: np.ndarray, changed: np.ndarray, x0: float, y0: float, res: float,
              cx: float, cy: float, cz: float, r: float, f: float, idx: float) -> int:
     """Lower h under a ball of radius r at (cx, cy, cz) (m; cell (i, j) at x0 + i res, y0 + j res),
     writing f and idx into the cells lowered and flagging them in ``changed``; how many were. The
-    ball's footprint row by row (``models.milling.chord``)."""
+    ball's footprint row by row (``models.milling.chord``), each row one vectorised loop of selects."""
     if cz - r >= 0.0:
         return 0
     nx, ny = h.shape
@@ -150,17 +150,17 @@ def map_ball(h: np.ndarray, force: np.ndarray, index: np.ndarray, changed: np.nd
         dx = x0 + res * i - cx
         w2 = r2 - dx * dx
         j0, j1 = chord(ny, y0, res, cy, w2)
+        hr, fr, ir, cr = h[i], force[i], index[i], changed[i]
         for j in range(j0, j1):
             dy = y0 + res * j - cy
             s = w2 - dy * dy
-            if s > 0.0:
-                zb = cz - np.sqrt(s)
-                if zb < h[i, j]:
-                    h[i, j] = zb
-                    force[i, j] = f
-                    index[i, j] = idx
-                    changed[i, j] = True
-                    n += 1
+            zb = cz - np.sqrt(max(s, 0.0))
+            low = s > 0.0 and zb < hr[j]
+            hr[j] = zb if low else hr[j]
+            fr[j] = f if low else fr[j]
+            ir[j] = idx if low else ir[j]
+            cr[j] = cr[j] or low
+            n += 1 if low else 0
     return n
 
 

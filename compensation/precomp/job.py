@@ -112,25 +112,64 @@ def make_plan_dir(job: PlanJob, out: str | Path, picture: bool = True, log: Call
                   progress: Callable[[int, int], None] | None = None) -> Path:
     """Plan, time and pre-compensate ``job`` and write its plan directory to ``out`` (every file
     atomically); ``log`` gets one line per stage, ``progress(k, n)`` the pre-compensation's rows."""
+    return make_plan_dirs([(job, out, picture)], log, progress)[0]
+
+
+# what may differ between the plans of one make_plan_dirs call: how the path is compensated and
+# where the implant is, not the path itself
+_PER_PLAN = ("compensation", "stiffness", "placement", "extra_meta")
+
+
+def make_plan_dirs(jobs: list[tuple[PlanJob, str | Path, bool]], log: Callable[[str], None] = _stderr,
+                   progress: Callable[[int, int], None] | None = None, csv_files: bool = True) -> list[Path]:
+    """``make_plan_dir`` for several (job, out, picture) that plan the same path (they differ only in
+    their compensation, stiffness file and placement): the path is planned and timed once, each
+    job pre-compensated and written on its own. ``csv_files`` False: plan.npz and plan.json only
+    (``plandir.write_csv_files`` adds the CSV files later)."""
+    first = jobs[0][0]
+    for job, _, _ in jobs[1:]:
+        if first.with_(**{k: getattr(job, k) for k in _PER_PLAN}) != job:
+            raise RonafValueError("make_plan_dirs: the jobs must plan the same path (they differ beyond "
+                                  f"{', '.join(_PER_PLAN)})")
     t0 = time.perf_counter()
-    mesh, source = job.mesh()
     robot = Robot()
-    model = compliance_model(job.compensation, robot, read_stiffness(job.stiffness) if job.stiffness else None)
-    X_WI = read_placement(job.placement) if job.placement else nominal_X_WI(robot)
-    plan = make_plan(mesh, job.params())
+    plan, source = timed_plan(first)
     _log_plan(plan, log)
     tp = plan.params.timing
-    comp = precompensate(robot, X_WI, plan.trajectory.position, plan.trajectory.force, model, dt=tp.dt, progress=progress)
-    dmag = np.linalg.norm(comp.deflection_W, axis=1)
-    log(f"compensate {job.compensation}: max expected deflection {dmag.max() * 1e3:.3f} mm, "
-        f"joint speed peak {np.abs(np.diff(comp.q, axis=0)).max() / tp.dt:.3f} rad/s")
-    written = write_plan(out, plan, comp, X_WI, robot, model,
-                         meta={"shape": source, "compensation_model": job.compensation,
-                               "stiffness_file": str(job.stiffness) if job.stiffness else None} | job.extra_meta,
-                         picture=picture, log=log)
-    log(f"wrote     {written}/plan.csv, joints.csv, plan.json{', path.png' if picture else ''} "
-        f"({time.perf_counter() - t0:.1f} s)")
+    written = []
+    for job, out, picture in jobs:
+        model = compliance_model(job.compensation, robot, read_stiffness(job.stiffness) if job.stiffness else None)
+        X_WI = read_placement(job.placement) if job.placement else nominal_X_WI(robot)
+        comp = precompensate(robot, X_WI, plan.trajectory.position, plan.trajectory.force, model, dt=tp.dt, progress=progress)
+        dmag = np.linalg.norm(comp.deflection_W, axis=1)
+        log(f"compensate {job.compensation}: max expected deflection {dmag.max() * 1e3:.3f} mm, "
+            f"joint speed peak {np.abs(np.diff(comp.q, axis=0)).max() / tp.dt:.3f} rad/s")
+        d = write_plan(out, plan, comp, X_WI, robot, model,
+                       meta={"shape": source, "compensation_model": job.compensation,
+                             "stiffness_file": str(job.stiffness) if job.stiffness else None} | job.extra_meta,
+                       picture=picture, log=log, csv_files=csv_files)
+        files = (["plan.csv", "joints.csv"] if csv_files else []) + ["plan.npz", "plan.json"] + (["path.png"] if picture else [])
+        log(f"wrote     {d}/{', '.join(files)} ({time.perf_counter() - t0:.1f} s)")
+        written.append(d)
     return written
+
+
+_TIMED: dict = {}  # the last few paths planned and timed in this process (a study plans the same path for every seed)
+
+
+def timed_plan(job: PlanJob) -> tuple[Plan, str]:
+    """(the path of ``job`` planned and timed, where its shape came from): a path is planned once
+    per process for a shape (a mesh file as it is now) and a set of path, feed and timing options."""
+    shape = str(job.shape)
+    stamp = None if shape == "dummy" else (Path(shape).stat().st_mtime_ns, Path(shape).stat().st_size) \
+        if Path(shape).is_file() else None
+    key = (shape, stamp, job.units, job.params())
+    if key not in _TIMED:
+        mesh, source = job.mesh()
+        if len(_TIMED) >= 4:
+            _TIMED.pop(next(iter(_TIMED)))
+        _TIMED[key] = (make_plan(mesh, job.params()), source)
+    return _TIMED[key]
 
 
 def _log_plan(plan: Plan, log: Callable[[str], None]) -> None:

@@ -3,14 +3,19 @@
 A plan directory holds ``plan.csv`` (one row per setpoint: t, planned burr centre x,y,z in I [m],
 the pre-compensated command x_cmd.. [m], the predicted force fx.. [N, I], path speed v [m/s], kind,
 layer), ``joints.csv`` (t, q1..q6 [rad]), ``plan.json`` (every parameter, units, limits, the
-compensation model and X_WI) and optionally ``path.png``. ``write_plan`` writes one (each file
-atomically); ``StreamPlan.from_dir`` reads one back, refusing a broken one with a FileFormatError
-that names the file and the field.
+compensation model and X_WI), ``plan.npz`` (the same columns as binary arrays, read in a fraction
+of a second) and optionally ``path.png``. ``write_plan`` writes one (each file atomically, plan.json
+last, with the SHA-256 of plan.npz and of the CSV files it was made with); ``StreamPlan.from_dir``
+reads one back: the arrays where they are intact and the CSV files are the ones they were made with,
+else the CSV files (a user may edit them), refusing a broken directory with a FileFormatError that
+names the file and the field.
 """
 
 from __future__ import annotations
 
 import csv
+import hashlib
+import io
 import json
 import warnings
 from dataclasses import asdict, dataclass
@@ -31,15 +36,17 @@ from ronaf.planner.plan import params_dict, path_picture, plan_csv
 from ronaf.planner.trajectory import cartesian_figures, command_jerk_bound
 
 PLAN_FILES = ("plan.csv", "joints.csv", "plan.json")
+ARRAYS = "plan.npz"
 _FMT = {k: ".9g" for k in ("x", "y", "z", "x_cmd", "y_cmd", "z_cmd", "v")} | {k: ".5g" for k in ("fx", "fy", "fz")} | {"t": ".3f"}
 
 
 def write_plan(out: str | Path, plan: Plan, comp: Compensated, X_WI: np.ndarray, robot: Robot,
                model: ComplianceModel | None, meta: dict | None = None, picture: bool = True,
-               log: Callable[[str], None] | None = None) -> Path:
+               log: Callable[[str], None] | None = None, csv_files: bool = True) -> Path:
     """Write the plan directory of a timed plan and its pre-compensation to ``out`` (m, s, N; X_WI
     the implant frame in the robot base frame). ``meta``: further plan.json entries ("shape",
-    "compensation_model", "stiffness_file", ...). Returns the directory."""
+    "compensation_model", "stiffness_file", ...). ``csv_files`` False: plan.npz and plan.json only
+    (``write_csv_files`` adds the CSV files later). Returns the directory."""
     traj, tp, fp, pp, rep = plan.trajectory, plan.params.timing, plan.params.feeds, plan.params.path, plan.report
     p_cmd_I = (comp.p_cmd_W - X_WI[:3, 3]) @ X_WI[:3, :3]
     rows = {
@@ -61,8 +68,7 @@ def write_plan(out: str | Path, plan: Plan, comp: Compensated, X_WI: np.ndarray,
             f"command |v| {fig_cmd['v_max'] * 1e3:.2f} mm/s, |a| {fig_cmd['a_max']:.3f} m/s^2, |j| {fig_cmd['j_max']:.2f} m/s^3 "
             f"(bound {j_cmd_bound:.0f})")
     extra = dict(meta or {})
-    joints = plan_csv({"t": traj.t} | {f"q{i + 1}": comp.q[:, i] for i in range(comp.q.shape[1])},
-                      {"t": ".3f"} | {f"q{i + 1}": ".12g" for i in range(comp.q.shape[1])})
+    joints = {"t": traj.t} | {f"q{i + 1}": comp.q[:, i] for i in range(comp.q.shape[1])}
     doc = {
         "ronaf_version": __version__,
         "shape": extra.pop("shape", "unknown"),
@@ -90,25 +96,55 @@ def write_plan(out: str | Path, plan: Plan, comp: Compensated, X_WI: np.ndarray,
                       "note": "finite differences at dt of the planned burr centre (x, y, z) and of the command (x_cmd, ...)"},
         "max_predicted_force_n": float(fmag.max()),
     } | extra
-    pic = path_picture(plan.path, f"{doc['shape']}: {rep.layers} layers") if picture else None
-    return _write_dir(out, rows, doc, pic, extra_files={"joints.csv": joints})
+    pic = path_picture(plan.path, f"{doc['shape']}: {rep.layers} layers ({rep.levels} levels)") if picture else None
+    return _write_dir(out, rows, joints, doc, pic, csv_files)
 
 
-def _write_dir(out: str | Path, rows: dict[str, np.ndarray], meta: dict, picture: bytes | None,
-               extra_files: dict[str, str]) -> Path:
-    """plan.csv, plan.json, path.png and extra files into ``out``, each file atomically (plan.json
-    last: a directory with a plan.json is complete)."""
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _write_dir(out: str | Path, rows: dict[str, np.ndarray], joints: dict[str, np.ndarray], meta: dict,
+               picture: bytes | None, csv_files: bool) -> Path:
+    """plan.npz, the CSV files, path.png and plan.json into ``out``, each file atomically (plan.json
+    last, with the other files' SHA-256: a directory with a plan.json is complete)."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise FileFormatError(f"the plan directory {out} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "plan.csv", plan_csv(rows, _FMT))
-    for name, text in extra_files.items():
-        atomic_write_text(out / name, text)
+    buf = io.BytesIO()
+    np.savez(buf, **{f"plan_{k}": (v.astype("U8") if k == "kind" else v) for k, v in rows.items()},
+             **{f"joints_{k}": v for k, v in joints.items()})
+    data = buf.getvalue()
+    atomic_write_bytes(out / ARRAYS, data)
+    meta = dict(meta) | {"arrays": {"file": ARRAYS, "sha256": _sha256(data), "csv_sha256": {}}}
+    if csv_files:
+        meta["arrays"]["csv_sha256"] = _write_csv(out, rows, joints)
     if picture is not None:
         atomic_write_bytes(out / "path.png", picture)
     atomic_write_text(out / "plan.json", json.dumps(meta, indent=2, default=_json_default) + "\n")
     return out
+
+
+def _write_csv(out: Path, rows: dict[str, np.ndarray], joints: dict[str, np.ndarray]) -> dict[str, str]:
+    """plan.csv and joints.csv (atomically); their SHA-256 by name."""
+    texts = {"plan.csv": plan_csv(rows, _FMT),
+             "joints.csv": plan_csv(joints, {"t": ".3f"} | {k: ".12g" for k in joints if k != "t"})}
+    for name, text in texts.items():
+        atomic_write_text(out / name, text)
+    return {name: _sha256(text.encode()) for name, text in texts.items()}
+
+
+def write_csv_files(out: str | Path) -> None:
+    """Add plan.csv and joints.csv to a plan directory written without them (from its plan.npz),
+    and their SHA-256 to its plan.json."""
+    out = Path(out)
+    meta = json.loads((out / "plan.json").read_text())
+    with np.load(out / ARRAYS) as z:
+        rows = {k[5:]: z[k] for k in z.files if k.startswith("plan_")}
+        joints = {k[7:]: z[k] for k in z.files if k.startswith("joints_")}
+    meta["arrays"]["csv_sha256"] = _write_csv(out, rows, joints)
+    atomic_write_text(out / "plan.json", json.dumps(meta, indent=2, default=_json_default) + "\n")
 
 
 def _json_default(o):
@@ -151,25 +187,19 @@ class StreamPlan:
 
     @classmethod
     def from_dir(cls, path: str | Path) -> "StreamPlan":
-        """Read plan.csv, joints.csv and plan.json as ``write_plan`` writes them; a missing file,
+        """Read a plan directory as ``write_plan`` writes it: plan.npz where it is intact and the CSV
+        files (if any) are the ones it was made with, else plan.csv and joints.csv; a missing file,
         column or field, a value that is not a number, NaN or inf: FileFormatError naming it."""
         path = Path(path)
-        for f in PLAN_FILES:
-            if not (path / f).is_file():
-                raise FileFormatError(f"{path} is not a plan directory: {f} is missing (make one with ronaf plan)")
-        try:
-            meta = json.loads((path / "plan.json").read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise FileFormatError(f"{path / 'plan.json'}: not valid JSON ({e})") from None
-        if not isinstance(meta, dict):
-            raise FileFormatError(f"{path / 'plan.json'}: expected a JSON object")
-        cols = _read_csv(path / "plan.csv", ("t", "x", "y", "z", "x_cmd", "y_cmd", "z_cmd", "fx", "fy", "fz"))
-        with open(path / "joints.csv", newline="") as f:
-            header = next(csv.reader(f), [])
-        q_names = tuple(h for h in header if h.startswith("q") and h[1:].isdigit())
-        if not q_names:
-            raise FileFormatError(f"{path / 'joints.csv'}: no joint columns q1, q2, ...")
-        qs = _read_csv(path / "joints.csv", ("t",) + q_names)
+        meta = _read_meta(path)
+        arrays = _arrays_if_intact(path, meta)
+        if arrays is None:
+            for f in PLAN_FILES:
+                if not (path / f).is_file():
+                    raise FileFormatError(f"{path} is not a plan directory: {f} is missing (make one with ronaf plan)")
+            cols, qs, q_names = _read_csv_columns(path)
+        else:
+            cols, qs, q_names = arrays
         if len(qs["t"]) != len(cols["t"]):
             raise FileFormatError(f"{path}: plan.csv has {len(cols['t'])} rows and joints.csv {len(qs['t'])}")
         if len(cols["t"]) < 2:
@@ -195,6 +225,60 @@ class StreamPlan:
             q=np.column_stack([qs[k] for k in q_names]), X_WI=X_WI, model=model, dt=dt,
             material=material, tool_radius=tool_radius, force_limit=force_limit, shape=shape,
         )
+
+
+_PLAN_COLUMNS = ("t", "x", "y", "z", "x_cmd", "y_cmd", "z_cmd", "fx", "fy", "fz")
+
+
+def _read_meta(path: Path) -> dict:
+    if not (path / "plan.json").is_file():
+        what = "is not a directory" if not path.is_dir() else "has no plan.json"
+        raise FileFormatError(f"{path} is not a plan directory: it {what} (make one with ronaf plan)")
+    try:
+        meta = json.loads((path / "plan.json").read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise FileFormatError(f"{path / 'plan.json'}: not valid JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise FileFormatError(f"{path / 'plan.json'}: expected a JSON object")
+    return meta
+
+
+def _arrays_if_intact(path: Path, meta: dict):
+    """(plan columns, joint columns, joint names) from plan.npz, or None where there is none, its
+    SHA-256 is not plan.json's, or a CSV file differs from the one it was made with (edited)."""
+    rec = meta.get("arrays")
+    if not isinstance(rec, dict) or not (path / ARRAYS).is_file():
+        return None
+    data = (path / ARRAYS).read_bytes()
+    if _sha256(data) != rec.get("sha256"):
+        return None
+    csv_sha = rec.get("csv_sha256") or {}
+    for name in PLAN_FILES[:2]:
+        f = path / name
+        if f.is_file() and (name not in csv_sha or _sha256(f.read_bytes()) != csv_sha[name]):
+            return None
+    try:
+        with np.load(io.BytesIO(data)) as z:
+            cols = {k: np.asarray(z[f"plan_{k}"], float) for k in _PLAN_COLUMNS}
+            q_names = tuple(sorted((k[7:] for k in z.files if k.startswith("joints_q")), key=lambda n: int(n[1:])))
+            qs = {k: np.asarray(z[f"joints_{k}"], float) for k in ("t",) + q_names}
+    except (KeyError, ValueError, OSError) as e:
+        raise FileFormatError(f"{path / ARRAYS}: {e}") from None
+    for k, v in list(cols.items()) + list(qs.items()):
+        if v.ndim != 1 or not np.all(np.isfinite(v)):
+            raise FileFormatError(f"{path / ARRAYS}: column {k} is not a finite 1-D array")
+    return cols, qs, q_names
+
+
+def _read_csv_columns(path: Path):
+    """(plan columns, joint columns, joint names) from plan.csv and joints.csv."""
+    cols = _read_csv(path / "plan.csv", _PLAN_COLUMNS)
+    with open(path / "joints.csv", newline="") as f:
+        header = next(csv.reader(f), [])
+    q_names = tuple(h for h in header if h.startswith("q") and h[1:].isdigit())
+    if not q_names:
+        raise FileFormatError(f"{path / 'joints.csv'}: no joint columns q1, q2, ...")
+    return cols, _read_csv(path / "joints.csv", ("t",) + q_names), q_names
 
 
 def _read_csv(path: Path, need: tuple[str, ...]) -> dict[str, np.ndarray]:

@@ -12,7 +12,7 @@ import numpy as np
 from ronaf.models.chain import chain_fk_jacobian
 from ronaf.models.errors import RonafValueError
 from ronaf.models.jit import njit
-from ronaf.models.stiffness import JointStiffness, ToolDiagonal, ToolMatrix, joint_compliance
+from ronaf.models.stiffness import compliance_fields, joint_compliance
 
 
 def arm_dtype(nq: int) -> np.dtype:
@@ -33,21 +33,13 @@ def arm_record(robot, arm, compliance) -> np.ndarray:
     r = np.zeros(1, arm_dtype(robot.nq))
     M, X_NS, X_NT = (arm.M, arm.X_NS, arm.X_NT) if arm is not None else robot.chain
     r["M"], r["X_NS"], r["X_NT"] = M, X_NS, X_NT
-    scale = 1.0
     c = compliance
-    while hasattr(c, "base") and hasattr(c, "scale"):  # models.stiffness.Scaled
-        scale *= float(c.scale)
-        c = c.base
     if hasattr(c, "backlash"):  # sim.truearm.TrueCompliance
-        r["inv_kq"], r["backlash"], r["tau_b"], r["C_T"] = c.inv_kq, c.backlash, c.tau_b, c.C_tool
+        r["inv_kq"], r["backlash"], r["tau_b"], r["C_T"], r["c_scale"] = c.inv_kq, c.backlash, c.tau_b, c.C_tool, 1.0
         r["has_backlash"] = bool(np.any(c.backlash))
-    elif isinstance(c, JointStiffness):
-        r["inv_kq"], r["C_T"], r["tau_b"] = c.inv_kq, c.C_tool, 1.0
-    elif isinstance(c, (ToolDiagonal, ToolMatrix)):
-        r["C_T"], r["tau_b"] = c.C_T, 1.0
-    else:
-        raise RonafValueError(f"the simulated cell cannot use the compliance {getattr(c, 'name', c)!r}")
-    r["c_scale"] = scale
+    else:  # one of ronaf's own models (a world of ronaf's structure)
+        inv_kq, r["C_T"], r["c_scale"] = compliance_fields(c)
+        r["inv_kq"], r["tau_b"] = 0.0 if inv_kq is None else inv_kq, 1.0
     return r
 
 

@@ -64,12 +64,17 @@ def inner_surface_grid(stock: HeightMap, p: WorldParams) -> np.ndarray:
 def penetration(zin: np.ndarray, x0: float, y0: float, res: float, centres: np.ndarray, r: float) -> np.ndarray:
     """For each ball centre (n, 3; m, I) of radius r: how far (m) the ball reaches below the inner
     surface zin (grid as ``HeightMap``'s): the largest zin - ball bottom over the cells under it,
-    negative when the ball stays above (its clearance; -inf off the grid)."""
+    negative when the ball stays above (minus its clearance, or a negative bound of it where the ball
+    is above the highest point of the inner surface; -inf off the grid)."""
     nx, ny = zin.shape
     out = np.full(centres.shape[0], -np.inf)
     r2 = r * r
+    top = zin.max()
     for k in range(centres.shape[0]):
         cx, cy, cz = centres[k, 0], centres[k, 1], centres[k, 2]
+        if cz - r > top:  # above the inner surface everywhere: the bound will do
+            out[k] = top - (cz - r)
+            continue
         i0, i1, _, _ = ball_cells(nx, ny, x0, y0, res, cx, cy, r)
         best = -np.inf
         for i in range(i0, i1):

@@ -98,8 +98,9 @@ def default_X_WO() -> np.ndarray:
 
 class Draws:
     """The random numbers a cell's periods draw, taken a block of periods at a time from the
-    sensors' own generators (the same sequence as one period at a time): per period the F/T's normals
-    (samples x 9), its vibration's (samples x 3) and the tracker's (frames x bodies x DRAWS)."""
+    sensors' own generators, one call per generator (the same sequence however the blocks are cut):
+    per period the F/T's normals (samples x 9), its vibration's (samples x 3) and the tracker's
+    (frames x bodies x DRAWS)."""
 
     def __init__(self, ft: SimFTSensor, tracker: SimTracker, n_ft: int, frames: int, block: int = BLOCK) -> None:
         self.ft, self.tracker, self.n_ft, self.frames, self.block = ft, tracker, n_ft, frames, block
@@ -110,10 +111,7 @@ class Draws:
         MAX_BODIES, DRAWS))."""
         z_ft = self.ft.rng.standard_normal((n, self.n_ft, 9))
         z_vib = self.ft.vib_rng.standard_normal((n, self.n_ft, 3)) if self.ft.vib_rng is not None else np.zeros((n, self.n_ft, 3))
-        d = np.empty((n, self.frames, MAX_BODIES, DRAWS))
-        d[..., :2] = self.tracker.rng.random((n, self.frames, MAX_BODIES, 2))
-        d[..., 2:] = self.tracker.rng.standard_normal((n, self.frames, MAX_BODIES, 6))
-        return z_ft, z_vib, d
+        return z_ft, z_vib, self.tracker.rng.standard_normal((n, self.frames, MAX_BODIES, DRAWS))
 
     def next(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One period's numbers."""

@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ronaf.models.jit import njit, warms_up
-from ronaf.models.milling import ball_cut, ball_removal
+from ronaf.models.milling import ball_cut, ball_lower, ball_removal, ball_removals4
 from ronaf.models.poses import mtv, mv
 
 
@@ -208,7 +208,7 @@ def _volume(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: floa
 @njit(cache=True)
 def _probes(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray,
             probe: float, mat):
-    """The stock a ball at p meets, probed: (the stock it removes here,
+    """The stock a ball at p meets, probed in one pass over the cells (``ball_removals4``): (the stock it removes here,
     the cross-section a step ``probe`` along u would cut (m^2), the wall-normal force per unit of
     feed force (I, dimensionless): k_radial times the imbalance of the bone either side of the feed,
     pushing the burr away from the side that holds more; zero in a slot, and for a vertical feed))."""
@@ -217,8 +217,8 @@ def _probes(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: floa
     C = np.empty((4, 3))
     for i in range(3):
         C[0, i], C[1, i], C[2, i], C[3, i] = p[i], p[i] + probe * u[i], p[i] + probe * wl[i], p[i] - probe * wl[i]
-    here, ahead, left, right = (_volume(h, rho, zin, x0, y0, res, C[0], mat), _volume(h, rho, zin, x0, y0, res, C[1], mat),
-                                _volume(h, rho, zin, x0, y0, res, C[2], mat), _volume(h, rho, zin, x0, y0, res, C[3], mat))
+    here, ahead, left, right = ball_removals4(h, rho, zin, x0, y0, res, C, mat.tool_radius, mat.layered > 0.0, mat.t_cort,
+                                              mat.rho_canc, mat.t_in, mat.rho_soft)
     rv = np.zeros(3)
     a_l, a_r = max(left - here, 0.0), max(right - here, 0.0)
     if mat.k_radial > 0.0 and nl >= 0.1 and a_l + a_r > 1e-18:
@@ -347,7 +347,7 @@ def milling_moved(m, h: np.ndarray, x0: float, y0: float, res: float, X_WI: np.n
     """Cut the stock where the burr centre really was (W, m) this period."""
     m.p_act[:] = _to_I(X_WI, p_W)
     m.has_p = True
-    ball_cut(h, x0, y0, res, m.p_act[0], m.p_act[1], m.p_act[2], m.tool_radius, True)
+    ball_lower(h, x0, y0, res, m.p_act[0], m.p_act[1], m.p_act[2], m.tool_radius)
 
 
 @warms_up

@@ -3,9 +3,10 @@ a fixed frame rate, delivered after a latency, with noise, a smooth absolute err
 volume, dropouts, line-of-sight occlusions and a frame counter.
 
 Bodies have slots (0, 1, ...: the simulated cell's tool, patient and base); each frame due draws
-from the numbers it is handed (per slot: a dropout and an occlusion uniform, three position and
-three rotation normals), so the same seed gives the same run however many cycles are stepped at
-once."""
+from the numbers it is handed (per slot eight standard normals: a dropout and an occlusion draw,
+taken as uniforms through the normal's distribution function, three position and three rotation
+normals), all from one generator in one call, so the same seed gives the same run however many
+cycles are drawn and stepped at once."""
 
 from __future__ import annotations
 
@@ -19,7 +20,7 @@ from ronaf.models.jit import njit, warms_up
 
 MAX_BODIES = 4
 MAX_PENDING = 32  # frames in flight (captured, not yet delivered)
-DRAWS = 8  # numbers per body and frame: dropout, occlusion, 3 position and 3 rotation normals
+DRAWS = 8  # normals per body and frame: dropout, occlusion (as uniforms through the normal's CDF), 3 position, 3 rotation
 
 
 @dataclass(frozen=True)
@@ -131,6 +132,12 @@ def due(s, t: float) -> bool:
 
 
 @njit(cache=True)
+def _uniform(z: float) -> float:
+    """A standard normal draw as a uniform one on (0, 1): its distribution function."""
+    return 0.5 * math.erfc(-z / math.sqrt(2.0))
+
+
+@njit(cache=True)
 def tracker_step(s, t: float, poses: np.ndarray, n_bodies: int, draws: np.ndarray, out_frame: np.ndarray,
                  out_t: np.ndarray, out_body: np.ndarray, out_visible: np.ndarray, out_X: np.ndarray) -> int:
     """Capture the frames due by t (s) of the bodies' true poses X_OB (poses[b], 4x4, m; read only
@@ -140,11 +147,11 @@ def tracker_step(s, t: float, poses: np.ndarray, n_bodies: int, draws: np.ndarra
     while t + 1e-12 >= s.next_t:
         for b in range(n_bodies):
             d = draws[f, b]
-            visible = d[0] >= s.dropout
+            visible = _uniform(d[0]) >= s.dropout
             if s.occluded[b] and s.occ_p > 0.0:
                 if s.next_t < s.hidden_until[b]:
                     visible = False
-                elif d[1] < s.occ_p:
+                elif _uniform(d[1]) < s.occ_p:
                     s.hidden_until[b] = s.next_t + s.occ_s
                     visible = False
             n = s.n_pending
@@ -241,11 +248,8 @@ class SimTracker:
 
 def draw_tracker(rng: np.random.Generator, frames: int, bodies: int) -> np.ndarray:
     """The numbers ``tracker_step`` draws from, for up to ``frames`` frames of ``bodies`` bodies:
-    per body a dropout and an occlusion uniform, three position and three rotation normals."""
-    d = np.empty((frames, bodies, DRAWS))
-    d[..., :2] = rng.random((frames, bodies, 2))
-    d[..., 2:] = rng.standard_normal((frames, bodies, 6))
-    return d
+    DRAWS standard normals per body (one call: the sequence is the same however it is cut)."""
+    return rng.standard_normal((frames, bodies, DRAWS))
 
 
 @warms_up

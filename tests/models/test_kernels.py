@@ -449,10 +449,11 @@ def test_kernels_run_uncached_with_a_warning_where_nothing_is_writable(tmp_path)
     assert r.stderr.count("RuntimeWarning") == 1 and "NUMBA_CACHE_DIR" in r.stderr, r.stderr
 
 
-def test_the_cache_is_named_by_every_source_of_ronaf(tmp_path):
+def test_the_cache_is_named_by_every_source_a_kernel_is_made_of(tmp_path):
     """A kernel calling another module's kernel keeps it compiled in; numba only watches a kernel's
-    own file. The cache directory is named by a hash of all of ronaf's sources, so a change anywhere
-    starts a fresh one."""
+    own file. The cache directory is named by a hash of every source the kernels are made of (the
+    modules with kernels and what they import), so a change there starts a fresh one; the command
+    line is not among them."""
     import shutil
     from pathlib import Path
 
@@ -463,6 +464,43 @@ def test_the_cache_is_named_by_every_source_of_ronaf(tmp_path):
     for d in ("models", "planner", "compensation"):
         shutil.copytree(root / d, copy / d, ignore=shutil.ignore_patterns("__pycache__"))
     assert source_hash(copy) == source_hash(root)
-    f = copy / "compensation" / "sim" / "contact.py"
+    same = source_hash(root)
+    f = copy / "compensation" / "cli" / "main.py"
     f.write_text(f.read_text() + "\n# an edit\n")
-    assert source_hash(copy) != source_hash(root)
+    assert source_hash(copy) == same
+    for f in (copy / "compensation" / "sim" / "contact.py", copy / "compensation" / "online" / "messages.py"):
+        f.write_text(f.read_text() + "\n# an edit\n")  # a kernel's module, a module a kernel's module imports
+        assert source_hash(copy) != same
+        same = source_hash(copy)
+
+
+def test_four_balls_in_one_pass_are_four_balls():
+    """ball_removals4: the same removals as four calls of ball_removal, weighted and not, where the
+    balls overlap, where one lies off the grid and where one is above the bone."""
+    from ronaf.models.milling import HeightMap, ball_removal, ball_removals4
+
+    rng = np.random.default_rng(9)
+    hm = HeightMap.flat((-5e-3, -5e-3), (5e-3, 5e-3), 0.1e-3)
+    hm.h[:] = rng.uniform(-1.5e-3, 0.0, hm.h.shape)
+    rho, zin = rng.uniform(0.8, 1.2, hm.h.shape), np.full(hm.h.shape, -1.2e-3)
+    r = 2.25e-3
+    for C in (np.array([[0.0, 0.0, 1e-3], [1e-4, 0.0, 1e-3], [0.0, 1e-4, 1e-3], [0.0, -1e-4, 1e-3]]),
+              np.array([[4.9e-3, -4.0e-3, 0.5e-3], [-7e-3, 0.0, 0.0], [1e-3, 2e-3, 3e-3], [0.0, 0.0, -0.5e-3]])):
+        for weighted in (False, True):
+            got = ball_removals4(hm.h, rho, zin, hm.x0, hm.y0, hm.res, C, r, weighted, 0.5e-3, 0.55, 0.3e-3, 0.02)
+            ref = [ball_removal(hm.h, rho, zin, hm.x0, hm.y0, hm.res, *c, r, False, weighted, 0.5e-3, 0.55, 0.3e-3, 0.02) for c in C]
+            np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-22)
+
+
+def test_lowering_the_stock_is_the_ball_cut():
+    """ball_lower (the simulated cut's commit) leaves the height map as ball_cut's commit does."""
+    from ronaf.models.milling import HeightMap, ball_lower
+
+    rng = np.random.default_rng(11)
+    a = HeightMap.flat((-5e-3, -5e-3), (5e-3, 5e-3), 0.1e-3)
+    a.h[:] = rng.uniform(-1.0e-3, 0.0, a.h.shape)
+    b = a.copy()
+    for c in rng.uniform([-6e-3, -6e-3, -0.5e-3], [6e-3, 6e-3, 3e-3], (40, 3)):
+        a.cut_ball(c, 2.25e-3)
+        ball_lower(b.h, b.x0, b.y0, b.res, *c, 2.25e-3)
+        np.testing.assert_array_equal(a.h, b.h)

@@ -170,10 +170,10 @@ def test_seeds_report_spreads_and_a_new_run_replaces_the_old(tmp_path):
     per = [json.loads((out / f"seed-{s}" / "metrics.json").read_text()) for s in (4, 5)]
     for name in ("none", "full"):
         vals = [p["variants"][name]["max_error_mm"] for p in per]
-        assert m["spread"][name]["max_error_mm"]["worst"] == max(vals)
+        assert m["spread"][name]["max_error_mm"]["worst"] == max(vals) >= m["spread"][name]["max_error_mm"]["p95"]
         assert m["spread"][name]["max_error_mm"]["median"] == pytest.approx(np.median(vals))
     assert (out / "report.html").exists() and (out / "seed-5" / "report.html").exists()
-    assert "median (worst)" in (out / "report.html").read_text()
+    assert "median / p95 / worst" in (out / "report.html").read_text()
     assert main(["dry-run", str(small), "--variants", "none", "--out", str(out)]) == 0
     assert not (out / "seed-4").exists() and sorted(p.name for p in (out / "traces").iterdir()) == ["none.npz"]
     one = json.loads((out / "metrics.json").read_text())
@@ -337,7 +337,7 @@ def _alive(pid: int) -> bool:
 def test_corrector_settings_of_the_config_reach_the_variants():
     """The dry run's [corrector] and [safety] settings reach every variant it streams; each variant
     keeps what defines it."""
-    from ronaf.compensation.dryrun.runner import variant_configs
+    from ronaf.compensation.dryrun.seed import variant_configs
     from ronaf.compensation.online.config import corrector_config
     from ronaf.models.stiffness import ToolDiagonal
 

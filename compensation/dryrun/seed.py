@@ -1,0 +1,305 @@
+"""One seed of a dry run in three stages, each a task a worker process (or this one) can run:
+``prepare`` (calibrate on the simulated cell, plan with what was identified), ``stream`` (one variant
+in lockstep) and ``finish`` (score the variants, write metrics.json, the traces, the maps and
+report.html). ``dryrun.runner`` spreads the stages of all seeds over the workers."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from ronaf.compensation.precomp.job import PlanJob, make_plan_dirs, path_points
+from ronaf.models.errors import RonafValueError
+
+MM = 1e-3
+VARIANTS = ("none", "paper", "paper-tip", "precomp", "full")
+UNCOMPENSATED = ("none", "paper", "paper-tip")  # the variants that stream the plan without pre-compensation
+
+
+@dataclass(frozen=True)
+class DryRunOptions:
+    """What a dry run is asked for: the implant shape (a mesh path or 'dummy') and its units, the
+    variants, the worker processes (``jobs``; None: one per core, 1: everything in this process),
+    and for a wall-clock run the endpoint and cell name the streamer uses and the wire profile it and
+    the cell speak (None: ronaf's own)."""
+
+    shape: str = "dummy"
+    units: str | None = None
+    variants: tuple[str, ...] = VARIANTS
+    realtime: bool = False
+    listen: str = "tcp/127.0.0.1:7447"
+    cell: str = "ronaf"
+    jobs: int | None = None
+    wire: object = None  # a WireProfile, with --realtime
+    zenoh_config: str | None = None  # with --realtime: the file whose [zenoh] table both sessions take (TLS, access control)
+
+
+def check_variants(text: str) -> tuple[str, ...]:
+    """The --variants list, checked."""
+    variants = tuple(v.strip() for v in text.split(",") if v.strip())
+    bad = [v for v in variants if v not in VARIANTS]
+    if bad or not variants:
+        raise RonafValueError(f"--variants: unknown {bad or 'empty list'} (known: {', '.join(VARIANTS)})")
+    return tuple(v for v in VARIANTS if v in variants)  # in the table's order
+
+
+def streamed(variants) -> list[str]:
+    """The variants that need a stream of their own: paper is none's stream (the same plan and
+    settings on the same world give the same run), unless none is not asked for."""
+    return [v for v in variants if not (v == "paper" and "none" in variants)]
+
+
+def variant_configs(base, k_paper: tuple, X_MT, X_DI) -> dict:
+    """The variants' corrector settings from ``base`` (the config's [safety] and [corrector]):
+
+    - none: the uncompensated plan, no online correction (the plan's force-limited feeds and the
+      stream's feed override only);
+    - paper: the paper's system, which corrects the position *estimate*, not the tip: the same stream
+      as none (its row adds the paper's estimator, ``dryrun.estimators``);
+    - paper-tip: the paper's next step, the tip corrected online from the measured force through the
+      paper's diagonal stiffness k_paper (N/m), with full's filters, release and safety settings;
+    - precomp: ronaf's pre-compensated plan alone;
+    - full: the pre-compensated plan with the online corrections ([corrector]'s force correction,
+      "scale" by default, and the tracker loop with the calibration X_MT, X_DI)."""
+    from ronaf.models.stiffness import ToolDiagonal
+
+    off = replace(base, use_force=False, X_MT=None, X_DI=None)
+    return {"none": off, "paper": off,
+            "paper-tip": replace(base, use_force=True, X_MT=None, X_DI=None, model=ToolDiagonal(tuple(k_paper)),
+                                 force_correction="measured"),
+            "precomp": off, "full": replace(base, use_force=True, X_MT=X_MT, X_DI=X_DI)}
+
+
+def log_to(label: str):
+    """A logger that prints whole lines on stderr, each starting with ``label`` (seeds and plans
+    report at the same time from several processes)."""
+    def log(line: str) -> None:
+        print(f"{label}{line}", file=sys.stderr, flush=True)
+    return log
+
+
+@dataclass
+class Prepared:
+    """A seed made ready to stream: the calibration, the two plans (none, full: the uncompensated
+    and the pre-compensated one, as the streamer reads them), each variant's plan name and corrector
+    settings, where the implant truly is (X_WI_true), the tool's radius and the material, where the
+    registered implant lies in the true one (X_IP) and the planned bed placed both ways (beds:
+    registered, true; ``dryrun.scoring.Bed``)."""
+
+    calibration: object
+    plans: dict
+    configs: dict
+    X_WI_true: np.ndarray
+    tool_radius: float
+    material: str
+    X_IP: np.ndarray
+    beds: tuple
+    wall_s: float
+
+
+def prepare(opts: DryRunOptions, cfg: dict, world, out: Path, log=None) -> Prepared:
+    """1. calibrate on the simulated cell (the path's geometry in I, which does not depend on the
+    calibration, gives the landmarks); 2. plan once and compensate twice with what was identified:
+    the uncompensated plan and the one pre-compensated with the model the calibration chose (plan-none,
+    plan-full in ``out``: plan.npz and plan.json now, the CSV files when the seed is finished)."""
+    from ronaf.compensation.dryrun.calibrate import calibrate
+    from ronaf.compensation.dryrun.scoring import Bed
+    from ronaf.compensation.online.config import corrector_config
+    from ronaf.compensation.precomp.plandir import StreamPlan
+    from ronaf.compensation.sim.world import true_X_WI
+    from ronaf.models.io import atomic_write_text
+    from ronaf.models.robot import Robot
+
+    t0 = time.perf_counter()
+    log = log or log_to("")
+    out.mkdir(parents=True, exist_ok=True)
+    X_WI_true = true_X_WI(Robot())
+    plan_cfg = dict(cfg.get("plan", {}))
+    job = PlanJob.from_options(plan_cfg, "[plan]").with_(shape=opts.shape, units=opts.units, compensation="none")
+    log(f"calibrating on the simulated cell ({world.world} world, seed {world.seed}) ...")
+    cal = calibrate(world, X_WI_true, path_points(job), log)
+    atomic_write_text(out / "stiffness.json", json.dumps(cal.stiffness, indent=2) + "\n")
+    atomic_write_text(out / "placement.json", json.dumps({"X_WI": cal.X_WI.tolist()}, indent=2) + "\n")
+    atomic_write_text(out / "calibration.json", json.dumps({"X_MT": cal.X_MT.tolist(), "X_DI": cal.X_DI.tolist(),
+                                                            "X_WO": cal.X_WO.tolist()}, indent=2) + "\n")
+    log(f"planning with the identified stiffness ({cal.model} model) and the registered placement ...")
+    placed = job.with_(placement=out / "placement.json")
+    make_plan_dirs([(placed, out / "plan-none", False),
+                    (placed.with_(compensation=cal.model, stiffness=out / "stiffness.json"), out / "plan-full", True)],
+                   log=log, csv_files=False)
+    plans = {n: StreamPlan.from_dir(out / f"plan-{n}") for n in ("none", "full")}
+    # the envelope protects the dura; to compare the variants to the end the dry run widens it to
+    # 2 mm unless [safety] envelope_margin_mm says otherwise (the real default is 0.5 mm)
+    cfg = dict(cfg)
+    cfg["safety"] = {"envelope_margin_mm": 2.0} | dict(cfg.get("safety", {}))
+    cc = variant_configs(corrector_config(cfg, None), tuple(cal.k_paper), cal.X_MT, cal.X_DI)
+    configs = {name: ("none" if name in UNCOMPENSATED else "full", cc[name]) for name in cc}
+    meta = json.loads((out / "plan-full" / "plan.json").read_text())
+    r = float(meta["tool"]["radius"])
+    X_IP = registered_placement(world, cal, X_WI_true, plans["full"], r)
+    beds = (Bed.of(plans["full"], r, X_IP), Bed.of(plans["full"], r, None))
+    return Prepared(cal, plans, configs, X_WI_true, r, str(meta["material"]), X_IP, beds, time.perf_counter() - t0)
+
+
+def stream_only(name: str, prep: Prepared, world, opts: DryRunOptions | None = None, progress=None):
+    """One variant of a prepared seed in lockstep (``dryrun.lockstep``), or at wall-clock pace over
+    zenoh with ``opts.realtime``: its run."""
+    from ronaf.compensation.dryrun.lockstep import run_variant, run_variant_realtime
+
+    plan_name, config = prep.configs[name]
+    plan = prep.plans[plan_name]
+    if opts is not None and opts.realtime:
+        return run_variant_realtime(name, plan, world, prep.X_WI_true, config, opts.listen, opts.cell, progress, prep.material,
+                                    prep.tool_radius, wire=opts.wire, zenoh_config=opts.zenoh_config)
+    return run_variant(name, plan, world, prep.X_WI_true, config, progress, prep.material, prep.tool_radius)
+
+
+def stream(name: str, prep: Prepared, world, opts: DryRunOptions, out: Path, progress=None):
+    """``stream_only``, scored against the truth (``score_variant``), its trace and local map written
+    into ``out`` (traces/, maps/). Returns (the run, its metrics)."""
+    from ronaf.compensation.dryrun.lockstep import save_trace
+    from ronaf.compensation.online.localmap import save_arrays, save_picture
+    from ronaf.compensation.precomp.plandir import write_csv_files
+
+    run = stream_only(name, prep, world, opts, progress)
+    if name in ("none", "full"):  # the plan it streamed: its CSV files (the numbers are in plan.npz already)
+        write_csv_files(out / f"plan-{name}")
+    names = [name] + (["paper"] if name == "none" and "paper" in opts.variants else [])  # paper: none's stream
+    for n in names:
+        save_trace(replace(run, name=n), out / "traces" / f"{n}.npz")
+        save_arrays(run.map, out / "maps" / f"{n}.npz")
+        save_picture(run.map, out / "maps" / f"{n}.png", f"local map ({n})")
+    return run, score_variant(run, prep, world)
+
+
+# every metric of a variant, under its metrics.json name (score_variant's keys; a study's columns)
+VARIANT_METRICS = (
+    "anatomical_max_error_mm", "anatomical_rms_error_mm", "anatomical_max_overcut_mm", "max_error_mm", "rms_error_mm",
+    "p95_error_mm", "max_tracking_error_mm", "rms_tracking_error_mm", "max_overcut_mm", "worst_error_at_mm",
+    "worst_overcut_at_mm", "max_force_n", "milling_time_s", "deadline_misses", "finished", "final_state", "stop_reason",
+    "sim_unsettled_pct", "breakthrough_mm", "breached_area_mm2", "breakthrough_detected", "detections", "false_alarms",
+    "detection_latency_ms", "penetration_at_detection_mm", "map_rms_error_mm", "map_max_error_mm", "resumes")
+
+
+def score_variant(run, prep: Prepared, world) -> dict:
+    """One variant's metrics (``dryrun.scoring.score``, the local map's and the breakthrough figures:
+    the keys of VARIANT_METRICS)."""
+    from ronaf.compensation.dryrun.scoring import score
+
+    registered, true = prep.beds
+    m = score(run, registered, true, prep.tool_radius)
+    m["stop_reason"] = run.reason
+    return m | navigation_metrics(run, world, prep.X_IP, prep.tool_radius)
+
+
+def finish(opts: DryRunOptions, cfg: dict, world, out: Path, prep: Prepared, results: dict, wall_s: float) -> dict:
+    """One seed's metrics from its variants' (``stream``'s (run, metrics) by name): the paper's
+    estimator against ronaf's, the calibration's figures, the goals; metrics.json, the plans' CSV
+    files and report.html written into ``out``."""
+    from ronaf.compensation.dryrun import estimators
+    from ronaf.compensation.dryrun.goals import judge
+    from ronaf.compensation.sim.simworld import as_table
+    from ronaf.models.robot import Robot
+    from ronaf.compensation.calibration.files import compliance_model
+    from ronaf.models.stiffness import ToolDiagonal
+
+    t0 = time.perf_counter()
+    cal, r, robot = prep.calibration, prep.tool_radius, Robot()
+    runs = {n: run for n, (run, _) in results.items()}
+    metrics = {"variants": {n: m for n, (_, m) in results.items()}}
+    if "paper" in opts.variants and "paper" not in runs:
+        runs["paper"] = replace(runs["none"], name="paper")
+        metrics["variants"]["paper"] = dict(metrics["variants"]["none"])
+    metrics["variants"] = {n: metrics["variants"][n] for n in opts.variants}
+    if "paper" in runs:  # the paper's estimator and ronaf's on the same measured force
+        run = runs["paper"]
+        F = estimators.measured_force_W(run.q_meas, run.ft_S, robot, prep.plans["none"].dt, 0.03)
+        models = {"paper": ToolDiagonal(tuple(cal.k_paper)), "ronaf": compliance_model(cal.model, robot, cal.stiffness)}
+        res = estimators.estimate_residuals(run.q_meas, F, run.deflection_W, run.actual_I[:, 2] - r < 0, robot, models)
+        metrics["estimator"] = estimators.summary_mm(res)
+    target = np.asarray(cal.figures["tre_target_I_mm"]) * MM
+    X_IP = prep.X_IP
+    true_tre = float(np.linalg.norm(X_IP[:3, :3] @ target + X_IP[:3, 3] - target) / MM)
+    metrics["calibration"] = cal.figures | {"patient_true_tre_mm": true_tre}
+    metrics["sim_time_s"] = float(sum(run.sim_time for n, run in runs.items() if n in streamed(opts.variants)))
+    metrics["world"] = as_table(world)
+    metrics["seed"] = world.seed
+    metrics["config"] = cfg
+    metrics["goals"] = judge(metrics)
+    # calibration, planning, streaming and scoring (the stages of several seeds overlap)
+    metrics["wall_time_s"] = wall_s + time.perf_counter() - t0
+    write_results(out, metrics, runs, opts, prep.plans["full"], prep.beds[0], r)
+    return metrics
+
+
+def navigation_metrics(run, world, X_IP: np.ndarray, r: float) -> dict:
+    """The local map's error and the breakthrough figures of one variant (``dryrun.navigation``)."""
+    from ronaf.compensation.dryrun.navigation import breakthrough_metrics, map_error
+
+    out = breakthrough_metrics(run.t, run.actual_I, run.detections, run.milled, world, r)
+    m = run.map
+    out["map_rms_error_mm"], out["map_max_error_mm"] = map_error(m["surface"], m["origin"], float(m["res"]), run.milled, X_IP)
+    out["resumes"] = int(run.resumes)
+    return out
+
+
+def registered_placement(world, cal, X_WI_true: np.ndarray, plan, r: float, n_points: int = 8) -> np.ndarray:
+    """Where the implant as the system registered it sits in the true implant frame (4x4): the frame
+    in which the system's own measurement of the burr (tracker, tool calibration X_MT, patient
+    registration X_DI through the DRB) reads the burr where it truly is. Found as a user would check
+    a registration, but with the simulator's truth: the unloaded burr held at ``n_points`` of the
+    plan's setpoints, each true position (true I) paired with its measured one (as registered). The
+    static errors of the chain (the tool calibration's offset, the tracker's volumetric error
+    between the tool marker and the DRB, the landmarks' FLE) are the registration's share of the
+    error; what is left, the compensation's."""
+    from ronaf.compensation.calibration.registration import paired_point
+    from ronaf.compensation.sim.experiments import hold_still
+    from ronaf.compensation.sim.world import make_cell, still
+    from ronaf.models.poses import invert_pose
+
+    cell = make_cell(still(world), X_WI_true)
+    X_IW, X_ID = invert_pose(X_WI_true), invert_pose(cal.X_DI)
+    cut = np.flatnonzero(plan.p_I[:, 2] < r)  # setpoints in the bed (the burr of radius r in the bone), spread over it
+    rows = cut[np.linspace(0, len(cut) - 1, n_points).astype(int)] if len(cut) >= n_points else \
+        np.linspace(0, plan.n - 1, n_points).astype(int)
+    true_I, meas_P = [], []
+    for k in rows:
+        q = plan.q[k]
+        cell.reset(q)
+        _, tools = hold_still(cell, q, 0.4, "tool")
+        _, drbs = hold_still(cell, q, 0.4, "patient")
+        X_OD = np.mean(drbs, axis=0)
+        true_I.append((X_IW @ cell.step(q).X_WT_actual)[:3, 3])
+        meas_P.append(np.mean([(X_ID @ invert_pose(X_OD) @ X @ cal.X_MT)[:3, 3] for X in tools], axis=0))
+    return paired_point(np.array(true_I), np.array(meas_P)).X_AB
+
+
+def write_results(out: Path, metrics: dict, runs: dict, opts: DryRunOptions, plan, bed, r: float) -> None:
+    """metrics.json and report.html (the variants' traces, maps and the plans' CSV files are written
+    as each variant ends, ``stream``)."""
+    from ronaf import __version__
+    from ronaf.compensation.dryrun.report import report_html
+    from ronaf.compensation.precomp.plandir import write_csv_files
+    from ronaf.models.io import atomic_write_text
+
+    metrics["version"] = __version__
+    atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
+    for n in ("none", "full"):  # a plan no variant streamed
+        if not (out / f"plan-{n}" / "plan.csv").exists():
+            write_csv_files(out / f"plan-{n}")
+    atomic_write_text(out / "report.html", report_html(runs, metrics, plan, bed, r, str(opts.shape)))
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON: {type(o).__name__}")
