@@ -428,8 +428,13 @@ def test_a_broken_plan_directory_is_refused_naming_the_file(plan_dir, tmp_path):
         with pytest.raises(RonafValueError, match="plan.csv") as e:
             StreamPlan.from_dir(d)
         assert why != "no setpoints" or "at least two" in str(e.value)
-    # a blank line is no setpoint: the plan reads as without it
+    # a blank line is no setpoint: the plan reads as its CSV files without it
+    ref = tmp_path / "csv_only"
+    shutil.copytree(plan_dir, ref)
+    (ref / "plan.npz").unlink()
+    from_csv = StreamPlan.from_dir(ref)
+    np.testing.assert_allclose(from_csv.p_I, ok.p_I, rtol=0, atol=1e-9)  # the CSV's printed digits (m)
     d = tmp_path / "blank"
     shutil.copytree(plan_dir, d)
     (d / "plan.csv").write_text("\n".join(lines[:2] + [""] + lines[2:]) + "\n")
-    np.testing.assert_array_equal(StreamPlan.from_dir(d).p_I, ok.p_I)
+    np.testing.assert_array_equal(StreamPlan.from_dir(d).p_I, from_csv.p_I)

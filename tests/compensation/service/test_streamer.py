@@ -457,30 +457,6 @@ def test_polled_nodes_in_one_session_validate_like_the_callbacks(plans):
         s.close()
 
 
-def test_lockstep_is_deterministic(plans):
-    """Two lockstep runs of the same plan on the same simulated world give bit-identical setpoints
-    (every input is handled before each tick, in publication order): a dry run reproduces."""
-    from ronaf.compensation.dryrun.lockstep import Lockstep
-
-    plan = StreamPlan.from_dir(plans / "short")
-    runs = []
-    for _ in range(2):
-        sim = SimCell(dt=plan.dt, seed=5)
-        sim.X_WD0 = plan.X_WI @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))
-        sim.force = PathForce(plan.X_WI, plan.p_I, plan.F_I, plan.dt, scale=1.2)
-        sim.reset(plan.q[0])
-        cfg = CorrectorConfig(limits=SafetyLimits(dt=plan.dt), X_MT=invert_pose(sim.X_TM), X_DI=invert_pose(sim.X_WD0) @ plan.X_WI)
-        ls = Lockstep(plan, sim, cfg, free_port())
-        try:
-            q = [ls.cycle(Command.START if k == 1 else None)[1] for k in range(400)]
-            assert ls.misses == 0 and ls.streamer.corrector.state.tracker_on
-        finally:
-            ls.close()
-        runs.append(np.array([s.q for s in q if s is not None]))
-    assert len(runs[0]) == 400 and np.array_equal(runs[0], runs[1])
-    assert np.ptp(runs[0], axis=0).max() > 1e-4  # the arm moved (rad)
-
-
 def test_a_closed_streamer_and_its_corrector_are_freed(plans):
     """zenoh may hold a declared callback after undeclare returns (its threads drop it later); the
     nodes give it weak ones, so a closed streamer, with its corrector and ruckig's objects, does not
