@@ -40,52 +40,55 @@ def loop_gains(world, cal, plan, X_WI_true) -> np.ndarray:
     return eigh(C_model, C_true, eigvals_only=True)
 
 
+def _one(name, plan, world, X_WI_true, config, material, radius):
+    """A variant's run in a worker process (the compiled lockstep)."""
+    from ronaf.compensation.dryrun.lockstep import run_variant
+
+    return run_variant(name, plan, world, X_WI_true, config, None, material, radius)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", default="1,2,3")
     ap.add_argument("--gains", default="0.25,0.5,0.75,1.0")
     ap.add_argument("--rates", default="2,5,10", help="max_correction_rate values, mm/s")
+    ap.add_argument("--jobs", type=int, default=2, help="worker processes")
     args = ap.parse_args()
+    import tempfile
     from concurrent.futures import ProcessPoolExecutor
 
-    from ronaf.compensation.dryrun.lockstep import run_variant
-    from ronaf.compensation.dryrun.runner import DryRunOptions, calibrate_and_plan, free_port, make_pool, registered_placement
-    from ronaf.compensation.dryrun.scoring import Bed, score
-    from ronaf.compensation.sim.world import true_X_WI, world_params
+    from ronaf.compensation.dryrun.seed import DryRunOptions, log_to, prepare, score_variant
     from ronaf.compensation.service.config import read_config
-    from ronaf.models.robot import Robot
+    from ronaf.compensation.sim.world import world_params
+    from ronaf.models.jit import cached
 
     cfg = read_config(ROOT / "examples" / "dry-run.toml")
-    opts = DryRunOptions(shape=str(ROOT / "examples" / "small_bed.stl"), variants=("paper-tip",))
+    opts = DryRunOptions(shape=str(ROOT / "examples" / "small_bed.stl"), variants=("paper-tip",), jobs=1)
     seeds = [int(s) for s in args.seeds.split(",")]
     gains = [float(g) for g in args.gains.split(",")]
     rates = [float(r) for r in args.rates.split(",")]
-    X_WI_true = true_X_WI(Robot())
-    print(f"{'seed':>4} {'gain':>5} {'rate':>5} {'kappa*lmax':>10} {'outcome':>22} {'max_mm':>7} {'rms_mm':>7} {'overcut_mm':>10} {'max_F_N':>7}")
-    import tempfile
-
-    with make_pool(2) as pool, tempfile.TemporaryDirectory() as tmp:
+    cached(("ronaf.compensation.dryrun.lockstep", "ronaf.compensation.precomp.job"), log_to(""))
+    print(f"{'seed':>4} {'gain':>5} {'rate':>5} {'kappa*lmax':>10} {'outcome':>22} {'max_mm':>7} {'rms_mm':>7} "
+          f"{'overcut_mm':>10} {'max_F_N':>7}")
+    with tempfile.TemporaryDirectory() as tmp, ProcessPoolExecutor(max_workers=args.jobs) as ex:
         for seed in seeds:
             world = world_params(dict(cfg.get("sim", {})) | {"seed": seed})
-            out = Path(tmp) / f"seed-{seed}"
-            out.mkdir()
-            cal, plans, configs = calibrate_and_plan(opts, cfg, world, X_WI_true, out, pool)
-            plan, base = configs["paper-tip"]
-            lam = loop_gains(world, cal, plan, X_WI_true)
-            X_IP = registered_placement(world, cal, X_WI_true, plans["full"], 2.25e-3)
-            beds = Bed.of(plans["full"], 2.25e-3, X_IP), Bed.of(plans["full"], 2.25e-3)
+            prep = prepare(opts, cfg, world, Path(tmp) / f"seed-{seed}", log=lambda line: None)
+            plan_name, base = prep.configs["paper-tip"]
+            plan = prep.plans[plan_name]
+            lam = loop_gains(world, prep.calibration, plan, prep.X_WI_true)
             jobs = {}
-            with ProcessPoolExecutor(max_workers=2) as ex:
-                for g in gains:
-                    for r in rates:
-                        c = replace(base, measured_gain=g, limits=replace(base.limits, max_correction_rate=r * 1e-3))
-                        jobs[(g, r)] = ex.submit(run_variant, "paper-tip", plan, world, X_WI_true, c, free_port(), None,
-                                                 "bone", 2.25e-3)
-                for (g, r), f in jobs.items():
-                    m = score(f.result(), *beds, 2.25e-3)
-                    outcome = m["final_state"] + ("" if m["finished"] else f" ({f.result().reason})")
-                    print(f"{seed:4d} {g:5.2f} {r:5.1f} {g * lam.max():10.2f} {outcome:>22} {m['max_error_mm']:7.3f} "
-                          f"{m['rms_error_mm']:7.3f} {m['max_overcut_mm']:10.3f} {m['max_force_n']:7.1f}", flush=True)
+            for g in gains:
+                for r in rates:
+                    c = replace(base, measured_gain=g, limits=replace(base.limits, max_correction_rate=r * 1e-3))
+                    jobs[(g, r)] = ex.submit(_one, "paper-tip", plan, world, prep.X_WI_true, c, prep.material,
+                                             prep.tool_radius)
+            for (g, r), f in jobs.items():
+                run = f.result()
+                m = score_variant(run, prep, world)
+                outcome = m["final_state"] + ("" if m["finished"] else f" ({run.reason})")
+                print(f"{seed:4d} {g:5.2f} {r:5.1f} {g * lam.max():10.2f} {outcome:>22} {m['max_error_mm']:7.3f} "
+                      f"{m['rms_error_mm']:7.3f} {m['max_overcut_mm']:10.3f} {m['max_force_n']:7.1f}", flush=True)
             print(f"seed {seed}: generalized eigenvalues of C_paper over C_true {np.round(lam, 2).tolist()}", flush=True)
     sys.exit(0)
 

@@ -1,9 +1,17 @@
 """Fixtures shared across the test packages."""
 
+import os
+
 import pytest
 
 from ronaf.compensation.cli import main
 from tests.planner import shapes
+
+
+def pytest_xdist_auto_num_workers(config) -> int:
+    """``-n auto``: a worker per core this process may run on, at most four (each holds the compiled
+    kernels and a few plans, ~1 GB)."""
+    return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
 
 
 @pytest.fixture(scope="session")

@@ -22,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      "real time, and write metrics.json, "
                      "report.html, the traces and each variant's local map (maps/, docs/NAVIGATION.md). The simulated world (docs/SIMULATOR.md) is not built from ronaf's models: an uncalibrated "
                      "arm, its own compliance and cutting law, sensors with their datasheet errors. With --seeds N the whole "
-                     "run is repeated on N noise realisations and the figures are reported as median and worst.")
+                     "run is repeated on N noise realisations and the figures are reported as median, 95th percentile and worst.")
     p.add_argument("shape", nargs="?", default="dummy", help="implant mesh, or 'dummy' (default: the Soundbridge-like body)")
     p.add_argument("--units", choices=("mm", "m"), default=None, help="units of the mesh file (default mm)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
@@ -40,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, metavar="N",
                    help="the simulated world's realisation (overrides [sim] seed; default 0); with --seeds the first")
     p.add_argument("--seeds", type=int, default=None, metavar="N",
-                   help="run N seeds (from --seed on) and report each metric's median and worst (or list them as "
+                   help="run N seeds (from --seed on) and report each metric's median, 95th percentile and worst (or list them as "
                         "[sim] seeds = [...])")
     p.add_argument("--realtime", action="store_true",
                    help="run at wall-clock pace, the cell and the streamer ticking on their own threads, the streamer "
@@ -87,10 +87,17 @@ def _staging(out: Path) -> Path:
 
 
 def _terminated(stage: Path):
-    """SIGTERM during a run: remove the half-written directory and end at once (the workers end
-    with this process: they watch it)."""
+    """SIGTERM during a run: stop the worker processes, remove the half-written directory and end at
+    once."""
 
     def handler(signum, frame) -> None:
+        import multiprocessing
+
+        workers = multiprocessing.active_children()
+        for w in workers:  # first the workers, which may still be writing into the stage
+            w.kill()
+        for w in workers:
+            w.join(timeout=5)
         shutil.rmtree(stage, ignore_errors=True)
         os._exit(128 + signum)
 

@@ -248,7 +248,7 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float, titl
 
 
 def summary_html(summary: dict, per_seed: list[dict], variants, title: str) -> str:
-    """The report over seeds: the goals on the spread, each metric's median and worst, links to each seed's report."""
+    """The report over seeds: the goals on the spread, each metric's median, p95 and worst, links to each seed's report."""
     s = summary["spread"]
     names = [n for n in _COLOURS if n in variants]
     rows = [[label] + [f"{s[n][k]['median']:.3f} / {s[n][k]['p95']:.3f} / {s[n][k]['worst']:.3f}" if k in s[n] else "-"

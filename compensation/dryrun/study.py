@@ -46,6 +46,7 @@ class Study:
     thresholds_mm: tuple[float, ...]
     grid: dict
     config: dict
+    mesh: bytes | None = None  # the shape file's content: sent with each task, workers need no shared files
 
     def points(self) -> list[dict]:
         """Every combination of the grid's values, as ``table.key`` -> value (one empty point
@@ -142,7 +143,13 @@ def read_study(path: str | Path) -> Study:
     if unknown:
         raise RonafValueError(f"{path}: unknown tables {sorted(unknown)} (a study takes [study], [study.grid] and "
                               f"{', '.join(f'[{t}]' for t in GRID_TABLES)})")
-    study = Study(shape, units, variants, tuple(range(first, first + n)), tuple(float(x) for x in th), grid, doc)
+    mesh = None
+    if shape != "dummy":
+        try:
+            mesh = Path(shape).read_bytes()
+        except OSError as e:
+            raise FileFormatError(f"[study] shape {shape}: cannot read it ({e.strerror})") from None
+    study = Study(shape, units, variants, tuple(range(first, first + n)), tuple(float(x) for x in th), grid, doc, mesh)
     for point in study.points():  # every point's settings checked before anything runs
         _settings(study, point, study.seeds[0])
     return study
@@ -173,8 +180,12 @@ def run_one(study: Study, index: int, point: dict, seed: int) -> list[dict]:
     base = {"point": index, "seed": seed} | {k: v for k, v in point.items()}
     try:
         cfg, world = _settings(study, point, seed)
-        opts = DryRunOptions(study.shape, study.units, study.variants, jobs=1)
         with tempfile.TemporaryDirectory(prefix="ronaf-study-") as tmp:
+            shape = study.shape
+            if study.mesh is not None:  # this worker's own copy of the mesh the study was started with
+                shape = str(Path(tmp) / ("shape" + Path(study.shape).suffix))
+                Path(shape).write_bytes(study.mesh)
+            opts = DryRunOptions(shape, study.units, study.variants, jobs=1)
             prep = prepare(opts, cfg, world, Path(tmp), log=lambda line: None)
             rows = {}
             for name in streamed(study.variants):

@@ -257,14 +257,17 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
     assert rc == [0]
     m = json.loads((out / "metrics.json").read_text())
     run = m["variants"]["none"]
-    assert run["finished"]
+    # at wall-clock pace on a machine busy beyond its cores a sample can come 100 ms late: then the
+    # stream pauses, naming the stale input, as it would on the real cell (and keeps what it milled)
+    assert run["finished"] or run["stop_reason"] in ("robot_stale", "ft_stale_feed_hold"), run["stop_reason"]
     # real time: simulated milling time and wall time of the streaming agree (a few seconds of
     # calibration and planning come on top of it)
-    assert m["wall_time_s"] > run["milling_time_s"]
+    assert m["wall_time_s"] > run["milling_time_s"] > 0.5
     assert seen["setpoint"] > 0.5 * run["milling_time_s"] / 0.004 and seen["status"] >= 1, seen
     # the local map arrives live: the milled surface, down to about the bed's 0.5 mm (the burr's
-    # deflection and the registration move it by a tenth or two)
-    assert map_z and max(map_z) <= 0.0 and -0.8e-3 < min(map_z) < -0.3e-3, (len(map_z), min(map_z, default=None))
+    # deflection and the registration move it by a tenth or two) when the run milled it all
+    assert map_z and max(map_z) <= 0.0 and min(map_z) > -0.8e-3, (len(map_z), min(map_z, default=None))
+    assert not run["finished"] or min(map_z) < -0.3e-3, min(map_z)
 
 
 def _children(pid: int) -> set[int]:

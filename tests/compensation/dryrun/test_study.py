@@ -58,11 +58,18 @@ def test_a_study_file_names_what_is_wrong(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_run_that_fails_is_a_row_with_its_error(tmp_path):
-    s = read_study(_study(tmp_path))
-    (tmp_path / "tiny.stl").unlink()  # gone after the study was read: the run cannot plan
+def test_a_run_needs_no_shared_files_and_one_that_fails_is_a_row_with_its_error(tmp_path):
+    """The mesh travels with the study: a run on a worker that cannot see the study's files mills it
+    all the same. A mesh that is not one fails its run, which is one row with the error."""
+    import dataclasses
+
+    s = read_study(_study(tmp_path, seeds=1))
+    (tmp_path / "tiny.stl").unlink()  # not on this "worker"
     rows = run_one(s, 0, {}, 100)
-    assert len(rows) == 1 and rows[0]["seed"] == 100 and "tiny.stl" in rows[0]["error"]
+    assert [r["variant"] for r in rows] == ["none", "full"] and not any(r["error"] for r in rows)
+    assert all(r["finished"] and float(r["anatomical_max_error_mm"]) > 0 for r in rows)
+    rows = run_one(dataclasses.replace(s, mesh=b"solid broken\nendsolid\n"), 0, {}, 100)
+    assert len(rows) == 1 and rows[0]["seed"] == 100 and rows[0]["variant"] == "" and rows[0]["error"]
 
 
 def _free_port() -> int:
