@@ -42,6 +42,25 @@ def test_cli_help_and_version():
     assert ver.returncode == 0 and ver.stdout.startswith("ronaf ")
 
 
+def test_version_and_help_import_no_subcommand():
+    """``ronaf --version`` and ``ronaf --help`` (a few hundred milliseconds) import none of the
+    subcommands' modules nor the libraries behind them (seconds); ``ronaf plan --help`` imports the
+    plan command's and not the others'."""
+    probe = ("import sys\nfrom ronaf.compensation.cli.main import main\ntry:\n    main(sys.argv[1:])\nexcept SystemExit:\n"
+             "    pass\nprint('\\n' + ' '.join(sorted(m for m in sys.modules if m.startswith(('ronaf.', 'numpy', 'zenoh', "
+             "'scipy', 'numba', 'pinocchio', 'trimesh')))))")
+    heavy = ("numpy", "zenoh", "scipy", "numba", "pinocchio", "trimesh", "ronaf.planner", "ronaf.compensation.service")
+    for argv in (["--version"], ["--help"], []):
+        out = subprocess.run([sys.executable, "-c", probe, *argv], capture_output=True, text=True, cwd=ROOT)
+        assert out.returncode == 0, out.stderr
+        mods = out.stdout.strip().splitlines()[-1].split()
+        assert not [m for m in mods if m.startswith(heavy) or m.startswith("ronaf.compensation.cli.") and
+                    m not in ("ronaf.compensation.cli.main", "ronaf.compensation.cli.registry")], (argv, mods)
+    out = subprocess.run([sys.executable, "-c", probe, "plan", "--help"], capture_output=True, text=True, cwd=ROOT)
+    mods = out.stdout.strip().splitlines()[-1].split()
+    assert "ronaf.compensation.cli.plan" in mods and "ronaf.compensation.cli.service" not in mods, mods
+
+
 def test_no_ruckig_intermediate_positions_anywhere():
     """The community ruckig sends problems with intermediate positions to a remote service."""
     for pkg in ("models", "planner", "compensation", "examples", "benchmarks"):

@@ -47,19 +47,33 @@ def _commands() -> list[Command]:
     return [("info", "show the robot, tool and nominal milling pose", lambda p: None, _cmd_info), *commands.COMMANDS]
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _chosen(argv: Sequence[str], names: set[str]) -> str | None:
+    """The subcommand ``argv`` names (its first word that is not an option), if any."""
+    for a in argv:
+        if not a.startswith("-"):
+            return a if a in names else None
+    return None
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The command line's parser. With ``argv``, only the subcommand it names gets its arguments (its
+    module imported): ``ronaf --version`` and ``ronaf --help`` import none of them. Without, all do."""
     parser = argparse.ArgumentParser(prog="ronaf", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", action="version", version=f"ronaf {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name, help_text, add_args, run in _commands():
+    commands = _commands()
+    chosen = None if argv is None else _chosen(argv, {c[0] for c in commands})
+    for name, help_text, add_args, run in commands:
         p = sub.add_parser(name, help=help_text, description=help_text)
-        add_args(p)
+        if argv is None or name == chosen:
+            add_args(p)
         p.set_defaults(_run=run)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()

@@ -243,6 +243,33 @@ def _read_meta(path: Path) -> dict:
     return meta
 
 
+def stream_files(path: str | Path) -> tuple[str, ...]:
+    """The files of a plan directory a streamer needs: plan.json and plan.npz where the arrays are
+    intact and the CSV files (if any) the ones they were written with; else plan.json and the CSV
+    files (a plan of an older ronaf, or edited by hand)."""
+    path = Path(path)
+    meta = _read_meta(path)
+    rec = meta.get("arrays")
+    if isinstance(rec, dict) and (path / ARRAYS).is_file() and _intact(path, rec, (path / ARRAYS).read_bytes()):
+        return ("plan.json", ARRAYS)
+    for f in PLAN_FILES:
+        if not (path / f).is_file():
+            raise FileFormatError(f"{path} is not a plan directory: {f} is missing (make one with ronaf plan)")
+    return PLAN_FILES
+
+
+def _intact(path: Path, rec: dict, data: bytes) -> bool:
+    """plan.npz's bytes ``data`` are the ones plan.json names, and the CSV files present are unedited."""
+    if _sha256(data) != rec.get("sha256"):
+        return False
+    csv_sha = rec.get("csv_sha256") or {}
+    for name in PLAN_FILES[:2]:
+        f = path / name
+        if f.is_file() and (name not in csv_sha or _sha256(f.read_bytes()) != csv_sha[name]):
+            return False
+    return True
+
+
 def _arrays_if_intact(path: Path, meta: dict):
     """(plan columns, joint columns, joint names) from plan.npz, or None where there is none, its
     SHA-256 is not plan.json's, or a CSV file differs from the one it was made with (edited)."""
@@ -250,13 +277,8 @@ def _arrays_if_intact(path: Path, meta: dict):
     if not isinstance(rec, dict) or not (path / ARRAYS).is_file():
         return None
     data = (path / ARRAYS).read_bytes()
-    if _sha256(data) != rec.get("sha256"):
+    if not _intact(path, rec, data):
         return None
-    csv_sha = rec.get("csv_sha256") or {}
-    for name in PLAN_FILES[:2]:
-        f = path / name
-        if f.is_file() and (name not in csv_sha or _sha256(f.read_bytes()) != csv_sha[name]):
-            return None
     try:
         with np.load(io.BytesIO(data)) as z:
             cols = {k: np.asarray(z[f"plan_{k}"], float) for k in _PLAN_COLUMNS}

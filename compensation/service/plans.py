@@ -10,29 +10,35 @@ import zipfile
 from pathlib import Path
 
 from ronaf.compensation.precomp.job import PlanJob, make_plan_dir
-from ronaf.compensation.precomp.plandir import PLAN_FILES
+from ronaf.compensation.precomp.plandir import ARRAYS, PLAN_FILES, stream_files
 from ronaf.models.errors import RonafValueError
 
 
-def pack_plan(plan_dir: str | Path) -> bytes:
-    """The plan directory's files as one zip (for the run queryable and the plan reply)."""
+def pack_plan(plan_dir: str | Path, whole: bool = False) -> bytes:
+    """The files of the plan directory a streamer needs (``stream_files``: plan.json and plan.npz, or
+    the CSV files of a plan without intact arrays) as one uncompressed zip, for the run queryable:
+    packed and unpacked in tens of milliseconds for a plan of 250 000 setpoints. ``whole``: every
+    file of the directory (the plan reply: the CSV files and the picture for the one who asked)."""
     plan_dir = Path(plan_dir)
+    names = stream_files(plan_dir)
+    if whole:
+        names = tuple(n for n in PACKABLE if (plan_dir / n).is_file())
     buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
-        for name in PLAN_FILES:
-            f = plan_dir / name
-            if not f.is_file():
-                raise RonafValueError(f"{plan_dir} is not a plan directory: {name} is missing")
-            z.write(f, name)
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as z:
+        for name in names:
+            z.write(plan_dir / name, name)
     return buf.getvalue()
 
 
 # request sizes the streamer takes (bytes): a plan request carries at most a mesh; a run request a
-# zipped plan directory (the dummy's 10-minute plan zips to about 10 MB), unpacked to at most RUN_UNPACKED
+# plan directory (plan.npz of a plan of 250 000 setpoints, 17 minutes of milling, is about 45 MB;
+# its CSV files about 70 MB), unpacked to at most RUN_UNPACKED_MAX
 PLAN_REQUEST_MAX = 16 * 2**20
-RUN_REQUEST_MAX = 64 * 2**20
+RUN_REQUEST_MAX = 256 * 2**20
 RUN_UNPACKED_MAX = 512 * 2**20
 MESH_FORMATS = ("stl", "obj", "ply", "3mf", "off")
+PACKED_SETS = (("plan.json", ARRAYS), PLAN_FILES)  # a packed plan holds one of these sets ...
+PACKABLE = (*PLAN_FILES, ARRAYS, "path.png")  # ... and may hold these files: nothing else is unpacked
 
 
 def check_size(data: bytes, limit: int, what: str) -> None:
@@ -41,21 +47,24 @@ def check_size(data: bytes, limit: int, what: str) -> None:
 
 
 def unpack_plan(data: bytes, dest: str | Path) -> Path:
-    """A run request's zipped plan directory into ``dest``; RonafValueError when it is over the size
-    limits (packed or unpacked) or not a plan directory."""
+    """A run request's zipped plan directory into ``dest`` (plan.json with plan.npz or with the CSV
+    files; nothing else is written); RonafValueError when it is over the size limits (packed or
+    unpacked) or not a plan directory."""
     check_size(data, RUN_REQUEST_MAX, "run request")
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
     try:
         with zipfile.ZipFile(io.BytesIO(data)) as z:
             names = set(z.namelist())
-            if not set(PLAN_FILES) <= names:
-                raise RonafValueError(f"plan payload lacks {sorted(set(PLAN_FILES) - names)}")
-            unpacked = sum(z.getinfo(n).file_size for n in PLAN_FILES)
+            files = next((f for f in PACKED_SETS if set(f) <= names), None)
+            if files is None:
+                raise RonafValueError(f"plan payload lacks {sorted(set(PLAN_FILES) - names)} "
+                                      f"(a plan directory has {', '.join(PLAN_FILES)}, or plan.json and {ARRAYS})")
+            unpacked = sum(z.getinfo(n).file_size for n in PACKABLE if n in names)
             if unpacked > RUN_UNPACKED_MAX:
                 raise RonafValueError(f"run request unpacks to {unpacked / 2**20:.0f} MB, over the "
                                       f"{RUN_UNPACKED_MAX / 2**20:.0f} MB limit")
-            for name in PLAN_FILES:
+            for name in (n for n in PACKABLE if n in names):
                 (dest / name).write_bytes(z.read(name))
     except zipfile.BadZipFile as e:
         raise RonafValueError("plan payload is not a zip of a plan directory") from e

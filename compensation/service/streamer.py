@@ -201,7 +201,7 @@ class Streamer:
             out = plan_from_request(req, self.work_dir / f"plan-{int(time.time() * 1e3)}", self.plans_dir)
             self.audit("plan", str(req.get("shape", "mesh" if "mesh" in req else "dummy"))[:100], True, "",
                        requester_of(query.attachment))
-            query.reply(query.key_expr, pack_plan(out))
+            query.reply(query.key_expr, pack_plan(out, whole=True))
         except Exception as e:  # a bad request must never take the streamer down
             self._count_request("plan", e)
             self.audit("plan", "", False, str(e)[:200], requester_of(query.attachment))

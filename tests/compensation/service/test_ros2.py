@@ -245,11 +245,11 @@ def test_the_example_ros2_table_is_every_default_and_bad_tables_are_named():
 def test_request_limits_are_what_the_docs_say():
     from ronaf.compensation.service.plans import PLAN_REQUEST_MAX, RUN_REQUEST_MAX, check_size, unpack_plan
 
-    assert (PLAN_REQUEST_MAX, RUN_REQUEST_MAX) == (16 * 2**20, 64 * 2**20)  # docs/SECURITY.md
+    assert (PLAN_REQUEST_MAX, RUN_REQUEST_MAX) == (16 * 2**20, 256 * 2**20)  # docs/SECURITY.md
     check_size(b"\0" * PLAN_REQUEST_MAX, PLAN_REQUEST_MAX, "plan request")
     with pytest.raises(RonafValueError, match="over the 16 MB limit"):
         check_size(b"\0" * (PLAN_REQUEST_MAX + 1), PLAN_REQUEST_MAX, "plan request")
-    with pytest.raises(RonafValueError, match="over the 64 MB limit"):
+    with pytest.raises(RonafValueError, match="over the 256 MB limit"):
         unpack_plan(b"\0" * (RUN_REQUEST_MAX + 1), "/nonexistent/never-written")
 
 
