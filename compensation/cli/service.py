@@ -10,8 +10,6 @@ import threading
 import time
 from pathlib import Path
 
-
-from ronaf.compensation.online.config import corrector_config
 from ronaf.models.errors import RonafValueError
 
 MM = 1e-3
@@ -45,11 +43,16 @@ def add_connection(p: argparse.ArgumentParser) -> None:
 
 
 def wire_profile(args, cfg: dict):
-    """The WireProfile of --wire, [wire] and [ros2], with the URDF's joint names as the default."""
+    """The WireProfile of --wire, [wire] and [ros2], with the URDF's joint names as the default on
+    the ros2 profile (ronaf's own wire carries joint vectors in the URDF's order, without names)."""
     from ronaf.compensation.service.profiles import WireProfile
-    from ronaf.models.robot import Robot
 
-    names = () if cfg.get("ros2", {}).get("joint_names") else Robot().joint_names
+    names: tuple[str, ...] = ()
+    ros2 = (getattr(args, "wire", None) or cfg.get("wire", {}).get("profile")) == "ros2"
+    if ros2 and not cfg.get("ros2", {}).get("joint_names"):
+        from ronaf.models.robot import Robot
+
+        names = Robot().joint_names
     return WireProfile.from_config(cfg, getattr(args, "wire", None), args.cell, names)
 
 
@@ -244,10 +247,13 @@ def run_serve(args) -> int:
     acl = cfg.get("zenoh", {}).get("access_control", {})
     vouched = "the operator's certificate (ronaf certs access control)" if acl.get("enabled") and \
         acl.get("default_permission") == "deny" else ""
+    from ronaf.compensation.online.config import corrector_config
+
     st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec, clock=args.clock, wire=wire,
                   plans_dir=args.plans_dir, status_note=args.insecure_note, authenticated=vouched,
                   map_dir=args.map_dir or (args.record.resolve().parent if args.record else None))
     feed = _slicer_feed(args, st)
+    st.warm_up()  # every kernel of the cycle compiled or loaded now: a plan's start costs only reading it
     if plan is not None:
         st.load(plan)
     waiting = f"plan {args.plan} loaded, waiting for start" if plan is not None else "waiting for a plan (ronaf stream PLAN_DIR)"
@@ -322,6 +328,9 @@ def run_stream(args) -> int:
         client = _StreamClient(s, wire)
         from ronaf.compensation.service.audit import client_attachment
 
+        t0 = time.monotonic()
+        print(f"ronaf stream: sending {args.plan} ({len(data) / 2**20:.0f} MB) to the streamer of cell {args.cell} ...",
+              file=sys.stderr, flush=True)
         replies = list(s.get(key(args.cell, "run"), payload=data, timeout=30.0, attachment=client_attachment(s, "ronaf stream")))
         if not replies:
             print(f"ronaf stream: no streamer answered on {key(args.cell, 'run')} (is ronaf serve running and connected?)",
@@ -332,6 +341,8 @@ def run_stream(args) -> int:
             print(f"ronaf stream: the streamer refused the plan: {json.loads(r.err.payload.to_bytes()).get('error')}", file=sys.stderr)
             return 2
         info = json.loads(r.ok.payload.to_bytes())
+        print(f"ronaf stream: loaded, {info['rows']} setpoints ({info['duration_s']:.0f} s of milling) in "
+              f"{time.monotonic() - t0:.2f} s; starting", file=sys.stderr, flush=True)
         ok, why = client.command("start")
         if not ok:
             print(f"ronaf stream: the streamer refused the start: {why}", file=sys.stderr)

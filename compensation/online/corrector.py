@@ -137,12 +137,22 @@ def config_record(plan: StreamPlan, robot: Robot, config: CorrectorConfig, model
     return rec
 
 
+def window_max(x: np.ndarray, n: int) -> np.ndarray:
+    """max(x[k:k + n]) for every k (the window cut short at the end), by doubling: log2(n) passes."""
+    out = np.array(x, float)
+    covered = 1
+    while covered < n:
+        s = min(covered, n - covered)
+        np.maximum(out[:-s], out[s:], out=out[:-s])
+        covered += s
+    return out
+
+
 def plan_arrays(plan: StreamPlan, config: CorrectorConfig, local_map: LocalMap) -> PlanArrays:
     """The plan's rows as the compiled step reads them (records.PlanArrays)."""
     R_WI = plan.X_WI[:3, :3]
     lookahead = max(1, int(round(config.override_lookahead_s / config.limits.dt)))
     F_norm = np.linalg.norm(plan.F_I, axis=1)
-    padded = np.concatenate([F_norm, np.full(lookahead - 1, -np.inf)])
     # the burr's planned feed direction toward the next row (W; zero where the plan stands still): the
     # planned path, not the command's, which also moves by the change of the compensated deflection
     du = np.diff(plan.p_I, axis=0) @ R_WI.T
@@ -151,7 +161,7 @@ def plan_arrays(plan: StreamPlan, config: CorrectorConfig, local_map: LocalMap) 
     return PlanArrays(
         p_I=np.ascontiguousarray(plan.p_I, float), p_cmd_W=np.ascontiguousarray(plan.p_cmd_I @ R_WI.T + plan.X_WI[:3, 3]),
         F_W=np.ascontiguousarray(plan.F_I @ R_WI.T), u_W=np.ascontiguousarray(np.where(nu > 1e-9, du / np.maximum(nu, 1e-300), 0.0)),
-        F_ahead=np.lib.stride_tricks.sliding_window_view(padded, lookahead).max(axis=1).copy(),
+        F_ahead=window_max(F_norm, lookahead),
         watch=watched_rows(plan.p_I, F_norm, plan.tool_radius, plan.dt, config.breakthrough),
         lift=np.zeros(plan.n), envelope=envelope_grid(plan.p_I, config.limits.envelope_margin),
         map_h=s.h, map_force=local_map.force, map_index=local_map.index, map_breach=local_map.breach,

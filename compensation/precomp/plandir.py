@@ -20,33 +20,37 @@ import json
 import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
-from ronaf import __version__
-from ronaf.compensation.precomp.precompensate import Compensated
 from ronaf.models.errors import FileFormatError
 from ronaf.models.io import atomic_write_bytes, atomic_write_text
-from ronaf.models.robot import Robot
-from ronaf.models.stiffness import ComplianceModel, model_from_params, model_to_params
-from ronaf.planner import Plan
-from ronaf.planner.path import KINDS
-from ronaf.planner.plan import params_dict, path_picture, plan_csv
-from ronaf.planner.trajectory import cartesian_figures, command_jerk_bound
+
+if TYPE_CHECKING:  # the writer's types; a reader (the streamer, ronaf stream) imports neither planner nor kernels
+    from ronaf.compensation.precomp.precompensate import Compensated
+    from ronaf.models.robot import Robot
+    from ronaf.models.stiffness import ComplianceModel
+    from ronaf.planner import Plan
 
 PLAN_FILES = ("plan.csv", "joints.csv", "plan.json")
 ARRAYS = "plan.npz"
 _FMT = {k: ".9g" for k in ("x", "y", "z", "x_cmd", "y_cmd", "z_cmd", "v")} | {k: ".5g" for k in ("fx", "fy", "fz")} | {"t": ".3f"}
 
 
-def write_plan(out: str | Path, plan: Plan, comp: Compensated, X_WI: np.ndarray, robot: Robot,
-               model: ComplianceModel | None, meta: dict | None = None, picture: bool = True,
+def write_plan(out: str | Path, plan: "Plan", comp: "Compensated", X_WI: np.ndarray, robot: "Robot",
+               model: "ComplianceModel | None", meta: dict | None = None, picture: bool = True,
                log: Callable[[str], None] | None = None, csv_files: bool = True) -> Path:
     """Write the plan directory of a timed plan and its pre-compensation to ``out`` (m, s, N; X_WI
     the implant frame in the robot base frame). ``meta``: further plan.json entries ("shape",
     "compensation_model", "stiffness_file", ...). ``csv_files`` False: plan.npz and plan.json only
     (``write_csv_files`` adds the CSV files later). Returns the directory."""
+    from ronaf import __version__
+    from ronaf.models.stiffness import model_to_params
+    from ronaf.planner.path import KINDS
+    from ronaf.planner.plan import params_dict, path_picture
+    from ronaf.planner.trajectory import cartesian_figures, command_jerk_bound
+
     traj, tp, fp, pp, rep = plan.trajectory, plan.params.timing, plan.params.feeds, plan.params.path, plan.report
     p_cmd_I = (comp.p_cmd_W - X_WI[:3, 3]) @ X_WI[:3, :3]
     rows = {
@@ -113,26 +117,35 @@ def _write_dir(out: str | Path, rows: dict[str, np.ndarray], joints: dict[str, n
         raise FileFormatError(f"the plan directory {out} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     buf = io.BytesIO()
-    np.savez(buf, **{f"plan_{k}": (v.astype("U8") if k == "kind" else v) for k, v in rows.items()},
-             **{f"joints_{k}": v for k, v in joints.items()})
+    kinds = np.unique(rows["kind"])  # the kinds as small codes into their names (a byte per row, not 32)
+    arrays = {f"plan_{k}": v for k, v in rows.items() if k != "kind"}
+    arrays |= {"plan_kind": np.searchsorted(kinds, rows["kind"]).astype(np.int8), "kind_names": kinds.astype("U16")}
+    np.savez(buf, **arrays, **{f"joints_{k}": v for k, v in joints.items()})
     data = buf.getvalue()
     atomic_write_bytes(out / ARRAYS, data)
     meta = dict(meta) | {"arrays": {"file": ARRAYS, "sha256": _sha256(data), "csv_sha256": {}}}
     if csv_files:
-        meta["arrays"]["csv_sha256"] = _write_csv(out, rows, joints)
+        meta["arrays"]["csv_sha256"], meta["arrays"]["csv_stat"] = _write_csv(out, rows, joints)
     if picture is not None:
         atomic_write_bytes(out / "path.png", picture)
     atomic_write_text(out / "plan.json", json.dumps(meta, indent=2, default=_json_default) + "\n")
     return out
 
 
-def _write_csv(out: Path, rows: dict[str, np.ndarray], joints: dict[str, np.ndarray]) -> dict[str, str]:
-    """plan.csv and joints.csv (atomically); their SHA-256 by name."""
+def _write_csv(out: Path, rows: dict[str, np.ndarray], joints: dict[str, np.ndarray]) -> tuple[dict, dict]:
+    """plan.csv and joints.csv (atomically); by name their SHA-256 and (size, mtime in ns) as written."""
+    from ronaf.planner.plan import plan_csv
+
     texts = {"plan.csv": plan_csv(rows, _FMT),
              "joints.csv": plan_csv(joints, {"t": ".3f"} | {k: ".12g" for k in joints if k != "t"})}
     for name, text in texts.items():
         atomic_write_text(out / name, text)
-    return {name: _sha256(text.encode()) for name, text in texts.items()}
+    return {name: _sha256(text.encode()) for name, text in texts.items()}, {name: _stat(out / name) for name in texts}
+
+
+def _stat(f: Path) -> list[int]:
+    st = f.stat()
+    return [st.st_size, st.st_mtime_ns]
 
 
 def write_csv_files(out: str | Path) -> None:
@@ -143,7 +156,9 @@ def write_csv_files(out: str | Path) -> None:
     with np.load(out / ARRAYS) as z:
         rows = {k[5:]: z[k] for k in z.files if k.startswith("plan_")}
         joints = {k[7:]: z[k] for k in z.files if k.startswith("joints_")}
-    meta["arrays"]["csv_sha256"] = _write_csv(out, rows, joints)
+        if "kind_names" in z.files:
+            rows["kind"] = z["kind_names"][rows["kind"].astype(np.intp)]
+    meta["arrays"]["csv_sha256"], meta["arrays"]["csv_stat"] = _write_csv(out, rows, joints)
     atomic_write_text(out / "plan.json", json.dumps(meta, indent=2, default=_json_default) + "\n")
 
 
@@ -165,7 +180,7 @@ class StreamPlan:
     F_I: np.ndarray
     q: np.ndarray
     X_WI: np.ndarray
-    model: ComplianceModel | None
+    model: "ComplianceModel | None"
     dt: float
     material: str = "bone"
     tool_radius: float = 2.25e-3
@@ -207,6 +222,8 @@ class StreamPlan:
         try:
             X_WI = np.asarray(meta["X_WI"], float)
             dt = float(meta["dt"])
+            from ronaf.models.stiffness import model_from_params
+
             model = model_from_params(meta.get("compensation", {}).get("parameters"))
             material = str(meta.get("material", "bone"))
             tool_radius = float(meta.get("tool", {}).get("radius", 2.25e-3))
@@ -243,29 +260,35 @@ def _read_meta(path: Path) -> dict:
     return meta
 
 
-def stream_files(path: str | Path) -> tuple[str, ...]:
-    """The files of a plan directory a streamer needs: plan.json and plan.npz where the arrays are
-    intact and the CSV files (if any) the ones they were written with; else plan.json and the CSV
-    files (a plan of an older ronaf, or edited by hand)."""
+def stream_payload(path: str | Path) -> dict[str, bytes]:
+    """The files of a plan directory a streamer needs, by name, as read: plan.json and plan.npz where
+    the arrays are intact and the CSV files (if any) the ones they were written with; else plan.json
+    and the CSV files (a plan of an older ronaf, or edited by hand)."""
     path = Path(path)
     meta = _read_meta(path)
     rec = meta.get("arrays")
-    if isinstance(rec, dict) and (path / ARRAYS).is_file() and _intact(path, rec, (path / ARRAYS).read_bytes()):
-        return ("plan.json", ARRAYS)
+    if isinstance(rec, dict) and (path / ARRAYS).is_file():
+        data = (path / ARRAYS).read_bytes()
+        if _intact(path, rec, data):
+            return {"plan.json": (path / "plan.json").read_bytes(), ARRAYS: data}
     for f in PLAN_FILES:
         if not (path / f).is_file():
             raise FileFormatError(f"{path} is not a plan directory: {f} is missing (make one with ronaf plan)")
-    return PLAN_FILES
+    return {f: (path / f).read_bytes() for f in PLAN_FILES}
 
 
 def _intact(path: Path, rec: dict, data: bytes) -> bool:
-    """plan.npz's bytes ``data`` are the ones plan.json names, and the CSV files present are unedited."""
+    """plan.npz's bytes ``data`` are the ones plan.json names, and the CSV files present are unedited:
+    their size and modification time as written (an edit changes the time; a copy without its times
+    is hashed instead), else their SHA-256 as written."""
     if _sha256(data) != rec.get("sha256"):
         return False
-    csv_sha = rec.get("csv_sha256") or {}
+    csv_sha, csv_stat = rec.get("csv_sha256") or {}, rec.get("csv_stat") or {}
     for name in PLAN_FILES[:2]:
         f = path / name
-        if f.is_file() and (name not in csv_sha or _sha256(f.read_bytes()) != csv_sha[name]):
+        if not f.is_file() or _stat(f) == csv_stat.get(name):
+            continue
+        if name not in csv_sha or _sha256(f.read_bytes()) != csv_sha[name]:
             return False
     return True
 

@@ -9,24 +9,23 @@ import json
 import zipfile
 from pathlib import Path
 
-from ronaf.compensation.precomp.job import PlanJob, make_plan_dir
-from ronaf.compensation.precomp.plandir import ARRAYS, PLAN_FILES, stream_files
+from ronaf.compensation.precomp.plandir import ARRAYS, PLAN_FILES, stream_payload
 from ronaf.models.errors import RonafValueError
 
 
 def pack_plan(plan_dir: str | Path, whole: bool = False) -> bytes:
-    """The files of the plan directory a streamer needs (``stream_files``: plan.json and plan.npz, or
-    the CSV files of a plan without intact arrays) as one uncompressed zip, for the run queryable:
+    """The files of the plan directory a streamer needs (``stream_payload``: plan.json and plan.npz,
+    or the CSV files of a plan without intact arrays) as one uncompressed zip, for the run queryable:
     packed and unpacked in tens of milliseconds for a plan of 250 000 setpoints. ``whole``: every
     file of the directory (the plan reply: the CSV files and the picture for the one who asked)."""
     plan_dir = Path(plan_dir)
-    names = stream_files(plan_dir)
+    files = stream_payload(plan_dir)
     if whole:
-        names = tuple(n for n in PACKABLE if (plan_dir / n).is_file())
+        files = {n: files[n] if n in files else (plan_dir / n).read_bytes() for n in PACKABLE if (plan_dir / n).is_file()}
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as z:
-        for name in names:
-            z.write(plan_dir / name, name)
+        for name, data in files.items():
+            z.writestr(name, data)
     return buf.getvalue()
 
 
@@ -113,6 +112,8 @@ def plan_from_request(req: dict, out_dir: Path, plans_dir: Path | None = None) -
     """Plan for a request {"shape": "dummy" | name in ``plans_dir``, or "mesh": base64 and
     "format", "units": "mm", "placement": [[4x4]], "params": {option: value, ...}} (the options of
     ``ronaf plan``, in its units) into ``out_dir``."""
+    from ronaf.compensation.precomp.job import PlanJob, make_plan_dir
+
     if not isinstance(req, dict):
         raise RonafValueError("plan request must be a JSON object")
     unknown = set(req) - {"shape", "mesh", "format", "units", "placement", "params"}

@@ -124,10 +124,16 @@ def check_topic(name: str) -> str:
     return name
 
 
-def topic_key(domain_id: int, topic: str, ros_type: str) -> str:
-    """The key expression rmw_zenoh publishes ``topic`` of ``ros_type`` on in ``domain_id``."""
+def check_domain(domain_id: int) -> int:
+    """A ROS 2 domain id (0-232): RonafValueError naming it otherwise."""
     if not isinstance(domain_id, int) or isinstance(domain_id, bool) or not 0 <= domain_id <= 232:
         raise RonafValueError(f"ROS_DOMAIN_ID must be an integer 0-232, got {domain_id!r}")
+    return domain_id
+
+
+def topic_key(domain_id: int, topic: str, ros_type: str) -> str:
+    """The key expression rmw_zenoh publishes ``topic`` of ``ros_type`` on in ``domain_id``."""
+    check_domain(domain_id)
     return f"{domain_id}/{check_topic(topic)[1:]}/{dds_type_name(ros_type)}/{type_hash(ros_type)}"
 
 
@@ -180,7 +186,7 @@ class Ros2Settings:
             raise RonafValueError(f"[ros2] node_name {s.node_name!r}: letters, digits and _, not starting with a digit")
         for role, name in s.topics.items():
             qualify(name.format(body="tool"), s.namespace)
-        topic_key(s.domain_id, "/x", ROS_TYPES["setpoint"])  # checks the domain
+        check_domain(s.domain_id)
         return s
 
     def key(self, role: str, body: str = "tool") -> str:

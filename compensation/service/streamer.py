@@ -228,6 +228,19 @@ class Streamer:
         finally:
             query.drop()
 
+    def warm_up(self) -> None:
+        """Compile (or load) every kernel a run's cycle uses before any plan comes, on a short
+        synthetic plan at the robot's nominal pose (a tenth of a second from the cache), so that
+        loading a plan costs only reading it."""
+        q0 = self.robot.nominal_q
+        X_WI = self.robot.X_WT(q0)
+        n, dt = 64, self.config.limits.dt
+        t = np.arange(n) * dt
+        p_I = np.column_stack([np.linspace(0.0, 1e-4, n), np.zeros(n), np.zeros(n)])
+        plan = StreamPlan(t=t, p_I=p_I, p_cmd_I=p_I.copy(), F_I=np.zeros((n, 3)), q=np.tile(q0, (n, 1)), X_WI=X_WI,
+                          model=self.config.model, dt=dt)
+        Corrector(plan, self.robot, self.config).warm_up()
+
     def load(self, plan: StreamPlan) -> None:
         corrector = Corrector(plan, self.robot, self.config)  # built outside the lock: ticks go on meanwhile
         corrector.warm_up()  # no cycle of the run waits for a kernel to compile

@@ -27,7 +27,6 @@ from ronaf.compensation.online.messages import (  # noqa: F401 (the messages the
     Wrench,
 )
 from ronaf.models.errors import RonafValueError
-from ronaf.models.poses import quat_from_R  # noqa: F401 (re-exported)
 
 MAGIC = b"RN"
 VERSION = 1

@@ -13,11 +13,12 @@ from ronaf.compensation.service.realtime import RealtimeSettings, enter_realtime
 from ronaf.compensation.service.recording import Recorder
 from ronaf.compensation.service.profiles import WireProfile
 from ronaf.compensation.service.inputs import Sequencer
-from ronaf.compensation.service.wire import RobotState, TrackerPose, Wrench, quat_from_R
+from ronaf.compensation.service.wire import RobotState, TrackerPose, Wrench
 from ronaf.compensation.service.wire import WireError
 from ronaf.compensation.sim.cell import CellStep, SimCell
 from ronaf.models.errors import RonafValueError
 from ronaf.models.jit import warm_up as warm_up_kernels
+from ronaf.models.poses import quat_from_R
 
 
 def cell_messages(step: CellStep, seq: Sequencer) -> list[tuple[str, object]]:

@@ -438,3 +438,14 @@ def test_a_broken_plan_directory_is_refused_naming_the_file(plan_dir, tmp_path):
     shutil.copytree(plan_dir, d)
     (d / "plan.csv").write_text("\n".join(lines[:2] + [""] + lines[2:]) + "\n")
     np.testing.assert_array_equal(StreamPlan.from_dir(d).p_I, from_csv.p_I)
+
+
+def test_the_force_ahead_is_the_largest_over_the_look_ahead():
+    """F_ahead[k] = max |F| over rows k .. k + n - 1 (fewer at the plan's end), for window lengths
+    of one row to longer than the plan."""
+    from ronaf.compensation.online.corrector import window_max
+
+    x = np.random.default_rng(3).uniform(0.0, 30.0, 300)
+    for n in (1, 2, 5, 64, 75, 299, 300, 301, 1000):
+        want = np.array([x[k:k + n].max() for k in range(len(x))])
+        np.testing.assert_array_equal(window_max(x, n), want)

@@ -5,11 +5,12 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from ronaf.compensation.service import wire as w
+from ronaf.models.poses import quat_from_R
 
 
 def samples():
     return [
-        w.TrackerPose(1, 0.5, "tool", 42, True, np.array([0.1, -0.2, 1.3]), w.quat_from_R(np.eye(3))),
+        w.TrackerPose(1, 0.5, "tool", 42, True, np.array([0.1, -0.2, 1.3]), quat_from_R(np.eye(3))),
         w.Wrench(2, 0.6, 1000, False, np.array([1.0, -2, 3, 0.1, 0.2, -0.3])),
         w.RobotState(3, 0.7, np.linspace(-1, 1, 6)),
         w.Setpoint(4, 0.8, 17, w.State.RUNNING, np.linspace(-1, 1, 6), np.array([0.5, 0.0, 0.25])),
@@ -98,7 +99,7 @@ def test_random_bytes_never_crash(data):
 def test_quaternion_roundtrip_rotation():
     from ronaf.models.poses import rot_x, rot_z
     for R in (rot_z(2.0) @ rot_x(-0.4), rot_x(np.pi), rot_z(np.pi) @ rot_x(0.1)):
-        m = w.TrackerPose(1, 0.0, "patient", 1, True, np.zeros(3), w.quat_from_R(R))
+        m = w.TrackerPose(1, 0.0, "patient", 1, True, np.zeros(3), quat_from_R(R))
         np.testing.assert_allclose(w.decode(w.encode(m)).X()[:3, :3], R, atol=1e-12)
 
 
