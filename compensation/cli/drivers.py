@@ -85,7 +85,7 @@ def run_netft(args) -> int:
 def _drive(args, node: str, what: str, make) -> int:
     """Open the session and the sensor port of the wire profile, run the driver ``make(port)``
     until Ctrl-C or --duration, close everything, print its counts."""
-    from ronaf.compensation.service.config import read_config
+    from ronaf.compensation.cli.configfile import read_config
 
     wire = wire_profile(args, read_config(args.config) if args.config else {})
     s = _session(args)

@@ -115,7 +115,7 @@ def _publish(stage: Path, out: Path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ronaf.compensation.dryrun.runner import DryRunOptions, check_variants
-    from ronaf.compensation.service.config import read_config
+    from ronaf.compensation.cli.configfile import read_config
     from ronaf.compensation.sim.simworld import world_params
 
     cfg = read_config(args.config) if args.config else {}

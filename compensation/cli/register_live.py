@@ -66,7 +66,7 @@ def _confirm(args) -> bool:
 def run_live(args: argparse.Namespace) -> int:
     from ronaf.compensation.cli.service import _session, wire_profile
     from ronaf.compensation.drivers.live import LiveFeed, landmarks_in_drb, robot_tracker_pairs
-    from ronaf.compensation.service.config import read_config
+    from ronaf.compensation.cli.configfile import read_config
     from ronaf.models.robot import Robot
 
     cfg = read_config(args.config) if args.config else {}

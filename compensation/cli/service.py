@@ -149,6 +149,10 @@ def add_sim(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sensors", default="robot,ft,tracker", metavar="LIST",
                    help="which of the cell's robot, ft and tracker it publishes (default all); with fewer the others come "
                         "from real sensors' drivers (ronaf ft, ronaf tracker) and the stamps are the wall clock's, as theirs")
+    p.add_argument("--hold-cycles", type=int, default=3, metavar="N",
+                   help="the robot's command watchdog: hold position after N periods without a setpoint (default 3, "
+                        "12 ms at 250 Hz), said on stderr; held, it follows again only a streamer at rest where it holds "
+                        "(a paused run, resumed by the operator), never a late setpoint (docs/CELL.md)")
     add_wire(p)
     add_realtime(p)
 
@@ -179,7 +183,7 @@ def sim_cell_from_config(cfg: dict, plan=None):
 def run_sim(args) -> int:
     from ronaf.compensation.precomp.plandir import StreamPlan
     from ronaf.compensation.sim.simnode import SimNode
-    from ronaf.compensation.service.config import read_config
+    from ronaf.compensation.cli.configfile import read_config
 
     cfg = read_config(args.config) if args.config else {}
     plan = StreamPlan.from_dir(args.plan) if args.plan else None
@@ -188,13 +192,15 @@ def run_sim(args) -> int:
     s = _session(args)
     sensors = tuple(x.strip() for x in args.sensors.split(",") if x.strip())
     node = SimNode(s, cell, args.cell, ft_enabled=(lambda t: t < args.no_ft_after) if args.no_ft_after is not None else None,
-                   wire=wire, sensors=sensors, wall_clock=True if len(sensors) < 3 else None)
+                   wire=wire, sensors=sensors, wall_clock=True if len(sensors) < 3 else None, hold_cycles=args.hold_cycles)
     print(f"ronaf sim: cell {args.cell}, wire {wire.name}, {1 / cell.dt:.0f} Hz, {'plan forces' if plan else 'unloaded'}, "
           f"publishing {', '.join(sensors)}",
           file=sys.stderr, flush=True)
     _run_until_stopped(args, cfg, node)
     node.close()
     s.close()
+    print(f"robot: {node.setpoints} setpoints taken, held {node.guard.holds} times, {node.guard.refused} late setpoints refused",
+          file=sys.stderr)
     return 0
 
 
@@ -233,7 +239,7 @@ def run_serve(args) -> int:
     from ronaf.compensation.service.recording import Recorder
     from ronaf.compensation.service.streamer import Streamer
     from ronaf.compensation.service.loop import lateness_summary
-    from ronaf.compensation.service.config import read_config
+    from ronaf.compensation.cli.configfile import read_config
 
     from ronaf.compensation.precomp.plandir import StreamPlan
 
@@ -307,7 +313,16 @@ def _plan_bed(plan):
 
 # --------------------------------------------------------------------------- stream
 def add_stream(p: argparse.ArgumentParser) -> None:
-    p.add_argument("plan", type=Path, metavar="PLAN_DIR", help="a plan directory from ronaf plan")
+    p.description = (
+        "Send a plan to the streamer (ronaf serve), start it and follow it to its end, printing its progress and every "
+        "change of state with its reason. While it runs, this command is the operator's enabling switch: it sends a "
+        "heartbeat every 0.1 s, and if it ends (closed, killed, its host lost) the streamer feed-holds and pauses "
+        "within [safety] operator_timeout_ms (500 ms). Ctrl-C asks for a stop. A paused run goes on with "
+        "ronaf stream --resume.")
+    p.add_argument("plan", type=Path, nargs="?", metavar="PLAN_DIR", help="a plan directory from ronaf plan (not with --resume)")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with the streamer's paused run (after a pause, a lost operator's client, a stale sensor, ...) "
+                        "instead of sending a plan, and follow it")
     add_common(p)
     add_wire(p)
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="give up after this long (default: plan duration + 60 s)")
@@ -315,17 +330,30 @@ def add_stream(p: argparse.ArgumentParser) -> None:
 
 def run_stream(args) -> int:
     """Load a plan into the streamer (ronaf/<cell>/run on either profile), start it (a control
-    message, or the start service on ros2), follow the status until the run ends."""
-    from ronaf.compensation.service.config import read_config
+    message, or the start service on ros2), follow the status until the run ends; the operator's
+    heartbeat all the while. With --resume: resume the paused run and follow it."""
+    from ronaf.compensation.cli.configfile import read_config
     from ronaf.compensation.service.plans import pack_plan
     from ronaf.compensation.service.wire import key
 
+    if (args.plan is None) != args.resume:
+        raise RonafValueError("give a PLAN_DIR to stream, or --resume to go on with the paused run (not both)")
     cfg = read_config(args.config) if args.config else {}
     wire = wire_profile(args, cfg)
-    data = pack_plan(args.plan)
+    data = pack_plan(args.plan) if args.plan is not None else b""
     s = _session(args)
+    from ronaf.compensation.service.heartbeat import Heartbeat
+
+    beat = Heartbeat(s, args.cell)
     try:
         client = _StreamClient(s, wire)
+        if args.resume:
+            time.sleep(0.15)  # a heartbeat first: the resume needs one
+            ok, why = client.command("resume")
+            if not ok:
+                print(f"ronaf stream: the streamer refused to resume: {why}", file=sys.stderr)
+                return 2
+            return client.follow(None, args.timeout or 24 * 3600.0)
         from ronaf.compensation.service.audit import client_attachment
 
         t0 = time.monotonic()
@@ -349,6 +377,7 @@ def run_stream(args) -> int:
             return 2
         return client.follow(info["rows"], args.timeout or info["duration_s"] + 60.0)
     finally:
+        beat.stop()
         s.close()
 
 
@@ -425,65 +454,28 @@ class _StreamClient:
         stop_requested = threading.Event()
         signal.signal(signal.SIGINT, lambda *a: stop_requested.set())
         deadline = time.monotonic() + timeout
+        stopping = False
+        heard_by = time.monotonic() + 10.0  # a streamer that takes the run says so on its status within this
         while not self.done.wait(0.25):
-            i = min(self.last["index"], rows)
-            print(f"\rstreaming {i}/{rows} setpoints ({100 * i / max(rows, 1):5.1f} %)", end="", file=sys.stderr, flush=True)
-            if stop_requested.is_set() or time.monotonic() > deadline:
+            if self.last["state"] is None and time.monotonic() > heard_by:
+                print(f"\nronaf stream: no status from the streamer of cell {self.wire.cell} within 10 s: is ronaf serve "
+                      "running and connected (--connect)?", file=sys.stderr)
+                break
+            if stopping and time.monotonic() > deadline:
+                print("\nronaf stream: the streamer did not answer the stop within 10 s", file=sys.stderr)
+                break
+            if rows:
+                i = min(self.last["index"], rows)
+                print(f"\rstreaming {i}/{rows} setpoints ({100 * i / max(rows, 1):5.1f} %)", end="", file=sys.stderr, flush=True)
+            else:
+                print(f"\rstreaming, at setpoint {self.last['index']}", end="", file=sys.stderr, flush=True)
+            if stop_requested.is_set() or (not stopping and time.monotonic() > deadline):
                 self.command("stop")
                 stop_requested.clear()
-                deadline = time.monotonic() + 10.0
+                stopping, deadline = True, time.monotonic() + 10.0
         for x in self.subs:
             x.undeclare()
         state = self.last["state"]
-        print(f"outcome: {state.name.lower() if state else 'unknown'} at setpoint {min(self.last['index'], rows)}/{rows}: "
-              f"{self.last['text']}", file=sys.stderr)
+        where = f"{min(self.last['index'], rows)}/{rows}" if rows else f"{self.last['index']}"
+        print(f"outcome: {state.name.lower() if state else 'unknown'} at setpoint {where}: {self.last['text']}", file=sys.stderr)
         return 0 if state == State.FINISHED else 1
-
-
-# --------------------------------------------------------------------------- replay
-def add_replay(p: argparse.ArgumentParser) -> None:
-    p.add_argument("file", type=Path, metavar="FILE.mcap", help="a recording from ronaf serve --record")
-    add_common(p)
-    p.add_argument("--publish", action="store_true", help="re-publish the messages on zenoh at the recorded pace")
-    p.add_argument("--speed", type=float, default=1.0, help="replay speed factor with --publish (default 1)")
-
-
-def run_replay(args) -> int:
-    from ronaf.compensation.service.recording import ENCODING, read_recording, recording_in_progress, summarize
-
-    path, in_progress = args.file, False
-    if not path.is_file() and (tmp := recording_in_progress(path)) is not None:
-        print(f"{path} is still being recorded (the run is still going): reading what {tmp.name} holds so far, "
-              "up to its last complete chunk", file=sys.stderr)
-        path, in_progress = tmp, True
-    summ = summarize(path, in_progress)
-    print(f"recording {args.file}: {sum(summ['counts'].values())} messages over {summ['span_s']:.2f} s, {summ['invalid']} invalid")
-    for k, n in sorted(summ["counts"].items()):
-        print(f"  {n:8d}  {k}")
-    for t, state, text in summ["status"]:
-        print(f"  status {state.lower():10s} {text}")
-    for a in summ["audit"]:
-        who = a.get("requester", {})
-        print(f"  audit  {a.get('what', '?'):8s} {a.get('detail', ''):20s} {'accepted' if a.get('accepted') else 'refused'} "
-              f"from {who.get('user', '?')}@{who.get('host', '?')} ({who.get('zid') or who.get('ros2_gid') or 'unknown'})"
-              + (f": {a['reason']}" if a.get("reason") else ""))
-    if args.publish:
-        import os
-
-        from ronaf.compensation.service.ros2_names import encode_attachment
-
-        s = _session(args)
-        t_first = None
-        t_start = time.monotonic()
-        gid, seq = os.urandom(16), 0
-        for r in read_recording(path, in_progress):
-            if isinstance(r.msg, Exception):
-                continue
-            t_first = r.log_time_s if t_first is None else t_first
-            wait = (r.log_time_s - t_first) / args.speed - (time.monotonic() - t_start)
-            if wait > 0:
-                time.sleep(wait)
-            seq += 1  # CDR samples carry rmw_zenoh's attachment, as their subscribers expect
-            s.put(r.key, r.data, attachment=None if r.encoding == ENCODING else encode_attachment(seq, time.time_ns(), gid))
-        s.close()
-    return 0

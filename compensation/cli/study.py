@@ -74,6 +74,10 @@ def run(args: argparse.Namespace) -> int:
 
     from ronaf.compensation.dryrun.study import RowWriter, columns, done_runs, finish, overcut_sentences, read_rows, read_study, run_one
 
+    from ronaf.compensation.cli.configfile import read_config
+
+    if Path(args.study).is_file():
+        read_config(args.study)  # every table whole (unknown tables and keys, types, ranges) before any run
     study = read_study(args.study)
     out = Path(args.out)
     if out.exists() and not out.is_dir():

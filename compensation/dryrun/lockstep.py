@@ -297,7 +297,8 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
     cell, stock = variant_cell(plan, truth, X_WI_true, material, tool_radius)
     a = zenoh.open(make_config(listen=[listen], config_file=zenoh_config))
     b = zenoh.open(make_config(connect=[listen], config_file=zenoh_config))
-    node = SimNode(b, cell, cell=cell_name, wire=wire)
+    # the robot's watchdog at the streamer's own robot-stale limit: the threads share the machine
+    node = SimNode(b, cell, cell=cell_name, wire=wire, hold_cycles=config.limits.robot_stale_cycles)
     streamer = Streamer(a, cell=cell_name, robot=cell.robot, config=config, wire=wire)
     streamer.load(plan)
     corr = streamer.corrector

@@ -167,7 +167,7 @@ def _settings(study: Study, point: dict, seed: int):
         cfg.setdefault(t, {})[key] = v
     world = world_params(dict(cfg.get("sim", {})) | {"seed": seed})
     corrector_config(cfg, None)  # the stream's tables refused here, by name, not in a worker
-    PlanJob.from_options(dict(cfg.get("plan", {})), "[plan]")
+    PlanJob.from_options(dict(cfg.get("plan", {})), "[plan]").params()  # ranges too
     return cfg, world
 
 

@@ -12,7 +12,7 @@ import numpy as np
 from ronaf.compensation.online.breakthrough import BreakthroughConfig
 from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.compensation.online.settings import CorrectorConfig
-from ronaf.models.errors import FileFormatError, RonafValueError
+from ronaf.models.errors import FileFormatError, RonafValueError, checked_value, is_scalar
 
 MM = 1e-3
 MM_KEYS = {"max_correction_mm": "max_correction", "envelope_margin_mm": "envelope_margin",
@@ -20,21 +20,31 @@ MM_KEYS = {"max_correction_mm": "max_correction", "envelope_margin_mm": "envelop
            "unloaded_margin_mm": "unloaded_margin"}
 BREAKTHROUGH_MM_KEYS = {"exclude_radius_mm": "exclude_radius", "clearance_mm": "clearance",
                         "lift_speed_mm_s": "lift_speed", "min_depth_mm": "min_depth"}
+MS_KEYS = {"operator_timeout_ms": "operator_timeout"}  # milliseconds; 0 turns the check off (None)
 
 
-def table_kwargs(table: dict, cls, mm_keys: dict[str, str], section: str) -> dict:
+def table_kwargs(table: dict, cls, mm_keys: dict[str, str], section: str, ms_keys: dict[str, str] | None = None) -> dict:
     """The keyword arguments of the dataclass ``cls`` a config table gives: a key in ``mm_keys`` is
-    in millimetres and sets its field in m, the others are the fields themselves; anything else is
-    refused naming the known keys."""
-    fields = set(cls.__dataclass_fields__) - set(mm_keys.values())
+    in millimetres and sets its field in m, one in ``ms_keys`` in milliseconds (0: None, off), the
+    others are the fields themselves, each of its field's type; anything else is refused naming the
+    known keys."""
+    ms_keys = ms_keys or {}
+    types = {k: f.type for k, f in cls.__dataclass_fields__.items()}
+    fields = set(types) - set(mm_keys.values()) - set(ms_keys.values())
     kw = {}
     for k, v in dict(table).items():
         if k in mm_keys:
-            kw[mm_keys[k]] = float(v) * MM
+            kw[mm_keys[k]] = checked_value(section, k, v, "float") * MM
+        elif k in ms_keys:
+            ms = checked_value(section, k, v, "float")
+            if ms < 0:
+                raise RonafValueError(f"[{section}] {k} = {v!r}: >= 0 expected (0: off)")
+            kw[ms_keys[k]] = ms * 1e-3 if ms > 0 else None
         elif k in fields:
-            kw[k] = v
+            kw[k] = checked_value(section, k, v, types[k]) if is_scalar(types[k]) else v
         else:
-            raise RonafValueError(f"[{section}]: unknown key {k!r} (known: {', '.join(sorted(fields | set(mm_keys)))})")
+            known = ", ".join(sorted(fields | set(mm_keys) | set(ms_keys)))
+            raise RonafValueError(f"[{section}]: unknown key {k!r} (known: {known})")
     return kw
 
 
@@ -67,7 +77,7 @@ def read_calibration(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 def corrector_config(cfg: dict, calibration: str | Path | None = None) -> CorrectorConfig:
     """CorrectorConfig from the config's [safety] and [corrector] tables and, when given, the tracker
     calibration file (which switches the tracker correction on)."""
-    kw = table_kwargs(cfg.get("safety", {}), SafetyLimits, MM_KEYS, "safety")
+    kw = table_kwargs(cfg.get("safety", {}), SafetyLimits, MM_KEYS, "safety", MS_KEYS)
     X_MT, X_DI = read_calibration(calibration) if calibration else (None, None)
     # [corrector]: the scalar settings of CorrectorConfig (force_correction, feed_override, force_target, ...)
     scalar = {k for k, f in CorrectorConfig.__dataclass_fields__.items()
@@ -76,5 +86,7 @@ def corrector_config(cfg: dict, calibration: str | Path | None = None) -> Correc
     unknown = set(cor) - scalar
     if unknown:
         raise RonafValueError(f"[corrector]: unknown keys {sorted(unknown)} (known: {sorted(scalar)})")
+    fields = CorrectorConfig.__dataclass_fields__
+    cor = {k: checked_value("corrector", k, v, fields[k].type) for k, v in cor.items()}
     return CorrectorConfig(limits=SafetyLimits(**kw), X_MT=X_MT, X_DI=X_DI,
                            breakthrough=breakthrough_config(cfg.get("breakthrough", {})), **cor)

@@ -95,7 +95,7 @@ def config_record(plan: StreamPlan, robot: Robot, config: CorrectorConfig, model
     nq, lim, dt = robot.nq, config.limits, config.limits.dt
     rec = np.zeros(1, config_dtype(nq))
     c = rec[0]
-    for k in ("dt", "ft_hold_cycles", "ft_stop_cycles", "tracker_period", "tracker_stale_periods", "max_correction",
+    for k in ("dt", "ft_hold_cycles", "ft_stop_cycles", "ft_recover_cycles", "tracker_period", "tracker_stale_periods", "max_correction",
               "max_correction_rate", "envelope_margin", "force_limit", "ft_range", "max_force_rate", "retract_distance",
               "retract_speed", "drb_translation", "drb_rotation", "robot_stale_cycles"):
         c[k] = getattr(lim, k)
@@ -258,10 +258,13 @@ class Corrector:
                 x["tr_p"][i], x["tr_quat"][i] = f.p, f.quat
 
     def step(self, now: float, ft: Wrench | None = None, tracker: dict[str, TrackerPose] | None = None,
-             robot: RobotState | None = None, command: Command | None = None) -> StepOut:
+             robot: RobotState | None = None, command: Command | int | None = None,
+             operator_age: float = 0.0) -> StepOut:
         """One cycle at time ``now`` (s, the sensors' clock) with the latest samples (the module
-        docstring says what it does; docs/PROTOCOL.md the order of the safety rules)."""
+        docstring says what it does; docs/PROTOCOL.md the order of the safety rules). ``command``: a
+        control command, or ``statemachine.OPERATOR_LOST`` with the heartbeat ``operator_age`` s old."""
         self._fill(now, ft, tracker, robot, command)
+        self._inp[0]["operator_age"] = operator_age
         error = self._kernel(self._state, self.config, self.rows, self._inp, self._out)
         if error:
             return self._fault(ERRORS[int(error)], int(error))
@@ -298,7 +301,7 @@ class Corrector:
 def events_of(ev: np.ndarray, fault: str = "") -> list:
     """(State, Reason, text) of each event row (records.output_dtype's ``ev``); a FAULT event says
     ``fault`` (the error in words; else the compiled step's own code's)."""
-    return [(State(int(e[0])), Reason(int(e[1])), text(int(e[2]), e[3:], fault)) for e in ev]
+    return [(State(int(e[0])), Reason(int(e[1])), text(int(e[2]), e[3:], fault, int(e[1]))) for e in ev]
 
 
 def rejected_counts(state: np.ndarray) -> dict[str, int]:

@@ -41,6 +41,7 @@ class Say(IntEnum):
     RETRACTED_PAUSED = 26
     RETRACTED = 27
     FAULT = 28
+    OPERATOR_LOST = 29
 
 
 # the codes as plain integers (the compiled step's constants)
@@ -72,6 +73,7 @@ S_BREAKTHROUGH = 25
 S_RETRACTED_PAUSED = 26
 S_RETRACTED = 27
 S_FAULT = 28
+S_OPERATOR_LOST = 29
 assert all(globals()[f"S_{x.name}"] == x for x in Say)
 
 # why an F/T sample was refused (the state's ft_rej and its two values)
@@ -93,8 +95,8 @@ _TEXTS = {
     Say.ROBOT_STALE: "robot state {0:.0f} ms old: feed hold",
     Say.FORCE_LIMIT: "|F| {0:.1f} N above {1:g} N: feed hold, then retract",
     Say.AT_REST_RETRACT: "stopped on the path: retracting along the tool axis",
-    Say.AT_REST_PAUSED: "paused on the path",
-    Say.AT_REST_STOPPED: "stopped on the path",
+    Say.AT_REST_PAUSED: "paused on the path ({why}); resume to go on",
+    Say.AT_REST_STOPPED: "stopped on the path ({why})",
     Say.FINISHED: "plan finished",
     Say.TRACKER_ON: "tracker correction on",
     Say.TRACKER_OFF: "tracker stale: tracker correction off",
@@ -108,16 +110,26 @@ _TEXTS = {
     Say.RETRACTED_PAUSED: "retracted {0:g} mm after the breakthrough at ({1:.2f}, {2:.2f}, {3:.2f}) mm in I: paused; resume "
                           "goes on with the region lifted over",
     Say.RETRACTED: "retracted {0:g} mm: stopped",
+    Say.OPERATOR_LOST: "no heartbeat from the operator's client for {0:.0f} ms (ronaf stream ended?): feed hold; "
+                       "ronaf stream --resume goes on",
 }
+
+# what a pause or stop on the path came from, in a few words (the reason of its feed hold)
+_WHY = {2: "F/T stale", 3: "F/T silent", 8: "correction limit", 9: "envelope", 10: "force limit", 12: "patient DRB moved",
+        13: "pause requested", 15: "stop requested", 17: "robot state stale", 18: "internal error", 20: "breakthrough",
+        21: "operator's client lost"}
 
 
 _FAULT_NEXT = {0: "feed hold, then retract", 1: "feed hold, then stop", 2: "stopped"}  # online.step FAULT_*
 
 
-def text(code: int, values, fault: str = "") -> str:
-    """The sentence of an event (``values``: its numbers). A FAULT event says ``fault``, the error in
-    words (else its code's, ``statemachine.ERRORS``)."""
+def text(code: int, values, fault: str = "", reason: int = 0) -> str:
+    """The sentence of an event (``values``: its numbers; ``reason``: the change's, which a pause or
+    stop on the path names). A FAULT event says ``fault``, the error in words (else its code's,
+    ``statemachine.ERRORS``)."""
     code, v = Say(int(code)), [float(x) for x in values]
+    if code in (Say.AT_REST_PAUSED, Say.AT_REST_STOPPED):
+        return _TEXTS[code].format(why=_WHY.get(int(reason), "no reason given"))
     if code == Say.FAULT:
         what = fault or ERRORS.get(int(v[1]), "internal error")
         return f"internal error in the cycle: {what}; {_FAULT_NEXT[int(v[0])]}"

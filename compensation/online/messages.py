@@ -15,6 +15,7 @@ class Command(IntEnum):
     PAUSE = 2
     RESUME = 3
     STOP = 4
+    HEARTBEAT = 5  # the operator's client is alive (ronaf stream, every 0.1 s)
 
 
 class State(IntEnum):

@@ -24,6 +24,7 @@ from ronaf.compensation.online.events import (
     S_FT_SILENT_EVER,
     S_FT_STALE_HOLD,
     S_NO_FT_YET,
+    S_OPERATOR_LOST,
     S_PAUSE_REQUEST,
     S_RESUMED,
     S_RESUMED_DOWN,
@@ -40,6 +41,7 @@ from ronaf.compensation.online.statemachine import (
     FINISHED,
     HOLD,
     IDLE,
+    OPERATOR_LOST,
     PAUSE,
     PAUSED,
     R_CORRECTION_LIMIT,
@@ -51,6 +53,7 @@ from ronaf.compensation.online.statemachine import (
     R_FT_STALE_HOLD,
     R_PAUSE_REQUEST,
     R_RESUME_REQUEST,
+    R_OPERATOR_LOST,
     R_ROBOT_STALE,
     R_STARTED,
     R_STOP_REQUEST,
@@ -126,8 +129,9 @@ def phase_ft(st, cfg, inp, X_WS: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def phase_command(st, out, command: int) -> None:
-    """start, pause, resume, stop from the control channel."""
+def phase_command(st, out, command: int, operator_age: float) -> None:
+    """start, pause, resume, stop from the control channel; the streamer's own operator-lost (the
+    heartbeat ``operator_age`` s old)."""
     if command == START and st.mode == IDLE:
         if not st.ft_has:
             say(out, IDLE, R_FT_STALE_FEED_HOLD, S_NO_FT_YET)
@@ -147,6 +151,9 @@ def phase_command(st, out, command: int) -> None:
             event(st, out, RUNNING, R_RESUME_REQUEST, S_RESUMED_DOWN, st.retract * 1e3)
     elif command == STOP and not terminal(st.mode):
         feed_hold(st, out, STOPPED, R_STOP_REQUEST, S_STOP_REQUEST)
+    elif command == OPERATOR_LOST and (st.mode == RUNNING or st.mode == HOLD or st.mode == FEED_HOLD) and \
+            st.after_feed_hold != RETRACT:
+        feed_hold(st, out, PAUSED, R_OPERATOR_LOST, S_OPERATOR_LOST, operator_age * 1e3)
 
 
 @njit(cache=True)
@@ -183,8 +190,9 @@ def phase_staleness(st, cfg, inp, active: bool, out) -> None:
                           float(st.ft_rej), st.ft_rej_v[0], st.ft_rej_v[1])
         elif stale == FT_HOLD and st.mode == RUNNING:
             event(st, out, HOLD, R_FT_STALE_HOLD, S_FT_STALE_HOLD, age * 1e3)
-        elif stale == FT_FRESH and st.mode == HOLD:
-            event(st, out, RUNNING, R_FT_RECOVERED, S_FT_FRESH)
+        elif stale == FT_FRESH and st.mode == HOLD and st.ft_fresh_n + 1 >= cfg.ft_recover_cycles:
+            event(st, out, RUNNING, R_FT_RECOVERED, S_FT_FRESH)  # fresh for a while: not back and forth
+    st.ft_fresh_n = st.ft_fresh_n + 1 if stale == FT_FRESH else 0
     st.ft_state = stale
     # without fresh encoder readings the arm's pose is unknown
     if active and inp.has_robot and st.mode != FEED_HOLD and st.mode != RETRACT and \

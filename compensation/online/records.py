@@ -32,7 +32,7 @@ def state_dtype(nq: int) -> np.dtype:
         # the F/T zero (N, sensor frame) and the last sample taken; why the newest was refused (code, values)
         ("tare", "f8", (3,)), ("tare_set", "u1"), ("tare_n", "i8"), ("tare_t0", "f8"),
         ("ft_has", "u1"), ("ft_counter", "i8"), ("ft_t", "f8"), ("ft_f", "f8", (3,)),
-        ("ft_rej", "i8"), ("ft_rej_v", "f8", (2,)), ("ft_state", "i8"),
+        ("ft_rej", "i8"), ("ft_rej_v", "f8", (2,)), ("ft_state", "i8"), ("ft_fresh_n", "i8"),
         ("F_W", "f8", (3,)), ("F_pred_W", "f8", (3,)),
         ("force_scale", "f8"), ("override", "f8"), ("scale_num", "f8"), ("scale_den", "f8"),
         ("force_scale_slow", "f8"), ("slow_num", "f8"), ("slow_den", "f8"),
@@ -55,7 +55,7 @@ def config_dtype(nq: int) -> np.dtype:
     IK, the gains, the breakthrough detector (CorrectorConfig and SafetyLimits, in SI)."""
     return np.dtype([
         # limits
-        ("dt", "f8"), ("ft_hold_cycles", "f8"), ("ft_stop_cycles", "f8"), ("tracker_period", "f8"),
+        ("dt", "f8"), ("ft_hold_cycles", "f8"), ("ft_stop_cycles", "f8"), ("ft_recover_cycles", "f8"), ("tracker_period", "f8"),
         ("tracker_stale_periods", "f8"), ("max_correction", "f8"), ("max_correction_rate", "f8"),
         ("envelope_margin", "f8"), ("force_limit", "f8"), ("ft_range", "f8"), ("max_force_rate", "f8"),
         ("retract_distance", "f8"), ("retract_speed", "f8"), ("drb_translation", "f8"), ("drb_rotation", "f8"),
@@ -89,11 +89,11 @@ def config_dtype(nq: int) -> np.dtype:
 
 def input_dtype(nq: int) -> np.dtype:
     """One cycle's inputs: the time (s, the sensors' clock), a control command (0 none, else
-    messages.Command), the newest F/T sample, robot state and frame of each tracked body
+    messages.Command or statemachine.OPERATOR_LOST, with the age of the operator's heartbeat, s), the newest F/T sample, robot state and frame of each tracked body
     (``BODIES``; quat w, x, y, z), each with ``has_*`` False where there is none."""
     nb = len(BODIES)
     return np.dtype([
-        ("now", "f8"), ("command", "i8"),
+        ("now", "f8"), ("command", "i8"), ("operator_age", "f8"),
         ("has_ft", "u1"), ("ft_counter", "i8"), ("ft_t", "f8"), ("ft_over", "u1"), ("ft_w", "f8", (6,)),
         ("has_robot", "u1"), ("robot_t", "f8"), ("robot_q", "f8", (nq,)),
         ("has_tr", "u1", (nb,)), ("tr_t", "f8", (nb,)), ("tr_frame", "i8", (nb,)), ("tr_visible", "u1", (nb,)),

@@ -36,12 +36,16 @@ class Reason(IntEnum):
     INTERNAL_ERROR = 18  # an exception inside a cycle: feed hold, then stopped (retract over the force limit)
     ENVELOPE_CLAMP = 19  # the online correction clamped to the envelope (the state does not change)
     BREAKTHROUGH = 20  # the burr left bone: retract along the tool axis, then paused; resume skips the region
+    OPERATOR_LOST = 21  # the operator's client fell silent (no heartbeat): feed hold, paused
 
 
 @dataclass(frozen=True)
 class SafetyLimits:
     """Limits of the stream (SI). Stale F/T: older than ``ft_hold_cycles`` periods -> hold the last
-    correction; older than ``ft_stop_cycles`` -> feed hold. Tracker older than ``tracker_stale_periods``
+    correction, until it has been fresh for ``ft_recover_cycles`` periods in a row; older than
+    ``ft_stop_cycles`` -> feed hold. ``operator_timeout`` (s; None: off): a run started from another
+    process (a control message, a ROS 2 service) needs the operator's heartbeat (``ronaf stream``
+    sends one every 0.1 s): none for this long -> feed hold, paused. Tracker older than ``tracker_stale_periods``
     of its period -> tracker correction off. ``max_correction`` (m) beyond -> stop; the correction
     changes at most ``max_correction_rate`` (m/s). ``envelope_margin`` (m): the expected burr centre
     must stay within it of a planned burr centre. |F| above ``force_limit`` (N) -> feed hold, then
@@ -54,8 +58,9 @@ class SafetyLimits:
     no farther than this beyond the planned bed, at the cost of the accuracy the lead was for."""
 
     dt: float = 0.004
-    ft_hold_cycles: int = 3
+    ft_hold_cycles: int = 5
     ft_stop_cycles: int = 25
+    ft_recover_cycles: int = 10
     tracker_period: float = 1 / 60
     tracker_stale_periods: int = 4
     max_correction: float = 1.0e-3
@@ -70,10 +75,15 @@ class SafetyLimits:
     drb_rotation: float = np.radians(1.0)
     robot_stale_cycles: int = 25
     unloaded_margin: float | None = None
+    operator_timeout: float | None = 0.5
 
     def __post_init__(self) -> None:
         if not self.ft_stop_cycles > self.ft_hold_cycles >= 1:
             raise RonafValueError("need ft_stop_cycles > ft_hold_cycles >= 1")
+        if not self.ft_recover_cycles >= 1:
+            raise RonafValueError(f"safety limit ft_recover_cycles must be >= 1, got {self.ft_recover_cycles}")
+        if self.operator_timeout is not None and not self.operator_timeout > 0:
+            raise RonafValueError(f"safety limit operator_timeout must be > 0 (or None: off), got {self.operator_timeout}")
         for k in ("dt", "max_correction", "max_correction_rate", "envelope_margin", "force_limit", "retract_speed"):
             if not getattr(self, k) > 0:
                 raise RonafValueError(f"safety limit {k} must be > 0")

@@ -14,6 +14,7 @@ from ronaf.models.jit import njit
 IDLE, RUNNING, HOLD, FEED_HOLD, RETRACT, PAUSED, STOPPED, FINISHED = (int(s) for s in State)
 assert (IDLE, FINISHED) == (State.IDLE, State.FINISHED) and len(State) == 8
 START, PAUSE, RESUME, STOP = 1, 2, 3, 4  # messages.Command
+OPERATOR_LOST = 6  # the streamer's own: the operator's heartbeat stopped (not a command on the wire)
 
 # allowed[a, b]: the state a may change to b
 ALLOWED = np.zeros((8, 8), np.bool_)
@@ -50,6 +51,7 @@ R_ROBOT_STALE = 17
 R_INTERNAL_ERROR = 18
 R_ENVELOPE_CLAMP = 19
 R_BREAKTHROUGH = 20
+R_OPERATOR_LOST = 21
 assert all(globals()[f"R_{r.name}"] == r for r in Reason)
 
 

@@ -148,7 +148,7 @@ def cycle(st, cfg, plan, inp, out) -> int:
             acc += cfg.X_IW[r, c] * (X_meas[c, 3] + dfl[c])
         st.p_est_I[r] = acc
     p_est_I = st.p_est_I.copy()
-    phase_command(st, out, inp.command)
+    phase_command(st, out, inp.command, inp.operator_age)
     active = not holding(st.mode)
     phase_staleness(st, cfg, inp, active, out)
     f_norm = phase_force_limit(st, cfg, active, out)

@@ -19,7 +19,7 @@ import numpy as np
 from ronaf.compensation.calibration.files import COMPENSATIONS, compliance_model, read_placement, read_stiffness
 from ronaf.compensation.precomp.plandir import write_plan
 from ronaf.compensation.precomp.precompensate import nominal_X_WI, precompensate
-from ronaf.models.errors import RonafValueError
+from ronaf.models.errors import RonafValueError, checked_value, is_scalar
 from ronaf.models.robot import Robot
 from ronaf.planner import Plan, PlanParams, make_plan
 from ronaf.planner.cavity import load_shape, soundbridge_dummy
@@ -67,12 +67,17 @@ class PlanJob:
     def from_options(cls, options: dict, where: str = "plan options") -> "PlanJob":
         """A job from a mapping of option names (``_`` or ``-``) to values; an unknown name is
         refused, naming ``where`` it came from."""
-        names = {f.name for f in fields(cls)} - {"extra_meta"}
+        types = {f.name: f.type for f in fields(cls)}
+        names = set(types) - {"extra_meta"}
         kw = {}
         for k, v in dict(options).items():
             name = str(k).replace("-", "_")
             if name not in names:
                 raise RonafValueError(f"{where}: unknown option {k!r} (known: {', '.join(sorted(names))})")
+            if is_scalar(types[name]):
+                v = checked_value(where.strip("[]"), k, v, types[name])
+            elif name in ("stiffness", "placement", "shape") and v is not None and not isinstance(v, (str, Path)):
+                raise RonafValueError(f"{where} {k} = {v!r}: a file name expected")
             kw[name] = Path(v) if name in ("stiffness", "placement") and v is not None else v
         return cls(**kw)
 

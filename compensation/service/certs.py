@@ -108,7 +108,8 @@ def _ros2_keys(s: Ros2Settings) -> dict[str, list[str]]:
 
     services = [f"{s.domain_id}/{qualify(s.topics.get(n, DEFAULT_SERVICES[n]), s.namespace)[1:]}/**" for n in DEFAULT_SERVICES]
     return {"wrench": [k("wrench")], "poses": [k("pose", b) for b in BODIES], "state": [k("joint_state")],
-            "setpoint": [k("setpoint")], "status": [k("status"), k("burr"), k("map")], "services": services}
+            "setpoint": [k("setpoint")], "status": [k("status"), k("burr"), k("map")], "services": services,
+            "heartbeat": [k("heartbeat")]}
 
 
 def access_policy(cell: str, ros2: Ros2Settings | None = None) -> dict:
@@ -124,7 +125,7 @@ def access_policy(cell: str, ros2: Ros2Settings | None = None) -> dict:
     def both(name):
         return keys.get(name, []) + r2.get(name, [])
 
-    inputs = both("wrench") + both("poses") + both("state") + keys["control"]
+    inputs = both("wrench") + both("poses") + both("state") + keys["control"] + r2.get("heartbeat", [])
     rules = [
         _rule("listen", ["declare_subscriber"], ["ingress"], [f"ronaf/{cell}/**"] + ([f"{ros2.domain_id}/**"] if ros2 else [])),
         _rule("hear status", ["put"], ["egress"], both("status")),
@@ -133,7 +134,7 @@ def access_policy(cell: str, ros2: Ros2Settings | None = None) -> dict:
         _rule("tracker publishes", ["put"], ["ingress"], both("poses")),
         _rule("robot publishes", ["put"], ["ingress"], both("state")),
         _rule("robot takes setpoints", ["put"], ["egress"], both("setpoint")),
-        _rule("operator controls", ["put"], ["ingress"], keys["control"]),
+        _rule("operator controls", ["put"], ["ingress"], keys["control"] + r2.get("heartbeat", [])),
         _rule("operator queries", ["query"], ["ingress"], keys["queries"] + r2.get("services", [])),
         _rule("operator is answered", ["reply", "declare_queryable"], ["egress"], keys["queries"] + r2.get("services", [])),
         _rule("everything", ["put", "delete", "declare_subscriber", "query", "declare_queryable", "reply", "liveliness_token",

@@ -81,6 +81,8 @@ def make_config(mode: str = "peer", listen: list[str] | tuple = (), connect: lis
 
 
 def read_config(path: str | Path) -> dict:
+    """A ronaf config file (TOML) as a dict (the command line checks it whole before use:
+    compensation/cli/configfile.py)."""
     path = Path(path)
     try:
         return tomllib.loads(path.read_text())
@@ -88,6 +90,8 @@ def read_config(path: str | Path) -> dict:
         raise FileFormatError(f"config file not found: {path}") from e
     except tomllib.TOMLDecodeError as e:
         raise FileFormatError(f"{path.name}: not valid TOML: {e}") from e
+    except (UnicodeDecodeError, IsADirectoryError) as e:
+        raise FileFormatError(f"{path}: not a TOML text file ({type(e).__name__})") from e
 
 
 def flatten_table(d: dict, prefix: str = ""):

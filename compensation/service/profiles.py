@@ -94,6 +94,7 @@ class WireProfile:
 
 
 # ------------------------------------------------------------------ ronaf's own wire
+AT_REST = frozenset({State.IDLE, State.PAUSED, State.STOPPED, State.FINISHED})  # a streamer not moving along its plan
 _EXPECTED = {"wrench": Wrench, "state": RobotState, "control": Control, "pose": TrackerPose}
 _SETPOINT_QOS = dict(congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.REAL_TIME, express=True)
 
@@ -159,11 +160,13 @@ class RonafSimPort:
     def subscribe_setpoint(self, handler):
         return self.session.declare_subscriber(self.setpoint_key, handler)
 
-    def decode_setpoint(self, data: bytes) -> np.ndarray:
+    def decode_setpoint(self, data: bytes) -> tuple[np.ndarray, bool | None]:
+        """The joints (rad) and whether the streamer that sent them is at rest (not moving along the
+        plan: idle, paused, stopped, finished)."""
         msg = decode(data)
         if not isinstance(msg, Setpoint):
             raise WireError("type", "not a setpoint")
-        return msg.q
+        return msg.q, msg.state in AT_REST
 
     def publish(self, suffix: str, msg) -> tuple[str, bytes]:
         """Publish one of the cell's messages (``ft/wrench``, ``robot/state``, ``tracker/<body>/pose``);
@@ -255,7 +258,7 @@ class Ros2StreamerPort:
 
     def declare_controls(self, on_command: Callable[[Command, dict], tuple[bool, str]]) -> list:
         """The Trigger services; each calls ``on_command(command, requester)`` and answers with its
-        (success, message).
+        (success, message); the heartbeat topic calls ``on_command(Command.HEARTBEAT, {})``.
         The setpoint's subscribers are watched from here on: when the last one goes during a run,
         ``on_listeners_lost`` is called."""
         services = []
@@ -263,6 +266,9 @@ class Ros2StreamerPort:
                               ("stop", Command.STOP)):
             services.append(self.node.service(self.settings.topics.get(name, DEFAULT_SERVICES[name]),
                                               lambda _req, who, c=command: on_command(c, who)))
+        # the operator's heartbeat (std_msgs/msg/Empty, e.g. ros2 topic pub -r 10 /ronaf/heartbeat std_msgs/msg/Empty)
+        services.append(self.node.subscriber(self.settings.topics["heartbeat"], ROS_TYPES["heartbeat"],
+                                             lambda _sample: on_command(Command.HEARTBEAT, {})))
         self._watch = self.node.watch_subscribers(self.settings.topics["setpoint"], ROS_TYPES["setpoint"], self._on_listeners)
         return services
 
@@ -312,10 +318,12 @@ class Ros2SimPort:
     def subscribe_setpoint(self, handler):
         return self.node.subscriber(self.settings.topics["setpoint"], ROS_TYPES["setpoint"], handler)
 
-    def decode_setpoint(self, data: bytes) -> np.ndarray:
+    def decode_setpoint(self, data: bytes) -> tuple[np.ndarray, bool | None]:
+        """The joints (rad) in the cell's order; whether the streamer is at rest is not on this wire
+        (None)."""
         q = np.empty(len(self.joint_names))
         q[self.order] = rc.decode_setpoint(data, len(self.joint_names))
-        return q
+        return q, None
 
     def _pub(self, role: str, body: str | None):
         topic = self.settings.topics[role].format(body=body or "")

@@ -7,12 +7,19 @@ Foxglove write and read them, the zenoh key in the channel's metadata. Log time 
 on the recording host, publish time the message's source timestamp. The file is written to a
 temporary name and renamed when closed, so a reader never sees half a recording under the final
 name; ``read_recording`` on a run still going reads the complete chunks written so far and says so.
+The chunk in progress is closed and flushed to the file at least every ``FLUSH_S``, so a recorder
+killed without closing (SIGKILL, power) leaves a temporary file whose messages up to its last
+second ``repair_recording`` (``ronaf record repair``) turns into a complete MCAP. A recording
+that cannot be written (no space, a vanished directory) stops with ``error`` set, and the run
+goes on: a recorder never stops a stream (the streamer says it on every status).
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
+import shutil
 import struct
 import threading
 import time
@@ -32,8 +39,12 @@ from ronaf.compensation.service.ros2_names import ROS_TYPES, schema_text, typest
 from ronaf.compensation.service.wire import WireError, decode
 from ronaf.models.errors import RonafValueError
 
+log = logging.getLogger("ronaf.service")
+
 ENCODING = "ronaf-v1"
 CHUNK_SIZE = 256 * 1024  # bytes: a run still going is readable up to its last complete chunk
+FLUSH_S = 0.5  # s: the longest a message waits in memory before its chunk is on the file
+MIN_FREE_BYTES = 64 * 1024 * 1024  # a recording starts only with this much free space (~10 min of a run)
 
 
 class Recorder:
@@ -43,11 +54,22 @@ class Recorder:
 
     def __init__(self, path: str | Path, describe=ronaf_channel, profile: str = "") -> None:
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        self._f = open(self._tmp, "wb")  # noqa: SIM115 - closed in close()
+        if self.path.is_dir():
+            raise RonafValueError(f"cannot record to {self.path}: it is a directory (give a file name, e.g. run.mcap)")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            free = shutil.disk_usage(self.path.parent).free
+            if free < MIN_FREE_BYTES:
+                raise RonafValueError(f"cannot record to {self.path}: {free / 2**20:.0f} MB free on its disk, a recording "
+                                      f"needs {MIN_FREE_BYTES / 2**20:.0f} MB to start")
+            self._tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+            self._f = open(self._tmp, "wb")  # noqa: SIM115 - closed in close()
+        except OSError as e:
+            raise RonafValueError(f"cannot record to {self.path}: {e.strerror or e}") from None
         self._w = Writer(self._f, chunk_size=CHUNK_SIZE)
         self._w.start(profile=profile, library="ronaf")
+        self._flushed = time.monotonic()
+        self.error: str | None = None  # why the recording stopped mid-run (None: it goes on)
         self.profile = profile
         self.describe = describe
         self._schemas: dict[tuple, int] = {}
@@ -66,8 +88,24 @@ class Recorder:
                 ch = self._channels[key] = self._register(self.describe(key))
             self._seq += 1
             pub = int(publish_time_s * 1e9) if publish_time_s is not None and publish_time_s >= 0 else now
-            self._w.add_message(ch, log_time=now, data=bytes(payload), publish_time=pub, sequence=self._seq)
-            self.count += 1
+            try:
+                self._w.add_message(ch, log_time=now, data=bytes(payload), publish_time=pub, sequence=self._seq)
+                self.count += 1
+                if time.monotonic() - self._flushed >= FLUSH_S:
+                    self._w.flush()
+                    self._flushed = time.monotonic()
+            except OSError as e:
+                self._fail(e)
+
+    def _fail(self, e: OSError) -> None:
+        """Stop recording (the lock held): what is on the file stays readable (``ronaf record repair``)."""
+        self.error = f"recording to {self.path} stopped after {self.count} messages: {e.strerror or e}"
+        log.error("%s; the stream goes on unrecorded", self.error)
+        self._w = None
+        try:
+            self._f.close()
+        except OSError:
+            pass
 
     def write_json(self, key: str, obj: dict, schema_name: str, schema: bytes) -> None:
         """One JSON record on the channel ``key``: message encoding json under a jsonschema; in a
@@ -96,12 +134,17 @@ class Recorder:
         return self._w.register_channel(c.topic, c.encoding, sid, metadata=dict(c.metadata))
 
     def close(self) -> Path:
+        """Finish the file and give it its name. After a failure mid-run the part written is kept
+        under the temporary name for ``ronaf record repair``."""
         with self._lock:
             if self._w is not None:
-                self._w.finish()
-                self._f.close()
+                try:
+                    self._w.finish()
+                    self._f.close()
+                    os.replace(self._tmp, self.path)
+                except OSError as e:
+                    self._fail(e)
                 self._w = None
-                os.replace(self._tmp, self.path)
         return self.path
 
 
@@ -208,3 +251,71 @@ def summarize(path: str | Path, in_progress: bool = False) -> dict:
                 bad += 1
     return {"counts": dict(counts), "invalid": bad, "span_s": 0.0 if t0 is None else t1 - t0, "status": statuses,
             "audit": audit}
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+@dataclass(frozen=True)
+class Repaired:
+    """What ``repair_recording`` wrote: the complete recording, the messages in it and their span
+    (s of log time), and the left-over file it was rebuilt from (removed once read back)."""
+
+    path: Path
+    messages: int
+    span_s: float
+    source: Path
+
+
+def repair_recording(path: str | Path, out: str | Path | None = None) -> Repaired:
+    """Rebuild a complete MCAP (summary and index) from the temporary file a recorder killed without
+    closing left under ``path`` (``.<name>.<pid>.tmp``; or that file itself): every message of its
+    complete chunks, written to ``out`` (default ``path``) atomically, read back, and then the
+    temporary file removed. Refused while the process that writes it is alive."""
+    path = Path(path)
+    src = path if path.name.startswith(".") and path.name.endswith(".tmp") else recording_in_progress(path)
+    if src is None or not src.is_file():
+        raise RonafValueError(f"nothing to repair for {path}: no left-over recording .{path.name}.<pid>.tmp beside it")
+    final = Path(out) if out is not None else (path if src != path else
+                                               src.with_name(src.name[1:].rsplit(".", 2)[0]))
+    parts = src.name.rsplit(".", 2)
+    if len(parts) == 3 and parts[1].isdigit() and _pid_alive(int(parts[1])) and int(parts[1]) != os.getpid():
+        raise RonafValueError(f"{src} is still being written by process {parts[1]} (a run still going): "
+                              "ronaf replay reads it as it is; repair it after that process has ended")
+    if final.exists():
+        raise RonafValueError(f"{final} exists: give another --out for the repaired recording")
+    tmp_out = final.with_name(f".{final.name}.repair.tmp")
+    n, t0, t1 = 0, None, None
+    with open(src, "rb") as f, open(tmp_out, "wb") as g:
+        w = Writer(g, chunk_size=CHUNK_SIZE)
+        w.start(profile="", library="ronaf record repair")
+        schema_ids, channel_ids = {}, {}
+        for schema, channel, msg in _stream_messages(StreamReader(f, skip_magic=False)):
+            if schema is not None and schema.id not in schema_ids:
+                schema_ids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
+            if channel.id not in channel_ids:
+                channel_ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
+                                                             schema_ids.get(channel.schema_id, 0), metadata=dict(channel.metadata))
+            w.add_message(channel_ids[channel.id], log_time=msg.log_time, data=msg.data, publish_time=msg.publish_time,
+                          sequence=msg.sequence)
+            n += 1
+            t0 = msg.log_time if t0 is None else min(t0, msg.log_time)
+            t1 = msg.log_time if t1 is None else max(t1, msg.log_time)
+        w.finish()
+        g.flush()
+        os.fsync(g.fileno())
+    with open(tmp_out, "rb") as g:
+        back = sum(1 for _ in make_reader(g).iter_messages())
+    if back != n:
+        tmp_out.unlink()
+        raise RonafValueError(f"repairing {src}: wrote {n} messages but read back {back}; {src} is left as it was")
+    os.replace(tmp_out, final)
+    src.unlink()
+    return Repaired(final, n, (t1 - t0) / 1e9 if n else 0.0, src)

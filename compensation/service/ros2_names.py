@@ -19,10 +19,11 @@ from ronaf.models.errors import RonafValueError
 ROS_TYPES = {"setpoint": "std_msgs/msg/Float64MultiArray", "joint_state": "sensor_msgs/msg/JointState",
              "wrench": "geometry_msgs/msg/WrenchStamped", "pose": "geometry_msgs/msg/PoseStamped",
              "burr": "geometry_msgs/msg/PointStamped", "status": "diagnostic_msgs/msg/DiagnosticArray",
-             "map": "sensor_msgs/msg/PointCloud2"}
+             "map": "sensor_msgs/msg/PointCloud2", "heartbeat": "std_msgs/msg/Empty"}
 DEFAULT_TOPICS = {"setpoint": "/forward_position_controller/commands", "joint_state": "/joint_states",
                   "wrench": "/force_torque_sensor_broadcaster/wrench", "pose": "/tracker/{body}/pose",
-                  "burr": "/ronaf/burr_command", "status": "/diagnostics", "map": "/ronaf/map"}
+                  "burr": "/ronaf/burr_command", "status": "/diagnostics", "map": "/ronaf/map",
+                  "heartbeat": "/ronaf/heartbeat"}
 
 _TYPE = re.compile(r"^([A-Za-z][A-Za-z0-9_]*)/(msg|srv)/([A-Z][A-Za-z0-9]*)$")
 _TOPIC = re.compile(r"^/([A-Za-z_][A-Za-z0-9_]*)(/[A-Za-z_][A-Za-z0-9_]*)*$")

@@ -15,6 +15,7 @@ import zenoh
 from ronaf.compensation.online.corrector import Corrector
 from ronaf.compensation.online.messages import ACTIVE, TERMINAL, MapUpdate
 from ronaf.compensation.online.settings import CorrectorConfig
+from ronaf.compensation.online.statemachine import OPERATOR_LOST
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.service.audit import Audit, requester_of
 from ronaf.compensation.service.loop import Stats, count_tick_error, log, polled_handler, run_periodic, weak_callback
@@ -68,6 +69,7 @@ class Streamer:
         self.work_dir = Path(work_dir or tempfile.mkdtemp(prefix="ronaf-serve-"))
         self.plans_dir = Path(plans_dir) if plans_dir is not None else None  # what plan requests may name
         self.status_note = status_note  # said with every status (e.g. that the wire is insecure)
+        self._rec_said = False  # a failed recording said on the status
         self.audit = Audit(cell, recorder, authenticated)  # who asked for what
         self.map_dir = Path(map_dir) if map_dir is not None else None  # where a run's map.npz and map.png go
         self._next_map_t = -np.inf  # sensors' time of the next map update
@@ -82,6 +84,11 @@ class Streamer:
         self.last_status: Status | None = None
         self.on_load = None  # called with each plan loaded (e.g. to show its bed)
         self._robot_arrival: float | None = None
+        # the operator's heartbeat (a HEARTBEAT control, ronaf stream's every 0.1 s), as an enabling
+        # switch: a run started from another process goes on only while it comes
+        self._operator_t = -np.inf  # time.monotonic() of the last one
+        self._watch_operator = False  # the plan running was started (or resumed) from another process
+        self._operator_lost = False  # said for this silence already
         self._seq = Sequencer()
         # the wire profile's names and encodings (ronaf's own by default); the plan and run
         # queryables are ronaf's on either profile
@@ -94,6 +101,8 @@ class Streamer:
                       for k, role, body in self.port.inputs]
         self._pubs = dict(self.port.publishers)  # what the cycle puts to (a benchmark may wrap one)
         self._controls = self.port.declare_controls(weak_callback(self._on_service))
+        if self.port.name == "ros2":  # the heartbeat comes on ronaf's control key on either profile
+            self._controls.append(session.declare_subscriber(key(cell, "control"), weak_callback(self._on_heartbeat)))
         self.port.on_listeners_lost = weak_callback(self._on_listeners_lost)
         self._queryables = [session.declare_queryable(key(cell, "plan"), weak_callback(self._on_plan_query)),
                             session.declare_queryable(key(cell, "run"), weak_callback(self._on_run_query))]
@@ -111,6 +120,9 @@ class Streamer:
             self._reject(e.kind)
             return
         if isinstance(msg, Control):
+            if msg.command == Command.HEARTBEAT:
+                self._heartbeat()
+                return
             command = self._checked_command(msg.command)
             self.audit("control", msg.command.name.lower(), command is not None,
                        "" if command is not None else "start refused", requester_of(sample.attachment))
@@ -136,10 +148,39 @@ class Streamer:
                     count_tick_error(self.stats, e)
 
     def command(self, command: Command) -> None:
-        """Queue a control command for the next cycle, as a ``control`` message would (the
-        lockstep's and a test's way in)."""
+        """Queue a control command for the next cycle from this process (the lockstep's and a test's
+        way in): this process is the operator, no heartbeat is watched."""
         with self.lock:
             self._command = command
+            if command in (Command.START, Command.RESUME):
+                self._watch_operator = False
+
+    def _heartbeat(self) -> None:
+        with self.lock:
+            self._operator_t = time.monotonic()
+            self._operator_lost = False
+
+    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
+        """A control message on ronaf's key on the ros2 profile: only the heartbeat is taken there."""
+        from ronaf.compensation.service.wire import decode
+
+        try:
+            msg = decode(sample.payload.to_bytes())
+        except WireError as e:
+            self._reject(e.kind)
+            return
+        if isinstance(msg, Control) and msg.command == Command.HEARTBEAT:
+            self._heartbeat()
+
+    def _operator_refusal(self, command: Command) -> str | None:
+        """Why a start or resume from another process is refused: no heartbeat of its client."""
+        timeout = self.config.limits.operator_timeout
+        if timeout is None or command not in (Command.START, Command.RESUME):
+            return None
+        if time.monotonic() - self._operator_t <= timeout:
+            return None
+        return (f"no heartbeat from the operator's client within the last {timeout * 1e3:.0f} ms (ronaf stream sends "
+                f"one every 0.1 s on {key(self.cell, 'control')}; [safety] operator_timeout_ms = 0 turns the check off)")
 
     def _reject(self, kind: str) -> None:
         with self.lock:
@@ -149,17 +190,35 @@ class Streamer:
         """Why a start is refused (on the ros2 profile: nobody subscribes to the setpoints), counted
         and logged; None for any other command, or a start that may go."""
         why = self.port.start_refusal() if command == Command.START else None
+        why = why or self._operator_refusal(command)
         if why is not None:
-            log.warning("start refused: %s", why)
+            log.warning("%s refused: %s", command.name.lower(), why)
             self._reject("start_refused")
+            self._say_refusal(command, why)
+        elif command in (Command.START, Command.RESUME):
+            self._watch_operator = self.config.limits.operator_timeout is not None
         return why
+
+    def _say_refusal(self, command: Command, why: str) -> None:
+        """A refused command said on the status (its state unchanged), for the client that sent it."""
+        corr, t = self.corrector, self.sensor_now()
+        if corr is None:
+            return
+        st = corr.state
+        with self._tick_lock:
+            self._publish(Status(self._seq.next("status"), t or 0.0, st.mode, 0, st.index,
+                                 f"{command.name.lower()} refused: {why}"), t or 0.0)
 
     def _checked_command(self, command: Command) -> Command | None:
         """The command to queue: None when it is a start the profile refuses."""
         return None if self._start_refusal(command) is not None else command
 
     def _on_service(self, command: Command, requester: dict | None = None) -> tuple[bool, str]:
-        """A start, pause, resume or stop service call: (success, message) for its response."""
+        """A start, pause, resume or stop service call: (success, message) for its response; the
+        operator's heartbeat on the ros2 profile's heartbeat topic."""
+        if command == Command.HEARTBEAT:
+            self._heartbeat()
+            return True, ""
         if command == Command.START and self.corrector is None:
             why = "no plan loaded (ronaf stream PLAN_DIR, or ronaf serve --plan DIR)"
         else:
@@ -283,13 +342,23 @@ class Streamer:
                 return None
             cmd, self._command = self._command, None
             ft, robot, tracker = self.latest.ft, self.latest.robot, dict(self.latest.tracker)
+            age = time.monotonic() - self._operator_t
+            if cmd is None and self._watch_operator and not self._operator_lost and \
+                    age > self.config.limits.operator_timeout and corr.state.mode in ACTIVE:
+                cmd, self._operator_lost = OPERATOR_LOST, True
+                log.warning("no heartbeat from the operator's client for %.0f ms: pausing the run", age * 1e3)
         try:
-            out = corr.step(t, ft, tracker, robot, cmd)
+            out = corr.step(t, ft, tracker, robot, cmd, operator_age=age)
         except Exception as e:  # noqa: BLE001 - any error in a cycle ends in a safe state, never a running stream
             log.error("cycle at t = %.3f s failed; the stream goes to a safe state", t, exc_info=e)
             count_tick_error(self.stats, e)
             out = corr.fault(t, e)
         self.stats.ticks += 1
+        rec = self.recorder
+        if rec is not None and rec.error is not None and not self._rec_said:  # said once, and with every status after
+            self._rec_said = True
+            self.status_note = "; ".join(x for x in (self.status_note, rec.error) if x)
+            self._publish(Status(self._seq.next("status"), t, corr.state.mode, 0, out.index, rec.error), t)
         for state, reason, text in out.events:
             note = f" [{self.status_note}]" if self.status_note else ""
             self._publish(Status(self._seq.next("status"), t, state, int(reason), out.index, text + note), t)

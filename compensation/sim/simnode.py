@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 
@@ -16,9 +17,13 @@ from ronaf.compensation.service.inputs import Sequencer
 from ronaf.compensation.service.wire import RobotState, TrackerPose, Wrench
 from ronaf.compensation.service.wire import WireError
 from ronaf.compensation.sim.cell import CellStep, SimCell
+from ronaf.compensation.sim.guard import HOLD_CYCLES, GuardEvent, RobotGuard
 from ronaf.models.errors import RonafValueError
 from ronaf.models.jit import warm_up as warm_up_kernels
 from ronaf.models.poses import quat_from_R
+
+
+log = logging.getLogger("ronaf.sim")
 
 
 def cell_messages(step: CellStep, seq: Sequencer) -> list[tuple[str, object]]:
@@ -44,12 +49,14 @@ class SimNode:
     profile it speaks (ronaf's own by default; on ros2 it is a ROS 2 node playing the robot, the F/T
     and the tracker on their topics). ``wall_clock``: stamps on the wall clock (default on the ros2
     profile), so the cell's robot can run beside real sensors' drivers; ``sensors``: which of the
-    cell's robot, ft and tracker it publishes."""
+    cell's robot, ft and tracker it publishes. ``hold_cycles``: the robot's command watchdog
+    (``RobotGuard``): it holds position after that many periods without a setpoint and takes
+    setpoints again only from a streamer at rest where it holds."""
 
     def __init__(self, session: zenoh.Session, sim: SimCell, cell: str = "ronaf", recorder: Recorder | None = None,
                  ft_enabled=None, ft_latest_only: bool = False, polled: bool = False,
                  wire: WireProfile | None = None, wall_clock: bool | None = None,
-                 sensors: tuple[str, ...] = ("robot", "ft", "tracker")) -> None:
+                 sensors: tuple[str, ...] = ("robot", "ft", "tracker"), hold_cycles: int = HOLD_CYCLES) -> None:
         warm_up_kernels()  # the cell's stock and feed-direction kernels, before the first period
         self.ft_latest_only = ft_latest_only
         self.session, self.sim, self.cell = session, sim, cell
@@ -60,7 +67,12 @@ class SimNode:
             raise RonafValueError(f"sensors: some of robot, ft, tracker, got {sorted(sensors)}")
         self.sensors = tuple(sensors)  # what it publishes (the rest comes from real sensors' drivers)
         self.realtime: dict[str, str] = {}
-        self.q_set: np.ndarray | None = None
+        self.q_set: np.ndarray | None = None  # the newest setpoint since the last period (None: none came)
+        self.at_rest: bool | None = None  # whether its streamer was at rest (None: the wire does not say)
+        if hold_cycles < 1:
+            raise RonafValueError(f"hold_cycles must be >= 1, got {hold_cycles}")
+        self.guard = RobotGuard(dt=sim.dt, hold_cycles=hold_cycles)
+        self.guard_events: list[GuardEvent] = []
         self.setpoints = 0
         self.rejected = 0
         self.lock = threading.Lock()
@@ -80,18 +92,23 @@ class SimNode:
 
     def _on_setpoint(self, sample: zenoh.Sample) -> None:
         try:
-            q = self.port.decode_setpoint(sample.payload.to_bytes())
+            q, at_rest = self.port.decode_setpoint(sample.payload.to_bytes())
         except WireError:
             self.rejected += 1
             return
         with self.lock:
-            self.q_set = q
+            self.q_set, self.at_rest = q, at_rest
             self.setpoints += 1
 
     def tick(self):
         with self.lock:
-            q = self.q_set
-        step = self.sim.step(q if q is not None else self.sim.servo.q)
+            q_new, at_rest, self.q_set = self.q_set, self.at_rest, None
+        q_here = self.sim.servo.q
+        q_cmd, event = self.guard.step(q_new, at_rest, q_here if q_here is not None else q_new)
+        if event is not None:
+            self.guard_events.append(event)
+            (log.info if event.kind == "rearmed" else log.warning)("robot %s: %s", event.kind, event.text)
+        step = self.sim.step(q_cmd if q_cmd is not None else self.sim.servo.q)
         if self.wall_clock:
             self.port.stamp_offset = time.time() - step.t
         msgs = cell_messages(step, self.sequencer)

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, fields, replace
 
-from ronaf.models.errors import RonafValueError
+from ronaf.models.errors import RonafValueError, checked_value, is_scalar
 
 
 # Each preset as its changes to the realistic defaults of WorldParams below.
@@ -140,6 +140,8 @@ def world_params(sim: dict | None = None, default_world: str = "realistic") -> W
     unknown = set(sim) - known
     if unknown:
         raise RonafValueError(f"[sim]: unknown keys {sorted(unknown)} (known: {sorted(known)})")
+    types = {f.name: f.type for f in fields(WorldParams)}
+    sim = {k: checked_value("sim", k, v, types[k]) if is_scalar(types[k]) else v for k, v in sim.items()}
     name = sim.pop("world", default_world)
     try:
         return replace(WorldParams(), world=name, **(PRESETS.get(name, {}) | sim))

@@ -12,6 +12,7 @@ from ronaf.compensation.drivers.igtl import IgtlTracker, SlicerFeed, parse_bodie
 from ronaf.models.errors import RonafValueError
 from ronaf.models.poses import rot_z
 from tests.compensation.service.conftest import free_port, wait_for
+from tests.compensation.drivers.conftest import stop_igtl
 
 
 class Captured:
@@ -68,7 +69,7 @@ def test_plus_transforms_become_tracker_poses_and_the_driver_survives_the_server
         assert wait_for(lambda: trk.stats.rejected.get("range", 0) == 1, 5.0)
         assert [m.visible for m in cap.msgs[1:3]] == [False, False]
         # PLUS goes away and comes back on the same port: the driver reconnects and goes on
-        plus.stop()
+        stop_igtl(plus)
         time.sleep(0.5)
         plus = pyigtl.OpenIGTLinkServer(port=port_no, local_server=True)
         assert wait_for(plus.is_connected, 15.0) and trk.stats.reconnects >= 1
@@ -79,7 +80,7 @@ def test_plus_transforms_become_tracker_poses_and_the_driver_survives_the_server
     finally:
         stop.set()
         th.join()
-        plus.stop()
+        stop_igtl(plus)
 
 
 def test_slicer_receives_the_burr_the_status_and_the_bed():
@@ -103,7 +104,7 @@ def test_slicer_receives_the_burr_the_status_and_the_bed():
         status = slicer.wait_for_message("RonafStatus", timeout=5)
         assert status.string.startswith("feed_hold")
     finally:
-        slicer.stop()
+        stop_igtl(slicer)
         stop.set()
         th.join()
         feed.close()

@@ -166,7 +166,7 @@ def test_live_robot_tracker_registration_from_still_robot_poses(tmp_path, endpoi
     cell.reset(cell.robot.nominal_q)
     (tmp_path / "tool.json").write_text(json.dumps({"tip_offset": invert_pose(cell.X_TM)[:3, 3].tolist(), "body": "tool"}))
     s = zenoh.open(make_config(connect=[endpoint]))
-    node = SimNode(s, cell, wall_clock=True)
+    node = SimNode(s, cell, wall_clock=True, hold_cycles=25)  # a jog from a thread of a busy machine
     q0 = cell.robot.nominal_q
     targets = [q0 + np.radians(d) for d in ([0, 0, 0, 0, 0, 0], [6, 0, 0, 0, 0, 0], [-6, 4, 0, 0, 0, 0], [0, -4, 5, 0, 0, 0],
                                             [4, 3, -5, 0, 8, 0], [-4, -3, 4, 10, -8, 0])]
@@ -179,7 +179,7 @@ def test_live_robot_tracker_registration_from_still_robot_poses(tmp_path, endpoi
             i, ph = min(int(t // 2.5), len(targets) - 1), (t % 2.5) / 0.5
             q = targets[i] if ph >= 1 or i == 0 else targets[i - 1] + min(ph, 1.0) * (targets[i] - targets[i - 1])
             k += 1
-            s.put("ronaf/ronaf/robot/setpoint", encode(Setpoint(k, t, 0, State.RUNNING, q, np.zeros(3))))
+            s.put("ronaf/ronaf/robot/setpoint", encode(Setpoint(k, t, 0, State.IDLE, q, np.zeros(3))))  # jogged, no plan
             time.sleep(0.004)
 
     threads = [threading.Thread(target=node.run, args=(stop,)), threading.Thread(target=mover)]

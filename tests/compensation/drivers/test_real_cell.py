@@ -27,7 +27,8 @@ from ronaf.compensation.service.recording import read_recording
 from ronaf.compensation.service.wire import State, decode
 from ronaf.models.poses import invert_pose, make_pose, rot_x, rot_y, rot_z
 from ronaf.models.robot import Robot
-from tests.compensation.service.conftest import free_port, wait_for
+from tests.compensation.service.conftest import BUSY_SIM, busy_config, end_processes, free_port, wait_for, wait_for_line
+from tests.compensation.drivers.conftest import stop_igtl
 
 ROOT = Path(__file__).resolve().parents[3]
 CLI = [sys.executable, "-m", "ronaf.compensation.cli.main"]
@@ -114,7 +115,7 @@ class FakePlus:
         self.th.join()
         self.sub.undeclare()
         self.s.close()
-        self.server.stop()
+        stop_igtl(self.server)
 
 
 def calibration_files(d: Path, plan: StreamPlan) -> Path:
@@ -159,7 +160,7 @@ def test_the_real_cell_on_loopback(plans, tmp_path):
 
     try:  # the streamer listens, everything else connects to it (a router would do on several hosts)
         start("serve", "serve", "--calibration", cal, "--igtl-port", igtl_slicer, "--record", tmp_path / "run.mcap",
-              "--duration", "60", connect=False)
+              "--duration", "90", "--config", busy_config(tmp_path / "busy.toml"), connect=False)
         t_end = time.monotonic() + 30
         while watcher is None and time.monotonic() < t_end:
             time.sleep(0.5)
@@ -169,11 +170,14 @@ def test_the_real_cell_on_loopback(plans, tmp_path):
                 watcher = None
         sub = watcher.declare_subscriber("ronaf/ronaf/status", lambda s: status.append(decode(s.payload.to_bytes())))
         plus = FakePlus(ep, igtl_plus)
-        start("sim", "sim", "--plan", plans / "short", "--sensors", "robot", "--duration", "60")
-        start("netft", "ft", "netft", f"127.0.0.1:{netft.port}", "--duration", "60")
+        start("sim", "sim", "--plan", plans / "short", "--sensors", "robot", "--duration", "90", *BUSY_SIM)
+        start("netft", "ft", "netft", f"127.0.0.1:{netft.port}", "--duration", "90")
         start("tracker", "tracker", "igtl", f"127.0.0.1:{igtl_plus}", "--body", "tool=ToolToTracker",
-              "--body", "patient=ReferenceToTracker", "--duration", "60")
-        time.sleep(5.0)  # every process up and connected
+              "--body", "patient=ReferenceToTracker", "--duration", "90")
+        for name, text in (("serve", "waiting for"), ("sim", "ronaf sim:")):  # each process up
+            assert wait_for_line(tmp_path / f"{name}.log", text, 90), (tmp_path / f"{name}.log").read_text()
+        assert wait_for(lambda: netft.client is not None, 60), (tmp_path / "netft.log").read_text()  # the F/T driver streams
+        time.sleep(1.0)  # and their sessions connected
         slicer = pyigtl.OpenIGTLinkClient("127.0.0.1", igtl_slicer)
         stream = subprocess.Popen(CLI + ["stream", str(plans / "short"), "--connect", ep, "--timeout", "30"], cwd=ROOT, env=ENV,
                                   stderr=subprocess.PIPE, text=True)
@@ -188,14 +192,11 @@ def test_the_real_cell_on_loopback(plans, tmp_path):
         netft.status = 0x80010000  # the sensor reports an error: every sample over-range from here on
         _, err = stream.communicate(timeout=60)
     finally:
-        for p in procs:
-            p.send_signal(2)
-        for p in procs:
-            p.wait(timeout=30)
+        end_processes(*procs, timeout=30)
         for f in logs:
             f.close()
         if slicer is not None:
-            slicer.stop()
+            stop_igtl(slicer)
         if plus is not None:
             plus.close()
         netft.close()

@@ -38,3 +38,47 @@ def plans(tmp_path_factory, disc_stl, disc_plan_dir):
         (short / f).write_text("\n".join(lines) + "\n")
     (short / "plan.json").write_text((d / "full" / "plan.json").read_text())
     return d
+
+
+# A process test's cell on a machine shared with other tests: the operator's heartbeat may wait
+# longer than the default 0.5 s in a starved process (the timeout itself: test_faults.py and
+# test_streamer.py), and the simulated robot's watchdog waits 25 cycles, not 3.
+BUSY_SAFETY = "\n[safety]\noperator_timeout_ms = 3000\n"
+BUSY_SIM = ("--hold-cycles", "25")
+
+
+def busy_config(path, base=None):
+    """A config file at ``path``: ``base``'s tables (a file, e.g. a role's [zenoh] table) and the
+    [safety] table of a busy machine's cell; returns ``path``."""
+    from pathlib import Path
+
+    text = Path(base).read_text() if base is not None else ""
+    Path(path).write_text(text + BUSY_SAFETY)
+    return path
+
+
+def wait_for_line(path, text: str, timeout: float) -> bool:
+    """Wait until the log file ``path`` holds a line with ``text`` (a process's readiness: ronaf
+    serve says "waiting for" once it takes plans, ronaf sim its banner once its session is open)."""
+    from pathlib import Path
+
+    return wait_for(lambda: Path(path).is_file() and text in Path(path).read_text(errors="replace"), timeout)
+
+
+def end_processes(*procs, timeout: float = 20.0) -> list[int | None]:
+    """Ctrl-C to each process, then SIGKILL to any still running after ``timeout`` s: none outlives
+    its test, whatever the outcome. Returns their exit codes (None: had to be killed)."""
+    import subprocess
+
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(2)
+    codes = []
+    for p in procs:
+        try:
+            codes.append(p.wait(timeout=timeout))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=10)
+            codes.append(None)
+    return codes

@@ -21,12 +21,13 @@ from ronaf.compensation.online.safety import Reason, SafetyLimits
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.service.config import make_config
+from ronaf.compensation.service.heartbeat import Heartbeat
 from ronaf.compensation.service.profiles import WireProfile
 from ronaf.compensation.sim.simnode import SimNode
 from ronaf.compensation.service.streamer import Streamer
 from ronaf.compensation.sim.cell import PathForce, SimCell
 from ronaf.models.poses import make_pose
-from tests.compensation.service.conftest import free_port, wait_for
+from tests.compensation.service.conftest import BUSY_SIM, busy_config, end_processes, free_port, wait_for, wait_for_line
 
 ROOT = Path(__file__).resolve().parents[3]
 JAZZY = get_typestore(Stores.ROS2_JAZZY)
@@ -55,6 +56,31 @@ def encoder(ros_type: str):
 def attachment(seq: int) -> bytes:
     return ze.z_serialize(("sequence_number", ze.Int64(seq), "source_timestamp", ze.Int64(time.time_ns()),
                            "source_gid", tuple(ze.UInt8(b) for b in bytes(range(16))))).to_bytes()
+
+
+class Ros2Heartbeat:
+    """The operator's console on ROS 2: std_msgs/msg/Empty on /ronaf/heartbeat at 10 Hz, as
+    ``ros2 topic pub -r 10 /ronaf/heartbeat std_msgs/msg/Empty`` sends it, until ``stop``."""
+
+    def __init__(self, session) -> None:
+        self.pub = session.declare_publisher(data_key(0, "/ronaf/heartbeat", "std_msgs/msg/Empty"))
+        data = b"\x00\x01\x00\x00\x00"  # CDR little-endian header, and Empty's one uint8 member
+        self._stop = threading.Event()
+
+        def beat():
+            n = 0
+            while not self._stop.is_set():
+                n += 1
+                self.pub.put(data, attachment=attachment(n))
+                self._stop.wait(0.1)
+
+        self._t = threading.Thread(target=beat, daemon=True)
+        self._t.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._t.join(timeout=2.0)
+        self.pub.undeclare()
 
 
 class Ros2Client:
@@ -131,15 +157,17 @@ def ros2_cell(plans):
     sim.X_WD0 = plan.X_WI @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))
     sim.force = PathForce(plan.X_WI, plan.p_I, plan.F_I, plan.dt)
     sim.reset(plan.q[0])
-    node = SimNode(b, sim, wire=wire, ft_enabled=lambda t: False)
+    node = SimNode(b, sim, wire=wire, ft_enabled=lambda t: False, hold_cycles=25)  # threads on a busy machine
     streamer = Streamer(a, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt)), wire=wire)
     streamer.load(plan)
     client = Ros2Client(ep)
+    beat = Ros2Heartbeat(client.s)  # the operator's console on the heartbeat topic
     stop = threading.Event()
     threads = [threading.Thread(target=node.run, args=(stop,)), threading.Thread(target=streamer.run, args=(stop,))]
     for t in threads:
         t.start()
     yield plan, streamer, node, client
+    beat.stop()
     stop.set()
     for t in threads:
         t.join()
@@ -261,6 +289,7 @@ def test_the_run_pauses_when_the_controller_stops_listening(plans):
     threads = [threading.Thread(target=robot), threading.Thread(target=streamer.run, args=(stop,))]
     for th in threads:
         th.start()
+    beat = Heartbeat(client.s)
     try:
         time.sleep(0.6)
         ok, text = client.call("/ronaf/start")
@@ -270,6 +299,7 @@ def test_the_run_pauses_when_the_controller_stops_listening(plans):
         token.undeclare()
         assert wait_for(lambda: any(s[0]["state"] == "paused" for s in client.status), 10.0), client.status
     finally:
+        beat.stop()
         stop.set()
         for th in threads:
             th.join()
@@ -294,21 +324,20 @@ def test_serve_sim_stream_on_ros2_as_processes_and_the_recording_opens_in_ros2_t
     rec = tmp_path / "run.mcap"
     cli = [sys.executable, "-m", "ronaf.compensation.cli.main"]
     logs = [open(tmp_path / f"{n}.log", "w") for n in ("serve", "sim")]  # noqa: SIM115 - closed below
-    serve = subprocess.Popen(cli + ["serve", "--wire", "ros2", "--listen", ep, "--record", str(rec), "--duration", "30"],
-                             cwd=ROOT, env=env, stderr=logs[0], text=True)
-    sim = subprocess.Popen(cli + ["sim", "--wire", "ros2", "--connect", ep, "--plan", str(plans / "short"), "--duration", "30"],
-                           cwd=ROOT, env=env, stderr=logs[1], text=True)
+    serve = subprocess.Popen(cli + ["serve", "--wire", "ros2", "--listen", ep, "--record", str(rec), "--duration", "60",
+                                    "--config", str(busy_config(tmp_path / "busy.toml"))], cwd=ROOT, env=env, stderr=logs[0], text=True)
+    sim = subprocess.Popen(cli + ["sim", "--wire", "ros2", "--connect", ep, "--plan", str(plans / "short"), "--duration", "60",
+                                  *BUSY_SIM], cwd=ROOT, env=env, stderr=logs[1], text=True)
     try:
-        time.sleep(5.0)  # both started and connected
+        assert wait_for_line(tmp_path / "serve.log", "waiting for", 90), (tmp_path / "serve.log").read_text()
+        assert wait_for_line(tmp_path / "sim.log", "ronaf sim:", 90), (tmp_path / "sim.log").read_text()
+        time.sleep(0.5)  # the sim's session to the streamer's
         out = subprocess.run(cli + ["stream", "--wire", "ros2", str(plans / "short"), "--connect", ep, "--timeout", "20"],
                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=90)
         assert out.returncode == 0 and "outcome: finished" in out.stderr, \
             out.stderr[-2000:] + (tmp_path / "serve.log").read_text()[-2000:]
     finally:
-        for p in (serve, sim):
-            p.send_signal(2)
-        for p in (serve, sim):
-            p.wait(timeout=20)
+        end_processes(serve, sim)
         for f in logs:
             f.close()
     with open(rec, "rb") as f:

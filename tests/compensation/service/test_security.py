@@ -12,7 +12,7 @@ from ronaf.compensation.online.messages import Command, Control, TrackerPose, Wr
 from ronaf.compensation.service.config import make_config
 from ronaf.compensation.service.streamer import Streamer
 from ronaf.compensation.service.wire import encode, key
-from tests.compensation.service.conftest import free_port, wait_for
+from tests.compensation.service.conftest import BUSY_SIM, busy_config, end_processes, free_port, wait_for, wait_for_line
 
 
 @pytest.fixture(scope="module")
@@ -101,21 +101,25 @@ def test_a_secured_cell_streams_a_plan_to_its_end(cell_dir, plans):
     ep = f"tls/localhost:{free_port()}"
     cli = [sys.executable, "-m", "ronaf.compensation.cli.main"]
     env = dict(os.environ, PYTHONPATH=str(root))
-    serve = subprocess.Popen(cli + ["serve", "--cell", "lab", "--config", str(cell_dir / "streamer.toml"), "--listen", ep,
-                                    "--duration", "40"], cwd=root, env=env, stderr=subprocess.DEVNULL)
+    logs = [open(cell_dir / f"{n}.log", "w") for n in ("serve", "sim")]  # noqa: SIM115 - closed below
+    serve = subprocess.Popen(cli + ["serve", "--cell", "lab", "--config", str(busy_config(cell_dir / "streamer-busy.toml",
+                                                                                         cell_dir / "streamer.toml")),
+                                    "--listen", ep, "--duration", "60"], cwd=root, env=env, stderr=logs[0])
     sim = subprocess.Popen(cli + ["sim", "--cell", "lab", "--config", str(cell_dir / "sim.toml"), "--connect", ep, "--plan",
-                                  str(plans / "short"), "--duration", "40"], cwd=root, env=env, stderr=subprocess.DEVNULL)
+                                  str(plans / "short"), "--duration", "60", *BUSY_SIM], cwd=root, env=env, stderr=logs[1])
     try:
-        time.sleep(5.0)
+        assert wait_for_line(cell_dir / "serve.log", "waiting for", 90), (cell_dir / "serve.log").read_text()
+        assert wait_for_line(cell_dir / "sim.log", "ronaf sim:", 90), (cell_dir / "sim.log").read_text()
+        time.sleep(1.0)  # the sim's session to the streamer's (TLS handshake)
         out = subprocess.run(cli + ["stream", str(plans / "short"), "--cell", "lab", "--config", str(cell_dir / "operator.toml"),
                                     "--connect", ep, "--timeout", "20"], cwd=root, env=env, capture_output=True, text=True,
                              timeout=90)
-        assert out.returncode == 0 and "outcome: finished" in out.stderr, out.stderr[-2000:]
+        said = [x for x in out.stderr.replace("\r", "\n").splitlines() if x and not x.startswith("streaming ")]
+        assert out.returncode == 0 and "outcome: finished" in out.stderr, said
     finally:
-        for p in (serve, sim):
-            p.send_signal(2)
-        for p in (serve, sim):
-            p.wait(timeout=20)
+        end_processes(serve, sim)
+        for f in logs:
+            f.close()
 
 
 def test_the_policy_on_the_ros2_profile(cell_dir):

@@ -18,11 +18,12 @@ from ronaf.compensation.online.safety import Reason, SafetyLimits
 from ronaf.compensation.sim.simnode import SimNode
 from ronaf.compensation.service.streamer import Streamer
 from ronaf.compensation.service.config import make_config
+from ronaf.compensation.service.heartbeat import Heartbeat
 from ronaf.compensation.service.plans import pack_plan, unpack_plan
 from ronaf.compensation.service.wire import Command, Control, State, Wrench, decode, encode, key
 from ronaf.compensation.sim.cell import PathForce, SimCell
 from ronaf.models.poses import invert_pose, make_pose
-from tests.compensation.service.conftest import free_port, wait_for
+from tests.compensation.service.conftest import BUSY_SIM, busy_config, end_processes, free_port, wait_for, wait_for_line
 
 ROOT = Path(__file__).resolve().parents[3]
 
@@ -40,19 +41,24 @@ class Cell:
         sim.force = PathForce(self.plan.X_WI, self.plan.p_I, self.plan.F_I, self.plan.dt)
         sim.reset(self.plan.q[0])
         self.sim = sim
-        self.node = SimNode(self.b, sim, ft_enabled=ft_enabled)
+        # the robot's watchdog at 100 ms, not 3 cycles: threads on a busy machine miss a few cycles
+        # (the watchdog itself: tests/compensation/sim/test_guard.py, and the processes' test)
+        self.node = SimNode(self.b, sim, ft_enabled=ft_enabled, hold_cycles=25)
         self.streamer = Streamer(self.a, config=config or CorrectorConfig(limits=SafetyLimits(dt=self.plan.dt)), clock=clock)
         self.streamer.load(self.plan)
         self.setpoints, self.status = [], []
         self._subs = [self.b.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: self.setpoints.append(decode(s.payload.to_bytes()))),
                       self.b.declare_subscriber(key("ronaf", "status"), lambda s: self.status.append(decode(s.payload.to_bytes())))]
         self.stop = threading.Event()
+        self.heartbeat = None
         time.sleep(0.5)  # let the sessions connect
         self.threads = [threading.Thread(target=self.node.run, args=(self.stop,)), threading.Thread(target=self.streamer.run, args=(self.stop,))]
         for t in self.threads:
             t.start()
 
     def start(self):
+        """Start as ``ronaf stream`` does: the operator's heartbeat, then the start control."""
+        self.heartbeat = Heartbeat(self.b)
         time.sleep(0.2)
         self.b.put(key("ronaf", "control"), encode(Control(1, 0.0, Command.START)))
 
@@ -70,6 +76,8 @@ class Cell:
         return wait_for(pred, timeout)
 
     def close(self):
+        if self.heartbeat is not None:
+            self.heartbeat.stop()
         self.stop.set()
         for t in self.threads:
             t.join()
@@ -94,7 +102,17 @@ def test_setpoints_every_cycle_without_gaps(plans, clock):
 
     c = Cell(plans / "short", clock=clock, config=CorrectorConfig(limits=SafetyLimits(dt=0.004),
                                                                    breakthrough=BreakthroughConfig(enabled=False)))
-    c.run_until(lambda: any(s.state == State.FINISHED for s in c.status), 120)
+    stale = {int(Reason.FT_STALE_FEED_HOLD), int(Reason.ROBOT_STALE), int(Reason.OPERATOR_LOST)}
+    resumed = set()
+
+    def finished() -> bool:  # a machine starved for 0.1 s pauses the run, as it must: the operator resumes
+        last = c.status[-1] if c.status else None
+        if last is not None and last.state == State.PAUSED and last.reason in stale and last.seq not in resumed:
+            resumed.add(last.seq)
+            c.b.put(key("ronaf", "control"), encode(Control(100 + len(resumed), 0.0, Command.RESUME)))
+        return any(s.state == State.FINISHED for s in c.status)
+
+    c.run_until(finished, 120)
     run = [s for s in c.setpoints if s.state in (State.RUNNING, State.HOLD)]
     seq = np.array([s.seq for s in c.setpoints])
     assert np.all(np.diff(seq) == 1)  # nothing lost between streamer and robot
@@ -397,22 +415,24 @@ def test_nodes_in_separate_processes(plans, tmp_path):
     from tests.compensation.drivers.test_walkthrough import walkthrough
 
     cal = walkthrough(tmp_path)  # the example files' calibration: the tracker correction on, as the README's serve
+    logs = [open(tmp_path / f"{n}.log", "w") for n in ("serve", "sim")]  # noqa: SIM115 - closed below
     serve = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "serve", "--listen", ep, "--record", str(rec),
-                              "--duration", "25", "--calibration", str(cal)],
-                             cwd=ROOT, env=env, stderr=subprocess.DEVNULL, text=True)
-    sim = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "sim", "--connect", ep, "--plan", str(plans / "short"), "--duration", "25"],
-                           cwd=ROOT, env=env, stderr=subprocess.DEVNULL, text=True)
+                              "--duration", "60", "--calibration", str(cal), "--config", str(busy_config(tmp_path / "busy.toml"))],
+                             cwd=ROOT, env=env, stderr=logs[0], text=True)
+    sim = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "sim", "--connect", ep, "--plan", str(plans / "short"),
+                            "--duration", "60", *BUSY_SIM], cwd=ROOT, env=env, stderr=logs[1], text=True)
     try:
-        time.sleep(4.0)  # both started (Pinocchio import) and connected
+        assert wait_for_line(tmp_path / "serve.log", "waiting for", 90), (tmp_path / "serve.log").read_text()
+        assert wait_for_line(tmp_path / "sim.log", "ronaf sim:", 90), (tmp_path / "sim.log").read_text()
+        time.sleep(0.5)  # the sim's session to the streamer's
         out = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "stream", str(plans / "short"), "--connect", ep, "--timeout", "15"],
                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
-        assert out.returncode == 0, out.stderr[-2000:]
-        assert "outcome: finished" in out.stderr
+        said = [x for x in out.stderr.replace("\r", "\n").splitlines() if x and not x.startswith("streaming ")]
+        assert out.returncode == 0 and "outcome: finished" in out.stderr, said
     finally:
-        for p in (serve, sim):
-            p.send_signal(2)
-        for p in (serve, sim):
-            p.wait(timeout=20)
+        end_processes(serve, sim)
+        for f in logs:
+            f.close()
     assert rec.is_file()
     rep = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "replay", str(rec)], cwd=ROOT, env=env, capture_output=True, text=True)
     assert rep.returncode == 0 and "robot/setpoint" in rep.stdout and "status finished" in rep.stdout
@@ -519,3 +539,42 @@ def test_an_insecure_streamer_says_so_in_every_status(plans):
         node.close()
         s.close()
     assert len(got) >= 2 and all(m.text.endswith("[insecure: tcp/0.0.0.0:7447 unauthenticated]") for m in got), [m.text for m in got]
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_a_silent_operator_pauses_the_run_and_a_start_needs_a_heartbeat(plans):
+    """The operator's client as an enabling switch: a start without its heartbeat is refused and
+    said on the status; started with it, the run goes on while it beats; when it stops the run
+    feed-holds and pauses, named, the arm holding still, and a resume needs a heartbeat again."""
+    lim = SafetyLimits(dt=0.004)
+    c = Cell(plans / "full", config=CorrectorConfig(limits=lim))
+    try:
+        time.sleep(0.3)
+        c.b.put(key("ronaf", "control"), encode(Control(1, 0.0, Command.START)))
+        assert c.wait_for(lambda: any("start refused: no heartbeat" in s.text for s in c.status), 20), [s.text for s in c.status]
+        assert not any(s.state == State.RUNNING for s in c.status)
+        c.start()  # the heartbeat, then the start
+        assert c.wait_for(lambda: any(s.state == State.RUNNING for s in c.status), 20)
+        time.sleep(1.0)
+        assert not any(s.state == State.PAUSED for s in c.status), [s.text for s in c.status]
+        c.heartbeat.stop()
+        t_silent = time.monotonic()
+        assert c.wait_for(lambda: any(s.state == State.PAUSED for s in c.status), 20), [s.text for s in c.status]
+        waited = time.monotonic() - t_silent
+        paused = next(s for s in c.status if s.state == State.PAUSED)
+        assert paused.reason == Reason.OPERATOR_LOST and "operator" in paused.text, paused.text
+        assert waited > lim.operator_timeout  # never before the timeout (how much later: the machine's load)
+        n = len(c.setpoints)
+        time.sleep(0.3)
+        held = [s.q for s in c.setpoints[n:]]
+        assert len(held) > 10 and np.ptp(np.array(held), axis=0).max() < 1e-9  # paused: the setpoint stands still
+        c.b.put(key("ronaf", "control"), encode(Control(2, 0.0, Command.RESUME)))
+        assert c.wait_for(lambda: any("resume refused: no heartbeat" in s.text for s in c.status), 20)
+        c.heartbeat = Heartbeat(c.b)  # a new ronaf stream --resume
+        time.sleep(0.2)
+        c.b.put(key("ronaf", "control"), encode(Control(3, 0.0, Command.RESUME)))
+        k = len(c.status)
+        assert c.wait_for(lambda: any(s.state == State.RUNNING for s in c.status[k:]), 20)
+    finally:
+        c.close()

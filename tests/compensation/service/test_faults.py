@@ -1,0 +1,134 @@
+"""Faults a cell lives through, with real processes on loopback: the operator's client killed, the
+streamer killed while it records, the robot left without setpoints."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+
+from ronaf.compensation.online.safety import Reason
+from ronaf.compensation.service.config import make_config
+from ronaf.compensation.service.wire import State, decode, key
+from tests.compensation.service.conftest import free_port, wait_for
+
+ROOT = Path(__file__).resolve().parents[3]
+CLI = [sys.executable, "-m", "ronaf.compensation.cli.main"]
+ENV = dict(os.environ, PYTHONPATH=str(ROOT))
+
+
+class Proc:
+    """A ronaf process whose stderr lines are kept (read on a thread, so it never blocks)."""
+
+    def __init__(self, *args) -> None:
+        self.p = subprocess.Popen(CLI + [str(a) for a in args], cwd=ROOT, env=ENV, stderr=subprocess.PIPE, text=True)
+        self.lines: list[str] = []
+        self._t = threading.Thread(target=self._read, daemon=True)
+        self._t.start()
+
+    def _read(self) -> None:
+        for line in self.p.stderr:
+            self.lines.extend(x for x in line.replace("\r", "\n").splitlines() if x.strip())
+
+    def said(self, text: str) -> bool:
+        return any(text in x for x in self.lines)
+
+    def end(self, sig=signal.SIGINT, timeout: float = 30.0) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+        try:
+            return self.p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.p.kill()
+            return self.p.wait(timeout=10)
+        finally:
+            self._t.join(timeout=5)
+
+
+@pytest.mark.slow
+def test_the_operator_killed_pauses_the_streamer_killed_holds_the_robot_and_the_recording_is_repaired(plans, tmp_path):
+    """ronaf serve --record and ronaf sim as processes. ronaf stream killed with SIGKILL mid-run:
+    the streamer pauses the run (operator lost) and the arm stands still; ronaf stream --resume goes
+    on. ronaf serve killed with SIGKILL: the robot holds within its watchdog, says so, and its
+    measured joints stand still; the recording left behind is repaired into an MCAP that the mcap
+    library opens, holding the run up to its last second."""
+    from mcap.reader import make_reader
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    rec = tmp_path / "run.mcap"
+    procs = []
+    status, states = [], []
+    client = zenoh.open(make_config(connect=[ep]))
+    subs = [client.declare_subscriber(key("ronaf", "status"), lambda s: status.append((time.monotonic(), decode(s.payload.to_bytes())))),
+            client.declare_subscriber(key("ronaf", "robot", "state"),
+                                      lambda s: states.append((time.monotonic(), decode(s.payload.to_bytes()))))]
+    try:
+        serve = Proc("serve", "--listen", ep, "--record", rec)
+        procs.append(serve)
+        sim = Proc("sim", "--connect", ep, "--plan", plans / "full")
+        procs.append(sim)
+        assert wait_for(lambda: serve.said("waiting for a plan"), 90), serve.lines
+        assert wait_for(lambda: len(states) > 10, 60), sim.lines  # the robot reports, the session is up
+        stream = Proc("stream", plans / "full", "--connect", ep)
+        procs.append(stream)
+        assert wait_for(lambda: any(m.state == State.RUNNING for _, m in status), 60), stream.lines
+        time.sleep(1.5)
+        stream.end(signal.SIGKILL)
+        t_kill = time.monotonic()
+        assert wait_for(lambda: any(m.state == State.PAUSED for _, m in status), 30), [m.text for _, m in status]
+        t_paused, paused = next((t, m) for t, m in status if m.state == State.PAUSED)
+        assert paused.reason == Reason.OPERATOR_LOST and "operator" in paused.text, paused.text
+        assert t_paused - t_kill > 0.4  # the timeout (0.5 s), seen from here (the status travels a few ms)
+        # paused: the commanded arm stands still
+        n = len(states)
+        assert wait_for(lambda: len(states) > n + 50, 30)
+        q = np.array([m.q for _, m in states[n:]])
+        assert np.ptp(q, axis=0).max() < 2e-5, np.ptp(q, axis=0)  # rad: encoder noise and the servo settling
+
+        resume = Proc("stream", "--resume", "--connect", ep)
+        procs.append(resume)
+        k = len(status)
+        assert wait_for(lambda: any(m.state == State.RUNNING for _, m in status[k:]), 60), resume.lines
+        time.sleep(2.0)  # the run goes on
+        moving = np.array([m.q for _, m in states[-50:]])
+        assert np.ptp(moving, axis=0).max() > 1e-5  # running again: the arm moves along the plan
+
+        serve.end(signal.SIGKILL)
+        t_dead = time.monotonic()
+        assert wait_for(lambda: sim.said("robot hold"), 30), sim.lines
+        time.sleep(0.5)
+        after = np.array([m.q for t, m in states if t > t_dead + 0.2])
+        assert len(after) > 20 and np.ptp(after, axis=0).max() < 2e-5, np.ptp(after, axis=0)  # held, standing still
+        resume.end(signal.SIGINT)
+        assert sim.end() == 0
+        assert any("held 1 times" in x or "held 2 times" in x for x in sim.lines), sim.lines[-5:]
+
+        assert not rec.exists()  # the streamer never closed it: the left-over file is beside it
+        left = list(tmp_path.glob(".run.mcap.*.tmp"))
+        assert len(left) == 1
+        out = subprocess.run(CLI + ["record", "repair", str(rec)], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        with open(rec, "rb") as f:
+            reader = make_reader(f)
+            assert reader.get_summary() is not None
+            msgs = [(ch.topic, m) for _, ch, m in reader.iter_messages()]
+        topics = {t for t, _ in msgs}
+        assert {key("ronaf", "robot", "setpoint"), key("ronaf", "status"), key("ronaf", "ft", "wrench")} <= topics
+        last = max(m.log_time for _, m in msgs) / 1e9
+        wall_dead = time.time() - (time.monotonic() - t_dead)  # the kill on the wall clock
+        assert last > wall_dead - 1.0, (wall_dead - last)  # everything up to its last second
+        texts = [decode(m.data).text for t, m in msgs if t == key("ronaf", "status")]
+        assert any("operator" in x for x in texts)
+        assert not left[0].exists()
+    finally:
+        for s in subs:
+            s.undeclare()
+        client.close()
+        for p in procs:
+            p.end(signal.SIGKILL, timeout=10)
