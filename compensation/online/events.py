@@ -42,6 +42,7 @@ class Say(IntEnum):
     RETRACTED = 27
     FAULT = 28
     OPERATOR_LOST = 29
+    RESUMED_RESYNC = 30
 
 
 # the codes as plain integers (the compiled step's constants)
@@ -74,6 +75,7 @@ S_RETRACTED_PAUSED = 26
 S_RETRACTED = 27
 S_FAULT = 28
 S_OPERATOR_LOST = 29
+S_RESUMED_RESYNC = 30
 assert all(globals()[f"S_{x.name}"] == x for x in Say)
 
 # why an F/T sample was refused (the state's ft_rej and its two values)
@@ -110,6 +112,8 @@ _TEXTS = {
     Say.RETRACTED_PAUSED: "retracted {0:g} mm after the breakthrough at ({1:.2f}, {2:.2f}, {3:.2f}) mm in I: paused; resume "
                           "goes on with the region lifted over",
     Say.RETRACTED: "retracted {0:g} mm: stopped",
+    Say.RESUMED_RESYNC: "resumed from where the robot stands, {0:.2f} mm back along the plan (robot state lost {1:.0f} "
+                        "times in this run)",
     Say.OPERATOR_LOST: "no heartbeat from the operator's client for {0:.0f} ms (ronaf stream ended?): feed hold; "
                        "ronaf stream --resume goes on",
 }

@@ -28,6 +28,7 @@ from ronaf.compensation.online.events import (
     S_PAUSE_REQUEST,
     S_RESUMED,
     S_RESUMED_DOWN,
+    S_RESUMED_RESYNC,
     S_ROBOT_STALE,
     S_STARTED,
     S_STOP_REQUEST,
@@ -128,10 +129,39 @@ def phase_ft(st, cfg, inp, X_WS: np.ndarray) -> None:
     st.ft_rej = 0
 
 
+RESYNC_WINDOW_S = 2.0  # s of plan time searched back for where the robot stands (a lost link: < 0.5 s)
+
+
 @njit(cache=True)
-def phase_command(st, out, command: int, operator_age: float) -> None:
+def resync(st, cfg, plan, p_robot_W: np.ndarray) -> float:
+    """Put the plan clock back to the row whose commanded burr centre (plus the correction the last
+    setpoint carried) is nearest to ``p_robot_W``, where the measured joints put it, within
+    RESYNC_WINDOW_S behind the clock: after a lost robot state the arm held where its last setpoint
+    reached it, behind the clock. Returns how far back that is (m, along the commands)."""
+    k0, _ = row_at(cfg, st.tau)
+    P = plan.p_cmd_W
+    off = st.p_cmd_W - P[k0]
+    first = max(0, k0 - int(RESYNC_WINDOW_S / cfg.plan_dt))
+    best, best_d = k0, np.inf
+    for j in range(first, k0 + 1):
+        d = 0.0
+        for i in range(3):
+            e = P[j, i] + off[i] - p_robot_W[i]
+            d += e * e
+        if d < best_d:
+            best, best_d = j, d
+    back = 0.0
+    for j in range(best, k0):
+        back += math.sqrt((P[j + 1, 0] - P[j, 0]) ** 2 + (P[j + 1, 1] - P[j, 1]) ** 2 + (P[j + 1, 2] - P[j, 2]) ** 2)
+    st.tau = min(st.tau, best * cfg.plan_dt)
+    return back
+
+
+@njit(cache=True)
+def phase_command(st, cfg, plan, out, command: int, operator_age: float, p_robot_W: np.ndarray, q_meas: np.ndarray) -> None:
     """start, pause, resume, stop from the control channel; the streamer's own operator-lost (the
-    heartbeat ``operator_age`` s old)."""
+    heartbeat ``operator_age`` s old). A resume after the robot's state was lost goes on from where
+    the robot stands (``p_robot_W``, ``q_meas``: the measured joints' burr centre and joints)."""
     if command == START and st.mode == IDLE:
         if not st.ft_has:
             say(out, IDLE, R_FT_STALE_FEED_HOLD, S_NO_FT_YET)
@@ -145,7 +175,12 @@ def phase_command(st, out, command: int, operator_age: float) -> None:
             st.drb_set, st.drb_avg_set, st.drb_n = False, False, 0  # re-referenced: the operator re-registered
         st.target_rate = 1.0 if st.retract <= 0.0 else 0.0  # retracted: the burr comes down first (phase_retract)
         st.after_feed_hold = PAUSED
-        if st.retract <= 0.0:
+        if st.robot_lost:
+            back = resync(st, cfg, plan, p_robot_W)
+            st.q[:] = q_meas
+            st.robot_lost = False
+            event(st, out, RUNNING, R_RESUME_REQUEST, S_RESUMED_RESYNC, back * 1e3, float(st.robot_gaps))
+        elif st.retract <= 0.0:
             event(st, out, RUNNING, R_RESUME_REQUEST, S_RESUMED)
         else:
             event(st, out, RUNNING, R_RESUME_REQUEST, S_RESUMED_DOWN, st.retract * 1e3)
@@ -194,9 +229,13 @@ def phase_staleness(st, cfg, inp, active: bool, out) -> None:
             event(st, out, RUNNING, R_FT_RECOVERED, S_FT_FRESH)  # fresh for a while: not back and forth
     st.ft_fresh_n = st.ft_fresh_n + 1 if stale == FT_FRESH else 0
     st.ft_state = stale
-    # without fresh encoder readings the arm's pose is unknown
-    if active and inp.has_robot and st.mode != FEED_HOLD and st.mode != RETRACT and \
-            now - inp.robot_t > (cfg.robot_stale_cycles + 0.5) * cfg.dt:  # whole periods, as ft_staleness
+    # without fresh encoder readings the arm's pose is unknown (and, the link gone, the arm holds
+    # where its last setpoint took it: robot_lost, for the resume)
+    robot_old = inp.has_robot and now - inp.robot_t > (cfg.robot_stale_cycles + 0.5) * cfg.dt  # whole periods
+    if robot_old and st.mode != IDLE and not terminal(st.mode) and not st.robot_lost:
+        st.robot_lost = True
+        st.robot_gaps += 1
+    if active and robot_old and st.mode != FEED_HOLD and st.mode != RETRACT:
         feed_hold(st, out, PAUSED, R_ROBOT_STALE, S_ROBOT_STALE, (now - inp.robot_t) * 1e3)
 
 

@@ -33,6 +33,9 @@ def state_dtype(nq: int) -> np.dtype:
         ("tare", "f8", (3,)), ("tare_set", "u1"), ("tare_n", "i8"), ("tare_t0", "f8"),
         ("ft_has", "u1"), ("ft_counter", "i8"), ("ft_t", "f8"), ("ft_f", "f8", (3,)),
         ("ft_rej", "i8"), ("ft_rej_v", "f8", (2,)), ("ft_state", "i8"), ("ft_fresh_n", "i8"),
+        # the robot's state went stale during the run (the link may be gone: the robot may have held
+        # where it was); how often that happened
+        ("robot_lost", "u1"), ("robot_gaps", "i8"),
         ("F_W", "f8", (3,)), ("F_pred_W", "f8", (3,)),
         ("force_scale", "f8"), ("override", "f8"), ("scale_num", "f8"), ("scale_den", "f8"),
         ("force_scale_slow", "f8"), ("slow_num", "f8"), ("slow_den", "f8"),

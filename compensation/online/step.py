@@ -29,6 +29,7 @@ from ronaf.compensation.online.statemachine import (
     ERR_IK,
     FEED_HOLD,
     HOLD,
+    PAUSED,
     R_ENVELOPE,
     R_ENVELOPE_CLAMP,
     R_INTERNAL_ERROR,
@@ -148,9 +149,12 @@ def cycle(st, cfg, plan, inp, out) -> int:
             acc += cfg.X_IW[r, c] * (X_meas[c, 3] + dfl[c])
         st.p_est_I[r] = acc
     p_est_I = st.p_est_I.copy()
-    phase_command(st, out, inp.command, inp.operator_age)
+    phase_command(st, cfg, plan, out, inp.command, inp.operator_age, X_meas[:3, 3].copy(), q_meas)
     active = not holding(st.mode)
     phase_staleness(st, cfg, inp, active, out)
+    if st.robot_lost and st.mode == PAUSED and inp.has_robot and \
+            inp.now - inp.robot_t <= (cfg.robot_stale_cycles + 0.5) * cfg.dt:
+        st.q[:] = q_meas  # paused where the robot stands, so its controller takes the setpoint again
     f_norm = phase_force_limit(st, cfg, active, out)
     phase_feed_override(st, cfg, plan.F_ahead, f_norm)
     k, w = phase_plan_time(st, cfg, out)

@@ -84,6 +84,8 @@ class Streamer:
         self.last_status: Status | None = None
         self.on_load = None  # called with each plan loaded (e.g. to show its bed)
         self._robot_arrival: float | None = None
+        self.link_gaps: list[float] = []  # s without the robot's state, each time it came back after its stale limit
+        self._gap_s = config.limits.robot_stale_cycles * config.limits.dt
         # the operator's heartbeat (a HEARTBEAT control, ronaf stream's every 0.1 s), as an enabling
         # switch: a run started from another process goes on only while it comes
         self._operator_t = -np.inf  # time.monotonic() of the last one
@@ -129,10 +131,17 @@ class Streamer:
             with self.lock:
                 self._command = command
             return
+        gap = None
         with self.lock:
             self.latest.take(msg)
             if isinstance(msg, RobotState):
-                self._robot_arrival = time.monotonic()
+                now = time.monotonic()
+                if self._robot_arrival is not None and now - self._robot_arrival > self._gap_s:
+                    gap = now - self._robot_arrival
+                    self.link_gaps.append(gap)
+                self._robot_arrival = now
+        if gap is not None:
+            self._say_gap(gap)
         dt = self.config.limits.dt
         if self.clock == "ft" and isinstance(msg, Wrench) and msg.t_source >= self._next_ft_cycle_t - FT_CLOCK_EARLY * dt:
             # the first sample of a new period: periods every dt on the samples' clock, re-anchored
@@ -198,6 +207,17 @@ class Streamer:
         elif command in (Command.START, Command.RESUME):
             self._watch_operator = self.config.limits.operator_timeout is not None
         return why
+
+    def _say_gap(self, gap: float) -> None:
+        """The robot's state came back after a gap (a lost link, a restarted router): counted, logged
+        and said on the status; a run it paused goes on only on the operator's resume."""
+        text = (f"robot state back after {gap * 1e3:.0f} ms without it (gap {len(self.link_gaps)} of this streamer); "
+                "a paused run goes on from where the robot stands on resume")
+        log.warning(text)
+        corr, t = self.corrector, self.sensor_now()
+        if corr is not None:
+            with self._tick_lock:
+                self._publish(Status(self._seq.next("status"), t or 0.0, corr.state.mode, 0, corr.state.index, text), t or 0.0)
 
     def _say_refusal(self, command: Command, why: str) -> None:
         """A refused command said on the status (its state unchanged), for the client that sent it."""

@@ -107,7 +107,7 @@ class SimNode:
         q_cmd, event = self.guard.step(q_new, at_rest, q_here if q_here is not None else q_new)
         if event is not None:
             self.guard_events.append(event)
-            (log.info if event.kind == "rearmed" else log.warning)("robot %s: %s", event.kind, event.text)
+            log.warning("robot %s: %s", event.kind, event.text)
         step = self.sim.step(q_cmd if q_cmd is not None else self.sim.servo.q)
         if self.wall_clock:
             self.port.stamp_offset = time.time() - step.t

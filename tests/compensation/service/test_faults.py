@@ -132,3 +132,73 @@ def test_the_operator_killed_pauses_the_streamer_killed_holds_the_robot_and_the_
         client.close()
         for p in procs:
             p.end(signal.SIGKILL, timeout=10)
+
+
+@pytest.mark.slow
+def test_a_router_restarted_mid_run_pauses_the_stream_until_the_operator_resumes_it(plans, tmp_path):
+    """Every process a client of one router (nothing passes but through it). The router killed and
+    started again mid-run: the robot holds, the stream pauses and stays paused after everything has
+    reconnected, the gap is said; ronaf stream --resume goes on from where the robot stands, with
+    finite setpoints, and the robot follows again."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    client_toml = tmp_path / "client.toml"
+    client_toml.write_text('[zenoh]\nmode = "client"\n')
+    procs = []
+    status, states, setpoints = [], [], []
+    try:
+        router = Proc("router", "--listen", ep)
+        procs.append(router)
+        assert wait_for(lambda: router.said("listening"), 60), router.lines
+        serve = Proc("serve", "--connect", ep, "--config", client_toml)
+        sim = Proc("sim", "--connect", ep, "--plan", plans / "full", "--config", client_toml)
+        procs += [serve, sim]
+        assert wait_for(lambda: serve.said("waiting for a plan"), 90), serve.lines
+        assert wait_for(lambda: sim.said("ronaf sim:"), 90), sim.lines
+        watcher = zenoh.open(make_config("client", connect=[ep]))
+        subs = [watcher.declare_subscriber(key("ronaf", "status"), lambda s: status.append((time.monotonic(), decode(s.payload.to_bytes())))),
+                watcher.declare_subscriber(key("ronaf", "robot", "state"),
+                                           lambda s: states.append((time.monotonic(), decode(s.payload.to_bytes())))),
+                watcher.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: setpoints.append(decode(s.payload.to_bytes())))]
+        assert wait_for(lambda: len(states) > 10, 60)
+        stream = Proc("stream", plans / "full", "--connect", ep, "--config", client_toml)
+        procs.append(stream)
+        assert wait_for(lambda: any(m.state == State.RUNNING for _, m in status), 60), stream.lines + serve.lines[-5:]
+        time.sleep(1.5)
+        router.end(signal.SIGKILL)
+        t_cut = time.monotonic()
+        assert wait_for(lambda: sim.said("robot hold"), 30), sim.lines
+        time.sleep(1.0)
+        router2 = Proc("router", "--listen", ep)
+        procs.append(router2)
+        assert wait_for(lambda: any(t > t_cut for t, _ in states), 60), "nothing came back through the new router"
+        # said on the status too, but a status put before this watcher's subscription is back through
+        # the new router is lost to it: the streamer's log is where it always is
+        assert wait_for(lambda: serve.said("robot state back after"), 30), serve.lines[-10:]
+        time.sleep(2.0)  # everything reconnected: the stream does not go on by itself
+        back = [m for t, m in status if t > t_cut]
+        assert not any(m.state == State.RUNNING for m in back), [m.text for m in back]
+        gap = next(x for x in serve.lines if "robot state back after" in x)
+        assert int(gap.split("after ")[1].split(" ms")[0]) > 900, gap  # the router was gone for a second at least
+        q_still = np.array([m.q for t, m in states if t > time.monotonic() - 1.0])
+        assert len(q_still) > 20 and np.ptp(q_still, axis=0).max() < 2e-5  # the robot holds
+
+        k = len(status)
+        resume = Proc("stream", "--resume", "--connect", ep, "--config", client_toml)
+        procs.append(resume)
+        assert wait_for(lambda: any(m.state == State.RUNNING for _, m in status[k:]), 60), resume.lines
+        resumed = next(m for _, m in status[k:] if m.state == State.RUNNING)
+        assert "from where the robot stands" in resumed.text, resumed.text
+        mm_back = float(resumed.text.split("stands, ")[1].split(" mm")[0])
+        assert 0.0 <= mm_back < 3.0, resumed.text  # a second of milling at 5 mm/s, at most, and the stop
+        assert wait_for(lambda: sim.said("robot rearmed"), 30), sim.lines
+        time.sleep(2.0)
+        moving = np.array([m.q for _, m in states[-100:]])
+        assert np.ptp(moving, axis=0).max() > 1e-5, "the robot does not follow the resumed run"
+        assert all(np.all(np.isfinite(m.q)) for m in setpoints)
+        assert not sim.said("robot refused"), [x for x in sim.lines if "robot" in x]
+        for s in subs:
+            s.undeclare()
+        watcher.close()
+    finally:
+        for p in procs:
+            p.end(signal.SIGKILL, timeout=10)
