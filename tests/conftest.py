@@ -14,6 +14,26 @@ def pytest_xdist_auto_num_workers(config) -> int:
     return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
 
 
+EXIT_GRACE_S = 60.0  # s after the session's end before a process that cannot exit is ended
+
+
+def pytest_sessionfinish(session, exitstatus) -> None:
+    """A run never hangs past its summary: a thread some test left behind (a client spinning on a
+    half-closed socket, a non-daemon thread of a library) would keep the interpreter from exiting;
+    a daemon timer ends the process with pytest's exit status if it has not exited by then."""
+    import threading
+
+    def _end() -> None:
+        print(f"\npytest: the process did not exit within {EXIT_GRACE_S:.0f} s of the session's end "
+              f"(threads left: {[t.name for t in threading.enumerate() if t is not threading.current_thread()]}); ending it",
+              flush=True)
+        os._exit(int(exitstatus))
+
+    t = threading.Timer(EXIT_GRACE_S, _end)
+    t.daemon = True
+    t.start()
+
+
 @pytest.fixture(scope="session")
 def disc_stl(tmp_path_factory):
     """The test disc (tests/planner/shapes.py: 4 mm radius, 1 mm deep) as an STL file in mm."""
