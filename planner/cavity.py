@@ -79,6 +79,10 @@ def load_shape(path: str | Path, units: str | None = None) -> trimesh.Trimesh:
     path = Path(path)
     if not path.is_file():
         raise FileFormatError(f"shape file not found: {path}")
+    if path.suffix.lower() == ".stl":
+        why = stl_fault(path)
+        if why is not None:
+            raise FileFormatError(f"{path} is not an STL file: {why}")
     try:
         loaded = trimesh.load(str(path), force="mesh", process=True)
     except Exception as e:  # trimesh raises many kinds for unreadable files
@@ -86,6 +90,27 @@ def load_shape(path: str | Path, units: str | None = None) -> trimesh.Trimesh:
     if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
         raise GeometryError(f"{path.name} holds no triangles")
     return to_metres(loaded, units, path.name)
+
+
+def stl_fault(path: Path) -> str | None:
+    """Why a file is neither a binary STL (an 80-byte header, a triangle count n, then 50 bytes per
+    triangle: 84 + 50 n bytes in all) nor an ASCII STL (text starting with "solid" and holding
+    "facet normal" records); None when it is one of them."""
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(84)
+        if head[:5].lower() == b"solid":
+            f.seek(0)
+            text = f.read(4096)
+            if b"facet" in text.lower() or size < 4096 and b"endsolid" in text.lower():
+                return None
+    if size >= 84:
+        n = int.from_bytes(head[80:84], "little")
+        if size == 84 + 50 * n:
+            return None
+        return (f"as binary STL its header counts {n} triangles, which take {84 + 50 * n} bytes, and the file has {size}; "
+                "as ASCII STL it does not start with 'solid'")
+    return f"{size} bytes: too short for a binary STL (84 bytes at least) and not ASCII STL (it does not start with 'solid')"
 
 
 def to_metres(mesh: trimesh.Trimesh, units: str | None, name: str = "shape") -> trimesh.Trimesh:

@@ -340,6 +340,10 @@ def run_stream(args) -> int:
         raise RonafValueError("give a PLAN_DIR to stream, or --resume to go on with the paused run (not both)")
     cfg = read_config(args.config) if args.config else {}
     wire = wire_profile(args, cfg)
+    if args.plan is not None:
+        from ronaf.compensation.precomp.plandir import check_plan_dir
+
+        check_plan_dir(args.plan)  # a truncated file, a NaN, a joint beyond its limit: named here, in the user's files
     data = pack_plan(args.plan) if args.plan is not None else b""
     s = _session(args)
     from ronaf.compensation.service.heartbeat import Heartbeat

@@ -216,7 +216,7 @@ class StreamPlan:
         else:
             cols, qs, q_names = arrays
         if len(qs["t"]) != len(cols["t"]):
-            raise FileFormatError(f"{path}: plan.csv has {len(cols['t'])} rows and joints.csv {len(qs['t'])}")
+            raise FileFormatError(_count_fault(path, len(cols["t"]), len(qs["t"])))
         if len(cols["t"]) < 2:
             raise FileFormatError(f"{path}: plan.csv has {len(cols['t'])} setpoints; a plan to stream needs at least two")
         try:
@@ -338,10 +338,120 @@ def _read_csv(path: Path, need: tuple[str, ...]) -> dict[str, np.ndarray]:
             warnings.simplefilter("ignore", UserWarning)  # "no data": an empty plan is refused below, by name
             M = np.loadtxt(path, delimiter=",", skiprows=1, usecols=[header.index(k) for k in need], dtype=float,
                            comments=None, ndmin=2, encoding="utf-8")
-    except ValueError as e:  # a field that is not a number, or a row with the wrong number of fields
-        raise FileFormatError(f"{path}: {e}") from None
+    except ValueError:  # a field that is not a number, or a row with the wrong number of fields
+        raise FileFormatError(_csv_fault(path, header, need)) from None
     out = {k: M[:, i].copy() for i, k in enumerate(need)}
     for k, v in out.items():
-        if not np.all(np.isfinite(v)):
-            raise FileFormatError(f"{path}: column {k} has NaN or inf")
+        bad = np.flatnonzero(~np.isfinite(v))
+        if bad.size:
+            raise FileFormatError(f"{path} line {bad[0] + 2} (setpoint {bad[0]}): {k} is {v[bad[0]]}: a finite number expected")
     return out
+
+
+def _ends_mid_row(f: Path) -> bool:
+    """The file's last line is not ended (ronaf ends every line): it was cut short."""
+    size = f.stat().st_size
+    with open(f, "rb") as h:
+        h.seek(max(0, size - 1))
+        return size > 0 and h.read(1) != b"\n"
+
+
+def _count_fault(path: Path, n_plan: int, n_joints: int) -> str:
+    """plan.csv and joints.csv disagree on the number of setpoints: which one was cut short, if one was."""
+    short = path / ("plan.csv" if n_plan < n_joints else "joints.csv")
+    if short.is_file() and _ends_mid_row(short):
+        n = min(n_plan, n_joints)
+        return (f"{short} is truncated: it ends in the middle of line {n + 1} (setpoint {n - 1}), {n} setpoints where the "
+                f"other file has {max(n_plan, n_joints)} (an interrupted copy or write? make it again with ronaf plan)")
+    return f"{path}: plan.csv has {n_plan} setpoints and joints.csv {n_joints}"
+
+
+def _csv_fault(path: Path, header: list[str], need: tuple[str, ...]) -> str:
+    """What is wrong with a CSV file numpy could not read: truncated (it ends in the middle of a
+    row), a row with the wrong number of fields, or a field that is not a number, with its line."""
+    with open(path, "rb") as f:
+        f.seek(0, 2)
+        size = f.tell()
+        f.seek(max(0, size - 1))
+        ends_mid_row = size > 0 and f.read(1) != b"\n"
+    cols = [header.index(k) for k in need]
+    with open(path, newline="", encoding="utf-8", errors="replace") as f:
+        rows = csv.reader(f)
+        next(rows, None)
+        n = 0
+        for line, row in enumerate(rows, start=2):
+            n = line
+            last = ends_mid_row and f.tell() >= size
+            if len(row) != len(header):
+                if last:
+                    return (f"{path} is truncated: it ends in the middle of line {line} (setpoint {line - 2}), with "
+                            f"{len(row)} of its {len(header)} fields (an interrupted copy or write? make it again with ronaf plan)")
+                return f"{path} line {line} (setpoint {line - 2}): {len(row)} fields, the header has {len(header)}"
+            for c in cols:
+                try:
+                    float(row[c])
+                except ValueError:
+                    return f"{path} line {line} (setpoint {line - 2}): {header[c]} = {row[c]!r} is not a number"
+    return f"{path}: unreadable after line {n}"
+
+
+def _urdf_limits() -> tuple[np.ndarray, np.ndarray]:
+    """The RX90's joint limits (rad) from its URDF, without building the robot model."""
+    import xml.etree.ElementTree as ET
+
+    import ronaf.models
+
+    lo, hi = [], []
+    for j in ET.parse(Path(ronaf.models.__file__).with_name("rx90.urdf")).getroot().iter("joint"):
+        lim = j.find("limit")
+        if j.get("type") == "revolute" and lim is not None:
+            lo.append(float(lim.get("lower")))
+            hi.append(float(lim.get("upper")))
+    return np.array(lo), np.array(hi)
+
+
+def check_plan_dir(path: str | Path, q_limits: tuple[np.ndarray, np.ndarray] | None = None) -> int:
+    """Check a plan directory before it is sent or run: readable, every value finite, as many joint
+    rows as setpoints, time rising by the plan's dt, every joint within its limits (``q_limits``: (lo,
+    hi) rad; default the RX90's). A fault is a FileFormatError naming the file and the setpoint's row.
+    Returns the number of setpoints."""
+    path = Path(path)
+    meta = _read_meta(path)
+    arrays = _arrays_if_intact(path, meta)
+    if arrays is None:
+        for f in PLAN_FILES:
+            if not (path / f).is_file():
+                raise FileFormatError(f"{path} is not a plan directory: {f} is missing (make one with ronaf plan)")
+        cols, qs, q_names = _read_csv_columns(path)
+        qfile = path / "joints.csv"
+    else:
+        cols, qs, q_names = arrays
+        qfile = path / ARRAYS
+    n = len(cols["t"])
+    if len(qs["t"]) != n:
+        raise FileFormatError(_count_fault(path, n, len(qs["t"])))
+    if n < 2:
+        raise FileFormatError(f"{path}: {n} setpoints; a plan to stream needs at least two")
+    step = np.diff(cols["t"])
+    bad = np.flatnonzero(step <= 0)
+    if bad.size:
+        raise FileFormatError(f"{path}: time does not rise at setpoint {bad[0] + 1} ({cols['t'][bad[0]]:g} s, then "
+                              f"{cols['t'][bad[0] + 1]:g} s)")
+    lo, hi = q_limits if q_limits is not None else _urdf_limits()
+    fault = joints_fault(np.column_stack([qs[k] for k in q_names]), qs["t"], lo, hi)
+    if fault is not None:
+        raise FileFormatError(f"{qfile}, {fault}")
+    return n
+
+
+def joints_fault(Q: np.ndarray, t: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> str | None:
+    """Where the joints ``Q`` (n, nq; rad) at times ``t`` (s) leave the limits lo..hi (rad): the first
+    setpoint and joint, in words; None where they never do."""
+    if Q.shape[1] != len(lo):
+        return f"{Q.shape[1]} joints: the robot has {len(lo)}"
+    out = (Q < lo) | (Q > hi)
+    if not out.any():
+        return None
+    i, j = np.argwhere(out)[0]
+    lim = lo[j] if Q[i, j] < lo[j] else hi[j]
+    return f"setpoint {i} (t = {t[i]:.3f} s): q{j + 1} = {Q[i, j]:.4f} rad is beyond its limit {lim:.4f} rad"

@@ -24,7 +24,7 @@ from ronaf.compensation.service.profiles import WireProfile
 from ronaf.compensation.service.realtime import RealtimeSettings, collect_between_runs, enter_realtime, leave_realtime
 from ronaf.compensation.service.recording import Recorder
 from ronaf.compensation.service.inputs import Latest, Sequencer
-from ronaf.compensation.service.wire import Command, Control, RobotState, Setpoint, Status, WireError, Wrench, key
+from ronaf.compensation.service.wire import Command, Control, RobotState, Setpoint, State, Status, WireError, Wrench, key
 from ronaf.models.errors import RonafValueError
 from ronaf.models.robot import Robot
 
@@ -70,6 +70,7 @@ class Streamer:
         self.plans_dir = Path(plans_dir) if plans_dir is not None else None  # what plan requests may name
         self.status_note = status_note  # said with every status (e.g. that the wire is insecure)
         self._rec_said = False  # a failed recording said on the status
+        self._closing = False
         self.audit = Audit(cell, recorder, authenticated)  # who asked for what
         self.map_dir = Path(map_dir) if map_dir is not None else None  # where a run's map.npz and map.png go
         self._next_map_t = -np.inf  # sensors' time of the next map update
@@ -211,18 +212,20 @@ class Streamer:
     def _say_gap(self, gap: float) -> None:
         """The robot's state came back after a gap (a lost link, a restarted router): counted, logged
         and said on the status; a run it paused goes on only on the operator's resume."""
+        corr, t = self.corrector, self.sensor_now()
+        if corr is None or self._closing or corr.state.mode in (State.IDLE, State.FINISHED, State.STOPPED):
+            return  # no run it could have disturbed: counted only
         text = (f"robot state back after {gap * 1e3:.0f} ms without it (gap {len(self.link_gaps)} of this streamer); "
                 "a paused run goes on from where the robot stands on resume")
         log.warning(text)
-        corr, t = self.corrector, self.sensor_now()
-        if corr is not None:
-            with self._tick_lock:
+        with self._tick_lock:
+            if not self._closing:
                 self._publish(Status(self._seq.next("status"), t or 0.0, corr.state.mode, 0, corr.state.index, text), t or 0.0)
 
     def _say_refusal(self, command: Command, why: str) -> None:
         """A refused command said on the status (its state unchanged), for the client that sent it."""
         corr, t = self.corrector, self.sensor_now()
-        if corr is None:
+        if corr is None or self._closing:
             return
         st = corr.state
         with self._tick_lock:
@@ -321,6 +324,14 @@ class Streamer:
         Corrector(plan, self.robot, self.config).warm_up()
 
     def load(self, plan: StreamPlan) -> None:
+        """Take a plan for the next start; a plan whose joints leave the robot's limits is refused
+        (FileFormatError naming the setpoint) before anything moves."""
+        from ronaf.compensation.precomp.plandir import joints_fault
+        from ronaf.models.errors import FileFormatError
+
+        fault = joints_fault(plan.q, plan.t, self.robot.q_min, self.robot.q_max)
+        if fault is not None:
+            raise FileFormatError(f"the plan ({plan.shape}), {fault}")
         corrector = Corrector(plan, self.robot, self.config)  # built outside the lock: ticks go on meanwhile
         corrector.warm_up()  # no cycle of the run waits for a kernel to compile
         with self.lock:
@@ -470,9 +481,11 @@ class Streamer:
         return c.X_IW[:3, :3] @ sp.p_cmd_W + c.X_IW[:3, 3], c.state.p_est_I, text
 
     def close(self) -> None:
+        self._closing = True  # a callback still running says nothing more
         for s in self._subs:
             s.undeclare()
         for q in self._queryables + self._controls:
             q.undeclare()
-        self.port.close()
+        with self._tick_lock:  # no put of a callback's status in flight on a publisher being undeclared
+            self.port.close()
         gc.unfreeze()  # what load() froze may be collected again

@@ -28,8 +28,8 @@ class RobotGuard:
     once holding, never move on a late setpoint: only a setpoint from a streamer at rest (``at_rest``:
     not running; None when the wire does not say, as on ROS 2) within ``rearm_tol`` rad of the held
     joints re-arms it (a streamer that has paused where the robot stands, then is resumed by the
-    operator). The first setpoint arms it from anywhere if it comes from a streamer at rest (the
-    run's start)."""
+    operator). The first setpoint arms it from anywhere if it comes from a streamer at rest, or
+    from a running one where the arm stands (the run's start)."""
 
     dt: float = 0.004
     hold_cycles: int = HOLD_CYCLES
@@ -67,7 +67,10 @@ class RobotGuard:
         if q_new is None:
             return q_here, None
         off = float(np.max(np.abs(q_new - q_here)))
-        if at_rest is not False and (not self.started or off <= self.rearm_tol):
+        # the run's start: a streamer at rest (anywhere: the servo takes the arm there), or a setpoint
+        # where the arm stands; after a hold: a streamer at rest where the arm stands
+        if (not self.started and (at_rest is not False or off <= self.rearm_tol)) or \
+                (at_rest is not False and off <= self.rearm_tol):
             first = not self.started
             self.armed, self.started, self.since, self.q_last = True, True, 0, q_new
             return q_new, GuardEvent("rearmed", "first setpoint: following" if first else

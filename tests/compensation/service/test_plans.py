@@ -59,3 +59,61 @@ def test_a_packed_plan_without_its_files_is_refused_by_name(disc_plan_dir, tmp_p
     assert sorted(p.name for p in (tmp_path / "y").iterdir()) == ["plan.json", "plan.npz"]  # nothing else written
     with pytest.raises(RonafValueError, match="not a plan directory"):
         pack_plan(tmp_path / "nothing-here")
+
+
+def _edited(disc_plan_dir, tmp_path, name):
+    d = tmp_path / name
+    shutil.copytree(disc_plan_dir, d)
+    return d
+
+
+def test_a_bad_plan_is_refused_by_ronaf_stream_naming_the_users_file_and_row(disc_plan_dir, tmp_path, capsys):
+    """Before anything is sent: a plan.csv cut mid-row is called truncated, a NaN and a joint beyond
+    its limit are named with their line or setpoint, in the user's own directory."""
+    from ronaf.compensation.cli import main
+
+    cut = _edited(disc_plan_dir, tmp_path, "cut")
+    text = (cut / "plan.csv").read_text()
+    (cut / "plan.csv").write_text(text[: len(text) // 2 - 7])  # an interrupted copy: ends inside a row
+    nan = _edited(disc_plan_dir, tmp_path, "nan")
+    lines = (nan / "joints.csv").read_text().splitlines()
+    f = lines[101].split(",")
+    f[3] = "nan"
+    lines[101] = ",".join(f)
+    (nan / "joints.csv").write_text("\n".join(lines) + "\n")
+    far = _edited(disc_plan_dir, tmp_path, "far")
+    lines = (far / "joints.csv").read_text().splitlines()
+    f = lines[51].split(",")
+    f[2] = "2.6"  # q2 beyond the RX90's 2.40 rad
+    lines[51] = ",".join(f)
+    (far / "joints.csv").write_text("\n".join(lines) + "\n")
+    for d, said in ((cut, f"{cut / 'plan.csv'} is truncated: it ends in the middle of line"),
+                    (nan, f"{nan / 'joints.csv'} line 102 (setpoint 100): q3 is nan"),
+                    (far, f"{far / 'joints.csv'}, setpoint 50 (t = 0.200 s): q2 = 2.6000 rad is beyond its limit 2.3998 rad")):
+        assert main(["stream", str(d), "--connect", "tcp/127.0.0.1:9", "--timeout", "1"]) == 2
+        err = capsys.readouterr().err
+        assert said in err, err
+
+
+def test_the_streamer_refuses_a_plan_beyond_the_joint_limits(disc_plan_dir):
+    from dataclasses import replace
+
+    import zenoh
+
+    from ronaf.compensation.service.config import make_config
+    from ronaf.compensation.service.streamer import Streamer
+    from ronaf.models.errors import FileFormatError
+    from tests.compensation.service.conftest import free_port
+
+    plan = StreamPlan.from_dir(disc_plan_dir)
+    q = plan.q.copy()
+    q[7, 4] = -2.0  # q5 below -1.83 rad
+    s = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{free_port()}"]))
+    st = Streamer(s)
+    try:
+        with pytest.raises(FileFormatError, match=r"setpoint 7 \(t = 0.028 s\): q5 = -2.0000 rad is beyond its limit -1.8326"):
+            st.load(replace(plan, q=q))
+        assert st.corrector is None
+    finally:
+        st.close()
+        s.close()

@@ -42,3 +42,12 @@ def test_on_a_wire_that_does_not_say_only_the_position_rearms_it():
     assert ev.kind == "refused" and np.array_equal(q, q0)
     q, ev = g.step(q0 + 0.5 * REARM_TOL, None, q0)
     assert ev.kind == "rearmed"
+
+
+def test_the_first_setpoint_of_a_running_stream_arms_it_only_where_the_arm_stands():
+    q0 = np.zeros(6)
+    g = RobotGuard()
+    q, ev = g.step(q0 + 5 * REARM_TOL, False, q0)  # running, elsewhere: refused
+    assert ev.kind == "refused" and np.array_equal(q, q0) and not g.armed
+    q, ev = g.step(q0 + 0.2 * REARM_TOL, False, q0)  # running, where the arm stands: the start
+    assert ev.kind == "rearmed" and g.armed
