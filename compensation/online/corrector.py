@@ -97,7 +97,7 @@ def config_record(plan: StreamPlan, robot: Robot, config: CorrectorConfig, model
     c = rec[0]
     for k in ("dt", "ft_hold_cycles", "ft_stop_cycles", "ft_recover_cycles", "tracker_period", "tracker_stale_periods", "max_correction",
               "max_correction_rate", "envelope_margin", "force_limit", "ft_range", "max_force_rate", "retract_distance",
-              "retract_speed", "drb_translation", "drb_rotation", "robot_stale_cycles"):
+              "retract_speed", "drb_translation", "drb_rotation", "robot_stale_cycles", "tracker_silent_cycles"):
         c[k] = getattr(lim, k)
     c["unloaded_margin"] = np.nan if lim.unloaded_margin is None else lim.unloaded_margin
     X_WI = np.asarray(plan.X_WI, float)

@@ -43,6 +43,7 @@ class Say(IntEnum):
     FAULT = 28
     OPERATOR_LOST = 29
     RESUMED_RESYNC = 30
+    TRACKER_SILENT = 31
 
 
 # the codes as plain integers (the compiled step's constants)
@@ -76,6 +77,7 @@ S_RETRACTED = 27
 S_FAULT = 28
 S_OPERATOR_LOST = 29
 S_RESUMED_RESYNC = 30
+S_TRACKER_SILENT = 31
 assert all(globals()[f"S_{x.name}"] == x for x in Say)
 
 # why an F/T sample was refused (the state's ft_rej and its two values)
@@ -114,6 +116,7 @@ _TEXTS = {
     Say.RETRACTED: "retracted {0:g} mm: stopped",
     Say.RESUMED_RESYNC: "resumed from where the robot stands, {0:.2f} mm back along the plan (robot state lost {1:.0f} "
                         "times in this run)",
+    Say.TRACKER_SILENT: "tracker silent for {0:.0f} ms (no frame of any body: the tracker or its driver gone): feed hold",
     Say.OPERATOR_LOST: "no heartbeat from the operator's client for {0:.0f} ms (ronaf stream ended?): feed hold; "
                        "ronaf stream --resume goes on",
 }
@@ -121,7 +124,7 @@ _TEXTS = {
 # what a pause or stop on the path came from, in a few words (the reason of its feed hold)
 _WHY = {2: "F/T stale", 3: "F/T silent", 8: "correction limit", 9: "envelope", 10: "force limit", 12: "patient DRB moved",
         13: "pause requested", 15: "stop requested", 17: "robot state stale", 18: "internal error", 20: "breakthrough",
-        21: "operator's client lost"}
+        21: "operator's client lost", 22: "tracker silent"}
 
 
 _FAULT_NEXT = {0: "feed hold, then retract", 1: "feed hold, then stop", 2: "stopped"}  # online.step FAULT_*

@@ -33,6 +33,7 @@ from ronaf.compensation.online.events import (
     S_STARTED,
     S_STOP_REQUEST,
     S_TRACKER_OFF,
+    S_TRACKER_SILENT,
     S_TRACKER_ON,
 )
 from ronaf.compensation.online.force import force_correction
@@ -59,6 +60,7 @@ from ronaf.compensation.online.statemachine import (
     R_STARTED,
     R_STOP_REQUEST,
     R_TRACKER_RECOVERED,
+    R_TRACKER_SILENT,
     R_TRACKER_STALE,
     RESUME,
     RETRACT,
@@ -375,6 +377,14 @@ def phase_tracker(st, cfg, inp, active: bool, p_est_I: np.ndarray, out) -> None:
     at the frame's capture time (a history of the estimates); a slow first-order loop on that error,
     rate limited; off while the tracker is stale."""
     phase_drb(st, cfg, inp, active, out)
+    if cfg.tracking and active and st.mode != FEED_HOLD and st.mode != RETRACT:
+        newest, heard = -np.inf, False  # the newest frame of any body, visible or not
+        for b in range(inp.has_tr.shape[0]):
+            if inp.has_tr[b]:
+                heard = True
+                newest = max(newest, inp.tr_t[b])
+        if heard and inp.now - newest > (cfg.tracker_silent_cycles + 0.5) * cfg.dt:
+            feed_hold(st, out, PAUSED, R_TRACKER_SILENT, S_TRACKER_SILENT, (inp.now - newest) * 1e3)
     if cfg.tracking:
         tool_ok = inp.has_tr[TOOL] and inp.tr_visible[TOOL]
         pat_ok = inp.has_tr[PATIENT] and inp.tr_visible[PATIENT]

@@ -62,7 +62,7 @@ def config_dtype(nq: int) -> np.dtype:
         ("tracker_stale_periods", "f8"), ("max_correction", "f8"), ("max_correction_rate", "f8"),
         ("envelope_margin", "f8"), ("force_limit", "f8"), ("ft_range", "f8"), ("max_force_rate", "f8"),
         ("retract_distance", "f8"), ("retract_speed", "f8"), ("drb_translation", "f8"), ("drb_rotation", "f8"),
-        ("robot_stale_cycles", "f8"), ("unloaded_margin", "f8"),  # NaN: off
+        ("robot_stale_cycles", "f8"), ("tracker_silent_cycles", "f8"), ("unloaded_margin", "f8"),  # NaN: off
         # the plan's frame and timing, the tool
         ("X_WI", "f8", (4, 4)), ("X_IW", "f8", (4, 4)), ("z_W", "f8", (3,)), ("duration", "f8"), ("plan_dt", "f8"),
         ("n_rows", "i8"), ("tool_radius", "f8"),

@@ -37,6 +37,7 @@ class Reason(IntEnum):
     ENVELOPE_CLAMP = 19  # the online correction clamped to the envelope (the state does not change)
     BREAKTHROUGH = 20  # the burr left bone: retract along the tool axis, then paused; resume skips the region
     OPERATOR_LOST = 21  # the operator's client fell silent (no heartbeat): feed hold, paused
+    TRACKER_SILENT = 22  # no frame of any tracked body (the tracker or its driver died): feed hold, paused
 
 
 @dataclass(frozen=True)
@@ -46,7 +47,8 @@ class SafetyLimits:
     ``ft_stop_cycles`` -> feed hold. ``operator_timeout`` (s; None: off): a run started from another
     process (a control message, a ROS 2 service) needs the operator's heartbeat (``ronaf stream``
     sends one every 0.1 s): none for this long -> feed hold, paused. Tracker older than ``tracker_stale_periods``
-    of its period -> tracker correction off. ``max_correction`` (m) beyond -> stop; the correction
+    of its period -> tracker correction off (an occlusion); with the tracker correction on, no frame
+    of any body for ``tracker_silent_cycles`` periods (the tracker itself gone) -> feed hold, paused. ``max_correction`` (m) beyond -> stop; the correction
     changes at most ``max_correction_rate`` (m/s). ``envelope_margin`` (m): the expected burr centre
     must stay within it of a planned burr centre. |F| above ``force_limit`` (N) -> feed hold, then
     retract ``retract_distance`` (m) along the tool axis at ``retract_speed`` (m/s). F/T samples above
@@ -74,12 +76,15 @@ class SafetyLimits:
     drb_translation: float = 1.0e-3
     drb_rotation: float = np.radians(1.0)
     robot_stale_cycles: int = 25
+    tracker_silent_cycles: int = 25
     unloaded_margin: float | None = None
     operator_timeout: float | None = 0.5
 
     def __post_init__(self) -> None:
         if not self.ft_stop_cycles > self.ft_hold_cycles >= 1:
             raise RonafValueError("need ft_stop_cycles > ft_hold_cycles >= 1")
+        if not self.tracker_silent_cycles >= 1:
+            raise RonafValueError(f"safety limit tracker_silent_cycles must be >= 1, got {self.tracker_silent_cycles}")
         if not self.ft_recover_cycles >= 1:
             raise RonafValueError(f"safety limit ft_recover_cycles must be >= 1, got {self.ft_recover_cycles}")
         if self.operator_timeout is not None and not self.operator_timeout > 0:

@@ -68,7 +68,7 @@ class Recorder:
             raise RonafValueError(f"cannot record to {self.path}: {e.strerror or e}") from None
         self._w = Writer(self._f, chunk_size=CHUNK_SIZE)
         self._w.start(profile=profile, library="ronaf")
-        self._flushed = time.monotonic()
+        self._flushed, self._on_disk = time.monotonic(), 0
         self.error: str | None = None  # why the recording stopped mid-run (None: it goes on)
         self.profile = profile
         self.describe = describe
@@ -93,13 +93,14 @@ class Recorder:
                 self.count += 1
                 if time.monotonic() - self._flushed >= FLUSH_S:
                     self._w.flush()
-                    self._flushed = time.monotonic()
+                    self._flushed, self._on_disk = time.monotonic(), self.count
             except OSError as e:
                 self._fail(e)
 
     def _fail(self, e: OSError) -> None:
         """Stop recording (the lock held): what is on the file stays readable (``ronaf record repair``)."""
-        self.error = f"recording to {self.path} stopped after {self.count} messages: {e.strerror or e}"
+        self.error = (f"recording to {self.path} stopped: {e.strerror or e}; {self._on_disk} messages are on disk "
+                      f"(ronaf record repair), the {self.count - self._on_disk} since its last flush are lost")
         log.error("%s; the stream goes on unrecorded", self.error)
         self._w = None
         try:

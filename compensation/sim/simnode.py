@@ -46,7 +46,7 @@ class SimNode:
     publishes only the newest of the period's F/T samples (the sensor samples at 1 kHz, four per
     4 ms period): the streamer takes the newest sample each cycle and nothing else, so its inputs are
     the same, with three messages fewer per period (the dry run's lockstep uses it). ``wire``: the
-    profile it speaks (ronaf's own by default; on ros2 it is a ROS 2 node playing the robot, the F/T
+    profile it speaks (``tracker_enabled(t)`` likewise the tracker; ronaf's own by default; on ros2 it is a ROS 2 node playing the robot, the F/T
     and the tracker on their topics). ``wall_clock``: stamps on the wall clock (default on the ros2
     profile), so the cell's robot can run beside real sensors' drivers; ``sensors``: which of the
     cell's robot, ft and tracker it publishes. ``hold_cycles``: the robot's command watchdog
@@ -56,12 +56,14 @@ class SimNode:
     def __init__(self, session: zenoh.Session, sim: SimCell, cell: str = "ronaf", recorder: Recorder | None = None,
                  ft_enabled=None, ft_latest_only: bool = False, polled: bool = False,
                  wire: WireProfile | None = None, wall_clock: bool | None = None,
-                 sensors: tuple[str, ...] = ("robot", "ft", "tracker"), hold_cycles: int = HOLD_CYCLES) -> None:
+                 sensors: tuple[str, ...] = ("robot", "ft", "tracker"), hold_cycles: int = HOLD_CYCLES,
+                 tracker_enabled=None) -> None:
         warm_up_kernels()  # the cell's stock and feed-direction kernels, before the first period
         self.ft_latest_only = ft_latest_only
         self.session, self.sim, self.cell = session, sim, cell
         self.recorder = recorder
         self.ft_enabled = ft_enabled or (lambda t: True)
+        self.tracker_enabled = tracker_enabled or (lambda t: True)
         unknown = set(sensors) - {"robot", "ft", "tracker"}
         if unknown or not sensors:
             raise RonafValueError(f"sensors: some of robot, ft, tracker, got {sorted(sensors)}")
@@ -119,7 +121,7 @@ class SimNode:
         for i, (suffix, msg) in enumerate(msgs):
             if suffix == "ft/wrench" and (not self.ft_enabled(step.t) or (self.ft_latest_only and i != last_ft)):
                 continue
-            if suffix.split("/", 1)[0] not in self.sensors:
+            if suffix.split("/", 1)[0] not in self.sensors or (suffix.startswith("tracker/") and not self.tracker_enabled(step.t)):
                 continue
             sent = self.port.publish(suffix, msg)
             if sent is not None and self.recorder is not None:

@@ -259,7 +259,7 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
     run = m["variants"]["none"]
     # at wall-clock pace on a machine busy beyond its cores a sample can come 100 ms late: then the
     # stream pauses, naming the stale input, as it would on the real cell (and keeps what it milled)
-    assert run["finished"] or run["stop_reason"] in ("robot_stale", "ft_stale_feed_hold"), run["stop_reason"]
+    assert run["finished"] or run["stop_reason"] in ("robot_stale", "ft_stale_feed_hold", "tracker_silent"), run["stop_reason"]
     # real time: simulated milling time and wall time of the streaming agree (a few seconds of
     # calibration and planning come on top of it)
     assert m["wall_time_s"] > run["milling_time_s"] > 0.5

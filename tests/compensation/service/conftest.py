@@ -40,10 +40,11 @@ def plans(tmp_path_factory, disc_stl, disc_plan_dir):
     return d
 
 
-# A process test's cell on a machine shared with other tests: the operator's heartbeat may wait
-# longer than the default 0.5 s in a starved process (the timeout itself: test_faults.py and
-# test_streamer.py), and the simulated robot's watchdog waits 25 cycles, not 3.
-BUSY_SAFETY = "\n[safety]\noperator_timeout_ms = 3000\n"
+# A process test's cell on a machine shared with other tests: the operator's heartbeat and the
+# tracker's frames may come later than their defaults allow in a starved process (those limits
+# themselves: test_faults.py and test_streamer.py), and the simulated robot's watchdog waits 25
+# cycles, not 3.
+BUSY_SAFETY = "\n[safety]\noperator_timeout_ms = 3000\ntracker_silent_cycles = 250\n"
 BUSY_SIM = ("--hold-cycles", "25")
 
 

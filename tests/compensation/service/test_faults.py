@@ -202,3 +202,46 @@ def test_a_router_restarted_mid_run_pauses_the_stream_until_the_operator_resumes
     finally:
         for p in procs:
             p.end(signal.SIGKILL, timeout=10)
+
+
+def test_a_recording_is_on_disk_within_its_flush_time_and_a_failing_one_stops_without_stopping_anything(tmp_path):
+    """Messages written more than FLUSH_S ago are in the file's complete chunks (what a SIGKILL
+    leaves); a path that cannot be written is refused at start by name; a write failing mid-run (a
+    full disk) stops the recording, says why, and raises nothing into the stream."""
+    import errno
+
+    from ronaf.compensation.service.recording import FLUSH_S, Recorder, read_recording, recording_in_progress
+    from ronaf.compensation.service.wire import Setpoint, encode
+    from ronaf.models.errors import RonafValueError
+
+    sp = encode(Setpoint(1, 0.5, 3, State.RUNNING, np.zeros(6), np.zeros(3)))
+    rec = Recorder(tmp_path / "run.mcap")
+    for i in range(50):
+        rec.write("ronaf/ronaf/robot/setpoint", sp, i * 0.004)
+    time.sleep(FLUSH_S + 0.1)
+    rec.write("ronaf/ronaf/robot/setpoint", sp, 1.0)  # the first write after FLUSH_S closes the chunk
+    on_disk = list(read_recording(recording_in_progress(tmp_path / "run.mcap"), in_progress=True))
+    assert len(on_disk) == 51
+
+    class Full:
+        def write(self, data):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def flush(self):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def close(self):
+            pass
+
+    rec._f = Full()
+    rec._w._Writer__stream = rec._f  # the disk fills up under the writer
+    time.sleep(FLUSH_S + 0.1)
+    rec.write("ronaf/ronaf/robot/setpoint", sp, 2.0)  # never raises
+    rec.write("ronaf/ronaf/robot/setpoint", sp, 2.004)
+    assert rec.error is not None and "No space left on device" in rec.error and "51 messages are on disk" in rec.error
+    rec.close()
+    (tmp_path / "a_file").write_text("x")
+    with pytest.raises(RonafValueError, match="cannot record to .*a_file/run.mcap"):
+        Recorder(tmp_path / "a_file" / "run.mcap")
+    with pytest.raises(RonafValueError, match="it is a directory"):
+        Recorder(tmp_path)

@@ -188,12 +188,15 @@ def test_service_type_hashes_match_the_generated_code():
     assert dds_type_name("std_srvs/srv/Trigger") == "std_srvs::srv::dds_::Trigger_"
 
 
-def test_a_recording_still_being_written_reads_up_to_its_last_chunk(tmp_path):
+def test_a_recording_still_being_written_reads_up_to_its_last_chunk(tmp_path, monkeypatch):
     """While a run records, only the temporary file exists; it reads as far as its complete chunks
     go, in both encodings; after close the final file holds everything."""
+    from ronaf.compensation.service import recording
     from ronaf.compensation.service.profiles import ros2_channel, ronaf_channel
     from ronaf.compensation.service.recording import CHUNK_SIZE, Recorder, read_recording, recording_in_progress
     from ronaf.compensation.service.wire import Setpoint, encode
+
+    monkeypatch.setattr(recording, "FLUSH_S", 1e9)  # chunks closed by size only here (the time flush: below)
 
     path = tmp_path / "run.mcap"
     ros_key = "0/forward_position_controller/commands/x"

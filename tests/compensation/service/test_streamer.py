@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[3]
 class Cell:
     """Streamer + SimNode on two peer sessions over loopback, ticking in threads."""
 
-    def __init__(self, plan_dir, config=None, drift=None, ft_enabled=None, clock="timer"):
+    def __init__(self, plan_dir, config=None, drift=None, ft_enabled=None, clock="timer", tracker_enabled=None):
         port = free_port()
         self.a = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{port}"]))
         self.b = zenoh.open(make_config(connect=[f"tcp/127.0.0.1:{port}"]))
@@ -43,7 +43,7 @@ class Cell:
         self.sim = sim
         # the robot's watchdog at 100 ms, not 3 cycles: threads on a busy machine miss a few cycles
         # (the watchdog itself: tests/compensation/sim/test_guard.py, and the processes' test)
-        self.node = SimNode(self.b, sim, ft_enabled=ft_enabled, hold_cycles=25)
+        self.node = SimNode(self.b, sim, ft_enabled=ft_enabled, hold_cycles=25, tracker_enabled=tracker_enabled)
         self.streamer = Streamer(self.a, config=config or CorrectorConfig(limits=SafetyLimits(dt=self.plan.dt)), clock=clock)
         self.streamer.load(self.plan)
         self.setpoints, self.status = [], []
@@ -578,3 +578,24 @@ def test_a_silent_operator_pauses_the_run_and_a_start_needs_a_heartbeat(plans):
         assert c.wait_for(lambda: any(s.state == State.RUNNING for s in c.status[k:]), 20)
     finally:
         c.close()
+
+
+@pytest.mark.realtime
+def test_a_dead_tracker_feed_holds_after_its_silence_limit(plans):
+    """With the tracker correction on, the tracker silenced for good: the correction goes off (as
+    for an occlusion, which alone never holds: the realistic world's dry runs), then the stream
+    feed-holds and pauses, named, after tracker_silent_cycles periods on the sensors' clock, never
+    before."""
+    plan = StreamPlan.from_dir(plans / "short")
+    sim = SimCell()
+    X_WD0 = plan.X_WI @ make_pose(np.eye(3), np.array([0.03, 0.02, 0.0]))
+    lim = SafetyLimits(dt=plan.dt)
+    cfg = CorrectorConfig(limits=lim, X_MT=invert_pose(sim.X_TM), X_DI=invert_pose(X_WD0) @ plan.X_WI)
+    t_stop = 1.5
+    c = Cell(plans / "short", config=cfg, tracker_enabled=lambda t: t < t_stop)
+    c.run_until(lambda: any(s.state == State.PAUSED for s in c.status), 60)
+    fh = next(s for s in c.status if s.state == State.FEED_HOLD)
+    assert fh.reason == Reason.TRACKER_SILENT and "tracker silent for" in fh.text, [s.text for s in c.status]
+    # the last frame was captured before t_stop (its latency is the cell's, ~15 ms, on top)
+    assert fh.t_source > t_stop + lim.tracker_silent_cycles * lim.dt - 1e-3
+    assert any(s.reason == Reason.TRACKER_STALE for s in c.status)  # the correction went off first (4 frames)
