@@ -52,17 +52,9 @@ def burners(n: int) -> list[subprocess.Popen]:
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=_normal_scheduling) for _ in range(n)]
 
 
-def one_run(plan: Path, seconds: float, realtime: bool, load: int) -> dict:
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    rt_flag = [] if realtime else ["--no-realtime"]
-    hogs = burners(load)
-    serve = subprocess.Popen(["ronaf", "serve", "--listen", ep, "--duration", str(seconds + 25)] + rt_flag,
-                             stderr=subprocess.PIPE, text=True, preexec_fn=_normal_scheduling)
-    time.sleep(3.0)
-    sim = subprocess.Popen(["ronaf", "sim", "--connect", ep, "--plan", str(plan), "--duration", str(seconds + 20)] + rt_flag,
-                           stderr=subprocess.DEVNULL, preexec_fn=_normal_scheduling)
-    rx_settings = RealtimeSettings(priority=60, lock_memory=False, gc_off=False) if realtime else None
+def record_setpoints(session) -> tuple[list, threading.Lock, object]:
+    """Subscribe the setpoints on ``session``: (arrivals as (perf_counter s, state), their lock, the
+    subscriber)."""
     arrivals: list[tuple[float, int]] = []
     lock = threading.Lock()
 
@@ -75,10 +67,24 @@ def one_run(plan: Path, seconds: float, realtime: bool, load: int) -> dict:
         with lock:
             arrivals.append((t, int(m.state)))
 
+    return arrivals, lock, session.declare_subscriber(key("ronaf", "robot", "setpoint"), on_setpoint)
+
+
+def one_run(plan: Path, seconds: float, realtime: bool, load: int) -> dict:
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    rt_flag = [] if realtime else ["--no-realtime"]
+    hogs = burners(load)
+    serve = subprocess.Popen(["ronaf", "serve", "--listen", ep, "--duration", str(seconds + 25)] + rt_flag,
+                             stderr=subprocess.PIPE, text=True, preexec_fn=_normal_scheduling)
+    time.sleep(3.0)
+    sim = subprocess.Popen(["ronaf", "sim", "--connect", ep, "--plan", str(plan), "--duration", str(seconds + 20)] + rt_flag,
+                           stderr=subprocess.DEVNULL, preexec_fn=_normal_scheduling)
+    rx_settings = RealtimeSettings(priority=60, lock_memory=False, gc_off=False) if realtime else None
     s = zenoh.open(make_config(connect=[ep]))
     if rx_settings is not None:
         enter_realtime(rx_settings)  # this process's zenoh threads: the receiver is a real-time controller
-    sub = s.declare_subscriber(key("ronaf", "robot", "setpoint"), on_setpoint)
+    arrivals, lock, sub = record_setpoints(s)
     time.sleep(3.0)
     stream = subprocess.run(["ronaf", "stream", str(plan), "--connect", ep, "--timeout", str(seconds)],
                             stderr=subprocess.DEVNULL, preexec_fn=_normal_scheduling)

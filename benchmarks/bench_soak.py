@@ -29,11 +29,11 @@ import numpy as np
 import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_realtime import DT, _normal_scheduling, burners, free_port  # noqa: E402
+from bench_realtime import DT, _normal_scheduling, burners, free_port, record_setpoints  # noqa: E402
 
 from ronaf.compensation.service.config import make_config  # noqa: E402
 from ronaf.compensation.service.realtime import RealtimeSettings, enter_realtime  # noqa: E402
-from ronaf.compensation.service.wire import State, decode, key  # noqa: E402
+from ronaf.compensation.service.wire import State  # noqa: E402
 
 
 def rss_mb(pid: int) -> float:
@@ -62,21 +62,9 @@ def main() -> int:
             time.sleep(0.2)
         sim = subprocess.Popen(["ronaf", "sim", "--connect", ep, "--plan", str(plan), "--duration", str(seconds + 110)],
                                stderr=subprocess.DEVNULL, preexec_fn=_normal_scheduling)
-        arrivals: list[tuple[float, int]] = []
-        lock = threading.Lock()
-
-        def on_setpoint(sample) -> None:
-            t = time.perf_counter()
-            try:
-                m = decode(sample.payload.to_bytes())
-            except Exception:  # noqa: BLE001
-                return
-            with lock:
-                arrivals.append((t, int(m.state)))
-
         s = zenoh.open(make_config(connect=[ep]))
         enter_realtime(RealtimeSettings(priority=60, lock_memory=False, gc_off=False))
-        sub = s.declare_subscriber(key("ronaf", "robot", "setpoint"), on_setpoint)
+        arrivals, lock, sub = record_setpoints(s)
         time.sleep(3.0)
         hogs = burners(args.load)
         memory: list[tuple[float, float, float]] = []

@@ -206,19 +206,7 @@ class StreamPlan:
         files (if any) are the ones it was made with, else plan.csv and joints.csv; a missing file,
         column or field, a value that is not a number, NaN or inf: FileFormatError naming it."""
         path = Path(path)
-        meta = _read_meta(path)
-        arrays = _arrays_if_intact(path, meta)
-        if arrays is None:
-            for f in PLAN_FILES:
-                if not (path / f).is_file():
-                    raise FileFormatError(f"{path} is not a plan directory: {f} is missing (make one with ronaf plan)")
-            cols, qs, q_names = _read_csv_columns(path)
-        else:
-            cols, qs, q_names = arrays
-        if len(qs["t"]) != len(cols["t"]):
-            raise FileFormatError(_count_fault(path, len(cols["t"]), len(qs["t"])))
-        if len(cols["t"]) < 2:
-            raise FileFormatError(f"{path}: plan.csv has {len(cols['t'])} setpoints; a plan to stream needs at least two")
+        meta, cols, qs, q_names, _ = _plan_columns(path)
         try:
             X_WI = np.asarray(meta["X_WI"], float)
             dt = float(meta["dt"])
@@ -245,6 +233,28 @@ class StreamPlan:
 
 
 _PLAN_COLUMNS = ("t", "x", "y", "z", "x_cmd", "y_cmd", "z_cmd", "fx", "fy", "fz")
+
+
+def _plan_columns(path: Path):
+    """(plan.json, plan columns, joint columns, joint names, the file the joints came from) of a
+    plan directory: plan.npz where it is intact, else the CSV files; as many joint rows as
+    setpoints, two at least, or FileFormatError naming what is wrong."""
+    meta = _read_meta(path)
+    arrays = _arrays_if_intact(path, meta)
+    if arrays is None:
+        for f in PLAN_FILES:
+            if not (path / f).is_file():
+                raise FileFormatError(f"{path} is not a plan directory: {f} is missing (make one with ronaf plan)")
+        cols, qs, q_names = _read_csv_columns(path)
+        qfile = path / "joints.csv"
+    else:
+        (cols, qs, q_names), qfile = arrays, path / ARRAYS
+    n = len(cols["t"])
+    if len(qs["t"]) != n:
+        raise FileFormatError(_count_fault(path, n, len(qs["t"])))
+    if n < 2:
+        raise FileFormatError(f"{path}: plan.csv has {n} setpoints; a plan to stream needs at least two")
+    return meta, cols, qs, q_names, qfile
 
 
 def _read_meta(path: Path) -> dict:
@@ -412,26 +422,12 @@ def _urdf_limits() -> tuple[np.ndarray, np.ndarray]:
 
 def check_plan_dir(path: str | Path, q_limits: tuple[np.ndarray, np.ndarray] | None = None) -> int:
     """Check a plan directory before it is sent or run: readable, every value finite, as many joint
-    rows as setpoints, time rising by the plan's dt, every joint within its limits (``q_limits``: (lo,
+    rows as setpoints, time rising, every joint within its limits (``q_limits``: (lo,
     hi) rad; default the RX90's). A fault is a FileFormatError naming the file and the setpoint's row.
     Returns the number of setpoints."""
     path = Path(path)
-    meta = _read_meta(path)
-    arrays = _arrays_if_intact(path, meta)
-    if arrays is None:
-        for f in PLAN_FILES:
-            if not (path / f).is_file():
-                raise FileFormatError(f"{path} is not a plan directory: {f} is missing (make one with ronaf plan)")
-        cols, qs, q_names = _read_csv_columns(path)
-        qfile = path / "joints.csv"
-    else:
-        cols, qs, q_names = arrays
-        qfile = path / ARRAYS
+    _, cols, qs, q_names, qfile = _plan_columns(path)
     n = len(cols["t"])
-    if len(qs["t"]) != n:
-        raise FileFormatError(_count_fault(path, n, len(qs["t"])))
-    if n < 2:
-        raise FileFormatError(f"{path}: {n} setpoints; a plan to stream needs at least two")
     step = np.diff(cols["t"])
     bad = np.flatnonzero(step <= 0)
     if bad.size:
