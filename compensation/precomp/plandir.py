@@ -287,12 +287,20 @@ def stream_payload(path: str | Path) -> dict[str, bytes]:
     return {f: (path / f).read_bytes() for f in PLAN_FILES}
 
 
+_VERIFIED: set[tuple] = set()  # (plan.npz, size, mtime_ns, sha256) found intact in this process
+
+
 def _intact(path: Path, rec: dict, data: bytes) -> bool:
     """plan.npz's bytes ``data`` are the ones plan.json names, and the CSV files present are unedited:
     their size and modification time as written (an edit changes the time; a copy without its times
     is hashed instead), else their SHA-256 as written."""
-    if _sha256(data) != rec.get("sha256"):
-        return False
+    f = path / ARRAYS
+    seen = (str(f.resolve()), *_stat(f), rec.get("sha256")) if f.is_file() else None
+    if seen is None or seen not in _VERIFIED:
+        if _sha256(data) != rec.get("sha256"):
+            return False
+        if seen is not None:
+            _VERIFIED.add(seen)  # this file, unchanged since: not hashed again in this process
     csv_sha, csv_stat = rec.get("csv_sha256") or {}, rec.get("csv_stat") or {}
     for name in PLAN_FILES[:2]:
         f = path / name

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 import weakref
@@ -14,16 +15,45 @@ import zenoh
 log = logging.getLogger("ronaf.service")
 
 
+class Lateness:
+    """How late a loop's ticks started (s), in constant memory however long it runs: a count per
+    logarithmic bin (BINS_PER_DECADE from 0.1 us to 10 s), the number and the largest. Quantiles are
+    the upper edge of their bin (within 5 %)."""
+
+    BINS_PER_DECADE, LO, DECADES = 50, 1e-7, 8
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(self.BINS_PER_DECADE * self.DECADES + 1, np.int64)
+        self.n, self.max = 0, 0.0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def add(self, late: float) -> None:
+        i = 0 if late <= self.LO else min(int(math.log10(late / self.LO) * self.BINS_PER_DECADE) + 1, len(self.counts) - 1)
+        self.counts[i] += 1
+        self.n += 1
+        if late > self.max:
+            self.max = late
+
+    def quantile(self, q: float) -> float:
+        """The q-quantile (s; 0 when empty)."""
+        if self.n == 0:
+            return 0.0
+        i = int(np.searchsorted(np.cumsum(self.counts), q * self.n))
+        return min(self.LO * 10 ** (i / self.BINS_PER_DECADE), self.max)
+
+
 @dataclass
 class Stats:
     ticks: int = 0
     sent: int = 0
     refused: int = 0
     deadline_misses: int = 0
-    lateness: list = field(default_factory=list)
+    lateness: Lateness = field(default_factory=Lateness)
     # the same while a plan runs (the streamer: RUNNING, HOLD, FEED_HOLD, RETRACT), where a late tick matters
     run_deadline_misses: int = 0
-    run_lateness: list = field(default_factory=list)
+    run_lateness: Lateness = field(default_factory=Lateness)
     rejected: dict = field(default_factory=dict)
 
 
@@ -42,10 +72,10 @@ def run_periodic(fn, stop: threading.Event, dt: float, stats: Stats, housekeepin
                 break
             time.sleep(rest - 0.001 if rest > 0.0015 else 0.0)  # coarse sleep, then yield until the deadline
         late = time.perf_counter() - deadline
-        stats.lateness.append(late)
+        stats.lateness.add(late)
         running = active is not None and active()
         if running:
-            stats.run_lateness.append(late)
+            stats.run_lateness.add(late)
         if late > dt / 2:
             stats.deadline_misses += 1
             stats.run_deadline_misses += running
@@ -90,9 +120,8 @@ def lateness_summary(stats: Stats) -> dict:
     """Ticks, deadline misses and lateness (us) over the whole loop, and (``run_*``) over the ticks
     while a plan ran."""
     out = {}
-    for prefix, lateness, misses in (("", stats.lateness, stats.deadline_misses), ("run_", stats.run_lateness, stats.run_deadline_misses)):
-        lat = np.array(lateness) if lateness else np.zeros(1)
-        out |= {f"{prefix}ticks": len(lateness), f"{prefix}deadline_misses": misses,
-                f"{prefix}late_p50_us": float(np.percentile(lat, 50) * 1e6), f"{prefix}late_p99_us": float(np.percentile(lat, 99) * 1e6),
-                f"{prefix}late_max_us": float(lat.max() * 1e6)}
+    for prefix, lat, misses in (("", stats.lateness, stats.deadline_misses), ("run_", stats.run_lateness, stats.run_deadline_misses)):
+        out |= {f"{prefix}ticks": len(lat), f"{prefix}deadline_misses": misses,
+                f"{prefix}late_p50_us": lat.quantile(0.5) * 1e6, f"{prefix}late_p99_us": lat.quantile(0.99) * 1e6,
+                f"{prefix}late_max_us": lat.max * 1e6}
     return out

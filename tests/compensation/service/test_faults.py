@@ -245,3 +245,18 @@ def test_a_recording_is_on_disk_within_its_flush_time_and_a_failing_one_stops_wi
         Recorder(tmp_path / "a_file" / "run.mcap")
     with pytest.raises(RonafValueError, match="it is a directory"):
         Recorder(tmp_path)
+
+
+def test_tick_lateness_is_kept_in_constant_memory_with_its_quantiles():
+    """A loop's lateness over a long run (half an hour is 450 000 ticks) in a fixed histogram: its
+    median and 99th percentile within the bins' 5 %, its maximum exact."""
+    from ronaf.compensation.service.loop import Lateness
+
+    x = np.random.default_rng(3).lognormal(np.log(20e-6), 1.0, 200_000)
+    lat = Lateness()
+    size = lat.counts.nbytes
+    for v in x:
+        lat.add(float(v))
+    assert lat.counts.nbytes == size and len(lat) == len(x) and lat.max == x.max()
+    for q in (0.5, 0.99):
+        assert np.percentile(x, 100 * q) <= lat.quantile(q) <= 1.05 * np.percentile(x, 100 * q)
