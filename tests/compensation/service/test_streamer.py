@@ -596,6 +596,8 @@ def test_a_dead_tracker_feed_holds_after_its_silence_limit(plans):
     c.run_until(lambda: any(s.state == State.PAUSED for s in c.status), 60)
     fh = next(s for s in c.status if s.state == State.FEED_HOLD)
     assert fh.reason == Reason.TRACKER_SILENT and "tracker silent for" in fh.text, [s.text for s in c.status]
-    # the last frame was captured before t_stop (its latency is the cell's, ~15 ms, on top)
-    assert fh.t_source > t_stop + lim.tracker_silent_cycles * lim.dt - 1e-3
+    # never before the limit: the newest frame (captured before t_stop, sent after the tracker's
+    # latency) older than tracker_silent_cycles whole periods
+    age = float(fh.text.split("silent for ")[1].split(" ms")[0]) * 1e-3
+    assert age > lim.tracker_silent_cycles * lim.dt and fh.t_source - age < t_stop
     assert any(s.reason == Reason.TRACKER_STALE for s in c.status)  # the correction went off first (4 frames)
