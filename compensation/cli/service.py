@@ -333,18 +333,13 @@ def run_stream(args) -> int:
     message, or the start service on ros2), follow the status until the run ends; the operator's
     heartbeat all the while. With --resume: resume the paused run and follow it."""
     from ronaf.compensation.cli.configfile import read_config
-    from ronaf.compensation.service.plans import pack_plan
     from ronaf.compensation.service.wire import key
 
     if (args.plan is None) != args.resume:
         raise RonafValueError("give a PLAN_DIR to stream, or --resume to go on with the paused run (not both)")
     cfg = read_config(args.config) if args.config else {}
     wire = wire_profile(args, cfg)
-    if args.plan is not None:
-        from ronaf.compensation.precomp.plandir import check_plan_dir
-
-        check_plan_dir(args.plan)  # a truncated file, a NaN, a joint beyond its limit: named here, in the user's files
-    data = pack_plan(args.plan) if args.plan is not None else b""
+    data = _checked_payload(args.plan) if args.plan is not None else b""
     s = _session(args)
     from ronaf.compensation.service.heartbeat import Heartbeat
 
@@ -383,6 +378,20 @@ def run_stream(args) -> int:
     finally:
         beat.stop()
         s.close()
+
+
+def _checked_payload(plan: Path) -> bytes:
+    """The plan directory packed for the run queryable, checked first where the user may have put a
+    fault: plan.npz as ``ronaf plan`` wrote it (its SHA-256 that of plan.json) goes as it is (the
+    streamer checks the joint limits on load); CSV files (edited, or made elsewhere) are checked
+    here, so a truncated file, a NaN or a joint beyond its limit is named in the user's own files."""
+    from ronaf.compensation.precomp.plandir import ARRAYS, check_plan_dir, stream_payload
+    from ronaf.compensation.service.plans import pack_files
+
+    files = stream_payload(plan)
+    if ARRAYS not in files:
+        check_plan_dir(plan)
+    return pack_files(files)
 
 
 class _StreamClient:

@@ -22,6 +22,11 @@ def pack_plan(plan_dir: str | Path, whole: bool = False) -> bytes:
     files = stream_payload(plan_dir)
     if whole:
         files = {n: files[n] if n in files else (plan_dir / n).read_bytes() for n in PACKABLE if (plan_dir / n).is_file()}
+    return pack_files(files)
+
+
+def pack_files(files: dict[str, bytes]) -> bytes:
+    """Files by name as one uncompressed zip."""
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", zipfile.ZIP_STORED) as z:
         for name, data in files.items():

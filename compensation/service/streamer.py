@@ -340,9 +340,8 @@ class Streamer:
         if self.on_load is not None:
             self.on_load(plan)
         # the plan and the corrector live for the whole run: move them out of the cyclic collector's
-        # reach, so its full scans during the run stay short; what the last load froze (the plan
-        # before, with its cycles) is given back to the collector first, or every load would keep one
-        gc.unfreeze()
+        # reach, so its full scans during the run stay short (the plan before is freed by its
+        # reference count, frozen or not: it is in no cycle)
         gc.collect()
         gc.freeze()
 

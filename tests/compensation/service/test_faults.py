@@ -260,3 +260,23 @@ def test_tick_lateness_is_kept_in_constant_memory_with_its_quantiles():
     assert lat.counts.nbytes == size and len(lat) == len(x) and lat.max == x.max()
     for q in (0.5, 0.99):
         assert np.percentile(x, 100 * q) <= lat.quantile(q) <= 1.05 * np.percentile(x, 100 * q)
+
+
+def test_a_plan_replaced_in_the_streamer_is_freed(plans):
+    """Loading one plan after another keeps one: the plan and corrector before are freed (load
+    freezes what lives, for short collector scans; the replaced ones are in no cycle)."""
+    import weakref
+
+    from ronaf.compensation.precomp.plandir import StreamPlan
+    from ronaf.compensation.service.streamer import Streamer
+
+    s = zenoh.open(make_config(listen=[f"tcp/127.0.0.1:{free_port()}"]))
+    st = Streamer(s)
+    try:
+        st.load(StreamPlan.from_dir(plans / "short"))
+        old = weakref.ref(st.corrector), weakref.ref(st.plan)
+        st.load(StreamPlan.from_dir(plans / "short"))
+        assert old[0]() is None and old[1]() is None
+    finally:
+        st.close()
+        s.close()
