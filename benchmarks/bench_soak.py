@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -85,7 +86,10 @@ def main() -> int:
             t0 = time.perf_counter()
             r = subprocess.run(["ronaf", "stream", str(plan), "--connect", ep, "--timeout", str(max(left, 5.0))],
                                stderr=subprocess.PIPE, text=True, preexec_fn=_normal_scheduling)
-            outcome = [x for x in r.stderr.replace("\r", "\n").splitlines() if x.startswith("outcome")]
+            said = [x for x in r.stderr.replace("\r", "\n").splitlines() if x.strip() and not x.startswith("streaming")]
+            outcome = [x for x in said if x.startswith("outcome")]
+            if r.returncode != 0 and not any("stop requested" in x for x in said):
+                print("  ronaf stream said: " + " | ".join(said[-6:]), flush=True)
             with lock:
                 a = np.array([x for x in arrivals if x[0] >= t0])
             run = a[a[:, 1] == int(State.RUNNING)] if len(a) else np.zeros((0, 2))
@@ -99,8 +103,10 @@ def main() -> int:
             h.kill()
         sub.undeclare()
         s.close()
-        sim.wait(timeout=300)
-        serve.wait(timeout=300)
+        for p in (sim, serve):  # Ctrl-C: serve prints its figures as it ends
+            p.send_signal(signal.SIGINT)
+        sim.wait(timeout=120)
+        serve.wait(timeout=120)
         log.seek(0)
         stats = json.loads([ln for ln in log.read().splitlines() if ln.startswith("{")][-1])
         log.close()
