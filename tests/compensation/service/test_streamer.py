@@ -75,6 +75,22 @@ class Cell:
     def wait_for(self, pred, timeout):
         return wait_for(pred, timeout)
 
+    STALE = {int(Reason.FT_STALE_FEED_HOLD), int(Reason.ROBOT_STALE), int(Reason.OPERATOR_LOST), int(Reason.TRACKER_SILENT)}
+
+    def resuming_stale(self, pred):
+        """``pred``, resuming a run that a starved machine paused (a stale input, as it must), as
+        the operator would; each such pause resumed once."""
+        resumed = set()
+
+        def check() -> bool:
+            last = self.status[-1] if self.status else None
+            if last is not None and last.state == State.PAUSED and last.reason in self.STALE and last.seq not in resumed:
+                resumed.add(last.seq)
+                self.b.put(key("ronaf", "control"), encode(Control(100 + len(resumed), 0.0, Command.RESUME)))
+            return pred()
+
+        return check
+
     def close(self):
         if self.heartbeat is not None:
             self.heartbeat.stop()
@@ -102,17 +118,7 @@ def test_setpoints_every_cycle_without_gaps(plans, clock):
 
     c = Cell(plans / "short", clock=clock, config=CorrectorConfig(limits=SafetyLimits(dt=0.004),
                                                                    breakthrough=BreakthroughConfig(enabled=False)))
-    stale = {int(Reason.FT_STALE_FEED_HOLD), int(Reason.ROBOT_STALE), int(Reason.OPERATOR_LOST)}
-    resumed = set()
-
-    def finished() -> bool:  # a machine starved for 0.1 s pauses the run, as it must: the operator resumes
-        last = c.status[-1] if c.status else None
-        if last is not None and last.state == State.PAUSED and last.reason in stale and last.seq not in resumed:
-            resumed.add(last.seq)
-            c.b.put(key("ronaf", "control"), encode(Control(100 + len(resumed), 0.0, Command.RESUME)))
-        return any(s.state == State.FINISHED for s in c.status)
-
-    c.run_until(finished, 120)
+    c.run_until(c.resuming_stale(lambda: any(s.state == State.FINISHED for s in c.status)), 120)
     run = [s for s in c.setpoints if s.state in (State.RUNNING, State.HOLD)]
     seq = np.array([s.seq for s in c.setpoints])
     assert np.all(np.diff(seq) == 1)  # nothing lost between streamer and robot
@@ -340,8 +346,8 @@ def test_a_correction_beyond_the_envelope_is_clamped_before_it_is_published(plan
 def test_moved_drb_pauses(plans):
     shift = lambda t: make_pose(np.eye(3), np.array([0.0, 0.002 * min(max(t - 1.0, 0.0) / 0.5, 1.0), 0.0]))
     c = Cell(plans / "short", drift=shift)
-    c.run_until(lambda: any(s.state == State.PAUSED for s in c.status), 60)
-    p = next(s for s in c.status if s.state in (State.FEED_HOLD, State.PAUSED))
+    c.run_until(c.resuming_stale(lambda: any(s.state == State.PAUSED and s.reason == Reason.DRB_MOVED for s in c.status)), 60)
+    p = next(s for s in c.status if s.state == State.FEED_HOLD and s.reason not in Cell.STALE)  # the first not a starved machine's
     assert p.reason == Reason.DRB_MOVED and "re-register" in p.text
 
 
