@@ -74,11 +74,5 @@ def _check_wire(cfg: dict) -> None:
 
 def _check_realtime(cfg: dict) -> None:
     from ronaf.compensation.service.realtime import RealtimeSettings
-    from ronaf.models.errors import checked_value
 
-    table = dict(cfg["realtime"])
-    unknown = set(table) - {"priority", "lock_memory", "gc_off"}
-    if unknown:
-        raise RonafValueError(f"[realtime]: unknown keys {sorted(unknown)} (known: priority, lock_memory, gc_off)")
-    types = {f.name: f.type for f in RealtimeSettings.__dataclass_fields__.values()}
-    RealtimeSettings(**{k: checked_value("realtime", k, v, types[k]) for k, v in table.items()})
+    RealtimeSettings.from_table(dict(cfg["realtime"]))

@@ -86,12 +86,9 @@ def realtime_settings(args, cfg: dict):
     if getattr(args, "no_realtime", False):
         return RealtimeSettings.off()
     table = dict(cfg.get("realtime", {}))
-    unknown = set(table) - {"priority", "lock_memory", "gc_off"}
-    if unknown:
-        raise RonafValueError(f"[realtime]: unknown keys {sorted(unknown)} (known: priority, lock_memory, gc_off)")
     if getattr(args, "realtime_priority", None) is not None:
         table["priority"] = args.realtime_priority
-    return RealtimeSettings(**table)
+    return RealtimeSettings.from_table(table)
 
 
 def _print_realtime(verdicts: dict) -> None:

@@ -41,6 +41,17 @@ class RealtimeSettings:
             raise RonafValueError(f"real-time priority must be 1-99 (or off), got {self.priority}")
 
     @classmethod
+    def from_table(cls, table: dict) -> "RealtimeSettings":
+        """The settings of a config's [realtime] table: unknown keys and wrong types named."""
+        from ronaf.models.errors import checked_value
+
+        unknown = set(table) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise RonafValueError(f"[realtime]: unknown keys {sorted(unknown)} (known: {', '.join(cls.__dataclass_fields__)})")
+        types = {k: f.type for k, f in cls.__dataclass_fields__.items()}
+        return cls(**{k: checked_value("realtime", k, v, types[k]) for k, v in table.items()})
+
+    @classmethod
     def off(cls) -> "RealtimeSettings":
         return cls(priority=None, lock_memory=False, gc_off=False)
 

@@ -212,25 +212,27 @@ class Streamer:
     def _say_gap(self, gap: float) -> None:
         """The robot's state came back after a gap (a lost link, a restarted router): counted, logged
         and said on the status; a run it paused goes on only on the operator's resume."""
-        corr, t = self.corrector, self.sensor_now()
+        corr = self.corrector
         if corr is None or self._closing or corr.state.mode in (State.IDLE, State.FINISHED, State.STOPPED):
             return  # no run it could have disturbed: counted only
         text = (f"robot state back after {gap * 1e3:.0f} ms without it (gap {len(self.link_gaps)} of this streamer); "
                 "a paused run goes on from where the robot stands on resume")
         log.warning(text)
-        with self._tick_lock:
-            if not self._closing:
-                self._publish(Status(self._seq.next("status"), t or 0.0, corr.state.mode, 0, corr.state.index, text), t or 0.0)
+        self._say_between_cycles(text)
 
     def _say_refusal(self, command: Command, why: str) -> None:
         """A refused command said on the status (its state unchanged), for the client that sent it."""
+        self._say_between_cycles(f"{command.name.lower()} refused: {why}")
+
+    def _say_between_cycles(self, text: str) -> None:
+        """A status from outside the cycle (a callback's thread): the state as it is, no reason; between
+        two cycles' puts (zenoh's publisher is not to be used from two threads), never once closing."""
         corr, t = self.corrector, self.sensor_now()
-        if corr is None or self._closing:
+        if corr is None:
             return
-        st = corr.state
         with self._tick_lock:
-            self._publish(Status(self._seq.next("status"), t or 0.0, st.mode, 0, st.index,
-                                 f"{command.name.lower()} refused: {why}"), t or 0.0)
+            if not self._closing:
+                self._publish(Status(self._seq.next("status"), t or 0.0, corr.state.mode, 0, corr.state.index, text), t or 0.0)
 
     def _checked_command(self, command: Command) -> Command | None:
         """The command to queue: None when it is a start the profile refuses."""
