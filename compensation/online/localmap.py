@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ronaf.models.jit import njit, warms_up
-from ronaf.models.milling import HeightMap, ball_cells, chord
+from ronaf.models.milling import TILE_SHIFT, HeightMap, ball_cells, chord, live_tiles, tile_max, tile_refresh, tile_runs
 
 MAP_RES = 0.1e-3  # m: the map's cell
 
@@ -28,14 +28,20 @@ class LocalMap:
     """The map's grids (nx, ny) over [x0, x0 + nx res) x [y0, y0 + ny res) in I: ``surface`` (the
     milled surface, m), ``force`` (N; 0 where nothing was cut) and ``index`` of the last cut in each
     cell (NaN where none was measured), ``breach`` (cells of a breakthrough region), ``changed`` (lowered since the last
-    ``take_changes``)."""
+    ``take_changes``); ``tiles`` the surface's tile grid (``models.milling.tile_max``: the cut skips the
+    blocks a ball cannot reach)."""
 
     surface: HeightMap
     force: np.ndarray
     index: np.ndarray
     breach: np.ndarray
     changed: np.ndarray
-    breaches: list = field(default_factory=list)  # (x, y, z of the ball's bottom (m, I), radius m) of each region
+    breaches: list = field(default_factory=list)
+    tiles: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.tiles is None:
+            self.tiles = tile_max(self.surface.h)  # (x, y, z of the ball's bottom (m, I), radius m) of each region
 
     @classmethod
     def over(cls, p_I: np.ndarray, r: float, res: float = MAP_RES) -> "LocalMap":
@@ -48,7 +54,7 @@ class LocalMap:
         """The ball of radius r (m) at p_I (m, I) cut what lies above it: lower the surface there
         and keep ``force`` (N) and ``index`` in the cells lowered. Returns how many cells were."""
         s = self.surface
-        return map_ball(s.h, self.force, self.index, self.changed, s.x0, s.y0, s.res, float(p_I[0]), float(p_I[1]),
+        return map_ball(s.h, self.tiles, self.force, self.index, self.changed, s.x0, s.y0, s.res, float(p_I[0]), float(p_I[1]),
                         float(p_I[2]), r, force, index)
 
     def mark(self, p_I: np.ndarray, bottom_z: float, radius: float) -> None:
@@ -136,31 +142,45 @@ def save_picture(m: dict[str, np.ndarray], path: str | Path, title: str = "local
 
 # ---------------------------------------------------------------- compiled
 @njit(cache=True, fastmath={"contract", "arcp", "afn", "reassoc"})  # no nnan: the index may be NaN
-def map_ball(h: np.ndarray, force: np.ndarray, index: np.ndarray, changed: np.ndarray, x0: float, y0: float, res: float,
-             cx: float, cy: float, cz: float, r: float, f: float, idx: float) -> int:
+def map_ball(h: np.ndarray, tm: np.ndarray, force: np.ndarray, index: np.ndarray, changed: np.ndarray, x0: float, y0: float,
+             res: float, cx: float, cy: float, cz: float, r: float, f: float, idx: float) -> int:
     """Lower h under a ball of radius r at (cx, cy, cz) (m; cell (i, j) at x0 + i res, y0 + j res),
     writing f and idx into the cells lowered and flagging them in ``changed``; how many were. The
-    ball's footprint row by row (``models.milling.chord``), each row one vectorised loop of selects."""
+    ball's footprint row by row (``models.milling.chord``), in the blocks of the tile grid tm
+    (``models.milling.tile_max`` of h, kept here) the ball can reach, each run one vectorised loop
+    of selects."""
     if cz - r >= 0.0:
         return 0
     nx, ny = h.shape
-    i0, i1, _, _ = ball_cells(nx, ny, x0, y0, res, cx, cy, r)
+    i0, i1, jA, jB = ball_cells(nx, ny, x0, y0, res, cx, cy, r)
+    if i1 <= i0 or jB <= jA:
+        return 0
+    b0, b1 = jA >> TILE_SHIFT, ((jB - 1) >> TILE_SHIFT) + 1
+    live = np.empty(b1 - b0, np.bool_)
+    runs = np.empty((b1 - b0 + 1, 2), np.int64)
     r2, n = r * r, 0
-    for i in range(i0, i1):
-        dx = x0 + res * i - cx
-        w2 = r2 - dx * dx
-        j0, j1 = chord(ny, y0, res, cy, w2)
-        hr, fr, ir, cr = h[i], force[i], index[i], changed[i]
-        for j in range(j0, j1):
-            dy = y0 + res * j - cy
-            s = w2 - dy * dy
-            zb = cz - np.sqrt(max(s, 0.0))
-            low = s > 0.0 and zb < hr[j]
-            hr[j] = zb if low else hr[j]
-            fr[j] = f if low else fr[j]
-            ir[j] = idx if low else ir[j]
-            cr[j] = cr[j] or low
-            n += 1 if low else 0
+    for a in range(i0 >> TILE_SHIFT, ((i1 - 1) >> TILE_SHIFT) + 1):
+        if not live_tiles(tm, a, b0, b1, x0, y0, res, cx, cx, cy, cy, cz, r2, live):
+            continue
+        for i in range(max(i0, a << TILE_SHIFT), min(i1, (a + 1) << TILE_SHIFT)):
+            dx = x0 + res * i - cx
+            w2 = r2 - dx * dx
+            j0, j1 = chord(ny, y0, res, cy, w2)
+            hr, fr, ir, cr = h[i], force[i], index[i], changed[i]
+            for k in range(tile_runs(j0, j1, live, b0, runs)):
+                for j in range(runs[k, 0], runs[k, 1]):
+                    dy = y0 + res * j - cy
+                    s = w2 - dy * dy
+                    zb = cz - np.sqrt(max(s, 0.0))
+                    low = s > 0.0 and zb < hr[j]
+                    hr[j] = zb if low else hr[j]
+                    fr[j] = f if low else fr[j]
+                    ir[j] = idx if low else ir[j]
+                    cr[j] = cr[j] or low
+                    n += 1 if low else 0
+        for b in range(b0, b1):
+            if live[b - b0]:
+                tile_refresh(h, tm, a, b)
     return n
 
 
@@ -183,5 +203,5 @@ def mark_disc(breach: np.ndarray, changed: np.ndarray, x0: float, y0: float, res
 @warms_up
 def _warm_up() -> None:
     z = np.zeros((4, 4))
-    map_ball(z, z.copy(), z.copy(), np.zeros((4, 4), np.bool_), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0, 2e-4, 1.0, 1.0)
+    map_ball(z, tile_max(z), z.copy(), z.copy(), np.zeros((4, 4), np.bool_), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0, 2e-4, 1.0, 1.0)
     mark_disc(np.zeros((4, 4), np.bool_), np.zeros((4, 4), np.bool_), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 2e-4)

@@ -121,7 +121,7 @@ class PlanArrays(NamedTuple):
     where the plan stands still), the largest planned |F| over the feed override's look-ahead
     F_ahead (n,; N), where the breakthrough detector may watch (n,), the lift over excluded regions
     (n,; m, along the tool axis); the envelope's grid; the local map's grids (online.localmap) and
-    its origin and cell (m)."""
+    its origin and cell (m); map_tm the surface's tile grid (models.milling.tile_max)."""
 
     p_I: np.ndarray
     p_cmd_W: np.ndarray
@@ -132,6 +132,7 @@ class PlanArrays(NamedTuple):
     lift: np.ndarray
     envelope: EnvelopeGrid
     map_h: np.ndarray
+    map_tm: np.ndarray
     map_force: np.ndarray
     map_index: np.ndarray
     map_breach: np.ndarray

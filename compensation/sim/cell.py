@@ -32,7 +32,7 @@ from ronaf.compensation.sim.step import (BODIES, CELL_DTYPE, CellRecords, Stock,
 from ronaf.compensation.sim.tracker import DRAWS, MAX_BODIES, SimTracker, TrackerConfig, TrackerFrame, frames_per_cycle
 from ronaf.models.errors import RonafValueError
 from ronaf.models.jit import warms_up
-from ronaf.models.milling import CuttingForceModel, HeightMap
+from ronaf.models.milling import CuttingForceModel, HeightMap, tile_max
 from ronaf.models.robot import Robot, invert_pose, make_pose, rot_z
 from ronaf.models.stiffness import ComplianceModel, JointStiffness
 
@@ -238,7 +238,7 @@ class SimCell:
                         o["deflection"].copy())
 
 
-_NO_STOCK = Stock(np.zeros((1, 1)), np.ones((1, 1)), np.full((1, 1), -1.0), np.array([0.0, 0.0, 1e-4]))
+_NO_STOCK = Stock(np.zeros((1, 1)), np.full((1, 1), -np.inf), np.ones((1, 1)), np.full((1, 1), -1.0), np.array([0.0, 0.0, 1e-4]))
 
 
 class PathForce:
@@ -323,10 +323,13 @@ class MillingForce:
             r[k] = v
         r["X_DI"] = np.asarray(X_DI, float)
         r["u"] = (0.0, 0.0, -1.0)
+        self._tiles: tuple[np.ndarray, np.ndarray] | None = None
 
     def stock_arrays(self) -> Stock:
         s = self.stock
-        return Stock(s.h, self.density, self.inner, np.array([s.x0, s.y0, s.res]))
+        if self._tiles is None or self._tiles[0] is not s.h:  # a new height map (the cut only lowers one)
+            self._tiles = (s.h, tile_max(s.h))
+        return Stock(s.h, self._tiles[1], self.density, self.inner, np.array([s.x0, s.y0, s.res]))
 
     @property
     def unsettled(self) -> int:
@@ -360,15 +363,15 @@ class MillingForce:
         s = self.stock_arrays()
         X_WI = (np.eye(4) if X_WD is None else np.asarray(X_WD, float)) @ self.record[0]["X_DI"]
         has_C = C_W is not None
-        return milling_force(self.record[0], s.h, s.rho, s.zin, s.grid[0], s.grid[1], s.grid[2], X_WI,
+        return milling_force(self.record[0], s.h, s.tm, s.rho, s.zin, s.grid[0], s.grid[1], s.grid[2], X_WI,
                              np.asarray(X_WT, float)[:3, 3].copy(), np.asarray(p_WT, float), np.asarray(C_W, float)
                              if has_C else np.zeros((3, 3)), has_C)
 
     def moved(self, t: float, p_WT: np.ndarray, X_WD: np.ndarray | None = None) -> None:
         """Cut the stock where the burr centre really was (W, m)."""
-        s = self.stock
+        s = self.stock_arrays()
         X_WI = (np.eye(4) if X_WD is None else np.asarray(X_WD, float)) @ self.record[0]["X_DI"]
-        milling_moved(self.record[0], s.h, s.x0, s.y0, s.res, X_WI, np.asarray(p_WT, float))
+        milling_moved(self.record[0], s.h, s.tm, s.grid[0], s.grid[1], s.grid[2], X_WI, np.asarray(p_WT, float))
 
 
 @warms_up

@@ -13,7 +13,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ronaf.models.jit import njit, warms_up
-from ronaf.models.milling import ball_cut, ball_lower, ball_removal, ball_removals4
+from ronaf.models.milling import ball_removal, tile_max, tiled_lower, tiled_removal, tiled_removals4
 from ronaf.models.poses import mtv, mv
 
 
@@ -198,17 +198,17 @@ def ball_weighted(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0
 
 
 @njit(cache=True)
-def _volume(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, c: np.ndarray, mat) -> float:
-    if mat.layered > 0.0:
-        return ball_weighted(h, rho, zin, x0, y0, res, c[0], c[1], c[2], mat.tool_radius, mat.t_cort, mat.rho_canc, mat.t_in,
-                             mat.rho_soft)
-    return ball_cut(h, x0, y0, res, c[0], c[1], c[2], mat.tool_radius, False)
+def _volume(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, c: np.ndarray,
+            mat) -> float:
+    return tiled_removal(h, tm, rho, zin, x0, y0, res, c[0], c[1], c[2], mat.tool_radius, False, mat.layered > 0.0, mat.t_cort,
+                         mat.rho_canc, mat.t_in, mat.rho_soft)
 
 
 @njit(cache=True)
-def _probes(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray, u: np.ndarray,
-            probe: float, mat):
-    """The stock a ball at p meets, probed in one pass over the cells (``ball_removals4``): (the stock it removes here,
+def _probes(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, p: np.ndarray,
+            u: np.ndarray, probe: float, mat):
+    """The stock a ball at p meets, probed in one pass over the cells (``tiled_removals4``; tm the
+    height map's ``tile_max``): (the stock it removes here,
     the cross-section a step ``probe`` along u would cut (m^2), the wall-normal force per unit of
     feed force (I, dimensionless): k_radial times the imbalance of the bone either side of the feed,
     pushing the burr away from the side that holds more; zero in a slot, and for a vertical feed))."""
@@ -217,7 +217,7 @@ def _probes(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: floa
     C = np.empty((4, 3))
     for i in range(3):
         C[0, i], C[1, i], C[2, i], C[3, i] = p[i], p[i] + probe * u[i], p[i] + probe * wl[i], p[i] - probe * wl[i]
-    here, ahead, left, right = ball_removals4(h, rho, zin, x0, y0, res, C, mat.tool_radius, mat.layered > 0.0, mat.t_cort,
+    here, ahead, left, right = tiled_removals4(h, tm, rho, zin, x0, y0, res, C, mat.tool_radius, mat.layered > 0.0, mat.t_cort,
                                               mat.rho_canc, mat.t_in, mat.rho_soft)
     rv = np.zeros(3)
     a_l, a_r = max(left - here, 0.0), max(right - here, 0.0)
@@ -229,7 +229,7 @@ def _probes(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: floa
 
 
 @njit(cache=True)
-def milling_period(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, n: np.ndarray, p: np.ndarray,
+def milling_period(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, n: np.ndarray, p: np.ndarray,
                    p_act: np.ndarray, has_p_act: bool, C: np.ndarray, has_C: bool, u_prev: np.ndarray, f_prev: float,
                    drive: np.ndarray, mat: np.ndarray, dt: float, probe: float, f_turn: float, iterations: int):
     """One period of sim.cell.MillingForce (frame I, SI): the feed direction u and the feed force f
@@ -244,7 +244,7 @@ def milling_period(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y
     here, the engagement along u_prev and the radial force are probed in one pass (``_probes``); the
     engagement is probed again along u where u turns by more than ~2 degrees from it."""
     k_axial = mat.k_axial
-    here, A, rv = _probes(h, rho, zin, x0, y0, res, p, u_prev, probe, mat)
+    here, A, rv = _probes(h, tm, rho, zin, x0, y0, res, p, u_prev, probe, mat)
     f, f_ax, u = f_prev, f_prev * _axial_part(u_prev, k_axial), u_prev
     u1, u_A = u_prev, u_prev
     f1, A1 = 0.0, 0.0
@@ -253,7 +253,7 @@ def milling_period(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y
         if f_prev > f_turn and u[0] * u_prev[0] + u[1] * u_prev[1] + u[2] * u_prev[2] < 0.5:
             u = u_prev  # a loaded burr sits against the stock: the arm backing off unloads it, not turns it
         if u[0] * u_A[0] + u[1] * u_A[1] + u[2] * u_A[2] < 0.9994:
-            A, u_A = max(_volume(h, rho, zin, x0, y0, res, p + probe * u, mat) - here, 0.0) / probe, u
+            A, u_A = max(_volume(h, tm, rho, zin, x0, y0, res, p + probe * u, mat) - here, 0.0) / probe, u
         # a burr whose step would go back against its cut at this force is not pressing into the
         # stock: the force is at most what the spring holds with the burr at rest (lambda = 0)
         f_new = min(_feed_force_end(u, drive, C, has_C, A, f_prev, dt, mat, rv), f_hold)
@@ -269,7 +269,7 @@ def milling_period(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y
 
 
 @njit(cache=True)
-def milling_period_W(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, n_W: np.ndarray,
+def milling_period_W(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, n_W: np.ndarray,
                      p_W: np.ndarray, p_act: np.ndarray, has_p_act: bool, C_W: np.ndarray, has_C: bool,
                      u_prev: np.ndarray, f_prev: float, n_last: np.ndarray, mat: np.ndarray, dt: float, probe: float,
                      f_turn: float, iterations: int):
@@ -290,7 +290,7 @@ def milling_period_W(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float,
                     for m in range(3):
                         acc += X_WI[k, i] * C_W[k, m] * X_WI[m, j]
                 C[i, j] = acc
-    u, f, A, settled, rv = milling_period(h, rho, zin, x0, y0, res, n, p, p_act, has_p_act, C, has_C, u_prev, f_prev,
+    u, f, A, settled, rv = milling_period(h, tm, rho, zin, x0, y0, res, n, p, p_act, has_p_act, C, has_C, u_prev, f_prev,
                                           n - n_last, mat, dt, probe, f_turn, iterations)
     F = np.zeros(3)
     if A > 1e-12:
@@ -321,17 +321,18 @@ def _to_I(X_WI: np.ndarray, p_W: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def milling_force(m, h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray,
+def milling_force(m, h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray,
                   n_W: np.ndarray, p_W: np.ndarray, C_W: np.ndarray, has_C: bool) -> np.ndarray:
     """The true cutting force (N, W) of one period (sim.cell.MillingForce): n_W the undeflected burr
     centre, p_W where it is estimated to be, C_W the arm's compliance (m/N, W), X_WI the implant frame
-    this period; the contact state carried in the record m (MILL_DTYPE)."""
+    this period; the contact state carried in the record m (MILL_DTYPE); tm the tile grid of the
+    height map h (``models.milling.tile_max``), kept by ``milling_moved``."""
     if not m.has_last:
         m.last[:] = _to_I(X_WI, n_W)
         m.has_last = True
         return np.zeros(3)
     C = C_W if has_C else np.zeros((3, 3))
-    F, n_I, u, f, A, settled = milling_period_W(h, rho, zin, x0, y0, res, X_WI, n_W, p_W, m.p_act.copy(), m.has_p, C, has_C,
+    F, n_I, u, f, A, settled = milling_period_W(h, tm, rho, zin, x0, y0, res, X_WI, n_W, p_W, m.p_act.copy(), m.has_p, C, has_C,
                                                 m.u.copy(), m.f, m.last.copy(), m, m.dt, m.probe, m.f_turn, m.iterations)
     m.last[:] = n_I
     m.periods += 1
@@ -343,11 +344,11 @@ def milling_force(m, h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float,
 
 
 @njit(cache=True)
-def milling_moved(m, h: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, p_W: np.ndarray) -> None:
+def milling_moved(m, h: np.ndarray, tm: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, p_W: np.ndarray) -> None:
     """Cut the stock where the burr centre really was (W, m) this period."""
     m.p_act[:] = _to_I(X_WI, p_W)
     m.has_p = True
-    ball_lower(h, x0, y0, res, m.p_act[0], m.p_act[1], m.p_act[2], m.tool_radius)
+    tiled_lower(h, tm, x0, y0, res, m.p_act[0], m.p_act[1], m.p_act[2], m.tool_radius)
 
 
 @warms_up
@@ -357,8 +358,8 @@ def _warm_up() -> None:
     h = np.zeros((4, 4))
     for mat in (ContactMaterial(5e6, 3e-3, 0.6, 1.4, 1e3, 1.0, 2.25e-3, 5e-5),
                 ContactMaterial(5e6, 3e-3, 0.6, 1.4, 1e3, 1.0, 2.25e-3, 5e-5, 0.3, 1.0, 1.5e-3, 0.5, 1e-3, 0.02)):
-        milling_period(h, np.ones_like(h), np.full_like(h, -1.0), 0.0, 0.0, 1e-4, e3, e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0, e3, mat,
+        milling_period(h, tile_max(h), np.ones_like(h), np.full_like(h, -1.0), 0.0, 0.0, 1e-4, e3, e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0, e3, mat,
                        0.004, 1e-4, 1.0, 4)
         # the cell passes the burr's position as a column of its 4x4 pose (a strided view)
-        milling_period_W(h, np.ones_like(h), np.full_like(h, -1.0), 0.0, 0.0, 1e-4, X, X[:3, 3], e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0,
+        milling_period_W(h, tile_max(h), np.ones_like(h), np.full_like(h, -1.0), 0.0, 0.0, 1e-4, X, X[:3, 3], e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0,
                          e3, mat, 0.004, 1e-4, 1.0, 4)

@@ -61,9 +61,11 @@ class CellRecords(NamedTuple):
 
 class Stock(NamedTuple):
     """The bone the burr meets (sim.contact): its height map h (m, I), density rho and inner surface
-    zin on the same grid, whose first cell is at (x0, y0) (m) with cells of res (m): ``grid``."""
+    zin on the same grid, whose first cell is at (x0, y0) (m) with cells of res (m): ``grid``; tm
+    the height map's tile grid (``models.milling.tile_max``), which the cut keeps."""
 
     h: np.ndarray
+    tm: np.ndarray
     rho: np.ndarray
     zin: np.ndarray
     grid: np.ndarray
@@ -115,7 +117,7 @@ def cell_post(r: CellRecords, stock: Stock, milling: bool, F: np.ndarray, X_WD: 
         X_act[i, 3] += c.C_W[i, 0] * F[0] + c.C_W[i, 1] * F[1] + c.C_W[i, 2] * F[2]
     if milling:
         X_WI = X_WD @ m.X_DI
-        milling_moved(m, stock.h, stock.grid[0], stock.grid[1], stock.grid[2], X_WI, X_act[:3, 3].copy())
+        milling_moved(m, stock.h, stock.tm, stock.grid[0], stock.grid[1], stock.grid[2], X_WI, X_act[:3, 3].copy())
     X_WS = c.X_WS.copy()
     for i in range(3):
         X_WS[i, 3] += X_act[i, 3] - c.X_nom[i, 3]
@@ -149,6 +151,6 @@ def cell_step(r: CellRecords, stock: Stock, q_set: np.ndarray, X_WD: np.ndarray,
     c, m = r.cell[0], r.mill[0]
     cell_pre(c, r.servo[0], r.arm[0], q_set)
     X_WI = X_WD @ m.X_DI
-    F = milling_force(m, stock.h, stock.rho, stock.zin, stock.grid[0], stock.grid[1], stock.grid[2], X_WI, c.X_nom[:3, 3].copy(),
+    F = milling_force(m, stock.h, stock.tm, stock.rho, stock.zin, stock.grid[0], stock.grid[1], stock.grid[2], X_WI, c.X_nom[:3, 3].copy(),
                       c.p_guess.copy(), c.C_W.copy(), True)
     cell_post(r, stock, True, F, X_WD, z_ft, z_vib, d_tr, out)

@@ -255,7 +255,7 @@ def test_milling_period_in_W_is_the_period_in_I():
     """milling_period_W: the same period as milling_period on the burr, compliance and force mapped
     between W and I by X_WI."""
     from ronaf.compensation.sim.contact import ContactMaterial, milling_period, milling_period_W
-    from ronaf.models.milling import ball_cut
+    from ronaf.models.milling import ball_cut, tile_max
 
     rng = np.random.default_rng(5)
     res, x0, y0 = 1e-4, -4e-3, -4e-3
@@ -273,10 +273,10 @@ def test_milling_period_in_W_is_the_period_in_I():
         C_I = np.diag([5e-5, 5e-5, 1.2e-5])
         u0 = np.array([1.0, 0.0, 0.0])
         rho, zin = np.ones_like(h), np.full_like(h, -1.0)
-        u, f, A, ok, rv = milling_period(h, rho, zin, x0, y0, res, n_I, p_I, p_act, True, C_I, True, u0, 2.0, n_I - last_I,
+        u, f, A, ok, rv = milling_period(h, tile_max(h), rho, zin, x0, y0, res, n_I, p_I, p_act, True, C_I, True, u0, 2.0, n_I - last_I,
                                          mat, 0.004, 1e-4, 1.0, 4)
         assert not rv.any()  # no radial part in this material
-        F_W, n_out, u2, f2, A2, ok2 = milling_period_W(h, rho, zin, x0, y0, res, X_WI, R @ n_I + o, R @ p_I + o, p_act, True,
+        F_W, n_out, u2, f2, A2, ok2 = milling_period_W(h, tile_max(h), rho, zin, x0, y0, res, X_WI, R @ n_I + o, R @ p_I + o, p_act, True,
                                                        R @ C_I @ R.T, True, u0, 2.0, last_I, mat, 0.004, 1e-4, 1.0, 4)
         np.testing.assert_allclose(n_out, n_I, atol=1e-15)
         np.testing.assert_allclose(u2, u, atol=1e-9)
@@ -504,3 +504,44 @@ def test_lowering_the_stock_is_the_ball_cut():
         a.cut_ball(c, 2.25e-3)
         ball_lower(b.h, b.x0, b.y0, b.res, *c, 2.25e-3)
         np.testing.assert_array_equal(a.h, b.h)
+
+
+def test_the_tiled_kernels_skip_only_what_no_ball_reaches():
+    """tiled_removal / tiled_removals4 / tiled_lower (the blocks a ball cannot reach skipped): the
+    plain kernels' removals and cuts, on a pocket milled by a path (where most blocks are skipped) and
+    on random stock, with balls off the grid and above the bone; the tile grid they keep stays the
+    highest cell of each block; ball_path (tiled) cuts as ball_cut does one ball after another."""
+    from ronaf.models.milling import (HeightMap, ball_cut, ball_removal, ball_removals4, tile_max, tiled_lower, tiled_removal,
+                                      tiled_removals4)
+
+    rng = np.random.default_rng(13)
+    r = 2.25e-3
+    t = np.linspace(0.0, 4 * np.pi, 1500)
+    path = np.c_[(1e-3 + 2e-3 * t / t[-1]) * np.cos(t), (1e-3 + 2e-3 * t / t[-1]) * np.sin(t), np.full(t.size, r - 0.8e-3)]
+    pocket = HeightMap.over(path, r)
+    plain = pocket.copy()
+    vols = pocket.cut_path(path, r)
+    ref = [ball_cut(plain.h, plain.x0, plain.y0, plain.res, *c, r, True) for c in path]
+    np.testing.assert_allclose(vols, ref, rtol=1e-9, atol=1e-22)
+    np.testing.assert_array_equal(pocket.h, plain.h)
+    rough = HeightMap.flat((-5e-3, -5e-3), (5e-3, 5e-3), 0.1e-3)
+    rough.h[:] = rng.uniform(-1.5e-3, 0.0, rough.h.shape)
+    for hm in (pocket, rough):
+        rho, zin = rng.uniform(0.8, 1.2, hm.h.shape), np.full(hm.h.shape, -1.2e-3)
+        tm = tile_max(hm.h)
+        for _ in range(60):
+            c = rng.uniform([-6e-3, -6e-3, -1e-3], [6e-3, 6e-3, 3e-3])
+            C = c + rng.normal(0.0, 1e-4, (4, 3))
+            for weighted in (False, True):
+                args = (rho, zin, hm.x0, hm.y0, hm.res)
+                np.testing.assert_allclose(tiled_removals4(hm.h, tm, *args, C, r, weighted, 0.5e-3, 0.55, 0.3e-3, 0.02),
+                                           ball_removals4(hm.h, *args, C, r, weighted, 0.5e-3, 0.55, 0.3e-3, 0.02),
+                                           rtol=1e-9, atol=1e-22)
+                assert tiled_removal(hm.h, tm, *args, *c, r, False, weighted, 0.5e-3, 0.55, 0.3e-3, 0.02) == pytest.approx(
+                    ball_removal(hm.h, *args, *c, r, False, weighted, 0.5e-3, 0.55, 0.3e-3, 0.02), rel=1e-9, abs=1e-22)
+        b = hm.copy()
+        for c in rng.uniform([-6e-3, -6e-3, -0.5e-3], [6e-3, 6e-3, 3e-3], (40, 3)):
+            ball_cut(hm.h, hm.x0, hm.y0, hm.res, *c, r, True)
+            tiled_lower(b.h, tm, b.x0, b.y0, b.res, *c, r)
+            np.testing.assert_array_equal(hm.h, b.h)
+        np.testing.assert_array_equal(tm, tile_max(b.h))

@@ -135,17 +135,17 @@ def test_radial_force_pushes_the_burr_away_from_the_wall():
     """A burr cutting along +x with bone only on its left (+y) feels a force toward -y; with the
     bone on both sides (a slot in fresh bone) none."""
     from ronaf.compensation.sim.contact import ContactMaterial, _probes
-    from ronaf.models.milling import HeightMap
+    from ronaf.models.milling import HeightMap, tile_max
 
     mat = ContactMaterial(5e6, 3e-3, 0.7, 1.7, 1e3, 1.0, 2.25e-3, 5e-5, 0.3, 0.0, 1.5e-3, 1.0)
     hm = HeightMap.flat(np.array([-6e-3, -6e-3]), np.array([6e-3, 6e-3]))
     x, y = hm.coords()
     hm.h[:, y < 0.5e-3] = -3e-3  # the right side (-y) already milled down
     p, u = np.array([0.0, 0.0, 1.0e-3]), np.array([1.0, 0.0, 0.0])
-    rv = _probes(hm.h, np.ones_like(hm.h), np.full_like(hm.h, -1.0), hm.x0, hm.y0, hm.res, p, u, 0.1e-3, mat)[2]
+    rv = _probes(hm.h, tile_max(hm.h), np.ones_like(hm.h), np.full_like(hm.h, -1.0), hm.x0, hm.y0, hm.res, p, u, 0.1e-3, mat)[2]
     assert rv[1] < -0.1 and abs(rv[0]) < 1e-12 and abs(rv[2]) < 1e-12 and np.linalg.norm(rv) <= 0.3 + 1e-12
     fresh = HeightMap.flat(np.array([-6e-3, -6e-3]), np.array([6e-3, 6e-3]))
-    assert np.linalg.norm(_probes(fresh.h, np.ones_like(fresh.h), np.full_like(fresh.h, -1.0), fresh.x0, fresh.y0, fresh.res, p, u, 0.1e-3, mat)[2]) < 0.02
+    assert np.linalg.norm(_probes(fresh.h, tile_max(fresh.h), np.ones_like(fresh.h), np.full_like(fresh.h, -1.0), fresh.x0, fresh.y0, fresh.res, p, u, 0.1e-3, mat)[2]) < 0.02
 
 
 def test_ft_vibration_and_tracker_occlusions():
