@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import math
+import re
 import time
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -117,23 +119,35 @@ def plan_path(shape: trimesh.Trimesh, params: PathParams = PathParams()) -> tupl
 
 
 def plan_csv(rows: dict[str, np.ndarray], fmt: dict[str, str] | None = None) -> str:
-    """CSV text from named columns (all the same length); kind columns are written as names."""
+    """CSV text from named columns (all the same length); kind columns are written as names. ``fmt``:
+    a format spec per column (e.g. ".9g"; the others as str())."""
     names = list(rows)
     n = len(next(iter(rows.values())))
     fmt = fmt or {}
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(names)
-    cols = []
+    cols, specs = [], []
     for k in names:
         col = rows[k]
         col = col.tolist() if isinstance(col, np.ndarray) else list(col)  # Python scalars format 3x faster
+        if len(col) != n:
+            raise ValueError(f"plan_csv: column {k} has {len(col)} rows, {n} expected")
         f = fmt.get(k)
-        cols.append([format(x, f) for x in col] if f else [str(x) for x in col])
-        if len(cols[-1]) != n:
-            raise ValueError(f"plan_csv: column {k} has {len(cols[-1])} rows, {n} expected")
-    w.writerows(zip(*cols))
-    return buf.getvalue()
+        if f and not _PRINTF.fullmatch(f):
+            col, f = [format(x, f) for x in col], None
+        cols.append(col)
+        specs.append("%" + f if f else "%s")
+    head = io.StringIO()
+    csv.writer(head, lineterminator="\n").writerow(names)
+    plain = all(not isinstance(x, str) or not _QUOTED.search(x) for c, sp in zip(cols, specs) if sp == "%s" for x in c)
+    if not plain:  # a text field the CSV dialect must quote
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerows(zip(*[[x if sp == "%s" else sp % x for x in c] for c, sp in zip(cols, specs)]))
+        return head.getvalue() + buf.getvalue()
+    # every row through one printf-style format: the formatting loop runs in C
+    return head.getvalue() + ((",".join(specs) + "\n") * n) % tuple(itertools.chain.from_iterable(zip(*cols)))
+
+
+_PRINTF = re.compile(r"\.\d+[efgEFG]")  # format specs that mean the same in printf style
+_QUOTED = re.compile(r'[,"\r\n]')
 
 
 def path_picture(path: Path, title: str = "") -> bytes:

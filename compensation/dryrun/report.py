@@ -102,17 +102,29 @@ td,th{{border:1px solid #999;padding:3px 7px;text-align:right;font-size:90%}}td:
 img{{max-width:100%}}</style></head><body><h1>ronaf dry run: {title}</h1>{body}</body></html>"""
 
 
-def _figures(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float) -> list[tuple[str, str]]:
+def compared(names) -> tuple[str, str | None]:
+    """(the variant the figures show, the one they compare it with, or None) of the variants ``names``."""
+    ref = next(n for n in ("full", "precomp", "paper-tip", "none", "paper") if n in names)
+    return ref, "none" if "none" in names and ref != "none" else None
+
+
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def path_figures(runs: dict, variants: dict, plan: StreamPlan, bed, r: float) -> list[tuple[str, str]]:
+    """The figures of the variant shown and the one compared (``compared``; their runs and metrics in
+    ``runs`` and ``variants``): position and force over time, the error map, the section through the
+    milled surface, the local map. They can be drawn before the other variants have ended."""
+    plt = _pyplot()
     X_PI = np.linalg.inv(bed.X_IP)  # the true implant frame into the plan's as registered
     to_P = lambda p: p @ X_PI[:3, :3].T + X_PI[:3, 3]  # noqa: E731
-    names = [n for n in _COLOURS if n in runs]
-    ref = next(n for n in ("full", "precomp", "paper-tip", "none", "paper") if n in runs)
-    base = "none" if "none" in runs and ref != "none" else None
+    ref, base = compared(runs)
     figs = []
     # Fig. 6: per axis planned (expected) position, force, corrected (actual) position over time
     fig, ax = plt.subplots(3, 2, figsize=(11, 7), sharex=True)
@@ -130,34 +142,18 @@ def _figures(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float) -> list
     fig.suptitle(f"Fig. 6: burr centre per axis (implant frame as registered) and the force on the tool ({ref})")
     fig.tight_layout()
     figs.append(("Position and force over time (paper's Fig. 6)", _png(fig)))
-    # Fig. 7: side view X/Z, planned against effective
-    fig, ax = plt.subplots(figsize=(11, 4))
-    for name in names:
-        p = to_P(runs[name].actual_I)
-        sel = np.flatnonzero(runs[name].actual_I[:, 2] - r < 0.5e-3)
-        sel = sel[::max(1, len(sel) // 30000)]  # points 20 um apart at most: the picture stays the same
-        ax.plot(p[sel, 0] * 1e3, p[sel, 2] * 1e3, ".", ms=0.5, color=_COLOURS[name], label=name)
-    sel = np.flatnonzero(plan.p_I[:, 2] - r < 0.5e-3)
-    sel = sel[::max(1, len(sel) // 30000)]
-    ax.plot(plan.p_I[sel, 0] * 1e3, plan.p_I[sel, 2] * 1e3, ".", ms=0.5, color="k", label="planned")
-    ax.set_xlabel("x [mm]")
-    ax.set_ylabel("z of the burr centre [mm]")
-    ax.legend(markerscale=10, fontsize=8, loc="upper right")
-    fig.suptitle("Fig. 7: side view, planned against effective path")
-    fig.tight_layout()
-    figs.append(("Side view X/Z (paper's Fig. 7)", _png(fig)))
     # error map (top view coloured by the compensation error), the worst error and overcut marked
     tree = cKDTree(plan.p_I)
     shown = list(dict.fromkeys(filter(None, (base, ref))))
     fig, ax = plt.subplots(1, len(shown), figsize=(5.5 * len(shown) + 0.5, 4.5), squeeze=False)
     lo, hi = plan.p_I[:, :2].min(0) - r, plan.p_I[:, :2].max(0) + r
-    vmax = max(0.05, max(metrics["variants"][n]["p95_error_mm"] for n in shown))
+    vmax = max(0.05, max(variants[n]["p95_error_mm"] for n in shown))
     for a, name in zip(ax[0], shown):
         run = runs[name]
         p = to_P(run.actual_I[run.actual_I[:, 2] - r < 0])
         G, extent = error_grid(p, tree.query(p)[0] * 1e3 if len(p) else np.zeros(0), lo, hi)
         im = a.imshow(G.T, origin="lower", extent=extent, cmap="viridis", vmin=0, vmax=vmax, interpolation="nearest")
-        m = metrics["variants"][name]
+        m = variants[name]
         for key, mark, label in (("worst_error_at_mm", "rx", "worst error"), ("worst_overcut_at_mm", "w^", "worst overcut")):
             if m.get(key):
                 a.plot(m[key][0], m[key][1], mark, ms=9, mew=2, label=f"{label} {m[key.replace('worst_', 'max_').replace('_at_mm', '_mm')]:.3f} mm")
@@ -181,8 +177,31 @@ def _figures(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float) -> list
     fig.tight_layout()
     figs.append(("Milled surface against the planned bed", _png(fig)))
     if runs[ref].map is not None:
-        figs.append(_map_figure(runs[ref], ref, metrics["variants"][ref], bed, plt))
+        figs.append(_map_figure(runs[ref], ref, variants[ref], bed, plt))
     return figs
+
+
+def side_figure(runs: dict, plan: StreamPlan, bed, r: float) -> tuple[str, str]:
+    """Fig. 7: the side view X/Z of every variant's path against the plan's."""
+    plt = _pyplot()
+    X_PI = np.linalg.inv(bed.X_IP)
+    to_P = lambda p: p @ X_PI[:3, :3].T + X_PI[:3, 3]  # noqa: E731
+    names = [n for n in _COLOURS if n in runs]
+    fig, ax = plt.subplots(figsize=(11, 4))
+    for name in names:
+        p = to_P(runs[name].actual_I)
+        sel = np.flatnonzero(runs[name].actual_I[:, 2] - r < 0.5e-3)
+        sel = sel[::max(1, len(sel) // 30000)]  # points 20 um apart at most: the picture stays the same
+        ax.plot(p[sel, 0] * 1e3, p[sel, 2] * 1e3, ".", ms=0.5, color=_COLOURS[name], label=name)
+    sel = np.flatnonzero(plan.p_I[:, 2] - r < 0.5e-3)
+    sel = sel[::max(1, len(sel) // 30000)]
+    ax.plot(plan.p_I[sel, 0] * 1e3, plan.p_I[sel, 2] * 1e3, ".", ms=0.5, color="k", label="planned")
+    ax.set_xlabel("x [mm]")
+    ax.set_ylabel("z of the burr centre [mm]")
+    ax.legend(markerscale=10, fontsize=8, loc="upper right")
+    fig.suptitle("Fig. 7: side view, planned against effective path")
+    fig.tight_layout()
+    return "Side view X/Z (paper's Fig. 7)", _png(fig)
 
 
 def _map_figure(run, name: str, m: dict, bed, plt) -> tuple[str, str]:
@@ -209,10 +228,11 @@ def _map_figure(run, name: str, m: dict, bed, plt) -> tuple[str, str]:
     return "The local map (what the cell measured) beside the true milled surface", _png(fig)
 
 
-def report_html(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float, title: str) -> str:
+def report_html(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float, title: str,
+                drawn: list[tuple[str, str]] | None = None) -> str:
     """One seed's report: the verdict on the goals, the variants and why each ended, the metrics
     (rows) by variant (columns), where the worst error and overcut are, the estimators, the
-    calibration, the world, and the figures."""
+    calibration, the world, and the figures (``drawn``: ``path_figures`` drawn already)."""
     names = [n for n in _COLOURS if n in metrics["variants"]]
     V = metrics["variants"]
     parts = ["<h2>Verdict</h2>", _goals_table(metrics["goals"]),
@@ -243,7 +263,10 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float, titl
               f"for {metrics['sim_time_s']:.1f} s of simulated milling.</p>",
               _table(["[sim]", "value"], [[k, v] for k, v in metrics.get("world", {}).items()]),
               f"<p>config: <code>{json.dumps(metrics.get('config', {}))}</code></p>"]
-    parts += [f"<h2>{t}</h2><img src='data:image/png;base64,{b}'>" for t, b in _figures(runs, metrics, plan, bed, r)]
+    ref, base = compared(runs)
+    figs = list(drawn or path_figures({n: runs[n] for n in filter(None, (ref, base))}, metrics["variants"], plan, bed, r))
+    figs.insert(1, side_figure(runs, plan, bed, r))
+    parts += [f"<h2>{t}</h2><img src='data:image/png;base64,{b}'>" for t, b in figs]
     return _page(title, "".join(parts))
 
 

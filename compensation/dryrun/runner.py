@@ -2,8 +2,9 @@
 (calibrated and planned), its variants streamed (each scored and its trace written where it ran),
 and it is finished (the seed's metrics and report), each stage a function of ``dryrun.seed``. The
 workers take the earliest seed's variants first, so the first results come soon; the first seed is
-prepared here while the workers start, and each seed is finished here while the workers go on with
-the next. With one job everything runs in this process. A seed's results do not depend on how many
+calibrated here while a worker plans and times the path (which needs no calibration), the variants
+of the uncompensated plan stream while a worker pre-compensates the other, and each seed is
+finished here while the workers go on with the next. With one job everything runs in this process. A seed's results do not depend on how many
 processes ran it."""
 
 from __future__ import annotations
@@ -16,7 +17,8 @@ from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ronaf.compensation.dryrun.seed import DryRunOptions, Prepared, finish, log_to, prepare, stream, streamed
+from ronaf.compensation.dryrun.seed import (DryRunOptions, Prepared, early_figures, finish, log_to, place_beds, plan_full,
+                                            plan_job, prepare_none, score_variant, stream, streamed, time_plan)
 
 COST_ORDER = ("full", "precomp", "none", "paper", "paper-tip")  # the variants by their cycle's cost, the most first
 _PROGRESS = None  # in a worker: the run's shared progress array (one slot per running variant, 0..1)
@@ -61,8 +63,21 @@ def ready() -> None:
     warm_up()
 
 
-def _prepare_task(opts, cfg, world, out: Path, label: str) -> Prepared:
-    return prepare(opts, cfg, world, out, log_to(label))
+def _prepare_task(opts, cfg, world, out: Path, label: str, timed) -> tuple:
+    """A seed's calibration and plan-none (``prepare_none``), and the path timed (``timed``: the one made
+    already, or None)."""
+    prep = prepare_none(opts, cfg, world, out, log_to(label), (lambda: timed) if timed is not None else None)
+    return prep, timed if timed is not None else time_plan(plan_job(opts, cfg))
+
+
+def _full_task(opts, cfg, prep: Prepared, out: Path, label: str, timed):
+    """A seed's plan-full (``plan_full``) from its calibration and the path timed."""
+    return plan_full(opts, cfg, prep, out, log_to(label), lambda: timed)
+
+
+def _timing_task(opts, cfg) -> tuple:
+    """The path planned and timed (``time_plan``), while this process calibrates."""
+    return time_plan(plan_job(opts, cfg))
 
 
 def _stream_task(slot: int, name: str, prep: Prepared, world, opts: DryRunOptions, out: Path, hook=None):
@@ -103,8 +118,11 @@ class _Seed:
     out: Path
     label: str
     prep: Prepared | None = None
+    timed: tuple | None = None  # the path planned and timed (the plans' common part)
+    full: str = ""  # plan-full: "" not asked for, "pending", "done"
+    drawn: list | None = None  # the report's figures drawn while the last variants stream
     runs: dict = field(default_factory=dict)
-    started: int = 0  # variants handed out
+    started: list = field(default_factory=list)  # the variants handed out
     metrics: dict | None = None
 
 
@@ -129,8 +147,6 @@ def run_seeds(opts: DryRunOptions, cfg: dict, worlds: list, stage: Path, bar) ->
             from ronaf.models.jit import cached
 
             cached(_KERNELS, log_to(""))  # once here, not in every worker at the same time
-            for _ in range(jobs):  # every worker at once, not on demand: spawning costs about a second each
-                executor.submit(ready)
         return _schedule(opts, cfg, seeds, names, executor, jobs, slots, shared if jobs > 1 else _PROGRESS, bar)
     finally:
         executor.shutdown(wait=False)
@@ -140,7 +156,9 @@ def run_seeds(opts: DryRunOptions, cfg: dict, worlds: list, stage: Path, bar) ->
 
 def _schedule(opts, cfg, seeds: list[_Seed], names: list[str], executor, jobs: int, slots: int, progress, bar) -> list[dict]:
     """Hand out the seeds' tasks, the earliest seed's first, at most 2 jobs at a time (so a worker
-    that ends one finds the next waiting); finish each seed as its variants come in."""
+    that ends one finds the next waiting): a prepared seed's plan-full first, its variants as their
+    plan is there (those of plan-none stream while plan-full is made); finish each seed as its
+    variants come in."""
     pending: dict[Future, tuple] = {}
     free = list(range(slots))
     total = len(seeds) * len(names)
@@ -148,24 +166,39 @@ def _schedule(opts, cfg, seeds: list[_Seed], names: list[str], executor, jobs: i
     done_variants = 0
     next_prep = 0
     t_first = {}
+    timed = None  # the path planned and timed: the same for every seed
 
     def show() -> None:
         running = [(n, progress[sl]) for _, (k, _, n, sl) in pending.items() if k == "stream"]
         bar.show(done_variants + sum(p for _, p in running), " ".join(f"{n} {100 * p:.0f}%" for n, p in running))
 
     inline = isinstance(executor, InlineExecutor)
-    if not inline and seeds:  # the first seed is prepared here while the workers start
+    beds_due = False
+    if not inline and seeds:  # the first seed is calibrated here while the first worker plans and times the path
         t_first[0] = time.perf_counter()
-        seeds[0].prep = prepare(opts, cfg, seeds[0].world, seeds[0].out, log_to(seeds[0].label))
-        _said_streaming(seeds[0], names, opts, jobs)
+        timing = executor.submit(_timing_task, opts, cfg)
+        for _ in range(jobs - 1):  # every worker at once, not on demand: spawning costs about a second each
+            executor.submit(ready)
+        s = seeds[0]
+        s.prep = prepare_none(opts, cfg, s.world, s.out, log_to(s.label), lambda: timing.result(), beds=False)
+        timed = s.timed = timing.result()
+        _said_streaming(s, names, opts, jobs)
         next_prep = 1
+        beds_due = True  # placed here once its first streams are handed out
 
     def submit_next() -> bool:
         nonlocal next_prep
-        for i, s in enumerate(seeds):  # a prepared seed's next variant, the earliest seed first
-            if s.prep is not None and s.started < len(names) and free:
-                slot, name = free.pop(0), names[s.started]
-                s.started += 1
+        for i, s in enumerate(seeds):  # a prepared seed's plan-full, then its next variant, the earliest seed first
+            if s.prep is None:
+                continue
+            if not s.full:
+                s.full = "pending"
+                pending[executor.submit(_full_task, opts, cfg, s.prep, s.out, s.label, s.timed)] = ("full", i, None, None)
+                return True
+            ready = [n for n in names if n not in s.started and s.prep.configs[n][0] in s.prep.plans]
+            if ready and free:
+                name, slot = ready[0], free.pop(0)
+                s.started.append(name)
                 progress[slot] = 0.0
                 key = ("stream", i, name, slot)
                 if inline:  # it runs as it is submitted: shown from within
@@ -179,7 +212,7 @@ def _schedule(opts, cfg, seeds: list[_Seed], names: list[str], executor, jobs: i
         if next_prep < len(seeds):
             s = seeds[next_prep]
             t_first[next_prep] = time.perf_counter()
-            pending[executor.submit(_prepare_task, opts, cfg, s.world, s.out, s.label)] = ("prepare", next_prep, None, None)
+            pending[executor.submit(_prepare_task, opts, cfg, s.world, s.out, s.label, timed)] = ("prepare", next_prep, None, None)
             next_prep += 1
             return True
         return False
@@ -187,6 +220,10 @@ def _schedule(opts, cfg, seeds: list[_Seed], names: list[str], executor, jobs: i
     while True:
         while len(pending) < 2 * jobs and submit_next():
             pass
+        if beds_due:  # while the workers stream: what scoring the first run and drawing the report need
+            place_beds(seeds[0].prep, seeds[0].world)
+            _import_pyplot()
+            beds_due = False
         if not pending:
             break
         done, _ = wait(list(pending), timeout=0.5, return_when=FIRST_COMPLETED)
@@ -195,19 +232,32 @@ def _schedule(opts, cfg, seeds: list[_Seed], names: list[str], executor, jobs: i
             s = seeds[i]
             result = f.result()  # an error ends the dry run (the caller removes what it wrote)
             if kind == "prepare":
-                s.prep = result
+                s.prep, s.timed = result
+                timed = timed or s.timed
                 _said_streaming(s, names, opts, jobs)
+            elif kind == "full":
+                s.prep.plans["full"], s.full = result, "done"
             elif kind == "stream":
-                s.runs[name] = result
                 free.append(slot)
                 done_variants += 1
-                if len(s.runs) == len(names):  # finished here: the runs are here already (the workers go on meanwhile)
-                    s.metrics = finish(opts, cfg, s.world, s.out, s.prep, s.runs, time.perf_counter() - t_first[i])
-                    s.runs, s.prep = {}, None  # written: let them go
-                    print(f"{s.label or 'dry run: '}done in {s.metrics['wall_time_s']:.0f} s", file=sys.stderr, flush=True)
+                show()
+                s.runs[name] = (result, score_variant(result, s.prep, s.world))  # scored here, while the workers go on
+                if s.drawn is None and s.full == "done":
+                    s.drawn = early_figures(s.prep, s.runs, opts.variants)
+            if s.prep is not None and len(s.runs) == len(names) and s.full == "done":
+                # finished here: the runs are here already (the workers go on meanwhile)
+                s.metrics = finish(opts, cfg, s.world, s.out, s.prep, s.runs, time.perf_counter() - t_first[i], s.drawn)
+                s.runs, s.prep, s.timed, s.drawn = {}, None, None, None  # written: let them go
+                print(f"{s.label or 'dry run: '}done in {s.metrics['wall_time_s']:.0f} s", file=sys.stderr, flush=True)
         show()
     bar.close()
     return [s.metrics for s in seeds]
+def _import_pyplot() -> None:
+    """matplotlib's pyplot on its file backend, imported (a second) before the report needs it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
 
 
 def _said_streaming(s: _Seed, names: list[str], opts: DryRunOptions, jobs: int) -> None:

@@ -97,19 +97,43 @@ class Prepared:
     X_WI_true: np.ndarray
     tool_radius: float
     material: str
-    X_IP: np.ndarray
-    beds: tuple
+    X_IP: np.ndarray | None  # None until ``place_beds``
+    beds: tuple | None
     wall_s: float
 
 
-def prepare(opts: DryRunOptions, cfg: dict, world, out: Path, log=None) -> Prepared:
+def plan_job(opts: DryRunOptions, cfg: dict) -> PlanJob:
+    """The dry run's plan job: the config's [plan] table for the shape, not yet placed or compensated."""
+    plan_cfg = dict(cfg.get("plan", {}))
+    return PlanJob.from_options(plan_cfg, "[plan]").with_(shape=opts.shape, units=opts.units, compensation="none")
+
+
+def time_plan(job: PlanJob) -> tuple:
+    """The job's path planned and timed (``precomp.job.timed_plan``): it depends on neither the
+    calibration nor the placement, so it can be made while the cell is calibrated."""
+    from ronaf.compensation.precomp.job import timed_plan
+
+    return timed_plan(job)
+
+
+def prepare(opts: DryRunOptions, cfg: dict, world, out: Path, log=None, timed=None) -> Prepared:
+    """``prepare_none`` then ``plan_full``: a seed made ready to stream every variant."""
+    prep = prepare_none(opts, cfg, world, out, log, timed)
+    prep.plans["full"] = plan_full(opts, cfg, prep, out, log, timed)
+    return prep
+
+
+def prepare_none(opts: DryRunOptions, cfg: dict, world, out: Path, log=None, timed=None, beds: bool = True) -> Prepared:
     """1. calibrate on the simulated cell (the path's geometry in I, which does not depend on the
-    calibration, gives the landmarks); 2. plan once and compensate twice with what was identified:
-    the uncompensated plan and the one pre-compensated with the model the calibration chose (plan-none,
-    plan-full in ``out``: plan.npz and plan.json now, the CSV files when the seed is finished)."""
+    calibration, gives the landmarks); 2. plan with what was identified: the uncompensated plan
+    (plan-none in ``out``: plan.npz and plan.json now, the CSV files when the seed is finished), where
+    the registered implant lies in the true one and the planned bed both ways. The variants that
+    stream plan-none can start; ``plan_full`` makes the pre-compensated plan. ``timed``: a callable
+    giving the path planned and timed (``time_plan``), made elsewhere meanwhile. ``beds`` False: the
+    placement and the beds are left to ``place_beds`` (for scoring; the streams do not need them)."""
     from ronaf.compensation.dryrun.calibrate import calibrate
-    from ronaf.compensation.dryrun.scoring import Bed
     from ronaf.compensation.online.config import corrector_config
+    from ronaf.compensation.precomp.job import remember_timed
     from ronaf.compensation.precomp.plandir import StreamPlan
     from ronaf.compensation.sim.world import true_X_WI
     from ronaf.models.io import atomic_write_text
@@ -119,31 +143,57 @@ def prepare(opts: DryRunOptions, cfg: dict, world, out: Path, log=None) -> Prepa
     log = log or log_to("")
     out.mkdir(parents=True, exist_ok=True)
     X_WI_true = true_X_WI(Robot())
-    plan_cfg = dict(cfg.get("plan", {}))
-    job = PlanJob.from_options(plan_cfg, "[plan]").with_(shape=opts.shape, units=opts.units, compensation="none")
+    job = plan_job(opts, cfg)
     log(f"calibrating on the simulated cell ({world.world} world, seed {world.seed}) ...")
     cal = calibrate(world, X_WI_true, path_points(job), log)
     atomic_write_text(out / "stiffness.json", json.dumps(cal.stiffness, indent=2) + "\n")
     atomic_write_text(out / "placement.json", json.dumps({"X_WI": cal.X_WI.tolist()}, indent=2) + "\n")
     atomic_write_text(out / "calibration.json", json.dumps({"X_MT": cal.X_MT.tolist(), "X_DI": cal.X_DI.tolist(),
                                                             "X_WO": cal.X_WO.tolist()}, indent=2) + "\n")
+    if timed is not None:
+        remember_timed(job, *timed())
     log(f"planning with the identified stiffness ({cal.model} model) and the registered placement ...")
-    placed = job.with_(placement=out / "placement.json")
-    make_plan_dirs([(placed, out / "plan-none", False),
-                    (placed.with_(compensation=cal.model, stiffness=out / "stiffness.json"), out / "plan-full", True)],
-                   log=log, csv_files=False)
-    plans = {n: StreamPlan.from_dir(out / f"plan-{n}") for n in ("none", "full")}
+    make_plan_dirs([(job.with_(placement=out / "placement.json"), out / "plan-none", False)], log=log, csv_files=False)
+    plans = {"none": StreamPlan.from_dir(out / "plan-none")}
     # the envelope protects the dura; to compare the variants to the end the dry run widens it to
     # 2 mm unless [safety] envelope_margin_mm says otherwise (the real default is 0.5 mm)
     cfg = dict(cfg)
     cfg["safety"] = {"envelope_margin_mm": 2.0} | dict(cfg.get("safety", {}))
     cc = variant_configs(corrector_config(cfg, None), tuple(cal.k_paper), cal.X_MT, cal.X_DI)
     configs = {name: ("none" if name in UNCOMPENSATED else "full", cc[name]) for name in cc}
-    meta = json.loads((out / "plan-full" / "plan.json").read_text())
-    r = float(meta["tool"]["radius"])
-    X_IP = registered_placement(world, cal, X_WI_true, plans["full"], r)
-    beds = (Bed.of(plans["full"], r, X_IP), Bed.of(plans["full"], r, None))
-    return Prepared(cal, plans, configs, X_WI_true, r, str(meta["material"]), X_IP, beds, time.perf_counter() - t0)
+    meta = json.loads((out / "plan-none" / "plan.json").read_text())
+    prep = Prepared(cal, plans, configs, X_WI_true, float(meta["tool"]["radius"]), str(meta["material"]), None, None,
+                    time.perf_counter() - t0)
+    if beds:
+        place_beds(prep, world)
+    return prep
+
+
+def place_beds(prep: Prepared, world) -> tuple:
+    """(the planned bed as registered, where it truly is, X_IP: where the registered implant lies in
+    the true one), set on ``prep`` once: what the variants are scored against."""
+    from ronaf.compensation.dryrun.scoring import Bed
+
+    if prep.beds is None:
+        plan, r = prep.plans["none"], prep.tool_radius
+        prep.X_IP = registered_placement(world, prep.calibration, prep.X_WI_true, plan, r)
+        prep.beds = (Bed.of(plan, r, prep.X_IP), Bed.of(plan, r, None))  # on the burr centres the plans share
+    return prep.beds + (prep.X_IP,)
+
+
+def plan_full(opts: DryRunOptions, cfg: dict, prep: Prepared, out: Path, log=None, timed=None):
+    """The plan pre-compensated with the model the calibration of ``prep`` chose (plan-full in
+    ``out``, with its picture), as the streamer reads it."""
+    from ronaf.compensation.precomp.job import remember_timed
+    from ronaf.compensation.precomp.plandir import StreamPlan
+
+    job = plan_job(opts, cfg)
+    if timed is not None:
+        remember_timed(job, *timed())
+    placed = job.with_(placement=out / "placement.json", compensation=prep.calibration.model,
+                       stiffness=out / "stiffness.json")
+    make_plan_dirs([(placed, out / "plan-full", True)], log=log or log_to(""), csv_files=False, log_path=False)
+    return StreamPlan.from_dir(out / "plan-full")
 
 
 def stream_only(name: str, prep: Prepared, world, opts: DryRunOptions | None = None, progress=None):
@@ -160,8 +210,10 @@ def stream_only(name: str, prep: Prepared, world, opts: DryRunOptions | None = N
 
 
 def stream(name: str, prep: Prepared, world, opts: DryRunOptions, out: Path, progress=None):
-    """``stream_only``, scored against the truth (``score_variant``), its trace and local map written
-    into ``out`` (traces/, maps/). Returns (the run, its metrics)."""
+    """``stream_only``, its trace and local map written into ``out`` (traces/, maps/; paper's, the
+    same stream's, beside none's). Returns the run (``score_variant`` scores it)."""
+    import shutil
+
     from ronaf.compensation.dryrun.lockstep import save_trace
     from ronaf.compensation.online.localmap import save_arrays, save_picture
     from ronaf.compensation.precomp.plandir import write_csv_files
@@ -169,12 +221,14 @@ def stream(name: str, prep: Prepared, world, opts: DryRunOptions, out: Path, pro
     run = stream_only(name, prep, world, opts, progress)
     if name in ("none", "full"):  # the plan it streamed: its CSV files (the numbers are in plan.npz already)
         write_csv_files(out / f"plan-{name}")
-    names = [name] + (["paper"] if name == "none" and "paper" in opts.variants else [])  # paper: none's stream
-    for n in names:
-        save_trace(replace(run, name=n), out / "traces" / f"{n}.npz")
-        save_arrays(run.map, out / "maps" / f"{n}.npz")
-        save_picture(run.map, out / "maps" / f"{n}.png", f"local map ({n})")
-    return run, score_variant(run, prep, world)
+    save_trace(run, out / "traces" / f"{name}.npz")
+    save_arrays(run.map, out / "maps" / f"{name}.npz")
+    save_picture(run.map, out / "maps" / f"{name}.png", f"local map ({name})")
+    if name == "none" and "paper" in opts.variants:  # paper: none's stream
+        for d in ("traces", "maps"):
+            shutil.copyfile(out / d / "none.npz", out / d / "paper.npz")
+        save_picture(run.map, out / "maps" / "paper.png", "local map (paper)")
+    return run
 
 
 # every metric of a variant, under its metrics.json name (score_variant's keys; a study's columns)
@@ -191,16 +245,29 @@ def score_variant(run, prep: Prepared, world) -> dict:
     the keys of VARIANT_METRICS)."""
     from ronaf.compensation.dryrun.scoring import score
 
-    registered, true = prep.beds
+    registered, true, _ = place_beds(prep, world)
     m = score(run, registered, true, prep.tool_radius)
     m["stop_reason"] = run.reason
     return m | navigation_metrics(run, world, prep.X_IP, prep.tool_radius)
 
 
-def finish(opts: DryRunOptions, cfg: dict, world, out: Path, prep: Prepared, results: dict, wall_s: float) -> dict:
-    """One seed's metrics from its variants' (``stream``'s (run, metrics) by name): the paper's
-    estimator against ronaf's, the calibration's figures, the goals; metrics.json, the plans' CSV
-    files and report.html written into ``out``."""
+def early_figures(prep: Prepared, results: dict, variants) -> list | None:
+    """The report's figures of the variant it shows and the one it compares (``report.path_figures``),
+    once both are in ``results`` ((run, metrics) by name) and others are still to come; else None."""
+    from ronaf.compensation.dryrun.report import compared, path_figures
+
+    shown = [n for n in compared(variants) if n is not None]
+    if not all(n in results for n in shown) or all(n in results for n in streamed(variants)):
+        return None
+    return path_figures({n: results[n][0] for n in shown}, {n: results[n][1] for n in shown}, prep.plans["full"],
+                        prep.beds[0], prep.tool_radius)
+
+
+def finish(opts: DryRunOptions, cfg: dict, world, out: Path, prep: Prepared, results: dict, wall_s: float,
+           drawn: list | None = None) -> dict:
+    """One seed's metrics from its variants' (``stream``'s run and ``score_variant``'s metrics, by
+    name): the paper's estimator against ronaf's, the calibration's figures, the goals; metrics.json,
+    the plans' CSV files and report.html (``drawn``: its ``early_figures``) written into ``out``."""
     from ronaf.compensation.dryrun import estimators
     from ronaf.compensation.dryrun.goals import judge
     from ronaf.compensation.sim.simworld import as_table
@@ -233,7 +300,7 @@ def finish(opts: DryRunOptions, cfg: dict, world, out: Path, prep: Prepared, res
     metrics["goals"] = judge(metrics)
     # calibration, planning, streaming and scoring (the stages of several seeds overlap)
     metrics["wall_time_s"] = wall_s + time.perf_counter() - t0
-    write_results(out, metrics, runs, opts, prep.plans["full"], prep.beds[0], r)
+    write_results(out, metrics, runs, opts, prep.plans["full"], prep.beds[0], r, drawn)
     return metrics
 
 
@@ -279,7 +346,7 @@ def registered_placement(world, cal, X_WI_true: np.ndarray, plan, r: float, n_po
     return paired_point(np.array(true_I), np.array(meas_P)).X_AB
 
 
-def write_results(out: Path, metrics: dict, runs: dict, opts: DryRunOptions, plan, bed, r: float) -> None:
+def write_results(out: Path, metrics: dict, runs: dict, opts: DryRunOptions, plan, bed, r: float, drawn=None) -> None:
     """metrics.json and report.html (the variants' traces, maps and the plans' CSV files are written
     as each variant ends, ``stream``)."""
     from ronaf import __version__
@@ -292,7 +359,7 @@ def write_results(out: Path, metrics: dict, runs: dict, opts: DryRunOptions, pla
     for n in ("none", "full"):  # a plan no variant streamed
         if not (out / f"plan-{n}" / "plan.csv").exists():
             write_csv_files(out / f"plan-{n}")
-    atomic_write_text(out / "report.html", report_html(runs, metrics, plan, bed, r, str(opts.shape)))
+    atomic_write_text(out / "report.html", report_html(runs, metrics, plan, bed, r, str(opts.shape), drawn))
 
 
 def _json_default(o):

@@ -126,11 +126,13 @@ _PER_PLAN = ("compensation", "stiffness", "placement", "extra_meta")
 
 
 def make_plan_dirs(jobs: list[tuple[PlanJob, str | Path, bool]], log: Callable[[str], None] = _stderr,
-                   progress: Callable[[int, int], None] | None = None, csv_files: bool = True) -> list[Path]:
+                   progress: Callable[[int, int], None] | None = None, csv_files: bool = True,
+                   log_path: bool = True) -> list[Path]:
     """``make_plan_dir`` for several (job, out, picture) that plan the same path (they differ only in
     their compensation, stiffness file and placement): the path is planned and timed once, each
     job pre-compensated and written on its own. ``csv_files`` False: plan.npz and plan.json only
-    (``plandir.write_csv_files`` adds the CSV files later)."""
+    (``plandir.write_csv_files`` adds the CSV files later); ``log_path`` False: the path's and the
+    timing's lines are not said (again)."""
     first = jobs[0][0]
     for job, _, _ in jobs[1:]:
         if first.with_(**{k: getattr(job, k) for k in _PER_PLAN}) != job:
@@ -139,7 +141,8 @@ def make_plan_dirs(jobs: list[tuple[PlanJob, str | Path, bool]], log: Callable[[
     t0 = time.perf_counter()
     robot = Robot()
     plan, source = timed_plan(first)
-    _log_plan(plan, log)
+    if log_path:
+        _log_plan(plan, log)
     tp = plan.params.timing
     written = []
     for job, out, picture in jobs:
@@ -162,18 +165,28 @@ def make_plan_dirs(jobs: list[tuple[PlanJob, str | Path, bool]], log: Callable[[
 _TIMED: dict = {}  # the last few paths planned and timed in this process (a study plans the same path for every seed)
 
 
-def timed_plan(job: PlanJob) -> tuple[Plan, str]:
-    """(the path of ``job`` planned and timed, where its shape came from): a path is planned once
-    per process for a shape (a mesh file as it is now) and a set of path, feed and timing options."""
+def _timed_key(job: PlanJob) -> tuple:
     shape = str(job.shape)
     stamp = None if shape == "dummy" else (Path(shape).stat().st_mtime_ns, Path(shape).stat().st_size) \
         if Path(shape).is_file() else None
-    key = (shape, stamp, job.units, job.params())
+    return (shape, stamp, job.units, job.params())
+
+
+def remember_timed(job: PlanJob, plan: Plan, source: str) -> None:
+    """Keep ``plan`` as the path of ``job`` planned and timed (made by ``timed_plan`` in another process)."""
+    key = _timed_key(job)
+    if key not in _TIMED and len(_TIMED) >= 4:
+        _TIMED.pop(next(iter(_TIMED)))
+    _TIMED[key] = (plan, source)
+
+
+def timed_plan(job: PlanJob) -> tuple[Plan, str]:
+    """(the path of ``job`` planned and timed, where its shape came from): a path is planned once
+    per process for a shape (a mesh file as it is now) and a set of path, feed and timing options."""
+    key = _timed_key(job)
     if key not in _TIMED:
         mesh, source = job.mesh()
-        if len(_TIMED) >= 4:
-            _TIMED.pop(next(iter(_TIMED)))
-        _TIMED[key] = (make_plan(mesh, job.params()), source)
+        remember_timed(job, make_plan(mesh, job.params()), source)
     return _TIMED[key]
 
 
