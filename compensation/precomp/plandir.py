@@ -207,6 +207,27 @@ class StreamPlan:
         column or field, a value that is not a number, NaN or inf: FileFormatError naming it."""
         path = Path(path)
         meta, cols, qs, q_names, _ = _plan_columns(path)
+        return cls._of(path, meta, cols, qs, q_names)
+
+    @classmethod
+    def from_packed(cls, meta_bytes: bytes, npz: bytes, where: str | Path) -> "StreamPlan":
+        """A plan from the bytes of its plan.json and plan.npz (a run request's, read in memory),
+        checked as ``from_dir`` checks a plan directory's (its SHA-256 plan.json's, finite columns,
+        as many joint rows as setpoints); ``where`` names it in the errors."""
+        path = Path(where)
+        try:
+            meta = json.loads(meta_bytes)
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise FileFormatError(f"{path / 'plan.json'}: not valid JSON ({e})") from None
+        rec = meta.get("arrays") if isinstance(meta, dict) else None
+        if not isinstance(rec, dict) or _sha256(npz) != rec.get("sha256"):
+            raise FileFormatError(f"{path / ARRAYS} is not the one {path / 'plan.json'} names (its SHA-256 differs)")
+        cols, qs, q_names = _npz_columns(npz, path / ARRAYS)
+        _check_counts(path, cols, qs)
+        return cls._of(path, meta, cols, qs, q_names)
+
+    @classmethod
+    def _of(cls, path: Path, meta: dict, cols: dict, qs: dict, q_names: tuple) -> "StreamPlan":
         try:
             X_WI = np.asarray(meta["X_WI"], float)
             dt = float(meta["dt"])
@@ -249,12 +270,16 @@ def _plan_columns(path: Path):
         qfile = path / "joints.csv"
     else:
         (cols, qs, q_names), qfile = arrays, path / ARRAYS
+    _check_counts(path, cols, qs)
+    return meta, cols, qs, q_names, qfile
+
+
+def _check_counts(path: Path, cols: dict, qs: dict) -> None:
     n = len(cols["t"])
     if len(qs["t"]) != n:
         raise FileFormatError(_count_fault(path, n, len(qs["t"])))
     if n < 2:
         raise FileFormatError(f"{path}: plan.csv has {n} setpoints; a plan to stream needs at least two")
-    return meta, cols, qs, q_names, qfile
 
 
 def _read_meta(path: Path) -> dict:
@@ -320,16 +345,22 @@ def _arrays_if_intact(path: Path, meta: dict):
     data = (path / ARRAYS).read_bytes()
     if not _intact(path, rec, data):
         return None
+    return _npz_columns(data, path / ARRAYS)
+
+
+def _npz_columns(data: bytes, name: Path):
+    """(plan columns, joint columns, joint names) from plan.npz's bytes; FileFormatError naming
+    ``name`` where a column is missing or not a finite 1-D array."""
     try:
         with np.load(io.BytesIO(data)) as z:
             cols = {k: np.asarray(z[f"plan_{k}"], float) for k in _PLAN_COLUMNS}
             q_names = tuple(sorted((k[7:] for k in z.files if k.startswith("joints_q")), key=lambda n: int(n[1:])))
             qs = {k: np.asarray(z[f"joints_{k}"], float) for k in ("t",) + q_names}
-    except (KeyError, ValueError, OSError) as e:
-        raise FileFormatError(f"{path / ARRAYS}: {e}") from None
+    except (KeyError, ValueError, OSError, EOFError) as e:
+        raise FileFormatError(f"{name}: {e}") from None
     for k, v in list(cols.items()) + list(qs.items()):
         if v.ndim != 1 or not np.all(np.isfinite(v)):
-            raise FileFormatError(f"{path / ARRAYS}: column {k} is not a finite 1-D array")
+            raise FileFormatError(f"{name}: column {k} is not a finite 1-D array")
     return cols, qs, q_names
 
 

@@ -50,6 +50,25 @@ def check_size(data: bytes, limit: int, what: str) -> None:
         raise RonafValueError(f"{what} of {len(data) / 2**20:.1f} MB is over the {limit / 2**20:.0f} MB limit")
 
 
+def packed_arrays(data: bytes) -> tuple[bytes, bytes] | None:
+    """(plan.json, plan.npz) of a run request that carries its arrays, read in memory (nothing is
+    written); None for a request of CSV files (``unpack_plan`` them); RonafValueError when it is over
+    the size limits or not a zip."""
+    check_size(data, RUN_REQUEST_MAX, "run request")
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            names = set(z.namelist())
+            if not {"plan.json", ARRAYS} <= names:
+                return None
+            size = z.getinfo(ARRAYS).file_size + z.getinfo("plan.json").file_size
+            if size > RUN_UNPACKED_MAX:
+                raise RonafValueError(f"run request unpacks to {size / 2**20:.0f} MB, over the "
+                                      f"{RUN_UNPACKED_MAX / 2**20:.0f} MB limit")
+            return z.read("plan.json"), z.read(ARRAYS)
+    except zipfile.BadZipFile as e:
+        raise RonafValueError("plan payload is not a zip of a plan directory") from e
+
+
 def unpack_plan(data: bytes, dest: str | Path) -> Path:
     """A run request's zipped plan directory into ``dest`` (plan.json with plan.npz or with the CSV
     files; nothing else is written); RonafValueError when it is over the size limits (packed or

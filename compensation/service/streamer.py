@@ -19,7 +19,8 @@ from ronaf.compensation.online.statemachine import OPERATOR_LOST
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.service.audit import Audit, requester_of
 from ronaf.compensation.service.loop import Stats, count_tick_error, log, polled_handler, run_periodic, weak_callback
-from ronaf.compensation.service.plans import PLAN_REQUEST_MAX, check_size, pack_plan, plan_from_request, unpack_plan
+from ronaf.compensation.service.plans import (PLAN_REQUEST_MAX, check_size, pack_plan, packed_arrays, plan_from_request,
+                                               unpack_plan)
 from ronaf.compensation.service.profiles import WireProfile
 from ronaf.compensation.service.realtime import RealtimeSettings, collect_between_runs, enter_realtime, leave_realtime
 from ronaf.compensation.service.recording import Recorder
@@ -301,8 +302,11 @@ class Streamer:
         try:
             if self.corrector is not None and self.corrector.state.mode in ACTIVE:
                 raise RonafValueError("a plan is running: stop it first")
-            d = unpack_plan(query.payload.to_bytes() if query.payload else b"", self.work_dir / f"run-{int(time.time() * 1e3)}")
-            self.load(StreamPlan.from_dir(d))
+            data = query.payload.to_bytes() if query.payload else b""
+            packed = packed_arrays(data)
+            where = self.work_dir / f"run-{int(time.time() * 1e3)}"
+            self.load(StreamPlan.from_packed(*packed, where) if packed is not None else  # read in memory
+                      StreamPlan.from_dir(unpack_plan(data, where)))
             self.audit("run", f"{self.plan.n} setpoints", True, "", requester_of(query.attachment))
             query.reply(query.key_expr, json.dumps({"ok": True, "rows": self.plan.n, "duration_s": self.plan.duration}).encode())
         except Exception as e:

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from ronaf.compensation.precomp.plandir import StreamPlan
-from ronaf.compensation.service.plans import pack_plan, unpack_plan
-from ronaf.models.errors import RonafValueError
+from ronaf.compensation.service.plans import pack_plan, packed_arrays, unpack_plan
+from ronaf.models.errors import FileFormatError, RonafValueError
 
 
 def _names(data: bytes) -> dict[str, int]:
@@ -28,6 +28,29 @@ def test_a_plan_travels_as_its_arrays_uncompressed_and_arrives_the_same(disc_pla
     assert sorted(p.name for p in (tmp_path / "got").iterdir()) == ["plan.json", "plan.npz"]
     # the plan reply carries the whole directory, for the one who asked for the plan
     assert {"plan.csv", "joints.csv", "plan.json", "plan.npz"} <= set(_names(pack_plan(disc_plan_dir, whole=True)))
+
+
+def test_the_streamer_reads_a_packed_plan_in_memory_as_it_would_read_the_directory(disc_plan_dir, tmp_path):
+    """A run request with the arrays is read without writing a file: the same plan as the directory's;
+    arrays that are not the ones plan.json names, or a damaged plan.npz, are refused by name; a
+    request of CSV files is left to unpack_plan."""
+    data = pack_plan(disc_plan_dir)
+    meta, npz = packed_arrays(data)
+    got, ref = StreamPlan.from_packed(meta, npz, tmp_path / "run-1"), StreamPlan.from_dir(disc_plan_dir)
+    for k in ("t", "p_I", "p_cmd_I", "F_I", "q", "X_WI"):
+        np.testing.assert_array_equal(getattr(got, k), getattr(ref, k))
+    assert got.dt == ref.dt and got.tool_radius == ref.tool_radius and not (tmp_path / "run-1").exists()
+    with pytest.raises(FileFormatError, match=r"run-1/plan.npz is not the one .*plan.json names"):
+        StreamPlan.from_packed(meta, npz[:-10], tmp_path / "run-1")
+    lie = meta.replace(b'"sha256": "', b'"sha256": "0')
+    with pytest.raises(FileFormatError, match="SHA-256 differs"):
+        StreamPlan.from_packed(lie, npz, tmp_path / "run-1")
+    d = tmp_path / "edited"
+    shutil.copytree(disc_plan_dir, d)
+    (d / "plan.csv").write_text((d / "plan.csv").read_text() + "\n")
+    assert packed_arrays(pack_plan(d)) is None
+    with pytest.raises(RonafValueError, match="not a zip"):
+        packed_arrays(b"PK not really")
 
 
 def test_an_edited_plan_travels_as_its_csv_files(disc_plan_dir, tmp_path):
