@@ -180,18 +180,34 @@ def _write_summary(stage: Path, per_seed: list[dict], worlds: list, opts) -> Non
     atomic_write_text(stage / "report.html", summary_html(summary, per_seed, opts.variants, str(opts.shape)))
 
 
-_COLS = ("max_error_mm", "rms_error_mm", "p95_error_mm", "max_tracking_error_mm", "max_overcut_mm",
-         "anatomical_max_error_mm", "max_force_n", "milling_time_s")
+# the patient's figures first (against the bed where it truly is), then the same in the frame the
+# system registered (the compensation's share), the lag behind the setpoint, the force, the time
+_COLS = ("anatomical_max_error_mm", "anatomical_rms_error_mm", "anatomical_max_overcut_mm", "max_error_mm", "rms_error_mm",
+         "max_overcut_mm", "max_tracking_error_mm", "max_force_n", "milling_time_s")
+_HEAD = {"anatomical_max_error_mm": "anat max", "anatomical_rms_error_mm": "anat rms", "anatomical_max_overcut_mm": "anat over",
+         "max_error_mm": "reg max", "rms_error_mm": "reg rms", "max_overcut_mm": "reg over", "max_tracking_error_mm": "track max",
+         "max_force_n": "force N", "milling_time_s": "time s"}
+_LEGEND = ("anat: against the bed where it truly is in the bone (mm); reg: in the implant frame as the system registered it "
+           "(the compensation's share); track: behind the same cycle's setpoint")
 
 
 def _print_table(m: dict, variants, title: str) -> None:
-    wd = {c: max(9, len(c) - 3) for c in _COLS}
-    print(f"{title}: {m['world']['world']} world")
-    print(f"{'variant':10s} " + " ".join(f"{c.removesuffix('_mm'):>{wd[c]}s}" for c in _COLS) + "  outcome")
+    print(f"{title}: {m['world']['world']} world; {_LEGEND}")
+    print(f"{'variant':13s} " + " ".join(f"{_HEAD[c]:>9s}" for c in _COLS) + "  outcome")
     for name in variants:
         v = m["variants"][name]
-        print(f"{name:10s} " + " ".join(f"{v[c]:{wd[c]}.3f}" for c in _COLS) + f"  {v['final_state']}"
+        print(f"{name:13s} " + " ".join(f"{v[c]:9.3f}" for c in _COLS) + f"  {v['final_state']}"
               + (f" ({v['stop_reason']})" if v["final_state"] != "finished" else ""))
+    cal = m.get("calibration", {})
+    if "patient_true_tre_mm" in cal and "patient_expected_tre_mm" in cal:
+        print(f"registration at the bed: predicted TRE {cal['patient_expected_tre_mm']:.3f} mm rms, true "
+              f"{cal['patient_true_tre_mm']:.3f} mm (the whole chain: tool, tracker, landmarks)"
+              + (f"; WARNING: the true TRE is over the predicted 95 % bound {cal['patient_tre95_mm']:.3f} mm"
+                 if cal.get("patient_tre95_mm") is not None and cal["patient_true_tre_mm"] > cal["patient_tre95_mm"] else ""))
+    pt = m.get("paper_tip")
+    if pt:
+        print(f"paper-tip gain {pt['gain']:.3f} (largest loop eigenvalue {pt['lambda_max']:.3f}; {pt['rule']}); "
+              f"envelope margin {m.get('safety', {}).get('envelope_margin_mm')} mm")
     e = m.get("estimator")
     if e:
         print(f"deflection estimate residual rms: paper {e['paper']['rms_mm']:.3f} mm, ronaf {e['ronaf']['rms_mm']:.3f} mm "
@@ -203,10 +219,10 @@ def _print_table(m: dict, variants, title: str) -> None:
 
 def _print_spread(summary: dict, variants) -> None:
     s = summary["spread"]
-    print(f"over seeds {summary['seeds']}: median / p95 / worst")
-    print(f"{'variant':10s} " + " ".join(f"{c.removesuffix('_mm'):>23s}" for c in _COLS))
+    print(f"over seeds {summary['seeds']}: median / p95 / worst; {_LEGEND}")
+    print(f"{'variant':13s} " + " ".join(f"{_HEAD[c]:>23s}" for c in _COLS))
     for name in variants:
-        print(f"{name:10s} " + " ".join(f"{s[name][c]['median']:7.3f}/{s[name][c]['p95']:7.3f}/{s[name][c]['worst']:7.3f}"
+        print(f"{name:13s} " + " ".join(f"{s[name][c]['median']:7.3f}/{s[name][c]['p95']:7.3f}/{s[name][c]['worst']:7.3f}"
                                          for c in _COLS))
     for g in summary["goals"]:
         print(f"{'met ' if g['passed'] else 'MISSED'} {g['goal']}: {g['value']:.3f} {g['op']} {g['target']} "

@@ -21,6 +21,8 @@ from ronaf.compensation.sim.world import MM, WorldParams, make_cell, still
 from ronaf.models.errors import RonafValueError
 from ronaf.models.poses import invert_pose, nearest_rotation
 
+TRE95_OVER_RMS = float(np.sqrt(7.8147 / 3.0))  # chi^2 with 3 degrees of freedom at 95 %, over its mean
+
 
 @dataclass
 class Calibration:
@@ -106,6 +108,8 @@ def calibrate(world: WorldParams, X_WI_true: np.ndarray, bed_I: np.ndarray, log=
     X_DI = invert_pose(X_OD_mean) @ invert_pose(X_WO) @ reg.X_AB
     figures = {"tool_pivot_rms_mm": piv.rms_error / MM, "robot_tracker_fre_mm": reg_rt.fre / MM,
                "patient_fre_mm": reg.fre / MM, "patient_expected_tre_mm": verdict.tre / MM,
+               # the 95th percentile of |TRE| where the error is an isotropic 3-D normal of that rms (chi^2_3)
+               "patient_tre95_mm": TRE95_OVER_RMS * verdict.tre / MM,
                "stiffness_model": stiffness["model"], "stiffness_r2": stiffness["r2_model"],
                "stiffness_max_residual_mm": stiffness["max_residual_model_m"] / MM,
                "stiffness_reason": stiffness["model_reason"], "paper_k_n_per_mm": (k_paper / 1e3).tolist(),

@@ -44,9 +44,14 @@ def _with_thin_spot(key: str):
 
 
 GOALS = (
+    # the patient's: against the bed where it truly is (the registration's error included); 0.35 mm is
+    # the worst lateral error otological robots reach at the target
+    Goal("full: max anatomical error [mm]", _v("full", "anatomical_max_error_mm"), "<=", 0.35, "median"),
+    Goal("full: anatomical overcut toward the dura [mm]", _v("full", "anatomical_max_overcut_mm"), "<=", 0.05, "every"),
+    # the compensation's share: in the implant frame as the system registered it
     Goal("full: max compensation error [mm]", _v("full", "max_error_mm"), "<=", 0.1, "median"),
     Goal("full: rms compensation error [mm]", _v("full", "rms_error_mm"), "<=", 0.03, "median"),
-    Goal("full: overcut toward the dura [mm]", _v("full", "max_overcut_mm"), "<=", 0.05, "every"),
+    Goal("full: overcut as registered [mm]", _v("full", "max_overcut_mm"), "<=", 0.05, "every"),
     Goal("none: max tracking error [mm]", _v("none", "max_tracking_error_mm"), ">", 0.3, "median"),
     Goal("estimator: paper rms / ronaf rms", _estimator_ratio, ">=", 3.0, "median"),
     Goal("rms error: paper / full", lambda m: _ratio(m, "paper"), ">", 1.0, "every"),

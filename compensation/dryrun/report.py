@@ -49,19 +49,25 @@ def _png(fig) -> str:
     return base64.b64encode(buf.getvalue()).decode()
 
 
-_COLOURS = {"none": "tab:red", "paper": "tab:orange", "paper-tip": "tab:brown", "precomp": "tab:purple", "full": "tab:green"}
+_COLOURS = {"none": "tab:red", "paper": "tab:orange", "paper-tip": "tab:brown", "paper-tip-raw": "tab:pink",
+            "precomp": "tab:purple", "full": "tab:green"}
 
 _ABOUT = {"none": "the plan without compensation; force-limited feeds",
-          "paper": "the paper's system: as none (the position estimate is corrected, not the tip); its estimator below",
-          "paper-tip": "the paper's next step: the tip corrected online from the measured force with its diagonal stiffness",
+          "paper": "the paper's system: none's motion, the position estimate (map, detector) through the paper's stiffness; "
+                   "its estimator below",
+          "paper-tip": "the paper's next step: the tip corrected online from the measured force with its diagonal stiffness, "
+                       "at a stable gain (gain x largest loop eigenvalue <= 0.5)",
+          "paper-tip-raw": "paper-tip at the paper's gain 1 (above the loop's stability bound where its eigenvalue is > 1)",
           "precomp": "ronaf's pre-compensated plan alone",
           "full": "pre-compensation plus online correction from the F/T sensor and the tracker"}
 
-_ROWS = (("max_error_mm", "max compensation error [mm]"), ("rms_error_mm", "rms compensation error [mm]"),
-         ("p95_error_mm", "p95 compensation error [mm]"), ("max_overcut_mm", "overcut toward the dura [mm]"),
+_ROWS = (("anatomical_max_error_mm", "max anatomical error [mm] (the bed where it truly is)"),
+         ("anatomical_rms_error_mm", "rms anatomical error [mm]"),
+         ("anatomical_max_overcut_mm", "anatomical overcut toward the dura [mm]"),
+         ("max_error_mm", "max compensation error [mm] (as registered)"), ("rms_error_mm", "rms compensation error [mm]"),
+         ("p95_error_mm", "p95 compensation error [mm]"), ("max_overcut_mm", "overcut as registered [mm]"),
          ("max_tracking_error_mm", "max tracking error [mm]"), ("rms_tracking_error_mm", "rms tracking error [mm]"),
-         ("anatomical_max_error_mm", "max anatomical error [mm]"), ("anatomical_rms_error_mm", "rms anatomical error [mm]"),
-         ("anatomical_max_overcut_mm", "anatomical overcut [mm]"), ("max_force_n", "max force [N]"),
+         ("max_force_n", "max force [N]"),
          ("milling_time_s", "milling time [s]"), ("deadline_misses", "deadline misses"),
          ("sim_unsettled_pct", "unsettled contact periods [%]"),
          ("map_rms_error_mm", "local map: rms error of its surface [mm]"),
@@ -104,7 +110,7 @@ img{{max-width:100%}}</style></head><body><h1>ronaf dry run: {title}</h1>{body}<
 
 def compared(names) -> tuple[str, str | None]:
     """(the variant the figures show, the one they compare it with, or None) of the variants ``names``."""
-    ref = next(n for n in ("full", "precomp", "paper-tip", "none", "paper") if n in names)
+    ref = next(n for n in ("full", "precomp", "paper-tip", "paper-tip-raw", "none", "paper") if n in names)
     return ref, "none" if "none" in names and ref != "none" else None
 
 

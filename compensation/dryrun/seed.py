@@ -17,8 +17,10 @@ from ronaf.compensation.precomp.job import PlanJob, make_plan_dirs, path_points
 from ronaf.models.errors import RonafValueError
 
 MM = 1e-3
-VARIANTS = ("none", "paper", "paper-tip", "precomp", "full")
-UNCOMPENSATED = ("none", "paper", "paper-tip")  # the variants that stream the plan without pre-compensation
+VARIANTS = ("none", "paper", "paper-tip", "precomp", "full")  # a dry run's default
+OPTIONAL = ("paper-tip-raw",)  # asked for by name (--variants)
+UNCOMPENSATED = ("none", "paper", "paper-tip", "paper-tip-raw")  # the variants that stream the plan without pre-compensation
+STABLE_LOOP = 0.5  # paper-tip's gain: at most this over the largest loop eigenvalue (docs/SIMULATOR.md)
 
 
 @dataclass(frozen=True)
@@ -42,37 +44,61 @@ class DryRunOptions:
 def check_variants(text: str) -> tuple[str, ...]:
     """The --variants list, checked."""
     variants = tuple(v.strip() for v in text.split(",") if v.strip())
-    bad = [v for v in variants if v not in VARIANTS]
+    known = VARIANTS + OPTIONAL
+    bad = [v for v in variants if v not in known]
     if bad or not variants:
-        raise RonafValueError(f"--variants: unknown {bad or 'empty list'} (known: {', '.join(VARIANTS)})")
-    return tuple(v for v in VARIANTS if v in variants)  # in the table's order
+        raise RonafValueError(f"--variants: unknown {bad or 'empty list'} (known: {', '.join(known)})")
+    return tuple(v for v in ("none", "paper", "paper-tip", "paper-tip-raw", "precomp", "full") if v in variants)  # table order
 
 
 def streamed(variants) -> list[str]:
-    """The variants that need a stream of their own: paper is none's stream (the same plan and
-    settings on the same world give the same run), unless none is not asked for."""
-    return [v for v in variants if not (v == "paper" and "none" in variants)]
+    """The variants that are streamed: each one has a stream of its own."""
+    return list(variants)
 
 
-def variant_configs(base, k_paper: tuple, X_MT, X_DI) -> dict:
+def variant_configs(base, k_paper: tuple, X_MT, X_DI, tip_gain: float = 1.0) -> dict:
     """The variants' corrector settings from ``base`` (the config's [safety] and [corrector]):
 
     - none: the uncompensated plan, no online correction (the plan's force-limited feeds and the
       stream's feed override only);
-    - paper: the paper's system, which corrects the position *estimate*, not the tip: the same stream
-      as none (its row adds the paper's estimator, ``dryrun.estimators``);
+    - paper: the paper's system, which corrects the position *estimate*, not the tip: none's motion,
+      with the burr's estimated position (the local map, the breakthrough detector, the envelope's
+      expectation) through the paper's diagonal stiffness k_paper (N/m); its row adds the paper's
+      estimator (``dryrun.estimators``);
     - paper-tip: the paper's next step, the tip corrected online from the measured force through the
-      paper's diagonal stiffness k_paper (N/m), with full's filters, release and safety settings;
+      paper's diagonal stiffness at the gain ``tip_gain`` (``stable_tip_gain``), with full's filters,
+      release and safety settings; paper-tip-raw: the same at the paper's gain 1;
     - precomp: ronaf's pre-compensated plan alone;
     - full: the pre-compensated plan with the online corrections ([corrector]'s force correction,
       "scale" by default, and the tracker loop with the calibration X_MT, X_DI)."""
     from ronaf.models.stiffness import ToolDiagonal
 
+    paper = ToolDiagonal(tuple(k_paper))
     off = replace(base, use_force=False, X_MT=None, X_DI=None)
-    return {"none": off, "paper": off,
-            "paper-tip": replace(base, use_force=True, X_MT=None, X_DI=None, model=ToolDiagonal(tuple(k_paper)),
-                                 force_correction="measured"),
-            "precomp": off, "full": replace(base, use_force=True, X_MT=X_MT, X_DI=X_DI)}
+    tip = replace(base, use_force=True, X_MT=None, X_DI=None, model=paper, force_correction="measured")
+    return {"none": off, "paper": replace(off, model=paper), "paper-tip": replace(tip, measured_gain=tip_gain),
+            "paper-tip-raw": replace(tip, measured_gain=1.0), "precomp": off,
+            "full": replace(base, use_force=True, X_MT=X_MT, X_DI=X_DI)}
+
+
+def stable_tip_gain(k_paper: tuple, identified, plan, robot) -> tuple[float, float]:
+    """(gain, lambda_max): the gain of the measured-force loop through the paper's diagonal model
+    that keeps gain x lambda_max at STABLE_LOOP, at most 1. lambda_max is the largest generalized
+    eigenvalue of the paper's compliance over the identified one at the plan's first cutting pose:
+    against a stiff contact the loop corrects kappa C_paper F while the arm gives C_true F, so its
+    gain along a direction is kappa times that eigenvalue (the identified model standing in for
+    the truth, which a cell does not know)."""
+    from scipy.linalg import eigh
+
+    from ronaf.models.stiffness import ToolDiagonal
+
+    cut = np.flatnonzero(plan.p_I[:, 2] < plan.tool_radius)
+    k = int(cut[0]) if len(cut) else 0
+    _, X_WT, J = robot.fk_sensor_jacobian(plan.q[k])
+    C_paper = ToolDiagonal(tuple(k_paper)).compliance_from_fk(X_WT, J)
+    C_ident = identified.compliance_from_fk(X_WT, J)
+    lam = float(eigh(0.5 * (C_paper + C_paper.T), 0.5 * (C_ident + C_ident.T), eigvals_only=True)[-1])
+    return min(1.0, STABLE_LOOP / lam), lam
 
 
 def log_to(label: str):
@@ -100,6 +126,7 @@ class Prepared:
     X_IP: np.ndarray | None  # None until ``place_beds``
     beds: tuple | None
     wall_s: float
+    tuning: dict  # the settings the dry run chose (paper-tip's gain and why) and the [safety] in force
 
 
 def plan_job(opts: DryRunOptions, cfg: dict) -> PlanJob:
@@ -155,15 +182,22 @@ def prepare_none(opts: DryRunOptions, cfg: dict, world, out: Path, log=None, tim
     log(f"planning with the identified stiffness ({cal.model} model) and the registered placement ...")
     make_plan_dirs([(job.with_(placement=out / "placement.json"), out / "plan-none", False)], log=log, csv_files=False)
     plans = {"none": StreamPlan.from_dir(out / "plan-none")}
-    # the envelope protects the dura; to compare the variants to the end the dry run widens it to
-    # 2 mm unless [safety] envelope_margin_mm says otherwise (the real default is 0.5 mm)
-    cfg = dict(cfg)
-    cfg["safety"] = {"envelope_margin_mm": 2.0} | dict(cfg.get("safety", {}))
-    cc = variant_configs(corrector_config(cfg, None), tuple(cal.k_paper), cal.X_MT, cal.X_DI)
+    # the stream's own defaults: the envelope that protects the dura as ronaf serve keeps it, unless
+    # the config's [safety] table says otherwise (said, and in metrics.json)
+    base = corrector_config(cfg, None)
+    if cfg.get("safety"):
+        log(f"[safety] of the config in force: {json.dumps(cfg['safety'])}")
+    from ronaf.compensation.calibration.files import compliance_model
+
+    gain, lam = stable_tip_gain(tuple(cal.k_paper), compliance_model(cal.model, Robot(), cal.stiffness), plans["none"], Robot())
+    cc = variant_configs(base, tuple(cal.k_paper), cal.X_MT, cal.X_DI, gain)
     configs = {name: ("none" if name in UNCOMPENSATED else "full", cc[name]) for name in cc}
     meta = json.loads((out / "plan-none" / "plan.json").read_text())
+    from ronaf.compensation.online.config import safety_table
+
+    tuning = {"paper_tip_gain": gain, "paper_tip_lambda_max": lam, "safety": safety_table(base.limits)}
     prep = Prepared(cal, plans, configs, X_WI_true, float(meta["tool"]["radius"]), str(meta["material"]), None, None,
-                    time.perf_counter() - t0)
+                    time.perf_counter() - t0, tuning)
     if beds:
         place_beds(prep, world)
     return prep
@@ -279,9 +313,6 @@ def finish(opts: DryRunOptions, cfg: dict, world, out: Path, prep: Prepared, res
     cal, r, robot = prep.calibration, prep.tool_radius, Robot()
     runs = {n: run for n, (run, _) in results.items()}
     metrics = {"variants": {n: m for n, (_, m) in results.items()}}
-    if "paper" in opts.variants and "paper" not in runs:
-        runs["paper"] = replace(runs["none"], name="paper")
-        metrics["variants"]["paper"] = dict(metrics["variants"]["none"])
     metrics["variants"] = {n: metrics["variants"][n] for n in opts.variants}
     if "paper" in runs:  # the paper's estimator and ronaf's on the same measured force
         run = runs["paper"]
@@ -293,6 +324,9 @@ def finish(opts: DryRunOptions, cfg: dict, world, out: Path, prep: Prepared, res
     X_IP = prep.X_IP
     true_tre = float(np.linalg.norm(X_IP[:3, :3] @ target + X_IP[:3, 3] - target) / MM)
     metrics["calibration"] = cal.figures | {"patient_true_tre_mm": true_tre}
+    metrics["safety"] = prep.tuning["safety"]  # what the stream ran with: ronaf serve's defaults unless [safety] said otherwise
+    metrics["paper_tip"] = {"gain": prep.tuning["paper_tip_gain"], "lambda_max": prep.tuning["paper_tip_lambda_max"],
+                            "rule": f"gain x lambda_max <= {STABLE_LOOP}"}
     metrics["sim_time_s"] = float(sum(run.sim_time for n, run in runs.items() if n in streamed(opts.variants)))
     metrics["world"] = as_table(world)
     metrics["seed"] = world.seed

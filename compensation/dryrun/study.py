@@ -191,8 +191,6 @@ def run_one(study: Study, index: int, point: dict, seed: int) -> list[dict]:
             for name in streamed(study.variants):
                 run = stream_only(name, prep, world)
                 rows[name] = score_variant(run, prep, world)
-        if "paper" in study.variants and "paper" not in rows:
-            rows["paper"] = dict(rows["none"])
         return [base | {"variant": n, "error": ""} | _flat(rows[n]) for n in study.variants]
     except Exception as e:  # noqa: BLE001 - a failed run is a row of the table, not the study's end
         return [base | {"variant": "", "error": f"{type(e).__name__}: {e}"}]

@@ -23,6 +23,22 @@ BREAKTHROUGH_MM_KEYS = {"exclude_radius_mm": "exclude_radius", "clearance_mm": "
 MS_KEYS = {"operator_timeout_ms": "operator_timeout"}  # milliseconds; 0 turns the check off (None)
 
 
+def safety_table(limits: SafetyLimits) -> dict:
+    """The [safety] table (its keys and units, as a config writes them) of the limits in force."""
+    mm = {v: k for k, v in MM_KEYS.items()}
+    ms = {v: k for k, v in MS_KEYS.items()}
+    out = {}
+    for name in limits.__dataclass_fields__:
+        v = getattr(limits, name)
+        if name in mm:
+            out[mm[name]] = None if v is None else round(v * 1e3, 9)
+        elif name in ms:
+            out[ms[name]] = 0 if v is None else round(v * 1e3, 6)
+        else:
+            out[name] = float(v) if isinstance(v, (float, np.floating)) else v
+    return out
+
+
 def table_kwargs(table: dict, cls, mm_keys: dict[str, str], section: str, ms_keys: dict[str, str] | None = None) -> dict:
     """The keyword arguments of the dataclass ``cls`` a config table gives: a key in ``mm_keys`` is
     in millimetres and sets its field in m, one in ``ms_keys`` in milliseconds (0: None, off), the

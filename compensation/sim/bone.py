@@ -14,7 +14,8 @@ from dataclasses import replace
 import numpy as np
 
 from ronaf.models.jit import njit
-from ronaf.models.milling import MATERIALS, HeightMap, Material, ball_cells, chord
+from ronaf.models.milling import MATERIALS, HeightMap, Material
+from ronaf.models.footprint import ball_cells, chord
 from ronaf.compensation.sim.simworld import WorldParams
 
 

@@ -32,7 +32,8 @@ from ronaf.compensation.sim.step import (BODIES, CELL_DTYPE, CellRecords, Stock,
 from ronaf.compensation.sim.tracker import DRAWS, MAX_BODIES, SimTracker, TrackerConfig, TrackerFrame, frames_per_cycle
 from ronaf.models.errors import RonafValueError
 from ronaf.models.jit import warms_up
-from ronaf.models.milling import CuttingForceModel, HeightMap, tile_max
+from ronaf.models.milling import CuttingForceModel, HeightMap
+from ronaf.models.footprint import tile_max
 from ronaf.models.robot import Robot, invert_pose, make_pose, rot_z
 from ronaf.models.stiffness import ComplianceModel, JointStiffness
 

@@ -255,7 +255,7 @@ def test_milling_period_in_W_is_the_period_in_I():
     """milling_period_W: the same period as milling_period on the burr, compliance and force mapped
     between W and I by X_WI."""
     from ronaf.compensation.sim.contact import ContactMaterial, milling_period, milling_period_W
-    from ronaf.models.milling import ball_cut, tile_max
+    from ronaf.models.footprint import ball_cut, tile_max
 
     rng = np.random.default_rng(5)
     res, x0, y0 = 1e-4, -4e-3, -4e-3
@@ -477,7 +477,8 @@ def test_the_cache_is_named_by_every_source_a_kernel_is_made_of(tmp_path):
 def test_four_balls_in_one_pass_are_four_balls():
     """ball_removals4: the same removals as four calls of ball_removal, weighted and not, where the
     balls overlap, where one lies off the grid and where one is above the bone."""
-    from ronaf.models.milling import HeightMap, ball_removal, ball_removals4
+    from ronaf.models.milling import HeightMap
+    from ronaf.models.footprint import ball_removal, ball_removals4
 
     rng = np.random.default_rng(9)
     hm = HeightMap.flat((-5e-3, -5e-3), (5e-3, 5e-3), 0.1e-3)
@@ -494,7 +495,8 @@ def test_four_balls_in_one_pass_are_four_balls():
 
 def test_lowering_the_stock_is_the_ball_cut():
     """ball_lower (the simulated cut's commit) leaves the height map as ball_cut's commit does."""
-    from ronaf.models.milling import HeightMap, ball_lower
+    from ronaf.models.milling import HeightMap
+    from ronaf.models.footprint import ball_lower
 
     rng = np.random.default_rng(11)
     a = HeightMap.flat((-5e-3, -5e-3), (5e-3, 5e-3), 0.1e-3)
@@ -511,8 +513,8 @@ def test_the_tiled_kernels_skip_only_what_no_ball_reaches():
     plain kernels' removals and cuts, on a pocket milled by a path (where most blocks are skipped) and
     on random stock, with balls off the grid and above the bone; the tile grid they keep stays the
     highest cell of each block; ball_path (tiled) cuts as ball_cut does one ball after another."""
-    from ronaf.models.milling import (HeightMap, ball_cut, ball_removal, ball_removals4, tile_max, tiled_lower, tiled_removal,
-                                      tiled_removals4)
+    from ronaf.models.milling import HeightMap
+    from ronaf.models.footprint import ball_cut, ball_removal, ball_removals4, tile_max, tiled_lower, tiled_removal, tiled_removals4
 
     rng = np.random.default_rng(13)
     r = 2.25e-3

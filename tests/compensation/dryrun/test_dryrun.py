@@ -87,14 +87,19 @@ def test_reduced_dry_run(tmp_path):
         # online loop, 7-12 % with full's lateral loop on the dummy and the test bed; not so in a
         # runaway into the force limit, which the stream stops)
         assert not v["finished"] or 0.0 <= v["sim_unsettled_pct"] < 20.0, (name, v)
-        # the measured-force loop through the paper's diagonal model runs away on this arm (its loop
-        # gain 1.35-1.5, docs/SIMULATOR.md); then the service must have stopped it, never run on
-        assert v["finished"] or (name == "paper-tip" and v["final_state"] == "stopped"), (name, v)
-        # no thin spot, the skull's inner surface 6 mm under a 1 mm bed: nothing to detect. Not so for
-        # paper-tip: its runaway loop pulls the burr off the planned cut, which reads as softer bone
+        # every variant at the stream's own safety defaults finishes; paper-tip at the gain its rule
+        # gives (gain x lambda_max <= 0.5, docs/SIMULATOR.md) as well
+        assert v["finished"], (name, v)
+        # no thin spot, the skull's inner surface 6 mm under a 1 mm bed: nothing to detect
         assert v["breakthrough_mm"] == 0.0, (name, v)
-        assert name == "paper-tip" or v["false_alarms"] == v["detections"] == 0, (name, v)
-    assert V["paper"]["max_error_mm"] == V["none"]["max_error_mm"]  # one stream: the paper corrects the estimate only
+        assert v["false_alarms"] == v["detections"] == 0, (name, v)
+    # the dry run ran ronaf serve's safety defaults, and says so
+    assert m["safety"]["envelope_margin_mm"] == pytest.approx(0.5) and m["safety"]["force_limit"] == pytest.approx(35.0)
+    assert 0 < m["paper_tip"]["gain"] * m["paper_tip"]["lambda_max"] <= 0.5 + 1e-9 and m["paper_tip"]["gain"] <= 1.0
+    # the paper corrects the estimate only: its own stream moves as none's (within the envelope's
+    # expectation, which reads the paper's model), with a map of its own
+    assert V["paper"]["max_tracking_error_mm"] == pytest.approx(V["none"]["max_tracking_error_mm"], rel=0.05)
+    assert (out / "maps" / "paper.npz").is_file() and (out / "traces" / "paper.npz").is_file()
     # uncompensated the burr lags its setpoint by the deflection along the feed: the paper's measure
     # (> 0.3 mm, the issue's goal; 0.45-0.73 mm over seeds 1-5 of the example bed)
     assert V["none"]["max_tracking_error_mm"] > 0.3, V["none"]
@@ -122,7 +127,8 @@ def test_reduced_dry_run(tmp_path):
     # the estimators on the same measured force: ronaf's model leaves less than the paper's diagonal
     e = m["estimator"]
     assert e["ronaf"]["rms_mm"] < 0.7 * e["paper"]["rms_mm"] < e["uncorrected"]["rms_mm"], e
-    assert {g["goal"] for g in m["goals"]} >= {"full: overcut toward the dura [mm]", "none: max tracking error [mm]"}
+    assert {g["goal"] for g in m["goals"]} >= {"full: anatomical overcut toward the dura [mm]", "full: max anatomical error [mm]",
+                                               "none: max tracking error [mm]"}
     html = (out / "report.html").read_text()
     assert html.count("data:image/png;base64,") == 5 and "Verdict" in html and "anatomical" in html and "local map" in html
     assert json.loads((out / "stiffness.json").read_text())["model"] == cal["stiffness_model"]
@@ -347,8 +353,8 @@ def test_corrector_settings_of_the_config_reach_the_variants():
     base = corrector_config({"corrector": {"along_feed_scale": "fast", "feed_override": False},
                              "safety": {"unloaded_margin_mm": 0.1}}, None)
     X = np.eye(4)
-    cc = variant_configs(base, (17.5e3, 19.3e3, 86.7e3), X, X)
-    assert set(cc) == {"none", "paper", "paper-tip", "precomp", "full"}
+    cc = variant_configs(base, (17.5e3, 19.3e3, 86.7e3), X, X, 0.37)
+    assert set(cc) == {"none", "paper", "paper-tip", "paper-tip-raw", "precomp", "full"}
     assert all(c.feed_override is False and abs(c.limits.unloaded_margin - 0.1e-3) < 1e-15 for c in cc.values())
     assert cc["full"].along_feed_scale == "fast" and cc["full"].use_force and cc["full"].X_MT is X
     assert cc["full"].force_correction == "scale"  # the default, as the config leaves it
@@ -356,5 +362,28 @@ def test_corrector_settings_of_the_config_reach_the_variants():
         assert not cc[name].use_force and cc[name].X_MT is None and cc[name].X_DI is None
     tip = cc["paper-tip"]
     assert tip.force_correction == "measured" and isinstance(tip.model, ToolDiagonal) and tip.X_MT is None
+    assert tip.measured_gain == 0.37 and cc["paper-tip-raw"].measured_gain == 1.0  # the stable gain; the paper's
+    assert isinstance(cc["paper"].model, ToolDiagonal) and not cc["paper"].use_force  # the paper's estimate, no tip correction
     # the paper's next step with full's filters and release
     assert tip.force_filter_s == cc["full"].force_filter_s and tip.release_factor == cc["full"].release_factor
+
+
+def test_paper_tip_runs_at_the_gain_its_rule_gives():
+    """stable_tip_gain: the largest generalized eigenvalue of the paper's compliance over the
+    identified one at the first cutting pose, and the gain that keeps their product at 0.5 (at most 1)."""
+    from types import SimpleNamespace
+
+    from ronaf.compensation.dryrun.seed import stable_tip_gain
+    from ronaf.models.robot import Robot
+    from ronaf.models.stiffness import Scaled, ToolDiagonal
+
+    robot = Robot()
+    k = (17.5e3, 19.3e3, 86.7e3)
+    q = np.tile(robot.nominal_q, (4, 1))
+    plan = SimpleNamespace(p_I=np.array([[0, 0, 5e-3], [0, 0, 1e-3], [0, 0, 1e-3], [0, 0, 5e-3]]), q=q, tool_radius=2.25e-3)
+    gain, lam = stable_tip_gain(k, ToolDiagonal(k), plan, robot)
+    assert lam == pytest.approx(1.0, rel=1e-9) and gain == pytest.approx(0.5, rel=1e-9)
+    gain, lam = stable_tip_gain(k, Scaled(ToolDiagonal(k), 0.5), plan, robot)  # the arm half as compliant as the paper's model
+    assert lam == pytest.approx(2.0, rel=1e-9) and gain == pytest.approx(0.25, rel=1e-9)
+    gain, lam = stable_tip_gain(k, Scaled(ToolDiagonal(k), 4.0), plan, robot)
+    assert lam == pytest.approx(0.25, rel=1e-9) and gain == 1.0  # never above the paper's own gain

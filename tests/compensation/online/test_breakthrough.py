@@ -74,7 +74,7 @@ def test_the_map_along_a_path_is_the_ball_cut_and_counts_what_it_lowered():
     """Entered along a dense path (where the blocks of its tile grid a ball cannot reach are
     skipped), the map's surface is the plain ball cut's (to rounding), every lowered cell carries its force, and
     the count is the cells whose height changed."""
-    from ronaf.models.milling import ball_cut, tile_max
+    from ronaf.models.footprint import ball_cut, tile_max
 
     r = 2.25e-3
     t = np.linspace(0.0, 3 * np.pi, 900)

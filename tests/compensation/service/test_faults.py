@@ -86,7 +86,7 @@ def test_the_operator_killed_pauses_the_streamer_killed_holds_the_robot_and_the_
         assert paused.reason == Reason.OPERATOR_LOST and "operator" in paused.text, paused.text
         assert t_paused > t_kill  # after the kill, never before
         fh = next(m for _, m in status if m.reason == Reason.OPERATOR_LOST)  # its feed hold says the heartbeat's age
-        assert float(fh.text.split("client for ")[1].split(" ms")[0]) > 500.0, fh.text
+        assert float(fh.text.split("client for ")[1].split(" ms")[0]) >= 500.0, fh.text  # said to the millisecond
         # paused: the commanded arm stands still
         n = len(states)
         assert wait_for(lambda: len(states) > n + 50, 30)

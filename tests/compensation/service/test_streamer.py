@@ -347,7 +347,9 @@ def test_moved_drb_pauses(plans):
     shift = lambda t: make_pose(np.eye(3), np.array([0.0, 0.002 * min(max(t - 1.0, 0.0) / 0.5, 1.0), 0.0]))
     c = Cell(plans / "short", drift=shift)
     c.run_until(c.resuming_stale(lambda: any(s.state == State.PAUSED and s.reason == Reason.DRB_MOVED for s in c.status)), 60)
-    p = next(s for s in c.status if s.state == State.FEED_HOLD and s.reason not in Cell.STALE)  # the first not a starved machine's
+    # the first feed hold for a reason, and not a starved machine's (a busy machine may also say its
+    # robot state came back, reason none, meanwhile)
+    p = next(s for s in c.status if s.state == State.FEED_HOLD and s.reason not in Cell.STALE and s.reason != Reason.NONE)
     assert p.reason == Reason.DRB_MOVED and "re-register" in p.text
 
 
