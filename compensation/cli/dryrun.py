@@ -204,6 +204,14 @@ def _print_table(m: dict, variants, title: str) -> None:
               f"{cal['patient_true_tre_mm']:.3f} mm (the whole chain: tool, tracker, landmarks)"
               + (f"; WARNING: the true TRE is over the predicted 95 % bound {cal['patient_tre95_mm']:.3f} mm"
                  if cal.get("patient_tre95_mm") is not None and cal["patient_true_tre_mm"] > cal["patient_tre95_mm"] else ""))
+    reg = m.get("registration_budget")
+    if reg:
+        full = m["budget"].get("full")
+        print(f"budget at the bed: registration {reg['at_bed_mm']:.3f} mm in the tracker loop's frame, of which the tool "
+              f"calibration adds {reg['tool_calibration_mm']:.3f}, the patient registration {reg['patient_registration_mm']:.3f}, "
+              f"the tracker {reg['tracker_mm']:.3f} mm; {reg['rms_over_bed_mm']:.3f} mm rms over the bed"
+              + (f" (full: {full['anatomical_rms_mm']:.3f} mm rms anatomical, {full['compensation_rms_mm']:.3f} as registered)"
+                 if full else ""))
     pt = m.get("paper_tip")
     if pt:
         print(f"paper-tip gain {pt['gain']:.3f} (largest loop eigenvalue {pt['lambda_max']:.3f}; {pt['rule']}); "

@@ -210,6 +210,33 @@ def side_figure(runs: dict, plan: StreamPlan, bed, r: float) -> tuple[str, str]:
     return "Side view X/Z (paper's Fig. 7)", _png(fig)
 
 
+def budget_figure(metrics: dict) -> tuple[str, str]:
+    """The error budget at the bed: per variant the anatomical rms error beside the registration's
+    rms over the bed and the error in the registered frame; the registration's error at the bed in
+    the tracker loop's frame and what each estimate adds to it (``dryrun.seed.registration_budget``)."""
+    plt = _pyplot()
+    B, reg = metrics["budget"], metrics.get("registration_budget", {})
+    names = [n for n in _COLOURS if n in B]
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8), gridspec_kw={"width_ratios": [1.6, 1]})
+    x = np.arange(len(names))
+    for k, (key, label) in enumerate((("anatomical_rms_mm", "anatomical rms"), ("registration_rms_mm", "registration rms"),
+                                      ("compensation_rms_mm", "rms as registered"))):
+        ax[0].bar(x + (k - 1) * 0.27, [B[n][key] for n in names], 0.27, label=label)
+    ax[0].set_xticks(x, names, fontsize=8)
+    ax[0].set_ylabel("mm at the bed")
+    ax[0].legend(fontsize=8)
+    ax[0].set_title("each variant's anatomical error, the registration's, and the error as registered", fontsize=9)
+    parts = [("at_bed_mm", "registration\nat the bed"), ("tool_calibration_mm", "tool\ncalibration"),
+             ("patient_registration_mm", "patient\nregistration"), ("tracker_mm", "tracker")]
+    parts = [(k, lbl) for k, lbl in parts if k in reg]
+    ax[1].bar(range(len(parts)), [reg[k] for k, _ in parts], color=["k"] + ["tab:gray"] * (len(parts) - 1))
+    ax[1].set_xticks(range(len(parts)), [lbl for _, lbl in parts], fontsize=8)
+    ax[1].axhline(0, color="k", lw=0.5)
+    ax[1].set_title("the registration (the tracker loop's frame) and what each estimate adds", fontsize=9)
+    fig.tight_layout()
+    return "Error budget at the bed", _png(fig)
+
+
 def _map_figure(run, name: str, m: dict, bed, plt) -> tuple[str, str]:
     """The local map (``online.localmap.draw_map``) beside a section through it and the true milled
     surface."""
@@ -272,6 +299,8 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float, titl
     ref, base = compared(runs)
     figs = list(drawn or path_figures({n: runs[n] for n in filter(None, (ref, base))}, metrics["variants"], plan, bed, r))
     figs.insert(1, side_figure(runs, plan, bed, r))
+    if "budget" in metrics:
+        figs.insert(0, budget_figure(metrics))
     parts += [f"<h2>{t}</h2><img src='data:image/png;base64,{b}'>" for t, b in figs]
     return _page(title, "".join(parts))
 

@@ -212,7 +212,41 @@ def place_beds(prep: Prepared, world) -> tuple:
         plan, r = prep.plans["none"], prep.tool_radius
         prep.X_IP = registered_placement(world, prep.calibration, prep.X_WI_true, plan, r)
         prep.beds = (Bed.of(plan, r, prep.X_IP), Bed.of(plan, r, None))  # on the burr centres the plans share
+        prep.tuning["registration_budget"] = registration_budget(world, prep, plan, r)
     return prep.beds + (prep.X_IP,)
+
+
+def registration_budget(world, prep: Prepared, plan, r: float) -> dict:
+    """The registration's error (mm) in the frame the tracker loop steers to (``registered_placement``):
+    at the bed (the target of the calibration's TRE), its rms over the planned centres in the bone (as
+    far from the true path as the registration alone puts them), and what each estimate adds at the bed: the same with the tool calibration, the patient
+    registration, or the tracker (its noise and volumetric error) swapped for the simulated truth,
+    one at a time (the error with it, less the error without; negative where that estimate's error
+    happens to cancel another's)."""
+    from ronaf.compensation.sim.world import make_cell
+    from ronaf.models.poses import invert_pose
+
+    cal = prep.calibration
+    target = np.asarray(cal.figures["tre_target_I_mm"]) * MM
+
+    def at_bed(X_IP: np.ndarray) -> float:
+        return float(np.linalg.norm(X_IP[:3, :3] @ target + X_IP[:3, 3] - target) / MM)
+
+    cell = make_cell(world, prep.X_WI_true)
+    X_MT_true, X_DI_true = invert_pose(cell.X_TM), invert_pose(cell.X_WD0) @ prep.X_WI_true
+    total = at_bed(prep.X_IP)
+    swapped = {"tool_calibration_mm": (world, replace(cal, X_MT=X_MT_true)),
+               "patient_registration_mm": (world, replace(cal, X_DI=X_DI_true)),
+               "tracker_mm": (replace(world, tracker_noise_mm=0.0, tracker_abs_mm=0.0), cal)}
+    c = plan.p_I[plan.p_I[:, 2] < r]
+    c = c if len(c) else plan.p_I
+    # over the bed as the anatomical error measures it: the distance of each planned centre, placed
+    # where the registration puts it, from the planned path where it truly belongs
+    d = prep.beds[1].tree.query(c @ prep.X_IP[:3, :3].T + prep.X_IP[:3, 3])[0]
+    out = {"at_bed_mm": total, "rms_over_bed_mm": float(np.sqrt(np.mean(d**2)) / MM)}
+    for name, (w, c) in swapped.items():
+        out[name] = total - at_bed(registered_placement(w, c, prep.X_WI_true, plan, r))
+    return out
 
 
 def plan_full(opts: DryRunOptions, cfg: dict, prep: Prepared, out: Path, log=None, timed=None):
@@ -324,6 +358,15 @@ def finish(opts: DryRunOptions, cfg: dict, world, out: Path, prep: Prepared, res
     X_IP = prep.X_IP
     true_tre = float(np.linalg.norm(X_IP[:3, :3] @ target + X_IP[:3, 3] - target) / MM)
     metrics["calibration"] = cal.figures | {"patient_true_tre_mm": true_tre}
+    # the error budget at the bed (docs/SIMULATOR.md): each variant's anatomical rms beside its two
+    # terms, the registration's error over the bed (the frame the tracker loop steers to) and the
+    # error in that frame (the compensation's: the deflection left, the control; for a variant
+    # without the tracker loop also its placement's); the registration's parts by swapping each
+    # estimate for the simulated truth
+    reg = prep.tuning["registration_budget"]
+    metrics["budget"] = {n: {"anatomical_rms_mm": v["anatomical_rms_error_mm"], "registration_rms_mm": reg["rms_over_bed_mm"],
+                             "compensation_rms_mm": v["rms_error_mm"]} for n, v in metrics["variants"].items()}
+    metrics["registration_budget"] = reg  # the tracker loop's frame (full's), at the bed
     metrics["safety"] = prep.tuning["safety"]  # what the stream ran with: ronaf serve's defaults unless [safety] said otherwise
     metrics["paper_tip"] = {"gain": prep.tuning["paper_tip_gain"], "lambda_max": prep.tuning["paper_tip_lambda_max"],
                             "rule": f"gain x lambda_max <= {STABLE_LOOP}"}

@@ -130,7 +130,18 @@ def test_reduced_dry_run(tmp_path):
     assert {g["goal"] for g in m["goals"]} >= {"full: anatomical overcut toward the dura [mm]", "full: max anatomical error [mm]",
                                                "none: max tracking error [mm]"}
     html = (out / "report.html").read_text()
-    assert html.count("data:image/png;base64,") == 5 and "Verdict" in html and "anatomical" in html and "local map" in html
+    # the error budget: the registration's error at the bed is the true TRE, and no estimate swapped
+    # for the truth adds more than all of it; with the tracker loop (full) the anatomical error is at
+    # most the sum of its two terms: the distance to the true path is 1-Lipschitz, so at each cycle
+    # it is at most the registration's at the nearest registered centre plus the error as registered
+    # (the rms of the registration's is taken over the planned centres, the others over the cycles in
+    # the bone: 0.05 mm for that difference of weights)
+    reg = m["registration_budget"]
+    b = m["budget"]["full"]
+    assert b["anatomical_rms_mm"] <= b["registration_rms_mm"] + b["compensation_rms_mm"] + 0.05, b
+    assert reg["at_bed_mm"] == pytest.approx(cal["patient_true_tre_mm"], rel=1e-9)
+    assert all(reg[k] <= reg["at_bed_mm"] + 1e-9 for k in ("tool_calibration_mm", "patient_registration_mm", "tracker_mm")), reg
+    assert html.count("data:image/png;base64,") == 6 and "Verdict" in html and "anatomical" in html and "local map" in html
     assert json.loads((out / "stiffness.json").read_text())["model"] == cal["stiffness_model"]
 
 
