@@ -191,3 +191,9 @@ def test_the_repository_speaks_to_users():
         text = f.read_text()
         assert "../" not in text, f"{f.name} points outside the repository"
         assert not re.search(r"\bsession \d+|\bissue \d+", text, re.I), f"{f.name} names development history"
+
+
+def test_the_readme_stays_short():
+    """The README is what a user reads first: what ronaf is, set-up, the main jobs, the figures;
+    longer explanations live in docs/."""
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 200

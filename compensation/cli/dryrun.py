@@ -232,6 +232,10 @@ def _print_spread(summary: dict, variants) -> None:
     for name in variants:
         print(f"{name:13s} " + " ".join(f"{s[name][c]['median']:7.3f}/{s[name][c]['p95']:7.3f}/{s[name][c]['worst']:7.3f}"
                                          for c in _COLS))
+    rb = s.get("registration_budget")
+    if rb:
+        print("registration at the bed (median / worst over the seeds): " + ", ".join(
+            f"{k.removesuffix('_mm').replace('_', ' ')} {v['median']:.3f}/{v['worst']:.3f} mm" for k, v in rb.items()))
     for g in summary["goals"]:
         print(f"{'met ' if g['passed'] else 'MISSED'} {g['goal']}: {g['value']:.3f} {g['op']} {g['target']} "
               f"({g['over_seeds']}; median {g['median']:.3f}, worst {g['worst']:.3f})")

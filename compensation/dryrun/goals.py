@@ -122,4 +122,8 @@ def spread(per_seed: list[dict]) -> dict:
             vals = [m["estimator"][k]["rms_mm"] for m in per_seed]
             est[k] = {"median_rms_mm": float(np.median(vals)), "worst_rms_mm": float(max(vals))}
         out["estimator"] = est
+    if all("registration_budget" in m for m in per_seed):  # the registration at the bed, over the seeds
+        out["registration_budget"] = {k: {"median": float(np.median(v)), "worst": float(v[np.argmax(np.abs(v))])}
+                                      for k in per_seed[0]["registration_budget"]
+                                      for v in [np.array([m["registration_budget"][k] for m in per_seed])]}
     return out

@@ -232,7 +232,8 @@ def budget_figure(metrics: dict) -> tuple[str, str]:
     ax[1].bar(range(len(parts)), [reg[k] for k, _ in parts], color=["k"] + ["tab:gray"] * (len(parts) - 1))
     ax[1].set_xticks(range(len(parts)), [lbl for _, lbl in parts], fontsize=8)
     ax[1].axhline(0, color="k", lw=0.5)
-    ax[1].set_title("the registration (the tracker loop's frame) and what each estimate adds", fontsize=9)
+    ax[1].set_ylabel("mm at the bed")
+    ax[1].set_title("the registration, and what each estimate adds", fontsize=9)
     fig.tight_layout()
     return "Error budget at the bed", _png(fig)
 
