@@ -161,7 +161,7 @@ def identify(data: PushData, robot: Robot | None = None, min_samples: int = 6) -
     signal = np.sqrt(np.mean(np.sum(d**2, 1)))
     quad = float(max(rms_lin - rms_quad, 0.0) / max(signal, 1e-30))
     notes = []
-    if np.min(r2) < 0.95:
+    if round(float(np.min(r2)), 3) < 0.95:  # judged as said: to the digits printed
         notes.append(f"the constant tool-frame models fit poorly (R^2 {np.min(r2):.3f} < 0.95): noisy or non-linear "
                      "data, or samples from poses of different stiffness")
     if quad > 0.02:

@@ -165,14 +165,14 @@ def run(args: argparse.Namespace) -> int:
 
 def _write_summary(stage: Path, per_seed: list[dict], worlds: list, opts) -> None:
     from ronaf import __version__
-    from ronaf.compensation.dryrun.goals import judge_seeds, spread
+    from ronaf.compensation.dryrun.goals import judge_seeds, registration_spread, spread
     from ronaf.compensation.dryrun.report import summary_html
     from ronaf.models.io import atomic_write_text
     from ronaf.compensation.sim.simworld import as_table
 
     world = as_table(worlds[0])
     world.pop("seed")
-    summary = {"version": __version__, "seeds": [w.seed for w in worlds], "world": world, "spread": spread(per_seed),
+    summary = {"version": __version__, "seeds": [w.seed for w in worlds], "world": world, "spread": spread(per_seed), "registration_budget": registration_spread(per_seed),
                "goals": judge_seeds(per_seed), "config": per_seed[0]["config"],
                "wall_time_s": float(sum(m["wall_time_s"] for m in per_seed)),
                "per_seed": {str(m["seed"]): f"seed-{m['seed']}/metrics.json" for m in per_seed}}
@@ -232,7 +232,7 @@ def _print_spread(summary: dict, variants) -> None:
     for name in variants:
         print(f"{name:13s} " + " ".join(f"{s[name][c]['median']:7.3f}/{s[name][c]['p95']:7.3f}/{s[name][c]['worst']:7.3f}"
                                          for c in _COLS))
-    rb = s.get("registration_budget")
+    rb = summary.get("registration_budget")
     if rb:
         print("registration at the bed (median / worst over the seeds): " + ", ".join(
             f"{k.removesuffix('_mm').replace('_', ' ')} {v['median']:.3f}/{v['worst']:.3f} mm" for k, v in rb.items()))

@@ -8,8 +8,6 @@ from pathlib import Path
 from ronaf.compensation.calibration.files import COMPENSATIONS
 from ronaf.compensation.precomp.job import PlanJob, make_plan_dir, progress_lines
 
-MM = 1e-3
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("shape", nargs="?", default="dummy",

@@ -14,7 +14,7 @@ from ronaf.compensation.calibration.registration import assess, paired_point
 from ronaf.models.errors import FileFormatError, RonafValueError
 from ronaf.models.io import atomic_write_text
 
-MM = 1e-3
+from ronaf.models.units import MM
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

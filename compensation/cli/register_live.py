@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ronaf.compensation.cli.register import MM, report_and_write
+from ronaf.compensation.cli.register import report_and_write
+from ronaf.models.units import MM
 from ronaf.models.errors import FileFormatError, RonafValueError
 
 

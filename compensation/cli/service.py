@@ -12,8 +12,6 @@ from pathlib import Path
 
 from ronaf.models.errors import RonafValueError
 
-MM = 1e-3
-
 
 def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",

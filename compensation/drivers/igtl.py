@@ -22,7 +22,7 @@ from ronaf.compensation.service.wire import WireError
 from ronaf.models.errors import RonafValueError
 from ronaf.models.poses import quat_from_R
 
-MM = 1e-3
+from ronaf.models.units import MM
 IGTL_PORT = 18944
 
 

@@ -17,7 +17,8 @@ from ronaf.compensation.sim.experiments import (
 )
 from ronaf.compensation.calibration.identify import PushData, identify
 from ronaf.compensation.calibration.registration import assess, paired_point
-from ronaf.compensation.sim.world import MM, WorldParams, make_cell, still
+from ronaf.compensation.sim.world import WorldParams, make_cell, still
+from ronaf.models.units import MM
 from ronaf.models.errors import RonafValueError
 from ronaf.models.poses import invert_pose, nearest_rotation
 

@@ -16,7 +16,7 @@ import numpy as np
 from ronaf.compensation.precomp.job import PlanJob, make_plan_dirs, path_points
 from ronaf.models.errors import RonafValueError
 
-MM = 1e-3
+from ronaf.models.units import MM
 VARIANTS = ("none", "paper", "paper-tip", "precomp", "full")  # a dry run's default
 OPTIONAL = ("paper-tip-raw",)  # asked for by name (--variants)
 UNCOMPENSATED = ("none", "paper", "paper-tip", "paper-tip-raw")  # the variants that stream the plan without pre-compensation

@@ -27,7 +27,7 @@ from ronaf.planner.feeds import FeedParams
 from ronaf.planner.plan import PathParams, plan_path
 from ronaf.planner.timing import TimingParams
 
-MM = 1e-3
+from ronaf.models.units import MM
 
 
 @dataclass(frozen=True)

@@ -100,7 +100,8 @@ def write_plan(out: str | Path, plan: "Plan", comp: "Compensated", X_WI: np.ndar
                       "note": "finite differences at dt of the planned burr centre (x, y, z) and of the command (x_cmd, ...)"},
         "max_predicted_force_n": float(fmag.max()),
     } | extra
-    pic = path_picture(plan.path, f"{doc['shape']}: {rep.layers} layers ({rep.levels} levels)") if picture else None
+    pic = path_picture(plan.path, f"{doc['shape']}: {_count(rep.layers, 'layer')} ({_count(rep.levels, 'level')})") \
+        if picture else None
     return _write_dir(out, rows, joints, doc, pic, csv_files)
 
 
@@ -160,6 +161,10 @@ def write_csv_files(out: str | Path) -> None:
             rows["kind"] = z["kind_names"][rows["kind"].astype(np.intp)]
     meta["arrays"]["csv_sha256"], meta["arrays"]["csv_stat"] = _write_csv(out, rows, joints)
     atomic_write_text(out / "plan.json", json.dumps(meta, indent=2, default=_json_default) + "\n")
+
+
+def _count(n: int, what: str) -> str:
+    return f"{n} {what}{'' if n == 1 else 's'}"
 
 
 def _json_default(o):

@@ -20,8 +20,9 @@ from ronaf.models.chain import chain_fk_jacobian
 from ronaf.models.robot import RX90_DH, Robot, dh_transform, rot_y
 from ronaf.compensation.sim.simworld import WorldParams
 from ronaf.models.stiffness import DEFAULT_KQ, DEFAULT_TOOL_K, joint_compliance
+from ronaf.models.units import MM
 
-MM, DEG = 1e-3, np.pi / 180.0
+DEG = np.pi / 180.0
 
 
 class TrueArm:

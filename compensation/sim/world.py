@@ -17,7 +17,7 @@ from ronaf.compensation.sim.tracker import TrackerConfig
 from ronaf.compensation.sim.simworld import WorldParams, world_params
 from ronaf.compensation.sim.truearm import TrueArm, TrueCompliance
 
-MM = 1e-3
+from ronaf.models.units import MM
 
 
 __all__ = ["MM", "WorldParams", "world_params", "true_X_WI", "make_cell", "true_stock", "variant_cell"]
