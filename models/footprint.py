@@ -151,34 +151,8 @@ def ball_removals4(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y
             k0, k1 = chord(ny, y0, res, yc, w)
             if k1 > k0:
                 j0, j1 = min(j0, k0), max(j1, k1)
-        hr, rr, zr = h[i], rho[i], zin[i]
-        sa_ = sb_ = sc_ = sd_ = 0.0
-        if weighted:
-            for j in range(j0, j1):
-                y = y0 + res * j
-                top, ro, zi = hr[j], rr[j], zr[j]
-                sa, sb, sc, sd = wa - (y - ay) ** 2, wb - (y - by) ** 2, wc - (y - cy) ** 2, wd - (y - dy) ** 2
-                ka = column_weight(top, az - math.sqrt(max(sa, 0.0)), ro, zi, t_cort, rho_canc, t_in, rho_soft)
-                kb = column_weight(top, bz - math.sqrt(max(sb, 0.0)), ro, zi, t_cort, rho_canc, t_in, rho_soft)
-                kc = column_weight(top, cz - math.sqrt(max(sc, 0.0)), ro, zi, t_cort, rho_canc, t_in, rho_soft)
-                kd = column_weight(top, dz - math.sqrt(max(sd, 0.0)), ro, zi, t_cort, rho_canc, t_in, rho_soft)
-                sa_ += ka if sa > 0.0 else 0.0
-                sb_ += kb if sb > 0.0 else 0.0
-                sc_ += kc if sc > 0.0 else 0.0
-                sd_ += kd if sd > 0.0 else 0.0
-        else:
-            for j in range(j0, j1):
-                y = y0 + res * j
-                top = hr[j]
-                sa, sb, sc, sd = wa - (y - ay) ** 2, wb - (y - by) ** 2, wc - (y - cy) ** 2, wd - (y - dy) ** 2
-                ka = max(top - (az - math.sqrt(max(sa, 0.0))), 0.0)
-                kb = max(top - (bz - math.sqrt(max(sb, 0.0))), 0.0)
-                kc = max(top - (cz - math.sqrt(max(sc, 0.0))), 0.0)
-                kd = max(top - (dz - math.sqrt(max(sd, 0.0))), 0.0)
-                sa_ += ka if sa > 0.0 else 0.0
-                sb_ += kb if sb > 0.0 else 0.0
-                sc_ += kc if sc > 0.0 else 0.0
-                sd_ += kd if sd > 0.0 else 0.0
+        sa_, sb_, sc_, sd_ = _row4(h[i], rho[i], zin[i], j0, j1, y0, res, ay, by, cy, dy, az, bz, cz, dz, wa, wb, wc, wd,
+                                   weighted, t_cort, rho_canc, t_in, rho_soft)
         va, vb, vc, vd = va + sa_, vb + sb_, vc + sc_, vd + sd_
     s = res * res
     return va * s, vb * s, vc * s, vd * s
