@@ -82,8 +82,10 @@ class FakePlus:
     """PLUS Server: ToolToTracker where the robot's state puts the tool marker, ReferenceToTracker
     fixed, 60 Hz, millimetres, with PLUS's transform status."""
 
-    def __init__(self, endpoint, port):
-        self.server = pyigtl.OpenIGTLinkServer(port=port, local_server=True)
+    def __init__(self, endpoint):
+        # on a port the system gives it (a port found free and bound later may be taken meanwhile)
+        self.server = pyigtl.OpenIGTLinkServer(port=0, local_server=True)
+        self.port = self.server.socket.getsockname()[1]
         self.robot = Robot()
         self.q = None
         self.s = zenoh.open(make_config(connect=[endpoint]))
@@ -149,7 +151,7 @@ def test_the_real_cell_on_loopback(plans, tmp_path):
     plan = StreamPlan.from_dir(plans / "short")
     cal = calibration_files(tmp_path, plan)
     ep = f"tcp/127.0.0.1:{free_port()}"
-    igtl_plus, igtl_slicer = free_port(), free_port()
+    igtl_slicer = free_port()
     netft, procs, logs, status = FakeNetFT(), [], [], []
     watcher = sub = plus = slicer = None
 
@@ -169,10 +171,10 @@ def test_the_real_cell_on_loopback(plans, tmp_path):
             except Exception:  # noqa: BLE001 - not listening yet
                 watcher = None
         sub = watcher.declare_subscriber("ronaf/ronaf/status", lambda s: status.append(decode(s.payload.to_bytes())))
-        plus = FakePlus(ep, igtl_plus)
+        plus = FakePlus(ep)
         start("sim", "sim", "--plan", plans / "short", "--sensors", "robot", "--duration", "90", *BUSY_SIM)
         start("netft", "ft", "netft", f"127.0.0.1:{netft.port}", "--duration", "90")
-        start("tracker", "tracker", "igtl", f"127.0.0.1:{igtl_plus}", "--body", "tool=ToolToTracker",
+        start("tracker", "tracker", "igtl", f"127.0.0.1:{plus.port}", "--body", "tool=ToolToTracker",
               "--body", "patient=ReferenceToTracker", "--duration", "90")
         for name, text in (("serve", "waiting for"), ("sim", "ronaf sim:")):  # each process up
             assert wait_for_line(tmp_path / f"{name}.log", text, 90), (tmp_path / f"{name}.log").read_text()
