@@ -197,7 +197,7 @@ def _print_table(m: dict, variants, title: str) -> None:
     for name in variants:
         v = m["variants"][name]
         print(f"{name:13s} " + " ".join(f"{v[c]:9.3f}" for c in _COLS) + f"  {v['final_state']}"
-              + (f" ({v['stop_reason']})" if v["final_state"] != "finished" else ""))
+              + (f" ({v['stop_reason']}: {v.get('stop_said', '')})" if v["final_state"] != "finished" else ""))
     cal = m.get("calibration", {})
     if "patient_true_tre_mm" in cal and "patient_expected_tre_mm" in cal:
         print(f"registration at the bed: predicted TRE {cal['patient_expected_tre_mm']:.3f} mm rms, true "

@@ -13,14 +13,20 @@ from pathlib import Path
 from ronaf.models.errors import RonafValueError
 
 
-def add_common(p: argparse.ArgumentParser) -> None:
+ZENOH = "[zenoh] (TLS, authentication, access control)"
+WIRE = ZENOH + ", [wire] and [ros2] (the wire profile, docs/ROS2.md)"
+
+
+def add_common(p: argparse.ArgumentParser, tables: str = ZENOH) -> None:
+    """The zenoh connection's options; ``tables``: the config tables the command reads, for its
+    --config help."""
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--cell", default="ronaf", help="cell name: keys are ronaf/<cell>/... (default ronaf)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
-                   help="TOML: [zenoh] settings (TLS, authentication, access control), [sim], [safety]")
+                   help=f"TOML the command reads {tables} from (every key: docs/CONFIG.md)")
     p.add_argument("--scouting", action="store_true", help="enable multicast scouting (off by default)")
     p.add_argument("--insecure", action="store_true",
                    help="allow endpoints beyond this host without mutual TLS or user/password authentication (refused "
@@ -34,9 +40,9 @@ def add_wire(p: argparse.ArgumentParser) -> None:
                         "[wire] profile, else ronaf")
 
 
-def add_connection(p: argparse.ArgumentParser) -> None:
+def add_connection(p: argparse.ArgumentParser, tables: str = WIRE) -> None:
     """What a command on the cell's wire takes: the zenoh connection and the wire profile."""
-    add_common(p)
+    add_common(p, tables)
     add_wire(p)
 
 
@@ -135,7 +141,7 @@ def run_router(args) -> int:
 
 # --------------------------------------------------------------------------- sim
 def add_sim(p: argparse.ArgumentParser) -> None:
-    add_common(p)
+    add_common(p, WIRE + ", [sim] (the simulated world, docs/SIMULATOR.md)")
     p.add_argument("--plan", type=Path, default=None, metavar="DIR",
                    help="plan whose bed the simulated arm cuts (the cutting law of the [sim] world on fresh bone "
                         "at the plan's placement); without it the arm runs unloaded")
@@ -201,7 +207,7 @@ def run_sim(args) -> int:
 
 # --------------------------------------------------------------------------- serve
 def add_serve(p: argparse.ArgumentParser) -> None:
-    add_common(p)
+    add_common(p, WIRE + ", [safety], [corrector], [breakthrough] (the stream's settings) and [realtime]")
     p.add_argument("--record", type=Path, default=None, metavar="FILE.mcap", help="record every message to MCAP")
     p.add_argument("--calibration", type=Path, default=None, metavar="FILE.json",
                    help='JSON with "X_MT" (tool marker -> burr centre) and "X_DI" (patient DRB -> implant): '
@@ -318,7 +324,7 @@ def add_stream(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true",
                    help="go on with the streamer's paused run (after a pause, a lost operator's client, a stale sensor, ...) "
                         "instead of sending a plan, and follow it")
-    add_common(p)
+    add_common(p, WIRE)
     add_wire(p)
     p.add_argument("--timeout", type=float, default=None, metavar="S", help="give up after this long (default: plan duration + 60 s)")
 

@@ -276,7 +276,8 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float, titl
              "the tracking error is against the same cycle's setpoint (the paper's Fig. 6 measure). The overcut is how far "
              "the milled surface reaches beyond the planned bed (toward the dura).</p>",
              "<h2>Variants</h2>", _table(["variant", "what it is", "outcome"],
-                                         [[n, _ABOUT[n], V[n]["final_state"] + ("" if V[n]["finished"] else f" ({V[n]['stop_reason']})")]
+                                         [[n, _ABOUT[n], V[n]["final_state"] + ("" if V[n]["finished"] else f" ({V[n]['stop_reason']}: "
+                                                                                         f"{V[n].get('stop_said', '')})")]
                                           for n in names]),
              "<h2>Metrics</h2>", _table(["metric"] + names, [[label] + [V[n].get(k) for n in names] for k, label in _ROWS]),
              "<h2>Where the worst are</h2>",

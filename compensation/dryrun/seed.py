@@ -304,6 +304,7 @@ VARIANT_METRICS = (
     "anatomical_max_error_mm", "anatomical_rms_error_mm", "anatomical_max_overcut_mm", "max_error_mm", "rms_error_mm",
     "p95_error_mm", "max_tracking_error_mm", "rms_tracking_error_mm", "max_overcut_mm", "worst_error_at_mm",
     "worst_overcut_at_mm", "max_force_n", "milling_time_s", "deadline_misses", "finished", "final_state", "stop_reason",
+    "stop_said",
     "sim_unsettled_pct", "breakthrough_mm", "breached_area_mm2", "breakthrough_detected", "detections", "false_alarms",
     "detection_latency_ms", "penetration_at_detection_mm", "map_rms_error_mm", "map_max_error_mm", "resumes")
 
@@ -316,6 +317,7 @@ def score_variant(run, prep: Prepared, world) -> dict:
     registered, true, _ = place_beds(prep, world)
     m = score(run, registered, true, prep.tool_radius)
     m["stop_reason"] = run.reason
+    m["stop_said"] = stop_said(run)
     return m | navigation_metrics(run, world, prep.X_IP, prep.tool_radius)
 
 
@@ -329,6 +331,15 @@ def early_figures(prep: Prepared, results: dict, variants) -> list | None:
         return None
     return path_figures({n: results[n][0] for n in shown}, {n: results[n][1] for n in shown}, prep.plans["full"],
                         prep.beds[0], prep.tool_radius)
+
+
+def stop_said(run) -> str:
+    """What the stream said as it left running for the last time: the check that ended the run, its
+    value and its limit ("force 36.97 N over the limit 35 N: ..."); empty for a run that finished."""
+    if run.finished or not run.events:
+        return ""
+    last_running = max((i for i, e in enumerate(run.events) if e[1].name == "RUNNING"), default=-1)
+    return run.events[min(last_running + 1, len(run.events) - 1)][3]
 
 
 def finish(opts: DryRunOptions, cfg: dict, world, out: Path, prep: Prepared, results: dict, wall_s: float,

@@ -411,3 +411,20 @@ def test_a_goal_is_judged_on_the_figure_as_printed():
         return next(g for g in judge(m) if g["goal"] == "full: rms compensation error [mm]")["passed"]
 
     assert verdict(0.0304) and not verdict(0.0306)
+
+
+def test_a_stopped_variant_says_the_check_that_stopped_it():
+    """stop_said: the event after the stream last left running (the check, its value, its limit),
+    not the retract's end that followed; nothing for a run that finished."""
+    from types import SimpleNamespace
+
+    from ronaf.compensation.dryrun.seed import stop_said
+    from ronaf.compensation.online.safety import Reason
+    from ronaf.compensation.online.messages import State
+
+    events = [(0.0, State.RUNNING, Reason.STARTED, "started"),
+              (3.0, State.FEED_HOLD, Reason.FT_STALE_HOLD, "F/T 22 ms old"), (3.1, State.RUNNING, Reason.NONE, "fresh again"),
+              (7.2, State.FEED_HOLD, Reason.FORCE_LIMIT, "|F| 35.3 N above 35 N: feed hold, then retract"),
+              (7.3, State.RETRACT, Reason.FORCE_LIMIT, "retracting"), (8.3, State.STOPPED, Reason.RETRACTED, "retracted 5 mm")]
+    assert stop_said(SimpleNamespace(finished=False, events=events)) == "|F| 35.3 N above 35 N: feed hold, then retract"
+    assert stop_said(SimpleNamespace(finished=True, events=events)) == ""
