@@ -232,9 +232,9 @@ def tile_runs(j0: int, j1: int, live: np.ndarray, b0: int, runs: np.ndarray) -> 
 @njit(cache=True, fastmath=True)
 def tiled_removal(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, cx: float,
                   cy: float, cz: float, r: float, commit: bool, weighted: bool, t_cort: float, rho_canc: float, t_in: float,
-                  rho_soft: float) -> float:
+                  rho_soft: float, measure: bool = True) -> float:
     """``ball_removal`` visiting only the blocks of the tile grid tm (``tile_max`` of h) the ball can
-    reach; with ``commit`` h is lowered and tm kept up to date."""
+    reach; with ``commit`` h is lowered and tm kept up to date; ``measure`` False: only that (0.0)."""
     if cz - r >= 0.0:
         return 0.0
     nx, ny = h.shape
@@ -255,9 +255,9 @@ def tiled_removal(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarra
             j0, j1 = chord(ny, y0, res, cy, w2)
             for k in range(tile_runs(j0, j1, live, b0, runs)):
                 ja, jb = runs[k, 0], runs[k, 1]
-                if weighted:
+                if measure and weighted:
                     removed += _row_weight(h[i], rho[i], zin[i], ja, jb, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
-                else:
+                elif measure:
                     removed += _row_volume(h[i], ja, jb, y0, res, cy, cz, w2)
                 if commit:
                     _row_cut(h[i], ja, jb, y0, res, cy, cz, w2)
@@ -268,32 +268,11 @@ def tiled_removal(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarra
     return removed * res * res
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True)
 def tiled_lower(h: np.ndarray, tm: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float, cz: float,
                 r: float) -> None:
     """``ball_lower`` on the blocks the ball reaches (``tiled_removal``'s commit without its volume)."""
-    if cz - r >= 0.0:
-        return
-    nx, ny = h.shape
-    i0, i1, jA, jB = ball_cells(nx, ny, x0, y0, res, cx, cy, r)
-    if i1 <= i0 or jB <= jA:
-        return
-    b0, b1 = jA >> TILE_SHIFT, ((jB - 1) >> TILE_SHIFT) + 1
-    live = np.empty(b1 - b0, np.bool_)
-    runs = np.empty((b1 - b0 + 1, 2), np.int64)
-    r2 = r * r
-    for a in range(i0 >> TILE_SHIFT, ((i1 - 1) >> TILE_SHIFT) + 1):
-        if not live_tiles(tm, a, b0, b1, x0, y0, res, cx, cx, cy, cy, cz, r2, live):
-            continue
-        for i in range(max(i0, a << TILE_SHIFT), min(i1, (a + 1) << TILE_SHIFT)):
-            x = x0 + res * i - cx
-            w2 = r2 - x * x
-            j0, j1 = chord(ny, y0, res, cy, w2)
-            for k in range(tile_runs(j0, j1, live, b0, runs)):
-                _row_cut(h[i], runs[k, 0], runs[k, 1], y0, res, cy, cz, w2)
-        for b in range(b0, b1):
-            if live[b - b0]:
-                tile_refresh(h, tm, a, b)
+    tiled_removal(h, tm, _UNIFORM, _UNIFORM, x0, y0, res, cx, cy, cz, r, True, False, 0.0, 1.0, 0.0, 1.0, False)
 
 
 @njit(cache=True, fastmath=True, inline="always")
