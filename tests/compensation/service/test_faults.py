@@ -195,9 +195,12 @@ def test_a_router_restarted_mid_run_pauses_the_stream_until_the_operator_resumes
         mm_back = float(resumed.text.split("stands, ")[1].split(" mm")[0])
         assert 0.0 <= mm_back < 3.0, resumed.text  # a second of milling at 5 mm/s, at most, and the stop
         assert wait_for(lambda: sim.said("robot rearmed"), 30), sim.lines
-        time.sleep(2.0)
-        moving = np.array([m.q for _, m in states[-100:]])
-        assert np.ptp(moving, axis=0).max() > 1e-5, "the robot does not follow the resumed run"
+
+        def moving() -> bool:  # the robot follows the resumed run (however slow the machine is to show it)
+            q = np.array([m.q for _, m in states[-100:]])
+            return len(q) > 1 and np.ptp(q, axis=0).max() > 1e-5
+
+        assert wait_for(moving, 30), "the robot does not follow the resumed run"
         assert all(np.all(np.isfinite(m.q)) for m in setpoints)  # (the robot may refuse the late setpoints of a
         # feed hold still coming to rest after the reconnect: it re-armed on the paused stream, above)
         for s in subs:

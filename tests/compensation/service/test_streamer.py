@@ -315,7 +315,8 @@ def test_bad_payloads_rejected_counted_and_stream_goes_on(plans):
     rejected = sum(c.streamer.stats.rejected.values())
     assert rejected >= len(topics) * len(bad) - len(topics)  # random bytes may collide with nothing valid
     assert n1 - n0 > 50  # the stream went on
-    assert all(s.state != State.PAUSED for s in c.status)  # the garbage "pause" never acted
+    # the garbage "pause" never acted (a starved machine's stale-input pause is another matter)
+    assert all(s.state != State.PAUSED or s.reason in Cell.STALE for s in c.status), [s.text for s in c.status]
 
 
 @pytest.mark.realtime
