@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
-from ronaf.compensation.service.realtime import RealtimeSettings, enter_realtime, leave_realtime
 from ronaf.compensation.service.config import make_config
+from ronaf.compensation.service.realtime import RealtimeSettings, enter_realtime, leave_realtime
 from ronaf.compensation.service.wire import State, decode, key
 
 DT = 0.004

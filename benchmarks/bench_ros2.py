@@ -88,7 +88,8 @@ def one_profile(plan, wire, a, b, n: int):
     from ronaf.compensation.online.messages import Command, RobotState, Wrench
     from ronaf.compensation.online.safety import SafetyLimits
     from ronaf.compensation.online.settings import CorrectorConfig
-    from ronaf.compensation.service import ros2_codec, wire as own
+    from ronaf.compensation.service import ros2_codec
+    from ronaf.compensation.service import wire as own
     from ronaf.compensation.service.ros2_names import encode_attachment
     from ronaf.compensation.service.streamer import Streamer
 

@@ -17,16 +17,16 @@ import zenoh
 
 from ronaf.compensation.cli.main import main as ronaf
 from ronaf.compensation.online.corrector import Corrector
+from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
-from ronaf.compensation.online.safety import SafetyLimits
-from ronaf.compensation.service.streamer import Streamer
-from ronaf.compensation.service.loop import lateness_summary
 from ronaf.compensation.service.config import make_config
 from ronaf.compensation.service.inputs import Latest, Sequencer
-from ronaf.compensation.sim.simnode import cell_messages
+from ronaf.compensation.service.loop import lateness_summary
+from ronaf.compensation.service.streamer import Streamer
 from ronaf.compensation.service.wire import Command, Control, RobotState, Wrench, decode, encode, key
 from ronaf.compensation.sim.cell import PathForce, SimCell
+from ronaf.compensation.sim.simnode import cell_messages
 from ronaf.models.poses import invert_pose
 
 

@@ -13,10 +13,10 @@ import argparse
 
 import numpy as np
 
-from ronaf.compensation.sim.experiments import simulate_tool_pivot
 from ronaf.compensation.calibration.pivot import pivot_calibration
 from ronaf.compensation.calibration.registration import paired_point
 from ronaf.compensation.sim.cell import SimCell
+from ronaf.compensation.sim.experiments import simulate_tool_pivot
 from ronaf.models.poses import invert_pose, make_pose, rot_x, rot_y, rot_z
 from ronaf.models.robot import Robot
 

@@ -28,9 +28,9 @@ import manifold3d as m3
 import numpy as np
 import trimesh
 
-from ronaf.compensation.sim.experiments import simulate_tool_pivot
 from ronaf.compensation.precomp.precompensate import nominal_X_WI
 from ronaf.compensation.sim.cell import SimCell
+from ronaf.compensation.sim.experiments import simulate_tool_pivot
 from ronaf.models.io import atomic_write_bytes, atomic_write_text
 from ronaf.models.poses import invert_pose, make_pose, rot_x, rot_y, rot_z
 from ronaf.models.robot import Robot

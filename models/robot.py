@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from ronaf.models.errors import RonafValueError
 from ronaf.models.chain import chain_fk_jacobian
+from ronaf.models.errors import RonafValueError
 from ronaf.models.poses import check_pose, invert_pose, make_pose, rot_x, rot_y, rot_z  # noqa: F401 (re-exported)
 
 RX90_URDF = Path(__file__).with_name("rx90.urdf")

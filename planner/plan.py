@@ -16,8 +16,8 @@ import trimesh
 
 from ronaf.models.errors import GeometryError
 from ronaf.planner.cavity import Cavity
-from ronaf.planner.layers import build_path, level_regions, plan_levels, scallop_stepover
 from ronaf.planner.feeds import FeedParams
+from ronaf.planner.layers import build_path, level_regions, plan_levels, scallop_stepover
 from ronaf.planner.path import KINDS, Path
 from ronaf.planner.timing import TimingParams
 from ronaf.planner.trajectory import Trajectory, time_path

@@ -9,7 +9,16 @@ import numpy as np
 
 from ronaf.models.errors import FileFormatError, RonafValueError
 from ronaf.models.robot import Robot, check_pose
-from ronaf.models.stiffness import DEFAULT_KQ, DEFAULT_TOOL_K, PAPER_K, ComplianceModel, JointStiffness, ToolDiagonal, ToolMatrix, to_tool_frame
+from ronaf.models.stiffness import (
+    DEFAULT_KQ,
+    DEFAULT_TOOL_K,
+    PAPER_K,
+    ComplianceModel,
+    JointStiffness,
+    ToolDiagonal,
+    ToolMatrix,
+    to_tool_frame,
+)
 
 COMPENSATIONS = ("none", "paper", "matrix", "joint")
 

@@ -109,9 +109,9 @@ def _pivot(args: argparse.Namespace) -> int:
 
 
 def _live_pivot(args: argparse.Namespace) -> np.ndarray:
+    from ronaf.compensation.cli.configfile import read_config
     from ronaf.compensation.cli.service import _session, wire_profile
     from ronaf.compensation.drivers.live import LiveFeed, pivot_poses
-    from ronaf.compensation.cli.configfile import read_config
     from ronaf.models.errors import RonafValueError
 
     if args.body is None:

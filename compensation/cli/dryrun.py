@@ -114,8 +114,8 @@ def _publish(stage: Path, out: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ronaf.compensation.dryrun.runner import DryRunOptions, check_variants
     from ronaf.compensation.cli.configfile import read_config
+    from ronaf.compensation.dryrun.runner import DryRunOptions, check_variants
     from ronaf.compensation.sim.simworld import world_params
 
     cfg = read_config(args.config) if args.config else {}
@@ -167,8 +167,8 @@ def _write_summary(stage: Path, per_seed: list[dict], worlds: list, opts) -> Non
     from ronaf import __version__
     from ronaf.compensation.dryrun.goals import judge_seeds, registration_spread, spread
     from ronaf.compensation.dryrun.report import summary_html
-    from ronaf.models.io import atomic_write_text
     from ronaf.compensation.sim.simworld import as_table
+    from ronaf.models.io import atomic_write_text
 
     world = as_table(worlds[0])
     world.pop("seed")

@@ -8,7 +8,8 @@ import sys
 import time
 from pathlib import Path
 
-from ronaf.compensation.cli.service import add_common, _session
+from ronaf.compensation.cli.service import _session, add_common
+
 
 def add_record(p: argparse.ArgumentParser) -> None:
     p.description = ("ronaf record repair FILE.mcap: a recorder killed without closing (SIGKILL, a power cut) leaves "

@@ -13,7 +13,6 @@ import numpy as np
 from ronaf.compensation.calibration.registration import assess, paired_point
 from ronaf.models.errors import FileFormatError, RonafValueError
 from ronaf.models.io import atomic_write_text
-
 from ronaf.models.units import MM
 
 

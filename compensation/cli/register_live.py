@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from ronaf.compensation.cli.register import report_and_write
-from ronaf.models.units import MM
 from ronaf.models.errors import FileFormatError, RonafValueError
+from ronaf.models.units import MM
 
 
 def _say(text: str) -> None:
@@ -65,9 +65,9 @@ def _confirm(args) -> bool:
 
 
 def run_live(args: argparse.Namespace) -> int:
+    from ronaf.compensation.cli.configfile import read_config
     from ronaf.compensation.cli.service import _session, wire_profile
     from ronaf.compensation.drivers.live import LiveFeed, landmarks_in_drb, robot_tracker_pairs
-    from ronaf.compensation.cli.configfile import read_config
     from ronaf.models.robot import Robot
 
     cfg = read_config(args.config) if args.config else {}

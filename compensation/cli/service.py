@@ -12,7 +12,6 @@ from pathlib import Path
 
 from ronaf.models.errors import RonafValueError
 
-
 ZENOH = "[zenoh] (TLS, authentication, access control)"
 WIRE = ZENOH + ", [wire] and [ros2] (the wire profile, docs/ROS2.md)"
 
@@ -182,9 +181,9 @@ def sim_cell_from_config(cfg: dict, plan=None):
 
 
 def run_sim(args) -> int:
+    from ronaf.compensation.cli.configfile import read_config
     from ronaf.compensation.precomp.plandir import StreamPlan
     from ronaf.compensation.sim.simnode import SimNode
-    from ronaf.compensation.cli.configfile import read_config
 
     cfg = read_config(args.config) if args.config else {}
     plan = StreamPlan.from_dir(args.plan) if args.plan else None
@@ -237,12 +236,11 @@ def add_serve(p: argparse.ArgumentParser) -> None:
 
 
 def run_serve(args) -> int:
+    from ronaf.compensation.cli.configfile import read_config
+    from ronaf.compensation.precomp.plandir import StreamPlan
+    from ronaf.compensation.service.loop import lateness_summary
     from ronaf.compensation.service.recording import Recorder
     from ronaf.compensation.service.streamer import Streamer
-    from ronaf.compensation.service.loop import lateness_summary
-    from ronaf.compensation.cli.configfile import read_config
-
-    from ronaf.compensation.precomp.plandir import StreamPlan
 
     cfg = read_config(args.config) if args.config else {}
     wire = wire_profile(args, cfg)

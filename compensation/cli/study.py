@@ -72,9 +72,17 @@ def _check_workers(client, wait_s: float = 120.0) -> int:
 def run(args: argparse.Namespace) -> int:
     from dask.distributed import as_completed
 
-    from ronaf.compensation.dryrun.study import RowWriter, columns, done_runs, finish, overcut_sentences, read_rows, read_study, run_one
-
     from ronaf.compensation.cli.configfile import read_config
+    from ronaf.compensation.dryrun.study import (
+        RowWriter,
+        columns,
+        done_runs,
+        finish,
+        overcut_sentences,
+        read_rows,
+        read_study,
+        run_one,
+    )
 
     if Path(args.study).is_file():
         read_config(args.study)  # every table whole (unknown tables and keys, types, ranges) before any run

@@ -21,8 +21,8 @@ from ronaf.compensation.online.messages import BODIES, TrackerPose
 from ronaf.compensation.service.wire import WireError
 from ronaf.models.errors import RonafValueError
 from ronaf.models.poses import quat_from_R
-
 from ronaf.models.units import MM
+
 IGTL_PORT = 18944
 
 

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ronaf.compensation.calibration.identify import PushData, identify
+from ronaf.compensation.calibration.registration import assess, paired_point
 from ronaf.compensation.sim.experiments import (
     PUSH_DIRECTIONS,
     calibrate_tool,
@@ -15,12 +17,10 @@ from ronaf.compensation.sim.experiments import (
     simulate_robot_tracker,
     simulate_tool_pivot,
 )
-from ronaf.compensation.calibration.identify import PushData, identify
-from ronaf.compensation.calibration.registration import assess, paired_point
 from ronaf.compensation.sim.world import WorldParams, make_cell, still
-from ronaf.models.units import MM
 from ronaf.models.errors import RonafValueError
 from ronaf.models.poses import invert_pose, nearest_rotation
+from ronaf.models.units import MM
 
 TRE95_OVER_RMS = float(np.sqrt(7.8147 / 3.0))  # chi^2 with 3 degrees of freedom at 95 %, over its mean
 

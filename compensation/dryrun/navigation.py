@@ -18,8 +18,8 @@ from __future__ import annotations
 import numpy as np
 
 from ronaf.compensation.sim.bone import inner_surface_grid, penetration
-from ronaf.models.milling import HeightMap
 from ronaf.compensation.sim.simworld import WorldParams
+from ronaf.models.milling import HeightMap
 
 RECENT_S = 0.1  # s: a detection this soon after the ball was below the inner surface is a true one
 MILLED = 0.02e-3  # m: a cell lowered by more than this is milled

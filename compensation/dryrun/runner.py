@@ -17,8 +17,21 @@ from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ronaf.compensation.dryrun.seed import (DryRunOptions, Prepared, early_figures, finish, log_to, place_beds, plan_full,
-                                            plan_job, prepare_none, score_variant, stream, streamed, time_plan)
+from ronaf.compensation.dryrun.seed import (
+    DryRunOptions,
+    Prepared,
+    early_figures,
+    finish,
+    log_to,
+    place_beds,
+    plan_full,
+    plan_job,
+    prepare_none,
+    score_variant,
+    stream,
+    streamed,
+    time_plan,
+)
 
 COST_ORDER = ("full", "precomp", "paper-tip", "paper-tip-raw", "none", "paper")  # the variants by their cycle's cost, the most first
 _PROGRESS = None  # in a worker: the run's shared progress array (one slot per running variant, 0..1)

@@ -8,8 +8,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ronaf.compensation.dryrun.lockstep import VariantRun
-from ronaf.compensation.sim.world import true_stock
 from ronaf.compensation.precomp.plandir import StreamPlan
+from ronaf.compensation.sim.world import true_stock
 from ronaf.models.milling import HeightMap
 
 

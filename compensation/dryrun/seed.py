@@ -15,8 +15,8 @@ import numpy as np
 
 from ronaf.compensation.precomp.job import PlanJob, make_plan_dirs, path_points
 from ronaf.models.errors import RonafValueError
-
 from ronaf.models.units import MM
+
 VARIANTS = ("none", "paper", "paper-tip", "precomp", "full")  # a dry run's default
 OPTIONAL = ("paper-tip-raw",)  # asked for by name (--variants)
 UNCOMPENSATED = ("none", "paper", "paper-tip", "paper-tip-raw")  # the variants that stream the plan without pre-compensation
@@ -347,11 +347,11 @@ def finish(opts: DryRunOptions, cfg: dict, world, out: Path, prep: Prepared, res
     """One seed's metrics from its variants' (``stream``'s run and ``score_variant``'s metrics, by
     name): the paper's estimator against ronaf's, the calibration's figures, the goals; metrics.json,
     the plans' CSV files and report.html (``drawn``: its ``early_figures``) written into ``out``."""
+    from ronaf.compensation.calibration.files import compliance_model
     from ronaf.compensation.dryrun import estimators
     from ronaf.compensation.dryrun.goals import judge
     from ronaf.compensation.sim.simworld import as_table
     from ronaf.models.robot import Robot
-    from ronaf.compensation.calibration.files import compliance_model
     from ronaf.models.stiffness import ToolDiagonal
 
     t0 = time.perf_counter()

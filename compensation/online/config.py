@@ -13,8 +13,8 @@ from ronaf.compensation.online.breakthrough import BreakthroughConfig
 from ronaf.compensation.online.safety import SafetyLimits
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.models.errors import FileFormatError, RonafValueError, checked_value, is_scalar
-
 from ronaf.models.units import MM
+
 MM_KEYS = {"max_correction_mm": "max_correction", "envelope_margin_mm": "envelope_margin",
            "retract_distance_mm": "retract_distance", "drb_translation_mm": "drb_translation",
            "unloaded_margin_mm": "unloaded_margin"}

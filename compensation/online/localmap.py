@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ronaf.models.footprint import TILE_SHIFT, ball_cells, chord, live_tiles, tile_max, tile_refresh, tile_runs
 from ronaf.models.jit import njit, warms_up
 from ronaf.models.milling import HeightMap
-from ronaf.models.footprint import TILE_SHIFT, ball_cells, chord, live_tiles, tile_max, tile_refresh, tile_runs
 
 MAP_RES = 0.1e-3  # m: the map's cell
 

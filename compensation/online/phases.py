@@ -33,8 +33,8 @@ from ronaf.compensation.online.events import (
     S_STARTED,
     S_STOP_REQUEST,
     S_TRACKER_OFF,
-    S_TRACKER_SILENT,
     S_TRACKER_ON,
+    S_TRACKER_SILENT,
 )
 from ronaf.compensation.online.force import force_correction
 from ronaf.compensation.online.records import HISTORY
@@ -53,9 +53,9 @@ from ronaf.compensation.online.statemachine import (
     R_FT_RECOVERED,
     R_FT_STALE_FEED_HOLD,
     R_FT_STALE_HOLD,
+    R_OPERATOR_LOST,
     R_PAUSE_REQUEST,
     R_RESUME_REQUEST,
-    R_OPERATOR_LOST,
     R_ROBOT_STALE,
     R_STARTED,
     R_STOP_REQUEST,

@@ -24,10 +24,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from ronaf.models.errors import RonafValueError, UnreachableError
-from ronaf.models.robot import Robot
 from ronaf.models.chain import chain_fk_jacobian
+from ronaf.models.errors import RonafValueError, UnreachableError
 from ronaf.models.jit import njit, warms_up
+from ronaf.models.robot import Robot
 
 
 @dataclass(frozen=True)

@@ -21,13 +21,12 @@ from ronaf.compensation.precomp.plandir import write_plan
 from ronaf.compensation.precomp.precompensate import nominal_X_WI, precompensate
 from ronaf.models.errors import RonafValueError, checked_value, is_scalar
 from ronaf.models.robot import Robot
+from ronaf.models.units import MM
 from ronaf.planner import Plan, PlanParams, make_plan
 from ronaf.planner.cavity import load_shape, soundbridge_dummy
 from ronaf.planner.feeds import FeedParams
 from ronaf.planner.plan import PathParams, plan_path
 from ronaf.planner.timing import TimingParams
-
-from ronaf.models.units import MM
 
 
 @dataclass(frozen=True)

@@ -13,13 +13,19 @@ from typing import Callable
 
 import numpy as np
 
-from ronaf.compensation.precomp.ik import DifferentialIK, IKParams, errors_at, qp_pieces_at
-from ronaf.models.robot import Robot
-from ronaf.models.stiffness import ComplianceModel, JointStiffness
-from ronaf.compensation.precomp.ik import axis_cross, box_qp_interior_kernel, qp_pieces_kernel
+from ronaf.compensation.precomp.ik import (
+    DifferentialIK,
+    IKParams,
+    axis_cross,
+    box_qp_interior_kernel,
+    errors_at,
+    qp_pieces_at,
+    qp_pieces_kernel,
+)
 from ronaf.models.chain import chain_fk_jacobian
 from ronaf.models.jit import njit, warms_up
-from ronaf.models.stiffness import joint_compliance
+from ronaf.models.robot import Robot
+from ronaf.models.stiffness import ComplianceModel, JointStiffness, joint_compliance
 
 
 @dataclass(frozen=True)

@@ -17,8 +17,18 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import zenoh
 
-from ronaf.compensation.online.messages import (BODIES, Command, Control, MapUpdate, RobotState, Setpoint, State, Status,
-                                                 TrackerPose, Wrench)
+from ronaf.compensation.online.messages import (
+    BODIES,
+    Command,
+    Control,
+    MapUpdate,
+    RobotState,
+    Setpoint,
+    State,
+    Status,
+    TrackerPose,
+    Wrench,
+)
 from ronaf.compensation.service import ros2_codec as rc
 from ronaf.compensation.service.ros2_names import DEFAULT_SERVICES, ROS_TYPES, Ros2Settings, schema_text
 from ronaf.compensation.service.wire import WireError, decode, encode, key

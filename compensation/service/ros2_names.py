@@ -81,7 +81,7 @@ def service_type_hash(pkg: str = "std_srvs", parts: tuple[tuple[str, str], ...] 
     """The RIHS01 hash of a service type (default std_srvs/srv/Trigger; else ``parts``: (name,
     definition) of its Request, Response, Event and the service, as in ``_TRIGGER``), over the type
     description rosidl builds for it, with ServiceEventInfo as Jazzy has it."""
-    from rosbags.typesys import Stores, get_typestore, get_types_from_msg
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     parts = dict(parts) or _TRIGGER
     store = get_typestore(Stores.EMPTY)

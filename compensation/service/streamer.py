@@ -18,13 +18,12 @@ from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.online.statemachine import OPERATOR_LOST
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.service.audit import Audit, requester_of
+from ronaf.compensation.service.inputs import Latest, Sequencer
 from ronaf.compensation.service.loop import Stats, count_tick_error, log, polled_handler, run_periodic, weak_callback
-from ronaf.compensation.service.plans import (PLAN_REQUEST_MAX, check_size, pack_plan, packed_arrays, plan_from_request,
-                                               unpack_plan)
+from ronaf.compensation.service.plans import PLAN_REQUEST_MAX, check_size, pack_plan, packed_arrays, plan_from_request
 from ronaf.compensation.service.profiles import WireProfile
 from ronaf.compensation.service.realtime import RealtimeSettings, collect_between_runs, enter_realtime, leave_realtime
 from ronaf.compensation.service.recording import Recorder
-from ronaf.compensation.service.inputs import Latest, Sequencer
 from ronaf.compensation.service.wire import Command, Control, RobotState, Setpoint, State, Status, WireError, Wrench, key
 from ronaf.models.errors import RonafValueError
 from ronaf.models.robot import Robot
@@ -305,6 +304,7 @@ class Streamer:
             data = query.payload.to_bytes() if query.payload else b""
             packed = packed_arrays(data)
             where = self.work_dir / f"run-{int(time.time() * 1e3)}"
+            from ronaf.compensation.service.plans import unpack_plan  # for CSV files (an edited plan)
             self.load(StreamPlan.from_packed(*packed, where) if packed is not None else  # read in memory
                       StreamPlan.from_dir(unpack_plan(data, where)))
             self.audit("run", f"{self.plan.n} setpoints", True, "", requester_of(query.attachment))

@@ -13,10 +13,10 @@ from dataclasses import replace
 
 import numpy as np
 
+from ronaf.compensation.sim.simworld import WorldParams
+from ronaf.models.footprint import ball_cells, chord
 from ronaf.models.jit import njit
 from ronaf.models.milling import MATERIALS, HeightMap, Material
-from ronaf.models.footprint import ball_cells, chord
-from ronaf.compensation.sim.simworld import WorldParams
 
 
 def true_material(p: WorldParams, nominal: str = "bone") -> Material:

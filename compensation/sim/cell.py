@@ -27,13 +27,22 @@ from ronaf.compensation.sim.arm import arm_kinematics, arm_record
 from ronaf.compensation.sim.contact import MILL_DTYPE, milling_force, milling_moved
 from ronaf.compensation.sim.ftsensor import FTConfig, FTSample, SimFTSensor
 from ronaf.compensation.sim.servo import ServoController
-from ronaf.compensation.sim.step import (BODIES, CELL_DTYPE, CellRecords, Stock, cell_post, cell_pre, cell_reset, cell_step,
-                                         out_dtype)
+from ronaf.compensation.sim.step import (
+    BODIES,
+    CELL_DTYPE,
+    CellRecords,
+    Stock,
+    cell_post,
+    cell_pre,
+    cell_reset,
+    cell_step,
+    out_dtype,
+)
 from ronaf.compensation.sim.tracker import DRAWS, MAX_BODIES, SimTracker, TrackerConfig, TrackerFrame, frames_per_cycle
 from ronaf.models.errors import RonafValueError
+from ronaf.models.footprint import tile_max
 from ronaf.models.jit import warms_up
 from ronaf.models.milling import CuttingForceModel, HeightMap
-from ronaf.models.footprint import tile_max
 from ronaf.models.robot import Robot, invert_pose, make_pose, rot_z
 from ronaf.models.stiffness import ComplianceModel, JointStiffness
 

@@ -12,8 +12,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ronaf.models.jit import njit, warms_up
 from ronaf.models.footprint import ball_removal, tile_max, tiled_lower, tiled_removal, tiled_removals4
+from ronaf.models.jit import njit, warms_up
 from ronaf.models.poses import mtv, mv
 
 

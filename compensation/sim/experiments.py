@@ -20,7 +20,6 @@ from ronaf.compensation.sim.cell import ConstantForce, SimCell
 from ronaf.models.errors import CalibrationError
 from ronaf.models.poses import make_pose, rot_x, rot_z, rotvec_to_R
 
-
 # The stiffness experiment's plan: five poses about the milling pose that move joints 4-6 enough for
 # the joint model to be identifiable (offsets in degrees), and nine push directions in the tool frame.
 PUSH_OFFSETS_DEG = ((0, 0, 0, 0, 0, 0), (20, -10, 10, 30, 10, -30), (-20, 10, -15, -30, -10, 30),

@@ -9,19 +9,17 @@ import time
 import numpy as np
 import zenoh
 
+from ronaf.compensation.service.inputs import Sequencer
 from ronaf.compensation.service.loop import Stats, polled_handler, run_periodic, weak_callback
+from ronaf.compensation.service.profiles import WireProfile
 from ronaf.compensation.service.realtime import RealtimeSettings, enter_realtime, leave_realtime
 from ronaf.compensation.service.recording import Recorder
-from ronaf.compensation.service.profiles import WireProfile
-from ronaf.compensation.service.inputs import Sequencer
-from ronaf.compensation.service.wire import RobotState, TrackerPose, Wrench
-from ronaf.compensation.service.wire import WireError
+from ronaf.compensation.service.wire import RobotState, TrackerPose, WireError, Wrench
 from ronaf.compensation.sim.cell import CellStep, SimCell
 from ronaf.compensation.sim.guard import HOLD_CYCLES, GuardEvent, RobotGuard
 from ronaf.models.errors import RonafValueError
 from ronaf.models.jit import warm_up as warm_up_kernels
 from ronaf.models.poses import quat_from_R
-
 
 log = logging.getLogger("ronaf.sim")
 

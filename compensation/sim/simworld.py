@@ -23,7 +23,6 @@ from dataclasses import dataclass, fields, replace
 
 from ronaf.models.errors import RonafValueError, checked_value, is_scalar
 
-
 # Each preset as its changes to the realistic defaults of WorldParams below.
 _IDEAL = dict(joint_offset_deg=0.0, link_length_mm=0.0, twist_deg=0.0, tool_offset_mm=0.0, compliance_scale=1.1,
               joint_spread=0.0, tool_coupling=0.0, tool_tilt_deg=0.0, backlash_urad=0.0, force_scale=1.2, axial_ratio=1.4,

@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ronaf.compensation.sim.simworld import WorldParams
 from ronaf.models.chain import chain_fk_jacobian
 from ronaf.models.robot import RX90_DH, Robot, dh_transform, rot_y
-from ronaf.compensation.sim.simworld import WorldParams
 from ronaf.models.stiffness import DEFAULT_KQ, DEFAULT_TOOL_K, joint_compliance
 from ronaf.models.units import MM
 

@@ -9,16 +9,14 @@ import numpy as np
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.sim.bone import density_grid, inner_surface_grid, true_material
 from ronaf.compensation.sim.cell import MillingForce, SimCell
+from ronaf.compensation.sim.ftsensor import FTConfig
+from ronaf.compensation.sim.simworld import WorldParams, world_params
+from ronaf.compensation.sim.tracker import TrackerConfig
+from ronaf.compensation.sim.truearm import TrueArm, TrueCompliance
 from ronaf.models.milling import CuttingForceModel, HeightMap
 from ronaf.models.poses import invert_pose, make_pose
 from ronaf.models.robot import Robot
-from ronaf.compensation.sim.ftsensor import FTConfig
-from ronaf.compensation.sim.tracker import TrackerConfig
-from ronaf.compensation.sim.simworld import WorldParams, world_params
-from ronaf.compensation.sim.truearm import TrueArm, TrueCompliance
-
 from ronaf.models.units import MM
-
 
 __all__ = ["MM", "WorldParams", "world_params", "true_X_WI", "make_cell", "true_stock", "variant_cell"]
 

@@ -7,12 +7,10 @@ QP pieces whose entries span 1e-6..1)."""
 import numpy as np
 import pytest
 
-from ronaf.compensation.precomp.ik import IKParams, box_qp_interior, errors_at, qp_pieces_at
-from ronaf.compensation.online.force import nearest_index
 from ronaf.compensation.online.envelope import min_sq_distance
-from ronaf.compensation.precomp.ik import box_qp_interior_kernel
-from ronaf.models.poses import blend_pose, point_in, relative_pose
-from ronaf.models.poses import invert_pose, make_pose, rot_x, rot_y, rot_z
+from ronaf.compensation.online.force import nearest_index
+from ronaf.compensation.precomp.ik import IKParams, box_qp_interior, box_qp_interior_kernel, errors_at, qp_pieces_at
+from ronaf.models.poses import blend_pose, invert_pose, make_pose, point_in, relative_pose, rot_x, rot_y, rot_z
 from ronaf.models.robot import Robot
 from ronaf.models.stiffness import JointStiffness
 
@@ -477,8 +475,8 @@ def test_the_cache_is_named_by_every_source_a_kernel_is_made_of(tmp_path):
 def test_four_balls_in_one_pass_are_four_balls():
     """ball_removals4: the same removals as four calls of ball_removal, weighted and not, where the
     balls overlap, where one lies off the grid and where one is above the bone."""
-    from ronaf.models.milling import HeightMap
     from ronaf.models.footprint import ball_removal, ball_removals4
+    from ronaf.models.milling import HeightMap
 
     rng = np.random.default_rng(9)
     hm = HeightMap.flat((-5e-3, -5e-3), (5e-3, 5e-3), 0.1e-3)
@@ -495,8 +493,8 @@ def test_four_balls_in_one_pass_are_four_balls():
 
 def test_lowering_the_stock_is_the_ball_cut():
     """ball_lower (the simulated cut's commit) leaves the height map as ball_cut's commit does."""
-    from ronaf.models.milling import HeightMap
     from ronaf.models.footprint import ball_lower
+    from ronaf.models.milling import HeightMap
 
     rng = np.random.default_rng(11)
     a = HeightMap.flat((-5e-3, -5e-3), (5e-3, 5e-3), 0.1e-3)
@@ -513,8 +511,16 @@ def test_the_tiled_kernels_skip_only_what_no_ball_reaches():
     plain kernels' removals and cuts, on a pocket milled by a path (where most blocks are skipped) and
     on random stock, with balls off the grid and above the bone; the tile grid they keep stays the
     highest cell of each block; ball_path (tiled) cuts as ball_cut does one ball after another."""
+    from ronaf.models.footprint import (
+        ball_cut,
+        ball_removal,
+        ball_removals4,
+        tile_max,
+        tiled_lower,
+        tiled_removal,
+        tiled_removals4,
+    )
     from ronaf.models.milling import HeightMap
-    from ronaf.models.footprint import ball_cut, ball_removal, ball_removals4, tile_max, tiled_lower, tiled_removal, tiled_removals4
 
     rng = np.random.default_rng(13)
     r = 2.25e-3

@@ -2,7 +2,8 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ronaf.models.milling import VERTICAL
 from ronaf.planner.feeds import FeedParams
@@ -109,7 +110,7 @@ def test_cartesian_velocity_acceleration_and_jerk_within_the_declared_limits(tim
 def test_the_smoothed_path_is_gouge_free(timed_shape):
     """The timed positions (the smoothed path, every dt) keep the burr inside the shape grown by
     the clearance, as the polyline does (test_path.test_gouge_free, the same exact check)."""
-    from tests.planner.test_path import C, GOUGE_TOL, R
+    from tests.planner.test_path import GOUGE_TOL, C, R
 
     shape, path, tp, tr = timed_shape
     depth = -min(p[0] for p in shape.prisms) if shape.prisms else 2.5e-3

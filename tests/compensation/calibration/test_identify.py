@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from ronaf.compensation.sim.experiments import PUSH_DIRECTIONS, push_poses
 from ronaf.compensation.calibration.identify import PushData, identify
+from ronaf.compensation.sim.experiments import PUSH_DIRECTIONS, push_poses
 from ronaf.models.robot import Robot
 from ronaf.models.stiffness import JointStiffness
 

@@ -5,11 +5,17 @@ import itertools
 import numpy as np
 import pytest
 
-from ronaf.compensation.calibration.pivot import PivotDetector, pivot_calibration, sphere_fit_mls, sphere_fit_refined, tool_orientation
-from ronaf.models.errors import CalibrationError
-from ronaf.models.robot import make_pose, rot_x, rot_z
+from ronaf.compensation.calibration.pivot import (
+    PivotDetector,
+    pivot_calibration,
+    sphere_fit_mls,
+    sphere_fit_refined,
+    tool_orientation,
+)
 from ronaf.compensation.sim.experiments import pivot_motion
 from ronaf.compensation.sim.tracker import SimTracker, TrackerConfig
+from ronaf.models.errors import CalibrationError
+from ronaf.models.robot import make_pose, rot_x, rot_z
 
 
 def brute_force_mls(p):

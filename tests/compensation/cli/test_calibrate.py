@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from ronaf.compensation.cli.main import main
 from ronaf.compensation.calibration.files import read_placement
-from ronaf.models.robot import make_pose, rot_x, rot_z
+from ronaf.compensation.cli.main import main
 from ronaf.compensation.sim.experiments import pivot_motion
 from ronaf.compensation.sim.tracker import SimTracker, TrackerConfig
+from ronaf.models.robot import make_pose, rot_x, rot_z
 
 
 def recording(rng, tip, n=120, cone=30.0):

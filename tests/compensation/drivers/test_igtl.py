@@ -11,8 +11,8 @@ import pytest
 from ronaf.compensation.drivers.igtl import IgtlTracker, SlicerFeed, parse_bodies
 from ronaf.models.errors import RonafValueError
 from ronaf.models.poses import rot_z
-from tests.compensation.service.conftest import free_port, wait_for
 from tests.compensation.drivers.conftest import stop_igtl
+from tests.compensation.service.conftest import free_port, wait_for
 
 
 class Captured:

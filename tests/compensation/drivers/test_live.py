@@ -157,9 +157,9 @@ def test_live_robot_tracker_registration_from_still_robot_poses(tmp_path, endpoi
     setpoints: each still pose pairs the burr by the kinematics with the burr through the marker;
     X_WO comes out within the tracker's noise share of the cell's own."""
     from ronaf.compensation.online.messages import Setpoint, State
-    from ronaf.compensation.sim.simnode import SimNode
     from ronaf.compensation.service.wire import encode
     from ronaf.compensation.sim.cell import SimCell
+    from ronaf.compensation.sim.simnode import SimNode
     from ronaf.models.poses import invert_pose
 
     cell = SimCell(seed=3)

@@ -27,8 +27,8 @@ from ronaf.compensation.service.recording import read_recording
 from ronaf.compensation.service.wire import State, decode
 from ronaf.models.poses import invert_pose, make_pose, rot_x, rot_y, rot_z
 from ronaf.models.robot import Robot
-from tests.compensation.service.conftest import BUSY_SIM, busy_config, end_processes, free_port, wait_for, wait_for_line
 from tests.compensation.drivers.conftest import stop_igtl
+from tests.compensation.service.conftest import BUSY_SIM, busy_config, end_processes, free_port, wait_for, wait_for_line
 
 ROOT = Path(__file__).resolve().parents[3]
 CLI = [sys.executable, "-m", "ronaf.compensation.cli.main"]

@@ -9,7 +9,6 @@ import pytest
 
 from ronaf.compensation.cli.main import main
 
-
 pytestmark = pytest.mark.slow  # dry runs: seconds to tens of seconds each
 
 
@@ -247,7 +246,8 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
     map_z = []  # the milled surface's heights the map updates carry (m, I)
 
     def on_map(sample) -> None:
-        from ronaf.compensation.service import ros2_codec, wire as ronaf_wire
+        from ronaf.compensation.service import ros2_codec
+        from ronaf.compensation.service import wire as ronaf_wire
 
         data = sample.payload.to_bytes()
         pts = ronaf_wire.decode(data).points if wire == "ronaf" else ros2_codec.decode_map(data)
@@ -419,8 +419,8 @@ def test_a_stopped_variant_says_the_check_that_stopped_it():
     from types import SimpleNamespace
 
     from ronaf.compensation.dryrun.seed import stop_said
-    from ronaf.compensation.online.safety import Reason
     from ronaf.compensation.online.messages import State
+    from ronaf.compensation.online.safety import Reason
 
     events = [(0.0, State.RUNNING, Reason.STARTED, "started"),
               (3.0, State.FEED_HOLD, Reason.FT_STALE_HOLD, "F/T 22 ms old"), (3.1, State.RUNNING, Reason.NONE, "fresh again"),

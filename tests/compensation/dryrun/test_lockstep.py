@@ -10,8 +10,8 @@ import pytest
 from ronaf.compensation.cli.main import main
 from ronaf.compensation.dryrun.lockstep import run_variant
 from ronaf.compensation.online.corrector import Corrector
-from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.online.safety import SafetyLimits
+from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.service.inputs import Latest, Sequencer
 from ronaf.compensation.service.wire import Command, decode, encode

@@ -4,14 +4,14 @@ import numpy as np
 import pytest
 
 from ronaf.compensation.online.corrector import Corrector
+from ronaf.compensation.online.safety import Reason, SafetyLimits
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
-from ronaf.compensation.online.safety import Reason, SafetyLimits
 from ronaf.compensation.service.inputs import Latest, Sequencer
-from ronaf.compensation.sim.simnode import cell_messages
 from ronaf.compensation.service.wire import Command, State, Wrench
 from ronaf.compensation.sim import world as sim_world
 from ronaf.compensation.sim.cell import SimCell
+from ronaf.compensation.sim.simnode import cell_messages
 from ronaf.models.poses import invert_pose, make_pose
 
 

@@ -4,13 +4,13 @@ where it was planned (no zenoh)."""
 import numpy as np
 import pytest
 
-from ronaf.compensation.sim.experiments import PUSH_DIRECTIONS, push_poses, simulate_push_experiment
 from ronaf.compensation.calibration.identify import identify
 from ronaf.compensation.precomp.precompensate import nominal_X_WI, precompensate
 from ronaf.compensation.sim.cell import ForceProfile, SimCell
-from ronaf.models.robot import Robot
+from ronaf.compensation.sim.experiments import PUSH_DIRECTIONS, push_poses, simulate_push_experiment
 from ronaf.compensation.sim.ftsensor import FTConfig
 from ronaf.compensation.sim.tracker import TrackerConfig
+from ronaf.models.robot import Robot
 from ronaf.models.stiffness import JointStiffness
 from ronaf.planner.plan import PathParams, plan_path
 from ronaf.planner.trajectory import time_path

@@ -192,7 +192,7 @@ def test_a_recording_still_being_written_reads_up_to_its_last_chunk(tmp_path, mo
     """While a run records, only the temporary file exists; it reads as far as its complete chunks
     go, in both encodings; after close the final file holds everything."""
     from ronaf.compensation.service import recording
-    from ronaf.compensation.service.profiles import ros2_channel, ronaf_channel
+    from ronaf.compensation.service.profiles import ronaf_channel, ros2_channel
     from ronaf.compensation.service.recording import CHUNK_SIZE, Recorder, read_recording, recording_in_progress
     from ronaf.compensation.service.wire import Setpoint, encode
 

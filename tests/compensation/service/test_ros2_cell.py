@@ -23,9 +23,9 @@ from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.service.config import make_config
 from ronaf.compensation.service.heartbeat import Heartbeat
 from ronaf.compensation.service.profiles import WireProfile
-from ronaf.compensation.sim.simnode import SimNode
 from ronaf.compensation.service.streamer import Streamer
 from ronaf.compensation.sim.cell import PathForce, SimCell
+from ronaf.compensation.sim.simnode import SimNode
 from ronaf.models.poses import make_pose
 from tests.compensation.service.conftest import BUSY_SIM, busy_config, end_processes, free_port, wait_for, wait_for_line
 

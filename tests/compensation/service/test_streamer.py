@@ -12,16 +12,16 @@ import numpy as np
 import pytest
 import zenoh
 
+from ronaf.compensation.online.safety import Reason, SafetyLimits
 from ronaf.compensation.online.settings import CorrectorConfig
 from ronaf.compensation.precomp.plandir import StreamPlan
-from ronaf.compensation.online.safety import Reason, SafetyLimits
-from ronaf.compensation.sim.simnode import SimNode
-from ronaf.compensation.service.streamer import Streamer
 from ronaf.compensation.service.config import make_config
 from ronaf.compensation.service.heartbeat import Heartbeat
 from ronaf.compensation.service.plans import pack_plan, unpack_plan
+from ronaf.compensation.service.streamer import Streamer
 from ronaf.compensation.service.wire import Command, Control, State, Wrench, decode, encode, key
 from ronaf.compensation.sim.cell import PathForce, SimCell
+from ronaf.compensation.sim.simnode import SimNode
 from ronaf.models.poses import invert_pose, make_pose
 from tests.compensation.service.conftest import BUSY_SIM, busy_config, end_processes, free_port, wait_for, wait_for_line
 

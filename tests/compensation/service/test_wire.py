@@ -2,7 +2,8 @@ import struct
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ronaf.compensation.service import wire as w
 from ronaf.models.poses import quat_from_R

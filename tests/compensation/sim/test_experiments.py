@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from ronaf.compensation.sim.experiments import calibrate_tool, simulate_robot_tracker, simulate_tool_pivot
 from ronaf.compensation.sim.cell import SimCell
+from ronaf.compensation.sim.experiments import calibrate_tool, simulate_robot_tracker, simulate_tool_pivot
 from ronaf.models.poses import invert_pose
 
 
@@ -40,8 +40,8 @@ def test_robot_tracker_registration(cell, tool):
 
 
 def test_hand_eye_alternative(cell):
-    from ronaf.compensation.sim.experiments import simulate_hand_eye
     from ronaf.compensation.calibration.registration import hand_eye
+    from ronaf.compensation.sim.experiments import simulate_hand_eye
 
     X_WF, X_OM = simulate_hand_eye(cell)
     X_FM, X_WO, rms = hand_eye(X_WF, X_OM)

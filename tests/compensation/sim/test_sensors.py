@@ -2,11 +2,11 @@ import numpy as np
 import pytest
 
 from ronaf.compensation.sim.cell import SimCell
-from ronaf.models.errors import RonafValueError
-from ronaf.models.robot import make_pose
 from ronaf.compensation.sim.ftsensor import FTConfig, SimFTSensor, wrench_at_sensor
 from ronaf.compensation.sim.servo import ServoController
 from ronaf.compensation.sim.tracker import SimTracker, TrackerConfig
+from ronaf.models.errors import RonafValueError
+from ronaf.models.robot import make_pose
 
 
 def test_tracker_noise_matches_setting():

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from ronaf.models.errors import RonafValueError
-from ronaf.models.robot import Robot
 from ronaf.compensation.sim.simworld import PRESETS, world_params
 from ronaf.compensation.sim.truearm import TrueArm, TrueCompliance
+from ronaf.models.errors import RonafValueError
+from ronaf.models.robot import Robot
 
 
 @pytest.fixture(scope="module")
@@ -84,8 +84,8 @@ def test_layered_bone_weights_the_engagement():
     counts rho_canc of it; the density grid has mean 1 and the asked-for RMS."""
     from ronaf.compensation.sim.bone import density_grid
     from ronaf.compensation.sim.contact import ball_weighted
-    from ronaf.models.milling import HeightMap
     from ronaf.models.footprint import ball_cut
+    from ronaf.models.milling import HeightMap
 
     hm = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([5e-3, 5e-3]))
     ones, deep_inside = np.ones_like(hm.h), np.full_like(hm.h, -1.0)
@@ -107,8 +107,8 @@ def test_the_skull_has_an_inside():
     truth's penetration is how far the ball reaches below it."""
     from ronaf.compensation.sim.bone import inner_surface_grid, penetration
     from ronaf.compensation.sim.contact import ball_weighted
-    from ronaf.models.milling import HeightMap
     from ronaf.models.footprint import ball_cut
+    from ronaf.models.milling import HeightMap
 
     w = world_params({"thin_spots": [[2.0, 0.0, 1.5, 3.0]], "skull_depth_mm": 6.0, "inner_cortex_mm": 1.0})
     hm = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([5e-3, 5e-3]))
@@ -137,8 +137,8 @@ def test_radial_force_pushes_the_burr_away_from_the_wall():
     """A burr cutting along +x with bone only on its left (+y) feels a force toward -y; with the
     bone on both sides (a slot in fresh bone) none."""
     from ronaf.compensation.sim.contact import ContactMaterial, _probes
-    from ronaf.models.milling import HeightMap
     from ronaf.models.footprint import tile_max
+    from ronaf.models.milling import HeightMap
 
     mat = ContactMaterial(5e6, 3e-3, 0.7, 1.7, 1e3, 1.0, 2.25e-3, 5e-5, 0.3, 0.0, 1.5e-3, 1.0)
     hm = HeightMap.flat(np.array([-6e-3, -6e-3]), np.array([6e-3, 6e-3]))
