@@ -128,6 +128,19 @@ def ball_removal(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0:
     return removed * res * res
 
 
+@njit(cache=True, inline="always")
+def chord4(ny: int, y0: float, res: float, ay: float, by: float, cy: float, dy: float, wa: float, wb: float, wc: float,
+           wd: float):
+    """The cells [j0, j1) of a row that any of four discs reaches (``chord`` of each: centres at y = ay..dy,
+    half-widths squared wa..wd); (ny, 0) where none does."""
+    j0, j1 = ny, 0
+    for w, yc in ((wa, ay), (wb, by), (wc, cy), (wd, dy)):
+        k0, k1 = chord(ny, y0, res, yc, w)
+        if k1 > k0:
+            j0, j1 = min(j0, k0), max(j1, k1)
+    return j0, j1
+
+
 @njit(cache=True, fastmath=True)
 def ball_removals4(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, C: np.ndarray, r: float,
                    weighted: bool, t_cort: float, rho_canc: float, t_in: float, rho_soft: float):
@@ -146,11 +159,7 @@ def ball_removals4(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y
     for i in range(i0, i1):
         x = x0 + res * i
         wa, wb, wc, wd = r2 - (x - ax) ** 2, r2 - (x - bx) ** 2, r2 - (x - cx) ** 2, r2 - (x - dx) ** 2
-        j0, j1 = ny, 0
-        for w, yc in ((wa, ay), (wb, by), (wc, cy), (wd, dy)):
-            k0, k1 = chord(ny, y0, res, yc, w)
-            if k1 > k0:
-                j0, j1 = min(j0, k0), max(j1, k1)
+        j0, j1 = chord4(ny, y0, res, ay, by, cy, dy, wa, wb, wc, wd)
         sa_, sb_, sc_, sd_ = _row4(h[i], rho[i], zin[i], j0, j1, y0, res, ay, by, cy, dy, az, bz, cz, dz, wa, wb, wc, wd,
                                    weighted, t_cort, rho_canc, t_in, rho_soft)
         va, vb, vc, vd = va + sa_, vb + sb_, vc + sc_, vd + sd_
@@ -336,11 +345,7 @@ def tiled_removals4(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndar
         for i in range(max(i0, a << TILE_SHIFT), min(i1, (a + 1) << TILE_SHIFT)):
             x = x0 + res * i
             wa, wb, wc, wd = r2 - (x - ax) ** 2, r2 - (x - bx) ** 2, r2 - (x - cx) ** 2, r2 - (x - dx) ** 2
-            j0, j1 = ny, 0
-            for w, yc in ((wa, ay), (wb, by), (wc, cy), (wd, dy)):
-                k0, k1 = chord(ny, y0, res, yc, w)
-                if k1 > k0:
-                    j0, j1 = min(j0, k0), max(j1, k1)
+            j0, j1 = chord4(ny, y0, res, ay, by, cy, dy, wa, wb, wc, wd)
             hr, rr, zr = h[i], rho[i], zin[i]
             for k in range(tile_runs(j0, j1, live, b0, runs)):
                 sa_, sb_, sc_, sd_ = _row4(hr, rr, zr, runs[k, 0], runs[k, 1], y0, res, ay, by, cy, dy, az, bz, cz, dz, wa, wb,
