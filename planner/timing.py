@@ -10,6 +10,7 @@ segment re-timed.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -253,13 +254,16 @@ def _time_segment(s: np.ndarray, v_env: np.ndarray, p: TimingParams,
     ss, vv, aa = [], [], []
     pos, vel = float(s[0]), 0.0
     a_now = a_top
+    # plain lists and bisect: the same windows and minima as numpy's searchsorted and min, without
+    # numpy's per-call overhead on a window of a few samples, once per period
+    s_l, env_l, cap_l, n = s.tolist(), v_env.tolist(), np.asarray(a_cap, dtype=float).tolist(), len(s)
     for _ in range(10_000_000):
         look = vel * (2 * t_j + 2 * p.dt) + vel * vel / a_now + 1e-9
-        i0 = int(np.searchsorted(s, pos, side="right")) - 1
-        i1 = int(np.searchsorted(s, pos + look, side="right")) + 1
-        win = slice(max(i0, 0), max(i1, i0 + 2))
-        cap = float(v_env[win].min())
-        a_now = float(a_cap[win].min())
+        i0 = bisect.bisect_right(s_l, pos) - 1
+        i1 = bisect.bisect_right(s_l, pos + look) + 1
+        lo, hi = max(i0, 0), min(max(i1, i0 + 2), n)
+        cap = min(env_l[lo:hi])
+        a_now = min(cap_l[lo:hi])
         inp.max_velocity = [max(cap, 1e-7)]
         inp.max_acceleration = [a_now]
         res = otg.update(inp, out)
