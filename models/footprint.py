@@ -221,6 +221,34 @@ def live_tiles(tm: np.ndarray, a: int, b0: int, b1: int, x0: float, y0: float, r
 
 
 @njit(cache=True, inline="always")
+def shadowed(a: int, b: int, x0: float, y0: float, res: float, px: float, py: float, pz: float, qx: float, qy: float,
+             qz: float, r: float) -> bool:
+    """Is block (a, b) in the shadow of the ball last cut at (px, py, pz), for a ball of the same
+    radius r at (qx, qy, qz)? Cutting at p left every cell c of p's footprint at or below p's lower
+    surface z_p(c); where, over the whole block, q's lower surface lies above p's (by more than a
+    picometre), q removes nothing there. The point X = (c, z_p(c)) of sphere p lies outside sphere q
+    exactly where (X - p).n <= |n|^2 / 2 (n = q - p); bounding that over the block's corners (and
+    X below q's centre, which holds on the footprint of radius sqrt(r^2 - n_z^2) when q is lower)
+    makes the test conservative. The trailing half of a ball that moves on is shadowed."""
+    span = (TILE - 1) * res
+    xl, yl = x0 + res * (a << TILE_SHIFT) - px, y0 + res * (b << TILE_SHIFT) - py  # the block's near corner, from p
+    xh, yh = xl + span, yl + span
+    fx, fy = max(xl * xl, xh * xh), max(yl * yl, yh * yh)
+    far2 = fx + fy  # the block's farthest point from p, squared
+    nx, ny, nz = qx - px, qy - py, qz - pz
+    reach = r * r - (nz * nz if nz < 0.0 else 0.0)
+    if math.sqrt(far2) >= math.sqrt(max(reach, 0.0)) - 1e-9:  # not all of it on p's footprint (with a margin)
+        return False
+    lin = max(xl * nx, xh * nx) + max(yl * ny, yh * ny)  # max over the block of (c - p).n_xy
+    if nz >= 0.0:
+        lin -= math.sqrt(r * r - far2) * nz
+    else:
+        dx, dy = max(xl, 0.0, -xh), max(yl, 0.0, -yh)  # the block's nearest point, from p
+        lin -= math.sqrt(max(r * r - dx * dx - dy * dy, 0.0)) * nz
+    return lin <= 0.5 * (nx * nx + ny * ny + nz * nz) - 1.5e-12 * r
+
+
+@njit(cache=True, inline="always")
 def tile_runs(j0: int, j1: int, live: np.ndarray, b0: int, runs: np.ndarray) -> int:
     """The runs [runs[k, 0], runs[k, 1]) of cells j0..j1 of a row that lie in live blocks; how many."""
     n, j = 0, j0
@@ -241,9 +269,12 @@ def tile_runs(j0: int, j1: int, live: np.ndarray, b0: int, runs: np.ndarray) -> 
 @njit(cache=True, fastmath=True)
 def tiled_removal(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, cx: float,
                   cy: float, cz: float, r: float, commit: bool, weighted: bool, t_cort: float, rho_canc: float, t_in: float,
-                  rho_soft: float, measure: bool = True) -> float:
+                  rho_soft: float, measure: bool = True, px: float = 0.0, py: float = 0.0, pz: float = 0.0,
+                  after: bool = False) -> float:
     """``ball_removal`` visiting only the blocks of the tile grid tm (``tile_max`` of h) the ball can
-    reach; with ``commit`` h is lowered and tm kept up to date; ``measure`` False: only that (0.0)."""
+    reach; with ``commit`` h is lowered and tm kept up to date; ``measure`` False: only that (0.0).
+    ``after``: h was cut by a ball of radius r at (px, py, pz) since it was last raised (the ball
+    before on a path); the blocks in its shadow (``shadowed``) are not visited either."""
     if cz - r >= 0.0:
         return 0.0
     nx, ny = h.shape
@@ -258,6 +289,14 @@ def tiled_removal(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarra
     for a in range(i0 >> TILE_SHIFT, ((i1 - 1) >> TILE_SHIFT) + 1):
         if not live_tiles(tm, a, b0, b1, x0, y0, res, cx, cx, cy, cy, cz, r2, live):
             continue
+        if after:
+            any_live = False
+            for b in range(b0, b1):
+                if live[b - b0] and shadowed(a, b, x0, y0, res, px, py, pz, cx, cy, cz, r):
+                    live[b - b0] = False
+                any_live = any_live or live[b - b0]
+            if not any_live:
+                continue
         for i in range(max(i0, a << TILE_SHIFT), min(i1, (a + 1) << TILE_SHIFT)):
             x = x0 + res * i - cx
             w2 = r2 - x * x
@@ -279,9 +318,12 @@ def tiled_removal(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarra
 
 @njit(cache=True)
 def tiled_lower(h: np.ndarray, tm: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float, cz: float,
-                r: float) -> None:
-    """``ball_lower`` on the blocks the ball reaches (``tiled_removal``'s commit without its volume)."""
-    tiled_removal(h, tm, _UNIFORM, _UNIFORM, x0, y0, res, cx, cy, cz, r, True, False, 0.0, 1.0, 0.0, 1.0, False)
+                r: float, px: float = 0.0, py: float = 0.0, pz: float = 0.0, after: bool = False) -> None:
+    """``ball_lower`` on the blocks the ball reaches (``tiled_removal``'s commit without its volume;
+    ``after``: h cut by the ball at (px, py, pz) last, whose shadow is skipped). Lowering is a
+    minimum per cell: the result does not depend on which blocks that change nothing are visited."""
+    tiled_removal(h, tm, _UNIFORM, _UNIFORM, x0, y0, res, cx, cy, cz, r, True, False, 0.0, 1.0, 0.0, 1.0, False, px, py, pz,
+                  after)
 
 
 @njit(cache=True, fastmath=True, inline="always")
@@ -375,6 +417,20 @@ def ball_path(h: np.ndarray, x0: float, y0: float, res: float, centres: np.ndarr
         out[k] = tiled_removal(h, tm, _UNIFORM, _UNIFORM, x0, y0, res, centres[k, 0], centres[k, 1], centres[k, 2], r, True,
                                False, 0.0, 1.0, 0.0, 1.0)
     return out
+
+
+@njit(cache=True)
+def ball_path_lower(h: np.ndarray, x0: float, y0: float, res: float, centres: np.ndarray, r: float) -> None:
+    """``ball_path``'s cut without its volumes: each ball skips the shadow of the one before it
+    (``tiled_lower``)."""
+    tm = tile_max(h)
+    for k in range(centres.shape[0]):
+        c = centres[k]
+        if k == 0:
+            tiled_lower(h, tm, x0, y0, res, c[0], c[1], c[2], r)
+        else:
+            p = centres[k - 1]
+            tiled_lower(h, tm, x0, y0, res, c[0], c[1], c[2], r, p[0], p[1], p[2], True)
 
 
 @warms_up

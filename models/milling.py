@@ -24,7 +24,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ronaf.models.errors import RonafValueError
-from ronaf.models.footprint import ball_cut, ball_path
+from ronaf.models.footprint import ball_cut, ball_path, ball_path_lower
 
 
 @dataclass
@@ -73,6 +73,11 @@ class HeightMap:
     def cut_path(self, centres: np.ndarray, r: float) -> np.ndarray:
         """Cut along consecutive centres (N, 3); return the volume removed at each (m^3)."""
         return ball_path(self.h, self.x0, self.y0, self.res, np.ascontiguousarray(centres, float), float(r))
+
+    def lower_path(self, centres: np.ndarray, r: float) -> None:
+        """``cut_path`` without the volumes (the surface the same; faster: each ball skips the part
+        of its footprint the one before left below it)."""
+        ball_path_lower(self.h, self.x0, self.y0, self.res, np.ascontiguousarray(centres, float), float(r))
 
     def copy(self) -> "HeightMap":
         return replace(self, h=self.h.copy())

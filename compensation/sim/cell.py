@@ -339,6 +339,7 @@ class MillingForce:
         s = self.stock
         if self._tiles is None or self._tiles[0] is not s.h:  # a new height map (the cut only lowers one)
             self._tiles = (s.h, tile_max(s.h))
+            self.record[0]["cut_at_p"] = False  # not cut where the burr last was
         return Stock(s.h, self._tiles[1], self.density, self.inner, np.array([s.x0, s.y0, s.res]))
 
     @property

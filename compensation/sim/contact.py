@@ -309,7 +309,7 @@ def milling_period_W(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.nda
 MILL_DTYPE = np.dtype([(k, "f8") for k in ContactMaterial._fields] + [
     ("dt", "f8"), ("probe", "f8"), ("f_turn", "f8"), ("iterations", "i8"), ("X_DI", "f8", (4, 4)),
     ("last", "f8", (3,)), ("has_last", "u1"), ("p_act", "f8", (3,)), ("has_p", "u1"), ("u", "f8", (3,)), ("f", "f8"),
-    ("A", "f8"), ("periods", "i8"), ("unsettled", "i8")], align=True)
+    ("A", "f8"), ("periods", "i8"), ("unsettled", "i8"), ("cut_at_p", "u1")], align=True)
 
 
 @njit(cache=True)
@@ -346,9 +346,14 @@ def milling_force(m, h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.nda
 @njit(cache=True)
 def milling_moved(m, h: np.ndarray, tm: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, p_W: np.ndarray) -> None:
     """Cut the stock where the burr centre really was (W, m) this period."""
-    m.p_act[:] = _to_I(X_WI, p_W)
+    p = _to_I(X_WI, p_W)
+    if m.cut_at_p:  # the last cut was at p_act: its shadow is not visited (the same surface)
+        tiled_lower(h, tm, x0, y0, res, p[0], p[1], p[2], m.tool_radius, m.p_act[0], m.p_act[1], m.p_act[2], True)
+    else:
+        tiled_lower(h, tm, x0, y0, res, p[0], p[1], p[2], m.tool_radius)
+    m.p_act[:] = p
     m.has_p = True
-    tiled_lower(h, tm, x0, y0, res, m.p_act[0], m.p_act[1], m.p_act[2], m.tool_radius)
+    m.cut_at_p = True
 
 
 @warms_up

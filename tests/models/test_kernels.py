@@ -553,3 +553,33 @@ def test_the_tiled_kernels_skip_only_what_no_ball_reaches():
             tiled_lower(b.h, tm, b.x0, b.y0, b.res, *c, r)
             np.testing.assert_array_equal(hm.h, b.h)
         np.testing.assert_array_equal(tm, tile_max(b.h))
+
+
+def test_a_ball_skips_only_the_shadow_of_the_ball_before():
+    """tiled_lower after a ball (its shadow skipped) and ball_path_lower / HeightMap.lower_path (each
+    ball after the one before it) leave the stock exactly as ball_cut does ball by ball: along a
+    jittered spiral, on plunges and retracts straight down and up, on the same centre twice, on jumps
+    longer than the ball and across the grid's edge."""
+    from ronaf.models.footprint import ball_cut, tile_max, tiled_lower
+    from ronaf.models.milling import HeightMap
+
+    rng = np.random.default_rng(17)
+    r = 2.25e-3
+    t = np.linspace(0.0, 6 * np.pi, 1200)
+    spiral = np.c_[(0.5e-3 + 3e-3 * t / t[-1]) * np.cos(t), (0.5e-3 + 3e-3 * t / t[-1]) * np.sin(t), np.full(t.size, r - 1e-3)]
+    spiral += rng.normal(0.0, 2e-5, spiral.shape)
+    plunge = np.c_[np.full(30, 1e-3), np.full(30, -1e-3), np.linspace(r + 0.5e-3, r - 1.5e-3, 30)]
+    path = np.vstack([plunge, spiral, spiral[-1], plunge[::-1], rng.uniform([-7e-3, -7e-3, 0.0], [7e-3, 7e-3, 3e-3], (40, 3))])
+    stock = HeightMap.flat((-6e-3, -6e-3), (6e-3, 6e-3), 0.1e-3)
+    stock.h[:] = rng.uniform(-0.3e-3, 0.0, stock.h.shape)
+    plain, lowered, pairwise = stock.copy(), stock.copy(), stock.copy()
+    for c in path:
+        ball_cut(plain.h, plain.x0, plain.y0, plain.res, *c, r, True)
+    lowered.lower_path(path, r)
+    np.testing.assert_array_equal(lowered.h, plain.h)
+    tm = tile_max(pairwise.h)
+    tiled_lower(pairwise.h, tm, pairwise.x0, pairwise.y0, pairwise.res, *path[0], r)
+    for p, c in zip(path[:-1], path[1:]):
+        tiled_lower(pairwise.h, tm, pairwise.x0, pairwise.y0, pairwise.res, *c, r, *p, True)
+    np.testing.assert_array_equal(pairwise.h, plain.h)
+    np.testing.assert_array_equal(tm, tile_max(pairwise.h))
