@@ -165,7 +165,7 @@ def plan_arrays(plan: StreamPlan, config: CorrectorConfig, local_map: LocalMap) 
         watch=watched_rows(plan.p_I, F_norm, plan.tool_radius, plan.dt, config.breakthrough),
         lift=np.zeros(plan.n), envelope=envelope_grid(plan.p_I, config.limits.envelope_margin),
         map_h=s.h, map_tm=local_map.tiles, map_force=local_map.force, map_index=local_map.index, map_breach=local_map.breach,
-        map_changed=local_map.changed, map_grid=np.array([s.x0, s.y0, s.res]))
+        map_changed=local_map.changed, map_grid=np.array([s.x0, s.y0, s.res]), map_last=local_map.last)
 
 
 def initial_state(plan: StreamPlan, plan_rows: PlanArrays, nq: int) -> np.ndarray:

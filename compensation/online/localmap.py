@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ronaf.models.footprint import TILE_SHIFT, ball_cells, chord, live_tiles, tile_max, tile_refresh, tile_runs
+from ronaf.models.footprint import TILE_SHIFT, ball_cells, chord, live_tiles, shadowed, tile_max, tile_refresh, tile_runs
 from ronaf.models.jit import njit, warms_up
 from ronaf.models.milling import HeightMap
 
@@ -39,6 +39,7 @@ class LocalMap:
     changed: np.ndarray
     breaches: list = field(default_factory=list)
     tiles: np.ndarray | None = None
+    last: np.ndarray = field(default_factory=lambda: np.zeros(4))  # map_ball's last ball (x, y, z, r; m)
 
     def __post_init__(self) -> None:
         if self.tiles is None:
@@ -56,7 +57,7 @@ class LocalMap:
         and keep ``force`` (N) and ``index`` in the cells lowered. Returns how many cells were."""
         s = self.surface
         return map_ball(s.h, self.tiles, self.force, self.index, self.changed, s.x0, s.y0, s.res, float(p_I[0]), float(p_I[1]),
-                        float(p_I[2]), r, force, index)
+                        float(p_I[2]), r, force, index, self.last)
 
     def mark(self, p_I: np.ndarray, bottom_z: float, radius: float) -> None:
         """A breakthrough region: the cells within ``radius`` (m) of p_I's xy, with the depth
@@ -132,7 +133,8 @@ def save_picture(m: dict[str, np.ndarray], path: str | Path, title: str = "local
 
     from ronaf.models.io import atomic_write_bytes
 
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), constrained_layout=True)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    fig.subplots_adjust(left=0.06, right=0.97, bottom=0.12, top=0.92, wspace=0.25)  # fixed: a layout engine doubles the time
     draw_map(fig, axes, m, title)
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90)
@@ -144,12 +146,14 @@ def save_picture(m: dict[str, np.ndarray], path: str | Path, title: str = "local
 # ---------------------------------------------------------------- compiled
 @njit(cache=True, fastmath={"contract", "arcp", "afn", "reassoc"})  # no nnan: the index may be NaN
 def map_ball(h: np.ndarray, tm: np.ndarray, force: np.ndarray, index: np.ndarray, changed: np.ndarray, x0: float, y0: float,
-             res: float, cx: float, cy: float, cz: float, r: float, f: float, idx: float) -> int:
+             res: float, cx: float, cy: float, cz: float, r: float, f: float, idx: float, last: np.ndarray) -> int:
     """Lower h under a ball of radius r at (cx, cy, cz) (m; cell (i, j) at x0 + i res, y0 + j res),
     writing f and idx into the cells lowered and flagging them in ``changed``; how many were. The
     ball's footprint row by row (``models.milling.chord``), in the blocks of the tile grid tm
     (``models.milling.tile_max`` of h, kept here) the ball can reach, each run one vectorised loop
-    of selects."""
+    of selects. ``last`` (x, y, z, radius; m): the ball that lowered h last (kept here; radius 0: none
+    yet): the blocks in its shadow, which it left below this ball, are not visited
+    (``models.footprint.shadowed``; the result is the same)."""
     if cz - r >= 0.0:
         return 0
     nx, ny = h.shape
@@ -160,9 +164,18 @@ def map_ball(h: np.ndarray, tm: np.ndarray, force: np.ndarray, index: np.ndarray
     live = np.empty(b1 - b0, np.bool_)
     runs = np.empty((b1 - b0 + 1, 2), np.int64)
     r2, n = r * r, 0
+    after = last[3] == r
     for a in range(i0 >> TILE_SHIFT, ((i1 - 1) >> TILE_SHIFT) + 1):
         if not live_tiles(tm, a, b0, b1, x0, y0, res, cx, cx, cy, cy, cz, r2, live):
             continue
+        if after:
+            any_live = False
+            for b in range(b0, b1):
+                if live[b - b0] and shadowed(a, b, x0, y0, res, last[0], last[1], last[2], cx, cy, cz, r):
+                    live[b - b0] = False
+                any_live = any_live or live[b - b0]
+            if not any_live:
+                continue
         for i in range(max(i0, a << TILE_SHIFT), min(i1, (a + 1) << TILE_SHIFT)):
             dx = x0 + res * i - cx
             w2 = r2 - dx * dx
@@ -182,6 +195,7 @@ def map_ball(h: np.ndarray, tm: np.ndarray, force: np.ndarray, index: np.ndarray
         for b in range(b0, b1):
             if live[b - b0]:
                 tile_refresh(h, tm, a, b)
+    last[0], last[1], last[2], last[3] = cx, cy, cz, r
     return n
 
 
@@ -204,5 +218,5 @@ def mark_disc(breach: np.ndarray, changed: np.ndarray, x0: float, y0: float, res
 @warms_up
 def _warm_up() -> None:
     z = np.zeros((4, 4))
-    map_ball(z, tile_max(z), z.copy(), z.copy(), np.zeros((4, 4), np.bool_), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0, 2e-4, 1.0, 1.0)
+    map_ball(z, tile_max(z), z.copy(), z.copy(), np.zeros((4, 4), np.bool_), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0, 2e-4, 1.0, 1.0, np.zeros(4))
     mark_disc(np.zeros((4, 4), np.bool_), np.zeros((4, 4), np.bool_), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 2e-4)

@@ -79,7 +79,7 @@ def phase_map(st, cfg, plan, k: int, p_est_I: np.ndarray, feed_factor: float, ou
                and plan.watch[k] and cfg.bt_enabled)
     fired = detector_step(st, cfg, f_meas, f_pred, cutting)
     map_ball(plan.map_h, plan.map_tm, plan.map_force, plan.map_index, plan.map_changed, plan.map_grid[0], plan.map_grid[1],
-             plan.map_grid[2], p_I[0], p_I[1], p_I[2], cfg.tool_radius, f_meas, st.det_index)
+             plan.map_grid[2], p_I[0], p_I[1], p_I[2], cfg.tool_radius, f_meas, st.det_index, plan.map_last)
     if fired:
         breakthrough(st, cfg, plan, k, p_I, f_meas, f_pred, out)
 

@@ -121,7 +121,8 @@ class PlanArrays(NamedTuple):
     where the plan stands still), the largest planned |F| over the feed override's look-ahead
     F_ahead (n,; N), where the breakthrough detector may watch (n,), the lift over excluded regions
     (n,; m, along the tool axis); the envelope's grid; the local map's grids (online.localmap) and
-    its origin and cell (m); map_tm the surface's tile grid (models.milling.tile_max)."""
+    its origin and cell (m); map_tm the surface's tile grid (models.milling.tile_max); map_last the
+    last ball the map was lowered under."""
 
     p_I: np.ndarray
     p_cmd_W: np.ndarray
@@ -138,3 +139,4 @@ class PlanArrays(NamedTuple):
     map_breach: np.ndarray
     map_changed: np.ndarray
     map_grid: np.ndarray  # x0, y0, res (m)
+    map_last: np.ndarray  # the ball the surface was lowered under last (x, y, z, r; m; online.localmap.map_ball)

@@ -73,7 +73,8 @@ def test_the_map_keeps_the_cut_its_force_and_index_and_hands_out_what_changed():
 def test_the_map_along_a_path_is_the_ball_cut_and_counts_what_it_lowered():
     """Entered along a dense path (where the blocks of its tile grid a ball cannot reach are
     skipped), the map's surface is the plain ball cut's (to rounding), every lowered cell carries its force, and
-    the count is the cells whose height changed."""
+    the count is the cells whose height changed; skipping the shadow of the ball before changes
+    nothing (the same map with the last ball forgotten before each entry)."""
     from ronaf.models.footprint import ball_cut, tile_max
 
     r = 2.25e-3
@@ -81,14 +82,19 @@ def test_the_map_along_a_path_is_the_ball_cut_and_counts_what_it_lowered():
     path = np.c_[(1e-3 + 2e-3 * t / t[-1]) * np.cos(t), (1e-3 + 2e-3 * t / t[-1]) * np.sin(t), r - 0.6e-3 - 0.3e-3 * (t > 5)]
     m = LocalMap.over(path, r)
     ref = m.surface.copy()
+    forgetful = LocalMap.over(path, r)
     for k, p in enumerate(path):
         before = m.surface.h.copy()
         n = m.enter(p, r, float(k), 1.0)
+        forgetful.last[:] = 0.0
+        assert forgetful.enter(p, r, float(k), 1.0) == n
         ball_cut(ref.h, ref.x0, ref.y0, ref.res, *p, r, True)
         np.testing.assert_allclose(m.surface.h, ref.h, rtol=0, atol=1e-15)  # m: the same cut to rounding
         lowered = m.surface.h < before
         assert n == lowered.sum() and (m.force[lowered] == k).all()
     np.testing.assert_array_equal(m.tiles, tile_max(m.surface.h))
+    for a, b in ((m.surface.h, forgetful.surface.h), (m.force, forgetful.force), (m.changed, forgetful.changed)):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_the_config_table_names_a_bad_key_or_value():
