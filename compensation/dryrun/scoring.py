@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -10,14 +12,77 @@ from scipy.spatial import cKDTree
 from ronaf.compensation.dryrun.lockstep import VariantRun
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.sim.world import true_stock
+from ronaf.models.jit import njit
 from ronaf.models.milling import HeightMap
+
+GRID_CELL = 0.25e-3  # m: the cells of a CentreGrid (a few burr centres deep along the path)
+_MAX_CELLS = 8_000_000  # a grid of more cells is made coarser
+
+
+class CentreGrid(NamedTuple):
+    """Points (m) bucketed in a uniform grid for exact nearest-point distances from a query whose
+    distance to some point is known (``nearest_within``): the points sorted by cell, each cell's
+    first index (``start``, one more than the cells), the grid's corner ``lo`` (m), its cells per
+    axis and the cell size (m)."""
+
+    pts: np.ndarray
+    start: np.ndarray
+    lo: np.ndarray
+    dims: np.ndarray
+    size: float
+
+
+def centre_grid(points: np.ndarray, size: float = GRID_CELL) -> CentreGrid:
+    """The CentreGrid of ``points`` (n, 3; m)."""
+    points = np.ascontiguousarray(points, float)
+    lo = points.min(axis=0)
+    span = points.max(axis=0) - lo
+    while np.prod(np.floor(span / size) + 1) > _MAX_CELLS:
+        size *= 2.0
+    dims = (np.floor(span / size) + 1).astype(np.int64)
+    ijk = np.minimum(np.floor((points - lo) / size).astype(np.int64), dims - 1)
+    key = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    order = np.argsort(key, kind="stable")
+    start = np.searchsorted(key[order], np.arange(int(np.prod(dims)) + 1)).astype(np.int64)
+    return CentreGrid(points[order], start, lo, dims, float(size))
+
+
+@njit(cache=True)
+def _nearest_within(pts: np.ndarray, start: np.ndarray, lo: np.ndarray, dims: np.ndarray, size: float, q: np.ndarray,
+                    bound: np.ndarray) -> np.ndarray:
+    out = np.empty(q.shape[0])
+    for k in range(q.shape[0]):
+        x, y, z, b = q[k, 0], q[k, 1], q[k, 2], bound[k]
+        i0, i1 = max(0, int(math.floor((x - b - lo[0]) / size))), min(dims[0] - 1, int(math.floor((x + b - lo[0]) / size)))
+        j0, j1 = max(0, int(math.floor((y - b - lo[1]) / size))), min(dims[1] - 1, int(math.floor((y + b - lo[1]) / size)))
+        l0, l1 = max(0, int(math.floor((z - b - lo[2]) / size))), min(dims[2] - 1, int(math.floor((z + b - lo[2]) / size)))
+        best = np.inf
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                c = (i * dims[1] + j) * dims[2]
+                for m in range(start[c + l0], start[c + l1 + 1]):
+                    d0, d1, d2 = pts[m, 0] - x, pts[m, 1] - y, pts[m, 2] - z
+                    d = d0 * d0 + d1 * d1 + d2 * d2
+                    if d < best:
+                        best = d
+        out[k] = math.sqrt(best)
+    return out
+
+
+def nearest_within(grid: CentreGrid, q: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """The distance (m) from each query q (n, 3; m) to the nearest of the grid's points, exactly,
+    given ``known`` (n, 3): a point of the grid for each query (any one: the nearer, the faster),
+    whose distance bounds the search."""
+    q = np.ascontiguousarray(q, float)
+    bound = np.linalg.norm(q - known, axis=1) * (1.0 + 1e-9) + 1e-12  # the rounding of the cells' bounds
+    return _nearest_within(grid.pts, grid.start, grid.lo, grid.dims, grid.size, q, bound)
 
 
 def planned_bed(plan: StreamPlan, r: float, X_IP: np.ndarray | None = None) -> HeightMap:
     """The bed the plan mills, on the same grid as ``true_stock``; with ``X_IP`` the plan's frame P
     placed in the true implant frame (the plan's centres mapped by it)."""
     bed = true_stock(plan, r)
-    bed.cut_path(_centres(plan, X_IP), r)
+    bed.lower_path(_centres(plan, X_IP), r)
     return bed
 
 
@@ -33,11 +98,14 @@ class Bed:
     map: HeightMap
     tree: cKDTree
     X_IP: np.ndarray
+    centres: np.ndarray  # (n, 3) m: the plan's centres in this placement, row by row
+    grid: CentreGrid  # the same, for nearest_within
 
     @classmethod
     def of(cls, plan: StreamPlan, r: float, X_IP: np.ndarray | None = None) -> "Bed":
         X = np.eye(4) if X_IP is None else np.asarray(X_IP, float)
-        return cls(planned_bed(plan, r, X), cKDTree(_centres(plan, X)), X)
+        c = _centres(plan, X)
+        return cls(planned_bed(plan, r, X), cKDTree(c), X, c, centre_grid(c))
 
 
 def overcut_depth(planned: HeightMap, milled: HeightMap, search: float = 3e-3, centres: cKDTree | None = None,
@@ -73,12 +141,14 @@ def overcut_depth(planned: HeightMap, milled: HeightMap, search: float = 3e-3, c
     return (best, at) if where else best
 
 
-def _errors(actual: np.ndarray, planned: np.ndarray, bed: Bed) -> tuple[np.ndarray, np.ndarray]:
-    """Distance to the nearest planned centre, and to the same cycle's setpoint (m), in ``bed``'s placement."""
+def _errors(actual: np.ndarray, planned: np.ndarray, rows: np.ndarray, bed: Bed) -> tuple[np.ndarray, np.ndarray]:
+    """Distance to the nearest planned centre, and to the same cycle's setpoint (m), in ``bed``'s
+    placement; ``rows``: each cycle's plan row (its centre bounds the search)."""
     if not len(actual):
         return np.zeros(1), np.zeros(1)
     setpoint = planned @ bed.X_IP[:3, :3].T + bed.X_IP[:3, 3]
-    return bed.tree.query(actual)[0], np.linalg.norm(actual - setpoint, axis=1)
+    known = bed.centres[np.clip(rows, 0, len(bed.centres) - 1)]
+    return nearest_within(bed.grid, actual, known), np.linalg.norm(actual - setpoint, axis=1)
 
 
 def _mm(p: np.ndarray | None, X_PI: np.ndarray) -> list | None:
@@ -99,9 +169,9 @@ def score(run: VariantRun, registered: Bed, true: Bed, r: float) -> dict:
     cutting = run.actual_I[:, 2] - r < 0  # the burr in the bone, on the plan (not lifted over an excluded region)
     if run.lift is not None:
         cutting &= run.lift < 1e-6
-    act, plan = run.actual_I[cutting], run.planned_I[cutting]
-    err, track = _errors(act, plan, registered)
-    a_err, a_track = _errors(act, plan, true)
+    act, plan, rows = run.actual_I[cutting], run.planned_I[cutting], run.plan_rows[cutting]
+    err, track = _errors(act, plan, rows, registered)
+    a_err, a_track = _errors(act, plan, rows, true)
     over, at = overcut_depth(registered.map, run.milled, centres=registered.tree, r=r, where=True)
     a_over = overcut_depth(true.map, run.milled, centres=true.tree, r=r)
     X_PI = np.linalg.inv(registered.X_IP)
