@@ -153,8 +153,8 @@ def prepare(opts: DryRunOptions, cfg: dict, world, out: Path, log=None, timed=No
 def prepare_none(opts: DryRunOptions, cfg: dict, world, out: Path, log=None, timed=None, beds: bool = True) -> Prepared:
     """1. calibrate on the simulated cell (the path's geometry in I, which does not depend on the
     calibration, gives the landmarks); 2. plan with what was identified: the uncompensated plan
-    (plan-none in ``out``: plan.npz and plan.json now, the CSV files when the seed is finished), where
-    the registered implant lies in the true one and the planned bed both ways. The variants that
+    (plan-none in ``out``: plan.npz and plan.json, what the streamer loads; ``ronaf plan`` writes the
+    CSV files), where the registered implant lies in the true one and the planned bed both ways. The variants that
     stream plan-none can start; ``plan_full`` makes the pre-compensated plan. ``timed``: a callable
     giving the path planned and timed (``time_plan``), made elsewhere meanwhile. ``beds`` False: the
     placement and the beds are left to ``place_beds`` (for scoring; the streams do not need them)."""
@@ -223,6 +223,7 @@ def registration_budget(world, prep: Prepared, plan, r: float) -> dict:
     registration, or the tracker (its noise and volumetric error) swapped for the simulated truth,
     one at a time (the error with it, less the error without; negative where that estimate's error
     happens to cancel another's)."""
+    from ronaf.compensation.dryrun.scoring import nearest_within
     from ronaf.compensation.sim.world import make_cell
     from ronaf.models.poses import invert_pose
 
@@ -242,7 +243,7 @@ def registration_budget(world, prep: Prepared, plan, r: float) -> dict:
     c = c if len(c) else plan.p_I
     # over the bed as the anatomical error measures it: the distance of each planned centre, placed
     # where the registration puts it, from the planned path where it truly belongs
-    d = prep.beds[1].tree.query(c @ prep.X_IP[:3, :3].T + prep.X_IP[:3, 3])[0]
+    d = nearest_within(prep.beds[1].grid, c @ prep.X_IP[:3, :3].T + prep.X_IP[:3, 3], c)  # c: its own centre, unplaced
     out = {"at_bed_mm": total, "rms_over_bed_mm": float(np.sqrt(np.mean(d**2)) / MM)}
     for name, (w, c) in swapped.items():
         out[name] = total - at_bed(registered_placement(w, c, prep.X_WI_true, plan, r))
@@ -278,24 +279,15 @@ def stream_only(name: str, prep: Prepared, world, opts: DryRunOptions | None = N
 
 
 def stream(name: str, prep: Prepared, world, opts: DryRunOptions, out: Path, progress=None):
-    """``stream_only``, its trace and local map written into ``out`` (traces/, maps/; paper's, the
-    same stream's, beside none's). Returns the run (``score_variant`` scores it)."""
-    import shutil
-
+    """``stream_only``, its trace and local map written into ``out`` (traces/, maps/). Returns the
+    run (``score_variant`` scores it)."""
     from ronaf.compensation.dryrun.lockstep import save_trace
     from ronaf.compensation.online.localmap import save_arrays, save_picture
-    from ronaf.compensation.precomp.plandir import write_csv_files
 
     run = stream_only(name, prep, world, opts, progress)
-    if name in ("none", "full"):  # the plan it streamed: its CSV files (the numbers are in plan.npz already)
-        write_csv_files(out / f"plan-{name}")
     save_trace(run, out / "traces" / f"{name}.npz")
     save_arrays(run.map, out / "maps" / f"{name}.npz")
     save_picture(run.map, out / "maps" / f"{name}.png", f"local map ({name})")
-    if name == "none" and "paper" in opts.variants:  # paper: none's stream
-        for d in ("traces", "maps"):
-            shutil.copyfile(out / d / "none.npz", out / d / "paper.npz")
-        save_picture(run.map, out / "maps" / "paper.png", "local map (paper)")
     return run
 
 
@@ -435,18 +427,14 @@ def registered_placement(world, cal, X_WI_true: np.ndarray, plan, r: float, n_po
 
 
 def write_results(out: Path, metrics: dict, runs: dict, opts: DryRunOptions, plan, bed, r: float, drawn=None) -> None:
-    """metrics.json and report.html (the variants' traces, maps and the plans' CSV files are written
-    as each variant ends, ``stream``)."""
+    """metrics.json and report.html (the variants' traces and maps are written as each variant ends,
+    ``stream``)."""
     from ronaf import __version__
     from ronaf.compensation.dryrun.report import report_html
-    from ronaf.compensation.precomp.plandir import write_csv_files
     from ronaf.models.io import atomic_write_text
 
     metrics["version"] = __version__
     atomic_write_text(out / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
-    for n in ("none", "full"):  # a plan no variant streamed
-        if not (out / f"plan-{n}" / "plan.csv").exists():
-            write_csv_files(out / f"plan-{n}")
     atomic_write_text(out / "report.html", report_html(runs, metrics, plan, bed, r, str(opts.shape), drawn))
 
 

@@ -130,7 +130,7 @@ def make_plan_dirs(jobs: list[tuple[PlanJob, str | Path, bool]], log: Callable[[
     """``make_plan_dir`` for several (job, out, picture) that plan the same path (they differ only in
     their compensation, stiffness file and placement): the path is planned and timed once, each
     job pre-compensated and written on its own. ``csv_files`` False: plan.npz and plan.json only
-    (``plandir.write_csv_files`` adds the CSV files later); ``log_path`` False: the path's and the
+    (what the streamer loads); ``log_path`` False: the path's and the
     timing's lines are not said (again)."""
     first = jobs[0][0]
     for job, _, _ in jobs[1:]:

@@ -44,7 +44,7 @@ def write_plan(out: str | Path, plan: "Plan", comp: "Compensated", X_WI: np.ndar
     """Write the plan directory of a timed plan and its pre-compensation to ``out`` (m, s, N; X_WI
     the implant frame in the robot base frame). ``meta``: further plan.json entries ("shape",
     "compensation_model", "stiffness_file", ...). ``csv_files`` False: plan.npz and plan.json only
-    (``write_csv_files`` adds the CSV files later). Returns the directory."""
+    (what the streamer loads). Returns the directory."""
     from ronaf import __version__
     from ronaf.models.stiffness import model_to_params
     from ronaf.planner.path import KINDS
@@ -147,20 +147,6 @@ def _write_csv(out: Path, rows: dict[str, np.ndarray], joints: dict[str, np.ndar
 def _stat(f: Path) -> list[int]:
     st = f.stat()
     return [st.st_size, st.st_mtime_ns]
-
-
-def write_csv_files(out: str | Path) -> None:
-    """Add plan.csv and joints.csv to a plan directory written without them (from its plan.npz),
-    and their SHA-256 to its plan.json."""
-    out = Path(out)
-    meta = json.loads((out / "plan.json").read_text())
-    with np.load(out / ARRAYS) as z:
-        rows = {k[5:]: z[k] for k in z.files if k.startswith("plan_")}
-        joints = {k[7:]: z[k] for k in z.files if k.startswith("joints_")}
-        if "kind_names" in z.files:
-            rows["kind"] = z["kind_names"][rows["kind"].astype(np.intp)]
-    meta["arrays"]["csv_sha256"], meta["arrays"]["csv_stat"] = _write_csv(out, rows, joints)
-    atomic_write_text(out / "plan.json", json.dumps(meta, indent=2, default=_json_default) + "\n")
 
 
 def _count(n: int, what: str) -> str:
