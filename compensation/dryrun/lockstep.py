@@ -241,7 +241,8 @@ def variant_run(name: str, tr: Trace, plan: StreamPlan, cell: SimCell, X_WI_true
     planned = (1 - w) * plan.p_I[k] + w * plan.p_I[k + 1]
     force = cell.force
     periods, unsettled = getattr(force, "periods", 0), getattr(force, "unsettled", 0)
-    states = [State(int(m)) for m in tr.mode]
+    by_value = {int(m): m for m in State}
+    states = [by_value[m] for m in tr.mode.tolist()]
     return VariantRun(name, t, actual, planned, tr.F_W @ R.T, states, tr.row, misses,
                       bool(states) and states[-1] == State.FINISHED, float(t[-1]) if len(t) else 0.0, stock,
                       tr.cf @ R.T, tr.ct @ R.T, tr.fm @ R.T, 100.0 * unsettled / periods if periods else 0.0, tr.q, tr.fs,
@@ -358,7 +359,7 @@ def save_trace(run: VariantRun, path) -> None:
 
     arrays = dict(t=run.t, actual_I=run.actual_I, planned_I=run.planned_I, F_true_I=run.F_true_I, F_meas_I=run.F_meas_I,
                   corr_force_I=run.corr_force_I, corr_tracker_I=run.corr_tracker_I, plan_row=run.plan_rows,
-                  state=np.array([m.name.lower() for m in run.state]), milled_h=run.milled.h,
+                  state=_state_names(run.state), milled_h=run.milled.h,
                   milled_origin=np.array([run.milled.x0, run.milled.y0]), milled_res=np.array(run.milled.res),
                   material_index=run.material_index, lift=run.lift, breakthroughs=run.detections)
     buf = io.BytesIO()
@@ -367,6 +368,15 @@ def save_trace(run: VariantRun, path) -> None:
             with z.open(f"{k}.npy", "w") as f:
                 np.lib.format.write_array(f, np.asanyarray(v), allow_pickle=False)
     atomic_write_bytes(path, buf.getvalue())
+
+
+def _state_names(states: list) -> np.ndarray:
+    """The states' names (lower case), as one array."""
+    from ronaf.compensation.online.messages import State
+
+    order = list(State)
+    where = {m: i for i, m in enumerate(order)}
+    return np.array([m.name.lower() for m in order])[np.array([where[m] for m in states], np.intp)]
 
 
 @warms_up
