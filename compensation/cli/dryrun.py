@@ -115,15 +115,31 @@ def _publish(stage: Path, out: Path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from ronaf.compensation.cli.configfile import read_config
-    from ronaf.compensation.dryrun.runner import DryRunOptions, check_variants
     from ronaf.compensation.sim.simworld import world_params
 
+    if args.jobs is not None and args.jobs < 1:
+        raise RonafValueError(f"--jobs must be >= 1, got {args.jobs}")
     cfg = read_config(args.config) if args.config else {}
     sim = dict(cfg.get("sim", {}))
     seeds = seeds_of(args, sim)
     if args.world is not None:
         sim["world"] = args.world
     worlds = [world_params(sim | {"seed": s}) for s in seeds]  # every seed's world checked before anything runs
+    pool = None
+    if not args.realtime and (args.jobs or os.cpu_count() or 1) > 1:  # the workers import while this process does
+        from ronaf.compensation.dryrun.pool import start_pool
+
+        pool = start_pool(args.jobs or os.cpu_count() or 1)
+    try:
+        return _run(args, cfg, worlds, pool)
+    finally:
+        if pool is not None:
+            pool[0].shutdown(wait=False, cancel_futures=True)
+
+
+def _run(args: argparse.Namespace, cfg: dict, worlds: list, pool) -> int:
+    from ronaf.compensation.dryrun.runner import DryRunOptions, check_variants
+
     wire = None
     if args.realtime:
         from ronaf.compensation.service.profiles import WireProfile
@@ -133,8 +149,6 @@ def run(args: argparse.Namespace) -> int:
         wire = WireProfile.from_config(cfg, args.wire, args.cell, names)
     elif args.wire is not None:
         raise RonafValueError("--wire needs --realtime (the lockstep dry run speaks ronaf's own wire in one process)")
-    if args.jobs is not None and args.jobs < 1:
-        raise RonafValueError(f"--jobs must be >= 1, got {args.jobs}")
     opts = DryRunOptions(str(args.shape), args.units, check_variants(args.variants), args.realtime, args.listen,
                          args.cell, args.jobs, wire, str(args.config) if args.config and "zenoh" in cfg else None)
     out = Path(args.out)
@@ -145,7 +159,8 @@ def run(args: argparse.Namespace) -> int:
         from ronaf.compensation.dryrun.progress import Progress
         from ronaf.compensation.dryrun.runner import run_seeds
 
-        per_seed = run_seeds(opts, cfg, worlds, stage, Progress("dry run" if len(worlds) == 1 else f"{len(worlds)} seeds"))
+        per_seed = run_seeds(opts, cfg, worlds, stage, Progress("dry run" if len(worlds) == 1 else f"{len(worlds)} seeds"),
+                             pool)
         if len(worlds) > 1:
             _write_summary(stage, per_seed, worlds, opts)
         _publish(stage, out)

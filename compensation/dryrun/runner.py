@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import os
 import sys
-import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from ronaf.compensation.dryrun.pool import progress_array, start_pool
 from ronaf.compensation.dryrun.seed import (
     DryRunOptions,
     Prepared,
@@ -33,33 +33,8 @@ from ronaf.compensation.dryrun.seed import (
     time_plan,
 )
 
+_INLINE_PROGRESS = None  # with one job: the progress slots of the variant running in this process
 COST_ORDER = ("full", "precomp", "paper-tip", "paper-tip-raw", "none", "paper")  # the variants by their cycle's cost, the most first
-_PROGRESS = None  # in a worker: the run's shared progress array (one slot per running variant, 0..1)
-
-
-def _worker_init(parent_pid: int, progress=None) -> None:
-    """In each worker process: exit when the dry run that started it is gone (killed, or crashed),
-    instead of milling on for minutes with nobody to read the result; keep the progress array."""
-    global _PROGRESS
-    _PROGRESS = progress
-
-    def watch() -> None:
-        while os.getppid() == parent_pid:
-            time.sleep(0.5)
-        os._exit(1)
-
-    threading.Thread(target=watch, daemon=True, name="ronaf-parent-watch").start()
-
-
-def make_pool(workers: int, progress=None):
-    """Spawned worker processes (no inherited threads or zenoh sessions) that end with this one."""
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-
-    return ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"), initializer=_worker_init,
-                               initargs=(os.getpid(), progress))
-
-
 _KERNELS = ("ronaf.compensation.dryrun.lockstep", "ronaf.compensation.dryrun.estimators", "ronaf.compensation.precomp.job",
             "ronaf.compensation.dryrun.navigation")  # what the stages compile
 
@@ -97,8 +72,9 @@ def _stream_task(slot: int, name: str, prep: Prepared, world, opts: DryRunOption
     """A variant; its progress (0..1) into the slot of the shared progress array (and ``hook()``
     called, where this process also shows it)."""
     def progress(frac: float) -> None:
-        if _PROGRESS is not None:
-            _PROGRESS[slot] = frac
+        shared = progress_array() if _INLINE_PROGRESS is None else _INLINE_PROGRESS
+        if shared is not None:
+            shared[slot] = frac
         if hook is not None:
             hook()
 
@@ -139,32 +115,37 @@ class _Seed:
     metrics: dict | None = None
 
 
-def run_seeds(opts: DryRunOptions, cfg: dict, worlds: list, stage: Path, bar) -> list[dict]:
-    """Every seed of ``worlds`` (one out directory each: ``stage`` itself for a single seed, else
-    stage/seed-N), its stages as tasks over ``opts.jobs`` workers; the metrics of each seed in
-    order. ``bar``: a dryrun.progress.Progress over the variants' simulated seconds."""
-    import multiprocessing as mp
+def jobs_of(opts: DryRunOptions) -> int:
+    """The worker processes a dry run uses (1: none, everything in this process)."""
+    return 1 if opts.realtime else max(1, opts.jobs or os.cpu_count() or 1)  # wall-clock variants: one at a time, here
 
+
+def run_seeds(opts: DryRunOptions, cfg: dict, worlds: list, stage: Path, bar, pool: tuple | None = None) -> list[dict]:
+    """Every seed of ``worlds`` (one out directory each: ``stage`` itself for a single seed, else
+    stage/seed-N), its stages as tasks over ``jobs_of(opts)`` workers (``pool``: the workers and
+    their progress array from ``dryrun.pool.start_pool``, started already; shut down here); the
+    metrics of each seed in order. ``bar``: a dryrun.progress.Progress over the variants' simulated
+    seconds."""
+    global _INLINE_PROGRESS
     names = sorted(streamed(opts.variants), key=COST_ORDER.index)  # the longest first: the last ones fill the cores
-    jobs = 1 if opts.realtime else max(1, opts.jobs or os.cpu_count() or 1)  # wall-clock variants: one at a time, here
+    jobs = jobs_of(opts)
     one = len(worlds) == 1
     seeds = [_Seed(w, stage if one else stage / f"seed-{w.seed}", "" if one else f"seed {w.seed}: ") for w in worlds]
     slots = 2 * jobs
-    shared = mp.get_context("spawn").Array("d", slots, lock=False) if jobs > 1 else None
-    executor = InlineExecutor() if jobs == 1 else make_pool(jobs, shared)
-    global _PROGRESS
     if jobs == 1:
-        _PROGRESS = [0.0] * slots
+        executor, shared = InlineExecutor(), [0.0] * slots
+        _INLINE_PROGRESS = shared
+    else:
+        executor, shared = pool if pool is not None else start_pool(jobs)
     try:
         if jobs > 1:
             from ronaf.models.jit import cached
 
             cached(_KERNELS, log_to(""))  # once here, not in every worker at the same time
-        return _schedule(opts, cfg, seeds, names, executor, jobs, slots, shared if jobs > 1 else _PROGRESS, bar)
+        return _schedule(opts, cfg, seeds, names, executor, jobs, slots, shared, bar)
     finally:
         executor.shutdown(wait=False)
-        if jobs == 1:
-            _PROGRESS = None
+        _INLINE_PROGRESS = None
 
 
 def _schedule(opts, cfg, seeds: list[_Seed], names: list[str], executor, jobs: int, slots: int, progress, bar) -> list[dict]:
@@ -286,4 +267,4 @@ def check_variants(text: str) -> tuple[str, ...]:
     return check(text)
 
 
-__all__ = ["DryRunOptions", "run_seeds", "check_variants", "make_pool", "ready"]
+__all__ = ["DryRunOptions", "run_seeds", "check_variants", "jobs_of", "ready"]
