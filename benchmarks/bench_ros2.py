@@ -4,7 +4,7 @@
 
 1. Microseconds per call of the two messages of every cycle: encoding the joint setpoint and
    decoding an F/T wrench (validated), on ronaf's own layout (compensation/service/wire.py) and as
-   ROS 2 CDR through rosbags (compensation/service/ros2_codec.py).
+   ROS 2 CDR through rosbags (compensation/service/ros2/codec.py).
 2. F/T sample -> setpoint latency over loopback zenoh with the streamer on its F/T clock (the cycle
    runs in the F/T subscriber): until the streamer has published the setpoint, and until the robot's
    side has received it; and the streamer's own share (the sample's decoding, the cycle, the
@@ -39,7 +39,8 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=2000, help="F/T samples per latency figure")
     args = ap.parse_args()
     from ronaf.compensation.online.messages import Setpoint, State, Wrench
-    from ronaf.compensation.service import ros2_codec, wire
+    from ronaf.compensation.service import wire
+    from ronaf.compensation.service.ros2 import codec as ros2_codec
 
     q = np.linspace(-0.5, 0.5, 6)
     joints = tuple(f"joint_{i}" for i in range(1, 7))
@@ -88,9 +89,9 @@ def one_profile(plan, wire, a, b, n: int):
     from ronaf.compensation.online.messages import Command, RobotState, Wrench
     from ronaf.compensation.online.safety import SafetyLimits
     from ronaf.compensation.online.settings import CorrectorConfig
-    from ronaf.compensation.service import ros2_codec
     from ronaf.compensation.service import wire as own
-    from ronaf.compensation.service.ros2_names import encode_attachment
+    from ronaf.compensation.service.ros2 import codec as ros2_codec
+    from ronaf.compensation.service.ros2.names import encode_attachment
     from ronaf.compensation.service.streamer import Streamer
 
     st = Streamer(a, config=CorrectorConfig(limits=SafetyLimits(dt=plan.dt)), clock="ft", wire=wire)

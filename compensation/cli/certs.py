@@ -56,7 +56,7 @@ def _init(args: argparse.Namespace) -> int:
 def _config(args: argparse.Namespace) -> int:
     from ronaf.compensation.cli.configfile import read_config
     from ronaf.compensation.service.certs import role_table, toml_of
-    from ronaf.compensation.service.ros2_names import Ros2Settings
+    from ronaf.compensation.service.ros2.names import Ros2Settings
 
     ros2 = Ros2Settings.from_config(read_config(args.ros2_config) if args.ros2_config else {}) if args.ros2 else None
     text = toml_of(role_table(args.dir, args.role, ros2))

@@ -59,7 +59,7 @@ def run_replay(args) -> int:
     if args.publish:
         import os
 
-        from ronaf.compensation.service.ros2_names import encode_attachment
+        from ronaf.compensation.service.ros2.names import encode_attachment
 
         s = _session(args)
         t_first = None

@@ -420,7 +420,7 @@ class _StreamClient:
 
         try:
             if self.wire.name == "ros2":
-                from ronaf.compensation.service.ros2_codec import decode_status
+                from ronaf.compensation.service.ros2.codec import decode_status
 
                 name, _, index, text, _ = decode_status(sample.payload.to_bytes())
                 state = State[name.upper()]
@@ -450,7 +450,7 @@ class _StreamClient:
 
         self._seq += 1
         if self.wire.name == "ros2":
-            from ronaf.compensation.service.ros2_node import call_trigger
+            from ronaf.compensation.service.ros2.node import call_trigger
 
             r2 = self.wire.ros2
             return call_trigger(self.s, r2.domain_id, r2.topics[name], r2.namespace)

@@ -46,7 +46,7 @@ def requester_of(attachment) -> dict:
     except (UnicodeDecodeError, json.JSONDecodeError):
         pass
     try:
-        from ronaf.compensation.service.ros2_names import decode_attachment
+        from ronaf.compensation.service.ros2.names import decode_attachment
 
         seq, _, gid = decode_attachment(data)
         return {"ros2_gid": gid.hex(), "sequence_number": seq}

@@ -16,7 +16,7 @@ import ipaddress
 import os
 from pathlib import Path
 
-from ronaf.compensation.service.ros2_names import DEFAULT_SERVICES, ROS_TYPES, Ros2Settings, dds_type_name, qualify
+from ronaf.compensation.service.ros2.names import DEFAULT_SERVICES, ROS_TYPES, Ros2Settings, dds_type_name, qualify
 from ronaf.compensation.service.wire import BODIES, key
 from ronaf.models.errors import RonafValueError
 from ronaf.models.io import atomic_write_bytes, atomic_write_text

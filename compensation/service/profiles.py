@@ -29,8 +29,8 @@ from ronaf.compensation.online.messages import (
     TrackerPose,
     Wrench,
 )
-from ronaf.compensation.service import ros2_codec as rc
-from ronaf.compensation.service.ros2_names import DEFAULT_SERVICES, ROS_TYPES, Ros2Settings, schema_text
+from ronaf.compensation.service.ros2 import codec as rc
+from ronaf.compensation.service.ros2.names import DEFAULT_SERVICES, ROS_TYPES, Ros2Settings, schema_text
 from ronaf.compensation.service.wire import WireError, decode, encode, key
 from ronaf.models.errors import RonafValueError
 
@@ -223,7 +223,7 @@ class Ros2StreamerPort:
     name = "ros2"
 
     def __init__(self, session: zenoh.Session, profile: WireProfile) -> None:
-        from ronaf.compensation.service.ros2_node import Ros2Node
+        from ronaf.compensation.service.ros2.node import Ros2Node
 
         s = self.settings = profile.ros2
         if not profile.joint_names:
@@ -315,7 +315,7 @@ class Ros2SimPort:
     name = "ros2"
 
     def __init__(self, session: zenoh.Session, profile: WireProfile, node: str = "sim", stamp_offset: float = 0.0) -> None:
-        from ronaf.compensation.service.ros2_node import Ros2Node
+        from ronaf.compensation.service.ros2.node import Ros2Node
 
         self.settings = s = profile.ros2
         self.joint_names, self.order = profile.joint_names, profile.command_order
@@ -383,7 +383,7 @@ class Listener:
         self.on_msg, self.rejected, self.subs, self.node = on_msg, {}, [], None
         self._seq = itertools.count(1)
         if profile.name == "ros2":
-            from ronaf.compensation.service.ros2_node import Ros2Node
+            from ronaf.compensation.service.ros2.node import Ros2Node
 
             s = profile.ros2
             self.node = Ros2Node(session, s.domain_id, f"{s.node_name}_{node}", s.namespace)

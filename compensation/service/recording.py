@@ -34,8 +34,8 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
 from ronaf.compensation.service.profiles import RecordChannel, ronaf_channel
-from ronaf.compensation.service.ros2_codec import decode_status
-from ronaf.compensation.service.ros2_names import ROS_TYPES, schema_text, typestore
+from ronaf.compensation.service.ros2.codec import decode_status
+from ronaf.compensation.service.ros2.names import ROS_TYPES, schema_text, typestore
 from ronaf.compensation.service.wire import WireError, decode
 from ronaf.models.errors import RonafValueError
 

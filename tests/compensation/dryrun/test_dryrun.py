@@ -246,8 +246,8 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
     map_z = []  # the milled surface's heights the map updates carry (m, I)
 
     def on_map(sample) -> None:
-        from ronaf.compensation.service import ros2_codec
         from ronaf.compensation.service import wire as ronaf_wire
+        from ronaf.compensation.service.ros2 import codec as ros2_codec
 
         data = sample.payload.to_bytes()
         pts = ronaf_wire.decode(data).points if wire == "ronaf" else ros2_codec.decode_map(data)

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from ronaf.compensation.online.messages import State, Status
-from ronaf.compensation.service import ros2_codec as codec
-from ronaf.compensation.service.ros2_names import ROS_TYPES, Ros2Settings, dds_type_name, topic_key, type_hash, typestore
+from ronaf.compensation.service.ros2 import codec
+from ronaf.compensation.service.ros2.names import ROS_TYPES, Ros2Settings, dds_type_name, topic_key, type_hash, typestore
 from ronaf.models.errors import RonafValueError
 
 JOINTS = ("joint_1", "joint_2", "joint_3", "joint_4", "joint_5", "joint_6")
@@ -124,7 +124,7 @@ def test_status_and_burr_read_back_with_the_library():
 
 
 def test_liveliness_tokens_and_attachments_as_rmw_zenoh_writes_them():
-    from ronaf.compensation.service.ros2_names import decode_attachment, encode_attachment, liveliness_token
+    from ronaf.compensation.service.ros2.names import decode_attachment, encode_attachment, liveliness_token
 
     node = liveliness_token(0, "aabbccdd", 0, 0, "node", "ronaf")
     assert node == "@ros2_lv/0/aabbccdd/0/0/NN/%/%/ronaf"
@@ -154,7 +154,7 @@ def test_cdr_with_its_ros2msg_schema_opens_with_the_mcap_ros2_decoder(tmp_path):
     from mcap.writer import Writer
     from mcap_ros2.decoder import DecoderFactory
 
-    from ronaf.compensation.service.ros2_names import schema_text
+    from ronaf.compensation.service.ros2.names import schema_text
 
     path = tmp_path / "ros2.mcap"
     payloads = {"setpoint": codec.encode_setpoint(np.arange(6.0) / 10, JOINTS),
@@ -179,7 +179,7 @@ def test_cdr_with_its_ros2msg_schema_opens_with_the_mcap_ros2_decoder(tmp_path):
 def test_service_type_hashes_match_the_generated_code():
     """std_srvs/srv/Trigger's hash, and example_interfaces/srv/Trigger's (the same definitions in
     another package), as ROS 2 Jazzy's rosidl generated code carries them."""
-    from ronaf.compensation.service.ros2_names import _TRIGGER, service_type_hash
+    from ronaf.compensation.service.ros2.names import _TRIGGER, service_type_hash
 
     assert service_type_hash() == "RIHS01_eeff2cd6fa5ad9d27cdf4dec64818317839b62f212a91e6b5304b634b2062c5f"
     assert service_type_hash("example_interfaces", tuple(_TRIGGER.items())) == \
@@ -277,8 +277,8 @@ def test_replay_of_a_run_still_going_says_so(tmp_path, capsys):
 def test_the_map_as_a_point_cloud_reads_back_with_rosbags():
     """sensor_msgs/PointCloud2 in the implant frame: six float32 fields, one unordered row, read back
     by rosbags' own deserializer (what a ROS 2 tool sees)."""
-    from ronaf.compensation.service import ros2_codec as rc
-    from ronaf.compensation.service.ros2_names import typestore
+    from ronaf.compensation.service.ros2 import codec as rc
+    from ronaf.compensation.service.ros2.names import typestore
 
     pts = np.array([[1e-3, -2e-3, -0.5e-3, 12.0, 0.9, 0.0], [0.0, 0.0, -0.1e-3, 0.0, np.nan, 1.0]])
     data = rc.encode_map(pts, 12.25, "implant")

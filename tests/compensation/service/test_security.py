@@ -125,9 +125,9 @@ def test_a_secured_cell_streams_a_plan_to_its_end(cell_dir, plans):
 def test_the_policy_on_the_ros2_profile(cell_dir):
     """With --ros2 the same roles hold on the ROS 2 topics and services: the operator's start call
     is answered, the F/T driver's is not; the F/T driver's wrench is taken, the operator's is not."""
-    from ronaf.compensation.service import ros2_codec
     from ronaf.compensation.service.profiles import WireProfile
-    from ronaf.compensation.service.ros2_node import call_trigger
+    from ronaf.compensation.service.ros2 import codec as ros2_codec
+    from ronaf.compensation.service.ros2.node import call_trigger
 
     assert main(["certs", "config", str(cell_dir / "pki"), "--role", "streamer", "--ros2",
                  "--out", str(cell_dir / "streamer-ros2.toml")]) == 0

@@ -17,7 +17,7 @@ from functools import lru_cache
 import numpy as np
 
 from ronaf.compensation.online.messages import RobotState, Status, TrackerPose, Wrench
-from ronaf.compensation.service.ros2_names import ROS_TYPES, typestore
+from ronaf.compensation.service.ros2.names import ROS_TYPES, typestore
 from ronaf.compensation.service.wire import FORCE_LIMIT, POS_LIMIT, Q_LIMIT, TORQUE_LIMIT, WireError
 from ronaf.models.errors import RonafValueError
 

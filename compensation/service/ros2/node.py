@@ -2,7 +2,7 @@
 its publishers, subscriptions and services; the attachment on every sample; services as
 queryables; and whether anyone subscribes to a topic (docs/ROS2.md).
 
-Nothing here knows ronaf's messages: payloads are CDR bytes made by ``ros2_codec``.
+Nothing here knows ronaf's messages: payloads are CDR bytes made by ``ros2.codec``.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from collections.abc import Callable
 import zenoh
 
 from ronaf.compensation.service.loop import log
-from ronaf.compensation.service.ros2_names import (
+from ronaf.compensation.service.ros2.names import (
     SERVICE_TYPE,
     dds_type_name,
     decode_attachment,
@@ -163,7 +163,7 @@ def call_trigger(session: zenoh.Session, domain_id: int, service: str, namespace
     server answered or the answer does not decode."""
     import os
 
-    from ronaf.compensation.service.ros2_codec import decode_trigger_response, encode_trigger_request
+    from ronaf.compensation.service.ros2.codec import decode_trigger_response, encode_trigger_request
 
     name = qualify(service, namespace)
     k = f"{domain_id}/{name[1:]}/{dds_type_name(SERVICE_TYPE)}/{service_type_hash()}"
