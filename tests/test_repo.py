@@ -110,9 +110,7 @@ def _layer(mod: str) -> int:
 
 def test_imports_point_downwards_and_form_no_cycle():
     """cli -> dryrun, service -> online, precomp, calibration -> planner -> models: no module imports
-    a layer above its own, and the module graph (top-level imports) has no cycle."""
-    import ast
-
+    a layer above its own, and the module graph (every import, lazy ones too) has no cycle."""
     mods = _modules()
     for mod, f in mods.items():
         for imp in _imports(f):
@@ -120,13 +118,12 @@ def test_imports_point_downwards_and_form_no_cycle():
             if target is not None:
                 assert _layer(target) <= _layer(mod), f"{mod} imports {target}, a layer above it"
     graph = {}
-    for mod, f in mods.items():
-        tree = ast.parse(f.read_text())
+    for mod, f in mods.items():  # every import, a lazy one inside a function too: a cycle it closes is a cycle
         deps = set()
-        for node in tree.body:  # module level only: what runs at import
-            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("ronaf."):
-                m = node.module[len("ronaf."):]
-                deps.update(x for x in [m] + [f"{m}.{a.name}" for a in node.names] if x in mods and x != mod)
+        for imp in _imports(f):
+            target = next((m for m in (imp, imp.rsplit(".", 1)[0]) if m in mods), None)
+            if target is not None and target != mod and not mod.startswith(target + "."):  # not its own package
+                deps.add(target)
         graph[mod] = deps
     state: dict[str, int] = {}
 

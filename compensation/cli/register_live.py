@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ronaf.compensation.cli.register import report_and_write
+from ronaf.compensation.cli.registration import report_and_write
 from ronaf.models.errors import FileFormatError, RonafValueError
 from ronaf.models.units import MM
 
