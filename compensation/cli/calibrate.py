@@ -40,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     pv.add_argument("--no-robust", action="store_true", help="keep every pose (default: reject outliers and count them)")
     pv.add_argument("--min-spread", type=float, default=15.0, metavar="DEG", help="least rotation about two axes (default 15)")
     pv.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the result")
-    from ronaf.compensation.cli.service import add_connection
+    from ronaf.compensation.cli.common import add_connection
 
     add_connection(pv)
     pv.set_defaults(_calibrate=_pivot)
@@ -109,15 +109,15 @@ def _pivot(args: argparse.Namespace) -> int:
 
 
 def _live_pivot(args: argparse.Namespace) -> np.ndarray:
+    from ronaf.compensation.cli.common import session, wire_profile
     from ronaf.compensation.cli.configfile import read_config
-    from ronaf.compensation.cli.service import _session, wire_profile
     from ronaf.compensation.drivers.live import LiveFeed, pivot_poses
     from ronaf.models.errors import RonafValueError
 
     if args.body is None:
         raise RonafValueError("--live needs --body pointer or --body tool (whose marker the tracker reports)")
     cfg = read_config(args.config) if args.config else {}
-    s = _session(args)
+    s = session(args)
     feed = LiveFeed(s, wire_profile(args, cfg), bodies=(args.body,))
     try:
         print(f"pivot the {args.body} about its tip for {args.seconds:g} s ...", file=sys.stderr, flush=True)

@@ -9,7 +9,7 @@ import threading
 
 import numpy as np
 
-from ronaf.compensation.cli.service import _session, _wait_for_signal, add_connection, wire_profile
+from ronaf.compensation.cli.common import add_connection, session, wait_for_signal, wire_profile
 from ronaf.models.errors import RonafValueError
 
 
@@ -88,7 +88,7 @@ def _drive(args, node: str, what: str, make) -> int:
     from ronaf.compensation.cli.configfile import read_config
 
     wire = wire_profile(args, read_config(args.config) if args.config else {})
-    s = _session(args)
+    s = session(args)
     port = wire.sim_port(s, node)
     drv = make(port)
     print(f"{what} -> wire {wire.name}, cell {args.cell} (Ctrl-C to stop)", file=sys.stderr, flush=True)
@@ -105,7 +105,7 @@ def _drive(args, node: str, what: str, make) -> int:
 
 def _run(args, loop):
     stop = threading.Event()
-    _wait_for_signal(stop)
+    wait_for_signal(stop)
     if args.duration:
         t = threading.Timer(args.duration, stop.set)
         t.daemon = True

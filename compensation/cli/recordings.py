@@ -8,7 +8,7 @@ import sys
 import time
 from pathlib import Path
 
-from ronaf.compensation.cli.service import _session, add_common
+from ronaf.compensation.cli.common import add_common, session
 
 
 def add_record(p: argparse.ArgumentParser) -> None:
@@ -61,7 +61,7 @@ def run_replay(args) -> int:
 
         from ronaf.compensation.service.ros2.names import encode_attachment
 
-        s = _session(args)
+        s = session(args)
         t_first = None
         t_start = time.monotonic()
         gid, seq = os.urandom(16), 0

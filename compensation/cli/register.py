@@ -48,7 +48,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "registration) or the points' centroid (the working volume, for a robot-tracker registration); "
                         "auto: the centroid for frames W and O, the origin otherwise")
     p.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the registration")
-    from ronaf.compensation.cli.service import add_connection
+    from ronaf.compensation.cli.common import add_connection
 
     add_connection(p)
 

@@ -65,8 +65,8 @@ def _confirm(args) -> bool:
 
 
 def run_live(args: argparse.Namespace) -> int:
+    from ronaf.compensation.cli.common import session, wire_profile
     from ronaf.compensation.cli.configfile import read_config
-    from ronaf.compensation.cli.service import _session, wire_profile
     from ronaf.compensation.drivers.live import LiveFeed, landmarks_in_drb, robot_tracker_pairs
     from ronaf.models.robot import Robot
 
@@ -81,7 +81,7 @@ def run_live(args: argparse.Namespace) -> int:
             if "X_WO" not in doc:
                 raise FileFormatError(f"{args.robot_tracker}: no X_WO (ronaf register with frames W and O)")
             X_WO = np.asarray(doc["X_WO"], float)
-        s = _session(args)
+        s = session(args)
         feed = LiveFeed(s, wire, bodies=("pointer", "patient"))
         try:
             P_D, X_OD = landmarks_in_drb(feed, tip, P_I, _say, args.timeout)
@@ -97,7 +97,7 @@ def run_live(args: argparse.Namespace) -> int:
     X_MT[:3, 3] = _tip(tool, args.tool)
     if args.poses < 4:
         raise RonafValueError(f"--poses {args.poses}: a robot-tracker registration needs at least 4 poses")
-    s = _session(args)
+    s = session(args)
     feed = LiveFeed(s, wire, bodies=("tool",), robot=True)
     try:
         P_W, P_O = robot_tracker_pairs(feed, Robot(), X_MT, args.poses, _say, args.timeout)

@@ -10,113 +10,17 @@ import threading
 import time
 from pathlib import Path
 
+from ronaf.compensation.cli.common import (
+    WIRE,
+    add_common,
+    add_realtime,
+    add_wire,
+    run_until_stopped,
+    session,
+    wait_for_signal,
+    wire_profile,
+)
 from ronaf.models.errors import RonafValueError
-
-ZENOH = "[zenoh] (TLS, authentication, access control)"
-WIRE = ZENOH + ", [wire] and [ros2] (the wire profile, docs/ROS2.md)"
-
-
-def add_common(p: argparse.ArgumentParser, tables: str = ZENOH) -> None:
-    """The zenoh connection's options; ``tables``: the config tables the command reads, for its
-    --config help."""
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    p.add_argument("--cell", default="ronaf", help="cell name: keys are ronaf/<cell>/... (default ronaf)")
-    p.add_argument("--config", type=Path, default=None, metavar="FILE",
-                   help=f"TOML the command reads {tables} from (every key: docs/CONFIG.md)")
-    p.add_argument("--scouting", action="store_true", help="enable multicast scouting (off by default)")
-    p.add_argument("--insecure", action="store_true",
-                   help="allow endpoints beyond this host without mutual TLS or user/password authentication (refused "
-                        "by default: anyone on the network could start the robot); a warning at start and in the status")
-
-
-def add_wire(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--wire", choices=("ronaf", "ros2"), default=None,
-                   help="wire profile: ronaf (ronaf's own messages on ronaf/<cell>/..., docs/PROTOCOL.md) or ros2 (a ROS 2 "
-                        "node of an rmw_zenoh graph: CDR on the ros2_control topics, docs/ROS2.md); default: the config's "
-                        "[wire] profile, else ronaf")
-
-
-def add_connection(p: argparse.ArgumentParser, tables: str = WIRE) -> None:
-    """What a command on the cell's wire takes: the zenoh connection and the wire profile."""
-    add_common(p, tables)
-    add_wire(p)
-
-
-def wire_profile(args, cfg: dict):
-    """The WireProfile of --wire, [wire] and [ros2], with the URDF's joint names as the default on
-    the ros2 profile (ronaf's own wire carries joint vectors in the URDF's order, without names)."""
-    from ronaf.compensation.service.profiles import WireProfile
-
-    names: tuple[str, ...] = ()
-    ros2 = (getattr(args, "wire", None) or cfg.get("wire", {}).get("profile")) == "ros2"
-    if ros2 and not cfg.get("ros2", {}).get("joint_names"):
-        from ronaf.models.robot import Robot
-
-        names = Robot().joint_names
-    return WireProfile.from_config(cfg, getattr(args, "wire", None), args.cell, names)
-
-
-def _session(args, mode: str = "peer"):
-    import zenoh
-
-    from ronaf.compensation.service.config import exposed_endpoints, make_config
-
-    cfg = make_config(mode, args.listen, args.connect, args.config, args.scouting, getattr(args, "insecure", False))
-    exposed = exposed_endpoints(args.listen, args.connect, args.config)
-    if exposed:
-        print(f"WARNING: {', '.join(exposed)} without mutual TLS or authentication (--insecure): any host that reaches "
-              "it can start the robot and feed the corrector", file=sys.stderr, flush=True)
-    args.insecure_note = f"insecure: {', '.join(exposed)} unauthenticated" if exposed else ""
-    return zenoh.open(cfg)
-
-
-def add_realtime(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--realtime-priority", type=int, default=None, metavar="1-99",
-                   help="SCHED_FIFO priority of the cycle thread (default 50, or [realtime] priority; zenoh's threads "
-                        "one below); where the OS does not permit it, a warning and normal scheduling")
-    p.add_argument("--no-realtime", action="store_true",
-                   help="no real-time scheduling, no memory lock, the garbage collector left on (as a plain Python loop)")
-
-
-def realtime_settings(args, cfg: dict):
-    """RealtimeSettings from --no-realtime / --realtime-priority and the config's [realtime] table
-    (priority, lock_memory, gc_off)."""
-    from ronaf.compensation.service.realtime import RealtimeSettings
-
-    if getattr(args, "no_realtime", False):
-        return RealtimeSettings.off()
-    table = dict(cfg.get("realtime", {}))
-    if getattr(args, "realtime_priority", None) is not None:
-        table["priority"] = args.realtime_priority
-    return RealtimeSettings.from_table(table)
-
-
-def _print_realtime(verdicts: dict) -> None:
-    for what, v in verdicts.items():
-        print(f"  real-time {what}: {v}", file=sys.stderr, flush=True)
-
-
-def _run_until_stopped(args, cfg: dict, node):
-    """Run a node's periodic loop (``node.run``) with the real-time settings until Ctrl-C, SIGTERM
-    or --duration, saying what the OS granted; returns its stats."""
-    stop = threading.Event()
-    _wait_for_signal(stop)
-    timers = [threading.Timer(0.5, lambda: _print_realtime(node.realtime))]
-    if args.duration:
-        timers.append(threading.Timer(args.duration, stop.set))
-    for t in timers:  # daemons: a stop before --duration ends the process at once
-        t.daemon = True
-        t.start()
-    rt = realtime_settings(args, cfg)
-    return node.run(stop, realtime=rt)
-
-
-def _wait_for_signal(stop: threading.Event) -> None:
-    signal.signal(signal.SIGINT, lambda *a: stop.set())
-    signal.signal(signal.SIGTERM, lambda *a: stop.set())
 
 
 # --------------------------------------------------------------------------- router
@@ -128,10 +32,10 @@ def add_router(p: argparse.ArgumentParser) -> None:
 def run_router(args) -> int:
     if not args.listen:
         args.listen = ["tcp/127.0.0.1:7447"]
-    s = _session(args, "router")
+    s = session(args, "router")
     print(f"ronaf router listening on {', '.join(args.listen)} (Ctrl-C to stop)", file=sys.stderr, flush=True)
     stop = threading.Event()
-    _wait_for_signal(stop)
+    wait_for_signal(stop)
     while not stop.wait(0.2):
         pass
     s.close()
@@ -189,14 +93,14 @@ def run_sim(args) -> int:
     plan = StreamPlan.from_dir(args.plan) if args.plan else None
     cell = sim_cell_from_config(cfg, plan)
     wire = wire_profile(args, cfg)
-    s = _session(args)
+    s = session(args)
     sensors = tuple(x.strip() for x in args.sensors.split(",") if x.strip())
     node = SimNode(s, cell, args.cell, ft_enabled=(lambda t: t < args.no_ft_after) if args.no_ft_after is not None else None,
                    wire=wire, sensors=sensors, wall_clock=True if len(sensors) < 3 else None, hold_cycles=args.hold_cycles)
     print(f"ronaf sim: cell {args.cell}, wire {wire.name}, {1 / cell.dt:.0f} Hz, {'plan forces' if plan else 'unloaded'}, "
           f"publishing {', '.join(sensors)}",
           file=sys.stderr, flush=True)
-    _run_until_stopped(args, cfg, node)
+    run_until_stopped(args, cfg, node)
     node.close()
     s.close()
     print(f"robot: {node.setpoints} setpoints taken, held {node.guard.holds} times, {node.guard.refused} late setpoints refused",
@@ -246,7 +150,7 @@ def run_serve(args) -> int:
     wire = wire_profile(args, cfg)
     plan = StreamPlan.from_dir(args.plan) if args.plan else None
     rec = Recorder(args.record, profile="ros2" if wire.name == "ros2" else "") if args.record else None
-    s = _session(args)
+    s = session(args)
     if args.plans_dir is not None and not args.plans_dir.is_dir():
         raise RonafValueError(f"--plans-dir {args.plans_dir}: not a directory")
     acl = cfg.get("zenoh", {}).get("access_control", {})
@@ -263,7 +167,7 @@ def run_serve(args) -> int:
         st.load(plan)
     waiting = f"plan {args.plan} loaded, waiting for start" if plan is not None else "waiting for a plan (ronaf stream PLAN_DIR)"
     print(f"ronaf serve: cell {args.cell}, wire {wire.name}, clock {args.clock}, {waiting}", file=sys.stderr, flush=True)
-    stats = _run_until_stopped(args, cfg, st)
+    stats = run_until_stopped(args, cfg, st)
     st.close()
     s.close()
     if feed is not None:
@@ -339,7 +243,7 @@ def run_stream(args) -> int:
     cfg = read_config(args.config) if args.config else {}
     wire = wire_profile(args, cfg)
     data = _checked_payload(args.plan) if args.plan is not None else b""
-    s = _session(args)
+    s = session(args)
     from ronaf.compensation.service.heartbeat import Heartbeat
 
     beat = Heartbeat(s, args.cell)
