@@ -36,8 +36,9 @@ KEEP_CACHES = 4  # cache directories of other sources kept beside the current on
 
 def kernel_sources(root: Path = _ROOT) -> list[Path]:
     """The sources the compiled kernels are made of: every module of ronaf that compiles a kernel
-    (it names ``njit``), and every ronaf module those import, at any depth (a lazy import counts:
-    its constants may be frozen into a kernel)."""
+    (it names ``njit``), and every ronaf module those import when they are imported, at any depth
+    (a kernel freezes the globals it reads, its module's and those of the kernels it calls). An
+    import inside a function is not followed: it makes no global a kernel can read."""
     import ast
 
     files = {}
@@ -47,9 +48,20 @@ def kernel_sources(root: Path = _ROOT) -> list[Path]:
             files[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = f
     texts = {m: f.read_text() for m, f in files.items()}
 
+    def module_level(tree: ast.Module):
+        """The nodes run at import (a function's body is not: what it imports cannot become a
+        global a kernel freezes; no kernel is made inside a function)."""
+        todo = list(tree.body)
+        while todo:
+            node = todo.pop()
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+                continue
+            yield node
+            todo.extend(ast.iter_child_nodes(node))
+
     def deps(m: str) -> set[str]:
         out = set()
-        for node in ast.walk(ast.parse(texts[m])):
+        for node in module_level(ast.parse(texts[m])):
             if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("ronaf."):
                 base = node.module[len("ronaf."):]
                 out |= {base} | {f"{base}.{a.name}" for a in node.names}

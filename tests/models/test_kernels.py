@@ -450,8 +450,8 @@ def test_kernels_run_uncached_with_a_warning_where_nothing_is_writable(tmp_path)
 def test_the_cache_is_named_by_every_source_a_kernel_is_made_of(tmp_path):
     """A kernel calling another module's kernel keeps it compiled in; numba only watches a kernel's
     own file. The cache directory is named by a hash of every source the kernels are made of (the
-    modules with kernels and what they import), so a change there starts a fresh one; the command
-    line is not among them."""
+    modules with kernels and what they import at import time), so a change there starts a fresh one;
+    the command line and the streamer are not among them."""
     import shutil
     from pathlib import Path
 
@@ -463,9 +463,9 @@ def test_the_cache_is_named_by_every_source_a_kernel_is_made_of(tmp_path):
         shutil.copytree(root / d, copy / d, ignore=shutil.ignore_patterns("__pycache__"))
     assert source_hash(copy) == source_hash(root)
     same = source_hash(root)
-    f = copy / "compensation" / "cli" / "main.py"
-    f.write_text(f.read_text() + "\n# an edit\n")
-    assert source_hash(copy) == same
+    for f in (copy / "compensation" / "cli" / "main.py", copy / "compensation" / "service" / "streamer.py"):
+        f.write_text(f.read_text() + "\n# an edit\n")  # the command line; the streamer (imported only inside functions)
+        assert source_hash(copy) == same
     for f in (copy / "compensation" / "sim" / "contact.py", copy / "compensation" / "online" / "messages.py"):
         f.write_text(f.read_text() + "\n# an edit\n")  # a kernel's module, a module a kernel's module imports
         assert source_hash(copy) != same
