@@ -107,7 +107,8 @@ def cycles(plan_dir: Path, n_max: int) -> dict:
 
     def fresh():
         cell, _ = sim_world.variant_cell(plan, w, plan.X_WI, plan.material, plan.tool_radius)
-        cfg = CorrectorConfig(limits=SafetyLimits(dt=plan.dt), X_MT=invert_pose(cell.X_TM), X_DI=invert_pose(cell.X_WD0) @ plan.X_WI)
+        cfg = CorrectorConfig(limits=SafetyLimits(dt=plan.dt), X_MT=invert_pose(cell.X_TM),
+                              X_DI=invert_pose(cell.X_WD0) @ plan.X_WI)
         return cell, Corrector(plan, cell.robot, cfg)
 
     lockstep, world, corrector = kernels()
@@ -172,7 +173,8 @@ def main() -> None:
             t0 = time.perf_counter()
             subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "dry-run", *shape, "--out", str(d / "dr")],
                            check=True, cwd=root, capture_output=True)
-            print(f"ronaf dry-run{' ' + shape[0] if shape else ''} (all variants, one seed): {time.perf_counter() - t0:.1f} s wall")
+            print(f"ronaf dry-run{' ' + shape[0] if shape else ''} (all variants, one seed): "
+                  f"{time.perf_counter() - t0:.1f} s wall")
 
 
 if __name__ == "__main__":

@@ -50,7 +50,8 @@ def main() -> None:
             continue
         h = heading_deg(robot, c.q[::50])
         dq = np.abs(c.q - robot.nominal_q).max(axis=0)
-        print(f"  w_posture {w:7.0e}{' (dls)' if w == 0 else '      '}: heading about the tool axis {h.min():+.3f} .. {h.max():+.3f} deg, "
+        print(f"  w_posture {w:7.0e}{' (dls)' if w == 0 else '      '}: heading about the tool axis {h.min():+.3f} "
+              f".. {h.max():+.3f} deg, "
               f"max |q - q_nom| {np.degrees(dq.max()):.2f} deg (joint {int(np.argmax(dq)) + 1})")
 
 

@@ -109,9 +109,11 @@ def one_run(plan: Path, seconds: float, realtime: bool, load: int) -> dict:
     gaps = np.diff(running[:, 0]) if len(running) > 1 else np.zeros(1)
     verdicts = [ln.strip() for ln in err.splitlines() if "real-time" in ln]
     return {"realtime": realtime, "setpoints_running": len(running), "max_gap_ms": float(gaps.max() * 1e3),
-            "gaps_over_3dt": int((gaps > 3 * DT).sum()), "ticks": stats["run_ticks"], "deadline_misses": stats["run_deadline_misses"],
+            "gaps_over_3dt": int((gaps > 3 * DT).sum()), "ticks": stats["run_ticks"],
+                         "deadline_misses": stats["run_deadline_misses"],
             "miss_pct": 100.0 * stats["run_deadline_misses"] / max(stats["run_ticks"], 1),
-            "late_p50_us": stats["run_late_p50_us"], "late_p99_us": stats["run_late_p99_us"], "late_max_us": stats["run_late_max_us"],
+            "late_p50_us": stats["run_late_p50_us"], "late_p99_us": stats["run_late_p99_us"],
+                         "late_max_us": stats["run_late_max_us"],
             "stream_rc": stream.returncode, "verdicts": verdicts}
 
 
@@ -123,7 +125,8 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as d:
         plan = Path(d) / "plan"
         subprocess.run(["ronaf", "plan", "--out", str(plan), "--no-picture"], check=True, stderr=subprocess.DEVNULL)
-        print(f"machine: {os.cpu_count()} cores; {args.seconds:g} s per run at {1 / DT:.0f} Hz, {args.load} CPU-bound processes beside")
+        print(f"machine: {os.cpu_count()} cores; {args.seconds:g} s per run at {1 / DT:.0f} Hz, {args.load} "
+              f"CPU-bound processes beside")
         rows = [one_run(plan, args.seconds, rt, args.load) for rt in (True, False)]
     print(f"{'settings':<14}{'setpoints':>10}{'max gap':>10}{'gaps>3dt':>10}{'ticks':>8}{'misses':>8}{'miss %':>8}"
           f"{'late p50':>10}{'p99':>9}{'max':>10}")

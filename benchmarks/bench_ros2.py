@@ -52,7 +52,8 @@ def main() -> None:
                                                    force=T["geometry_msgs/msg/Vector3"](x=1.0, y=2.0, z=3.0),
                                                    torque=T["geometry_msgs/msg/Vector3"](x=0.1, y=0.2, z=0.3)))
     cdr_w = ros2_codec._encode(msg, "wrench")
-    rows = [("encode setpoint", per_call(lambda: wire.encode(own_sp), args.n), per_call(lambda: ros2_codec.encode_setpoint(q, joints), args.n)),
+    rows = [("encode setpoint", per_call(lambda: wire.encode(own_sp), args.n),
+             per_call(lambda: ros2_codec.encode_setpoint(q, joints), args.n)),
             ("decode wrench", per_call(lambda: wire.decode(own_w), args.n),
              per_call(lambda: ros2_codec.decode_wrench(cdr_w, "ft_sensor", 1, 2.0), args.n))]
     print(f"{'':18s} {'ronaf wire':>12s} {'ROS 2 CDR':>12s}  (us per call, {args.n} calls)")

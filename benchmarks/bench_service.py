@@ -222,7 +222,8 @@ def main():
     cs, cs_frame = corrector_steps(plan)
     print(f"corrector step (busy stretch, dummy plan) {pct(cs)}")
     print(f"  of which cycles with a tracker frame    {pct(cs_frame)}   ({len(cs_frame)} of {len(cs)})")
-    for clock, how in (("timer", "timer clock: the sample wakes the tick thread"), ("ft", "F/T clock: the cycle runs in the subscriber")):
+    for clock, how in (("timer", "timer clock: the sample wakes the tick thread"),
+                       ("ft", "F/T clock: the cycle runs in the subscriber")):
         lat_pub, lat = ft_to_setpoint(plan, a, b, clock)
         print(f"F/T published -> setpoint published      {pct(lat_pub)}   ({how})")
         print(f"F/T published -> setpoint received       {pct(lat)}   (... and one more hop to the robot side)")
@@ -232,7 +233,8 @@ def main():
     b.close()
     stats, gaps = realtime(plan_dir, plan, args.seconds)
     s = lateness_summary(stats)
-    print(f"real time {args.seconds:.0f} s at {1 / plan.dt:.0f} Hz: {stats.sent} setpoints, deadline misses {s['deadline_misses']}, "
+    print(f"real time {args.seconds:.0f} s at {1 / plan.dt:.0f} Hz: {stats.sent} setpoints, deadline misses "
+          f"{s['deadline_misses']}, "
           f"tick lateness p50 {s['late_p50_us']:.0f} us p99 {s['late_p99_us']:.0f} us max {s['late_max_us']:.0f} us")
     print(f"setpoint inter-arrival at the robot side  p50 {np.percentile(gaps, 50) * 1e3:.3f} ms  p99 "
           f"{np.percentile(gaps, 99) * 1e3:.3f} ms  max {gaps.max() * 1e3:.3f} ms  (std {gaps.std() * 1e3:.3f} ms)")

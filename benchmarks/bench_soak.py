@@ -94,7 +94,8 @@ def main() -> int:
                 a = np.array([x for x in arrivals if x[0] >= t0])
             run = a[a[:, 1] == int(State.RUNNING)] if len(a) else np.zeros((0, 2))
             gaps = np.diff(run[:, 0]) if len(run) > 1 else np.zeros(1)
-            runs.append({"setpoints": len(run), "max_gap_ms": float(gaps.max() * 1e3), "gaps_over_3dt": int((gaps > 3 * DT).sum()),
+            runs.append({"setpoints": len(run), "max_gap_ms": float(gaps.max() * 1e3),
+                         "gaps_over_3dt": int((gaps > 3 * DT).sum()),
                          "outcome": outcome[-1] if outcome else f"rc {r.returncode}"})
             print(f"  stream {len(runs)}: {runs[-1]['setpoints']} setpoints running, max gap {runs[-1]['max_gap_ms']:.1f} ms, "
                   f"{runs[-1]['gaps_over_3dt']} gaps > 3 dt; {runs[-1]['outcome']}", flush=True)
@@ -115,10 +116,12 @@ def main() -> int:
     last = mem[-1]
     miss = 100.0 * stats["run_deadline_misses"] / max(stats["run_ticks"], 1)
     print(f"deadline misses while running: {stats['run_deadline_misses']} of {stats['run_ticks']} ({miss:.3f} %), "
-          f"lateness p50 {stats['run_late_p50_us']:.0f} us, p99 {stats['run_late_p99_us']:.0f} us, max {stats['run_late_max_us'] / 1e3:.1f} ms")
+          f"lateness p50 {stats['run_late_p50_us']:.0f} us, p99 {stats['run_late_p99_us']:.0f} us, max "
+          f"{stats['run_late_max_us'] / 1e3:.1f} ms")
     print(f"setpoints at the receiver: max gap {max(r['max_gap_ms'] for r in runs):.1f} ms, "
           f"{sum(r['gaps_over_3dt'] for r in runs)} gaps > 3 dt over {sum(r['setpoints'] for r in runs)} setpoints")
-    print(f"memory (MB) serve {first[1]:.1f} at {first[0]:.0f} s -> {last[1]:.1f} at {last[0]:.0f} s (max {mem[:, 1].max():.1f}); "
+    print(f"memory (MB) serve {first[1]:.1f} at {first[0]:.0f} s -> {last[1]:.1f} at {last[0]:.0f} s (max "
+          f"{mem[:, 1].max():.1f}); "
           f"sim {first[2]:.1f} -> {last[2]:.1f} (max {mem[:, 2].max():.1f})")
     return 0
 

@@ -33,7 +33,8 @@ def main() -> None:
     # five poses that move joints 4-6 enough for the joint model to be identifiable, nine directions
     poses = push_poses(robot.nominal_q)
     data = simulate_push_experiment(cell, poses, 25.0 * PUSH_DIRECTIONS, X_MT, X_WO)
-    cols = {n: data.F[:, i] for i, n in enumerate(("fx", "fy", "fz"))} | {n: data.d[:, i] for i, n in enumerate(("dx", "dy", "dz"))}
+    cols = {n: data.F[:, i] for i, n in enumerate(("fx", "fy", "fz"))}
+    cols |= {n: data.d[:, i] for i, n in enumerate(("dx", "dy", "dz"))}
     cols |= {f"q{i + 1}": data.q[:, i] for i in range(6)}
     atomic_write_text(out, plan_csv(cols, {k: ".9g" for k in cols}))
     print(f"wrote {out}: {len(data.F)} pushes of 25 N at {len(poses)} poses (tool frame, N and m)")

@@ -31,7 +31,8 @@ class FeedParams:
         if not 0 < self.force_limit <= 200 or not 0 < self.plunge_force_limit <= 200:
             raise RonafValueError(f"force limits must be in (0, 200] N, got {self.force_limit}, {self.plunge_force_limit}")
         if not 0 < self.v_min <= self.v_max <= 0.1 or not 0 < self.v_plunge_max <= self.v_max or not 0 < self.v_air <= 0.2:
-            raise RonafValueError("feeds must satisfy 0 < v_min <= v_max <= 100 mm/s, 0 < v_plunge_max <= v_max, 0 < v_air <= 200 mm/s")
+            raise RonafValueError("feeds must satisfy 0 < v_min <= v_max <= 100 mm/s, 0 < v_plunge_max <= "
+                                  "v_max, 0 < v_air <= 200 mm/s")
         if self.material not in MATERIALS:
             raise RonafValueError(f"material must be one of {sorted(MATERIALS)}, got {self.material!r}")
 

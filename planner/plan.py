@@ -96,7 +96,8 @@ def plan_path(shape: trimesh.Trimesh, params: PathParams = PathParams()) -> tupl
     warn: list[str] = []
     if not regions:
         raise GeometryError(
-            f"the burr (radius {params.tool_radius * 1e3:g} mm) fits nowhere in the cavity: every feature is narrower than the burr"
+            f"the burr (radius {params.tool_radius * 1e3:g} mm) fits nowhere in the cavity: every feature "
+            f"is narrower than the burr"
         )
     zr = [(lr.level.z_c, lr.region) for lr in regions]
     r_eff = cavity.ball_radius
@@ -108,7 +109,8 @@ def plan_path(shape: trimesh.Trimesh, params: PathParams = PathParams()) -> tupl
         warn.append(msg)
         warnings.warn(msg, stacklevel=2)
     z_safe = params.safe_height + params.tool_radius
-    path = build_path(regions, params.effective_stepover, z_safe, ramp_slope=params.ramp_slope if params.entry == "ramp" else None)
+    path = build_path(regions, params.effective_stepover, z_safe,
+                      ramp_slope=params.ramp_slope if params.entry == "ramp" else None)
     lengths = {k: path.length((i,)) for i, k in enumerate(KINDS)}
     rep = PathReport(
         levels=len(regions), layers=path.n_layers, points=len(path), length_m=lengths,
@@ -140,7 +142,8 @@ def plan_csv(rows: dict[str, np.ndarray], fmt: dict[str, str] | None = None) -> 
     plain = all(not isinstance(x, str) or not _QUOTED.search(x) for c, sp in zip(cols, specs) if sp == "%s" for x in c)
     if not plain:  # a text field the CSV dialect must quote
         buf = io.StringIO()
-        csv.writer(buf, lineterminator="\n").writerows(zip(*[[x if sp == "%s" else sp % x for x in c] for c, sp in zip(cols, specs)]))
+        text_cols = [[x if sp == "%s" else sp % x for x in c] for c, sp in zip(cols, specs)]
+        csv.writer(buf, lineterminator="\n").writerows(zip(*text_cols))
         return head.getvalue() + buf.getvalue()
     # every row through one printf-style format: the formatting loop runs in C
     return head.getvalue() + ((",".join(specs) + "\n") * n) % tuple(itertools.chain.from_iterable(zip(*cols)))

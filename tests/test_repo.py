@@ -35,10 +35,12 @@ def test_ci_runs_the_readme_commands_verbatim_in_a_fresh_venv():
 
 
 def test_cli_help_and_version():
-    out = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "--help"], capture_output=True, text=True, cwd=ROOT)
+    out = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "--help"],
+                         capture_output=True, text=True, cwd=ROOT)
     assert out.returncode == 0
     assert "ronaf" in out.stdout and "info" in out.stdout
-    ver = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "--version"], capture_output=True, text=True, cwd=ROOT)
+    ver = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "--version"],
+                         capture_output=True, text=True, cwd=ROOT)
     assert ver.returncode == 0 and ver.stdout.startswith("ronaf ")
 
 
@@ -194,3 +196,12 @@ def test_the_readme_stays_short():
     """The README is what a user reads first: what ronaf is, set-up, the main jobs, the figures;
     longer explanations live in docs/."""
     assert len((ROOT / "README.md").read_text().splitlines()) <= 200
+
+
+def test_the_tree_passes_the_lint():
+    """ruff with the project's rule sets (pyproject.toml: pycodestyle, pyflakes, import order) finds
+    nothing in the packages, the tests, the examples and the benchmarks."""
+    out = subprocess.run([sys.executable, "-m", "ruff", "check", "--no-cache", str(ROOT)], capture_output=True, text=True,
+                         cwd=ROOT)
+    assert out.returncode == 0, out.stdout + out.stderr
+

@@ -1,1 +1,2 @@
-"""Calibration and registration: pivot (Modified Least Squares), paired-point, robot-tracker and patient registration, stiffness identification, their files and live capture."""
+"""Calibration and registration: pivot (Modified Least Squares), paired-point, robot-tracker and patient registration,
+stiffness identification, their files and live capture."""

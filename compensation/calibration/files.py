@@ -33,7 +33,8 @@ def read_stiffness(path: str | Path) -> dict:
     except json.JSONDecodeError as e:
         raise FileFormatError(f"{path.name} is not JSON: {e}") from e
     if not isinstance(d, dict) or "k" not in d or "C" not in d:
-        raise RonafValueError(f"{path.name}: expected at least 'k' (N/m) and 'C' (m/N, tool frame), as ronaf calibrate stiffness writes")
+        raise RonafValueError(f"{path.name}: expected at least 'k' (N/m) and 'C' (m/N, tool frame), as ronaf "
+                              f"calibrate stiffness writes")
     return d
 
 

@@ -97,7 +97,8 @@ def _pivot(args: argparse.Namespace) -> int:
     res = pivot_calibration(X, args.method, robust=not args.no_robust, min_spread_deg=args.min_spread)
     mm = 1e3
     print(f"poses           {res.n_poses} used, {res.n_outliers} rejected as outliers, spread {res.angular_spread_deg:.1f} deg")
-    print("tip offset      " + " ".join(f"{v * mm:9.3f}" for v in res.tip_offset) + f" mm (marker frame), |t| {res.radius * mm:.3f} mm")
+    print("tip offset      " + " ".join(f"{v * mm:9.3f}" for v in res.tip_offset) + f" mm (marker frame), |t| "
+                                                                                    f"{res.radius * mm:.3f} mm")
     print("pivot point     " + " ".join(f"{v * mm:9.3f}" for v in res.pivot_point) + " mm (tracker frame)")
     print(f"RMS error       {res.rms_error * mm:.3f} mm (RMS of the tip spread)   centre std error "
           + " ".join(f"{v * mm:.3f}" for v in res.centre_std_error) + " mm")
@@ -131,14 +132,17 @@ def _stiffness(args: argparse.Namespace) -> int:
     data = read_push_csv(args.file)
     ident = identify(data)
     k = ident.k / 1e3
-    print(f"samples         {ident.n}" + (f" from {len(np.unique(np.round(data.q, 6), axis=0))} poses" if data.q is not None else ""))
-    print(f"diagonal k      kx {k[0]:.2f}  ky {k[1]:.2f}  kz {k[2]:.2f} N/mm (tool frame)   RMS residual {ident.rms_residual_diag * 1e3:.4f} mm")
+    poses = f" from {len(np.unique(np.round(data.q, 6), axis=0))} poses" if data.q is not None else ""
+    print(f"samples         {ident.n}{poses}")
+    print(f"diagonal k      kx {k[0]:.2f}  ky {k[1]:.2f}  kz {k[2]:.2f} N/mm (tool frame)   RMS residual "
+          f"{ident.rms_residual_diag * 1e3:.4f} mm")
     print("matrix C        " + "  ".join("[" + " ".join(f"{v * 1e3:8.5f}" for v in row) + "]" for row in ident.C) + " mm/N")
     print(f"                R^2 {' '.join(f'{v:.4f}' for v in ident.r2)}   RMS residual {ident.rms_residual * 1e3:.4f} mm")
     if ident.kq is not None:
         kq = " ".join("rigid" if not np.isfinite(v) else f"{v / 1e3:.1f}" for v in ident.kq)
         print(f"joint kq        {kq} kN m/rad; tool {' '.join(f'{v / 1e3:.2f}' for v in ident.tool_k)} N/mm")
-        print(f"                R^2 {' '.join(f'{v:.4f}' for v in ident.r2_joint)}   RMS residual {ident.rms_residual_joint * 1e3:.4f} mm")
+        print(f"                R^2 {' '.join(f'{v:.4f}' for v in ident.r2_joint)}   RMS residual "
+              f"{ident.rms_residual_joint * 1e3:.4f} mm")
     print(f"linearity       {ident.linearity * 100:.2f} % of the displacement only a quadratic term explains")
     model, why = ident.choice
     print(f"use             --compensation {model}: {why}")

@@ -12,7 +12,8 @@ from ronaf.models.io import atomic_write_text
 def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="what", metavar="WHAT", required=True)
     i = sub.add_parser("init", help="a CA and a certificate for each role of a cell",
-                       description="Make the cell's CA and one certificate per role (streamer, robot, ft, tracker, operator, sim; "
+                       description="Make the cell's CA and one certificate per role (streamer, robot, ft, "
+                                   "tracker, operator, sim; "
                                    "common name <cell>-<role>), valid for localhost, 127.0.0.1 and every --host. Copy the "
                                    "CA, and each role's certificate and key, to the host that plays the role; keep ca-key.pem "
                                    "offline.")

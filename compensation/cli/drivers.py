@@ -135,5 +135,6 @@ def run_igtl(args) -> int:
 
     devices = parse_bodies(args.body)
     host, igtl_port = _host_port(args.address, IGTL_PORT)
-    return _drive(args, "tracker", f"ronaf tracker igtl: {host}:{igtl_port} ({', '.join(f'{b}={d}' for d, b in devices.items())})",
+    return _drive(args, "tracker",
+                  f"ronaf tracker igtl: {host}:{igtl_port} ({', '.join(f'{b}={d}' for d, b in devices.items())})",
                   lambda port: IgtlTracker(host, igtl_port, devices, port, stale_s=args.stale * 1e-3))

@@ -20,9 +20,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                      "simulated sensors, plan with what was identified, stream it five ways (none, paper, paper-tip, precomp, "
                      "full) through the service's corrector in lockstep with the simulated cell, compiled and faster than "
                      "real time, and write metrics.json, "
-                     "report.html, the traces and each variant's local map (maps/, docs/NAVIGATION.md). The simulated world (docs/SIMULATOR.md) is not built from ronaf's models: an uncalibrated "
+                     "report.html, the traces and each variant's local map (maps/, docs/NAVIGATION.md). The simulated world "
+                     "(docs/SIMULATOR.md) is not built from ronaf's models: an uncalibrated "
                      "arm, its own compliance and cutting law, sensors with their datasheet errors. With --seeds N the whole "
-                     "run is repeated on N noise realisations and the figures are reported as median, 95th percentile and worst.")
+                     "run is repeated on N noise realisations and the figures are reported as median, "
+                     "95th percentile and worst.")
     p.add_argument("shape", nargs="?", default="dummy", help="implant mesh, or 'dummy' (default: the Soundbridge-like body)")
     p.add_argument("--units", choices=("mm", "m"), default=None, help="units of the mesh file (default mm)")
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
@@ -40,7 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, metavar="N",
                    help="the simulated world's realisation (overrides [sim] seed; default 0); with --seeds the first")
     p.add_argument("--seeds", type=int, default=None, metavar="N",
-                   help="run N seeds (from --seed on) and report each metric's median, 95th percentile and worst (or list them as "
+                   help="run N seeds (from --seed on) and report each metric's median, 95th percentile and "
+                        "worst (or list them as "
                         "[sim] seeds = [...])")
     p.add_argument("--realtime", action="store_true",
                    help="run at wall-clock pace, the cell and the streamer ticking on their own threads, the streamer "
@@ -187,7 +190,8 @@ def _write_summary(stage: Path, per_seed: list[dict], worlds: list, opts) -> Non
 
     world = as_table(worlds[0])
     world.pop("seed")
-    summary = {"version": __version__, "seeds": [w.seed for w in worlds], "world": world, "spread": spread(per_seed), "registration_budget": registration_spread(per_seed),
+    summary = {"version": __version__, "seeds": [w.seed for w in worlds], "world": world, "spread": spread(per_seed),
+               "registration_budget": registration_spread(per_seed),
                "goals": judge_seeds(per_seed), "config": per_seed[0]["config"],
                "wall_time_s": float(sum(m["wall_time_s"] for m in per_seed)),
                "per_seed": {str(m["seed"]): f"seed-{m['seed']}/metrics.json" for m in per_seed}}
@@ -223,7 +227,8 @@ def _print_table(m: dict, variants, title: str) -> None:
     if reg:
         full = m["budget"].get("full")
         print(f"budget at the bed: registration {reg['at_bed_mm']:.3f} mm in the tracker loop's frame, of which the tool "
-              f"calibration adds {reg['tool_calibration_mm']:.3f}, the patient registration {reg['patient_registration_mm']:.3f}, "
+              f"calibration adds {reg['tool_calibration_mm']:.3f}, the patient registration "
+              f"{reg['patient_registration_mm']:.3f}, "
               f"the tracker {reg['tracker_mm']:.3f} mm; {reg['rms_over_bed_mm']:.3f} mm rms over the bed"
               + (f" (full: {full['anatomical_rms_mm']:.3f} mm rms anatomical, {full['compensation_rms_mm']:.3f} as registered)"
                  if full else ""))
@@ -237,7 +242,8 @@ def _print_table(m: dict, variants, title: str) -> None:
               f"(uncorrected {e['uncorrected']['rms_mm']:.3f} mm)")
     failed = [g["goal"] for g in m["goals"] if not g["passed"]]
     print(f"goals: {len(m['goals']) - len(failed)}/{len(m['goals'])} met" + (f"; missed: {'; '.join(failed)}" if failed else ""))
-    print(f"wall time {m['wall_time_s']:.1f} s for {m['sim_time_s']:.1f} s simulated (calibration, planning, streaming, scoring)")
+    print(f"wall time {m['wall_time_s']:.1f} s for {m['sim_time_s']:.1f} s simulated (calibration, "
+          f"planning, streaming, scoring)")
 
 
 def _print_spread(summary: dict, variants) -> None:

@@ -30,7 +30,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
     C_T = to_tool_frame(JointStiffness().compliance_W(robot, q), X[:3, :3])
     cond = robot.conditioning(q)
     print("robot           Staeubli RX90 (models/rx90.urdf)")
-    print(f"tool            burr radius {robot.tool.burr_radius * 1e3:.2f} mm, sensor->burr {robot.tool.sensor_to_tip * 1e3:.1f} mm")
+    print(f"tool            burr radius {robot.tool.burr_radius * 1e3:.2f} mm, sensor->burr "
+          f"{robot.tool.sensor_to_tip * 1e3:.1f} mm")
     print("nominal q [deg] " + " ".join(f"{v:7.2f}" for v in np.rad2deg(q)))
     print("nominal p_WT    " + " ".join(f"{v * 1e3:7.1f}" for v in X[:3, 3]) + "  mm")
     print(f"conditioning    cond(Jv) {cond['cond_Jv']:.2f}, cond(J) {cond['cond_J']:.2f} (angular rows x 0.1 m)")

@@ -15,7 +15,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "built-in Soundbridge-like body (default)")
     p.add_argument("--units", choices=("mm", "m"), default=None,
                    help="units of the mesh file (default: mm, refusing sizes implausible for mm)")
-    p.add_argument("--clearance", type=float, default=0.1, metavar="MM", help="added all round for the implant to fit (default 0.1)")
+    p.add_argument("--clearance", type=float, default=0.1, metavar="MM",
+                   help="added all round for the implant to fit (default 0.1)")
     p.add_argument("--tool-radius", type=float, default=2.25, metavar="MM", help="ball burr radius (default 2.25)")
     p.add_argument("--stepover", type=float, default=None, metavar="MM",
                    help="distance between concentric passes (default: from the scallop target)")
@@ -29,7 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ramp-slope", type=float, default=0.3, metavar="DZ_PER_LENGTH",
                    help="with --entry ramp: depth per length travelled (default 0.3, about 17 degrees); the ramp "
                         "keeps the plunge's force limit and its rate of descent")
-    p.add_argument("--out", type=Path, default=Path("ronaf-plan"), metavar="DIR", help="plan directory to write (default ./ronaf-plan)")
+    p.add_argument("--out", type=Path, default=Path("ronaf-plan"), metavar="DIR",
+                   help="plan directory to write (default ./ronaf-plan)")
     p.add_argument("--no-picture", action="store_true", help="skip path.png")
     p.add_argument("--force-limit", type=float, default=30.0, metavar="N", help="cutting force limit (default 30 N)")
     p.add_argument("--plunge-force-limit", type=float, default=15.0, metavar="N", help="force limit while sinking (default 15 N)")

@@ -46,7 +46,8 @@ def run_replay(args) -> int:
               "up to its last complete chunk", file=sys.stderr)
         path, in_progress = tmp, True
     summ = summarize(path, in_progress)
-    print(f"recording {args.file}: {sum(summ['counts'].values())} messages over {summ['span_s']:.2f} s, {summ['invalid']} invalid")
+    print(f"recording {args.file}: {sum(summ['counts'].values())} messages over {summ['span_s']:.2f} s, "
+          f"{summ['invalid']} invalid")
     for k, n in sorted(summ["counts"].items()):
         print(f"  {n:8d}  {k}")
     for t, state, text in summ["status"]:

@@ -39,9 +39,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=300.0, metavar="S", help="--live: give up after this long per step")
     p.add_argument("--yes", action="store_true", help="--live: write a GO result without asking")
     p.add_argument("--units", choices=("mm", "m"), default="mm", help="coordinates in FILE (default mm)")
-    p.add_argument("--fle", type=float, default=0.35, metavar="MM", help="fiducial localisation error, RMS (default 0.35, NDI Polaris)")
+    p.add_argument("--fle", type=float, default=0.35, metavar="MM",
+                   help="fiducial localisation error, RMS (default 0.35, NDI Polaris)")
     p.add_argument("--max-fre", type=float, default=1.0, metavar="MM", help="go/no-go threshold on the FRE (default 1.0)")
-    p.add_argument("--max-tre", type=float, default=0.5, metavar="MM", help="go/no-go threshold on the expected TRE at the target (default 0.5)")
+    p.add_argument("--max-tre", type=float, default=0.5, metavar="MM",
+                   help="go/no-go threshold on the expected TRE at the target (default 0.5)")
     p.add_argument("--force", action="store_true", help="write the result even when it is a no-go")
     p.add_argument("--target", choices=("auto", "origin", "centroid"), default="auto",
                    help="where the expected TRE is judged: the B frame's origin (the implant's, for a patient "

@@ -37,7 +37,8 @@ COMMANDS: list = [
     ("replay", "summarise (and re-publish) an MCAP recording of a run", *_lazy("recordings", "add_replay", "run_replay")),
     ("record", "recordings: repair one left by a recorder that was killed (ronaf record repair FILE.mcap)",
      *_lazy("recordings", "add_record", "run_record")),
-    ("dry-run", "calibrate, plan and stream five ways against the simulated arm (one seed or several); metrics and report", *_lazy("dryrun")),
+    ("dry-run", "calibrate, plan and stream five ways against the simulated arm (one seed or several); metrics and report",
+     *_lazy("dryrun")),
     ("study", "the dry run over many seeds and a grid of settings on dask.distributed; a table, bounded overcut rates",
      *_lazy("study")),
 ]

@@ -103,7 +103,8 @@ def run_sim(args) -> int:
     run_until_stopped(args, cfg, node)
     node.close()
     s.close()
-    print(f"robot: {node.setpoints} setpoints taken, held {node.guard.holds} times, {node.guard.refused} late setpoints refused",
+    print(f"robot: {node.setpoints} setpoints taken, held {node.guard.holds} times, "
+          f"{node.guard.refused} late setpoints refused",
           file=sys.stderr)
     return 0
 
@@ -222,13 +223,15 @@ def add_stream(p: argparse.ArgumentParser) -> None:
         "heartbeat every 0.1 s, and if it ends (closed, killed, its host lost) the streamer feed-holds and pauses "
         "within [safety] operator_timeout_ms (500 ms). Ctrl-C asks for a stop. A paused run goes on with "
         "ronaf stream --resume.")
-    p.add_argument("plan", type=Path, nargs="?", metavar="PLAN_DIR", help="a plan directory from ronaf plan (not with --resume)")
+    p.add_argument("plan", type=Path, nargs="?", metavar="PLAN_DIR", help="a plan directory from ronaf "
+                                                                          "plan (not with --resume)")
     p.add_argument("--resume", action="store_true",
                    help="go on with the streamer's paused run (after a pause, a lost operator's client, a stale sensor, ...) "
                         "instead of sending a plan, and follow it")
     add_common(p, WIRE)
     add_wire(p)
-    p.add_argument("--timeout", type=float, default=None, metavar="S", help="give up after this long (default: plan duration + 60 s)")
+    p.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help="give up after this long (default: plan duration + 60 s)")
 
 
 def run_stream(args) -> int:
@@ -268,7 +271,8 @@ def run_stream(args) -> int:
             return 2
         r = replies[0]
         if r.err is not None:
-            print(f"ronaf stream: the streamer refused the plan: {json.loads(r.err.payload.to_bytes()).get('error')}", file=sys.stderr)
+            why = json.loads(r.err.payload.to_bytes()).get("error")
+            print(f"ronaf stream: the streamer refused the plan: {why}", file=sys.stderr)
             return 2
         info = json.loads(r.ok.payload.to_bytes())
         print(f"ronaf stream: loaded, {info['rows']} setpoints ({info['duration_s']:.0f} s of milling) in "

@@ -1,4 +1,5 @@
-"""``ronaf study``: the dry run over many seeds and a grid of settings on dask.distributed; a table of every run, its summary with bounded overcut rates, and the distributions' picture."""
+"""``ronaf study``: the dry run over many seeds and a grid of settings on dask.distributed; a table of every run, its summary
+with bounded overcut rates, and the distributions' picture."""
 
 from __future__ import annotations
 
@@ -100,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
         if args.scheduler is None:
             from ronaf.models.jit import cached
 
-            cached(("ronaf.compensation.dryrun.lockstep", "ronaf.compensation.dryrun.estimators", "ronaf.compensation.precomp.job",
+            cached(("ronaf.compensation.dryrun.lockstep", "ronaf.compensation.dryrun.estimators",
+                    "ronaf.compensation.precomp.job",
                     "ronaf.compensation.dryrun.navigation"), lambda s: print(s, file=sys.stderr, flush=True))
         client, cluster = _client(args)
         writer = RowWriter(out / "runs.csv", columns(study), have)

@@ -1,4 +1,6 @@
-"""Calibration on the simulated cell as a user would do it: the tool by pivoting, robot-tracker registration from tool-tip points, the stiffness from pushes measured through those two, the patient from landmarks touched with the burr. Only what the sensors report is used; the simulated operator who guides the burr onto a landmark is part of the simulated world."""
+"""Calibration on the simulated cell as a user would do it: the tool by pivoting, robot-tracker registration from tool-tip
+points, the stiffness from pushes measured through those two, the patient from landmarks touched with the burr. Only what the
+sensors report is used; the simulated operator who guides the burr onto a landmark is part of the simulated world."""
 
 from __future__ import annotations
 

@@ -58,7 +58,8 @@ def estimate_residuals(q: np.ndarray, F_W: np.ndarray, deflection_W: np.ndarray,
         inv_kq, C_T, scale = compliance_fields(m)
         inv_kq = np.zeros(robot.nq) if inv_kq is None else np.asarray(inv_kq, float)
         res[name] = _residuals(np.ascontiguousarray(q[idx], float), np.ascontiguousarray(F_W[idx], float),
-                               np.ascontiguousarray(deflection_W[idx], float), M, X_NS, X_NT, inv_kq, np.asarray(C_T, float), scale)
+                               np.ascontiguousarray(deflection_W[idx], float), M, X_NS, X_NT, inv_kq, np.asarray(C_T, float),
+                               scale)
     res["uncorrected"] = np.linalg.norm(deflection_W[idx], axis=1)
     return res
 

@@ -1,4 +1,5 @@
-"""The dry run's self-contained HTML report: the table, the paper's Figs. 6 and 7, the error map, a section of the milled surface."""
+"""The dry run's self-contained HTML report: the table, the paper's Figs. 6 and 7, the error map, a section of the milled
+surface."""
 
 from __future__ import annotations
 
@@ -162,7 +163,8 @@ def path_figures(runs: dict, variants: dict, plan: StreamPlan, bed, r: float) ->
         m = variants[name]
         for key, mark, label in (("worst_error_at_mm", "rx", "worst error"), ("worst_overcut_at_mm", "w^", "worst overcut")):
             if m.get(key):
-                a.plot(m[key][0], m[key][1], mark, ms=9, mew=2, label=f"{label} {m[key.replace('worst_', 'max_').replace('_at_mm', '_mm')]:.3f} mm")
+                a.plot(m[key][0], m[key][1], mark, ms=9, mew=2,
+                       label=f"{label} {m[key.replace('worst_', 'max_').replace('_at_mm', '_mm')]:.3f} mm")
         a.legend(fontsize=7, loc="upper right")
         a.set_title(f"{name}: worst distance to the planned path [mm]", fontsize=9)
         a.set_xlabel("x [mm]")
@@ -276,7 +278,8 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float, titl
              "the tracking error is against the same cycle's setpoint (the paper's Fig. 6 measure). The overcut is how far "
              "the milled surface reaches beyond the planned bed (toward the dura).</p>",
              "<h2>Variants</h2>", _table(["variant", "what it is", "outcome"],
-                                         [[n, _ABOUT[n], V[n]["final_state"] + ("" if V[n]["finished"] else f" ({V[n]['stop_reason']}: "
+                                         [[n, _ABOUT[n],
+                                           V[n]["final_state"] + ("" if V[n]["finished"] else f" ({V[n]['stop_reason']}: "
                                                                                          f"{V[n].get('stop_said', '')})")]
                                           for n in names]),
              "<h2>Metrics</h2>", _table(["metric"] + names, [[label] + [V[n].get(k) for n in names] for k, label in _ROWS]),

@@ -4,7 +4,8 @@ and it is finished (the seed's metrics and report), each stage a function of ``d
 workers take the earliest seed's variants first, so the first results come soon; the first seed is
 calibrated here while a worker plans and times the path (which needs no calibration), the variants
 of the uncompensated plan stream while a worker pre-compensates the other, and each seed is
-finished here while the workers go on with the next. With one job everything runs in this process. A seed's results do not depend on how many
+finished here while the workers go on with the next. With one job everything runs in this process. A seed's results do not
+depend on how many
 processes ran it."""
 
 from __future__ import annotations
@@ -34,7 +35,8 @@ from ronaf.compensation.dryrun.seed import (
 )
 
 _INLINE_PROGRESS = None  # with one job: the progress slots of the variant running in this process
-COST_ORDER = ("full", "precomp", "paper-tip", "paper-tip-raw", "none", "paper")  # the variants by their cycle's cost, the most first
+# the variants by their cycle's cost, the most first
+COST_ORDER = ("full", "precomp", "paper-tip", "paper-tip-raw", "none", "paper")
 _KERNELS = ("ronaf.compensation.dryrun.lockstep", "ronaf.compensation.dryrun.estimators", "ronaf.compensation.precomp.job",
             "ronaf.compensation.dryrun.navigation")  # what the stages compile
 
@@ -206,7 +208,8 @@ def _schedule(opts, cfg, seeds: list[_Seed], names: list[str], executor, jobs: i
         if next_prep < len(seeds):
             s = seeds[next_prep]
             t_first[next_prep] = time.perf_counter()
-            pending[executor.submit(_prepare_task, opts, cfg, s.world, s.out, s.label, timed)] = ("prepare", next_prep, None, None)
+            task = executor.submit(_prepare_task, opts, cfg, s.world, s.out, s.label, timed)
+            pending[task] = ("prepare", next_prep, None, None)
             next_prep += 1
             return True
         return False

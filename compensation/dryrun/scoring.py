@@ -1,4 +1,6 @@
-"""Scoring a variant: the planned bed, the overcut of the milled surface beyond it, the errors of the burr centre, each twice: against the implant as the system registered it (the compensation error: what ronaf controls) and against the bed where it truly is in the bone (the anatomical error, which adds the registration's)."""
+"""Scoring a variant: the planned bed, the overcut of the milled surface beyond it, the errors of the burr centre, each twice:
+against the implant as the system registered it (the compensation error: what ronaf controls) and against the bed where it
+truly is in the bone (the anatomical error, which adds the registration's)."""
 
 from __future__ import annotations
 
@@ -162,7 +164,8 @@ def score(run: VariantRun, registered: Bed, true: Bed, r: float) -> dict:
     ``*_tracking_error_mm``, against the planned setpoint of the same cycle (the paper's Fig. 6
     measure: expected against corrected position, lag included); overcut of the milled surface
     beyond the planned bed (toward the dura). Cycles in which the plan is lifted (a retract, a region a
-    breakthrough excluded) do not count: the burr is not meant to be on the plan there. The plain names are the compensation error (the plan
+    breakthrough excluded) do not count: the burr is not meant to be on the plan there. The plain names are the compensation
+    error (the plan
     in the implant frame as the system registered it: ``registered``), ``anatomical_*`` the same
     against the bed where it truly belongs (``true``). Where the worst error and overcut are: in the
     plan's frame, mm."""

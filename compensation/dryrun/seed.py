@@ -219,7 +219,8 @@ def place_beds(prep: Prepared, world) -> tuple:
 def registration_budget(world, prep: Prepared, plan, r: float) -> dict:
     """The registration's error (mm) in the frame the tracker loop steers to (``registered_placement``):
     at the bed (the target of the calibration's TRE), its rms over the planned centres in the bone (as
-    far from the true path as the registration alone puts them), and what each estimate adds at the bed: the same with the tool calibration, the patient
+    far from the true path as the registration alone puts them), and what each estimate adds at the bed: the same with the
+    tool calibration, the patient
     registration, or the tracker (its noise and volumetric error) swapped for the simulated truth,
     one at a time (the error with it, less the error without; negative where that estimate's error
     happens to cancel another's)."""

@@ -71,7 +71,8 @@ def _known_keys() -> dict[str, set[str]]:
     corrector = {f.name for f in fields(CorrectorConfig)} - {"limits", "X_MT", "X_DI", "model", "breakthrough"}
     return {"sim": {f.name for f in fields(WorldParams)} - {"seed", "world"} | {"world"},
             "corrector": corrector,
-            "plan": {f.name for f in fields(PlanJob)} - {"shape", "units", "compensation", "stiffness", "placement", "extra_meta"},
+            "plan": {f.name for f in fields(PlanJob)} - {"shape", "units", "compensation", "stiffness",
+                                                         "placement", "extra_meta"},
             "safety": ({f.name for f in fields(SafetyLimits)} - set(MM_KEYS.values())) | set(MM_KEYS),
             "breakthrough": ({f.name for f in fields(BreakthroughConfig)} - set(BREAKTHROUGH_MM_KEYS.values()))
             | set(BREAKTHROUGH_MM_KEYS)}

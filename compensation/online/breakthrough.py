@@ -163,7 +163,8 @@ def detector_step(st, cfg, f_meas: float, f_pred: float, cutting: bool) -> bool:
 
 
 @njit(cache=True)
-def region_lift_rows(p_I: np.ndarray, cx: float, cy: float, bottom_z: float, r: float, radius: float, clearance: float) -> np.ndarray:
+def region_lift_rows(p_I: np.ndarray, cx: float, cy: float, bottom_z: float, r: float,
+                     radius: float, clearance: float) -> np.ndarray:
     """How far (m, along +z of I) each planned burr centre p_I (n, 3) must be lifted so that no part of
     the ball of radius r reaches below bottom_z + clearance within ``radius`` of (cx, cy): a ball
     whose footprint comes within rho of the region's edge reaches sqrt(r^2 - rho^2) below its centre

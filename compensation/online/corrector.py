@@ -95,7 +95,8 @@ def config_record(plan: StreamPlan, robot: Robot, config: CorrectorConfig, model
     nq, lim, dt = robot.nq, config.limits, config.limits.dt
     rec = np.zeros(1, config_dtype(nq))
     c = rec[0]
-    for k in ("dt", "ft_hold_cycles", "ft_stop_cycles", "ft_recover_cycles", "tracker_period", "tracker_stale_periods", "max_correction",
+    for k in ("dt", "ft_hold_cycles", "ft_stop_cycles", "ft_recover_cycles", "tracker_period",
+              "tracker_stale_periods", "max_correction",
               "max_correction_rate", "envelope_margin", "force_limit", "ft_range", "max_force_rate", "retract_distance",
               "retract_speed", "drb_translation", "drb_rotation", "robot_stale_cycles", "tracker_silent_cycles"):
         c[k] = getattr(lim, k)
@@ -111,12 +112,14 @@ def config_record(plan: StreamPlan, robot: Robot, config: CorrectorConfig, model
     lo, hi = robot.q_bounds
     c["M"], c["X_NS"], c["X_NT"], c["q_ref"] = M, X_NS, X_NT, robot.nominal_q
     c["q_min"], c["q_max"], c["v_max"] = lo, hi, robot.v_max
-    c["w_position"], c["w_axis"], c["w_reg"], c["w_posture"] = prm.w_position, prm.w_axis, prm.w_posture + prm.damping, prm.w_posture
+    c["w_position"], c["w_axis"] = prm.w_position, prm.w_axis
+    c["w_reg"], c["w_posture"] = prm.w_posture + prm.damping, prm.w_posture
     c["limit_margin"], c["ik_dt"] = prm.limit_margin, dt
     c["tracking"] = config.X_MT is not None and config.X_DI is not None
     c["X_MT"] = config.X_MT if config.X_MT is not None else np.eye(4)
     c["X_ID"] = invert_pose(config.X_DI) if config.X_DI is not None else np.eye(4)
-    c["tracker_gain"], c["drb_filter_s"], c["drb_reference_frames"] = config.tracker_gain, config.drb_filter_s, config.drb_reference_frames
+    c["tracker_gain"], c["drb_filter_s"] = config.tracker_gain, config.drb_filter_s
+    c["drb_reference_frames"] = config.drb_reference_frames
     c["a_force"] = dt / (config.force_filter_s + dt)
     c["min_sq"] = config.scale_min_force**2
     c["b_fast"], c["b_slow"] = dt / (config.scale_filter_s + dt), dt / (config.scale_slow_filter_s + dt)
@@ -160,7 +163,8 @@ def plan_arrays(plan: StreamPlan, config: CorrectorConfig, local_map: LocalMap) 
     s = local_map.surface
     return PlanArrays(
         p_I=np.ascontiguousarray(plan.p_I, float), p_cmd_W=np.ascontiguousarray(plan.p_cmd_I @ R_WI.T + plan.X_WI[:3, 3]),
-        F_W=np.ascontiguousarray(plan.F_I @ R_WI.T), u_W=np.ascontiguousarray(np.where(nu > 1e-9, du / np.maximum(nu, 1e-300), 0.0)),
+        F_W=np.ascontiguousarray(plan.F_I @ R_WI.T),
+        u_W=np.ascontiguousarray(np.where(nu > 1e-9, du / np.maximum(nu, 1e-300), 0.0)),
         F_ahead=window_max(F_norm, lookahead),
         watch=watched_rows(plan.p_I, F_norm, plan.tool_radius, plan.dt, config.breakthrough),
         lift=np.zeros(plan.n), envelope=envelope_grid(plan.p_I, config.limits.envelope_margin),

@@ -106,10 +106,13 @@ _TEXTS = {
     Say.TRACKER_OFF: "tracker stale: tracker correction off",
     Say.DRB_MOVED: "patient DRB moved {0:.2f} mm / {1:.2f} deg: re-register, then resume",
     Say.CORRECTION_LIMIT: "correction {0:.2f} mm beyond {1:.2f} mm: stopped",
-    Say.ENVELOPE: "setpoint refused: the plan's own setpoint puts the burr {0:.2f} mm from the planned path (margin {1:.2f} mm)",
-    Say.ENVELOPE_CLAMP: "online correction {0:.2f} mm clamped to {1:.0%} to keep the burr within {2:.2f} mm of the planned path",
+    Say.ENVELOPE: "setpoint refused: the plan's own setpoint puts the burr {0:.2f} mm from the planned "
+                  "path (margin {1:.2f} mm)",
+    Say.ENVELOPE_CLAMP: "online correction {0:.2f} mm clamped to {1:.0%} to keep the burr within "
+                        "{2:.2f} mm of the planned path",
     Say.ENVELOPE_CLEAR: "online correction within the envelope again",
-    Say.BREAKTHROUGH: "breakthrough at ({0:.2f}, {1:.2f}, {2:.2f}) mm in I: material index {3:.2f} against {4:.2f} (|F| {5:.1f} N, "
+    Say.BREAKTHROUGH: "breakthrough at ({0:.2f}, {1:.2f}, {2:.2f}) mm in I: material index {3:.2f} against "
+                      "{4:.2f} (|F| {5:.1f} N, "
                       "predicted {6:.1f} N): retracting along the tool axis",
     Say.RETRACTED_PAUSED: "retracted {0:g} mm after the breakthrough at ({1:.2f}, {2:.2f}, {3:.2f}) mm in I: paused; resume "
                           "goes on with the region lifted over",

@@ -218,5 +218,6 @@ def mark_disc(breach: np.ndarray, changed: np.ndarray, x0: float, y0: float, res
 @warms_up
 def _warm_up() -> None:
     z = np.zeros((4, 4))
-    map_ball(z, tile_max(z), z.copy(), z.copy(), np.zeros((4, 4), np.bool_), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0, 2e-4, 1.0, 1.0, np.zeros(4))
+    map_ball(z, tile_max(z), z.copy(), z.copy(), np.zeros((4, 4), np.bool_), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 0.0,
+             2e-4, 1.0, 1.0, np.zeros(4))
     mark_disc(np.zeros((4, 4), np.bool_), np.zeros((4, 4), np.bool_), 0.0, 0.0, 1e-4, 1e-4, 1e-4, 2e-4)

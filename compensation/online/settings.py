@@ -1,4 +1,5 @@
-"""What the corrector is set up with: the safety limits, the calibration that switches the tracker loop on, the gains of the force correction, the feed override and the filters (docs/CONFIG.md, [corrector])."""
+"""What the corrector is set up with: the safety limits, the calibration that switches the tracker loop on, the gains of the
+force correction, the feed override and the filters (docs/CONFIG.md, [corrector])."""
 
 from __future__ import annotations
 
@@ -63,6 +64,8 @@ class CorrectorConfig:
             raise RonafValueError(f"tare_s must be >= 0 s, got {self.tare_s}")
         if not (self.force_filter_s >= 0 and self.scale_filter_s > 0 and self.scale_slow_filter_s > 0
                 and self.scale_min_force > 0):
-            raise RonafValueError("force_filter_s >= 0, scale_filter_s > 0, scale_slow_filter_s > 0 and scale_min_force > 0 expected")
-        if not (0 < self.override_min <= 1 and self.override_filter_s >= 0 and (self.force_target is None or self.force_target > 0)):
+            raise RonafValueError("force_filter_s >= 0, scale_filter_s > 0, scale_slow_filter_s > 0 and "
+                                  "scale_min_force > 0 expected")
+        target_ok = self.force_target is None or self.force_target > 0
+        if not (0 < self.override_min <= 1 and self.override_filter_s >= 0 and target_ok):
             raise RonafValueError("override_min in (0, 1], override_filter_s >= 0 and force_target > 0 expected")

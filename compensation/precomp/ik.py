@@ -225,7 +225,8 @@ class DifferentialIK:
         e_p, e_a, _, _ = pose_errors(self.robot, q, p_target, z_target)
         raise UnreachableError(
             f"burr target {np.round(p_target * 1e3, 3).tolist()} mm not reached: position error "
-            f"{np.linalg.norm(e_p) * 1e3:.3f} mm, axis error {np.degrees(np.linalg.norm(e_a)):.3f} deg after {prm.max_iter} steps",
+            f"{np.linalg.norm(e_p) * 1e3:.3f} mm, axis error {np.degrees(np.linalg.norm(e_a)):.3f} deg "
+            f"after {prm.max_iter} steps",
             {"q0": np.asarray(q0).tolist(), "p_target": p_target.tolist(), "z_target": z_target.tolist(), "q_last": q.tolist()},
         )
 

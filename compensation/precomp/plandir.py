@@ -69,7 +69,8 @@ def write_plan(out: str | Path, plan: "Plan", comp: "Compensated", X_WI: np.ndar
     if log is not None:
         log(f"cartesian burr centre max |v| {fig_path['v_max'] * 1e3:.2f} mm/s, |a| {fig_path['a_max']:.4f} m/s^2, "
             f"|j| {fig_path['j_max']:.3f} m/s^3 (limits {fp.v_max * 1e3:g} mm/s in the cut, {tp.a_max:g}, {tp.j_max:g}); "
-            f"command |v| {fig_cmd['v_max'] * 1e3:.2f} mm/s, |a| {fig_cmd['a_max']:.3f} m/s^2, |j| {fig_cmd['j_max']:.2f} m/s^3 "
+            f"command |v| {fig_cmd['v_max'] * 1e3:.2f} mm/s, |a| {fig_cmd['a_max']:.3f} m/s^2, |j| "
+            f"{fig_cmd['j_max']:.2f} m/s^3 "
             f"(bound {j_cmd_bound:.0f})")
     extra = dict(meta or {})
     joints = {"t": traj.t} | {f"q{i + 1}": comp.q[:, i] for i in range(comp.q.shape[1])}
@@ -425,7 +426,8 @@ def _csv_fault(path: Path, header: list[str], need: tuple[str, ...]) -> str:
             if len(row) != len(header):
                 if last:
                     return (f"{path} is truncated: it ends in the middle of line {line} (setpoint {line - 2}), with "
-                            f"{len(row)} of its {len(header)} fields (an interrupted copy or write? make it again with ronaf plan)")
+                            f"{len(row)} of its {len(header)} fields (an interrupted copy or write? make "
+                            f"it again with ronaf plan)")
                 return f"{path} line {line} (setpoint {line - 2}): {len(row)} fields, the header has {len(header)}"
             for c in cols:
                 try:

@@ -189,7 +189,10 @@ def toml_of(table: dict, prefix: str = "zenoh") -> str:
     import json
 
     lines, arrays = [], []
-    scalars = {k: v for k, v in table.items() if not isinstance(v, dict) and not (isinstance(v, list) and v and isinstance(v[0], dict))}
+    def nested(v) -> bool:  # a table, or an array of tables
+        return isinstance(v, dict) or (isinstance(v, list) and bool(v) and isinstance(v[0], dict))
+
+    scalars = {k: v for k, v in table.items() if not nested(v)}
     if scalars:
         lines.append(f"[{prefix}]")
         lines += [f"{k} = {json.dumps(v)}" for k, v in scalars.items()]

@@ -120,7 +120,8 @@ def lateness_summary(stats: Stats) -> dict:
     """Ticks, deadline misses and lateness (us) over the whole loop, and (``run_*``) over the ticks
     while a plan ran."""
     out = {}
-    for prefix, lat, misses in (("", stats.lateness, stats.deadline_misses), ("run_", stats.run_lateness, stats.run_deadline_misses)):
+    for prefix, lat, misses in (("", stats.lateness, stats.deadline_misses),
+                                ("run_", stats.run_lateness, stats.run_deadline_misses)):
         out |= {f"{prefix}ticks": len(lat), f"{prefix}deadline_misses": misses,
                 f"{prefix}late_p50_us": lat.quantile(0.5) * 1e6, f"{prefix}late_p99_us": lat.quantile(0.99) * 1e6,
                 f"{prefix}late_max_us": lat.max * 1e6}

@@ -1,4 +1,5 @@
-"""Plans over the wire, a plan directory packed as one zip (the run queryable), and planning for a request (the plan queryable)."""
+"""Plans over the wire, a plan directory packed as one zip (the run queryable), and planning for a request (the plan
+queryable)."""
 
 from __future__ import annotations
 
@@ -145,7 +146,8 @@ def plan_from_request(req: dict, out_dir: Path, plans_dir: Path | None = None) -
         raise RonafValueError(f"plan request: unknown fields {sorted(unknown)} "
                               "(known: shape, mesh, format, units, placement, params)")
     params = dict(req.get("params") or {})
-    if not isinstance(req.get("params") or {}, dict) or {"out", "shape", "placement", "stiffness"} & {k.replace("-", "_") for k in params}:
+    fixed = {"out", "shape", "placement", "stiffness"}  # the request's own, never a plan option
+    if not isinstance(req.get("params") or {}, dict) or fixed & {k.replace("-", "_") for k in params}:
         raise RonafValueError("plan request: params must be an object of plan options (not out, shape, placement or stiffness)")
     shape = request_shape(req, out_dir, plans_dir)
     job = PlanJob.from_options({"shape": shape, "units": req.get("units")} | params, "plan request")

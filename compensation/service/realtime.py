@@ -77,7 +77,8 @@ def enter_realtime(settings: RealtimeSettings) -> dict[str, str]:
                     others += 1
                 except OSError:
                     pass
-            done["scheduler"] = f"ok: SCHED_FIFO {settings.priority} (cycle), {max(settings.priority - 1, 1)} ({others} other threads)"
+            done["scheduler"] = (f"ok: SCHED_FIFO {settings.priority} (cycle), {max(settings.priority - 1, 1)} "
+                                 f"({others} other threads)")
         except (AttributeError, PermissionError, OSError) as e:
             done["scheduler"] = f"not permitted: {e} (run as root, or grant CAP_SYS_NICE / an rtprio limit)"
     if settings.lock_memory:

@@ -302,8 +302,9 @@ def repair_recording(path: str | Path, out: str | Path | None = None) -> Repaire
             if schema is not None and schema.id not in schema_ids:
                 schema_ids[schema.id] = w.register_schema(schema.name, schema.encoding, schema.data)
             if channel.id not in channel_ids:
-                channel_ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding,
-                                                             schema_ids.get(channel.schema_id, 0), metadata=dict(channel.metadata))
+                schema_id = schema_ids.get(channel.schema_id, 0)
+                channel_ids[channel.id] = w.register_channel(channel.topic, channel.message_encoding, schema_id,
+                                                             metadata=dict(channel.metadata))
             w.add_message(channel_ids[channel.id], log_time=msg.log_time, data=msg.data, publish_time=msg.publish_time,
                           sequence=msg.sequence)
             n += 1

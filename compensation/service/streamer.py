@@ -1,4 +1,6 @@
-"""The streamer (next to the robot controller) subscribes tracker, F/T, robot state and control, runs the corrector every cycle, publishes setpoints and status, and serves the plan and run queryables. It is thin, it decodes and validates messages, hands them to the pure core and publishes what comes out. Bad messages are rejected, counted, and never stop it."""
+"""The streamer (next to the robot controller) subscribes tracker, F/T, robot state and control, runs the corrector every
+cycle, publishes setpoints and status, and serves the plan and run queryables. It is thin, it decodes and validates messages,
+hands them to the pure core and publishes what comes out. Bad messages are rejected, counted, and never stop it."""
 
 from __future__ import annotations
 

@@ -242,7 +242,8 @@ class SimCell:
         ft = [FTSample(int(o["ft_counter"][k]), float(o["ft_t"][k]), o["ft_w"][k].copy(), bool(o["ft_over"][k]))
               for k in range(self.n_ft)]
         lat = self.tracker_config.latency
-        frames = [TrackerFrame(int(o["tr_frame"][i]), float(o["tr_t"][i]), float(o["tr_t"][i]) + lat, BODIES[int(o["tr_body"][i])],
+        frames = [TrackerFrame(int(o["tr_frame"][i]), float(o["tr_t"][i]), float(o["tr_t"][i]) + lat,
+                               BODIES[int(o["tr_body"][i])],
                                o["tr_X"][i].copy() if o["tr_visible"][i] else None) for i in range(int(o["n_tr"]))]
         return CellStep(float(o["t"]), o["q_meas"].copy(), o["X_act"].copy(), o["F_W"].copy(), ft, frames,
                         o["deflection"].copy())

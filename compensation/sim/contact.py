@@ -229,7 +229,8 @@ def _probes(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0:
 
 
 @njit(cache=True)
-def milling_period(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, n: np.ndarray, p: np.ndarray,
+def milling_period(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float,
+                   n: np.ndarray, p: np.ndarray,
                    p_act: np.ndarray, has_p_act: bool, C: np.ndarray, has_C: bool, u_prev: np.ndarray, f_prev: float,
                    drive: np.ndarray, mat: np.ndarray, dt: float, probe: float, f_turn: float, iterations: int):
     """One period of sim.cell.MillingForce (frame I, SI): the feed direction u and the feed force f
@@ -269,7 +270,8 @@ def milling_period(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarr
 
 
 @njit(cache=True)
-def milling_period_W(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, n_W: np.ndarray,
+def milling_period_W(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float,
+                     X_WI: np.ndarray, n_W: np.ndarray,
                      p_W: np.ndarray, p_act: np.ndarray, has_p_act: bool, C_W: np.ndarray, has_C: bool,
                      u_prev: np.ndarray, f_prev: float, n_last: np.ndarray, mat: np.ndarray, dt: float, probe: float,
                      f_turn: float, iterations: int):
@@ -321,7 +323,8 @@ def _to_I(X_WI: np.ndarray, p_W: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def milling_force(m, h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray,
+def milling_force(m, h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float,
+                  res: float, X_WI: np.ndarray,
                   n_W: np.ndarray, p_W: np.ndarray, C_W: np.ndarray, has_C: bool) -> np.ndarray:
     """The true cutting force (N, W) of one period (sim.cell.MillingForce): n_W the undeflected burr
     centre, p_W where it is estimated to be, C_W the arm's compliance (m/N, W), X_WI the implant frame
@@ -363,8 +366,10 @@ def _warm_up() -> None:
     h = np.zeros((4, 4))
     for mat in (ContactMaterial(5e6, 3e-3, 0.6, 1.4, 1e3, 1.0, 2.25e-3, 5e-5),
                 ContactMaterial(5e6, 3e-3, 0.6, 1.4, 1e3, 1.0, 2.25e-3, 5e-5, 0.3, 1.0, 1.5e-3, 0.5, 1e-3, 0.02)):
-        milling_period(h, tile_max(h), np.ones_like(h), np.full_like(h, -1.0), 0.0, 0.0, 1e-4, e3, e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0, e3, mat,
+        milling_period(h, tile_max(h), np.ones_like(h), np.full_like(h, -1.0), 0.0, 0.0, 1e-4, e3, e3, e3, True,
+                       1e-5 * np.eye(3), True, -e3, 1.0, e3, mat,
                        0.004, 1e-4, 1.0, 4)
         # the cell passes the burr's position as a column of its 4x4 pose (a strided view)
-        milling_period_W(h, tile_max(h), np.ones_like(h), np.full_like(h, -1.0), 0.0, 0.0, 1e-4, X, X[:3, 3], e3, e3, True, 1e-5 * np.eye(3), True, -e3, 1.0,
+        milling_period_W(h, tile_max(h), np.ones_like(h), np.full_like(h, -1.0), 0.0, 0.0, 1e-4, X, X[:3, 3], e3, e3, True,
+                         1e-5 * np.eye(3), True, -e3, 1.0,
                          e3, mat, 0.004, 1e-4, 1.0, 4)

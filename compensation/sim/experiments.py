@@ -39,7 +39,10 @@ def pivot_motion(tip_M: np.ndarray, pivot_O: np.ndarray, n: int, cone_deg: float
     # base rotation taking z to axis_O
     z = np.array([0.0, 0.0, 1.0])
     v = np.cross(z, axis_O)
-    R0 = rotvec_to_R(v / max(np.linalg.norm(v), 1e-15) * np.arccos(np.clip(z @ axis_O, -1, 1))) if np.linalg.norm(v) > 1e-12 else np.eye(3)
+    if np.linalg.norm(v) > 1e-12:
+        R0 = rotvec_to_R(v / max(np.linalg.norm(v), 1e-15) * np.arccos(np.clip(z @ axis_O, -1, 1)))
+    else:
+        R0 = np.eye(3)
     X = np.empty((n, 4, 4))
     for i in range(n):
         tilt = rotvec_to_R(a[i] * np.array([np.cos(b[i]), np.sin(b[i]), 0.0]))

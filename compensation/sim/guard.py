@@ -61,7 +61,8 @@ class RobotGuard:
                 return self.q_last, None
             self.armed, self.q_hold, self._said_refused = False, np.array(q_meas, float), False
             self.holds += 1
-            return self.q_hold, GuardEvent("hold", f"no setpoint for {self.since} cycles ({self.since * self.dt * 1e3:.0f} ms): "
+            return self.q_hold, GuardEvent("hold", f"no setpoint for {self.since} cycles "
+                                                   f"({self.since * self.dt * 1e3:.0f} ms): "
                                                    "holding position; a new start re-arms it")
         q_here = self.q_hold if self.q_hold is not None else np.array(q_meas, float)
         if q_new is None:
@@ -74,12 +75,14 @@ class RobotGuard:
             first = not self.started
             self.armed, self.started, self.since, self.q_last = True, True, 0, q_new
             return q_new, GuardEvent("rearmed", "first setpoint: following" if first else
-                                     f"setpoint {off * 1e3:.2f} mrad from the held position from a streamer at rest: following again")
+                                     f"setpoint {off * 1e3:.2f} mrad from the held position from a streamer "
+                                     f"at rest: following again")
         self.refused += 1
         event = None
         if not self._said_refused:
             self._said_refused = True
             why = "from a running streamer (a late setpoint)" if at_rest is False else \
                 f"{off * 1e3:.2f} mrad from the held position (more than {self.rearm_tol * 1e3:.2f})"
-            event = GuardEvent("refused", f"holding: setpoint {why} refused; pause the run where the robot stands and resume it")
+            event = GuardEvent("refused", f"holding: setpoint {why} refused; pause the run where the "
+                                          f"robot stands and resume it")
         return q_here, event

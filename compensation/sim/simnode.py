@@ -44,7 +44,8 @@ class SimNode:
     publishes only the newest of the period's F/T samples (the sensor samples at 1 kHz, four per
     4 ms period): the streamer takes the newest sample each cycle and nothing else, so its inputs are
     the same, with three messages fewer per period (the dry run's lockstep uses it). ``wire``: the
-    profile it speaks (``tracker_enabled(t)`` likewise the tracker; ronaf's own by default; on ros2 it is a ROS 2 node playing the robot, the F/T
+    profile it speaks (``tracker_enabled(t)`` likewise the tracker; ronaf's own by default; on ros2 it is a ROS 2 node playing
+    the robot, the F/T
     and the tracker on their topics). ``wall_clock``: stamps on the wall clock (default on the ros2
     profile), so the cell's robot can run beside real sensors' drivers; ``sensors``: which of the
     cell's robot, ft and tracker it publishes. ``hold_cycles``: the robot's command watchdog
@@ -119,7 +120,8 @@ class SimNode:
         for i, (suffix, msg) in enumerate(msgs):
             if suffix == "ft/wrench" and (not self.ft_enabled(step.t) or (self.ft_latest_only and i != last_ft)):
                 continue
-            if suffix.split("/", 1)[0] not in self.sensors or (suffix.startswith("tracker/") and not self.tracker_enabled(step.t)):
+            tracker_off = suffix.startswith("tracker/") and not self.tracker_enabled(step.t)
+            if suffix.split("/", 1)[0] not in self.sensors or tracker_off:
                 continue
             sent = self.port.publish(suffix, msg)
             if sent is not None and self.recorder is not None:

@@ -151,6 +151,7 @@ def cell_step(r: CellRecords, stock: Stock, q_set: np.ndarray, X_WD: np.ndarray,
     c, m = r.cell[0], r.mill[0]
     cell_pre(c, r.servo[0], r.arm[0], q_set)
     X_WI = X_WD @ m.X_DI
-    F = milling_force(m, stock.h, stock.tm, stock.rho, stock.zin, stock.grid[0], stock.grid[1], stock.grid[2], X_WI, c.X_nom[:3, 3].copy(),
+    F = milling_force(m, stock.h, stock.tm, stock.rho, stock.zin, stock.grid[0], stock.grid[1], stock.grid[2],
+                      X_WI, c.X_nom[:3, 3].copy(),
                       c.p_guess.copy(), c.C_W.copy(), True)
     cell_post(r, stock, True, F, X_WD, z_ft, z_vib, d_tr, out)

@@ -1,4 +1,5 @@
-"""The simulated world of a dry run: its parameters ([sim], ``sim.simworld``), where the implant really is, the patient's drift, the simulated cell with its true arm and the cutting force on the true bone."""
+"""The simulated world of a dry run: its parameters ([sim], ``sim.simworld``), where the implant really is, the patient's
+drift, the simulated cell with its true arm and the cutting force on the true bone."""
 
 from __future__ import annotations
 

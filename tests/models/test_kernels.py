@@ -271,10 +271,12 @@ def test_milling_period_in_W_is_the_period_in_I():
         C_I = np.diag([5e-5, 5e-5, 1.2e-5])
         u0 = np.array([1.0, 0.0, 0.0])
         rho, zin = np.ones_like(h), np.full_like(h, -1.0)
-        u, f, A, ok, rv = milling_period(h, tile_max(h), rho, zin, x0, y0, res, n_I, p_I, p_act, True, C_I, True, u0, 2.0, n_I - last_I,
+        u, f, A, ok, rv = milling_period(h, tile_max(h), rho, zin, x0, y0, res, n_I, p_I, p_act, True, C_I,
+                                         True, u0, 2.0, n_I - last_I,
                                          mat, 0.004, 1e-4, 1.0, 4)
         assert not rv.any()  # no radial part in this material
-        F_W, n_out, u2, f2, A2, ok2 = milling_period_W(h, tile_max(h), rho, zin, x0, y0, res, X_WI, R @ n_I + o, R @ p_I + o, p_act, True,
+        F_W, n_out, u2, f2, A2, ok2 = milling_period_W(h, tile_max(h), rho, zin, x0, y0, res, X_WI, R @ n_I + o,
+                                                       R @ p_I + o, p_act, True,
                                                        R @ C_I @ R.T, True, u0, 2.0, last_I, mat, 0.004, 1e-4, 1.0, 4)
         np.testing.assert_allclose(n_out, n_I, atol=1e-15)
         np.testing.assert_allclose(u2, u, atol=1e-9)
@@ -367,7 +369,8 @@ def test_force_correction_matches_the_numpy_reference():
         learnt = tuple(rng.uniform(0.5, 50.0, 4)) + tuple(rng.uniform(0.5, 2.0, 2))
         tail = (mode, bool(trial % 5), rng.uniform(1e-6, 1e-4), 3.0, rng.uniform(0.3, 1.0), rng.uniform(0.0, 1.0))
         lateral = rng.normal(0, 2e-5, 3)
-        p_I_, p_cmd_, F_, u_, k_, w_, R_, t_, C_, F_meas, F_pred_f, corr_force, corr_tracker, a, slow, fresh, min_sq, b_fast, b_slow = args
+        p_I_, p_cmd_, F_, u_, k_, w_, R_, t_, C_, F_meas, F_pred_f, corr_force, corr_tracker = args[:13]
+        a, slow, fresh, min_sq, b_fast, b_slow = args[13:]
         gains = ForceGains(a, min_sq, b_fast, b_slow, *tail)
         got = force_correction(PlanRows(p_I_, p_cmd_, F_, u_, R_, t_), k_, w_, C_, F_meas, F_pred_f, corr_force, corr_tracker,
                                slow, fresh, gains, LearntScale(*learnt), lateral.copy())
@@ -487,7 +490,8 @@ def test_four_balls_in_one_pass_are_four_balls():
               np.array([[4.9e-3, -4.0e-3, 0.5e-3], [-7e-3, 0.0, 0.0], [1e-3, 2e-3, 3e-3], [0.0, 0.0, -0.5e-3]])):
         for weighted in (False, True):
             got = ball_removals4(hm.h, rho, zin, hm.x0, hm.y0, hm.res, C, r, weighted, 0.5e-3, 0.55, 0.3e-3, 0.02)
-            ref = [ball_removal(hm.h, rho, zin, hm.x0, hm.y0, hm.res, *c, r, False, weighted, 0.5e-3, 0.55, 0.3e-3, 0.02) for c in C]
+            ref = [ball_removal(hm.h, rho, zin, hm.x0, hm.y0, hm.res, *c, r, False, weighted,
+                                0.5e-3, 0.55, 0.3e-3, 0.02) for c in C]
             np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-22)
 
 

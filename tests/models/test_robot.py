@@ -58,7 +58,8 @@ def test_jacobian_matches_finite_differences(robot):
         q = rng.uniform(robot.q_min, robot.q_max) * 0.8
         X0, J = robot.fk_jacobian(q)
         for j in range(6):
-            dq = np.zeros(6); dq[j] = h
+            dq = np.zeros(6)
+            dq[j] = h
             Xp, Xm = robot.X_WT(q + dq), robot.X_WT(q - dq)
             v = (Xp[:3, 3] - Xm[:3, 3]) / (2 * h)
             dR = (Xp[:3, :3] - Xm[:3, :3]) / (2 * h) @ X0[:3, :3].T

@@ -50,7 +50,8 @@ def dummy() -> Shape:
         segs = [_seg_dist(xy, (L, -W), (L, W)), _seg_dist(xy, (L, W), (c[0], W)), _seg_dist(xy, (L, -W), (c[0], -W))]
         rel = xy - c
         rho = np.hypot(*rel.T)
-        arc = np.where(rel[:, 0] >= 0, np.abs(W - rho), np.minimum(np.hypot(rel[:, 0], rel[:, 1] - W), np.hypot(rel[:, 0], rel[:, 1] + W)))
+        arc = np.where(rel[:, 0] >= 0, np.abs(W - rho),
+                       np.minimum(np.hypot(rel[:, 0], rel[:, 1] - W), np.hypot(rel[:, 0], rel[:, 1] + W)))
         dist = np.minimum.reduce(segs + [arc])
         inside = ((xy[:, 0] >= L) & (xy[:, 0] <= c[0]) & (np.abs(xy[:, 1]) <= W)) | (rho <= W)
         return np.where(inside, dist, -dist)
@@ -64,20 +65,24 @@ def disc() -> Shape:
 
 def island() -> Shape:
     solid = _cyl(7 * MM, 2 * MM) - m3.Manifold.cylinder(5 * MM, 2 * MM, 2 * MM, SEG).translate((0, 0, -3 * MM))
-    d = lambda xy: np.minimum(7 * MM - np.hypot(*xy.T), np.hypot(*xy.T) - 2 * MM)
+    def d(xy):
+        return np.minimum(7 * MM - np.hypot(*xy.T), np.hypot(*xy.T) - 2 * MM)
     return Shape("island", manifold_to_mesh(solid), [(-2 * MM, 0.0, d)], z_floor_of_xy=lambda xy: np.full(len(xy), -2 * MM))
 
 
 def two_pockets() -> Shape:
     solid = _cyl(4 * MM, 1.5 * MM).translate((-6 * MM, 0, 0)) + _cyl(4 * MM, 1.5 * MM).translate((6 * MM, 0, 0))
-    d = lambda xy: np.maximum(disc_d(-6 * MM, 0, 4 * MM)(xy), disc_d(6 * MM, 0, 4 * MM)(xy))
-    return Shape("two_pockets", manifold_to_mesh(solid), [(-1.5 * MM, 0.0, d)], z_floor_of_xy=lambda xy: np.full(len(xy), -1.5 * MM))
+    def d(xy):
+        return np.maximum(disc_d(-6 * MM, 0, 4 * MM)(xy), disc_d(6 * MM, 0, 4 * MM)(xy))
+    return Shape("two_pockets", manifold_to_mesh(solid), [(-1.5 * MM, 0.0, d)],
+                 z_floor_of_xy=lambda xy: np.full(len(xy), -1.5 * MM))
 
 
 def stepped() -> Shape:
     solid = _cyl(6 * MM, 1 * MM) + _cyl(3 * MM, 2.5 * MM)
     prisms = [(-1 * MM, 0.0, disc_d(0, 0, 6 * MM)), (-2.5 * MM, -1 * MM, disc_d(0, 0, 3 * MM))]
-    floor = lambda xy: np.where(np.hypot(*xy.T) < 3 * MM, -2.5 * MM, -1 * MM)
+    def floor(xy):
+        return np.where(np.hypot(*xy.T) < 3 * MM, -2.5 * MM, -1 * MM)
     return Shape("stepped", manifold_to_mesh(solid), prisms, z_floor_of_xy=floor)
 
 
@@ -85,7 +90,8 @@ def sloped() -> Shape:
     """A frustum: radius 6 mm at the skin, 3.5 mm at the 2.5 mm deep floor (45 degree wall)."""
     Rt, Rb, D = 6 * MM, 3.5 * MM, 2.5 * MM
     solid = m3.Manifold.cylinder(D, Rb, Rt, SEG).translate((0, 0, -D)) + m3.Manifold.cylinder(1 * MM, Rt, Rt, SEG)
-    R = lambda z: Rb + (np.clip(z, -D, 0) + D) * (Rt - Rb) / D
+    def R(z):
+        return Rb + (np.clip(z, -D, 0) + D) * (Rt - Rb) / D
     return Shape("sloped", manifold_to_mesh(solid), [], radius_of_z=R, z_floor_of_xy=lambda xy: np.full(len(xy), -D))
 
 

@@ -31,7 +31,8 @@ def test_calibrate_pivot_formats(tmp_path, layout, capsys):
     elif layout == "blocks":
         f.write_text("\n\n".join("\n".join(" ".join(f"{v:.9g}" for v in row) for row in x) for x in X))
     else:
-        np.savetxt(f, X.reshape(-1, 16), delimiter=",", header=",".join(f"m{i}{j}" for i in range(4) for j in range(4)), comments="")
+        np.savetxt(f, X.reshape(-1, 16), delimiter=",",
+                   header=",".join(f"m{i}{j}" for i in range(4) for j in range(4)), comments="")
     out = tmp_path / "pivot.json"
     assert main(["calibrate", "pivot", str(f), "--out", str(out)]) == 0
     d = json.loads(out.read_text())

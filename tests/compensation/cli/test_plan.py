@@ -43,7 +43,8 @@ def test_plan_dummy_writes_plan_dir(tmp_path, capsys):
     assert meta["limits"]["v_max"] == FeedParams().v_max and meta["limits"]["a_max"] == TimingParams().a_max
     assert meta["limits"]["j_max"] == TimingParams().j_max
     v = np.array([float(r["v"]) for r in rows])
-    assert v.max() <= meta["limits"]["v_air"] * (1 + 1e-3) and meta["cartesian"]["path"]["j_max"] <= 1.25 * meta["limits"]["j_max"]
+    assert v.max() <= meta["limits"]["v_air"] * (1 + 1e-3)
+    assert meta["cartesian"]["path"]["j_max"] <= 1.25 * meta["limits"]["j_max"]
     assert meta["units"]["length"] == "m"
     assert (out / "path.png").stat().st_size > 10_000
 
@@ -58,11 +59,13 @@ def test_plan_csv_keeps_its_declared_cartesian_limits(tmp_path, dt):
     m.apply_scale(1e3)
     m.export(tmp_path / "disc.stl")
     out = tmp_path / "p"
-    assert main(["plan", str(tmp_path / "disc.stl"), "--dt", str(dt), "--force-limit", "22", "--out", str(out), "--no-picture"]) == 0
+    assert main(["plan", str(tmp_path / "disc.stl"), "--dt", str(dt), "--force-limit", "22", "--out",
+                 str(out), "--no-picture"]) == 0
     names, rows = read_csv(out / "plan.csv")
     meta = json.loads((out / "plan.json").read_text())
     lim = meta["limits"]
-    col = lambda *ks: np.array([[float(r[k]) for k in ks] for r in rows])
+    def col(*ks):
+        return np.array([[float(r[k]) for k in ks] for r in rows])
     kind = np.array([r["kind"] for r in rows])
     for cols in (("x", "y", "z"), ("x_cmd", "y_cmd", "z_cmd")):
         P = col(*cols)

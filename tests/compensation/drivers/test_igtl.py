@@ -36,7 +36,8 @@ def transform(device, p_mm, R=np.eye(3), t=None, status=None):
 
 
 def test_body_mapping_is_checked():
-    assert parse_bodies(["tool=ToolToTracker", "patient=ReferenceToTracker"]) == {"ToolToTracker": "tool", "ReferenceToTracker": "patient"}
+    assert parse_bodies(["tool=ToolToTracker", "patient=ReferenceToTracker"]) == {"ToolToTracker": "tool",
+                                                                                  "ReferenceToTracker": "patient"}
     for bad in (["tool"], ["drill=ToolToTracker"], ["tool=A", "tool=B"], []):
         with pytest.raises(RonafValueError, match="body"):
             parse_bodies(bad)

@@ -213,7 +213,8 @@ def test_the_real_cell_on_loopback(plans, tmp_path):
     assert "outcome: paused" in err
     # Slicer: the burr in the implant frame (mm) near the plan's start, commanded and estimated within a millimetre
     p_start = plan.p_I[0] * 1e3
-    assert np.linalg.norm(command.matrix[:3, 3] - p_start) < 5.0 and np.linalg.norm(burr.matrix[:3, 3] - command.matrix[:3, 3]) < 1.0
+    assert np.linalg.norm(command.matrix[:3, 3] - p_start) < 5.0
+    assert np.linalg.norm(burr.matrix[:3, 3] - command.matrix[:3, 3]) < 1.0
     rec = list(read_recording(tmp_path / "run.mcap"))
     wrench = [r.msg for r in rec if r.key.endswith("ft/wrench") and not isinstance(r.msg, Exception)]
     assert any(abs(w.wrench[2] - 3.0) < 1e-9 for w in wrench) and any(w.overrange for w in wrench)

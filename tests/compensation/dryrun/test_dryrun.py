@@ -124,11 +124,13 @@ def test_reduced_dry_run(tmp_path):
     assert (out / "maps" / "full.npz").is_file() and (out / "maps" / "full.png").is_file()
     # the registration: the FLE makes the landmarks' FRE 0.2-0.5 mm, and the true TRE is what it is
     cal = m["calibration"]
-    assert 0.1 < cal["patient_fre_mm"] < 0.8 and cal["patient_true_tre_mm"] > 0.0 and cal["stiffness_model"] in ("joint", "matrix")
+    assert 0.1 < cal["patient_fre_mm"] < 0.8 and cal["patient_true_tre_mm"] > 0.0
+    assert cal["stiffness_model"] in ("joint", "matrix")
     # the estimators on the same measured force: ronaf's model leaves less than the paper's diagonal
     e = m["estimator"]
     assert e["ronaf"]["rms_mm"] < 0.7 * e["paper"]["rms_mm"] < e["uncorrected"]["rms_mm"], e
-    assert {g["goal"] for g in m["goals"]} >= {"full: anatomical overcut toward the dura [mm]", "full: max anatomical error [mm]",
+    assert {g["goal"] for g in m["goals"]} >= {"full: anatomical overcut toward the dura [mm]",
+                                               "full: max anatomical error [mm]",
                                                "none: max tracking error [mm]"}
     html = (out / "report.html").read_text()
     # the error budget: the registration's error at the bed is the true TRE, and no estimate swapped
@@ -232,7 +234,8 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
         assert main(["certs", "init", str(tmp_path / "pki"), "--cell", "watch"]) == 0
         for role in ("streamer", "operator"):
             assert main(["certs", "config", str(tmp_path / "pki"), "--role", role, "--out", str(tmp_path / f"{role}.toml")]) == 0
-        endpoint, extra, watch_cfg = f"tls/localhost:{port}", ["--config", str(tmp_path / "streamer.toml")], tmp_path / "operator.toml"
+        endpoint, watch_cfg = f"tls/localhost:{port}", tmp_path / "operator.toml"
+        extra = ["--config", str(tmp_path / "streamer.toml")]
     out = tmp_path / "rt"
     rc = []
     args = ["dry-run", str(tmp_path / "tiny.stl"), "--variants", "none", "--realtime", "--listen", endpoint, "--cell", "watch",

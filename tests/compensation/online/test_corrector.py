@@ -137,7 +137,8 @@ def test_force_limit_feed_hold_then_retract(plan_dir):
 
 def test_drb_moved_pauses(plan_dir):
     plan = StreamPlan.from_dir(plan_dir)
-    shift = lambda t: make_pose(np.eye(3), np.array([0.0, 0.0015 * min(max(t - 2.0, 0) / 0.5, 1.0), 0.0]))
+    def shift(t):
+        return make_pose(np.eye(3), np.array([0.0, 0.0015 * min(max(t - 2.0, 0) / 0.5, 1.0), 0.0]))
     cell = make_cell(plan, drift=shift)
     corr = Corrector(plan, cell.robot, CorrectorConfig(limits=SafetyLimits(dt=plan.dt)))
     rec, ev = run(plan, cell, corr, 4.0)
@@ -193,7 +194,8 @@ def test_envelope_stops_when_the_plans_own_setpoint_is_outside(plan_dir):
 
 def test_tracker_loop_follows_patient_drift(plan_dir):
     plan = StreamPlan.from_dir(plan_dir)
-    drift = lambda t: make_pose(np.eye(3), np.array([0.0004 * min(t / 2.0, 1.0), 0.0, 0.0]))
+    def drift(t):
+        return make_pose(np.eye(3), np.array([0.0004 * min(t / 2.0, 1.0), 0.0, 0.0]))
     res = {}
     for with_tracker in (False, True):
         cell = make_cell(plan, force_scale=1.0, compliance_scale=1.0, drift=drift)

@@ -1,4 +1,5 @@
-"""The envelope: the same answer with or without the row hint (the hint only makes it faster), and a point pulled back to its margin."""
+"""The envelope: the same answer with or without the row hint (the hint only makes it faster), and a point pulled back to its
+margin."""
 
 import numpy as np
 

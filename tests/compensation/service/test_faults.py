@@ -65,7 +65,8 @@ def test_the_operator_killed_pauses_the_streamer_killed_holds_the_robot_and_the_
     procs = []
     status, states = [], []
     client = zenoh.open(make_config(connect=[ep]))
-    subs = [client.declare_subscriber(key("ronaf", "status"), lambda s: status.append((time.monotonic(), decode(s.payload.to_bytes())))),
+    subs = [client.declare_subscriber(key("ronaf", "status"),
+                                      lambda s: status.append((time.monotonic(), decode(s.payload.to_bytes())))),
             client.declare_subscriber(key("ronaf", "robot", "state"),
                                       lambda s: states.append((time.monotonic(), decode(s.payload.to_bytes()))))]
     try:
@@ -157,10 +158,12 @@ def test_a_router_restarted_mid_run_pauses_the_stream_until_the_operator_resumes
         assert wait_for(lambda: serve.said("waiting for a plan"), 90), serve.lines
         assert wait_for(lambda: sim.said("ronaf sim:"), 90), sim.lines
         watcher = zenoh.open(make_config("client", connect=[ep]))
-        subs = [watcher.declare_subscriber(key("ronaf", "status"), lambda s: status.append((time.monotonic(), decode(s.payload.to_bytes())))),
+        subs = [watcher.declare_subscriber(key("ronaf", "status"),
+                                           lambda s: status.append((time.monotonic(), decode(s.payload.to_bytes())))),
                 watcher.declare_subscriber(key("ronaf", "robot", "state"),
                                            lambda s: states.append((time.monotonic(), decode(s.payload.to_bytes())))),
-                watcher.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: setpoints.append(decode(s.payload.to_bytes())))]
+                watcher.declare_subscriber(key("ronaf", "robot", "setpoint"),
+                                           lambda s: setpoints.append(decode(s.payload.to_bytes())))]
         assert wait_for(lambda: len(states) > 10, 60)
         stream = Proc("stream", plans / "full", "--connect", ep, "--config", client_toml)
         procs.append(stream)

@@ -25,7 +25,8 @@ def test_type_hashes_and_key_expressions_follow_rmw_zenoh():
         assert re.fullmatch(r"RIHS01_[0-9a-f]{64}", h) and h[7:15] == head and h.endswith(tail), (t, h)
     assert dds_type_name("sensor_msgs/msg/JointState") == "sensor_msgs::msg::dds_::JointState_"
     key = topic_key(3, "/force_torque_sensor_broadcaster/wrench", ROS_TYPES["wrench"])
-    assert key == f"3/force_torque_sensor_broadcaster/wrench/geometry_msgs::msg::dds_::WrenchStamped_/{type_hash(ROS_TYPES['wrench'])}"
+    topic = "3/force_torque_sensor_broadcaster/wrench/geometry_msgs::msg::dds_::WrenchStamped_"
+    assert key == f"{topic}/{type_hash(ROS_TYPES['wrench'])}"
     for bad in ("joint_states", "/a//b", "/a/", "/1a"):
         with pytest.raises(RonafValueError, match="topic name"):
             topic_key(0, bad, ROS_TYPES["joint_state"])
@@ -54,11 +55,15 @@ def test_setpoint_cdr_read_by_hand():
     assert b[:4] == b"\x00\x01\x00\x00"  # CDR_LE
     body = b[4:]
     o = 0
-    (n_dim,) = struct.unpack_from("<I", body, o); o += 4
-    (n_label,) = struct.unpack_from("<I", body, o); o += 4
-    label = body[o:o + n_label].rstrip(b"\x00").decode(); o += n_label
+    (n_dim,) = struct.unpack_from("<I", body, o)
+    o += 4
+    (n_label,) = struct.unpack_from("<I", body, o)
+    o += 4
+    label = body[o:o + n_label].rstrip(b"\x00").decode()
+    o += n_label
     o = (o + 3) // 4 * 4
-    size, stride, offset, n_data = struct.unpack_from("<IIII", body, o); o += 16
+    size, stride, offset, n_data = struct.unpack_from("<IIII", body, o)
+    o += 16
     o = (o + 7) // 8 * 8
     data = struct.unpack_from("<6d", body, o)
     assert (n_dim, label, size, stride, offset, n_data) == (1, "joints", 6, 6, 0, 6)
@@ -93,7 +98,8 @@ def test_joint_state_is_matched_by_name_and_pose_checked():
     T = typestore().types
     hdr = T["std_msgs/msg/Header"](stamp=codec.stamp(3.25), frame_id="")
     order = [5, 2, 0, 4, 1, 3]
-    js = T["sensor_msgs/msg/JointState"](header=hdr, name=[JOINTS[i] for i in order], position=np.array([float(i) for i in order]),
+    js = T["sensor_msgs/msg/JointState"](header=hdr, name=[JOINTS[i] for i in order],
+                                         position=np.array([float(i) for i in order]),
                                          velocity=np.zeros(0), effort=np.zeros(0))
     b = bytes(typestore().serialize_cdr(js, ROS_TYPES["joint_state"]))
     rs = codec.decode_joint_state(b, JOINTS, seq=1, now=3.3)
@@ -101,9 +107,10 @@ def test_joint_state_is_matched_by_name_and_pose_checked():
     assert rs.t_source == pytest.approx(3.25)
     with pytest.raises(codec.Ros2Rejected, match="missing"):
         codec.decode_joint_state(b, JOINTS[:5] + ("elbow",), seq=2)
+    where = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=0.1, y=0.2, z=1.0),
+                                        orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.6, w=0.8))
     pose = T["geometry_msgs/msg/PoseStamped"](header=T["std_msgs/msg/Header"](stamp=codec.stamp(1.0), frame_id="tracker"),
-                                              pose=T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=0.1, y=0.2, z=1.0),
-                                                                               orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.6, w=0.8)))
+                                              pose=where)
     pb = bytes(typestore().serialize_cdr(pose, ROS_TYPES["pose"]))
     tp = codec.decode_pose(pb, "tracker", "tool", seq=3)
     np.testing.assert_allclose(tp.quat, [0.8, 0.0, 0.0, 0.6])
@@ -169,7 +176,8 @@ def test_cdr_with_its_ros2msg_schema_opens_with_the_mcap_ros2_decoder(tmp_path):
             w.add_message(channel_id=cid, log_time=i, publish_time=i, data=data, sequence=i)
         w.finish()
     with open(path, "rb") as f:
-        got = {ch.topic[1:]: msg for _, ch, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()}
+        messages = make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages()
+        got = {ch.topic[1:]: msg for _, ch, _, msg in messages}
     np.testing.assert_allclose(got["setpoint"].data, np.arange(6.0) / 10)
     assert got["setpoint"].layout.dim[0].label == "joints"
     assert got["status"].status[0].message == "started" and got["status"].status[0].values[2].value == "77"

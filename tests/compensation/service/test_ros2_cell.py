@@ -108,10 +108,12 @@ class Ros2Client:
             st = dec_diag(sample.payload.to_bytes()).status[0]
             self.status.append(({v.key: v.value for v in st.values}, st.level, st.message))
 
-        self.subs = [self.s.declare_subscriber(data_key(0, "/forward_position_controller/commands", "std_msgs/msg/Float64MultiArray"), on_sp),
+        self.subs = [self.s.declare_subscriber(data_key(0, "/forward_position_controller/commands",
+                                                        "std_msgs/msg/Float64MultiArray"), on_sp),
                      self.s.declare_subscriber(data_key(0, "/joint_states", "sensor_msgs/msg/JointState"), on_js),
                      self.s.declare_subscriber(data_key(0, "/diagnostics", "diagnostic_msgs/msg/DiagnosticArray"), on_diag)]
-        self.wrench_pub = self.s.declare_publisher(data_key(0, "/force_torque_sensor_broadcaster/wrench", "geometry_msgs/msg/WrenchStamped"))
+        self.wrench_pub = self.s.declare_publisher(data_key(0, "/force_torque_sensor_broadcaster/wrench",
+                                                            "geometry_msgs/msg/WrenchStamped"))
         self.enc_wrench = encoder("geometry_msgs/msg/WrenchStamped")
         self.n_wrench = 0
 
@@ -132,8 +134,10 @@ class Ros2Client:
     def publish_wrench(self, fz: float) -> None:
         t = (self.joint_stamp or 0.0) + 0.001
         self.n_wrench += 1
-        self.wrench_pub.put(self.enc_wrench({"header": {"stamp": {"sec": int(t), "nanosec": int((t % 1) * 1e9)}, "frame_id": "ft_sensor"},
-                                             "wrench": {"force": {"x": 0.0, "y": 0.0, "z": fz}, "torque": {"x": 0.0, "y": 0.0, "z": 0.0}}}),
+        self.wrench_pub.put(self.enc_wrench({"header": {"stamp": {"sec": int(t), "nanosec": int((t % 1) * 1e9)},
+                                                        "frame_id": "ft_sensor"},
+                                             "wrench": {"force": {"x": 0.0, "y": 0.0, "z": fz},
+                                                        "torque": {"x": 0.0, "y": 0.0, "z": 0.0}}}),
                             attachment=attachment(self.n_wrench))
 
     def close(self) -> None:
@@ -280,7 +284,8 @@ def test_the_run_pauses_when_the_controller_stops_listening(plans):
             t_sensor[0] += plan.dt
             t = t_sensor[0]
             js_pub.put(enc_js({"header": {"stamp": {"sec": int(t), "nanosec": int((t % 1) * 1e9)}, "frame_id": ""},
-                               "name": [f"joint{i}" for i in range(1, 7)], "position": list(plan.q[0]), "velocity": [], "effort": []}),
+                               "name": [f"joint{i}" for i in range(1, 7)], "position": list(plan.q[0]), "velocity": [],
+                               "effort": []}),
                        attachment=attachment(1))
             client.joint_stamp = t
             client.publish_wrench(0.0)
@@ -325,7 +330,8 @@ def test_serve_sim_stream_on_ros2_as_processes_and_the_recording_opens_in_ros2_t
     cli = [sys.executable, "-m", "ronaf.compensation.cli.main"]
     logs = [open(tmp_path / f"{n}.log", "w") for n in ("serve", "sim")]  # noqa: SIM115 - closed below
     serve = subprocess.Popen(cli + ["serve", "--wire", "ros2", "--listen", ep, "--record", str(rec), "--duration", "60",
-                                    "--config", str(busy_config(tmp_path / "busy.toml"))], cwd=ROOT, env=env, stderr=logs[0], text=True)
+                                    "--config", str(busy_config(tmp_path / "busy.toml"))],
+                             cwd=ROOT, env=env, stderr=logs[0], text=True)
     sim = subprocess.Popen(cli + ["sim", "--wire", "ros2", "--connect", ep, "--plan", str(plans / "short"), "--duration", "60",
                                   *BUSY_SIM], cwd=ROOT, env=env, stderr=logs[1], text=True)
     try:

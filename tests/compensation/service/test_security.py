@@ -46,7 +46,8 @@ def test_each_input_is_taken_only_from_its_role(cell_dir):
     st = Streamer(a, cell="lab")
     wrench = (key("lab", "ft", "wrench"), encode(Wrench(1, 1.0, 1, False, np.array([0.0, 0, 5.0, 0, 0, 0]))))
     control = (key("lab", "control"), encode(Control(1, 1.0, Command.STOP)))
-    pose = (key("lab", "tracker", "tool", "pose"), encode(TrackerPose(1, 1.0, "tool", 1, True, np.zeros(3), np.array([1.0, 0, 0, 0]))))
+    pose = (key("lab", "tracker", "tool", "pose"),
+            encode(TrackerPose(1, 1.0, "tool", 1, True, np.zeros(3), np.array([1.0, 0, 0, 0]))))
     try:
         time.sleep(0.3)
         sends(ep, cell_dir / "anonymous.toml", [wrench, control])  # TLS, but no certificate of the cell

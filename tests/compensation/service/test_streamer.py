@@ -47,12 +47,15 @@ class Cell:
         self.streamer = Streamer(self.a, config=config or CorrectorConfig(limits=SafetyLimits(dt=self.plan.dt)), clock=clock)
         self.streamer.load(self.plan)
         self.setpoints, self.status = [], []
-        self._subs = [self.b.declare_subscriber(key("ronaf", "robot", "setpoint"), lambda s: self.setpoints.append(decode(s.payload.to_bytes()))),
-                      self.b.declare_subscriber(key("ronaf", "status"), lambda s: self.status.append(decode(s.payload.to_bytes())))]
+        self._subs = [self.b.declare_subscriber(key("ronaf", "robot", "setpoint"),
+                                                lambda s: self.setpoints.append(decode(s.payload.to_bytes()))),
+                      self.b.declare_subscriber(key("ronaf", "status"),
+                                                lambda s: self.status.append(decode(s.payload.to_bytes())))]
         self.stop = threading.Event()
         self.heartbeat = None
         time.sleep(0.5)  # let the sessions connect
-        self.threads = [threading.Thread(target=self.node.run, args=(self.stop,)), threading.Thread(target=self.streamer.run, args=(self.stop,))]
+        self.threads = [threading.Thread(target=self.node.run, args=(self.stop,)),
+                        threading.Thread(target=self.streamer.run, args=(self.stop,))]
         for t in self.threads:
             t.start()
 
@@ -345,7 +348,8 @@ def test_a_correction_beyond_the_envelope_is_clamped_before_it_is_published(plan
 
 @pytest.mark.realtime
 def test_moved_drb_pauses(plans):
-    shift = lambda t: make_pose(np.eye(3), np.array([0.0, 0.002 * min(max(t - 1.0, 0.0) / 0.5, 1.0), 0.0]))
+    def shift(t):
+        return make_pose(np.eye(3), np.array([0.0, 0.002 * min(max(t - 1.0, 0.0) / 0.5, 1.0), 0.0]))
     c = Cell(plans / "short", drift=shift)
     c.run_until(c.resuming_stale(lambda: any(s.state == State.PAUSED and s.reason == Reason.DRB_MOVED for s in c.status)), 60)
     # the first feed hold for a reason, and not a starved machine's (a busy machine may also say its
@@ -382,7 +386,8 @@ def test_plan_queryable_returns_what_ronaf_plan_writes(plans, tmp_path, monkeypa
 
     try:
         time.sleep(0.5)
-        got = unpack_plan(ask("plan", json.dumps({"shape": "disc.stl", "units": "mm"}).encode()).ok.payload.to_bytes(), tmp_path / "got")
+        reply = ask("plan", json.dumps({"shape": "disc.stl", "units": "mm"}).encode())
+        got = unpack_plan(reply.ok.payload.to_bytes(), tmp_path / "got")
         for f in ("plan.csv", "joints.csv"):
             assert (got / f).read_text() == (plans / "full" / f).read_text()
         mesh = base64.b64encode((plans / "disc.stl").read_bytes()).decode()
@@ -426,15 +431,18 @@ def test_nodes_in_separate_processes(plans, tmp_path):
     cal = walkthrough(tmp_path)  # the example files' calibration: the tracker correction on, as the README's serve
     logs = [open(tmp_path / f"{n}.log", "w") for n in ("serve", "sim")]  # noqa: SIM115 - closed below
     serve = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "serve", "--listen", ep, "--record", str(rec),
-                              "--duration", "60", "--calibration", str(cal), "--config", str(busy_config(tmp_path / "busy.toml"))],
+                              "--duration", "60", "--calibration", str(cal),
+                              "--config", str(busy_config(tmp_path / "busy.toml"))],
                              cwd=ROOT, env=env, stderr=logs[0], text=True)
-    sim = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "sim", "--connect", ep, "--plan", str(plans / "short"),
+    sim = subprocess.Popen([sys.executable, "-m", "ronaf.compensation.cli.main", "sim", "--connect", ep,
+                            "--plan", str(plans / "short"),
                             "--duration", "60", *BUSY_SIM], cwd=ROOT, env=env, stderr=logs[1], text=True)
     try:
         assert wait_for_line(tmp_path / "serve.log", "waiting for", 90), (tmp_path / "serve.log").read_text()
         assert wait_for_line(tmp_path / "sim.log", "ronaf sim:", 90), (tmp_path / "sim.log").read_text()
         time.sleep(0.5)  # the sim's session to the streamer's
-        out = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "stream", str(plans / "short"), "--connect", ep, "--timeout", "15"],
+        out = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "stream", str(plans / "short"),
+                              "--connect", ep, "--timeout", "15"],
                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
         said = [x for x in out.stderr.replace("\r", "\n").splitlines() if x and not x.startswith("streaming ")]
         assert out.returncode == 0 and "outcome: finished" in out.stderr, said
@@ -443,7 +451,8 @@ def test_nodes_in_separate_processes(plans, tmp_path):
         for f in logs:
             f.close()
     assert rec.is_file()
-    rep = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "replay", str(rec)], cwd=ROOT, env=env, capture_output=True, text=True)
+    rep = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "replay", str(rec)], cwd=ROOT, env=env,
+                         capture_output=True, text=True)
     assert rep.returncode == 0 and "robot/setpoint" in rep.stdout and "status finished" in rep.stdout
     assert "tracker correction on" in rep.stdout and "tracker stale" not in rep.stdout.lower(), rep.stdout
     assert "audit  run" in rep.stdout and "audit  control  start" in rep.stdout and "accepted from" in rep.stdout, rep.stdout
@@ -547,7 +556,8 @@ def test_an_insecure_streamer_says_so_in_every_status(plans):
         st.close()
         node.close()
         s.close()
-    assert len(got) >= 2 and all(m.text.endswith("[insecure: tcp/0.0.0.0:7447 unauthenticated]") for m in got), [m.text for m in got]
+    assert len(got) >= 2, [m.text for m in got]
+    assert all(m.text.endswith("[insecure: tcp/0.0.0.0:7447 unauthenticated]") for m in got), [m.text for m in got]
 
 
 @pytest.mark.slow

@@ -98,7 +98,11 @@ def test_same_seed_same_run():
         c = SimCell(seed=seed)
         q = c.robot.nominal_q
         c.reset(q)
-        return np.array([np.concatenate([s.ft[-1].wrench_S] + [f.X_OB[:3, 3] for f in s.tracker if f.X_OB is not None][:1] or [np.zeros(3)]) for s in (c.step(q) for _ in range(50))], dtype=object)
+        def sample(s):  # the wrench and the first tracked body's position
+            seen = [f.X_OB[:3, 3] for f in s.tracker if f.X_OB is not None][:1]
+            return np.concatenate([s.ft[-1].wrench_S] + (seen or [np.zeros(3)]))
+
+        return np.array([sample(c.step(q)) for _ in range(50)], dtype=object)
     a, b, c = run(1), run(1), run(2)
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
     assert not all(np.array_equal(x, y) for x, y in zip(a, c))

@@ -91,10 +91,12 @@ def test_layered_bone_weights_the_engagement():
     ones, deep_inside = np.ones_like(hm.h), np.full_like(hm.h, -1.0)
     r = 2.25e-3
     shallow = ball_cut(hm.h, hm.x0, hm.y0, hm.res, 0.0, 0.0, 1.5e-3, r, False)
-    assert ball_weighted(hm.h, ones, deep_inside, hm.x0, hm.y0, hm.res, 0.0, 0.0, 1.5e-3, r, 1.5e-3, 1.0) == pytest.approx(shallow, rel=1e-12)
+    assert ball_weighted(hm.h, ones, deep_inside, hm.x0, hm.y0, hm.res, 0.0,
+                         0.0, 1.5e-3, r, 1.5e-3, 1.0) == pytest.approx(shallow, rel=1e-12)
     hm.h[:] = -2e-3  # the cortex milled away already: only diploe below
     deep = ball_cut(hm.h, hm.x0, hm.y0, hm.res, 0.0, 0.0, -1e-3, r, False)
-    assert ball_weighted(hm.h, ones, deep_inside, hm.x0, hm.y0, hm.res, 0.0, 0.0, -1e-3, r, 1.5e-3, 0.55) == pytest.approx(0.55 * deep, rel=1e-12)
+    assert ball_weighted(hm.h, ones, deep_inside, hm.x0, hm.y0, hm.res, 0.0,
+                         0.0, -1e-3, r, 1.5e-3, 0.55) == pytest.approx(0.55 * deep, rel=1e-12)
     big = HeightMap.flat(np.array([-30e-3, -30e-3]), np.array([30e-3, 30e-3]))
     g = density_grid(big, world_params({"density_variation": 0.1}), np.random.default_rng(1))
     assert abs(g.mean() - 1.0) < 0.03 and 0.07 < g.std() < 0.13
@@ -148,7 +150,8 @@ def test_radial_force_pushes_the_burr_away_from_the_wall():
     rv = _probes(hm.h, tile_max(hm.h), np.ones_like(hm.h), np.full_like(hm.h, -1.0), hm.x0, hm.y0, hm.res, p, u, 0.1e-3, mat)[2]
     assert rv[1] < -0.1 and abs(rv[0]) < 1e-12 and abs(rv[2]) < 1e-12 and np.linalg.norm(rv) <= 0.3 + 1e-12
     fresh = HeightMap.flat(np.array([-6e-3, -6e-3]), np.array([6e-3, 6e-3]))
-    assert np.linalg.norm(_probes(fresh.h, tile_max(fresh.h), np.ones_like(fresh.h), np.full_like(fresh.h, -1.0), fresh.x0, fresh.y0, fresh.res, p, u, 0.1e-3, mat)[2]) < 0.02
+    assert np.linalg.norm(_probes(fresh.h, tile_max(fresh.h), np.ones_like(fresh.h), np.full_like(fresh.h, -1.0), fresh.x0,
+                                  fresh.y0, fresh.res, p, u, 0.1e-3, mat)[2]) < 0.02
 
 
 def test_ft_vibration_and_tracker_occlusions():
