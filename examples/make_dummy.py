@@ -1,4 +1,4 @@
-"""1. Write the Soundbridge-like dummy implant (26 x 16 mm, 4 mm deep, one rounded end) as an STL
+"""Write the Soundbridge-like dummy implant (26 x 16 mm, 4 mm deep, one rounded end) as an STL
 in millimetres: `python examples/make_dummy.py [OUT.stl]`. Then: `ronaf plan examples/soundbridge_dummy.stl`."""
 
 import sys

@@ -1,4 +1,4 @@
-"""3. Make the example inputs the README's commands use, from the simulated cell:
+"""Make the example inputs the README's commands use, from the simulated cell:
 `python examples/make_inputs.py` writes, next to this file,
 
 - `tool_pivot.csv`: tracker poses of the tool marker while the robot pivots the burr about its

@@ -1,4 +1,4 @@
-"""2. Simulate the paper's stiffness experiment on the simulated RX90 (the dry run's realistic world,
+"""Simulate the paper's stiffness experiment on the simulated RX90 (the dry run's realistic world,
 seed 7) and write the push data: `python examples/simulate_push.py [OUT.csv]`, then
 `ronaf calibrate stiffness OUT.csv --out k.json` and `ronaf plan --stiffness k.json --compensation joint`.
 
