@@ -17,7 +17,9 @@ switches the tracker correction on against `ronaf sim`:
   marker (`x_W,y_W,z_W,x_O,y_O,z_O`, mm), for `ronaf register` (X_WO);
 - `landmarks_DI.csv`: five landmarks touched with the pointer in the patient reference's frame and
   planned in the implant frame (`x_D,...,x_I,...`, mm), for `ronaf register` (X_DI);
-- `planned_I.csv`: the same landmarks as planned (`x_I,y_I,z_I`, mm), for `ronaf register --live patient`.
+- `planned_I.csv`: the same landmarks as planned (`x_I,y_I,z_I`, mm), for `ronaf register --live patient`;
+- `reference_pose.csv`: the patient reference's pose in the tracker frame, ten frames held still
+  (mm), for `ronaf calibrate place` (X_WI from X_WO, this pose and X_DI).
 
 `dry-run.toml` (a dry-run configuration) is written by hand; see docs/CONFIG.md.
 """
@@ -108,13 +110,28 @@ def landmarks_DI() -> str:
     return "\n".join(rows) + "\n"
 
 
+def reference_pose() -> str:
+    """The patient reference as ``ronaf sim``'s tracker sees it while the patient lies as planned:
+    ten frames of it held still (X_OD, 0.05 mm and 0.01 degrees of noise)."""
+    rng = np.random.default_rng(12)
+    cell = SimCell()
+    X_OD = invert_pose(cell.X_WO) @ cell.X_WD0
+    poses = []
+    for _ in range(10):
+        w = rng.normal(0.0, np.radians(0.01), 3)
+        R = rot_z(w[2]) @ rot_y(w[1]) @ rot_x(w[0]) @ X_OD[:3, :3]
+        poses.append(make_pose(R, X_OD[:3, 3] + rng.normal(0.0, 0.05e-3, 3)))
+    return "# X_OD, the patient reference in the tracker frame, row-major 4x4, translation in mm\n" + _pose_rows(poses)
+
+
 def planned_I() -> str:
     return "x_I,y_I,z_I\n" + "".join(",".join(f"{v:.4f}" for v in p) + "\n" for p in LANDMARKS_I)
 
 
 def main() -> None:
     files = {"tool_pivot.csv": tool_pivot(), "landmarks.csv": landmarks(), "pointer_pivot.csv": pointer_pivot(),
-             "robot_tracker.csv": robot_tracker(), "landmarks_DI.csv": landmarks_DI(), "planned_I.csv": planned_I()}
+             "robot_tracker.csv": robot_tracker(), "landmarks_DI.csv": landmarks_DI(), "planned_I.csv": planned_I(),
+             "reference_pose.csv": reference_pose()}
     for name, text in files.items():
         atomic_write_text(HERE / name, text)
     atomic_write_bytes(HERE / "small_bed.stl", small_bed())

@@ -72,8 +72,16 @@ def read_placement(path: str | Path) -> np.ndarray:
     text = path.read_text()
     try:
         d = json.loads(text)
+    except json.JSONDecodeError:
+        d = None
+    if isinstance(d, dict) and "X_WI" not in d:
+        held = ", ".join(k for k in d if k.startswith("X_")) or "no pose"
+        how = (" (the implant in the patient reference's frame): compose X_WI with `ronaf calibrate place X_WO.json "
+               f"{path.name} --reference POSES --out X_WI.json`") if "X_DI" in d else ""
+        raise FileFormatError(f"{path.name}: a placement needs X_WI, the implant in the robot frame; it holds {held}{how}")
+    try:
         X = np.asarray(d["X_WI"] if isinstance(d, dict) else d, dtype=float)
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError):
+    except (KeyError, TypeError, ValueError):
         try:
             X = np.array(text.replace(",", " ").split(), dtype=float)
         except ValueError as e:
@@ -123,3 +131,20 @@ def read_poses(path: str | Path, units: str = "mm") -> np.ndarray:
         raise RonafValueError(f"{path.name}: the last row of every pose must be 0 0 0 1 (are the matrices transposed?)")
     X[:, :3, 3] *= 1e-3 if units == "mm" else 1.0
     return X
+
+
+def mean_pose(X: np.ndarray) -> np.ndarray:
+    """The mean of poses X (N, 4, 4) of one body held still: the mean translation and the rotation
+    nearest the mean rotation matrix."""
+    from ronaf.models.poses import make_pose, nearest_rotation
+
+    X = np.asarray(X, float)
+    return make_pose(nearest_rotation(X[:, :3, :3].mean(axis=0)), X[:, :3, 3].mean(axis=0))
+
+
+def compose_placement(X_WO: np.ndarray, X_OD: np.ndarray, X_DI: np.ndarray) -> np.ndarray:
+    """X_WI, the implant in the robot base frame W: the tracker O in W (robot-tracker registration),
+    the patient reference D in O (as the tracker sees it) and the implant I in D (the patient
+    registration)."""
+    return X_WO @ X_OD @ X_DI
+

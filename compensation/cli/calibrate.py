@@ -1,4 +1,5 @@
-"""``ronaf calibrate ...``: stiffness identification and pivot calibration."""
+"""``ronaf calibrate ...``: stiffness identification, pivot calibration, one calibration file, the implant's
+placement composed from the registrations."""
 
 from __future__ import annotations
 
@@ -52,6 +53,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a.add_argument("files", type=Path, nargs="+", metavar="FILE.json", help="calibration outputs, in any order")
     a.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the calibration")
     a.set_defaults(_calibrate=_assemble)
+    pl = sub.add_parser("place", help="X_WI for ronaf plan --placement from X_WO, the reference's pose and X_DI",
+                        description="Compose the implant's placement in the robot frame, X_WI = X_WO X_OD X_DI, from the "
+                                    "robot-tracker registration (ronaf register, frames W and O), the patient "
+                                    "reference's pose in the tracker frame while the patient lies as planned (X_OD: "
+                                    "tracker poses of the reference held still, as for pivot: 16 numbers a line or 4x4 "
+                                    "blocks; their mean is taken) and the patient registration (frames D and I). "
+                                    "ronaf register --live patient --robot-tracker writes X_WI itself.")
+    pl.add_argument("X_WO", type=Path, metavar="X_WO.json", help="the robot-tracker registration")
+    pl.add_argument("X_DI", type=Path, metavar="X_DI.json", help="the patient registration")
+    pl.add_argument("--reference", type=Path, required=True, metavar="POSES",
+                    help="tracker poses of the patient reference (X_OD), held still")
+    pl.add_argument("--units", choices=("mm", "m"), default="mm", help="the poses' translations (default mm)")
+    pl.add_argument("--max-spread", type=float, default=0.5, metavar="MM",
+                    help="refuse poses of the reference farther than this from their mean (default 0.5: it moved)")
+    pl.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write X_WI")
+    pl.set_defaults(_calibrate=_place)
 
 
 def _assemble(args: argparse.Namespace) -> int:
@@ -75,6 +92,45 @@ def _assemble(args: argparse.Namespace) -> int:
           f"{'GO' if c['registration_go'] else 'NO-GO'}")
     atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")
     print(f"wrote           {args.out} (ronaf serve --calibration {args.out})")
+    return 0
+
+
+def _pose_entry(path: Path, name: str) -> np.ndarray:
+    """The pose ``name`` (e.g. "X_WO") of a registration's JSON, checked; a clear error otherwise."""
+    from ronaf.models.errors import FileFormatError
+    from ronaf.models.poses import check_pose
+
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileFormatError(f"file not found: {path}") from None
+    except json.JSONDecodeError as e:
+        raise FileFormatError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(doc, dict) or name not in doc:
+        held = ", ".join(k for k in doc if k.startswith("X_")) if isinstance(doc, dict) else "no pose"
+        raise FileFormatError(f"{path}: expected {name} (as ronaf register writes it), it holds {held or 'no pose'}")
+    return check_pose(np.asarray(doc[name], float), f"{path.name} {name}")
+
+
+def _place(args: argparse.Namespace) -> int:
+    from ronaf.compensation.calibration.files import compose_placement, mean_pose, read_poses
+    from ronaf.models.errors import RonafValueError
+
+    X_WO, X_DI = _pose_entry(args.X_WO, "X_WO"), _pose_entry(args.X_DI, "X_DI")
+    poses = read_poses(args.reference, args.units)
+    X_OD = mean_pose(poses)
+    spread = np.linalg.norm(poses[:, :3, 3] - X_OD[:3, 3], axis=1).max()
+    if spread > args.max_spread * 1e-3:
+        raise RonafValueError(f"{args.reference}: the reference's poses lie up to {spread * 1e3:.2f} mm from their mean "
+                              f"(more than --max-spread {args.max_spread:g} mm): it moved while they were recorded")
+    X_WI = compose_placement(X_WO, X_OD, X_DI)
+    ang = np.degrees(np.arccos(np.clip((np.trace(X_WI[:3, :3]) - 1) / 2, -1, 1)))
+    print(f"reference       {len(poses)} poses, within {spread * 1e3:.3f} mm of their mean")
+    print("X_WI            translation " + " ".join(f"{v * 1e3:.3f}" for v in X_WI[:3, 3]) + f" mm, rotation {ang:.3f} deg")
+    out = {"X_WI": X_WI.tolist(), "X_OD": X_OD.tolist(), "units": "m",
+           "sources": {"X_WO": str(args.X_WO), "X_DI": str(args.X_DI), "X_OD": str(args.reference)}}
+    atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")
+    print(f"wrote           {args.out} (ronaf plan --placement {args.out})")
     return 0
 
 

@@ -61,5 +61,10 @@ def job_from_args(args: argparse.Namespace) -> PlanJob:
 
 
 def run(args: argparse.Namespace) -> int:
-    make_plan_dir(job_from_args(args), args.out, picture=not args.no_picture, progress=progress_lines("pre-compensating"))
+    job = job_from_args(args)
+    if job.placement is not None:  # a wrong file refused before the planning, not after it
+        from ronaf.compensation.calibration.files import read_placement
+
+        read_placement(job.placement)
+    make_plan_dir(job, args.out, picture=not args.no_picture, progress=progress_lines("pre-compensating"))
     return 0
