@@ -89,6 +89,11 @@ def log_so3(R: np.ndarray) -> np.ndarray:
     return v * k[:, None]
 
 
+def rotation_angle(R: np.ndarray) -> float:
+    """The angle (rad, 0..pi) of a rotation matrix R (3, 3)."""
+    return float(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)))
+
+
 def quat_from_R(R: np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z) of a rotation matrix (its 3x3 part is read; ``quat_of``)."""
     return quat_of(np.ascontiguousarray(np.asarray(R, float)[:3, :3]))

@@ -115,6 +115,7 @@ def _pose_entry(path: Path, name: str) -> np.ndarray:
 def _place(args: argparse.Namespace) -> int:
     from ronaf.compensation.calibration.files import compose_placement, mean_pose, read_poses
     from ronaf.models.errors import RonafValueError
+    from ronaf.models.poses import rotation_angle
 
     X_WO, X_DI = _pose_entry(args.X_WO, "X_WO"), _pose_entry(args.X_DI, "X_DI")
     poses = read_poses(args.reference, args.units)
@@ -124,7 +125,7 @@ def _place(args: argparse.Namespace) -> int:
         raise RonafValueError(f"{args.reference}: the reference's poses lie up to {spread * 1e3:.2f} mm from their mean "
                               f"(more than --max-spread {args.max_spread:g} mm): it moved while they were recorded")
     X_WI = compose_placement(X_WO, X_OD, X_DI)
-    ang = np.degrees(np.arccos(np.clip((np.trace(X_WI[:3, :3]) - 1) / 2, -1, 1)))
+    ang = np.degrees(rotation_angle(X_WI[:3, :3]))
     print(f"reference       {len(poses)} poses, within {spread * 1e3:.3f} mm of their mean")
     print("X_WI            translation " + " ".join(f"{v * 1e3:.3f}" for v in X_WI[:3, 3]) + f" mm, rotation {ang:.3f} deg")
     out = {"X_WI": X_WI.tolist(), "X_OD": X_OD.tolist(), "units": "m",

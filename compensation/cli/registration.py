@@ -10,6 +10,7 @@ import numpy as np
 
 from ronaf.compensation.calibration.registration import assess, paired_point
 from ronaf.models.io import atomic_write_text
+from ronaf.models.poses import rotation_angle
 from ronaf.models.units import MM
 
 
@@ -21,7 +22,7 @@ def report_and_write(args, A: str, B: str, P_A: np.ndarray, P_B: np.ndarray, ext
     target_B = np.zeros(3) if target_B is None else target_B
     verdict = assess(reg, P_B, target_B, args.fle * MM, args.max_fre * MM, args.max_tre * MM)
     X_AB = reg.X_AB
-    ang = np.degrees(np.arccos(np.clip((np.trace(X_AB[:3, :3]) - 1) / 2, -1, 1)))
+    ang = np.degrees(rotation_angle(X_AB[:3, :3]))
     print(f"points          {reg.n} pairs, frames {A} <- {B}")
     print(f"X_{A}{B}           translation " + " ".join(f"{v * 1e3:.3f}" for v in X_AB[:3, 3]) + f" mm, rotation {ang:.3f} deg")
     print(f"FRE             {reg.fre * 1e3:.3f} mm RMS (largest residual {reg.residuals.max() * 1e3:.3f} mm)")
