@@ -80,6 +80,8 @@ def read_placement(path: str | Path) -> np.ndarray:
                f"{path.name} --reference POSES --out X_WI.json`") if "X_DI" in d else ""
         raise FileFormatError(f"{path.name}: a placement needs X_WI, the implant in the robot frame; it holds {held}{how}")
     try:
+        if d is None:  # not JSON: 16 numbers
+            raise ValueError(path.name)
         X = np.asarray(d["X_WI"] if isinstance(d, dict) else d, dtype=float)
     except (KeyError, TypeError, ValueError):
         try:

@@ -15,13 +15,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "built-in Soundbridge-like body (default)")
     p.add_argument("--units", choices=("mm", "m"), default=None,
                    help="units of the mesh file (default: mm, refusing sizes implausible for mm)")
-    p.add_argument("--clearance", type=float, default=0.1, metavar="MM",
+    p.add_argument("--clearance", dest="clearance_mm", type=float, default=0.1, metavar="MM",
                    help="added all round for the implant to fit (default 0.1)")
-    p.add_argument("--tool-radius", type=float, default=2.25, metavar="MM", help="ball burr radius (default 2.25)")
-    p.add_argument("--stepover", type=float, default=None, metavar="MM",
+    p.add_argument("--tool-radius", dest="tool_radius_mm", type=float, default=2.25, metavar="MM",
+                   help="ball burr radius (default 2.25)")
+    p.add_argument("--stepover", dest="stepover_mm", type=float, default=None, metavar="MM",
                    help="distance between concentric passes (default: from the scallop target)")
-    p.add_argument("--scallop", type=float, default=0.05, metavar="MM", help="scallop-height target (default 0.05)")
-    p.add_argument("--layer-depth", type=float, default=1.0, metavar="MM", help="depth of one sinking layer (default 1.0)")
+    p.add_argument("--scallop", dest="scallop_mm", type=float, default=0.05, metavar="MM",
+                   help="scallop-height target (default 0.05)")
+    p.add_argument("--layer-depth", dest="layer_depth_mm", type=float, default=1.0, metavar="MM",
+                   help="depth of one sinking layer (default 1.0)")
     p.add_argument("--entry", choices=("plunge", "ramp"), default="plunge",
                    help="how the levels below the first are entered from the level above: plunge straight down "
                         "(default), or ramp down along the level's first ring (a helix about the centre; the ball's "
@@ -35,7 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-picture", action="store_true", help="skip path.png")
     p.add_argument("--force-limit", type=float, default=30.0, metavar="N", help="cutting force limit (default 30 N)")
     p.add_argument("--plunge-force-limit", type=float, default=15.0, metavar="N", help="force limit while sinking (default 15 N)")
-    p.add_argument("--v-max", type=float, default=5.0, metavar="MM_S", help="largest cutting feed (default 5 mm/s)")
+    p.add_argument("--v-max", dest="v_max_mm_s", type=float, default=5.0, metavar="MM_S",
+                   help="largest cutting feed (default 5 mm/s)")
     p.add_argument("--material", choices=("bone", "oak"), default="bone", help="cutting-force preset (default bone)")
     p.add_argument("--turn-rate", type=float, default=4.0, metavar="RAD_S",
                    help="on curves, the feed direction (and the cutting force) turns at most this fast (default 4 rad/s; "

@@ -1,5 +1,6 @@
 """A plan from an implant shape to a plan directory, as a library call: ``PlanJob`` holds every
-option (the same names and units as ``ronaf plan``'s flags: millimetres where the name says so),
+option (``ronaf plan``'s flags, in their units, which the names end with: ``clearance_mm`` is
+``--clearance`` in mm),
 ``make_plan_dir`` plans, times, pre-compensates and writes the directory (``plandir``).
 
 The command line (``ronaf plan``), the plan queryable of the streamer and the dry run all build a
@@ -28,10 +29,13 @@ from ronaf.planner.feeds import FeedParams
 from ronaf.planner.plan import PathParams, plan_path
 from ronaf.planner.timing import TimingParams
 
+_UNITS = {"_mm": "mm", "_mm_s": "mm/s", "_ms": "ms"}  # the suffixes of PlanJob's options not in SI
+
 
 @dataclass(frozen=True)
 class PlanJob:
-    """Every option of a plan, in the units of ``ronaf plan``'s flags (mm, mm/s, N, s, rad/s, ms).
+    """Every option of a plan, in the units of ``ronaf plan``'s flags, named with their unit where it is
+    not SI (``_mm``, ``_mm_s``, ``_ms``; the flags themselves drop the suffix).
     ``shape``: a mesh file in the implant frame I, or "dummy"; ``units``: the mesh file's ("mm",
     "m", None: mm, refusing implausible sizes). ``compensation``: the deflection model of the
     commands (``COMPENSATIONS``), ``stiffness``: an identified stiffness file, ``placement``: X_WI
@@ -39,16 +43,16 @@ class PlanJob:
 
     shape: str | Path = "dummy"
     units: str | None = None
-    clearance: float = 0.1
-    tool_radius: float = 2.25
-    stepover: float | None = None
-    scallop: float = 0.05
-    layer_depth: float = 1.0
+    clearance_mm: float = 0.1
+    tool_radius_mm: float = 2.25
+    stepover_mm: float | None = None
+    scallop_mm: float = 0.05
+    layer_depth_mm: float = 1.0
     entry: str = "plunge"
     ramp_slope: float = 0.3
     force_limit: float = 30.0
     plunge_force_limit: float = 15.0
-    v_max: float = 5.0
+    v_max_mm_s: float = 5.0
     material: str = "bone"
     turn_rate: float = 4.0
     force_smoothing_ms: float = 20.0
@@ -72,7 +76,9 @@ class PlanJob:
         for k, v in dict(options).items():
             name = str(k).replace("-", "_")
             if name not in names:
-                raise RonafValueError(f"{where}: unknown option {k!r} (known: {', '.join(sorted(names))})")
+                hint = next((f"; the option is {name + suffix!r}, in {unit}" for suffix, unit in _UNITS.items()
+                             if name + suffix in names), "")  # the flag's name given for the option's
+                raise RonafValueError(f"{where}: unknown option {k!r}{hint} (known: {', '.join(sorted(names))})")
             if is_scalar(types[name]):
                 v = checked_value(where.strip("[]"), k, v, types[name])
             elif name in ("stiffness", "placement", "shape") and v is not None and not isinstance(v, (str, Path)):
@@ -91,10 +97,10 @@ class PlanJob:
 
     def params(self) -> PlanParams:
         """The planner's parameters, SI."""
-        path = PathParams(tool_radius=self.tool_radius * MM, clearance=self.clearance * MM,
-                          stepover=None if self.stepover is None else self.stepover * MM, scallop=self.scallop * MM,
-                          layer_depth=self.layer_depth * MM, entry=self.entry, ramp_slope=self.ramp_slope)
-        feeds = FeedParams(force_limit=self.force_limit, plunge_force_limit=self.plunge_force_limit, v_max=self.v_max * MM,
+        path = PathParams(tool_radius=self.tool_radius_mm * MM, clearance=self.clearance_mm * MM,
+                          stepover=None if self.stepover_mm is None else self.stepover_mm * MM, scallop=self.scallop_mm * MM,
+                          layer_depth=self.layer_depth_mm * MM, entry=self.entry, ramp_slope=self.ramp_slope)
+        feeds = FeedParams(force_limit=self.force_limit, plunge_force_limit=self.plunge_force_limit, v_max=self.v_max_mm_s * MM,
                            material=self.material)
         timing = TimingParams(dt=self.dt, turn_rate=self.turn_rate, force_smoothing=self.force_smoothing_ms / 1e3)
         return PlanParams(path, feeds, timing)
