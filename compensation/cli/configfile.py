@@ -48,7 +48,7 @@ def check_config(cfg: dict) -> None:
 
 
 def _check_corrector(cfg: dict) -> None:
-    from ronaf.compensation.online.config import corrector_config
+    from ronaf.compensation.online.tables import corrector_config
 
     corrector_config(cfg)
 

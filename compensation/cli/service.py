@@ -157,7 +157,7 @@ def run_serve(args) -> int:
     acl = cfg.get("zenoh", {}).get("access_control", {})
     vouched = "the operator's certificate (ronaf certs access control)" if acl.get("enabled") and \
         acl.get("default_permission") == "deny" else ""
-    from ronaf.compensation.online.config import corrector_config
+    from ronaf.compensation.online.tables import corrector_config
 
     st = Streamer(s, args.cell, config=corrector_config(cfg, args.calibration), recorder=rec, clock=args.clock, wire=wire,
                   plans_dir=args.plans_dir, status_note=args.insecure_note, authenticated=vouched,

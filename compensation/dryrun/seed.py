@@ -159,7 +159,7 @@ def prepare_none(opts: DryRunOptions, cfg: dict, world, out: Path, log=None, tim
     giving the path planned and timed (``time_plan``), made elsewhere meanwhile. ``beds`` False: the
     placement and the beds are left to ``place_beds`` (for scoring; the streams do not need them)."""
     from ronaf.compensation.dryrun.calibrate import calibrate
-    from ronaf.compensation.online.config import corrector_config
+    from ronaf.compensation.online.tables import corrector_config
     from ronaf.compensation.precomp.job import remember_timed
     from ronaf.compensation.precomp.plandir import StreamPlan
     from ronaf.compensation.sim.world import true_X_WI
@@ -193,7 +193,7 @@ def prepare_none(opts: DryRunOptions, cfg: dict, world, out: Path, log=None, tim
     cc = variant_configs(base, tuple(cal.k_paper), cal.X_MT, cal.X_DI, gain)
     configs = {name: ("none" if name in UNCOMPENSATED else "full", cc[name]) for name in cc}
     meta = json.loads((out / "plan-none" / "plan.json").read_text())
-    from ronaf.compensation.online.config import safety_table
+    from ronaf.compensation.online.tables import safety_table
 
     tuning = {"paper_tip_gain": gain, "paper_tip_lambda_max": lam, "safety": safety_table(base.limits)}
     prep = Prepared(cal, plans, configs, X_WI_true, float(meta["tool"]["radius"]), str(meta["material"]), None, None,

@@ -62,9 +62,9 @@ class Study:
 def _known_keys() -> dict[str, set[str]]:
     """The keys each grid table takes."""
     from ronaf.compensation.online.breakthrough import BreakthroughConfig
-    from ronaf.compensation.online.config import BREAKTHROUGH_MM_KEYS, MM_KEYS
     from ronaf.compensation.online.safety import SafetyLimits
     from ronaf.compensation.online.settings import CorrectorConfig
+    from ronaf.compensation.online.tables import BREAKTHROUGH_MM_KEYS, MM_KEYS
     from ronaf.compensation.precomp.job import PlanJob
     from ronaf.compensation.sim.simworld import WorldParams
 
@@ -158,7 +158,7 @@ def read_study(path: str | Path) -> Study:
 
 def _settings(study: Study, point: dict, seed: int):
     """(config, world) of one run: the base config with the point's values in their tables."""
-    from ronaf.compensation.online.config import corrector_config
+    from ronaf.compensation.online.tables import corrector_config
     from ronaf.compensation.precomp.job import PlanJob
     from ronaf.compensation.sim.simworld import world_params
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from ronaf.compensation.cli.main import main
-from ronaf.compensation.online.config import corrector_config
+from ronaf.compensation.online.tables import corrector_config
 from ronaf.compensation.sim.cell import SimCell
 from ronaf.models.poses import invert_pose, make_pose
 

@@ -363,7 +363,7 @@ def test_corrector_settings_of_the_config_reach_the_variants():
     """The dry run's [corrector] and [safety] settings reach every variant it streams; each variant
     keeps what defines it."""
     from ronaf.compensation.dryrun.seed import variant_configs
-    from ronaf.compensation.online.config import corrector_config
+    from ronaf.compensation.online.tables import corrector_config
     from ronaf.models.stiffness import ToolDiagonal
 
     base = corrector_config({"corrector": {"along_feed_scale": "fast", "feed_override": False},

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from ronaf.compensation.online.breakthrough import BreakthroughConfig, Detector, ramped, region_lift
-from ronaf.compensation.online.config import breakthrough_config
 from ronaf.compensation.online.localmap import LocalMap
+from ronaf.compensation.online.tables import breakthrough_config
 from ronaf.models.errors import RonafValueError
 
 DT = 0.004
