@@ -582,8 +582,8 @@ def test_a_silent_operator_pauses_the_run_and_a_start_needs_a_heartbeat(plans):
         assert c.wait_for(lost, 20), [s.text for s in c.status]
         paused = next(s for s in c.status if s.state == State.PAUSED and s.reason == Reason.OPERATOR_LOST)
         assert paused.reason == Reason.OPERATOR_LOST and "operator" in paused.text, paused.text
-        fh = next(s for s in c.status if s.reason == Reason.OPERATOR_LOST)  # never before the timeout: the age it says
-        assert float(fh.text.split("client for ")[1].split(" ms")[0]) > lim.operator_timeout * 1e3, fh.text
+        fh = next(s for s in c.status if s.reason == Reason.OPERATOR_LOST)  # never before the timeout: the age it says,
+        assert float(fh.text.split("client for ")[1].split(" ms")[0]) >= lim.operator_timeout * 1e3, fh.text  # to the ms
         n = len(c.setpoints)
         time.sleep(0.3)
         held = [s.q for s in c.setpoints[n:]]
