@@ -9,7 +9,6 @@ import argparse
 import sys
 from typing import Callable, Sequence
 
-from ronaf import __version__
 from ronaf.models.errors import RonafError
 
 DESCRIPTION = """\
@@ -56,11 +55,21 @@ def _chosen(argv: Sequence[str], names: set[str]) -> str | None:
     return None
 
 
+class _Version(argparse.Action):
+    """--version: the version read only when asked for (``ronaf.__version__`` reads the package's metadata)."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        import ronaf
+
+        print(f"ronaf {ronaf.__version__}")
+        parser.exit()
+
+
 def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
     """The command line's parser. With ``argv``, only the subcommand it names gets its arguments (its
     module imported): ``ronaf --version`` and ``ronaf --help`` import none of them. Without, all do."""
     parser = argparse.ArgumentParser(prog="ronaf", description=DESCRIPTION, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--version", action="version", version=f"ronaf {__version__}")
+    parser.add_argument("--version", action=_Version, nargs=0, help="show ronaf's version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     commands = _commands()
     chosen = None if argv is None else _chosen(argv, {c[0] for c in commands})

@@ -125,7 +125,7 @@ def _write_dir(out: str | Path, rows: dict[str, np.ndarray], joints: dict[str, n
     np.savez(buf, **arrays, **{f"joints_{k}": v for k, v in joints.items()})
     data = buf.getvalue()
     atomic_write_bytes(out / ARRAYS, data)
-    meta = dict(meta) | {"arrays": {"file": ARRAYS, "sha256": _sha256(data), "csv_sha256": {}}}
+    meta = dict(meta) | {"arrays": {"file": ARRAYS, "sha256": _sha256(data), "stat": _stat(out / ARRAYS), "csv_sha256": {}}}
     if csv_files:
         meta["arrays"]["csv_sha256"], meta["arrays"]["csv_stat"] = _write_csv(out, rows, joints)
     if picture is not None:
@@ -309,12 +309,14 @@ _VERIFIED: set[tuple] = set()  # (plan.npz, size, mtime_ns, sha256) found intact
 
 def _intact(path: Path, rec: dict, data: bytes) -> bool:
     """plan.npz's bytes ``data`` are the ones plan.json names, and the CSV files present are unedited:
-    their size and modification time as written (an edit changes the time; a copy without its times
-    is hashed instead), else their SHA-256 as written."""
+    each file's size and modification time as written (an edit changes the time; a copy without its
+    times is hashed instead), else its SHA-256 as written. (A streamer hashes the arrays it is sent
+    whatever their times: ``StreamPlan.from_packed``.)"""
     f = path / ARRAYS
     seen = (str(f.resolve()), *_stat(f), rec.get("sha256")) if f.is_file() else None
     if seen is None or seen not in _VERIFIED:
-        if _sha256(data) != rec.get("sha256"):
+        as_written = seen is not None and list(seen[1:3]) == rec.get("stat")
+        if not as_written and _sha256(data) != rec.get("sha256"):
             return False
         if seen is not None:
             _VERIFIED.add(seen)  # this file, unchanged since: not hashed again in this process

@@ -140,3 +140,37 @@ def test_the_streamer_refuses_a_plan_beyond_the_joint_limits(disc_plan_dir):
     finally:
         st.close()
         s.close()
+
+
+def test_arrays_as_written_are_not_hashed_again_but_the_streamer_hashes_what_it_is_sent(disc_plan_dir, tmp_path,
+                                                                                       monkeypatch):
+    """``ronaf stream`` trusts a plan.npz whose size and modification time are the ones plan.json
+    recorded (no 41 MB hash at each start); a copy without its times is hashed; bytes changed in
+    place behind a restored time pass the client but the streamer, which hashes every plan it is
+    sent, refuses them by name."""
+    import os
+
+    from ronaf.compensation.precomp import plandir
+    from ronaf.compensation.service.plans import pack_files
+
+    d = tmp_path / "plan"
+    shutil.copytree(disc_plan_dir, d)  # copy2: the times kept
+    calls = []
+    real = plandir._sha256
+    monkeypatch.setattr(plandir, "_sha256", lambda b: calls.append(len(b)) or real(b))
+    plandir._VERIFIED.clear()
+    files = plandir.stream_payload(d)
+    assert "plan.npz" in files and calls == []
+    f = d / "plan.npz"
+    os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 10**9))  # a copy's new time: hashed
+    assert "plan.npz" in plandir.stream_payload(d) and len(calls) == 1
+    data = bytearray(f.read_bytes())
+    st = f.stat()
+    data[len(data) // 2] ^= 0xFF
+    f.write_bytes(bytes(data))
+    os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns - 10**9))  # the recorded time restored
+    monkeypatch.setattr(plandir, "_sha256", real)
+    plandir._VERIFIED.clear()
+    packed = packed_arrays(pack_files(plandir.stream_payload(d)))
+    with pytest.raises(FileFormatError, match="SHA-256"):
+        StreamPlan.from_packed(*packed, "streamer-side")
