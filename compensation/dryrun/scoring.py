@@ -15,7 +15,7 @@ from ronaf.compensation.dryrun.lockstep import VariantRun
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.sim.world import true_stock
 from ronaf.models.jit import njit
-from ronaf.models.milling import HeightMap
+from ronaf.models.milling import HeightMap, bounds
 
 GRID_CELL = 0.25e-3  # m: the cells of a CentreGrid (a few burr centres deep along the path)
 _MAX_CELLS = 8_000_000  # a grid of more cells is made coarser
@@ -37,8 +37,8 @@ class CentreGrid(NamedTuple):
 def centre_grid(points: np.ndarray, size: float = GRID_CELL) -> CentreGrid:
     """The CentreGrid of ``points`` (n, 3; m)."""
     points = np.ascontiguousarray(points, float)
-    lo = points.min(axis=0)
-    span = points.max(axis=0) - lo
+    lo, hi = bounds(points)
+    span = hi - lo
     while np.prod(np.floor(span / size) + 1) > _MAX_CELLS:
         size *= 2.0
     dims = (np.floor(span / size) + 1).astype(np.int64)

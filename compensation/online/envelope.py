@@ -15,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ronaf.models.jit import njit, warms_up
+from ronaf.models.milling import bounds
 
 MAX_CELLS = 2_000_000  # the grid's cells at most: coarser cells over a large plan
 
@@ -37,7 +38,7 @@ class EnvelopeGrid(NamedTuple):
 def envelope_grid(p_I: np.ndarray, margin: float, window: int = 64) -> EnvelopeGrid:
     """The grid over the planned centres p_I (n, 3; m, I) for an envelope of ``margin`` (m)."""
     P = np.ascontiguousarray(p_I, float)
-    lo, hi = P.min(axis=0), P.max(axis=0)
+    lo, hi = bounds(P)
     ext = np.maximum(hi - lo, 1e-9)
     cell = max(float(margin), float(np.prod(ext + margin) / MAX_CELLS) ** (1.0 / 3.0), 1e-6)
     dims = np.floor(ext / cell).astype(np.int64) + 1

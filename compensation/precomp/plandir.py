@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Callable
 import numpy as np
 
 from ronaf.models.errors import FileFormatError
-from ronaf.models.io import atomic_write_bytes, atomic_write_text
+from ronaf.models.io import atomic_write_bytes, atomic_write_text, npz_arrays
 
 if TYPE_CHECKING:  # the writer's types; a reader (the streamer, ronaf stream) imports neither planner nor kernels
     from ronaf.compensation.precomp.precompensate import Compensated
@@ -237,7 +237,7 @@ class StreamPlan:
         if X_WI.shape != (4, 4) or not np.all(np.isfinite(X_WI)) or not dt > 0:
             raise FileFormatError(f"{path / 'plan.json'}: X_WI must be a finite 4x4 pose and dt > 0")
         return cls(
-            t=cols["t"], p_I=np.column_stack([cols[k] for k in "xyz"]),
+            t=np.array(cols["t"], float), p_I=np.column_stack([cols[k] for k in "xyz"]),
             p_cmd_I=np.column_stack([cols[k] for k in ("x_cmd", "y_cmd", "z_cmd")]),
             F_I=np.column_stack([cols[k] for k in ("fx", "fy", "fz")]),
             q=np.column_stack([qs[k] for k in q_names]), X_WI=X_WI, model=model, dt=dt,
@@ -342,14 +342,18 @@ def _arrays_if_intact(path: Path, meta: dict):
     return _npz_columns(data, path / ARRAYS)
 
 
-def _npz_columns(data: bytes, name: Path):
+def _npz_columns(data: bytes | memoryview, name: Path):
     """(plan columns, joint columns, joint names) from plan.npz's bytes; FileFormatError naming
     ``name`` where a column is missing or not a finite 1-D array."""
     try:
-        with np.load(io.BytesIO(data)) as z:
-            cols = {k: np.asarray(z[f"plan_{k}"], float) for k in _PLAN_COLUMNS}
-            q_names = tuple(sorted((k[7:] for k in z.files if k.startswith("joints_q")), key=lambda n: int(n[1:])))
-            qs = {k: np.asarray(z[f"joints_{k}"], float) for k in ("t",) + q_names}
+        try:
+            z = npz_arrays(data)  # views into the bytes (their SHA-256 checked by the caller)
+        except ValueError:
+            with np.load(io.BytesIO(data)) as f:  # e.g. written by np.savez_compressed
+                z = {k: f[k] for k in f.files}
+        cols = {k: np.asarray(z[f"plan_{k}"], float) for k in _PLAN_COLUMNS}  # read-only views: StreamPlan copies
+        q_names = tuple(sorted((k[7:] for k in z if k.startswith("joints_q")), key=lambda n: int(n[1:])))
+        qs = {k: np.asarray(z[f"joints_{k}"], float) for k in ("t",) + q_names}
     except (KeyError, ValueError, OSError, EOFError) as e:
         raise FileFormatError(f"{name}: {e}") from None
     for k, v in list(cols.items()) + list(qs.items()):

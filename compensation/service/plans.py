@@ -12,6 +12,7 @@ from pathlib import Path
 
 from ronaf.compensation.precomp.plandir import ARRAYS, PLAN_FILES, stream_payload
 from ronaf.models.errors import RonafValueError
+from ronaf.models.io import stored_members
 
 
 def pack_plan(plan_dir: str | Path, whole: bool = False) -> bytes:
@@ -51,7 +52,7 @@ def check_size(data: bytes, limit: int, what: str) -> None:
         raise RonafValueError(f"{what} of {len(data) / 2**20:.1f} MB is over the {limit / 2**20:.0f} MB limit")
 
 
-def packed_arrays(data: bytes) -> tuple[bytes, bytes] | None:
+def packed_arrays(data: bytes) -> tuple[bytes, bytes | memoryview] | None:
     """(plan.json, plan.npz) of a run request that carries its arrays, read in memory (nothing is
     written); None for a request of CSV files (``unpack_plan`` them); RonafValueError when it is over
     the size limits or not a zip."""
@@ -65,7 +66,11 @@ def packed_arrays(data: bytes) -> tuple[bytes, bytes] | None:
             if size > RUN_UNPACKED_MAX:
                 raise RonafValueError(f"run request unpacks to {size / 2**20:.0f} MB, over the "
                                       f"{RUN_UNPACKED_MAX / 2**20:.0f} MB limit")
-            return z.read("plan.json"), z.read(ARRAYS)
+            try:  # stored, as ronaf stream sends it: plan.npz as a view of the payload (its SHA-256 is checked)
+                members = stored_members(data)
+                return bytes(members["plan.json"]), members[ARRAYS]
+            except ValueError:
+                return z.read("plan.json"), z.read(ARRAYS)
     except zipfile.BadZipFile as e:
         raise RonafValueError("plan payload is not a zip of a plan directory") from e
 

@@ -174,3 +174,18 @@ def test_arrays_as_written_are_not_hashed_again_but_the_streamer_hashes_what_it_
     packed = packed_arrays(pack_files(plandir.stream_payload(d)))
     with pytest.raises(FileFormatError, match="SHA-256"):
         StreamPlan.from_packed(*packed, "streamer-side")
+
+
+def test_compressed_arrays_are_read_too(disc_plan_dir):
+    """plan.npz is read as views of its bytes where it is stored uncompressed (as ronaf plan writes
+    it); written by np.savez_compressed it is read by numpy instead: the same columns."""
+    from ronaf.compensation.precomp.plandir import _npz_columns
+
+    data = (disc_plan_dir / "plan.npz").read_bytes()
+    with np.load(io.BytesIO(data)) as z:
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **{k: z[k] for k in z.files})
+    a, b = _npz_columns(data, disc_plan_dir / "plan.npz"), _npz_columns(buf.getvalue(), disc_plan_dir / "plan.npz")
+    assert a[2] == b[2] and all(np.array_equal(a[0][k], b[0][k]) for k in a[0])
+    plan = StreamPlan.from_dir(disc_plan_dir)  # the plan's arrays are its own, not views of the file's bytes
+    assert all(getattr(plan, k).flags.writeable and getattr(plan, k).flags.owndata for k in ("t", "p_I", "p_cmd_I", "F_I", "q"))

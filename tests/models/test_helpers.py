@@ -1,4 +1,4 @@
-"""Pose helpers not covered by the kernels' tests."""
+"""Small helpers of the models: the angle of a rotation, the bounds of a point set."""
 
 import numpy as np
 import pytest
@@ -16,3 +16,12 @@ def test_rotation_angle_is_the_rotation_vector_s_length():
     assert rotation_angle(np.eye(3)) == 0.0
     assert rotation_angle(rot_z(np.pi)) == pytest.approx(np.pi)
     assert rotation_angle(rot_x(0.3) @ rot_x(-0.1)) == pytest.approx(0.2)
+
+
+def test_bounds_are_numpy_s_min_and_max():
+    from ronaf.models.milling import bounds
+
+    P = np.random.default_rng(4).normal(size=(1000, 3))
+    lo, hi = bounds(P)
+    np.testing.assert_array_equal(lo, P.min(axis=0))
+    np.testing.assert_array_equal(hi, P.max(axis=0))
