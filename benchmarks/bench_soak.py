@@ -3,7 +3,8 @@ again and again by `ronaf stream` for MINUTES (default 30), two CPU-bound proces
 
 Prints, over the whole soak and per stream: the streamer's deadline misses while a plan runs (a
 tick starting more than dt/2 late), the largest gap between setpoints at a receiver standing in for
-the robot controller (on SCHED_FIFO, as a controller's thread is) and how many gaps exceed 3 dt, and
+the robot controller (on SCHED_FIFO, as a controller's thread is), how many gaps exceed 3 dt and how many
+are of more than 3 cycles (the gap over dt rounded: three setpoints or more missing in a row), and
 the resident memory of `ronaf serve` and `ronaf sim` sampled every 10 s (its growth from the first
 minute to the end is what "flat" means here).
 
@@ -96,9 +97,11 @@ def main() -> int:
             gaps = np.diff(run[:, 0]) if len(run) > 1 else np.zeros(1)
             runs.append({"setpoints": len(run), "max_gap_ms": float(gaps.max() * 1e3),
                          "gaps_over_3dt": int((gaps > 3 * DT).sum()),
+                         "missed_3": int((np.rint(gaps / DT) > 3).sum()),  # three setpoints or more missing in a row
                          "outcome": outcome[-1] if outcome else f"rc {r.returncode}"})
             print(f"  stream {len(runs)}: {runs[-1]['setpoints']} setpoints running, max gap {runs[-1]['max_gap_ms']:.1f} ms, "
-                  f"{runs[-1]['gaps_over_3dt']} gaps > 3 dt; {runs[-1]['outcome']}", flush=True)
+                  f"{runs[-1]['gaps_over_3dt']} gaps > 3 dt, {runs[-1]['missed_3']} of more than 3 cycles; "
+                  f"{runs[-1]['outcome']}", flush=True)
         stop.set()
         for h in hogs:
             h.kill()
@@ -119,7 +122,8 @@ def main() -> int:
           f"lateness p50 {stats['run_late_p50_us']:.0f} us, p99 {stats['run_late_p99_us']:.0f} us, max "
           f"{stats['run_late_max_us'] / 1e3:.1f} ms")
     print(f"setpoints at the receiver: max gap {max(r['max_gap_ms'] for r in runs):.1f} ms, "
-          f"{sum(r['gaps_over_3dt'] for r in runs)} gaps > 3 dt over {sum(r['setpoints'] for r in runs)} setpoints")
+          f"{sum(r['gaps_over_3dt'] for r in runs)} gaps > 3 dt, {sum(r['missed_3'] for r in runs)} of more than 3 "
+          f"cycles (three setpoints or more missing) over {sum(r['setpoints'] for r in runs)} setpoints")
     print(f"memory (MB) serve {first[1]:.1f} at {first[0]:.0f} s -> {last[1]:.1f} at {last[0]:.0f} s (max "
           f"{mem[:, 1].max():.1f}); "
           f"sim {first[2]:.1f} -> {last[2]:.1f} (max {mem[:, 2].max():.1f})")

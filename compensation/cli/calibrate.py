@@ -73,16 +73,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def _assemble(args: argparse.Namespace) -> int:
     from ronaf.compensation.calibration.collect import assemble
-    from ronaf.models.errors import FileFormatError
 
-    docs = {}
-    for f in args.files:
-        try:
-            docs[f] = json.loads(Path(f).read_text())
-        except FileNotFoundError:
-            raise FileFormatError(f"file not found: {f}") from None
-        except json.JSONDecodeError as e:
-            raise FileFormatError(f"{f}: not valid JSON ({e})") from None
+    docs = {f: _read_json(Path(f)) for f in args.files}
     out = assemble(docs)
     for name, src in out["sources"].items():
         print(f"{name:15s} from {src}")
@@ -95,17 +87,24 @@ def _assemble(args: argparse.Namespace) -> int:
     return 0
 
 
+def _read_json(path: Path):
+    """A calibration step's JSON output; FileFormatError naming the file where it is missing or not JSON."""
+    from ronaf.models.errors import FileFormatError
+
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileFormatError(f"file not found: {path}") from None
+    except json.JSONDecodeError as e:
+        raise FileFormatError(f"{path}: not valid JSON ({e})") from None
+
+
 def _pose_entry(path: Path, name: str) -> np.ndarray:
     """The pose ``name`` (e.g. "X_WO") of a registration's JSON, checked; a clear error otherwise."""
     from ronaf.models.errors import FileFormatError
     from ronaf.models.poses import check_pose
 
-    try:
-        doc = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise FileFormatError(f"file not found: {path}") from None
-    except json.JSONDecodeError as e:
-        raise FileFormatError(f"{path}: not valid JSON ({e})") from None
+    doc = _read_json(path)
     if not isinstance(doc, dict) or name not in doc:
         held = ", ".join(k for k in doc if k.startswith("X_")) if isinstance(doc, dict) else "no pose"
         raise FileFormatError(f"{path}: expected {name} (as ronaf register writes it), it holds {held or 'no pose'}")
