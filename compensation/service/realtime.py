@@ -117,7 +117,20 @@ def leave_realtime(settings: RealtimeSettings) -> None:
 
 
 def collect_between_runs() -> None:
-    """A full collection, then everything that survives is frozen out of later scans: for the
-    pause between two plans, never inside a run."""
+    """A full collection, then everything that survives is frozen out of later scans, and the memory
+    freed handed back to the OS (``release_free_memory``): for the pause between two plans, never
+    inside a run."""
     gc.collect()
     gc.freeze()
+    release_free_memory()
+
+
+def release_free_memory() -> None:
+    """Hand the C heap's free memory back to the OS (glibc's malloc_trim; nothing elsewhere): the
+    arrays of the plan before, freed, would otherwise stay in the process's resident size, which
+    grows with every plan loaded until the heap's fragments happen to fit the next one."""
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        libc.malloc_trim(0)
+    except (OSError, AttributeError, TypeError):
+        pass

@@ -349,9 +349,8 @@ class Streamer:
             self.on_load(plan)
         # the plan and the corrector live for the whole run: move them out of the cyclic collector's
         # reach, so its full scans during the run stay short (the plan before is freed by its
-        # reference count, frozen or not: it is in no cycle)
-        gc.collect()
-        gc.freeze()
+        # reference count, frozen or not: it is in no cycle); its memory is handed back to the OS
+        collect_between_runs()
 
     # --- one cycle
     def sensor_now(self) -> float | None:
