@@ -197,7 +197,7 @@ def njit(**options):
         if not _cache.get("warned"):
             _cache["warned"] = True
             warnings.warn("ronaf: no writable cache directory for the compiled kernels (set NUMBA_CACHE_DIR); "
-                          "each process compiles them, about a minute", RuntimeWarning, stacklevel=2)
+                          "each process compiles them, a few minutes on 2 cores", RuntimeWarning, stacklevel=2)
         return _numba_njit(**{**options, "cache": False})(fn)
     return decorate
 
@@ -222,7 +222,7 @@ def warm_up() -> None:
 
 def cached(modules: tuple[str, ...], log: Callable[[str], None] | None = None) -> None:
     """Make sure the kernels of ``modules`` (imported here) are in the cache before several processes
-    need them: compiled once in this process where they are not (about a minute, said through
+    need them: compiled once in this process where they are not (a few minutes on 2 cores, said through
     ``log``), instead of in each process at the same time. A marker in the cache directory says they
     are."""
     import importlib
@@ -232,7 +232,7 @@ def cached(modules: tuple[str, ...], log: Callable[[str], None] | None = None) -
     if marker is not None and marker.exists():
         return
     if log is not None:
-        log("compiling the kernels for this version of ronaf (once, about a minute) ...")
+        log("compiling the kernels for this version of ronaf (once, a few minutes on 2 cores) ...")
     for m in modules:
         importlib.import_module(m)
     warm_up()
