@@ -3,9 +3,9 @@
     python benchmarks/navigation_seeds.py [--seeds 5] [--dummy] [--out DIR]
 
 Runs ``ronaf dry-run --variants full`` with the breakthrough detector on, on the test bed
-(examples/small_bed.stl: 8 mm across, 1 mm deep) without a thin spot, and with a thin spot under its centre whose inner
-surface lies 0.4 mm
-above the planned floor, with the detector on and off; with ``--dummy`` also the whole dummy bed
+(examples/small_bed.stl: 8 mm across, 1 mm deep) without a thin spot, and with a thin spot under its
+centre whose inner surface lies 0.4 mm above the planned floor, with the detector on and off; with
+``--dummy`` also the whole dummy bed
 (4 mm deep, through the diploe) without a thin spot. Prints the median and the worst over the
 seeds of the map's error, the breakthrough figures and the false alarms.
 """

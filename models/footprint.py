@@ -249,6 +249,19 @@ def shadowed(a: int, b: int, x0: float, y0: float, res: float, px: float, py: fl
 
 
 @njit(cache=True, inline="always")
+def drop_shadowed(live: np.ndarray, a: int, b0: int, b1: int, x0: float, y0: float, res: float, px: float, py: float,
+                  pz: float, qx: float, qy: float, qz: float, r: float) -> bool:
+    """Mark the live blocks b0..b1 of block row a that lie in the shadow of the ball before
+    (``shadowed``) as not live; whether any is still live."""
+    any_live = False
+    for b in range(b0, b1):
+        if live[b - b0] and shadowed(a, b, x0, y0, res, px, py, pz, qx, qy, qz, r):
+            live[b - b0] = False
+        any_live = any_live or live[b - b0]
+    return any_live
+
+
+@njit(cache=True, inline="always")
 def tile_runs(j0: int, j1: int, live: np.ndarray, b0: int, runs: np.ndarray) -> int:
     """The runs [runs[k, 0], runs[k, 1]) of cells j0..j1 of a row that lie in live blocks; how many."""
     n, j = 0, j0
@@ -289,14 +302,8 @@ def tiled_removal(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarra
     for a in range(i0 >> TILE_SHIFT, ((i1 - 1) >> TILE_SHIFT) + 1):
         if not live_tiles(tm, a, b0, b1, x0, y0, res, cx, cx, cy, cy, cz, r2, live):
             continue
-        if after:
-            any_live = False
-            for b in range(b0, b1):
-                if live[b - b0] and shadowed(a, b, x0, y0, res, px, py, pz, cx, cy, cz, r):
-                    live[b - b0] = False
-                any_live = any_live or live[b - b0]
-            if not any_live:
-                continue
+        if after and not drop_shadowed(live, a, b0, b1, x0, y0, res, px, py, pz, cx, cy, cz, r):
+            continue
         for i in range(max(i0, a << TILE_SHIFT), min(i1, (a + 1) << TILE_SHIFT)):
             x = x0 + res * i - cx
             w2 = r2 - x * x
@@ -425,12 +432,8 @@ def ball_path_lower(h: np.ndarray, x0: float, y0: float, res: float, centres: np
     (``tiled_lower``)."""
     tm = tile_max(h)
     for k in range(centres.shape[0]):
-        c = centres[k]
-        if k == 0:
-            tiled_lower(h, tm, x0, y0, res, c[0], c[1], c[2], r)
-        else:
-            p = centres[k - 1]
-            tiled_lower(h, tm, x0, y0, res, c[0], c[1], c[2], r, p[0], p[1], p[2], True)
+        c, p = centres[k], centres[max(k - 1, 0)]
+        tiled_lower(h, tm, x0, y0, res, c[0], c[1], c[2], r, p[0], p[1], p[2], k > 0)
 
 
 @warms_up

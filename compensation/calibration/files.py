@@ -79,11 +79,13 @@ def read_placement(path: str | Path) -> np.ndarray:
         how = (" (the implant in the patient reference's frame): compose X_WI with `ronaf calibrate place X_WO.json "
                f"{path.name} --reference POSES --out X_WI.json`") if "X_DI" in d else ""
         raise FileFormatError(f"{path.name}: a placement needs X_WI, the implant in the robot frame; it holds {held}{how}")
-    try:
-        if d is None:  # not JSON: 16 numbers
-            raise ValueError(path.name)
-        X = np.asarray(d["X_WI"] if isinstance(d, dict) else d, dtype=float)
-    except (KeyError, TypeError, ValueError):
+    X = None
+    if d is not None:
+        try:
+            X = np.asarray(d["X_WI"] if isinstance(d, dict) else d, dtype=float)
+        except (TypeError, ValueError):
+            X = None
+    if X is None:  # not JSON of a pose: 16 numbers
         try:
             X = np.array(text.replace(",", " ").split(), dtype=float)
         except ValueError as e:

@@ -113,8 +113,8 @@ def _pose_entry(path: Path, name: str) -> np.ndarray:
 
 def _place(args: argparse.Namespace) -> int:
     from ronaf.compensation.calibration.files import compose_placement, mean_pose, read_poses
+    from ronaf.compensation.cli.registration import pose_line
     from ronaf.models.errors import RonafValueError
-    from ronaf.models.poses import rotation_angle
 
     X_WO, X_DI = _pose_entry(args.X_WO, "X_WO"), _pose_entry(args.X_DI, "X_DI")
     poses = read_poses(args.reference, args.units)
@@ -124,9 +124,8 @@ def _place(args: argparse.Namespace) -> int:
         raise RonafValueError(f"{args.reference}: the reference's poses lie up to {spread * 1e3:.2f} mm from their mean "
                               f"(more than --max-spread {args.max_spread:g} mm): it moved while they were recorded")
     X_WI = compose_placement(X_WO, X_OD, X_DI)
-    ang = np.degrees(rotation_angle(X_WI[:3, :3]))
     print(f"reference       {len(poses)} poses, within {spread * 1e3:.3f} mm of their mean")
-    print("X_WI            translation " + " ".join(f"{v * 1e3:.3f}" for v in X_WI[:3, 3]) + f" mm, rotation {ang:.3f} deg")
+    print(pose_line("X_WI", X_WI))
     out = {"X_WI": X_WI.tolist(), "X_OD": X_OD.tolist(), "units": "m",
            "sources": {"X_WO": str(args.X_WO), "X_DI": str(args.X_DI), "X_OD": str(args.reference)}}
     atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")

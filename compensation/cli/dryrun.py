@@ -128,11 +128,10 @@ def run(args: argparse.Namespace) -> int:
     if args.world is not None:
         sim["world"] = args.world
     worlds = [world_params(sim | {"seed": s}) for s in seeds]  # every seed's world checked before anything runs
-    pool = None
-    if not args.realtime and (args.jobs or os.cpu_count() or 1) > 1:  # the workers import while this process does
-        from ronaf.compensation.dryrun.pool import start_pool
+    from ronaf.compensation.dryrun.pool import start_pool, workers
 
-        pool = start_pool(args.jobs or os.cpu_count() or 1)
+    n = workers(args.realtime, args.jobs)
+    pool = start_pool(n) if n > 1 else None  # the workers import while this process does
     try:
         return _run(args, cfg, worlds, pool)
     finally:

@@ -14,6 +14,12 @@ from ronaf.models.poses import rotation_angle
 from ronaf.models.units import MM
 
 
+def pose_line(name: str, X: np.ndarray) -> str:
+    """A pose as the registration commands print it: its translation (mm) and rotation angle (deg)."""
+    t = " ".join(f"{v * 1e3:.3f}" for v in X[:3, 3])
+    return f"{name:<16}translation {t} mm, rotation {np.degrees(rotation_angle(X[:3, :3])):.3f} deg"
+
+
 def report_and_write(args, A: str, B: str, P_A: np.ndarray, P_B: np.ndarray, extra: dict | None = None,
                      confirm=None, target_B: np.ndarray | None = None, target: str | None = None) -> int:
     """Register P_B onto P_A (X_AB), print the FRE, the expected TRE and the verdict, and write the
@@ -22,9 +28,8 @@ def report_and_write(args, A: str, B: str, P_A: np.ndarray, P_B: np.ndarray, ext
     target_B = np.zeros(3) if target_B is None else target_B
     verdict = assess(reg, P_B, target_B, args.fle * MM, args.max_fre * MM, args.max_tre * MM)
     X_AB = reg.X_AB
-    ang = np.degrees(rotation_angle(X_AB[:3, :3]))
     print(f"points          {reg.n} pairs, frames {A} <- {B}")
-    print(f"X_{A}{B}           translation " + " ".join(f"{v * 1e3:.3f}" for v in X_AB[:3, 3]) + f" mm, rotation {ang:.3f} deg")
+    print(pose_line(f"X_{A}{B}", X_AB))
     print(f"FRE             {reg.fre * 1e3:.3f} mm RMS (largest residual {reg.residuals.max() * 1e3:.3f} mm)")
     print(f"expected TRE    {verdict.tre * 1e3:.3f} mm RMS at {target or f'the {B} origin'} (FLE {args.fle:g} mm)")
     print(f"verdict         {'GO' if verdict.go else 'NO-GO'}: {verdict.reason}")

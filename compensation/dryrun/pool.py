@@ -13,6 +13,12 @@ PRELOAD = ("ronaf.compensation.dryrun.runner",)  # what every stage of a dry run
 _PROGRESS = None  # in a worker: the run's shared progress array (one slot per running variant, 0..1)
 
 
+def workers(realtime: bool, jobs: int | None) -> int:
+    """The worker processes a dry run uses (1: none, everything in its own process): ``jobs``, else
+    one per core; wall-clock (``realtime``) variants run one at a time in the process itself."""
+    return 1 if realtime else max(1, jobs or os.cpu_count() or 1)
+
+
 def progress_array():
     """In a worker: the run's shared progress array (None elsewhere)."""
     return _PROGRESS

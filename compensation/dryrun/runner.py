@@ -4,20 +4,18 @@ and it is finished (the seed's metrics and report), each stage a function of ``d
 workers take the earliest seed's variants first, so the first results come soon; the first seed is
 calibrated here while a worker plans and times the path (which needs no calibration), the variants
 of the uncompensated plan stream while a worker pre-compensates the other, and each seed is
-finished here while the workers go on with the next. With one job everything runs in this process. A seed's results do not
-depend on how many
-processes ran it."""
+finished here while the workers go on with the next. With one job everything runs in this process. A
+seed's results do not depend on how many processes ran it."""
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ronaf.compensation.dryrun.pool import progress_array, start_pool
+from ronaf.compensation.dryrun.pool import progress_array, start_pool, workers
 from ronaf.compensation.dryrun.seed import (
     DryRunOptions,
     Prepared,
@@ -117,20 +115,15 @@ class _Seed:
     metrics: dict | None = None
 
 
-def jobs_of(opts: DryRunOptions) -> int:
-    """The worker processes a dry run uses (1: none, everything in this process)."""
-    return 1 if opts.realtime else max(1, opts.jobs or os.cpu_count() or 1)  # wall-clock variants: one at a time, here
-
-
 def run_seeds(opts: DryRunOptions, cfg: dict, worlds: list, stage: Path, bar, pool: tuple | None = None) -> list[dict]:
     """Every seed of ``worlds`` (one out directory each: ``stage`` itself for a single seed, else
-    stage/seed-N), its stages as tasks over ``jobs_of(opts)`` workers (``pool``: the workers and
+    stage/seed-N), its stages as tasks over ``dryrun.pool.workers`` processes (``pool``: the workers and
     their progress array from ``dryrun.pool.start_pool``, started already; shut down here); the
     metrics of each seed in order. ``bar``: a dryrun.progress.Progress over the variants' simulated
     seconds."""
     global _INLINE_PROGRESS
     names = sorted(streamed(opts.variants), key=COST_ORDER.index)  # the longest first: the last ones fill the cores
-    jobs = jobs_of(opts)
+    jobs = workers(opts.realtime, opts.jobs)
     one = len(worlds) == 1
     seeds = [_Seed(w, stage if one else stage / f"seed-{w.seed}", "" if one else f"seed {w.seed}: ") for w in worlds]
     slots = 2 * jobs
@@ -270,4 +263,4 @@ def check_variants(text: str) -> tuple[str, ...]:
     return check(text)
 
 
-__all__ = ["DryRunOptions", "run_seeds", "check_variants", "jobs_of", "ready"]
+__all__ = ["DryRunOptions", "run_seeds", "check_variants", "ready"]

@@ -164,9 +164,9 @@ def score(run: VariantRun, registered: Bed, true: Bed, r: float) -> dict:
     ``*_tracking_error_mm``, against the planned setpoint of the same cycle (the paper's Fig. 6
     measure: expected against corrected position, lag included); overcut of the milled surface
     beyond the planned bed (toward the dura). Cycles in which the plan is lifted (a retract, a region a
-    breakthrough excluded) do not count: the burr is not meant to be on the plan there. The plain names are the compensation
-    error (the plan
-    in the implant frame as the system registered it: ``registered``), ``anatomical_*`` the same
+    breakthrough excluded) do not count: the burr is not meant to be on the plan there. The plain
+    names are the compensation error (the plan in the implant frame as the system registered it:
+    ``registered``), ``anatomical_*`` the same
     against the bed where it truly belongs (``true``). Where the worst error and overcut are: in the
     plan's frame, mm."""
     cutting = run.actual_I[:, 2] - r < 0  # the burr in the bone, on the plan (not lifted over an excluded region)

@@ -219,9 +219,9 @@ def place_beds(prep: Prepared, world) -> tuple:
 def registration_budget(world, prep: Prepared, plan, r: float) -> dict:
     """The registration's error (mm) in the frame the tracker loop steers to (``registered_placement``):
     at the bed (the target of the calibration's TRE), its rms over the planned centres in the bone (as
-    far from the true path as the registration alone puts them), and what each estimate adds at the bed: the same with the
-    tool calibration, the patient
-    registration, or the tracker (its noise and volumetric error) swapped for the simulated truth,
+    far from the true path as the registration alone puts them), and what each estimate adds at the
+    bed: the same with the tool calibration, the patient registration, or the tracker (its noise and
+    volumetric error) swapped for the simulated truth,
     one at a time (the error with it, less the error without; negative where that estimate's error
     happens to cancel another's)."""
     from ronaf.compensation.dryrun.scoring import nearest_within
@@ -244,7 +244,8 @@ def registration_budget(world, prep: Prepared, plan, r: float) -> dict:
     c = c if len(c) else plan.p_I
     # over the bed as the anatomical error measures it: the distance of each planned centre, placed
     # where the registration puts it, from the planned path where it truly belongs
-    d = nearest_within(prep.beds[1].grid, c @ prep.X_IP[:3, :3].T + prep.X_IP[:3, 3], c)  # c: its own centre, unplaced
+    # each placed centre's own true position (a point of the true bed's grid) bounds the search
+    d = nearest_within(prep.beds[1].grid, c @ prep.X_IP[:3, :3].T + prep.X_IP[:3, 3], c)
     out = {"at_bed_mm": total, "rms_over_bed_mm": float(np.sqrt(np.mean(d**2)) / MM)}
     for name, (w, c) in swapped.items():
         out[name] = total - at_bed(registered_placement(w, c, prep.X_WI_true, plan, r))

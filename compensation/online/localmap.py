@@ -17,7 +17,16 @@ from pathlib import Path
 
 import numpy as np
 
-from ronaf.models.footprint import TILE_SHIFT, ball_cells, chord, live_tiles, shadowed, tile_max, tile_refresh, tile_runs
+from ronaf.models.footprint import (
+    TILE_SHIFT,
+    ball_cells,
+    chord,
+    drop_shadowed,
+    live_tiles,
+    tile_max,
+    tile_refresh,
+    tile_runs,
+)
 from ronaf.models.jit import njit, warms_up
 from ronaf.models.milling import HeightMap
 
@@ -168,14 +177,8 @@ def map_ball(h: np.ndarray, tm: np.ndarray, force: np.ndarray, index: np.ndarray
     for a in range(i0 >> TILE_SHIFT, ((i1 - 1) >> TILE_SHIFT) + 1):
         if not live_tiles(tm, a, b0, b1, x0, y0, res, cx, cx, cy, cy, cz, r2, live):
             continue
-        if after:
-            any_live = False
-            for b in range(b0, b1):
-                if live[b - b0] and shadowed(a, b, x0, y0, res, last[0], last[1], last[2], cx, cy, cz, r):
-                    live[b - b0] = False
-                any_live = any_live or live[b - b0]
-            if not any_live:
-                continue
+        if after and not drop_shadowed(live, a, b0, b1, x0, y0, res, last[0], last[1], last[2], cx, cy, cz, r):
+            continue
         for i in range(max(i0, a << TILE_SHIFT), min(i1, (a + 1) << TILE_SHIFT)):
             dx = x0 + res * i - cx
             w2 = r2 - dx * dx

@@ -92,9 +92,9 @@ def config_dtype(nq: int) -> np.dtype:
 
 def input_dtype(nq: int) -> np.dtype:
     """One cycle's inputs: the time (s, the sensors' clock), a control command (0 none, else
-    messages.Command or statemachine.OPERATOR_LOST, with the age of the operator's heartbeat, s), the newest F/T sample, robot
-    state and frame of each tracked body
-    (``BODIES``; quat w, x, y, z), each with ``has_*`` False where there is none."""
+    messages.Command or statemachine.OPERATOR_LOST, with the age of the operator's heartbeat, s),
+    the newest F/T sample, robot state and frame of each tracked body (``BODIES``; quat w, x, y, z),
+    each with ``has_*`` False where there is none."""
     nb = len(BODIES)
     return np.dtype([
         ("now", "f8"), ("command", "i8"), ("operator_age", "f8"),

@@ -48,9 +48,9 @@ class SafetyLimits:
     process (a control message, a ROS 2 service) needs the operator's heartbeat (``ronaf stream``
     sends one every 0.1 s): none for this long -> feed hold, paused. Tracker older than ``tracker_stale_periods``
     of its period -> tracker correction off (an occlusion); with the tracker correction on, no frame
-    of any body for ``tracker_silent_cycles`` periods (the tracker itself gone) -> feed hold, paused. ``max_correction`` (m)
-    beyond -> stop; the correction
-    changes at most ``max_correction_rate`` (m/s). ``envelope_margin`` (m): the expected burr centre
+    of any body for ``tracker_silent_cycles`` periods (the tracker itself gone) -> feed hold,
+    paused. ``max_correction`` (m) beyond -> stop; the correction changes at most
+    ``max_correction_rate`` (m/s). ``envelope_margin`` (m): the expected burr centre
     must stay within it of a planned burr centre. |F| above ``force_limit`` (N) -> feed hold, then
     retract ``retract_distance`` (m) along the tool axis at ``retract_speed`` (m/s). F/T samples above
     ``ft_range`` (N) or changing faster than ``max_force_rate`` (N/s) are rejected. DRB moved by more

@@ -350,10 +350,8 @@ def milling_force(m, h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.nda
 def milling_moved(m, h: np.ndarray, tm: np.ndarray, x0: float, y0: float, res: float, X_WI: np.ndarray, p_W: np.ndarray) -> None:
     """Cut the stock where the burr centre really was (W, m) this period."""
     p = _to_I(X_WI, p_W)
-    if m.cut_at_p:  # the last cut was at p_act: its shadow is not visited (the same surface)
-        tiled_lower(h, tm, x0, y0, res, p[0], p[1], p[2], m.tool_radius, m.p_act[0], m.p_act[1], m.p_act[2], True)
-    else:
-        tiled_lower(h, tm, x0, y0, res, p[0], p[1], p[2], m.tool_radius)
+    # where the last cut was at p_act, its shadow is not visited (the same surface)
+    tiled_lower(h, tm, x0, y0, res, p[0], p[1], p[2], m.tool_radius, m.p_act[0], m.p_act[1], m.p_act[2], bool(m.cut_at_p))
     m.p_act[:] = p
     m.has_p = True
     m.cut_at_p = True

@@ -44,9 +44,9 @@ class SimNode:
     publishes only the newest of the period's F/T samples (the sensor samples at 1 kHz, four per
     4 ms period): the streamer takes the newest sample each cycle and nothing else, so its inputs are
     the same, with three messages fewer per period (the dry run's lockstep uses it). ``wire``: the
-    profile it speaks (``tracker_enabled(t)`` likewise the tracker; ronaf's own by default; on ros2 it is a ROS 2 node playing
-    the robot, the F/T
-    and the tracker on their topics). ``wall_clock``: stamps on the wall clock (default on the ros2
+    profile it speaks (``tracker_enabled(t)`` likewise the tracker; ronaf's own by default; on ros2
+    it is a ROS 2 node playing the robot, the F/T and the tracker on their topics). ``wall_clock``:
+    stamps on the wall clock (default on the ros2
     profile), so the cell's robot can run beside real sensors' drivers; ``sensors``: which of the
     cell's robot, ft and tracker it publishes. ``hold_cycles``: the robot's command watchdog
     (``RobotGuard``): it holds position after that many periods without a setpoint and takes
