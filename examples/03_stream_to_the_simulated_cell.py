@@ -6,8 +6,12 @@ prints each change of state.
 
     python examples/03_stream_to_the_simulated_cell.py [OUT_DIR]   # default ./example-stream
 
-OUT_DIR gets disc.stl, the plan directory plan/ and the recording run.mcap (04 reads it)."""
+OUT_DIR gets disc.stl, the plan directory plan/ and the recording run.mcap (04 reads it). On a
+machine busy with other work, ``--config FILE`` gives ``ronaf serve`` a config (e.g. a ``[safety]``
+table with longer input timeouts, docs/CONFIG.md) and ``--hold-cycles N`` the simulated robot's
+watchdog (``ronaf sim --hold-cycles``)."""
 
+import argparse
 import socket
 import subprocess
 import sys
@@ -40,7 +44,7 @@ def wait_for(log: Path, text: str, timeout: float = 120.0) -> None:
     raise SystemExit(f"{log} never said {text!r}:\n{log.read_text() if log.exists() else ''}")
 
 
-def main(out: Path) -> int:
+def main(out: Path, config: Path | None = None, hold_cycles: int = 3) -> int:
     out.mkdir(parents=True, exist_ok=True)
     disc = trimesh.creation.cylinder(radius=2.5, height=0.3)  # mm
     disc.apply_translation([0.0, 0.0, -0.15])  # its top at z = 0, the bone surface
@@ -51,10 +55,11 @@ def main(out: Path) -> int:
     ep = f"tcp/127.0.0.1:{free_port()}"
     logs = {n: out / f"{n}.log" for n in ("serve", "sim")}
     files = {n: open(f, "w") for n, f in logs.items()}  # noqa: SIM115 - closed below
-    procs = [subprocess.Popen(RONAF + ["serve", "--listen", ep, "--record", str(out / "run.mcap"), "--duration", "120"],
-                              stderr=files["serve"], text=True),
-             subprocess.Popen(RONAF + ["sim", "--connect", ep, "--plan", str(out / "plan"), "--duration", "120"],
-                              stderr=files["sim"], text=True)]
+    serve_config = ["--config", str(config)] if config is not None else []
+    procs = [subprocess.Popen(RONAF + ["serve", "--listen", ep, "--record", str(out / "run.mcap"), "--duration", "120",
+                                       *serve_config], stderr=files["serve"], text=True),
+             subprocess.Popen(RONAF + ["sim", "--connect", ep, "--plan", str(out / "plan"), "--duration", "120",
+                                       "--hold-cycles", str(hold_cycles)], stderr=files["sim"], text=True)]
     session = zenoh.open(make_config(connect=[ep]))
     last = [None]
 
@@ -84,4 +89,9 @@ def main(out: Path) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main(Path(sys.argv[1]) if len(sys.argv) > 1 else Path("example-stream")))
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("out", nargs="?", type=Path, default=Path("example-stream"), help="output directory")
+    ap.add_argument("--config", type=Path, default=None, help="a config file for ronaf serve")
+    ap.add_argument("--hold-cycles", type=int, default=3, help="the simulated robot's watchdog (default 3)")
+    a = ap.parse_args()
+    sys.exit(main(a.out, a.config, a.hold_cycles))

@@ -57,7 +57,11 @@ def test_03_streams_to_the_simulated_cell_and_04_reads_its_recording(tmp_path):
     holds it: the simulated robot follows its setpoints (a stiff servo: well within a tenth of a
     degree) and the F/T force met is that of milling a shallow disc (above 1 N, below the 35 N
     limit)."""
-    out = run("03_stream_to_the_simulated_cell.py", str(tmp_path))
+    from tests.compensation.service.conftest import BUSY_SIM, busy_config
+
+    # the process tests' settings for a machine shared with other tests (their own limits are tested there)
+    out = run("03_stream_to_the_simulated_cell.py", str(tmp_path), "--config", str(busy_config(tmp_path / "busy.toml")),
+              *BUSY_SIM)
     assert "status: running" in out and "status: finished" in out, out
     assert (tmp_path / "plan" / "plan.npz").is_file()
     rec = run("04_read_a_recording.py", str(tmp_path / "run.mcap"))
