@@ -8,8 +8,9 @@ prints each change of state.
 
 OUT_DIR gets disc.stl, the plan directory plan/ and the recording run.mcap (04 reads it). On a
 machine busy with other work, ``--config FILE`` gives ``ronaf serve`` a config (e.g. a ``[safety]``
-table with longer input timeouts, docs/CONFIG.md) and ``--hold-cycles N`` the simulated robot's
-watchdog (``ronaf sim --hold-cycles``)."""
+table with longer input timeouts, docs/CONFIG.md), ``--hold-cycles N`` the simulated robot's
+watchdog (``ronaf sim --hold-cycles``) and ``--no-realtime`` runs both without real-time priority
+(so that they do not take the cores from other real-time work)."""
 
 import argparse
 import socket
@@ -44,7 +45,7 @@ def wait_for(log: Path, text: str, timeout: float = 120.0) -> None:
     raise SystemExit(f"{log} never said {text!r}:\n{log.read_text() if log.exists() else ''}")
 
 
-def main(out: Path, config: Path | None = None, hold_cycles: int = 3) -> int:
+def main(out: Path, config: Path | None = None, hold_cycles: int = 3, realtime: bool = True) -> int:
     out.mkdir(parents=True, exist_ok=True)
     disc = trimesh.creation.cylinder(radius=2.5, height=0.3)  # mm
     disc.apply_translation([0.0, 0.0, -0.15])  # its top at z = 0, the bone surface
@@ -56,10 +57,11 @@ def main(out: Path, config: Path | None = None, hold_cycles: int = 3) -> int:
     logs = {n: out / f"{n}.log" for n in ("serve", "sim")}
     files = {n: open(f, "w") for n, f in logs.items()}  # noqa: SIM115 - closed below
     serve_config = ["--config", str(config)] if config is not None else []
+    rt = [] if realtime else ["--no-realtime"]
     procs = [subprocess.Popen(RONAF + ["serve", "--listen", ep, "--record", str(out / "run.mcap"), "--duration", "120",
-                                       *serve_config], stderr=files["serve"], text=True),
+                                       *serve_config, *rt], stderr=files["serve"], text=True),
              subprocess.Popen(RONAF + ["sim", "--connect", ep, "--plan", str(out / "plan"), "--duration", "120",
-                                       "--hold-cycles", str(hold_cycles)], stderr=files["sim"], text=True)]
+                                       "--hold-cycles", str(hold_cycles), *rt], stderr=files["sim"], text=True)]
     session = zenoh.open(make_config(connect=[ep]))
     last = [None]
 
@@ -93,5 +95,6 @@ if __name__ == "__main__":
     ap.add_argument("out", nargs="?", type=Path, default=Path("example-stream"), help="output directory")
     ap.add_argument("--config", type=Path, default=None, help="a config file for ronaf serve")
     ap.add_argument("--hold-cycles", type=int, default=3, help="the simulated robot's watchdog (default 3)")
+    ap.add_argument("--no-realtime", action="store_true", help="serve and sim without real-time priority")
     a = ap.parse_args()
-    sys.exit(main(a.out, a.config, a.hold_cycles))
+    sys.exit(main(a.out, a.config, a.hold_cycles, not a.no_realtime))

@@ -59,9 +59,11 @@ def test_03_streams_to_the_simulated_cell_and_04_reads_its_recording(tmp_path):
     limit)."""
     from tests.compensation.service.conftest import BUSY_SIM, busy_config
 
-    # the process tests' settings for a machine shared with other tests (their own limits are tested there)
-    out = run("03_stream_to_the_simulated_cell.py", str(tmp_path), "--config", str(busy_config(tmp_path / "busy.toml")),
-              *BUSY_SIM)
+    # on a machine shared with other tests (the process tests among them): no real-time priority, so it
+    # takes no core from theirs, and the input limits of a starved cell (those limits: test_faults.py)
+    config = busy_config(tmp_path / "busy.toml")
+    config.write_text(config.read_text() + "ft_stop_cycles = 250\n")
+    out = run("03_stream_to_the_simulated_cell.py", str(tmp_path), "--config", str(config), *BUSY_SIM, "--no-realtime")
     assert "status: running" in out and "status: finished" in out, out
     assert (tmp_path / "plan" / "plan.npz").is_file()
     rec = run("04_read_a_recording.py", str(tmp_path / "run.mcap"))
