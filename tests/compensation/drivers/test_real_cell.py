@@ -146,6 +146,20 @@ def calibration_files(d: Path, plan: StreamPlan) -> Path:
     return d / "calibration.json"
 
 
+STALE = {Reason.FT_STALE_FEED_HOLD, Reason.ROBOT_STALE, Reason.OPERATOR_LOST, Reason.TRACKER_SILENT}
+
+
+def over_range_hold(status) -> bool:
+    """The sensor's error held the feed (the F/T samples rejected as over-range)."""
+    return any(s.state == State.FEED_HOLD and s.reason == Reason.FT_STALE_FEED_HOLD and "over-range" in s.text for s in status)
+
+
+def stale_pause(status) -> bool:
+    """The run's last change of state (a status with a reason) paused it for a stale input."""
+    changes = [s for s in status if s.reason != Reason.NONE]
+    return bool(changes) and changes[-1].state == State.PAUSED and changes[-1].reason in STALE
+
+
 @pytest.mark.slow
 def test_the_real_cell_on_loopback(plans, tmp_path):
     plan = StreamPlan.from_dir(plans / "short")
@@ -193,6 +207,12 @@ def test_the_real_cell_on_loopback(plans, tmp_path):
         time.sleep(1.0)
         netft.status = 0x80010000  # the sensor reports an error: every sample over-range from here on
         _, err = stream.communicate(timeout=60)
+        for _ in range(3):  # a starved machine may pause the run first (a stale input, as it must): resumed, as an operator would
+            if over_range_hold(status) or not stale_pause(status):
+                break
+            stream = subprocess.run(CLI + ["stream", "--resume", "--connect", ep, "--timeout", "30"], cwd=ROOT, env=ENV,
+                                    capture_output=True, text=True, timeout=60)
+            err = stream.stderr
     finally:
         end_processes(*procs, timeout=30)
         for f in logs:
@@ -207,8 +227,7 @@ def test_the_real_cell_on_loopback(plans, tmp_path):
             watcher.close()
     states = [s.state for s in status]
     assert State.RUNNING in states and State.FEED_HOLD in states, [s.text for s in status]
-    fh = next(s for s in status if s.state == State.FEED_HOLD)
-    assert fh.reason == Reason.FT_STALE_FEED_HOLD and "over-range" in fh.text, fh.text
+    assert over_range_hold(status), [s.text for s in status]
     assert any(s.reason == Reason.TRACKER_RECOVERED for s in status)  # PLUS's poses switched the tracker correction on
     assert "outcome: paused" in err
     # Slicer: the burr in the implant frame (mm) near the plan's start, commanded and estimated within a millimetre

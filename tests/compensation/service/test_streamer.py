@@ -86,7 +86,8 @@ class Cell:
         resumed = set()
 
         def check() -> bool:
-            last = self.status[-1] if self.status else None
+            changes = [s for s in self.status if s.reason != Reason.NONE]  # not a remark between cycles (a link's gap)
+            last = changes[-1] if changes else None
             if last is not None and last.state == State.PAUSED and last.reason in self.STALE and last.seq not in resumed:
                 resumed.add(last.seq)
                 self.b.put(key("ronaf", "control"), encode(Control(100 + len(resumed), 0.0, Command.RESUME)))
