@@ -131,6 +131,49 @@ class Draws:
         return self._blk[0][k], self._blk[1][k], self._blk[2][k]
 
 
+@dataclass(frozen=True)
+class ArmEffects:
+    """What the simulated arm does beyond a quasi-static compliance behind a dead-beat servo (SI;
+    all off by default). ``servo_bandwidth_hz``, ``servo_damping``: each joint's position loop
+    (0: dead-beat). ``mode_hz``, ``mode_damping``, ``mode_share``: one structural mode taking that
+    share of the arm's compliance. ``repeatability`` (m): the arm's random positioning error, three
+    standard deviations per axis (ISO 9283's +-RP), wandering with ``repeatability_tau`` (s).
+    ``marker_on_spindle``: the tool marker sits on the spindle body, not rigid with the burr;
+    ``shank_compliance`` (m/N) the shank's bending across its axis between spindle and ball,
+    ``holder_rot_compliance`` (rad/N) the holder's rotation under the force, about a pivot
+    ``shank_length`` (m) above the ball centre. ``thermal_growth`` (m): the arm's growth at the tool
+    as it warms, saturating with ``thermal_tau`` (s). ``head_compliance`` (m/N): the skull's motion
+    in its clamp under the force on it."""
+
+    servo_bandwidth_hz: float = 0.0
+    servo_damping: float = 0.7
+    mode_hz: float = 0.0
+    mode_damping: float = 0.05
+    mode_share: float = 0.0
+    repeatability: float = 0.0
+    repeatability_tau: float = 0.5
+    marker_on_spindle: bool = False
+    shank_compliance: float = 0.0
+    holder_rot_compliance: float = 0.0
+    shank_length: float = 0.04
+    thermal_growth: float = 0.0
+    thermal_tau: float = 1800.0
+    head_compliance: float = 0.0
+
+    def __post_init__(self) -> None:
+        for k in ("servo_bandwidth_hz", "mode_hz", "mode_share", "repeatability", "shank_compliance", "holder_rot_compliance",
+                  "thermal_growth", "head_compliance"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v >= 0):
+                raise RonafValueError(f"ArmEffects.{k} must be a finite number >= 0, got {v!r}")
+        for k in ("servo_damping", "mode_damping", "repeatability_tau", "shank_length", "thermal_tau"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and v > 0):
+                raise RonafValueError(f"ArmEffects.{k} must be > 0, got {v!r}")
+        if self.mode_share >= 1 or (self.mode_share > 0) != (self.mode_hz > 0):
+            raise RonafValueError("ArmEffects: mode_share must be below 1, and a mode needs both mode_hz > 0 and mode_share > 0")
+
+
 @dataclass
 class SimCell:
     """The simulated cell. ``robot`` is the nominal arm the controller and the encoders know;
@@ -153,18 +196,37 @@ class SimCell:
     drift: Callable[[float], np.ndarray] | None = None
     servo_delay_cycles: int = 1
     servo_gain: float = 1.0
+    effects: ArmEffects = field(default_factory=ArmEffects)
 
     def __post_init__(self) -> None:
         ss = np.random.SeedSequence(self.seed)
-        r_tr, r_ft = (np.random.default_rng(s) for s in ss.spawn(2))
-        self.servo = ServoController(self.dt, self.robot.v_max, self.servo_delay_cycles, self.servo_gain)
+        r_tr, r_ft, r_fx = (np.random.default_rng(s) for s in ss.spawn(3))
+        e = self.effects
+        self.servo = ServoController(self.dt, self.robot.v_max, self.servo_delay_cycles, self.servo_gain,
+                                     bandwidth_hz=e.servo_bandwidth_hz, damping=e.servo_damping)
         self.tracker = SimTracker(self.tracker_config, r_tr, bodies=BODIES)
         self.ft = SimFTSensor(self.ft_config, r_ft)
         self.n_ft = max(1, int(round(self.dt * self.ft_config.rate_hz)))
         self.draws = Draws(self.ft, self.tracker, self.n_ft, frames_per_cycle(self.tracker_config, self.dt))
         self._cell = np.zeros(1, CELL_DTYPE)
+        self._effects_into(self._cell[0], r_fx)
         self._out = np.zeros(1, out_dtype(self.robot.nq, self.n_ft))
         self._arm_for = None
+
+    def _effects_into(self, c, rng: np.random.Generator) -> None:
+        """The arm's effects into the cell's record; the thermal growth's direction (mostly
+        vertical) and the effects' generator drawn from ``rng``."""
+        e = self.effects
+        c["mode_w"], c["mode_zeta"], c["mode_share"] = 2 * np.pi * e.mode_hz, e.mode_damping, e.mode_share
+        c["rep_sd"], c["rep_tau"] = e.repeatability / 3.0, e.repeatability_tau
+        c["marker_spindle"], c["shank_c"], c["rot_c"], c["shank_len"] = (e.marker_on_spindle, e.shank_compliance,
+                                                                          e.holder_rot_compliance, e.shank_length)
+        d = rng.normal(size=3) * np.array([0.5, 0.5, 1.0])
+        c["th_amp"], c["th_tau"], c["th_dir"] = e.thermal_growth, e.thermal_tau, d / np.linalg.norm(d)
+        c["head_c"] = e.head_compliance
+        c["rng"] = np.uint64(rng.integers(2**63))
+        if e.repeatability > 0:  # the arm starts somewhere within its repeatability
+            c["rep_x"] = rng.normal(size=3) * (e.repeatability / 3.0)
 
     # the cell's records: what the compiled period reads (the placements are the fields' current values)
     def records(self) -> CellRecords:
@@ -297,7 +359,8 @@ class MillingForce:
     ``density`` grid, a cancellous layer below ``t_cort`` or the skull's ``inner`` surface with its
     inner table ``t_inner`` thick over soft tissue of relative density ``rho_soft`` is given) and the
     chip thickness its real speed, plus a wall-normal part ``k_radial`` f on side engagement
-    (``sim.contact._probes``). A quasi-static compliant arm couples all three to the force, and each
+    (``sim.contact._probes``; ``climb_ratio`` times larger on the climb side) and the edge's
+    ``ploughing`` force (N at full engagement, at any feed). A quasi-static compliant arm couples all three to the force, and each
     period is solved so that none of them feeds back within the period (sim.contact.milling_period,
     docs/MILLING.md): f follows df/dt = (v_arm - v(f, A)) / c along the direction u the burr really
     moves in relative to the bone, A is the extra stock a short probe step along u would remove, and
@@ -312,7 +375,8 @@ class MillingForce:
     def __init__(self, stock: HeightMap, X_DI: np.ndarray, model: CuttingForceModel, dt: float, probe: float = 0.1e-3,
                  v_creep: float = 0.05e-3, f_turn: float = 1.0, iterations: int = 8, k_radial: float = 0.0,
                  density: np.ndarray | None = None, t_cort: float = 1.5e-3, rho_canc: float = 1.0,
-                 inner: np.ndarray | None = None, t_inner: float = 1.0e-3, rho_soft: float = 0.02) -> None:
+                 inner: np.ndarray | None = None, t_inner: float = 1.0e-3, rho_soft: float = 0.02, climb_ratio: float = 1.0,
+                 ploughing: float = 0.0) -> None:
         if not (dt > 0 and probe > 0 and v_creep > 0 and iterations >= 1):
             raise RonafValueError("MillingForce: dt, probe and v_creep must be > 0, iterations >= 1")
         if density is not None and np.shape(density) != stock.h.shape:
@@ -329,7 +393,8 @@ class MillingForce:
         for k, v in (("k_c", m.k_c), ("v_ref", m.v_ref), ("exponent", m.exponent), ("k_axial", m.k_axial),
                      ("k_edge", m.k_edge), ("scale", model.scale), ("tool_radius", model.tool_radius), ("v_creep", v_creep),
                      ("k_radial", k_radial), ("layered", 1.0 if layered else 0.0), ("t_cort", t_cort), ("rho_canc", rho_canc),
-                     ("t_in", t_inner), ("rho_soft", rho_soft), ("dt", dt), ("probe", probe), ("f_turn", f_turn),
+                     ("t_in", t_inner), ("rho_soft", rho_soft), ("climb", climb_ratio), ("plough", ploughing),
+                     ("dt", dt), ("probe", probe), ("f_turn", f_turn),
                      ("iterations", iterations)):
             r[k] = v
         r["X_DI"] = np.asarray(X_DI, float)

@@ -26,7 +26,11 @@ class ContactMaterial(NamedTuple):
     1 in the outer cortical table down to ``t_cort`` (m) below the surface z = 0 and in the inner
     one ``t_in`` (m) thick over the inner surface (the grid ``zin`` the kernels are given),
     ``rho_canc`` in the diploe between them, times the local density grid ``rho``; ``rho_soft``
-    below the inner surface (0.0: every cell counts 1)."""
+    below the inner surface (0.0: every cell counts 1). ``climb``: the wall-normal force where the
+    bone is on the climb side of the feed over where it is on the conventional side (the spindle
+    turns clockwise seen from above the bone: the bone left of the feed is cut climbing);
+    ``plough`` (N): the edge's ploughing and rubbing force at full engagement, against the feed at
+    any feed while engaged, growing as the square root of the engagement (the edge in contact)."""
 
     k_c: float
     v_ref: float
@@ -42,6 +46,8 @@ class ContactMaterial(NamedTuple):
     rho_canc: float = 1.0
     t_in: float = 1.0e-3
     rho_soft: float = 1.0
+    climb: float = 1.0
+    plough: float = 0.0
 
 
 @njit(cache=True)
@@ -222,7 +228,7 @@ def _probes(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0:
     rv = np.zeros(3)
     a_l, a_r = max(left - here, 0.0), max(right - here, 0.0)
     if mat.k_radial > 0.0 and nl >= 0.1 and a_l + a_r > 1e-18:
-        k = -mat.k_radial * (a_l - a_r) / (a_l + a_r)
+        k = -mat.k_radial * (a_l - a_r) / (a_l + a_r) * (mat.climb if a_l > a_r else 1.0)
         for i in range(3):
             rv[i] = k * wl[i]
     return here, max(ahead - here, 0.0) / probe, rv
@@ -297,6 +303,9 @@ def milling_period_W(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.nda
     F = np.zeros(3)
     if A > 1e-12:
         d0, d1, d2 = (-u[0] + rv[0]) * f, (-u[1] + rv[1]) * f, (-u[2] + _axial_part(u, mat.k_axial) + rv[2]) * f
+        if mat.plough > 0.0:
+            fp = mat.plough * math.sqrt(min(A / (0.5 * math.pi * mat.tool_radius * mat.tool_radius), 1.0))
+            d0, d1, d2 = d0 - fp * u[0], d1 - fp * u[1], d2 - fp * u[2]
         for i in range(3):
             F[i] = X_WI[i, 0] * d0 + X_WI[i, 1] * d1 + X_WI[i, 2] * d2
     return F, n, u, f, A, settled

@@ -1,5 +1,7 @@
 """The simulated 6-axis force/torque sensor (a JR3 90M31A by default), compiled: the wrench in the
-sensor frame S with its bias and the bias's random walk, the spindle's vibration, white noise, range
+sensor frame S through the sensor's internal low-pass (a second-order Butterworth, as the JR3's
+selectable filters; none by default), with its bias, the bias's random walk and its thermal drift
+as the spindle warms up, the spindle's vibration (through the same filter), white noise, range
 clipping with an over-range flag, quantisation and a sample counter.
 
 Its randomness comes in as drawn numbers (``ft_sample``'s z and zv), so the same seed gives the same
@@ -33,6 +35,9 @@ class FTConfig:
     initial_bias: float = 0.0
     vibration_rms: float = 0.0  # spindle vibration seen by the sensor: RMS of its force vector (N)
     vibration_hz: float = 483.0  # at the spindle's rotation frequency (Hz); its phase wanders
+    filter_hz: float = 0.0  # the internal low-pass's cut-off (Hz; 0: none, the vibration aliases)
+    thermal_drift: float = 0.0  # the tare's drift as the spindle warms up, |F| it saturates at (N)
+    thermal_tau: float = 600.0  # its time constant (s)
 
     def __post_init__(self) -> None:
         if self.rate_hz < 1000.0:
@@ -41,6 +46,11 @@ class FTConfig:
             raise RonafValueError("F/T ranges and counts must be positive")
         if not (self.vibration_rms >= 0 and self.vibration_hz > 0):
             raise RonafValueError("F/T vibration_rms must be >= 0 N and vibration_hz > 0")
+        if not 0 <= self.filter_hz < 0.45 * self.rate_hz:
+            raise RonafValueError(f"F/T filter_hz must be 0 (none) or below {0.45 * self.rate_hz:g} Hz (0.45 of its rate), "
+                                  f"got {self.filter_hz}")
+        if not (self.thermal_drift >= 0 and self.thermal_tau > 0):
+            raise RonafValueError("F/T thermal_drift must be >= 0 N and thermal_tau > 0 s")
 
     @property
     def force_resolution(self) -> float:
@@ -56,10 +66,30 @@ FT_DTYPE = np.dtype([
     # vector (3, N) and frequency (Hz)
     ("noise_sd", "f8", (6,)), ("range", "f8", (6,)), ("res", "f8", (6,)), ("bias_walk", "f8"),
     ("vib_on", "u1"), ("vib_dir", "f8", (3,)), ("vib_hz", "f8"),
-    # state: the sample counter, the last sample's time, the bias (6), the vibration's phase (3)
+    # the low-pass (a biquad b, a at the sample rate; the vibration's gain and phase lag through the
+    # analogue filter), the thermal drift at saturation (6, N) and its time constant (s)
+    ("filt_on", "u1"), ("fb", "f8", (3,)), ("fa", "f8", (2,)), ("vib_gain", "f8"), ("vib_lag", "f8"),
+    ("th_amp", "f8", (6,)), ("th_tau", "f8"),
+    # state: the sample counter, the last sample's time, the bias (6), the vibration's phase (3), the
+    # filter's state (6 x 2)
     ("counter", "i8"), ("t_last", "f8"), ("has_last", "u1"), ("bias", "f8", (6,)), ("vib_phase", "f8", (3,)),
-    ("vib_t", "f8"),
+    ("vib_t", "f8"), ("fz", "f8", (6, 2)), ("filt_ready", "u1"),
 ], align=True)
+
+
+def butterworth2(fc: float, fs: float) -> tuple[np.ndarray, np.ndarray]:
+    """A second-order Butterworth low-pass of cut-off fc (Hz) at the sample rate fs (Hz), bilinear
+    with the cut-off prewarped: (b (3,), a (2,): a1, a2 of 1 + a1 z^-1 + a2 z^-2)."""
+    k = math.tan(math.pi * fc / fs)
+    n = 1.0 / (1.0 + math.sqrt(2.0) * k + k * k)
+    b0 = k * k * n
+    return np.array([b0, 2.0 * b0, b0]), np.array([2.0 * (k * k - 1.0) * n, (1.0 - math.sqrt(2.0) * k + k * k) * n])
+
+
+def butterworth2_response(fc: float, f: float) -> tuple[float, float]:
+    """The analogue second-order Butterworth's gain and phase lag (rad) at f (Hz)."""
+    x = f / fc
+    return 1.0 / math.sqrt(1.0 + x**4), math.atan2(math.sqrt(2.0) * x, 1.0 - x * x)
 
 
 def ft_record(config: FTConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.random.Generator | None]:
@@ -72,12 +102,20 @@ def ft_record(config: FTConfig, rng: np.random.Generator) -> tuple[np.ndarray, n
     r["res"] = [c.force_resolution] * 3 + [c.torque_resolution] * 3
     r["bias_walk"], r["vib_hz"] = c.bias_walk, c.vibration_hz
     r["bias"] = np.concatenate([np.full(3, c.initial_bias), np.zeros(3)])
+    r["vib_gain"], r["th_tau"] = 1.0, c.thermal_tau
+    if c.filter_hz > 0:
+        r["filt_on"] = True
+        r["fb"], r["fa"] = butterworth2(c.filter_hz, c.rate_hz)
+        r["vib_gain"], r["vib_lag"] = butterworth2_response(c.filter_hz, c.vibration_hz)
     vib = None
     if c.vibration_rms > 0:  # its own stream: without vibration the other draws stay as they were
         vib = np.random.default_rng(rng.integers(2**32))
         r["vib_on"], r["vib_phase"] = True, vib.uniform(0.0, 2 * np.pi, 3)
         d = vib.normal(size=3)
         r["vib_dir"] = d * (c.vibration_rms * math.sqrt(2.0) / np.linalg.norm(d))  # a sine's peak
+    if c.thermal_drift > 0:  # a direction of its own, mostly along the sensor's axis
+        d = np.random.default_rng(rng.integers(2**32)).normal(size=3) * np.array([0.4, 0.4, 1.0])
+        r["th_amp"] = np.concatenate([d * (c.thermal_drift / np.linalg.norm(d)), np.zeros(3)])
     return r, vib
 
 
@@ -112,14 +150,27 @@ def ft_sample(s, t: float, w: np.ndarray, z: np.ndarray, zv: np.ndarray):
     if s.vib_on:
         dt = max(t - s.vib_t, 0.0)
         s.vib_t = t
-        ph = 2.0 * np.pi * s.vib_hz * t
+        ph = 2.0 * np.pi * s.vib_hz * t - s.vib_lag
         for i in range(3):
             s.vib_phase[i] += 0.5 * math.sqrt(dt) * zv[i]
-            extra[i] = s.vib_dir[i] * math.sin(ph + s.vib_phase[i])
+            extra[i] = s.vib_gain * s.vib_dir[i] * math.sin(ph + s.vib_phase[i])
+    wf = w.copy()
+    if s.filt_on:  # transposed direct form II, started at rest at the first sample's wrench
+        if not s.filt_ready:
+            for i in range(6):
+                s.fz[i, 0] = w[i] * (1.0 - s.fb[0])
+                s.fz[i, 1] = w[i] * (s.fb[2] - s.fa[1])
+            s.filt_ready = True
+        for i in range(6):
+            y = s.fb[0] * w[i] + s.fz[i, 0]
+            s.fz[i, 0] = s.fb[1] * w[i] - s.fa[0] * y + s.fz[i, 1]
+            s.fz[i, 1] = s.fb[2] * w[i] - s.fa[1] * y
+            wf[i] = y
+    g = 1.0 - math.exp(-t / s.th_tau) if s.th_tau > 0.0 else 0.0
     out = np.empty(6)
     over = False
     for i in range(6):
-        m = w[i] + s.bias[i] + extra[i] + s.noise_sd[i] * z[3 + i]
+        m = wf[i] + s.bias[i] + g * s.th_amp[i] + extra[i] + s.noise_sd[i] * z[3 + i]
         if abs(m) > s.range[i]:
             over = True
             m = s.range[i] if m > 0 else -s.range[i]
@@ -166,4 +217,5 @@ def wrench_at_sensor(F_W: np.ndarray, X_WS: np.ndarray, p_WT: np.ndarray) -> np.
 @warms_up
 def _warm_up() -> None:
     SimFTSensor(FTConfig(vibration_rms=1.0)).sample(0.001, np.zeros(6))
+    SimFTSensor(FTConfig(vibration_rms=1.0, filter_hz=125.0, thermal_drift=0.3)).sample(0.001, np.zeros(6))
     wrench_at_sensor(np.zeros(3), np.eye(4), np.zeros(3))

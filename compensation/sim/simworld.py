@@ -33,8 +33,22 @@ _HARSH = dict(joint_offset_deg=0.03, link_length_mm=0.3, twist_deg=0.02, tool_of
               joint_spread=0.3, tool_coupling=0.5, tool_tilt_deg=10.0, backlash_urad=80.0, force_scale=1.35,
               axial_ratio=2.0, speed_exponent=0.8, radial_ratio=0.5, cortical_mm=1.0, cancellous_density=0.4,
               density_variation=0.2, ft_vibration_n=2.0, ft_bias_walk=0.05, tracker_noise_mm=0.1, tracker_abs_mm=0.35,
-              tracker_dropout=0.05, occlusions_per_min=6.0, occlusion_s=1.0, fle_mm=0.7)
+              tracker_dropout=0.05, occlusions_per_min=6.0, occlusion_s=1.0, fle_mm=0.7, marker_mount="spindle",
+              servo_bandwidth_hz=8.0, servo_damping=0.5, controller_delay_cycles=4, mode_hz=15.0, mode_damping=0.03,
+              mode_share=0.5, repeatability_mm=0.03, shank_compliance_um_per_n=17.0, tool_rot_compliance_urad_per_n=10.0,
+              runout_mm=0.03, burr_radius_error_mm=0.02, climb_ratio=1.5, ploughing_n=1.5, ft_filter_hz=0.0,
+              ft_thermal_drift_n=1.0, ft_thermal_tau_s=300.0, arm_thermal_um=150.0, arm_thermal_tau_s=900.0,
+              tracker_latency_ms=30.0, tracker_jitter_ms=3.0, tracker_orientation_mm=0.1, head_compliance_um_per_n=5.0)
 PRESETS: dict[str, dict] = {"ideal": _IDEAL, "realistic": {}, "harsh": _HARSH}
+# A real cell's dynamics at their realistic values (docs/SIMULATOR.md; examples/world_dynamics.toml
+# sets the same): not yet in the realistic preset, whose figures ronaf's estimators are judged by,
+# until they carry these effects; the harsh preset has them at the upper end.
+REALISTIC_DYNAMICS = dict(servo_bandwidth_hz=15.0, servo_damping=0.7, controller_delay_cycles=3, mode_hz=25.0, mode_damping=0.05,
+                          mode_share=0.3, repeatability_mm=0.02, arm_thermal_um=50.0, arm_thermal_tau_s=1800.0,
+                          marker_mount="spindle", shank_compliance_um_per_n=9.0, tool_rot_compliance_urad_per_n=4.0,
+                          runout_mm=0.01, burr_radius_error_mm=0.01, climb_ratio=1.2, ploughing_n=0.5, ft_filter_hz=125.0,
+                          ft_thermal_drift_n=0.3, ft_thermal_tau_s=600.0, tracker_latency_ms=15.0, tracker_jitter_ms=1.0,
+                          tracker_orientation_mm=0.05, head_compliance_um_per_n=2.0)
 
 
 @dataclass(frozen=True)
@@ -85,6 +99,32 @@ class WorldParams:
     # --- the patient
     drift_mm: float = 0.1  # the patient drifts this far along x ...
     drift_time_s: float = 60.0  # ... over this time
+    head_compliance_um_per_n: float = 0.0  # the skull's motion in its clamp under the force on it (seen by the DRB)
+    # --- the arm's dynamics
+    servo_bandwidth_hz: float = 0.0  # each joint's position loop, second order (0: dead-beat)
+    servo_damping: float = 0.7  # its damping ratio
+    controller_delay_cycles: int = 1  # cycles from a setpoint's arrival to the joint loop acting on it
+    mode_hz: float = 0.0  # one structural mode of arm and holder (0: none) ...
+    mode_damping: float = 0.05  # ... its damping ratio ...
+    mode_share: float = 0.0  # ... and its share of the arm's static compliance
+    repeatability_mm: float = 0.0  # the arm's random positioning error, +-3 sigma per axis (ISO 9283 RP)
+    arm_thermal_um: float = 0.0  # the arm's thermal growth at the tool as it warms, saturating ...
+    arm_thermal_tau_s: float = 1800.0  # ... with this time constant
+    # --- the tool and the cutter
+    marker_mount: str = "burr"  # where the tracked tool marker sits: "burr" (rigid with it) or "spindle"
+    shank_compliance_um_per_n: float = 0.0  # the shank's bending between spindle and ball, across its axis
+    tool_rot_compliance_urad_per_n: float = 0.0  # the holder's rotation under the force (tilts the shank)
+    runout_mm: float = 0.0  # the ball's runout: it sweeps a radius this much larger
+    burr_radius_error_mm: float = 0.0  # the ball's true radius minus the nominal (may be < 0: a worn burr)
+    climb_ratio: float = 1.0  # wall-normal force in climb over conventional milling
+    ploughing_n: float = 0.0  # the edge's ploughing force at full engagement, at any feed while engaged
+    # --- the sensors' dynamics
+    ft_filter_hz: float = 0.0  # the F/T's internal low-pass before sampling (0: none)
+    ft_thermal_drift_n: float = 0.0  # the F/T tare's drift as the spindle warms up, saturating ...
+    ft_thermal_tau_s: float = 600.0  # ... with this time constant
+    tracker_latency_ms: float = 15.0  # the tracker's latency ...
+    tracker_jitter_ms: float = 0.0  # ... its jitter (delivery and the stamps it gives)
+    tracker_orientation_mm: float = 0.0  # the tracker's error that follows a marker's angle to the cameras (at 45 deg)
 
     def __post_init__(self) -> None:
         if self.world not in PRESETS:
@@ -92,14 +132,28 @@ class WorldParams:
         object.__setattr__(self, "thin_spots", _thin_spots(self.thin_spots))
         for f in fields(self):
             v = getattr(self, f.name)
-            if f.name in ("world", "seed", "thin_spots"):
+            if f.name in ("world", "seed", "thin_spots", "marker_mount", "burr_radius_error_mm", "controller_delay_cycles"):
                 continue
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0:
                 raise RonafValueError(f"[sim] {f.name} must be a finite number >= 0, got {v!r}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise RonafValueError(f"[sim] seed must be an integer >= 0, got {self.seed!r}")
+        if self.marker_mount not in ("burr", "spindle"):
+            raise RonafValueError(f"[sim] marker_mount must be \"burr\" or \"spindle\", got {self.marker_mount!r}")
+        if not (isinstance(self.controller_delay_cycles, int) and 0 <= self.controller_delay_cycles <= 16):
+            raise RonafValueError("[sim] controller_delay_cycles must be a whole number 0..16, "
+                                  f"got {self.controller_delay_cycles!r}")
+        e = self.burr_radius_error_mm
+        if not (isinstance(e, (int, float)) and math.isfinite(e) and -1.0 < e < 1.0):
+            raise RonafValueError(f"[sim] burr_radius_error_mm must be a number between -1 and 1, got {e!r}")
+        if self.mode_share >= 1 or (self.mode_share > 0) != (self.mode_hz > 0):
+            raise RonafValueError("[sim] mode_share must be below 1, and a mode needs both mode_hz > 0 and mode_share > 0 "
+                                  "(mode_hz = 0 or mode_share = 0 together: no mode)")
+        if self.ft_filter_hz >= 450.0:
+            raise RonafValueError(f"[sim] ft_filter_hz must be below 450 Hz (the F/T samples at 1 kHz), got {self.ft_filter_hz}")
         for k in ("compliance_scale", "force_scale", "speed_exponent", "cancellous_density", "drift_time_s",
-                  "density_wavelength_mm", "ft_vibration_hz", "backlash_torque_nm", "skull_depth_mm"):
+                  "density_wavelength_mm", "ft_vibration_hz", "backlash_torque_nm", "skull_depth_mm", "servo_damping",
+                  "mode_damping", "arm_thermal_tau_s", "ft_thermal_tau_s", "climb_ratio"):
             if not getattr(self, k) > 0:
                 raise RonafValueError(f"[sim] {k} must be > 0, got {getattr(self, k)!r}")
         if self.speed_exponent > 1 or self.tool_coupling >= 1 or self.tracker_dropout >= 1 or self.density_variation >= 0.5:

@@ -1,12 +1,14 @@
 """The simulated optical tracker (NDI-like), compiled: poses of rigid bodies in the tracker frame O at
-a fixed frame rate, delivered after a latency, with noise, a smooth absolute error field over the
-volume, dropouts, line-of-sight occlusions and a frame counter.
+a fixed frame rate, delivered after a latency that jitters, stamped with a time that is off by the
+tracker's own jitter, with noise, a smooth absolute error field over the volume, an error that
+follows each marker's angle to the cameras, dropouts, line-of-sight occlusions and a frame counter.
 
 Bodies have slots (0, 1, ...: the simulated cell's tool, patient and base); each frame due draws
 from the numbers it is handed (per slot eight standard normals: a dropout and an occlusion draw,
 taken as uniforms through the normal's distribution function, three position and three rotation
 normals), all from one generator in one call, so the same seed gives the same run however many
-cycles are drawn and stepped at once."""
+cycles are drawn and stepped at once. The jitter's draws come from a generator of the record's own
+(``sim.noise``): a tracker without jitter draws the same numbers as before."""
 
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ronaf.compensation.sim.noise import normal, seed_state
 from ronaf.models.errors import RonafValueError
 from ronaf.models.jit import njit, warms_up
 
@@ -39,11 +42,13 @@ class TrackerConfig:
     occlusion_rate: float = 0.0  # line-of-sight interruptions of the occluded bodies per second
     occlusion_s: float = 0.5  # each one's length (s)
     occluded_bodies: tuple[str, ...] = ("tool",)  # the bodies a hand or the drape can hide
+    jitter: float = 0.0  # SD of the delivery's delay beyond the latency and of the stamp's error (s)
+    orientation_error: float = 0.0  # error of a marker turned 45 degrees from the line of sight (m)
 
     def __post_init__(self) -> None:
         if not 1.0 <= self.rate_hz <= 1000.0:
             raise RonafValueError(f"tracker rate must be 1..1000 Hz, got {self.rate_hz}")
-        for k in ("latency", "noise_rms", "rot_noise_rms", "absolute_error"):
+        for k in ("latency", "noise_rms", "rot_noise_rms", "absolute_error", "jitter", "orientation_error"):
             if getattr(self, k) < 0 or not np.isfinite(getattr(self, k)):
                 raise RonafValueError(f"tracker {k} must be finite and >= 0")
         if not 0 <= self.dropout < 1:
@@ -56,11 +61,13 @@ TRACKER_DTYPE = np.dtype([
     # settings
     ("period", "f8"), ("latency", "f8"), ("noise_sd", "f8"), ("rot_sd", "f8"), ("field_amp", "f8"),
     ("field_k", "f8", (3, 3)), ("field_phase", "f8", (3,)), ("dropout", "f8"), ("occ_p", "f8"), ("occ_s", "f8"),
-    ("occluded", "u1", (MAX_BODIES,)),
-    # state: the next frame's number and capture time, when each body's occlusion ends, the frames in flight
+    ("occluded", "u1", (MAX_BODIES,)), ("jitter", "f8"), ("orient_amp", "f8"),
+    # state: the next frame's number and capture time, when each body's occlusion ends, the frames in
+    # flight (their stamps and when each reaches the host), the jitter's generator
     ("frame", "i8"), ("next_t", "f8"), ("hidden_until", "f8", (MAX_BODIES,)), ("n_pending", "i8"),
-    ("p_frame", "i8", (MAX_PENDING,)), ("p_t", "f8", (MAX_PENDING,)), ("p_body", "i8", (MAX_PENDING,)),
-    ("p_visible", "u1", (MAX_PENDING,)), ("p_X", "f8", (MAX_PENDING, 4, 4)),
+    ("p_frame", "i8", (MAX_PENDING,)), ("p_t", "f8", (MAX_PENDING,)), ("p_due", "f8", (MAX_PENDING,)),
+    ("p_body", "i8", (MAX_PENDING,)), ("p_visible", "u1", (MAX_PENDING,)), ("p_X", "f8", (MAX_PENDING, 4, 4)),
+    ("rng", "u8", (1,)),
 ], align=True)
 
 
@@ -79,6 +86,9 @@ def tracker_record(config: TrackerConfig, rng: np.random.Generator, occluded: tu
     r["dropout"], r["occ_p"], r["occ_s"] = c.dropout, c.occlusion_rate / c.rate_hz, c.occlusion_s
     r["occluded"][0, :len(occluded)] = occluded
     r["hidden_until"] = -1.0
+    r["jitter"], r["orient_amp"] = c.jitter, c.orientation_error
+    if c.jitter > 0:
+        r["rng"] = seed_state(int(field_rng.integers(2**63)))
     return r
 
 
@@ -118,10 +128,27 @@ def field_error(s, p_O: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
+def orientation_error(s, X: np.ndarray) -> np.ndarray:
+    """The error (m) of a marker at the pose X (4x4, O) that follows its angle to the cameras (at the
+    origin of O): along the part of its normal (z of X) across the line of sight, ``orient_amp`` at
+    45 degrees (the fiducials' images foreshortened and their centroids biased toward the tilt)."""
+    e = np.zeros(3)
+    if s.orient_amp > 0.0:
+        d = math.sqrt(X[0, 3] ** 2 + X[1, 3] ** 2 + X[2, 3] ** 2)
+        if d > 1e-9:
+            v = -X[:3, 3] / d
+            nv = X[0, 2] * v[0] + X[1, 2] * v[1] + X[2, 2] * v[2]
+            for i in range(3):
+                e[i] = s.orient_amp * math.sqrt(2.0) * (X[i, 2] - nv * v[i])
+    return e
+
+
+@njit(cache=True)
 def measure_pose(s, X: np.ndarray, d: np.ndarray) -> np.ndarray:
     """One noisy measurement of the true pose X (4x4) from its draws d (DRAWS: position normals at
-    2:5, rotation normals at 5:8): the noise and the volume's absolute error at the body."""
-    dp = s.noise_sd * d[2:5] + field_error(s, X[:3, 3].copy())
+    2:5, rotation normals at 5:8): the noise, the volume's absolute error at the body and the error
+    of its angle to the cameras."""
+    dp = s.noise_sd * d[2:5] + field_error(s, X[:3, 3].copy()) + orientation_error(s, X)
     return noisy_pose(X, dp, s.rot_sd * d[5:8])
 
 
@@ -145,6 +172,10 @@ def tracker_step(s, t: float, poses: np.ndarray, n_bodies: int, draws: np.ndarra
     arrays the frames whose latency has passed by t, in capture order. Returns how many."""
     f = 0
     while t + 1e-12 >= s.next_t:
+        stamp, arrive = s.next_t, s.next_t + s.latency
+        if s.jitter > 0.0:  # the frame reaches the host late by a jitter, and its stamp is off by another
+            arrive += s.jitter * abs(normal(s.rng))
+            stamp = max(stamp + s.jitter * normal(s.rng), 0.0)  # a clock that never reads before its start
         for b in range(n_bodies):
             d = draws[f, b]
             visible = _uniform(d[0]) >= s.dropout
@@ -156,7 +187,7 @@ def tracker_step(s, t: float, poses: np.ndarray, n_bodies: int, draws: np.ndarra
                     visible = False
             n = s.n_pending
             if n < MAX_PENDING:
-                s.p_frame[n], s.p_t[n], s.p_body[n], s.p_visible[n] = s.frame, s.next_t, b, visible
+                s.p_frame[n], s.p_t[n], s.p_due[n], s.p_body[n], s.p_visible[n] = s.frame, stamp, arrive, b, visible
                 if visible:
                     s.p_X[n] = measure_pose(s, poses[b], d)
                 s.n_pending = n + 1
@@ -165,12 +196,13 @@ def tracker_step(s, t: float, poses: np.ndarray, n_bodies: int, draws: np.ndarra
         f = min(f + 1, draws.shape[0] - 1)
     m, keep = 0, 0
     for i in range(s.n_pending):
-        if s.p_t[i] + s.latency <= t + 1e-12 and m < out_frame.shape[0]:
+        if s.p_due[i] <= t + 1e-12 and m < out_frame.shape[0]:
             out_frame[m], out_t[m], out_body[m], out_visible[m] = s.p_frame[i], s.p_t[i], s.p_body[i], s.p_visible[i]
             out_X[m] = s.p_X[i]
             m += 1
         else:
             s.p_frame[keep], s.p_t[keep], s.p_body[keep], s.p_visible[keep] = s.p_frame[i], s.p_t[i], s.p_body[i], s.p_visible[i]
+            s.p_due[keep] = s.p_due[i]
             s.p_X[keep] = s.p_X[i]
             keep += 1
     s.n_pending = keep
@@ -254,5 +286,5 @@ def draw_tracker(rng: np.random.Generator, frames: int, bodies: int) -> np.ndarr
 
 @warms_up
 def _warm_up() -> None:
-    tr = SimTracker(TrackerConfig(absolute_error=1e-4))
-    tr.step(0.02, {"tool": np.eye(4)})
+    for cfg in (TrackerConfig(absolute_error=1e-4), TrackerConfig(jitter=1e-3, orientation_error=5e-5)):
+        SimTracker(cfg).step(0.02, {"tool": np.eye(4)})

@@ -9,7 +9,7 @@ import numpy as np
 
 from ronaf.compensation.precomp.plandir import StreamPlan
 from ronaf.compensation.sim.bone import density_grid, inner_surface_grid, true_material
-from ronaf.compensation.sim.cell import MillingForce, SimCell
+from ronaf.compensation.sim.cell import ArmEffects, MillingForce, SimCell
 from ronaf.compensation.sim.ftsensor import FTConfig
 from ronaf.compensation.sim.simworld import WorldParams, world_params
 from ronaf.compensation.sim.tracker import TrackerConfig
@@ -66,14 +66,32 @@ def make_cell(world: WorldParams, X_WI: np.ndarray, dt: float = 0.004, robot: Ro
     exact = world.joint_offset_deg == world.link_length_mm == world.twist_deg == world.tool_offset_mm == 0
     tracker = TrackerConfig(noise_rms=world.tracker_noise_mm * MM, absolute_error=world.tracker_abs_mm * MM,
                             dropout=world.tracker_dropout, occlusion_rate=world.occlusions_per_min / 60.0,
-                            occlusion_s=world.occlusion_s)
+                            occlusion_s=world.occlusion_s, latency=world.tracker_latency_ms * 1e-3,
+                            jitter=world.tracker_jitter_ms * 1e-3, orientation_error=world.tracker_orientation_mm * MM)
     ft = FTConfig(force_noise=world.ft_noise_n, bias_walk=world.ft_bias_walk, vibration_rms=world.ft_vibration_n,
-                  vibration_hz=world.ft_vibration_hz)
+                  vibration_hz=world.ft_vibration_hz, filter_hz=world.ft_filter_hz, thermal_drift=world.ft_thermal_drift_n,
+                  thermal_tau=world.ft_thermal_tau_s)
     cell = SimCell(robot=robot, arm=None if exact else TrueArm.from_world(world, robot, r_arm),
                    compliance=TrueCompliance.from_world(world, r_comp), dt=dt, seed=world.seed, drift=drift,
-                   tracker_config=tracker, ft_config=ft)
+                   tracker_config=tracker, ft_config=ft, servo_delay_cycles=world.controller_delay_cycles,
+                   effects=arm_effects(world))
     cell.X_WD0 = drb_pose(X_WI)
     return cell
+
+
+def arm_effects(world: WorldParams) -> ArmEffects:
+    """The arm's dynamics, tool and thermal effects of a world, in SI."""
+    return ArmEffects(servo_bandwidth_hz=world.servo_bandwidth_hz, servo_damping=world.servo_damping, mode_hz=world.mode_hz,
+                      mode_damping=world.mode_damping, mode_share=world.mode_share, repeatability=world.repeatability_mm * MM,
+                      marker_on_spindle=world.marker_mount == "spindle", shank_compliance=world.shank_compliance_um_per_n * 1e-6,
+                      holder_rot_compliance=world.tool_rot_compliance_urad_per_n * 1e-6,
+                      thermal_growth=world.arm_thermal_um * 1e-6, thermal_tau=world.arm_thermal_tau_s,
+                      head_compliance=world.head_compliance_um_per_n * 1e-6)
+
+
+def true_radius(world: WorldParams, tool_radius: float) -> float:
+    """The radius (m) the burr really sweeps: the nominal, its error and its runout."""
+    return tool_radius + (world.burr_radius_error_mm + world.runout_mm) * MM
 
 
 def drb_pose(X_WI_true: np.ndarray) -> np.ndarray:
@@ -95,9 +113,11 @@ def attach_true_force(cell: SimCell, plan: StreamPlan, X_WI_true: np.ndarray, wo
                       tool_radius: float) -> HeightMap:
     """Make the cell's force the world's cutting law on the bone the burr really meets, in the
     implant frame that moves with the patient's DRB; return the stock."""
-    stock = true_stock(plan, tool_radius)
-    model = CuttingForceModel(true_material(world, material), tool_radius, world.force_scale)
+    r = true_radius(world, tool_radius)
+    stock = true_stock(plan, tool_radius)  # the scoring's grid; the ball it is cut with is the true one
+    model = CuttingForceModel(true_material(world, material), r, world.force_scale)
     cell.force = MillingForce(stock, invert_pose(cell.X_WD0) @ X_WI_true, model, plan.dt, k_radial=world.radial_ratio,
+                              climb_ratio=world.climb_ratio, ploughing=world.ploughing_n,
                               density=density_grid(stock, world, _streams(world)[2]), t_cort=world.cortical_mm * MM,
                               rho_canc=world.cancellous_density, inner=inner_surface_grid(stock, world),
                               t_inner=world.inner_cortex_mm * MM, rho_soft=world.soft_tissue_density)
