@@ -21,6 +21,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                    "with columns fx,fy,fz (N) and dx,dy,dz (m), tool frame, one row per push; optional "
                                    "q1..q6 (rad) per row allow the pose-dependent joint model (needs several poses).")
     s.add_argument("file", type=Path, metavar="FILE", help="push data (CSV)")
+    s.add_argument("--tool-bench", type=Path, metavar="CSV",
+                   help="with the tool marker on the spindle body (it does not see the shank bend): the tool on a bench, "
+                        "spindle clamped, loads hung on the ball across the shank, columns load_n,displacement_mm (a dial "
+                        "indicator on the ball); the fitted compliance is added to the model in series, and the value to "
+                        "set as [corrector] unseen_tool_um_per_n is printed")
     s.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the identified model")
     s.set_defaults(_calibrate=_stiffness)
     pv = sub.add_parser("pivot", help="tip offset of a pointer or tool marker by pivoting",
@@ -183,6 +188,26 @@ def _live_pivot(args: argparse.Namespace) -> np.ndarray:
         s.close()
 
 
+def read_tool_bench_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(loads (n,) N, displacements (n,) mm) from a tool bench's CSV with columns load_n and
+    displacement_mm; a missing file or column, or a value that is not a number: FileFormatError."""
+    import csv
+
+    from ronaf.models.errors import FileFormatError
+
+    try:
+        rows = list(csv.DictReader(path.read_text().splitlines()))
+    except FileNotFoundError:
+        raise FileFormatError(f"tool bench file not found: {path}") from None
+    if not rows or not {"load_n", "displacement_mm"} <= set(rows[0]):
+        raise FileFormatError(f"{path}: need the columns load_n and displacement_mm (one row per load)")
+    try:
+        a = np.array([[float(r["load_n"]), float(r["displacement_mm"])] for r in rows])
+    except (TypeError, ValueError) as e:
+        raise FileFormatError(f"{path}: {e}") from None
+    return a[:, 0], a[:, 1]
+
+
 def _stiffness(args: argparse.Namespace) -> int:
     data = read_push_csv(args.file)
     ident = identify(data)
@@ -203,6 +228,15 @@ def _stiffness(args: argparse.Namespace) -> int:
     print(f"use             --compensation {model}: {why}")
     for n in ident.notes:
         print(f"note            {n}", file=sys.stderr)
-    atomic_write_text(args.out, json.dumps(ident.to_json(), indent=2) + "\n")
+    out = ident.to_json()
+    if args.tool_bench is not None:
+        from ronaf.compensation.calibration.identify import lateral_compliance_fit, with_unseen_tool
+
+        loads, d_mm = read_tool_bench_csv(args.tool_bench)
+        c, res = lateral_compliance_fit(loads, d_mm * 1e-3)
+        out = with_unseen_tool(out, c)
+        print(f"tool bench      {c * 1e6:.2f} um/N across the shank (RMS residual {res * 1e6:.2f} um over {len(loads)} loads): "
+              f"added to the models; set [corrector] unseen_tool_um_per_n = {c * 1e6:.2f} for ronaf serve")
+    atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")
     print(f"wrote           {args.out}")
     return 0

@@ -119,6 +119,7 @@ def config_record(plan: StreamPlan, robot: Robot, config: CorrectorConfig, model
     c["X_MT"] = config.X_MT if config.X_MT is not None else np.eye(4)
     c["X_ID"] = invert_pose(config.X_DI) if config.X_DI is not None else np.eye(4)
     c["tracker_gain"], c["drb_filter_s"] = config.tracker_gain, config.drb_filter_s
+    c["unseen_c"] = config.unseen_tool_um_per_n * 1e-6
     c["drb_reference_frames"] = config.drb_reference_frames
     c["a_force"] = dt / (config.force_filter_s + dt)
     c["min_sq"] = config.scale_min_force**2

@@ -370,6 +370,25 @@ def _nearest_slot(t: np.ndarray, t0: float) -> int:
 
 
 @njit(cache=True)
+def unseen_tool_deflection(cfg, X_DM: np.ndarray, F_W: np.ndarray, p_IT: np.ndarray) -> None:
+    """Add to the tracked burr centre p_IT (m, I) what the marker does not see: the tool's compliance
+    across its axis (cfg.unseen_c, m/N) times the measured force F_W (N, W), the axis (z of T) as
+    the tracked marker puts it in I (X_ID X_DM X_MT)."""
+    a = np.zeros(3)
+    for r in range(3):
+        for k in range(3):
+            for m in range(3):
+                a[r] += cfg.X_ID[r, k] * X_DM[k, m] * cfg.X_MT[m, 2]
+    F = np.zeros(3)
+    for r in range(3):
+        for k in range(3):
+            F[r] += cfg.X_WI[k, r] * F_W[k]  # R_WI^T F
+    along = F[0] * a[0] + F[1] * a[1] + F[2] * a[2]
+    for r in range(3):
+        p_IT[r] += cfg.unseen_c * (F[r] - along * a[r])
+
+
+@njit(cache=True)
 def phase_tracker(st, cfg, inp, active: bool, p_est_I: np.ndarray, out) -> None:
     """The patient reference's moved check, and the tracker's frame loop: the tracked burr centre in
     the patient's implant frame (via the patient DRB) against the robot's own estimate of it
@@ -401,6 +420,8 @@ def phase_tracker(st, cfg, inp, active: bool, p_est_I: np.ndarray, out) -> None:
                 st.tracker_frame = inp.tr_frame[TOOL]
                 X_DM = relative_pose(pose_of(inp.tr_p[PATIENT], inp.tr_quat[PATIENT]), pose_of(inp.tr_p[TOOL], inp.tr_quat[TOOL]))
                 p_IT = point_in(cfg.X_ID, X_DM, cfg.X_MT)  # X_ID X_DO X_OM X_MT
+                if cfg.unseen_c > 0.0:
+                    unseen_tool_deflection(cfg, X_DM, st.F_W, p_IT)
                 est = p_est_I if st.hist_n == 0 else st.hist_p[_nearest_slot(st.hist_t, inp.tr_t[TOOL])]
                 b = min(1.0, cfg.tracker_gain * cfg.tracker_period)
                 d = np.empty(3)

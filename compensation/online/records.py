@@ -73,7 +73,7 @@ def config_dtype(nq: int) -> np.dtype:
         ("q_min", "f8", (nq,)), ("q_max", "f8", (nq,)), ("v_max", "f8", (nq,)), ("w_position", "f8"), ("w_axis", "f8"),
         ("w_reg", "f8"), ("w_posture", "f8"), ("limit_margin", "f8"), ("ik_dt", "f8"),
         # the tracker loop
-        ("tracking", "u1"), ("X_MT", "f8", (4, 4)), ("X_ID", "f8", (4, 4)), ("tracker_gain", "f8"),
+        ("tracking", "u1"), ("X_MT", "f8", (4, 4)), ("X_ID", "f8", (4, 4)), ("tracker_gain", "f8"), ("unseen_c", "f8"),
         ("drb_filter_s", "f8"), ("drb_reference_frames", "i8"),
         # the force correction (online.force.ForceGains) and the filters
         ("a_force", "f8"), ("min_sq", "f8"), ("b_fast", "f8"), ("b_slow", "f8"), ("force_mode", "i8"),

@@ -26,6 +26,10 @@ class CorrectorConfig:
     force_filter_s: float = 0.01
     tare_s: float = 0.25  # the F/T zero: the mean of the samples of this long, in the air before the start
     tracker_gain: float = 1.0  # 1/s, integral gain of the tracker loop
+    # um/N across the tool axis between the tracked tool marker and the burr's ball: a marker on the
+    # spindle body does not see the shank's bending nor the holder's rotation, and the tracker loop
+    # adds this compliance times the measured force to where it sees the burr (0: a marker on the burr)
+    unseen_tool_um_per_n: float = 0.0
     feed_accel: float = 4.0  # 1/s^2 on the plan-time rate (stop from full feed in ~0.35 s)
     feed_jerk: float = 40.0
     model: ComplianceModel | None = None  # for the online correction; None: the plan's (or the RX90 default)
@@ -56,6 +60,8 @@ class CorrectorConfig:
             raise RonafValueError(f"force_correction must be measured or scale, got {self.force_correction!r}")
         if self.along_feed_scale not in ("min", "fast"):
             raise RonafValueError(f"along_feed_scale must be min or fast, got {self.along_feed_scale!r}")
+        if not (np.isfinite(self.unseen_tool_um_per_n) and 0 <= self.unseen_tool_um_per_n <= 1000):
+            raise RonafValueError(f"unseen_tool_um_per_n must be in [0, 1000] um/N, got {self.unseen_tool_um_per_n}")
         if not 0 <= self.lateral_gain <= 1:
             raise RonafValueError(f"lateral_gain must be in [0, 1], got {self.lateral_gain}")
         if not 0 < self.measured_gain <= 2:

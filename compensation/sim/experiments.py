@@ -3,7 +3,9 @@
 - push: the tool pushed against a rigid obstacle, force and displacement recorded (stiffness);
 - tool pivot: the robot pivots the burr about its centre while the tracker watches the tool marker,
   then two small motions along tool x and y (the tool frame in the marker frame, X_MT);
-- robot-tracker: the burr visits points in the workspace, seen by FK and by the tracker (X_WO).
+- robot-tracker: the burr visits points in the workspace, seen by FK and by the tracker (X_WO);
+- tool bench: the spindle clamped, loads hung on the ball across the shank, a dial indicator on
+  the ball (the tool's compliance a spindle-mounted marker never sees).
 
 Each returns what a real cell would record; the calibration itself is the same code as for real
 data (identify, pivot, registration).
@@ -195,3 +197,15 @@ def simulate_hand_eye(cell: SimCell, n_poses: int = 15, hold_s: float = 0.2, see
         U, _, Wt = np.linalg.svd(np.mean([X[:3, :3] for X in seen], axis=0))
         B.append(make_pose(U @ Wt, p))
     return np.array(A), np.array(B)
+
+
+def simulate_tool_bench(cell: SimCell, rng: np.random.Generator, loads_n=(2.0, 5.0, 10.0, 15.0, 20.0),
+                        resolution: float = 1e-6, noise: float = 0.5e-6) -> tuple[np.ndarray, np.ndarray]:
+    """The tool on a bench: the spindle clamped, each load (N) hung on the ball across the shank and
+    the ball's displacement read off a dial indicator (``resolution`` m, read with ``noise`` m RMS).
+    Returns (loads (n,), readings (n,) m): what the cell's true shank and holder give."""
+    c = cell.records().cell[0]
+    k = float(c["shank_c"] + c["rot_c"] * c["shank_len"])  # the world's truth: a bench measures it
+    F = np.asarray(loads_n, float)
+    d = np.round((k * F + rng.normal(0.0, noise, len(F))) / resolution) * resolution
+    return F, d

@@ -1,6 +1,7 @@
 """Which compliance model the identification recommends, judged by the residual."""
 
 import numpy as np
+import pytest
 
 from ronaf.compensation.calibration.identify import PushData, identify
 from ronaf.compensation.sim.experiments import PUSH_DIRECTIONS, push_poses
@@ -51,3 +52,34 @@ def test_the_3x3_is_chosen_where_the_joint_model_cannot_explain_the_pushes():
     d = ident.to_json()
     assert d["model"] == "matrix" and d["r2_model"] > 0.99 and d["max_residual_model_m"] < 2e-5
     np.testing.assert_allclose(ident.C, C, atol=2e-7)
+
+
+def test_the_tool_bench_measures_what_a_spindle_marker_misses_and_the_model_carries_it():
+    """The bench's loads and dial readings give the shank's compliance (to its 1 um resolution over
+    20 N); in series with the identified model it adds exactly that across the tool axis, at any pose."""
+    from ronaf.compensation.calibration.files import compliance_model
+    from ronaf.compensation.calibration.identify import lateral_compliance_fit, with_unseen_tool
+    from ronaf.compensation.sim.cell import ArmEffects, SimCell
+    from ronaf.compensation.sim.experiments import simulate_tool_bench
+    from ronaf.models.errors import IdentificationError
+
+    cell = SimCell(effects=ArmEffects(marker_on_spindle=True, shank_compliance=9e-6, holder_rot_compliance=4e-6))
+    F, d = simulate_tool_bench(cell, np.random.default_rng(0))
+    c, res = lateral_compliance_fit(F, d)
+    true = 9e-6 + 4e-6 * 0.04
+    assert abs(c - true) < 2e-6 / 20.0 and res < 2e-6
+    for bad in ((np.zeros(3), np.ones(3)), (np.ones(1), np.ones(1)), (np.ones(3), -np.ones(3))):
+        with pytest.raises(IdentificationError):
+            lateral_compliance_fit(*bad)
+    robot = Robot()
+    stiffness = {"model": "joint", "k": [17.5e3, 19.3e3, 86.7e3], "C": np.diag([1 / 17.5e3, 1 / 19.3e3, 1 / 86.7e3]).tolist(),
+                 "kq": [4e4, 3e4, 2e4, 5e3, 5e3, 3e3], "tool_k": [2e5, 2e5, 5e5]}
+    more = with_unseen_tool(stiffness, c)
+    q = robot.nominal_q + np.deg2rad([10, -5, 5, 20, 10, -15])
+    X = robot.X_WT(q)
+    for which in ("joint", "matrix", "paper"):
+        C0 = compliance_model(which, robot, stiffness).compliance_W(robot, q)
+        C1 = compliance_model(which, robot, more).compliance_W(robot, q)
+        R = X[:3, :3] if which == "joint" else robot.X_WT(q)[:3, :3]
+        np.testing.assert_allclose(R.T @ (C1 - C0) @ R, np.diag([c, c, 0.0]), atol=1e-12 + 1e-9 * c)
+    assert more["unseen_tool_m_per_n"] == c

@@ -451,3 +451,36 @@ def test_the_force_ahead_is_the_largest_over_the_look_ahead():
     for n in (1, 2, 5, 64, 75, 299, 300, 301, 1000):
         want = np.array([x[k:k + n].max() for k in range(len(x))])
         np.testing.assert_array_equal(window_max(x, n), want)
+
+
+def test_a_spindle_marker_with_the_unseen_shank_added_steers_the_ball(plan_dir):
+    """A tool marker on the spindle does not see the shank bend (15 um/N here): the tracker loop
+    steers the spindle and the ball stays behind by the shank's bending. With the bench's compliance
+    added to where the marker puts the burr, the loop sees the ball as a marker on the burr would
+    (the same correction) and that error goes (the burr against the planned point of the same plan
+    time: the bending lags along the feed)."""
+    plan = StreamPlan.from_dir(plan_dir)
+    c = 15e-6
+    out = {}
+    for mount, unseen in (("spindle", 0.0), ("spindle", 15.0), ("burr", 0.0)):
+        cell = make_cell(plan, force_scale=1.0, compliance_scale=1.0, marker_mount=mount, shank_compliance_um_per_n=15.0)
+        X_DI = invert_pose(cell.X_WD0) @ plan.X_WI
+        cfg = CorrectorConfig(limits=SafetyLimits(dt=plan.dt), X_MT=invert_pose(cell.X_TM), X_DI=X_DI,
+                              unseen_tool_um_per_n=unseen, tracker_gain=2.0)
+        corr = Corrector(plan, cell.robot, cfg)
+        F_lat = []
+
+        def after_step(k, o, cell=cell, F_lat=F_lat):
+            F, a = cell.F_W, cell.records().cell[0]["X_nom"][:3, 2]
+            F_lat.append(np.linalg.norm(F - (F @ a) * a))
+
+        rec, _ = run(plan, cell, corr, 6.0, after_step=after_step)
+        t = np.array([r[0] for r in rec])
+        late = t[1:] > 4.0
+        act, planned = np.array([r[3] for r in rec]), np.array([r[4] for r in rec])
+        e = np.linalg.norm(act[1:] - planned[:-1], axis=1)[late].mean()
+        out[(mount, unseen)] = (e, np.mean(np.array(F_lat)[1:][late]), corr.state.corr_tracker.copy())
+    (e_blind, f_lat, _), (e_seen, _, corr_seen) = out[("spindle", 0.0)], out[("spindle", 15.0)]
+    assert f_lat > 3.0  # the shank bends by c |F_lat|: 45 um and more
+    assert e_blind - e_seen > 0.5 * c * f_lat, out
+    np.testing.assert_allclose(corr_seen, out[("burr", 0.0)][2], atol=5e-6)  # as a marker on the burr sees it
