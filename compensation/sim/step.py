@@ -101,25 +101,22 @@ def X_WD_at(c, t: float) -> np.ndarray:
 
 
 @njit(cache=True)
-def shifted(X: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """X (4x4) moved by d (m) in the frame it is given in."""
-    out = X.copy()
+def head_moved(c, X_WD: np.ndarray) -> np.ndarray:
+    """The patient reference's pose X_WD (4x4, W) moved with the skull in its clamp (c.head_d; the
+    same array where the skull is held rigidly)."""
+    if c.head_c <= 0.0:
+        return X_WD
+    out = X_WD.copy()
     for i in range(3):
-        out[i, 3] += d[i]
+        out[i, 3] += c.head_d[i]
     return out
 
 
 @njit(cache=True)
-def lateral_compliance(c, a: np.ndarray) -> np.ndarray:
-    """The compliance (m/N, W) between the spindle and the ball across the tool axis a (unit, from
-    the ball to the spindle): the shank's bending plus the holder's rotation times its lever."""
-    k = c.shank_c + c.rot_c * c.shank_len
-    C = np.zeros((3, 3))
-    if k > 0.0:
-        for i in range(3):
-            for j in range(3):
-                C[i, j] = k * ((1.0 if i == j else 0.0) - a[i] * a[j])
-    return C
+def lateral_k(c) -> float:
+    """The compliance (m/N) between the spindle and the ball across the tool axis: the shank's
+    bending plus the holder's rotation times its lever."""
+    return c.shank_c + c.rot_c * c.shank_len
 
 
 @njit(cache=True)
@@ -181,8 +178,14 @@ def cell_pre(c, servo, arm, q_set: np.ndarray) -> None:
     for i in range(3):
         X_nom[i, 3] += c.offset[i]
         X_WS[i, 3] += c.offset[i]
-    C = (1.0 - c.mode_share) * C_arm + lateral_compliance(c, X_nom[:3, 2].copy())
-    c.X_WS[:, :], c.X_nom[:, :], c.C_W[:, :], c.C_arm[:, :] = X_WS, X_nom, C, C_arm
+    k, s = lateral_k(c), 1.0 - c.mode_share
+    for i in range(3):  # the contact sees the arm's static share and the tool across its axis a
+        for j in range(3):
+            c.C_W[i, j] = s * C_arm[i, j]
+            if k > 0.0:
+                c.C_W[i, j] += k * ((1.0 if i == j else 0.0) - X_nom[i, 2] * X_nom[j, 2])
+    c.X_WS[:, :], c.X_nom[:, :], c.C_arm[:, :] = X_WS, X_nom, C_arm
+    C = c.C_W
     for i in range(3):
         c.p_guess[i] = X_nom[i, 3] + C[i, 0] * c.F_W[0] + C[i, 1] * c.F_W[1] + C[i, 2] * c.F_W[2]
 
@@ -196,27 +199,27 @@ def cell_post(r: CellRecords, stock: Stock, milling: bool, F: np.ndarray, X_WD: 
     clamp), into ``out``."""
     c, servo, ft, tr, m = r.cell[0], r.servo[0], r.ft[0], r.tracker[0], r.mill[0]
     t1 = c.t1
-    X_WD = shifted(X_WD, c.head_d)
+    X_WD = head_moved(c, X_WD)
     x0 = c.mode_x.copy()
     _mode_step(c, F)
-    a = c.X_nom[:3, 2].copy()
-    C_lat = lateral_compliance(c, a)
+    k, s = lateral_k(c), 1.0 - c.mode_share
+    a0, a1, a2 = c.X_nom[0, 2], c.X_nom[1, 2], c.X_nom[2, 2]  # the tool axis
+    along = F[0] * a0 + F[1] * a1 + F[2] * a2
     X_act = c.X_nom.copy()  # the arm's pose with its offsets and the mode as it was at the period's start
-    X_sp = c.X_nom.copy()  # the spindle: the ball without the shank's and the holder's share
+    d_arm = np.empty(3)  # the spindle's displacement: the ball's without the shank's and the holder's share
     for i in range(3):
-        arm = (1.0 - c.mode_share) * (c.C_arm[i, 0] * F[0] + c.C_arm[i, 1] * F[1] + c.C_arm[i, 2] * F[2]) + c.mode_x[i] - x0[i]
-        X_sp[i, 3] += arm
-        X_act[i, 3] += arm + C_lat[i, 0] * F[0] + C_lat[i, 1] * F[1] + C_lat[i, 2] * F[2]
+        d_arm[i] = s * (c.C_arm[i, 0] * F[0] + c.C_arm[i, 1] * F[1] + c.C_arm[i, 2] * F[2]) + c.mode_x[i] - x0[i]
+        X_act[i, 3] += d_arm[i] + k * (F[i] - along * X_act[i, 2])
     if c.rot_c > 0.0:  # the holder turns by rot_c (F x a): the burr's frame tilts with the shank
         th = np.empty(3)
-        th[0], th[1], th[2] = F[1] * a[2] - F[2] * a[1], F[2] * a[0] - F[0] * a[2], F[0] * a[1] - F[1] * a[0]
+        th[0], th[1], th[2] = F[1] * a2 - F[2] * a1, F[2] * a0 - F[0] * a2, F[0] * a1 - F[1] * a0
         X_act = noisy_pose(X_act, np.zeros(3), c.rot_c * th)
     if milling:
         X_WI = X_WD @ m.X_DI
         milling_moved(m, stock.h, stock.tm, stock.grid[0], stock.grid[1], stock.grid[2], X_WI, X_act[:3, 3].copy())
     X_WS = c.X_WS.copy()
-    for i in range(3):
-        X_WS[i, 3] += X_sp[i, 3] - c.X_nom[i, 3]
+    for i in range(3):  # (as the spindle's position, rounded as the ball's)
+        X_WS[i, 3] += (c.X_nom[i, 3] + d_arm[i]) - c.X_nom[i, 3]
     w = wrench_in_S(F, X_WS, X_act[:3, 3].copy())
     for k in range(c.n_ft):
         t = c.t + (k + 1) * c.dt / c.n_ft
@@ -225,7 +228,13 @@ def cell_post(r: CellRecords, stock: Stock, milling: bool, F: np.ndarray, X_WD: 
         out.ft_w[k, :] = wk
     poses = np.zeros((4, 4, 4))
     if due(tr, t1):  # the true poses only when a frame is captured
-        poses[0] = c.X_OW @ (X_sp if c.marker_spindle else X_act) @ c.X_TM
+        if c.marker_spindle:
+            X_sp = c.X_nom.copy()
+            for i in range(3):
+                X_sp[i, 3] += d_arm[i]
+            poses[0] = c.X_OW @ X_sp @ c.X_TM
+        else:
+            poses[0] = c.X_OW @ X_act @ c.X_TM
         poses[1] = c.X_OW @ X_WD
         poses[2] = c.X_OW @ c.X_WB
     out.n_tr = tracker_step(tr, t1, poses, 3, d_tr, out.tr_frame, out.tr_t, out.tr_body, out.tr_visible, out.tr_X)
@@ -246,7 +255,7 @@ def cell_step(r: CellRecords, stock: Stock, q_set: np.ndarray, X_WD: np.ndarray,
     """One period of a cell whose burr cuts the stock (sim.contact), the patient reference at X_WD."""
     c, m = r.cell[0], r.mill[0]
     cell_pre(c, r.servo[0], r.arm[0], q_set)
-    X_WI = shifted(X_WD, c.head_d) @ m.X_DI
+    X_WI = head_moved(c, X_WD) @ m.X_DI
     F = milling_force(m, stock.h, stock.tm, stock.rho, stock.zin, stock.grid[0], stock.grid[1], stock.grid[2],
                       X_WI, c.X_nom[:3, 3].copy(),
                       c.p_guess.copy(), c.C_W.copy(), True)
