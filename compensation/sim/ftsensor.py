@@ -102,7 +102,7 @@ def ft_record(config: FTConfig, rng: np.random.Generator) -> tuple[np.ndarray, n
     r["res"] = [c.force_resolution] * 3 + [c.torque_resolution] * 3
     r["bias_walk"], r["vib_hz"] = c.bias_walk, c.vibration_hz
     r["bias"] = np.concatenate([np.full(3, c.initial_bias), np.zeros(3)])
-    r["vib_gain"], r["th_tau"] = 1.0, c.thermal_tau
+    r["th_tau"] = c.thermal_tau
     if c.filter_hz > 0:
         r["filt_on"] = True
         r["fb"], r["fa"] = butterworth2(c.filter_hz, c.rate_hz)
@@ -150,10 +150,14 @@ def ft_sample(s, t: float, w: np.ndarray, z: np.ndarray, zv: np.ndarray):
     if s.vib_on:
         dt = max(t - s.vib_t, 0.0)
         s.vib_t = t
-        ph = 2.0 * np.pi * s.vib_hz * t - s.vib_lag
+        ph = 2.0 * np.pi * s.vib_hz * t
+        gain = 1.0
+        if s.filt_on:  # through the filter: its gain and phase lag at the vibration's frequency
+            ph -= s.vib_lag
+            gain = s.vib_gain
         for i in range(3):
             s.vib_phase[i] += 0.5 * math.sqrt(dt) * zv[i]
-            extra[i] = s.vib_gain * s.vib_dir[i] * math.sin(ph + s.vib_phase[i])
+            extra[i] = gain * s.vib_dir[i] * math.sin(ph + s.vib_phase[i])
     wf = w.copy()
     if s.filt_on:  # transposed direct form II, started at rest at the first sample's wrench
         if not s.filt_ready:

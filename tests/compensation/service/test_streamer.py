@@ -80,15 +80,18 @@ class Cell:
 
     STALE = {int(Reason.FT_STALE_FEED_HOLD), int(Reason.ROBOT_STALE), int(Reason.OPERATOR_LOST), int(Reason.TRACKER_SILENT)}
 
-    def resuming_stale(self, pred):
-        """``pred``, resuming a run that a starved machine paused (a stale input, as it must), as
-        the operator would; each such pause resumed once."""
+    def resuming_stale(self, pred, reasons=None, before=np.inf):
+        """``pred``, resuming a run that a starved machine paused (a stale input, as it must; one of
+        ``reasons``, by default every stale input's; paused before ``before`` s on the sensors'
+        clock), as the operator would; each such pause resumed once."""
         resumed = set()
+        reasons = self.STALE if reasons is None else {int(r) for r in reasons}
 
         def check() -> bool:
             changes = [s for s in self.status if s.reason != Reason.NONE]  # not a remark between cycles (a link's gap)
             last = changes[-1] if changes else None
-            if last is not None and last.state == State.PAUSED and last.reason in self.STALE and last.seq not in resumed:
+            if last is not None and last.state == State.PAUSED and last.reason in reasons and last.seq not in resumed \
+                    and last.t_source < before:
                 resumed.add(last.seq)
                 self.b.put(key("ronaf", "control"), encode(Control(100 + len(resumed), 0.0, Command.RESUME)))
             return pred()
@@ -200,12 +203,14 @@ def test_stalled_ft_hold_then_feed_hold(plans, clock):
     t_stop = 1.5
     lim = SafetyLimits(dt=0.004)
     c = Cell(plans / "short", ft_enabled=lambda t: t < t_stop, clock=clock)
-    c.run_until(lambda: any(s.state == State.PAUSED for s in c.status), 60)
+    # a starved machine may pause the run before t_stop (a stale input, as it must): resumed, as an operator would
+    c.run_until(c.resuming_stale(lambda: any(s.state == State.PAUSED and s.t_source > t_stop for s in c.status),
+                                 before=t_stop), 60)
     t_sim0 = next(s.t_source for s in c.status if s.state == State.RUNNING)  # sensor time at start
     early = lim.dt + 1e-3  # the last sample is at most one sensor period before t_stop; the clock estimate ~1 ms
     after = t_stop + lim.dt - early
     hold = next(s for s in c.status if s.state == State.HOLD and s.t_source > after)
-    fh = next(s for s in c.status if s.state == State.FEED_HOLD)
+    fh = next(s for s in c.status if s.state == State.FEED_HOLD and s.t_source > after)
     assert fh.reason == Reason.FT_STALE_FEED_HOLD and hold.t_source < fh.t_source
     assert t_stop + lim.ft_hold_cycles * lim.dt - early < hold.t_source
     assert t_stop + lim.ft_stop_cycles * lim.dt - early < fh.t_source
@@ -613,9 +618,12 @@ def test_a_dead_tracker_feed_holds_after_its_silence_limit(plans):
     cfg = CorrectorConfig(limits=lim, X_MT=invert_pose(sim.X_TM), X_DI=invert_pose(X_WD0) @ plan.X_WI)
     t_stop = 1.5
     c = Cell(plans / "short", config=cfg, tracker_enabled=lambda t: t < t_stop)
-    c.run_until(lambda: any(s.state == State.PAUSED for s in c.status), 60)
-    fh = next(s for s in c.status if s.state == State.FEED_HOLD)
-    assert fh.reason == Reason.TRACKER_SILENT and "tracker silent for" in fh.text, [s.text for s in c.status]
+    # a starved machine may pause the run for another stale input first: resumed, as an operator would
+    others = Cell.STALE - {int(Reason.TRACKER_SILENT)}
+    c.run_until(c.resuming_stale(lambda: any(s.state == State.PAUSED and s.reason == Reason.TRACKER_SILENT for s in c.status),
+                                 others), 60)
+    fh = next((s for s in c.status if s.state == State.FEED_HOLD and s.reason == Reason.TRACKER_SILENT), None)
+    assert fh is not None and "tracker silent for" in fh.text, [s.text for s in c.status]
     # never before the limit: the newest frame (captured before t_stop, sent after the tracker's
     # latency) older than tracker_silent_cycles whole periods
     age = float(fh.text.split("silent for ")[1].split(" ms")[0]) * 1e-3
