@@ -219,20 +219,3 @@ def lateral_compliance_fit(F: np.ndarray, d: np.ndarray) -> tuple[float, float]:
     if c < 0:
         raise IdentificationError(f"the ball moved against the load ({c * 1e6:.2f} um/N): check the dial indicator's sign")
     return c, float(np.sqrt(np.mean((d - c * F) ** 2)))
-
-
-def with_unseen_tool(stiffness: dict, c: float) -> dict:
-    """An identified stiffness (``Identified.to_json``) with the tool's compliance c (m/N) across its
-    axis in series, where the pushes did not measure it (a marker on the spindle body sees neither
-    the shank's bending nor the holder's rotation): added to C, the diagonal k and the joint model's
-    tool part (x and y of the tool frame), and recorded as ``unseen_tool_m_per_n``."""
-    if not (np.isfinite(c) and c >= 0):
-        raise IdentificationError(f"unseen tool compliance must be >= 0 m/N, got {c}")
-    add = np.array([c, c, 0.0])
-    out = dict(stiffness)
-    out["C"] = (np.asarray(stiffness["C"], float) + np.diag(add)).tolist()
-    out["k"] = (1.0 / (1.0 / np.asarray(stiffness["k"], float) + add)).tolist()
-    if stiffness.get("tool_k") is not None:
-        out["tool_k"] = (1.0 / (1.0 / np.asarray(stiffness["tool_k"], float) + add)).tolist()
-    out["unseen_tool_m_per_n"] = float(c) + float(stiffness.get("unseen_tool_m_per_n", 0.0))
-    return out

@@ -24,8 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--tool-bench", type=Path, metavar="CSV",
                    help="with the tool marker on the spindle body (it does not see the shank bend): the tool on a bench, "
                         "spindle clamped, loads hung on the ball across the shank, columns load_n,displacement_mm (a dial "
-                        "indicator on the ball); the fitted compliance is added to the model in series, and the value to "
-                        "set as [corrector] unseen_tool_um_per_n is printed")
+                        "indicator on the ball); the fitted compliance is recorded and printed, the value [corrector] "
+                        "unseen_tool_um_per_n takes to make the tracker loop see the ball (docs/CELL.md)")
     s.add_argument("--out", type=Path, required=True, metavar="FILE.json", help="where to write the identified model")
     s.set_defaults(_calibrate=_stiffness)
     pv = sub.add_parser("pivot", help="tip offset of a pointer or tool marker by pivoting",
@@ -230,13 +230,13 @@ def _stiffness(args: argparse.Namespace) -> int:
         print(f"note            {n}", file=sys.stderr)
     out = ident.to_json()
     if args.tool_bench is not None:
-        from ronaf.compensation.calibration.identify import lateral_compliance_fit, with_unseen_tool
+        from ronaf.compensation.calibration.identify import lateral_compliance_fit
 
         loads, d_mm = read_tool_bench_csv(args.tool_bench)
         c, res = lateral_compliance_fit(loads, d_mm * 1e-3)
-        out = with_unseen_tool(out, c)
-        print(f"tool bench      {c * 1e6:.2f} um/N across the shank (RMS residual {res * 1e6:.2f} um over {len(loads)} loads): "
-              f"added to the models; set [corrector] unseen_tool_um_per_n = {c * 1e6:.2f} for ronaf serve")
+        out["tool_bench_m_per_n"] = c
+        print(f"tool bench      {c * 1e6:.2f} um/N across the shank (RMS residual {res * 1e6:.2f} um over {len(loads)} loads); "
+              f"[corrector] unseen_tool_um_per_n = {c * 1e6:.2f} makes the tracker loop see the ball (docs/CELL.md)")
     atomic_write_text(args.out, json.dumps(out, indent=2) + "\n")
     print(f"wrote           {args.out}")
     return 0

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ronaf.compensation.calibration.identify import PushData, identify, lateral_compliance_fit, with_unseen_tool
+from ronaf.compensation.calibration.identify import PushData, identify, lateral_compliance_fit
 from ronaf.compensation.calibration.registration import assess, paired_point
 from ronaf.compensation.sim.experiments import (
     PUSH_DIRECTIONS,
@@ -40,7 +40,7 @@ class Calibration:
     X_DI: np.ndarray
     k_paper: np.ndarray  # N/m: the paper's diagonal tool-frame stiffness, from the pushes at the milling pose
     figures: dict = field(default_factory=dict)
-    unseen_tool_um_per_n: float = 0.0  # the tool's compliance the tool marker does not see (on the spindle)
+    tool_bench_um_per_n: float = 0.0  # the tool's compliance a spindle-mounted marker does not see, from the bench
 
     @property
     def model(self) -> str:
@@ -98,9 +98,8 @@ def calibrate(world: WorldParams, X_WI_true: np.ndarray, bed_I: np.ndarray, log=
     if world.marker_mount == "spindle":  # the user knows where the marker sits; the bench measures what it misses
         loads, readings = simulate_tool_bench(cell, np.random.default_rng(np.random.SeedSequence([world.seed, 11])))
         unseen, res = lateral_compliance_fit(loads, readings)
-        stiffness = with_unseen_tool(stiffness, unseen)
-        log(f"tool bench      {unseen * 1e6:.2f} um/N across the shank, unseen by the spindle's marker "
-            f"(residual {res * 1e6:.2f} um over {len(loads)} loads): added to the {stiffness['model']} model")
+        log(f"tool bench      {unseen * 1e6:.2f} um/N across the shank, unseen by the spindle's marker (residual "
+            f"{res * 1e6:.2f} um over {len(loads)} loads); [corrector] unseen_tool_um_per_n puts it into the tracker loop")
     L_I = landmarks_I(bed_I)
     rng = np.random.default_rng(np.random.SeedSequence([world.seed, 7]))
     measured_W, X_OD = _touch_landmarks(cell, X_WI_true, L_I, world.fle_mm * MM, X_WO, X_MT, rng)
@@ -125,5 +124,5 @@ def calibrate(world: WorldParams, X_WI_true: np.ndarray, bed_I: np.ndarray, log=
                "stiffness_model": stiffness["model"], "stiffness_r2": stiffness["r2_model"],
                "stiffness_max_residual_mm": stiffness["max_residual_model_m"] / MM,
                "stiffness_reason": stiffness["model_reason"], "paper_k_n_per_mm": (k_paper / 1e3).tolist(),
-               "tre_target_I_mm": (target / MM).tolist(), "unseen_tool_um_per_n": unseen * 1e6}
+               "tre_target_I_mm": (target / MM).tolist(), "tool_bench_um_per_n": unseen * 1e6}
     return Calibration(stiffness, X_MT, X_WO, reg.X_AB, X_DI, k_paper, figures, unseen * 1e6)

@@ -56,7 +56,7 @@ def streamed(variants) -> list[str]:
     return list(variants)
 
 
-def variant_configs(base, k_paper: tuple, X_MT, X_DI, tip_gain: float = 1.0, unseen_tool_um_per_n: float = 0.0) -> dict:
+def variant_configs(base, k_paper: tuple, X_MT, X_DI, tip_gain: float = 1.0) -> dict:
     """The variants' corrector settings from ``base`` (the config's [safety] and [corrector]):
 
     - none: the uncompensated plan, no online correction (the plan's force-limited feeds and the
@@ -70,8 +70,8 @@ def variant_configs(base, k_paper: tuple, X_MT, X_DI, tip_gain: float = 1.0, uns
       release and safety settings; paper-tip-raw: the same at the paper's gain 1;
     - precomp: ronaf's pre-compensated plan alone;
     - full: the pre-compensated plan with the online corrections ([corrector]'s force correction,
-      "scale" by default, and the tracker loop with the calibration X_MT, X_DI; a spindle-mounted
-      marker's unseen tool compliance added to where it sees the burr)."""
+      "scale" by default, and the tracker loop with the calibration X_MT, X_DI and [corrector]'s
+      unseen_tool_um_per_n)."""
     from ronaf.models.stiffness import ToolDiagonal
 
     paper = ToolDiagonal(tuple(k_paper))
@@ -79,7 +79,7 @@ def variant_configs(base, k_paper: tuple, X_MT, X_DI, tip_gain: float = 1.0, uns
     tip = replace(base, use_force=True, X_MT=None, X_DI=None, model=paper, force_correction="measured")
     return {"none": off, "paper": replace(off, model=paper), "paper-tip": replace(tip, measured_gain=tip_gain),
             "paper-tip-raw": replace(tip, measured_gain=1.0), "precomp": off,
-            "full": replace(base, use_force=True, X_MT=X_MT, X_DI=X_DI, unseen_tool_um_per_n=unseen_tool_um_per_n)}
+            "full": replace(base, use_force=True, X_MT=X_MT, X_DI=X_DI)}
 
 
 def stable_tip_gain(k_paper: tuple, identified, plan, robot) -> tuple[float, float]:
@@ -191,7 +191,7 @@ def prepare_none(opts: DryRunOptions, cfg: dict, world, out: Path, log=None, tim
     from ronaf.compensation.calibration.files import compliance_model
 
     gain, lam = stable_tip_gain(tuple(cal.k_paper), compliance_model(cal.model, Robot(), cal.stiffness), plans["none"], Robot())
-    cc = variant_configs(base, tuple(cal.k_paper), cal.X_MT, cal.X_DI, gain, cal.unseen_tool_um_per_n)
+    cc = variant_configs(base, tuple(cal.k_paper), cal.X_MT, cal.X_DI, gain)
     configs = {name: ("none" if name in UNCOMPENSATED else "full", cc[name]) for name in cc}
     meta = json.loads((out / "plan-none" / "plan.json").read_text())
     from ronaf.compensation.online.tables import safety_table

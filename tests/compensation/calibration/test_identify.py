@@ -54,11 +54,10 @@ def test_the_3x3_is_chosen_where_the_joint_model_cannot_explain_the_pushes():
     np.testing.assert_allclose(ident.C, C, atol=2e-7)
 
 
-def test_the_tool_bench_measures_what_a_spindle_marker_misses_and_the_model_carries_it():
-    """The bench's loads and dial readings give the shank's compliance (to its 1 um resolution over
-    20 N); in series with the identified model it adds exactly that across the tool axis, at any pose."""
-    from ronaf.compensation.calibration.files import compliance_model
-    from ronaf.compensation.calibration.identify import lateral_compliance_fit, with_unseen_tool
+def test_the_tool_bench_measures_what_a_spindle_marker_misses():
+    """The bench's loads and dial readings give the shank's and the holder's compliance across the
+    tool axis, to the indicator's 1 um resolution over 20 N."""
+    from ronaf.compensation.calibration.identify import lateral_compliance_fit
     from ronaf.compensation.sim.cell import ArmEffects, SimCell
     from ronaf.compensation.sim.experiments import simulate_tool_bench
     from ronaf.models.errors import IdentificationError
@@ -71,15 +70,3 @@ def test_the_tool_bench_measures_what_a_spindle_marker_misses_and_the_model_carr
     for bad in ((np.zeros(3), np.ones(3)), (np.ones(1), np.ones(1)), (np.ones(3), -np.ones(3))):
         with pytest.raises(IdentificationError):
             lateral_compliance_fit(*bad)
-    robot = Robot()
-    stiffness = {"model": "joint", "k": [17.5e3, 19.3e3, 86.7e3], "C": np.diag([1 / 17.5e3, 1 / 19.3e3, 1 / 86.7e3]).tolist(),
-                 "kq": [4e4, 3e4, 2e4, 5e3, 5e3, 3e3], "tool_k": [2e5, 2e5, 5e5]}
-    more = with_unseen_tool(stiffness, c)
-    q = robot.nominal_q + np.deg2rad([10, -5, 5, 20, 10, -15])
-    X = robot.X_WT(q)
-    for which in ("joint", "matrix", "paper"):
-        C0 = compliance_model(which, robot, stiffness).compliance_W(robot, q)
-        C1 = compliance_model(which, robot, more).compliance_W(robot, q)
-        R = X[:3, :3] if which == "joint" else robot.X_WT(q)[:3, :3]
-        np.testing.assert_allclose(R.T @ (C1 - C0) @ R, np.diag([c, c, 0.0]), atol=1e-12 + 1e-9 * c)
-    assert more["unseen_tool_m_per_n"] == c

@@ -89,6 +89,23 @@ def test_calibrate_refuses_bad_files(tmp_path, capsys):
     assert not (tmp_path / "k.json").exists()
 
 
+def test_the_tool_bench_is_fitted_recorded_and_refused_when_malformed(tmp_path, capsys):
+    """--tool-bench: the example bench (simulate_push.py's tool, 9 um/N of shank and 4 urad/N of
+    holder at 40 mm: 9.16 um/N) fitted to the indicator's resolution and recorded beside the models;
+    a file without the columns refused, nothing written."""
+    import json
+
+    out = tmp_path / "k.json"
+    bench = EXAMPLE_PUSH.with_name("tool_bench.csv")
+    assert main(["calibrate", "stiffness", str(EXAMPLE_PUSH), "--tool-bench", str(bench), "--out", str(out)]) == 0
+    assert "unseen_tool_um_per_n" in capsys.readouterr().out
+    assert abs(json.loads(out.read_text())["tool_bench_m_per_n"] - 9.16e-6) < 2e-6 / 20.0
+    bad = tmp_path / "bench.csv"
+    bad.write_text("load,mm\n1,0.01\n")
+    assert main(["calibrate", "stiffness", str(EXAMPLE_PUSH), "--tool-bench", str(bad), "--out", str(tmp_path / "k2.json")]) == 2
+    assert "load_n" in capsys.readouterr().err and not (tmp_path / "k2.json").exists()
+
+
 def run_on_sim(robot, q, F_W, t, compliance=None):
     cell = SimCell(robot=robot, compliance=compliance or JointStiffness(), force=ForceProfile(t + 0.004, F_W),
                    servo_delay_cycles=0)
