@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import nnls
 
-from ronaf.models.errors import IdentificationError
+from ronaf.models.errors import FileFormatError, IdentificationError
 from ronaf.models.robot import Robot
 from ronaf.models.stiffness import JointStiffness, ToolDiagonal, ToolMatrix
 
@@ -47,27 +47,42 @@ class PushData:
                 raise IdentificationError(f"q must be (N, 6) finite, got {q.shape}")
 
 
-def read_push_csv(path: str | Path) -> PushData:
-    """Read columns fx,fy,fz,dx,dy,dz (tool frame, N and m) and optional q1..q6 (rad)."""
+def _csv_columns(path: str | Path, need: list[str], optional: list[str], error: type[Exception]) -> dict[str, np.ndarray]:
+    """The columns ``need`` (and ``optional``, when all of them are there) of a CSV file as floats;
+    a missing file or column, a value that is not a number or no rows: ``error`` naming it."""
     path = Path(path)
     if not path.is_file():
-        raise IdentificationError(f"file not found: {path}")
+        raise error(f"file not found: {path}")
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
         cols = reader.fieldnames or []
-        need = ["fx", "fy", "fz", "dx", "dy", "dz"]
         missing = [c for c in need if c not in cols]
         if missing:
-            raise IdentificationError(f"{path.name}: missing columns {missing} (have {cols})")
-        has_q = all(f"q{i}" in cols for i in range(1, 7))
+            raise error(f"{path.name}: missing columns {missing} (have {cols})")
+        names = need + (optional if optional and all(c in cols for c in optional) else [])
         rows = list(reader)
     try:
-        arr = np.array([[float(r[c]) for c in need + ([f"q{i}" for i in range(1, 7)] if has_q else [])] for r in rows])
+        arr = np.array([[float(r[c]) for c in names] for r in rows])
     except (ValueError, TypeError) as e:
-        raise IdentificationError(f"{path.name}: non-numeric value ({e})") from e
+        raise error(f"{path.name}: non-numeric value ({e})") from e
     if len(arr) == 0:
-        raise IdentificationError(f"{path.name}: no samples")
-    return PushData(arr[:, :3], arr[:, 3:6], arr[:, 6:12] if has_q else None)
+        raise error(f"{path.name}: no samples")
+    return {c: arr[:, i] for i, c in enumerate(names)}
+
+
+def read_push_csv(path: str | Path) -> PushData:
+    """Read columns fx,fy,fz,dx,dy,dz (tool frame, N and m) and optional q1..q6 (rad)."""
+    q_cols = [f"q{i}" for i in range(1, 7)]
+    c = _csv_columns(path, ["fx", "fy", "fz", "dx", "dy", "dz"], q_cols, IdentificationError)
+    q = np.stack([c[k] for k in q_cols], axis=1) if "q1" in c else None
+    return PushData(np.stack([c["fx"], c["fy"], c["fz"]], axis=1), np.stack([c["dx"], c["dy"], c["dz"]], axis=1), q)
+
+
+def read_tool_bench_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(loads (n,) N, displacements (n,) m) from a tool bench's CSV with the columns load_n and
+    displacement_mm (``lateral_compliance_fit``'s input)."""
+    c = _csv_columns(path, ["load_n", "displacement_mm"], [], FileFormatError)
+    return c["load_n"], c["displacement_mm"] * 1e-3
 
 
 @dataclass(frozen=True)

@@ -188,26 +188,6 @@ def _live_pivot(args: argparse.Namespace) -> np.ndarray:
         s.close()
 
 
-def read_tool_bench_csv(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(loads (n,) N, displacements (n,) mm) from a tool bench's CSV with columns load_n and
-    displacement_mm; a missing file or column, or a value that is not a number: FileFormatError."""
-    import csv
-
-    from ronaf.models.errors import FileFormatError
-
-    try:
-        rows = list(csv.DictReader(path.read_text().splitlines()))
-    except FileNotFoundError:
-        raise FileFormatError(f"tool bench file not found: {path}") from None
-    if not rows or not {"load_n", "displacement_mm"} <= set(rows[0]):
-        raise FileFormatError(f"{path}: need the columns load_n and displacement_mm (one row per load)")
-    try:
-        a = np.array([[float(r["load_n"]), float(r["displacement_mm"])] for r in rows])
-    except (TypeError, ValueError) as e:
-        raise FileFormatError(f"{path}: {e}") from None
-    return a[:, 0], a[:, 1]
-
-
 def _stiffness(args: argparse.Namespace) -> int:
     data = read_push_csv(args.file)
     ident = identify(data)
@@ -230,10 +210,10 @@ def _stiffness(args: argparse.Namespace) -> int:
         print(f"note            {n}", file=sys.stderr)
     out = ident.to_json()
     if args.tool_bench is not None:
-        from ronaf.compensation.calibration.identify import lateral_compliance_fit
+        from ronaf.compensation.calibration.identify import lateral_compliance_fit, read_tool_bench_csv
 
-        loads, d_mm = read_tool_bench_csv(args.tool_bench)
-        c, res = lateral_compliance_fit(loads, d_mm * 1e-3)
+        loads, d = read_tool_bench_csv(args.tool_bench)
+        c, res = lateral_compliance_fit(loads, d)
         out["tool_bench_m_per_n"] = c
         print(f"tool bench      {c * 1e6:.2f} um/N across the shank (RMS residual {res * 1e6:.2f} um over {len(loads)} loads); "
               f"[corrector] unseen_tool_um_per_n = {c * 1e6:.2f} makes the tracker loop see the ball (docs/CELL.md)")

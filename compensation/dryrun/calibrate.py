@@ -40,7 +40,6 @@ class Calibration:
     X_DI: np.ndarray
     k_paper: np.ndarray  # N/m: the paper's diagonal tool-frame stiffness, from the pushes at the milling pose
     figures: dict = field(default_factory=dict)
-    tool_bench_um_per_n: float = 0.0  # the tool's compliance a spindle-mounted marker does not see, from the bench
 
     @property
     def model(self) -> str:
@@ -125,4 +124,4 @@ def calibrate(world: WorldParams, X_WI_true: np.ndarray, bed_I: np.ndarray, log=
                "stiffness_max_residual_mm": stiffness["max_residual_model_m"] / MM,
                "stiffness_reason": stiffness["model_reason"], "paper_k_n_per_mm": (k_paper / 1e3).tolist(),
                "tre_target_I_mm": (target / MM).tolist(), "tool_bench_um_per_n": unseen * 1e6}
-    return Calibration(stiffness, X_MT, X_WO, reg.X_AB, X_DI, k_paper, figures, unseen * 1e6)
+    return Calibration(stiffness, X_MT, X_WO, reg.X_AB, X_DI, k_paper, figures)

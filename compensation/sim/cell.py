@@ -173,6 +173,12 @@ class ArmEffects:
         if self.mode_share >= 1 or (self.mode_share > 0) != (self.mode_hz > 0):
             raise RonafValueError("ArmEffects: mode_share must be below 1, and a mode needs both mode_hz > 0 and mode_share > 0")
 
+    @property
+    def tool_lateral_compliance(self) -> float:
+        """The compliance (m/N) between the spindle and the ball across the tool axis: the shank's
+        bending plus the holder's rotation times its lever (what a tool bench measures)."""
+        return self.shank_compliance + self.holder_rot_compliance * self.shank_length
+
 
 @dataclass
 class SimCell:
@@ -219,8 +225,7 @@ class SimCell:
         e = self.effects
         c["mode_w"], c["mode_zeta"], c["mode_share"] = 2 * np.pi * e.mode_hz, e.mode_damping, e.mode_share
         c["rep_sd"], c["rep_tau"] = e.repeatability / 3.0, e.repeatability_tau
-        c["marker_spindle"], c["shank_c"], c["rot_c"], c["shank_len"] = (e.marker_on_spindle, e.shank_compliance,
-                                                                          e.holder_rot_compliance, e.shank_length)
+        c["marker_spindle"], c["lat_c"], c["rot_c"] = e.marker_on_spindle, e.tool_lateral_compliance, e.holder_rot_compliance
         d = rng.normal(size=3) * np.array([0.5, 0.5, 1.0])
         c["th_amp"], c["th_tau"], c["th_dir"] = e.thermal_growth, e.thermal_tau, d / np.linalg.norm(d)
         c["head_c"] = e.head_compliance

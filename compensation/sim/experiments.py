@@ -204,8 +204,7 @@ def simulate_tool_bench(cell: SimCell, rng: np.random.Generator, loads_n=(2.0, 5
     """The tool on a bench: the spindle clamped, each load (N) hung on the ball across the shank and
     the ball's displacement read off a dial indicator (``resolution`` m, read with ``noise`` m RMS).
     Returns (loads (n,), readings (n,) m): what the cell's true shank and holder give."""
-    c = cell.records().cell[0]
-    k = float(c["shank_c"] + c["rot_c"] * c["shank_len"])  # the world's truth: a bench measures it
+    k = cell.effects.tool_lateral_compliance  # the world's truth: a bench measures it
     F = np.asarray(loads_n, float)
     d = np.round((k * F + rng.normal(0.0, noise, len(F))) / resolution) * resolution
     return F, d

@@ -36,8 +36,9 @@ MODE_SUBSTEPS = 8  # integration steps of the structural mode per period
 # over T s, then held), the clock and the last force and burr pose; and the period's scratch between
 # cell_pre and cell_post. The effects: the structural mode (natural frequency mode_w rad/s, damping,
 # share of the arm's compliance; its displacement and speed), the repeatability (per-axis SD, m,
-# correlation time, s; the offset), the tool (the marker on the spindle, not the burr; the shank's
-# lateral compliance, m/N; the holder's rotation, rad/N, about a pivot shank_len above the ball),
+# correlation time, s; the offset), the tool (the marker on the spindle, not the burr; the compliance
+# across the tool axis between spindle and ball, m/N, ArmEffects.tool_lateral_compliance; the
+# holder's rotation, rad/N, which also tilts the burr's frame),
 # the arm's thermal growth (m, saturating with tau s, along a unit direction of W), the skull's
 # compliance in its clamp (m/N; its displacement now), the generator of the effects' draws, and the
 # period's offsets of the burr from the arm's pose (repeatability, thermal growth, mode)
@@ -48,7 +49,7 @@ CELL_DTYPE = np.dtype([
     ("t1", "f8"), ("X_WS", "f8", (4, 4)), ("X_nom", "f8", (4, 4)), ("C_W", "f8", (3, 3)), ("p_guess", "f8", (3,)),
     ("mode_w", "f8"), ("mode_zeta", "f8"), ("mode_share", "f8"), ("mode_x", "f8", (3,)), ("mode_v", "f8", (3,)),
     ("C_arm", "f8", (3, 3)), ("rep_sd", "f8"), ("rep_tau", "f8"), ("rep_x", "f8", (3,)),
-    ("marker_spindle", "u1"), ("shank_c", "f8"), ("rot_c", "f8"), ("shank_len", "f8"),
+    ("marker_spindle", "u1"), ("lat_c", "f8"), ("rot_c", "f8"),
     ("th_amp", "f8"), ("th_tau", "f8"), ("th_dir", "f8", (3,)), ("head_c", "f8"), ("head_d", "f8", (3,)),
     ("rng", "u8", (1,)), ("offset", "f8", (3,)),
 ], align=True)
@@ -113,13 +114,6 @@ def head_moved(c, X_WD: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
-def lateral_k(c) -> float:
-    """The compliance (m/N) between the spindle and the ball across the tool axis: the shank's
-    bending plus the holder's rotation times its lever."""
-    return c.shank_c + c.rot_c * c.shank_len
-
-
-@njit(cache=True)
 def _effects_pre(c) -> None:
     """The period's offsets of the burr from the arm's pose: the repeatability's wander (an
     Ornstein-Uhlenbeck offset), the thermal growth at t1 and the mode's displacement now; the skull
@@ -178,7 +172,7 @@ def cell_pre(c, servo, arm, q_set: np.ndarray) -> None:
     for i in range(3):
         X_nom[i, 3] += c.offset[i]
         X_WS[i, 3] += c.offset[i]
-    k, s = lateral_k(c), 1.0 - c.mode_share
+    k, s = c.lat_c, 1.0 - c.mode_share
     for i in range(3):  # the contact sees the arm's static share and the tool across its axis a
         for j in range(3):
             c.C_W[i, j] = s * C_arm[i, j]
@@ -202,7 +196,7 @@ def cell_post(r: CellRecords, stock: Stock, milling: bool, F: np.ndarray, X_WD: 
     X_WD = head_moved(c, X_WD)
     x0 = c.mode_x.copy()
     _mode_step(c, F)
-    k, s = lateral_k(c), 1.0 - c.mode_share
+    k, s = c.lat_c, 1.0 - c.mode_share
     a0, a1, a2 = c.X_nom[0, 2], c.X_nom[1, 2], c.X_nom[2, 2]  # the tool axis
     along = F[0] * a0 + F[1] * a1 + F[2] * a2
     X_act = c.X_nom.copy()  # the arm's pose with its offsets and the mode as it was at the period's start
