@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 
-from ronaf.models.jit import njit, warms_up
+from ronaf.models.jit import EXACT_FASTMATH, njit, warms_up
 
 
 @njit(cache=True)
@@ -48,33 +48,82 @@ def column_weight(top: float, zb: float, rho: float, z_in: float, t_cort: float,
     return rho_soft * soft + rho * (max(top - lo, 0.0) - (1.0 - rho_canc) * diploe)
 
 
-@njit(cache=True, fastmath=True, inline="always")
+@njit(cache=True, fastmath=EXACT_FASTMATH, inline="always")
+def _reaches(top: float, cz: float, s: float) -> bool:
+    """Whether a column with its top at ``top`` (m) reaches above a ball's lower surface cz - sqrt(s)
+    inside the ball's chord (s > 0), decided without the square root: most columns a ball covers in
+    a milled cavity end below it."""
+    d = cz - top
+    return s > 0.0 and (d <= 0.0 or s > d * d)
+
+
+@njit(cache=True, fastmath=EXACT_FASTMATH, inline="always")
+def _above(top: float, cz: float, s: float) -> float:
+    """The height (m) of a column with its top at ``top`` above a ball's lower surface cz - sqrt(s)
+    (0 where it ends below it, or outside the ball's chord: s <= 0)."""
+    return max(top - (cz - math.sqrt(s)), 0.0) if _reaches(top, cz, s) else 0.0
+
+
+@njit(cache=True, fastmath=EXACT_FASTMATH, inline="always")
+def _cell_volume(hr: np.ndarray, j: int, y0: float, res: float, cy: float, cz: float, w2: float) -> float:
+    """The height (m) of cell j of the row hr above a ball's chord of half-width sqrt(w2) (0 outside
+    the chord)."""
+    y = y0 + res * j - cy
+    return _above(hr[j], cz, w2 - y * y)
+
+
+@njit(cache=True, fastmath=EXACT_FASTMATH, inline="always")
+def _cell_weight(hr: np.ndarray, rr: np.ndarray, zr: np.ndarray, j: int, y0: float, res: float, cy: float, cz: float,
+                 w2: float, t_cort: float, rho_canc: float, t_in: float, rho_soft: float) -> float:
+    """``_cell_volume`` weighted by the skull's structure (``column_weight``)."""
+    y = y0 + res * j - cy
+    s = w2 - y * y
+    top = hr[j]
+    if not _reaches(top, cz, s):
+        return 0.0
+    return column_weight(top, cz - math.sqrt(s), rr[j], zr[j], t_cort, rho_canc, t_in, rho_soft)
+
+
+# The row sums run in four partial sums (cells j, j+1, j+2, j+3 of each group of four, the remainder
+# in the first), added pairwise at the end: four additions that do not wait on each other, in an
+# order the code fixes (EXACT_FASTMATH: the compiler may not reorder a sum).
+@njit(cache=True, fastmath=EXACT_FASTMATH, inline="always")
 def _row_volume(hr: np.ndarray, j0: int, j1: int, y0: float, res: float, cy: float, cz: float, w2: float) -> float:
     """The volume a ball's chord of half-width sqrt(w2) removes from the row hr (cells j0..j1), per
-    unit of area: sum of the columns above the ball (a vectorised loop: no branch in it)."""
-    acc = 0.0
-    for j in range(j0, j1):
-        y = y0 + res * j - cy
-        s = w2 - y * y
-        v = max(hr[j] - (cz - math.sqrt(max(s, 0.0))), 0.0)
-        acc += v if s > 0.0 else 0.0
-    return acc
+    unit of area: the sum of the columns above the ball."""
+    a0 = a1 = a2 = a3 = 0.0
+    j = j0
+    while j + 4 <= j1:
+        a0 += _cell_volume(hr, j, y0, res, cy, cz, w2)
+        a1 += _cell_volume(hr, j + 1, y0, res, cy, cz, w2)
+        a2 += _cell_volume(hr, j + 2, y0, res, cy, cz, w2)
+        a3 += _cell_volume(hr, j + 3, y0, res, cy, cz, w2)
+        j += 4
+    while j < j1:
+        a0 += _cell_volume(hr, j, y0, res, cy, cz, w2)
+        j += 1
+    return (a0 + a1) + (a2 + a3)
 
 
-@njit(cache=True, fastmath=True, inline="always")
+@njit(cache=True, fastmath=EXACT_FASTMATH, inline="always")
 def _row_weight(hr: np.ndarray, rr: np.ndarray, zr: np.ndarray, j0: int, j1: int, y0: float, res: float, cy: float, cz: float,
                 w2: float, t_cort: float, rho_canc: float, t_in: float, rho_soft: float) -> float:
     """``_row_volume`` weighted by the skull's structure (``column_weight``)."""
-    acc = 0.0
-    for j in range(j0, j1):
-        y = y0 + res * j - cy
-        s = w2 - y * y
-        v = column_weight(hr[j], cz - math.sqrt(max(s, 0.0)), rr[j], zr[j], t_cort, rho_canc, t_in, rho_soft)
-        acc += v if s > 0.0 else 0.0
-    return acc
+    a0 = a1 = a2 = a3 = 0.0
+    j = j0
+    while j + 4 <= j1:
+        a0 += _cell_weight(hr, rr, zr, j, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
+        a1 += _cell_weight(hr, rr, zr, j + 1, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
+        a2 += _cell_weight(hr, rr, zr, j + 2, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
+        a3 += _cell_weight(hr, rr, zr, j + 3, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
+        j += 4
+    while j < j1:
+        a0 += _cell_weight(hr, rr, zr, j, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
+        j += 1
+    return (a0 + a1) + (a2 + a3)
 
 
-@njit(cache=True, fastmath=True, inline="always")
+@njit(cache=True, fastmath=EXACT_FASTMATH, inline="always")
 def _row_cut(hr: np.ndarray, j0: int, j1: int, y0: float, res: float, cy: float, cz: float, w2: float) -> None:
     """Lower the row hr (cells j0..j1) to the ball's chord of half-width sqrt(w2) (a vectorised loop
     of selects)."""
@@ -85,7 +134,7 @@ def _row_cut(hr: np.ndarray, j0: int, j1: int, y0: float, res: float, cy: float,
         hr[j] = min(hr[j], zb) if s > 0.0 else hr[j]
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=EXACT_FASTMATH)
 def ball_lower(h: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float, cz: float, r: float) -> None:
     """Lower the height map h under a ball of radius r (m) at (cx, cy, cz): ``ball_cut``'s commit
     without its volume."""
@@ -101,7 +150,7 @@ def ball_lower(h: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: f
         _row_cut(h[i], j0, j1, y0, res, cy, cz, w2)
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=EXACT_FASTMATH)
 def ball_removal(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, cx: float, cy: float,
                  cz: float, r: float, commit: bool, weighted: bool, t_cort: float, rho_canc: float, t_in: float,
                  rho_soft: float) -> float:
@@ -141,7 +190,7 @@ def chord4(ny: int, y0: float, res: float, ay: float, by: float, cy: float, dy: 
     return j0, j1
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=EXACT_FASTMATH)
 def ball_removals4(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, C: np.ndarray, r: float,
                    weighted: bool, t_cort: float, rho_canc: float, t_in: float, rho_soft: float):
     """``ball_removal`` (no commit) of four balls of radius r at the rows of C (4, 3; m), in one pass
@@ -279,7 +328,7 @@ def tile_runs(j0: int, j1: int, live: np.ndarray, b0: int, runs: np.ndarray) -> 
     return n
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=EXACT_FASTMATH)
 def tiled_removal(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float, cx: float,
                   cy: float, cz: float, r: float, commit: bool, weighted: bool, t_cort: float, rho_canc: float, t_in: float,
                   rho_soft: float, measure: bool = True, px: float = 0.0, py: float = 0.0, pz: float = 0.0,
@@ -333,42 +382,29 @@ def tiled_lower(h: np.ndarray, tm: np.ndarray, x0: float, y0: float, res: float,
                   after)
 
 
-@njit(cache=True, fastmath=True, inline="always")
+@njit(cache=True, fastmath=EXACT_FASTMATH, inline="always")
 def _row4(hr: np.ndarray, rr: np.ndarray, zr: np.ndarray, ja: int, jb: int, y0: float, res: float, ay: float, by: float,
           cy: float, dy: float, az: float, bz: float, cz: float, dz: float, wa: float, wb: float, wc: float, wd: float,
           weighted: bool, t_cort: float, rho_canc: float, t_in: float, rho_soft: float):
     """The four balls' removals from cells ja..jb of one row (``ball_removals4``'s inner loop)."""
     sa_ = sb_ = sc_ = sd_ = 0.0
-    if weighted:
-        for j in range(ja, jb):
-            y = y0 + res * j
-            top, ro, zi = hr[j], rr[j], zr[j]
-            sa, sb, sc, sd = wa - (y - ay) ** 2, wb - (y - by) ** 2, wc - (y - cy) ** 2, wd - (y - dy) ** 2
-            ka = column_weight(top, az - math.sqrt(max(sa, 0.0)), ro, zi, t_cort, rho_canc, t_in, rho_soft)
-            kb = column_weight(top, bz - math.sqrt(max(sb, 0.0)), ro, zi, t_cort, rho_canc, t_in, rho_soft)
-            kc = column_weight(top, cz - math.sqrt(max(sc, 0.0)), ro, zi, t_cort, rho_canc, t_in, rho_soft)
-            kd = column_weight(top, dz - math.sqrt(max(sd, 0.0)), ro, zi, t_cort, rho_canc, t_in, rho_soft)
-            sa_ += ka if sa > 0.0 else 0.0
-            sb_ += kb if sb > 0.0 else 0.0
-            sc_ += kc if sc > 0.0 else 0.0
-            sd_ += kd if sd > 0.0 else 0.0
-    else:
-        for j in range(ja, jb):
-            y = y0 + res * j
+    for j in range(ja, jb):
+        y = y0 + res * j
+        if weighted:
+            sa_ += _cell_weight(hr, rr, zr, j, y0, res, ay, az, wa, t_cort, rho_canc, t_in, rho_soft)
+            sb_ += _cell_weight(hr, rr, zr, j, y0, res, by, bz, wb, t_cort, rho_canc, t_in, rho_soft)
+            sc_ += _cell_weight(hr, rr, zr, j, y0, res, cy, cz, wc, t_cort, rho_canc, t_in, rho_soft)
+            sd_ += _cell_weight(hr, rr, zr, j, y0, res, dy, dz, wd, t_cort, rho_canc, t_in, rho_soft)
+        else:
             top = hr[j]
-            sa, sb, sc, sd = wa - (y - ay) ** 2, wb - (y - by) ** 2, wc - (y - cy) ** 2, wd - (y - dy) ** 2
-            ka = max(top - (az - math.sqrt(max(sa, 0.0))), 0.0)
-            kb = max(top - (bz - math.sqrt(max(sb, 0.0))), 0.0)
-            kc = max(top - (cz - math.sqrt(max(sc, 0.0))), 0.0)
-            kd = max(top - (dz - math.sqrt(max(sd, 0.0))), 0.0)
-            sa_ += ka if sa > 0.0 else 0.0
-            sb_ += kb if sb > 0.0 else 0.0
-            sc_ += kc if sc > 0.0 else 0.0
-            sd_ += kd if sd > 0.0 else 0.0
+            sa_ += _above(top, az, wa - (y - ay) * (y - ay))
+            sb_ += _above(top, bz, wb - (y - by) * (y - by))
+            sc_ += _above(top, cz, wc - (y - cy) * (y - cy))
+            sd_ += _above(top, dz, wd - (y - dy) * (y - dy))
     return sa_, sb_, sc_, sd_
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=EXACT_FASTMATH)
 def tiled_removals4(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0: float, res: float,
                     C: np.ndarray, r: float, weighted: bool, t_cort: float, rho_canc: float, t_in: float, rho_soft: float):
     """``ball_removals4`` visiting only the blocks of tm (``tile_max`` of h) one of the balls can reach."""

@@ -178,9 +178,31 @@ def cache_dir() -> str | None:
     return _cache["dir"]
 
 
+EXACT_FASTMATH = frozenset({"nnan", "ninf", "nsz"})
+"""The fast-math flags a kernel may use: those that let a loop of selects and minima compile to vector
+instructions without changing any finite result. Reassociation (``reassoc``, part of ``fastmath=True``)
+and contraction into fused multiply-adds (``contract``) make a sum depend on how the loop was
+vectorised, and that on the specialisation numba picked for the arguments' memory layout (which
+depends on what the process, or the kernel cache, compiled before): the same seed would then give
+other figures. ``njit`` refuses them."""
+_INEXACT = {"reassoc", "contract", "afn", "arcp", "fast"}
+
+
+def _check_fastmath(fastmath) -> None:
+    """Refuse fast-math flags outside ``EXACT_FASTMATH`` (ValueError)."""
+    if fastmath is True or (isinstance(fastmath, (set, frozenset, dict)) and _INEXACT & set(fastmath)):
+        raise ValueError(f"fastmath={fastmath!r}: only {sorted(EXACT_FASTMATH)} keep a kernel's results independent "
+                         "of its vectorisation (use models.jit.EXACT_FASTMATH)")
+
+
 def njit(**options):
     """numba's ``njit(**options)``; with ``cache=True`` cached in ``cache_dir()``, else (nothing
-    writable) compiled without a cache (one warning)."""
+    writable) compiled without a cache (one warning). Fast-math flags beyond ``EXACT_FASTMATH`` are
+    refused (ValueError)."""
+    _check_fastmath(options.get("fastmath", False))
+    if isinstance(options.get("fastmath"), frozenset):
+        options["fastmath"] = set(options["fastmath"])  # numba takes a bool, a set or a dict
+
     def decorate(fn):
         if not options.get("cache"):
             return _numba_njit(**options)(fn)

@@ -153,7 +153,7 @@ def save_picture(m: dict[str, np.ndarray], path: str | Path, title: str = "local
 
 
 # ---------------------------------------------------------------- compiled
-@njit(cache=True, fastmath={"contract", "arcp", "afn", "reassoc"})  # no nnan: the index may be NaN
+@njit(cache=True, fastmath={"nsz"})  # no nnan: the index may be NaN
 def map_ball(h: np.ndarray, tm: np.ndarray, force: np.ndarray, index: np.ndarray, changed: np.ndarray, x0: float, y0: float,
              res: float, cx: float, cy: float, cz: float, r: float, f: float, idx: float, last: np.ndarray) -> int:
     """Lower h under a ball of radius r at (cx, cy, cz) (m; cell (i, j) at x0 + i res, y0 + j res),

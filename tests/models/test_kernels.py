@@ -587,3 +587,48 @@ def test_a_ball_skips_only_the_shadow_of_the_ball_before():
         tiled_lower(pairwise.h, tm, pairwise.x0, pairwise.y0, pairwise.res, *c, r, *p, True)
     np.testing.assert_array_equal(pairwise.h, plain.h)
     np.testing.assert_array_equal(tm, tile_max(pairwise.h))
+
+
+def test_a_kernels_result_does_not_depend_on_its_arguments_layout():
+    """The same stock in a contiguous array and in a strided view (numba compiles another
+    specialisation for it, which a process may or may not have compiled before): bit-identical
+    removals, weighted and not, one ball and four, plain and tiled. What makes the same seed give the
+    same figures whatever the kernel cache holds (``models.jit.EXACT_FASTMATH``)."""
+    from ronaf.models.footprint import ball_removal, ball_removals4, tile_max, tiled_removal, tiled_removals4
+
+    rng = np.random.default_rng(21)
+    h = rng.uniform(-1.5e-3, 0.0, (100, 100))
+    rho, zin = rng.uniform(0.8, 1.2, h.shape), np.full(h.shape, -1.2e-3)
+
+    def strided(a: np.ndarray) -> np.ndarray:
+        big = np.zeros((a.shape[0], 2 * a.shape[1]))
+        big[:, ::2] = a
+        return big[:, ::2]
+
+    hs, rs, zs = strided(h), strided(rho), strided(zin)
+    assert not hs.flags.c_contiguous
+    tm = tile_max(h)
+    for _ in range(30):
+        c = rng.uniform([-4e-3, -4e-3, -1e-3], [4e-3, 4e-3, 2e-3])
+        C = c + rng.normal(0.0, 1e-4, (4, 3))
+        for weighted in (False, True):
+            rest = (-5e-3, -5e-3, 0.1e-3)
+            mat = (0.5e-3, 0.55, 0.3e-3, 0.02)
+            assert ball_removal(h, rho, zin, *rest, *c, 2.25e-3, False, weighted, *mat) == \
+                ball_removal(hs, rs, zs, *rest, *c, 2.25e-3, False, weighted, *mat)
+            assert ball_removals4(h, rho, zin, *rest, C, 2.25e-3, weighted, *mat) == \
+                ball_removals4(hs, rs, zs, *rest, C, 2.25e-3, weighted, *mat)
+            assert tiled_removal(h, tm, rho, zin, *rest, *c, 2.25e-3, False, weighted, *mat) == \
+                tiled_removal(hs, tm, rs, zs, *rest, *c, 2.25e-3, False, weighted, *mat)
+            assert tiled_removals4(h, tm, rho, zin, *rest, C, 2.25e-3, weighted, *mat) == \
+                tiled_removals4(hs, tm, rs, zs, *rest, C, 2.25e-3, weighted, *mat)
+
+
+def test_fast_math_that_reorders_sums_is_refused():
+    """models.jit.njit refuses the fast-math flags that let a sum's order depend on vectorisation."""
+    from ronaf.models.jit import EXACT_FASTMATH, njit
+
+    for bad in (True, {"reassoc"}, {"nnan", "contract"}, {"fast"}):
+        with pytest.raises(ValueError, match="fastmath"):
+            njit(cache=False, fastmath=bad)
+    njit(cache=False, fastmath=EXACT_FASTMATH)(lambda x: x + 1.0)(1.0)
