@@ -151,3 +151,104 @@ def hand_eye(X_WF: np.ndarray, X_OM: np.ndarray) -> tuple[np.ndarray, np.ndarray
     x, *_ = np.linalg.lstsq(L, rhs, rcond=None)
     res = (L @ x - rhs).reshape(-1, 3)
     return make_pose(R_X, x[:3]), make_pose(R_Y, x[3:]), float(np.sqrt(np.mean(np.sum(res**2, 1))))
+
+
+# ---------------------------------------------------------------- landmarks and touched surface, fused
+P95_SAMPLES = 20000  # normal draws behind a 95 % bound (a fixed seed: the same bound every time)
+
+
+@dataclass(frozen=True)
+class FusedRegistration:
+    """X_AB fitted to paired landmarks and to points touched on a plane of B, each weighted by its
+    uncertainty. ``cov`` (6x6) is the covariance of the fit's small error (rotation vector in A, rad;
+    translation in A, m), (J^T J)^-1 of the whitened residuals; ``landmark_residuals`` (N,) m, the
+    distance of each registered landmark from its measurement; ``surface_residuals`` (M,) m, signed,
+    how far each touched point lies off the plane once registered (+: above it)."""
+
+    X_AB: np.ndarray
+    cov: np.ndarray
+    landmark_residuals: np.ndarray
+    surface_residuals: np.ndarray
+
+    def point_cov(self, p_B: np.ndarray) -> np.ndarray:
+        """Covariance (3x3, m^2, frame B) of where the registration puts the point p_B (m, B)."""
+        R = self.X_AB[:3, :3]
+        q = R @ np.asarray(p_B, float)
+        G = np.hstack([-_skew(q), np.eye(3)])  # d(R p + t) = w x (R p) + v
+        return R.T @ G @ self.cov @ G.T @ R
+
+    def tre_rms(self, p_B: np.ndarray) -> float:
+        """The predicted target registration error (RMS, m) at p_B."""
+        return float(np.sqrt(max(np.trace(self.point_cov(p_B)), 0.0)))
+
+    def tre95(self, p_B: np.ndarray) -> float:
+        """The distance (m) the registration's error at p_B stays within with 95 % probability (a
+        3-D normal of ``point_cov``; its 95th percentile from a fixed set of draws)."""
+        w, V = np.linalg.eigh(self.point_cov(p_B))
+        z = np.random.default_rng(0).standard_normal((P95_SAMPLES, 3))
+        return float(np.quantile(np.linalg.norm(z * np.sqrt(np.maximum(w, 0.0)), axis=1), 0.95))
+
+    def depth_sd(self, p_B: np.ndarray, normal_B: np.ndarray = np.array([0.0, 0.0, 1.0])) -> float:
+        """The predicted standard deviation (m) of the error at p_B along ``normal_B`` (the depth)."""
+        n = np.asarray(normal_B, float) / np.linalg.norm(normal_B)
+        return float(np.sqrt(max(n @ self.point_cov(p_B) @ n, 0.0)))
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def fuse_registration(landmarks_A: np.ndarray, landmarks_B: np.ndarray, sigma_landmark: float,
+                      touched_A: np.ndarray | None = None, sigma_touch: float = 0.0,
+                      normal_B: np.ndarray = np.array([0.0, 0.0, 1.0]), level_B: float = 0.0,
+                      iterations: int = 8) -> FusedRegistration:
+    """X_AB from paired landmarks (landmarks_A ~ X_AB landmarks_B, each measured with an isotropic
+    error of standard deviation ``sigma_landmark`` per axis, m) and points touched on the plane of B
+    {x: normal_B . x = level_B} (touched_A (M, 3), m, in A; ``sigma_touch`` m their error along the
+    normal). A touched point constrains only the distance from the plane: depth and tilt come from
+    the touches, the position in the plane and the rotation about its normal from the landmarks.
+    Gauss-Newton from the landmarks' paired-point fit. With no touches: the paired-point fit and
+    its covariance."""
+    L_A, L_B = _check_pairs(landmarks_A, landmarks_B)
+    if not (np.isfinite(sigma_landmark) and sigma_landmark > 0.0):
+        raise CalibrationError(f"the landmarks' error must be a positive length, got {sigma_landmark!r}")
+    T_A = np.zeros((0, 3)) if touched_A is None else np.asarray(touched_A, float).reshape(-1, 3)
+    if len(T_A) and not (np.isfinite(sigma_touch) and sigma_touch > 0.0):
+        raise CalibrationError(f"the touched points' error must be a positive length, got {sigma_touch!r}")
+    if not np.all(np.isfinite(T_A)):
+        raise CalibrationError("touched points contain NaN or inf")
+    n = np.asarray(normal_B, float)
+    if not (n.shape == (3,) and np.linalg.norm(n) > 0.0):
+        raise CalibrationError(f"the surface normal must be a non-zero 3-vector, got {normal_B!r}")
+    n = n / np.linalg.norm(n)
+    X = paired_point(L_A, L_B).X_AB.copy()
+
+    def residuals(X_AB: np.ndarray) -> np.ndarray:
+        R, t = X_AB[:3, :3], X_AB[:3, 3]
+        r_l = ((L_B @ R.T + t) - L_A).ravel() / sigma_landmark
+        r_t = ((T_A - t) @ R @ n - level_B) / sigma_touch if len(T_A) else np.zeros(0)
+        return np.concatenate([r_l, r_t])
+
+    def moved(X_AB: np.ndarray, xi: np.ndarray) -> np.ndarray:
+        from ronaf.models.poses import rotvec_to_R
+
+        return make_pose(rotvec_to_R(xi[:3]) @ X_AB[:3, :3], X_AB[:3, 3] + xi[3:])
+
+    def jacobian(X_AB: np.ndarray) -> np.ndarray:
+        h = np.array([1e-6] * 3 + [1e-7] * 3)
+        cols = [(residuals(moved(X_AB, h[i] * e)) - residuals(moved(X_AB, -h[i] * e))) / (2 * h[i])
+                for i, e in enumerate(np.eye(6))]
+        return np.column_stack(cols)
+
+    for _ in range(iterations):
+        J, r = jacobian(X), residuals(X)
+        step = np.linalg.lstsq(J, -r, rcond=None)[0]
+        X = moved(X, step)
+        if np.abs(step).max() < 1e-12:
+            break
+    J = jacobian(X)
+    cov = np.linalg.inv(J.T @ J)
+    R, t = X[:3, :3], X[:3, 3]
+    res_l = np.linalg.norm(L_B @ R.T + t - L_A, axis=1)
+    res_t = (T_A - t) @ R @ n - level_B if len(T_A) else np.zeros(0)
+    return FusedRegistration(X, cov, res_l, res_t)

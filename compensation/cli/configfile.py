@@ -10,7 +10,7 @@ from pathlib import Path
 from ronaf.compensation.service.config import read_config as read_toml
 from ronaf.models.errors import RonafValueError
 
-TABLES = ("zenoh", "wire", "ros2", "realtime", "safety", "corrector", "breakthrough", "sim", "plan", "study")
+TABLES = ("zenoh", "wire", "ros2", "realtime", "safety", "corrector", "breakthrough", "sim", "plan", "registration", "study")
 
 
 def read_config(path: str | Path) -> dict:
@@ -36,7 +36,8 @@ def check_config(cfg: dict) -> None:
         if not isinstance(table, dict):
             raise RonafValueError(f"{name} = {table!r}: a table [{name}] expected")
     for names, check in ((("safety", "corrector", "breakthrough"), _check_corrector), (("plan",), _check_plan),
-                         (("sim",), _check_sim), (("wire", "ros2"), _check_wire), (("realtime",), _check_realtime)):
+                         (("sim",), _check_sim), (("wire", "ros2"), _check_wire), (("realtime",), _check_realtime),
+                         (("registration",), _check_registration)):
         present = [n for n in names if n in cfg]
         if not present:
             continue
@@ -63,6 +64,12 @@ def _check_sim(cfg: dict) -> None:
     from ronaf.compensation.sim.simworld import world_params
 
     world_params(dict(cfg["sim"]))
+
+
+def _check_registration(cfg: dict) -> None:
+    from ronaf.compensation.dryrun.calibrate import TouchOptions
+
+    TouchOptions.from_table(dict(cfg["registration"]))
 
 
 def _check_wire(cfg: dict) -> None:

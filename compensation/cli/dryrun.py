@@ -217,11 +217,13 @@ def _print_table(m: dict, variants, title: str) -> None:
         print(f"{name:13s} " + " ".join(f"{v[c]:9.3f}" for c in _COLS) + f"  {v['final_state']}"
               + (f" ({v['stop_reason']}: {v.get('stop_said', '')})" if v["final_state"] != "finished" else ""))
     cal = m.get("calibration", {})
-    if "patient_true_tre_mm" in cal and "patient_expected_tre_mm" in cal:
-        print(f"registration at the bed: predicted TRE {cal['patient_expected_tre_mm']:.3f} mm rms, true "
-              f"{cal['patient_true_tre_mm']:.3f} mm (the whole chain: tool, tracker, landmarks)"
-              + (f"; WARNING: the true TRE is over the predicted 95 % bound {cal['patient_tre95_mm']:.3f} mm"
-                 if cal.get("patient_tre95_mm") is not None and cal["patient_true_tre_mm"] > cal["patient_tre95_mm"] else ""))
+    if "tre_true_mm" in cal and "tre_predicted_95_mm" in cal:
+        how = (f"landmarks and {cal['touch_points']} bone touches" if cal.get("touch_points") else "landmarks")
+        print(f"registration at the bed ({how}): predicted TRE {cal['tre_predicted_rms_mm']:.3f} mm rms, 95 % within "
+              f"{cal['tre_predicted_95_mm']:.3f} mm (depth sd {cal['tre_predicted_depth_sd_mm']:.3f}); true "
+              f"{cal['tre_true_mm']:.3f} mm (the whole chain: tool, tracker, landmarks, touches)"
+              + ("; WARNING: the true TRE is over the predicted 95 % bound" if cal["tre_true_mm"] > cal["tre_predicted_95_mm"]
+                 else ""))
     reg = m.get("registration_budget")
     if reg:
         full = m["budget"].get("full")

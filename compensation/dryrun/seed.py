@@ -159,7 +159,7 @@ def prepare_none(opts: DryRunOptions, cfg: dict, world, out: Path, log=None, tim
     stream plan-none can start; ``plan_full`` makes the pre-compensated plan. ``timed``: a callable
     giving the path planned and timed (``time_plan``), made elsewhere meanwhile. ``beds`` False: the
     placement and the beds are left to ``place_beds`` (for scoring; the streams do not need them)."""
-    from ronaf.compensation.dryrun.calibrate import calibrate
+    from ronaf.compensation.dryrun.calibrate import TouchOptions, calibrate
     from ronaf.compensation.online.tables import corrector_config
     from ronaf.compensation.precomp.job import remember_timed
     from ronaf.compensation.precomp.plandir import StreamPlan
@@ -173,7 +173,8 @@ def prepare_none(opts: DryRunOptions, cfg: dict, world, out: Path, log=None, tim
     X_WI_true = true_X_WI(Robot())
     job = plan_job(opts, cfg)
     log(f"calibrating on the simulated cell ({world.world} world, seed {world.seed}) ...")
-    cal = calibrate(world, X_WI_true, path_points(job), log)
+    cal = calibrate(world, X_WI_true, path_points(job), log, TouchOptions.from_table(cfg.get("registration")),
+                    job.tool_radius_mm * MM)
     atomic_write_text(out / "stiffness.json", json.dumps(cal.stiffness, indent=2) + "\n")
     atomic_write_text(out / "placement.json", json.dumps({"X_WI": cal.X_WI.tolist()}, indent=2) + "\n")
     atomic_write_text(out / "calibration.json", json.dumps({"X_MT": cal.X_MT.tolist(), "X_DI": cal.X_DI.tolist(),
@@ -363,7 +364,7 @@ def finish(opts: DryRunOptions, cfg: dict, world, out: Path, prep: Prepared, res
     target = np.asarray(cal.figures["tre_target_I_mm"]) * MM
     X_IP = prep.X_IP
     true_tre = float(np.linalg.norm(X_IP[:3, :3] @ target + X_IP[:3, 3] - target) / MM)
-    metrics["calibration"] = cal.figures | {"patient_true_tre_mm": true_tre}
+    metrics["calibration"] = cal.figures | {"patient_true_tre_mm": true_tre, "tre_true_mm": true_tre}
     # the error budget at the bed (docs/SIMULATOR.md): each variant's anatomical rms beside its two
     # terms, the registration's error over the bed (the frame the tracker loop steers to) and the
     # error in that frame (the compensation's: the deflection left, the control; for a variant

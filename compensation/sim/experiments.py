@@ -5,13 +5,17 @@
   then two small motions along tool x and y (the tool frame in the marker frame, X_MT);
 - robot-tracker: the burr visits points in the workspace, seen by FK and by the tracker (X_WO);
 - tool bench: the spindle clamped, loads hung on the ball across the shank, a dial indicator on
-  the ball (the tool's compliance a spindle-mounted marker never sees).
+  the ball (the tool's compliance a spindle-mounted marker never sees);
+- bone touch: the spindle off, the arm lowers the burr onto the bone until the F/T feels it (the
+  bone surface where the robot is, for the patient registration).
 
 Each returns what a real cell would record; the calibration itself is the same code as for real
 data (identify, pivot, registration).
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -208,3 +212,69 @@ def simulate_tool_bench(cell: SimCell, rng: np.random.Generator, loads_n=(2.0, 5
     F = np.asarray(loads_n, float)
     d = np.round((k * F + rng.normal(0.0, noise, len(F))) / resolution) * resolution
     return F, d
+
+
+class BoneContact:
+    """The bone under a burr that does not turn (the simulated world's truth): the plane z = 0 of the
+    true implant frame, which moves with the patient's DRB (X_DI_true), pressed by the ball of true
+    radius ``radius`` (m) with the contact's stiffness ``k`` (N/m: the ball on cortical bone and the
+    skull in its clamp). The force along the plane's normal, solved with the arm's true compliance
+    (quasi-static: the burr rests where arm and contact balance)."""
+
+    def __init__(self, cell: SimCell, X_DI_true: np.ndarray, radius: float, k: float = 5e6) -> None:
+        self.cell, self.X_DI, self.radius, self.k = cell, np.asarray(X_DI_true, float), float(radius), float(k)
+
+    def force_W(self, t: float, p_WT: np.ndarray, X_WT: np.ndarray, C_W: np.ndarray | None = None) -> np.ndarray:
+        X_WI = self.cell.X_WD(t) @ self.X_DI
+        n = X_WI[:3, 2]
+        pen = self.radius - n @ (np.asarray(X_WT, float)[:3, 3] - X_WI[:3, 3])  # of the undeflected ball
+        if pen <= 0.0:
+            return np.zeros(3)
+        c = 0.0 if C_W is None else float(n @ np.asarray(C_W, float) @ n)
+        return n * (self.k * pen / (1.0 + self.k * c))
+
+
+@dataclass(frozen=True)
+class Touch:
+    """One touch of the bone as the cell's sensors report it: the joints at rest in contact (rad,
+    the encoders' mean), the contact force (N, W: the force on the burr, the F/T's change from its
+    reading in the air turned into W by the nominal kinematics), the tool marker's and the patient
+    DRB's tracker poses while in contact, and how far the burr went past the first reading over the
+    threshold (m, by the encoders)."""
+
+    q: np.ndarray
+    F_W: np.ndarray
+    tool_poses: list
+    drb_poses: list
+    overshoot: float
+
+
+def touch_bone(cell: SimCell, q_above: np.ndarray, q_below: np.ndarray, threshold: float = 2.0, speed: float = 0.5e-3,
+               hold_s: float = 0.3) -> Touch:
+    """The spindle off, the arm moves from q_above (in the air: the F/T tared there) toward q_below
+    (rad; straight down in joint space, at ``speed`` m/s of the burr as the nominal kinematics put
+    it) until the F/T's force changes by more than ``threshold`` (N), stops there and holds. Only the
+    cell's sensors decide; CalibrationError when nothing is met before q_below."""
+    robot = cell.robot
+    f0, _ = hold_still(cell, q_above, 0.2)
+    R_WS = robot.X_WS(q_above)[:3, :3]
+    span = float(np.linalg.norm(robot.X_WT(q_below)[:3, 3] - robot.X_WT(q_above)[:3, 3]))
+    steps = max(1, int(np.ceil(span / (speed * cell.dt))))
+    q_stop = None
+    for k in range(1, steps + 1):
+        q = q_above + (q_below - q_above) * (k / steps)
+        s = cell.step(q)
+        if any(np.linalg.norm(x.wrench_S[:3] - f0) > threshold for x in s.ft):
+            q_stop, q_first = q, s.q_meas
+            break
+    if q_stop is None:
+        raise CalibrationError(f"no contact within {span * 1e3:.1f} mm of the approach: the bone is not where it was "
+                               "registered")
+    f, tools = hold_still(cell, q_stop, hold_s, "tool")
+    _, drbs = hold_still(cell, q_stop, hold_s, "patient")
+    qs = [cell.step(q_stop).q_meas for _ in range(5)]
+    q_rest = np.mean(qs, axis=0)
+    over = float(np.linalg.norm(robot.X_WT(q_rest)[:3, 3] - robot.X_WT(q_first)[:3, 3]))
+    for _ in range(int(0.2 / cell.dt)):  # back up into the air
+        cell.step(q_above)
+    return Touch(q_rest, R_WS @ (f - f0), tools, drbs, over)

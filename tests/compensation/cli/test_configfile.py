@@ -16,6 +16,9 @@ from ronaf.compensation.cli import main
     ('[realtime]\npriority = 200\n', "[realtime]: real-time priority must be 1-99"),
     ('[wire]\nprofile = "dds"\n', "wire profile must be one of"),
     ('safety = 3\n', "safety = 3: a table [safety] expected"),
+    ('[registration]\ntouch_points = 2\n', "[registration] touch_points = 2: 0 (landmarks only) or 3 to 32 expected"),
+    ('[registration]\ntouch_force_n = 50\n', "[registration] touch_force_n = 50: a number from 0.5 to 10 expected"),
+    ('[registration]\ntouches = 8\n', "[registration]: unknown keys ['touches']"),
 ])
 @pytest.mark.parametrize("command", [["serve", "--duration", "0.1"], ["dry-run", "--out", "never"], ["sim", "--duration", "0.1"]])
 def test_every_command_names_what_is_wrong_before_it_starts(tmp_path, capsys, toml, said, command):
