@@ -118,8 +118,9 @@ def _touch_landmarks(cell, X_WI_true: np.ndarray, L_I: np.ndarray, fle: float, X
 
 
 def touch_points_I(p_I: np.ndarray, r: float, n: int) -> np.ndarray:
-    """n points on the bone surface (z = 0 of I) clear of the bed: spread evenly along the outline of
-    the planned centres' extent grown by the burr radius r and ``TOUCH_CLEARANCE`` (m), corners first."""
+    """n points on the bone surface (z = 0 of I) clear of the bed, on the outline of the planned
+    centres' extent grown by the burr radius r and ``TOUCH_CLEARANCE`` (m): up to four, its corners;
+    more, spread evenly along it, the first half a spacing from a corner."""
     lo, hi = p_I[:, :2].min(0) - r - TOUCH_CLEARANCE, p_I[:, :2].max(0) + r + TOUCH_CLEARANCE
     corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
     edges = np.diff(np.vstack([corners, corners[:1]]), axis=0)
