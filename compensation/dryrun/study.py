@@ -28,7 +28,7 @@ import numpy as np
 
 from ronaf.models.errors import FileFormatError, RonafValueError
 
-GRID_TABLES = ("sim", "corrector", "plan", "safety", "breakthrough")
+GRID_TABLES = ("sim", "corrector", "plan", "safety", "breakthrough", "registration")
 OVERCUT = "anatomical_max_overcut_mm"  # the metric the thresholds judge: how far past the planned bed, where it truly is
 KEY = ("point", "seed", "variant")  # a row's identity
 
@@ -61,6 +61,7 @@ class Study:
 
 def _known_keys() -> dict[str, set[str]]:
     """The keys each grid table takes."""
+    from ronaf.compensation.dryrun.calibrate import TouchOptions
     from ronaf.compensation.online.breakthrough import BreakthroughConfig
     from ronaf.compensation.online.safety import SafetyLimits
     from ronaf.compensation.online.settings import CorrectorConfig
@@ -75,7 +76,8 @@ def _known_keys() -> dict[str, set[str]]:
                                                          "placement", "extra_meta"},
             "safety": ({f.name for f in fields(SafetyLimits)} - set(MM_KEYS.values())) | set(MM_KEYS),
             "breakthrough": ({f.name for f in fields(BreakthroughConfig)} - set(BREAKTHROUGH_MM_KEYS.values()))
-            | set(BREAKTHROUGH_MM_KEYS)}
+            | set(BREAKTHROUGH_MM_KEYS),
+            "registration": {f.name for f in fields(TouchOptions)}}
 
 
 def _grid(table: dict) -> dict:
@@ -158,6 +160,7 @@ def read_study(path: str | Path) -> Study:
 
 def _settings(study: Study, point: dict, seed: int):
     """(config, world) of one run: the base config with the point's values in their tables."""
+    from ronaf.compensation.dryrun.calibrate import TouchOptions
     from ronaf.compensation.online.tables import corrector_config
     from ronaf.compensation.precomp.job import PlanJob
     from ronaf.compensation.sim.simworld import world_params
@@ -169,6 +172,7 @@ def _settings(study: Study, point: dict, seed: int):
     world = world_params(dict(cfg.get("sim", {})) | {"seed": seed})
     corrector_config(cfg, None)  # the stream's tables refused here, by name, not in a worker
     PlanJob.from_options(dict(cfg.get("plan", {})), "[plan]").params()  # ranges too
+    TouchOptions.from_table(cfg.get("registration"))
     return cfg, world
 
 

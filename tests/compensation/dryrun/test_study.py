@@ -48,10 +48,12 @@ def test_a_study_file_names_what_is_wrong(tmp_path):
     s = read_study(f)
     assert s.grid == {"sim.force_scale": [1.0, 1.2], "corrector.lateral_gain": [0.2, 0.4]} and len(s.runs()) == 8
     assert s.shape == str((tmp_path / "tiny.stl").resolve()) and s.seeds == (100, 101)
+    assert read_study(_study(tmp_path, "[study.grid]\ntouch_points = [0, 8]\n")).grid == {"registration.touch_points": [0, 8]}
     for body, what in (("[study.grid]\nforce_scal = [1.0]\n", "force_scal: not a key"),
                        ("[study.grid]\nforce_limit = [30.0]\n", "name it"),  # in [plan] and in [safety]
                        ("[study.grid]\nforce_scale = 1.2\n", "non-empty list"),
                        ("[study.grid]\ncorrector.lateral_gain = [2.0]\n", "lateral_gain must be"),  # checked before any run
+                       ("[study.grid]\ntouch_points = [0, 2]\n", "touch_points = 2: 0 .landmarks only. or 3 to 32"),
                        ("[saftey]\nforce_limit = 30.0\n", "unknown tables")):
         with pytest.raises(RonafValueError, match=what):
             read_study(_study(tmp_path, body))
