@@ -5,9 +5,9 @@ and with the landmarks alone. Calibration only (no milling), the whole dummy's b
 
     python benchmarks/registration_seeds.py --seed 100 --seeds 100 [--jobs 2] [--touch-points 8]
 
-Prints, per registration, the true TRE's median and worst, the predicted bound's median, and on
-how many seeds the bound covers the true error, with a one-sided 95 % Clopper-Pearson lower bound
-of the rate.
+Prints, per registration, the true TRE's median and worst, the predicted bound's median, on how
+many seeds the bound covers the true error (with a one-sided 95 % Clopper-Pearson lower bound of
+the rate), and the predicted rms TRE's median against the true TRE's rms over the seeds.
 """
 
 from __future__ import annotations
@@ -73,12 +73,13 @@ def main() -> None:
     for touches in sorted({args.touch_points, 0}, reverse=True):
         with ProcessPoolExecutor(args.jobs) as ex:
             runs = list(ex.map(one_seed, [(s, touches) for s in seeds]))
-        true, p95 = np.array([r["true"] for r in runs]), np.array([r["p95"] for r in runs])
+        true, p95, rms = (np.array([r[k] for r in runs]) for k in ("true", "p95", "rms"))
         k = int(np.sum(true <= p95))
         name = f"landmarks and {touches} touches" if touches else "landmarks alone"
         print(f"{name:28s} true TRE at the bed {np.median(true):.3f} (worst {true.max():.3f}) mm; predicted 95 % bound "
               f"median {np.median(p95):.3f} mm; covered on {k} of {len(runs)} seeds (rate >= {lower_bound(k, len(runs)):.2f} "
-              f"at 95 %); bound / true medians {np.median(p95) / np.median(true):.2f}")
+              f"at 95 %); bound / true medians {np.median(p95) / np.median(true):.2f}; predicted rms median "
+              f"{np.median(rms):.3f} mm, over the true TRE's rms {np.median(rms) / np.sqrt(np.mean(true**2)):.2f}")
     print(f"seeds {seeds.start}-{seeds.stop - 1}, {time.perf_counter() - t0:.0f} s")
 
 
