@@ -30,8 +30,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, default=None, metavar="FILE",
                    help="TOML with [sim] (world = ideal|realistic|harsh and any of its parameters, seed, seeds; "
                         "docs/SIMULATOR.md; thin_spots for a skull thinner than the plan knows), [safety], [corrector] and "
-                        "[breakthrough] (the stream's settings, as for ronaf serve) and "
-                        "[plan] (the options of ronaf plan, e.g. layer_depth_mm = 1.0); with --realtime also [zenoh] (e.g. the "
+                        "[breakthrough] (the stream's settings, as for ronaf serve), "
+                        "[plan] (the options of ronaf plan, e.g. layer_depth_mm = 1.0) and [registration] (touch_points: the "
+                        "robot's touches of the bone after the landmarks, 8; 0 for the landmarks alone); with --realtime "
+                        "also [zenoh] (e.g. the "
                         "streamer's table of ronaf certs config, with a tls/ --listen)")
     p.add_argument("--out", type=Path, default=Path("ronaf-dry-run"), metavar="DIR",
                    help="output directory (default ./ronaf-dry-run); an earlier dry run there is replaced whole")

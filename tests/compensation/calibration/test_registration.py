@@ -132,3 +132,24 @@ def test_fusion_refuses_what_it_cannot_use():
         fuse_registration(L_A, L_B, 1e-4, np.full((2, 3), np.nan), 1e-5)
     with pytest.raises(CalibrationError, match="normal"):
         fuse_registration(L_A, L_B, 1e-4, T_A, 1e-5, normal_B=np.zeros(3))
+
+
+def test_the_touches_lie_on_intact_bone_around_the_bed():
+    """touch_points_I: n points on the bone surface (z = 0), each outside the cut (at least the burr
+    radius and 2 mm from every planned centre across the surface), spread around the bed: for four,
+    the corners of the grown extent; for eight, on all four sides."""
+    from ronaf.compensation.dryrun.calibrate import TOUCH_CLEARANCE, touch_points_I
+
+    t = np.linspace(0.0, 2 * np.pi, 400)
+    bed = np.c_[6e-3 * np.cos(t), 4e-3 * np.sin(t), np.full(t.size, -1e-3)]
+    r = 2.25e-3
+    lo, hi = bed[:, :2].min(0) - r - TOUCH_CLEARANCE, bed[:, :2].max(0) + r + TOUCH_CLEARANCE
+    for n in (4, 8, 13):
+        T = touch_points_I(bed, r, n)
+        assert T.shape == (n, 3) and np.all(T[:, 2] == 0.0)
+        d = np.linalg.norm(T[:, None, :2] - bed[None, :, :2], axis=2).min(axis=1)
+        assert np.all(d >= r + TOUCH_CLEARANCE - 1e-12)
+        on = [np.isclose(T[:, 0], lo[0]), np.isclose(T[:, 0], hi[0]), np.isclose(T[:, 1], lo[1]), np.isclose(T[:, 1], hi[1])]
+        assert all(side.any() for side in on) and np.all(np.any(on, axis=0))  # every side, nothing off the outline
+    corners = touch_points_I(bed, r, 4)[:, :2]
+    np.testing.assert_allclose(corners, [[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]], atol=1e-12)
