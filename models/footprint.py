@@ -65,60 +65,38 @@ def _above(top: float, cz: float, s: float) -> float:
 
 
 @njit(cache=True, fastmath=EXACT_FASTMATH, inline="always")
-def _cell_volume(hr: np.ndarray, j: int, y0: float, res: float, cy: float, cz: float, w2: float) -> float:
-    """The height (m) of cell j of the row hr above a ball's chord of half-width sqrt(w2) (0 outside
-    the chord)."""
-    y = y0 + res * j - cy
-    return _above(hr[j], cz, w2 - y * y)
-
-
-@njit(cache=True, fastmath=EXACT_FASTMATH, inline="always")
-def _cell_weight(hr: np.ndarray, rr: np.ndarray, zr: np.ndarray, j: int, y0: float, res: float, cy: float, cz: float,
-                 w2: float, t_cort: float, rho_canc: float, t_in: float, rho_soft: float) -> float:
-    """``_cell_volume`` weighted by the skull's structure (``column_weight``)."""
+def _cell_removal(hr: np.ndarray, rr: np.ndarray, zr: np.ndarray, j: int, y0: float, res: float, cy: float, cz: float,
+                  w2: float, weighted: bool, t_cort: float, rho_canc: float, t_in: float, rho_soft: float) -> float:
+    """What a ball's chord of half-width sqrt(w2) removes from cell j of the row hr, per unit of area:
+    the column's height above the ball (m), or with ``weighted`` its weight by the skull's structure
+    (``column_weight``, the density row rr and the inner-surface row zr); 0 outside the chord."""
     y = y0 + res * j - cy
     s = w2 - y * y
     top = hr[j]
+    if not weighted:
+        return _above(top, cz, s)
     if not _reaches(top, cz, s):
         return 0.0
     return column_weight(top, cz - math.sqrt(s), rr[j], zr[j], t_cort, rho_canc, t_in, rho_soft)
 
 
-# The row sums run in four partial sums (cells j, j+1, j+2, j+3 of each group of four, the remainder
-# in the first), added pairwise at the end: four additions that do not wait on each other, in an
-# order the code fixes (EXACT_FASTMATH: the compiler may not reorder a sum).
 @njit(cache=True, fastmath=EXACT_FASTMATH, inline="always")
-def _row_volume(hr: np.ndarray, j0: int, j1: int, y0: float, res: float, cy: float, cz: float, w2: float) -> float:
-    """The volume a ball's chord of half-width sqrt(w2) removes from the row hr (cells j0..j1), per
-    unit of area: the sum of the columns above the ball."""
+def _row_removal(hr: np.ndarray, rr: np.ndarray, zr: np.ndarray, j0: int, j1: int, y0: float, res: float, cy: float,
+                 cz: float, w2: float, weighted: bool, t_cort: float, rho_canc: float, t_in: float, rho_soft: float) -> float:
+    """``_cell_removal`` summed over the cells j0..j1 of a row, in four partial sums (cells j, j+1,
+    j+2, j+3 of each group of four, the remainder in the first) added pairwise at the end: four
+    additions that do not wait on each other, in an order the code fixes (EXACT_FASTMATH: the
+    compiler may not reorder a sum)."""
     a0 = a1 = a2 = a3 = 0.0
     j = j0
     while j + 4 <= j1:
-        a0 += _cell_volume(hr, j, y0, res, cy, cz, w2)
-        a1 += _cell_volume(hr, j + 1, y0, res, cy, cz, w2)
-        a2 += _cell_volume(hr, j + 2, y0, res, cy, cz, w2)
-        a3 += _cell_volume(hr, j + 3, y0, res, cy, cz, w2)
+        a0 += _cell_removal(hr, rr, zr, j, y0, res, cy, cz, w2, weighted, t_cort, rho_canc, t_in, rho_soft)
+        a1 += _cell_removal(hr, rr, zr, j + 1, y0, res, cy, cz, w2, weighted, t_cort, rho_canc, t_in, rho_soft)
+        a2 += _cell_removal(hr, rr, zr, j + 2, y0, res, cy, cz, w2, weighted, t_cort, rho_canc, t_in, rho_soft)
+        a3 += _cell_removal(hr, rr, zr, j + 3, y0, res, cy, cz, w2, weighted, t_cort, rho_canc, t_in, rho_soft)
         j += 4
     while j < j1:
-        a0 += _cell_volume(hr, j, y0, res, cy, cz, w2)
-        j += 1
-    return (a0 + a1) + (a2 + a3)
-
-
-@njit(cache=True, fastmath=EXACT_FASTMATH, inline="always")
-def _row_weight(hr: np.ndarray, rr: np.ndarray, zr: np.ndarray, j0: int, j1: int, y0: float, res: float, cy: float, cz: float,
-                w2: float, t_cort: float, rho_canc: float, t_in: float, rho_soft: float) -> float:
-    """``_row_volume`` weighted by the skull's structure (``column_weight``)."""
-    a0 = a1 = a2 = a3 = 0.0
-    j = j0
-    while j + 4 <= j1:
-        a0 += _cell_weight(hr, rr, zr, j, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
-        a1 += _cell_weight(hr, rr, zr, j + 1, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
-        a2 += _cell_weight(hr, rr, zr, j + 2, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
-        a3 += _cell_weight(hr, rr, zr, j + 3, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
-        j += 4
-    while j < j1:
-        a0 += _cell_weight(hr, rr, zr, j, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
+        a0 += _cell_removal(hr, rr, zr, j, y0, res, cy, cz, w2, weighted, t_cort, rho_canc, t_in, rho_soft)
         j += 1
     return (a0 + a1) + (a2 + a3)
 
@@ -168,10 +146,7 @@ def ball_removal(h: np.ndarray, rho: np.ndarray, zin: np.ndarray, x0: float, y0:
         x = x0 + res * i - cx
         w2 = r2 - x * x
         j0, j1 = chord(ny, y0, res, cy, w2)
-        if weighted:
-            removed += _row_weight(h[i], rho[i], zin[i], j0, j1, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
-        else:
-            removed += _row_volume(h[i], j0, j1, y0, res, cy, cz, w2)
+        removed += _row_removal(h[i], rho[i], zin[i], j0, j1, y0, res, cy, cz, w2, weighted, t_cort, rho_canc, t_in, rho_soft)
         if commit:
             _row_cut(h[i], j0, j1, y0, res, cy, cz, w2)
     return removed * res * res
@@ -359,10 +334,9 @@ def tiled_removal(h: np.ndarray, tm: np.ndarray, rho: np.ndarray, zin: np.ndarra
             j0, j1 = chord(ny, y0, res, cy, w2)
             for k in range(tile_runs(j0, j1, live, b0, runs)):
                 ja, jb = runs[k, 0], runs[k, 1]
-                if measure and weighted:
-                    removed += _row_weight(h[i], rho[i], zin[i], ja, jb, y0, res, cy, cz, w2, t_cort, rho_canc, t_in, rho_soft)
-                elif measure:
-                    removed += _row_volume(h[i], ja, jb, y0, res, cy, cz, w2)
+                if measure:
+                    removed += _row_removal(h[i], rho[i], zin[i], ja, jb, y0, res, cy, cz, w2, weighted, t_cort, rho_canc,
+                                            t_in, rho_soft)
                 if commit:
                     _row_cut(h[i], ja, jb, y0, res, cy, cz, w2)
         if commit:
@@ -389,18 +363,10 @@ def _row4(hr: np.ndarray, rr: np.ndarray, zr: np.ndarray, ja: int, jb: int, y0: 
     """The four balls' removals from cells ja..jb of one row (``ball_removals4``'s inner loop)."""
     sa_ = sb_ = sc_ = sd_ = 0.0
     for j in range(ja, jb):
-        y = y0 + res * j
-        if weighted:
-            sa_ += _cell_weight(hr, rr, zr, j, y0, res, ay, az, wa, t_cort, rho_canc, t_in, rho_soft)
-            sb_ += _cell_weight(hr, rr, zr, j, y0, res, by, bz, wb, t_cort, rho_canc, t_in, rho_soft)
-            sc_ += _cell_weight(hr, rr, zr, j, y0, res, cy, cz, wc, t_cort, rho_canc, t_in, rho_soft)
-            sd_ += _cell_weight(hr, rr, zr, j, y0, res, dy, dz, wd, t_cort, rho_canc, t_in, rho_soft)
-        else:
-            top = hr[j]
-            sa_ += _above(top, az, wa - (y - ay) * (y - ay))
-            sb_ += _above(top, bz, wb - (y - by) * (y - by))
-            sc_ += _above(top, cz, wc - (y - cy) * (y - cy))
-            sd_ += _above(top, dz, wd - (y - dy) * (y - dy))
+        sa_ += _cell_removal(hr, rr, zr, j, y0, res, ay, az, wa, weighted, t_cort, rho_canc, t_in, rho_soft)
+        sb_ += _cell_removal(hr, rr, zr, j, y0, res, by, bz, wb, weighted, t_cort, rho_canc, t_in, rho_soft)
+        sc_ += _cell_removal(hr, rr, zr, j, y0, res, cy, cz, wc, weighted, t_cort, rho_canc, t_in, rho_soft)
+        sd_ += _cell_removal(hr, rr, zr, j, y0, res, dy, dz, wd, weighted, t_cort, rho_canc, t_in, rho_soft)
     return sa_, sb_, sc_, sd_
 
 

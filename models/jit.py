@@ -184,13 +184,12 @@ instructions without changing any finite result. Reassociation (``reassoc``, par
 and contraction into fused multiply-adds (``contract``) make a sum depend on how the loop was
 vectorised, and that on the specialisation numba picked for the arguments' memory layout (which
 depends on what the process, or the kernel cache, compiled before): the same seed would then give
-other figures. ``njit`` refuses them."""
-_INEXACT = {"reassoc", "contract", "afn", "arcp", "fast"}
+other figures. ``njit`` refuses every flag outside this set."""
 
 
 def _check_fastmath(fastmath) -> None:
     """Refuse fast-math flags outside ``EXACT_FASTMATH`` (ValueError)."""
-    if fastmath is True or (isinstance(fastmath, (set, frozenset, dict)) and _INEXACT & set(fastmath)):
+    if fastmath is True or (isinstance(fastmath, (set, frozenset, dict)) and not set(fastmath) <= EXACT_FASTMATH):
         raise ValueError(f"fastmath={fastmath!r}: only {sorted(EXACT_FASTMATH)} keep a kernel's results independent "
                          "of its vectorisation (use models.jit.EXACT_FASTMATH)")
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ronaf.models.errors import CalibrationError
-from ronaf.models.poses import make_pose
+from ronaf.models.poses import make_pose, rotvec_to_R
 
 
 @dataclass(frozen=True)
@@ -230,8 +230,6 @@ def fuse_registration(landmarks_A: np.ndarray, landmarks_B: np.ndarray, sigma_la
         return np.concatenate([r_l, r_t])
 
     def moved(X_AB: np.ndarray, xi: np.ndarray) -> np.ndarray:
-        from ronaf.models.poses import rotvec_to_R
-
         return make_pose(rotvec_to_R(xi[:3]) @ X_AB[:3, :3], X_AB[:3, 3] + xi[3:])
 
     def jacobian(X_AB: np.ndarray) -> np.ndarray:

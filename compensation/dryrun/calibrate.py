@@ -217,16 +217,17 @@ def calibrate(world: WorldParams, X_WI_true: np.ndarray, bed_I: np.ndarray, log=
         fused_tracker = fuse_registration(measured_W, L_I, sd_landmark, by_tracker, TOUCH_SD_TRACKER, level_B=tool_radius)
         X_WI, X_WI_loop = fused_robot.X_AB, fused_tracker.X_AB
         loop_fit = fused_tracker
+        shift = _depth_shift(reg.X_AB, X_WI, target)
         log(f"bone touched    {len(T_I)} points at {touch.touch_force_n:.1f} N: off the registered surface by "
             f"{np.sqrt(np.mean(fused_robot.surface_residuals**2)) * 1e3:.3f} mm rms (robot), "
             f"{np.sqrt(np.mean(fused_tracker.surface_residuals**2)) * 1e3:.3f} mm rms (tracker); the landmarks' "
-            f"depth at the bed moved {_depth_shift(reg.X_AB, X_WI, target) * 1e3:+.3f} mm; overshoot at most "
+            f"depth at the bed moved {shift * 1e3:+.3f} mm; overshoot at most "
             f"{over.max() * 1e3:.4f} mm")
         touch_fig |= {"touch_force_n": touch.touch_force_n, "touch_points_I_mm": (T_I / MM).tolist(),
                       "touch_residuals_robot_mm": (fused_robot.surface_residuals / MM).tolist(),
                       "touch_residuals_tracker_mm": (fused_tracker.surface_residuals / MM).tolist(),
                       "touch_overshoot_max_mm": float(over.max() / MM),
-                      "touch_depth_shift_mm": _depth_shift(reg.X_AB, X_WI, target) / MM}
+                      "touch_depth_shift_mm": shift / MM}
     else:
         X_WI = X_WI_loop = reg.X_AB
         loop_fit = fuse_registration(measured_W, L_I, sd_landmark)
