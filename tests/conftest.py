@@ -14,6 +14,21 @@ def pytest_xdist_auto_num_workers(config) -> int:
     return max(1, min(4, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1))
 
 
+def pytest_configure(config) -> None:
+    """Before the workers start (in the controlling process only): the kernels compiled once into
+    the cache where they are not there yet (a fresh install or an edited kernel: about two minutes),
+    so that no worker, and no `ronaf serve` or `ronaf sim` a test starts, compiles them while the
+    others do (on two cores three compiles at once can outlast a test's wait for a process to come
+    up)."""
+    if hasattr(config, "workerinput"):
+        return
+    from ronaf.compensation.dryrun.runner import _KERNELS
+    from ronaf.models.jit import cached
+
+    cached(_KERNELS + ("ronaf.compensation.online.corrector", "ronaf.compensation.sim.simnode"),
+           lambda line: print(f"pytest: {line}", flush=True))
+
+
 EXIT_GRACE_S = 60.0  # s after the session's end before a process that cannot exit is ended
 
 
