@@ -65,8 +65,10 @@ _ABOUT = {"none": "the plan without compensation; force-limited feeds",
 _ROWS = (("anatomical_max_error_mm", "max anatomical error [mm] (the bed where it truly is)"),
          ("anatomical_rms_error_mm", "rms anatomical error [mm]"),
          ("anatomical_max_overcut_mm", "anatomical overcut toward the dura [mm]"),
+         ("anatomical_floor_overcut_mm", "... of it on the floor [mm]"), ("anatomical_wall_overcut_mm", "... on the walls [mm]"),
          ("max_error_mm", "max compensation error [mm] (as registered)"), ("rms_error_mm", "rms compensation error [mm]"),
          ("p95_error_mm", "p95 compensation error [mm]"), ("max_overcut_mm", "overcut as registered [mm]"),
+         ("floor_overcut_mm", "... of it on the floor [mm]"), ("wall_overcut_mm", "... on the walls [mm]"),
          ("max_tracking_error_mm", "max tracking error [mm]"), ("rms_tracking_error_mm", "rms tracking error [mm]"),
          ("max_force_n", "max force [N]"),
          ("milling_time_s", "milling time [s]"), ("deadline_misses", "deadline misses"),
@@ -276,7 +278,8 @@ def report_html(runs: dict, metrics: dict, plan: StreamPlan, bed, r: float, titl
              "the system registered it (what ronaf controls); the <b>anatomical error</b> the same against the bed where "
              "it truly belongs in the bone (it adds the registration's error). Errors count while the burr is in the bone; "
              "the tracking error is against the same cycle's setpoint (the paper's Fig. 6 measure). The overcut is how far "
-             "the milled surface reaches beyond the planned bed (toward the dura).</p>",
+             "the milled surface reaches beyond the planned bed (toward the dura); on the floor where the bed's outward "
+             "normal there lies within 30 degrees of straight down, else on the walls.</p>",
              "<h2>Variants</h2>", _table(["variant", "what it is", "outcome"],
                                          [[n, _ABOUT[n],
                                            V[n]["final_state"] + ("" if V[n]["finished"] else f" ({V[n]['stop_reason']}: "

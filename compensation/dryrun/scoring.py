@@ -110,6 +110,9 @@ class Bed:
         return cls(planned_bed(plan, r, X), cKDTree(c), X, c, centre_grid(c))
 
 
+FLOOR_COS = math.cos(math.radians(30.0))  # the bed's outward normal within 30 degrees of straight down: its floor
+
+
 def overcut_depth(planned: HeightMap, milled: HeightMap, search: float = 3e-3, centres: cKDTree | None = None,
                   r: float = 0.0, where: bool = False):
     """How far (m) the milled surface reaches outside the planned bed: the distance from the deepest
@@ -122,8 +125,35 @@ def overcut_depth(planned: HeightMap, milled: HeightMap, search: float = 3e-3, c
     ``where``: (depth, the point (x, y, z) m of the worst one, or None)."""
     excess = planned.h - milled.h
     cand = np.argwhere(excess > 1e-7)
+    best, at = _deepest(planned, milled, cand, excess, search, centres, r)
+    return (best, at) if where else best
+
+
+def overcut_by_region(planned: HeightMap, milled: HeightMap, centres: cKDTree, r: float, search: float = 3e-3) -> dict:
+    """``overcut_depth`` (m) apart for the bed's floor and its walls: a wrongly removed point is on the
+    floor where the planned cavity's outward normal at its nearest planned ball (the direction from
+    that ball's centre to the point) lies within 30 degrees of straight down (toward the dura), else
+    on a wall. {"floor": m, "walls": m}."""
+    excess = planned.h - milled.h
+    cand = np.argwhere(excess > 1e-7)
+    out = {"floor": 0.0, "walls": 0.0}
     if not len(cand):
-        return (0.0, None) if where else 0.0
+        return out
+    q = np.column_stack([planned.x0 + planned.res * cand[:, 0], planned.y0 + planned.res * cand[:, 1],
+                         milled.h[cand[:, 0], cand[:, 1]]])
+    d, j = centres.query(q)
+    down = (q[:, 2] - centres.data[j, 2]) < -FLOOR_COS * np.maximum(d, 1e-12)
+    for name, mask in (("floor", down), ("walls", ~down)):
+        out[name] = _deepest(planned, milled, cand[mask], excess, search, centres, r)[0]
+    return out
+
+
+def _deepest(planned: HeightMap, milled: HeightMap, cand: np.ndarray, excess: np.ndarray, search: float,
+             centres: cKDTree | None, r: float) -> tuple:
+    """The deepest of the wrongly removed grid nodes ``cand`` (``overcut_depth``'s measure): (m, the
+    point or None)."""
+    if not len(cand):
+        return 0.0, None
     cand = cand[np.argsort(-excess[cand[:, 0], cand[:, 1]])]
     n, res, best, at = int(np.ceil(search / planned.res)), planned.res, 0.0, None
     nx, ny = planned.h.shape
@@ -140,7 +170,7 @@ def overcut_depth(planned: HeightMap, milled: HeightMap, search: float = 3e-3, c
             d = min(d, max(float(centres.query(q)[0]) - r, 0.0))
         if d > best:
             best, at = d, q
-    return (best, at) if where else best
+    return best, at
 
 
 def _errors(actual: np.ndarray, planned: np.ndarray, rows: np.ndarray, bed: Bed) -> tuple[np.ndarray, np.ndarray]:
@@ -177,6 +207,8 @@ def score(run: VariantRun, registered: Bed, true: Bed, r: float) -> dict:
     a_err, a_track = _errors(act, plan, rows, true)
     over, at = overcut_depth(registered.map, run.milled, centres=registered.tree, r=r, where=True)
     a_over = overcut_depth(true.map, run.milled, centres=true.tree, r=r)
+    region = overcut_by_region(registered.map, run.milled, registered.tree, r)
+    a_region = overcut_by_region(true.map, run.milled, true.tree, r)
     X_PI = np.linalg.inv(registered.X_IP)
     rms = lambda x: float(np.sqrt(np.mean(x**2)) * 1e3)  # noqa: E731
     return {"max_error_mm": float(err.max() * 1e3), "rms_error_mm": rms(err), "p95_error_mm": float(np.percentile(err, 95) * 1e3),
@@ -184,6 +216,9 @@ def score(run: VariantRun, registered: Bed, true: Bed, r: float) -> dict:
             "max_overcut_mm": float(over * 1e3),
             "anatomical_max_error_mm": float(a_err.max() * 1e3), "anatomical_rms_error_mm": rms(a_err),
             "anatomical_max_overcut_mm": float(a_over * 1e3),
+            "floor_overcut_mm": float(region["floor"] * 1e3), "wall_overcut_mm": float(region["walls"] * 1e3),
+            "anatomical_floor_overcut_mm": float(a_region["floor"] * 1e3),
+            "anatomical_wall_overcut_mm": float(a_region["walls"] * 1e3),
             "worst_error_at_mm": _mm(act[int(np.argmax(err))] if len(act) else None, X_PI),
             "worst_overcut_at_mm": _mm(at, X_PI),
             "max_force_n": float(np.linalg.norm(run.F_true_I, axis=1).max()), "milling_time_s": run.sim_time,

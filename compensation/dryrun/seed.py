@@ -297,8 +297,9 @@ def stream(name: str, prep: Prepared, world, opts: DryRunOptions, out: Path, pro
 
 # every metric of a variant, under its metrics.json name (score_variant's keys; a study's columns)
 VARIANT_METRICS = (
-    "anatomical_max_error_mm", "anatomical_rms_error_mm", "anatomical_max_overcut_mm", "max_error_mm", "rms_error_mm",
-    "p95_error_mm", "max_tracking_error_mm", "rms_tracking_error_mm", "max_overcut_mm", "worst_error_at_mm",
+    "anatomical_max_error_mm", "anatomical_rms_error_mm", "anatomical_max_overcut_mm", "anatomical_floor_overcut_mm",
+    "anatomical_wall_overcut_mm", "max_error_mm", "rms_error_mm", "p95_error_mm", "max_tracking_error_mm",
+    "rms_tracking_error_mm", "max_overcut_mm", "floor_overcut_mm", "wall_overcut_mm", "worst_error_at_mm",
     "worst_overcut_at_mm", "max_force_n", "milling_time_s", "deadline_misses", "finished", "final_state", "stop_reason",
     "stop_said",
     "sim_unsettled_pct", "breakthrough_mm", "breached_area_mm2", "breakthrough_detected", "detections", "false_alarms",

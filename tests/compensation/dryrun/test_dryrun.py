@@ -38,6 +38,39 @@ def test_overcut_is_the_distance_to_the_planned_balls_not_to_the_grid():
     assert overcut_depth(planned, planned, centres=cKDTree(planned_c), r=r) == 0.0
 
 
+def test_overcut_is_told_apart_on_the_floor_and_on_the_walls():
+    """A groove milled 0.04 mm too deep: its floor is overcut by that much and its walls, whose
+    normal turns sideways, by the shift times the normal's downward part (less); the same groove
+    milled 0.03 mm sideways overcuts its walls by the shift times the rim's sideways part
+    (``test_overcut_is_the_distance_...``) and its floor by at most the shift times the sideways part
+    of a normal 30 degrees from straight down (the floor's edge)."""
+    from scipy.spatial import cKDTree
+
+    from ronaf.compensation.dryrun.scoring import overcut_by_region, overcut_depth
+    from ronaf.models.milling import HeightMap
+
+    r, depth = 2.25e-3, 1.0e-3
+    xs = np.linspace(-2e-3, 2e-3, 81)
+    planned_c = np.column_stack([xs, np.zeros_like(xs), np.full_like(xs, r - depth)])
+    tree = cKDTree(planned_c)
+    planned = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([5e-3, 5e-3]))
+    for c in planned_c:
+        planned.cut_ball(c, r)
+    for move, floor in (((0.0, 0.0, -0.04e-3), 0.04e-3), ((0.0, 0.03e-3, 0.0), 0.03e-3 * np.sin(np.radians(30.0)))):
+        milled = HeightMap.flat(np.array([-5e-3, -5e-3]), np.array([5e-3, 5e-3]))
+        for c in planned_c:
+            milled.cut_ball(c + np.array(move), r)
+        got = overcut_by_region(planned, milled, tree, r)
+        whole = overcut_depth(planned, milled, centres=tree, r=r)
+        assert max(got["floor"], got["walls"]) == pytest.approx(whole, abs=1e-12)  # the same measure, split
+        assert got["floor"] == pytest.approx(floor, abs=0.002e-3), got
+        if move[2] < 0:
+            assert got["walls"] < got["floor"]
+        else:
+            rim = 0.03e-3 * np.sqrt(r * r - (r - depth) ** 2) / r
+            assert got["walls"] == pytest.approx(rim, abs=0.003e-3), (got, rim)
+
+
 def test_error_map_keeps_the_worst_error_of_each_cell():
     from ronaf.compensation.dryrun.report import error_grid
 
