@@ -47,6 +47,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force-smoothing-ms", type=float, default=20.0, metavar="MS",
                    help="smooth the predicted force along time (Gaussian sigma, default 20 ms; 0: off) so the "
                         "pre-compensated command does not jump where the force turns at a corner stop")
+    p.add_argument("--lead-fade", type=float, default=0.75, metavar="X",
+                   help="where the predicted force falls (a breakout into a cavity milled before, a ring's end, a "
+                        "corner's stop), fade the pre-compensation's lead down to it over this many times its own "
+                        "expected deflection ahead, so the burr has no lead left to spring past the bed when the force "
+                        "goes (default 0.75; 0: off)")
     p.add_argument("--dt", type=float, default=0.004, metavar="S", help="controller period (default 0.004 s)")
     p.add_argument("--compensation", choices=COMPENSATIONS, default="joint",
                    help="deflection model the commands are pre-compensated with (default joint: pose-dependent "

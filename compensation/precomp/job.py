@@ -19,7 +19,7 @@ import numpy as np
 
 from ronaf.compensation.calibration.files import COMPENSATIONS, compliance_model, read_placement, read_stiffness
 from ronaf.compensation.precomp.plandir import write_plan
-from ronaf.compensation.precomp.precompensate import nominal_X_WI, precompensate
+from ronaf.compensation.precomp.precompensate import lead_force, nominal_X_WI, precompensate
 from ronaf.models.errors import RonafValueError, checked_value, is_scalar
 from ronaf.models.robot import Robot
 from ronaf.models.units import MM
@@ -57,6 +57,7 @@ class PlanJob:
     turn_rate: float = 4.0
     force_smoothing_ms: float = 20.0
     dt: float = 0.004
+    lead_fade: float = 0.75
     compensation: str = "joint"
     stiffness: Path | None = None
     placement: Path | None = None
@@ -65,6 +66,8 @@ class PlanJob:
     def __post_init__(self) -> None:
         if self.compensation not in COMPENSATIONS:
             raise RonafValueError(f"compensation must be one of {COMPENSATIONS}, got {self.compensation!r}")
+        if not 0.0 <= self.lead_fade <= 10.0:
+            raise RonafValueError(f"lead_fade must be 0 (off) to 10 (times the expected deflection), got {self.lead_fade!r}")
 
     @classmethod
     def from_options(cls, options: dict, where: str = "plan options") -> "PlanJob":
@@ -127,7 +130,7 @@ def make_plan_dir(job: PlanJob, out: str | Path, picture: bool = True, log: Call
 
 # what may differ between the plans of one make_plan_dirs call: how the path is compensated and
 # where the implant is, not the path itself
-_PER_PLAN = ("compensation", "stiffness", "placement", "extra_meta")
+_PER_PLAN = ("compensation", "stiffness", "placement", "lead_fade", "extra_meta")
 
 
 def make_plan_dirs(jobs: list[tuple[PlanJob, str | Path, bool]], log: Callable[[str], None] = _stderr,
@@ -153,12 +156,18 @@ def make_plan_dirs(jobs: list[tuple[PlanJob, str | Path, bool]], log: Callable[[
     for job, out, picture in jobs:
         model = compliance_model(job.compensation, robot, read_stiffness(job.stiffness) if job.stiffness else None)
         X_WI = read_placement(job.placement) if job.placement else nominal_X_WI(robot)
-        comp = precompensate(robot, X_WI, plan.trajectory.position, plan.trajectory.force, model, dt=tp.dt, progress=progress)
+        placed = plan
+        if model is not None and job.lead_fade > 0:  # the lead fades out ahead of where the predicted force falls
+            C_I = X_WI[:3, :3].T @ model.compliance_W(robot, robot.nominal_q) @ X_WI[:3, :3]
+            F_lead = lead_force(plan.trajectory.s, plan.trajectory.force, job.lead_fade * C_I, tp.force_smoothing / tp.dt)
+            placed = replace(plan, trajectory=replace(plan.trajectory, force=F_lead))
+        comp = precompensate(robot, X_WI, placed.trajectory.position, placed.trajectory.force, model, dt=tp.dt,
+                             progress=progress)
         dmag = np.linalg.norm(comp.deflection_W, axis=1)
         log(f"compensate {job.compensation}: max expected deflection {dmag.max() * 1e3:.3f} mm, "
             f"joint speed peak {np.abs(np.diff(comp.q, axis=0)).max() / tp.dt:.3f} rad/s")
-        d = write_plan(out, plan, comp, X_WI, robot, model,
-                       meta={"shape": source, "compensation_model": job.compensation,
+        d = write_plan(out, placed, comp, X_WI, robot, model,
+                       meta={"shape": source, "compensation_model": job.compensation, "lead_fade": job.lead_fade,
                              "stiffness_file": str(job.stiffness) if job.stiffness else None} | job.extra_meta,
                        picture=picture, log=log, csv_files=csv_files)
         files = (["plan.csv", "joints.csv"] if csv_files else []) + ["plan.npz", "plan.json"] + (["path.png"] if picture else [])

@@ -1,7 +1,8 @@
 """Plan directories: what ``ronaf plan`` writes and the streamer reads.
 
 A plan directory holds ``plan.csv`` (one row per setpoint: t, planned burr centre x,y,z in I [m],
-the pre-compensated command x_cmd.. [m], the predicted force fx.. [N, I], path speed v [m/s], kind,
+the pre-compensated command x_cmd.. [m], the predicted force fx.. [N, I] (in a pre-compensated plan
+the force its lead is made for, ``precompensate.lead_force``), path speed v [m/s], kind,
 layer), ``joints.csv`` (t, q1..q6 [rad]), ``plan.json`` (every parameter, units, limits, the
 compensation model and X_WI), ``plan.npz`` (the same columns as binary arrays, read in a fraction
 of a second) and optionally ``path.png``. ``write_plan`` writes one (each file atomically, plan.json
@@ -93,6 +94,7 @@ def write_plan(out: str | Path, plan: "Plan", comp: "Compensated", X_WI: np.ndar
                    "turn_rate": tp.turn_rate, "force_smoothing": tp.force_smoothing},
         "compensation": {"model": extra.pop("compensation_model", None if model is None else model.name),
                          "stiffness_file": extra.pop("stiffness_file", None),
+                         "lead_fade": extra.pop("lead_fade", None),
                          "parameters": model_to_params(model), "max_expected_deflection_m": float(dmag.max())},
         "X_WI": X_WI,
         "robot": {"urdf": robot.urdf.name, "tool": asdict(robot.tool), "q_start": comp.q[0]},
@@ -416,31 +418,23 @@ def _count_fault(path: Path, n_plan: int, n_joints: int) -> str:
 def _csv_fault(path: Path, header: list[str], need: tuple[str, ...]) -> str:
     """What is wrong with a CSV file numpy could not read: truncated (it ends in the middle of a
     row), a row with the wrong number of fields, or a field that is not a number, with its line."""
-    with open(path, "rb") as f:
-        f.seek(0, 2)
-        size = f.tell()
-        f.seek(max(0, size - 1))
-        ends_mid_row = size > 0 and f.read(1) != b"\n"
+    cut = _ends_mid_row(path)
     cols = [header.index(k) for k in need]
     with open(path, newline="", encoding="utf-8", errors="replace") as f:
-        rows = csv.reader(f)
-        next(rows, None)
-        n = 0
-        for line, row in enumerate(rows, start=2):
-            n = line
-            last = ends_mid_row and f.tell() >= size
-            if len(row) != len(header):
-                if last:
-                    return (f"{path} is truncated: it ends in the middle of line {line} (setpoint {line - 2}), with "
-                            f"{len(row)} of its {len(header)} fields (an interrupted copy or write? make "
-                            f"it again with ronaf plan)")
-                return f"{path} line {line} (setpoint {line - 2}): {len(row)} fields, the header has {len(header)}"
-            for c in cols:
-                try:
-                    float(row[c])
-                except ValueError:
-                    return f"{path} line {line} (setpoint {line - 2}): {header[c]} = {row[c]!r} is not a number"
-    return f"{path}: unreadable after line {n}"
+        rows = list(csv.reader(f))[1:]
+    for line, row in enumerate(rows, start=2):
+        if cut and line == len(rows) + 1 and (len(row) != len(header) or not all(row[c] for c in cols)):
+            return (f"{path} is truncated: it ends in the middle of line {line} (setpoint {line - 2}), with "
+                    f"{len(row)} of its {len(header)} fields (an interrupted copy or write? make "
+                    f"it again with ronaf plan)")
+        if len(row) != len(header):
+            return f"{path} line {line} (setpoint {line - 2}): {len(row)} fields, the header has {len(header)}"
+        for c in cols:
+            try:
+                float(row[c])
+            except ValueError:
+                return f"{path} line {line} (setpoint {line - 2}): {header[c]} = {row[c]!r} is not a number"
+    return f"{path}: unreadable after line {len(rows) + 1}"
 
 
 def _urdf_limits() -> tuple[np.ndarray, np.ndarray]:

@@ -175,8 +175,50 @@ def precompensate_rows(k0, k1, q, M, X_NS, X_NT, p_des, F_W, has_model, inv_kq, 
 
 
 
+@njit(cache=True)
+def _least_ahead(s: np.ndarray, a: np.ndarray, reach: np.ndarray) -> np.ndarray:
+    """For each row k the least of a_j + a_k (s_j - s_k) / reach_k over the rows j >= k whose arc
+    length lies within reach_k of s_k: a_k where nothing ahead is smaller, falling linearly to a
+    smaller value ahead over that distance."""
+    K = s.shape[0]
+    out = np.empty(K)
+    for k in range(K):
+        m = a[k]
+        if reach[k] > 0.0:
+            end, slope, j = s[k] + reach[k], a[k] / reach[k], k + 1
+            while j < K and s[j] <= end:
+                m = min(m, a[j] + slope * (s[j] - s[k]))
+                j += 1
+        out[k] = m
+    return out
+
+
+def lead_force(s: np.ndarray, F_I: np.ndarray, C_I: np.ndarray, smooth_rows: float = 0.0) -> np.ndarray:
+    """The force (N, I, (K, 3)) the pre-compensation's lead is made for: each row's predicted force
+    F_I, scaled down where a smaller force is predicted ahead within the reach of the row's own
+    expected deflection (|C_I F|, C_I a compliance in I, m/N; s the arc length, m), linearly over
+    that distance (``_least_ahead``) and smoothed over ``smooth_rows`` rows (a Gaussian's sigma, as
+    the force is). Where the engagement ends (the burr breaks out into a cavity milled before, a ring
+    ends) or the feed stops for a corner, the lead fades out over the distance the deflection takes
+    to relax, before the force is gone, so the burr has no lead left to spring past the bed when it
+    leaves the stock or lunge into the corner's wall when it stops."""
+    from ronaf.planner.trajectory import smooth_force
+
+    F = np.asarray(F_I, float)
+    if not len(F):
+        return F.copy()
+    fmag = np.sqrt(np.einsum("ij,ij->i", F, F))
+    reach = np.linalg.norm(F @ np.asarray(C_I, float).T, axis=1)
+    least = _least_ahead(np.ascontiguousarray(s, float), fmag, reach)
+    k = np.zeros(len(F))  # no force: no lead to keep (the smoothing does not carry one over from the air)
+    np.divide(least, fmag, out=k, where=fmag > 0)
+    k = np.clip(smooth_force(np.minimum(k, 1.0)[:, None], smooth_rows)[:, 0], 0.0, 1.0)
+    return F * k[:, None]
+
+
 @warms_up
 def _warm_up() -> None:
+    _least_ahead(np.zeros(2), np.zeros(2), np.zeros(2))
     n = 6
     q, M, X, e3, Z = np.zeros(n), np.tile(np.eye(4), (n, 1, 1)), np.eye(4), np.array([0.0, 0.0, 1.0]), np.zeros((2, 3))
     precompensate_rows(0, 2, q, M, X, X, Z, Z, True, np.ones(n), np.eye(3), e3, q, 1.0, 0.05, 1e-6, 1e-6, q - 1.0,

@@ -71,6 +71,34 @@ def test_overcut_is_told_apart_on_the_floor_and_on_the_walls():
             assert got["walls"] == pytest.approx(rim, abs=0.003e-3), (got, rim)
 
 
+@pytest.mark.slow
+def test_a_lead_that_fades_where_the_force_falls_overcuts_less(tmp_path):
+    """A bed of two layers (3.5 mm radius, 2 mm deep) on the realistic world: its rings break out
+    into the cavity the rings before milled and its second layer's end in the first one's. With the
+    pre-compensation's lead fading ahead of where the predicted force falls (``lead_fade``, the
+    default), ``precomp`` cuts less far past the bed than with a lead held to the end, and its largest
+    error does not grow by more than 0.02 mm. Seed 1: 0.023 against 0.038 mm; over seeds 0-4 the
+    ratio was 0.22-0.94 (median 0.59), the largest error -0.00 to +0.03 mm."""
+    import manifold3d as m3
+
+    from ronaf.compensation.dryrun.seed import DryRunOptions, plan_full, prepare, score_variant, stream_only
+    from ronaf.compensation.sim.simworld import world_params
+    from ronaf.planner.cavity import manifold_to_mesh
+
+    mesh = manifold_to_mesh(m3.Manifold.cylinder(2e-3, 3.5e-3, 3.5e-3, 96).translate((0, 0, -2e-3)))
+    mesh.apply_scale(1e3)
+    mesh.export(tmp_path / "deep.stl")
+    opts = DryRunOptions(str(tmp_path / "deep.stl"), variants=("precomp",), jobs=1)
+    world = world_params({"world": "realistic", "seed": 1})
+    prep = prepare(opts, {}, world, tmp_path / "faded")
+    faded = score_variant(stream_only("precomp", prep, world, opts), prep, world)
+    prep.plans["full"] = plan_full(opts, {"plan": {"lead_fade": 0.0}}, prep, tmp_path / "faded")  # in its place
+    held = score_variant(stream_only("precomp", prep, world, opts), prep, world)
+    assert faded["finished"] and held["finished"]
+    assert faded["max_overcut_mm"] < 0.8 * held["max_overcut_mm"], (faded["max_overcut_mm"], held["max_overcut_mm"])
+    assert faded["max_error_mm"] < held["max_error_mm"] + 0.02, (faded["max_error_mm"], held["max_error_mm"])
+
+
 def test_error_map_keeps_the_worst_error_of_each_cell():
     from ronaf.compensation.dryrun.report import error_grid
 

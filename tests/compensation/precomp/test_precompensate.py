@@ -132,3 +132,32 @@ def test_the_compiled_sweep_is_the_python_loop(robot, trajectory):
         np.testing.assert_allclose(a.q, b.q, atol=1e-10)
         np.testing.assert_allclose(a.p_cmd_W, b.p_cmd_W, atol=1e-12)
         np.testing.assert_allclose(a.deflection_W, b.deflection_W, atol=1e-12)
+
+
+def test_the_lead_fades_out_before_the_engagement_ends():
+    """Where the predicted force falls to nothing (a breakout into a cavity milled before), the force
+    the lead is made for falls linearly to it over the distance its own deflection reaches, so the
+    pre-compensated burr has nothing left to spring past the bed when it leaves the stock; elsewhere
+    it is the predicted force, in its direction and never above it, and smoothed as the force is
+    it stays within both."""
+    from ronaf.compensation.precomp.precompensate import lead_force
+
+    ds = 0.01e-3  # 10 um per row
+    s = np.arange(400) * ds
+    F = np.tile([3.0, 0.0, 12.0], (400, 1))
+    F[300:] = 0.0  # the stock ends at s = 3 mm
+    C = np.diag([0.02e-3, 0.02e-3, 0.01e-3])  # m/N: a deflection of 0.13 mm under 12.4 N
+    reach = np.linalg.norm(C @ F[0])
+    lead = lead_force(s, F, C)
+    f, fl = np.linalg.norm(F, axis=1), np.linalg.norm(lead, axis=1)
+    assert np.all(fl <= f + 1e-12) and np.allclose(np.cross(lead, F), 0.0)
+    far = s < s[300] - reach - ds
+    assert np.allclose(lead[far], F[far])  # untouched farther from the end than the deflection reaches
+    near = (s > s[300] - reach + ds) & (s < s[300])
+    expected = f[0] * (s[300] - s[near]) / reach  # linear to nothing at the end
+    assert np.allclose(fl[near], expected, rtol=1e-9, atol=1e-9)
+    assert fl[299] < 0.1 * f[0] and np.all(fl[300:] == 0.0)
+    assert np.abs(np.diff(fl[:300])).max() <= f[0] * ds / reach * (1 + 1e-9)  # no jump: the setpoints stay smooth
+    smooth = np.linalg.norm(lead_force(s, F, C, smooth_rows=3.0), axis=1)
+    assert np.all(smooth <= f + 1e-12) and np.abs(smooth - fl).max() < 0.1 * f[0]
+    assert np.allclose(smooth[far][:-10], f[far][:-10])
