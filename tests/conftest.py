@@ -15,17 +15,17 @@ def pytest_xdist_auto_num_workers(config) -> int:
 
 
 def pytest_configure(config) -> None:
-    """Before the workers start (in the controlling process only): the kernels of the streamer and
-    the simulated cell compiled once into the cache where they are not there yet (a fresh install or
-    an edited kernel: about a minute and a half), so that no `ronaf serve` or `ronaf sim` a test
-    starts compiles them while the workers do (on two cores three compiles at once can outlast a
-    test's wait for a process to come up). The dry run's own kernels (the lockstep, the estimators)
-    the workers compile as their tests need them, in parallel."""
+    """Before the workers start (in the controlling process only): the kernels compiled once into
+    the cache where they are not there yet (a fresh install or an edited kernel: about two minutes),
+    so that no worker, and no `ronaf serve` or `ronaf sim` a test starts, compiles them while the
+    others do (on two cores three compiles at once can outlast a test's wait for a process to come
+    up)."""
     if hasattr(config, "workerinput"):
         return
+    from ronaf.compensation.dryrun.runner import _KERNELS
     from ronaf.models.jit import cached
 
-    cached(("ronaf.compensation.online.corrector", "ronaf.compensation.sim.simnode"),
+    cached(_KERNELS + ("ronaf.compensation.online.corrector", "ronaf.compensation.sim.simnode"),
            lambda line: print(f"pytest: {line}", flush=True))
 
 
