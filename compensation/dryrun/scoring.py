@@ -129,23 +129,24 @@ def overcut_depth(planned: HeightMap, milled: HeightMap, search: float = 3e-3, c
     return (best, at) if where else best
 
 
-def overcut_by_region(planned: HeightMap, milled: HeightMap, centres: cKDTree, r: float, search: float = 3e-3) -> dict:
+def overcut_by_region(planned: HeightMap, milled: HeightMap, centres: cKDTree, r: float, search: float = 3e-3,
+                      where: bool = False) -> dict:
     """``overcut_depth`` (m) apart for the bed's floor and its walls: a wrongly removed point is on the
     floor where the planned cavity's outward normal at its nearest planned ball (the direction from
     that ball's centre to the point) lies within 30 degrees of straight down (toward the dura), else
-    on a wall. {"floor": m, "walls": m}."""
+    on a wall. {"floor": m, "walls": m}; with ``where`` each a (depth, the worst point or None) pair.
+    The larger of the two is ``overcut_depth``."""
     excess = planned.h - milled.h
     cand = np.argwhere(excess > 1e-7)
-    out = {"floor": 0.0, "walls": 0.0}
-    if not len(cand):
-        return out
-    q = np.column_stack([planned.x0 + planned.res * cand[:, 0], planned.y0 + planned.res * cand[:, 1],
-                         milled.h[cand[:, 0], cand[:, 1]]])
-    d, j = centres.query(q)
-    down = (q[:, 2] - centres.data[j, 2]) < -FLOOR_COS * np.maximum(d, 1e-12)
-    for name, mask in (("floor", down), ("walls", ~down)):
-        out[name] = _deepest(planned, milled, cand[mask], excess, search, centres, r)[0]
-    return out
+    out = {"floor": (0.0, None), "walls": (0.0, None)}
+    if len(cand):
+        q = np.column_stack([planned.x0 + planned.res * cand[:, 0], planned.y0 + planned.res * cand[:, 1],
+                             milled.h[cand[:, 0], cand[:, 1]]])
+        d, j = centres.query(q)
+        down = (q[:, 2] - centres.data[j, 2]) < -FLOOR_COS * np.maximum(d, 1e-12)
+        for name, mask in (("floor", down), ("walls", ~down)):
+            out[name] = _deepest(planned, milled, cand[mask], excess, search, centres, r)
+    return out if where else {k: v[0] for k, v in out.items()}
 
 
 def _deepest(planned: HeightMap, milled: HeightMap, cand: np.ndarray, excess: np.ndarray, search: float,
@@ -205,10 +206,10 @@ def score(run: VariantRun, registered: Bed, true: Bed, r: float) -> dict:
     act, plan, rows = run.actual_I[cutting], run.planned_I[cutting], run.plan_rows[cutting]
     err, track = _errors(act, plan, rows, registered)
     a_err, a_track = _errors(act, plan, rows, true)
-    over, at = overcut_depth(registered.map, run.milled, centres=registered.tree, r=r, where=True)
-    a_over = overcut_depth(true.map, run.milled, centres=true.tree, r=r)
-    region = overcut_by_region(registered.map, run.milled, registered.tree, r)
+    region = overcut_by_region(registered.map, run.milled, registered.tree, r, where=True)  # overcut_depth, split
     a_region = overcut_by_region(true.map, run.milled, true.tree, r)
+    over, at = max(region.values(), key=lambda v: v[0])
+    a_over = max(a_region.values())
     X_PI = np.linalg.inv(registered.X_IP)
     rms = lambda x: float(np.sqrt(np.mean(x**2)) * 1e3)  # noqa: E731
     return {"max_error_mm": float(err.max() * 1e3), "rms_error_mm": rms(err), "p95_error_mm": float(np.percentile(err, 95) * 1e3),
@@ -216,7 +217,7 @@ def score(run: VariantRun, registered: Bed, true: Bed, r: float) -> dict:
             "max_overcut_mm": float(over * 1e3),
             "anatomical_max_error_mm": float(a_err.max() * 1e3), "anatomical_rms_error_mm": rms(a_err),
             "anatomical_max_overcut_mm": float(a_over * 1e3),
-            "floor_overcut_mm": float(region["floor"] * 1e3), "wall_overcut_mm": float(region["walls"] * 1e3),
+            "floor_overcut_mm": float(region["floor"][0] * 1e3), "wall_overcut_mm": float(region["walls"][0] * 1e3),
             "anatomical_floor_overcut_mm": float(a_region["floor"] * 1e3),
             "anatomical_wall_overcut_mm": float(a_region["walls"] * 1e3),
             "worst_error_at_mm": _mm(act[int(np.argmax(err))] if len(act) else None, X_PI),
