@@ -55,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--wire", choices=("ronaf", "ros2"), default=None,
                    help="with --realtime: the wire profile of the cell and the streamer (default: [wire] profile, else "
                         "ronaf); ros2 puts them on the ROS 2 topics of docs/ROS2.md, for RViz or Foxglove to watch")
+    p.add_argument("--robot", choices=("rsi", "staubli"), default=None,
+                   help="with --realtime: the simulated cell behind a KUKA RSI or a Staubli VAL3 interface (played by the "
+                        "cell) with ronaf robot rsi / staubli's bridge in front of it, the whole chain as on the arm")
     p.add_argument("--jobs", type=int, default=None, metavar="N",
                    help="worker processes the seeds' stages (calibration and planning, each variant, scoring) are spread "
                         "over (default: one per core; 1: everything in this process). The results do not depend on it")
@@ -151,10 +154,11 @@ def _run(args: argparse.Namespace, cfg: dict, worlds: list, pool) -> int:
 
         names = () if cfg.get("ros2", {}).get("joint_names") else Robot().joint_names
         wire = WireProfile.from_config(cfg, args.wire, args.cell, names)
-    elif args.wire is not None:
-        raise RonafValueError("--wire needs --realtime (the lockstep dry run speaks ronaf's own wire in one process)")
+    elif args.wire is not None or args.robot is not None:
+        raise RonafValueError(f"{'--wire' if args.wire else '--robot'} needs --realtime (the lockstep dry run speaks "
+                              "ronaf's own wire in one process)")
     opts = DryRunOptions(str(args.shape), args.units, check_variants(args.variants), args.realtime, args.listen,
-                         args.cell, args.jobs, wire, str(args.config) if args.config and "zenoh" in cfg else None)
+                         args.cell, args.jobs, wire, str(args.config) if args.config and "zenoh" in cfg else None, args.robot)
     out = Path(args.out)
     stage = _staging(out)
     main_thread = threading.current_thread() is threading.main_thread()  # only there can a handler be set

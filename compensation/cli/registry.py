@@ -34,6 +34,8 @@ COMMANDS: list = [
     ("ft", "F/T sensor drivers: ATI Net F/T (RDT over UDP) onto the F/T key or topic", *_lazy("drivers", "add_ft", "run_driver")),
     ("tracker", "tracker drivers: an OpenIGTLink server (PLUS) onto the tracker keys or topics",
      *_lazy("drivers", "add_tracker", "run_driver")),
+    ("robot", "robot controller bridges: KUKA RSI (UDP, 4 ms) and Staubli's VAL3 ros_server (simple_message over TCP)",
+     *_lazy("robots", "add_robot", "run_robot")),
     ("replay", "summarise (and re-publish) an MCAP recording of a run", *_lazy("recordings", "add_replay", "run_replay")),
     ("record", "recordings: repair one left by a recorder that was killed (ronaf record repair FILE.mcap)",
      *_lazy("recordings", "add_record", "run_record")),

@@ -279,27 +279,35 @@ def run_variant(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.n
 
 def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_true: np.ndarray, config: CorrectorConfig,
                          listen: str, cell_name: str, progress=None, material: str = "bone",
-                         tool_radius: float = 2.25e-3, wire=None, zenoh_config=None) -> VariantRun:
+                         tool_radius: float = 2.25e-3, wire=None, zenoh_config=None, robot: str | None = None) -> VariantRun:
     """One variant at wall-clock pace: the simulated cell and the streamer each tick on their own
     thread (as ``ronaf sim`` and ``ronaf serve`` do), the streamer's session listening on ``listen``,
     so another process can connect there and watch ``ronaf/<cell>/...`` (or, with the ros2 ``wire``
     profile, the ROS 2 topics). ``zenoh_config``: a file whose [zenoh] table both sessions take
-    (TLS and access control). Deadline misses are the streamer's and the cell's late ticks."""
+    (TLS and access control). ``robot``: the cell behind a controller's interface ("rsi", "staubli")
+    with ronaf's bridge in front of it (dryrun.robotside). Deadline misses are the streamer's and the
+    cell's late ticks."""
     import threading
     import time
 
     import zenoh
 
+    from ronaf.compensation.dryrun.robotside import robot_side
     from ronaf.compensation.service.config import make_config
     from ronaf.compensation.service.streamer import Streamer
     from ronaf.compensation.service.wire import Command
     from ronaf.compensation.sim.simnode import SimNode
 
+    behind = dict(sensors=("ft", "tracker"), wall_clock=True, setpoints=None)  # the robot's state from the bridge
+
     cell, stock = variant_cell(plan, truth, X_WI_true, material, tool_radius)
     a = zenoh.open(make_config(listen=[listen], config_file=zenoh_config))
     b = zenoh.open(make_config(connect=[listen], config_file=zenoh_config))
     # the robot's watchdog at the streamer's own robot-stale limit: the threads share the machine
-    node = SimNode(b, cell, cell=cell_name, wire=wire, hold_cycles=config.limits.robot_stale_cycles)
+    hold = config.limits.robot_stale_cycles
+    node = SimNode(b, cell, cell=cell_name, wire=wire, hold_cycles=hold, **({} if robot is None else behind))
+    c = zenoh.open(make_config(connect=[listen], config_file=zenoh_config)) if robot else None
+    side = robot_side(robot, node, c, wire, cell_name, hold)
     streamer = Streamer(a, cell=cell_name, robot=cell.robot, config=config, wire=wire)
     streamer.load(plan)
     corr = streamer.corrector
@@ -316,8 +324,7 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
 
     node.tick = recorded_tick
     stop = threading.Event()
-    threads = [threading.Thread(target=node.run, args=(stop,), daemon=True),
-               threading.Thread(target=streamer.run, args=(stop,), daemon=True)]
+    threads = [threading.Thread(target=f, args=(stop,), daemon=True) for f in side.loops + [streamer.run]]
     for th in threads:
         th.start()
     op = operator_record(0.1)
@@ -341,9 +348,11 @@ def run_variant_realtime(name: str, plan: StreamPlan, truth: WorldParams, X_WI_t
         for th in threads:
             th.join(timeout=2.0)
         streamer.close()
+        side.close()
         node.close()
-        a.close()
-        b.close()
+        for z in (a, b, c):
+            if z is not None:
+                z.close()
     misses = streamer.stats.deadline_misses + node.stats.deadline_misses
     return variant_run(name, cut_trace(tr, n[0]), plan, cell, X_WI_true, corr, stock, misses, int(op[0]["resumes"]), [])
 

@@ -39,6 +39,7 @@ class DryRunOptions:
     jobs: int | None = None
     wire: object = None  # a WireProfile, with --realtime
     zenoh_config: str | None = None  # with --realtime: the file whose [zenoh] table both sessions take (TLS, access control)
+    robot: str | None = None  # with --realtime: the cell behind a controller's interface and ronaf's bridge (rsi, staubli)
 
 
 def check_variants(text: str) -> tuple[str, ...]:
@@ -278,7 +279,7 @@ def stream_only(name: str, prep: Prepared, world, opts: DryRunOptions | None = N
     plan = prep.plans[plan_name]
     if opts is not None and opts.realtime:
         return run_variant_realtime(name, plan, world, prep.X_WI_true, config, opts.listen, opts.cell, progress, prep.material,
-                                    prep.tool_radius, wire=opts.wire, zenoh_config=opts.zenoh_config)
+                                    prep.tool_radius, wire=opts.wire, zenoh_config=opts.zenoh_config, robot=opts.robot)
     return run_variant(name, plan, world, prep.X_WI_true, config, progress, prep.material, prep.tool_radius)
 
 

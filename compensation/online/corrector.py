@@ -253,7 +253,7 @@ class Corrector:
             x["ft_counter"], x["ft_t"], x["ft_over"], x["ft_w"] = ft.counter, ft.t_source, ft.overrange, ft.wrench
         x["has_robot"] = robot is not None
         if robot is not None:
-            x["robot_t"], x["robot_q"] = robot.t_source, robot.q
+            x["robot_t"], x["robot_q"], x["robot_flags"] = robot.t_source, robot.q, robot.flags
         tracker = tracker or {}
         for i, b in enumerate(BODIES):
             f = tracker.get(b)

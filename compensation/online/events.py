@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from enum import IntEnum
 
+from ronaf.compensation.online.messages import ROBOT_FAULTS
 from ronaf.compensation.online.statemachine import ERRORS
 
 
@@ -44,6 +45,8 @@ class Say(IntEnum):
     OPERATOR_LOST = 29
     RESUMED_RESYNC = 30
     TRACKER_SILENT = 31
+    ROBOT_FAULT = 32
+    ROBOT_FAULT_REFUSED = 33
 
 
 # the codes as plain integers (the compiled step's constants)
@@ -78,6 +81,8 @@ S_FAULT = 28
 S_OPERATOR_LOST = 29
 S_RESUMED_RESYNC = 30
 S_TRACKER_SILENT = 31
+S_ROBOT_FAULT = 32
+S_ROBOT_FAULT_REFUSED = 33
 assert all(globals()[f"S_{x.name}"] == x for x in Say)
 
 # why an F/T sample was refused (the state's ft_rej and its two values)
@@ -117,9 +122,11 @@ _TEXTS = {
     Say.RETRACTED_PAUSED: "retracted {0:g} mm after the breakthrough at ({1:.2f}, {2:.2f}, {3:.2f}) mm in I: paused; resume "
                           "goes on with the region lifted over",
     Say.RETRACTED: "retracted {0:g} mm: stopped",
-    Say.RESUMED_RESYNC: "resumed from where the robot stands, {0:.2f} mm back along the plan (robot state lost {1:.0f} "
-                        "times in this run)",
+    Say.RESUMED_RESYNC: "resumed from where the robot stands, {0:.2f} mm back along the plan (the robot's link lost "
+                        "or the robot stopped {1:.0f} times in this run)",
     Say.TRACKER_SILENT: "tracker silent for {0:.0f} ms (no frame of any body: the tracker or its driver gone): feed hold",
+    Say.ROBOT_FAULT: "the robot's controller reports {faults}: feed hold; clear it on the controller, then resume",
+    Say.ROBOT_FAULT_REFUSED: "{what} refused: the robot's controller reports {faults}",
     Say.OPERATOR_LOST: "no heartbeat from the operator's client for {0:.0f} ms (ronaf stream ended?): feed hold; "
                        "ronaf stream --resume goes on",
 }
@@ -127,7 +134,7 @@ _TEXTS = {
 # what a pause or stop on the path came from, in a few words (the reason of its feed hold)
 _WHY = {2: "F/T stale", 3: "F/T silent", 8: "correction limit", 9: "envelope", 10: "force limit", 12: "patient DRB moved",
         13: "pause requested", 15: "stop requested", 17: "robot state stale", 18: "internal error", 20: "breakthrough",
-        21: "operator's client lost", 22: "tracker silent"}
+        21: "operator's client lost", 22: "tracker silent", 23: "robot fault"}
 
 
 _FAULT_NEXT = {0: "feed hold, then retract", 1: "feed hold, then stop", 2: "stopped"}  # online.step FAULT_*
@@ -143,6 +150,9 @@ def text(code: int, values, fault: str = "", reason: int = 0) -> str:
     if code == Say.FAULT:
         what = fault or ERRORS.get(int(v[1]), "internal error")
         return f"internal error in the cycle: {what}; {_FAULT_NEXT[int(v[0])]}"
+    if code in (Say.ROBOT_FAULT, Say.ROBOT_FAULT_REFUSED):
+        faults = ", ".join(name for bit, name in ROBOT_FAULTS.items() if int(v[0]) & bit) or f"flags {int(v[0])}"
+        return _TEXTS[code].format(faults=faults, what="resume" if v[1] else "start")
     if code == Say.FT_REJECTED:
         age = "ever" if v[0] == float("inf") else f"{v[0]:.0f} ms"
         return _TEXTS[code].format(why=ft_rejection(int(v[1]), v[2:4]), age=age)

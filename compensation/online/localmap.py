@@ -133,6 +133,17 @@ def draw_map(fig, axes, m: dict[str, np.ndarray], title: str) -> None:
     axes[0].set_ylabel("y in I [mm]")
 
 
+def save_map(arrays: dict[str, np.ndarray], directory: Path, title: str, log) -> None:
+    """map.npz and map.png of a run's map into ``directory``; a failure (a full disk) is logged, never
+    raised (it runs on a thread of its own beside the stream)."""
+    try:
+        save_arrays(arrays, Path(directory) / "map.npz")
+        save_picture(arrays, Path(directory) / "map.png", title)
+        log.info("wrote %s and map.png", Path(directory) / "map.npz")
+    except Exception as e:  # noqa: BLE001 - a full disk must not take the streamer down
+        log.error("could not save the map to %s: %s", directory, e)
+
+
 def save_picture(m: dict[str, np.ndarray], path: str | Path, title: str = "local map") -> Path:
     """The map as a picture (PNG, atomically): ``draw_map``."""
     import matplotlib

@@ -46,6 +46,9 @@ ACTIVE = frozenset({State.RUNNING, State.HOLD, State.FEED_HOLD, State.RETRACT}) 
 HOLDING = frozenset(State) - ACTIVE  # the last setpoint is held
 
 BODIES = ("tool", "patient", "base", "pointer")
+# a robot state's flags: what its controller reports that stops motion (the bridges to real
+# controllers set them; the streamer feed-holds on any, and refuses a start or resume while one is set)
+ROBOT_FAULTS = {1: "e-stopped", 2: "in error", 4: "motion not possible", 8: "drives off"}
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,8 @@ from ronaf.compensation.online.events import (
     S_RESUMED,
     S_RESUMED_DOWN,
     S_RESUMED_RESYNC,
+    S_ROBOT_FAULT,
+    S_ROBOT_FAULT_REFUSED,
     S_ROBOT_STALE,
     S_STARTED,
     S_STOP_REQUEST,
@@ -56,6 +58,7 @@ from ronaf.compensation.online.statemachine import (
     R_OPERATOR_LOST,
     R_PAUSE_REQUEST,
     R_RESUME_REQUEST,
+    R_ROBOT_FAULT,
     R_ROBOT_STALE,
     R_STARTED,
     R_STOP_REQUEST,
@@ -160,11 +163,16 @@ def resync(st, cfg, plan, p_robot_W: np.ndarray) -> float:
 
 
 @njit(cache=True)
-def phase_command(st, cfg, plan, out, command: int, operator_age: float, p_robot_W: np.ndarray, q_meas: np.ndarray) -> None:
+def phase_command(st, cfg, plan, out, command: int, operator_age: float, p_robot_W: np.ndarray, q_meas: np.ndarray,
+                  robot_flags: int) -> None:
     """start, pause, resume, stop from the control channel; the streamer's own operator-lost (the
-    heartbeat ``operator_age`` s old). A resume after the robot's state was lost goes on from where
-    the robot stands (``p_robot_W``, ``q_meas``: the measured joints' burr centre and joints)."""
-    if command == START and st.mode == IDLE:
+    heartbeat ``operator_age`` s old); the robot's controller reporting a fault (``robot_flags``,
+    messages.ROBOT_FAULTS): feed hold, paused, and no start or resume while it lasts. A resume
+    after the robot's state was lost or the robot stopped for a fault goes on from where the robot
+    stands (``p_robot_W``, ``q_meas``: the measured joints' burr centre and joints)."""
+    if robot_flags and (command == START and st.mode == IDLE or command == RESUME and st.mode == PAUSED):
+        say(out, st.mode, R_ROBOT_FAULT, S_ROBOT_FAULT_REFUSED, float(robot_flags), 1.0 if command == RESUME else 0.0)
+    elif command == START and st.mode == IDLE:
         if not st.ft_has:
             say(out, IDLE, R_FT_STALE_FEED_HOLD, S_NO_FT_YET)
         else:
@@ -191,6 +199,12 @@ def phase_command(st, cfg, plan, out, command: int, operator_age: float, p_robot
     elif command == OPERATOR_LOST and (st.mode == RUNNING or st.mode == HOLD or st.mode == FEED_HOLD) and \
             st.after_feed_hold != RETRACT:
         feed_hold(st, out, PAUSED, R_OPERATOR_LOST, S_OPERATOR_LOST, operator_age * 1e3)
+    if robot_flags and (st.mode == RUNNING or st.mode == HOLD or st.mode == FEED_HOLD) and \
+            st.after_feed_hold != RETRACT and st.reason != R_ROBOT_FAULT:
+        feed_hold(st, out, PAUSED, R_ROBOT_FAULT, S_ROBOT_FAULT, float(robot_flags))
+        if not st.robot_lost:  # it stopped where it was: the resume goes on from there
+            st.robot_lost = True
+            st.robot_gaps += 1
 
 
 @njit(cache=True)

@@ -93,13 +93,13 @@ def config_dtype(nq: int) -> np.dtype:
 def input_dtype(nq: int) -> np.dtype:
     """One cycle's inputs: the time (s, the sensors' clock), a control command (0 none, else
     messages.Command or statemachine.OPERATOR_LOST, with the age of the operator's heartbeat, s),
-    the newest F/T sample, robot state and frame of each tracked body (``BODIES``; quat w, x, y, z),
+    the newest F/T sample, robot state (with its fault flags) and frame of each tracked body (``BODIES``; quat w, x, y, z),
     each with ``has_*`` False where there is none."""
     nb = len(BODIES)
     return np.dtype([
         ("now", "f8"), ("command", "i8"), ("operator_age", "f8"),
         ("has_ft", "u1"), ("ft_counter", "i8"), ("ft_t", "f8"), ("ft_over", "u1"), ("ft_w", "f8", (6,)),
-        ("has_robot", "u1"), ("robot_t", "f8"), ("robot_q", "f8", (nq,)),
+        ("has_robot", "u1"), ("robot_t", "f8"), ("robot_q", "f8", (nq,)), ("robot_flags", "i8"),
         ("has_tr", "u1", (nb,)), ("tr_t", "f8", (nb,)), ("tr_frame", "i8", (nb,)), ("tr_visible", "u1", (nb,)),
         ("tr_p", "f8", (nb, 3)), ("tr_quat", "f8", (nb, 4)),
     ], align=True)

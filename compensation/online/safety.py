@@ -38,6 +38,7 @@ class Reason(IntEnum):
     BREAKTHROUGH = 20  # the burr left bone: retract along the tool axis, then paused; resume skips the region
     OPERATOR_LOST = 21  # the operator's client fell silent (no heartbeat): feed hold, paused
     TRACKER_SILENT = 22  # no frame of any tracked body (the tracker or its driver died): feed hold, paused
+    ROBOT_FAULT = 23  # the robot's controller reports a fault (e-stop, error, motion not possible): feed hold, paused
 
 
 @dataclass(frozen=True)

@@ -53,6 +53,7 @@ R_ENVELOPE_CLAMP = 19
 R_BREAKTHROUGH = 20
 R_OPERATOR_LOST = 21
 R_TRACKER_SILENT = 22
+R_ROBOT_FAULT = 23
 assert all(globals()[f"R_{r.name}"] == r for r in Reason)
 
 

@@ -149,7 +149,8 @@ def cycle(st, cfg, plan, inp, out) -> int:
             acc += cfg.X_IW[r, c] * (X_meas[c, 3] + dfl[c])
         st.p_est_I[r] = acc
     p_est_I = st.p_est_I.copy()
-    phase_command(st, cfg, plan, out, inp.command, inp.operator_age, X_meas[:3, 3].copy(), q_meas)
+    phase_command(st, cfg, plan, out, inp.command, inp.operator_age, X_meas[:3, 3].copy(), q_meas,
+                  inp.robot_flags if inp.has_robot else 0)
     active = not holding(st.mode)
     phase_staleness(st, cfg, inp, active, out)
     if st.robot_lost and st.mode == PAUSED and inp.has_robot and \

@@ -9,6 +9,7 @@ import json
 import tempfile
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,7 @@ from ronaf.compensation.service.plans import PLAN_REQUEST_MAX, check_size, pack_
 from ronaf.compensation.service.profiles import WireProfile
 from ronaf.compensation.service.realtime import RealtimeSettings, collect_between_runs, enter_realtime, leave_realtime
 from ronaf.compensation.service.recording import Recorder
-from ronaf.compensation.service.wire import Command, Control, RobotState, Setpoint, State, Status, WireError, Wrench, key
+from ronaf.compensation.service.wire import Command, Control, RobotState, Setpoint, State, Status, WireError, Wrench, decode, key
 from ronaf.models.errors import RonafValueError
 from ronaf.models.robot import Robot
 
@@ -106,8 +107,10 @@ class Streamer:
                       for k, role, body in self.port.inputs]
         self._pubs = dict(self.port.publishers)  # what the cycle puts to (a benchmark may wrap one)
         self._controls = self.port.declare_controls(weak_callback(self._on_service))
-        if self.port.name == "ros2":  # the heartbeat comes on ronaf's control key on either profile
-            self._controls.append(session.declare_subscriber(key(cell, "control"), weak_callback(self._on_heartbeat)))
+        self._robot_flags = 0  # on the ros2 profile: the robot's fault flags from ronaf's robot/state key
+        if self.port.name == "ros2":  # the heartbeat comes on ronaf's control key on either profile, the robot's faults
+            self._controls += [session.declare_subscriber(key(cell, *k), weak_callback(self._on_ronaf_key))  # on its state key
+                               for k in (("control",), ("robot", "state"))]
         self.port.on_listeners_lost = weak_callback(self._on_listeners_lost)
         self._queryables = [session.declare_queryable(key(cell, "plan"), weak_callback(self._on_plan_query)),
                             session.declare_queryable(key(cell, "run"), weak_callback(self._on_run_query))]
@@ -172,10 +175,9 @@ class Streamer:
             self._operator_t = time.monotonic()
             self._operator_lost = False
 
-    def _on_heartbeat(self, sample: zenoh.Sample) -> None:
-        """A control message on ronaf's key on the ros2 profile: only the heartbeat is taken there."""
-        from ronaf.compensation.service.wire import decode
-
+    def _on_ronaf_key(self, sample: zenoh.Sample) -> None:
+        """On the ros2 profile, ronaf's own keys: the operator's heartbeat (control) and the robot's
+        fault flags (a bridge's RobotState on robot/state; its joints come on the joint-state topic)."""
         try:
             msg = decode(sample.payload.to_bytes())
         except WireError as e:
@@ -183,6 +185,9 @@ class Streamer:
             return
         if isinstance(msg, Control) and msg.command == Command.HEARTBEAT:
             self._heartbeat()
+        elif isinstance(msg, RobotState):
+            with self.lock:
+                self._robot_flags = msg.flags
 
     def _operator_refusal(self, command: Command) -> str | None:
         """Why a start or resume from another process is refused: no heartbeat of its client."""
@@ -381,6 +386,8 @@ class Streamer:
                 return None
             cmd, self._command = self._command, None
             ft, robot, tracker = self.latest.ft, self.latest.robot, dict(self.latest.tracker)
+            if robot is not None and self._robot_flags and not robot.flags:
+                robot = replace(robot, flags=self._robot_flags)
             age = time.monotonic() - self._operator_t
             if cmd is None and self._watch_operator and not self._operator_lost and \
                     age > self.config.limits.operator_timeout and corr.state.mode in ACTIVE:
@@ -424,17 +431,10 @@ class Streamer:
                 self._publish(MapUpdate(self._seq.next("map"), t, pts), t)
         if self.map_dir is not None and corr.state.mode in TERMINAL and not self._map_saved:
             self._map_saved = True
-            threading.Thread(target=self._save_map, args=(corr.map.arrays(),), daemon=True, name="ronaf-map").start()
+            from ronaf.compensation.online.localmap import save_map
 
-    def _save_map(self, arrays: dict) -> None:
-        from ronaf.compensation.online.localmap import save_arrays, save_picture
-
-        try:
-            save_arrays(arrays, self.map_dir / "map.npz")
-            save_picture(arrays, self.map_dir / "map.png", f"local map ({self.cell})")
-            log.info("wrote %s and map.png", self.map_dir / "map.npz")
-        except Exception as e:  # noqa: BLE001 - a full disk must not take the streamer down
-            log.error("could not save the map to %s: %s", self.map_dir, e)
+            threading.Thread(target=save_map, args=(corr.map.arrays(), self.map_dir, f"local map ({self.cell})", log),
+                             daemon=True, name="ronaf-map").start()
 
     def _publish(self, msg: Setpoint | Status | MapUpdate, t: float) -> None:
         if isinstance(msg, Setpoint):

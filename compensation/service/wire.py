@@ -16,6 +16,7 @@ import numpy as np
 
 from ronaf.compensation.online.messages import (  # noqa: F401 (the messages the wire carries, re-exported)
     BODIES,
+    ROBOT_FAULTS,
     Command,
     Control,
     MapUpdate,
@@ -56,7 +57,7 @@ class WireError(RonafValueError):
 # bodies (after the header)
 _TRACKER = struct.Struct("<BBHI3d4d")  # body, visible, pad, frame, p_OB (m), q_OB (w, x, y, z)
 _WRENCH = struct.Struct("<II6d")  # counter, flags (bit 0 over-range), wrench in S (N, N m)
-_ROBOT = struct.Struct("<I4x6d")  # flags, q_meas (rad)
+_ROBOT = struct.Struct("<I4x6d")  # flags (ROBOT_FAULTS), q_meas (rad)
 _SETPOINT = struct.Struct("<IBxxx6d3d")  # plan index, state, q_set (rad), p_cmd_W (m)
 _CONTROL = struct.Struct("<B7x")
 _STATUS = struct.Struct("<BxHIH")  # state, pad, reason code, plan index, text length; then UTF-8 text
@@ -66,6 +67,7 @@ POS_LIMIT = 10.0  # m
 FORCE_LIMIT = 1000.0  # N (physical sanity; the sensor range is checked by the safety layer)
 TORQUE_LIMIT = 100.0  # N m
 Q_LIMIT = 4 * math.pi  # rad
+ROBOT_FLAGS_MASK = sum(ROBOT_FAULTS)  # the defined bits of a robot state's flags
 
 
 def _hdr(t: MsgType, seq: int, ts: float) -> bytes:
@@ -158,6 +160,8 @@ def _check_robot(v: tuple) -> None:
         raise WireError("nonfinite", "robot state: NaN or inf in the payload")
     if max(abs(q1), abs(q2), abs(q3), abs(q4), abs(q5), abs(q6)) > Q_LIMIT:
         raise WireError("range", "robot state: joint angle beyond 4 pi")
+    if flags & ~ROBOT_FLAGS_MASK:
+        raise WireError("range", f"robot state: flags {flags:#x} beyond the defined bits {ROBOT_FLAGS_MASK:#x}")
 
 
 def _check_setpoint(v: tuple) -> None:

@@ -9,6 +9,7 @@ import time
 import numpy as np
 import zenoh
 
+from ronaf.compensation.drivers.guard import HOLD_CYCLES, GuardEvent, RobotGuard
 from ronaf.compensation.service.inputs import Sequencer
 from ronaf.compensation.service.loop import Stats, polled_handler, run_periodic, weak_callback
 from ronaf.compensation.service.profiles import WireProfile
@@ -16,7 +17,6 @@ from ronaf.compensation.service.realtime import RealtimeSettings, enter_realtime
 from ronaf.compensation.service.recording import Recorder
 from ronaf.compensation.service.wire import RobotState, TrackerPose, WireError, Wrench
 from ronaf.compensation.sim.cell import CellStep, SimCell
-from ronaf.compensation.sim.guard import HOLD_CYCLES, GuardEvent, RobotGuard
 from ronaf.models.errors import RonafValueError
 from ronaf.models.jit import warm_up as warm_up_kernels
 from ronaf.models.poses import quat_from_R
@@ -50,13 +50,14 @@ class SimNode:
     profile), so the cell's robot can run beside real sensors' drivers; ``sensors``: which of the
     cell's robot, ft and tracker it publishes. ``hold_cycles``: the robot's command watchdog
     (``RobotGuard``): it holds position after that many periods without a setpoint and takes
-    setpoints again only from a streamer at rest where it holds."""
+    setpoints again only from a streamer at rest where it holds. ``setpoints``: "wire" (the port's
+    setpoint key or topic) or None (only ``command``)."""
 
     def __init__(self, session: zenoh.Session, sim: SimCell, cell: str = "ronaf", recorder: Recorder | None = None,
                  ft_enabled=None, ft_latest_only: bool = False, polled: bool = False,
                  wire: WireProfile | None = None, wall_clock: bool | None = None,
                  sensors: tuple[str, ...] = ("robot", "ft", "tracker"), hold_cycles: int = HOLD_CYCLES,
-                 tracker_enabled=None) -> None:
+                 tracker_enabled=None, setpoints: str | None = "wire") -> None:
         warm_up_kernels()  # the cell's stock and feed-direction kernels, before the first period
         self.ft_latest_only = ft_latest_only
         self.session, self.sim, self.cell = session, sim, cell
@@ -87,9 +88,16 @@ class SimNode:
         self.port = wire.sim_port(session, "sim")
         if recorder is not None:
             recorder.describe = self.port.channel
-        # polled as in Streamer: setpoints queue until ``poll``
-        self._sub = self.port.subscribe_setpoint(polled_handler() if polled else weak_callback(self._on_setpoint))
+        # polled as in Streamer: setpoints queue until ``poll``; none: the setpoints come through
+        # ``command`` (the cell behind a controller's interface, sim.controllers)
+        self._sub = None if setpoints is None else \
+            self.port.subscribe_setpoint(polled_handler() if polled else weak_callback(self._on_setpoint))
         self.stats = Stats()
+
+    def command(self, q: np.ndarray) -> None:
+        """The next period's joint setpoint (rad) from the controller it sits behind."""
+        with self.lock:
+            self.q_set, self.at_rest = np.asarray(q, float), None
 
     def _on_setpoint(self, sample: zenoh.Sample) -> None:
         try:
@@ -147,5 +155,6 @@ class SimNode:
         return n
 
     def close(self) -> None:
-        self._sub.undeclare()
+        if self._sub is not None:
+            self._sub.undeclare()
         self.port.close()

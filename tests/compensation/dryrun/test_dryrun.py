@@ -492,3 +492,36 @@ def test_a_stopped_variant_says_the_check_that_stopped_it():
               (7.3, State.RETRACT, Reason.FORCE_LIMIT, "retracting"), (8.3, State.STOPPED, Reason.RETRACTED, "retracted 5 mm")]
     assert stop_said(SimpleNamespace(finished=False, events=events)) == "|F| 35.3 N above 35 N: feed hold, then retract"
     assert stop_said(SimpleNamespace(finished=True, events=events)) == ""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("robot", ["rsi", "staubli"])
+def test_a_realtime_dry_run_behind_a_controller_mills_as_the_lockstep_does(tmp_path, robot):
+    """--realtime --robot: the simulated cell plays a KUKA RSI controller (telegrams over UDP) or a
+    Staubli VAL3 server (simple_message over TCP) with ronaf's bridge in front of it; the run mills the
+    bed as the lockstep run of the same seed does, within what the chain's latency moves the burr
+    (0.03 mm: one and a half 4 ms cycles at the plan's top feed of 5 mm/s; a bed left unmilled is
+    off by its depth, 0.5 mm)."""
+    import socket
+
+    import manifold3d as m3
+
+    from ronaf.planner.cavity import manifold_to_mesh
+
+    mesh = manifold_to_mesh(m3.Manifold.cylinder(0.5e-3, 2.5e-3, 2.5e-3, 64).translate((0, 0, -0.5e-3)))
+    mesh.apply_scale(1e3)
+    mesh.export(tmp_path / "tiny.stl")
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    base = ["dry-run", str(tmp_path / "tiny.stl"), "--variants", "full", "--jobs", "1"]
+    assert main(base + ["--out", str(tmp_path / "lock")]) == 0
+    assert main(base + ["--realtime", "--robot", robot, "--listen", f"tcp/127.0.0.1:{port}", "--out", str(tmp_path / "rt")]) == 0
+    lock = json.loads((tmp_path / "lock" / "metrics.json").read_text())["variants"]["full"]
+    rt = json.loads((tmp_path / "rt" / "metrics.json").read_text())["variants"]["full"]
+    # a machine busy beyond its cores may pause the run for a stale input, as the real cell would
+    assert rt["finished"] or rt["stop_reason"] in ("robot_stale", "ft_stale_feed_hold", "tracker_silent"), rt["stop_reason"]
+    if rt["finished"]:
+        for k in ("max_error_mm", "rms_error_mm", "max_overcut_mm"):
+            assert abs(rt[k] - lock[k]) < 0.03, (k, rt[k], lock[k])
+        assert rt["milling_time_s"] == pytest.approx(lock["milling_time_s"], abs=0.5)

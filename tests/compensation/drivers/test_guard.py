@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from ronaf.compensation.sim.guard import HOLD_CYCLES, REARM_TOL, RobotGuard
+from ronaf.compensation.drivers.guard import HOLD_CYCLES, REARM_TOL, RobotGuard
 
 
 def test_it_holds_within_three_cycles_and_never_follows_a_late_setpoint():

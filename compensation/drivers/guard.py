@@ -1,7 +1,8 @@
-"""The simulated robot controller's command watchdog: what a real controller does when its setpoints
-stop (KUKA RSI stops the arm after its timeout; ros2_control's joint_trajectory_controller after its
+"""The robot side's command watchdog: what a real controller does when its setpoints stop (KUKA RSI
+stops the arm after its timeout; ros2_control's joint_trajectory_controller after its
 ``cmd_timeout``; forward_command_controller never does, docs/CELL.md). A pure state machine, stepped
-once per controller period; the I/O is the simulated cell's (``SimNode``)."""
+once per controller period; the I/O is its user's: the simulated cell (``SimNode``) and the bridges
+to real controllers (``ronaf robot rsi``, ``ronaf robot staubli``)."""
 
 from __future__ import annotations
 
@@ -86,3 +87,10 @@ class RobotGuard:
             event = GuardEvent("refused", f"holding: setpoint {why} refused; pause the run where the "
                                           f"robot stands and resume it")
         return q_here, event
+
+    def hold_here(self, q_here: np.ndarray, text: str) -> GuardEvent:
+        """Hold at ``q_here`` (rad) from now on, for a reason of its user's (a setpoint it refused):
+        as after the watchdog's hold, only a new start re-arms it."""
+        self.armed, self.q_hold, self._said_refused = False, np.array(q_here, float), False
+        self.holds += 1
+        return GuardEvent("hold", text)
