@@ -39,7 +39,7 @@ except OSError:
     pass
 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 s.bind(("127.0.0.1", 0))
-ak, late, ipoc, lat, wrong, sent = np.zeros(6), 0, 0, [], 0, 0
+ak, late, ipoc, lat, wrong, sent, late_at = np.zeros(6), 0, 0, [], 0, 0, []
 t_next = time.perf_counter()
 t_end = t_next + seconds
 while time.perf_counter() < t_end:
@@ -67,11 +67,13 @@ while time.perf_counter() < t_end:
     if got is None:
         late += 1
         lat.append(float("inf"))
+        late_at.append(time.time())
     else:
         lat.append(got)
     while (rest := t_next - time.perf_counter()) > 0:
         time.sleep(rest)
-json.dump({"sent": sent, "late": late, "wrong_ipoc": wrong, "latency": lat, "ak": ak.tolist()}, open(out, "w"))
+json.dump({"late_at": late_at, "sent": sent, "late": late, "wrong_ipoc": wrong, "latency": lat, "ak": ak.tolist()},
+          open(out, "w"))
 '''
 
 
@@ -102,7 +104,9 @@ def one_run(plan: Path, seconds: float, load: int, q0_deg: np.ndarray) -> dict:
         time.sleep(3.0)
         t_end = time.monotonic() + seconds
         streams = 0
+        starts = []
         while time.monotonic() < t_end:
+            starts.append(time.time())
             subprocess.run(["ronaf", "stream", str(plan), "--connect", ep, "--timeout", "20"], stderr=subprocess.DEVNULL,
                            timeout=t_end - time.monotonic() + 60)
             streams += 1
@@ -114,8 +118,12 @@ def one_run(plan: Path, seconds: float, load: int, q0_deg: np.ndarray) -> dict:
     for h in hogs:
         h.kill()
     stats = json.loads([ln for ln in err.splitlines() if ln.startswith("{")][-1])
+    if os.environ.get("RONAF_BENCH_DEBUG"):
+        print("stream starts", [round(t - starts[0], 2) for t in starts], "lates at",
+              [round(t - starts[0], 2) for t in r["late_at"]])
     lat = np.array(r["latency"]) * 1e3
     ok = lat[np.isfinite(lat)]
+    lat = np.where(np.isfinite(lat), lat, 1e3 * DT * 10)  # no reply in time: counted as ten cycles late
     return {"load": load, "sent": r["sent"], "in_time": len(ok), "within_1ms": int((lat <= 1.0).sum()), "late": r["late"],
             "wrong_ipoc": r["wrong_ipoc"], "p50": np.percentile(ok, 50), "p99": np.percentile(lat, 99),
             "p999": np.percentile(lat, 99.9), "max": ok.max(), "streams": streams, "bridge": stats}

@@ -7,6 +7,7 @@ import argparse
 import json
 import sys
 import threading
+from dataclasses import replace
 
 from ronaf.compensation.cli.common import (
     add_connection,
@@ -18,6 +19,7 @@ from ronaf.compensation.cli.common import (
     wire_profile,
 )
 
+BRIDGE_PRIORITY = 60  # SCHED_FIFO: above the streamer's cycle (50), whose setpoints it forwards
 _STEP_HELP = ("largest change of a joint's command in one cycle, degrees (default 0.5, i.e. 125 deg/s at 4 ms); a "
               "larger jump is refused and the robot holds")
 
@@ -30,7 +32,8 @@ def add_robot(p: argparse.ArgumentParser) -> None:
                                    "correction (degrees) from where the axes were commanded at the session's first "
                                    "telegram to the stream's newest setpoint, and IPOC echoed. AIPos goes onto the wire "
                                    "as the robot's state. Without a setpoint for --hold-cycles telegrams the reply holds "
-                                   "the last AK (the robot stands still) until a new start where the robot stands. The "
+                                   "the last AK (the robot stands still) until a new start where the robot stands. Its "
+                                   "thread runs on SCHED_FIFO 60 by default, above ronaf serve's cycle. The "
                                    "controller's set-up (ETHERNET object, SENTYPE, AXISCORR, timeout): docs/CELL.md.")
     r.add_argument("--port", type=int, default=49152, help="UDP port the controller sends to (default 49152)")
     r.add_argument("--bind", default="0.0.0.0", metavar="ADDR", help="address to listen on (default all)")
@@ -38,6 +41,9 @@ def add_robot(p: argparse.ArgumentParser) -> None:
                                                      "(default ronaf)")
     r.add_argument("--late-ms", type=float, default=2.0, metavar="MS",
                    help="a reply sent later than this after its telegram arrived is counted late (default 2)")
+    r.add_argument("--cycle-ms", type=float, default=4.0, metavar="MS",
+                   help="the RSI cycle (default 4; 12 on older systems): telegrams more than 1.5 cycles apart are "
+                        "counted as gaps")
     _common(r, run_rsi)
     s = sub.add_parser("staubli", help="Staubli CS8/CS9: stream to the VAL3 ros_server (simple_message over TCP)",
                        description="A client of ROS-Industrial's VAL3 ros_server (staubli_val3_driver) on a CS8/CS9 "
@@ -84,6 +90,8 @@ def _bridge(args, what: str, make) -> int:
     cfg = read_config(args.config) if args.config else {}
     wire = wire_profile(args, cfg)
     rt = realtime_settings(args, cfg)
+    if rt.priority is not None and args.realtime_priority is None and "priority" not in cfg.get("realtime", {}):
+        rt = replace(rt, priority=BRIDGE_PRIORITY)  # the controller's deadline first, then the streamer's cycle
     s = session(args)
     port = wire.sim_port(s, "robot")
     inbox, out = SetpointInbox(port), RobotOut(s, port, args.cell)
@@ -117,7 +125,7 @@ def run_rsi(args) -> int:
     try:
         return _bridge(args, f"ronaf robot rsi: UDP {args.bind}:{args.port}",
                        lambda inbox, out: RsiBridge(sock, inbox, out, args.sentype, args.max_step_deg, args.hold_cycles,
-                                                    args.late_ms))
+                                                    args.late_ms, args.cycle_ms * 1e-3))
     finally:
         sock.close()
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import deque
 
 import numpy as np
 import zenoh
@@ -21,6 +22,7 @@ from ronaf.compensation.online.messages import ROBOT_FAULTS, RobotState
 from ronaf.compensation.service.wire import WireError, encode, key
 
 FLAGS_REPEAT_S = 0.1  # s: a fault set is said again this often on the ros2 profile's side key
+QUEUED = 8  # states and status documents waiting for the publishing thread, at most
 
 
 def fault_names(flags: int) -> str:
@@ -72,33 +74,65 @@ class SetpointInbox:
 
 class RobotOut:
     """The robot's state (joints measured, rad; fault flags) onto the port, and the bridge's status
-    document onto ``ronaf/<cell>/robot/bridge``."""
+    document onto ``ronaf/<cell>/robot/bridge``: handed to a thread of its own that publishes them,
+    so the controller's loop never waits on the wire (a congested link blocks a put). States queue
+    up to QUEUED; beyond, the oldest is dropped (counted in ``dropped``)."""
 
     def __init__(self, session: zenoh.Session, port, cell: str) -> None:
         self.session, self.port, self.cell = session, port, cell
         self.seq = 0
         self.flags = -1  # the flags last published (-1: none yet, so the first state goes to the side key too)
+        self.dropped = 0
         self._flags_t = 0.0
         self._side = session.declare_publisher(key(cell, "robot", "state")) if port.name == "ros2" else None
         self._status = session.declare_publisher(key(cell, "robot", "bridge"))
+        self._queue: deque = deque()
+        self._ready = threading.Condition()
+        self._closing = False
+        self._worker = threading.Thread(target=self._publish_loop, daemon=True, name="ronaf-robot-out")
+        self._worker.start()
 
     def state(self, q: np.ndarray, flags: int = 0, t: float | None = None) -> None:
         """Publish the joints measured ``q`` (rad) with ``flags`` (``ROBOT_FAULTS`` bits), stamped ``t``
         (s, the wall clock's by default, as a real cell's drivers stamp)."""
         self.seq += 1
-        msg = RobotState(self.seq, time.time() if t is None else t, np.asarray(q, float), int(flags))
-        self.port.publish("robot/state", msg)
-        now = time.monotonic()
-        if self._side is not None and (flags != self.flags or (flags and now - self._flags_t >= FLAGS_REPEAT_S)):
-            self._side.put(encode(msg))
-            self._flags_t = now
-        self.flags = int(flags)
+        self._put(RobotState(self.seq, time.time() if t is None else t, np.asarray(q, float), int(flags)))
 
     def status(self, doc: dict) -> None:
         """The bridge's counts and state, as JSON."""
-        self._status.put(json.dumps(doc).encode())
+        self._put(json.dumps(doc).encode())
+
+    def _put(self, item) -> None:
+        with self._ready:
+            if len(self._queue) >= QUEUED:
+                self._queue.popleft()
+                self.dropped += 1
+            self._queue.append(item)
+            self._ready.notify()
+
+    def _publish_loop(self) -> None:
+        while True:
+            with self._ready:
+                self._ready.wait_for(lambda: self._queue or self._closing)
+                if not self._queue:
+                    return
+                item = self._queue.popleft()
+            if isinstance(item, bytes):
+                self._status.put(item)
+                continue
+            self.port.publish("robot/state", item)
+            now = time.monotonic()
+            if self._side is not None and (item.flags != self.flags or (item.flags and now - self._flags_t >= FLAGS_REPEAT_S)):
+                self._side.put(encode(item))
+                self._flags_t = now
+            self.flags = item.flags
 
     def close(self) -> None:
+        """Publish what is queued, then undeclare."""
+        with self._ready:
+            self._closing = True
+            self._ready.notify()
+        self._worker.join(timeout=2.0)
         if self._side is not None:
             self._side.undeclare()
         self._status.undeclare()

@@ -15,12 +15,12 @@ count of late replies.
 from __future__ import annotations
 
 import math
+import re
 import socket
 import struct
 import sys
 import threading
 import time
-import xml.etree.ElementTree as ET
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -47,12 +47,21 @@ class Telegram:
     delay: int | None
 
 
-def _axes(root: ET.Element, tag: str) -> np.ndarray | None:
-    el = root.find(tag)
-    if el is None:
+_ROOT = re.compile(rb"\s*(?:<\?xml[^>]*\?>\s*)?<(\w+)")
+_ELEMENT = re.compile(rb"<(AIPos|ASPos|Delay)\b([^>]*)>")
+_ATTR = re.compile(rb"""(\w+)\s*=\s*(?:"([^"]*)"|'([^']*)')""")
+_IPOC = re.compile(rb"<IPOC>\s*(\d+)\s*</IPOC>")
+
+
+def _attributes(text: bytes) -> dict[str, str]:
+    return {k.decode(): (a or b).decode() for k, a, b in _ATTR.findall(text)}
+
+
+def _axes(attrs: dict[str, str] | None, tag: str) -> np.ndarray | None:
+    if attrs is None:
         return None
     try:
-        v = np.array([float(el.attrib[a]) for a in AXES])
+        v = np.array([float(attrs[a]) for a in AXES])
     except (KeyError, ValueError):
         raise WireError("type", f"RSI telegram: <{tag}> without six numbers A1..A6") from None
     if not np.all(np.isfinite(v)):
@@ -61,26 +70,29 @@ def _axes(root: ET.Element, tag: str) -> np.ndarray | None:
 
 
 def parse_telegram(data: bytes) -> Telegram:
-    """The telegram in ``data``; WireError naming what is wrong (not XML, no <Rob>, no IPOC, an axis
-    element without its six numbers)."""
+    """The telegram in ``data``; WireError naming what is wrong (not a whole <Rob> element, no IPOC,
+    an axis element without its six numbers). Read by pattern, not by an XML parser: a telegram
+    is one flat element of a known layout, and this takes a few microseconds where a parser takes
+    thirty, inside the controller's cycle."""
     if len(data) > MAX_TELEGRAM:
         raise WireError("size", f"RSI telegram of {len(data)} bytes (at most {MAX_TELEGRAM})")
-    try:
-        root = ET.fromstring(data)
-    except ET.ParseError as e:
-        raise WireError("type", f"RSI telegram: not XML ({e})") from None
-    if root.tag != "Rob":
-        raise WireError("type", f"RSI telegram: root element <{root.tag}>, <Rob> expected")
-    ipoc = root.find("IPOC")
-    text = (ipoc.text or "").strip() if ipoc is not None else ""
-    if not text.isdigit():
+    root = _ROOT.match(data)
+    if root is None:
+        raise WireError("type", "RSI telegram: not XML (no opening element)")
+    if root.group(1) != b"Rob":
+        raise WireError("type", f"RSI telegram: root element <{root.group(1).decode(errors='replace')}>, <Rob> expected")
+    if not data.rstrip().endswith(b"</Rob>"):
+        raise WireError("type", "RSI telegram: not XML (no closing </Rob>: cut short?)")
+    ipoc = _IPOC.search(data)
+    if ipoc is None:
         raise WireError("type", "RSI telegram: no <IPOC> number")
-    delay = root.find("Delay")
+    found = {m.group(1).decode(): _attributes(m.group(2)) for m in _ELEMENT.finditer(data)}
+    delay = found.get("Delay")
     try:
-        d = int(delay.attrib["D"]) if delay is not None else None
+        d = int(delay["D"]) if delay is not None else None
     except (KeyError, ValueError):
         raise WireError("type", "RSI telegram: <Delay> without a count D") from None
-    return Telegram(int(text), _axes(root, "AIPos"), _axes(root, "ASPos"), d)
+    return Telegram(int(ipoc.group(1)), _axes(found.get("AIPos"), "AIPos"), _axes(found.get("ASPos"), "ASPos"), d)
 
 
 def reply(ipoc: int, ak_deg: np.ndarray, sentype: str = "ronaf") -> bytes:
@@ -124,6 +136,9 @@ class RsiBridge:
                  hold_cycles: int = HOLD_CYCLES, late_ms: float = 2.0, cycle_s: float = 0.004, log=None) -> None:
         if not (math.isfinite(max_step_deg) and max_step_deg > 0):
             raise RonafValueError(f"--max-step-deg must be a positive number of degrees, got {max_step_deg}")
+        if not (cycle_s > 0 and late_ms > 0 and hold_cycles >= 1):
+            raise RonafValueError(f"the RSI cycle ({cycle_s * 1e3:g} ms), --late-ms ({late_ms:g}) and --hold-cycles "
+                                  f"({hold_cycles}) must be positive")
         if not sentype or any(c in sentype for c in "<>&\"' "):
             raise RonafValueError(f"--sentype {sentype!r}: the SENTYPE of the RSI configuration, a plain word")
         self.sock, self.inbox, self.out = sock, inbox, out

@@ -1,5 +1,6 @@
 """What the operating system offers a real-time loop: a real-time scheduling class for the cycle's
-threads, memory locked in RAM, and the garbage collector kept out of the cycle.
+threads, memory locked in RAM, the CPUs kept out of deep idle states between cycles, and the
+garbage collector kept out of the cycle.
 
 Each setting is applied where the OS permits it and otherwise reported (and warned about) rather
 than raised: a stream without real-time priority still runs, with more deadline misses on a busy
@@ -30,11 +31,15 @@ class RealtimeSettings:
     threads (zenoh's, which carry the setpoints out) get ``priority - 1``; None leaves the scheduler
     alone. ``lock_memory``: mlockall, so no page of the process is swapped out or faulted in during a
     cycle. ``gc_off``: no automatic garbage collection while the loop runs; the loop collects
-    between runs instead (``collect_between_runs``)."""
+    between runs instead (``collect_between_runs``). ``cpu_latency``: ask the kernel's power
+    management for no idle state slower to leave than 0 us while the process runs
+    (/dev/cpu_dma_latency): a core that sleeps deeply between two cycles takes hundreds of
+    microseconds to wake for the next one (on a VM, its host's halt polling)."""
 
     priority: int | None = 50
     lock_memory: bool = True
     gc_off: bool = True
+    cpu_latency: bool = True
 
     def __post_init__(self) -> None:
         if self.priority is not None and not 1 <= int(self.priority) <= 99:
@@ -53,7 +58,7 @@ class RealtimeSettings:
 
     @classmethod
     def off(cls) -> "RealtimeSettings":
-        return cls(priority=None, lock_memory=False, gc_off=False)
+        return cls(priority=None, lock_memory=False, gc_off=False, cpu_latency=False)
 
 
 def _set_fifo(tid: int, priority: int) -> None:
@@ -90,6 +95,8 @@ def enter_realtime(settings: RealtimeSettings) -> dict[str, str]:
             done["memory"] = "ok: locked (mlockall)"
         except (OSError, AttributeError, TypeError) as e:
             done["memory"] = f"not permitted: {e} (raise the memlock limit, ulimit -l)"
+    if settings.cpu_latency:
+        done["cpu latency"] = _hold_cpu_latency()
     if settings.gc_off:
         gc.collect()
         gc.freeze()
@@ -104,6 +111,24 @@ def enter_realtime(settings: RealtimeSettings) -> dict[str, str]:
         if not verdict.startswith("ok"):
             warnings.warn(f"real-time {what}: {verdict}", RuntimeWarning, stacklevel=2)
     return done
+
+
+_LATENCY_FD: int | None = None  # /dev/cpu_dma_latency, held open while the process runs
+
+
+def _hold_cpu_latency() -> str:
+    """Request a CPU wake-up latency of 0 us (PM QoS) for as long as this process lives: the request
+    holds while the file stays open, and the kernel drops it when the process ends."""
+    global _LATENCY_FD
+    if _LATENCY_FD is not None:
+        return "ok: /dev/cpu_dma_latency held at 0 us"
+    try:
+        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+        os.write(fd, (0).to_bytes(4, sys.byteorder))
+    except OSError as e:
+        return f"not permitted: {e.strerror or e} (/dev/cpu_dma_latency needs root)"
+    _LATENCY_FD = fd
+    return "ok: /dev/cpu_dma_latency held at 0 us"
 
 
 def leave_realtime(settings: RealtimeSettings) -> None:

@@ -1,5 +1,7 @@
 """The corrector in closed loop with the simulated cell, without zenoh (same messages as the wire)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -37,9 +39,10 @@ def make_cell(plan, force_scale=1.3, compliance_scale=1.15, drift=None, seed=0, 
 
 
 def run(plan, cell, corr, seconds, drop_ft_after=None, fake_ft=None, commands=None, drop_robot_after=None,
-        before_step=None, after_step=None):
+        before_step=None, after_step=None, robot_flags=None):
     """Closed loop; returns per-cycle records (t, state, sent, p_actual_I, p_plan_I, tau).
-    ``before_step(k)`` and ``after_step(k, out)`` are called around each corrector step."""
+    ``before_step(k)`` and ``after_step(k, out)`` are called around each corrector step;
+    ``robot_flags(t)``: the fault flags the robot's state carries at t."""
     latest, seq = Latest(), Sequencer()
     X_IW = invert_pose(plan.X_WI)
     rec, events = [], []
@@ -52,6 +55,8 @@ def run(plan, cell, corr, seconds, drop_ft_after=None, fake_ft=None, commands=No
             if topic == "robot/state" and drop_robot_after is not None and step.t > drop_robot_after:
                 continue
             latest.take(msg)
+        if robot_flags is not None and latest.robot is not None:
+            latest.robot = replace(latest.robot, flags=robot_flags(step.t))
         if fake_ft is not None and step.t > fake_ft[0]:
             latest.ft = Wrench(10**6 + k, step.t, 10**6 + k, False, np.array(fake_ft[1]))
         cmd = Command.START if k == 0 else (commands or {}).get(k)
@@ -222,6 +227,28 @@ def test_stale_robot_state_feed_holds(plan_dir):
     t_fh = next(e[0] for e in ev if e[2] == Reason.ROBOT_STALE)
     assert 2.0 + (lim.robot_stale_cycles - 1) * lim.dt < t_fh <= 2.0 + (lim.robot_stale_cycles + 2) * lim.dt
     assert rec[-1][1] == State.PAUSED
+
+
+def test_a_fault_the_robot_reports_pauses_and_no_resume_goes_while_it_lasts(plan_dir):
+    """The robot's controller e-stopped from 1.0 to 1.6 s: feed hold at once, paused, naming it; a
+    resume at 1.4 s is refused and said; the one at 2.0 s goes on from where the robot stands."""
+    plan = StreamPlan.from_dir(plan_dir)
+    lim = SafetyLimits(dt=plan.dt)
+    cell = make_cell(plan)
+    corr = Corrector(plan, cell.robot, CorrectorConfig(limits=lim))
+    k = lambda t: int(round(t / plan.dt))  # noqa: E731
+    rec, ev = run(plan, cell, corr, 3.0, robot_flags=lambda t: 1 if 1.0 <= t < 1.6 else 0,
+                  commands={k(1.4): Command.RESUME, k(2.0): Command.RESUME})
+    fh = next(e for e in ev if e[2] == Reason.ROBOT_FAULT)
+    assert fh[1] == State.FEED_HOLD and 1.0 <= fh[0] <= 1.0 + 2 * plan.dt and "e-stopped" in fh[3]
+    state_at = {round(r[0], 3): r[1] for r in rec}
+    assert state_at[1.396] == State.PAUSED  # the feed hold's controlled stop is over within 0.4 s
+    refused = [e for e in ev if 1.39 < e[0] < 1.42 and e[2] == Reason.ROBOT_FAULT]
+    assert refused and refused[0][1] == State.PAUSED and "resume refused" in refused[0][3]
+    assert state_at[1.8] == State.PAUSED  # cleared, but nothing moves without the operator
+    resumed = next(e for e in ev if e[0] > 1.9 and e[2] == Reason.RESUME_REQUEST)
+    assert resumed[1] == State.RUNNING and "from where the robot stands" in resumed[3]
+    assert rec[-1][1] == State.RUNNING
 
 
 def test_feed_override_holds_the_force_at_the_plans_limit(plan_dir):

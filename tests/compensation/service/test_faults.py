@@ -16,7 +16,7 @@ import zenoh
 from ronaf.compensation.online.safety import Reason
 from ronaf.compensation.service.config import make_config
 from ronaf.compensation.service.wire import State, decode, key
-from tests.compensation.service.conftest import free_port, wait_for
+from tests.compensation.service.conftest import BUSY_SIM, free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[3]
 CLI = [sys.executable, "-m", "ronaf.compensation.cli.main"]
@@ -153,7 +153,9 @@ def test_a_router_restarted_mid_run_pauses_the_stream_until_the_operator_resumes
         procs.append(router)
         assert wait_for(lambda: router.said("listening"), 60), router.lines
         serve = Proc("serve", "--connect", ep, "--config", client_toml)
-        sim = Proc("sim", "--connect", ep, "--plan", plans / "full", "--config", client_toml)
+        # the robot's watchdog at 25 cycles: a setpoint 12 ms late on a machine shared with the suite would
+        # hold it for good in the resumed run (the 3-cycle hold itself: test_guard.py)
+        sim = Proc("sim", "--connect", ep, "--plan", plans / "full", "--config", client_toml, *BUSY_SIM)
         procs += [serve, sim]
         assert wait_for(lambda: serve.said("waiting for a plan"), 90), serve.lines
         assert wait_for(lambda: sim.said("ronaf sim:"), 90), sim.lines
@@ -203,7 +205,8 @@ def test_a_router_restarted_mid_run_pauses_the_stream_until_the_operator_resumes
             q = np.array([m.q for _, m in states[-100:]])
             return len(q) > 1 and np.ptp(q, axis=0).max() > 1e-5
 
-        assert wait_for(moving, 30), "the robot does not follow the resumed run"
+        assert wait_for(moving, 30), ("the robot does not follow the resumed run", [m.text for _, m in status[k:]],
+                                      sim.lines[-10:], serve.lines[-10:], resume.lines[-10:], len(states))
         assert all(np.all(np.isfinite(m.q)) for m in setpoints)  # (the robot may refuse the late setpoints of a
         # feed hold still coming to rest after the reconnect: it re-armed on the paused stream, above)
         for s in subs:

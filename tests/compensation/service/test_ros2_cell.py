@@ -233,6 +233,49 @@ def test_a_ros2_client_runs_the_cell_and_a_60_N_wrench_retracts(ros2_cell):
     assert streamer.stats.rejected.get("frame", 0) == 0 and streamer.stats.sent > 300
 
 
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_on_the_ros2_profile_a_fault_on_ronafs_robot_key_holds_the_feed(ros2_cell):
+    """JointState cannot carry the controller's faults: a bridge puts its RobotState on ronaf's own
+    robot/state key beside the joint states, and the streamer on the ros2 profile feed-holds on its
+    flags (e-stopped), naming them on /diagnostics, and refuses the resume while they last."""
+    from ronaf.compensation.online.messages import RobotState
+    from ronaf.compensation.service.wire import encode
+
+    plan, streamer, node, client = ros2_cell
+    assert wait_for(lambda: client.joint_stamp is not None, 20.0)
+    f_stop = threading.Event()
+
+    def ft_driver():  # a 250 Hz F/T sensor, unloaded
+        while not f_stop.is_set():
+            client.publish_wrench(0.0)
+            time.sleep(0.004)
+
+    th = threading.Thread(target=ft_driver)
+    th.start()
+    side = client.s.declare_publisher("ronaf/ronaf/robot/state")
+    try:
+        time.sleep(0.5)
+        ok, text = client.call("/ronaf/start")
+        assert ok, text
+        assert wait_for(lambda: any(s[0]["state"] == "running" for s in client.status), 10.0)
+        side.put(encode(RobotState(1, time.time(), plan.q[0], 1)))
+        assert wait_for(lambda: any(s[0]["state"] == "paused" for s in client.status), 10.0), client.status
+        ok, text = client.call("/ronaf/resume")
+        assert wait_for(lambda: any("resume refused" in s[2] for s in client.status), 5.0), client.status
+        side.put(encode(RobotState(2, time.time(), plan.q[0], 0)))
+        time.sleep(0.2)
+        ok, text = client.call("/ronaf/resume")
+        n = len(client.status)
+        assert wait_for(lambda: any(s[0]["state"] == "running" for s in client.status[n - 1:]), 10.0), client.status
+    finally:
+        f_stop.set()
+        th.join()
+        side.undeclare()
+    fh = next(s for s in client.status if s[0]["state"] == "feed_hold")
+    assert "e-stopped" in fh[2] and fh[1] == 1, fh
+
+
 @pytest.mark.realtime
 def test_start_is_refused_while_nobody_subscribes_the_setpoints(plans):
     """No controller in the graph: the start service answers success false and says why; bad
