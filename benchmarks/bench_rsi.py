@@ -4,11 +4,13 @@ controller (a process of its own, on SCHED_FIFO where permitted, a telegram ever
 here from RSI's telegram layout, axes following AK) + `ronaf stream` of the dummy plan, again and
 again for --seconds; with two CPU-bound processes beside them (--load) and without, side by side.
 
-Prints per run: the telegrams sent, the replies back within 1 ms and before the next telegram (RSI
-counts the others late), the reply time p50 / p99 / p99.9 / max at the controller, IPOC mismatches,
-and the bridge's own counts (its late replies, holds, the controller's Delay).
+Prints per run, over the telegrams sent while the streams ran: their number, the replies back
+within 1 ms and before the next telegram (RSI counts the others late), the reply time p50 / p99 /
+p99.9 / max at the controller, IPOC mismatches, and the bridge's own counts (its late replies,
+holds, the controller's Delay). --plan streams another plan; --serve-config gives ronaf serve a
+config file; RONAF_BENCH_DEBUG=1 prints when each stream started and each late reply came.
 
-    python benchmarks/bench_rsi.py                # 60 s each, about 3 minutes
+    python benchmarks/bench_rsi.py                # 60 s each, about 5 minutes
     python benchmarks/bench_rsi.py --seconds 300
 """
 
@@ -42,10 +44,12 @@ s.bind(("127.0.0.1", 0))
 ak, late, ipoc, lat, wrong, sent, late_at = np.zeros(6), 0, 0, [], 0, 0, []
 t_next = time.perf_counter()
 t_end = t_next + seconds
+sent_at = []
 while time.perf_counter() < t_end:
     ipoc += 4
     a = " ".join(f'A{i + 1}="{v:.4f}"' for i, v in enumerate(q0 + ak))
     t0 = time.perf_counter()
+    sent_at.append(time.time())
     s.sendto(f'<Rob Type="KUKA"><RIst X="0" Y="0" Z="0" A="0" B="0" C="0"/><AIPos {a}/><ASPos {a}/>'
              f'<Delay D="{late}"/><IPOC>{ipoc}</IPOC></Rob>'.encode(), ("127.0.0.1", port))
     sent += 1
@@ -72,8 +76,8 @@ while time.perf_counter() < t_end:
         lat.append(got)
     while (rest := t_next - time.perf_counter()) > 0:
         time.sleep(rest)
-json.dump({"late_at": late_at, "sent": sent, "late": late, "wrong_ipoc": wrong, "latency": lat, "ak": ak.tolist()},
-          open(out, "w"))
+json.dump({"sent_at": sent_at, "late_at": late_at, "sent": sent, "late": late, "wrong_ipoc": wrong, "latency": lat,
+           "ak": ak.tolist()}, open(out, "w"))
 '''
 
 
@@ -87,10 +91,11 @@ def _normal() -> None:
     os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
 
 
-def one_run(plan: Path, seconds: float, load: int, q0_deg: np.ndarray) -> dict:
+def one_run(plan: Path, seconds: float, load: int, q0_deg: np.ndarray, serve_args: list[str]) -> dict:
     ep, udp = f"tcp/127.0.0.1:{free_port()}", free_port(socket.SOCK_DGRAM)
     hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=_normal) for _ in range(load)]
-    procs = [subprocess.Popen(["ronaf", "serve", "--listen", ep, "--duration", str(seconds + 40)], stderr=subprocess.DEVNULL)]
+    procs = [subprocess.Popen(["ronaf", "serve", "--listen", ep, "--duration", str(seconds + 40)] + serve_args,
+                              stderr=subprocess.DEVNULL)]
     time.sleep(3.0)
     procs.append(subprocess.Popen(["ronaf", "sim", "--connect", ep, "--plan", str(plan), "--sensors", "ft,tracker",
                                    "--duration", str(seconds + 35)], stderr=subprocess.DEVNULL))
@@ -110,6 +115,7 @@ def one_run(plan: Path, seconds: float, load: int, q0_deg: np.ndarray) -> dict:
             subprocess.run(["ronaf", "stream", str(plan), "--connect", ep, "--timeout", "20"], stderr=subprocess.DEVNULL,
                            timeout=t_end - time.monotonic() + 60)
             streams += 1
+        t_last = time.time()
         fake.wait(timeout=60)
         r = json.loads(res.read_text())
     _, err = bridge.communicate(timeout=120)
@@ -121,7 +127,9 @@ def one_run(plan: Path, seconds: float, load: int, q0_deg: np.ndarray) -> dict:
     if os.environ.get("RONAF_BENCH_DEBUG"):
         print("stream starts", [round(t - starts[0], 2) for t in starts], "lates at",
               [round(t - starts[0], 2) for t in r["late_at"]])
-    lat = np.array(r["latency"]) * 1e3
+    during = (np.array(r["sent_at"]) >= starts[0]) & (np.array(r["sent_at"]) <= t_last)  # while the streams ran
+    lat = np.array(r["latency"])[during] * 1e3
+    r["sent"], r["late"] = int(during.sum()), int((~np.isfinite(lat)).sum())
     ok = lat[np.isfinite(lat)]
     lat = np.where(np.isfinite(lat), lat, 1e3 * DT * 10)  # no reply in time: counted as ten cycles late
     return {"load": load, "sent": r["sent"], "in_time": len(ok), "within_1ms": int((lat <= 1.0).sum()), "late": r["late"],
@@ -133,15 +141,19 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seconds", type=float, default=60.0, help="telegrams per run for this long (default 60)")
     ap.add_argument("--loads", default="0,2", help="CPU-bound processes beside, one run each (default 0,2)")
+    ap.add_argument("--plan", default=None, metavar="DIR", help="the plan to stream (default: ronaf plan's dummy)")
+    ap.add_argument("--serve-config", default=None, metavar="FILE", help="a config file for ronaf serve")
     args = ap.parse_args()
     from ronaf.compensation.precomp.plandir import StreamPlan
 
     with tempfile.TemporaryDirectory() as d:
-        plan = Path(d) / "plan"
-        subprocess.run(["ronaf", "plan", "--out", str(plan), "--no-picture"], check=True, stderr=subprocess.DEVNULL)
+        plan = Path(args.plan) if args.plan else Path(d) / "plan"
+        if not args.plan:
+            subprocess.run(["ronaf", "plan", "--out", str(plan), "--no-picture"], check=True, stderr=subprocess.DEVNULL)
         q0 = np.degrees(StreamPlan.from_dir(plan).q[0])
         print(f"machine: {os.cpu_count()} cores; {args.seconds:g} s of telegrams per run every {DT * 1e3:.0f} ms")
-        rows = [one_run(plan, args.seconds, int(n), q0) for n in re.split(r"\s*,\s*", args.loads)]
+        serve_args = ["--config", args.serve_config] if args.serve_config else []
+        rows = [one_run(plan, args.seconds, int(n), q0, serve_args) for n in re.split(r"\s*,\s*", args.loads)]
     print(f"{'load':<6}{'telegrams':>10}{'<= 1 ms':>10}{'in time':>10}{'late':>6}{'IPOC bad':>9}{'p50':>8}{'p99':>8}"
           f"{'p99.9':>8}{'max':>8}  bridge: late, holds, Delay")
     for r in rows:

@@ -48,6 +48,17 @@ def _periods(stop: threading.Event, dt: float):
             time.sleep(rest)
 
 
+def _accepted(server: socket.socket, stop: threading.Event):
+    """Yield each connection ``server`` accepts until ``stop`` (checked every 0.2 s)."""
+    server.settimeout(0.2)
+    while not stop.is_set():
+        try:
+            conn, _ = server.accept()
+        except TimeoutError:
+            continue
+        yield conn
+
+
 class SimRsiController:
     """A KUKA controller running RSI with the simulated cell as its arm: every period a telegram to
     ``target`` (the bridge's UDP port) with AIPos (the cell's joints measured), ASPos (commanded),
@@ -112,13 +123,7 @@ class SimVal3Server:
         self.points = self.stops = 0
 
     def _serve_motion(self, stop: threading.Event) -> None:
-        srv = self.servers[0]
-        srv.settimeout(0.2)
-        while not stop.is_set():
-            try:
-                conn, _ = srv.accept()
-            except TimeoutError:
-                continue
+        for conn in _accepted(self.servers[0], stop):
             conn.settimeout(0.2)
             reader = MessageReader()
             with conn:
@@ -150,13 +155,7 @@ class SimVal3Server:
                 self.points += 1
 
     def _serve_state(self, stop: threading.Event) -> None:
-        srv = self.servers[1]
-        srv.settimeout(0.2)
-        while not stop.is_set():
-            try:
-                conn, _ = srv.accept()
-            except TimeoutError:
-                continue
+        for conn in _accepted(self.servers[1], stop):
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             self.state_conn = conn
             while not stop.is_set() and self.state_conn is conn:

@@ -243,8 +243,10 @@ def test_kuka_rsi_on_loopback_follows_the_stream_and_counts_late_replies(plans, 
     print(f"RSI: {kuka.answered} of {kuka.sent} answered in time, latency p50 / p99 "
           f"{np.percentile(kuka.latency, 50) * 1e3:.2f} / {np.percentile(kuka.latency, 99) * 1e3:.2f} ms, "
           f"late {kuka.late}, off the plan {d.max() * 1e3:.3f} mm, moved {moved:.3f} deg")
-    final = [d for d in docs if d["state"] == "stopped"] or docs
-    assert final[-1]["late"] >= 10 and final[-1]["delay"] >= kuka.late - 5, final[-1]
+    assert docs and all(d["bridge"] == "rsi" for d in docs)  # its status documents on the wire
+    final = json.loads([ln for ln in (tmp_path / "bridge.log").read_text().splitlines() if ln.startswith("{")][-1])
+    # the bridge's own late replies (the telegrams queued while it was stopped) and the controller's count
+    assert final["late"] >= 10 and kuka.late - 5 <= final["delay"] <= kuka.late, (final, kuka.late)
     assert "outcome" in err
 
 
