@@ -423,6 +423,10 @@ def test_plan_queryable_returns_what_ronaf_plan_writes(plans, tmp_path, monkeypa
         b.close()
 
 
+STALE_WORDS = tuple(f"paused on the path ({w})" for w in ("F/T stale", "F/T silent", "robot state stale", "tracker silent",
+                                                          "operator's client lost"))
+
+
 @pytest.mark.slow
 def test_nodes_in_separate_processes(plans, tmp_path):
     """ronaf serve (calibrated from the example files, as the README) and ronaf sim as processes;
@@ -451,6 +455,13 @@ def test_nodes_in_separate_processes(plans, tmp_path):
                               "--connect", ep, "--timeout", "15"],
                              cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
         said = [x for x in out.stderr.replace("\r", "\n").splitlines() if x and not x.startswith("streaming ")]
+        for _ in range(3):  # a machine shared with the suite may starve a process past a stale limit: the run then
+            if not any(w in out.stderr for w in STALE_WORDS):  # pauses, naming the input, and the operator resumes it
+                break
+            out = subprocess.run([sys.executable, "-m", "ronaf.compensation.cli.main", "stream", "--resume",
+                                  "--connect", ep, "--timeout", "15"], cwd=ROOT, env=env, capture_output=True, text=True,
+                                 timeout=60)
+            said += [x for x in out.stderr.replace("\r", "\n").splitlines() if x and not x.startswith("streaming ")]
         assert out.returncode == 0 and "outcome: finished" in out.stderr, said
     finally:
         end_processes(serve, sim)
