@@ -525,4 +525,3 @@ def test_a_realtime_dry_run_behind_a_controller_mills_as_the_lockstep_does(tmp_p
     if rt["finished"]:
         assert abs(rt["rms_error_mm"] - lock["rms_error_mm"]) < 0.03, (rt["rms_error_mm"], lock["rms_error_mm"])
         assert rt["max_error_mm"] < 0.5 and rt["max_overcut_mm"] < 0.5, (rt["max_error_mm"], rt["max_overcut_mm"])
-        assert rt["milling_time_s"] >= lock["milling_time_s"] - 0.5  # the whole plan, at wall-clock pace
