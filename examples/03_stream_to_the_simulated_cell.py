@@ -72,15 +72,21 @@ def main(out: Path, config: Path | None = None, hold_cycles: int = 3, realtime: 
             print(f"  status: {status.state.name.lower():10s} at setpoint {status.index:5d}  {status.text}", flush=True)
 
     sub = session.declare_subscriber(key("ronaf", "status"), on_status)
+    seen = []  # the simulated robot's state reaching this session: it is connected, the status subscription live
+    robot = session.declare_subscriber(key("ronaf", "robot", "state"), lambda sample: seen.append(1) if not seen else None)
     try:
         wait_for(logs["serve"], "waiting for")
         wait_for(logs["sim"], "ronaf sim:")
+        end = time.monotonic() + 60.0
+        while not seen and time.monotonic() < end:
+            time.sleep(0.05)
         time.sleep(0.5)
         done = subprocess.run(RONAF + ["stream", str(out / "plan"), "--connect", ep, "--timeout", "60"])
         time.sleep(0.3)
         return done.returncode
     finally:
         sub.undeclare()
+        robot.undeclare()
         session.close()
         for p in procs:
             p.terminate()

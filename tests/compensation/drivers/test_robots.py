@@ -152,7 +152,9 @@ def _start(procs, logs, tmp_path, name, *args):
 def _cell(tmp_path, plans, ep, procs, logs, bridge_args):
     """serve (listening), sim as the F/T and tracker, the bridge; a watcher session on the status and
     the bridge's status documents. Returns (watcher, subscribers, status list, bridge documents)."""
-    _start(procs, logs, tmp_path, "serve", "serve", "--listen", ep, "--duration", "120",
+    # no real-time priority: on a machine shared with the suite these processes take no core from other tests'
+    # (the bridges' timing on real-time settings: benchmarks/bench_rsi.py)
+    _start(procs, logs, tmp_path, "serve", "serve", "--listen", ep, "--duration", "120", "--no-realtime",
            "--config", busy_config(tmp_path / "busy.toml"))
     assert wait_for_line(tmp_path / "serve.log", "waiting for", 90), (tmp_path / "serve.log").read_text()
     watcher = zenoh.open(make_config(connect=[ep]))
@@ -162,10 +164,11 @@ def _cell(tmp_path, plans, ep, procs, logs, bridge_args):
             watcher.declare_subscriber("ronaf/ronaf/ft/wrench", lambda s: seen.add("ft")),
             watcher.declare_subscriber("ronaf/ronaf/robot/state", lambda s: seen.add("robot"))]
     _start(procs, logs, tmp_path, "sim", "sim", "--plan", plans / "short", "--sensors", "ft,tracker", "--connect", ep,
-           "--duration", "120")
+           "--duration", "120", "--no-realtime")
     # the bridge's watchdog at 1 s: a machine shared with the rest of the suite can starve a process for a tenth
     # of a second (the 3-cycle hold itself: test_the_rsi_bridge_follows_holds_within_three_cycles...)
-    _start(procs, logs, tmp_path, "bridge", "robot", *bridge_args, "--connect", ep, "--duration", "120", "--hold-cycles", "250")
+    _start(procs, logs, tmp_path, "bridge", "robot", *bridge_args, "--connect", ep, "--duration", "120", "--hold-cycles", "250",
+           "--no-realtime")
     assert wait_for_line(tmp_path / "sim.log", "ronaf sim:", 90), (tmp_path / "sim.log").read_text()
     assert wait_for_line(tmp_path / "bridge.log", "Ctrl-C to stop", 60), (tmp_path / "bridge.log").read_text()
     return watcher, subs, status, docs, seen
