@@ -90,8 +90,11 @@ def _bridge(args, what: str, make) -> int:
     cfg = read_config(args.config) if args.config else {}
     wire = wire_profile(args, cfg)
     rt = realtime_settings(args, cfg)
-    if rt.priority is not None and args.realtime_priority is None and "priority" not in cfg.get("realtime", {}):
+    table = cfg.get("realtime", {})
+    if rt.priority is not None and args.realtime_priority is None and "priority" not in table:
         rt = replace(rt, priority=BRIDGE_PRIORITY)  # the controller's deadline first, then the streamer's cycle
+    if rt.priority is not None and "cpu_latency" not in table:
+        rt = replace(rt, cpu_latency=True)  # a sleeping core is slow to wake for the controller's packet
     s = session(args)
     port = wire.sim_port(s, "robot")
     inbox, out = SetpointInbox(port), RobotOut(s, port, args.cell)

@@ -34,12 +34,15 @@ class RealtimeSettings:
     between runs instead (``collect_between_runs``). ``cpu_latency``: ask the kernel's power
     management for no idle state slower to leave than 0 us while the process runs
     (/dev/cpu_dma_latency): a core that sleeps deeply between two cycles takes hundreds of
-    microseconds to wake for the next one (on a VM, its host's halt polling)."""
+    microseconds to wake for the next one (on a VM, its host's halt polling). Off by default: it
+    helps a loop that waits on another machine's packets on an otherwise idle host (the RSI bridge
+    turns it on), and on a 2-core VM beside CPU-bound work it made the streamer's gaps worse
+    (benchmarks/README.md)."""
 
     priority: int | None = 50
     lock_memory: bool = True
     gc_off: bool = True
-    cpu_latency: bool = True
+    cpu_latency: bool = False
 
     def __post_init__(self) -> None:
         if self.priority is not None and not 1 <= int(self.priority) <= 99:
