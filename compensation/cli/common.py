@@ -102,17 +102,25 @@ def print_realtime(verdicts: dict) -> None:
         print(f"  real-time {what}: {v}", file=sys.stderr, flush=True)
 
 
+def stop_event(args) -> threading.Event:
+    """The event a command's loop runs until: set by Ctrl-C, SIGTERM or after --duration (a daemon
+    timer: a stop before it ends the process at once)."""
+    stop = threading.Event()
+    wait_for_signal(stop)
+    if getattr(args, "duration", None):
+        t = threading.Timer(args.duration, stop.set)
+        t.daemon = True
+        t.start()
+    return stop
+
+
 def run_until_stopped(args, cfg: dict, node):
     """Run a node's periodic loop (``node.run``) with the real-time settings until Ctrl-C, SIGTERM
     or --duration, saying what the OS granted; returns its stats."""
-    stop = threading.Event()
-    wait_for_signal(stop)
-    timers = [threading.Timer(0.5, lambda: print_realtime(node.realtime))]
-    if args.duration:
-        timers.append(threading.Timer(args.duration, stop.set))
-    for t in timers:  # daemons: a stop before --duration ends the process at once
-        t.daemon = True
-        t.start()
+    stop = stop_event(args)
+    t = threading.Timer(0.5, lambda: print_realtime(node.realtime))
+    t.daemon = True
+    t.start()
     rt = realtime_settings(args, cfg)
     return node.run(stop, realtime=rt)
 

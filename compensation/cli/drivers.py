@@ -5,11 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import threading
 
 import numpy as np
 
-from ronaf.compensation.cli.common import add_connection, session, wait_for_signal, wire_profile
+from ronaf.compensation.cli.common import add_connection, session, stop_event, wire_profile
 from ronaf.models.errors import RonafValueError
 
 
@@ -93,7 +92,7 @@ def _drive(args, node: str, what: str, make) -> int:
     drv = make(port)
     print(f"{what} -> wire {wire.name}, cell {args.cell} (Ctrl-C to stop)", file=sys.stderr, flush=True)
     try:
-        stats = _run(args, drv.run)
+        stats = drv.run(stop_event(args))
     finally:
         if hasattr(drv, "close"):
             drv.close()
@@ -101,16 +100,6 @@ def _drive(args, node: str, what: str, make) -> int:
         s.close()
     print(json.dumps({k: v for k, v in vars(stats).items() if k != "last_rdt"}), file=sys.stderr)
     return 0
-
-
-def _run(args, loop):
-    stop = threading.Event()
-    wait_for_signal(stop)
-    if args.duration:
-        t = threading.Timer(args.duration, stop.set)
-        t.daemon = True
-        t.start()
-    return loop(stop)
 
 
 # --------------------------------------------------------------------------- tracker

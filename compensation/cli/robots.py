@@ -6,7 +6,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import threading
 from dataclasses import replace
 
 from ronaf.compensation.cli.common import (
@@ -15,7 +14,7 @@ from ronaf.compensation.cli.common import (
     print_realtime,
     realtime_settings,
     session,
-    wait_for_signal,
+    stop_event,
     wire_profile,
 )
 
@@ -98,12 +97,7 @@ def _bridge(args, what: str, make) -> int:
     s = session(args)
     port = wire.sim_port(s, "robot")
     inbox, out = SetpointInbox(port), RobotOut(s, port, args.cell)
-    stop = threading.Event()
-    wait_for_signal(stop)
-    if args.duration:
-        t = threading.Timer(args.duration, stop.set)
-        t.daemon = True
-        t.start()
+    stop = stop_event(args)
     try:
         bridge = make(inbox, out)
         print(f"{what} -> wire {wire.name}, cell {args.cell} (Ctrl-C to stop)", file=sys.stderr, flush=True)

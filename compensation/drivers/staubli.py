@@ -20,6 +20,7 @@ import struct
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -36,6 +37,7 @@ SUCCESS, FAILURE = 1, 2
 STOP_TRAJECTORY = -4
 N_JOINTS = 10  # joints in a message; the arm's six first, the rest zero
 MAX_MESSAGE = 4096  # bytes after the length field: simple_message's are tens
+RECENT = 64  # points sent kept for the queue's estimate
 QUEUE_TOL = 1e-6  # rad: points this close to the nearest to where the arm is count as reached
 STANDING = 1e-9  # rad: a setpoint this close to the last point sent is not sent again
 QUEUE_STATE_S = 0.05  # s: a joint position older than this does not bound the queue
@@ -178,7 +180,7 @@ class StaubliBridge:
         self.flags = 0
         self.seq = 0  # the next point's sequence number in this trajectory
         self.q_sent: np.ndarray | None = None
-        self._recent: list[tuple[int, np.ndarray]] = []  # (sequence, joints) of the points ahead
+        self._recent: deque = deque(maxlen=RECENT)  # the joints of the last points sent, as sent (float32)
         self._received_at_send = 0  # the inbox's count of setpoints when the last point was sent
         self.motion = self.state = None
         self._motion_reader = MessageReader(swap)
@@ -191,7 +193,7 @@ class StaubliBridge:
         if m.msg_type == JOINT_POSITION:
             _, q = joint_position(m, self.swap)
             with self._lock:
-                self.q_meas, self._t_meas = q, _now()
+                self.q_meas, self._t_meas = q, time.monotonic()
             self.out.state(q, self.flags)
         elif m.msg_type == STATUS:
             st = robot_status(m, self.swap)
@@ -233,8 +235,8 @@ class StaubliBridge:
     def _request(self, data: bytes, timeout: float) -> int:
         """Send a request and wait for its reply: the reply code (0: none came in time)."""
         self.motion.sendall(data)
-        t_end = _now() + timeout
-        while (rest := t_end - _now()) > 0:
+        t_end = time.monotonic() + timeout
+        while (rest := t_end - time.monotonic()) > 0:
             self.motion.settimeout(rest)
             try:
                 chunk = self.motion.recv(4096)
@@ -250,7 +252,8 @@ class StaubliBridge:
     def stop_motion(self, why: str) -> None:
         """STOP_TRAJECTORY (reply awaited), the trajectory's sequence back to 0; said with ``why``."""
         self.stats.stops += 1
-        self.seq, self._recent, self.q_sent = 0, [], None
+        self.seq, self.q_sent = 0, None
+        self._recent.clear()
         self.log(f"STOP_TRAJECTORY: {why}")
         self.out.status(self.status("holding", why))
         if self.motion is None:
@@ -274,9 +277,9 @@ class StaubliBridge:
         report is older than QUEUE_STATE_S (the estimate would be stale)."""
         with self._lock:
             q, t = self.q_meas, self._t_meas
-        if q is None or not self._recent or _now() - t > QUEUE_STATE_S:
+        if q is None or not self._recent or time.monotonic() - t > QUEUE_STATE_S:
             return 0
-        d = np.array([float(np.max(np.abs(p - q))) for _, p in self._recent])
+        d = np.abs(np.array(self._recent) - q).max(axis=1)
         nearest = int(np.nonzero(d <= d.min() + QUEUE_TOL)[0][-1])
         return len(self._recent) - 1 - nearest
 
@@ -304,7 +307,7 @@ class StaubliBridge:
                        f"({'reply code ' + str(code) if code else f'no reply in {self.reply_timeout * 1e3:.0f} ms'})")
             return False
         self.stats.points += 1
-        self._recent = (self._recent + [(self.seq, np.asarray(q, np.float32).astype(float))])[-64:]  # as sent
+        self._recent.append(np.asarray(q, np.float32).astype(float))
         self.seq, self.q_sent, self._received_at_send = self.seq + 1, q.copy(), self.inbox.received
         return True
 
@@ -357,11 +360,11 @@ class StaubliBridge:
         """Connect, then stream until ``stop``; STOP_TRAJECTORY on the way out."""
         reader = threading.Thread(target=self.read_state, args=(stop,), daemon=True, name="ronaf-staubli-state")
         reader.start()
-        t_status, t_retry = _now() + status_period, 0.0
+        t_status, t_retry = time.monotonic() + status_period, 0.0
         try:
             while not stop.is_set():
-                if self.motion is None and _now() >= t_retry:
-                    t_retry = _now() + 1.0
+                if self.motion is None and time.monotonic() >= t_retry:
+                    t_retry = time.monotonic() + 1.0
                     try:
                         self.motion = connect(self.host, self.ports[0], "motion")
                         self.log(f"motion port {self.host}:{self.ports[0]} connected")
@@ -370,8 +373,8 @@ class StaubliBridge:
                 got = self.inbox.wait(self.hold_s)
                 q_new, at_rest = self.inbox.take() if got else (None, None)
                 self.cycle(q_new, at_rest)
-                if _now() >= t_status:
-                    t_status = _now() + status_period
+                if time.monotonic() >= t_status:
+                    t_status = time.monotonic() + status_period
                     self.out.status(self.status("following" if self.guard.armed else "holding"))
         finally:
             if self.guard.armed:
@@ -403,6 +406,3 @@ class StaubliStats:
     jumps: int = 0
     state_lost: int = 0
 
-
-def _now() -> float:
-    return time.monotonic()

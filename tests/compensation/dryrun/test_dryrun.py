@@ -267,20 +267,12 @@ def test_seeds_report_spreads_and_a_new_run_replaces_the_old(tmp_path):
     assert (theirs / "notes.txt").read_text() == "keep me"
 
 
-@pytest.mark.parametrize("wire", ["ronaf", "ros2"])
-def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
-    """--realtime: wall-clock pace on a listening endpoint; a separate session sees the setpoints and
-    the status while it runs (ronaf's keys, or the ROS 2 topics with --wire ros2), and the run still
-    scores. On ronaf's wire the cell is secured as docs/SECURITY.md sets it up: mutual TLS, the
-    streamer's default-deny policy, the watcher with the operator's certificate."""
+def _tiny_disc_and_port(tmp_path) -> int:
+    """tmp_path / "tiny.stl" (a disc 5 mm across, 0.5 mm deep, in mm) and a free loopback port."""
     import socket
-    import threading
-    import time
 
     import manifold3d as m3
-    import zenoh
 
-    from ronaf.compensation.service.config import make_config
     from ronaf.planner.cavity import manifold_to_mesh
 
     mesh = manifold_to_mesh(m3.Manifold.cylinder(0.5e-3, 2.5e-3, 2.5e-3, 64).translate((0, 0, -0.5e-3)))
@@ -288,7 +280,23 @@ def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
     mesh.export(tmp_path / "tiny.stl")
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("wire", ["ronaf", "ros2"])
+def test_realtime_dry_run_can_be_watched_from_another_session(tmp_path, wire):
+    """--realtime: wall-clock pace on a listening endpoint; a separate session sees the setpoints and
+    the status while it runs (ronaf's keys, or the ROS 2 topics with --wire ros2), and the run still
+    scores. On ronaf's wire the cell is secured as docs/SECURITY.md sets it up: mutual TLS, the
+    streamer's default-deny policy, the watcher with the operator's certificate."""
+    import threading
+    import time
+
+    import zenoh
+
+    from ronaf.compensation.service.config import make_config
+
+    port = _tiny_disc_and_port(tmp_path)
     endpoint = f"tcp/127.0.0.1:{port}"
     extra, watch_cfg = [], None
     if wire == "ronaf":
@@ -503,18 +511,10 @@ def test_a_realtime_dry_run_behind_a_controller_mills_as_the_lockstep_does(tmp_p
     the burr (0.03 mm: one and a half 4 ms cycles at the plan's top feed of 5 mm/s; a bed left
     unmilled is off by its depth, 0.5 mm), its largest error and overcut within the stream's envelope
     (0.5 mm; a machine shared with the suite can stop the arm for a moment, and a stop leaves a mark)."""
-    import socket
 
-    import manifold3d as m3
 
-    from ronaf.planner.cavity import manifold_to_mesh
 
-    mesh = manifold_to_mesh(m3.Manifold.cylinder(0.5e-3, 2.5e-3, 2.5e-3, 64).translate((0, 0, -0.5e-3)))
-    mesh.apply_scale(1e3)
-    mesh.export(tmp_path / "tiny.stl")
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = _tiny_disc_and_port(tmp_path)
     base = ["dry-run", str(tmp_path / "tiny.stl"), "--variants", "full", "--jobs", "1"]
     assert main(base + ["--out", str(tmp_path / "lock")]) == 0
     assert main(base + ["--realtime", "--robot", robot, "--listen", f"tcp/127.0.0.1:{port}", "--out", str(tmp_path / "rt")]) == 0
