@@ -156,9 +156,9 @@ class RsiBridge:
         self._timestamps = _enable_timestamps(sock)
 
     # --- one telegram
-    def answer(self, data: bytes) -> tuple[bytes | None, Telegram | None, GuardEvent | None]:
-        """The reply to one datagram (None: not a telegram, counted as bad), the telegram, and what
-        the guard did."""
+    def answer(self, data: bytes, now: float | None = None) -> tuple[bytes | None, Telegram | None, GuardEvent | None]:
+        """The reply to one datagram arriving at ``now`` (s, monotonic; default: now) (None: not a
+        telegram, counted as bad), the telegram, and what the guard did."""
         try:
             tel = parse_telegram(data)
         except WireError as e:
@@ -168,7 +168,7 @@ class RsiBridge:
                 self.log(f"{e} (not answered; said once, counted)")
             return None, None, None
         self.stats.telegrams += 1
-        now = time.monotonic()
+        now = time.monotonic() if now is None else now
         event = None
         if self.q0 is None or (self._t_last is not None and now - self._t_last > NEW_SESSION_S):
             event = self._new_session(tel)

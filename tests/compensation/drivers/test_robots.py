@@ -86,7 +86,7 @@ def test_the_rsi_bridge_follows_holds_within_three_cycles_and_refuses_late_setpo
     def tick(deg=q0):
         nonlocal ipoc
         ipoc += 4
-        out, tel, ev = bridge.answer(telegram(ipoc, deg))
+        out, tel, ev = bridge.answer(telegram(ipoc, deg), now=ipoc * 1e-3)  # the telegrams' own 4 ms clock
         assert f"<IPOC>{ipoc}</IPOC>".encode() in out
         return ak_of(out), ev
 
@@ -224,6 +224,9 @@ def test_kuka_rsi_on_loopback_follows_the_stream_and_counts_late_replies(plans, 
         bridge.send_signal(signal.SIGSTOP)
         time.sleep(0.4)
         bridge.send_signal(signal.SIGCONT)
+        answered = kuka.answered
+        assert wait_for(lambda: kuka.answered > answered + 10, 30), _logs(tmp_path)  # the bridge answers again
+        late_after = kuka.late  # the count the telegrams the bridge reads from now on carry at least
         _, err = stream.communicate(timeout=90)
     finally:
         if kuka is not None:
@@ -249,7 +252,7 @@ def test_kuka_rsi_on_loopback_follows_the_stream_and_counts_late_replies(plans, 
     assert docs and all(d["bridge"] == "rsi" for d in docs)  # its status documents on the wire
     final = json.loads([ln for ln in (tmp_path / "bridge.log").read_text().splitlines() if ln.startswith("{")][-1])
     # the bridge's own late replies (the telegrams queued while it was stopped) and the controller's count
-    assert final["late"] >= 10 and kuka.late - 5 <= final["delay"] <= kuka.late, (final, kuka.late)
+    assert final["late"] >= 10 and late_after <= final["delay"] <= kuka.late, (final, late_after, kuka.late)
     assert "outcome" in err
 
 
